@@ -1,0 +1,43 @@
+# make run: start the console on the embedded simulator. make test: the whole suite.
+# Both create .venv/ and install what is missing, once: the stamp files make a second run skip it.
+PY      := python3.11
+VENV    := .venv
+VPY     := $(VENV)/bin/python
+STAMP   := $(VENV)/.installed
+SYSSTAMP := $(VENV)/.system-libs
+CHROMIUM := /usr/bin/chromium
+
+.PHONY: run test bench clean
+
+run: $(STAMP)
+	$(VPY) -m app serve
+
+test: $(STAMP) $(CHROMIUM)
+	$(VPY) -m pytest
+
+bench: $(STAMP)
+	for b in bench/*.py; do $(VPY) $$b --quick || exit 1; done
+
+$(VENV)/bin/python:
+	@command -v $(PY) >/dev/null 2>&1 || { echo "Python 3.11 ($(PY)) is required"; exit 1; }
+	$(PY) -m venv $(VENV)
+
+# Open3D dlopens libusb-1.0 at import: without it every import of open3d fails.
+$(SYSSTAMP): | $(VENV)/bin/python
+	@if ! ldconfig -p | grep -q 'libusb-1.0.so.0'; then \
+	  if [ "$$(id -u)" = 0 ]; then apt-get update -qq && apt-get install -y -qq libusb-1.0-0; \
+	  else echo "Missing system library: install the Debian package libusb-1.0-0 (sudo apt-get install libusb-1.0-0)"; exit 1; fi; \
+	fi
+	touch $@
+
+$(STAMP): pyproject.toml $(SYSSTAMP) | $(VENV)/bin/python
+	$(VPY) -m pip install -q -e '.[test]'
+	touch $@
+
+# The browser tests drive Debian's Chromium through Playwright (no browser download).
+$(CHROMIUM):
+	@if [ "$$(id -u)" = 0 ]; then apt-get update -qq && apt-get install -y -qq chromium; \
+	else echo "Missing browser: install the Debian package chromium"; exit 1; fi
+
+clean:
+	rm -rf $(VENV) .pytest_cache

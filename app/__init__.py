@@ -1,0 +1,1 @@
+"""The running system: config, simulator, MAVLink link, mission, web API and 3D view."""

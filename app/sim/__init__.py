@@ -1,0 +1,1 @@
+"""The embedded simulator: world geometry, sensors and vehicles, stepped on one clock."""
