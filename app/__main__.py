@@ -1,0 +1,67 @@
+"""Command line: `python -m app {serve,mission,vehicle,config}` (DESIGN section 6)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+
+from app.config import load_config, render_toml
+from app.sim.scenario import ScenarioError, load_scenario
+from pipeline.params import ParamError
+
+DEFAULT_SCENARIO = "full_two_ugvs"
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", default=None, help="config file (default: config.toml)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override a config.toml value (repeatable)")
+    p.add_argument("--scenario", default=DEFAULT_SCENARIO, help="built-in scenario name or a TOML file")
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    parser = argparse.ArgumentParser(prog="python -m app", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    serve = sub.add_parser("serve", help="the operator console on the embedded simulator")
+    _common(serve)
+    mission = sub.add_parser("mission", help="a whole mission headless, as fast as the machine allows")
+    _common(mission)
+    mission.add_argument("--seed", type=int, default=None, help="random seed (default: the scenario's)")
+    mission.add_argument("--report", default=None, help="write the JSON report here")
+    sub.add_parser("vehicle", help="the simulated PX4 and its world alone, over UDP", add_help=False)
+    cfg = sub.add_parser("config", help="print config.toml with every key, unit and range")
+    _common(cfg)
+
+    if argv[:1] == ["vehicle"]:  # the vehicle parses its own options
+        from app.vehicle import main as vehicle_main
+        return vehicle_main(argv[1:])
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
+    try:
+        config = load_config(args.config, args.overrides)
+        if args.command == "config":
+            sys.stdout.write(render_toml(config))
+            return 0
+        scenario = load_scenario(args.scenario)
+    except (ParamError, ScenarioError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.command == "serve":
+        from app.server import serve as run_server
+        return run_server(config, scenario)
+    from app.mission import run_headless
+    report = run_headless(config, scenario, seed=args.seed, overrides=args.overrides)
+    text = json.dumps(report, indent=2)
+    if args.report:
+        with open(args.report, "w") as f:
+            f.write(text + "\n")
+    else:
+        print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
