@@ -1,0 +1,94 @@
+"""World geometry and ground truth: what is where, what a UGV touches, what can be mapped."""
+
+import math
+
+import numpy as np
+import pytest
+
+from app.sim.scenario import load_scenario
+from app.sim.world import FLOOR, MARKER, OBSTACLE, PIT, UGV, WALL, World
+
+
+def _down_rays(xy, z=1.25):
+    xy = np.asarray(xy, float).reshape(-1, 2)
+    o = np.column_stack([xy, np.full(len(xy), z)])
+    d = np.tile([0.0, 0.0, -1.0], (len(xy), 1))
+    return np.hstack([o, d]).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def trapped():
+    return World(load_scenario("full_three_ugvs_trapped"))
+
+
+def test_downward_rays_hit_the_right_surfaces(trapped):
+    s = trapped.scenario
+    box = s.obstacles[2]
+    u = s.ugv("robot_1")
+    pts = [(2.5, 2.0), box.center, u.pose[:2], (0.0, 1.0)]
+    hits = trapped.cast(_down_rays(pts))
+    kinds = hits.kinds(trapped)
+    assert list(kinds[:2]) == [FLOOR, OBSTACLE] and kinds[2] in (UGV, MARKER) and kinds[3] == WALL
+    assert hits.t_hit[0] == pytest.approx(1.25, abs=1e-4)
+    assert 1.25 - hits.t_hit[1] == pytest.approx(box.size[2], abs=1e-4)
+    # the marker lies 0.10 m ahead of the robot centre, on top of it
+    T = trapped.T_map_marker("robot_1")
+    h = trapped.cast(_down_rays([T[:2, 3]]))
+    assert h.kinds(trapped)[0] == MARKER and trapped.surfaces[h.surface[0]].index == u.marker_id
+    assert 1.25 - h.t_hit[0] == pytest.approx(T[2, 3], abs=1e-3)
+    assert np.hypot(*(T[:2, 3] - np.array(u.pose[:2]))) == pytest.approx(0.10)
+
+
+def test_holes_are_pits_below_the_floor():
+    w = World(load_scenario("holes"))
+    hole = w.scenario.obstacles[0]
+    h = w.cast(_down_rays([hole.center, (0.3, 0.3)]))
+    assert h.kinds(w)[0] == PIT and 1.25 - h.t_hit[0] == pytest.approx(-hole.size[2], abs=1e-3)
+    assert w.floor_height(np.array([hole.center]))[0] == pytest.approx(-hole.size[2])
+    assert w.hole_mask(np.array([hole.center, (0.3, 0.3)])).tolist() == [0, -1]
+
+
+def test_moving_a_ugv_moves_its_geometry(trapped):
+    w = World(load_scenario("full_two_ugvs"))
+    w.set_ugv_pose("robot_1", 1.0, 2.5, 0.0)
+    kinds = w.cast(_down_rays([(1.0, 2.5), (0.5, 0.5)])).kinds(w)
+    assert kinds[0] in (UGV, MARKER) and kinds[1] == FLOOR
+
+
+def test_contacts_collisions_and_hole_falls():
+    w = World(load_scenario("full_two_ugvs"))
+    box = w.scenario.obstacles[0]
+    w.set_ugv_pose("robot_1", box.center[0] - box.size[0] / 2 - 0.05, box.center[1], 0.0)
+    hits, holes, wall = w.ugv_contacts("robot_1")
+    assert hits == [0] and holes == [] and not wall
+    w.set_ugv_pose("robot_1", 0.10, 1.5, 0.0)
+    assert w.ugv_contacts("robot_1")[2]  # touching the x = 0 wall
+    hw = World(load_scenario("holes"))
+    hole = hw.scenario.obstacles[0]
+    hw.set_ugv_pose("robot_1", hole.center[0], hole.center[1] - 0.02, 0.0)
+    assert hw.ugv_contacts("robot_1")[1] == [0]
+
+
+def test_truth_grid_regions(trapped):
+    grid, occ, free = trapped.truth_grid(0.05)
+    assert grid.shape == (60, 80) and not (occ & free).any()
+    # robot_3 is boxed in: its pocket is free, and separate from the main region
+    from scipy import ndimage
+    labels, _ = ndimage.label(free)
+    r3 = grid.world_to_cell(np.array([trapped.scenario.ugv("robot_3").pose[:2]]))[0]
+    r1 = grid.world_to_cell(np.array([trapped.scenario.ugv("robot_1").pose[:2]]))[0]
+    assert labels[tuple(r3)] != labels[tuple(r1)] and labels[tuple(r3)] > 0
+    # an obstacle's cells are occupied
+    c = grid.world_to_cell(np.array([trapped.scenario.obstacles[2].center]))[0]
+    assert occ[tuple(c)]
+
+
+def test_uneven_terrain_is_bounded_and_obstacles_sit_on_it():
+    w = World(load_scenario("uneven_floor"))
+    xy = np.random.default_rng(0).uniform(0.1, 2.9, (2000, 2))
+    z = w.terrain_height(xy)
+    assert 0.01 < z.max() <= 0.02 + 1e-9 and -0.02 - 1e-9 <= z.min() < -0.01
+    o = w.scenario.obstacles[2]
+    top = 1.25 - w.cast(_down_rays([o.center])).t_hit[0]
+    assert top - w.terrain_height(np.array([o.center]))[0] == pytest.approx(o.size[2], abs=1e-3)
+    assert math.isfinite(top)
