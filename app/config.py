@@ -33,6 +33,7 @@ class ServerConfig:
 
 @dataclass(frozen=True)
 class MavlinkConfig:
+    """The ground link (app/uav_link.py): where the vehicle is and how we talk to it."""
     connection: str = param("udpin:127.0.0.1:14540",
                             doc="ground link (pymavlink URL); PX4 SITL's offboard port is 14540")
     vehicle_connection: str = param("udpout:127.0.0.1:14540",
@@ -41,23 +42,74 @@ class MavlinkConfig:
     component_id: int = param(190, lo=0, hi=255, doc="our component id (MAV_COMP_ID_MISSIONPLANNER)")
     target_system: int = param(1, lo=1, hi=255, doc="vehicle system id")
     target_component: int = param(1, lo=0, hi=255, doc="vehicle autopilot component id")
-    heartbeat_timeout_s: float = param(3.0, unit="s", lo=0.1, hi=60.0, doc="link declared lost")
+    heartbeat_timeout_s: float = param(3.0, unit="s", lo=0.1, hi=60.0,
+                                       doc="link declared lost when nothing is heard from the vehicle for this")
+    connect_timeout_s: float = param(30.0, unit="s", lo=0.5, hi=600.0,
+                                     doc="a survey fails if no vehicle heartbeat arrives within this")
+    gcs_heartbeat_hz: float = param(1.0, unit="Hz", lo=0.2, hi=10.0,
+                                    doc="our HEARTBEAT rate (PX4's data-link-loss check watches it)")
     command_timeout_s: float = param(0.5, unit="s", lo=0.01, hi=10.0, doc="wait for COMMAND_ACK")
     command_retries: int = param(5, lo=0, hi=50, doc="retransmissions of an unacknowledged command")
+    rejected_retry_s: float = param(1.0, unit="s", lo=0.05, hi=30.0,
+                                    doc="wait before repeating a TEMPORARILY_REJECTED command")
+    rejected_retries: int = param(10, lo=0, hi=100,
+                                  doc="repeats of a TEMPORARILY_REJECTED command before giving up")
     setpoint_rate_hz: float = param(20.0, unit="Hz", lo=2.5, hi=100.0,
                                     doc="offboard setpoint stream (PX4 needs > 2 Hz)")
+    offboard_warmup_s: float = param(1.5, unit="s", lo=1.05, hi=10.0,
+                                     doc="setpoints streamed before asking for OFFBOARD (PX4 wants > 1 s)")
+    setpoint_lead_m: float = param(0.3, unit="m", lo=0.02, hi=5.0,
+                                   doc="how far the moving setpoint may run ahead of the vehicle on a lane")
 
 
 @dataclass(frozen=True)
 class CameraConfig:
+    """The UAV's downward D435i-like camera (app/sim/camera.py): optics, noise, latency, mount."""
     color_width: int = param(1280, unit="px", lo=64, hi=4096, doc="colour image width")
     color_height: int = param(720, unit="px", lo=48, hi=4096, doc="colour image height")
     color_hfov_deg: float = param(69.0, unit="deg", lo=10.0, hi=150.0, doc="colour horizontal FOV")
     color_rate_hz: float = param(30.0, unit="Hz", lo=0.1, hi=120.0, doc="colour frame rate")
+    color_bgr: bool = param(False, doc="colour frames as BGR (H, W, 3) instead of grayscale (H, W)")
+    color_blur_px: float = param(0.8, unit="px", lo=0.0, hi=10.0, doc="optical blur (Gaussian sigma)")
+    color_read_noise: float = param(2.0, unit="DN", lo=0.0, hi=50.0, doc="sensor read noise (sigma)")
+    color_shot_noise: float = param(0.05, unit="DN", lo=0.0, hi=5.0,
+                                    doc="shot noise: variance grows by this per DN of signal")
+    color_exposure: float = param(0.9, lo=0.05, hi=4.0, doc="exposure gain (1: white paper at full scale)")
+    color_exposure_sd: float = param(0.04, lo=0.0, hi=0.5, doc="auto-exposure jitter per frame (relative sigma)")
+    color_latency_s: float = param(0.25, unit="s", lo=0.0, hi=5.0,
+                                   doc="mean capture-to-ground-station delay of a colour frame")
+    color_latency_jitter_s: float = param(0.08, unit="s", lo=0.0, hi=2.0, doc="sigma of that delay")
+    color_offset_m: float = param(-0.015, unit="m", lo=-0.2, hi=0.2,
+                                  doc="colour optical centre from the depth one along the image x (D435i: 15 mm)")
     depth_width: int = param(848, unit="px", lo=32, hi=4096, doc="depth image width")
     depth_height: int = param(480, unit="px", lo=24, hi=4096, doc="depth image height")
     depth_hfov_deg: float = param(87.0, unit="deg", lo=10.0, hi=150.0, doc="depth horizontal FOV")
     depth_rate_hz: float = param(30.0, unit="Hz", lo=0.1, hi=120.0, doc="depth frame rate")
+    depth_subpixel: float = param(0.10, unit="px", lo=0.0, hi=1.0,
+                                  doc="stereo subpixel error s in RMS = Z^2 s / (f_px B)")
+    depth_baseline_m: float = param(0.05, unit="m", lo=0.01, hi=0.5, doc="stereo baseline B")
+    depth_correlated: float = param(0.2, lo=0.0, hi=1.0,
+                                    doc="share of the depth noise variance that is spatially correlated")
+    depth_correlated_px: float = param(24.0, unit="px", lo=2.0, hi=500.0,
+                                       doc="size of the correlated noise blobs")
+    depth_window_px: int = param(1, unit="px", lo=1, hi=15,
+                                 doc="stereo matching window: true depth averaged over it (1: none)")
+    depth_quantum_m: float = param(0.001, unit="m", lo=0.0, hi=0.05, doc="depth quantisation (0: none)")
+    depth_dropout: float = param(0.01, lo=0.0, hi=0.9, doc="fraction of pixels randomly invalid (0)")
+    depth_edge_m: float = param(0.03, unit="m", lo=0.001, hi=1.0,
+                                doc="depth jump to a neighbour that makes an edge pixel")
+    depth_edge_dropout: float = param(0.5, lo=0.0, hi=1.0, doc="share of edge pixels invalid")
+    depth_max_incidence_deg: float = param(80.0, unit="deg", lo=10.0, hi=90.0,
+                                           doc="surfaces seen more obliquely than this are invalid")
+    depth_min_m: float = param(0.2, unit="m", lo=0.0, hi=5.0, doc="minimum valid depth (Z)")
+    depth_max_m: float = param(6.0, unit="m", lo=0.5, hi=50.0, doc="maximum valid depth (Z)")
+    depth_latency_s: float = param(0.25, unit="s", lo=0.0, hi=5.0,
+                                   doc="mean capture-to-ground-station delay of a depth frame")
+    depth_latency_jitter_s: float = param(0.08, unit="s", lo=0.0, hi=2.0, doc="sigma of that delay")
+    mount_xyz_m: tuple[float, float, float] = param((0.05, 0.0, -0.06), unit="m", lo=-1.0, hi=1.0,
+                                                    doc="depth optical centre in uav/base_link (x fwd, y left, z up)")
+    render_tile_px: int = param(4, unit="px", lo=1, hi=32,
+                                doc="ray-cast tile: corners cast, planar tiles filled exactly (1: every pixel)")
 
 
 @dataclass(frozen=True)
@@ -66,21 +118,96 @@ class MissionConfig:
     uav_obstacles: bool = param(True, doc="feed the UAV obstacle cloud to the UGV costmaps")
     transport: str = param("udp", choices=("udp", "memory"),
                            doc="MAVLink transport; `python -m app mission` uses memory")
+    color_process_hz: float = param(10.0, unit="Hz", lo=0.5, hi=120.0,
+                                    doc="colour frames the mission processes per simulated second (camera runs at color_rate_hz)")
+    depth_process_hz: float = param(2.0, unit="Hz", lo=0.2, hi=120.0,
+                                    doc="depth frames the mission processes per simulated second (camera runs at depth_rate_hz)")
 
 
 @dataclass(frozen=True)
 class Px4Config:
-    """The simulated PX4 multicopter: dynamics, battery and failsafe parameters (PX4 names)."""
+    """The simulated PX4 multicopter (app/sim/px4.py): failsafes, dynamics, battery, estimator.
+
+    Field names follow the PX4 parameter they model (COM_OF_LOSS_T -> com_of_loss_t_s, ...).
+    """
+    sys_id: int = param(1, lo=1, hi=255, doc="MAV_SYS_ID: the vehicle's MAVLink system id")
+    comp_id: int = param(1, lo=1, hi=255, doc="the autopilot's component id (MAV_COMP_ID_AUTOPILOT1)")
     com_of_loss_t_s: float = param(1.0, unit="s", lo=0.1, hi=60.0,
                                    doc="COM_OF_LOSS_T: offboard setpoints lost after this")
+    com_obl_rc_act: str = param("land", choices=("hold", "land", "return"),
+                                doc="COM_OBL_RC_ACT: action after offboard loss (after the COM_FAIL_ACT_T hold)")
+    com_fail_act_t_s: float = param(5.0, unit="s", lo=0.0, hi=25.0,
+                                    doc="COM_FAIL_ACT_T: hold this long before a failsafe action")
     com_dl_loss_t_s: float = param(10.0, unit="s", lo=1.0, hi=300.0,
                                    doc="COM_DL_LOSS_T: no ground heartbeat for this is a data-link loss")
+    nav_dll_act: str = param("return", choices=("disabled", "hold", "return", "land"),
+                             doc="NAV_DLL_ACT: action on data-link loss")
+    com_low_bat_act: str = param("return", choices=("warning", "return", "land"),
+                                 doc="COM_LOW_BAT_ACT: action at BAT_LOW_THR (BAT_CRIT_THR always lands)")
+    bat_low_thr: float = param(0.15, lo=0.05, hi=0.5, doc="BAT_LOW_THR: low battery (fraction)")
+    bat_crit_thr: float = param(0.07, lo=0.02, hi=0.5, doc="BAT_CRIT_THR: critical battery (fraction)")
+    bat_capacity_mah: float = param(3000.0, unit="mAh", lo=100.0, hi=50000.0, doc="BAT1_CAPACITY")
+    bat_n_cells: int = param(4, lo=1, hi=14, doc="BAT1_N_CELLS: cells in series")
+    bat_hover_current_a: float = param(10.0, unit="A", lo=0.0, hi=200.0,
+                                       doc="current drawn while armed (hover); sets the drain")
+    bat_initial_pct: float = param(100.0, unit="%", lo=1.0, hi=100.0, doc="charge at boot")
+    mpc_xy_vel_max: float = param(2.0, unit="m/s", lo=0.1, hi=20.0, doc="MPC_XY_VEL_MAX")
+    mpc_acc_hor: float = param(2.0, unit="m/s^2", lo=0.1, hi=15.0, doc="MPC_ACC_HOR")
+    mpc_xy_p: float = param(0.95, unit="1/s", lo=0.1, hi=5.0, doc="MPC_XY_P: position gain")
+    mpc_z_p: float = param(1.0, unit="1/s", lo=0.1, hi=5.0, doc="MPC_Z_P: altitude gain")
+    mpc_z_vel_max_up: float = param(1.0, unit="m/s", lo=0.1, hi=8.0, doc="MPC_Z_VEL_MAX_UP")
+    mpc_z_vel_max_dn: float = param(0.75, unit="m/s", lo=0.1, hi=4.0, doc="MPC_Z_VEL_MAX_DN")
+    mpc_acc_vert: float = param(2.0, unit="m/s^2", lo=0.1, hi=15.0, doc="MPC_ACC_UP_MAX / MPC_ACC_DOWN_MAX")
+    mpc_land_speed: float = param(0.5, unit="m/s", lo=0.1, hi=2.0, doc="MPC_LAND_SPEED")
+    mpc_yawrauto_max_dps: float = param(45.0, unit="deg/s", lo=5.0, hi=360.0, doc="MPC_YAWRAUTO_MAX")
+    mis_takeoff_alt: float = param(1.25, unit="m", lo=0.3, hi=10.0,
+                                   doc="MIS_TAKEOFF_ALT: NAV_TAKEOFF height when param7 is NaN")
+    com_disarm_land_s: float = param(2.0, unit="s", lo=0.1, hi=20.0, doc="COM_DISARM_LAND: auto-disarm after landing")
+    com_disarm_prflt_s: float = param(10.0, unit="s", lo=1.0, hi=60.0,
+                                      doc="COM_DISARM_PRFLT: auto-disarm when armed but not taking off")
+    ekf_init_s: float = param(1.0, unit="s", lo=0.0, hi=60.0,
+                              doc="EKF2 has no position estimate (arming refused) until this after boot")
+    preflight_s: float = param(0.0, unit="s", lo=0.0, hi=60.0,
+                               doc="preflight checks (sensor warm-up) fail until this after boot: arming is rejected")
+    est_pos_noise_m: float = param(0.002, unit="m", lo=0.0, hi=0.5, doc="position estimate noise (1 sigma)")
+    est_att_noise_deg: float = param(0.2, unit="deg", lo=0.0, hi=10.0, doc="attitude estimate noise (1 sigma)")
+    est_lag_s: float = param(0.02, unit="s", lo=0.0, hi=1.0, doc="EKF output lag behind the true state")
+    telemetry_rate_hz: float = param(50.0, unit="Hz", lo=30.0, hi=250.0,
+                                     doc="LOCAL_POSITION_NED and ATTITUDE rate")
+    tilt_tau_s: float = param(0.08, unit="s", lo=0.005, hi=1.0, doc="attitude response time constant")
+
+    def __post_init__(self):
+        if self.bat_crit_thr >= self.bat_low_thr:
+            raise ParamError("px4.bat_crit_thr", self.bat_crit_thr,
+                             f"must be below px4.bat_low_thr = {self.bat_low_thr}")
 
 
 @dataclass(frozen=True)
 class SimConfig:
+    """The embedded simulator's clock, the UGVs' LiDAR, odometry and drive (app/sim)."""
     tick_s: float = param(0.005, unit="s", lo=0.001, hi=0.05, doc="fixed world step")
     speed: float = param(1.0, lo=0.1, hi=100.0, doc="console real-time factor (1x, 5x, 20x)")
+    lidar_rate_hz: float = param(5.0, unit="Hz", lo=0.1, hi=50.0, doc="LDS-01 scan rate")
+    lidar_beams: int = param(360, lo=8, hi=7200, doc="beams per scan over 360 deg")
+    lidar_range_min_m: float = param(0.12, unit="m", lo=0.0, hi=1.0, doc="closest return")
+    lidar_range_max_m: float = param(3.5, unit="m", lo=0.5, hi=100.0, doc="farthest return")
+    lidar_noise_m: float = param(0.01, unit="m", lo=0.0, hi=0.2, doc="range noise (sigma)")
+    lidar_dropout: float = param(0.005, lo=0.0, hi=0.9, doc="fraction of beams with no return")
+    lidar_height_m: float = param(0.17, unit="m", lo=0.02, hi=1.0, doc="scan plane above the floor")
+    lidar_x_m: float = param(-0.02, unit="m", lo=-0.5, hi=0.5, doc="scanner centre along base_link x")
+    odom_rate_hz: float = param(30.0, unit="Hz", lo=1.0, hi=200.0, doc="wheel odometry rate")
+    odom_scale_sd: float = param(0.01, lo=0.0, hi=0.2,
+                                 doc="per-robot wheel-radius error (sigma, relative) scaling distance")
+    odom_yaw_scale_sd: float = param(0.02, lo=0.0, hi=0.2,
+                                     doc="per-robot wheel-base error (sigma, relative) scaling turns")
+    odom_yaw_drift_deg_s: float = param(0.1, unit="deg/s", lo=0.0, hi=10.0,
+                                        doc="per-robot gyro-like heading bias while moving (sigma)")
+    odom_noise: float = param(0.01, lo=0.0, hi=0.5,
+                              doc="random-walk noise: relative sigma per metre / radian travelled")
+    ugv_max_v_mps: float = param(0.22, unit="m/s", lo=0.01, hi=2.0, doc="TurtleBot3 Burger top speed")
+    ugv_max_w_rad_s: float = param(2.84, unit="rad/s", lo=0.1, hi=10.0, doc="top turn rate")
+    ugv_accel_mps2: float = param(1.0, unit="m/s^2", lo=0.05, hi=10.0, doc="linear acceleration limit")
+    ugv_ang_accel_rad_s2: float = param(4.0, unit="rad/s^2", lo=0.1, hi=50.0, doc="angular acceleration limit")
 
 
 SECTIONS: dict[str, type] = {

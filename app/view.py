@@ -96,7 +96,7 @@ class SceneView:
             tex = self._marker_textures.get(u.marker_id)
             if tex is not None:
                 scene.add_image(f"/ugv/{u.name}/truth/marker", tex, 0.10, 0.10,
-                                position=(MARKER_OFFSET_M, 0.0, UGV_HEIGHT_M + 0.005))
+                                position=(-MARKER_OFFSET_M, 0.0, UGV_HEIGHT_M + 0.005))
             self._labels[u.name] = scene.add_label(f"/ugv/{u.name}/truth/label", f"{u.name} (id {u.marker_id})",
                                                    position=(0.0, 0.0, 0.3))
         self._uav = scene.add_frame("/uav", axes_length=0.15, axes_radius=0.008, position=(*s.uav.start, 0.05))

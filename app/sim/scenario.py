@@ -16,7 +16,7 @@ from typing import Any
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 UGV_RADIUS_M = 0.105  # TurtleBot3 Burger footprint radius
 UGV_HEIGHT_M = 0.192
-MARKER_OFFSET_M = 0.10  # marker centre ahead of the robot centre (thesis eq. 3.2)
+MARKER_OFFSET_M = 0.10  # the robot centre lies this far ahead of the marker centre (thesis eq. 3.2)
 
 
 class ScenarioError(ValueError):

@@ -92,9 +92,10 @@ def ugv_mesh() -> o3d.geometry.TriangleMesh:
         w.rotate(o3d.geometry.get_rotation_matrix_from_xyz((math.pi / 2, 0, 0)), center=(0, 0, 0))
         body += w.translate((0.0, side * WHEEL_Y_M, 0.033))
     body += _cylinder(0.035, 0.03, pose2d(-0.02, 0.0, 0.0, z=UGV_HEIGHT_M - 0.03))  # LDS-01 (lidar plane ~0.17)
-    # The marker sits on a thin board reaching forward over the front of the robot (thesis Fig. 3.7).
+    # The marker sits on a thin board on top, its centre MARKER_OFFSET_M behind base_link, so that
+    # the thesis's eq. 3.2 (centre = marker + offset along the marker's x) holds.
     body += _box(MARKER_SIZE_M + 0.01, MARKER_SIZE_M + 0.01, 0.003,
-                 pose2d(MARKER_OFFSET_M, 0.0, 0.0, z=MARKER_PLATE_Z_M))
+                 pose2d(-MARKER_OFFSET_M, 0.0, 0.0, z=MARKER_PLATE_Z_M))
     return body
 
 
@@ -271,9 +272,9 @@ class World:
 
     def T_map_marker(self, name: str) -> np.ndarray:
         """Marker frame (OpenCV ArUco convention: x right, y up on the printed image, z out of
-        the marker): x along the robot's x, z up, origin at the marker centre."""
-        T = self.T_map_base(name) @ pose2d(MARKER_OFFSET_M, 0.0, 0.0, z=MARKER_PLATE_Z_M + 0.0031)
-        return T
+        the marker): x along the robot's x, z up, origin at the marker centre, which is
+        MARKER_OFFSET_M behind base_link (thesis eq. 3.2: UGV = marker + 0.10 m along yaw)."""
+        return self.T_map_base(name) @ pose2d(-MARKER_OFFSET_M, 0.0, 0.0, z=MARKER_PLATE_Z_M + 0.0031)
 
     def _dynamic_scene(self) -> o3d.t.geometry.RaycastingScene:
         if self._dynamic is None:
