@@ -8,6 +8,7 @@ import logging
 import sys
 
 from app.config import load_config, render_toml
+from app.mission import scenario_overrides
 from app.sim.scenario import ScenarioError, load_scenario
 from pipeline.params import ParamError
 
@@ -41,11 +42,12 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
     try:
-        config = load_config(args.config, args.overrides)
         if args.command == "config":
-            sys.stdout.write(render_toml(config))
+            sys.stdout.write(render_toml(load_config(args.config, args.overrides)))
             return 0
         scenario = load_scenario(args.scenario)
+        # the scenario's flight height and speed, unless --set says otherwise
+        config = load_config(args.config, scenario_overrides(scenario) + args.overrides)
     except (ParamError, ScenarioError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

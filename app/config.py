@@ -15,6 +15,8 @@ from typing import Any
 from pipeline.costmap import CostmapParams
 from pipeline.exploration import ExplorationParams
 from pipeline.localization import LocalizationParams
+from pipeline.occupancy import MappingParams
+from pipeline.planning import PlanningParams
 from pipeline.obstacles import ObstacleParams
 from pipeline.params import ParamError, from_mapping, param, updated
 from pipeline.survey import SurveyParams
@@ -38,6 +40,8 @@ class MavlinkConfig:
                             doc="ground link (pymavlink URL); PX4 SITL's offboard port is 14540")
     vehicle_connection: str = param("udpout:127.0.0.1:14540",
                                     doc="where the simulated vehicle sends (python -m app vehicle)")
+    baud: int = param(921600, unit="bit/s", lo=1200, hi=3000000,
+                      doc="serial rate when `connection` is a device such as /dev/ttyACM0")
     system_id: int = param(245, lo=1, hi=255, doc="our MAVLink system id")
     component_id: int = param(190, lo=0, hi=255, doc="our component id (MAV_COMP_ID_MISSIONPLANNER)")
     target_system: int = param(1, lo=1, hi=255, doc="vehicle system id")
@@ -76,9 +80,11 @@ class CameraConfig:
                                     doc="shot noise: variance grows by this per DN of signal")
     color_exposure: float = param(0.9, lo=0.05, hi=4.0, doc="exposure gain (1: white paper at full scale)")
     color_exposure_sd: float = param(0.04, lo=0.0, hi=0.5, doc="auto-exposure jitter per frame (relative sigma)")
-    color_latency_s: float = param(0.25, unit="s", lo=0.0, hi=5.0,
+    color_latency_s: float = param(0.30, unit="s", lo=0.0, hi=5.0,
                                    doc="mean capture-to-ground-station delay of a colour frame")
-    color_latency_jitter_s: float = param(0.08, unit="s", lo=0.0, hi=2.0, doc="sigma of that delay")
+    color_latency_jitter_s: float = param(0.08, unit="s", lo=0.0, hi=2.0, doc="per-frame sigma of that delay")
+    color_latency_drift_s: float = param(0.15, unit="s", lo=0.0, hi=2.0,
+                                         doc="sigma of its slow wander over a flight (periods 20-120 s)")
     color_offset_m: float = param(-0.015, unit="m", lo=-0.2, hi=0.2,
                                   doc="colour optical centre from the depth one along the image x (D435i: 15 mm)")
     depth_width: int = param(848, unit="px", lo=32, hi=4096, doc="depth image width")
@@ -105,7 +111,9 @@ class CameraConfig:
     depth_max_m: float = param(6.0, unit="m", lo=0.5, hi=50.0, doc="maximum valid depth (Z)")
     depth_latency_s: float = param(0.25, unit="s", lo=0.0, hi=5.0,
                                    doc="mean capture-to-ground-station delay of a depth frame")
-    depth_latency_jitter_s: float = param(0.08, unit="s", lo=0.0, hi=2.0, doc="sigma of that delay")
+    depth_latency_jitter_s: float = param(0.08, unit="s", lo=0.0, hi=2.0, doc="per-frame sigma of that delay")
+    depth_latency_drift_s: float = param(0.1, unit="s", lo=0.0, hi=2.0,
+                                         doc="sigma of its slow wander over a flight (periods 20-120 s)")
     mount_xyz_m: tuple[float, float, float] = param((0.05, 0.0, -0.06), unit="m", lo=-1.0, hi=1.0,
                                                     doc="depth optical centre in uav/base_link (x fwd, y left, z up)")
     render_tile_px: int = param(4, unit="px", lo=1, hi=32,
@@ -120,6 +128,8 @@ class MissionConfig:
                            doc="MAVLink transport; `python -m app mission` uses memory")
     color_process_hz: float = param(10.0, unit="Hz", lo=0.5, hi=120.0,
                                     doc="colour frames the mission processes per simulated second (camera runs at color_rate_hz)")
+    exploration_timeout_s: float = param(900.0, unit="s", lo=10.0, hi=36000.0,
+                                         doc="simulated time after which exploration stops with frontiers left")
     depth_process_hz: float = param(2.0, unit="Hz", lo=0.2, hi=120.0,
                                     doc="depth frames the mission processes per simulated second (camera runs at depth_rate_hz)")
 
@@ -218,7 +228,9 @@ SECTIONS: dict[str, type] = {
     "localization": LocalizationParams,
     "obstacles": ObstacleParams,
     "mission": MissionConfig,
+    "mapping": MappingParams,
     "costmap": CostmapParams,
+    "planning": PlanningParams,
     "exploration": ExplorationParams,
     "px4": Px4Config,
     "sim": SimConfig,
@@ -234,7 +246,9 @@ class Config:
     localization: LocalizationParams = LocalizationParams()
     obstacles: ObstacleParams = ObstacleParams()
     mission: MissionConfig = MissionConfig()
+    mapping: MappingParams = MappingParams()
     costmap: CostmapParams = CostmapParams()
+    planning: PlanningParams = PlanningParams()
     exploration: ExplorationParams = ExplorationParams()
     px4: Px4Config = Px4Config()
     sim: SimConfig = SimConfig()

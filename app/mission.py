@@ -13,20 +13,17 @@ our time-synchronised ones.
 
 from __future__ import annotations
 
-import heapq
 import logging
 import math
 import threading
 import time
-from dataclasses import dataclass
-
 import numpy as np
 
 from app.config import Config
-from app.sim.camera import ColorCamera, DepthCamera
+from app.fleet import Fleet
+from app.sim.engine import Simulation
 from app.sim.px4 import SimulatedPx4
 from app.sim.scenario import UGV_RADIUS_M, Scenario
-from app.sim.world import World
 from app.transport import memory_pipe
 from app.uav_link import UavLink
 from pipeline import obstacles as obst
@@ -47,20 +44,6 @@ class MissionConflict(RuntimeError):
     """A command that the current phase does not allow (the API answers 409)."""
 
 
-@dataclass
-class _Rate:
-    """Fires every `period` ticks of the one clock (integer counting: no drift)."""
-
-    period: int
-    next_tick: int = 0
-
-    def due(self, tick: int) -> bool:
-        if tick >= self.next_tick:
-            self.next_tick = tick + self.period
-            return True
-        return False
-
-
 class Mission:
     """One mission on the embedded simulator. Public methods are thread-safe."""
 
@@ -69,32 +52,27 @@ class Mission:
         self.config = config
         self.scenario = scenario
         self.seed = scenario.seed if seed is None else int(seed)
-        seeds = np.random.SeedSequence(self.seed).spawn(6)
-        self._rng_color = np.random.default_rng(seeds[0])
-        self._rng_depth = np.random.default_rng(seeds[1])
-        self.world = World(scenario)
-        self.color = ColorCamera(self.world, config.camera, dictionary=config.localization.dictionary,
-                                 noise_seed=int(seeds[2].generate_state(1)[0]))
-        self.depth = DepthCamera(self.world, config.camera, noise_seed=int(seeds[3].generate_state(1)[0]))
+        self.sim = Simulation(config, scenario, seed=self.seed)
+        self.world = self.sim.world
+        self.color, self.depth = self.sim.color_camera, self.sim.depth_camera
+        for sensor in ("lidar", "odom"):  # the UGVs wait, still, until exploration starts
+            self.sim.enable(sensor, False)
         ground_end, vehicle_end = memory_pipe(seed=self.seed)
-        self.vehicle = SimulatedPx4(config, scenario, vehicle_end, seed=int(seeds[4].generate_state(1)[0]))
+        self.vehicle = SimulatedPx4(config, scenario, vehicle_end, seed=self.seed)
         self.link = UavLink(config, ground_end, on_event=self._link_event)
         self._ids = {u.marker_id: u.name for u in scenario.ugvs}
         self.detector = MarkerDetector(config.localization, self.color.K, expected_ids=self._ids)
         self.localizer = make_estimator(config.localization, self.color.T_uav_camera, self._ids)
         self.obstacles = ObstacleMapper(config.obstacles)
+        self.fleet: Fleet | None = None
         self.tick_s = config.sim.tick_s
-        self.tick = 0
         self.phase = "idle"
         self.last_error = ""
         self._events: list[dict] = []
-        self._pending: list = []  # heap of (delivered_s, seq, kind, frame)
-        self._seq = 0
-        period = lambda hz: max(1, round(1.0 / (hz * self.tick_s)))  # noqa: E731
-        self._color_rate = _Rate(period(min(config.mission.color_process_hz, config.camera.color_rate_hz)))
-        self._depth_rate = _Rate(period(min(config.mission.depth_process_hz, config.camera.depth_rate_hz)))
+        self._next_color_s = 0.0
+        self._next_depth_s = 0.0
         self._uav_path: list[np.ndarray] = []
-        self._path_rate = _Rate(period(2.0))
+        self._next_path_s = 0.0
         self._wall = {"aruco": [0, 0.0], "pointcloud": [0, 0.0]}
         self._obstacle_version = 0
         self.plan = None
@@ -105,52 +83,52 @@ class Mission:
     @property
     def t(self) -> float:
         """Simulated time [s]."""
-        return self.tick * self.tick_s
+        return self.sim.t_s
 
     def step(self) -> None:
         """Advance the world, the vehicle, the ground link and the pipelines by one tick."""
         with self._lock:
-            self.tick += 1
-            now = self.t
+            T_map_uav = self.vehicle.true_pose()
+            color, depth = self._wanted_frames(T_map_uav)
+            out = self.sim.step(T_map_uav, color=color, depth=depth)
+            now = out.t_s
             self.vehicle.step(now)
             self.link.update(now)
-            T_map_uav = self.vehicle.true_pose()
-            if self.phase == "survey":
-                self._capture(T_map_uav)
-                self._process_arrived(now)
-                if self.link.done:
-                    self._end_survey()
-            if self._path_rate.due(self.tick) and self.vehicle.armed:
+            for frame in out.color:
+                self._timed("aruco", self._process_color, frame)
+            for frame in out.depth:
+                self._timed("pointcloud", self._process_depth, frame)
+            for ev in out.events:
+                self._event("warning", "sim", f"{ev.ugv}: {ev.kind} with {ev.what} at t={ev.t_s:.2f} s")
+            if self.phase == "survey" and self.link.done:
+                self._end_survey()
+            elif self.phase == "exploration":
+                self._explore(out)
+            if self.vehicle.armed and now >= self._next_path_s:
+                self._next_path_s = now + 0.5
                 self._uav_path.append(T_map_uav[:3, 3].copy())
 
-    def _capture(self, T_map_uav: np.ndarray) -> None:
-        airborne = T_map_uav[2, 3] > 0.5 * self.config.uav.height_m
-        if not airborne:
-            return
-        now = self.t
-        if self._color_rate.due(self.tick):
-            # Frames that cannot hold a whole marker give no reading: skip rendering them.
-            if self.color.markers_in_view(self.color.T_map_camera(T_map_uav)):
-                self._queue("color", self.color.frame(now, T_map_uav, self._rng_color))
-        if self._depth_rate.due(self.tick):
-            self._queue("depth", self.depth.frame(now, T_map_uav, self._rng_depth))
+    def _wanted_frames(self, T_map_uav: np.ndarray) -> tuple[bool, bool]:
+        """Which camera frames falling due this tick to render: the mission samples the cameras
+        at mission.color_process_hz / depth_process_hz while the UAV is up surveying, and skips
+        colour frames that cannot hold a whole marker (they give no reading)."""
+        if self.phase != "survey" or T_map_uav[2, 3] < 0.5 * self.config.uav.height_m:
+            return False, False
+        t_next = self.t + self.tick_s + 1e-9
+        color = depth = False
+        if self.sim.next_due_s("color") <= t_next and t_next >= self._next_color_s \
+                and self.sim.markers_in_view(T_map_uav):
+            color, self._next_color_s = True, t_next + 1.0 / self.config.mission.color_process_hz
+        if self.sim.next_due_s("depth") <= t_next and t_next >= self._next_depth_s:
+            depth, self._next_depth_s = True, t_next + 1.0 / self.config.mission.depth_process_hz
+        return color, depth
 
-    def _queue(self, kind: str, frame) -> None:
-        self._seq += 1
-        heapq.heappush(self._pending, (frame.delivered_s, self._seq, kind, frame))
-
-    def _process_arrived(self, now: float) -> None:
-        while self._pending and self._pending[0][0] <= now:
-            delivered, _, kind, frame = heapq.heappop(self._pending)
-            t0 = time.perf_counter()
-            if kind == "color":
-                self._process_color(frame, delivered)
-                counter = self._wall["aruco"]
-            else:
-                self._process_depth(frame, delivered)
-                counter = self._wall["pointcloud"]
-            counter[0] += 1
-            counter[1] += time.perf_counter() - t0
+    def _timed(self, kind: str, fn, frame) -> None:
+        t0 = time.perf_counter()
+        fn(frame, frame.delivered_s)
+        counter = self._wall[kind]
+        counter[0] += 1
+        counter[1] += time.perf_counter() - t0
 
     def _process_color(self, frame, now: float) -> None:
         dets = self.detector.detect(frame.image)
@@ -195,8 +173,6 @@ class Mission:
                                            f"{self.plan.length_m:.1f} m, about {self.plan.duration_s:.0f} s")
 
     def _end_survey(self) -> None:
-        # frames still in flight when the UAV lands are processed before the map is initialised
-        self._process_arrived(math.inf)
         if self.link.phase != "done":
             self.phase = "aborted" if self.link.phase == "aborted" else "failed"
             self._error(f"survey ended in phase {self.link.phase}")
@@ -218,7 +194,33 @@ class Mission:
         with self._lock:
             if self.phase != "map_initialised":
                 raise MissionConflict(f"exploration needs an initialised map (phase is {self.phase!r})")
-            raise MissionConflict("exploration is not available yet")
+            estimates = {self._ids[m]: e.T_map_base for m, e in self.localizer.results().items()}
+            cloud = self.obstacles.cloud() if self.config.mission.uav_obstacles else None
+            self.fleet = Fleet(self.config, self.sim, estimates, uav_obstacles=cloud,
+                               area=self.scenario.arena.size)
+            for sensor in ("lidar", "odom"):
+                self.sim.enable(sensor, True)
+            self.phase = "exploration"
+            self._explore_t0 = self.t
+            n = 0 if cloud is None else len(cloud)
+            self._event("info", "mission", f"exploration started with {len(estimates)} UGVs; "
+                                           f"{n} UAV obstacle points in every costmap")
+
+    def _explore(self, out) -> None:
+        fleet = self.fleet
+        fleet.on_sensors(out.scans, out.odometry)
+        fleet.step(out.t_s)
+        for level, message in fleet.events:
+            self._event(level, "exploration", message)
+        fleet.events.clear()
+        if fleet.done:
+            self.phase = "done"
+            self._event("info", "mission", "mission complete")
+        elif out.t_s - self._explore_t0 > self.config.mission.exploration_timeout_s:
+            fleet.done = True
+            self.phase = "done"
+            self._event("warning", "mission", f"exploration stopped after {self.config.mission.exploration_timeout_s:.0f} s "
+                                              "with frontiers left")
 
     def abort(self) -> None:
         with self._lock:
@@ -295,6 +297,8 @@ class Mission:
             return 0.5 * self.link.progress.fraction
         if self.phase in ("map_initialised",):
             return 0.5
+        if self.phase == "exploration" and self.fleet is not None and self.fleet.coverage_log:
+            return 0.5 + 0.5 * min(1.0, self.fleet.coverage_log[-1][1])  # (t, coverage)
         if self.phase == "done":
             return 1.0
         return 0.0
@@ -309,8 +313,18 @@ class Mission:
             return {"T_map_uav": self.vehicle.true_pose(), "uav_path": np.array(self._uav_path).reshape(-1, 3),
                     "ugv_truth": dict(self.world.ugv_poses), "ugv_estimate": self.ugv_estimates(),
                     "obstacle_cloud": self.obstacles.cloud(), "obstacle_version": self._obstacle_version,
-                    "merged_map": None, "map_version": 0, "frontiers": np.zeros((0, 2)), "paths": {},
+                    "merged_map": self.merged_map(),
+                    "map_version": 0 if self.fleet is None else self.fleet.map_version,
+                    "frontiers": np.zeros((0, 2)) if self.fleet is None else self.fleet.frontiers,
+                    "paths": {} if self.fleet is None else {n: a.path_xy for n, a in self.fleet.agents.items()},
+                    "ugv_pose_estimate_live": {} if self.fleet is None else
+                    {n: a.pose() for n, a in self.fleet.agents.items()},
                     "raw_cloud": None}
+
+    def merged_map(self):
+        """(GridMap, int8 data) of the merged map in nav_msgs conventions, or None before exploration."""
+        with self._lock:
+            return None if self.fleet is None else self.fleet.merged_with_origin()
 
     # --- report -------------------------------------------------------------------------------
 
@@ -318,6 +332,7 @@ class Mission:
         with self._lock:
             loc = self._report_localization()
             obs = self._report_obstacles()
+            expl = None if self.fleet is None else self.fleet.report(self.t - self._explore_t0)
             timing = {k: (round(n / w, 2) if w > 0 else None) for k, (n, w) in self._wall.items()}
             success = {
                 "ugvs_localized": all(u["estimated_pose"] is not None for u in loc["ugvs"]),
@@ -325,15 +340,21 @@ class Mission:
                     u["position_error_m"] is not None and u["position_error_m"] <= 0.10
                     and u["yaw_error_deg"] <= 5.0 for u in loc["ugvs"]),
                 "obstacles_detected": all(o["detected"] for o in obs["truth"]),
-                "obstacles_in_costmaps": False,
-                "safe_traversal": False,
+                "obstacles_in_costmaps": self._obstacles_in_costmaps(),
+                "safe_traversal": expl is not None and expl["collisions"] == 0 and expl["hole_falls"] == 0,
             }
             success["all"] = all(success.values())
             return {"scenario": self.scenario.name, "seed": self.seed, "phase": self.phase,
                     "config": self.config.as_dict(), "localization": loc, "obstacles": obs,
-                    "exploration": None, "timing": {"aruco_hz": timing["aruco"], "pointcloud_hz": timing["pointcloud"]},
+                    "exploration": expl, "timing": {"aruco_hz": timing["aruco"], "pointcloud_hz": timing["pointcloud"]},
                     "survey": self._report_survey(), "success": success,
                     "events": [e for e in self._events if e["level"] != "info"]}
+
+    def _obstacles_in_costmaps(self) -> bool:
+        """Every UGV costmap holds the UAV obstacles (trivially true with none to hold)."""
+        if not self.scenario.obstacles:
+            return self.fleet is not None
+        return self.fleet is not None and self.config.mission.uav_obstacles and self.fleet.uav_cells > 0
 
     def _report_survey(self) -> dict | None:
         if self.plan is None:
@@ -380,6 +401,11 @@ class Mission:
                 "clusters": len(self.obstacles.clusters()), "cloud_points": int(len(self.obstacles.cloud()))}
 
 
+def scenario_overrides(scenario: Scenario) -> list[str]:
+    """The scenario's own survey height and speed as config overrides (`--set` comes after)."""
+    return [f"uav.height_m={scenario.uav.height}", f"uav.speed_mps={scenario.uav.speed}"]
+
+
 def _finite(v) -> float | None:
     v = float(v)
     return v if math.isfinite(v) else None
@@ -408,3 +434,81 @@ def run_headless(config: Config, scenario: Scenario, *, seed: int | None = None,
     report["sim_time_s"] = round(mission.t, 2)
     report["real_time_factor"] = round(mission.t / wall, 2) if wall > 0 else None
     return report
+
+
+class MissionRunner:
+    """Steps a Mission in a background thread at `speed` times real time (the console's clock).
+
+    The runner keeps stepping in every phase so the world stays live (the UAV's telemetry, the
+    link's heartbeats); commands go to `runner.mission`, which is replaced by `load` and `reset`.
+    """
+
+    def __init__(self, config: Config, scenario: Scenario, *, seed: int | None = None, speed: float | None = None):
+        self._lock = threading.RLock()
+        self.base_config = config
+        self.mission = Mission(config, scenario, seed=seed)
+        self.speed = float(speed if speed is not None else config.sim.speed)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.behind_s = 0.0  # how far the simulation lags the requested speed
+
+    def start(self) -> "MissionRunner":
+        if self._thread is None:
+            self._stop.clear()
+            self._thread = threading.Thread(target=self._run, name="mission", daemon=True)
+            self._thread.start()
+        return self
+
+    def stop(self, timeout: float = 5.0) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+            self._thread = None
+
+    def set_speed(self, speed: float) -> None:
+        if not (isinstance(speed, (int, float)) and 0.1 <= speed <= 100.0):
+            raise ParamError("speed", speed, "must be a number in [0.1, 100.0]")
+        with self._lock:
+            self.speed = float(speed)
+
+    def busy(self) -> bool:
+        return self.mission.phase in ("survey", "exploration")
+
+    def load(self, scenario: Scenario, *, seed: int | None = None) -> Mission:
+        """A new mission on another scenario (MissionConflict while one runs)."""
+        with self._lock:
+            if self.busy():
+                raise MissionConflict(f"a mission is running (phase {self.mission.phase!r}): abort it first")
+            config = self.mission.config.with_changes(
+                {"uav": {"height_m": scenario.uav.height, "speed_mps": scenario.uav.speed}})
+            self.mission = Mission(config, scenario, seed=seed)
+            return self.mission
+
+    def reset(self) -> Mission:
+        """A fresh mission on the same scenario, with the current parameters."""
+        with self._lock:
+            m = self.mission
+            if self.busy():
+                m.abort()
+            self.mission = Mission(m.config, m.scenario, seed=m.seed)
+            return self.mission
+
+    def _run(self) -> None:
+        wall0 = time.perf_counter()
+        sim0 = self.mission.t
+        mission = self.mission
+        while not self._stop.is_set():
+            with self._lock:
+                if self.mission is not mission:  # replaced: restart the clock
+                    mission, wall0, sim0 = self.mission, time.perf_counter(), self.mission.t
+                speed = self.speed
+            target = sim0 + (time.perf_counter() - wall0) * speed
+            if mission.t < target:
+                mission.step()
+                self.behind_s = max(0.0, target - mission.t)
+                if self.behind_s > 2.0:  # cannot keep up: let the clock slip instead of spiralling
+                    wall0, sim0 = time.perf_counter(), mission.t
+            else:
+                time.sleep(min(0.005, (mission.t - target) / speed))
+            if speed != self.speed:
+                wall0, sim0 = time.perf_counter(), mission.t
