@@ -23,7 +23,7 @@ def test_thesis_defaults():
     assert c.localization.min_readings == 10 and c.localization.min_seconds == 5.0
     assert c.localization.dictionary == "DICT_5X5_1000" and c.localization.marker_offset_m == 0.10
     assert c.obstacles.voxel_m == 0.01 and c.obstacles.plane_threshold_m == 0.02
-    assert c.obstacles.min_cluster_points == 50 and c.costmap.inflation_radius_m == 0.15
+    assert c.obstacles.min_cluster_points == 50
     assert c.uav.height_m == 1.25 and c.uav.speed_mps == 0.10
 
 

@@ -1,0 +1,743 @@
+"""The ground link to a PX4 multicopter over MAVLink 2 (pymavlink), and the survey flight.
+
+A non-blocking state machine: `link.update(now_s)` reads every message that has arrived, sends
+what is due (our HEARTBEAT, the offboard setpoint stream, command retransmissions) and advances
+the survey. The headless runner steps the vehicle and the link in one thread with one clock;
+:class:`RealtimeRunner` drives them from the wall clock in a thread (UDP, the console).
+
+The survey follows PX4's offboard rules: setpoints (position + velocity feed-forward + yaw,
+MAV_FRAME_LOCAL_NED) stream at `setpoint_rate_hz` for `offboard_warmup_s` (> 1 s) before
+DO_SET_MODE OFFBOARD, then ARM, a climb to the survey height, each waypoint in turn (reached
+when the *estimated* position is within `waypoint_tolerance_m`, never by a timer) along a
+setpoint that moves at the lane speed, then NAV_LAND and the auto-disarm. Commands wait for
+COMMAND_ACK, are retransmitted on timeout (with `confirmation` counting up) and repeated after
+TEMPORARILY_REJECTED; every rejection is an event. When the link drops (nothing heard for
+`heartbeat_timeout_s`) the survey freezes; when it returns and the vehicle has left OFFBOARD
+because of it (PX4's offboard-loss hold or land), the link streams again, asks for OFFBOARD and
+resumes the same waypoint of the same lane; if PX4's failsafe landing is already over, it takes
+off again where the vehicle landed and carries on from that waypoint. A mode change we did not cause (the operator, a
+battery failsafe, a return) interrupts the survey: the link stops streaming and reports it.
+
+Frames: NED/FRD exist only here and in app/sim/px4.py. LOCAL_POSITION_NED's origin is the map
+origin; NED x = ENU y, NED y = ENU x, NED z = -ENU z; body FRD <-> FLU flips y and z.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections import deque
+from dataclasses import asdict, dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from app.transport import Endpoint, mavlink2 as mav, mavlink_endpoint
+from pipeline.frames import PoseBuffer, transform
+from pipeline.survey import SurveyPlan
+
+log = logging.getLogger(__name__)
+
+# --- PX4 custom modes (px4_custom_mode.h) ------------------------------------------------------
+
+PX4_MAIN = {"MANUAL": 1, "ALTCTL": 2, "POSCTL": 3, "AUTO": 4, "ACRO": 5, "OFFBOARD": 6,
+            "STABILIZED": 7, "RATTITUDE": 8}
+PX4_SUB_AUTO = {"READY": 1, "TAKEOFF": 2, "LOITER": 3, "MISSION": 4, "RTL": 5, "LAND": 6,
+                "FOLLOW_TARGET": 8, "PRECLAND": 9}
+_MAIN_NAME = {v: k for k, v in PX4_MAIN.items()}
+_SUB_NAME = {v: k for k, v in PX4_SUB_AUTO.items()}
+
+
+def px4_custom_mode(name: str) -> tuple[int, int]:
+    """(main_mode, sub_mode) of a PX4 mode name such as 'OFFBOARD' or 'AUTO.LAND'."""
+    main, _, sub = name.partition(".")
+    if main not in PX4_MAIN or (sub and (main != "AUTO" or sub not in PX4_SUB_AUTO)):
+        raise ValueError(f"mode {name!r}: unknown PX4 mode")
+    return PX4_MAIN[main], PX4_SUB_AUTO[sub] if sub else 0
+
+
+def px4_mode_name(custom_mode: int) -> str:
+    """Mode name from HEARTBEAT.custom_mode (main_mode in bits 16-23, sub_mode in 24-31)."""
+    main = (custom_mode >> 16) & 0xFF
+    sub = (custom_mode >> 24) & 0xFF
+    name = _MAIN_NAME.get(main, f"MODE{main}")
+    if main == PX4_MAIN["AUTO"]:
+        return f"AUTO.{_SUB_NAME.get(sub, sub)}"
+    return name
+
+
+# --- NED/FRD <-> ENU/FLU -----------------------------------------------------------------------
+
+_R_NED_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])  # its own inverse
+_R_FLU_FRD = np.diag([1.0, -1.0, -1.0])  # its own inverse
+
+
+def enu_to_ned(v) -> np.ndarray:
+    """Vector(s) (..., 3) from ENU (map) to NED (PX4 local frame, same origin)."""
+    return np.asarray(v, dtype=float) @ _R_NED_ENU.T
+
+
+def ned_to_enu(v) -> np.ndarray:
+    """Vector(s) (..., 3) from NED (PX4 local frame) to ENU (map)."""
+    return np.asarray(v, dtype=float) @ _R_NED_ENU  # _R_NED_ENU is symmetric and orthogonal
+
+
+def yaw_enu_to_ned(yaw: float) -> float:
+    """Heading [rad]: ENU (from +x/east, counter-clockwise) to NED (from north, clockwise)."""
+    return float((math.pi / 2 - yaw + math.pi) % (2 * math.pi) - math.pi)
+
+
+def yaw_ned_to_enu(yaw: float) -> float:
+    return yaw_enu_to_ned(yaw)  # the map is an involution
+
+
+def _euler_zyx_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """Rz(yaw) @ Ry(pitch) @ Rx(roll), written out (scipy's from_euler('ZYX') per message is slow)."""
+    cr, sr, cp, sp, cy, sy = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch), \
+        math.cos(yaw), math.sin(yaw)
+    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                     [-sp, cp * sr, cp * cr]])
+
+
+def attitude_ned_to_enu(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """3x3 R_map_uav (body FLU in ENU) from PX4 Euler angles (FRD in NED, ZYX) [rad]."""
+    return _R_NED_ENU @ _euler_zyx_matrix(roll, pitch, yaw) @ _R_FLU_FRD
+
+
+def attitude_enu_to_ned(R_map_uav: np.ndarray) -> tuple[float, float, float]:
+    """PX4 (roll, pitch, yaw) [rad] of body FRD in NED from R_map_uav (FLU in ENU)."""
+    R = _R_NED_ENU @ np.asarray(R_map_uav) @ _R_FLU_FRD
+    pitch = -math.asin(max(-1.0, min(1.0, R[2, 0])))
+    return math.atan2(R[2, 1], R[2, 2]), pitch, math.atan2(R[1, 0], R[0, 0])
+
+
+# --- telemetry and progress ---------------------------------------------------------------------
+
+_LANDED = {0: "UNDEFINED", 1: "ON_GROUND", 2: "IN_AIR", 3: "TAKEOFF", 4: "LANDING"}
+_RESULT = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED", 4: "FAILED",
+           5: "IN_PROGRESS", 6: "CANCELLED"}
+_TYPE_MASK_POS_VEL_YAW = 64 | 128 | 256 | 512 | 2048  # ignore acceleration, force, yaw rate
+# Survey phases, in order: idle -> connect (wait for heartbeat and pose) -> warmup (setpoints
+# stream) -> offboard (DO_SET_MODE) -> arming -> takeoff -> survey -> landing -> done.
+# Off the straight path: recover / recover_wait (taking OFFBOARD back after a link loss),
+# interrupted_wait (someone else flies; we wait for the landing). Final phases:
+FINAL_PHASES = ("done", "aborted", "interrupted", "failed")
+_ATT_MATCH_S = 0.05  # an attitude farther than this in time from a position is not paired with it
+
+
+@dataclass
+class Telemetry:
+    """What the ground knows of the vehicle (ENU, map). Times: `last_heard_s` on our clock,
+    `time_boot_s` on the vehicle's (the stamp of the newest pose estimate)."""
+
+    connected: bool = False
+    link_up: bool = False
+    mode: str = "UNKNOWN"
+    armed: bool = False
+    landed_state: str = "UNDEFINED"
+    battery_pct: float = float("nan")
+    battery_charge_state: int = 0  # MAV_BATTERY_CHARGE_STATE (1 ok, 2 low, 3 critical, ...)
+    system_status: int = 0
+    position_enu: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    velocity_enu: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    yaw_rad: float = float("nan")
+    time_boot_s: float = float("nan")
+    last_heard_s: float = float("nan")
+    statustext: str = ""
+
+    @property
+    def altitude_m(self) -> float:
+        return float(self.position_enu[2])
+
+    @property
+    def airborne(self) -> bool:
+        return self.armed and self.landed_state in ("IN_AIR", "TAKEOFF", "LANDING")
+
+    def as_dict(self) -> dict:
+        d = asdict(self)
+        d["position_enu"] = [float(x) for x in self.position_enu]
+        d["velocity_enu"] = [float(x) for x in self.velocity_enu]
+        d["altitude_m"] = self.altitude_m
+        return d
+
+
+@dataclass
+class SurveyProgress:
+    phase: str = "idle"
+    lane: int = -1  # lane being flown (or flown to); -1 before the first and on the way back
+    waypoint: int = 0  # index of the waypoint being flown to
+    n_waypoints: int = 0
+    n_lanes: int = 0
+    fraction: float = 0.0  # of the planned horizontal path
+    paused: bool = False
+
+
+@dataclass
+class _Command:
+    name: str
+    command: int
+    params: tuple
+    on_accept: Callable[[], None]
+    attempts: int = 0  # transmissions of the current try (first + retransmissions)
+    rejections: int = 0
+    sent_at: float | None = None
+    next_send: float = 0.0
+
+
+class UavLink:
+    """Ground link to one PX4 vehicle over an app.transport Endpoint; see the module docstring.
+
+    config: app.config.Config (uses `config.mavlink` and `config.uav` for the tolerance).
+    """
+
+    def __init__(self, config, transport_end: Endpoint, *, on_event: Callable[[dict], None] | None = None):
+        self.cfg = config.mavlink
+        self.survey_params = config.uav
+        self.end = transport_end
+        self.end.set_source(self.cfg.system_id, self.cfg.component_id)
+        self.lock = threading.RLock()
+        self.telemetry = Telemetry()
+        self.pose_buffer = PoseBuffer(max_age_s=600.0)
+        self.events: list[dict] = []
+        self.on_event = on_event
+        self.now_s = 0.0
+        self._t0: float | None = None
+        self._next_hb = 0.0
+        self._next_sp = 0.0
+        self._pos_q: deque = deque()  # (vehicle time [s], position ENU) waiting for an attitude
+        self._att_q: deque = deque(maxlen=16)  # (vehicle time [s], R_map_uav)
+        self._last_hb_rx = 0.0
+        self._cmd: _Command | None = None
+        self._cmd_queue: list[_Command] = []
+        self._reset_flight()
+
+    @classmethod
+    def from_config(cls, config, **kw) -> "UavLink":
+        """A link on `config.mavlink.connection` (PX4 SITL: udpin:127.0.0.1:14540)."""
+        end = mavlink_endpoint(config.mavlink.connection, source_system=config.mavlink.system_id,
+                               source_component=config.mavlink.component_id, baud=config.mavlink.baud)
+        return cls(config, end, **kw)
+
+    # --- public API ----------------------------------------------------------------------
+
+    def fly_survey(self, plan: SurveyPlan) -> None:
+        """Start flying `plan` (take-off where the vehicle is, every waypoint, landing)."""
+        with self.lock:
+            if self.phase not in ("idle",) + FINAL_PHASES:
+                raise RuntimeError(f"a survey is already running (phase {self.phase})")
+            self._reset_flight()
+            self.plan = plan
+            start = np.append(plan.start[:2], plan.height_m)
+            leg = np.diff(np.vstack([start, plan.waypoints]), axis=0)
+            self._leg_time = np.linalg.norm(leg, axis=1) / plan.speed  # progress is measured in time
+            self._set_phase("connect")
+            self._event("survey_started", n_waypoints=len(plan.waypoints), n_lanes=plan.n_lanes)
+
+    def pause(self) -> None:
+        """Hold position (the setpoint stream keeps going); `resume()` carries on."""
+        with self.lock:
+            if self.phase in ("takeoff", "survey") and not self.paused:
+                self.paused = True
+                self._hold_at = self._pos().copy()
+                self._event("survey_paused", lane=self.lane, waypoint=self.wp)
+
+    def resume(self) -> None:
+        with self.lock:
+            if self.paused:
+                self.paused = False
+                self._start_leg()
+                self._event("survey_resumed", lane=self.lane, waypoint=self.wp, reason="operator")
+
+    def abort(self) -> None:
+        """Stop the survey and land where the vehicle is (NAV_LAND)."""
+        with self.lock:
+            if self.phase in ("idle",) + FINAL_PHASES:
+                return
+            self._aborted = True
+            self._event("survey_aborted", lane=self.lane, waypoint=self.wp)
+            self._cmd_queue.clear()
+            self._cmd = None
+            if self.telemetry.airborne or self.phase in ("takeoff", "survey", "recover"):
+                self._begin_landing()
+            else:
+                self._streaming = False
+                if self.telemetry.armed:
+                    self._command("disarm", mav.MAV_CMD_COMPONENT_ARM_DISARM, (0, 0, 0, 0, 0, 0, 0), lambda: None)
+                self._set_phase("aborted")
+
+    @property
+    def progress(self) -> SurveyProgress:
+        with self.lock:
+            n = 0 if self.plan is None else len(self.plan.waypoints)
+            frac = 0.0
+            if self.plan is not None and self._leg_time.sum() > 0:
+                done = self._leg_time[: min(self.wp, n)].sum()
+                if self.phase == "survey" and self.wp < n:
+                    done += min(self._leg_time[self.wp], self._leg_progress() / self.plan.speed[self.wp])
+                frac = float(done / self._leg_time.sum()) if self.phase != "done" else 1.0
+            return SurveyProgress(self.phase, self.lane, self.wp, n,
+                                  0 if self.plan is None else self.plan.n_lanes, frac, self.paused)
+
+    @property
+    def lane(self) -> int:
+        if self.plan is None or self.wp >= len(self.plan.waypoints):
+            return -1
+        return int(self.plan.lane[self.wp]) if self._on_path else -1
+
+    @property
+    def done(self) -> bool:
+        return self.phase in FINAL_PHASES
+
+    def update(self, now_s: float) -> None:
+        """Poll bytes, track telemetry, advance the survey, send what is due. Never blocks."""
+        with self.lock:
+            now_s = float(now_s)
+            if self._t0 is None:
+                self._t0 = now_s
+            dt = max(0.0, now_s - self.now_s) if self.now_s else 0.0
+            self.now_s = now_s
+            for msg in self.end.poll(now_s):
+                self._handle(msg)
+            self._check_link()
+            if now_s >= self._next_hb:
+                self._next_hb = now_s + 1.0 / self.cfg.gcs_heartbeat_hz
+                self.end.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE)
+            self._tick_commands()
+            self._tick_flight(dt)
+            if self._streaming and now_s >= self._next_sp:
+                period = 1.0 / self.cfg.setpoint_rate_hz
+                self._next_sp = max(self._next_sp + period, now_s - period) if self._next_sp else now_s + period
+                self._send_setpoint()
+
+    def close(self) -> None:
+        self.end.close()
+
+    # --- telemetry ----------------------------------------------------------------------
+
+    def _handle(self, msg) -> None:
+        if msg.get_srcSystem() != self.cfg.target_system:
+            return
+        tel = self.telemetry
+        kind = msg.get_type()
+        tel.last_heard_s = self.now_s
+        if kind == "HEARTBEAT":
+            if msg.get_srcComponent() != self.cfg.target_component:
+                return
+            self._last_hb_rx = self.now_s
+            if not tel.connected:
+                tel.connected = True
+                self._event("connected", autopilot=int(msg.autopilot), vehicle_type=int(msg.type))
+            tel.mode = px4_mode_name(msg.custom_mode)
+            tel.armed = bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+            tel.system_status = int(msg.system_status)
+        elif kind == "LOCAL_POSITION_NED":
+            tel.position_enu = ned_to_enu([msg.x, msg.y, msg.z])
+            tel.velocity_enu = ned_to_enu([msg.vx, msg.vy, msg.vz])
+            self._pos_q.append((msg.time_boot_ms / 1000.0, tel.position_enu))
+            self._pair_poses()
+        elif kind == "ATTITUDE":
+            R = attitude_ned_to_enu(msg.roll, msg.pitch, msg.yaw)
+            tel.yaw_rad = float(math.atan2(R[1, 0], R[0, 0]))
+            self._att_q.append((msg.time_boot_ms / 1000.0, R))
+            self._pair_poses()
+        elif kind == "EXTENDED_SYS_STATE":
+            tel.landed_state = _LANDED.get(int(msg.landed_state), "UNDEFINED")
+        elif kind == "BATTERY_STATUS":
+            if msg.battery_remaining >= 0:
+                tel.battery_pct = float(msg.battery_remaining)
+            tel.battery_charge_state = int(getattr(msg, "charge_state", 0))
+        elif kind == "SYS_STATUS":
+            if msg.battery_remaining >= 0:
+                tel.battery_pct = float(msg.battery_remaining)
+        elif kind == "STATUSTEXT":
+            text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
+            tel.statustext = text.rstrip("\x00")
+            self._event("statustext", severity=int(msg.severity), text=tel.statustext)
+        elif kind == "COMMAND_ACK":
+            self._on_ack(msg)
+
+    def _pair_poses(self) -> None:
+        """Join LOCAL_POSITION_NED with the ATTITUDE nearest in time into poses for the buffer.
+
+        PX4 publishes the two from different modules, so their stamps differ by a few ms; a
+        position waits until an attitude at or after its stamp has arrived (or is dropped when
+        none comes within `_ATT_MATCH_S`).
+        """
+        while self._pos_q:
+            t, p = self._pos_q[0]
+            if not self._att_q or t > self._att_q[-1][0]:
+                if len(self._pos_q) > 64:
+                    self._pos_q.popleft()
+                    continue
+                return
+            self._pos_q.popleft()
+            t_att, R = min(self._att_q, key=lambda a: abs(a[0] - t))
+            if abs(t_att - t) <= _ATT_MATCH_S:
+                self.pose_buffer.insert(t, transform(R, p))
+                self.telemetry.time_boot_s = t
+
+    def _check_link(self) -> None:
+        tel = self.telemetry
+        up = tel.connected and self.now_s - tel.last_heard_s <= self.cfg.heartbeat_timeout_s
+        if up == tel.link_up:
+            return
+        tel.link_up = up
+        if up:
+            if self._lost_at is None:
+                return  # first contact, reported as `connected`
+            self._event("link_restored", down_s=self.now_s - self._lost_at, phase=self.phase, lane=self.lane,
+                        waypoint=self.wp)
+            self._restored_at = self.now_s
+            if self._cmd is not None and self._cmd.sent_at is not None:
+                self._cmd.sent_at = None  # its ACK may have been lost with the link: send again now
+                self._cmd.next_send = self.now_s
+        elif tel.connected:
+            self._lost_at = tel.last_heard_s
+            self._had_loss = True
+            self._event("link_lost", phase=self.phase, lane=self.lane, waypoint=self.wp,
+                        silent_s=self.now_s - tel.last_heard_s)
+
+    # --- commands -----------------------------------------------------------------------
+
+    def _command(self, name: str, command: int, params: tuple, on_accept: Callable[[], None]) -> None:
+        self._cmd_queue.append(_Command(name, command, params, on_accept))
+
+    def _tick_commands(self) -> None:
+        if self._cmd is None and self._cmd_queue:
+            self._cmd = self._cmd_queue.pop(0)
+            self._cmd.next_send = self.now_s
+        c = self._cmd
+        if c is None or not self.telemetry.link_up:
+            return  # nothing to do, or wait for the link before spending retries
+        if c.sent_at is not None:  # waiting for its COMMAND_ACK
+            if self.now_s - c.sent_at < self.cfg.command_timeout_s:
+                return
+            if c.attempts > self.cfg.command_retries:
+                self._command_failed(c, "no COMMAND_ACK")
+                return
+            self._event("command_retry", command=c.name, attempt=c.attempts + 1)
+        elif self.now_s < c.next_send:
+            return
+        # MAVLink command protocol: a retransmission counts up `confirmation`
+        self.end.mav.command_long_send(self.cfg.target_system, self.cfg.target_component, c.command,
+                                       c.attempts, *c.params)
+        c.attempts += 1
+        c.sent_at = self.now_s
+
+    def _on_ack(self, msg) -> None:
+        c = self._cmd
+        if c is None or msg.command != c.command or c.sent_at is None:
+            return
+        result = int(msg.result)
+        if result == mav.MAV_RESULT_IN_PROGRESS:
+            c.sent_at = self.now_s  # keep waiting
+            return
+        if result == mav.MAV_RESULT_ACCEPTED:
+            self._cmd = None
+            self._event("command_accepted", command=c.name, attempts=c.attempts, rejections=c.rejections)
+            c.on_accept()
+            return
+        self._event("command_rejected", command=c.name, result=_RESULT.get(result, str(result)),
+                    rejections=c.rejections + 1, text=self.telemetry.statustext)
+        if result == mav.MAV_RESULT_TEMPORARILY_REJECTED and c.rejections < self.cfg.rejected_retries:
+            c.rejections += 1
+            c.attempts = 0
+            c.sent_at = None
+            c.next_send = self.now_s + self.cfg.rejected_retry_s
+            return
+        self._command_failed(c, _RESULT.get(result, str(result)))
+
+    def _command_failed(self, c: _Command, why: str) -> None:
+        self._cmd = None
+        self._event("command_failed", command=c.name, reason=why)
+        if self.phase not in ("idle",) + FINAL_PHASES:
+            self._fail(f"{c.name} failed: {why}")
+
+    # --- the survey flight ----------------------------------------------------------------
+
+    def _reset_flight(self) -> None:
+        self.plan: SurveyPlan | None = None
+        self.phase = "idle"
+        self.wp = 0
+        self.paused = False
+        self._leg_time = np.zeros(0)
+        self._streaming = False
+        self._stream_since = 0.0
+        self._sp = np.zeros(3)
+        self._sp_vel = np.zeros(3)
+        self._sp_yaw = float("nan")
+        self._leg_start = np.zeros(3)
+        self._carrot = 0.0
+        self._hold_at = np.zeros(3)
+        self._takeoff_xy = np.zeros(2)
+        self._resume_phase = "survey"
+        self._offboard_seen = False
+        self._had_loss = False
+        self._lost_at: float | None = None
+        self._restored_at = 0.0
+        self._aborted = False
+        self._on_path = False  # set once the first take-off is over: `lane` then means something
+        self._connect_started = 0.0
+        self._cmd_queue = []
+        self._cmd = None
+
+    def _event(self, kind: str, **data) -> None:
+        ev = {"t": self.now_s, "type": kind, **data}
+        self.events.append(ev)
+        log.info("uav_link %s %s", kind, data)
+        if self.on_event is not None:
+            self.on_event(ev)
+
+    def _set_phase(self, phase: str) -> None:
+        if phase != self.phase:
+            self._event("phase", phase=phase, previous=self.phase)
+            self.phase = phase
+            if phase == "connect":
+                self._connect_started = self.now_s
+
+    def _fail(self, reason: str) -> None:
+        self._streaming = False
+        self._event("survey_failed", reason=reason, lane=self.lane, waypoint=self.wp)
+        self._set_phase("failed")
+
+    def _pos(self) -> np.ndarray:
+        return self.telemetry.position_enu
+
+    def _start_stream(self, at: np.ndarray) -> None:
+        self._sp = at.copy()
+        self._sp_vel = np.zeros(3)
+        if not self._streaming:
+            self._streaming = True
+            self._stream_since = self.now_s
+            self._next_sp = 0.0
+
+    def _request_offboard(self, then: Callable[[], None]) -> None:
+        main, sub = px4_custom_mode("OFFBOARD")
+        self._command("offboard", mav.MAV_CMD_DO_SET_MODE,
+                      (mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub, 0, 0, 0, 0), then)
+
+    def _begin_landing(self) -> None:
+        self._set_phase("landing")
+        self._command("land", mav.MAV_CMD_NAV_LAND, (0, 0, 0, float("nan"), float("nan"), float("nan"), float("nan")),
+                      lambda: None)
+
+    def _start_leg(self) -> None:
+        self._leg_start = self._pos().copy()
+        self._carrot = 0.0
+
+    def _leg_progress(self) -> float:
+        """Distance [m] covered along the current leg (the estimate projected on it)."""
+        d = (self.plan.waypoints[self.wp] - self._leg_start).tolist()
+        L = math.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2)
+        if L < 1e-9:
+            return 0.0
+        q = (self._pos() - self._leg_start).tolist()
+        return min(max((q[0] * d[0] + q[1] * d[1] + q[2] * d[2]) / L, 0.0), L)
+
+    def _tick_flight(self, dt: float) -> None:
+        tel = self.telemetry
+        ph = self.phase
+        if ph in ("idle",) + FINAL_PHASES:
+            return
+        if ph == "connect":
+            if tel.connected and tel.link_up and np.all(np.isfinite(self._pos())):
+                self._takeoff_xy = self._pos()[:2].copy()
+                self._sp_yaw = tel.yaw_rad
+                self._start_stream(self._pos())
+                self._set_phase("warmup")
+            elif self.now_s - self._connect_started > self.cfg.connect_timeout_s:
+                self._fail("no heartbeat and position from the vehicle")
+            return
+        if not tel.link_up:
+            return  # freeze: the setpoint stays where it was; PX4's failsafes take care of the vehicle
+        if ph == "warmup":
+            if self.now_s - self._stream_since >= self.cfg.offboard_warmup_s:
+                self._set_phase("offboard")
+                self._request_offboard(self._after_offboard)
+            return
+        if ph in ("offboard", "arming"):
+            return  # waiting for COMMAND_ACK
+        if ph == "landing":
+            if tel.mode in ("AUTO.LAND", "AUTO.RTL"):
+                self._streaming = False
+            if not tel.armed and tel.landed_state == "ON_GROUND" and self._cmd is None:
+                self._streaming = False
+                if self._aborted:
+                    self._set_phase("aborted")
+                else:
+                    self._event("survey_complete", lanes=self.plan.n_lanes)
+                    self._set_phase("done")
+            return
+        if ph == "interrupted_wait":
+            # keep the stream alive (holding where the vehicle is) so that PX4 does not add an
+            # offboard-loss failsafe to whatever it is doing; it ignores setpoints outside OFFBOARD
+            self._sp, self._sp_vel = self._pos().copy(), np.zeros(3)
+            if not tel.armed and tel.landed_state == "ON_GROUND":
+                self._streaming = False
+                self._set_phase("interrupted")
+            return
+        if ph == "recover":
+            if self.now_s - self._stream_since >= self.cfg.offboard_warmup_s and self._cmd is None \
+                    and not self._cmd_queue:
+                self._request_offboard(self._after_recover)
+                self._set_phase("recover_wait")
+            return
+        if ph == "recover_wait":
+            return
+        # takeoff / survey: we fly in OFFBOARD
+        if tel.mode == "OFFBOARD":
+            self._offboard_seen = True
+            if self._had_loss and self._last_hb_rx > self._restored_at:
+                self._had_loss = False  # the vehicle rode out the loss in OFFBOARD
+        elif self._offboard_seen:
+            self._vehicle_left_offboard()
+            return
+        if ph == "takeoff":
+            target = np.array([self._takeoff_xy[0], self._takeoff_xy[1], self.plan.height_m])
+            self._sp = self._hold_at if self.paused else target
+            self._sp_vel = np.zeros(3)
+            if not self.paused and np.linalg.norm(self._pos() - target) < self.survey_params.waypoint_tolerance_m:
+                self._event("takeoff_complete", height_m=float(self._pos()[2]))
+                self._on_path = True
+                self._set_phase("survey")
+                self._start_leg()
+            return
+        if ph == "survey":
+            self._fly_leg(dt)
+
+    def _after_offboard(self) -> None:
+        self._set_phase("arming")
+        self._command("arm", mav.MAV_CMD_COMPONENT_ARM_DISARM, (1, 0, 0, 0, 0, 0, 0), self._after_arm)
+
+    def _after_arm(self) -> None:
+        self._offboard_seen = False
+        self._had_loss = False
+        self._hold_at = self._pos().copy()
+        self._set_phase("takeoff")
+
+    def _after_recover(self) -> None:
+        self._offboard_seen = False
+        self._had_loss = False
+        self._start_leg()
+        self._set_phase(self._resume_phase)
+        self._event("survey_resumed", lane=self.lane, waypoint=self.wp, reason="link restored")
+
+    def _vehicle_left_offboard(self) -> None:
+        tel = self.telemetry
+        if self._had_loss and tel.battery_charge_state <= mav.MAV_BATTERY_CHARGE_STATE_OK \
+                and tel.mode != "AUTO.RTL":
+            # PX4 left OFFBOARD because our setpoints stopped arriving: take it back, same waypoint
+            self._event("offboard_lost", mode=tel.mode, lane=self.lane, waypoint=self.wp, airborne=tel.airborne)
+            self._start_stream(self._pos())
+            self._stream_since = self.now_s
+            if tel.airborne:
+                self._resume_phase = self.phase
+                self._set_phase("recover")
+            else:  # its failsafe landing is over: take off again where it landed, then the same waypoint
+                self._takeoff_xy = self._pos()[:2].copy()
+                self._event("survey_resumed", lane=self.lane, waypoint=self.wp, reason="taking off again")
+                self._set_phase("warmup")
+            return
+        reason = ("battery" if tel.battery_charge_state >= mav.MAV_BATTERY_CHARGE_STATE_LOW else
+                  "failsafe" if self._had_loss else "mode changed by someone else")
+        self._event("survey_interrupted", mode=tel.mode, reason=reason, lane=self.lane, waypoint=self.wp,
+                    text=tel.statustext)
+        self._set_phase("interrupted_wait")
+
+    def _fly_leg(self, dt: float) -> None:
+        plan = self.plan
+        target = plan.waypoints[self.wp]
+        if self.paused:
+            self._sp, self._sp_vel = self._hold_at, np.zeros(3)
+            return
+        pos = self._pos()
+        if np.linalg.norm(pos - target) < self.survey_params.waypoint_tolerance_m:
+            self._event("waypoint_reached", waypoint=self.wp, lane=int(plan.lane[self.wp]))
+            if self.wp + 1 < len(plan.waypoints) and plan.lane[self.wp + 1] != plan.lane[self.wp] \
+                    and plan.lane[self.wp] >= 0:
+                self._event("lane_complete", lane=int(plan.lane[self.wp]))
+            self.wp += 1
+            if self.wp >= len(plan.waypoints):
+                self._sp, self._sp_vel = target.copy(), np.zeros(3)
+                self._begin_landing()
+                return
+            self._start_leg()
+            target = plan.waypoints[self.wp]
+        d = target - self._leg_start
+        L = float(np.linalg.norm(d))
+        u = d / L if L > 1e-9 else np.zeros(3)
+        speed = float(plan.speed[self.wp])
+        # the setpoint moves at the leg speed but never runs far ahead of the vehicle
+        self._carrot = min(L, self._carrot + speed * dt, self._leg_progress() + self.cfg.setpoint_lead_m)
+        self._sp = self._leg_start + u * self._carrot
+        self._sp_vel = u * speed if self._carrot < L else np.zeros(3)
+
+    def _send_setpoint(self) -> None:
+        x, y, z = enu_to_ned(self._sp)
+        vx, vy, vz = enu_to_ned(self._sp_vel)
+        yaw_enu = self.plan.yaw_rad if (self.plan is not None and self.phase != "warmup") else self._sp_yaw
+        yaw = yaw_enu_to_ned(yaw_enu) if math.isfinite(yaw_enu) else float("nan")
+        t_ms = int((self.now_s - (self._t0 or 0.0)) * 1000) & 0xFFFFFFFF
+        self.end.mav.set_position_target_local_ned_send(
+            t_ms, self.cfg.target_system, self.cfg.target_component, mav.MAV_FRAME_LOCAL_NED,
+            _TYPE_MASK_POS_VEL_YAW, x, y, z, vx, vy, vz, 0.0, 0.0, 0.0, yaw, 0.0)
+
+
+def run_lockstep(*steppers: Callable[[float], None], stop: Callable[[], bool], dt_s: float = 0.01,
+                 t0_s: float = 0.0, max_s: float = 3600.0) -> float:
+    """Step every stepper with one simulated clock, as fast as the machine allows.
+
+    Returns the simulated time [s] when `stop()` became true; raises TimeoutError after `max_s`.
+    """
+    t = t0_s
+    while not stop():
+        if t - t0_s > max_s:
+            raise TimeoutError(f"not finished after {max_s:g} s of simulated time")
+        for step in steppers:
+            step(t)
+        t += dt_s
+    return t
+
+
+class RealtimeRunner:
+    """Calls `step(now_s)` of each stepper from the wall clock in a daemon thread.
+
+    For UDP and the console: `RealtimeRunner(vehicle.step, link.update).start()`; `speed`
+    scales the clock (2.0 = twice real time); `stop()` ends the thread.
+    """
+
+    def __init__(self, *steppers: Callable[[float], None], rate_hz: float = 200.0, speed: float = 1.0,
+                 clock: Callable[[], float] = time.monotonic):
+        self.steppers = steppers
+        self.period = 1.0 / rate_hz
+        self.speed = speed
+        self.clock = clock
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="uav-realtime", daemon=True)
+        self.error: BaseException | None = None
+
+    def start(self) -> "RealtimeRunner":
+        self._thread.start()
+        return self
+
+    def stop(self, timeout: float = 2.0) -> None:
+        self._stop.set()
+        self._thread.join(timeout)
+
+    def sim_time(self) -> float:
+        return (self.clock() - self._t_start) * self.speed
+
+    def _run(self) -> None:
+        self._t_start = self.clock()
+        try:
+            while not self._stop.is_set():
+                now = self.sim_time()
+                for step in self.steppers:
+                    step(now)
+                self._stop.wait(self.period)
+        except BaseException as exc:  # reported to whoever owns the runner
+            self.error = exc
+            log.exception("realtime runner stopped")
