@@ -74,6 +74,8 @@ class CameraConfig:
     color_hfov_deg: float = param(69.0, unit="deg", lo=10.0, hi=150.0, doc="colour horizontal FOV")
     color_rate_hz: float = param(30.0, unit="Hz", lo=0.1, hi=120.0, doc="colour frame rate")
     color_bgr: bool = param(False, doc="colour frames as BGR (H, W, 3) instead of grayscale (H, W)")
+    color_shading_scale: int = param(2, lo=1, hi=8,
+                                     doc="shade the scene at 1/this resolution, markers always at full (1: all full)")
     color_blur_px: float = param(0.8, unit="px", lo=0.0, hi=10.0, doc="optical blur (Gaussian sigma)")
     color_read_noise: float = param(2.0, unit="DN", lo=0.0, hi=50.0, doc="sensor read noise (sigma)")
     color_shot_noise: float = param(0.05, unit="DN", lo=0.0, hi=5.0,
@@ -130,7 +132,7 @@ class MissionConfig:
                                     doc="colour frames the mission processes per simulated second (camera runs at color_rate_hz)")
     exploration_timeout_s: float = param(900.0, unit="s", lo=10.0, hi=36000.0,
                                          doc="simulated time after which exploration stops with frontiers left")
-    depth_process_hz: float = param(2.0, unit="Hz", lo=0.2, hi=120.0,
+    depth_process_hz: float = param(1.0, unit="Hz", lo=0.2, hi=120.0,
                                     doc="depth frames the mission processes per simulated second (camera runs at depth_rate_hz)")
 
 
@@ -195,7 +197,7 @@ class Px4Config:
 @dataclass(frozen=True)
 class SimConfig:
     """The embedded simulator's clock, the UGVs' LiDAR, odometry and drive (app/sim)."""
-    tick_s: float = param(0.005, unit="s", lo=0.001, hi=0.05, doc="fixed world step")
+    tick_s: float = param(0.01, unit="s", lo=0.001, hi=0.05, doc="fixed world step")
     speed: float = param(1.0, lo=0.1, hi=100.0, doc="console real-time factor (1x, 5x, 20x)")
     lidar_rate_hz: float = param(5.0, unit="Hz", lo=0.1, hi=50.0, doc="LDS-01 scan rate")
     lidar_beams: int = param(360, lo=8, hi=7200, doc="beams per scan over 360 deg")

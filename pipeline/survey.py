@@ -162,9 +162,14 @@ def plan_survey(area, params: SurveyParams, *, cameras: list[CameraFov], start_x
     uv = poly @ to_uv.T
     v_lo, v_hi = float(uv[:, 1].min()), float(uv[:, 1].max())
     span = v_hi - v_lo
-    edge = min(max(across / 2, params.margin_m), span / 2)
+    # The outer lanes sit the overlap's share of a footprint inside the edge, not half a footprint:
+    # a marker near a wall must pass well inside the image, not along its border, to be read.
+    edge = min(max(across / 2 * (1.0 - params.lane_overlap), params.margin_m), span / 2)
     lo, hi = v_lo + edge, v_hi - edge
-    n = max(params.min_lanes, 1 + math.ceil((hi - lo) / spacing_max - 1e-9)) if hi > lo else params.min_lanes
+    if span <= across:  # one lane down the middle sees the whole width
+        n = params.min_lanes
+    else:
+        n = max(params.min_lanes, 1 + math.ceil((hi - lo) / spacing_max - 1e-9)) if hi > lo else params.min_lanes
     if n == 1:
         vs = np.array([(v_lo + v_hi) / 2])
     else:
@@ -184,7 +189,8 @@ def plan_survey(area, params: SurveyParams, *, cameras: list[CameraFov], start_x
         if ch is None:
             continue
         u0, u1 = ch
-        inset = min(max(along / 2, params.margin_m), (u1 - u0) / 2)
+        # lanes run out to the margin so the ends of the arena pass under the image centre too
+        inset = min(params.margin_m, (u1 - u0) / 2)
         lanes.append((u0 + inset, u1 - inset, float(v)))
     if not lanes:
         raise ValueError("area: no survey lane fits inside it")
