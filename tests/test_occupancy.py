@@ -1,0 +1,136 @@
+"""Log-odds occupancy mapping against a ground-truth world, and scan matching against drift."""
+
+import numpy as np
+import pytest
+
+from pipeline.frames import GridMap, invert, pose2d, wrap_angle, yaw_of
+from pipeline.occupancy import LogOddsGrid, MappingParams, ScanMatcher, scan_points
+from pipeline.params import updated
+from tests import ugv_synth
+
+# An arena with an interior wall and a box: enough structure to pin x, y and yaw.
+WALLS = [((1.5, 0.0), (1.5, 1.2)), ((2.6, 2.0), (2.6, 1.3))]
+WORLD = np.vstack([ugv_synth.arena(4.0, 3.0, WALLS),
+                   np.array(ugv_synth.box_segments((0.6, 2.0), (0.9, 2.4)))])
+
+
+def scan(x, y, yaw, rng=None):
+    return ugv_synth.lidar(WORLD, x, y, yaw, noise_m=0.01 if rng is not None else 0.0, rng=rng)
+
+
+def test_scan_points_drop_short_and_clear_along_missing_returns():
+    ranges = np.array([1.0, np.inf, 0.0, 0.05, 9.0, np.nan])
+    hits, misses = scan_points(ranges, np.zeros(6), range_min=0.12, range_max=3.5)
+    assert hits.tolist() == [[1.0, 0.0]]
+    assert len(misses) == 4 and np.allclose(misses[:, 0], 3.5)  # inf, 0, beyond range, NaN
+    with pytest.raises(ValueError, match="same shape"):
+        scan_points(np.ones(3), np.zeros(4), range_min=0.1, range_max=3.5)
+
+
+def test_map_from_known_poses_matches_ground_truth():
+    # Map frame = odom frame here (the robot starts at the map origin with yaw 0).
+    grid = LogOddsGrid(GridMap((-0.5, -0.5), 0.05, 100, 80), grow=False)
+    rng = np.random.default_rng(1)
+    for x, y, yaw in [(0.7, 0.6, 0.0), (1.0, 1.5, 1.0), (2.2, 0.6, 2.0), (3.3, 2.2, -2.5), (2.0, 2.5, 3.0)]:
+        grid.update(scan(x, y, yaw, rng), ugv_synth.ANGLES, pose2d(x, y, yaw))
+    occ = grid.to_msg()
+    assert occ.data.dtype == np.int8 and occ.data.min() >= -1 and occ.data.max() <= 100
+    truth_wall = ugv_synth.rasterize(WORLD, occ.grid)
+    centres = occ.grid.cell_centers()
+    inside = (centres[..., 0] > 0) & (centres[..., 0] < 4) & (centres[..., 1] > 0) & (centres[..., 1] < 3)
+    truth_free = inside & ~truth_wall
+    occupied = occ.occupied()
+    free = occ.free()
+    # Occupied cells lie on walls (within a cell), free cells off them.
+    d_occ = ugv_synth.clearance(WORLD, centres[occupied])
+    assert occupied.sum() > 300 and np.quantile(d_occ, 0.99) < 0.05
+    assert (free & truth_wall).sum() <= 0.02 * free.sum()
+    assert (free & ~inside).sum() == 0  # nothing free outside the arena
+    assert (occ.data[~inside & ~truth_wall] == -1).mean() > 0.95  # outside stays unknown
+    assert (free & truth_free).sum() / truth_free.sum() > 0.7  # five scans leave shadows
+
+
+def test_grid_grows_keeping_what_it_knew():
+    grid = LogOddsGrid(GridMap((-0.5, -0.5), 0.05, 20, 20))
+    grid.update(scan(0.7, 0.6, 0.0), ugv_synth.ANGLES, pose2d(0.0, 0.0, 0.0))
+    before = grid.to_msg()
+    assert before.grid.width > 20 and before.grid.height > 20
+    # Far end of the arena: it grows again and the old cells keep their values at the same places.
+    grid.update(scan(3.5, 2.5, 0.0), ugv_synth.ANGLES, pose2d(2.8, 1.9, 0.0))
+    after = grid.to_msg()
+    xy = before.grid.cell_centers().reshape(-1, 2)
+    rc = after.grid.world_to_cell(xy)
+    assert after.grid.contains(rc).all()
+    old = before.data.reshape(-1)
+    new = after.data[rc[:, 0], rc[:, 1]]
+    known_before = old >= 0
+    assert ((new >= 0) | ~known_before).all()
+    assert np.abs(new[known_before].astype(int) - old[known_before]).mean() < 15
+
+
+def drive(matching: bool, rng_seed: int = 3):
+    """Drive a loop with biased odometry; return (worst position error [m], final position error
+    [m], final yaw error [rad], grid)."""
+    params = updated(MappingParams(), {"scan_matching": matching})
+    grid = LogOddsGrid(params=params)
+    matcher = ScanMatcher(params=params)
+    rng = np.random.default_rng(rng_seed)
+    loop = np.array([(0.5, 0.5), (1.1, 0.6), (1.2, 1.6), (2.0, 1.6), (2.1, 0.5), (3.4, 0.6),
+                     (3.4, 2.5), (1.8, 2.5), (0.5, 1.5), (0.5, 0.6)])
+    T0 = pose2d(0.5, 0.5, 0.0)  # the robot's start: odom origin in the world
+    true = [0.5, 0.5, 0.0]
+    odom = np.eye(4)
+    T_true_prev = T0
+    errors = []
+    for a, b in zip(loop[:-1], loop[1:]):
+        heading = np.arctan2(*(b - a)[::-1])
+        n = int(np.ceil(np.hypot(*(b - a)) / 0.04))
+        poses = [(a[0] + (b[0] - a[0]) * k / n, a[1] + (b[1] - a[1]) * k / n, heading) for k in range(1, n + 1)]
+        for x, y, yaw in poses:
+            T_true = pose2d(x, y, yaw)
+            d = invert(T_true_prev) @ T_true  # the true motion increment in the body frame
+            step = np.hypot(d[0, 3], d[1, 3])
+            dyaw = yaw_of(d)
+            # Odometry: 3 % scale error, 0.05 rad/m heading drift, a little noise.
+            noisy = pose2d(d[0, 3] * 1.03, d[1, 3] * 1.03, dyaw * 1.02 + 0.05 * step + rng.normal(0, 0.002))
+            odom = odom @ noisy
+            T_true_prev = T_true
+            true = (x, y, yaw)
+            ranges = scan(x, y, yaw, rng)
+            res = matcher.correct(ranges, ugv_synth.ANGLES, odom, grid)
+            grid.update(ranges, ugv_synth.ANGLES, res.T_odom_base)
+            est = T0 @ res.T_odom_base
+            errors.append(np.hypot(est[0, 3] - true[0], est[1, 3] - true[1]))
+    est = T0 @ res.T_odom_base
+    yaw_err = abs(float(wrap_angle(yaw_of(est) - true[2])))
+    return max(errors), errors[-1], yaw_err, grid
+
+
+def test_scan_matching_holds_injected_odometry_drift_down():
+    worst_odom, _, yaw_odom, grid_odom = drive(matching=False)
+    worst, final, yaw, grid = drive(matching=True)
+    assert worst_odom > 0.3 and yaw_odom > np.radians(15)  # the drift is real
+    # Scan-to-map matching drifts a little in new territory and recovers on closing the loop.
+    assert worst < 0.06 and final < 0.02 and yaw < np.radians(1.5)
+    # The corrected map is sharp: its walls are where the world's walls are (odom = world - start),
+    # within a cell and a half; the odometry-only map is smeared.
+    def wall_error(g):
+        occ = g.to_msg()
+        return ugv_synth.clearance(WORLD, occ.grid.cell_centers()[occ.occupied()] + np.array([0.5, 0.5]))
+    assert np.quantile(wall_error(grid), 0.95) <= 0.0751
+    assert np.quantile(wall_error(grid_odom), 0.95) > 0.2
+
+
+def test_bad_match_is_rejected_and_odometry_kept():
+    grid = LogOddsGrid()
+    matcher = ScanMatcher()
+    grid.update(scan(0.7, 0.6, 0.0), ugv_synth.ANGLES, np.eye(4))
+    # A scan from elsewhere in the arena, claimed at the same odometry pose.
+    res = matcher.correct(scan(3.3, 2.2, 2.0), ugv_synth.ANGLES, pose2d(0.01, 0.0, 0.0), grid)
+    assert not res.accepted and res.reason
+    assert np.allclose(res.T_odom_base, pose2d(0.01, 0.0, 0.0))
+    assert np.allclose(matcher.T_fix, np.eye(4))
+    # The true scan at a slightly wrong odometry pose is corrected back.
+    res = matcher.correct(scan(0.7, 0.6, 0.0), ugv_synth.ANGLES, pose2d(0.05, -0.03, 0.03), grid)
+    assert res.accepted and res.fitness > 0.9
+    assert np.hypot(*res.T_odom_base[:2, 3]) < 0.02 and abs(yaw_of(res.T_odom_base)) < np.radians(1)
