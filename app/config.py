@@ -82,11 +82,11 @@ class CameraConfig:
                                     doc="shot noise: variance grows by this per DN of signal")
     color_exposure: float = param(0.9, lo=0.05, hi=4.0, doc="exposure gain (1: white paper at full scale)")
     color_exposure_sd: float = param(0.04, lo=0.0, hi=0.5, doc="auto-exposure jitter per frame (relative sigma)")
-    color_latency_s: float = param(0.30, unit="s", lo=0.0, hi=5.0,
+    color_latency_s: float = param(0.40, unit="s", lo=0.0, hi=5.0,
                                    doc="mean capture-to-ground-station delay of a colour frame")
     color_latency_jitter_s: float = param(0.08, unit="s", lo=0.0, hi=2.0, doc="per-frame sigma of that delay")
-    color_latency_drift_s: float = param(0.15, unit="s", lo=0.0, hi=2.0,
-                                         doc="sigma of its slow wander over a flight (periods 20-120 s)")
+    color_latency_wander: float = param(0.4, lo=0.0, hi=2.0,
+                                        doc="slow log-normal wander of that delay (sigma; periods 20-120 s)")
     color_offset_m: float = param(-0.015, unit="m", lo=-0.2, hi=0.2,
                                   doc="colour optical centre from the depth one along the image x (D435i: 15 mm)")
     depth_width: int = param(848, unit="px", lo=32, hi=4096, doc="depth image width")
@@ -114,10 +114,12 @@ class CameraConfig:
     depth_latency_s: float = param(0.25, unit="s", lo=0.0, hi=5.0,
                                    doc="mean capture-to-ground-station delay of a depth frame")
     depth_latency_jitter_s: float = param(0.08, unit="s", lo=0.0, hi=2.0, doc="per-frame sigma of that delay")
-    depth_latency_drift_s: float = param(0.1, unit="s", lo=0.0, hi=2.0,
-                                         doc="sigma of its slow wander over a flight (periods 20-120 s)")
+    depth_latency_wander: float = param(0.3, lo=0.0, hi=2.0,
+                                        doc="slow log-normal wander of that delay (sigma; periods 20-120 s)")
     mount_xyz_m: tuple[float, float, float] = param((0.05, 0.0, -0.06), unit="m", lo=-1.0, hi=1.0,
                                                     doc="depth optical centre in uav/base_link (x fwd, y left, z up)")
+    mount_error_deg: tuple[float, float, float] = param((0.0, 0.0, 0.0), unit="deg", lo=-10.0, hi=10.0,
+                                                        doc="true mount minus nominal: roll, pitch, yaw [body x y z]")
     render_tile_px: int = param(4, unit="px", lo=1, hi=32,
                                 doc="ray-cast tile: corners cast, planar tiles filled exactly (1: every pixel)")
 

@@ -28,6 +28,9 @@ KIND_NAMES = ("floor", "pit", "wall", "obstacle", "ugv", "marker")
 
 WALL_THICKNESS_M = 0.02
 MARKER_SIZE_M = 0.10
+# The board carrying the marker: a 2 cm white margin, so the robot's dark body does not pull
+# corner refinement off the marker's edge.
+BOARD_SIZE_M = MARKER_SIZE_M + 0.04
 MARKER_PLATE_Z_M = UGV_HEIGHT_M  # marker lies on the top plate
 WHEEL_CLEARANCE_M = 0.01  # obstacles taller than this stop a TurtleBot3 wheel
 WHEEL_Y_M = 0.08  # wheel contact points at (0, +-0.08) in base_link
@@ -94,7 +97,7 @@ def ugv_mesh() -> o3d.geometry.TriangleMesh:
     body += _cylinder(0.035, 0.03, pose2d(-0.02, 0.0, 0.0, z=UGV_HEIGHT_M - 0.03))  # LDS-01 (lidar plane ~0.17)
     # The marker sits on a thin board on top, its centre MARKER_OFFSET_M behind base_link, so that
     # the thesis's eq. 3.2 (centre = marker + offset along the marker's x) holds.
-    body += _box(MARKER_SIZE_M + 0.01, MARKER_SIZE_M + 0.01, 0.003,
+    body += _box(BOARD_SIZE_M, BOARD_SIZE_M, 0.003,
                  pose2d(-MARKER_OFFSET_M, 0.0, 0.0, z=MARKER_PLATE_Z_M))
     return body
 
@@ -122,6 +125,7 @@ class World:
             self._marker_surface[u.name] = self._add_surface(Surface(MARKER, u.name, u.marker_id))
         self._dynamic: o3d.t.geometry.RaycastingScene | None = None
         self._dynamic_ids: dict[int, int] = {}
+        self._contacts: dict | None = None  # ugv_contacts' geometry arrays, built on first use
 
     # --- building -----------------------------------------------------------------------------
 
@@ -343,13 +347,45 @@ class World:
         """What the UGV's footprint touches now: (obstacle indices taller than the wheel
         clearance, hole indices under a wheel, wall contact)."""
         x, y, yaw = self.ugv_poses[name]
-        p = np.array([[x, y]])
-        hits = [i for i, o in enumerate(self.scenario.obstacles)
-                if o.kind != "hole" and o.size[2] > WHEEL_CLEARANCE_M and _rect_dist(p, o)[0] < UGV_RADIUS_M]
-        wheels = np.array([[x - math.sin(yaw) * s * WHEEL_Y_M, y + math.cos(yaw) * s * WHEEL_Y_M] for s in (-1, 1)])
-        holes = sorted({int(i) for i in self.hole_mask(wheels) if i >= 0})
-        wall = any(_seg_dist(p, a, b)[0] < UGV_RADIUS_M + WALL_THICKNESS_M / 2 for a, b in self._all_walls())
+        g = self._contact_geometry()
+        # Called every tick for every moving UGV: one vectorised pass over arrays built once.
+        dx, dy = x - g["centre"][:, 0], y - g["centre"][:, 1]
+        lx, ly = np.abs(g["cos"] * dx + g["sin"] * dy), np.abs(-g["sin"] * dx + g["cos"] * dy)
+        rect = np.hypot(np.maximum(lx - g["half"][:, 0], 0), np.maximum(ly - g["half"][:, 1], 0))
+        dist = np.where(g["disc"], np.maximum(np.hypot(lx, ly) - g["half"][:, 0], 0.0), rect)
+        hits = g["index"][g["solid"] & (dist < UGV_RADIUS_M)].tolist()
+        holes = []
+        if g["hole"].any():
+            s = np.array([-WHEEL_Y_M, WHEEL_Y_M])
+            wx, wy = x - math.sin(yaw) * s, y + math.cos(yaw) * s  # (2,) wheel contact points
+            ddx, ddy = wx[None] - g["centre"][:, 0, None], wy[None] - g["centre"][:, 1, None]
+            wlx = np.abs(g["cos"][:, None] * ddx + g["sin"][:, None] * ddy)
+            wly = np.abs(-g["sin"][:, None] * ddx + g["cos"][:, None] * ddy)
+            under = (wlx <= g["half"][:, 0, None]) & (wly <= g["half"][:, 1, None])
+            holes = g["index"][g["hole"] & under.any(axis=1)].tolist()
+        a, d = g["wall_a"], g["wall_d"]
+        t = np.clip(((x - a[:, 0]) * d[:, 0] + (y - a[:, 1]) * d[:, 1]) * g["wall_inv"], 0.0, 1.0)
+        wall_d = np.hypot(x - a[:, 0] - t * d[:, 0], y - a[:, 1] - t * d[:, 1])
+        wall = bool((wall_d < UGV_RADIUS_M + WALL_THICKNESS_M / 2).any())
         return hits, holes, wall
+
+    def _contact_geometry(self) -> dict:
+        """Obstacle footprints and wall segments as arrays, for ugv_contacts."""
+        if self._contacts is None:
+            obs = self.scenario.obstacles
+            yaw = np.radians([o.yaw_deg for o in obs])
+            walls = np.array(self._all_walls(), dtype=float).reshape(-1, 2, 2)
+            d = walls[:, 1] - walls[:, 0]
+            self._contacts = {
+                "index": np.arange(len(obs)),
+                "centre": np.array([o.center for o in obs], float).reshape(-1, 2),
+                "half": np.array([o.size[:2] for o in obs], float).reshape(-1, 2) / 2,
+                "cos": np.cos(yaw), "sin": np.sin(yaw),
+                "disc": np.array([o.kind == "cylinder" for o in obs], bool),
+                "solid": np.array([o.kind != "hole" and o.size[2] > WHEEL_CLEARANCE_M for o in obs], bool),
+                "hole": np.array([o.kind == "hole" for o in obs], bool),
+                "wall_a": walls[:, 0], "wall_d": d, "wall_inv": 1.0 / (d * d).sum(axis=1)}
+        return self._contacts
 
 
 def _lut(ids: dict[int, int]) -> np.ndarray:

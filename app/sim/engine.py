@@ -1,0 +1,192 @@
+"""The one simulation clock: the World, the UAV's cameras, the UGVs with their LiDARs and odometry.
+
+Time advances in fixed ticks (`sim.tick_s`); t = tick * tick_s, never accumulated. Each sensor
+fires at its own rate: frame n of a sensor at rate f is due at the first tick at or after n / f.
+
+Randomness: one `np.random.SeedSequence(seed)` and, under it, a stream per sensor keyed by the
+sensor's name (CRC-32), so adding a sensor or a UGV changes no other stream; camera frames and
+scans draw from a generator keyed by (sensor, frame index), so skipping frames (cameras off,
+frames not rendered because the consumer is busy) changes nothing in the others. Same scenario,
+same seed, same calls => the same data, bit for bit.
+
+Camera frames are rendered at capture with the true UAV pose and handed out when they reach
+the ground station (`delivered_s`, the latency model of app/sim/camera.py), in capture order.
+Scans and odometry are handed out at capture (they live on the UGVs with their consumers).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import zlib
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from app.config import Config
+from app.sim.camera import ColorCamera, ColorFrame, DepthCamera, DepthFrame
+from app.sim.lidar import LaserScan, Lidar
+from app.sim.scenario import Scenario
+from app.sim.ugv import ContactEvent, Odometry, Ugv
+from app.sim.world import World
+
+log = logging.getLogger(__name__)
+
+SENSORS = ("color", "depth", "lidar", "odom")
+
+
+@dataclass
+class StepOutput:
+    """What one tick produced."""
+
+    t_s: float  # simulation time at the end of the tick [s]
+    color: list[ColorFrame] = field(default_factory=list)  # delivered at this tick
+    depth: list[DepthFrame] = field(default_factory=list)  # delivered at this tick
+    scans: dict[str, LaserScan] = field(default_factory=dict)  # UGV name -> scan captured now
+    odometry: dict[str, Odometry] = field(default_factory=dict)  # UGV name -> odometry now
+    events: list[ContactEvent] = field(default_factory=list)  # collisions, hole falls
+    skipped: list[str] = field(default_factory=list)  # camera frames due now but not rendered
+
+
+class _Schedule:
+    """Frame n due at the first tick k with k * tick >= n / rate (integer frame counting)."""
+
+    def __init__(self, rate_hz: float, tick_s: float):
+        self.rate_hz, self.tick_s = rate_hz, tick_s
+        self.n = 0
+
+    def due_tick(self, n: int) -> int:
+        return math.ceil(n / (self.rate_hz * self.tick_s) - 1e-9)
+
+    def take(self, tick: int) -> int | None:
+        """The frame index due at `tick`, if any (at most one per tick: faster rates are capped)."""
+        if tick < self.due_tick(self.n):
+            return None
+        n = self.n
+        while self.due_tick(self.n) <= tick:
+            self.n += 1
+        return n
+
+
+def _key(name: str) -> int:
+    return zlib.crc32(name.encode())
+
+
+class Simulation:
+    """The simulated world and every sensor on one clock.
+
+    `step(T_map_uav_true)` advances one tick with the UAV at that true pose (from the simulated
+    PX4) and returns the sensor outputs of that tick.
+    """
+
+    def __init__(self, config: Config, scenario: Scenario, *, seed: int | None = None):
+        self.config = config
+        self.scenario = scenario
+        self.seed = scenario.seed if seed is None else int(seed)
+        self.world = World(scenario)
+        self.tick_s = config.sim.tick_s
+        self.tick = 0
+        cam = config.camera
+        self.color_camera = ColorCamera(self.world, cam, dictionary=config.localization.dictionary,
+                                        noise_seed=self._seed_int("color/noise"))
+        self.depth_camera = DepthCamera(self.world, cam, noise_seed=self._seed_int("depth/noise"))
+        self.ugvs = {u.name: Ugv(self.world, u.name, config.sim, self._stream(f"ugv/{u.name}"))
+                     for u in scenario.ugvs}
+        self.lidars = {name: Lidar(self.world, config.sim, frame_id=f"{name}/base_scan") for name in self.ugvs}
+        self.enabled = dict.fromkeys(SENSORS, True)
+        self._schedules = {"color": _Schedule(cam.color_rate_hz, self.tick_s),
+                           "depth": _Schedule(cam.depth_rate_hz, self.tick_s),
+                           "lidar": _Schedule(config.sim.lidar_rate_hz, self.tick_s),
+                           "odom": _Schedule(config.sim.odom_rate_hz, self.tick_s)}
+        self._in_flight: dict[str, list] = {"color": [], "depth": []}
+        self._last_delivery = {"color": -math.inf, "depth": -math.inf}
+        self._on_demand = 0
+        self.events: list[ContactEvent] = []
+
+    # --- randomness -----------------------------------------------------------------------
+
+    def _sequence(self, name: str, *index: int) -> np.random.SeedSequence:
+        return np.random.SeedSequence(self.seed, spawn_key=(_key(name), *index))
+
+    def _stream(self, name: str, *index: int) -> np.random.Generator:
+        return np.random.default_rng(self._sequence(name, *index))
+
+    def _seed_int(self, name: str) -> int:
+        return int(self._sequence(name).generate_state(1)[0])
+
+    # --- the clock ------------------------------------------------------------------------
+
+    @property
+    def t_s(self) -> float:
+        """Simulation time [s]."""
+        return self.tick * self.tick_s
+
+    def enable(self, sensor: str, on: bool = True) -> None:
+        """Turn a sensor ("color", "depth", "lidar", "odom") on or off (e.g. cameras after landing)."""
+        if sensor not in SENSORS:
+            raise ValueError(f"unknown sensor {sensor!r}; known: {', '.join(SENSORS)}")
+        self.enabled[sensor] = bool(on)
+
+    def next_due_s(self, sensor: str) -> float:
+        """Capture time [s] of the sensor's next frame."""
+        s = self._schedules[sensor]
+        return s.due_tick(s.n) * self.tick_s
+
+    def markers_in_view(self, T_map_uav: np.ndarray) -> list[str]:
+        """UGVs whose marker the colour camera would frame from this UAV pose (no occlusion test):
+        a runner can skip rendering colour frames that cannot hold a detection."""
+        return self.color_camera.markers_in_view(self.color_camera.T_map_camera(T_map_uav))
+
+    def cmd_vel(self, name: str, v: float, w: float) -> None:
+        """Command UGV `name` (see Ugv.cmd_vel)."""
+        self.ugvs[name].cmd_vel(v, w)
+
+    def step(self, T_map_uav_true: np.ndarray, *, color: bool = True, depth: bool = True) -> StepOutput:
+        """Advance one tick; the UAV is at `T_map_uav_true` (4x4, base_link in map) at its end.
+
+        `color` / `depth` False: a camera frame falling due now is not rendered (counted in
+        `skipped`), e.g. because its consumer is still busy; its index is used up all the same.
+        """
+        self.tick += 1
+        t = self.t_s
+        out = StepOutput(t)
+        for ugv in self.ugvs.values():
+            out.events += ugv.step(t, self.tick_s)
+        self.events += out.events
+        if self._schedules["odom"].take(self.tick) is not None and self.enabled["odom"]:
+            out.odometry = {name: ugv.odometry(t) for name, ugv in self.ugvs.items()}
+        if (n := self._schedules["lidar"].take(self.tick)) is not None and self.enabled["lidar"]:
+            for name, lidar in self.lidars.items():
+                out.scans[name] = lidar.scan(t, self.world.T_map_base(name), self._stream(f"lidar/{name}", n))
+        for kind, camera, want in (("color", self.color_camera, color), ("depth", self.depth_camera, depth)):
+            n = self._schedules[kind].take(self.tick)
+            if n is None or not self.enabled[kind]:
+                continue
+            if not want:
+                out.skipped.append(kind)
+                continue
+            frame = camera.frame(t, T_map_uav_true, self._stream(kind, n), index=n)
+            frame.delivered_s = max(frame.delivered_s, self._last_delivery[kind])  # in capture order
+            self._last_delivery[kind] = frame.delivered_s
+            self._in_flight[kind].append(frame)
+        for kind in ("color", "depth"):
+            queue = self._in_flight[kind]
+            while queue and queue[0].delivered_s <= t + 1e-9:
+                getattr(out, kind).append(queue.pop(0))
+        return out
+
+    def render_color(self, T_map_uav: np.ndarray) -> ColorFrame:
+        """A colour frame now, outside the schedule (e.g. for the console); its own random stream."""
+        self._on_demand += 1
+        return self.color_camera.frame(self.t_s, T_map_uav, self._stream("color/on_demand", self._on_demand))
+
+    def render_depth(self, T_map_uav: np.ndarray) -> DepthFrame:
+        """A depth frame now, outside the schedule; its own random stream."""
+        self._on_demand += 1
+        return self.depth_camera.frame(self.t_s, T_map_uav, self._stream("depth/on_demand", self._on_demand))
+
+    def truth(self) -> dict:
+        """Ground truth for the report: per UGV path length, collisions, hole falls, true pose."""
+        return {name: {"pose": ugv.pose, "path_length_m": ugv.path_length_m, "collisions": ugv.collisions,
+                       "hole_falls": sum(e.kind == "hole_fall" for e in ugv.events), "stuck": ugv.stuck}
+                for name, ugv in self.ugvs.items()}

@@ -1,0 +1,167 @@
+"""A TurtleBot3-Burger-like UGV: differential drive, wheel odometry with drift, contacts.
+
+`cmd_vel(v, w)` sets the commanded twist (like geometry_msgs/Twist on cmd_vel); each `step(dt)`
+ramps the actual twist toward it within the acceleration limits, moves the true pose in the World
+and integrates the wheel odometry. The odometry has a per-robot wheel-radius (distance) and
+wheel-base (turn) scale error, a heading bias while moving and a random walk growing with the
+square root of the distance and angle travelled, all drawn from the robot's own seeded stream.
+It is published as T_odom_base with `robot_k/odom` = the robot's start pose (REP-105).
+
+Contacts (ground truth, never seen by the robot): a step that would put the footprint into a
+wall, into an obstacle taller than the wheel clearance or into another UGV is refused: the robot
+stays where it was, its twist drops to zero, its wheels stall (odometry does not move) and one
+collision is counted per contact episode. A wheel over a hole is a hole fall: the robot is stuck
+there for good.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from app.config import SimConfig
+from app.sim.scenario import UGV_RADIUS_M
+from app.sim.world import World
+from pipeline.frames import pose2d, wrap_angle
+
+log = logging.getLogger(__name__)
+
+CONTACT_RESET_M = 0.02  # a new collision counts once the robot drove this far since the last
+
+
+@dataclass
+class Odometry:
+    """Wheel odometry, like nav_msgs/Odometry: pose of base_link in odom, and the measured twist."""
+
+    stamp_s: float
+    T_odom_base: np.ndarray  # (4, 4)
+    v: float  # [m/s] measured forward speed
+    w: float  # [rad/s] measured turn rate
+    frame_id: str = "odom"
+    child_frame_id: str = "base_link"
+
+    @property
+    def pose(self) -> tuple[float, float, float]:
+        """(x [m], y [m], yaw [rad]) in odom."""
+        T = self.T_odom_base
+        return float(T[0, 3]), float(T[1, 3]), float(math.atan2(T[1, 0], T[0, 0]))
+
+
+@dataclass(frozen=True)
+class ContactEvent:
+    """Ground truth: a collision or a hole fall."""
+
+    t_s: float
+    ugv: str
+    kind: str  # "collision" | "hole_fall"
+    what: str  # "wall", "obstacle 3", "ugv robot_2", "hole 1"
+    pose: tuple[float, float, float]  # true (x, y, yaw) where it happened
+
+
+def _integrate(x: float, y: float, yaw: float, ds: float, dyaw: float) -> tuple[float, float, float]:
+    """Move by ds along the arc turning by dyaw (midpoint rule)."""
+    mid = yaw + dyaw / 2
+    return x + ds * math.cos(mid), y + ds * math.sin(mid), float(wrap_angle(yaw + dyaw))
+
+
+class Ugv:
+    """One simulated UGV in a World; `rng` is its own stream (odometry errors and noise)."""
+
+    def __init__(self, world: World, name: str, config: SimConfig, rng: np.random.Generator):
+        self.world = world
+        self.name = name
+        self.config = config
+        self._rng = rng
+        self.start = world.ugv_poses[name]
+        self._pose = self.start  # ours: the World skips moves under 1e-6
+        self.v = self.w = 0.0  # actual twist
+        self._cmd = (0.0, 0.0)
+        self._odom = (0.0, 0.0, 0.0)  # (x, y, yaw) in odom
+        self._odom_twist = (0.0, 0.0)
+        # per-robot calibration errors, fixed for the run
+        self.odom_scale = 1.0 + config.odom_scale_sd * float(rng.standard_normal())
+        self.odom_yaw_scale = 1.0 + config.odom_yaw_scale_sd * float(rng.standard_normal())
+        self.odom_yaw_bias = math.radians(config.odom_yaw_drift_deg_s) * float(rng.standard_normal())
+        self.path_length_m = 0.0
+        self.collisions = 0
+        self.stuck = False
+        self.events: list[ContactEvent] = []
+        self._free_m = math.inf  # distance driven since the last refused step
+
+    @property
+    def pose(self) -> tuple[float, float, float]:
+        """True (x [m], y [m], yaw [rad]) in map."""
+        return self._pose
+
+    def cmd_vel(self, v: float, w: float) -> None:
+        """Command a forward speed [m/s] and turn rate [rad/s]; clipped to the robot's limits."""
+        cfg = self.config
+        if not (math.isfinite(v) and math.isfinite(w)):
+            raise ValueError(f"cmd_vel({v!r}, {w!r}): speeds must be finite numbers")
+        self._cmd = (float(np.clip(v, -cfg.ugv_max_v_mps, cfg.ugv_max_v_mps)),
+                     float(np.clip(w, -cfg.ugv_max_w_rad_s, cfg.ugv_max_w_rad_s)))
+
+    def step(self, t_s: float, dt: float) -> list[ContactEvent]:
+        """Advance by dt [s] ending at time t_s; returns the contact events of this step."""
+        if self.stuck:
+            self.v = self.w = 0.0
+            self._odom_twist = (0.0, 0.0)
+            return []
+        cfg = self.config
+        self.v += float(np.clip(self._cmd[0] - self.v, -cfg.ugv_accel_mps2 * dt, cfg.ugv_accel_mps2 * dt))
+        self.w += float(np.clip(self._cmd[1] - self.w, -cfg.ugv_ang_accel_rad_s2 * dt, cfg.ugv_ang_accel_rad_s2 * dt))
+        ds, dyaw = self.v * dt, self.w * dt
+        if ds == 0.0 and dyaw == 0.0:
+            self._odom_twist = (0.0, 0.0)
+            return []
+        old = self.pose
+        new = _integrate(*old, ds, dyaw)
+        self.world.set_ugv_pose(self.name, *new)
+        obstacles, holes, wall = self.world.ugv_contacts(self.name)
+        others = [n for n, p in self.world.ugv_poses.items()
+                  if n != self.name and math.hypot(p[0] - new[0], p[1] - new[1]) < 2 * UGV_RADIUS_M]
+        events = []
+        if obstacles or wall or others:
+            self.world.set_ugv_pose(self.name, *old)
+            self.v = self.w = 0.0
+            self._odom_twist = (0.0, 0.0)
+            if self._free_m > CONTACT_RESET_M:
+                what = "wall" if wall else f"obstacle {obstacles[0]}" if obstacles else f"ugv {others[0]}"
+                events.append(ContactEvent(t_s, self.name, "collision", what, old))
+                self.collisions += 1
+                log.info("%s collided with %s at t=%.2f s", self.name, what, t_s)
+            self._free_m = 0.0
+            self.events += events
+            return events
+        self._pose = new
+        self._free_m += abs(ds)
+        self.path_length_m += abs(ds)
+        self._integrate_odometry(ds, dyaw, dt)
+        if holes:
+            self.stuck = True
+            self.v = self.w = 0.0
+            events.append(ContactEvent(t_s, self.name, "hole_fall", f"hole {holes[0]}", new))
+            log.info("%s fell into hole %d at t=%.2f s", self.name, holes[0], t_s)
+        self.events += events
+        return events
+
+    def _integrate_odometry(self, ds: float, dyaw: float, dt: float) -> None:
+        cfg = self.config
+        n = self._rng.standard_normal(2)
+        ds_m = ds * self.odom_scale + cfg.odom_noise * math.sqrt(abs(ds)) * float(n[0])
+        dyaw_m = (dyaw * self.odom_yaw_scale + self.odom_yaw_bias * dt
+                  + cfg.odom_noise * math.sqrt(abs(dyaw)) * float(n[1]))
+        self._odom = _integrate(*self._odom, ds_m, dyaw_m)
+        self._odom_twist = (ds_m / dt, dyaw_m / dt)
+
+    def odometry(self, stamp_s: float) -> Odometry:
+        """The odometry message now."""
+        return Odometry(stamp_s, pose2d(*self._odom), *self._odom_twist,
+                        frame_id=f"{self.name}/odom", child_frame_id=f"{self.name}/base_link")
+
+    def T_map_odom(self) -> np.ndarray:
+        """Ground truth: the odom frame (the start pose) in map."""
+        return pose2d(*self.start)
