@@ -1,0 +1,382 @@
+"""The global obstacle store in `map`, the live segmenter, and the obstacle evaluation (DESIGN 6).
+
+Two stores behind one interface (`integrate`, `cloud`, `clusters`, `clear`, `len`):
+
+- `PointAccumulator` (thesis): every frame's obstacle points appended without bound; each
+  frame, every stored point within `thesis_erase_radius_m` (0.4 m) of a UGV is erased.
+- `EvidenceGrid` (default): a hash of `voxel_m` map columns with log-odds evidence, like an
+  OctoMap column: a hit where a frame's obstacle column fell (+`fusion_hit`), a miss where a
+  later frame saw floor in that column (-`fusion_miss`), clamped to +-`fusion_max`, so noise
+  that does not repeat never reaches `fusion_threshold` and a removed obstacle is cleared by
+  the next few views of the floor. Columns with no evidence left are dropped and the store
+  holds at most `fusion_max_voxels` columns (the weakest, then the oldest, are evicted).
+
+`ObstacleMapper` runs `pipeline.obstacles.segment` and the store with one set of live
+parameters. `evaluate` scores a store's clusters against ground truth (DESIGN section 6).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Protocol, Sequence
+
+import numpy as np
+
+from pipeline.frames import PoseBuffer
+from pipeline.obstacles import (DepthFrame, ObstacleCluster, ObstacleParams, ObstacleResult, UgvFootprint,
+                                _cloud, _radius, cluster_summaries, segment)
+from pipeline.params import updated
+
+log = logging.getLogger(__name__)
+
+_OFFSET = np.int64(1 << 30)  # column indices within +-2^30 cells (+-10^4 km at 1 cm)
+
+
+class ObstacleStore(Protocol):
+    def integrate(self, result: ObstacleResult, ugvs: Sequence[UgvFootprint], params: ObstacleParams) -> None: ...
+    def cloud(self, params: ObstacleParams) -> np.ndarray: ...
+    def clusters(self, params: ObstacleParams) -> tuple[ObstacleCluster, ...]: ...
+    def clear(self) -> None: ...
+    def __len__(self) -> int: ...
+
+
+class PointAccumulator:
+    """The thesis store: all obstacle points ever seen, minus those within 0.4 m of a UGV."""
+
+    def __init__(self) -> None:
+        self._points = np.zeros((0, 3))
+
+    def __len__(self) -> int:
+        return len(self._points)
+
+    def clear(self) -> None:
+        self._points = np.zeros((0, 3))
+
+    def integrate(self, result: ObstacleResult, ugvs: Sequence[UgvFootprint], params: ObstacleParams) -> None:
+        pts = np.concatenate([self._points, result.points]) if len(result.points) else self._points
+        for u in ugvs:
+            pts = pts[np.hypot(pts[:, 0] - u.x, pts[:, 1] - u.y) > params.thesis_erase_radius_m]
+        self._points = pts
+
+    def cloud(self, params: ObstacleParams | None = None) -> np.ndarray:
+        """(N, 3) [m] in map."""
+        return self._points
+
+    def clusters(self, params: ObstacleParams) -> tuple[ObstacleCluster, ...]:
+        """DBSCAN of the stored cloud (after a `voxel_m` grid, so that its size stays tractable)."""
+        if len(self._points) == 0:
+            return ()
+        pcd = _cloud(self._points).voxel_down_sample(params.voxel_m)
+        pts = np.asarray(pcd.points)
+        labels = np.asarray(pcd.cluster_dbscan(eps=params.dbscan_eps_m, min_points=params.dbscan_min_points))
+        return cluster_summaries(pts, labels, pts[:, 2])
+
+
+class EvidenceGrid:
+    """The default store: log-odds per `voxel_m` map column (see the module docstring).
+
+    Per column: log-odds, hits, the pixel-weighted mean height above the ground [m] (negative
+    in holes) and mean z in map [m], the frame index of its last hit.
+    """
+
+    def __init__(self, resolution_m: float = 0.01) -> None:
+        self.resolution_m = resolution_m
+        self.frames = 0
+        self.clear()
+
+    def __len__(self) -> int:
+        return len(self._keys)
+
+    def clear(self) -> None:
+        self._keys = np.zeros(0, dtype=np.int64)
+        self._lo = np.zeros(0)
+        self._hits = np.zeros(0)
+        self._w = np.zeros(0)  # depth pixels behind all hits
+        self._hw = np.zeros(0)  # sum of weight * height
+        self._zw = np.zeros(0)  # sum of weight * z
+        self._last = np.zeros(0, dtype=np.int64)
+
+    # keys: column (i, j) = floor(xy / resolution), packed in one int64
+    def _key(self, xy: np.ndarray) -> np.ndarray:
+        ij = np.floor(np.asarray(xy, dtype=float) / self.resolution_m).astype(np.int64) + _OFFSET
+        return (ij[:, 0] << 32) | ij[:, 1]
+
+    def _centres(self, keys: np.ndarray) -> np.ndarray:
+        i = (keys >> 32) - _OFFSET
+        j = (keys & np.int64(0xFFFFFFFF)) - _OFFSET
+        return (np.stack([i, j], axis=1) + 0.5) * self.resolution_m
+
+    def _fields(self) -> tuple[str, ...]:
+        return ("_keys", "_lo", "_hits", "_w", "_hw", "_zw", "_last")
+
+    def _select(self, mask: np.ndarray) -> None:
+        for f in self._fields():
+            setattr(self, f, getattr(self, f)[mask])
+
+    def _rekey(self, resolution_m: float) -> None:
+        """A live change of voxel_m: re-bin the stored columns (strongest evidence wins)."""
+        xy = self._centres(self._keys)
+        self.resolution_m = resolution_m
+        keys = self._key(xy)
+        uk, inv = np.unique(keys, return_inverse=True)
+        lo = np.full(len(uk), -np.inf)
+        np.maximum.at(lo, inv, self._lo)
+        last = np.zeros(len(uk), dtype=np.int64)
+        np.maximum.at(last, inv, self._last)
+        sums = [np.bincount(inv, weights=a, minlength=len(uk)) for a in (self._hits, self._w, self._hw, self._zw)]
+        self._keys, self._lo, self._last = uk, lo, last
+        self._hits, self._w, self._hw, self._zw = sums
+
+    def integrate(self, result: ObstacleResult, ugvs: Sequence[UgvFootprint], params: ObstacleParams) -> None:
+        """Fuse one frame: hits from its obstacle points, misses from its free floor cells."""
+        if params.voxel_m != self.resolution_m:
+            self._rekey(params.voxel_m)
+        self.frames += 1
+        hit_keys = np.zeros(0, dtype=np.int64)
+        if len(result.points):
+            keys = self._key(result.points[:, :2])
+            hit_keys, inv = np.unique(keys, return_inverse=True)
+            w = result.weights
+            hw = np.bincount(inv, weights=w)
+            hh = np.bincount(inv, weights=w * result.heights)
+            hz = np.bincount(inv, weights=w * result.points[:, 2])
+        # misses: stored columns this frame saw as floor (and did not hit)
+        if result.floor is not None and len(self._keys):
+            rc = result.floor.grid.world_to_cell(self._centres(self._keys))
+            inside = result.floor.grid.contains(rc)
+            free = np.zeros(len(self._keys), dtype=bool)
+            free[inside] = result.floor.free[rc[inside, 0], rc[inside, 1]]
+            free &= ~np.isin(self._keys, hit_keys, assume_unique=True)
+            self._lo[free] -= params.fusion_miss
+        if len(hit_keys):
+            pos = np.searchsorted(self._keys, hit_keys)
+            pos_c = np.minimum(pos, max(len(self._keys) - 1, 0))
+            old = (pos < len(self._keys)) & (self._keys[pos_c] == hit_keys) if len(self._keys) else \
+                np.zeros(len(hit_keys), dtype=bool)
+            j = pos[old]
+            self._lo[j] += params.fusion_hit
+            self._hits[j] += 1
+            self._w[j] += hw[old]
+            self._hw[j] += hh[old]
+            self._zw[j] += hz[old]
+            self._last[j] = self.frames
+            new = ~old
+            n_new = int(new.sum())
+            if n_new:
+                self._keys = np.concatenate([self._keys, hit_keys[new]])
+                self._lo = np.concatenate([self._lo, np.full(n_new, params.fusion_hit)])
+                self._hits = np.concatenate([self._hits, np.ones(n_new)])
+                self._w = np.concatenate([self._w, hw[new]])
+                self._hw = np.concatenate([self._hw, hh[new]])
+                self._zw = np.concatenate([self._zw, hz[new]])
+                self._last = np.concatenate([self._last, np.full(n_new, self.frames)])
+                self._select(np.argsort(self._keys, kind="stable"))
+        np.clip(self._lo, -params.fusion_max, params.fusion_max, out=self._lo)
+        keep = self._lo > 0  # no evidence left: forget the column
+        if ugvs and len(self._keys):  # a UGV stands there: whatever was seen is the UGV
+            xy = self._centres(self._keys)
+            for u in ugvs:
+                keep &= np.hypot(xy[:, 0] - u.x, xy[:, 1] - u.y) > _radius(u, params) + params.ugv_margin_m
+        self._select(keep)
+        excess = len(self._keys) - params.fusion_max_voxels
+        if excess > 0:
+            order = np.lexsort((self._last, self._lo))  # weakest first, then oldest
+            mask = np.ones(len(self._keys), dtype=bool)
+            mask[order[:excess]] = False
+            self._select(mask)
+            log.debug("obstacle store full: %d weakest columns evicted", excess)
+
+    def _occupied(self, params: ObstacleParams) -> np.ndarray:
+        return self._lo >= params.fusion_threshold
+
+    def cloud(self, params: ObstacleParams | None = None) -> np.ndarray:
+        """(N, 3) [m] in map: the occupied columns' centres at their mean z."""
+        params = params or ObstacleParams()
+        m = self._occupied(params)
+        xy = self._centres(self._keys[m])
+        return np.concatenate([xy, (self._zw[m] / self._w[m])[:, None]], axis=1)
+
+    def heights(self, params: ObstacleParams | None = None) -> np.ndarray:
+        """(N,) mean height above the ground [m] of the columns `cloud` returns."""
+        m = self._occupied(params or ObstacleParams())
+        return self._hw[m] / self._w[m]
+
+    def clusters(self, params: ObstacleParams) -> tuple[ObstacleCluster, ...]:
+        """Occupied columns grouped by DBSCAN in the plane (eps `dbscan_eps_m`), obstacles and holes apart;
+        a cluster whose columns are backed by fewer than `min_cluster_points` depth pixels per
+        view is dropped. n_points counts columns."""
+        pts, h = self.cloud(params), self.heights(params)
+        if len(pts) == 0:
+            return ()
+        m = self._occupied(params)
+        per_view = self._w[m] / self._hits[m]
+        labels = np.full(len(pts), -1, dtype=np.int64)
+        nxt = 0
+        for sign in (1.0, -1.0):
+            idx = np.flatnonzero(np.sign(h) == sign)
+            if len(idx) == 0:
+                continue
+            P = np.concatenate([pts[idx, :2], np.zeros((len(idx), 1))], axis=1)
+            lab = np.asarray(_cloud(P).cluster_dbscan(eps=params.dbscan_eps_m, min_points=1))
+            size = np.bincount(lab, weights=per_view[idx])
+            ok = size[lab] >= params.min_cluster_points
+            labels[idx[ok]] = lab[ok] + nxt
+            nxt += int(lab.max()) + 1
+        return cluster_summaries(pts, labels, h)
+
+
+def make_store(params: ObstacleParams) -> ObstacleStore:
+    """The store the mode uses: PointAccumulator (thesis) or EvidenceGrid (default)."""
+    return PointAccumulator() if params.mode == "thesis" else EvidenceGrid(params.voxel_m)
+
+
+class ObstacleMapper:
+    """Segmentation and the obstacle store with one set of live parameters.
+
+    `set_params` checks a change with `pipeline.params.updated` (a rejected change raises
+    ParamError and changes nothing); the next `process` uses the new values. Changing `mode`
+    starts a new store of that mode's kind.
+    """
+
+    def __init__(self, params: ObstacleParams = ObstacleParams()) -> None:
+        self._params = params
+        self.store: ObstacleStore = make_store(params)
+        self._clusters: tuple[ObstacleCluster, ...] | None = None  # until the store changes
+
+    @property
+    def params(self) -> ObstacleParams:
+        return self._params
+
+    def set_params(self, changes: dict) -> ObstacleParams:
+        new = updated(self._params, changes, prefix="obstacles.")
+        if new.mode != self._params.mode:
+            log.info("obstacle mode %s -> %s: new store", self._params.mode, new.mode)
+            self.store = make_store(new)
+        self._params = new
+        self._clusters = None
+        return new
+
+    def process(self, frame: DepthFrame, poses: PoseBuffer, *, now_s: float,
+                ugvs: Sequence[UgvFootprint] = ()) -> ObstacleResult:
+        """Segment one frame (raises obstacles.NoPose if it cannot be placed) and fuse it."""
+        result = segment(frame, poses, now_s=now_s, ugvs=tuple(ugvs), params=self._params)
+        self.store.integrate(result, tuple(ugvs), self._params)
+        self._clusters = None
+        return result
+
+    def cloud(self) -> np.ndarray:
+        """(N, 3) [m] obstacle points in map (green in the console)."""
+        return self.store.cloud(self._params)
+
+    def clusters(self) -> tuple[ObstacleCluster, ...]:
+        """Per-obstacle clusters of the store (computed once per store change)."""
+        if self._clusters is None:
+            self._clusters = self.store.clusters(self._params)
+        return self._clusters
+
+    def reset(self) -> None:
+        self.store.clear()
+        self._clusters = None
+
+
+# --- evaluation (DESIGN section 6) -----------------------------------------------------------
+
+@dataclass(frozen=True)
+class TruthObstacle:
+    """A true obstacle or hole: centre (x, y) [m], footprint polygon (K, 2) [m], height [m]
+    (negative: hole depth), kind (box | cylinder | hole | mesh)."""
+    center: tuple[float, float]
+    polygon: np.ndarray
+    height_m: float
+    kind: str = "box"
+
+
+@dataclass(frozen=True)
+class TruthResult:
+    index: int
+    kind: str
+    height_m: float
+    detected: bool
+    center_error_m: float | None
+
+
+@dataclass(frozen=True)
+class ObstacleEvaluation:
+    truth: tuple[TruthResult, ...]
+    detected_count: int
+    false_detections: int
+    mean_center_error_m: float | None
+    false_clusters: tuple[int, ...]  # indices into the evaluated clusters
+
+
+def distance_to_polygon(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
+    """(M,) planar distance [m] of (M, 2) points to a simple polygon (K, 2); 0 inside."""
+    P = np.asarray(points, dtype=float).reshape(-1, 2)
+    A = np.asarray(polygon, dtype=float)
+    B = np.roll(A, -1, axis=0)
+    d = distance_to_segments(P, A, B)
+    # even-odd rule: a ray to +x crosses the boundary an odd number of times from inside
+    py = P[:, 1:2]
+    crosses = ((A[None, :, 1] > py) != (B[None, :, 1] > py))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xint = A[None, :, 0] + (py - A[None, :, 1]) * (B[None, :, 0] - A[None, :, 0]) / (B[None, :, 1] - A[None, :, 1])
+    inside = (np.sum(crosses & (P[:, 0:1] < xint), axis=1) % 2) == 1
+    return np.where(inside, 0.0, d)
+
+
+def distance_to_segments(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(M,) planar distance [m] of (M, 2) points to the nearest of segments a[k] -> b[k] (K, 2)."""
+    P = np.asarray(points, dtype=float).reshape(-1, 1, 2)
+    a = np.asarray(a, dtype=float).reshape(1, -1, 2)
+    b = np.asarray(b, dtype=float).reshape(1, -1, 2)
+    ab = b - a
+    L2 = np.maximum(np.sum(ab * ab, axis=2), 1e-18)
+    t = np.clip(np.sum((P - a) * ab, axis=2) / L2, 0.0, 1.0)
+    q = a + t[..., None] * ab
+    return np.sqrt(np.sum((P - q) ** 2, axis=2)).min(axis=1)
+
+
+def arena_walls(size: tuple[float, float], interior: Sequence = ()) -> np.ndarray:
+    """(K, 2, 2) wall segments: the arena's boundary (origin at its lower-left corner) + interior."""
+    w, h = size
+    walls = [((0, 0), (w, 0)), ((w, 0), (w, h)), ((w, h), (0, h)), ((0, h), (0, 0))]
+    return np.array(walls + [tuple(map(tuple, s)) for s in interior], dtype=float)
+
+
+def evaluate(clusters: Sequence[ObstacleCluster], truth: Sequence[TruthObstacle], walls: np.ndarray,
+             ugv_poses: Sequence[Sequence[float]], *, grow_m: float = 0.05,
+             ugv_radius_m: float = 0.105) -> ObstacleEvaluation:
+    """DESIGN section 6: a true obstacle is detected when a cluster overlaps its footprint grown
+    by `grow_m`; its centre error is the planar distance from that cluster's centre (the largest
+    such cluster) to the true centre. A false detection is a cluster farther than `grow_m` from
+    every true obstacle, hole and wall and not on a UGV (within `ugv_radius_m + grow_m` of a true
+    UGV centre). walls: (K, 2, 2) segments; ugv_poses: true (x, y[, yaw]) per UGV."""
+    walls = np.asarray(walls, dtype=float).reshape(-1, 2, 2)
+    near_truth = np.zeros((len(clusters), len(truth)), dtype=bool)
+    for i, c in enumerate(clusters):
+        for j, t in enumerate(truth):
+            near_truth[i, j] = distance_to_polygon(c.xy, t.polygon).min() <= grow_m
+    results, errors = [], []
+    for j, t in enumerate(truth):
+        hits = np.flatnonzero(near_truth[:, j])
+        err = None
+        if len(hits):
+            best = clusters[int(max(hits, key=lambda i: clusters[i].n_points))]
+            err = float(np.hypot(best.center[0] - t.center[0], best.center[1] - t.center[1]))
+            errors.append(err)
+        results.append(TruthResult(index=j, kind=t.kind, height_m=float(t.height_m),
+                                   detected=bool(len(hits)), center_error_m=err))
+    false = []
+    for i, c in enumerate(clusters):
+        if near_truth[i].any():
+            continue
+        if len(walls) and distance_to_segments(c.xy, walls[:, 0], walls[:, 1]).min() <= grow_m:
+            continue
+        if any(np.hypot(c.xy[:, 0] - p[0], c.xy[:, 1] - p[1]).min() <= ugv_radius_m + grow_m for p in ugv_poses):
+            continue
+        false.append(i)
+    return ObstacleEvaluation(truth=tuple(results), detected_count=sum(r.detected for r in results),
+                              false_detections=len(false),
+                              mean_center_error_m=float(np.mean(errors)) if errors else None,
+                              false_clusters=tuple(false))

@@ -1,0 +1,551 @@
+"""Obstacle isolation from the UAV depth cloud (thesis section 5.3); owned by the obstacle issue.
+
+Two pipelines turn one depth frame into obstacle points in `map`:
+
+- `thesis` (DESIGN section 7, thesis Algorithms 2 and 3): deproject every pixel, move the cloud
+  to `map` with the *latest* UAV pose at processing time, drop points above `max_height_m`,
+  voxel grid, Open3D RANSAC plane, DBSCAN, clusters under `min_cluster_points` dropped, and the
+  cluster nearest each UGV deleted (KNN, no distance gate).
+- `default`: the pose *at the frame's capture stamp*; the depth image block-averaged
+  (`pixel_stride`) before deprojection, then averaged again per `voxel_m` column of a
+  `GridMap` (the 2.5D height map a nadir camera really measures: ~13 pixels per 1 cm cell at
+  1.25 m, so the per-cell noise is a third of the per-pixel noise); ground = an Open3D RANSAC
+  plane fitted only to cells near z = 0 (the prior), corrected per `ground_cell_m` cell where
+  the floor is not flat (`floor`: auto, flat, uneven); cells farther than `plane_threshold_m`
+  from the ground are obstacles (above) or holes (below); DBSCAN on those cells; clusters backed by fewer than
+  `min_cluster_points` depth pixels dropped; UGVs removed by their footprint with a distance
+  gate. Cells seen within half the threshold of the ground are reported as free floor, so
+  `pipeline.obstacle_map` can fuse hits and misses over frames.
+
+Why the cell grid instead of Open3D's voxel filter (bench/obstacles.py, "stage costs", measures
+both on one frame): block mean + per-column mean are a resize and a `np.bincount`, ~2 ms for
+the frame, against ~40-75 ms for `voxel_down_sample` of its 400k points, and the columns are
+what the costmap consumes anyway. Open3D still does what it is good at here: RANSAC and DBSCAN
+on the few thousand cells left (its DBSCAN is ~10x faster than scikit-learn's weighted one on
+them, hence the approximate core test in `_dbscan_cells`).
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import open3d as o3d
+
+from pipeline.frames import GridMap, PoseBuffer
+from pipeline.params import param
+
+log = logging.getLogger(__name__)
+
+MAX_RANGE_M = 10.0  # depth beyond this is not a D435i measurement
+GROUND_MAX_TILT_RAD = math.radians(15.0)  # a fitted "floor" steeper than this is rejected
+
+
+@dataclass(frozen=True)
+class ObstacleParams:
+    mode: str = param("default", choices=("default", "thesis"), doc="segmentation pipeline")
+    voxel_m: float = param(0.01, unit="m", lo=0.002, hi=0.1,
+                           doc="voxel grid (thesis) / height-map cell and fusion column (default)")
+    plane_threshold_m: float = param(0.02, unit="m", lo=0.002, hi=0.1,
+                                     doc="distance to the ground beyond which a point is an obstacle")
+    ransac_n: int = param(3, lo=3, hi=10, doc="points per RANSAC sample")
+    ransac_iterations: int = param(100, lo=1, hi=10000, doc="RANSAC iterations")
+    max_height_m: float = param(0.2, unit="m", lo=0.01, hi=5.0, doc="points above are dropped")
+    dbscan_eps_m: float = param(0.03, unit="m", lo=0.002, hi=0.5, doc="DBSCAN neighbourhood")
+    dbscan_min_points: int = param(10, lo=1, hi=1000,
+                                   doc="DBSCAN core point count (default: in depth pixels)")
+    min_cluster_points: int = param(50, lo=1, hi=100000,
+                                    doc="smaller clusters are noise (thesis: voxels; default: depth pixels)")
+    # default pipeline
+    pixel_stride: int = param(2, lo=1, hi=8, doc="default: depth block-averaged over stride x stride pixels")
+    edge_std_m: float = param(0.02, unit="m", lo=0.001, hi=1.0,
+                              doc="default: a depth block spreading more than this x Z^2 [m] straddles "
+                                  "an edge and is dropped (no flying pixels)")
+    ground_prior_m: float = param(0.06, unit="m", lo=0.005, hi=1.0,
+                                  doc="default: the floor is sought within this of z = 0 in map")
+    ground_ransac_iterations: int = param(30, lo=1, hi=10000,
+                                          doc="default: RANSAC iterations (the prior leaves few outliers)")
+    floor: str = param("auto", choices=("auto", "flat", "uneven"),
+                       doc="default: one ground plane, a local ground height per ground cell, or "
+                           "auto (local only where the floor is not flat)")
+    ground_cell_m: float = param(0.10, unit="m", lo=0.02, hi=2.0,
+                                 doc="default, uneven floor: cell of the local ground height map")
+    ugv_margin_m: float = param(0.03, unit="m", lo=0.0, hi=0.5,
+                                doc="default: grown UGV footprint whose points are removed")
+    ugv_gate_m: float = param(0.05, unit="m", lo=0.0, hi=0.5,
+                              doc="default: a cluster touching the grown UGV footprint and wholly within "
+                                  "this beyond it is the UGV's rim (pose error, edge pixels) and is removed")
+    ugv_radius_m: float = param(0.105, unit="m", lo=0.01, hi=2.0, doc="UGV footprint radius (TurtleBot3 Burger)")
+    # fusion (pipeline/obstacle_map.py)
+    fusion_hit: float = param(0.85, lo=0.01, hi=10.0, doc="default store: log-odds added per hit")
+    fusion_miss: float = param(0.4, lo=0.0, hi=10.0, doc="default store: log-odds removed per free view")
+    fusion_threshold: float = param(2.0, lo=0.0, hi=20.0, doc="default store: log-odds of an obstacle column")
+    fusion_max: float = param(3.5, lo=0.1, hi=50.0, doc="default store: log-odds clamp (how fast it can clear)")
+    fusion_max_voxels: int = param(200000, lo=100, hi=10000000,
+                                   doc="default store: cap on stored columns (weakest, then oldest evicted)")
+    thesis_erase_radius_m: float = param(0.4, unit="m", lo=0.0, hi=5.0,
+                                         doc="thesis store: stored points this close to a UGV are erased")
+
+
+@dataclass(frozen=True)
+class DepthFrame:
+    """One depth image with what is needed to put it in `map`.
+
+    depth: (H, W) float32 [m] or uint16 [mm]; 0, NaN, inf and negatives are invalid.
+    K: (3, 3) pinhole intrinsics [px]. T_uav_camera: (4, 4) `uav/base_link` <- optical frame.
+    stamp_s: capture time on the UAV pose buffer's clock.
+    """
+    depth: np.ndarray
+    K: np.ndarray
+    T_uav_camera: np.ndarray
+    stamp_s: float
+
+
+@dataclass(frozen=True)
+class UgvFootprint:
+    """A UGV's estimated centre in `map` [m] and its footprint radius [m]."""
+    name: str
+    x: float
+    y: float
+    radius_m: float | None = None  # None: ObstacleParams.ugv_radius_m
+
+
+@dataclass(frozen=True)
+class ObstacleCluster:
+    """One obstacle (height_m > 0) or hole (height_m < 0) in `map`.
+
+    center: (x, y) planar mean of the cluster's points [m]; bbox: (xmin, ymin, xmax, ymax) [m];
+    height_m: tallest point above the ground, or deepest below it (negative) [m]; n_points:
+    points (thesis) or columns (default) in it; xy: (M, 2) its points' planar positions [m].
+    """
+    label: int
+    center: tuple[float, float]
+    bbox: tuple[float, float, float, float]
+    height_m: float
+    n_points: int
+    xy: np.ndarray = field(repr=False)
+
+    @functools.cached_property
+    def footprint(self) -> np.ndarray:
+        """(K, 2) convex hull of the points [m], counter-clockwise (the bbox if degenerate)."""
+        from scipy.spatial import ConvexHull, QhullError
+
+        if len(self.xy) >= 3:
+            try:
+                return self.xy[ConvexHull(self.xy).vertices]
+            except QhullError:  # collinear or duplicate points
+                pass
+        x0, y0, x1, y1 = self.bbox
+        return np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
+
+
+@dataclass(frozen=True)
+class FloorObservation:
+    """Where one frame saw floor: `free[row, col]` on `grid` (a `map` GridMap); `seen` any data."""
+    grid: GridMap
+    free: np.ndarray
+    seen: np.ndarray
+
+
+@dataclass(frozen=True)
+class ObstacleResult:
+    """One frame's obstacles in `map`.
+
+    points: (N, 3) [m]; labels: (N,) cluster label per point (index into `clusters`);
+    heights: (N,) signed height above the local ground [m] (negative in holes);
+    weights: (N,) depth pixels behind each point; floor: free-floor cells (default mode only);
+    timings: stage -> seconds of processing.
+    """
+    mode: str
+    stamp_s: float
+    T_map_camera: np.ndarray
+    points: np.ndarray
+    labels: np.ndarray
+    heights: np.ndarray
+    weights: np.ndarray
+    clusters: tuple[ObstacleCluster, ...]
+    floor: FloorObservation | None
+    timings: dict[str, float]
+
+
+class NoPose(LookupError):
+    """The UAV pose buffer cannot place this frame (empty, or the stamp outside its history)."""
+
+
+# --- shared steps ----------------------------------------------------------------------------
+
+def depth_to_metres(depth: np.ndarray) -> np.ndarray:
+    """(H, W) uint16 [mm] or float [m] -> float32 [m] with every invalid pixel set to 0."""
+    depth = np.asarray(depth)
+    if depth.ndim != 2:
+        raise ValueError(f"depth must be an (H, W) image, got shape {depth.shape}")
+    if depth.dtype == np.uint16:
+        return depth.astype(np.float32) * np.float32(0.001)
+    if not np.issubdtype(depth.dtype, np.floating):
+        raise ValueError(f"depth dtype {depth.dtype}: must be uint16 [mm] or float [m]")
+    d = depth.astype(np.float32, copy=False)
+    with np.errstate(invalid="ignore"):  # NaN compares False: invalid like 0 and inf
+        return np.where((d > 0) & (d <= MAX_RANGE_M), d, np.float32(0.0))
+
+
+def _check_frame(frame: DepthFrame) -> None:
+    K = np.asarray(frame.K)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise ValueError(f"K must be a finite (3, 3) pinhole matrix with fx, fy > 0, got {K!r}")
+    if np.asarray(frame.T_uav_camera).shape != (4, 4):
+        raise ValueError(f"T_uav_camera must be (4, 4), got {np.asarray(frame.T_uav_camera).shape}")
+
+
+def deproject(depth_m: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(H, W) depth [m] (0 invalid) -> (N, 3) points in the optical frame of the valid pixels."""
+    v, u = np.nonzero(depth_m > 0)
+    z = depth_m[v, u].astype(np.float64)
+    return np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=1)
+
+
+def cluster_summaries(points: np.ndarray, labels: np.ndarray, heights: np.ndarray) -> tuple[ObstacleCluster, ...]:
+    """Per-label summaries of (N, 3) `points` in map; labels < 0 are skipped."""
+    out = []
+    if len(points) == 0:
+        return ()
+    order = np.argsort(labels, kind="stable")
+    lab = labels[order]
+    cuts = np.flatnonzero(np.diff(lab)) + 1
+    for idx in np.split(order, cuts):
+        k = int(labels[idx[0]])
+        if k < 0:
+            continue
+        xy = points[idx, :2]
+        h = heights[idx]
+        height = float(h.max()) if h.max() >= -h.min() else float(h.min())
+        lo, hi = xy.min(axis=0), xy.max(axis=0)
+        c = xy.mean(axis=0)
+        out.append(ObstacleCluster(label=k, center=(float(c[0]), float(c[1])),
+                                   bbox=(float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])),
+                                   height_m=height, n_points=len(idx), xy=xy))
+    return tuple(out)
+
+
+def _empty(mode: str, stamp: float, T: np.ndarray, timings: dict, floor=None) -> ObstacleResult:
+    return ObstacleResult(mode=mode, stamp_s=stamp, T_map_camera=T, points=np.zeros((0, 3)),
+                          labels=np.zeros(0, dtype=np.int64), heights=np.zeros(0), weights=np.zeros(0),
+                          clusters=(), floor=floor, timings=timings)
+
+
+def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64)))
+
+
+# --- thesis ----------------------------------------------------------------------------------
+
+def segment_thesis(frame: DepthFrame, poses: PoseBuffer, *, now_s: float,
+                   ugvs: tuple[UgvFootprint, ...] = (), params: ObstacleParams = ObstacleParams()) -> ObstacleResult:
+    """Thesis section 5.3 as published: latest transform, voxel, RANSAC, DBSCAN, KNN UGV removal."""
+    _check_frame(frame)
+    t0 = time.perf_counter()
+    timings: dict[str, float] = {}
+    try:
+        _, T_map_uav = poses.latest(now_s)
+    except LookupError as exc:
+        raise NoPose(str(exc)) from None
+    T = T_map_uav @ np.asarray(frame.T_uav_camera, dtype=float)
+    pts = deproject(depth_to_metres(frame.depth), np.asarray(frame.K, dtype=float))
+    pts = pts @ T[:3, :3].T + T[:3, 3]
+    pts = pts[pts[:, 2] <= params.max_height_m]
+    timings["deproject"] = time.perf_counter() - t0
+    if len(pts) < params.ransac_n:
+        timings["total"] = time.perf_counter() - t0
+        return _empty("thesis", frame.stamp_s, T, timings)
+
+    t = time.perf_counter()
+    pcd = _cloud(pts).voxel_down_sample(params.voxel_m)
+    timings["voxel"] = time.perf_counter() - t
+    t = time.perf_counter()
+    if len(pcd.points) >= params.ransac_n:
+        _, inliers = pcd.segment_plane(distance_threshold=params.plane_threshold_m,
+                                       ransac_n=params.ransac_n, num_iterations=params.ransac_iterations)
+        pcd = pcd.select_by_index(inliers, invert=True)
+    timings["plane"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    obst = np.asarray(pcd.points)
+    labels = np.asarray(pcd.cluster_dbscan(eps=params.dbscan_eps_m, min_points=params.dbscan_min_points)) \
+        if len(obst) else np.zeros(0, dtype=np.int64)
+    keep = labels >= 0
+    if keep.any():
+        sizes = np.bincount(labels[keep])
+        keep &= sizes[np.maximum(labels, 0)] >= params.min_cluster_points
+    obst, labels = obst[keep], labels[keep]
+    timings["dbscan"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    if len(obst) and ugvs:
+        tree = o3d.geometry.KDTreeFlann(_cloud(obst))
+        drop = set()
+        for u in ugvs:
+            _, idx, _ = tree.search_knn_vector_3d(np.array([u.x, u.y, 0.0]), 1)
+            drop.add(int(labels[idx[0]]))
+        keep = ~np.isin(labels, list(drop))
+        obst, labels = obst[keep], labels[keep]
+    timings["ugv_removal"] = time.perf_counter() - t
+    _, labels = np.unique(labels, return_inverse=True)
+    heights = obst[:, 2].copy()
+    clusters = cluster_summaries(obst, labels, heights)
+    timings["total"] = time.perf_counter() - t0
+    return ObstacleResult(mode="thesis", stamp_s=frame.stamp_s, T_map_camera=T, points=obst,
+                          labels=labels.astype(np.int64), heights=heights, weights=np.ones(len(obst)),
+                          clusters=clusters, floor=None, timings=timings)
+
+
+# --- default ---------------------------------------------------------------------------------
+
+def _block_mean(depth_m: np.ndarray, stride: int, edge_std_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Mean of the valid pixels of each stride x stride block, and their count (0: no data).
+
+    A block whose depths spread more than `edge_std_m * Z^2` (Z in m: the stereo noise grows
+    like Z^2) straddles a depth edge: its mean would be a "flying pixel" floating between the
+    two surfaces, displaced along its ray, so it is dropped. At 1.25 m that is a jump of over
+    ~6 cm (a box rim, a wall top, a UGV), far above the noise."""
+    if stride == 1:
+        return depth_m, (depth_m > 0).astype(np.float32)
+    H, W = depth_m.shape
+    h, w = H // stride, W // stride
+    if h == 0 or w == 0:
+        return np.zeros((h, w), dtype=np.float32), np.zeros((h, w), dtype=np.float32)
+    d = depth_m[:h * stride, :w * stride]
+    valid = (d > 0).astype(np.float32)
+    frac = cv2.resize(valid, (w, h), interpolation=cv2.INTER_AREA)
+    m1 = cv2.resize(d, (w, h), interpolation=cv2.INTER_AREA)
+    m2 = cv2.resize(d * d, (w, h), interpolation=cv2.INTER_AREA)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        mean = m1 / frac
+        var = m2 / frac - mean * mean
+    ok = (frac >= 0.5) & (var <= np.square(np.float32(edge_std_m) * mean * mean))
+    return np.where(ok, mean, 0.0).astype(np.float32), np.where(ok, frac * stride * stride, 0.0).astype(np.float32)
+
+
+def _fit_ground_plane(cx: np.ndarray, cy: np.ndarray, cz: np.ndarray, params: ObstacleParams
+                      ) -> np.ndarray:
+    """Ground z = a x + b y + c from cells near z = 0: Open3D RANSAC, then least squares on inliers."""
+    near = np.flatnonzero(np.abs(cz) < params.ground_prior_m)
+    if len(near) < max(params.ransac_n, 10):
+        log.debug("too few cells near z = 0 (%d): ground taken as z = 0", len(near))
+        return np.zeros(3)
+    near = near[::max(1, len(near) // 1500)]  # RANSAC needs a sample, not the whole frame
+    P = np.stack([cx[near], cy[near], cz[near]], axis=1)
+    _, inl = _cloud(P).segment_plane(distance_threshold=params.plane_threshold_m / 2,
+                                     ransac_n=params.ransac_n, num_iterations=params.ground_ransac_iterations,
+                                     probability=1.0)
+    Q = P[np.asarray(inl)]
+    if len(Q) < 10:
+        return np.zeros(3)
+    A = np.stack([Q[:, 0], Q[:, 1], np.ones(len(Q))], axis=1)
+    abc = np.linalg.lstsq(A, Q[:, 2], rcond=None)[0]
+    if math.atan(math.hypot(abc[0], abc[1])) > GROUND_MAX_TILT_RAD:
+        log.debug("fitted ground tilted %.1f deg: ground taken as z = 0",
+                  math.degrees(math.atan(math.hypot(abc[0], abc[1]))))
+        return np.zeros(3)
+    return abc
+
+
+def _local_ground(resid: np.ndarray, params: ObstacleParams) -> np.ndarray | None:
+    """Uneven floor: the ground height (h, w) of each column above the plane [m], or None when
+    `floor = auto` finds the floor flat.
+
+    resid: (h, w) column heights above the plane, NaN without data. A first estimate marks the
+    columns off the ground by more than `plane_threshold_m`; those and their surroundings (one
+    ground cell) are left out of the second, so an obstacle wider than a ground cell does not
+    lift the ground under itself. `auto` keeps the plane when the ground cells' robust spread
+    (1.4826 MAD) is under a quarter of the threshold: one plane is then exact for any obstacle
+    size, while the local ground absorbs low obstacles wider than about two ground cells."""
+    g = max(2, int(round(params.ground_cell_m / params.voxel_m)))
+    first, cells = _ground_cells(resid, g, params)
+    if params.floor == "auto":
+        c = cells[np.isfinite(cells)]
+        if len(c) < 4 or 1.4826 * np.median(np.abs(c - np.median(c))) < params.plane_threshold_m / 4:
+            return None
+    off = (np.abs(resid - first) > params.plane_threshold_m).astype(np.uint8)
+    off = cv2.dilate(off, np.ones((2 * g + 1, 2 * g + 1), np.uint8)).astype(bool)
+    return _ground_cells(np.where(off, np.nan, resid), g, params)[0]
+
+
+def _nanmedian_last(a: np.ndarray) -> np.ndarray:
+    """Median over the last axis ignoring NaN (NaN where all are): np.nanmedian goes through
+    masked arrays on small inputs, ~10x slower than a sort."""
+    srt = np.sort(a, axis=-1)  # NaN sort last
+    n = np.sum(~np.isnan(a), axis=-1)
+    lo = np.take_along_axis(srt, np.maximum(n - 1, 0)[..., None] // 2, axis=-1)[..., 0]
+    hi = np.take_along_axis(srt, np.maximum(n // 2, 0)[..., None], axis=-1)[..., 0]
+    return np.where(n > 0, 0.5 * (lo + hi), np.nan)
+
+
+def _ground_cells(resid: np.ndarray, g: int, params: ObstacleParams) -> tuple[np.ndarray, np.ndarray]:
+    """Per g x g columns, the median height of the near-ground columns; a cell off its
+    neighbours' median by over half the threshold (an obstacle filling it) or without data takes
+    that median; bilinear between cell centres. Returns (the (h, w) ground, the raw cell medians)."""
+    h, w = resid.shape
+    hb, wb = -(-h // g), -(-w // g)
+    pad = np.full((hb * g, wb * g), np.nan, dtype=np.float32)
+    near = np.abs(resid) < params.ground_prior_m
+    pad[:h, :w] = np.where(near, resid, np.nan)
+    s = max(1, g // 8)  # a median of ~64 columns per cell is plenty
+    blocks = pad.reshape(hb, g, wb, g)[:, ::s, :, ::s].transpose(0, 2, 1, 3).reshape(hb, wb, -1)
+    coarse = _nanmedian_last(blocks)
+    ring = np.lib.stride_tricks.sliding_window_view(np.pad(coarse, 1, mode="edge"), (3, 3))
+    nb = _nanmedian_last(ring.reshape(hb, wb, 9))
+    fixed = np.where(np.isnan(coarse) | (np.abs(coarse - nb) > params.plane_threshold_m / 2), nb, coarse)
+    fixed = np.nan_to_num(fixed, nan=0.0).astype(np.float32)
+    fine = cv2.resize(fixed, (wb * g, hb * g), interpolation=cv2.INTER_LINEAR)
+    return fine[:h, :w], coarse
+
+
+def segment_default(frame: DepthFrame, poses: PoseBuffer, *, ugvs: tuple[UgvFootprint, ...] = (),
+                    params: ObstacleParams = ObstacleParams()) -> ObstacleResult:
+    """Our pipeline (module docstring): pose at the capture stamp, 2.5D cells, ground prior."""
+    _check_frame(frame)
+    t0 = time.perf_counter()
+    timings: dict[str, float] = {}
+    try:
+        T_map_uav = poses.at(frame.stamp_s)
+    except LookupError as exc:
+        raise NoPose(str(exc)) from None
+    T = T_map_uav @ np.asarray(frame.T_uav_camera, dtype=float)
+    K = np.asarray(frame.K, dtype=float)
+    s = params.pixel_stride
+    Z, wpx = _block_mean(depth_to_metres(frame.depth), s, params.edge_std_m)
+    h, w = Z.shape
+    # rays of the block centres, rotated to map once per frame: p = t + Z * (R @ [x/z, y/z, 1])
+    rx = ((s * np.arange(w) + (s - 1) / 2 - K[0, 2]) / K[0, 0]).astype(np.float32)
+    ry = ((s * np.arange(h) + (s - 1) / 2 - K[1, 2]) / K[1, 1]).astype(np.float32)
+    R = T[:3, :3].astype(np.float32)
+    X = (R[0, 0] * rx[None, :] + R[0, 1] * ry[:, None] + R[0, 2]) * Z + np.float32(T[0, 3])
+    Y = (R[1, 0] * rx[None, :] + R[1, 1] * ry[:, None] + R[1, 2]) * Z + np.float32(T[1, 3])
+    Zm = (R[2, 0] * rx[None, :] + R[2, 1] * ry[:, None] + R[2, 2]) * Z + np.float32(T[2, 3])
+    ok = (wpx > 0) & (Zm <= params.max_height_m)
+    timings["deproject"] = time.perf_counter() - t0
+    if not ok.any():
+        timings["total"] = time.perf_counter() - t0
+        return _empty("default", frame.stamp_s, T, timings)
+
+    # 2.5D height map: per voxel_m column, the pixel-weighted mean z
+    t = time.perf_counter()
+    X, Y, Zm, wv = X[ok], Y[ok], Zm[ok], wpx[ok]
+    res = params.voxel_m
+    ox, oy = math.floor(float(X.min()) / res) * res, math.floor(float(Y.min()) / res) * res
+    col = ((X - ox) / res).astype(np.int64)
+    row = ((Y - oy) / res).astype(np.int64)
+    gw, gh = int(col.max()) + 1, int(row.max()) + 1
+    grid = GridMap((ox, oy), res, gw, gh)
+    flat = row * gw + col
+    n = np.bincount(flat, weights=wv, minlength=gw * gh)
+    zsum = np.bincount(flat, weights=wv * Zm, minlength=gw * gh)
+    seen = n > 0
+    cells = np.flatnonzero(seen)
+    cz = zsum[cells] / n[cells]
+    cxy = grid.cell_to_world(np.stack([cells // gw, cells % gw], axis=1))
+    timings["grid"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    a, b, c = _fit_ground_plane(cxy[:, 0], cxy[:, 1], cz, params)
+    r = cz - (a * cxy[:, 0] + b * cxy[:, 1] + c)
+    if params.floor != "flat":
+        img = np.full(gw * gh, np.nan, dtype=np.float32)
+        img[cells] = r
+        local = _local_ground(img.reshape(gh, gw), params)
+        if local is not None:
+            r = r - local.ravel()[cells]
+    timings["ground"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    thr = params.plane_threshold_m
+    weight = n[cells]
+    in_ugv = np.zeros(len(cells), dtype=bool)
+    for u in ugvs:
+        in_ugv |= np.hypot(cxy[:, 0] - u.x, cxy[:, 1] - u.y) <= _radius(u, params) + params.ugv_margin_m
+    free = (np.abs(r) < thr / 2) & ~in_ugv
+    cand = np.flatnonzero((np.abs(r) > thr) & ~in_ugv)
+    labels = _dbscan_cells(cxy[cand], r[cand], weight[cand], params)
+    keep = labels >= 0
+    cand, labels = cand[keep], labels[keep]
+    if len(cand) and ugvs:
+        keep = _gate_ugv_remnants(cxy[cand], labels, ugvs, params)
+        cand, labels = cand[keep], labels[keep]
+    _, labels = np.unique(labels, return_inverse=True)
+    timings["cluster"] = time.perf_counter() - t
+
+    pts = np.concatenate([cxy[cand], cz[cand, None]], axis=1)
+    free_img = np.zeros(gw * gh, dtype=bool)
+    free_img[cells[free]] = True
+    floor = FloorObservation(grid=grid, free=free_img.reshape(gh, gw), seen=seen.reshape(gh, gw))
+    clusters = cluster_summaries(pts, labels, r[cand])
+    timings["total"] = time.perf_counter() - t0
+    return ObstacleResult(mode="default", stamp_s=frame.stamp_s, T_map_camera=T, points=pts,
+                          labels=labels.astype(np.int64), heights=r[cand].astype(float),
+                          weights=weight[cand].astype(float), clusters=clusters, floor=floor, timings=timings)
+
+
+def _dbscan_cells(xy: np.ndarray, r: np.ndarray, weight: np.ndarray, params: ObstacleParams) -> np.ndarray:
+    """DBSCAN (Open3D) on candidate columns; counts are in depth pixels.
+
+    Open3D's DBSCAN has no sample weights, so the core test uses the mean pixels per column of
+    this frame; the cluster size test sums the real pixel counts. Columns are clustered in the
+    plane (a tall box's side and top are one thing, however far apart their heights), obstacles
+    and holes apart (a box beside a hole is two things).
+    """
+    labels = np.full(len(xy), -1, dtype=np.int64)
+    if len(xy) == 0:
+        return labels
+    per_cell = float(weight.mean())
+    min_pts = max(1, math.ceil(params.dbscan_min_points / per_cell))
+    nxt = 0
+    for sign in (1.0, -1.0):
+        idx = np.flatnonzero(np.sign(r) == sign)
+        if len(idx) == 0:
+            continue
+        P = np.concatenate([xy[idx], np.zeros((len(idx), 1))], axis=1)
+        lab = np.asarray(_cloud(P).cluster_dbscan(eps=params.dbscan_eps_m, min_points=min_pts))
+        ok = lab >= 0
+        if ok.any():
+            size = np.bincount(lab[ok], weights=weight[idx][ok])
+            ok &= size[np.maximum(lab, 0)] >= params.min_cluster_points
+        labels[idx[ok]] = lab[ok] + nxt
+        nxt += int(lab.max()) + 1 if len(lab) else 0
+    return labels
+
+
+def _radius(u: UgvFootprint, params: ObstacleParams) -> float:
+    return params.ugv_radius_m if u.radius_m is None else u.radius_m
+
+
+def _gate_ugv_remnants(xy: np.ndarray, labels: np.ndarray, ugvs: tuple[UgvFootprint, ...],
+                       params: ObstacleParams) -> np.ndarray:
+    """Keep mask: a cluster that touches a UGV's grown footprint (within `dbscan_eps_m`) and lies
+    wholly within `ugv_gate_m` outside it is the rest of that UGV (its pose estimate was off, or
+    depth edge pixels spread its rim); a cluster reaching farther is a real obstacle."""
+    keep = np.ones(len(xy), dtype=bool)
+    for u in ugvs:
+        grown = _radius(u, params) + params.ugv_margin_m
+        d = np.hypot(xy[:, 0] - u.x, xy[:, 1] - u.y)
+        near = d <= grown + params.ugv_gate_m
+        for k in np.unique(labels[near]):
+            member = labels == k
+            if np.all(near[member]) and d[member].min() <= grown + params.dbscan_eps_m:
+                keep[member] = False
+    return keep
+
+
+def segment(frame: DepthFrame, poses: PoseBuffer, *, now_s: float, ugvs: tuple[UgvFootprint, ...] = (),
+            params: ObstacleParams = ObstacleParams()) -> ObstacleResult:
+    """One frame through the pipeline `params.mode` names; raises NoPose if it cannot be placed.
+
+    now_s: processing time (the thesis looks its transform up then; default uses the stamp).
+    Empty, all-NaN or all-invalid frames give an empty result, not an error.
+    """
+    if params.mode == "thesis":
+        return segment_thesis(frame, poses, now_s=now_s, ugvs=ugvs, params=params)
+    return segment_default(frame, poses, ugvs=ugvs, params=params)
