@@ -130,7 +130,7 @@ class MissionConfig:
     uav_obstacles: bool = param(True, doc="feed the UAV obstacle cloud to the UGV costmaps")
     transport: str = param("udp", choices=("udp", "memory"),
                            doc="MAVLink transport; `python -m app mission` uses memory")
-    color_process_hz: float = param(10.0, unit="Hz", lo=0.5, hi=120.0,
+    color_process_hz: float = param(5.0, unit="Hz", lo=0.5, hi=120.0,
                                     doc="colour frames the mission processes per simulated second (camera runs at color_rate_hz)")
     exploration_timeout_s: float = param(900.0, unit="s", lo=10.0, hi=36000.0,
                                          doc="simulated time after which exploration stops with frontiers left")

@@ -43,7 +43,8 @@ def apply(T: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 def pose2d(x: float, y: float, yaw: float, z: float = 0.0) -> np.ndarray:
     """4x4 transform of a planar pose: position [m], yaw [rad] about +z."""
-    return transform(Rotation.from_euler("z", yaw), (x, y, z))
+    c, s = np.cos(yaw), np.sin(yaw)  # direct: scipy's Rotation costs ~100 us per call on hot paths
+    return np.array([[c, -s, 0.0, x], [s, c, 0.0, y], [0.0, 0.0, 1.0, z], [0.0, 0.0, 0.0, 1.0]], dtype=float)
 
 
 def yaw_of(T: np.ndarray) -> float:
