@@ -1,0 +1,80 @@
+"""Whole missions headless: the survey over real MAVLink bytes, live localization and obstacle
+mapping, exploration, and the report of DESIGN section 6."""
+
+import json
+import math
+import subprocess
+import sys
+
+import pytest
+
+from app.config import load_config
+from app.mission import Mission, MissionConflict, run_headless, scenario_overrides
+from app.sim.scenario import load_scenario
+
+REPORT_KEYS = {"scenario", "seed", "config", "localization", "obstacles", "exploration", "timing", "success"}
+EXPLORATION_KEYS = {"coverage", "map_iou", "t90_s", "time_s", "path_length_m", "overlap", "collisions",
+                    "hole_falls", "map_wall_error_m"}
+SUCCESS_KEYS = {"ugvs_localized", "poses_support_merging", "obstacles_detected", "obstacles_in_costmaps",
+                "safe_traversal", "all"}
+
+
+def _config(scenario, *extra):
+    return load_config(None, scenario_overrides(scenario) + list(extra))
+
+
+@pytest.mark.slow
+def test_cli_mission_full_two_ugvs_succeeds_with_a_complete_report(tmp_path):
+    out = tmp_path / "report.json"
+    subprocess.run([sys.executable, "-m", "app", "mission", "--scenario", "full_two_ugvs", "--report", str(out)],
+                   check=True, capture_output=True, timeout=600)
+    r = json.loads(out.read_text())
+    assert REPORT_KEYS <= set(r) and EXPLORATION_KEYS <= set(r["exploration"]) and SUCCESS_KEYS == set(r["success"])
+    assert r["success"]["all"], r["success"]
+    assert r["exploration"]["collisions"] == 0 and r["exploration"]["hole_falls"] == 0
+    assert r["exploration"]["coverage"] >= 0.95 and r["exploration"]["map_iou"] >= 0.90
+    for u in r["localization"]["ugvs"]:
+        assert u["position_error_m"] < 0.10 and u["yaw_error_deg"] < 5.0 and u["readings"] >= 10
+    assert r["obstacles"]["detected_count"] == 3
+    assert r["timing"]["aruco_hz"] > 0 and r["timing"]["pointcloud_hz"] > 0
+
+
+@pytest.mark.slow
+def test_survey_only_thesis_against_default_on_the_same_flight():
+    s = load_scenario("localization_single")
+    reports = {est: run_headless(_config(s, "mission.explore=false", f"localization.estimator={est}"), s, seed=3)
+               for est in ("thesis", "default")}
+    for r in reports.values():
+        assert r["phase"] == "map_initialised" and r["exploration"] is None
+        assert r["survey"]["link_phase"] == "done" and r["survey"]["lanes"] == 1
+    thesis = reports["thesis"]["localization"]["mean_position_error_m"]
+    default = reports["default"]["localization"]["mean_position_error_m"]
+    # the thesis looks the UAV pose up when the frame arrives, ~0.4 s late at 0.10 m/s
+    assert 0.015 < thesis < 0.08 and default < 0.015 and default < thesis / 2
+
+
+@pytest.mark.slow
+def test_a_ugv_that_cannot_be_localized_is_named_with_the_reason():
+    s = load_scenario("localization_single")
+    r = run_headless(_config(s, "mission.explore=false", "localization.min_readings=5000"), s)
+    assert r["phase"] == "failed" and not r["success"]["ugvs_localized"]
+    row = r["localization"]["ugvs"][0]
+    assert row["estimated_pose"] is None and "5000" in row["reason"]
+    assert any("robot_1" in e["message"] and "5000" in e["message"] for e in r["events"])
+
+
+def test_commands_respect_the_phase():
+    s = load_scenario("localization_single")
+    m = Mission(_config(s), s)
+    with pytest.raises(MissionConflict):
+        m.start_exploration()
+    m.launch_survey()
+    with pytest.raises(MissionConflict):
+        m.launch_survey()
+    for _ in range(1500):
+        m.step()
+    st = m.status()
+    assert st["phase"] == "survey" and st["uav"]["link_up"] and 0 < st["progress"] < 0.5
+    assert math.isclose(st["sim_time_s"], 15.0, abs_tol=0.02)
+    m.abort()
+    assert m.phase == "aborted"
