@@ -299,6 +299,7 @@ class TruthResult:
     height_m: float
     detected: bool
     center_error_m: float | None
+    center: tuple[float, float] | None = None  # the matched cluster's centre [m]
 
 
 @dataclass(frozen=True)
@@ -360,13 +361,13 @@ def evaluate(clusters: Sequence[ObstacleCluster], truth: Sequence[TruthObstacle]
     results, errors = [], []
     for j, t in enumerate(truth):
         hits = np.flatnonzero(near_truth[:, j])
-        err = None
+        err, centre = None, None
         if len(hits):
-            best = clusters[int(max(hits, key=lambda i: clusters[i].n_points))]
-            err = float(np.hypot(best.center[0] - t.center[0], best.center[1] - t.center[1]))
+            centre = clusters[int(max(hits, key=lambda i: clusters[i].n_points))].center
+            err = float(np.hypot(centre[0] - t.center[0], centre[1] - t.center[1]))
             errors.append(err)
         results.append(TruthResult(index=j, kind=t.kind, height_m=float(t.height_m),
-                                   detected=bool(len(hits)), center_error_m=err))
+                                   detected=bool(len(hits)), center_error_m=err, center=centre))
     false = []
     for i, c in enumerate(clusters):
         if near_truth[i].any():

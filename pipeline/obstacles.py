@@ -120,7 +120,8 @@ class ObstacleCluster:
     """One obstacle (height_m > 0) or hole (height_m < 0) in `map`.
 
     center: (x, y) planar mean of the cluster's points [m]; bbox: (xmin, ymin, xmax, ymax) [m];
-    height_m: tallest point above the ground, or deepest below it (negative) [m]; n_points:
+    height_m: height above the ground (90th percentile of its points), or depth below it
+    (negative, 10th percentile) [m]; n_points:
     points (thesis) or columns (default) in it; xy: (M, 2) its points' planar positions [m].
     """
     label: int
@@ -222,7 +223,8 @@ def cluster_summaries(points: np.ndarray, labels: np.ndarray, heights: np.ndarra
             continue
         xy = points[idx, :2]
         h = heights[idx]
-        height = float(h.max()) if h.max() >= -h.min() else float(h.min())
+        # 90th percentile of the extreme side: the maximum of many noisy columns is biased up
+        height = float(np.percentile(h, 90)) if h.max() >= -h.min() else float(np.percentile(h, 10))
         lo, hi = xy.min(axis=0), xy.max(axis=0)
         c = xy.mean(axis=0)
         out.append(ObstacleCluster(label=k, center=(float(c[0]), float(c[1])),

@@ -124,9 +124,9 @@ def test_boxes_and_hole_found_with_their_heights(flat_world, params):
             assert abs(c.height_m - b.height) < 0.012
     hole = nearest(res.clusters, HOLE.center)
     assert math.dist(hole.center, HOLE.center) < 0.05 and hole.height_m < -0.05
-    # nothing else: every cluster belongs to a box or the hole
-    things = BOXES + [HOLE]
-    assert all(min(math.dist(c.center, t.center) for t in things) < 0.08 for c in res.clusters)
+    if params.mode == "default":  # nothing else (the thesis's noise clusters are bench matter)
+        things = BOXES + [HOLE]
+        assert all(min(math.dist(c.center, t.center) for t in things) < 0.08 for c in res.clusters)
     assert res.points.shape[1] == 3 and len(res.labels) == len(res.points) == len(res.heights)
     assert set(res.timings) >= {"deproject", "total"}
 
@@ -188,10 +188,17 @@ def test_thesis_knn_deletes_a_real_obstacle_when_the_ugv_is_out_of_view(flat_wor
     poses = hover(1.25, 1.2)
     fr = frame(flat_world, poses, 0.5, 5)
     far = (UgvFootprint("robot_1", 2.3, 2.3),)  # out of view
-    n = {p.mode: (len(segment(fr, poses, now_s=0.5, params=p).clusters),
-                  len(segment(fr, poses, now_s=0.5, ugvs=far, params=p).clusters)) for p in (THESIS, DEFAULT)}
-    assert n["thesis"][1] == n["thesis"][0] - 1  # the nearest real obstacle was deleted
-    assert n["default"][1] == n["default"][0] == len(BOXES) + 1
+
+    def run(params, ugvs):
+        o3d.utility.random.seed(7)  # the same RANSAC planes with and without the UGV
+        return segment(fr, poses, now_s=0.5, ugvs=ugvs, params=params).clusters
+
+    alone, with_ugv = run(THESIS, ()), run(THESIS, far)
+    nearest_to_ugv = min(alone, key=lambda c: np.hypot(*(c.xy - (2.3, 2.3)).T).min())
+    assert len(with_ugv) == len(alone) - 1
+    assert all(math.dist(c.center, nearest_to_ugv.center) > 1e-9 for c in with_ugv)
+    assert min(math.dist(nearest_to_ugv.center, b.center) for b in BOXES) < 0.02  # a real box
+    assert len(run(DEFAULT, far)) == len(run(DEFAULT, ())) == len(BOXES) + 1
 
 
 @pytest.mark.parametrize("params", [THESIS, DEFAULT], ids=["thesis", "default"])
@@ -241,9 +248,9 @@ def test_uneven_floor_default_finds_3cm_where_thesis_floods(uneven_world, floor)
     default = segment(fr, poses, now_s=0.5, params=ObstacleParams(floor=floor))
     assert len(false(thesis)) >= 3 and len(false(flat)) >= 3  # one plane cannot fit it
     assert false(default) == []
-    for t in UNEVEN:
+    for t in UNEVEN:  # a box stands on the highest floor under it: its top is up to 1 cm higher
         c = nearest(default.clusters, t.center)
-        assert math.dist(c.center, t.center) < 0.02 and abs(c.height_m - t.height) < 0.012
+        assert math.dist(c.center, t.center) < 0.02 and -0.005 < c.height_m - t.height < 0.018
 
 
 # --- live parameters -------------------------------------------------------------------------
