@@ -501,7 +501,8 @@ class MissionRunner:
             with self._lock:
                 if self.mission is not mission:  # replaced: restart the clock
                     mission, wall0, sim0 = self.mission, time.perf_counter(), self.mission.t
-                speed = self.speed
+                # outside a survey or exploration nothing needs more than real time
+                speed = self.speed if self.busy() else 1.0
             target = sim0 + (time.perf_counter() - wall0) * speed
             if mission.t < target:
                 mission.step()
@@ -510,5 +511,5 @@ class MissionRunner:
                     wall0, sim0 = time.perf_counter(), mission.t
             else:
                 time.sleep(min(0.005, (mission.t - target) / speed))
-            if speed != self.speed:
+            if speed != (self.speed if self.busy() else 1.0):
                 wall0, sim0 = time.perf_counter(), mission.t

@@ -25,6 +25,8 @@ HOLE_RGB = (40, 30, 30)
 UGV_RGB = (50, 60, 70)
 OBSTACLE_CLOUD_RGB = (30, 200, 60)
 UAV_RGB = (220, 120, 30)
+FRONTIER_RGB = (40, 110, 230)
+PLAN_RGB = (200, 40, 160)
 
 
 def _wxyz_yaw(yaw: float) -> tuple[float, float, float, float]:
@@ -52,6 +54,9 @@ class SceneView:
         self._map = None
         self._map_version = -1
         self._uav = None
+        self._live = {}
+        self._plans = []
+        self._plans_key = None
         self._path = None
         self._path_len = 0
         self.draw_static()
@@ -155,9 +160,8 @@ class SceneView:
             return
         self._map_version = version
         img = np.full(data.shape + (3,), 160, np.uint8)  # unknown: grey
-        img[data == 0] = (250, 250, 250)
-        occ = data > 50
-        img[occ] = (20, 20, 20)
+        img[(data >= 0) & (data <= 25)] = (250, 250, 250)  # map_saver's free and occupied thresholds
+        img[data >= 65] = (20, 20, 20)
         img = np.ascontiguousarray(img[::-1])  # row 0 of an image is its top: +y is up in the map
         w, h = grid.width * grid.resolution, grid.height * grid.resolution
         centre = (grid.origin[0] + w / 2, grid.origin[1] + h / 2, 0.003)
@@ -165,3 +169,33 @@ class SceneView:
             self._map = self.server.scene.add_image("/merged_map", img, w, h, position=centre, format="png")
         else:
             self._map.image = img
+
+    def update_ugv_live(self, name: str, x: float, y: float, yaw: float) -> None:
+        """A UGV's own pose estimate during exploration (UAV initial pose + odometry + scan matching)."""
+        h = self._live.get(name)
+        if h is None:
+            h = self.server.scene.add_frame(f"/ugv_live/{name}", axes_length=0.12, axes_radius=0.006)
+            self._live[name] = h
+        h.position = (x, y, 0.02)
+        h.wxyz = _wxyz_yaw(yaw)
+
+    def update_plans(self, frontiers: np.ndarray, paths: dict[str, np.ndarray], version: int) -> None:
+        """Frontier cells (M, 2) and each UGV's planned path (K, 2) in map; resent when they change."""
+        key = (version, tuple((n, len(p), tuple(np.round(p[-1], 3)) if len(p) else ()) for n, p in sorted(paths.items())))
+        if key == self._plans_key:
+            return
+        self._plans_key = key
+        for h in self._plans:
+            h.remove()
+        self._plans = []
+        scene = self.server.scene
+        if len(frontiers):
+            pts = np.column_stack([frontiers, np.full(len(frontiers), 0.01)]).astype(np.float32)
+            self._plans.append(scene.add_point_cloud("/frontiers", pts, colors=FRONTIER_RGB, point_size=0.03))
+        for name, xy in paths.items():
+            if len(xy) < 2:
+                continue
+            p3 = np.column_stack([xy, np.full(len(xy), 0.02)]).astype(np.float32)
+            seg = np.stack([p3[:-1], p3[1:]], axis=1)
+            self._plans.append(scene.add_line_segments(f"/plans/{name}", seg, colors=PLAN_RGB, thickness=2.5,
+                                                       thickness_units="screen"))

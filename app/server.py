@@ -1,0 +1,645 @@
+"""The operator console's web API (DESIGN section 6): FastAPI REST + a WebSocket, serving static/.
+
+`create_app(config, scenario)` builds the app; its `lifespan` creates the long-lived things (the
+:class:`Console` around the mission runner, the viser view and GUI, the event broadcaster) and
+hands them to routes through the `get_console` dependency, which tests may override.
+`serve(config, scenario)` runs it under uvicorn on `config.server.host:port`.
+
+Mutating routes need `Authorization: Bearer <token>` whenever the server listens beyond
+loopback; the token comes from `server.token` or the `UAVEXP_TOKEN` environment variable.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import ipaddress
+import itertools
+import logging
+import math
+import os
+import secrets
+import threading
+from collections.abc import Callable
+from contextlib import asynccontextmanager
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from fastapi import APIRouter, Body, Depends, FastAPI, HTTPException, Query, Request, WebSocket, WebSocketDisconnect
+from fastapi.responses import FileResponse, JSONResponse, Response
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from fastapi.staticfiles import StaticFiles
+from pydantic import BaseModel, ConfigDict, Field
+
+from app import export
+from app.config import SECTIONS, Config
+from app.mission import Mission, MissionConflict, MissionRunner
+from app.sim.scenario import Scenario, ScenarioError, builtin_scenarios, load_scenario
+from pipeline.params import ParamError, describe, updated
+
+log = logging.getLogger(__name__)
+
+STATIC_DIR = Path(__file__).resolve().parent.parent / "static"
+BROADCAST_PERIOD_S = 0.25  # WebSocket status rate: 4 Hz is smooth for a status bar
+
+
+# --- the long-lived state ------------------------------------------------------------------
+
+class Console:
+    """One operator console: the mission runner and the actions shared by the REST API and the viser GUI.
+
+    Thread-safe: the web server's threads and viser's callback thread call it concurrently.
+    The status is sampled by a poller thread at `status_hz` and again right after every command:
+    a reader gets the newest sample at once instead of waiting for the mission's lock, which its
+    stepping thread holds while it processes a camera frame (tens to hundreds of milliseconds).
+    """
+
+    def __init__(self, config: Config, scenario: Scenario, *, seed: int | None = None, status_hz: float = 20.0,
+                 record_hz: float = 10.0):
+        self._status_lock = threading.Lock()
+        self.runner = MissionRunner(config, scenario, seed=seed)
+        self._status_period_s = 1.0 / status_hz
+        self._tickets = itertools.count()
+        self._sample: tuple[int, dict] | None = None
+        self._stop = threading.Event()
+        self._poller = threading.Thread(target=self._poll_status, name="status-poller", daemon=True)
+        self._record_period_s = 1.0 / record_hz
+        self._recording: tuple[Mission, export.SnapshotRecorder] | None = None
+        self._record_lock = threading.RLock()
+        self._recorder = threading.Thread(target=self._record, name="recorder", daemon=True)
+
+    @property
+    def mission(self) -> Mission:
+        return self.runner.mission
+
+    # --- status --------------------------------------------------------------------------------
+
+    def refresh_status(self) -> dict:
+        """Sample the mission's status now (with the runner's speed) and keep it unless a newer one won."""
+        ticket = next(self._tickets)
+        status = {**self.mission.status(), "speed": self.runner.speed}
+        with self._status_lock:
+            if self._sample is None or ticket > self._sample[0]:
+                self._sample = (ticket, status)
+            return self._sample[1]
+
+    def status(self) -> dict:
+        """The newest status sample (at most about one poll period old)."""
+        sample = self._sample
+        return sample[1] if sample is not None else self.refresh_status()
+
+    def _poll_status(self) -> None:
+        while not self._stop.wait(self._status_period_s):
+            try:
+                self.refresh_status()
+            except Exception:  # a failing sample must not stop the poller
+                log.exception("status sample failed")
+
+    # --- recording ----------------------------------------------------------------------------
+
+    def _record(self) -> None:
+        while not self._stop.wait(self._record_period_s):
+            try:
+                self.record_once()
+            except Exception:  # a failed sample must not end the recording
+                log.exception("recording sample failed")
+
+    def record_once(self) -> None:
+        """Add the mission's current snapshot and new events to its recording (a new mission starts a new one)."""
+        with self._record_lock:
+            mission = self.mission
+            if self._recording is None or self._recording[0] is not mission:
+                self._recording = (mission, export.SnapshotRecorder())
+            recording = self._recording[1]
+            snapshot = mission.snapshot()
+            recording.add(mission.t, snapshot, mission.events(recording.next_event))
+
+    def record(self) -> list[export.Sample]:
+        """The current mission's recording so far (samples for app.export.mcap_bytes)."""
+        with self._record_lock:
+            self.record_once()
+            return self._recording[1].samples()
+
+    def start(self) -> None:
+        self.runner.start()
+        self._poller.start()
+        self._recorder.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self.runner.stop()
+
+    # --- commands (each one refreshes the status, so the next read sees its effect) -------------
+
+    def _command(self, action: Callable[[], Any]) -> Any:
+        try:
+            return action()
+        finally:
+            self.refresh_status()
+
+    def launch_survey(self) -> None:
+        self._command(lambda: self.mission.launch_survey())
+
+    def start_exploration(self) -> None:
+        self._command(lambda: self.mission.start_exploration())
+
+    def abort(self) -> None:
+        self._command(lambda: self.mission.abort())
+
+    def load_scenario(self, name: str) -> Scenario:
+        """Load a built-in scenario by name into a new mission; MissionConflict while one runs."""
+        available = builtin_scenarios()
+        if name not in available:
+            raise ParamError("name", name, "must be one of " + ", ".join(available))
+        scenario = load_scenario(name)
+        self._command(lambda: self.runner.load(scenario))
+        return scenario
+
+    def reset(self) -> None:
+        """Abort whatever runs and start a new mission on the same scenario."""
+        self._command(self.runner.reset)
+
+    def set_speed(self, speed: float) -> float:
+        updated(self.mission.config.sim, {"speed": speed}, prefix="sim.")  # same check as config.toml
+        self._command(lambda: self.runner.set_speed(float(speed)))
+        return float(speed)
+
+    def set_params(self, changes: dict[str, dict[str, Any]]) -> Config:
+        return self._command(lambda: self.mission.set_params(changes))
+
+
+def params_view(config: Config) -> dict[str, dict[str, Any]]:
+    """The effective parameters by section, the server token masked."""
+    values = config.as_dict()
+    if values["server"].get("token"):
+        values["server"]["token"] = "***"
+    return values
+
+
+def plain(obj: Any) -> Any:
+    """JSON-safe copy of mission output: numpy to Python, tuples to lists, NaN/inf to None."""
+    if isinstance(obj, dict):
+        return {str(k): plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [plain(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return plain(obj.tolist())
+    if isinstance(obj, np.generic):
+        return plain(obj.item())
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+# --- schemas -------------------------------------------------------------------------------
+
+Phase = Literal["idle", "survey", "map_initialised", "exploration", "done", "aborted", "failed"]
+
+
+class _Open(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+
+class UavStatus(_Open):
+    mode: str | None = Field(None, description="PX4 flight mode (e.g. OFFBOARD, AUTO_LAND)")
+    armed: bool = False
+    landed_state: str | None = Field(None, description="MAV_LANDED_STATE name (ON_GROUND, IN_AIR, ...)")
+    battery_pct: float | None = Field(None, description="remaining charge [%]")
+    altitude_m: float | None = Field(None, description="height above the floor [m]")
+    position: list[float | None] | None = Field(None, description="[x, y, z] in map [m] (null parts: no estimate yet)")
+    link_up: bool = False
+
+
+class UgvStatus(_Open):
+    name: str
+    marker_id: int
+    true_pose: list[float] | None = Field(None, description="[x m, y m, yaw deg] in map (simulated truth)")
+    estimated_pose: list[float] | None = Field(None, description="[x m, y m, yaw deg] from the UAV, or null")
+    readings: int = Field(0, description="marker readings used by the estimate")
+
+
+class Status(_Open):
+    phase: Phase
+    progress: float = Field(description="0..1 of the current phase")
+    uav: UavStatus
+    ugvs: list[UgvStatus]
+    obstacle_count: int
+    last_error: str | None = None
+    sim_time_s: float = Field(description="simulated time [s]")
+    speed: float | None = Field(None, description="simulation real-time factor")
+
+
+class Event(_Open):
+    seq: int
+    t: float = Field(description="simulated time [s]")
+    level: Literal["debug", "info", "warning", "error"]
+    source: str
+    message: str
+
+
+class Health(BaseModel):
+    status: Literal["ok"] = "ok"
+    phase: Phase
+    scenario: str
+    viser_port: int | None = Field(description="port of the 3D view (null when it is off)")
+    auth_required: bool = Field(description="mutating routes need a bearer token")
+
+
+class ScenarioList(BaseModel):
+    current: str
+    available: list[str]
+
+
+class ScenarioRequest(BaseModel):
+    name: str = Field(description="a built-in scenario (GET /api/scenarios)", examples=["full_two_ugvs"])
+
+
+class SpeedRequest(BaseModel):
+    speed: float = Field(description="real-time factor; the console offers 1, 5 and 20", examples=[5.0])
+
+
+class SpeedReply(BaseModel):
+    speed: float
+
+
+class Accepted(BaseModel):
+    phase: Phase
+    message: str
+
+
+class ParamProblem(BaseModel):
+    key: str
+    value: Any = None
+    allowed: str
+    message: str
+
+
+class ParamErrorReply(BaseModel):
+    detail: ParamProblem
+
+
+class Detail(BaseModel):
+    """Why a request was refused (409 conflict, 401 token, 404 not yet available)."""
+    detail: str
+
+
+class ParamDescription(BaseModel):
+    key: str
+    type: str
+    default: Any = None
+    unit: str = ""
+    min: float | None = None
+    max: float | None = None
+    choices: list[Any] | None = None
+    doc: str = ""
+
+
+ParamValues = dict[str, dict[str, Any]]
+
+
+class Report(_Open):
+    """DESIGN section 6 report (partial while a mission runs)."""
+    scenario: Any = None
+    seed: int | None = None
+    config: dict[str, Any] | None = None
+    localization: dict[str, Any] | None = None
+    obstacles: dict[str, Any] | None = None
+    exploration: dict[str, Any] | None = None
+    timing: dict[str, Any] | None = None
+    success: dict[str, Any] | None = None
+
+
+CONFLICT = {409: {"model": Detail, "description": "conflicts with the running mission"}}
+INVALID = {422: {"model": ParamErrorReply, "description": "names the key, the value and the allowed range"}}
+UNAUTHORIZED = {401: {"model": Detail, "description": "bearer token missing or wrong (off loopback)"}}
+NOT_YET = {404: {"model": Detail, "description": "not available yet in this mission"}}
+
+
+# --- dependencies --------------------------------------------------------------------------
+
+async def get_console(request: Request) -> Console:
+    # async: resolved on the event loop, so the status route needs no worker thread at all
+    return request.app.state.console
+
+
+ConsoleDep = Annotated[Console, Depends(get_console)]
+_bearer = HTTPBearer(auto_error=False, description="needed on mutating routes when the server is not on loopback")
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def require_token(request: Request,
+                  credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]) -> None:
+    """Open on loopback; elsewhere `Authorization: Bearer <token>` must match the configured token."""
+    token = request.app.state.token
+    if token is None:
+        return
+    if not token or credentials is None or not secrets.compare_digest(credentials.credentials.encode(), token.encode()):
+        raise HTTPException(401, "this console listens beyond loopback: send Authorization: Bearer <token>",
+                            headers={"WWW-Authenticate": "Bearer"})
+
+
+Mutating = [Depends(require_token)]
+
+
+# --- routes --------------------------------------------------------------------------------
+
+pages = APIRouter(tags=["page"])
+health = APIRouter(prefix="/api", tags=["status"])
+scenarios = APIRouter(prefix="/api", tags=["scenario"])
+mission_routes = APIRouter(prefix="/api", tags=["mission"])
+params = APIRouter(prefix="/api", tags=["params"])
+results = APIRouter(prefix="/api", tags=["results"])
+events = APIRouter(prefix="/api", tags=["events"])
+
+
+@pages.get("/", response_class=FileResponse, summary="The operator page")
+def index() -> FileResponse:
+    return FileResponse(STATIC_DIR / "index.html", media_type="text/html")
+
+
+@health.get("/health", response_model=Health)
+def get_health(request: Request, console: ConsoleDep) -> Health:
+    live = request.app.state.live
+    return Health(phase=console.mission.phase, scenario=console.mission.scenario.name,
+                  viser_port=live.port if live is not None else None,
+                  auth_required=request.app.state.token is not None)
+
+
+@health.get("/status", response_model=Status, summary="Mission phase, UAV telemetry, UGV poses, obstacles")
+async def get_status(console: ConsoleDep) -> dict:
+    # a cached sample: answered on the event loop, no worker thread, never waits for the mission
+    return plain(console.status())
+
+
+@scenarios.get("/scenarios", response_model=ScenarioList)
+def get_scenarios(console: ConsoleDep) -> ScenarioList:
+    return ScenarioList(current=console.mission.scenario.name, available=builtin_scenarios())
+
+
+@scenarios.post("/scenario", response_model=Accepted, dependencies=Mutating,
+                responses={**CONFLICT, **INVALID, **UNAUTHORIZED}, summary="Load a built-in scenario (new mission)")
+def post_scenario(body: ScenarioRequest, console: ConsoleDep) -> Accepted:
+    scenario = console.load_scenario(body.name)
+    return Accepted(phase=console.mission.phase, message=f"scenario {scenario.name} loaded")
+
+
+@mission_routes.post("/survey", response_model=Accepted, dependencies=Mutating,
+                     responses={**CONFLICT, **UNAUTHORIZED}, summary="Launch the survey flight")
+def post_survey(console: ConsoleDep) -> Accepted:
+    console.launch_survey()
+    return Accepted(phase=console.mission.phase, message="survey launched")
+
+
+@mission_routes.post("/explore", response_model=Accepted, dependencies=Mutating,
+                     responses={**CONFLICT, **UNAUTHORIZED}, summary="Start the UGV exploration (map initialised)")
+def post_explore(console: ConsoleDep) -> Accepted:
+    console.start_exploration()
+    return Accepted(phase=console.mission.phase, message="exploration started")
+
+
+@mission_routes.post("/abort", response_model=Accepted, dependencies=Mutating, responses=UNAUTHORIZED)
+def post_abort(console: ConsoleDep) -> Accepted:
+    console.abort()
+    return Accepted(phase=console.mission.phase, message="abort requested")
+
+
+@mission_routes.post("/reset", response_model=Accepted, dependencies=Mutating, responses=UNAUTHORIZED,
+                     summary="A new mission on the same scenario (aborts a running one)")
+def post_reset(console: ConsoleDep) -> Accepted:
+    console.reset()
+    return Accepted(phase=console.mission.phase, message="new mission")
+
+
+@mission_routes.put("/speed", response_model=SpeedReply, dependencies=Mutating, responses={**INVALID, **UNAUTHORIZED},
+                    summary="Simulation speed (real-time factor)")
+def put_speed(body: SpeedRequest, console: ConsoleDep) -> SpeedReply:
+    return SpeedReply(speed=console.set_speed(body.speed))
+
+
+@params.get("/params", response_model=ParamValues, summary="Effective parameters by config.toml section")
+def get_params(console: ConsoleDep) -> dict:
+    return plain(params_view(console.mission.config))
+
+
+@params.get("/params/schema", response_model=dict[str, list[ParamDescription]],
+            summary="Every parameter's type, default, unit and allowed range")
+def get_params_schema() -> dict:
+    return plain({name: describe(cls) for name, cls in SECTIONS.items()})
+
+
+@params.patch("/params", response_model=ParamValues, dependencies=Mutating, responses={**INVALID, **UNAUTHORIZED},
+              summary="Change parameters of the running mission; all or nothing")
+def patch_params(console: ConsoleDep,
+                 changes: Annotated[ParamValues, Body(examples=[{"obstacles": {"plane_threshold_m": 0.01}}])]) -> dict:
+    return plain(params_view(console.set_params(changes)))
+
+
+@results.get("/report", response_model=Report, summary="The mission report (DESIGN section 6)")
+def get_report(console: ConsoleDep) -> dict:
+    return plain(console.mission.report())
+
+
+def _attachment(content: bytes, media_type: str, filename: str) -> Response:
+    return Response(content, media_type=media_type, headers={"Content-Disposition": f'attachment; filename="{filename}"'})
+
+
+def _merged_map(console: Console):
+    merged = console.mission.merged_map()
+    if merged is None:
+        raise HTTPException(404, "no merged map yet: it exists once the UGV poses initialise it")
+    return merged
+
+
+@results.get("/map.pgm", response_class=Response, responses={**NOT_YET, 200: {"content": {"image/x-portable-graymap": {}}}},
+             summary="Merged map as a map_server PGM")
+def get_map_pgm(console: ConsoleDep) -> Response:
+    _, data = _merged_map(console)
+    return _attachment(export.map_pgm(data), "image/x-portable-graymap", "map.pgm")
+
+
+@results.get("/map.yaml", response_class=Response, responses={**NOT_YET, 200: {"content": {"application/x-yaml": {}}}},
+             summary="map_server YAML for map.pgm")
+def get_map_yaml(console: ConsoleDep) -> Response:
+    grid, _ = _merged_map(console)
+    return _attachment(export.map_yaml(grid, image="map.pgm").encode(), "application/x-yaml", "map.yaml")
+
+
+@results.get("/obstacles.ply", response_class=Response, responses={200: {"content": {"application/octet-stream": {}}}},
+             summary="Obstacle cloud (map frame) as binary PLY")
+def get_obstacles_ply(console: ConsoleDep) -> Response:
+    cloud = console.mission.obstacle_cloud()
+    return _attachment(export.cloud_ply(cloud), "application/octet-stream", "obstacles.ply")
+
+
+@results.get("/record.mcap", response_class=Response, responses={200: {"content": {"application/octet-stream": {}}}},
+             summary="Mission recording as MCAP (Foxglove schemas)")
+def get_record_mcap(console: ConsoleDep) -> Response:
+    m = console.mission
+    blob = export.mcap_bytes(console.record(), metadata={"scenario": m.scenario.name, "phase": m.phase})
+    return _attachment(blob, "application/octet-stream", f"{m.scenario.name}.mcap")
+
+
+@events.get("/events", response_model=list[Event], summary="Mission events after `since` (WebSocket: WS /api/events)")
+def get_events(console: ConsoleDep, since: Annotated[int, Query(ge=0, le=2**62)] = 0) -> list:
+    return plain([e for e in console.mission.events(since) if e["seq"] >= since])
+
+
+@events.websocket("/events")
+async def ws_events(ws: WebSocket, since: int = 0) -> None:
+    """Live status and events: first `{"type": "hello", status, events}`, then `{"type": "update", status, events}`
+    at 4 Hz with the events since the previous message; `{"type": "reset"}` when a new mission replaces the old."""
+    await ws.accept()
+    hub: Broadcaster = ws.app.state.broadcaster
+    queue = hub.subscribe()
+    try:
+        await ws.send_json(await hub.hello(since))
+        while True:
+            await ws.send_json(await queue.get())
+    except (WebSocketDisconnect, RuntimeError):
+        pass
+    finally:
+        hub.unsubscribe(queue)
+
+
+# --- live fan-out --------------------------------------------------------------------------
+
+class Broadcaster:
+    """Polls the mission once per period and fans the same message out to every WebSocket client.
+
+    One poll for all clients, off the event loop (the mission's lock may be held by its stepping
+    thread); a slow client's queue drops its oldest message rather than grow or stall the others.
+    """
+
+    def __init__(self, console: Console, *, period_s: float = BROADCAST_PERIOD_S, queue_size: int = 16):
+        self.console = console
+        self.period_s = period_s
+        self.queue_size = queue_size
+        self._queues: set[asyncio.Queue] = set()
+        self._mission = None
+        self._last_seq = -1
+
+    def subscribe(self) -> asyncio.Queue:
+        q: asyncio.Queue = asyncio.Queue(self.queue_size)
+        self._queues.add(q)
+        return q
+
+    def unsubscribe(self, q: asyncio.Queue) -> None:
+        self._queues.discard(q)
+
+    async def hello(self, since: int) -> dict:
+        m = self.console.mission
+        status, evs = await asyncio.to_thread(lambda: (self.console.status(), m.events(since)))
+        return plain({"type": "hello", "status": status, "events": [e for e in evs if e["seq"] >= since]})
+
+    def _poll(self) -> list[dict]:
+        m = self.console.mission
+        out = []
+        if m is not self._mission:
+            if self._mission is not None:
+                out.append({"type": "reset"})
+            self._mission, self._last_seq = m, -1
+        status = self.console.status()
+        new = [e for e in m.events(max(self._last_seq, 0)) if e["seq"] > self._last_seq]
+        if new:
+            self._last_seq = new[-1]["seq"]
+        out.append(plain({"type": "update", "status": status, "events": new}))
+        return out
+
+    def _publish(self, msg: dict) -> None:
+        for q in list(self._queues):
+            if q.full():
+                q.get_nowait()
+            q.put_nowait(msg)
+
+    async def run(self) -> None:
+        while True:
+            try:
+                for msg in await asyncio.to_thread(self._poll):
+                    self._publish(msg)
+            except Exception:  # a failing poll must not end the live feed
+                log.exception("status broadcast failed")
+            await asyncio.sleep(self.period_s)
+
+
+# --- the app -------------------------------------------------------------------------------
+
+def configured_token(config: Config) -> str | None:
+    """The bearer token mutating routes need, or None on loopback (open)."""
+    if is_loopback(config.server.host):
+        return None
+    return config.server.token or os.environ.get("UAVEXP_TOKEN") or ""
+
+
+def create_app(config: Config, scenario: Scenario, *, view: bool = True, seed: int | None = None) -> FastAPI:
+    """The console's FastAPI app; `view=False` leaves out the viser server (API-only tests)."""
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        console = Console(config, scenario, seed=seed)
+        app.state.console = console
+        app.state.live = None
+        if view:
+            from app.gui import LiveView  # viser only when the 3D view is wanted
+            app.state.live = LiveView(console, host=config.server.host, port=config.server.viser_port)
+        console.start()
+        app.state.broadcaster = Broadcaster(console)
+        task = asyncio.create_task(app.state.broadcaster.run())
+        try:
+            yield
+        finally:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+            if app.state.live is not None:
+                app.state.live.stop()
+            console.stop()
+
+    app = FastAPI(title="UAV-assisted multi-UGV exploration console", version="0.1.0", lifespan=lifespan,
+                  description="REST API of the operator console (DESIGN section 6). Live status and events: "
+                              "WebSocket `/api/events`. Mutating routes need a bearer token off loopback.")
+    app.state.token = configured_token(config)
+    app.state.live = None
+    for router in (pages, health, scenarios, mission_routes, params, results, events):
+        app.include_router(router)
+    app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
+
+    @app.exception_handler(MissionConflict)
+    async def _conflict(request: Request, exc: MissionConflict) -> JSONResponse:
+        return JSONResponse({"detail": str(exc)}, status_code=409)
+
+    @app.exception_handler(ParamError)
+    async def _param_error(request: Request, exc: ParamError) -> JSONResponse:
+        detail = ParamProblem(key=exc.key, value=plain(exc.value), allowed=exc.allowed, message=str(exc))
+        return JSONResponse({"detail": detail.model_dump(mode="json")}, status_code=422)
+
+    @app.exception_handler(ScenarioError)
+    async def _scenario_error(request: Request, exc: ScenarioError) -> JSONResponse:
+        return JSONResponse({"detail": {"key": "name", "value": None, "allowed": str(exc), "message": str(exc)}},
+                            status_code=422)
+
+    return app
+
+
+def serve(config: Config, scenario: Scenario) -> int:
+    """Run the console under uvicorn on config.server.host:port until interrupted (`python -m app serve`)."""
+    import uvicorn
+
+    if configured_token(config) == "":
+        token = secrets.token_urlsafe(18)
+        os.environ["UAVEXP_TOKEN"] = token
+        log.warning("server.host = %s is not loopback and no token is set: using the generated token %s",
+                    config.server.host, token)
+    app = create_app(config, scenario)
+    log.info("operator page on http://%s:%d/  (3D view on port %d)", config.server.host, config.server.port,
+             config.server.viser_port)
+    uvicorn.run(app, host=config.server.host, port=config.server.port, log_level="info")
+    return 0

@@ -1,0 +1,86 @@
+"""A real console for the API and browser tests: uvicorn serving `app.server.create_app` on a free loopback port."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from collections.abc import Callable
+
+import httpx
+import uvicorn
+
+from app.config import load_config
+from app.server import create_app
+from app.sim.scenario import load_scenario
+
+
+# A quick console for tests: 20x real time (the console's fastest button; the survey's frame
+# processing is slower than that here, so it runs flat out), in-memory MAVLink, and a lighter survey
+# (3x the thesis speed, VGA colour, fewer processed frames) over the same code; the thesis-speed
+# flight is what the mission benchmarks measure.
+FAST = ("sim.speed=20.0", "mission.transport=memory", "uav.speed_mps=0.3", "camera.color_width=640",
+        "camera.color_height=480", "mission.color_process_hz=5", "mission.depth_process_hz=1")
+RUNNING = ("survey", "exploration")
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(predicate: Callable[[], object], *, timeout_s: float, what: str, period_s: float = 0.1):
+    """Poll `predicate` until it returns something truthy (returned) or fail after `timeout_s` of wall time."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = predicate()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what}")
+        time.sleep(period_s)
+
+
+class ConsoleServer:
+    """`with ConsoleServer(...) as c:` runs the whole console (mission runner, optionally viser) until exit.
+
+    `config_host` is what `server.host` says (it decides whether a token is needed); the socket is
+    always bound on 127.0.0.1, so a test of the off-loopback rules never listens beyond loopback.
+    """
+
+    def __init__(self, *, scenario: str = "full_two_ugvs", overrides: tuple[str, ...] = (), view: bool = False,
+                 config_host: str = "127.0.0.1", token: str = ""):
+        self.port = free_port()
+        self.viser_port = free_port() if view else None
+        sets = [f"server.host={config_host}", f"server.port={self.port}", f'server.token="{token}"', *overrides]
+        if view:
+            sets.append(f"server.viser_port={self.viser_port}")
+        self.config = load_config(overrides=sets)
+        self.app = create_app(self.config, load_scenario(scenario), view=view)
+        self.url = f"http://127.0.0.1:{self.port}"
+        self._server = uvicorn.Server(uvicorn.Config(self.app, host="127.0.0.1", port=self.port,
+                                                     log_level="warning", lifespan="on"))
+        self._thread = threading.Thread(target=self._server.run, name="uvicorn-test", daemon=True)
+        self.http = httpx.Client(base_url=self.url, timeout=30.0)
+
+    @property
+    def console(self):
+        return self.app.state.console
+
+    def status(self) -> dict:
+        r = self.http.get("/api/status")
+        assert r.status_code == 200, r.text
+        return r.json()
+
+    def __enter__(self) -> "ConsoleServer":
+        self._thread.start()
+        wait_for(lambda: self._server.started or not self._thread.is_alive(), timeout_s=60, what="uvicorn to start")
+        assert self._server.started, "uvicorn did not start"
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.http.close()
+        self._server.should_exit = True
+        self._thread.join(timeout=30)
+

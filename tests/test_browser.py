@@ -1,0 +1,165 @@
+"""The operator page in real headless Chromium (Playwright) and the viser GUI panel, on a real console."""
+
+from __future__ import annotations
+
+import io
+import os
+import re
+import shutil
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+import pytest
+from mcap.reader import make_reader
+
+from tests.console_server import FAST, ConsoleServer, wait_for
+from tests.map_server import map_server_load
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+# UAVEXP_SCREENSHOT=docs/console.png refreshes the README's picture with this test's screenshot
+SCREENSHOT_COPY = os.environ.get("UAVEXP_SCREENSHOT")
+
+
+def test_gui_panel_applies_valid_and_shows_rejected_params():
+    with ConsoleServer(overrides=FAST, view=True) as c:
+        panel = c.app.state.live.panel
+        plane = panel.params[("obstacles", "plane_threshold_m")]
+        plane.value = 0.012
+        assert c.console.mission.config.obstacles.plane_threshold_m == 0.012
+        assert c.http.get("/api/params").json()["obstacles"]["plane_threshold_m"] == 0.012
+
+        minpts = panel.params[("obstacles", "dbscan_min_points")]
+        minpts.value = 0  # below its range [1, 1000]: shown as rejected, not applied
+        assert c.console.mission.config.obstacles.dbscan_min_points == 10
+        assert "Rejected" in panel.message.content and "obstacles.dbscan_min_points" in panel.message.content
+        assert minpts.value == 10  # the slider shows the value in force again
+
+        # a change through the API shows on the panel at its next refresh
+        assert c.http.patch("/api/params", json={"obstacles": {"voxel_m": 0.015}}).status_code == 200
+        c.app.state.live.step()
+        assert panel.params[("obstacles", "voxel_m")].value == 0.015
+
+        panel.speed.value = "5x"
+        wait_for(lambda: c.status()["speed"] == 5.0, timeout_s=10, what="the GUI speed change")
+        panel.explore.value = True  # clicking "Start exploration" before the survey is refused
+        assert "Refused" in panel.message.content
+        panel.survey.value = True
+        wait_for(lambda: c.status()["phase"] == "survey", timeout_s=30, what="the GUI survey launch")
+        panel.abort.value = True
+        wait_for(lambda: c.status()["phase"] in ("aborted", "failed"), timeout_s=30, what="the GUI abort")
+
+
+def _check_downloads(c: ConsoleServer, tmp_path: Path) -> None:
+    """The page's download links after a whole mission, each read by the rules of the tool it is for."""
+    for link in ("/api/report", "/api/map.pgm", "/api/map.yaml", "/api/obstacles.ply", "/api/record.mcap"):
+        assert c.http.get(link).status_code == 200, link
+    grid, data = c.console.mission.merged_map()
+    meta, loaded = map_server_load(c.http.get("/api/map.pgm").content, c.http.get("/api/map.yaml").text)
+    assert meta["resolution"] == pytest.approx(grid.resolution)
+    assert meta["origin"][:2] == pytest.approx(list(grid.origin))
+    np.testing.assert_array_equal(loaded == 100, data >= 65)
+    np.testing.assert_array_equal(loaded == 0, (data >= 0) & (data <= 25))
+
+    (tmp_path / "obstacles.ply").write_bytes(c.http.get("/api/obstacles.ply").content)
+    pts = np.asarray(o3d.io.read_point_cloud(str(tmp_path / "obstacles.ply")).points)
+    np.testing.assert_allclose(pts, c.console.mission.obstacle_cloud(), atol=1e-6)
+
+    reader = make_reader(io.BytesIO(c.http.get("/api/record.mcap").content))
+    summary = reader.get_summary()
+    assert {"foxglove.FrameTransform", "foxglove.PointCloud", "foxglove.Grid", "foxglove.Log"} <= {
+        s.name for s in summary.schemas.values()}
+    assert summary.statistics.message_count > 10
+
+    report = c.http.get("/api/report").json()
+    assert {"scenario", "seed", "config", "localization", "obstacles", "exploration", "timing", "success"} <= set(report)
+    assert report["exploration"]["collisions"] == 0
+
+
+@pytest.mark.slow
+def test_operator_page_flies_the_survey_and_builds_the_map(tmp_path):
+    sync_api = pytest.importorskip("playwright.sync_api")
+    if not Path(CHROMIUM).exists():
+        pytest.skip("Debian chromium is not installed (make test installs it)")
+    with ConsoleServer(overrides=FAST, view=True) as c, sync_api.sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 1600, "height": 950})
+            errors = []
+            page.on("pageerror", lambda exc: errors.append(str(exc)))
+            page.goto(c.url + "/")
+            page.wait_for_selector("body[data-ready]", timeout=30_000)
+            sync_api.expect(page.locator("#phase")).to_have_text("idle", timeout=15_000)
+            sync_api.expect(page.locator("#link")).to_have_text(re.compile("up|down"))
+            assert page.locator("#scenario").input_value() == "full_two_ugvs"
+            assert page.locator("#viser").get_attribute("src") == f"http://127.0.0.1:{c.viser_port}/"
+            assert page.locator("#btn-explore").is_disabled()
+
+            page.click("#btn-survey")  # the phases pass quickly: the event log keeps what happened
+            sync_api.expect(page.locator("#event-log")).to_contain_text("survey launched", timeout=30_000)
+            sync_api.expect(page.locator("#phase")).to_have_text(re.compile("map initialised|failed|aborted"),
+                                                                 timeout=240_000)
+            assert page.locator("#phase").inner_text() == "map initialised", c.status()["last_error"]
+
+            # UGV poses: the page's table against the simulator's truth, through the API
+            status = c.status()
+            assert all(u["estimated_pose"] is not None for u in status["ugvs"])
+            for u in status["ugvs"]:
+                row = page.locator(f'#ugv-table tr[data-ugv="{u["name"]}"]')
+                sync_api.expect(row.locator("td.pos-err")).not_to_have_text("—", timeout=10_000)
+                assert float(row.locator("td.pos-err").inner_text()) < 10.0  # cm
+            assert int(page.locator("#obstacle-count").inner_text()) == status["obstacle_count"] > 0
+            sync_api.expect(page.locator("#obstacle-table tbody")).to_contain_text("yes", timeout=10_000)
+
+            page.click("#btn-explore")
+            sync_api.expect(page.locator("#event-log")).to_contain_text("exploration started", timeout=30_000)
+            sync_api.expect(page.locator("#phase")).to_have_text(re.compile("done|failed|aborted"), timeout=300_000)
+            assert page.locator("#phase").inner_text() == "done"
+            grid, data = c.console.mission.merged_map()
+            sx, sy = c.console.mission.scenario.arena.size
+            free = (data >= 0) & (data <= 25)  # map_saver's free
+            assert free.sum() * grid.resolution ** 2 > 0.6 * sx * sy  # the UGVs mapped most of the arena
+            sync_api.expect(page.locator("#exploration")).to_contain_text("coverage", timeout=10_000)
+            _check_downloads(c, tmp_path)
+
+            # headless Chromium renders WebGL in software and viser says so: close its notice for the picture
+            notice = page.frame_locator("#viser").locator(".mantine-Notification-closeButton")
+            if notice.count():
+                notice.first.click()
+            page.wait_for_timeout(2500)  # let the 3D view draw the final map
+            shot = tmp_path / "console.png"
+            page.screenshot(path=str(shot))
+            assert shot.stat().st_size > 50_000
+            if SCREENSHOT_COPY:
+                Path(SCREENSHOT_COPY).parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(shot, SCREENSHOT_COPY)
+            assert not errors, errors
+        finally:
+            browser.close()
+
+
+def test_operator_page_asks_for_the_token_off_loopback(monkeypatch):
+    sync_api = pytest.importorskip("playwright.sync_api")
+    if not Path(CHROMIUM).exists():
+        pytest.skip("Debian chromium is not installed (make test installs it)")
+    monkeypatch.delenv("UAVEXP_TOKEN", raising=False)
+    with ConsoleServer(overrides=FAST, config_host="0.0.0.0", token="page-token") as c, \
+            sync_api.sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page()
+            page.goto(c.url + "/")
+            page.wait_for_selector("body[data-ready]", timeout=15_000)
+            sync_api.expect(page.locator("#token-box")).to_be_visible()
+            page.click('#speed button[data-speed="5"]')
+            sync_api.expect(page.locator("#message")).to_contain_text("401", timeout=10_000)
+            assert c.status()["speed"] == 20.0  # refused: nothing changed
+            page.fill("#token", "page-token")
+            page.locator("#token").dispatch_event("change")
+            page.click('#speed button[data-speed="5"]')
+            sync_api.expect(page.locator("#message")).to_contain_text("speed 5x", timeout=10_000)
+            wait_for(lambda: c.status()["speed"] == 5.0, timeout_s=10, what="the speed change")
+        finally:
+            browser.close()

@@ -1,0 +1,206 @@
+"""Exports load in the tools they are for: map_server's rules, Open3D's PLY reader, the mcap reader."""
+
+import base64
+import io
+import json
+import math
+
+import numpy as np
+import open3d as o3d
+import pytest
+from mcap.reader import make_reader
+
+from app.export import (CloudSample, GridSample, LogSample, PoseSample, TransformSample, cloud_ply, map_pgm,
+                        map_yaml, mcap_bytes)
+from pipeline.frames import GridMap, pose2d
+from tests.map_server import map_server_load, read_pgm
+
+
+def _grid() -> tuple[GridMap, np.ndarray]:
+    """An asymmetric 3 m x 2 m map: an L-shaped wall, an unknown corner, intermediate values."""
+    grid = GridMap((-0.5, 0.25), 0.05, 60, 40)
+    data = np.zeros(grid.shape, np.int8)
+    data[:, :5] = -1  # unknown strip along the low-x edge
+    data[30:, 40:] = -1  # unknown top-right corner (high y, high x)
+    data[10, 10:50] = 100  # wall along x at row 10
+    data[10:35, 50] = 100  # wall along y at col 50
+    data[2, 20] = 25  # free by map_saver's threshold
+    data[2, 21] = 26  # neither: unknown
+    data[2, 22] = 64  # neither: unknown
+    data[2, 23] = 65  # occupied
+    return grid, data
+
+
+def test_map_loads_back_by_map_server_rules():
+    grid, data = _grid()
+    meta, loaded = map_server_load(map_pgm(data), map_yaml(grid, image="merged.pgm"))
+    assert meta["image"] == "merged.pgm" and meta["mode"] == "trinary"
+    assert meta["resolution"] == pytest.approx(0.05) and meta["origin"] == pytest.approx([-0.5, 0.25, 0.0])
+    expected = np.where(data >= 65, 100, np.where((data >= 0) & (data <= 25), 0, -1))
+    assert loaded.shape == data.shape
+    np.testing.assert_array_equal(loaded, expected)
+    # the same world point lands on the same cell through the loaded metadata
+    x, y = 1.98, 1.83
+    col = math.floor((x - meta["origin"][0]) / meta["resolution"])
+    row = math.floor((y - meta["origin"][1]) / meta["resolution"])
+    assert tuple(grid.world_to_cell([[x, y]])[0]) == (row, col)
+
+
+def test_map_pgm_uses_map_saver_values_and_rejects_bad_shape():
+    _, data = _grid()
+    img = read_pgm(map_pgm(data))
+    assert set(np.unique(img)) == {0, 205, 254}
+    assert img[-1 - 10, 30] == 0 and img[-1 - 0, 30] == 254 and img[0, 55] == 205
+    with pytest.raises(ValueError, match="2-D"):
+        map_pgm(np.zeros(5, np.int8))
+
+
+@pytest.mark.parametrize("rgb", [None, (30, 200, 60)])
+def test_ply_reads_back_in_open3d(tmp_path, rgb):
+    rng = np.random.default_rng(3)
+    pts = rng.uniform([0, 0, -0.1], [4, 3, 0.2], (500, 3))
+    path = tmp_path / "obstacles.ply"
+    path.write_bytes(cloud_ply(pts, rgb=rgb))
+    cloud = o3d.io.read_point_cloud(str(path))
+    np.testing.assert_allclose(np.asarray(cloud.points), pts, atol=1e-6)
+    assert cloud.has_colors() == (rgb is not None)
+    if rgb is not None:
+        np.testing.assert_allclose(np.asarray(cloud.colors)[0], np.array(rgb) / 255.0, atol=1e-6)
+
+
+def test_empty_ply_is_valid(tmp_path):
+    path = tmp_path / "empty.ply"
+    path.write_bytes(cloud_ply(np.zeros((0, 3))))
+    assert b"element vertex 0" in path.read_bytes()
+
+
+def _recording():
+    grid, data = _grid()
+    T_uav = pose2d(1.0, 2.0, math.radians(30.0), z=1.25)
+    cloud = np.array([[1.5, 2.0, 0.04], [1.51, 2.01, 0.03], [0.7, 0.4, -0.05]])
+    return [
+        LogSample(0.0, "info", "mission", "survey launched"),
+        TransformSample(0.5, "map", "uav/base_link", T_uav),
+        TransformSample(1.0, "map", "uav/base_link", pose2d(1.1, 2.0, math.radians(30.0), z=1.25)),
+        PoseSample(0.5, "/uav/pose", "map", T_uav),
+        PoseSample(0.7, "/robot_1/pose_estimate", "map", pose2d(0.6, 0.5, math.radians(179.0))),
+        CloudSample(0.8, "/obstacles", "map", cloud, rgba=(30, 200, 60, 255)),
+        CloudSample(0.9, "/raw_cloud", "map", cloud[:1]),
+        GridSample(2.0, "/map", "map", grid, data),
+        LogSample(2.5, "warning", "exploration", "robot_2 has no frontier"),
+    ], grid, data, T_uav, cloud
+
+
+def test_mcap_reads_back_with_foxglove_schemas():
+    jsonschema = pytest.importorskip("jsonschema")
+    samples, grid, data, T_uav, cloud = _recording()
+    blob = mcap_bytes(samples, metadata={"scenario": "full_two_ugvs", "seed": 1})
+    reader = make_reader(io.BytesIO(blob))
+    summary = reader.get_summary()
+    assert {s.name for s in summary.schemas.values()} == {
+        "foxglove.FrameTransform", "foxglove.PoseInFrame", "foxglove.PointCloud", "foxglove.Grid", "foxglove.Log"}
+    assert all(s.encoding == "jsonschema" for s in summary.schemas.values())
+    assert all(c.message_encoding == "json" for c in summary.channels.values())
+    assert summary.statistics.message_count == len(samples)
+    assert {m.name: dict(m.metadata) for m in reader.iter_metadata()} == {
+        "mission": {"scenario": "full_two_ugvs", "seed": "1"}}
+
+    by_topic: dict[str, list] = {}
+    last = -1
+    for schema, channel, message in reader.iter_messages():
+        assert message.log_time >= last, "messages are written in time order"
+        last = message.log_time
+        msg = json.loads(message.data)
+        jsonschema.validate(msg, json.loads(schema.data))
+        by_topic.setdefault(channel.topic, []).append((schema.name, message.log_time, msg))
+
+    assert [m[2]["message"] for m in by_topic["/events"]] == ["survey launched", "robot_2 has no frontier"]
+    assert [m[2]["level"] for m in by_topic["/events"]] == [2, 3]
+
+    name, t_ns, tf = by_topic["/tf"][0]
+    assert name == "foxglove.FrameTransform" and t_ns == 500_000_000
+    assert tf["timestamp"] == {"sec": 0, "nsec": 500_000_000}
+    assert (tf["parent_frame_id"], tf["child_frame_id"]) == ("map", "uav/base_link")
+    assert [tf["translation"][k] for k in "xyz"] == pytest.approx([1.0, 2.0, 1.25])
+    q = tf["rotation"]  # yaw 30 deg about +z
+    assert [q["x"], q["y"], q["z"], q["w"]] == pytest.approx([0, 0, math.sin(math.radians(15)), math.cos(math.radians(15))])
+
+    q = by_topic["/robot_1/pose_estimate"][0][2]["pose"]["orientation"]
+    assert math.degrees(2 * math.atan2(q["z"], q["w"])) == pytest.approx(179.0)
+
+    pc = by_topic["/obstacles"][0][2]
+    raw = base64.b64decode(pc["data"])
+    assert pc["point_stride"] == 16 and len(raw) == 16 * len(cloud)
+    rec = np.frombuffer(raw, dtype=[("xyz", "<f4", 3), ("rgba", "u1", 4)])
+    np.testing.assert_allclose(rec["xyz"], cloud, atol=1e-6)
+    assert tuple(rec["rgba"][0]) == (30, 200, 60, 255)
+    assert {f["name"] for f in pc["fields"]} == {"x", "y", "z", "red", "green", "blue", "alpha"}
+    assert by_topic["/raw_cloud"][0][2]["point_stride"] == 12
+
+    g = by_topic["/map"][0][2]
+    assert g["column_count"] == grid.width and g["cell_size"] == {"x": 0.05, "y": 0.05}
+    assert (g["pose"]["position"]["x"], g["pose"]["position"]["y"]) == (-0.5, 0.25)
+    back = np.frombuffer(base64.b64decode(g["data"]), np.int8).reshape(-1, g["row_stride"])
+    np.testing.assert_array_equal(back, data)  # row 0 = lowest y, as nav_msgs and Foxglove's Grid
+
+
+def test_mcap_rejects_bad_samples():
+    grid, data = _grid()
+    with pytest.raises(ValueError, match="4x4"):
+        mcap_bytes([TransformSample(0.0, "map", "uav/base_link", np.eye(3))])
+    with pytest.raises(ValueError, match="does not match"):
+        mcap_bytes([GridSample(0.0, "/map", "map", grid, data[:-1])])
+    with pytest.raises(TypeError, match="not a recording sample"):
+        mcap_bytes([("map", 1.0)])
+
+
+def test_recorder_limits_rates_and_skips_unchanged_versions():
+    from app.export import Recorder
+    grid, data = _grid()
+    rec = Recorder(pose_hz=10.0, cloud_hz=1.0, grid_hz=0.5)
+    for k in range(1000):  # 5 s of a 200 Hz tick
+        t = k * 0.005
+        rec.transform(t, "map", "uav/base_link", pose2d(t, 0.0, 0.0, z=1.25))
+        rec.transform(t, "map", "robot_1/base_link", pose2d(0.5, 0.5, 0.0))
+        rec.pose(t, "/uav/pose", "map", pose2d(t, 0.0, 0.0, z=1.25))
+        rec.cloud(t, "/obstacles", "map", np.zeros((5, 3)), version=k // 400)  # changes at 2 s and 4 s
+        rec.grid(t, "/map", "map", grid, data, version=k // 100)
+        if k % 250 == 0:
+            rec.log(t, "info", "mission", f"tick {k}")
+    samples = rec.samples()
+    tf = [s for s in samples if isinstance(s, TransformSample)]
+    assert len([s for s in tf if s.child == "uav/base_link"]) == 50  # 10 Hz per frame for 5 s
+    assert len([s for s in tf if s.child == "robot_1/base_link"]) == 50
+    assert len([s for s in samples if isinstance(s, PoseSample)]) == 50
+    assert [s.t for s in samples if isinstance(s, CloudSample)] == [0.0, 2.0, 4.0]  # new versions only
+    assert [s.t for s in samples if isinstance(s, GridSample)] == [0.0, 2.0, 4.0]  # 0.5 Hz though it changes at 2 Hz
+    assert len([s for s in samples if isinstance(s, LogSample)]) == 4
+    reader = make_reader(io.BytesIO(mcap_bytes(samples)))
+    assert reader.get_summary().statistics.message_count == len(samples)
+
+
+def test_snapshot_recorder_records_frames_clouds_maps_and_new_events_once():
+    from app.export import SnapshotRecorder
+    grid, data = _grid()
+    rec = SnapshotRecorder()
+    events = [{"seq": 0, "t": 0.0, "level": "info", "source": "mission", "message": "survey launched"}]
+    cloud = np.array([[1.5, 2.0, 0.04], [0.7, 0.4, -0.05]])
+    for k in range(30):  # 3 s of snapshots at 10 Hz
+        t = 0.1 * k
+        if k == 12:
+            events.append({"seq": 1, "t": 1.2, "level": "info", "source": "localization", "message": "robot_1 localized"})
+        snap = {"T_map_uav": pose2d(t, 1.0, 0.0, z=1.25), "ugv_truth": {"robot_1": (0.6, 0.5, 1.0)},
+                "ugv_estimate": {"robot_1": (0.61, 0.5, 1.01)} if k >= 12 else {},
+                "ugv_pose_estimate_live": {}, "obstacle_cloud": cloud, "obstacle_version": k // 10,
+                "merged_map": (grid, data) if k >= 20 else None, "map_version": 1}
+        rec.add(t, snap, events[rec.next_event:])
+    samples = rec.samples()
+    children = {s.child for s in samples if isinstance(s, TransformSample)}
+    assert children == {"uav/base_link", "robot_1/ground_truth"}
+    assert [s.message for s in samples if isinstance(s, LogSample)] == ["survey launched", "robot_1 localized"]
+    assert {s.topic for s in samples if isinstance(s, PoseSample)} == {"/robot_1/initial_pose"}
+    assert len([s for s in samples if isinstance(s, CloudSample)]) == 3  # versions 0, 1, 2
+    grids = [s for s in samples if isinstance(s, GridSample)]
+    assert len(grids) == 1 and np.array_equal(grids[0].data, data)
+    reader = make_reader(io.BytesIO(mcap_bytes(samples)))
+    assert reader.get_summary().statistics.message_count == len(samples)

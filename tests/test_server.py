@@ -1,0 +1,298 @@
+"""The web API against a real console (uvicorn on loopback, the real mission and simulator).
+
+Every route; bad input (422 naming key, value and range; 409 on a conflicting launch; 401 off
+loopback without the token); 20 WebSocket clients during a mission; schemathesis over OpenAPI.
+The whole mission through to the merged-map downloads runs once, in tests/test_browser.py.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import threading
+import time
+
+import numpy as np
+import open3d as o3d
+import pytest
+from mcap.reader import make_reader
+from websockets.sync.client import connect
+
+from tests.console_server import FAST, RUNNING, ConsoleServer, wait_for
+
+
+@pytest.fixture(scope="module")
+def console():
+    with ConsoleServer(overrides=FAST) as c:
+        yield c
+
+
+@pytest.fixture()
+def idle(console):
+    """The console with a fresh, idle mission."""
+    r = console.http.post("/api/reset")
+    assert r.status_code == 200, r.text
+    wait_for(lambda: console.status()["phase"] == "idle", timeout_s=30, what="an idle mission")
+    return console
+
+
+def _paths(console) -> set[str]:
+    return set(console.http.get("/openapi.json").json()["paths"])
+
+
+def test_page_health_docs_and_openapi(console):
+    page = console.http.get("/")
+    assert page.status_code == 200 and "text/html" in page.headers["content-type"]
+    assert "Launch survey" in page.text and "/static/app.js" in page.text
+    for asset in ("/static/app.js", "/static/style.css"):
+        assert console.http.get(asset).status_code == 200
+    h = console.http.get("/api/health").json()
+    assert h == {"status": "ok", "phase": h["phase"], "scenario": "full_two_ugvs", "viser_port": None,
+                 "auth_required": False}
+    assert console.http.get("/docs").status_code == 200
+    assert {"/", "/api/health", "/api/status", "/api/scenarios", "/api/scenario", "/api/survey", "/api/explore",
+            "/api/abort", "/api/reset", "/api/speed", "/api/params", "/api/params/schema", "/api/report",
+            "/api/map.pgm", "/api/map.yaml", "/api/obstacles.ply", "/api/record.mcap", "/api/events"} <= _paths(console)
+
+
+def test_status_reports_the_scenario_truth(idle):
+    s = idle.status()
+    assert s["phase"] == "idle" and 0.0 <= s["progress"] <= 1.0
+    assert {"mode", "armed", "landed_state", "battery_pct", "altitude_m", "position", "link_up"} <= set(s["uav"])
+    truth = {u.name: u for u in idle.console.mission.scenario.ugvs}
+    assert {u["name"] for u in s["ugvs"]} == set(truth)
+    for u in s["ugvs"]:
+        assert u["marker_id"] == truth[u["name"]].marker_id
+        assert u["true_pose"] == pytest.approx(list(truth[u["name"]].pose), abs=1e-6)
+        assert u["estimated_pose"] is None
+    assert s["obstacle_count"] == 0
+
+
+def test_scenarios_list_and_load(idle):
+    r = idle.http.get("/api/scenarios").json()
+    assert r["current"] == "full_two_ugvs" and {"full_two_ugvs", "full_three_ugvs_trapped"} <= set(r["available"])
+    try:
+        ok = idle.http.post("/api/scenario", json={"name": "full_three_ugvs_trapped"})
+        assert ok.status_code == 200, ok.text
+        assert idle.http.get("/api/scenarios").json()["current"] == "full_three_ugvs_trapped"
+        assert len(idle.status()["ugvs"]) == 3
+        bad = idle.http.post("/api/scenario", json={"name": "../../etc/passwd"})
+        assert bad.status_code == 422
+        d = bad.json()["detail"]
+        assert d["key"] == "name" and d["value"] == "../../etc/passwd" and "full_two_ugvs" in d["allowed"]
+        assert idle.http.post("/api/scenario", json={}).status_code == 422
+        assert idle.http.get("/api/scenarios").json()["current"] == "full_three_ugvs_trapped"
+    finally:
+        assert idle.http.post("/api/scenario", json={"name": "full_two_ugvs"}).status_code == 200
+
+
+def test_params_patch_is_checked_and_all_or_nothing(idle):
+    http = idle.http
+    before = http.get("/api/params").json()
+    assert before["obstacles"]["plane_threshold_m"] == 0.02 and before["server"]["token"] == ""
+    schema = http.get("/api/params/schema").json()
+    plane = next(p for p in schema["obstacles"] if p["key"] == "plane_threshold_m")
+    assert (plane["min"], plane["max"], plane["unit"]) == (0.002, 0.1, "m")
+
+    ok = http.patch("/api/params", json={"obstacles": {"plane_threshold_m": 0.01}})
+    assert ok.status_code == 200 and ok.json()["obstacles"]["plane_threshold_m"] == 0.01
+    assert http.get("/api/params").json()["obstacles"]["plane_threshold_m"] == 0.01
+    assert idle.console.mission.config.obstacles.plane_threshold_m == 0.01
+
+    # one bad value among good ones: 422 naming key, value and range; nothing changes
+    bad = http.patch("/api/params", json={"obstacles": {"voxel_m": 0.02, "plane_threshold_m": 5.0}})
+    assert bad.status_code == 422
+    d = bad.json()["detail"]
+    assert d["key"] == "obstacles.plane_threshold_m" and d["value"] == 5.0
+    assert "0.002" in d["allowed"] and "0.1" in d["allowed"]
+    after = http.get("/api/params").json()
+    assert after["obstacles"]["voxel_m"] == before["obstacles"]["voxel_m"]
+    assert after["obstacles"]["plane_threshold_m"] == 0.01
+
+    for body, key in (({"obstacles": {"no_such_key": 1}}, "obstacles.no_such_key"),
+                      ({"nosection": {"a": 1}}, "nosection"),
+                      ({"obstacles": {"dbscan_min_points": 2.5}}, "obstacles.dbscan_min_points"),
+                      ({"obstacles": {"mode": "magic"}}, "obstacles.mode"),
+                      ({"server": {"port": 9}}, "server")):
+        r = http.patch("/api/params", json=body)
+        assert r.status_code == 422 and r.json()["detail"]["key"] == key, (body, r.text)
+    assert http.patch("/api/params", json=[1, 2]).status_code == 422
+    assert http.get("/api/params").json() == after
+    assert http.patch("/api/params", json={"obstacles": {"plane_threshold_m": 0.02}}).status_code == 200
+
+
+def test_speed_is_checked(idle):
+    assert idle.http.put("/api/speed", json={"speed": 5}).json() == {"speed": 5.0}
+    assert idle.status()["speed"] == 5.0
+    for bad in (0.0, -1.0, 1000.0):
+        r = idle.http.put("/api/speed", json={"speed": bad})
+        assert r.status_code == 422 and r.json()["detail"]["key"] == "sim.speed", r.text
+    assert idle.http.put("/api/speed", json={"speed": "fast"}).status_code == 422
+    assert idle.status()["speed"] == 5.0
+    assert idle.http.put("/api/speed", json={"speed": 100}).status_code == 200
+
+
+def test_conflicting_launches_are_409_and_abort_reset_recover(idle):
+    http = idle.http
+    assert http.post("/api/explore").status_code == 409  # no map yet
+    assert http.get("/api/map.pgm").status_code == 404
+    assert http.get("/api/map.yaml").status_code == 404
+    r = http.post("/api/survey")
+    assert r.status_code == 200, r.text
+    assert http.post("/api/survey").status_code == 409
+    conflict = http.post("/api/scenario", json={"name": "full_three_ugvs_trapped"})
+    assert conflict.status_code == 409 and "abort" in conflict.json()["detail"]
+    assert http.get("/api/scenarios").json()["current"] == "full_two_ugvs"
+    assert http.post("/api/abort").status_code == 200
+    wait_for(lambda: idle.status()["phase"] in ("aborted", "failed"), timeout_s=30, what="the abort")
+    events = http.get("/api/events").json()
+    assert events and [e["seq"] for e in events] == sorted(e["seq"] for e in events)
+    assert any("abort" in e["message"].lower() for e in events)
+    later = http.get("/api/events", params={"since": events[-1]["seq"]}).json()  # the aborted UAV still reports
+    assert later[0] == events[-1] and [e["seq"] for e in later] == list(range(events[-1]["seq"], later[-1]["seq"] + 1))
+    assert http.get("/api/events", params={"since": -1}).status_code == 422
+    report = http.get("/api/report").json()  # partial: the survey never finished
+    assert {"scenario", "seed", "config", "localization", "obstacles", "exploration", "timing", "success"} <= set(report)
+    assert report["scenario"] == "full_two_ugvs" and report["success"]["all"] is False
+    assert http.post("/api/reset").status_code == 200
+    assert idle.status()["phase"] == "idle"
+
+
+def _check_partial_exports(console, tmp_path) -> None:
+    """An aborted survey still exports its obstacle cloud (Open3D reads it) and its recording (mcap reads it)."""
+    ply = console.http.get("/api/obstacles.ply")
+    assert ply.status_code == 200 and ply.headers["content-disposition"] == 'attachment; filename="obstacles.ply"'
+    (tmp_path / "obstacles.ply").write_bytes(ply.content)
+    pts = np.asarray(o3d.io.read_point_cloud(str(tmp_path / "obstacles.ply")).points)
+    np.testing.assert_allclose(pts, console.console.mission.obstacle_cloud(), atol=1e-6)
+    rec = console.http.get("/api/record.mcap")
+    assert rec.status_code == 200
+    summary = make_reader(io.BytesIO(rec.content)).get_summary()
+    assert "foxglove.Log" in {s.name for s in summary.schemas.values()}
+    assert summary.statistics.message_count > 0
+
+
+def _ws_client(url: str, out: list, stop: threading.Event, errors: list) -> None:
+    try:
+        with connect(url, open_timeout=30) as ws:
+            while not stop.is_set():
+                out.append(json.loads(ws.recv(timeout=10)))
+    except Exception as exc:  # reported by the test
+        if not stop.is_set():
+            errors.append(exc)
+
+
+@pytest.mark.slow
+def test_twenty_websocket_clients_and_status_latency_during_a_survey(idle, tmp_path):
+    url = idle.url.replace("http", "ws") + "/api/events"
+    stop, errors = threading.Event(), []
+    inboxes = [[] for _ in range(20)]
+    threads = [threading.Thread(target=_ws_client, args=(url, box, stop, errors), daemon=True) for box in inboxes]
+    for t in threads:
+        t.start()
+    try:
+        wait_for(lambda: all(box for box in inboxes), timeout_s=30, what="20 WebSocket hellos")
+        assert idle.http.post("/api/survey").status_code == 200
+        wait_for(lambda: (s := idle.status())["phase"] == "survey" and s["uav"]["armed"], timeout_s=60,
+                 what="the UAV to arm for the survey")
+        # the segmentation threshold changes live, for the next frames of this flight
+        r = idle.http.patch("/api/params", json={"obstacles": {"plane_threshold_m": 0.01}})
+        assert r.status_code == 200, r.text
+        assert idle.console.mission.obstacles.params.plane_threshold_m == 0.01
+        latencies = []
+        for _ in range(300):
+            t0 = time.perf_counter()
+            r = idle.http.get("/api/status")
+            latencies.append(time.perf_counter() - t0)
+            assert r.status_code == 200
+            time.sleep(0.01)
+        assert idle.status()["phase"] == "survey", "the survey ended before the measurement did"
+        p99 = float(np.percentile(latencies, 99))
+        print(f"/api/status during a survey with 20 WebSocket clients: median {1000 * np.median(latencies):.1f} ms, "
+              f"p99 {1000 * p99:.1f} ms over {len(latencies)} requests")
+        n_updates = [sum(m["type"] == "update" for m in box) for box in inboxes]
+    finally:
+        idle.http.post("/api/abort")
+        idle.http.patch("/api/params", json={"obstacles": {"plane_threshold_m": 0.02}})
+        stop.set()
+        for t in threads:
+            t.join(timeout=15)
+    assert not errors, errors
+    wait_for(lambda: idle.status()["phase"] not in RUNNING, timeout_s=30, what="the abort")
+    _check_partial_exports(idle, tmp_path)
+    assert all(box[0]["type"] == "hello" for box in inboxes)
+    assert min(n_updates) >= 5, n_updates  # every client kept receiving the live feed
+    phases = {m["status"]["phase"] for box in inboxes for m in box if "status" in m}
+    assert "survey" in phases
+    assert any("survey" in e["message"].lower() for box in inboxes for m in box for e in m.get("events", []))
+    assert p99 < 0.050, f"/api/status p99 {1000 * p99:.1f} ms with 20 WebSocket clients"
+
+
+def _auth_server(**kw) -> ConsoleServer:
+    return ConsoleServer(overrides=FAST, config_host="0.0.0.0", **kw)
+
+
+def test_token_required_off_loopback(monkeypatch):
+    monkeypatch.delenv("UAVEXP_TOKEN", raising=False)
+    with _auth_server(token="s3cret-token") as c:
+        assert c.http.get("/api/health").json()["auth_required"] is True
+        assert c.http.get("/api/status").status_code == 200  # reading stays open
+        for method, path, body in (("post", "/api/survey", None), ("post", "/api/abort", None),
+                                   ("post", "/api/reset", None), ("post", "/api/explore", None),
+                                   ("post", "/api/scenario", {"name": "full_two_ugvs"}),
+                                   ("put", "/api/speed", {"speed": 5}),
+                                   ("patch", "/api/params", {"obstacles": {"plane_threshold_m": 0.01}})):
+            r = c.http.request(method, path, json=body)
+            assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer", (path, r.text)
+            r = c.http.request(method, path, json=body, headers={"Authorization": "Bearer wrong"})
+            assert r.status_code == 401, path
+        assert c.console.mission.config.obstacles.plane_threshold_m == 0.02 and c.status()["phase"] == "idle"
+        ok = c.http.put("/api/speed", json={"speed": 5}, headers={"Authorization": "Bearer s3cret-token"})
+        assert ok.status_code == 200
+
+
+def test_token_from_environment_and_none_configured(monkeypatch):
+    monkeypatch.setenv("UAVEXP_TOKEN", "from-env")
+    with _auth_server() as c:
+        assert c.http.put("/api/speed", json={"speed": 5}).status_code == 401
+        assert c.http.put("/api/speed", json={"speed": 5}, headers={"Authorization": "Bearer from-env"}).status_code == 200
+    monkeypatch.delenv("UAVEXP_TOKEN")
+    with _auth_server() as c:  # off loopback with no token at all: nothing may change it
+        assert c.http.put("/api/speed", json={"speed": 5}, headers={"Authorization": "Bearer anything"}).status_code == 401
+        assert c.http.post("/api/abort").status_code == 401
+
+
+@pytest.mark.slow
+def test_schemathesis_finds_no_server_error():
+    schemathesis = pytest.importorskip("schemathesis")
+    with ConsoleServer(overrides=FAST) as console:  # its own console: generated changes stay in it
+        _fuzz(schemathesis, console)
+
+
+def _fuzz(schemathesis, console: ConsoleServer) -> None:
+    """Every operation with generated inputs: no 5xx, and every response matches its declared schema."""
+    from hypothesis import HealthCheck, given, settings
+    from schemathesis.checks import not_a_server_error, response_schema_conformance
+
+    schema = schemathesis.openapi.from_url(console.url + "/openapi.json")
+    failures, operations, calls = [], 0, []
+    for result in schema.get_all_operations():
+        operation = result.ok()
+        operations += 1
+
+        @settings(max_examples=20, deadline=None, database=None, derandomize=True,
+                  suppress_health_check=list(HealthCheck))
+        @given(case=operation.as_strategy())
+        def run(case):
+            calls.append(case.path)
+            case.call_and_validate(base_url=console.url, checks=[not_a_server_error, response_schema_conformance])
+            if console.status()["phase"] in RUNNING:  # a generated launch must not leave a flight running
+                console.http.post("/api/abort")
+
+        try:
+            run()
+        except (Exception, BaseExceptionGroup) as exc:  # schemathesis reports as an exception group
+            failures.append(f"{operation.label}: {exc!r}")
+    console.http.post("/api/abort")
+    assert operations >= 15 and len(calls) > 5 * operations
+    assert not failures, "\n\n".join(failures[:5])
