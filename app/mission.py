@@ -23,7 +23,8 @@ from app.config import Config
 from app.fleet import Fleet
 from app.sim.engine import Simulation
 from app.sim.px4 import SimulatedPx4
-from app.sim.scenario import UGV_RADIUS_M, Scenario
+from app.sim.scenario import Scenario
+from app.sim.world import UGV_TOP_RADIUS_M
 from app.transport import memory_pipe
 from app.uav_link import UavLink
 from pipeline import obstacles as obst
@@ -144,7 +145,7 @@ class Mission:
     def _ugv_footprints(self) -> list[obst.UgvFootprint]:
         out = []
         for mid, est in self.localizer.results().items():
-            out.append(obst.UgvFootprint(self._ids[mid], est.x, est.y, UGV_RADIUS_M))
+            out.append(obst.UgvFootprint(self._ids[mid], est.x, est.y, UGV_TOP_RADIUS_M))
         return out
 
     def _process_depth(self, frame, now: float) -> None:

@@ -31,6 +31,8 @@ MARKER_SIZE_M = 0.10
 # The board carrying the marker: a 2 cm white margin, so the robot's dark body does not pull
 # corner refinement off the marker's edge.
 BOARD_SIZE_M = MARKER_SIZE_M + 0.04
+# What the UAV sees of a UGV from above: the body, and the board reaching behind it.
+UGV_TOP_RADIUS_M = max(UGV_RADIUS_M, math.hypot(MARKER_OFFSET_M + BOARD_SIZE_M / 2, BOARD_SIZE_M / 2))
 MARKER_PLATE_Z_M = UGV_HEIGHT_M  # marker lies on the top plate
 WHEEL_CLEARANCE_M = 0.01  # obstacles taller than this stop a TurtleBot3 wheel
 WHEEL_Y_M = 0.08  # wheel contact points at (0, +-0.08) in base_link
