@@ -72,6 +72,8 @@ class Mission:
         self._events: list[dict] = []
         self._next_color_s = 0.0
         self._next_depth_s = 0.0
+        self.frames_placed_onboard = 0  # frames captured during a link loss (see _poses_for)
+        self.frames_unplaced = 0
         self._uav_path: list[np.ndarray] = []
         self._next_path_s = 0.0
         self._wall = {"aruco": [0, 0.0], "pointcloud": [0, 0.0]}
@@ -135,12 +137,25 @@ class Mission:
         dets = self.detector.detect(frame.image)
         for mid in dets.duplicate_ids:
             self._event("warning", "localization", f"marker id {mid} seen more than once in one frame: not used")
-        opened = self.localizer.add(dets, stamp_s=frame.stamp_s, now_s=now, poses=self.link.pose_buffer)
+        opened = self.localizer.add(dets, stamp_s=frame.stamp_s, now_s=now, poses=self._poses_for(frame.stamp_s))
         for mid in opened:
             est = self.localizer.result(mid)
             self._event("info", "localization",
                         f"{self._ids[mid]} localized: x={est.x:.3f} m, y={est.y:.3f} m, "
                         f"yaw={math.degrees(est.yaw):.1f} deg from {est.readings} readings")
+
+    def _poses_for(self, stamp_s: float):
+        """The UAV pose history to place a frame captured at `stamp_s` with: the ground link's,
+        unless the frame was captured while the link was down (a gap in that history). Such
+        frames were recorded on the UAV next to its own pose log (the onboard computer runs the
+        camera and hears PX4 directly), so they are placed with that log and none is lost."""
+        buf = self.link.pose_buffer
+        try:
+            buf.at(stamp_s)
+            return buf
+        except LookupError:
+            self.frames_placed_onboard += 1
+            return self.vehicle.estimate_log
 
     def _ugv_footprints(self) -> list[obst.UgvFootprint]:
         out = []
@@ -151,8 +166,9 @@ class Mission:
     def _process_depth(self, frame, now: float) -> None:
         f = obst.DepthFrame(frame.depth, frame.K, frame.T_uav_camera, frame.stamp_s)
         try:
-            self.obstacles.process(f, self.link.pose_buffer, now_s=now, ugvs=self._ugv_footprints())
+            self.obstacles.process(f, self._poses_for(frame.stamp_s), now_s=now, ugvs=self._ugv_footprints())
         except obst.NoPose as exc:
+            self.frames_unplaced += 1
             log.debug("depth frame at %.2f s not placed: %s", frame.stamp_s, exc)
             return
         self._obstacle_version += 1
@@ -364,7 +380,8 @@ class Mission:
                 "planned_duration_s": round(self.plan.duration_s, 2),
                 "flown_length_m": round(float(np.linalg.norm(np.diff(np.array(self._uav_path), axis=0), axis=1).sum())
                                         if len(self._uav_path) > 1 else 0.0, 3),
-                "link_phase": self.link.phase}
+                "link_phase": self.link.phase, "frames_placed_onboard": self.frames_placed_onboard,
+                "frames_unplaced": self.frames_unplaced}
 
     def _report_localization(self) -> dict:
         rows, perr, yerr = [], [], []

@@ -78,3 +78,22 @@ def test_commands_respect_the_phase():
     assert math.isclose(st["sim_time_s"], 15.0, abs_tol=0.02)
     m.abort()
     assert m.phase == "aborted"
+
+
+@pytest.mark.slow
+def test_link_cut_mid_survey_loses_no_recorded_frame():
+    s = load_scenario("localization_single")
+    m = Mission(_config(s, "mission.explore=false"), s)
+    m.launch_survey()
+    while m.t < 20.0:
+        m.step()
+    lane = m.link.lane
+    m.link.end.impairment.cut_until(25.0)  # both directions dropped for 5 s
+    while m.phase == "survey" and m.t < 300:
+        m.step()
+    kinds = [e.get("type") for e in m.link.events]
+    assert "link_lost" in kinds and "link_restored" in kinds
+    assert lane >= 0 and m.phase == "map_initialised", m.last_error
+    r = m.report()
+    assert r["survey"]["frames_placed_onboard"] > 0 and r["survey"]["frames_unplaced"] == 0
+    assert r["localization"]["ugvs"][0]["position_error_m"] < 0.015
