@@ -18,6 +18,7 @@ import math
 import threading
 import time
 import numpy as np
+import open3d as o3d
 
 from app.config import Config
 from app.fleet import Fleet
@@ -53,6 +54,8 @@ class Mission:
         self.config = config
         self.scenario = scenario
         self.seed = scenario.seed if seed is None else int(seed)
+        # Open3D's RANSAC draws from one process-wide generator: seed it so a run repeats
+        o3d.utility.random.seed(self.seed)
         self.sim = Simulation(config, scenario, seed=self.seed)
         self.world = self.sim.world
         self.color, self.depth = self.sim.color_camera, self.sim.depth_camera
@@ -74,6 +77,8 @@ class Mission:
         self._next_depth_s = 0.0
         self.frames_placed_onboard = 0  # frames captured during a link loss (see _poses_for)
         self.frames_unplaced = 0
+        self.last_segmentation = None
+        self.segmented_points = 0  # obstacle points over every processed depth frame
         self._uav_path: list[np.ndarray] = []
         self._next_path_s = 0.0
         self._wall = {"aruco": [0, 0.0], "pointcloud": [0, 0.0]}
@@ -166,11 +171,13 @@ class Mission:
     def _process_depth(self, frame, now: float) -> None:
         f = obst.DepthFrame(frame.depth, frame.K, frame.T_uav_camera, frame.stamp_s)
         try:
-            self.obstacles.process(f, self._poses_for(frame.stamp_s), now_s=now, ugvs=self._ugv_footprints())
+            result = self.obstacles.process(f, self._poses_for(frame.stamp_s), now_s=now, ugvs=self._ugv_footprints())
         except obst.NoPose as exc:
             self.frames_unplaced += 1
             log.debug("depth frame at %.2f s not placed: %s", frame.stamp_s, exc)
             return
+        self.last_segmentation = result  # the current frame's obstacle points (the console's raw cloud)
+        self.segmented_points += len(result.points)
         self._obstacle_version += 1
 
     # --- commands -----------------------------------------------------------------------------
@@ -336,7 +343,7 @@ class Mission:
                     "paths": {} if self.fleet is None else {n: a.path_xy for n, a in self.fleet.agents.items()},
                     "ugv_pose_estimate_live": {} if self.fleet is None else
                     {n: a.pose() for n, a in self.fleet.agents.items()},
-                    "raw_cloud": None}
+                    "raw_cloud": None if self.last_segmentation is None else self.last_segmentation.points}
 
     def merged_map(self):
         """(GridMap, int8 data) of the merged map in nav_msgs conventions, or None before exploration."""

@@ -97,3 +97,22 @@ def test_link_cut_mid_survey_loses_no_recorded_frame():
     r = m.report()
     assert r["survey"]["frames_placed_onboard"] > 0 and r["survey"]["frames_unplaced"] == 0
     assert r["localization"]["ugvs"][0]["position_error_m"] < 0.015
+
+
+@pytest.mark.slow
+def test_a_lower_plane_threshold_mid_survey_segments_more_of_the_next_frames():
+    s = load_scenario("twenty_boxes")
+    a, b = (Mission(_config(s, "mission.explore=false"), s, seed=2) for _ in range(2))
+    for m in (a, b):
+        m.launch_survey()
+        while m.t < 40.0:
+            m.step()
+    # same frames, same parameters so far (Open3D's RANSAC shares one generator between the two)
+    assert abs(a.segmented_points - b.segmented_points) <= 0.01 * a.segmented_points
+    before_a, before_b = a.segmented_points, b.segmented_points
+    b.set_params({"obstacles": {"plane_threshold_m": 0.01}})  # what PATCH /api/params and the slider call
+    for m in (a, b):
+        while m.t < 60.0:
+            m.step()
+    assert b.config.obstacles.plane_threshold_m == 0.01 and a.config.obstacles.plane_threshold_m == 0.02
+    assert b.segmented_points - before_b > 1.08 * (a.segmented_points - before_a) > 0
