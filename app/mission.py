@@ -39,7 +39,7 @@ from pipeline.survey import CameraFov, plan_survey
 log = logging.getLogger(__name__)
 
 PHASES = ("idle", "survey", "map_initialised", "exploration", "done", "aborted", "failed")
-LIVE_SECTIONS = ("obstacles", "localization", "costmap", "exploration")
+LIVE_SECTIONS = ("obstacles", "costmap", "planning", "exploration")  # applied to the running mission
 
 
 class MissionConflict(RuntimeError):
@@ -264,6 +264,8 @@ class Mission:
             new = self.config.with_changes(changes)
             if "obstacles" in changes:
                 self.obstacles.set_params(changes["obstacles"])
+            if self.fleet is not None:
+                self.fleet.set_config(new)
             self.config = new
             self._event("info", "params", f"parameters changed: {changes}")
             return new

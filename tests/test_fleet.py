@@ -1,0 +1,157 @@
+"""The UGV fleet in the simulator: exploration that ends, safe with the UAV layer, unsafe without
+it (the control), the boxed-in UGV, and the random arena generator."""
+
+import math
+
+import numpy as np
+import pytest
+
+from app.config import Config
+from app.fleet import Fleet, explore_from_truth
+from app.sim.arenas import random_arena, truth_obstacle_cloud
+from app.sim.engine import Simulation
+from app.sim.scenario import UGV_RADIUS_M, load_scenario, parse_scenario
+from app.sim.world import _rect_dist
+from pipeline.frames import pose2d
+from pipeline.planning import NoPath
+
+CONFIG = Config()
+
+
+def doorway_arena():
+    """Two 3 x 3 m rooms joined by a 1 m doorway with an 8 cm box in its middle (40 cm passages
+    on both sides), a hole in the far room: the robots start in the near room."""
+    return parse_scenario({
+        "scenario": {"name": "doorway", "seed": 3},
+        "arena": {"size": [6.0, 3.0], "walls": [[[3.0, 0.0], [3.0, 1.0]], [[3.0, 2.0], [3.0, 3.0]]]},
+        "ugv": [{"name": "robot_1", "marker_id": 41, "pose": [1.0, 1.5, 0.0]},
+                {"name": "robot_2", "marker_id": 5, "pose": [0.8, 0.6, 178.0]}],
+        "obstacle": [{"kind": "box", "center": [3.0, 1.5], "size": [0.16, 0.2, 0.08]},
+                     {"kind": "hole", "center": [4.6, 1.4], "size": [0.3, 0.3, 0.1]}]})
+
+
+class Clearance:
+    """on_step hook: the smallest distance of each true footprint centre to every obstacle and
+    hole footprint, over the whole run."""
+
+    def __init__(self, scenario):
+        self.scenario = scenario
+        self.min = {u.name: math.inf for u in scenario.ugvs}
+
+    def __call__(self, sim, fleet):
+        for name, (x, y, _) in sim.world.ugv_poses.items():
+            for o in self.scenario.obstacles:
+                self.min[name] = min(self.min[name], float(_rect_dist(np.array([[x, y]]), o)[0]))
+
+
+def test_random_arena_is_seeded_valid_and_makes_robots_travel():
+    a, b = random_arena(11), random_arena(11)
+    assert a == b and random_arena(12) != a
+    for seed in range(6):
+        s = random_arena(seed)
+        assert 2 <= len(s.ugvs) <= 3
+        assert len({u.marker_id for u in s.ugvs}) == len(s.ugvs)
+        assert any(abs(abs(u.pose[2]) - 180.0) <= 10.0 for u in s.ugvs)  # a yaw near +-180 deg
+        assert len(s.arena.walls) >= 4 and max(s.arena.size) > 2 * 3.5  # rooms beyond LiDAR range
+        assert s.obstacles
+        for o in s.obstacles:
+            assert (-0.20 <= o.height <= -0.05) if o.kind == "hole" else (0.03 <= o.height <= 0.15)
+    s = random_arena(4, size=(6.0, 4.0), n_ugvs=1, holes=False)
+    assert len(s.ugvs) == 1 and all(o.kind != "hole" for o in s.obstacles)
+    with pytest.raises(ValueError, match="size"):
+        random_arena(0, size=(1.0, 5.0))
+
+
+def test_truth_obstacle_cloud_covers_footprints_at_their_height():
+    s = doorway_arena()
+    cloud = truth_obstacle_cloud(s)
+    box, hole = s.obstacles
+    on_box = np.array([_rect_dist(cloud[i:i + 1, :2], box)[0] < 1e-9 for i in range(len(cloud))])
+    assert on_box.any() and np.allclose(cloud[on_box, 2], 0.08)
+    assert np.allclose(cloud[~on_box, 2], -0.1)
+    for o in s.obstacles:  # the samples reach the edges of each footprint
+        mine = cloud[np.isclose(cloud[:, 2], o.height)]
+        assert np.allclose(mine[:, :2].min(axis=0), np.array(o.center) - np.array(o.size[:2]) / 2)
+        assert np.allclose(mine[:, :2].max(axis=0), np.array(o.center) + np.array(o.size[:2]) / 2)
+
+
+@pytest.mark.slow
+def test_exploration_with_the_uav_layer_is_complete_and_safe():
+    s = doorway_arena()
+    clearance = Clearance(s)
+    report, fleet = explore_from_truth(CONFIG, s, uav_obstacles=truth_obstacle_cloud(s), max_time_s=300,
+                                       on_step=clearance)
+    assert report["done"] and report["coverage"] >= 0.95 and report["map_iou"] >= 0.90
+    assert report["collisions"] == 0 and report["hole_falls"] == 0
+    assert min(clearance.min.values()) >= UGV_RADIUS_M  # no footprint ever touched the box or the hole
+    assert fleet.sim.truth()["robot_1"]["pose"][0] > 3.0 or fleet.sim.truth()["robot_2"]["pose"][0] > 3.0 \
+        or report["path_length_m"] > 3.0  # someone went through the doorway
+
+
+@pytest.mark.slow
+def test_without_the_uav_layer_a_robot_hits_what_its_lidar_cannot_see():
+    report, _ = explore_from_truth(CONFIG, doorway_arena(), uav_obstacles=None, max_time_s=300)
+    assert report["collisions"] + report["hole_falls"] > 0
+
+
+@pytest.mark.slow
+def test_random_arena_exploration_terminates_safely():
+    s = random_arena(1, size=(7.0, 5.0), n_ugvs=2)
+    report, fleet = explore_from_truth(CONFIG, s, uav_obstacles=truth_obstacle_cloud(s), max_time_s=400)
+    assert report["done"] and fleet.sim.t_s < 400
+    assert report["coverage"] >= 0.95
+    assert report["collisions"] == 0 and report["hole_falls"] == 0
+
+
+def _trapped_fleet(uav: bool):
+    s = load_scenario("full_three_ugvs_trapped")
+    sim = Simulation(CONFIG, s)
+    for camera in ("color", "depth"):
+        sim.enable(camera, False)
+    T = {u.name: pose2d(u.pose[0], u.pose[1], math.radians(u.pose[2])) for u in s.ugvs}
+    fleet = Fleet(CONFIG, sim, T, uav_obstacles=truth_obstacle_cloud(s) if uav else None, area=s.arena.size)
+    return s, sim, fleet
+
+
+def _run(sim, fleet, seconds, hook=None):
+    T_uav = pose2d(0.2, 0.2, 0.0)
+    end = sim.t_s + seconds
+    while sim.t_s < end and not fleet.done:
+        out = sim.step(T_uav, color=False, depth=False)
+        fleet.on_sensors(out.scans, out.odometry)
+        fleet.step(out.t_s)
+        if hook:
+            hook(sim, fleet)
+
+
+def test_the_boxed_in_ugv_never_enters_the_obstacles():
+    s, sim, fleet = _trapped_fleet(uav=True)
+    clearance = Clearance(s)
+    _run(sim, fleet, 60.0, clearance)
+    assert fleet.done and sim.truth()["robot_3"]["collisions"] == 0
+    assert clearance.min["robot_3"] >= UGV_RADIUS_M
+    # Even sent out of its pocket on purpose, it finds no path: the UAV's low walls close it.
+    with pytest.raises(NoPath):
+        fleet.send("robot_3", (2.0, 1.0))
+    # The control: without the UAV layer the same order drives it into the low wall.
+    s, sim, fleet = _trapped_fleet(uav=False)
+    _run(sim, fleet, 1.0)
+    fleet.send("robot_3", (2.0, 1.0))
+    assert not fleet.done
+    _run(sim, fleet, 30.0)
+    assert sim.truth()["robot_3"]["collisions"] > 0
+
+
+def test_robots_that_cannot_take_part_leave_the_assignment_and_exploration_ends():
+    s, sim, fleet = _trapped_fleet(uav=True)
+    _run(sim, fleet, 0.5)
+    sim.ugvs["robot_2"].stuck = True  # as after a hole fall
+    fleet.done = False
+    fleet.agents["robot_1"].failed_goals = 3  # gave up three goals without progress
+    fleet.step(sim.t_s + 0.01)
+    assert not fleet.agents["robot_2"].active and not fleet.agents["robot_1"].active
+    assert any("robot_2: out of the exploration" in m for _, m in fleet.events)
+    assert fleet.report(1.0)["out_of_service"] == ["robot_1", "robot_2"]
+    fleet.agents["robot_3"].active = False
+    fleet.step(sim.t_s + 0.02)
+    assert fleet.done and "no robot left" in fleet.events[-1][1]
