@@ -38,7 +38,6 @@ from pipeline.survey import CameraFov, plan_survey
 
 log = logging.getLogger(__name__)
 
-PHASES = ("idle", "survey", "map_initialised", "exploration", "done", "aborted", "failed")
 LIVE_SECTIONS = ("obstacles", "costmap", "planning", "exploration")  # applied to the running mission
 
 

@@ -377,7 +377,7 @@ class ColorCamera(_Camera):
         Every pixel of the window is ray cast, so occlusion is exact: only pixels whose ray hits
         the marker, or its robot's board top, show the texture or the white quiet zone.
         """
-        half_m, half_b = MARKER_SIZE_M / 2, BOARD_SIZE_M / 2
+        half_b = BOARD_SIZE_M / 2
         board = np.array([[-half_b, -half_b, 0], [half_b, -half_b, 0], [half_b, half_b, 0], [-half_b, half_b, 0]])
         T_map_marker = self.world.T_map_marker(name)
         uv, zb = self.rays.project(T_cam_map @ T_map_marker, board)
