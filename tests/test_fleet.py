@@ -11,7 +11,6 @@ from app.fleet import Fleet, explore_from_truth
 from app.sim.arenas import random_arena, truth_obstacle_cloud
 from app.sim.engine import Simulation
 from app.sim.scenario import UGV_RADIUS_M, load_scenario, parse_scenario
-from app.sim.world import _rect_dist
 from pipeline.frames import pose2d
 from pipeline.planning import NoPath
 
@@ -41,7 +40,7 @@ class Clearance:
     def __call__(self, sim, fleet):
         for name, (x, y, _) in sim.world.ugv_poses.items():
             for o in self.scenario.obstacles:
-                self.min[name] = min(self.min[name], float(_rect_dist(np.array([[x, y]]), o)[0]))
+                self.min[name] = min(self.min[name], float(o.distance(np.array([[x, y]]))[0]))
 
 
 def test_random_arena_is_seeded_valid_and_makes_robots_travel():
@@ -66,7 +65,7 @@ def test_truth_obstacle_cloud_covers_footprints_at_their_height():
     s = doorway_arena()
     cloud = truth_obstacle_cloud(s)
     box, hole = s.obstacles
-    on_box = np.array([_rect_dist(cloud[i:i + 1, :2], box)[0] < 1e-9 for i in range(len(cloud))])
+    on_box = np.array([box.distance(cloud[i:i + 1, :2])[0] < 1e-9 for i in range(len(cloud))])
     assert on_box.any() and np.allclose(cloud[on_box, 2], 0.08)
     assert np.allclose(cloud[~on_box, 2], -0.1)
     for o in s.obstacles:  # the samples reach the edges of each footprint

@@ -23,8 +23,7 @@ import math
 import numpy as np
 from scipy import ndimage
 
-from app.sim.scenario import UGV_RADIUS_M, ObstacleSpec, Scenario, parse_scenario
-from app.sim.world import _in_rect, _rect_dist, _seg_dist  # the World's own footprint geometry
+from app.sim.scenario import UGV_RADIUS_M, ObstacleSpec, Scenario, parse_scenario, segment_distance
 from pipeline.frames import GridMap
 
 ROOM_M = 3.0  # nominal room side [m]
@@ -214,10 +213,10 @@ def _min_wall_dist(o: ObstacleSpec, walls, *, within: float) -> float:
     centre = np.array([o.center])
     best = math.inf
     for p, q in walls:
-        if _seg_dist(centre, p, q)[0] > reach:
+        if segment_distance(centre, p, q)[0] > reach:
             continue
         pts = np.linspace(p, q, max(2, int(math.dist(p, q) / 0.02) + 1))
-        best = min(best, float(_rect_dist(pts, o).min()))
+        best = min(best, float(o.distance(pts).min()))
     return best
 
 
@@ -234,7 +233,7 @@ class _ConfigSpace:
         occ = np.zeros(len(c), bool)
         perimeter = [((0, 0), (size[0], 0)), ((size[0], 0), size), (size, (0, size[1])), ((0, size[1]), (0, 0))]
         for p, q in perimeter + list(walls):
-            occ |= _seg_dist(c, p, q) <= self.GROW_M
+            occ |= segment_distance(c, p, q) <= self.GROW_M
         self.blocked = occ.reshape(self.grid.shape)
         col = np.clip(np.searchsorted(xs, self.centres[..., 0]) - 1, 0, len(xs) - 2)
         row = np.clip(np.searchsorted(ys, self.centres[..., 1]) - 1, 0, len(ys) - 2)
@@ -249,7 +248,7 @@ class _ConfigSpace:
         h, w = self.grid.shape
         rs, cs = slice(max(lo[0], 0), min(hi[0] + 1, h)), slice(max(lo[1], 0), min(hi[1] + 1, w))
         win = self.centres[rs, cs]
-        return rs, cs, _in_rect(win.reshape(-1, 2), o, self.GROW_M).reshape(win.shape[:2])
+        return rs, cs, o.contains(win.reshape(-1, 2), self.GROW_M).reshape(win.shape[:2])
 
     def add(self, o: ObstacleSpec) -> None:
         rs, cs, inside = self._footprint(o)

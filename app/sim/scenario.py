@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 UGV_RADIUS_M = 0.105  # TurtleBot3 Burger footprint radius
 UGV_HEIGHT_M = 0.192
@@ -52,6 +54,27 @@ class ObstacleSpec:
     @property
     def height(self) -> float:
         return -self.size[2] if self.kind == "hole" else self.size[2]
+
+    def _local(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+        c, s = math.cos(math.radians(self.yaw_deg)), math.sin(math.radians(self.yaw_deg))
+        dx, dy = xy[:, 0] - self.center[0], xy[:, 1] - self.center[1]
+        return c * dx + s * dy, -s * dx + c * dy
+
+    def contains(self, xy: np.ndarray, grow: float = 0.0) -> np.ndarray:
+        """(N,) whether points (N, 2) lie inside the footprint (rectangle, or disc for a
+        cylinder) grown by `grow` [m]."""
+        lx, ly = self._local(xy)
+        if self.kind == "cylinder":
+            return np.hypot(lx, ly) <= self.size[0] / 2 + grow
+        return (np.abs(lx) <= self.size[0] / 2 + grow) & (np.abs(ly) <= self.size[1] / 2 + grow)
+
+    def distance(self, xy: np.ndarray) -> np.ndarray:
+        """(N,) planar distance [m] from points (N, 2) to the footprint (0 inside)."""
+        lx, ly = self._local(xy)
+        if self.kind == "cylinder":
+            return np.maximum(np.hypot(lx, ly) - self.size[0] / 2, 0.0)
+        return np.hypot(np.maximum(np.abs(lx) - self.size[0] / 2, 0), np.maximum(np.abs(ly) - self.size[1] / 2, 0))
 
     def footprint(self, grow: float = 0.0) -> "list[tuple[float, float]]":
         """Corners of the (rotated) bounding rectangle in map, grown by `grow` metres."""
@@ -208,25 +231,17 @@ def _inside(pt: tuple[float, float], size: tuple[float, float], margin: float) -
     return margin <= pt[0] <= size[0] - margin and margin <= pt[1] <= size[1] - margin
 
 
-def _seg_dist(p, a, b) -> float:
-    ax, ay = a
-    dx, dy = b[0] - ax, b[1] - ay
-    t = max(0.0, min(1.0, ((p[0] - ax) * dx + (p[1] - ay) * dy) / (dx * dx + dy * dy)))
-    return math.dist(p, (ax + t * dx, ay + t * dy))
+def segment_distance(xy: np.ndarray, a, b) -> np.ndarray:
+    """(N,) distance [m] from points (N, 2) to the segment a-b."""
+    xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    d = b - a
+    t = np.clip(((xy - a) @ d) / (d @ d), 0.0, 1.0)
+    return np.linalg.norm(xy - (a + t[:, None] * d), axis=1)
 
 
 def _obstacle_radius(o: ObstacleSpec) -> float:
     return 0.5 * math.hypot(o.size[0], o.size[1])
-
-
-def _rect_dist(p, o: ObstacleSpec) -> float:
-    """Distance from point p to obstacle o's rotated footprint rectangle (0 inside)."""
-    c, s = math.cos(math.radians(o.yaw_deg)), math.sin(math.radians(o.yaw_deg))
-    dx, dy = p[0] - o.center[0], p[1] - o.center[1]
-    lx, ly = c * dx + s * dy, -s * dx + c * dy
-    ex = max(abs(lx) - o.size[0] / 2, 0.0)
-    ey = max(abs(ly) - o.size[1] / 2, 0.0)
-    return math.hypot(ex, ey)
 
 
 def _check_layout(s: Scenario) -> None:
@@ -247,10 +262,10 @@ def _check_layout(s: Scenario) -> None:
             raise ScenarioError(f"ugv[{i}].pose = {list(u.pose)}: {u.name} is outside the arena {list(size)} "
                                 f"(its {UGV_RADIUS_M} m footprint must fit inside)")
         for j, w in enumerate(s.arena.walls):
-            if _seg_dist(xy, *w) < UGV_RADIUS_M:
+            if segment_distance(xy, *w)[0] < UGV_RADIUS_M:
                 raise ScenarioError(f"ugv[{i}].pose = {list(u.pose)}: {u.name} overlaps arena.walls[{j}]")
         for j, o in enumerate(s.obstacles):
-            if _rect_dist(xy, o) < UGV_RADIUS_M:
+            if o.distance(xy)[0] < UGV_RADIUS_M:
                 raise ScenarioError(f"ugv[{i}].pose = {list(u.pose)}: {u.name} is inside or on obstacle[{j}] ({o.kind})")
         for j, v in enumerate(s.ugvs[:i]):
             if math.dist(xy, v.pose[:2]) < 2 * UGV_RADIUS_M:
@@ -261,9 +276,8 @@ def _check_layout(s: Scenario) -> None:
         for j, p in enumerate(s.obstacles[:i]):
             # conservative overlap test on the bounding circles, refined by the rectangles' corners
             if math.dist(o.center, p.center) < _obstacle_radius(o) + _obstacle_radius(p) and (
-                    any(_rect_dist(c, p) == 0.0 for c in o.footprint())
-                    or any(_rect_dist(c, o) == 0.0 for c in p.footprint())
-                    or _rect_dist(o.center, p) == 0.0):
+                    p.contains(o.footprint()).any() or o.contains(p.footprint()).any()
+                    or p.contains(o.center)[0]):
                 raise ScenarioError(f"obstacle[{i}] overlaps obstacle[{j}]")
 
 

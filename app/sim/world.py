@@ -17,7 +17,8 @@ import numpy as np
 import open3d as o3d
 from scipy import ndimage
 
-from app.sim.scenario import MARKER_OFFSET_M, UGV_HEIGHT_M, UGV_RADIUS_M, ObstacleSpec, Scenario
+from app.sim.scenario import (MARKER_OFFSET_M, UGV_HEIGHT_M, UGV_RADIUS_M, ObstacleSpec, Scenario,
+                              segment_distance)
 from pipeline.frames import GridMap, pose2d
 
 log = logging.getLogger(__name__)
@@ -153,7 +154,7 @@ class World:
         out = np.full(len(xy), -1, dtype=np.int64)
         for i, o in enumerate(self.scenario.obstacles):
             if o.kind == "hole":
-                out[_in_rect(xy, o, grow) & (out < 0)] = i
+                out[o.contains(xy, grow) & (out < 0)] = i
         return out
 
     def floor_height(self, xy: np.ndarray) -> np.ndarray:
@@ -330,9 +331,9 @@ class World:
         occupied = np.zeros(len(c), bool)
         half = WALL_THICKNESS_M / 2 + resolution / 2
         for p, q in self._all_walls():
-            occupied |= _seg_dist(c, p, q) <= half
+            occupied |= segment_distance(c, p, q) <= half
         for o in self.scenario.obstacles:
-            occupied |= _in_rect(c, o, resolution / 2)
+            occupied |= o.contains(c, resolution / 2)
         occupied = occupied.reshape(grid.shape)
         labels, _ = ndimage.label(~occupied)
         starts = grid.world_to_cell(np.array([u.pose[:2] for u in self.scenario.ugvs]))
@@ -395,31 +396,3 @@ def _lut(ids: dict[int, int]) -> np.ndarray:
     for g, s in ids.items():
         lut[g] = s
     return lut
-
-
-def _local(xy: np.ndarray, o: ObstacleSpec) -> tuple[np.ndarray, np.ndarray]:
-    c, s = math.cos(math.radians(o.yaw_deg)), math.sin(math.radians(o.yaw_deg))
-    dx, dy = xy[:, 0] - o.center[0], xy[:, 1] - o.center[1]
-    return c * dx + s * dy, -s * dx + c * dy
-
-
-def _in_rect(xy: np.ndarray, o: ObstacleSpec, grow: float = 0.0) -> np.ndarray:
-    """Points inside the obstacle's footprint (rectangle, or disc for a cylinder) grown by `grow`."""
-    lx, ly = _local(xy, o)
-    if o.kind == "cylinder":
-        return np.hypot(lx, ly) <= o.size[0] / 2 + grow
-    return (np.abs(lx) <= o.size[0] / 2 + grow) & (np.abs(ly) <= o.size[1] / 2 + grow)
-
-
-def _rect_dist(xy: np.ndarray, o: ObstacleSpec) -> np.ndarray:
-    lx, ly = _local(xy, o)
-    if o.kind == "cylinder":
-        return np.maximum(np.hypot(lx, ly) - o.size[0] / 2, 0.0)
-    return np.hypot(np.maximum(np.abs(lx) - o.size[0] / 2, 0), np.maximum(np.abs(ly) - o.size[1] / 2, 0))
-
-
-def _seg_dist(xy: np.ndarray, a, b) -> np.ndarray:
-    a, b = np.asarray(a, float), np.asarray(b, float)
-    d = b - a
-    t = np.clip(((xy - a) @ d) / (d @ d), 0.0, 1.0)
-    return np.linalg.norm(xy - (a + t[:, None] * d), axis=1)
