@@ -8,7 +8,7 @@ import logging
 import sys
 
 from app.config import load_config, render_toml
-from app.mission import scenario_overrides
+from app.mission.mission import scenario_overrides
 from app.sim.scenario import ScenarioError, load_scenario
 from pipeline.params import ParamError
 
@@ -37,7 +37,7 @@ def main(argv: list[str] | None = None) -> int:
     _common(cfg)
 
     if argv[:1] == ["vehicle"]:  # the vehicle parses its own options
-        from app.vehicle import main as vehicle_main
+        from app.sim.vehicle import main as vehicle_main
         return vehicle_main(argv[1:])
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
@@ -52,9 +52,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     if args.command == "serve":
-        from app.server import serve as run_server
+        from app.web.server import serve as run_server
         return run_server(config, scenario)
-    from app.mission import run_headless
+    from app.mission.mission import run_headless
     report = run_headless(config, scenario, seed=args.seed, overrides=args.overrides)
     text = json.dumps(report, indent=2)
     if args.report:

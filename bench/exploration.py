@@ -5,7 +5,7 @@ Two parts:
 1. Exploration alone on the built-in full scenarios and on random seeded arenas
    (app/sim/arenas.py, 8 x 6 m, rooms and doorways, short obstacles and holes where the robots
    drive): the fleet starts from the TRUE initial poses and its UAV layer is a cloud sampled over
-   the TRUE obstacle footprints (app.fleet.explore_from_truth), no survey (a survey costs minutes
+   the TRUE obstacle footprints (app.mission.fleet.explore_from_truth), no survey (a survey costs minutes
    of wall time per run). Three configurations per arena: K-means with the UAV layer, K-means
    without it (the control), nearest frontier with the UAV layer (the baseline).
 2. Whole missions (`run_headless`: survey, localization, obstacle detection, exploration; the
@@ -36,8 +36,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from app.config import Config, load_config  # noqa: E402
-from app.fleet import explore_from_truth  # noqa: E402
-from app.mission import run_headless, scenario_overrides  # noqa: E402
+from app.mission.fleet import explore_from_truth  # noqa: E402
+from app.mission.mission import run_headless, scenario_overrides  # noqa: E402
 from app.sim.arenas import random_arena, truth_obstacle_cloud  # noqa: E402
 from app.sim.scenario import load_scenario  # noqa: E402
 

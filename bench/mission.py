@@ -20,11 +20,11 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from app.config import load_config  # noqa: E402
-from app.mission import run_headless, scenario_overrides  # noqa: E402
+from app.mission.mission import run_headless, scenario_overrides  # noqa: E402
 from app.sim.px4 import SimulatedPx4  # noqa: E402
 from app.sim.scenario import builtin_scenarios, load_scenario  # noqa: E402
-from app.transport import memory_pipe  # noqa: E402
-from app.uav_link import UavLink, run_lockstep  # noqa: E402
+from app.mavlink.transport import memory_pipe  # noqa: E402
+from app.mavlink.link import UavLink, run_lockstep  # noqa: E402
 from pipeline.survey import CameraFov, plan_survey  # noqa: E402
 
 

@@ -1,4 +1,4 @@
-"""A real console for the API and browser tests: uvicorn serving `app.server.create_app` on a free loopback port."""
+"""A real console for the API and browser tests: uvicorn serving `app.web.server.create_app` on a free loopback port."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import httpx
 import uvicorn
 
 from app.config import load_config
-from app.server import create_app
+from app.web.server import create_app
 from app.sim.scenario import load_scenario
 
 

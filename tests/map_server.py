@@ -1,4 +1,4 @@
-"""map_server's loading rules (trinary mode), to check the map exports independently of app/export.py."""
+"""map_server's loading rules (trinary mode), to check the map exports independently of app/export."""
 
 import json
 

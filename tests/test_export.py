@@ -10,7 +10,7 @@ import open3d as o3d
 import pytest
 from mcap.reader import make_reader
 
-from app.export import (CloudSample, GridSample, LogSample, PoseSample, TransformSample, cloud_ply, map_pgm,
+from app.export.recording import (CloudSample, GridSample, LogSample, PoseSample, TransformSample, cloud_ply, map_pgm,
                         map_yaml, mcap_bytes)
 from pipeline.frames import GridMap, pose2d
 from tests.map_server import map_server_load, read_pgm
@@ -155,7 +155,7 @@ def test_mcap_rejects_bad_samples():
 
 
 def test_recorder_limits_rates_and_skips_unchanged_versions():
-    from app.export import Recorder
+    from app.export.recording import Recorder
     grid, data = _grid()
     rec = Recorder(pose_hz=10.0, cloud_hz=1.0, grid_hz=0.5)
     for k in range(1000):  # 5 s of a 200 Hz tick
@@ -180,7 +180,7 @@ def test_recorder_limits_rates_and_skips_unchanged_versions():
 
 
 def test_snapshot_recorder_records_frames_clouds_maps_and_new_events_once():
-    from app.export import SnapshotRecorder
+    from app.export.recording import SnapshotRecorder
     grid, data = _grid()
     rec = SnapshotRecorder()
     events = [{"seq": 0, "t": 0.0, "level": "info", "source": "mission", "message": "survey launched"}]

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from app.config import Config
-from app.fleet import Fleet, explore_from_truth
+from app.mission.fleet import Fleet, explore_from_truth
 from app.sim.arenas import random_arena, truth_obstacle_cloud
 from app.sim.engine import Simulation
 from app.sim.scenario import UGV_RADIUS_M, load_scenario, parse_scenario

@@ -9,7 +9,7 @@ import sys
 import pytest
 
 from app.config import load_config
-from app.mission import Mission, MissionConflict, run_headless, scenario_overrides
+from app.mission.mission import Mission, MissionConflict, run_headless, scenario_overrides
 from app.sim.scenario import load_scenario
 
 REPORT_KEYS = {"scenario", "seed", "config", "localization", "obstacles", "exploration", "timing", "success"}

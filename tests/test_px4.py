@@ -15,8 +15,8 @@ import pytest
 from app.config import load_config
 from app.sim.px4 import SimulatedPx4
 from app.sim.scenario import load_scenario
-from app.transport import mavlink2 as mav, memory_pipe
-from app.uav_link import attitude_ned_to_enu, enu_to_ned, ned_to_enu, px4_custom_mode, px4_mode_name
+from app.mavlink.transport import mavlink2 as mav, memory_pipe
+from app.mavlink.px4 import attitude_ned_to_enu, enu_to_ned, ned_to_enu, px4_custom_mode, px4_mode_name
 
 DT = 0.01
 OFFBOARD = px4_custom_mode("OFFBOARD")

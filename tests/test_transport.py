@@ -6,7 +6,7 @@ import time
 
 import pytest
 
-from app.transport import Impairment, mavlink2 as mav, memory_pipe, udp_endpoint, udp_pair
+from app.mavlink.transport import Impairment, mavlink2 as mav, memory_pipe, udp_endpoint, udp_pair
 
 
 def _heartbeats(end, n):

@@ -12,10 +12,10 @@ from scipy.spatial.transform import Rotation
 from app.config import load_config
 from app.sim.px4 import SimulatedPx4
 from app.sim.scenario import load_scenario, parse_scenario
-from app.transport import memory_pipe, mavlink2 as mav, udp_endpoint, udp_pair
-from app.uav_link import (RealtimeRunner, UavLink, attitude_enu_to_ned, attitude_ned_to_enu, enu_to_ned,
-                          ned_to_enu, px4_custom_mode, px4_mode_name, run_lockstep, yaw_enu_to_ned,
-                          yaw_ned_to_enu)
+from app.mavlink.transport import memory_pipe, mavlink2 as mav, udp_endpoint, udp_pair
+from app.mavlink.link import RealtimeRunner, UavLink, run_lockstep
+from app.mavlink.px4 import (attitude_enu_to_ned, attitude_ned_to_enu, enu_to_ned, ned_to_enu, px4_custom_mode,
+                             px4_mode_name, yaw_enu_to_ned, yaw_ned_to_enu)
 from pipeline.survey import CameraFov, plan_survey
 
 # a small arena flown fast: three lanes at 0.6 m in about 25 s of simulated time

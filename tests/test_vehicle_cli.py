@@ -112,7 +112,7 @@ def test_plain_pymavlink_script_flies_the_vehicle():
 
 
 def test_vehicle_cli_rejects_bad_options(capsys):
-    from app.vehicle import main
+    from app.sim.vehicle import main
     assert main(["--set", "px4.com_of_loss_t_s=-1"]) == 2
     assert "px4.com_of_loss_t_s" in capsys.readouterr().err
     assert main(["--scenario", "no_such_arena"]) == 2

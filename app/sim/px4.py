@@ -29,7 +29,7 @@ while armed. No wall clock inside: `step(now_s)` with an injected clock does eve
 
 Frames: the simulated world is ENU in `map` (x right along the arena, z up, body FLU).
 LOCAL_POSITION_NED's origin is the map origin (the arena's lower-left corner): NED x = ENU y,
-NED y = ENU x, NED z = -ENU z; conversions are app.uav_link's. The pose sent is the EKF
+NED y = ENU x, NED z = -ENU z; conversions are app.mavlink.link's. The pose sent is the EKF
 *estimate*: the truth `est_lag_s` ago plus white noise, stamped with the current time.
 """
 
@@ -44,9 +44,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from app.transport import Endpoint, mavlink2 as mav
-from app.uav_link import (PX4_MAIN, PX4_SUB_AUTO, attitude_enu_to_ned, enu_to_ned, ned_to_enu,
-                          px4_custom_mode, yaw_ned_to_enu)
+from app.mavlink.transport import Endpoint, mavlink2 as mav
+from app.mavlink.px4 import (PX4_MAIN, PX4_SUB_AUTO, attitude_enu_to_ned, enu_to_ned, ned_to_enu, px4_custom_mode,
+                             yaw_ned_to_enu)
 from pipeline.frames import PoseBuffer, transform
 from pipeline.params import ParamError, updated
 
@@ -112,7 +112,7 @@ class SimulatedPx4:
     """PX4 multicopter on one MAVLink endpoint; see the module docstring.
 
     config: app.config.Config (uses `config.px4`); scenario: takes off from `scenario.uav.start`
-    on the floor; transport_end: an app.transport Endpoint; seed: estimate noise; boot_s: the
+    on the floor; transport_end: an app.mavlink.transport Endpoint; seed: estimate noise; boot_s: the
     simulation time [s] at which the autopilot booted, so time_boot_ms = (now - boot_s) * 1000
     (the default 0 makes the vehicle clock the simulation clock).
     """

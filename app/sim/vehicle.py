@@ -18,7 +18,7 @@ import time
 from app.config import load_config
 from app.sim.px4 import SimulatedPx4
 from app.sim.scenario import ScenarioError, load_scenario
-from app.transport import udp_endpoint
+from app.mavlink.transport import udp_endpoint
 from pipeline.params import ParamError
 
 log = logging.getLogger(__name__)

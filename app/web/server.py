@@ -32,15 +32,15 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field
 
-from app import export
+from app.export import recording as export
 from app.config import SECTIONS, Config
-from app.mission import Mission, MissionConflict, MissionRunner
+from app.mission.mission import Mission, MissionConflict, MissionRunner
 from app.sim.scenario import Scenario, ScenarioError, builtin_scenarios, load_scenario
 from pipeline.params import ParamError, describe, updated
 
 log = logging.getLogger(__name__)
 
-STATIC_DIR = Path(__file__).resolve().parent.parent / "static"
+STATIC_DIR = Path(__file__).resolve().parents[2] / "static"
 BROADCAST_PERIOD_S = 0.25  # WebSocket status rate: 4 Hz is smooth for a status bar
 
 
@@ -603,7 +603,7 @@ def create_app(config: Config, scenario: Scenario, *, view: bool = True, seed: i
         app.state.console = console
         app.state.live = None
         if view:
-            from app.gui import LiveView  # viser only when the 3D view is wanted
+            from app.viz.panel import LiveView  # viser only when the 3D view is wanted
             app.state.live = LiveView(console, host=config.server.host, port=config.server.viser_port)
         console.start()
         app.state.broadcaster = Broadcaster(console)

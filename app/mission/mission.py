@@ -23,13 +23,13 @@ import numpy as np
 import open3d as o3d
 
 from app.config import Config
-from app.fleet import Fleet
+from app.mission.fleet import Fleet
 from app.sim.engine import Simulation
 from app.sim.px4 import SimulatedPx4
 from app.sim.scenario import Scenario
 from app.sim.world import UGV_TOP_RADIUS_M
-from app.transport import memory_pipe
-from app.uav_link import UavLink
+from app.mavlink.transport import memory_pipe
+from app.mavlink.link import UavLink
 from pipeline import obstacles as obst
 from pipeline.evaluation import pose_errors
 from pipeline.localization import NotLocalized, make_estimator

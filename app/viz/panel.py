@@ -1,8 +1,8 @@
 """The viser side of the console: the live 3D view fed from mission snapshots, and the GUI panel.
 
-:class:`LiveView` owns the viser server, the :class:`~app.view.SceneView` (scene drawing) and the
+:class:`LiveView` owns the viser server, the :class:`~app.viz.scene.SceneView` (scene drawing) and the
 :class:`GuiPanel` (sliders, buttons, progress, error plot), and a thread that pushes mission
-snapshots into them at `rate_hz`. Every action goes through the same :class:`~app.server.Console`
+snapshots into them at `rate_hz`. Every action goes through the same :class:`~app.web.server.Console`
 methods as the REST API, so a value the API would reject is rejected here too, shown, not applied.
 Only this module and app/view.py touch viser.
 """
@@ -22,12 +22,12 @@ import viser
 import viser.uplot
 
 from app.sim.scenario import builtin_scenarios
-from app.view import SceneView
+from app.viz.scene import SceneView
 from pipeline.obstacles import ObstacleParams
 from pipeline.params import ParamError
 
 if TYPE_CHECKING:
-    from app.server import Console
+    from app.web.server import Console
 
 log = logging.getLogger(__name__)
 
