@@ -1,4 +1,8 @@
-"""Command line: `python -m app {serve,mission,vehicle,config}` (DESIGN section 6)."""
+"""Command line: `python -m app {serve,mission,vehicle,config}` (DESIGN section 6).
+
+The wiring: which backend provider the console and the headless mission run on. Today that is
+the embedded simulator (app/backends/sim.py) on a scenario.
+"""
 
 from __future__ import annotations
 
@@ -7,9 +11,11 @@ import json
 import logging
 import sys
 
+from app.backends.sim import SimProvider, run_scenario
 from app.config import load_config, render_toml
-from app.mission.mission import scenario_overrides
 from app.sim.scenario import ScenarioError, load_scenario
+from app.sim.vehicle import main as vehicle_main
+from app.web.server import serve as run_server
 from pipeline.params import ParamError
 
 DEFAULT_SCENARIO = "full_two_ugvs"
@@ -37,7 +43,6 @@ def main(argv: list[str] | None = None) -> int:
     _common(cfg)
 
     if argv[:1] == ["vehicle"]:  # the vehicle parses its own options
-        from app.sim.vehicle import main as vehicle_main
         return vehicle_main(argv[1:])
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
@@ -47,15 +52,13 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         scenario = load_scenario(args.scenario)
         # the scenario's flight height and speed, unless --set says otherwise
-        config = load_config(args.config, scenario_overrides(scenario) + args.overrides)
+        config = load_config(args.config, scenario.site().config_overrides() + args.overrides)
     except (ParamError, ScenarioError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     if args.command == "serve":
-        from app.web.server import serve as run_server
-        return run_server(config, scenario)
-    from app.mission.mission import run_headless
-    report = run_headless(config, scenario, seed=args.seed, overrides=args.overrides)
+        return run_server(config, SimProvider(scenario))
+    report = run_scenario(config, scenario, seed=args.seed)
     text = json.dumps(report, indent=2)
     if args.report:
         with open(args.report, "w") as f:

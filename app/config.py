@@ -74,7 +74,7 @@ class CameraConfig:
     color_hfov_deg: float = param(69.0, unit="deg", lo=10.0, hi=150.0, doc="colour horizontal FOV")
     color_rate_hz: float = param(30.0, unit="Hz", lo=0.1, hi=120.0, doc="colour frame rate")
     color_bgr: bool = param(False, doc="colour frames as BGR (H, W, 3) instead of grayscale (H, W)")
-    color_shading_scale: int = param(2, lo=1, hi=8,
+    color_shading_scale: int = param(3, lo=1, hi=8,
                                      doc="shade the scene at 1/this resolution, markers always at full (1: all full)")
     color_blur_px: float = param(0.8, unit="px", lo=0.0, hi=10.0, doc="optical blur (Gaussian sigma)")
     color_read_noise: float = param(2.0, unit="DN", lo=0.0, hi=50.0, doc="sensor read noise (sigma)")
@@ -131,8 +131,8 @@ class CameraConfig:
 class MissionConfig:
     explore: bool = param(True, doc="run the UGV exploration after the survey")
     uav_obstacles: bool = param(True, doc="feed the UAV obstacle cloud to the UGV costmaps")
-    transport: str = param("udp", choices=("udp", "memory"),
-                           doc="MAVLink transport; `python -m app mission` uses memory")
+    transport: str = param("memory", choices=("udp", "memory"),
+                           doc="simulator backend: MAVLink between the simulated PX4 and the ground link in memory or over loopback UDP")
     color_process_hz: float = param(5.0, unit="Hz", lo=0.5, hi=120.0,
                                     doc="colour frames the mission processes per simulated second (camera runs at color_rate_hz)")
     exploration_timeout_s: float = param(900.0, unit="s", lo=10.0, hi=36000.0,

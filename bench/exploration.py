@@ -5,10 +5,10 @@ Two parts:
 1. Exploration alone on the built-in full scenarios and on random seeded arenas
    (app/sim/arenas.py, 8 x 6 m, rooms and doorways, short obstacles and holes where the robots
    drive): the fleet starts from the TRUE initial poses and its UAV layer is a cloud sampled over
-   the TRUE obstacle footprints (app.mission.fleet.explore_from_truth), no survey (a survey costs minutes
+   the TRUE obstacle footprints (app.evaluation.exploration.explore_from_truth), no survey (a survey costs minutes
    of wall time per run). Three configurations per arena: K-means with the UAV layer, K-means
    without it (the control), nearest frontier with the UAV layer (the baseline).
-2. Whole missions (`run_headless`: survey, localization, obstacle detection, exploration; the
+2. Whole missions (`run_scenario`: survey, localization, obstacle detection, exploration; the
    real pipeline end to end) on the built-in full scenarios and the first `--missions` random
    arenas, with and without the UAV layer.
 
@@ -36,8 +36,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from app.config import Config, load_config  # noqa: E402
-from app.mission.fleet import explore_from_truth  # noqa: E402
-from app.mission.mission import run_headless, scenario_overrides  # noqa: E402
+from app.backends.sim import run_scenario  # noqa: E402
+from app.evaluation.exploration import explore_from_truth  # noqa: E402
 from app.sim.arenas import random_arena, truth_obstacle_cloud  # noqa: E402
 from app.sim.scenario import load_scenario  # noqa: E402
 
@@ -70,9 +70,9 @@ def _mission(job: tuple[str, bool]) -> dict:
     """One whole mission (survey included): (scenario key, UAV layer on) -> report row."""
     name, uav = job
     s = _scenario(name)
-    config = load_config(overrides=scenario_overrides(s) + [f"mission.uav_obstacles={str(uav).lower()}"])
+    config = load_config(overrides=s.site().config_overrides() + [f"mission.uav_obstacles={str(uav).lower()}"])
     t0 = time.perf_counter()
-    rep = run_headless(config, s)
+    rep = run_scenario(config, s)
     ex = rep.get("exploration") or {}
     return {"scenario": name, "config": "mission_uav" if uav else "mission_no_uav",
             **{k: ex.get(k) for k in FIELDS}, "done": ex.get("done"),

@@ -20,7 +20,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from app.config import load_config  # noqa: E402
-from app.mission.mission import run_headless, scenario_overrides  # noqa: E402
+from app.backends.sim import run_scenario  # noqa: E402
 from app.sim.px4 import SimulatedPx4  # noqa: E402
 from app.sim.scenario import builtin_scenarios, load_scenario  # noqa: E402
 from app.mavlink.transport import memory_pipe  # noqa: E402
@@ -59,12 +59,12 @@ def main() -> int:
           f"{'survey RTF':>10s} {'loc cm':>7s} {'obst':>6s} {'false':>5s} {'cover':>6s} {'IoU':>5s} {'coll':>4s} {'ok':>3s}")
     for name in names:
         scenario = load_scenario(name)
-        overrides = scenario_overrides(scenario) + args.overrides
+        overrides = scenario.site().config_overrides() + args.overrides
         if args.quick:
             overrides.append("mission.explore=false")
         config = load_config(None, overrides)
         flight = survey_only(config, scenario)
-        r = run_headless(config, scenario)
+        r = run_scenario(config, scenario)
         loc = r["localization"]["mean_position_error_m"]
         obs = r["obstacles"]
         ex = r["exploration"] or {}

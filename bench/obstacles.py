@@ -54,9 +54,10 @@ from app.sim.camera import DepthCamera  # noqa: E402
 from app.sim.scenario import Scenario, load_scenario, parse_scenario  # noqa: E402
 from app.sim.world import World  # noqa: E402
 from pipeline.frames import PoseBuffer, invert, transform  # noqa: E402
-from app.sim.scenario import UGV_RADIUS_M  # noqa: E402
-from pipeline.obstacle_map import (ObstacleMapper, TruthObstacle, arena_walls, distance_to_polygon,  # noqa: E402
-                                   distance_to_segments, evaluate)
+from app.site import UGV_RADIUS_M  # noqa: E402
+from pipeline.evaluation import (TruthObstacle, arena_walls, distance_to_polygon, distance_to_segments,  # noqa: E402
+                                 evaluate)
+from pipeline.obstacle_map import ObstacleMapper  # noqa: E402
 from pipeline.obstacles import DepthFrame, ObstacleParams, UgvFootprint  # noqa: E402
 
 HEIGHT_M, SPEED_MPS, SWAY_DEG, SWAY_HZ = 1.25, 0.10, 1.0, 0.3

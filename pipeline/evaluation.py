@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage
 
 from pipeline.frames import GridMap, wrap_angle
+from pipeline.obstacles import ObstacleCluster
 
 
 def pose_errors(true_pose, estimated_pose) -> tuple[float, float]:
@@ -55,3 +57,106 @@ def score_map(truth_grid: GridMap, truth_occupied: np.ndarray, truth_free: np.nd
     else:
         wall_err = float("nan")
     return MapScore(float(coverage), float(iou), wall_err)
+
+
+# --- obstacles -----------------------------------------------------------
+
+@dataclass(frozen=True)
+class TruthObstacle:
+    """A true obstacle or hole: centre (x, y) [m], footprint polygon (K, 2) [m], height [m]
+    (negative: hole depth), kind (box | cylinder | hole | mesh)."""
+    center: tuple[float, float]
+    polygon: np.ndarray
+    height_m: float
+    kind: str = "box"
+
+
+@dataclass(frozen=True)
+class TruthResult:
+    index: int
+    kind: str
+    height_m: float
+    detected: bool
+    center_error_m: float | None
+    center: tuple[float, float] | None = None  # the matched cluster's centre [m]
+
+
+@dataclass(frozen=True)
+class ObstacleEvaluation:
+    truth: tuple[TruthResult, ...]
+    detected_count: int
+    false_detections: int
+    mean_center_error_m: float | None
+    false_clusters: tuple[int, ...]  # indices into the evaluated clusters
+
+
+def distance_to_polygon(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
+    """(M,) planar distance [m] of (M, 2) points to a simple polygon (K, 2); 0 inside."""
+    P = np.asarray(points, dtype=float).reshape(-1, 2)
+    A = np.asarray(polygon, dtype=float)
+    B = np.roll(A, -1, axis=0)
+    d = distance_to_segments(P, A, B)
+    # even-odd rule: a ray to +x crosses the boundary an odd number of times from inside
+    py = P[:, 1:2]
+    crosses = ((A[None, :, 1] > py) != (B[None, :, 1] > py))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xint = A[None, :, 0] + (py - A[None, :, 1]) * (B[None, :, 0] - A[None, :, 0]) / (B[None, :, 1] - A[None, :, 1])
+    inside = (np.sum(crosses & (P[:, 0:1] < xint), axis=1) % 2) == 1
+    return np.where(inside, 0.0, d)
+
+
+def distance_to_segments(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(M,) planar distance [m] of (M, 2) points to the nearest of segments a[k] -> b[k] (K, 2)."""
+    P = np.asarray(points, dtype=float).reshape(-1, 1, 2)
+    a = np.asarray(a, dtype=float).reshape(1, -1, 2)
+    b = np.asarray(b, dtype=float).reshape(1, -1, 2)
+    ab = b - a
+    L2 = np.maximum(np.sum(ab * ab, axis=2), 1e-18)
+    t = np.clip(np.sum((P - a) * ab, axis=2) / L2, 0.0, 1.0)
+    q = a + t[..., None] * ab
+    return np.sqrt(np.sum((P - q) ** 2, axis=2)).min(axis=1)
+
+
+def arena_walls(size: tuple[float, float], interior: Sequence = ()) -> np.ndarray:
+    """(K, 2, 2) wall segments: the arena's boundary (origin at its lower-left corner) + interior."""
+    w, h = size
+    walls = [((0, 0), (w, 0)), ((w, 0), (w, h)), ((w, h), (0, h)), ((0, h), (0, 0))]
+    return np.array(walls + [tuple(map(tuple, s)) for s in interior], dtype=float)
+
+
+def evaluate(clusters: Sequence[ObstacleCluster], truth: Sequence[TruthObstacle], walls: np.ndarray,
+             ugv_poses: Sequence[Sequence[float]], *, grow_m: float = 0.05,
+             ugv_radius_m: float = 0.105) -> ObstacleEvaluation:
+    """DESIGN section 6: a true obstacle is detected when a cluster overlaps its footprint grown
+    by `grow_m`; its centre error is the planar distance from that cluster's centre (the largest
+    such cluster) to the true centre. A false detection is a cluster farther than `grow_m` from
+    every true obstacle, hole and wall and not on a UGV (within `ugv_radius_m + grow_m` of a true
+    UGV centre). walls: (K, 2, 2) segments; ugv_poses: true (x, y[, yaw]) per UGV."""
+    walls = np.asarray(walls, dtype=float).reshape(-1, 2, 2)
+    near_truth = np.zeros((len(clusters), len(truth)), dtype=bool)
+    for i, c in enumerate(clusters):
+        for j, t in enumerate(truth):
+            near_truth[i, j] = distance_to_polygon(c.xy, t.polygon).min() <= grow_m
+    results, errors = [], []
+    for j, t in enumerate(truth):
+        hits = np.flatnonzero(near_truth[:, j])
+        err, centre = None, None
+        if len(hits):
+            centre = clusters[int(max(hits, key=lambda i: clusters[i].n_points))].center
+            err = float(np.hypot(centre[0] - t.center[0], centre[1] - t.center[1]))
+            errors.append(err)
+        results.append(TruthResult(index=j, kind=t.kind, height_m=float(t.height_m),
+                                   detected=bool(len(hits)), center_error_m=err, center=centre))
+    false = []
+    for i, c in enumerate(clusters):
+        if near_truth[i].any():
+            continue
+        if len(walls) and distance_to_segments(c.xy, walls[:, 0], walls[:, 1]).min() <= grow_m:
+            continue
+        if any(np.hypot(c.xy[:, 0] - p[0], c.xy[:, 1] - p[1]).min() <= ugv_radius_m + grow_m for p in ugv_poses):
+            continue
+        false.append(i)
+    return ObstacleEvaluation(truth=tuple(results), detected_count=sum(r.detected for r in results),
+                              false_detections=len(false),
+                              mean_center_error_m=float(np.mean(errors)) if errors else None,
+                              false_clusters=tuple(false))

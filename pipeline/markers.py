@@ -27,13 +27,12 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Iterable
+from typing import Iterable
 
 import cv2
 import numpy as np
 
-if TYPE_CHECKING:
-    from pipeline.localization import LocalizationParams
+from pipeline.localization_params import LocalizationParams
 
 log = logging.getLogger(__name__)
 
@@ -217,7 +216,7 @@ def _normal_angle(Ta: np.ndarray, Tb: np.ndarray) -> float:
 
 
 def solve_marker_pose(marker_id: int, corners: np.ndarray, *, K: np.ndarray, dist: np.ndarray | None,
-                      params: "LocalizationParams", image_size: tuple[int, int]) -> "MarkerDetection | Rejection":
+                      params: LocalizationParams, image_size: tuple[int, int]) -> "MarkerDetection | Rejection":
     """Pose of one marker from its (4, 2) corners [px] in an image of `image_size` (width, height).
 
     IPPE_SQUARE gives the two solutions of the planar ambiguity; the lower reprojection error
@@ -264,7 +263,7 @@ class MarkerDetector:
     with a warning (logged once per id). None accepts every id.
     """
 
-    params: "LocalizationParams"
+    params: LocalizationParams
     K: np.ndarray  # (3, 3)
     dist: np.ndarray | None = None  # OpenCV distortion coefficients, None for a pinhole
     expected_ids: Iterable[int] | None = None

@@ -30,7 +30,7 @@ from __future__ import annotations
 import functools
 import logging
 import math
-import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import cv2
@@ -41,6 +41,12 @@ from pipeline.frames import GridMap, PoseBuffer
 from pipeline.params import param
 
 log = logging.getLogger(__name__)
+
+Timer = Callable[[], float]  # seconds, for timing stages: pipeline/ reads no clock itself
+
+
+def _no_timer() -> float:
+    return 0.0
 
 MAX_RANGE_M = 10.0  # depth beyond this is not a D435i measurement
 GROUND_MAX_TILT_RAD = math.radians(15.0)  # a fitted "floor" steeper than this is rejected
@@ -281,10 +287,12 @@ def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
 # --- thesis ----------------------------------------------------------------------------------
 
 def segment_thesis(frame: DepthFrame, poses: PoseBuffer, *, now_s: float,
-                   ugvs: tuple[UgvFootprint, ...] = (), params: ObstacleParams = ObstacleParams()) -> ObstacleResult:
+                   ugvs: tuple[UgvFootprint, ...] = (), params: ObstacleParams = ObstacleParams(),
+                   timer: Timer | None = None) -> ObstacleResult:
     """Thesis section 5.3 as published: latest transform, voxel, RANSAC, DBSCAN, KNN UGV removal."""
     _check_frame(frame)
-    t0 = time.perf_counter()
+    clock = timer or _no_timer
+    t0 = clock()
     timings: dict[str, float] = {}
     try:
         _, T_map_uav = poses.latest(now_s)
@@ -294,15 +302,15 @@ def segment_thesis(frame: DepthFrame, poses: PoseBuffer, *, now_s: float,
     pts = deproject(depth_to_metres(frame.depth), np.asarray(frame.K, dtype=float))
     pts = pts @ T[:3, :3].T + T[:3, 3]
     pts = pts[pts[:, 2] <= params.max_height_m]
-    timings["deproject"] = time.perf_counter() - t0
+    timings["deproject"] = clock() - t0
     if len(pts) < params.ransac_n:
-        timings["total"] = time.perf_counter() - t0
+        timings["total"] = clock() - t0
         return _empty("thesis", frame.stamp_s, T, timings)
 
-    t = time.perf_counter()
+    t = clock()
     pcd = _cloud(pts).voxel_down_sample(params.voxel_m)
-    timings["voxel"] = time.perf_counter() - t
-    t = time.perf_counter()
+    timings["voxel"] = clock() - t
+    t = clock()
     if len(pcd.points) >= params.ransac_n:
         # probability 1: all `ransac_iterations` run, as the thesis states. With Open3D's default
         # (>= 0.16) it stops after ~7 samples on a floor-filled cloud and may keep a plane 2 cm
@@ -311,9 +319,9 @@ def segment_thesis(frame: DepthFrame, poses: PoseBuffer, *, now_s: float,
                                        ransac_n=params.ransac_n, num_iterations=params.ransac_iterations,
                                        probability=params.ransac_probability)
         pcd = pcd.select_by_index(inliers, invert=True)
-    timings["plane"] = time.perf_counter() - t
+    timings["plane"] = clock() - t
 
-    t = time.perf_counter()
+    t = clock()
     obst = np.asarray(pcd.points)
     labels = np.asarray(pcd.cluster_dbscan(eps=params.dbscan_eps_m, min_points=params.dbscan_min_points)) \
         if len(obst) else np.zeros(0, dtype=np.int64)
@@ -322,9 +330,9 @@ def segment_thesis(frame: DepthFrame, poses: PoseBuffer, *, now_s: float,
         sizes = np.bincount(labels[keep])
         keep &= sizes[np.maximum(labels, 0)] >= params.min_cluster_points
     obst, labels = obst[keep], labels[keep]
-    timings["dbscan"] = time.perf_counter() - t
+    timings["dbscan"] = clock() - t
 
-    t = time.perf_counter()
+    t = clock()
     if len(obst) and ugvs:
         tree = o3d.geometry.KDTreeFlann(_cloud(obst))
         drop = set()
@@ -333,11 +341,11 @@ def segment_thesis(frame: DepthFrame, poses: PoseBuffer, *, now_s: float,
             drop.add(int(labels[idx[0]]))
         keep = ~np.isin(labels, list(drop))
         obst, labels = obst[keep], labels[keep]
-    timings["ugv_removal"] = time.perf_counter() - t
+    timings["ugv_removal"] = clock() - t
     _, labels = np.unique(labels, return_inverse=True)
     heights = obst[:, 2].copy()
     clusters = cluster_summaries(obst, labels, heights)
-    timings["total"] = time.perf_counter() - t0
+    timings["total"] = clock() - t0
     return ObstacleResult(mode="thesis", stamp_s=frame.stamp_s, T_map_camera=T, points=obst,
                           labels=labels.astype(np.int64), heights=heights, weights=np.ones(len(obst)),
                           clusters=clusters, floor=None, timings=timings)
@@ -481,10 +489,11 @@ def _ground_surface(coarse: np.ndarray, shape: tuple[int, int], g: int, params: 
 
 
 def segment_default(frame: DepthFrame, poses: PoseBuffer, *, ugvs: tuple[UgvFootprint, ...] = (),
-                    params: ObstacleParams = ObstacleParams()) -> ObstacleResult:
+                    params: ObstacleParams = ObstacleParams(), timer: Timer | None = None) -> ObstacleResult:
     """Our pipeline (module docstring): pose at the capture stamp, 2.5D cells, ground prior."""
     _check_frame(frame)
-    t0 = time.perf_counter()
+    clock = timer or _no_timer
+    t0 = clock()
     timings: dict[str, float] = {}
     try:
         T_map_uav = poses.at(frame.stamp_s)
@@ -511,13 +520,13 @@ def segment_default(frame: DepthFrame, poses: PoseBuffer, *, ugvs: tuple[UgvFoot
     keep = wpx > 0
     keep &= Zm <= params.max_height_m
     if not keep.any():
-        timings["deproject"] = timings["total"] = time.perf_counter() - t0
+        timings["deproject"] = timings["total"] = clock() - t0
         return _empty("default", frame.stamp_s, T, timings)
     X, Y, Zm, wv = to_map(0)[keep], to_map(1)[keep], Zm[keep], wpx[keep]
-    timings["deproject"] = time.perf_counter() - t0
+    timings["deproject"] = clock() - t0
 
     # 2.5D height map: per voxel_m column, the pixel-weighted mean z
-    t = time.perf_counter()
+    t = clock()
     res = params.voxel_m
     ox, oy = math.floor(float(X.min()) / res) * res, math.floor(float(Y.min()) / res) * res
     X -= ox  # X and Y become the column and row indices
@@ -540,9 +549,9 @@ def segment_default(frame: DepthFrame, poses: PoseBuffer, *, ugvs: tuple[UgvFoot
         cz = zsum / n
     cx = ox + (np.arange(gw) + 0.5) * res  # cell centres as in GridMap.cell_to_world
     cy = oy + (np.arange(gh) + 0.5) * res
-    timings["grid"] = time.perf_counter() - t
+    timings["grid"] = clock() - t
 
-    t = time.perf_counter()
+    t = clock()
     a, b, c = _fit_ground_plane(np.broadcast_to(cx, (gh, gw)), np.broadcast_to(cy[:, None], (gh, gw)), cz, params)
     r = np.add.outer(b * cy, a * cx)  # r = cz - (a x + b y + c), in that order
     r += c
@@ -551,9 +560,9 @@ def segment_default(frame: DepthFrame, poses: PoseBuffer, *, ugvs: tuple[UgvFoot
         local = _local_ground(r.astype(np.float32), params)
         if local is not None:
             r -= local
-    timings["ground"] = time.perf_counter() - t
+    timings["ground"] = clock() - t
 
-    t = time.perf_counter()
+    t = clock()
     thr = params.plane_threshold_m
     in_ugv = np.zeros((gh, gw), dtype=bool)
     for u in ugvs:
@@ -575,12 +584,12 @@ def segment_default(frame: DepthFrame, poses: PoseBuffer, *, ugvs: tuple[UgvFoot
         keep = _gate_ugv_remnants(cxy, labels, ugvs, params)
         cxy, r, weight, cz, labels = cxy[keep], r[keep], weight[keep], cz[keep], labels[keep]
     labels = _compact(labels)
-    timings["cluster"] = time.perf_counter() - t
+    timings["cluster"] = clock() - t
 
     pts = np.concatenate([cxy, cz[:, None]], axis=1)
     floor = FloorObservation(grid=grid, free=free, seen=seen)
     clusters = cluster_summaries(pts, labels, r)
-    timings["total"] = time.perf_counter() - t0
+    timings["total"] = clock() - t0
     return ObstacleResult(mode="default", stamp_s=frame.stamp_s, T_map_camera=T, points=pts,
                           labels=labels.astype(np.int64), heights=r, weights=weight, clusters=clusters,
                           floor=floor, timings=timings)
@@ -646,12 +655,13 @@ def _gate_ugv_remnants(xy: np.ndarray, labels: np.ndarray, ugvs: tuple[UgvFootpr
 
 
 def segment(frame: DepthFrame, poses: PoseBuffer, *, now_s: float, ugvs: tuple[UgvFootprint, ...] = (),
-            params: ObstacleParams = ObstacleParams()) -> ObstacleResult:
+            params: ObstacleParams = ObstacleParams(), timer: Timer | None = None) -> ObstacleResult:
     """One frame through the pipeline `params.mode` names; raises NoPose if it cannot be placed.
 
     now_s: processing time (the thesis looks its transform up then; default uses the stamp).
+    timer: a clock [s] (e.g. time.perf_counter) for the result's per-stage `timings`; all 0 without.
     Empty, all-NaN or all-invalid frames give an empty result, not an error.
     """
     if params.mode == "thesis":
-        return segment_thesis(frame, poses, now_s=now_s, ugvs=ugvs, params=params)
-    return segment_default(frame, poses, ugvs=ugvs, params=params)
+        return segment_thesis(frame, poses, now_s=now_s, ugvs=ugvs, params=params, timer=timer)
+    return segment_default(frame, poses, ugvs=ugvs, params=params, timer=timer)

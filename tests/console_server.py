@@ -11,8 +11,9 @@ import httpx
 import uvicorn
 
 from app.config import load_config
-from app.web.server import create_app
+from app.backends.sim import SimProvider
 from app.sim.scenario import load_scenario
+from app.web.server import create_app
 
 
 # A quick console for tests: 20x real time (the console's fastest button; the survey's frame
@@ -57,7 +58,7 @@ class ConsoleServer:
         if view:
             sets.append(f"server.viser_port={self.viser_port}")
         self.config = load_config(overrides=sets)
-        self.app = create_app(self.config, load_scenario(scenario), view=view)
+        self.app = create_app(self.config, SimProvider(load_scenario(scenario)), view=view)
         self.url = f"http://127.0.0.1:{self.port}"
         self._server = uvicorn.Server(uvicorn.Config(self.app, host="127.0.0.1", port=self.port,
                                                      log_level="warning", lifespan="on"))

@@ -118,7 +118,7 @@ def test_operator_page_flies_the_survey_and_builds_the_map(tmp_path):
             sync_api.expect(page.locator("#phase")).to_have_text(re.compile("done|failed|aborted"), timeout=300_000)
             assert page.locator("#phase").inner_text() == "done"
             grid, data = c.console.mission.merged_map()
-            sx, sy = c.console.mission.scenario.arena.size
+            sx, sy = c.console.mission.site.area
             free = (data >= 0) & (data <= 25)  # map_saver's free
             assert free.sum() * grid.resolution ** 2 > 0.6 * sx * sy  # the UGVs mapped most of the arena
             sync_api.expect(page.locator("#exploration")).to_contain_text("coverage", timeout=10_000)

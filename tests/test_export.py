@@ -10,8 +10,9 @@ import open3d as o3d
 import pytest
 from mcap.reader import make_reader
 
-from app.export.recording import (CloudSample, GridSample, LogSample, PoseSample, TransformSample, cloud_ply, map_pgm,
-                        map_yaml, mcap_bytes)
+from app.export.recording import (CloudSample, GridSample, LogSample, PoseSample, Recorder, SnapshotRecorder,
+                                  TransformSample, cloud_ply, map_pgm, map_yaml, mcap_bytes)
+from app.mission.events import MissionEvent
 from pipeline.frames import GridMap, pose2d
 from tests.map_server import map_server_load, read_pgm
 
@@ -155,7 +156,6 @@ def test_mcap_rejects_bad_samples():
 
 
 def test_recorder_limits_rates_and_skips_unchanged_versions():
-    from app.export.recording import Recorder
     grid, data = _grid()
     rec = Recorder(pose_hz=10.0, cloud_hz=1.0, grid_hz=0.5)
     for k in range(1000):  # 5 s of a 200 Hz tick
@@ -180,15 +180,14 @@ def test_recorder_limits_rates_and_skips_unchanged_versions():
 
 
 def test_snapshot_recorder_records_frames_clouds_maps_and_new_events_once():
-    from app.export.recording import SnapshotRecorder
     grid, data = _grid()
     rec = SnapshotRecorder()
-    events = [{"seq": 0, "t": 0.0, "level": "info", "source": "mission", "message": "survey launched"}]
+    events = [MissionEvent(0, 0.0, "info", "mission", "survey launched")]
     cloud = np.array([[1.5, 2.0, 0.04], [0.7, 0.4, -0.05]])
     for k in range(30):  # 3 s of snapshots at 10 Hz
         t = 0.1 * k
         if k == 12:
-            events.append({"seq": 1, "t": 1.2, "level": "info", "source": "localization", "message": "robot_1 localized"})
+            events.append(MissionEvent(1, 1.2, "info", "localization", "robot_1 localized"))
         snap = {"T_map_uav": pose2d(t, 1.0, 0.0, z=1.25), "ugv_truth": {"robot_1": (0.6, 0.5, 1.0)},
                 "ugv_estimate": {"robot_1": (0.61, 0.5, 1.01)} if k >= 12 else {},
                 "ugv_pose_estimate_live": {}, "obstacle_cloud": cloud, "obstacle_version": k // 10,

@@ -6,11 +6,14 @@ import math
 import numpy as np
 import pytest
 
+from app.backends.interfaces import RobotEvent
+from app.backends.sim import SimBackend
 from app.config import Config
-from app.mission.fleet import Fleet, explore_from_truth
+from app.evaluation.exploration import explore_from_truth
+from app.mission.fleet import Fleet
 from app.sim.arenas import random_arena, truth_obstacle_cloud
-from app.sim.engine import Simulation
-from app.sim.scenario import UGV_RADIUS_M, load_scenario, parse_scenario
+from app.sim.scenario import load_scenario, parse_scenario
+from app.site import UGV_RADIUS_M
 from pipeline.frames import pose2d
 from pipeline.planning import NoPath
 
@@ -31,14 +34,16 @@ def doorway_arena():
 
 class Clearance:
     """on_step hook: the smallest distance of each true footprint centre to every obstacle and
-    hole footprint, over the whole run."""
+    hole footprint, and the largest true x reached, over the whole run."""
 
     def __init__(self, scenario):
         self.scenario = scenario
         self.min = {u.name: math.inf for u in scenario.ugvs}
+        self.max_x = -math.inf
 
-    def __call__(self, sim, fleet):
-        for name, (x, y, _) in sim.world.ugv_poses.items():
+    def __call__(self, backend, fleet):
+        for name, (x, y, _) in backend.sim.world.ugv_poses.items():
+            self.max_x = max(self.max_x, x)
             for o in self.scenario.obstacles:
                 self.min[name] = min(self.min[name], float(o.distance(np.array([[x, y]]))[0]))
 
@@ -83,8 +88,7 @@ def test_exploration_with_the_uav_layer_is_complete_and_safe():
     assert report["done"] and report["coverage"] >= 0.95 and report["map_iou"] >= 0.90
     assert report["collisions"] == 0 and report["hole_falls"] == 0
     assert min(clearance.min.values()) >= UGV_RADIUS_M  # no footprint ever touched the box or the hole
-    assert fleet.sim.truth()["robot_1"]["pose"][0] > 3.0 or fleet.sim.truth()["robot_2"]["pose"][0] > 3.0 \
-        or report["path_length_m"] > 3.0  # someone went through the doorway
+    assert clearance.max_x > 3.0  # someone went through the doorway
 
 
 @pytest.mark.slow
@@ -97,60 +101,77 @@ def test_without_the_uav_layer_a_robot_hits_what_its_lidar_cannot_see():
 def test_random_arena_exploration_terminates_safely():
     s = random_arena(1, size=(7.0, 5.0), n_ugvs=2)
     report, fleet = explore_from_truth(CONFIG, s, uav_obstacles=truth_obstacle_cloud(s), max_time_s=400)
-    assert report["done"] and fleet.sim.t_s < 400
+    assert report["done"] and report["time_s"] < 400
     assert report["coverage"] >= 0.95
     assert report["collisions"] == 0 and report["hole_falls"] == 0
 
 
 def _trapped_fleet(uav: bool):
     s = load_scenario("full_three_ugvs_trapped")
-    sim = Simulation(CONFIG, s)
-    for camera in ("color", "depth"):
-        sim.enable(camera, False)
+    backend = SimBackend(CONFIG, s)
     T = {u.name: pose2d(u.pose[0], u.pose[1], math.radians(u.pose[2])) for u in s.ugvs}
-    fleet = Fleet(CONFIG, sim, T, uav_obstacles=truth_obstacle_cloud(s) if uav else None, area=s.arena.size)
-    return s, sim, fleet
+    fleet = Fleet(CONFIG, backend.ugvs, T, uav_obstacles=truth_obstacle_cloud(s) if uav else None,
+                  area=s.arena.size, t0=0.0)
+    return s, backend, fleet
 
 
-def _run(sim, fleet, seconds, hook=None):
-    T_uav = pose2d(0.2, 0.2, 0.0)
-    end = sim.t_s + seconds
-    while sim.t_s < end and not fleet.done:
-        out = sim.step(T_uav, color=False, depth=False)
-        fleet.on_sensors(out.scans, out.odometry)
-        fleet.step(out.t_s)
+def _run(backend, fleet, seconds, hook=None):
+    end = backend.clock.now() + seconds
+    while backend.clock.now() < end and not fleet.done:
+        backend.step()
+        fleet.on_readings()
+        fleet.step(backend.clock.now())
         if hook:
-            hook(sim, fleet)
+            hook(backend, fleet)
 
 
 def test_the_boxed_in_ugv_never_enters_the_obstacles():
-    s, sim, fleet = _trapped_fleet(uav=True)
+    s, backend, fleet = _trapped_fleet(uav=True)
     clearance = Clearance(s)
-    _run(sim, fleet, 60.0, clearance)
-    assert fleet.done and sim.truth()["robot_3"]["collisions"] == 0
+    _run(backend, fleet, 60.0, clearance)
+    assert fleet.done and backend.sim.truth()["robot_3"]["collisions"] == 0
     assert clearance.min["robot_3"] >= UGV_RADIUS_M
     # Even sent out of its pocket on purpose, it finds no path: the UAV's low walls close it.
     with pytest.raises(NoPath):
         fleet.send("robot_3", (2.0, 1.0))
     # The control: without the UAV layer the same order drives it into the low wall.
-    s, sim, fleet = _trapped_fleet(uav=False)
-    _run(sim, fleet, 1.0)
+    s, backend, fleet = _trapped_fleet(uav=False)
+    _run(backend, fleet, 1.0)
     fleet.send("robot_3", (2.0, 1.0))
     assert not fleet.done
-    _run(sim, fleet, 30.0)
-    assert sim.truth()["robot_3"]["collisions"] > 0
+    _run(backend, fleet, 30.0)
+    assert backend.sim.truth()["robot_3"]["collisions"] > 0
 
 
 def test_robots_that_cannot_take_part_leave_the_assignment_and_exploration_ends():
-    s, sim, fleet = _trapped_fleet(uav=True)
-    _run(sim, fleet, 0.5)
-    sim.ugvs["robot_2"].stuck = True  # as after a hole fall
+    s, backend, fleet = _trapped_fleet(uav=True)
+    _run(backend, fleet, 0.5)
+    t = backend.clock.now()
+    backend.ugvs["robot_2"]._readings.events.append(RobotEvent(t, "cliff"))  # what its cliff sensor reports
+    fleet.on_readings()
     fleet.done = False
     fleet.agents["robot_1"].failed_goals = 3  # gave up three goals without progress
-    fleet.step(sim.t_s + 0.01)
+    fleet.step(t + 0.01)
     assert not fleet.agents["robot_2"].active and not fleet.agents["robot_1"].active
-    assert any("robot_2: out of the exploration" in m for _, m in fleet.events)
-    assert fleet.report(1.0)["out_of_service"] == ["robot_1", "robot_2"]
+    assert any("robot_2: out of the exploration: its cliff sensor" in m for _, m in fleet.events)
+    assert fleet.summary()["out_of_service"] == ["robot_1", "robot_2"]
+    assert backend.sim.ugvs["robot_2"]._cmd == (0.0, 0.0)  # stopped when taken out
     fleet.agents["robot_3"].active = False
-    fleet.step(sim.t_s + 0.02)
+    fleet.step(t + 0.02)
     assert fleet.done and "no robot left" in fleet.events[-1][1]
+
+
+def test_a_robot_whose_wheels_do_not_follow_its_commands_is_found_stalled_and_stopped():
+    s, backend, fleet = _trapped_fleet(uav=True)
+    _run(backend, fleet, 0.5)
+    backend.sim.ugvs["robot_1"].stuck = True  # wheels blocked: commands move nothing, odometry stands still
+    a = fleet.agents["robot_1"]
+    t = backend.clock.now()
+    while a.active and backend.clock.now() < t + 15.0:
+        fleet._cmd(a, 0.1, 0.0)  # what its controller keeps asking for
+        backend.step()
+        fleet.on_readings()
+        fleet._check_health(backend.clock.now())
+    assert not a.active and backend.clock.now() - t >= 10.0
+    assert any("robot_1: out of the exploration: wheels stalled" in m for _, m in fleet.events)
+    assert backend.sim.ugvs["robot_1"]._cmd == (0.0, 0.0)

@@ -9,7 +9,9 @@ import sys
 import pytest
 
 from app.config import load_config
-from app.mission.mission import Mission, MissionConflict, run_headless, scenario_overrides
+from app.backends.sim import SimBackend, run_scenario
+from app.mission.mission import Mission, MissionConflict
+from app.mission.runner import run_to_end
 from app.sim.scenario import load_scenario
 
 REPORT_KEYS = {"scenario", "seed", "config", "localization", "obstacles", "exploration", "timing", "success"}
@@ -20,7 +22,19 @@ SUCCESS_KEYS = {"ugvs_localized", "poses_support_merging", "obstacles_detected",
 
 
 def _config(scenario, *extra):
-    return load_config(None, scenario_overrides(scenario) + list(extra))
+    return load_config(None, scenario.site().config_overrides() + list(extra))
+
+
+def _position_error(mission, scenario) -> float:
+    """The first UGV's initial-pose error against the scenario's truth [m]."""
+    u = scenario.ugvs[0]
+    x, y, _ = mission.ugv_estimates()[u.name]
+    return math.hypot(x - u.pose[0], y - u.pose[1])
+
+
+def _mission(scenario, *extra, seed=None):
+    config = _config(scenario, *extra)
+    return Mission(config, SimBackend(config, scenario, seed=seed))
 
 
 @pytest.mark.slow
@@ -42,7 +56,7 @@ def test_cli_mission_full_two_ugvs_succeeds_with_a_complete_report(tmp_path):
 @pytest.mark.slow
 def test_survey_only_thesis_against_default_on_the_same_flight():
     s = load_scenario("localization_single")
-    reports = {est: run_headless(_config(s, "mission.explore=false", f"localization.estimator={est}"), s, seed=3)
+    reports = {est: run_scenario(_config(s, "mission.explore=false", f"localization.estimator={est}"), s, seed=3)
                for est in ("thesis", "default")}
     for r in reports.values():
         assert r["phase"] == "map_initialised" and r["exploration"] is None
@@ -56,7 +70,7 @@ def test_survey_only_thesis_against_default_on_the_same_flight():
 @pytest.mark.slow
 def test_a_ugv_that_cannot_be_localized_is_named_with_the_reason():
     s = load_scenario("localization_single")
-    r = run_headless(_config(s, "mission.explore=false", "localization.min_readings=5000"), s)
+    r = run_scenario(_config(s, "mission.explore=false", "localization.min_readings=5000"), s)
     assert r["phase"] == "failed" and not r["success"]["ugvs_localized"]
     row = r["localization"]["ugvs"][0]
     assert row["estimated_pose"] is None and "5000" in row["reason"]
@@ -65,7 +79,7 @@ def test_a_ugv_that_cannot_be_localized_is_named_with_the_reason():
 
 def test_commands_respect_the_phase():
     s = load_scenario("localization_single")
-    m = Mission(_config(s), s)
+    m = _mission(s)
     with pytest.raises(MissionConflict):
         m.start_exploration()
     m.launch_survey()
@@ -74,8 +88,8 @@ def test_commands_respect_the_phase():
     for _ in range(1500):
         m.step()
     st = m.status()
-    assert st["phase"] == "survey" and st["uav"]["link_up"] and 0 < st["progress"] < 0.5
-    assert math.isclose(st["sim_time_s"], 15.0, abs_tol=0.02)
+    assert st.phase == "survey" and st.uav.link_up and 0 < st.progress < 0.5
+    assert math.isclose(st.sim_time_s, 15.0, abs_tol=0.02)
     m.abort()
     assert m.phase == "aborted"
 
@@ -83,7 +97,7 @@ def test_commands_respect_the_phase():
 @pytest.mark.slow
 def test_link_cut_mid_survey_loses_no_recorded_frame():
     s = load_scenario("localization_single")
-    m = Mission(_config(s, "mission.explore=false"), s)
+    m = _mission(s, "mission.explore=false")
     m.launch_survey()
     while m.t < 20.0:
         m.step()
@@ -94,38 +108,38 @@ def test_link_cut_mid_survey_loses_no_recorded_frame():
     kinds = [e.get("type") for e in m.link.events]
     assert "link_lost" in kinds and "link_restored" in kinds
     assert lane >= 0 and m.phase == "map_initialised", m.last_error
-    r = m.report()
-    assert r["survey"]["frames_placed_onboard"] > 0 and r["survey"]["frames_unplaced"] == 0
-    assert r["localization"]["ugvs"][0]["position_error_m"] < 0.015
+    r = m.survey_summary()
+    assert r["frames_placed_onboard"] > 0 and r["frames_unplaced"] == 0
+    assert _position_error(m, s) < 0.015
 
 
 @pytest.mark.slow
 def test_a_survey_returned_home_by_the_pilot_is_resumed_and_localizes_every_ugv():
     s = load_scenario("localization_single")
-    m = Mission(_config(s, "mission.explore=false"), s)
+    m = _mission(s, "mission.explore=false")
     with pytest.raises(MissionConflict, match="no interrupted survey"):
         m.resume_survey()
     m.launch_survey()
     while m.t < 20.0:
         m.step()
-    readings = m.status()["ugvs"][0]["readings"]
-    m.vehicle._request_mode("AUTO.RTL")  # the pilot's return switch
+    readings = m.status().ugvs[0].readings
+    m.backend.vehicle._request_mode("AUTO.RTL")  # the pilot's return switch
     while m.phase == "survey" and m.t < 300:
         m.step()
     st = m.status()
-    assert m.phase == "failed" and st["uav"]["survey_interrupted"] and "resume it" in m.last_error
+    assert m.phase == "failed" and st.uav.survey_interrupted and "resume it" in m.last_error
     m.resume_survey()  # what POST /api/survey/resume calls: the readings so far are kept
-    assert m.phase == "survey" and m.status()["ugvs"][0]["readings"] >= readings
+    assert m.phase == "survey" and m.status().ugvs[0].readings >= readings
     while m.phase == "survey" and m.t < 600:
         m.step()
     assert m.phase == "map_initialised", m.last_error
-    assert m.report()["localization"]["ugvs"][0]["position_error_m"] < 0.015
+    assert _position_error(m, s) < 0.015
 
 
 @pytest.mark.slow
 def test_a_lower_plane_threshold_mid_survey_segments_more_of_the_next_frames():
     s = load_scenario("twenty_boxes")
-    a, b = (Mission(_config(s, "mission.explore=false"), s, seed=2) for _ in range(2))
+    a, b = (_mission(s, "mission.explore=false", seed=2) for _ in range(2))
     for m in (a, b):
         m.launch_survey()
         while m.t < 40.0:
@@ -139,3 +153,21 @@ def test_a_lower_plane_threshold_mid_survey_segments_more_of_the_next_frames():
             m.step()
     assert b.config.obstacles.plane_threshold_m == 0.01 and a.config.obstacles.plane_threshold_m == 0.02
     assert b.segmented_points - before_b > 1.08 * (a.segmented_points - before_a) > 0
+
+
+def test_a_step_that_raises_ends_the_mission_failed_with_the_error_and_the_vehicles_stopped():
+    s = load_scenario("localization_single")
+    m = _mission(s, "mission.explore=false")
+    m.launch_survey()
+
+    def broken(frame, now):
+        raise ValueError("bad colour frame")
+
+    m._process_color = broken
+    run_to_end(m, max_sim_s=120)
+    assert m.phase == "failed" and m.crashed and "ValueError: bad colour frame" in m.last_error
+    assert any(e.level == "error" and "bad colour frame" in e.message for e in m.events())
+    assert m.link.phase in ("landing", "aborted", "done")  # the UAV was told to land
+    for _ in range(200):  # a crashed mission still steps its world and link (heartbeats, the landing)
+        m.step()
+    assert m.phase == "failed"

@@ -10,8 +10,8 @@ import pytest
 
 from obstacle_synth import T_UAV_CAMERA, Scene, Thing, build_raycaster, intrinsics, render_depth, straight_poses
 from pipeline.frames import GridMap
-from pipeline.obstacle_map import (EvidenceGrid, ObstacleMapper, PointAccumulator, TruthObstacle, arena_walls,
-                                   distance_to_polygon, evaluate)
+from pipeline.evaluation import TruthObstacle, arena_walls, distance_to_polygon, evaluate
+from pipeline.obstacle_map import EvidenceGrid, ObstacleMapper, PointAccumulator
 from pipeline.obstacles import (DepthFrame, FloorObservation, ObstacleCluster, ObstacleParams, ObstacleResult,
                                 UgvFootprint)
 

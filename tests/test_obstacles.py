@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 import open3d as o3d
@@ -116,7 +117,7 @@ def test_ground_too_steep_or_missing_falls_back_to_z0():
 @pytest.mark.parametrize("params", [THESIS, DEFAULT], ids=["thesis", "default"])
 def test_boxes_and_hole_found_with_their_heights(flat_world, params):
     poses = hover(1.25, 1.2)
-    res = segment(frame(flat_world, poses, 0.5, 1), poses, now_s=0.6, params=params)
+    res = segment(frame(flat_world, poses, 0.5, 1), poses, now_s=0.6, params=params, timer=time.perf_counter)
     for b in BOXES:
         c = nearest(res.clusters, b.center)
         assert math.dist(c.center, b.center) < 0.02, (b, c.center)
@@ -128,7 +129,7 @@ def test_boxes_and_hole_found_with_their_heights(flat_world, params):
         things = BOXES + [HOLE]
         assert all(min(math.dist(c.center, t.center) for t in things) < 0.08 for c in res.clusters)
     assert res.points.shape[1] == 3 and len(res.labels) == len(res.points) == len(res.heights)
-    assert set(res.timings) >= {"deproject", "total"}
+    assert set(res.timings) >= {"deproject", "total"} and res.timings["total"] > 0  # timed by the caller's clock
 
 
 def test_default_reports_free_floor_but_not_obstacles(flat_world):

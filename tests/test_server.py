@@ -59,7 +59,7 @@ def test_status_reports_the_scenario_truth(idle):
     s = idle.status()
     assert s["phase"] == "idle" and 0.0 <= s["progress"] <= 1.0
     assert {"mode", "armed", "landed_state", "battery_pct", "altitude_m", "position", "link_up"} <= set(s["uav"])
-    truth = {u.name: u for u in idle.console.mission.scenario.ugvs}
+    truth = {u.name: u for u in idle.console.runner.session.backend.scenario.ugvs}
     assert {u["name"] for u in s["ugvs"]} == set(truth)
     for u in s["ugvs"]:
         assert u["marker_id"] == truth[u["name"]].marker_id
@@ -159,6 +159,37 @@ def test_conflicting_launches_are_409_and_abort_reset_recover(idle):
     assert report["scenario"] == "full_two_ugvs" and report["success"]["all"] is False
     assert http.post("/api/reset").status_code == 200
     assert idle.status()["phase"] == "idle"
+
+
+def test_a_failure_mid_survey_fails_the_mission_visibly_and_the_console_stays_usable(idle):
+    http = idle.http
+    assert http.post("/api/survey").status_code == 200
+    wait_for(lambda: (idle.status()["uav"]["altitude_m"] or 0.0) > 1.0, timeout_s=120, what="the UAV at survey height")
+    mission = idle.console.mission
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("injected depth pipeline failure")
+
+    mission.obstacles.process = broken  # the next depth frame raises inside the mission's step
+    wait_for(lambda: idle.status()["phase"] == "failed", timeout_s=120, what="the mission to fail")
+    s = idle.status()
+    assert "RuntimeError: injected depth pipeline failure" in s["last_error"] and "phase survey" in s["last_error"]
+    errors = [e for e in http.get("/api/events").json() if e["level"] == "error"]
+    assert any("injected depth pipeline failure" in e["message"] for e in errors)
+    # the runner lives on: the world and the ground link keep stepping, and the UAV is landed
+    t = s["sim_time_s"]
+    wait_for(lambda: idle.status()["sim_time_s"] > t + 2.0, timeout_s=60, what="the world to step on")
+    wait_for(lambda: idle.status()["uav"]["mode"] == "AUTO.LAND" or not idle.status()["uav"]["armed"],
+             timeout_s=60, what="the UAV to land")
+    report = http.get("/api/report")
+    assert report.status_code == 200 and report.json()["phase"] == "failed"
+    assert http.post("/api/survey/resume").status_code == 409  # a crashed mission is not flown on
+    assert http.post("/api/reset").status_code == 200
+    wait_for(lambda: idle.status()["phase"] == "idle" and not idle.status()["last_error"], timeout_s=30,
+             what="a fresh mission")
+    assert idle.console.mission is not mission and http.post("/api/survey").status_code == 200
+    wait_for(lambda: idle.status()["progress"] > 0.0, timeout_s=120, what="the new survey to fly")
+    assert http.post("/api/abort").status_code == 200
 
 
 def _check_partial_exports(console, tmp_path) -> None:

@@ -11,7 +11,8 @@ from scipy.spatial.transform import Rotation
 
 from app.config import CameraConfig, Config, SimConfig
 from app.sim.camera import ColorCamera, DepthCamera
-from app.sim.scenario import UGV_RADIUS_M, load_scenario, parse_scenario
+from app.sim.scenario import load_scenario, parse_scenario
+from app.site import UGV_RADIUS_M
 from app.sim.ugv import Ugv
 from app.sim.world import MARKER_SIZE_M, World
 from pipeline.frames import R_BODY_DOWNCAM, invert, pose2d, transform

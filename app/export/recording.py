@@ -334,7 +334,7 @@ class SnapshotRecorder:
         self.recorder = Recorder(**rates)
         self._last_seq = -1
 
-    def add(self, t: float, snapshot: dict, events: list[dict]) -> None:
+    def add(self, t: float, snapshot: dict, events: list) -> None:
         """One snapshot taken at simulated time `t` [s], and the mission's events (already seen ones are skipped)."""
         rec = self.recorder
         rec.transform(t, "map", "uav/base_link", snapshot["T_map_uav"])
@@ -350,9 +350,9 @@ class SnapshotRecorder:
             grid, data = snapshot["merged_map"]
             rec.grid(t, "/map", "map", grid, data, version=snapshot["map_version"])
         for e in events:
-            if e["seq"] > self._last_seq:
-                rec.log(e["t"], e["level"], e["source"], e["message"])
-                self._last_seq = e["seq"]
+            if e.seq > self._last_seq:
+                rec.log(e.t, e.level, e.source, e.message)
+                self._last_seq = e.seq
 
     @property
     def next_event(self) -> int:

@@ -121,6 +121,9 @@ class _ImpairedWriter:
             self._write(bytes(buf))
 
 
+PIPE_DATAGRAMS = 4096  # per direction of a memory pipe
+
+
 class MemoryEndpoint(Endpoint):
     """An end of :func:`memory_pipe`."""
 
@@ -148,8 +151,9 @@ def memory_pipe(*, loss_a_to_b: float = 0.0, loss_b_to_a: float = 0.0, seed: int
     Both share `a.impairment` (also `b.impairment`) for loss and link cuts.
     """
     imp = impairment or Impairment(loss_a_to_b, loss_b_to_a, seed)
-    a_to_b: deque = deque()
-    b_to_a: deque = deque()
+    # bounded like a socket's receive buffer: an end nobody reads drops its oldest datagrams
+    a_to_b: deque = deque(maxlen=PIPE_DATAGRAMS)
+    b_to_a: deque = deque(maxlen=PIPE_DATAGRAMS)
     return (MemoryEndpoint(b_to_a, a_to_b, imp, "a_to_b"),
             MemoryEndpoint(a_to_b, b_to_a, imp, "b_to_a"))
 

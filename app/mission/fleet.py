@@ -5,15 +5,16 @@ with scan matching against that grid; a costmap in `map` (the merged map as its 
 its own LiDAR as the obstacle layer, the UAV obstacle cloud as a marking-only layer); a global
 planner and a pure-pursuit controller with recovery. The executive (the thesis's K-means frontier
 node and multirobot_map_merge with the UAV's initial poses) merges the maps, finds frontiers and
-assigns them, blacklisting goals that fail. Simulated sensors come from app/sim/engine.py.
+assigns them, blacklisting goals that fail. The robots are the backend's UGVs
+(app/backends/interfaces.py): the fleet subscribes to their scans and odometry, sends cmd_vel
+and hears what their own sensors report; it knows nothing else of them.
 
 Robustness, so that the exploration always ends: a robot whose cell is lethal plans from the
 nearest free cell; a path that the costmap blocks is replanned, and its goal blacklisted when no
 path is left; robots keep clear of each other (shared poses: a robot yields to the ones before
-it in the fleet's order, or replans around them); robots that fell into a hole, are stuck, gave
-up goal after goal or cannot plan at all leave the assignment (`Agent.active`).
-
-`explore_from_truth` runs the exploration alone from the true initial poses (tests, benchmarks).
+it in the fleet's order, or replans around them); robots whose cliff sensor fired, whose wheels
+stall (commands not followed by odometry), that gave up goal after goal or cannot plan at all
+leave the assignment (`Agent.active`) and are stopped.
 """
 
 from __future__ import annotations
@@ -25,16 +26,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from app.backends.interfaces import LaserScan, Odometry, Ugv
 from app.config import Config
-from app.sim.engine import Simulation
-from app.sim.lidar import LaserScan
-from app.sim.scenario import Scenario
-from app.sim.ugv import Odometry
 from pipeline.costmap import LETHAL_OBSTACLE, Costmap
-from pipeline.evaluation import score_map
 from pipeline.exploration import assign_frontiers
-from pipeline.frames import GridMap, pose2d, yaw_of
-from pipeline.merge import merge_maps, resample
+from pipeline.frames import GridMap, yaw_of
+from pipeline.merge import merge_maps
 from pipeline.occupancy import LogOddsGrid, OccupancyGrid, ScanMatcher
 from pipeline.planning import GlobalPlanner, Path, PlanningError, PurePursuit, Recovery, StartOccupied
 
@@ -53,6 +50,11 @@ ROBOT_LOOKAHEAD_M = 0.6  # the part of the path checked for other robots
 ROBOT_CLEARANCE_M = 0.35  # centre distance kept from another robot (two radii + 0.14 m)
 YIELD_WAIT_S = 4.0  # a robot with lower priority waits this long before replanning around
 YIELD_GIVE_UP_S = 12.0  # a robot blocked by others this long gives its goal up
+STALL_S = 10.0  # commands this long without the odometry moving: the wheels are stalled
+STALL_CMD_V = 0.02  # [m/s] commands at least this fast (or STALL_CMD_W) count for a stall
+STALL_CMD_W = 0.2  # [rad/s]
+STALL_MOVED_M = 0.01  # odometry moving this far (or STALL_MOVED_RAD) ends a stall
+STALL_MOVED_RAD = 0.05
 
 
 @dataclass
@@ -76,6 +78,11 @@ class Agent:
     no_plan_since: float | None = None  # first failed cost_to_go of the current streak [s]
     operator_goal: bool = False  # the current goal came from send(), not from the assignment
     waiting_since: float | None = None  # waiting for another robot to pass [s]
+    odom: Odometry | None = None  # the newest wheel odometry
+    cmd: tuple[float, float] = (0.0, 0.0)  # the last velocity command (v [m/s], w [rad/s])
+    stall_since: float | None = None  # commanded to move since then without the odometry moving [s]
+    stall_pose: tuple[float, float, float] | None = None  # odometry pose when that began
+    cliff: bool = False  # its cliff sensor fired (wheels over a drop)
 
     @property
     def T_map_base(self) -> np.ndarray:
@@ -91,18 +98,19 @@ class Agent:
 
 
 class Fleet:
-    """Exploration of the arena by every UGV of `sim`, from initial poses `T_map_odom`.
+    """Exploration of the arena by the UGVs `ugvs`, from initial poses `T_map_odom` (the UAV's
+    estimates, one per robot to explore with).
 
-    Robots leave the assignment (`Agent.active` False, an event says why) when they fell into a
-    hole or are stuck (the vehicle reports it), when they gave up MAX_FAILED_GOALS goals in a row
-    without driving PROGRESS_M, or when they could not plan from their pose for
-    NO_PLAN_TIMEOUT_S; exploration is done when no active robot can reach a frontier.
+    Robots leave the assignment (`Agent.active` False, an event says why, the robot is stopped)
+    when their cliff sensor fired or their wheels stall for STALL_S, when they gave up
+    MAX_FAILED_GOALS goals in a row without driving PROGRESS_M, or when they could not plan from
+    their pose for NO_PLAN_TIMEOUT_S; exploration is done when no active robot can reach a frontier.
     """
 
-    def __init__(self, config: Config, sim: Simulation, T_map_odom: dict[str, np.ndarray], *,
-                 uav_obstacles: np.ndarray | None, area: tuple[float, float]):
+    def __init__(self, config: Config, ugvs: dict[str, Ugv], T_map_odom: dict[str, np.ndarray], *,
+                 uav_obstacles: np.ndarray | None, area: tuple[float, float], t0: float):
         self.config = config
-        self.sim = sim
+        self.ugvs = {name: ugvs[name] for name in T_map_odom}
         self.area = (float(area[0]), float(area[1]))
         res = config.costmap.resolution_m
         self.map_grid = GridMap.covering((-MAP_MARGIN_M, -MAP_MARGIN_M),
@@ -129,14 +137,14 @@ class Fleet:
         self.frontiers = np.zeros((0, 2))
         self.done = False
         self.events: list[tuple[str, str]] = []  # (level, message) for the mission's log
-        self.t0 = sim.t_s  # exploration start: t90 and time_s count from here
+        self.t0 = t0  # exploration start [s]
         self._next_merge = 0.0
         self._next_control = 0.0
         self._next_assign = 0.0
         self._last_assign = -math.inf
-        self.coverage_log: list[tuple[float, float]] = []  # (t, coverage)
-        self._truth = sim.world.truth_grid(res)
-        self._truth_free = self._truth_on_map_grid()
+        self._inside_cells = max(int(np.count_nonzero(~self._outside)), 1)
+        for ugv in self.ugvs.values():
+            ugv.start()
 
     def set_config(self, config: Config) -> None:
         """Live parameter changes (already validated) for the costmaps, planner and assignment."""
@@ -164,15 +172,42 @@ class Fleet:
 
     # --- sensors ------------------------------------------------------------------------------
 
-    def on_sensors(self, scans: dict[str, LaserScan], odometry: dict[str, Odometry]) -> None:
-        for name, scan in scans.items():
+    def on_readings(self) -> None:
+        """Take what every robot delivered since the last call: scans, odometry, sensor events."""
+        for name, ugv in self.ugvs.items():
             a = self.agents[name]
-            odom = odometry.get(name) or self.sim.ugvs[name].odometry(scan.stamp_s)
-            match = a.matcher.correct(scan.ranges, scan.angles, odom.T_odom_base, a.grid,
-                                      T_base_laser=scan.T_base_scan)
-            a.T_odom_base = match.T_odom_base
-            a.grid.update(scan.ranges, scan.angles, a.T_odom_base, T_base_laser=scan.T_base_scan)
-            a.scan = scan
+            r = ugv.poll()
+            odom = list(r.odometry)
+            for scan in r.scans:
+                # the odometry of the scan's instant: the newest not after it
+                while odom and odom[0].stamp_s <= scan.stamp_s + 1e-9:
+                    a.odom = odom.pop(0)
+                if a.odom is not None:
+                    self._on_scan(a, scan, a.odom)
+            if odom:
+                a.odom = odom[-1]
+            for e in r.events:
+                if e.kind == "cliff":
+                    a.cliff = True
+                self.events.append(("warning", f"{name}: {e.kind}" + (f" ({e.detail})" if e.detail else "")
+                                    + f" at t={e.stamp_s:.2f} s"))
+
+    def _on_scan(self, a: Agent, scan: LaserScan, odom: Odometry) -> None:
+        match = a.matcher.correct(scan.ranges, scan.angles, odom.T_odom_base, a.grid, T_base_laser=scan.T_base_scan)
+        a.T_odom_base = match.T_odom_base
+        a.grid.update(scan.ranges, scan.angles, a.T_odom_base, T_base_laser=scan.T_base_scan)
+        a.scan = scan
+
+    def _cmd(self, a: Agent, v: float, w: float) -> None:
+        a.cmd = (float(v), float(w))
+        self.ugvs[a.name].cmd_vel(v, w)
+
+    def halt(self) -> None:
+        """Stop every robot and end the exploration (abort, time-out)."""
+        self.done = True
+        for a in self.agents.values():
+            a.clear_goal()
+            self._cmd(a, 0.0, 0.0)
 
     # --- the executive ------------------------------------------------------------------------
 
@@ -211,13 +246,15 @@ class Fleet:
             if a.scan is not None:
                 a.costmap.update_scan(a.scan.ranges, a.scan.angles, a.T_map_base @ a.scan.T_base_scan)
             a.costmap.update()
-        self.coverage_log.append((t - self.t0, self.coverage()))
 
     def _check_health(self, t: float) -> None:
         """Take robots out of the assignment that cannot take part any more."""
         for a in self.active:
-            if self.sim.ugvs[a.name].stuck:
-                self._retire(a, "stuck (wheels over a hole or blocked for good)")
+            if a.cliff:
+                self._retire(a, "its cliff sensor fired (wheels over a drop)")
+                continue
+            if self._stalled(a, t):
+                self._retire(a, f"wheels stalled: commands not followed by odometry for {STALL_S:.0f} s")
                 continue
             xy = a.T_map_base[:2, 3]
             if a.progress_xy is None or np.hypot(*(xy - a.progress_xy)) >= PROGRESS_M:
@@ -227,16 +264,34 @@ class Fleet:
             elif a.no_plan_since is not None and t - a.no_plan_since >= NO_PLAN_TIMEOUT_S:
                 self._retire(a, f"no plan from its pose for {t - a.no_plan_since:.0f} s")
 
+    def _stalled(self, a: Agent, t: float) -> bool:
+        """Commands to move, for STALL_S, that the wheel odometry does not follow."""
+        if a.odom is None:
+            return False
+        moving = abs(a.cmd[0]) >= STALL_CMD_V or abs(a.cmd[1]) >= STALL_CMD_W
+        x, y, yaw = a.odom.pose
+        if not moving:
+            a.stall_since = None
+            return False
+        if a.stall_since is None or a.stall_pose is None:
+            a.stall_since, a.stall_pose = t, (x, y, yaw)
+            return False
+        x0, y0, yaw0 = a.stall_pose
+        if math.hypot(x - x0, y - y0) >= STALL_MOVED_M or abs(math.remainder(yaw - yaw0, math.tau)) >= STALL_MOVED_RAD:
+            a.stall_since, a.stall_pose = t, (x, y, yaw)
+            return False
+        return t - a.stall_since >= STALL_S
+
     def _retire(self, a: Agent, why: str) -> None:
         a.active = False
         a.clear_goal()
-        self.sim.cmd_vel(a.name, 0.0, 0.0)
+        self._cmd(a, 0.0, 0.0)
         self.events.append(("warning", f"{a.name}: out of the exploration: {why}"))
 
     def _finish(self, t: float, why: str) -> None:
         self.done = True
         for a in self.agents.values():
-            self.sim.cmd_vel(a.name, 0.0, 0.0)
+            self._cmd(a, 0.0, 0.0)
         self.events.append(("info", f"exploration done: {why} at t={t:.1f} s"))
 
     def _cost_to_go(self, a: Agent, t: float):
@@ -316,7 +371,7 @@ class Fleet:
 
     def _control(self, a: Agent, t: float) -> None:
         if a.follower is None:
-            self.sim.cmd_vel(a.name, 0.0, 0.0)
+            self._cmd(a, 0.0, 0.0)
             return
         x, y, yaw = a.pose()
         if self._yield_to_robots(a, t):
@@ -330,14 +385,14 @@ class Fleet:
             if rec.done:  # recovery gave up on this goal
                 self._give_up(a, "stuck")
                 return
-            self.sim.cmd_vel(a.name, rec.v, rec.w)
+            self._cmd(a, rec.v, rec.w)
             return
         cmd = a.follower.command(x, y, yaw)
         if cmd.done:
             a.clear_goal()
-            self.sim.cmd_vel(a.name, 0.0, 0.0)
+            self._cmd(a, 0.0, 0.0)
             return
-        self.sim.cmd_vel(a.name, cmd.v, cmd.w)
+        self._cmd(a, cmd.v, cmd.w)
 
     def _yield_to_robots(self, a: Agent, t: float) -> bool:
         """Keep clear of the other robots (their poses are shared in the fleet; their LiDAR
@@ -384,7 +439,7 @@ class Fleet:
 
     def _wait(self, a: Agent) -> bool:
         a.recovery.reset()  # waiting is not being stuck
-        self.sim.cmd_vel(a.name, 0.0, 0.0)
+        self._cmd(a, 0.0, 0.0)
         return True
 
     def _replan(self, a: Agent) -> None:
@@ -408,72 +463,21 @@ class Fleet:
             self.events.append(("info", f"{a.name}: goal {np.round(a.goal, 2).tolist()} blacklisted ({why})"))
         a.failed_goals += 1
         a.clear_goal()
-        self.sim.cmd_vel(a.name, 0.0, 0.0)
+        self._cmd(a, 0.0, 0.0)
 
-    # --- scores -------------------------------------------------------------------------------
+    # --- what it reports -------------------------------------------------------------------
 
-    def score(self):
-        grid, occ, free = self._truth
-        return score_map(grid, occ, free, self.map_grid, self.merged.data)
+    def known_fraction(self) -> float:
+        """Share of the surveyed area's cells the merged map knows (free or occupied): progress."""
+        if self.merged is None:
+            return 0.0
+        return float(np.count_nonzero((self.merged.data >= 0) & ~self._outside) / self._inside_cells)
 
-    def _truth_on_map_grid(self) -> np.ndarray:
-        """The true reachable free cells resampled onto the merged map's grid (as score_map does)."""
-        grid, _, free = self._truth
-        rc = grid.world_to_cell(self.map_grid.cell_centers().reshape(-1, 2))
-        inside = grid.contains(rc)
-        out = np.zeros(len(rc), bool)
-        out[inside] = free[rc[inside, 0], rc[inside, 1]]
-        return out.reshape(self.map_grid.shape)
-
-    def coverage(self) -> float:
-        """score().coverage without the wall-distance part (cheap enough for every merge)."""
-        m = self.merged.data
-        return float(np.count_nonzero((m >= 0) & (m < 50) & self._truth_free) / max(np.count_nonzero(self._truth_free), 1))
-
-    def report(self, t_end: float) -> dict:
-        grid, occ, free = self._truth
-        s = self.score()
-        t90 = next((t for t, c in self.coverage_log if c >= 0.9), None)
-        per_robot = 0.0
-        for a in self.agents.values():
-            own = resample(a.grid.to_msg(), a.T_map_odom, self.map_grid)
-            per_robot += score_map(grid, occ, free, self.map_grid, own).coverage
-        truth = self.sim.truth()
-        return {"coverage": round(s.coverage, 4), "map_iou": round(s.map_iou, 4),
-                "t90_s": None if t90 is None else round(t90, 2), "time_s": round(t_end, 2),
-                "path_length_m": round(sum(v["path_length_m"] for v in truth.values()), 3),
-                "overlap": round(per_robot - 1.0, 4) if len(self.agents) > 1 else 0.0,
-                "collisions": int(sum(v["collisions"] for v in truth.values())),
-                "hole_falls": int(sum(v["hole_falls"] for v in truth.values())),
-                "map_wall_error_m": None if math.isnan(s.map_wall_error_m) else round(s.map_wall_error_m, 4),
-                "uav_obstacle_cells": self.uav_cells, "done": self.done,
+    def summary(self) -> dict:
+        """The fleet's own part of the report's `exploration` (no ground truth)."""
+        return {"uav_obstacle_cells": self.uav_cells, "done": self.done,
                 "out_of_service": [a.name for a in self.agents.values() if not a.active],
                 "blacklisted_goals": len(self.blacklist)}
 
     def merged_with_origin(self) -> tuple[GridMap, np.ndarray] | None:
         return None if self.merged is None else (self.map_grid, self.merged.data)
-
-
-
-def explore_from_truth(config: Config, scenario: Scenario, *, seed: int | None = None, uav_obstacles: np.ndarray | None,
-                       max_time_s: float | None = None, on_step=None) -> tuple[dict, Fleet]:
-    """Exploration alone, without the survey: the fleet starts from the TRUE initial poses.
-
-    For tests and benchmarks that measure exploration itself (a survey costs minutes of wall
-    time). uav_obstacles: (N, 3) cloud in `map` (e.g. app.sim.arenas.truth_obstacle_cloud) or
-    None; on_step(sim, fleet) is called after every tick. Returns (Fleet.report, fleet).
-    """
-    sim = Simulation(config, scenario, seed=seed)
-    for camera in ("color", "depth"):
-        sim.enable(camera, False)
-    T = {u.name: pose2d(u.pose[0], u.pose[1], math.radians(u.pose[2])) for u in scenario.ugvs}
-    fleet = Fleet(config, sim, T, uav_obstacles=uav_obstacles, area=scenario.arena.size)
-    T_map_uav = pose2d(*scenario.uav.start, 0.0)  # parked: the cameras are off
-    limit = config.mission.exploration_timeout_s if max_time_s is None else max_time_s
-    while not fleet.done and sim.t_s - fleet.t0 < limit:
-        out = sim.step(T_map_uav, color=False, depth=False)
-        fleet.on_sensors(out.scans, out.odometry)
-        fleet.step(out.t_s)
-        if on_step is not None:
-            on_step(sim, fleet)
-    return fleet.report(sim.t_s - fleet.t0), fleet

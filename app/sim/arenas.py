@@ -23,7 +23,8 @@ import math
 import numpy as np
 from scipy import ndimage
 
-from app.sim.scenario import UGV_RADIUS_M, ObstacleSpec, Scenario, parse_scenario, segment_distance
+from app.sim.scenario import ObstacleSpec, Scenario, parse_scenario, segment_distance
+from app.site import UGV_RADIUS_M
 from pipeline.frames import GridMap
 
 ROOM_M = 3.0  # nominal room side [m]

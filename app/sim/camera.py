@@ -285,9 +285,14 @@ class _NoiseBank:
         self._bank = np.random.default_rng(seed).standard_normal(4 * n, dtype=np.float32)
 
     def draw(self, rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
+        normals, sign = self.slice(rng, shape)
+        return normals * np.float32(sign)
+
+    def slice(self, rng: np.random.Generator, shape: tuple[int, ...]) -> tuple[np.ndarray, float]:
+        """A read-only view of the bank and the sign to apply (the same draws as `draw`, no copy)."""
         start = int(rng.integers(0, len(self._bank) - self._n + 1))
-        sign = np.float32(1.0 if rng.random() < 0.5 else -1.0)
-        return self._bank[start:start + self._n].reshape(shape) * sign
+        sign = 1.0 if rng.random() < 0.5 else -1.0
+        return self._bank[start:start + self._n].reshape(shape), sign
 
 
 class _Camera:
@@ -417,11 +422,14 @@ class ColorCamera(_Camera):
         if cfg.color_blur_px > 0:
             img = cv2.GaussianBlur(img, (0, 0), cfg.color_blur_px)
         gain = 255.0 * cfg.color_exposure * (1.0 + cfg.color_exposure_sd * float(rng.standard_normal()))
-        # noise sigma [DN] = sqrt(read^2 + shot * signal), signal = gain * img
-        # img >= 0
-        sigma = cv2.sqrt(img * np.float32(cfg.color_shot_noise * gain) + np.float32(cfg.color_read_noise ** 2))
+        # noise sigma [DN] = sqrt(read^2 + shot * signal), signal = gain * img >= 0; one cv2 pass
+        # per step (a numpy expression here cost as much as the ray cast)
+        sigma = cv2.sqrt(cv2.addWeighted(img, cfg.color_shot_noise * gain, img, 0.0, cfg.color_read_noise ** 2))
         planes = cv2.split(sigma) if img.ndim == 3 else [sigma]
-        noise = [cv2.multiply(p, self._noise.draw(rng, img.shape[:2])) for p in planes]
+        noise = []
+        for p in planes:
+            normals, sign = self._noise.slice(rng, img.shape[:2])
+            noise.append(cv2.multiply(p, normals, scale=sign))
         noise = cv2.merge(noise) if img.ndim == 3 else noise[0]
         out = cv2.scaleAdd(img, gain, noise)
         return cv2.convertScaleAbs(cv2.max(out, 0.0))

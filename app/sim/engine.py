@@ -25,9 +25,10 @@ import numpy as np
 
 from app.config import Config
 from app.sim.camera import ColorCamera, ColorFrame, DepthCamera, DepthFrame
-from app.sim.lidar import LaserScan, Lidar
+from app.backends.interfaces import LaserScan, Odometry
+from app.sim.lidar import Lidar
 from app.sim.scenario import Scenario
-from app.sim.ugv import ContactEvent, Odometry, Ugv
+from app.sim.ugv import ContactEvent, Ugv
 from app.sim.world import World
 
 log = logging.getLogger(__name__)

@@ -14,38 +14,12 @@ one instant (the LDS-01's 0.2 s sweep is not modelled).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-
 import numpy as np
 
+from app.backends.interfaces import LaserScan
 from app.config import SimConfig
 from app.sim.world import World
 from pipeline.frames import pose2d
-
-
-@dataclass
-class LaserScan:
-    """One scan, like sensor_msgs/LaserScan."""
-
-    stamp_s: float  # capture time [s]
-    ranges: np.ndarray  # (beams,) float32 [m]; +inf: no return
-    angle_min: float  # [rad] of ranges[0] in base_scan
-    angle_increment: float  # [rad]
-    range_min: float  # [m]
-    range_max: float  # [m]
-    T_base_scan: np.ndarray  # (4, 4) scanner in base_link
-    frame_id: str = "base_scan"
-
-    @property
-    def angles(self) -> np.ndarray:
-        """(beams,) beam angles [rad] in base_scan."""
-        return self.angle_min + self.angle_increment * np.arange(len(self.ranges))
-
-    def points(self) -> np.ndarray:
-        """(M, 2) returns in base_scan [m] (the beams with a finite range)."""
-        ok = np.isfinite(self.ranges)
-        a = self.angles[ok]
-        return np.stack([np.cos(a), np.sin(a)], 1) * self.ranges[ok, None]
 
 
 class Lidar:

@@ -15,10 +15,9 @@ from typing import Any
 
 import numpy as np
 
+from app.site import UGV_RADIUS_M, Site, SiteUgv
+
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
-UGV_RADIUS_M = 0.105  # TurtleBot3 Burger footprint radius
-UGV_HEIGHT_M = 0.192
-MARKER_OFFSET_M = 0.10  # the robot centre lies this far ahead of the marker centre (thesis eq. 3.2)
 
 
 class ScenarioError(ValueError):
@@ -100,6 +99,12 @@ class Scenario:
     obstacles: tuple[ObstacleSpec, ...] = ()
     uav: UavStart = field(default_factory=UavStart)
     path: str = ""
+
+    def site(self) -> Site:
+        """What the mission may know of this scenario: the survey area, the UAV's start and survey,
+        the UGVs' names and marker ids (no pose, obstacle or wall)."""
+        return Site(self.name, self.arena.size, tuple(SiteUgv(u.name, u.marker_id) for u in self.ugvs),
+                    uav_start=self.uav.start, survey_height_m=self.uav.height, survey_speed_mps=self.uav.speed)
 
     def ugv(self, name: str) -> UgvSpec:
         for u in self.ugvs:

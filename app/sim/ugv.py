@@ -22,32 +22,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from app.backends.interfaces import Odometry
 from app.config import SimConfig
-from app.sim.scenario import UGV_RADIUS_M
+from app.site import UGV_RADIUS_M
 from app.sim.world import World
 from pipeline.frames import pose2d, wrap_angle
 
 log = logging.getLogger(__name__)
 
 CONTACT_RESET_M = 0.02  # a new collision counts once the robot drove this far since the last
-
-
-@dataclass
-class Odometry:
-    """Wheel odometry, like nav_msgs/Odometry: pose of base_link in odom, and the measured twist."""
-
-    stamp_s: float
-    T_odom_base: np.ndarray  # (4, 4)
-    v: float  # [m/s] measured forward speed
-    w: float  # [rad/s] measured turn rate
-    frame_id: str = "odom"
-    child_frame_id: str = "base_link"
-
-    @property
-    def pose(self) -> tuple[float, float, float]:
-        """(x [m], y [m], yaw [rad]) in odom."""
-        T = self.T_odom_base
-        return float(T[0, 3]), float(T[1, 3]), float(math.atan2(T[1, 0], T[0, 0]))
 
 
 @dataclass(frozen=True)

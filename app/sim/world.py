@@ -17,8 +17,8 @@ import numpy as np
 import open3d as o3d
 from scipy import ndimage
 
-from app.sim.scenario import (MARKER_OFFSET_M, UGV_HEIGHT_M, UGV_RADIUS_M, ObstacleSpec, Scenario,
-                              segment_distance)
+from app.sim.scenario import ObstacleSpec, Scenario, segment_distance
+from app.site import BOARD_SIZE_M, MARKER_OFFSET_M, MARKER_SIZE_M, UGV_HEIGHT_M, UGV_RADIUS_M, UGV_TOP_RADIUS_M
 from pipeline.frames import GridMap, pose2d
 
 log = logging.getLogger(__name__)
@@ -28,12 +28,8 @@ FLOOR, PIT, WALL, OBSTACLE, UGV, MARKER = range(6)
 KIND_NAMES = ("floor", "pit", "wall", "obstacle", "ugv", "marker")
 
 WALL_THICKNESS_M = 0.02
-MARKER_SIZE_M = 0.10
-# The board carrying the marker: a 2 cm white margin, so the robot's dark body does not pull
-# corner refinement off the marker's edge.
-BOARD_SIZE_M = MARKER_SIZE_M + 0.04
-# What the UAV sees of a UGV from above: the body, and the board reaching behind it.
-UGV_TOP_RADIUS_M = max(UGV_RADIUS_M, math.hypot(MARKER_OFFSET_M + BOARD_SIZE_M / 2, BOARD_SIZE_M / 2))
+# The board carrying the marker (app/site.py): a 2 cm white margin, so the robot's dark body does
+# not pull corner refinement off the marker's edge.
 MARKER_PLATE_Z_M = UGV_HEIGHT_M  # marker lies on the top plate
 WHEEL_CLEARANCE_M = 0.01  # obstacles taller than this stop a TurtleBot3 wheel
 WHEEL_Y_M = 0.08  # wheel contact points at (0, +-0.08) in base_link

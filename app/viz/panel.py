@@ -2,7 +2,7 @@
 
 :class:`LiveView` owns the viser server, the :class:`~app.viz.scene.SceneView` (scene drawing) and the
 :class:`GuiPanel` (sliders, buttons, progress, error plot), and a thread that pushes mission
-snapshots into them at `rate_hz`. Every action goes through the same :class:`~app.web.server.Console`
+snapshots into them at `rate_hz`. Every action goes through the same :class:`~app.web.console.Console`
 methods as the REST API, so a value the API would reject is rejected here too, shown, not applied.
 Only this module and app/view.py touch viser.
 """
@@ -14,20 +14,18 @@ import logging
 import math
 import threading
 import time
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import cv2
 import numpy as np
 import viser
 import viser.uplot
 
-from app.sim.scenario import builtin_scenarios
 from app.viz.scene import SceneView
+from app.web.console import Console
 from pipeline.obstacles import ObstacleParams
 from pipeline.params import ParamError
 
-if TYPE_CHECKING:
-    from app.web.server import Console
 
 log = logging.getLogger(__name__)
 
@@ -47,11 +45,11 @@ PLOT_SERIES = (("UGV mean [cm]", "#1f77b4"), ("UGV max [cm]", "#ff7f0e"), ("obst
 REPORT_PERIOD_S = 1.0  # the errors come from the (partial) report, which costs more than a status
 
 
-def marker_textures(scenario, dictionary: str) -> dict[int, np.ndarray]:
+def marker_textures(site, dictionary: str) -> dict[int, np.ndarray]:
     """RGB images (H, W, 3) of each UGV's ArUco marker, for the scene's ghosts."""
     d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary))
     out = {}
-    for u in scenario.ugvs:
+    for u in site.ugvs:
         img = cv2.aruco.generateImageMarker(d, u.marker_id, 140, borderBits=1)
         out[u.marker_id] = np.repeat(np.pad(img, 10, constant_values=255)[..., None], 3, axis=2)
     return out
@@ -79,8 +77,8 @@ class GuiPanel:
         with gui.add_folder("Mission"):
             self.phase = gui.add_markdown("**Phase:** idle")
             self.progress = gui.add_progress_bar(0.0, animated=False)
-            names = builtin_scenarios()
-            current = console.mission.scenario.name
+            names = console.scenarios()
+            current = console.mission.site.name
             self.scenario = gui.add_dropdown("Scenario", names or [current],
                                              initial_value=current if current in names else None)
             self.survey = gui.add_button("Launch survey", color="green", icon=viser.Icon.DRONE)
@@ -151,7 +149,7 @@ class GuiPanel:
         return getattr(self._local, "syncing", False)
 
     def _on_scenario(self, _event) -> None:
-        if self._syncing or self.scenario.value == self.console.mission.scenario.name:
+        if self._syncing or self.scenario.value == self.console.mission.site.name:
             return
         self._act(lambda: self.console.load_scenario(self.scenario.value), f"scenario {self.scenario.value} loaded")
 
@@ -177,9 +175,9 @@ class GuiPanel:
                 value = getattr(getattr(config, section), key)
                 if force or handle.value != value:
                     handle.value = value
-            if self.scenario.value != self.console.mission.scenario.name and \
-                    self.console.mission.scenario.name in self.scenario.options:
-                self.scenario.value = self.console.mission.scenario.name
+            if self.scenario.value != self.console.mission.site.name and \
+                    self.console.mission.site.name in self.scenario.options:
+                self.scenario.value = self.console.mission.site.name
         finally:
             self._local.syncing = False
 
@@ -211,7 +209,7 @@ class GuiPanel:
         if now - self._last_report < REPORT_PERIOD_S:
             return
         self._last_report = now
-        report = self.console.mission.report()
+        report = self.console.report()
         rows = [u for u in (report.get("localization") or {}).get("ugvs", []) if u.get("position_error_m") is not None]
         pos = [u["position_error_m"] for u in rows]
         yaw = [u["yaw_error_deg"] for u in rows]
@@ -294,16 +292,16 @@ class LiveView:
         mission = self.console.mission
         if mission is not self._mission:  # new mission or scenario: redraw the static scene
             self._mission = mission
-            self.scene = SceneView(self.server, mission.scenario,
-                                   marker_textures=marker_textures(mission.scenario, mission.config.localization.dictionary))
-            sx, sy = mission.scenario.arena.size
+            self.scene = SceneView(self.server, mission.site, ghosts=self.console.ghost_scene(),
+                                   marker_textures=marker_textures(mission.site, mission.config.localization.dictionary))
+            sx, sy = mission.site.area
             # an oblique view of the whole arena from its -y side, aimed a little right of its centre
             # so that the arena sits in the part of the view the docked panel leaves free
             cam = self.server.initial_camera
             cam.look_at = (0.58 * sx, 0.45 * sy, 0.0)
             cam.position = (0.58 * sx, -0.9 * sy, 1.15 * max(sx, sy))
             cam.up = (0.0, 0.0, 1.0)
-        snap = mission.snapshot()
+        snap = self.console.snapshot(mission)
         scene = self.scene
         scene.update_uav(np.asarray(snap["T_map_uav"]))
         scene.update_uav_path(np.asarray(snap["uav_path"]).reshape(-1, 3))

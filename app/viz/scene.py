@@ -1,4 +1,5 @@
-"""The viser 3D scene: the arena, UGVs (true pose as a ghost, estimate solid), the UAV, obstacles.
+"""The viser 3D scene: the survey area, the UAV, the UGVs' estimates, obstacles, map and plans, and
+in simulation the arena and the UGVs' true poses as ghosts (handed over by the simulator backend).
 
 Only this module touches viser. Nodes are added once and then moved through their handles;
 clouds and maps are resent only when they changed (STYLE: never re-add a node every frame).
@@ -12,8 +13,8 @@ import math
 import numpy as np
 import viser
 
-from app.sim.scenario import MARKER_OFFSET_M, UGV_HEIGHT_M, Scenario
-from app.sim.world import WALL_THICKNESS_M, ugv_mesh
+from app.backends.interfaces import GhostScene
+from app.site import MARKER_OFFSET_M, MARKER_SIZE_M, UGV_HEIGHT_M, Site
 from pipeline.frames import GridMap
 
 log = logging.getLogger(__name__)
@@ -40,15 +41,17 @@ def _wxyz_from_matrix(R: np.ndarray) -> np.ndarray:
 
 
 class SceneView:
-    """Owns the viser scene for one scenario; `update_*` methods move or refresh the nodes."""
+    """Owns the viser scene for one site; `update_*` methods move or refresh the nodes. `ghosts`:
+    the simulator's arena and robot body, drawn with the UGVs' true poses (None: real robots)."""
 
-    def __init__(self, server: viser.ViserServer, scenario: Scenario, *, marker_textures: dict[int, np.ndarray] | None = None):
+    def __init__(self, server: viser.ViserServer, site: Site, *, ghosts: GhostScene | None = None,
+                 marker_textures: dict[int, np.ndarray] | None = None):
         self.server = server
-        self.scenario = scenario
+        self.site = site
+        self.ghosts = ghosts
         self._marker_textures = marker_textures or {}
         self._ugv = {}
-        self._ghost = {}
-        self._labels = {}
+        self._ghosts = {}
         self._cloud = None
         self._cloud_version = -1
         self._map = None
@@ -66,49 +69,54 @@ class SceneView:
     def draw_static(self) -> None:
         scene = self.server.scene
         scene.reset()
-        s = self.scenario
-        sx, sy = s.arena.size
+        sx, sy = self.site.area
         scene.set_up_direction("+z")
         scene.add_grid("/grid", width=sx + 1, height=sy + 1, position=(sx / 2, sy / 2, -0.002),
                        cell_size=0.5, section_size=1.0, plane="xy")
         scene.add_box("/arena/floor", dimensions=(sx, sy, 0.002), color=FLOOR_RGB, position=(sx / 2, sy / 2, -0.001))
-        h = s.arena.wall_height
-        perimeter = [((0, 0), (sx, 0)), ((sx, 0), (sx, sy)), ((sx, sy), (0, sy)), ((0, sy), (0, 0))]
-        for i, (p, q) in enumerate(perimeter + list(s.arena.walls)):
-            L = math.dist(p, q)
-            yaw = math.atan2(q[1] - p[1], q[0] - p[0])
-            scene.add_box(f"/arena/walls/{i}", dimensions=(L + WALL_THICKNESS_M, WALL_THICKNESS_M, h),
-                          color=WALL_RGB, opacity=0.6, position=((p[0] + q[0]) / 2, (p[1] + q[1]) / 2, h / 2),
-                          wxyz=_wxyz_yaw(yaw))
-        for i, o in enumerate(s.obstacles):
-            yaw = math.radians(o.yaw_deg)
-            if o.kind == "hole":
-                scene.add_box(f"/arena/obstacles/{i}", dimensions=(o.size[0], o.size[1], 0.004), color=HOLE_RGB,
-                              position=(o.center[0], o.center[1], 0.001), wxyz=_wxyz_yaw(yaw))
-            elif o.kind == "cylinder":
-                scene.add_cylinder(f"/arena/obstacles/{i}", radius=o.size[0] / 2, height=o.size[2],
-                                   color=OBSTACLE_RGB, position=(o.center[0], o.center[1], o.size[2] / 2))
-            else:
-                scene.add_box(f"/arena/obstacles/{i}", dimensions=o.size, color=OBSTACLE_RGB,
-                              position=(o.center[0], o.center[1], o.size[2] / 2), wxyz=_wxyz_yaw(yaw))
-        body = ugv_mesh()
-        verts, faces = np.asarray(body.vertices), np.asarray(body.triangles)
-        for u in s.ugvs:
-            x, y, yaw = u.pose[0], u.pose[1], math.radians(u.pose[2])
-            self._ghost[u.name] = scene.add_mesh_simple(
-                f"/ugv/{u.name}/truth", verts, faces, color=UGV_RGB, opacity=0.35,
-                position=(x, y, 0.0), wxyz=_wxyz_yaw(yaw))
-            tex = self._marker_textures.get(u.marker_id)
-            if tex is not None:
-                scene.add_image(f"/ugv/{u.name}/truth/marker", tex, 0.10, 0.10,
-                                position=(-MARKER_OFFSET_M, 0.0, UGV_HEIGHT_M + 0.005))
-            self._labels[u.name] = scene.add_label(f"/ugv/{u.name}/truth/label", f"{u.name} (id {u.marker_id})",
-                                                   position=(0.0, 0.0, 0.3))
-        self._uav = scene.add_frame("/uav", axes_length=0.15, axes_radius=0.008, position=(*s.uav.start, 0.05))
+        if self.ghosts is not None:
+            self._draw_arena(self.ghosts)
+        self._uav = scene.add_frame("/uav", axes_length=0.15, axes_radius=0.008, position=(*self.site.uav_start, 0.05))
         scene.add_box("/uav/body", dimensions=(0.25, 0.25, 0.06), color=UAV_RGB)
         for k, (dx, dy) in enumerate(((0.17, 0.17), (-0.17, 0.17), (-0.17, -0.17), (0.17, -0.17))):
             scene.add_cylinder(f"/uav/rotor{k}", radius=0.09, height=0.01, color=(60, 60, 60), opacity=0.7,
                                position=(dx, dy, 0.04))
+
+    def _draw_arena(self, g: GhostScene) -> None:
+        scene = self.server.scene
+        h, t = g.wall_height, g.wall_thickness
+        for i, (p, q) in enumerate(g.walls):
+            L = math.dist(p, q)
+            yaw = math.atan2(q[1] - p[1], q[0] - p[0])
+            scene.add_box(f"/arena/walls/{i}", dimensions=(L + t, t, h), color=WALL_RGB, opacity=0.6,
+                          position=((p[0] + q[0]) / 2, (p[1] + q[1]) / 2, h / 2), wxyz=_wxyz_yaw(yaw))
+        for i, (kind, center, size, yaw_deg) in enumerate(g.obstacles):
+            yaw = math.radians(yaw_deg)
+            if kind == "hole":
+                scene.add_box(f"/arena/obstacles/{i}", dimensions=(size[0], size[1], 0.004), color=HOLE_RGB,
+                              position=(center[0], center[1], 0.001), wxyz=_wxyz_yaw(yaw))
+            elif kind == "cylinder":
+                scene.add_cylinder(f"/arena/obstacles/{i}", radius=size[0] / 2, height=size[2],
+                                   color=OBSTACLE_RGB, position=(center[0], center[1], size[2] / 2))
+            else:
+                scene.add_box(f"/arena/obstacles/{i}", dimensions=size, color=OBSTACLE_RGB,
+                              position=(center[0], center[1], size[2] / 2), wxyz=_wxyz_yaw(yaw))
+
+    def _ghost(self, name: str):
+        """A UGV's true-pose ghost, added when the simulator first reports the pose."""
+        h = self._ghosts.get(name)
+        if h is None and self.ghosts is not None:
+            scene = self.server.scene
+            h = scene.add_mesh_simple(f"/ugv/{name}/truth", self.ghosts.ugv_vertices, self.ghosts.ugv_triangles,
+                                      color=UGV_RGB, opacity=0.35)
+            marker_id = next(u.marker_id for u in self.site.ugvs if u.name == name)
+            tex = self._marker_textures.get(marker_id)
+            if tex is not None:
+                scene.add_image(f"/ugv/{name}/truth/marker", tex, MARKER_SIZE_M, MARKER_SIZE_M,
+                                position=(-MARKER_OFFSET_M, 0.0, UGV_HEIGHT_M + 0.005))
+            scene.add_label(f"/ugv/{name}/truth/label", f"{name} (id {marker_id})", position=(0.0, 0.0, 0.3))
+            self._ghosts[name] = h
+        return h
 
     # --- live updates --------------------------------------------------------------------------
 
@@ -128,7 +136,9 @@ class SceneView:
         self._path_len = len(points)
 
     def update_ugv_truth(self, name: str, x: float, y: float, yaw: float) -> None:
-        h = self._ghost[name]
+        h = self._ghost(name)
+        if h is None:
+            return
         h.position = (x, y, 0.0)
         h.wxyz = _wxyz_yaw(yaw)
 

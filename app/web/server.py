@@ -1,9 +1,10 @@
 """The operator console's web API (DESIGN section 6): FastAPI REST + a WebSocket, serving static/.
 
-`create_app(config, scenario)` builds the app; its `lifespan` creates the long-lived things (the
-:class:`Console` around the mission runner, the viser view and GUI, the event broadcaster) and
+`create_app(config, provider)` builds the app on a backend provider (app/backends: the embedded
+simulator's scenarios); its `lifespan` creates the long-lived things (the console service of
+app/web/console.py around the mission runner, the viser view and GUI, the event broadcaster) and
 hands them to routes through the `get_console` dependency, which tests may override.
-`serve(config, scenario)` runs it under uvicorn on `config.server.host:port`.
+`serve(config, provider)` runs it under uvicorn on `config.server.host:port`.
 
 Mutating routes need `Authorization: Bearer <token>` whenever the server listens beyond
 loopback; the token comes from `server.token` or the `UAVEXP_TOKEN` environment variable.
@@ -32,147 +33,19 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field
 
-from app.export import recording as export
+from app.backends.interfaces import BackendProvider
 from app.config import SECTIONS, Config
-from app.mission.mission import Mission, MissionConflict, MissionRunner
-from app.sim.scenario import Scenario, ScenarioError, builtin_scenarios, load_scenario
-from pipeline.params import ParamError, describe, updated
+from app.export import recording as export
+from app.mission.events import Level, Phase
+from app.mission.mission import MissionConflict
+from app.viz.panel import LiveView
+from app.web.console import Console
+from pipeline.params import ParamError, describe
 
 log = logging.getLogger(__name__)
 
 STATIC_DIR = Path(__file__).resolve().parents[2] / "static"
 BROADCAST_PERIOD_S = 0.25  # WebSocket status rate: 4 Hz is smooth for a status bar
-
-
-# --- the long-lived state ------------------------------------------------------------------
-
-class Console:
-    """One operator console: the mission runner and the actions shared by the REST API and the viser GUI.
-
-    Thread-safe: the web server's threads and viser's callback thread call it concurrently.
-    The status is sampled by a poller thread at `status_hz` and again right after every command:
-    a reader gets the newest sample at once instead of waiting for the mission's lock, which its
-    stepping thread holds while it processes a camera frame (tens to hundreds of milliseconds).
-    """
-
-    def __init__(self, config: Config, scenario: Scenario, *, seed: int | None = None, status_hz: float = 20.0,
-                 record_hz: float = 10.0):
-        self._status_lock = threading.Lock()
-        self.runner = MissionRunner(config, scenario, seed=seed)
-        self._status_period_s = 1.0 / status_hz
-        self._tickets = itertools.count()
-        self._sample: tuple[int, dict] | None = None
-        self._stop = threading.Event()
-        self._poller = threading.Thread(target=self._poll_status, name="status-poller", daemon=True)
-        self._record_period_s = 1.0 / record_hz  # of simulated time
-        self._recording: tuple[Mission, export.SnapshotRecorder] | None = None
-        self._next_record_t = -math.inf
-        self._record_lock = threading.RLock()
-        self.runner.observers.append(self._on_step)
-
-    @property
-    def mission(self) -> Mission:
-        return self.runner.mission
-
-    # --- status --------------------------------------------------------------------------------
-
-    def refresh_status(self) -> dict:
-        """Sample the mission's status now (with the runner's speed) and keep it unless a newer one won."""
-        ticket = next(self._tickets)
-        status = {**self.mission.status(), "speed": self.runner.speed}
-        with self._status_lock:
-            if self._sample is None or ticket > self._sample[0]:
-                self._sample = (ticket, status)
-            return self._sample[1]
-
-    def status(self) -> dict:
-        """The newest status sample (at most about one poll period old)."""
-        sample = self._sample
-        return sample[1] if sample is not None else self.refresh_status()
-
-    def _poll_status(self) -> None:
-        while not self._stop.wait(self._status_period_s):
-            try:
-                self.refresh_status()
-            except Exception:  # a failing sample must not stop the poller
-                log.exception("status sample failed")
-
-    # --- recording ----------------------------------------------------------------------------
-
-    def _on_step(self, mission: Mission) -> None:
-        """After each mission step (the runner's thread): `record_hz` samples per simulated second."""
-        if mission.t < self._next_record_t and self._recording is not None and self._recording[0] is mission:
-            return
-        try:
-            self.record_once(mission)
-        except Exception:  # a failed sample must not end the recording, nor the mission
-            log.exception("recording sample failed")
-
-    def record_once(self, mission: Mission | None = None) -> None:
-        """Add the mission's current snapshot and new events to its recording (a new mission starts a new one)."""
-        with self._record_lock:
-            mission = mission or self.mission
-            if self._recording is None or self._recording[0] is not mission:
-                self._recording = (mission, export.SnapshotRecorder())
-            recording = self._recording[1]
-            snapshot = mission.snapshot()
-            recording.add(mission.t, snapshot, mission.events(recording.next_event))
-            self._next_record_t = mission.t + self._record_period_s
-
-    def record(self) -> list[export.Sample]:
-        """The current mission's recording so far (samples for app.export.mcap_bytes)."""
-        with self._record_lock:
-            self.record_once()
-            return self._recording[1].samples()
-
-    def start(self) -> None:
-        self.runner.start()
-        self._poller.start()
-
-    def stop(self) -> None:
-        self._stop.set()
-        self.runner.stop()
-
-    # --- commands (each one refreshes the status, so the next read sees its effect) -------------
-
-    def _command(self, action: Callable[[], Any]) -> Any:
-        try:
-            return action()
-        finally:
-            self.refresh_status()
-
-    def launch_survey(self) -> None:
-        self._command(lambda: self.mission.launch_survey())
-
-    def resume_survey(self) -> None:
-        self._command(lambda: self.mission.resume_survey())
-
-    def start_exploration(self) -> None:
-        self._command(lambda: self.mission.start_exploration())
-
-    def abort(self) -> None:
-        self._command(lambda: self.mission.abort())
-
-    def load_scenario(self, name: str) -> Scenario:
-        """Load a built-in scenario by name into a new mission; MissionConflict while one runs."""
-        available = builtin_scenarios()
-        if name not in available:
-            raise ParamError("name", name, "must be one of " + ", ".join(available))
-        scenario = load_scenario(name)
-        self._command(lambda: self.runner.load(scenario))
-        return scenario
-
-    def reset(self) -> None:
-        """Abort whatever runs and start a new mission on the same scenario."""
-        self._command(self.runner.reset)
-
-    def set_speed(self, speed: float) -> float:
-        updated(self.mission.config.sim, {"speed": speed}, prefix="sim.")  # same check as config.toml
-        self._command(lambda: self.runner.set_speed(float(speed)))
-        return float(speed)
-
-    def set_params(self, changes: dict[str, dict[str, Any]]) -> Config:
-        return self._command(lambda: self.mission.set_params(changes))
 
 
 def params_view(config: Config) -> dict[str, dict[str, Any]]:
@@ -199,9 +72,6 @@ def plain(obj: Any) -> Any:
 
 
 # --- schemas -------------------------------------------------------------------------------
-
-Phase = Literal["idle", "survey", "map_initialised", "exploration", "done", "aborted", "failed"]
-
 
 class _Open(BaseModel):
     model_config = ConfigDict(extra="allow")
@@ -234,13 +104,15 @@ class Status(_Open):
     obstacle_count: int
     last_error: str | None = None
     sim_time_s: float = Field(description="simulated time [s]")
-    speed: float | None = Field(None, description="simulation real-time factor")
+    speed: float | None = Field(None, description="requested real-time factor")
+    behind_s: float | None = Field(None, description="how far the mission lags the requested speed [s]")
+    lost_ugvs: list[str] = Field(default_factory=list, description="UGVs out of service (stopped, not commanded)")
 
 
 class Event(_Open):
     seq: int
     t: float = Field(description="simulated time [s]")
-    level: Literal["debug", "info", "warning", "error"]
+    level: Level
     source: str
     message: str
 
@@ -376,7 +248,7 @@ def index() -> FileResponse:
 @health.get("/health", response_model=Health)
 def get_health(request: Request, console: ConsoleDep) -> Health:
     live = request.app.state.live
-    return Health(phase=console.mission.phase, scenario=console.mission.scenario.name,
+    return Health(phase=console.mission.phase, scenario=console.mission.site.name,
                   viser_port=live.port if live is not None else None,
                   auth_required=request.app.state.token is not None)
 
@@ -389,14 +261,14 @@ async def get_status(console: ConsoleDep) -> dict:
 
 @scenarios.get("/scenarios", response_model=ScenarioList)
 def get_scenarios(console: ConsoleDep) -> ScenarioList:
-    return ScenarioList(current=console.mission.scenario.name, available=builtin_scenarios())
+    return ScenarioList(current=console.mission.site.name, available=console.scenarios())
 
 
 @scenarios.post("/scenario", response_model=Accepted, dependencies=Mutating,
                 responses={**CONFLICT, **INVALID, **UNAUTHORIZED}, summary="Load a built-in scenario (new mission)")
 def post_scenario(body: ScenarioRequest, console: ConsoleDep) -> Accepted:
-    scenario = console.load_scenario(body.name)
-    return Accepted(phase=console.mission.phase, message=f"scenario {scenario.name} loaded")
+    mission = console.load_scenario(body.name)
+    return Accepted(phase=mission.phase, message=f"scenario {mission.site.name} loaded")
 
 
 @mission_routes.post("/survey", response_model=Accepted, dependencies=Mutating,
@@ -460,7 +332,7 @@ def patch_params(console: ConsoleDep,
 
 @results.get("/report", response_model=Report, summary="The mission report (DESIGN section 6)")
 def get_report(console: ConsoleDep) -> dict:
-    return plain(console.mission.report())
+    return plain(console.report())
 
 
 def _attachment(content: bytes, media_type: str, filename: str) -> Response:
@@ -499,13 +371,13 @@ def get_obstacles_ply(console: ConsoleDep) -> Response:
              summary="Mission recording as MCAP (Foxglove schemas)")
 def get_record_mcap(console: ConsoleDep) -> Response:
     m = console.mission
-    blob = export.mcap_bytes(console.record(), metadata={"scenario": m.scenario.name, "phase": m.phase})
-    return _attachment(blob, "application/octet-stream", f"{m.scenario.name}.mcap")
+    blob = export.mcap_bytes(console.record(), metadata={"scenario": m.site.name, "phase": m.phase})
+    return _attachment(blob, "application/octet-stream", f"{m.site.name}.mcap")
 
 
 @events.get("/events", response_model=list[Event], summary="Mission events after `since` (WebSocket: WS /api/events)")
 def get_events(console: ConsoleDep, since: Annotated[int, Query(ge=0, le=2**62)] = 0) -> list:
-    return plain([e for e in console.mission.events(since) if e["seq"] >= since])
+    return plain([e.as_dict() for e in console.mission.events(since) if e.seq >= since])
 
 
 @events.websocket("/events")
@@ -553,7 +425,7 @@ class Broadcaster:
     async def hello(self, since: int) -> dict:
         m = self.console.mission
         status, evs = await asyncio.to_thread(lambda: (self.console.status(), m.events(since)))
-        return plain({"type": "hello", "status": status, "events": [e for e in evs if e["seq"] >= since]})
+        return plain({"type": "hello", "status": status, "events": [e.as_dict() for e in evs if e.seq >= since]})
 
     def _poll(self) -> list[dict]:
         m = self.console.mission
@@ -563,10 +435,10 @@ class Broadcaster:
                 out.append({"type": "reset"})
             self._mission, self._last_seq = m, -1
         status = self.console.status()
-        new = [e for e in m.events(max(self._last_seq, 0)) if e["seq"] > self._last_seq]
+        new = [e for e in m.events(max(self._last_seq, 0)) if e.seq > self._last_seq]
         if new:
-            self._last_seq = new[-1]["seq"]
-        out.append(plain({"type": "update", "status": status, "events": new}))
+            self._last_seq = new[-1].seq
+        out.append(plain({"type": "update", "status": status, "events": [e.as_dict() for e in new]}))
         return out
 
     def _publish(self, msg: dict) -> None:
@@ -594,16 +466,15 @@ def configured_token(config: Config) -> str | None:
     return config.server.token or os.environ.get("UAVEXP_TOKEN") or ""
 
 
-def create_app(config: Config, scenario: Scenario, *, view: bool = True, seed: int | None = None) -> FastAPI:
+def create_app(config: Config, provider: BackendProvider, *, view: bool = True, seed: int | None = None) -> FastAPI:
     """The console's FastAPI app; `view=False` leaves out the viser server (API-only tests)."""
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        console = Console(config, scenario, seed=seed)
+        console = Console(config, provider, seed=seed)
         app.state.console = console
         app.state.live = None
         if view:
-            from app.viz.panel import LiveView  # viser only when the 3D view is wanted
             app.state.live = LiveView(console, host=config.server.host, port=config.server.viser_port)
         console.start()
         app.state.broadcaster = Broadcaster(console)
@@ -636,15 +507,10 @@ def create_app(config: Config, scenario: Scenario, *, view: bool = True, seed: i
         detail = ParamProblem(key=exc.key, value=plain(exc.value), allowed=exc.allowed, message=str(exc))
         return JSONResponse({"detail": detail.model_dump(mode="json")}, status_code=422)
 
-    @app.exception_handler(ScenarioError)
-    async def _scenario_error(request: Request, exc: ScenarioError) -> JSONResponse:
-        return JSONResponse({"detail": {"key": "name", "value": None, "allowed": str(exc), "message": str(exc)}},
-                            status_code=422)
-
     return app
 
 
-def serve(config: Config, scenario: Scenario) -> int:
+def serve(config: Config, provider: BackendProvider) -> int:
     """Run the console under uvicorn on config.server.host:port until interrupted (`python -m app serve`)."""
     import uvicorn
 
@@ -653,7 +519,7 @@ def serve(config: Config, scenario: Scenario) -> int:
         os.environ["UAVEXP_TOKEN"] = token
         log.warning("server.host = %s is not loopback and no token is set: using the generated token %s",
                     config.server.host, token)
-    app = create_app(config, scenario)
+    app = create_app(config, provider)
     log.info("operator page on http://%s:%d/  (3D view on port %d)", config.server.host, config.server.port,
              config.server.viser_port)
     uvicorn.run(app, host=config.server.host, port=config.server.port, log_level="info")

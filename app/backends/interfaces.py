@@ -1,0 +1,243 @@
+"""The boundary between the mission and the world: what real hardware also offers, and nothing else.
+
+One interface per device kind, after ros2_control's hardware interfaces: the mission and the
+fleet never know whether the other side is the embedded simulator, ROS 2 robots or PX4 SITL.
+
+- the clock: the mission's time [s] (simulated time in the simulator, the robots' clock on ROS);
+- the UAV: a MAVLink transport to the vehicle, on which the mission runs its ground link
+  (app.mavlink.link.UavLink: telemetry, commands, the pose history on the vehicle's clock);
+- the UAV's cameras (`CameraSource`): colour and depth frames with their capture stamps,
+  intrinsics and calibrated mount, as a RealSense or realsense-ros delivers them;
+- each UGV (`Ugv`): laser scans, wheel odometry, a velocity command, a stop, and the events its
+  own sensors report (bumper, cliff, wheel stall), as a TurtleBot3 on ROS gives them.
+
+No true pose, true obstacle, contact flag or "is a marker in view" crosses this boundary.
+`Backend.ghosts()` exists for the 3D view alone (a simulator's true poses drawn as ghosts).
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from app.mavlink.transport import Endpoint
+from app.site import Site
+from pipeline.frames import PoseBuffer
+
+# --- messages ---------------------------------------------------------------------------------
+
+
+@dataclass
+class LaserScan:
+    """One scan, like sensor_msgs/LaserScan."""
+
+    stamp_s: float  # capture time [s]
+    ranges: np.ndarray  # (beams,) float32 [m]; +inf: no return
+    angle_min: float  # [rad] of ranges[0] in base_scan
+    angle_increment: float  # [rad]
+    range_min: float  # [m]
+    range_max: float  # [m]
+    T_base_scan: np.ndarray  # (4, 4) scanner in base_link
+    frame_id: str = "base_scan"
+
+    @property
+    def angles(self) -> np.ndarray:
+        """(beams,) beam angles [rad] in base_scan."""
+        return self.angle_min + self.angle_increment * np.arange(len(self.ranges))
+
+    def points(self) -> np.ndarray:
+        """(M, 2) returns in base_scan [m] (the beams with a finite range)."""
+        ok = np.isfinite(self.ranges)
+        a = self.angles[ok]
+        return np.stack([np.cos(a), np.sin(a)], 1) * self.ranges[ok, None]
+
+
+@dataclass
+class Odometry:
+    """Wheel odometry, like nav_msgs/Odometry: pose of base_link in odom, and the measured twist."""
+
+    stamp_s: float
+    T_odom_base: np.ndarray  # (4, 4)
+    v: float  # [m/s] measured forward speed
+    w: float  # [rad/s] measured turn rate
+    frame_id: str = "odom"
+    child_frame_id: str = "base_link"
+
+    @property
+    def pose(self) -> tuple[float, float, float]:
+        """(x [m], y [m], yaw [rad]) in odom."""
+        T = self.T_odom_base
+        return float(T[0, 3]), float(T[1, 3]), float(math.atan2(T[1, 0], T[0, 0]))
+
+
+RobotEventKind = Literal["bumper", "cliff", "wheel_stall"]
+
+
+@dataclass(frozen=True)
+class RobotEvent:
+    """What a robot's own sensors report: a bumper press, a cliff (wheels over a drop), a stall."""
+
+    stamp_s: float
+    kind: RobotEventKind
+    detail: str = ""
+
+
+@dataclass
+class UgvReadings:
+    """What one UGV delivered since the last poll, oldest first."""
+
+    scans: list[LaserScan] = field(default_factory=list)
+    odometry: list[Odometry] = field(default_factory=list)
+    events: list[RobotEvent] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class ColorImage:
+    """A colour frame as the camera driver delivers it (sensor_msgs/Image + CameraInfo)."""
+
+    stamp_s: float  # capture time [s] on the mission clock
+    image: np.ndarray  # (H, W) uint8 grey or (H, W, 3) uint8 BGR
+    K: np.ndarray  # (3, 3) intrinsics
+    dist_coeffs: np.ndarray  # (5,) plumb bob
+    T_uav_camera: np.ndarray  # (4, 4) calibrated optical frame in uav/base_link
+    seq: int = 0  # the driver's frame counter
+    frame_id: str = "uav/camera_color_optical"
+
+
+@dataclass(frozen=True)
+class DepthImage:
+    """A depth frame as the camera driver delivers it (16UC1 millimetres become float metres)."""
+
+    stamp_s: float  # capture time [s] on the mission clock
+    depth: np.ndarray  # (H, W) float32 Z along the optical axis [m]; 0 = invalid
+    K: np.ndarray  # (3, 3)
+    T_uav_camera: np.ndarray  # (4, 4)
+    seq: int = 0
+    frame_id: str = "uav/camera_depth_optical"
+
+
+@dataclass(frozen=True)
+class Ghosts:
+    """What a simulator can show beside the mission's estimates (3D view, recording): never an
+    input to the mission. Poses (x [m], y [m], yaw [rad]) in map."""
+
+    T_map_uav: np.ndarray
+    ugv_poses: dict[str, tuple[float, float, float]]
+
+
+@dataclass(frozen=True)
+class GhostScene:
+    """A simulator's arena for the 3D view: walls, obstacles and holes as they truly are, and the
+    robot body to draw ghosts with."""
+
+    walls: tuple[tuple[tuple[float, float], tuple[float, float]], ...]  # segments [m] in map
+    wall_height: float  # [m]
+    wall_thickness: float  # [m]
+    obstacles: tuple[tuple[str, tuple[float, float], tuple[float, float, float], float], ...]  # kind, centre, size, yaw [deg]
+    ugv_vertices: np.ndarray  # (V, 3) in base_link
+    ugv_triangles: np.ndarray  # (T, 3)
+
+
+# --- interfaces -------------------------------------------------------------------------------
+
+
+class Clock(ABC):
+    @abstractmethod
+    def now(self) -> float:
+        """The mission's time [s]."""
+
+
+class CameraSource(ABC):
+    """The UAV's colour and depth cameras. Frames are delivered in capture order, at the rate the
+    source is configured for, whatever they show."""
+
+    @abstractmethod
+    def start(self) -> None:
+        """Begin streaming (frames captured from now on are delivered)."""
+
+    @abstractmethod
+    def stop(self) -> None:
+        """Stop streaming; frames still in flight are dropped."""
+
+    @abstractmethod
+    def poll(self) -> tuple[list[ColorImage], list[DepthImage]]:
+        """The frames that arrived since the last poll."""
+
+    def onboard_poses(self) -> PoseBuffer | None:
+        """The companion computer's log of the vehicle's pose estimate (map frame, camera clock),
+        recorded next to the frames; None when the UAV keeps none. It places frames captured
+        while the ground link was down."""
+        return None
+
+
+class Ugv(ABC):
+    """One ground robot."""
+
+    name: str
+
+    @abstractmethod
+    def start(self) -> None:
+        """Subscribe to its scan and odometry (delivered from now on)."""
+
+    @abstractmethod
+    def poll(self) -> UgvReadings:
+        """Scans, odometry and sensor events since the last poll."""
+
+    @abstractmethod
+    def cmd_vel(self, v: float, w: float) -> None:
+        """Forward speed [m/s] and turn rate [rad/s] (geometry_msgs/Twist on cmd_vel)."""
+
+    def stop(self) -> None:
+        """Zero velocity now."""
+        self.cmd_vel(0.0, 0.0)
+
+
+class Backend(ABC):
+    """One world the mission runs in: its site, clock, UAV transport, cameras and UGVs."""
+
+    site: Site
+    clock: Clock
+    cameras: CameraSource
+    ugvs: dict[str, Ugv]
+    tick_s: float  # the mission's fixed step [s]
+    seed: int  # what the mission seeds its own randomness with (RANSAC)
+
+    @abstractmethod
+    def mavlink(self) -> Endpoint:
+        """The MAVLink transport to the vehicle (one per backend)."""
+
+    @abstractmethod
+    def step(self) -> None:
+        """Let the world move on by one tick: a simulator advances its clock by `tick_s` (and as
+        fast as the machine allows); real robots are not waited for here."""
+
+    def ghosts(self) -> Ghosts | None:
+        """True poses for display, where the backend knows them (a simulator); never for the mission."""
+        return None
+
+    def ghost_scene(self) -> GhostScene | None:
+        """The true arena for display, where the backend knows it; never for the mission."""
+        return None
+
+    def close(self) -> None:
+        """Release sockets and subscriptions."""
+
+
+class BackendProvider(ABC):
+    """Opens backends by name: the simulator's scenarios, or the sites of real robots."""
+
+    @abstractmethod
+    def names(self) -> list[str]:
+        """What the operator may open (GET /api/scenarios)."""
+
+    @abstractmethod
+    def open(self, name: str | None, config, *, seed: int | None = None) -> Backend:
+        """A backend on `name` (None: the provider's default); ParamError names a bad name."""
+
+    def truth(self, backend: Backend):
+        """The ground truth of a backend it opened, for the evaluation alone (None: unknown)."""
+        return None

@@ -1,0 +1,208 @@
+"""The embedded simulator behind the backend interfaces (the fast headless default).
+
+`SimBackend` runs the simulated world (app/sim) on its fixed tick: the simulated PX4 speaks real
+MAVLink bytes to the mission over an in-memory pipe (`mission.transport = "memory"`) or over UDP
+sockets on loopback (`"udp"`), the cameras deliver every frame falling due
+at the processing rates (`mission.color_process_hz`, `mission.depth_process_hz`) with their
+latency, and each UGV delivers its scans, odometry and what its bumper and cliff sensors report.
+Which frames are rendered depends on the clock alone, never on what they show.
+
+`SimProvider` opens a backend per built-in scenario or scenario file, and hands the evaluation
+the ground truth of a backend it opened (`truth`): nothing else reads it.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from app.backends.interfaces import (Backend, BackendProvider, CameraSource, Clock, ColorImage, DepthImage, Ghosts,
+                                     GhostScene, RobotEvent, Ugv, UgvReadings)
+from app.config import Config
+from app.sim.truth import SimTruth
+from app.mavlink.transport import Endpoint, memory_pipe, udp_pair
+from app.session import open_session, run_headless
+from app.sim.engine import Simulation, StepOutput
+from app.sim.px4 import SimulatedPx4
+from app.sim.scenario import Scenario, ScenarioError, builtin_scenarios, load_scenario
+from app.sim.world import WALL_THICKNESS_M, ugv_mesh
+from pipeline.frames import PoseBuffer
+from pipeline.params import ParamError
+
+log = logging.getLogger(__name__)
+
+CONTACT_EVENT = {"collision": "bumper", "hole_fall": "cliff"}  # what the robot's own sensors report
+
+
+class SimClock(Clock):
+    def __init__(self, sim: Simulation):
+        self._sim = sim
+
+    def now(self) -> float:
+        return self._sim.t_s
+
+
+class SimCameras(CameraSource):
+    """The simulated D435i: frames falling due at the processing rates while streaming."""
+
+    def __init__(self, backend: "SimBackend", config: Config):
+        self._backend = backend
+        self._sim = backend.sim
+        self._rate = {"color": config.mission.color_process_hz, "depth": config.mission.depth_process_hz}
+        self._next = {"color": 0.0, "depth": 0.0}
+        self._color: list[ColorImage] = []
+        self._depth: list[DepthImage] = []
+        self.stop()
+
+    def start(self) -> None:
+        for kind in ("color", "depth"):
+            self._sim.enable(kind, True)
+
+    def stop(self) -> None:
+        for kind in ("color", "depth"):
+            self._sim.enable(kind, False)
+        self._color.clear()
+        self._depth.clear()
+
+    def wanted(self, t_next: float) -> tuple[bool, bool]:
+        """Whether the colour / depth frame falling due at `t_next` is one to render (rate-limited)."""
+        out = []
+        for kind in ("color", "depth"):
+            due = self._sim.enabled[kind] and self._sim.next_due_s(kind) <= t_next and t_next >= self._next[kind]
+            if due:
+                self._next[kind] = t_next + 1.0 / self._rate[kind]
+            out.append(due)
+        return out[0], out[1]
+
+    def arrive(self, out: StepOutput) -> None:
+        for f in out.color:
+            self._color.append(ColorImage(f.stamp_s, f.image, f.K, f.dist_coeffs, f.T_uav_camera, f.index))
+        for f in out.depth:
+            self._depth.append(DepthImage(f.stamp_s, f.depth, f.K, f.T_uav_camera, f.index))
+
+    def poll(self) -> tuple[list[ColorImage], list[DepthImage]]:
+        color, depth = self._color, self._depth
+        self._color, self._depth = [], []
+        return color, depth
+
+    def onboard_poses(self) -> PoseBuffer:
+        return self._backend.vehicle.estimate_log
+
+
+class SimUgv(Ugv):
+    def __init__(self, backend: "SimBackend", name: str):
+        self.name = name
+        self._backend = backend
+        self.started = False
+        self._readings = UgvReadings()
+
+    def start(self) -> None:
+        self.started = True
+        for sensor in ("lidar", "odom"):
+            self._backend.sim.enable(sensor, True)
+
+    def arrive(self, out: StepOutput) -> None:
+        if not self.started:
+            return
+        if self.name in out.scans:
+            self._readings.scans.append(out.scans[self.name])
+        if self.name in out.odometry:
+            self._readings.odometry.append(out.odometry[self.name])
+        for e in out.events:
+            if e.ugv == self.name:
+                self._readings.events.append(RobotEvent(e.t_s, CONTACT_EVENT[e.kind]))
+
+    def poll(self) -> UgvReadings:
+        r, self._readings = self._readings, UgvReadings()
+        return r
+
+    def cmd_vel(self, v: float, w: float) -> None:
+        self._backend.sim.cmd_vel(self.name, v, w)
+
+
+class SimBackend(Backend):
+    """The simulated world of one scenario on one clock."""
+
+    def __init__(self, config: Config, scenario: Scenario, *, seed: int | None = None):
+        self.scenario = scenario
+        self.site = scenario.site()
+        self.seed = scenario.seed if seed is None else int(seed)
+        self.sim = Simulation(config, scenario, seed=self.seed)
+        self.tick_s = self.sim.tick_s
+        self.clock = SimClock(self.sim)
+        pipe = udp_pair if config.mission.transport == "udp" else memory_pipe
+        self._ground_end, self._vehicle_end = pipe(seed=self.seed)
+        self.vehicle = SimulatedPx4(config, scenario, self._vehicle_end, seed=self.seed)
+        for sensor in ("lidar", "odom"):  # the UGVs' sensors stream once the fleet subscribes
+            self.sim.enable(sensor, False)
+        self.cameras = SimCameras(self, config)
+        self.ugvs = {u.name: SimUgv(self, u.name) for u in scenario.ugvs}
+
+    def mavlink(self) -> Endpoint:
+        return self._ground_end
+
+    def step(self) -> None:
+        color, depth = self.cameras.wanted(self.sim.t_s + self.tick_s + 1e-9)
+        out = self.sim.step(self.vehicle.true_pose(), color=color, depth=depth)
+        self.vehicle.step(out.t_s)
+        self.cameras.arrive(out)
+        for ugv in self.ugvs.values():
+            ugv.arrive(out)
+        for ev in out.events:
+            log.warning("%s: %s with %s at t=%.2f s", ev.ugv, ev.kind, ev.what, ev.t_s)
+
+    def close(self) -> None:
+        for end in (self._ground_end, self._vehicle_end):
+            end.close()
+
+    def ghosts(self) -> Ghosts:
+        return Ghosts(self.vehicle.true_pose(), dict(self.sim.world.ugv_poses))
+
+    def ghost_scene(self) -> GhostScene:
+        return ghost_scene(self.scenario)
+
+
+def ghost_scene(scenario: Scenario) -> GhostScene:
+    """The scenario's geometry for the 3D view (what a simulator may draw)."""
+    sx, sy = scenario.arena.size
+    perimeter = (((0.0, 0.0), (sx, 0.0)), ((sx, 0.0), (sx, sy)), ((sx, sy), (0.0, sy)), ((0.0, sy), (0.0, 0.0)))
+    body = ugv_mesh()
+    return GhostScene(walls=perimeter + tuple(scenario.arena.walls), wall_height=scenario.arena.wall_height,
+                      wall_thickness=WALL_THICKNESS_M,
+                      obstacles=tuple((o.kind, o.center, o.size, o.yaw_deg) for o in scenario.obstacles),
+                      ugv_vertices=np.asarray(body.vertices), ugv_triangles=np.asarray(body.triangles))
+
+
+class SimProvider(BackendProvider):
+    """Backends on the embedded simulator: the built-in scenarios, or a scenario file."""
+
+    def __init__(self, default: Scenario):
+        self.default = default
+
+    def names(self) -> list[str]:
+        return builtin_scenarios()
+
+    def scenario(self, name: str | None) -> Scenario:
+        if name is None or name == self.default.name:
+            return self.default
+        available = self.names()
+        if name not in available and not Path(name).suffix:
+            raise ParamError("name", name, "must be one of " + ", ".join(available))
+        try:
+            return load_scenario(name)
+        except ScenarioError as exc:
+            raise ParamError("name", name, str(exc)) from None
+
+    def open(self, name: str | None, config: Config, *, seed: int | None = None) -> SimBackend:
+        return SimBackend(config, self.scenario(name), seed=seed)
+
+    def truth(self, backend: Backend) -> SimTruth | None:
+        return SimTruth(backend.scenario, backend.sim) if isinstance(backend, SimBackend) else None
+
+
+
+def run_scenario(config: Config, scenario: Scenario, *, seed: int | None = None, max_sim_s: float = 3600.0) -> dict:
+    """A whole headless mission on `scenario` (`python -m app mission`, tests, benchmarks): the report."""
+    return run_headless(open_session(SimProvider(scenario), config, seed=seed), max_sim_s=max_sim_s)

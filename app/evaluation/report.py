@@ -1,0 +1,154 @@
+"""The mission report (DESIGN section 6): what the mission found, scored against ground truth.
+
+`Evaluator(truth)` watches one mission (`observe` after each step: the coverage over time that
+t90 needs) and writes its report. It is the only reader of ground truth besides the simulator:
+with `truth=None` (real robots) the report holds the mission's own figures and leaves every
+error, score and success criterion that needs the truth at null.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from app.mission.fleet import Fleet
+from app.mission.mission import Mission
+from app.sim.truth import SimTruth
+from pipeline.evaluation import TruthObstacle, arena_walls, evaluate, pose_errors, score_map
+from pipeline.frames import GridMap
+from pipeline.merge import resample
+
+
+class Evaluator:
+    def __init__(self, truth: SimTruth | None):
+        self.truth = truth
+        self.coverage_log: list[tuple[float, float]] = []  # (time since exploration start [s], coverage)
+        self._fleet: Fleet | None = None
+        self._map_version = -1
+        self._truth_free: np.ndarray | None = None  # true reachable free cells on the merged map's grid
+
+    # --- over time ----------------------------------------------------------------------------
+
+    def observe(self, mission: Mission) -> None:
+        """After a mission step (cheap unless the merged map changed)."""
+        if mission.fleet is not None:
+            self.observe_fleet(mission.fleet, mission.t)
+
+    def observe_fleet(self, fleet: Fleet, t: float) -> None:
+        if self.truth is None or fleet.merged is None:
+            return
+        if fleet is not self._fleet:
+            self._fleet, self._map_version, self.coverage_log = fleet, -1, []
+            self._truth_free = self._on_grid(fleet.map_grid)
+        if fleet.map_version != self._map_version:
+            self._map_version = fleet.map_version
+            self.coverage_log.append((t - fleet.t0, self._coverage(fleet.merged.data)))
+
+    def _on_grid(self, map_grid: GridMap) -> np.ndarray:
+        """The true reachable free cells resampled onto `map_grid` (as score_map does)."""
+        grid, _, free = self.truth.free_space(map_grid.resolution)
+        rc = grid.world_to_cell(map_grid.cell_centers().reshape(-1, 2))
+        inside = grid.contains(rc)
+        out = np.zeros(len(rc), bool)
+        out[inside] = free[rc[inside, 0], rc[inside, 1]]
+        return out.reshape(map_grid.shape)
+
+    def _coverage(self, data: np.ndarray) -> float:
+        """score_map's coverage without the wall-distance part (cheap enough for every merge)."""
+        free = self._truth_free
+        return float(np.count_nonzero((data >= 0) & (data < 50) & free) / max(np.count_nonzero(free), 1))
+
+    # --- the report ---------------------------------------------------------------------------
+
+    def report(self, mission: Mission) -> dict:
+        loc = self._localization(mission)
+        obs = self._obstacles(mission)
+        expl = None if mission.fleet is None else self.exploration(mission.fleet, mission.t)
+        known = self.truth is not None
+        success = {
+            "ugvs_localized": all(u["estimated_pose"] is not None for u in loc["ugvs"]),
+            "poses_support_merging": known and bool(loc["ugvs"]) and all(
+                u["position_error_m"] is not None and u["position_error_m"] <= 0.10
+                and u["yaw_error_deg"] <= 5.0 for u in loc["ugvs"]),
+            "obstacles_detected": known and all(o["detected"] for o in obs["truth"]),
+            "obstacles_in_costmaps": self._obstacles_in_costmaps(mission),
+            "safe_traversal": known and expl is not None and expl["collisions"] == 0 and expl["hole_falls"] == 0,
+        }
+        success["all"] = all(success.values())
+        return {"scenario": mission.site.name, "seed": mission.seed, "phase": mission.phase,
+                "config": mission.config.as_dict(), "localization": loc, "obstacles": obs,
+                "exploration": expl, "timing": mission.timing(), "survey": mission.survey_summary(),
+                "success": success, "ground_truth": known,
+                "events": [e.as_dict() for e in mission.events() if e.level != "info"]}
+
+    def _localization(self, mission: Mission) -> dict:
+        rows, perr, yerr = [], [], []
+        est = mission.ugv_estimates()
+        for u in mission.site.ugvs:
+            true = None if self.truth is None else list(self.truth.start_pose(u.name))
+            readings, _, reason = mission.localization_status(u.marker_id)
+            row = {"name": u.name, "marker_id": u.marker_id, "true_pose": true, "estimated_pose": None,
+                   "position_error_m": None, "yaw_error_deg": None, "readings": readings}
+            e = est.get(u.name)
+            if e is None:
+                row["reason"] = reason
+            else:
+                row["estimated_pose"] = [e[0], e[1], math.degrees(e[2])]
+                if true is not None:
+                    d, dy = pose_errors(true, row["estimated_pose"])
+                    row.update(position_error_m=d, yaw_error_deg=dy)
+                    perr.append(d)
+                    yerr.append(dy)
+            rows.append(row)
+        return {"estimator": mission.config.localization.estimator, "ugvs": rows,
+                "mean_position_error_m": float(np.mean(perr)) if perr else None,
+                "max_position_error_m": float(np.max(perr)) if perr else None,
+                "mean_yaw_error_deg": float(np.mean(yerr)) if yerr else None}
+
+    def _obstacles(self, mission: Mission) -> dict:
+        clusters = mission.obstacles.clusters()
+        out = {"mode": mission.config.obstacles.mode, "truth": [], "detected_count": None,
+               "false_detections": None, "mean_center_error_m": None,
+               "clusters": len(clusters), "cloud_points": int(len(mission.obstacle_cloud()))}
+        if self.truth is None:
+            return out
+        truth = [TruthObstacle(o.center, np.array(o.footprint()), o.height, o.kind) for o in self.truth.obstacles]
+        walls = arena_walls(mission.site.area, self.truth.walls())
+        ev = evaluate(clusters, truth, walls, self.truth.ugv_poses())
+        out.update(truth=[{"index": r.index, "kind": r.kind, "height_m": r.height_m, "detected": r.detected,
+                           "center_error_m": r.center_error_m} for r in ev.truth],
+                   detected_count=ev.detected_count, false_detections=ev.false_detections,
+                   mean_center_error_m=ev.mean_center_error_m)
+        return out
+
+    def exploration(self, fleet: Fleet, t: float) -> dict:
+        """The report's `exploration` at mission time `t` [s]."""
+        out = {"time_s": round(t - fleet.t0, 2), **fleet.summary()}
+        if self.truth is None or fleet.merged is None:
+            return {"coverage": None, "map_iou": None, "t90_s": None, "path_length_m": None, "overlap": None,
+                    "collisions": None, "hole_falls": None, "map_wall_error_m": None, **out}
+        self.observe_fleet(fleet, t)
+        grid, occ, free = self.truth.free_space(fleet.map_grid.resolution)
+        s = score_map(grid, occ, free, fleet.map_grid, fleet.merged.data)
+        t90 = next((t for t, c in self.coverage_log if c >= 0.9), None)
+        per_robot = 0.0
+        for a in fleet.agents.values():
+            own = resample(a.grid.to_msg(), a.T_map_odom, fleet.map_grid)
+            per_robot += score_map(grid, occ, free, fleet.map_grid, own).coverage
+        record = self.truth.ugv_record()
+        return {"coverage": round(s.coverage, 4), "map_iou": round(s.map_iou, 4),
+                "t90_s": None if t90 is None else round(t90, 2),
+                "path_length_m": round(sum(v["path_length_m"] for v in record.values()), 3),
+                "overlap": round(per_robot - 1.0, 4) if len(fleet.agents) > 1 else 0.0,
+                "collisions": int(sum(v["collisions"] for v in record.values())),
+                "hole_falls": int(sum(v["hole_falls"] for v in record.values())),
+                "map_wall_error_m": None if math.isnan(s.map_wall_error_m) else round(s.map_wall_error_m, 4),
+                **out}
+
+    def _obstacles_in_costmaps(self, mission: Mission) -> bool:
+        """Every UGV costmap holds the UAV obstacles (trivially true with none to hold)."""
+        fleet = mission.fleet
+        if self.truth is not None and not self.truth.obstacles:
+            return fleet is not None
+        return fleet is not None and mission.config.mission.uav_obstacles and fleet.uav_cells > 0

@@ -1,0 +1,61 @@
+"""The mission's typed outputs: events (the console's log, the recording) and status (the status bar)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Literal
+
+Level = Literal["debug", "info", "warning", "error"]
+Phase = Literal["idle", "survey", "map_initialised", "exploration", "done", "aborted", "failed"]
+PHASES: tuple[str, ...] = ("idle", "survey", "map_initialised", "exploration", "done", "aborted", "failed")
+RUNNING: tuple[str, ...] = ("survey", "exploration")
+
+
+@dataclass(frozen=True)
+class MissionEvent:
+    seq: int  # 0, 1, ... in the order they happened
+    t: float  # mission time [s]
+    level: Level
+    source: str  # mission, uav_link, localization, exploration, params, robot
+    message: str
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class UavStatus:
+    mode: str | None  # PX4 flight mode (OFFBOARD, AUTO.LAND, ...)
+    armed: bool
+    landed_state: str | None  # MAV_LANDED_STATE name
+    battery_pct: float | None
+    altitude_m: float | None
+    position: tuple[float | None, float | None, float | None]  # [m] in map, from the vehicle's estimate
+    link_up: bool
+    survey_interrupted: bool
+
+
+@dataclass(frozen=True)
+class UgvStatus:
+    name: str
+    marker_id: int
+    estimated_pose: tuple[float, float, float] | None  # x [m], y [m], yaw [deg] in map, from the UAV
+    readings: int
+    localization: str  # never_seen | collecting | localized
+    true_pose: tuple[float, float, float] | None = None  # the simulator's, added by the console for display
+
+
+@dataclass(frozen=True)
+class MissionStatus:
+    phase: Phase
+    progress: float  # 0..1 over the whole mission
+    sim_time_s: float  # mission time [s]
+    uav: UavStatus
+    ugvs: tuple[UgvStatus, ...]
+    obstacle_count: int
+    last_error: str
+    scenario: str  # the site's name
+    lost_ugvs: tuple[str, ...] = field(default=())  # robots out of service (stopped, no longer commanded)
+
+    def as_dict(self) -> dict:
+        return asdict(self)

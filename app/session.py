@@ -1,0 +1,61 @@
+"""One session: a mission on one backend, with the evaluator that scores it.
+
+The backend comes from a provider (app/backends: the embedded simulator's scenarios, or real
+robots on a site); the evaluator holds whatever ground truth that provider has for it (none for
+real robots). The console and the headless runs open sessions here, so neither knows which
+world it talks to.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+from app.backends.interfaces import Backend, BackendProvider
+from app.config import Config
+from app.evaluation.report import Evaluator
+from app.mission.mission import Mission, MissionConflict
+from app.mission.runner import run_to_end
+
+
+@dataclass
+class Session:
+    name: str | None  # the scenario or site it was opened on (None: the provider's default)
+    backend: Backend
+    mission: Mission
+    evaluator: Evaluator
+
+    def report(self) -> dict:
+        return self.evaluator.report(self.mission)
+
+    def close(self) -> None:
+        self.backend.close()
+
+
+def open_session(provider: BackendProvider, config: Config, name: str | None = None, *, seed: int | None = None,
+                 adopt_site: bool = False) -> Session:
+    """A new session on `provider`'s `name`. adopt_site: take the site's survey height and speed
+    into the config (a scenario loaded from the console)."""
+    backend = provider.open(name, config, seed=seed)
+    if adopt_site:
+        site = backend.site
+        config = config.with_changes({"uav": {"height_m": site.survey_height_m, "speed_mps": site.survey_speed_mps}})
+    return Session(name, backend, Mission(config, backend), Evaluator(provider.truth(backend)))
+
+
+def run_headless(session: Session, *, max_sim_s: float = 3600.0) -> dict:
+    """A whole mission as fast as the machine allows (survey, then exploration when
+    `mission.explore`); returns the report with the run's wall time and real-time factor."""
+    mission = session.mission
+    t0 = time.perf_counter()
+    try:
+        mission.launch_survey()
+    except MissionConflict as exc:
+        mission.crash(exc)
+    run_to_end(mission, max_sim_s=max_sim_s, observers=[session.evaluator.observe])
+    wall = time.perf_counter() - t0
+    report = session.report()
+    report["wall_time_s"] = round(wall, 2)
+    report["sim_time_s"] = round(mission.t, 2)
+    report["real_time_factor"] = round(mission.t / wall, 2) if wall > 0 else None
+    return report

@@ -1,0 +1,51 @@
+"""What the mission may know before it starts: the site, not the world.
+
+A `Site` is what an operator writes down for a real deployment: the area the UAV surveys, where
+it takes off, how high and fast it flies, and each UGV's name (its ROS namespace) and marker id.
+It holds no true pose, obstacle or wall: those are for the simulator and the evaluation.
+
+The UGV body constants describe the robot model (a TurtleBot3 Burger with the thesis's marker
+board); the mission uses them to remove the UGVs from the obstacle cloud, the simulator to build
+them, the 3D view to draw them.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+UGV_RADIUS_M = 0.105  # TurtleBot3 Burger footprint radius
+UGV_HEIGHT_M = 0.192  # top plate, where the marker lies
+MARKER_SIZE_M = 0.10  # ArUco marker side
+BOARD_SIZE_M = MARKER_SIZE_M + 0.04  # the marker's white board (quiet zone)
+MARKER_OFFSET_M = 0.10  # the robot centre lies this far ahead of the marker centre (thesis eq. 3.2)
+# the robot's footprint seen from above: the body and the marker board that overhangs it
+UGV_TOP_RADIUS_M = max(UGV_RADIUS_M, math.hypot(MARKER_OFFSET_M + BOARD_SIZE_M / 2, BOARD_SIZE_M / 2))
+
+
+@dataclass(frozen=True)
+class SiteUgv:
+    name: str  # also its ROS namespace and frame prefix (NAME/odom, NAME/base_link)
+    marker_id: int
+
+
+@dataclass(frozen=True)
+class Site:
+    """The survey area (map origin at its lower-left corner, x along `area[0]`), the UAV's take-off
+    point and survey height/speed, and the UGVs to localize."""
+
+    name: str
+    area: tuple[float, float]  # [m] along x and y
+    ugvs: tuple[SiteUgv, ...]
+    uav_start: tuple[float, float] = (0.2, 0.2)  # [m] in map
+    survey_height_m: float = 1.25
+    survey_speed_mps: float = 0.10
+
+    @property
+    def marker_ids(self) -> dict[int, str]:
+        """Marker id -> UGV name."""
+        return {u.marker_id: u.name for u in self.ugvs}
+
+    def config_overrides(self) -> list[str]:
+        """The site's survey height and speed as config overrides (`--set` comes after)."""
+        return [f"uav.height_m={self.survey_height_m}", f"uav.speed_mps={self.survey_speed_mps}"]

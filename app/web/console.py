@@ -1,0 +1,175 @@
+"""The console service: the mission runner and the actions shared by the REST API and the viser GUI."""
+
+from __future__ import annotations
+
+import functools
+import itertools
+import logging
+import math
+import threading
+from collections.abc import Callable
+from typing import Any
+
+from app.backends.interfaces import BackendProvider
+from app.config import Config
+from app.export import recording as export
+from app.mission.mission import Mission
+from app.mission.runner import MissionRunner
+from app.session import open_session
+from pipeline.params import ParamError, updated
+
+log = logging.getLogger(__name__)
+
+
+class Console:
+    """One operator console: the mission runner and the actions shared by the REST API and the viser GUI.
+
+    Thread-safe: the web server's threads and viser's callback thread call it concurrently.
+    The status is sampled by a poller thread at `status_hz` and again right after every command:
+    a reader gets the newest sample at once instead of waiting for the mission's lock, which its
+    stepping thread holds while it processes a camera frame (tens to hundreds of milliseconds).
+    """
+
+    def __init__(self, config: Config, provider: BackendProvider, name: str | None = None, *, seed: int | None = None,
+                 status_hz: float = 20.0, record_hz: float = 10.0):
+        self._status_lock = threading.Lock()
+        self.provider = provider
+        self.runner = MissionRunner(functools.partial(open_session, provider), config, name, seed=seed)
+        self._status_period_s = 1.0 / status_hz
+        self._tickets = itertools.count()
+        self._sample: tuple[int, dict] | None = None
+        self._stop = threading.Event()
+        self._poller = threading.Thread(target=self._poll_status, name="status-poller", daemon=True)
+        self._record_period_s = 1.0 / record_hz  # of simulated time
+        self._recording: tuple[Mission, export.SnapshotRecorder] | None = None
+        self._next_record_t = -math.inf
+        self._record_lock = threading.RLock()
+        self.runner.observers.append(self._on_step)
+
+    @property
+    def mission(self) -> Mission:
+        return self.runner.mission
+
+    # --- status --------------------------------------------------------------------------------
+
+    def refresh_status(self) -> dict:
+        """Sample the mission's status now (with the runner's speed) and keep it unless a newer one won."""
+        ticket = next(self._tickets)
+        session = self.runner.session
+        status = session.mission.status().as_dict()
+        ghosts = session.backend.ghosts()  # the simulator's true poses, for display beside the estimates
+        if ghosts is not None:
+            for u in status["ugvs"]:
+                x, y, yaw = ghosts.ugv_poses[u["name"]]
+                u["true_pose"] = [x, y, math.degrees(yaw)]
+        status.update(speed=self.runner.speed, behind_s=round(self.runner.behind_s, 2))
+        with self._status_lock:
+            if self._sample is None or ticket > self._sample[0]:
+                self._sample = (ticket, status)
+            return self._sample[1]
+
+    def status(self) -> dict:
+        """The newest status sample (at most about one poll period old)."""
+        sample = self._sample
+        return sample[1] if sample is not None else self.refresh_status()
+
+    def _poll_status(self) -> None:
+        while not self._stop.wait(self._status_period_s):
+            try:
+                self.refresh_status()
+            except Exception:  # a failing sample must not stop the poller
+                log.exception("status sample failed")
+
+    # --- recording ----------------------------------------------------------------------------
+
+    def _on_step(self, mission: Mission) -> None:
+        """After each mission step (the runner's thread): `record_hz` samples per simulated second."""
+        if mission.t < self._next_record_t and self._recording is not None and self._recording[0] is mission:
+            return
+        try:
+            self.record_once(mission)
+        except Exception:  # a failed sample must not end the recording, nor the mission
+            log.exception("recording sample failed")
+
+    def record_once(self, mission: Mission | None = None) -> None:
+        """Add the mission's current snapshot and new events to its recording (a new mission starts a new one)."""
+        with self._record_lock:
+            mission = mission or self.mission
+            if self._recording is None or self._recording[0] is not mission:
+                self._recording = (mission, export.SnapshotRecorder())
+            recording = self._recording[1]
+            recording.add(mission.t, self.snapshot(mission), mission.events(recording.next_event))
+            self._next_record_t = mission.t + self._record_period_s
+
+    def record(self) -> list[export.Sample]:
+        """The current mission's recording so far (samples for app.export.mcap_bytes)."""
+        with self._record_lock:
+            self.record_once()
+            return self._recording[1].samples()
+
+    def snapshot(self, mission: Mission | None = None) -> dict:
+        """The mission's snapshot, with the backend's ghosts (true poses) where it has them."""
+        session = self.runner.session
+        mission = mission or session.mission
+        snap = mission.snapshot()
+        ghosts = session.backend.ghosts() if mission is session.mission else None
+        snap["ugv_truth"] = {} if ghosts is None else dict(ghosts.ugv_poses)
+        snap["T_map_uav_true"] = None if ghosts is None else ghosts.T_map_uav
+        return snap
+
+    def ghost_scene(self):
+        return self.runner.session.backend.ghost_scene()
+
+    def report(self) -> dict:
+        """The current mission's report (scored against ground truth where the backend has it)."""
+        return self.runner.session.report()
+
+    def start(self) -> None:
+        self.runner.start()
+        self._poller.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self.runner.stop()
+
+    # --- commands (each one refreshes the status, so the next read sees its effect) -------------
+
+    def _command(self, action: Callable[[], Any]) -> Any:
+        try:
+            return action()
+        finally:
+            self.refresh_status()
+
+    def launch_survey(self) -> None:
+        self._command(lambda: self.mission.launch_survey())
+
+    def resume_survey(self) -> None:
+        self._command(lambda: self.mission.resume_survey())
+
+    def start_exploration(self) -> None:
+        self._command(lambda: self.mission.start_exploration())
+
+    def abort(self) -> None:
+        self._command(lambda: self.mission.abort())
+
+    def scenarios(self) -> list[str]:
+        return self.provider.names()
+
+    def load_scenario(self, name: str) -> Mission:
+        """Load a scenario (or site) by name into a new mission; MissionConflict while one runs."""
+        available = self.scenarios()
+        if name not in available:
+            raise ParamError("name", name, "must be one of " + ", ".join(available))
+        return self._command(lambda: self.runner.load(name))
+
+    def reset(self) -> None:
+        """Abort whatever runs and start a new mission on the same scenario."""
+        self._command(self.runner.reset)
+
+    def set_speed(self, speed: float) -> float:
+        updated(self.mission.config.sim, {"speed": speed}, prefix="sim.")  # same check as config.toml
+        self._command(lambda: self.runner.set_speed(float(speed)))
+        return float(speed)
+
+    def set_params(self, changes: dict[str, dict[str, Any]]) -> Config:
+        return self._command(lambda: self.mission.set_params(changes))

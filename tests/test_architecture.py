@@ -1,0 +1,96 @@
+"""The layout's rules, read from the source (ast): no import cycles; only the simulator, the
+evaluation and the CLI's wiring import the simulator; pipeline/ is pure; the mission reaches the
+world only through the backend interfaces."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+PACKAGES = ("app", "pipeline")
+WIRING = {"app/__main__.py"}  # the CLI chooses the backend provider
+PURE_FORBIDDEN = {"time", "threading", "socket", "asyncio", "multiprocessing", "app", "fastapi", "viser", "pymavlink",
+                  "uvicorn", "rclpy"}
+
+
+def _modules() -> dict[str, Path]:
+    out = {}
+    for pkg in PACKAGES:
+        for path in (ROOT / pkg).rglob("*.py"):
+            rel = path.relative_to(ROOT).with_suffix("")
+            parts = rel.parts[:-1] if rel.name == "__init__" else rel.parts
+            out[".".join(parts)] = path
+    return out
+
+
+MODULES = _modules()
+
+
+def _imports(path: Path) -> set[str]:
+    """Every module a file imports, anywhere in it (TYPE_CHECKING blocks and functions included)."""
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            found |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            found.add(node.module)
+            found |= {f"{node.module}.{a.name}" for a in node.names if f"{node.module}.{a.name}" in MODULES}
+    return found
+
+
+def _project_imports(name: str) -> set[str]:
+    out = set()
+    for imp in _imports(MODULES[name]):
+        while imp and imp not in MODULES:
+            imp = imp.rpartition(".")[0]
+        if imp and imp != name and not name.startswith(imp + "."):  # a package's own __init__ is no edge
+            out.add(imp)
+    return out
+
+
+def test_there_is_no_import_cycle():
+    graph = {m: _project_imports(m) for m in MODULES}
+    state: dict[str, int] = {}
+
+    def visit(m: str, stack: list[str]) -> None:
+        state[m] = 1
+        for n in sorted(graph[m]):
+            if state.get(n) == 1:
+                pytest.fail("import cycle: " + " -> ".join(stack[stack.index(n):] + [m, n]) if n in stack
+                            else f"import cycle through {m} -> {n}")
+            if n not in state:
+                visit(n, stack + [m])
+        state[m] = 2
+
+    for m in sorted(graph):
+        if m not in state:
+            visit(m, [])
+
+
+def _may_import_the_simulator(path: Path) -> bool:
+    rel = path.relative_to(ROOT).as_posix()
+    return rel.startswith("app/sim/") or "sim" in rel or "eval" in rel or rel in WIRING
+
+
+def test_only_the_simulator_the_evaluation_and_the_wiring_import_app_sim():
+    offenders = sorted(f"{p.relative_to(ROOT)} imports {imp}" for m, p in MODULES.items()
+                       if not _may_import_the_simulator(p)
+                       for imp in _imports(p) if imp == "app.sim" or imp.startswith("app.sim."))
+    assert not offenders, offenders
+
+
+def test_pipeline_is_pure():
+    offenders = sorted(f"{p.relative_to(ROOT)} imports {imp}" for m, p in MODULES.items() if m.startswith("pipeline")
+                       for imp in _imports(p) if imp.split(".")[0] in PURE_FORBIDDEN)
+    assert not offenders, offenders
+
+
+def test_the_mission_asks_the_backend_for_no_ground_truth():
+    """ghosts() and ghost_scene() are for the 3D view; truth() is the evaluation's."""
+    for path in (ROOT / "app" / "mission").rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Attribute) and node.attr in ("ghosts", "ghost_scene", "truth", "true_pose"):
+                pytest.fail(f"{path.relative_to(ROOT)}:{node.lineno} reads .{node.attr}")
