@@ -1,7 +1,9 @@
 """Command line: `python -m app {serve,mission,vehicle,config}` (DESIGN section 6).
 
-The wiring: which backend provider the console and the headless mission run on. Today that is
-the embedded simulator (app/backends/sim.py) on a scenario.
+The wiring: which backend provider the console and the headless mission run on:
+`mission.backend = "sim"`, the embedded simulator (app/backends/sim.py) on a scenario, or "ros2",
+robots on ROS 2 and the UAV on `mavlink.connection` (app/ros2/backend.py) on the scenario's site or
+`ros2.site`; `python -m app robots` is the simulated robot side for it, in its own process.
 """
 
 from __future__ import annotations
@@ -11,9 +13,10 @@ import json
 import logging
 import sys
 
-from app.backends.sim import SimProvider, run_scenario
-from app.config import load_config, render_toml
-from app.sim.scenario import ScenarioError, load_scenario
+from app.backends.sim import SimProvider
+from app.config import Config, load_config, render_toml
+from app.session import open_session, run_headless
+from app.sim.scenario import Scenario, ScenarioError, load_scenario
 from app.sim.vehicle import main as vehicle_main
 from app.web.server import serve as run_server
 from pipeline.params import ParamError
@@ -39,11 +42,15 @@ def main(argv: list[str] | None = None) -> int:
     mission.add_argument("--seed", type=int, default=None, help="random seed (default: the scenario's)")
     mission.add_argument("--report", default=None, help="write the JSON report here")
     sub.add_parser("vehicle", help="the simulated PX4 and its world alone, over UDP", add_help=False)
+    sub.add_parser("robots", help="the simulated robot side in its own process (MAVLink UDP, ROS 2)", add_help=False)
     cfg = sub.add_parser("config", help="print config.toml with every key, unit and range")
     _common(cfg)
 
-    if argv[:1] == ["vehicle"]:  # the vehicle parses its own options
+    if argv[:1] == ["vehicle"]:  # the vehicle and the robots parse their own options
         return vehicle_main(argv[1:])
+    if argv[:1] == ["robots"]:
+        from app.sim.robots import main as robots_main  # rclpy only for the commands that speak ROS 2
+        return robots_main(argv[1:])
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
     try:
@@ -56,9 +63,14 @@ def main(argv: list[str] | None = None) -> int:
     except (ParamError, ScenarioError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    provider = _provider(config, scenario)
     if args.command == "serve":
-        return run_server(config, SimProvider(scenario))
-    report = run_scenario(config, scenario, seed=args.seed)
+        return run_server(config, provider)
+    session = open_session(provider, config, seed=args.seed)
+    try:
+        report = run_headless(session)
+    finally:
+        session.close()
     text = json.dumps(report, indent=2)
     if args.report:
         with open(args.report, "w") as f:
@@ -66,6 +78,18 @@ def main(argv: list[str] | None = None) -> int:
     else:
         print(text)
     return 0
+
+
+def _provider(config: Config, scenario: Scenario):
+    if config.mission.backend == "sim":
+        return SimProvider(scenario)
+    # rclpy only for the ros2 backend: `make run` starts the embedded default with no ROS at all
+    from app.ros2.backend import Ros2Provider
+    from app.sim.robots import RemoteTruth
+
+    # the scenario's truth scores a simulated robot side (`app robots`); a site file has none
+    truth = None if config.ros2.site else RemoteTruth(scenario)
+    return Ros2Provider.from_config(config, scenario.site(), truth=truth)
 
 
 if __name__ == "__main__":

@@ -129,6 +129,8 @@ class CameraConfig:
 
 @dataclass(frozen=True)
 class MissionConfig:
+    backend: str = param("sim", choices=("sim", "ros2"),
+                         doc="sim: the embedded simulator in process; ros2: UGVs and cameras on ROS 2, the UAV on mavlink.connection")
     explore: bool = param(True, doc="run the UGV exploration after the survey")
     uav_obstacles: bool = param(True, doc="feed the UAV obstacle cloud to the UGV costmaps")
     transport: str = param("memory", choices=("udp", "memory"),
@@ -139,6 +141,29 @@ class MissionConfig:
                                          doc="simulated time after which exploration stops with frontiers left")
     depth_process_hz: float = param(1.0, unit="Hz", lo=0.2, hi=120.0,
                                     doc="depth frames the mission processes per simulated second (camera runs at depth_rate_hz)")
+
+
+@dataclass(frozen=True)
+class Ros2Config:
+    """ROS 2 (rclpy): the robots' topics (TurtleBot3/nav2 and realsense-ros names) and the console's outputs."""
+    domain_id: int = param(-1, lo=-1, hi=232, doc="ROS_DOMAIN_ID (-1: the environment's, else 0)")
+    site: str = param("", doc="site file (TOML: survey area, UGV names and marker ids) for real robots; empty: the scenario's")
+    scan_topic: str = param("scan", doc="per UGV, under its namespace: sensor_msgs/LaserScan")
+    odom_topic: str = param("odom", doc="per UGV, under its namespace: nav_msgs/Odometry")
+    cmd_vel_topic: str = param("cmd_vel", doc="per UGV, under its namespace: geometry_msgs/Twist")
+    cmd_vel_stamped: bool = param(False, doc="send geometry_msgs/TwistStamped on cmd_vel (nav2 Jazzy and later)")
+    base_scan_xyz_m: tuple[float, float, float] = param((-0.02, 0.0, 0.17), unit="m", lo=-2.0, hi=2.0,
+                                                        doc="the LiDAR in base_link (TurtleBot3 base_scan)")
+    color_topic: str = param("/camera/camera/color/image_raw", doc="sensor_msgs/Image, mono8, bgr8 or rgb8")
+    color_info_topic: str = param("/camera/camera/color/camera_info", doc="sensor_msgs/CameraInfo")
+    depth_topic: str = param("/camera/camera/depth/image_rect_raw", doc="sensor_msgs/Image, 16UC1 [mm]")
+    depth_info_topic: str = param("/camera/camera/depth/camera_info", doc="sensor_msgs/CameraInfo")
+    use_sim_time: bool = param(True, doc="the mission clock is /clock (rosgraph_msgs/Clock), else the wall clock")
+    topic_timeout_s: float = param(10.0, unit="s", lo=0.5, hi=600.0,
+                                   doc="a subscribed topic still silent after this is reported, with its type")
+    odom_timeout_s: float = param(2.0, unit="s", lo=0.1, hi=60.0,
+                                  doc="a UGV whose odometry stops this long is lost: stopped and no longer commanded")
+    publish: bool = param(False, doc="publish /map, /uav/obstacles, /NAME/initialpose and /uav/markers (always with the ros2 backend)")
 
 
 @dataclass(frozen=True)
@@ -241,6 +266,7 @@ SECTIONS: dict[str, type] = {
     "exploration": ExplorationParams,
     "px4": Px4Config,
     "sim": SimConfig,
+    "ros2": Ros2Config,
 }
 
 
@@ -259,6 +285,7 @@ class Config:
     exploration: ExplorationParams = ExplorationParams()
     px4: Px4Config = Px4Config()
     sim: SimConfig = SimConfig()
+    ros2: Ros2Config = Ros2Config()
 
     def with_changes(self, changes: dict[str, dict[str, Any]]) -> "Config":
         """A new checked Config with `{section: {key: value}}` applied; raises ParamError."""

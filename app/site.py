@@ -12,7 +12,15 @@ them, the 3D view to draw them.
 from __future__ import annotations
 
 import math
+import tomllib
 from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from app.config import CameraConfig
+from pipeline.frames import R_BODY_DOWNCAM, transform
+from pipeline.params import ParamError
 
 UGV_RADIUS_M = 0.105  # TurtleBot3 Burger footprint radius
 UGV_HEIGHT_M = 0.192  # top plate, where the marker lies
@@ -49,3 +57,39 @@ class Site:
     def config_overrides(self) -> list[str]:
         """The site's survey height and speed as config overrides (`--set` comes after)."""
         return [f"uav.height_m={self.survey_height_m}", f"uav.speed_mps={self.survey_speed_mps}"]
+
+
+def camera_mounts(camera: CameraConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(T_uav_color, T_uav_depth): the cameras' optical frames in uav/base_link as calibrated
+    (`camera.mount_xyz_m`, `camera.color_offset_m`), looking straight down."""
+    T_uav_depth = transform(R_BODY_DOWNCAM, camera.mount_xyz_m)
+    T_uav_color = T_uav_depth @ transform(np.eye(3), (camera.color_offset_m, 0.0, 0.0))
+    return T_uav_color, T_uav_depth
+
+
+def load_site(path: str | Path) -> Site:
+    """A site file for real robots: `[site] name, area = [x, y], uav_start = [x, y], survey_height_m,
+    survey_speed_mps` and `[[ugv]] name, marker_id`. ParamError names what is wrong."""
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text())
+    except OSError as exc:
+        raise ParamError("ros2.site", str(path), f"a readable site file ({exc.strerror})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ParamError("ros2.site", str(path), f"valid TOML ({exc})") from None
+    site, ugvs = data.get("site", {}), data.get("ugv", [])
+    try:
+        area = tuple(float(v) for v in site["area"])
+        names = [str(u["name"]) for u in ugvs]
+        out = Site(str(site.get("name", p.stem)), (area[0], area[1]),
+                   tuple(SiteUgv(n, int(u["marker_id"])) for n, u in zip(names, ugvs)),
+                   uav_start=tuple(float(v) for v in site.get("uav_start", (0.2, 0.2)))[:2],
+                   survey_height_m=float(site.get("survey_height_m", 1.25)),
+                   survey_speed_mps=float(site.get("survey_speed_mps", 0.10)))
+    except (KeyError, TypeError, ValueError, IndexError) as exc:
+        raise ParamError("ros2.site", str(path), f"[site] area = [x, y] and [[ugv]] name, marker_id ({exc!r})") from None
+    if not (len(area) == 2 and all(0.5 <= a <= 500.0 for a in area)):
+        raise ParamError("site.area", list(area), "two sides in [0.5 .. 500] m")
+    if not out.ugvs or len(set(names)) != len(names) or len({u.marker_id for u in out.ugvs}) != len(names):
+        raise ParamError("ugv", names, "one or more UGVs with distinct names and marker ids")
+    return out

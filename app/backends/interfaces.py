@@ -74,12 +74,13 @@ class Odometry:
         return float(T[0, 3]), float(T[1, 3]), float(math.atan2(T[1, 0], T[0, 0]))
 
 
-RobotEventKind = Literal["bumper", "cliff", "wheel_stall"]
+RobotEventKind = Literal["bumper", "cliff", "wheel_stall", "lost"]
 
 
 @dataclass(frozen=True)
 class RobotEvent:
-    """What a robot's own sensors report: a bumper press, a cliff (wheels over a drop), a stall."""
+    """What a robot's own sensors report (a bumper press, a cliff: wheels over a drop, a stall), or
+    `lost`: the backend hears nothing from it any more."""
 
     stamp_s: float
     kind: RobotEventKind
@@ -118,6 +119,16 @@ class DepthImage:
     T_uav_camera: np.ndarray  # (4, 4)
     seq: int = 0
     frame_id: str = "uav/camera_depth_optical"
+
+
+@dataclass(frozen=True)
+class BackendEvent:
+    """Something about the connection to the world the operator must see: a topic that never
+    appears, a wrong message type, a camera_info that disagrees with config, frames out of order."""
+
+    level: Literal["info", "warning", "error"]
+    source: str  # the topic or device
+    message: str
 
 
 @dataclass(frozen=True)
@@ -205,6 +216,9 @@ class Backend(ABC):
     ugvs: dict[str, Ugv]
     tick_s: float  # the mission's fixed step [s]
     seed: int  # what the mission seeds its own randomness with (RANSAC)
+    # True: the world runs on its own clock and step() waits for it (real robots, another
+    # process); False: step() advances the world, so a runner paces it (the embedded simulator)
+    realtime: bool = False
 
     @abstractmethod
     def mavlink(self) -> Endpoint:
@@ -214,6 +228,10 @@ class Backend(ABC):
     def step(self) -> None:
         """Let the world move on by one tick: a simulator advances its clock by `tick_s` (and as
         fast as the machine allows); real robots are not waited for here."""
+
+    def poll_events(self) -> list[BackendEvent]:
+        """What happened to the connection since the last poll."""
+        return []
 
     def ghosts(self) -> Ghosts | None:
         """True poses for display, where the backend knows them (a simulator); never for the mission."""

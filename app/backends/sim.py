@@ -24,7 +24,7 @@ from app.config import Config
 from app.sim.truth import SimTruth
 from app.mavlink.transport import Endpoint, memory_pipe, udp_pair
 from app.session import open_session, run_headless
-from app.sim.engine import Simulation, StepOutput
+from app.sim.engine import FrameThrottle, Simulation, StepOutput
 from app.sim.px4 import SimulatedPx4
 from app.sim.scenario import Scenario, ScenarioError, builtin_scenarios, load_scenario
 from app.sim.world import WALL_THICKNESS_M, ugv_mesh
@@ -50,8 +50,7 @@ class SimCameras(CameraSource):
     def __init__(self, backend: "SimBackend", config: Config):
         self._backend = backend
         self._sim = backend.sim
-        self._rate = {"color": config.mission.color_process_hz, "depth": config.mission.depth_process_hz}
-        self._next = {"color": 0.0, "depth": 0.0}
+        self.throttle = FrameThrottle(self._sim, config.mission.color_process_hz, config.mission.depth_process_hz)
         self._color: list[ColorImage] = []
         self._depth: list[DepthImage] = []
         self.stop()
@@ -65,16 +64,6 @@ class SimCameras(CameraSource):
             self._sim.enable(kind, False)
         self._color.clear()
         self._depth.clear()
-
-    def wanted(self, t_next: float) -> tuple[bool, bool]:
-        """Whether the colour / depth frame falling due at `t_next` is one to render (rate-limited)."""
-        out = []
-        for kind in ("color", "depth"):
-            due = self._sim.enabled[kind] and self._sim.next_due_s(kind) <= t_next and t_next >= self._next[kind]
-            if due:
-                self._next[kind] = t_next + 1.0 / self._rate[kind]
-            out.append(due)
-        return out[0], out[1]
 
     def arrive(self, out: StepOutput) -> None:
         for f in out.color:
@@ -144,7 +133,7 @@ class SimBackend(Backend):
         return self._ground_end
 
     def step(self) -> None:
-        color, depth = self.cameras.wanted(self.sim.t_s + self.tick_s + 1e-9)
+        color, depth = self.cameras.throttle.wanted()
         out = self.sim.step(self.vehicle.true_pose(), color=color, depth=depth)
         self.vehicle.step(out.t_s)
         self.cameras.arrive(out)
@@ -199,7 +188,9 @@ class SimProvider(BackendProvider):
         return SimBackend(config, self.scenario(name), seed=seed)
 
     def truth(self, backend: Backend) -> SimTruth | None:
-        return SimTruth(backend.scenario, backend.sim) if isinstance(backend, SimBackend) else None
+        if not isinstance(backend, SimBackend):
+            return None
+        return SimTruth(backend.scenario, backend.sim.world, backend.sim.truth)
 
 
 

@@ -21,7 +21,7 @@ def explore_from_truth(config: Config, scenario: Scenario, *, seed: int | None =
     """uav_obstacles: (N, 3) cloud in `map` (e.g. app.sim.arenas.truth_obstacle_cloud) or None;
     on_step(backend, fleet) after every tick. Returns (the report's `exploration`, fleet)."""
     backend = SimBackend(config, scenario, seed=seed)
-    truth = SimTruth(scenario, backend.sim)
+    truth = SimTruth(scenario, backend.sim.world, backend.sim.truth)
     T = {u.name: truth.T_map_odom(u.name) for u in scenario.ugvs}
     fleet = Fleet(config, backend.ugvs, T, uav_obstacles=uav_obstacles, area=scenario.arena.size,
                   t0=backend.clock.now())

@@ -136,13 +136,16 @@ class Evaluator:
         for a in fleet.agents.values():
             own = resample(a.grid.to_msg(), a.T_map_odom, fleet.map_grid)
             per_robot += score_map(grid, occ, free, fleet.map_grid, own).coverage
-        record = self.truth.ugv_record()
+        record = self.truth.ugv_record()  # empty while a robot side in another process has not reported
+
+        def total(key: str):
+            return sum(v[key] for v in record.values()) if record else None
+
         return {"coverage": round(s.coverage, 4), "map_iou": round(s.map_iou, 4),
                 "t90_s": None if t90 is None else round(t90, 2),
-                "path_length_m": round(sum(v["path_length_m"] for v in record.values()), 3),
+                "path_length_m": None if not record else round(total("path_length_m"), 3),
                 "overlap": round(per_robot - 1.0, 4) if len(fleet.agents) > 1 else 0.0,
-                "collisions": int(sum(v["collisions"] for v in record.values())),
-                "hole_falls": int(sum(v["hole_falls"] for v in record.values())),
+                "collisions": total("collisions"), "hole_falls": total("hole_falls"),
                 "map_wall_error_m": None if math.isnan(s.map_wall_error_m) else round(s.map_wall_error_m, 4),
                 **out}
 

@@ -83,6 +83,7 @@ class Agent:
     stall_since: float | None = None  # commanded to move since then without the odometry moving [s]
     stall_pose: tuple[float, float, float] | None = None  # odometry pose when that began
     cliff: bool = False  # its cliff sensor fired (wheels over a drop)
+    lost: bool = False  # the backend hears nothing from it any more
 
     @property
     def T_map_base(self) -> np.ndarray:
@@ -189,6 +190,8 @@ class Fleet:
             for e in r.events:
                 if e.kind == "cliff":
                     a.cliff = True
+                elif e.kind == "lost":
+                    a.lost = True
                 self.events.append(("warning", f"{name}: {e.kind}" + (f" ({e.detail})" if e.detail else "")
                                     + f" at t={e.stamp_s:.2f} s"))
 
@@ -252,6 +255,9 @@ class Fleet:
         for a in self.active:
             if a.cliff:
                 self._retire(a, "its cliff sensor fired (wheels over a drop)")
+                continue
+            if a.lost:
+                self._retire(a, "lost: nothing heard from it (no odometry)")
                 continue
             if self._stalled(a, t):
                 self._retire(a, f"wheels stalled: commands not followed by odometry for {STALL_S:.0f} s")

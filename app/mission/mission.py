@@ -95,6 +95,8 @@ class Mission:
             self.backend.step()
             now = self.t
             self.link.update(now)
+            for ev in self.backend.poll_events():
+                self._event(ev.level, ev.source, ev.message)
             if self.crashed:
                 return
             color, depth = self.backend.cameras.poll()

@@ -6,6 +6,7 @@ time for the console. Neither dies silently: a step that raises ends the mission
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -30,6 +31,7 @@ class Session(Protocol):
     name: str | None
     mission: Mission
     evaluator: Evaluating
+    backend: object  # app.backends.interfaces.Backend: `realtime` says who keeps the time
 
     def close(self) -> None: ...
 MAX_BEHIND_S = 2.0  # a runner this far behind the requested speed lets the clock slip
@@ -153,7 +155,8 @@ class MissionRunner:
             if halted:
                 self._stop.wait(0.05)
                 continue
-            target = sim0 + (time.perf_counter() - wall0) * speed
+            # a world on its own clock (real robots, another process) is followed, not paced
+            target = math.inf if session.backend.realtime else sim0 + (time.perf_counter() - wall0) * speed
             if mission.t < target:
                 if not safe_step(mission):
                     self.halted = True
@@ -163,7 +166,7 @@ class MissionRunner:
                         observe(mission)
                     except Exception:  # an observer (recording, evaluation) must not stop the mission
                         log.exception("mission observer failed")
-                self.behind_s = max(0.0, target - mission.t)
+                self.behind_s = 0.0 if session.backend.realtime else max(0.0, target - mission.t)
                 if self.behind_s > MAX_BEHIND_S:  # cannot keep up: let the clock slip instead of spiralling
                     wall0, sim0 = time.perf_counter(), mission.t
             else:

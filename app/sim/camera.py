@@ -39,6 +39,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from app.config import CameraConfig
+from app.site import camera_mounts
 from app.sim.world import BOARD_SIZE_M, FLOOR, MARKER, MARKER_SIZE_M, OBSTACLE, PIT, UGV, WALL, World
 from pipeline.frames import R_BODY_DOWNCAM, invert, transform
 
@@ -208,12 +209,13 @@ def mount_transforms(config: CameraConfig, *, true: bool = False) -> tuple[np.nd
 
     Nominal (what the frames report and a ground station assumes), or `true`: turned by the
     mount's misalignment `camera.mount_error_deg` (roll, pitch, yaw about the body axes)."""
-    R = R_BODY_DOWNCAM
-    if true:
-        R = Rotation.from_euler("xyz", config.mount_error_deg, degrees=True).as_matrix() @ R
-    T_uav_depth = transform(R, config.mount_xyz_m)
-    T_uav_color = T_uav_depth @ transform(np.eye(3), (config.color_offset_m, 0.0, 0.0))
-    return T_uav_color, T_uav_depth
+    T_uav_color, T_uav_depth = camera_mounts(config)
+    if not true:
+        return T_uav_color, T_uav_depth
+    # the misalignment turns the mount about uav/base_link's axes at the mount point
+    R_err = transform(Rotation.from_euler("xyz", config.mount_error_deg, degrees=True).as_matrix(), (0.0, 0.0, 0.0))
+    T_err = transform(np.eye(3), config.mount_xyz_m) @ R_err @ transform(np.eye(3), -np.asarray(config.mount_xyz_m))
+    return T_err @ T_uav_color, T_err @ T_uav_depth
 
 
 class Latency:

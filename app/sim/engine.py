@@ -69,6 +69,27 @@ class _Schedule:
         return n
 
 
+class FrameThrottle:
+    """Which camera frames falling due to render: at most `color_hz` / `depth_hz` of each (a
+    driver's frame-rate setting); decided by the clock alone."""
+
+    def __init__(self, sim: "Simulation", color_hz: float, depth_hz: float):
+        self._sim = sim
+        self._rate = {"color": color_hz, "depth": depth_hz}
+        self._next = {"color": 0.0, "depth": 0.0}
+
+    def wanted(self) -> tuple[bool, bool]:
+        """(colour, depth) for the tick about to run."""
+        t_next = self._sim.t_s + self._sim.tick_s + 1e-9
+        out = []
+        for kind in ("color", "depth"):
+            due = self._sim.enabled[kind] and self._sim.next_due_s(kind) <= t_next and t_next >= self._next[kind]
+            if due:
+                self._next[kind] = t_next + 1.0 / self._rate[kind]
+            out.append(due)
+        return out[0], out[1]
+
+
 def _key(name: str) -> int:
     return zlib.crc32(name.encode())
 

@@ -1,0 +1,321 @@
+"""Real robots behind the backend interfaces: UGVs and the UAV's cameras on ROS 2, the UAV over MAVLink.
+
+- each UGV (namespace = its name): `/<name>/scan` (sensor_msgs/LaserScan), `/<name>/odom`
+  (nav_msgs/Odometry), commands on `/<name>/cmd_vel` (geometry_msgs/Twist, or TwistStamped);
+- the cameras (realsense-ros names): colour Image + CameraInfo, depth Image (16UC1 mm) + CameraInfo;
+- the clock: `/clock` (rosgraph_msgs/Clock) with `ros2.use_sim_time`, else the wall clock;
+- the UAV: `mavlink.connection` (UDP, serial or TCP: PX4 SITL, a real PX4, or `app robots`).
+
+What can go wrong is reported as BackendEvents, each once: a topic that never appears (with its
+expected type), a topic of another type, a camera_info that disagrees with config, frames out of
+order or twice (dropped), a UGV whose odometry stops (a `lost` RobotEvent: the fleet stops it and
+no longer commands it).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+
+import numpy as np
+from nav_msgs.msg import Odometry as OdometryMsg
+from rosgraph_msgs.msg import Clock as ClockMsg
+from sensor_msgs.msg import CameraInfo, Image, LaserScan as LaserScanMsg
+from geometry_msgs.msg import Twist, TwistStamped
+
+from app.backends.interfaces import (Backend, BackendEvent, BackendProvider, CameraSource, Clock, ColorImage,
+                                     DepthImage, RobotEvent, Ugv, UgvReadings)
+from app.config import Config
+from app.mavlink.transport import Endpoint, mavlink_endpoint
+from app.ros2 import convert
+from app.ros2.node import COMMAND_QOS, SENSOR_QOS, RosNode
+from app.site import Site, camera_mounts, load_site
+from pipeline.frames import transform
+
+MAX_QUEUED = 64  # messages kept per topic between two polls (a slow mission drops the oldest)
+WATCH_PERIOD_S = 1.0  # [s of wall time] how often silent topics and lost robots are looked for
+INFO_TOLERANCE = 0.01  # relative: a camera_info focal length this far from config is reported
+
+
+class _Events:
+    """BackendEvents, each message said once."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._said: set[str] = set()
+        self._queue: list[BackendEvent] = []
+
+    def say(self, level: str, source: str, message: str) -> None:
+        with self._lock:
+            if message not in self._said:
+                self._said.add(message)
+                self._queue.append(BackendEvent(level, source, message))
+
+    def take(self) -> list[BackendEvent]:
+        with self._lock:
+            out, self._queue = self._queue, []
+            return out
+
+
+class _Watched:
+    """Topics subscribed to, and when each was last heard (wall time)."""
+
+    def __init__(self):
+        self.t0 = time.monotonic()
+        self.types: dict[str, str] = {}
+        self.heard: dict[str, float] = {}
+
+    def expect(self, topic: str, msg_type: type) -> str:
+        self.types[topic] = f"{msg_type.__module__.split('.')[0]}/msg/{msg_type.__name__}"
+        return topic
+
+    def hear(self, topic: str) -> None:
+        self.heard[topic] = time.monotonic()
+
+
+class RosClock(Clock):
+    def __init__(self, ros: RosNode, use_sim_time: bool, watched: _Watched):
+        self._sim = use_sim_time
+        self._t = 0.0
+        self._cond = threading.Condition()
+        if use_sim_time:
+            ros.node.create_subscription(ClockMsg, watched.expect("/clock", ClockMsg), self._on_clock, COMMAND_QOS)
+        self._watched = watched
+
+    def _on_clock(self, msg: ClockMsg) -> None:
+        self._watched.hear("/clock")
+        with self._cond:
+            self._t = max(self._t, convert.stamp_s(msg.clock))
+            self._cond.notify_all()
+
+    def now(self) -> float:
+        return self._t if self._sim else time.time()
+
+    def wait_past(self, t_s: float, timeout_s: float) -> None:
+        """Until the clock passes `t_s`, or `timeout_s` of wall time (a stopped clock stops nobody)."""
+        if not self._sim:
+            time.sleep(max(0.0, min(timeout_s, t_s - time.time())))
+            return
+        with self._cond:
+            self._cond.wait_for(lambda: self._t >= t_s, timeout=timeout_s)
+
+
+class RosCameras(CameraSource):
+    def __init__(self, ros: RosNode, config: Config, events: _Events, watched: _Watched):
+        r, cam = config.ros2, config.camera
+        self._events = events
+        self._watched = watched
+        self._lock = threading.Lock()
+        self._streaming = False
+        self._color: deque[ColorImage] = deque(maxlen=MAX_QUEUED)
+        self._depth: deque[DepthImage] = deque(maxlen=MAX_QUEUED)
+        self._info: dict[str, CameraInfo] = {}
+        self._last: dict[str, float] = {}
+        self.dropped = {"order": 0, "no_info": 0, "unreadable": 0}
+        T_color, T_depth = camera_mounts(cam)
+        self._kinds = {r.color_topic: ("color", r.color_info_topic, T_color, cam.color_width, cam.color_height,
+                                        cam.color_hfov_deg),
+                       r.depth_topic: ("depth", r.depth_info_topic, T_depth, cam.depth_width, cam.depth_height,
+                                       cam.depth_hfov_deg)}
+        for topic, (kind, info_topic, *_rest) in self._kinds.items():
+            ros.node.create_subscription(Image, watched.expect(topic, Image),
+                                         lambda m, t=topic: self._on_image(t, m), SENSOR_QOS)
+            ros.node.create_subscription(CameraInfo, watched.expect(info_topic, CameraInfo),
+                                         lambda m, t=info_topic: self._on_info(t, m), SENSOR_QOS)
+
+    def _on_info(self, topic: str, msg: CameraInfo) -> None:
+        self._watched.hear(topic)
+        self._info[topic] = msg
+
+    def _on_image(self, topic: str, msg: Image) -> None:
+        self._watched.hear(topic)
+        kind, info_topic, T_uav_camera, width, height, hfov = self._kinds[topic]
+        if not self._streaming:
+            return
+        info = self._info.get(info_topic)
+        if info is None:
+            self.dropped["no_info"] += 1
+            self._events.say("warning", info_topic, f"{kind} frames dropped: no {info_topic} (sensor_msgs/msg/CameraInfo) yet")
+            return
+        t = convert.stamp_s(msg.header.stamp)
+        if t <= self._last.get(kind, -np.inf):
+            self.dropped["order"] += 1
+            self._events.say("warning", topic, f"{kind} frame stamped {t:.3f} s arrived after one stamped "
+                                               f"{self._last[kind]:.3f} s (out of order or twice): dropped")
+            return
+        try:
+            a = convert.image_array(msg)
+        except convert.ImageError as exc:
+            self.dropped["unreadable"] += 1
+            self._events.say("error", topic, f"{kind} frame unreadable: {exc}")
+            return
+        K, dist = convert.camera_info_K(info)
+        self._check_info(kind, info_topic, info, K, width, height, hfov)
+        self._last[kind] = t
+        with self._lock:
+            if kind == "color":
+                self._color.append(ColorImage(t, a, K, dist, T_uav_camera, msg.header.stamp.nanosec))
+            else:
+                self._depth.append(DepthImage(t, a, K, T_uav_camera, msg.header.stamp.nanosec))
+
+    def _check_info(self, kind: str, topic: str, info: CameraInfo, K: np.ndarray, width: int, height: int,
+                    hfov_deg: float) -> None:
+        fx = width / (2.0 * np.tan(np.radians(hfov_deg) / 2.0))
+        if (info.width, info.height) != (width, height) or abs(K[0, 0] - fx) > INFO_TOLERANCE * fx:
+            self._events.say("warning", topic, f"{topic}: {info.width}x{info.height}, fx {K[0, 0]:.1f} px; config "
+                                               f"says {width}x{height}, fx {fx:.1f} px (camera.{kind}_*): using the driver's")
+
+    def start(self) -> None:
+        self._streaming = True
+
+    def stop(self) -> None:
+        self._streaming = False
+        with self._lock:
+            self._color.clear()
+            self._depth.clear()
+
+    def poll(self) -> tuple[list[ColorImage], list[DepthImage]]:
+        with self._lock:
+            color, depth = list(self._color), list(self._depth)
+            self._color.clear()
+            self._depth.clear()
+        return color, depth
+
+
+class RosUgv(Ugv):
+    def __init__(self, ros: RosNode, name: str, config: Config, watched: _Watched):
+        r = config.ros2
+        self.name = name
+        self._ros = ros
+        self._stamped = r.cmd_vel_stamped
+        self._T_base_scan = transform(np.eye(3), r.base_scan_xyz_m)
+        self._odom_timeout_s = r.odom_timeout_s
+        self._watched = watched
+        self._lock = threading.Lock()
+        self._readings = UgvReadings()
+        self._started = False
+        self._scan_topic = watched.expect(f"/{name}/{r.scan_topic}", LaserScanMsg)
+        self._odom_topic = watched.expect(f"/{name}/{r.odom_topic}", OdometryMsg)
+        self._cmd_topic = f"/{name}/{r.cmd_vel_topic}"
+        self._lost = False
+        self._cmd = ros.node.create_publisher(TwistStamped if self._stamped else Twist, self._cmd_topic, COMMAND_QOS)
+
+    def start(self) -> None:
+        if self._started:
+            return
+        self._started = True
+        node = self._ros.node
+        node.create_subscription(LaserScanMsg, self._scan_topic, self._on_scan, SENSOR_QOS)
+        node.create_subscription(OdometryMsg, self._odom_topic, self._on_odom, SENSOR_QOS)
+
+    def _on_scan(self, msg: LaserScanMsg) -> None:
+        self._watched.hear(self._scan_topic)
+        scan = convert.scan_from_msg(msg, self._T_base_scan)
+        with self._lock:
+            self._readings.scans.append(scan)
+            del self._readings.scans[:-MAX_QUEUED]
+
+    def _on_odom(self, msg: OdometryMsg) -> None:
+        self._watched.hear(self._odom_topic)
+        odom = convert.odom_from_msg(msg)
+        with self._lock:
+            self._readings.odometry.append(odom)
+            del self._readings.odometry[:-MAX_QUEUED]
+
+    def watch(self, now_s: float) -> None:
+        """A robot whose odometry stopped for `ros2.odom_timeout_s` of wall time is lost (said once)."""
+        heard = self._watched.heard.get(self._odom_topic)
+        if self._started and not self._lost and heard is not None \
+                and time.monotonic() - heard > self._odom_timeout_s:
+            self._lost = True
+            with self._lock:
+                self._readings.events.append(RobotEvent(now_s, "lost", f"no {self._odom_topic} for "
+                                                                       f"{self._odom_timeout_s:g} s"))
+
+    def poll(self) -> UgvReadings:
+        with self._lock:
+            r, self._readings = self._readings, UgvReadings()
+        return r
+
+    def cmd_vel(self, v: float, w: float) -> None:
+        self._cmd.publish(convert.twist(v, w, stamped=self._stamped, frame_id=f"{self.name}/base_link"))
+
+
+class Ros2Backend(Backend):
+    """The world as ROS 2 and MAVLink present it; `step()` follows its clock."""
+
+    realtime = True
+
+    def __init__(self, config: Config, site: Site, *, seed: int = 0, node: RosNode | None = None):
+        self.site = site
+        self.seed = int(seed)
+        self.tick_s = config.sim.tick_s
+        self._topic_timeout_s = config.ros2.topic_timeout_s
+        self.ros = node or RosNode("uav_console", domain=config.ros2.domain_id)
+        self._owns_node = node is None
+        self._events = _Events()
+        self._watched = _Watched()
+        self.clock = RosClock(self.ros, config.ros2.use_sim_time, self._watched)
+        self.cameras = RosCameras(self.ros, config, self._events, self._watched)
+        self.ugvs = {u.name: RosUgv(self.ros, u.name, config, self._watched) for u in site.ugvs}
+        m = config.mavlink
+        self._end = mavlink_endpoint(m.connection, source_system=m.system_id, source_component=m.component_id,
+                                     baud=m.baud)
+        self._next_watch = 0.0
+        self._t_step = -np.inf
+
+    def mavlink(self) -> Endpoint:
+        return self._end
+
+    def step(self) -> None:
+        now = self.clock.now()
+        self.clock.wait_past(max(now, self._t_step) + self.tick_s, timeout_s=min(0.05, 5 * self.tick_s))
+        self._t_step = self.clock.now()
+        if time.monotonic() >= self._next_watch:
+            self._next_watch = time.monotonic() + WATCH_PERIOD_S
+            self._watch()
+
+    def _watch(self) -> None:
+        silent_for = time.monotonic() - self._watched.t0
+        graph = self.ros.topic_types()
+        for topic, expected in self._watched.types.items():
+            if topic.endswith(("/scan", "/odom")) and not any(getattr(u, "_started", False) for u in self.ugvs.values()):
+                continue  # the UGVs are subscribed to once the exploration starts
+            found = graph.get(topic)
+            if found and expected not in found:
+                self._events.say("error", topic, f"{topic} has type {', '.join(found)}; expected {expected}")
+            elif topic not in self._watched.heard and silent_for > self._topic_timeout_s:
+                self._events.say("warning", topic, f"no message on {topic} ({expected}) for "
+                                                   f"{self._topic_timeout_s:g} s" + ("" if found else ": no publisher"))
+        for ugv in self.ugvs.values():
+            ugv.watch(self.clock.now())
+
+    def poll_events(self) -> list[BackendEvent]:
+        return self._events.take()
+
+    def close(self) -> None:
+        self._end.close()
+        if self._owns_node:
+            self.ros.close()
+
+
+class Ros2Provider(BackendProvider):
+    """One site (a scenario's, or `ros2.site`): the robots are whatever answers on the topics."""
+
+    def __init__(self, site: Site, *, truth=None):
+        self.site = site
+        self._truth = truth  # evaluation only: how to learn the truth of a simulated robot side
+
+    @classmethod
+    def from_config(cls, config: Config, default: Site | None = None, **kw) -> "Ros2Provider":
+        return cls(load_site(config.ros2.site) if config.ros2.site else default, **kw)
+
+    def names(self) -> list[str]:
+        return [self.site.name]
+
+    def open(self, name: str | None, config: Config, *, seed: int | None = None) -> Ros2Backend:
+        return Ros2Backend(config, self.site, seed=0 if seed is None else seed)
+
+    def truth(self, backend: Backend):
+        return None if self._truth is None else self._truth(backend)

@@ -1,0 +1,219 @@
+"""Between ROS 2 messages and the project's types (REP-103/105 frames, SI units).
+
+Images follow sensor_msgs/Image's encodings (mono8, bgr8, rgb8; 16UC1 depth in millimetres and
+32FC1 in metres, as realsense-ros publishes them); laser returns outside [range_min, range_max]
+are no return (+inf, REP-117); poses are quaternions scalar-last as geometry_msgs has them.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from builtin_interfaces.msg import Time
+from geometry_msgs.msg import Point, Pose, PoseWithCovarianceStamped, Quaternion, Twist, TwistStamped
+from nav_msgs.msg import OccupancyGrid, Odometry as OdometryMsg
+from scipy.spatial.transform import Rotation
+from sensor_msgs.msg import CameraInfo, Image, LaserScan as LaserScanMsg, PointCloud2, PointField
+from std_msgs.msg import ColorRGBA, Header
+from visualization_msgs.msg import Marker, MarkerArray
+
+from app.backends.interfaces import LaserScan, Odometry
+from pipeline.frames import GridMap, pose2d, transform, yaw_of
+
+DEPTH_MM = "16UC1"
+
+
+# --- time ---------------------------------------------------------------------------------------
+
+def stamp_s(stamp: Time) -> float:
+    return stamp.sec + stamp.nanosec * 1e-9
+
+
+def ros_time(t_s: float) -> Time:
+    ns = max(0, int(round(t_s * 1e9)))
+    return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+
+
+def header(t_s: float, frame_id: str) -> Header:
+    return Header(stamp=ros_time(t_s), frame_id=frame_id)
+
+
+# --- poses --------------------------------------------------------------------------------------
+
+def pose_matrix(pose: Pose) -> np.ndarray:
+    q = pose.orientation
+    R = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix() if (q.x, q.y, q.z, q.w) != (0, 0, 0, 0) else np.eye(3)
+    return transform(R, (pose.position.x, pose.position.y, pose.position.z))
+
+
+def pose_msg(T: np.ndarray) -> Pose:
+    x, y, z, w = Rotation.from_matrix(np.asarray(T)[:3, :3]).as_quat()
+    p = np.asarray(T)[:3, 3]
+    return Pose(position=Point(x=float(p[0]), y=float(p[1]), z=float(p[2])),
+                orientation=Quaternion(x=float(x), y=float(y), z=float(z), w=float(w)))
+
+
+# --- UGV: scan, odometry, cmd_vel ------------------------------------------------------------------
+
+def scan_from_msg(msg: LaserScanMsg, T_base_scan: np.ndarray) -> LaserScan:
+    r = np.asarray(msg.ranges, np.float32).copy()
+    r[~np.isfinite(r) | (r < msg.range_min) | (r > msg.range_max)] = np.inf
+    return LaserScan(stamp_s(msg.header.stamp), r, float(msg.angle_min), float(msg.angle_increment),
+                     float(msg.range_min), float(msg.range_max), T_base_scan, msg.header.frame_id)
+
+
+def scan_msg(scan: LaserScan, frame_id: str) -> LaserScanMsg:
+    n = len(scan.ranges)
+    return LaserScanMsg(header=header(scan.stamp_s, frame_id), angle_min=float(scan.angle_min),
+                        angle_max=float(scan.angle_min + scan.angle_increment * (n - 1)),
+                        angle_increment=float(scan.angle_increment), range_min=float(scan.range_min),
+                        range_max=float(scan.range_max), ranges=np.asarray(scan.ranges, np.float32).tolist())
+
+
+def odom_from_msg(msg: OdometryMsg) -> Odometry:
+    return Odometry(stamp_s(msg.header.stamp), pose_matrix(msg.pose.pose), float(msg.twist.twist.linear.x),
+                    float(msg.twist.twist.angular.z), msg.header.frame_id, msg.child_frame_id)
+
+
+def odom_msg(odom: Odometry) -> OdometryMsg:
+    m = OdometryMsg(header=header(odom.stamp_s, odom.frame_id), child_frame_id=odom.child_frame_id)
+    m.pose.pose = pose_msg(odom.T_odom_base)
+    m.twist.twist.linear.x, m.twist.twist.angular.z = float(odom.v), float(odom.w)
+    return m
+
+
+def twist(v: float, w: float, *, stamped: bool, t_s: float = 0.0, frame_id: str = "base_link"):
+    tw = Twist()
+    tw.linear.x, tw.angular.z = float(v), float(w)
+    return TwistStamped(header=header(t_s, frame_id), twist=tw) if stamped else tw
+
+
+def twist_values(msg) -> tuple[float, float]:
+    tw = msg.twist if isinstance(msg, TwistStamped) else msg
+    return float(tw.linear.x), float(tw.angular.z)
+
+
+# --- cameras --------------------------------------------------------------------------------------
+
+class ImageError(ValueError):
+    """An image this console cannot read (encoding, size)."""
+
+
+def image_array(msg: Image) -> np.ndarray:
+    """(H, W) uint8 grey, (H, W, 3) uint8 BGR, or (H, W) float32 depth [m] (0: invalid)."""
+    h, w, enc = msg.height, msg.width, msg.encoding
+    channels, dtype = {"mono8": (1, np.uint8), "bgr8": (3, np.uint8), "rgb8": (3, np.uint8),
+                       DEPTH_MM: (1, np.dtype("<u2") if not msg.is_bigendian else np.dtype(">u2")),
+                       "32FC1": (1, np.dtype("<f4") if not msg.is_bigendian else np.dtype(">f4"))}.get(enc, (0, None))
+    if dtype is None:
+        raise ImageError(f"image encoding {enc!r}: expected mono8, bgr8, rgb8, 16UC1 or 32FC1")
+    itemsize = np.dtype(dtype).itemsize
+    if msg.step < w * channels * itemsize or len(msg.data) < msg.step * h:
+        raise ImageError(f"image {w}x{h} {enc}: {len(msg.data)} bytes with step {msg.step} is too short")
+    rows = np.frombuffer(bytes(msg.data), np.uint8, count=msg.step * h).reshape(h, msg.step)
+    a = rows[:, :w * channels * itemsize].copy().view(dtype).reshape((h, w, channels) if channels > 1 else (h, w))
+    if enc == "rgb8":
+        return np.ascontiguousarray(a[..., ::-1])
+    if enc == DEPTH_MM:
+        return a.astype(np.float32) * np.float32(0.001)
+    if enc == "32FC1":
+        out = a.astype(np.float32)
+        out[~np.isfinite(out)] = 0.0
+        return out
+    return a
+
+
+def image_msg(a: np.ndarray, t_s: float, frame_id: str) -> Image:
+    """mono8 / bgr8 from uint8 arrays; depth [m] float32 as 16UC1 millimetres."""
+    if a.dtype == np.uint8:
+        enc, data = ("bgr8" if a.ndim == 3 else "mono8"), np.ascontiguousarray(a)
+    else:
+        enc, data = DEPTH_MM, np.clip(np.round(np.asarray(a, np.float64) * 1000.0), 0, 65535).astype("<u2")
+    h, w = a.shape[:2]
+    return Image(header=header(t_s, frame_id), height=h, width=w, encoding=enc, is_bigendian=0,
+                 step=int(data.strides[0]), data=data.tobytes())
+
+
+def camera_info_msg(K: np.ndarray, width: int, height: int, t_s: float, frame_id: str,
+                    dist: np.ndarray | None = None) -> CameraInfo:
+    K = np.asarray(K, float)
+    P = np.zeros((3, 4))
+    P[:, :3] = K
+    return CameraInfo(header=header(t_s, frame_id), width=int(width), height=int(height), distortion_model="plumb_bob",
+                      d=[float(v) for v in (np.zeros(5) if dist is None else dist)], k=K.ravel().tolist(),
+                      r=np.eye(3).ravel().tolist(), p=P.ravel().tolist())
+
+
+def camera_info_K(msg: CameraInfo) -> tuple[np.ndarray, np.ndarray]:
+    d = np.zeros(5)
+    d[:min(5, len(msg.d))] = list(msg.d)[:5]
+    return np.asarray(msg.k, float).reshape(3, 3), d
+
+
+# --- what the console publishes ------------------------------------------------------------------
+
+def occupancy_grid_msg(grid: GridMap, data: np.ndarray, t_s: float, frame_id: str = "map") -> OccupancyGrid:
+    """nav_msgs/OccupancyGrid: row-major from the lower-left origin cell, -1 / 0..100."""
+    m = OccupancyGrid(header=header(t_s, frame_id))
+    m.info.map_load_time = ros_time(t_s)
+    m.info.resolution = float(grid.resolution)
+    m.info.height, m.info.width = int(data.shape[0]), int(data.shape[1])
+    m.info.origin = pose_msg(pose2d(float(grid.origin[0]), float(grid.origin[1]), 0.0))
+    m.data = np.asarray(data, np.int8).ravel().tolist()
+    return m
+
+
+CLOUD_FIELDS = [PointField(name=n, offset=4 * i, datatype=PointField.FLOAT32, count=1) for i, n in enumerate("xyz")]
+
+
+def cloud_msg(points: np.ndarray, t_s: float, frame_id: str = "map") -> PointCloud2:
+    """sensor_msgs/PointCloud2, float32 x, y, z (what a nav2 observation source takes)."""
+    pts = np.ascontiguousarray(np.asarray(points, np.float32).reshape(-1, 3))
+    return PointCloud2(header=header(t_s, frame_id), height=1, width=len(pts), fields=CLOUD_FIELDS,
+                       is_bigendian=False, point_step=12, row_step=12 * len(pts), data=pts.tobytes(), is_dense=True)
+
+
+def cloud_points(msg: PointCloud2) -> np.ndarray:
+    """(N, 3) float32 from a PointCloud2 with float32 x, y, z fields."""
+    offsets = {f.name: f.offset for f in msg.fields}
+    raw = np.frombuffer(bytes(msg.data), np.uint8).reshape(-1, msg.point_step)
+    return np.stack([raw[:, offsets[k]:offsets[k] + 4].copy().view("<f4")[:, 0] for k in "xyz"], 1)
+
+
+def initial_pose_msg(x: float, y: float, yaw: float, covariance: np.ndarray, t_s: float) -> PoseWithCovarianceStamped:
+    m = PoseWithCovarianceStamped(header=header(t_s, "map"))
+    m.pose.pose = pose_msg(pose2d(x, y, yaw))
+    m.pose.covariance = np.asarray(covariance, float).reshape(36).tolist()
+    return m
+
+
+def markers_msg(t_s: float, *, ugvs: dict[str, tuple[float, float, float]], frontiers: np.ndarray,
+                paths: dict[str, np.ndarray]) -> MarkerArray:
+    """UGV estimates (arrows), frontier cells (points) and planned paths (line strips) in `map`."""
+    out = MarkerArray(markers=[Marker(action=Marker.DELETEALL)])
+    for i, (name, (x, y, yaw)) in enumerate(sorted(ugvs.items())):
+        out.markers.append(Marker(header=header(t_s, "map"), ns="ugv_estimates", id=i, type=Marker.ARROW,
+                                  action=Marker.ADD, pose=pose_msg(pose2d(x, y, yaw, z=0.2)),
+                                  color=ColorRGBA(r=0.1, g=0.4, b=0.9, a=1.0), text=name))
+        out.markers[-1].scale.x, out.markers[-1].scale.y, out.markers[-1].scale.z = 0.25, 0.04, 0.04
+    if len(frontiers):
+        m = Marker(header=header(t_s, "map"), ns="frontiers", id=0, type=Marker.POINTS, action=Marker.ADD,
+                   color=ColorRGBA(r=0.15, g=0.45, b=0.9, a=1.0))
+        m.pose.orientation.w = 1.0
+        m.scale.x = m.scale.y = 0.04
+        m.points = [Point(x=float(px), y=float(py), z=0.01) for px, py in np.asarray(frontiers).reshape(-1, 2)]
+        out.markers.append(m)
+    for i, (name, xy) in enumerate(sorted(paths.items())):
+        if len(xy) < 2:
+            continue
+        m = Marker(header=header(t_s, "map"), ns=f"plan/{name}", id=i, type=Marker.LINE_STRIP, action=Marker.ADD,
+                   color=ColorRGBA(r=0.8, g=0.15, b=0.6, a=1.0))
+        m.pose.orientation.w = 1.0
+        m.scale.x = 0.02
+        m.points = [Point(x=float(px), y=float(py), z=0.02) for px, py in np.asarray(xy).reshape(-1, 2)]
+        out.markers.append(m)
+    return out
+
+
+def planar_pose(T: np.ndarray) -> tuple[float, float, float]:
+    return float(T[0, 3]), float(T[1, 3]), yaw_of(T)
+

@@ -1,0 +1,66 @@
+"""One rclpy context and node spun in its own thread, with the QoS the topics need.
+
+Sensor topics are best effort (as the TurtleBot3 and realsense-ros drivers publish them), maps and
+initial poses reliable and transient local (a late subscriber such as RViz or a nav2 costmap still
+gets the last one). Each `RosNode` has its own context on `ROS_DOMAIN_ID` (config `ros2.domain_id`,
+else the environment's), so a test can run several on separate domains.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+log = logging.getLogger(__name__)
+
+SENSOR_QOS = QoSProfile(reliability=ReliabilityPolicy.BEST_EFFORT, history=HistoryPolicy.KEEP_LAST, depth=10)
+COMMAND_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=10)
+LATCHED_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=1,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def domain_id(configured: int) -> int:
+    """`ros2.domain_id`, or the environment's ROS_DOMAIN_ID when it is -1 (ROS's default 0 without one)."""
+    if configured >= 0:
+        return configured
+    return int(os.environ.get("ROS_DOMAIN_ID", "0") or 0)
+
+
+class RosNode:
+    """A node on its own context, spun by a daemon thread until `close()`."""
+
+    def __init__(self, name: str, *, domain: int = -1):
+        self.context = Context()
+        rclpy.init(context=self.context, domain_id=domain_id(domain))
+        self.node = Node(name, context=self.context)
+        self._executor = SingleThreadedExecutor(context=self.context)
+        self._executor.add_node(self.node)
+        self._thread = threading.Thread(target=self._spin, name=f"ros-{name}", daemon=True)
+        self._thread.start()
+
+    def _spin(self) -> None:
+        try:
+            self._executor.spin()
+        except (ExternalShutdownException, rclpy.executors.ShutdownException):
+            pass
+        except Exception:  # a callback that raises must be seen, not end the robots silently
+            log.exception("ROS 2 executor stopped")
+
+    def topic_types(self) -> dict[str, list[str]]:
+        """Every topic the graph knows, with its types ('sensor_msgs/msg/LaserScan')."""
+        return dict(self.node.get_topic_names_and_types())
+
+    def close(self) -> None:
+        if not self.context.ok():
+            return
+        self._executor.shutdown(timeout_sec=1.0)
+        self.node.destroy_node()
+        rclpy.shutdown(context=self.context)
+        self._thread.join(timeout=2.0)

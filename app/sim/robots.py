@@ -1,0 +1,200 @@
+"""`python -m app robots`: the simulated robot side as its own process, speaking only what real
+hardware speaks.
+
+    python -m app robots --scenario NAME [--speed X] [--seed N] [--set key=value ...] [--external-ugv NAME ...]
+
+- the simulated PX4 over MAVLink UDP, sending where PX4 SITL sends (`mavlink.vehicle_connection`,
+  udpout:127.0.0.1:14540);
+- every UGV as a TurtleBot3 on ROS 2: `/<name>/scan`, `/<name>/odom`, obeying `/<name>/cmd_vel`;
+- the UAV's cameras as realsense-ros: colour and depth Image + CameraInfo at the processing rates
+  (`mission.color_process_hz`, `mission.depth_process_hz`), stamped at capture and published when
+  their latency has passed, rendered only while someone subscribes;
+- `/clock` at `--speed` times real time (the console runs on it with `ros2.use_sim_time`);
+- `/sim/truth` (std_msgs/String, JSON: each UGV's path length, collisions, hole falls) for the
+  evaluation of a cross-process mission; the mission never subscribes to it.
+
+`--external-ugv NAME` leaves a UGV's topics to another node (a real robot, a test's node): the
+simulator still draws it, where the scenario puts it, for the UAV's cameras.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import queue
+import signal
+import sys
+import threading
+import time
+
+from geometry_msgs.msg import Twist, TwistStamped
+from nav_msgs.msg import Odometry as OdometryMsg
+from rosgraph_msgs.msg import Clock as ClockMsg
+from sensor_msgs.msg import CameraInfo, Image, LaserScan as LaserScanMsg
+from std_msgs.msg import String
+
+from app.config import Config, load_config
+from app.mavlink.transport import udp_endpoint
+from app.ros2 import convert
+from app.ros2.node import COMMAND_QOS, LATCHED_QOS, SENSOR_QOS, RosNode
+from app.sim.engine import FrameThrottle, Simulation, StepOutput
+from app.sim.px4 import SimulatedPx4
+from app.sim.scenario import Scenario, ScenarioError, load_scenario
+from app.sim.truth import SimTruth
+from app.sim.world import World
+from pipeline.params import ParamError
+
+log = logging.getLogger(__name__)
+
+TRUTH_PERIOD_S = 1.0  # [s of simulated time] /sim/truth
+MAX_LAG_S = 1.0  # [s] a robot side this far behind its speed lets the clock slip (and says so)
+
+
+class RobotSide:
+    """The simulation stepped on its clock, its robots and cameras published on ROS 2."""
+
+    def __init__(self, config: Config, scenario: Scenario, ros: RosNode, *, seed: int | None = None,
+                 external: tuple[str, ...] = ()):
+        unknown = sorted(set(external) - {u.name for u in scenario.ugvs})
+        if unknown:
+            raise ParamError("--external-ugv", unknown, "names of the scenario's UGVs: "
+                                                        + ", ".join(u.name for u in scenario.ugvs))
+        self.config = config
+        self.sim = Simulation(config, scenario, seed=seed)
+        self.end = udp_endpoint(config.mavlink.vehicle_connection)
+        self.vehicle = SimulatedPx4(config, scenario, self.end, seed=self.sim.seed)
+        self.ros = ros
+        node = ros.node
+        r = config.ros2
+        self.throttle = FrameThrottle(self.sim, config.mission.color_process_hz, config.mission.depth_process_hz)
+        self._clock = node.create_publisher(ClockMsg, "/clock", COMMAND_QOS)
+        self._truth = node.create_publisher(String, "/sim/truth", LATCHED_QOS)
+        self._next_truth = 0.0
+        self._images = {"color": node.create_publisher(Image, r.color_topic, SENSOR_QOS),
+                        "depth": node.create_publisher(Image, r.depth_topic, SENSOR_QOS)}
+        self._infos = {"color": node.create_publisher(CameraInfo, r.color_info_topic, SENSOR_QOS),
+                       "depth": node.create_publisher(CameraInfo, r.depth_info_topic, SENSOR_QOS)}
+        self._commands: queue.SimpleQueue = queue.SimpleQueue()  # (name, v, w) from the executor thread
+        self.ugvs = [u.name for u in scenario.ugvs if u.name not in external]
+        self._scans, self._odom = {}, {}
+        twist_type = TwistStamped if r.cmd_vel_stamped else Twist
+        for name in self.ugvs:
+            self._scans[name] = node.create_publisher(LaserScanMsg, f"/{name}/{r.scan_topic}", SENSOR_QOS)
+            self._odom[name] = node.create_publisher(OdometryMsg, f"/{name}/{r.odom_topic}", SENSOR_QOS)
+            node.create_subscription(twist_type, f"/{name}/{r.cmd_vel_topic}",
+                                     lambda m, n=name: self._commands.put((n, *convert.twist_values(m))), COMMAND_QOS)
+
+    def step(self) -> None:
+        while not self._commands.empty():
+            name, v, w = self._commands.get()
+            try:
+                self.sim.cmd_vel(name, v, w)
+            except ValueError as exc:  # a NaN from the wire: refused, as the robot's driver would
+                log.warning("%s: cmd_vel refused: %s", name, exc)
+        for kind in ("color", "depth"):  # a driver streams while it has subscribers
+            self.sim.enable(kind, self._images[kind].get_subscription_count() > 0)
+        color, depth = self.throttle.wanted()
+        out = self.sim.step(self.vehicle.true_pose(), color=color, depth=depth)
+        self.vehicle.step(out.t_s)
+        self._publish(out)
+
+    def _publish(self, out: StepOutput) -> None:
+        cam = self.sim.color_camera, self.sim.depth_camera
+        for kind, frames, camera in (("color", out.color, cam[0]), ("depth", out.depth, cam[1])):
+            frame_id = f"uav/camera_{kind}_optical"
+            for f in frames:
+                a = f.image if kind == "color" else f.depth
+                self._infos[kind].publish(convert.camera_info_msg(f.K, camera.width, camera.height, f.stamp_s, frame_id))
+                self._images[kind].publish(convert.image_msg(a, f.stamp_s, frame_id))
+        for name, scan in out.scans.items():
+            if name in self._scans:
+                self._scans[name].publish(convert.scan_msg(scan, f"{name}/base_scan"))
+        for name, odom in out.odometry.items():
+            if name in self._odom:
+                self._odom[name].publish(convert.odom_msg(odom))
+        self._clock.publish(ClockMsg(clock=convert.ros_time(out.t_s)))
+        if out.t_s >= self._next_truth:
+            self._next_truth = out.t_s + TRUTH_PERIOD_S
+            record = {n: {k: v for k, v in rec.items() if k != "stuck"} for n, rec in self.sim.truth().items()}
+            self._truth.publish(String(data=json.dumps({"t": out.t_s, "ugvs": record})))
+
+    def close(self) -> None:
+        self.end.close()
+
+
+class RemoteTruth:
+    """The evaluation's view of a robot side in another process: the scenario it runs and what it
+    reports on /sim/truth, heard on the console's node (`Ros2Provider(truth=RemoteTruth(s))`)."""
+
+    def __init__(self, scenario: Scenario):
+        self.scenario = scenario
+
+    def __call__(self, backend) -> SimTruth:
+        latest: dict[str, dict] = {}
+
+        def heard(msg: String) -> None:
+            latest.clear()
+            latest.update(json.loads(msg.data)["ugvs"])
+
+        backend.ros.node.create_subscription(String, "/sim/truth", heard, LATCHED_QOS)
+        return SimTruth(self.scenario, World(self.scenario), lambda: dict(latest))
+
+
+def run(side: RobotSide, speed: float, stop: threading.Event) -> None:
+    """Step at `speed` times real time until `stop`."""
+    wall0, sim0 = time.monotonic(), side.sim.t_s
+    while not stop.is_set():
+        target = sim0 + (time.monotonic() - wall0) * speed
+        if side.sim.t_s < target:
+            side.step()
+            if target - side.sim.t_s > MAX_LAG_S:
+                log.warning("the robot side runs behind %gx: %.1f s late, letting the clock slip", speed,
+                            target - side.sim.t_s)
+                wall0, sim0 = time.monotonic(), side.sim.t_s
+        else:
+            stop.wait(min(0.002, (side.sim.t_s - target) / speed))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m app robots", description=__doc__.splitlines()[0])
+    ap.add_argument("--scenario", default="full_two_ugvs", help="built-in scenario name or TOML file")
+    ap.add_argument("--speed", type=float, default=1.0, help="times real time (the /clock rate)")
+    ap.add_argument("--seed", type=int, default=None, help="random seed (default: the scenario's)")
+    ap.add_argument("--config", default=None, help="config.toml to read")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--external-ugv", action="append", default=[], metavar="NAME",
+                    help="leave this UGV's topics to another node (repeatable)")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
+    try:
+        if not 0.1 <= args.speed <= 50.0:
+            raise ParamError("--speed", args.speed, "in [0.1 .. 50]")
+        scenario = load_scenario(args.scenario)
+        config = load_config(args.config, scenario.site().config_overrides() + args.overrides)
+    except (ParamError, ScenarioError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    ros = RosNode("sim_robots", domain=config.ros2.domain_id)
+    try:
+        side = RobotSide(config, scenario, ros, seed=args.seed, external=tuple(args.external_ugv))
+    except (ParamError, ValueError) as exc:
+        ros.close()
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    log.info("robots of %s: %s on ROS 2, the simulated PX4 on %s, /clock at %gx", scenario.name,
+             ", ".join(side.ugvs) or "none", config.mavlink.vehicle_connection, args.speed)
+    try:
+        run(side, args.speed, stop)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        side.close()
+        ros.close()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
