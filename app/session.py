@@ -9,13 +9,16 @@ world it talks to.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 
 from app.backends.interfaces import Backend, BackendProvider
 from app.config import Config
 from app.evaluation.report import Evaluator
 from app.mission.mission import Mission, MissionConflict
 from app.mission.runner import run_to_end
+
+Observer = Callable[[Mission], None]
 
 
 @dataclass
@@ -24,12 +27,22 @@ class Session:
     backend: Backend
     mission: Mission
     evaluator: Evaluator
+    outputs: Observer | None = None  # what the console publishes for ROS tools (app/ros2/outputs.py)
+    _owned: list = field(default_factory=list)  # closed with the session
+
+    def observe(self, mission: Mission) -> None:
+        """After each step of `mission`: the evaluator's bookkeeping, then the ROS outputs."""
+        self.evaluator.observe(mission)
+        if self.outputs is not None:
+            self.outputs(mission)
 
     def report(self) -> dict:
         return self.evaluator.report(self.mission)
 
     def close(self) -> None:
         self.backend.close()
+        for thing in self._owned:
+            thing.close()
 
 
 def open_session(provider: BackendProvider, config: Config, name: str | None = None, *, seed: int | None = None,
@@ -40,7 +53,22 @@ def open_session(provider: BackendProvider, config: Config, name: str | None = N
     if adopt_site:
         site = backend.site
         config = config.with_changes({"uav": {"height_m": site.survey_height_m, "speed_mps": site.survey_speed_mps}})
-    return Session(name, backend, Mission(config, backend), Evaluator(provider.truth(backend)))
+    session = Session(name, backend, Mission(config, backend), Evaluator(provider.truth(backend)))
+    if config.mission.backend == "ros2" or config.ros2.publish:
+        _publish_outputs(session, config)
+    return session
+
+
+def _publish_outputs(session: Session, config: Config) -> None:
+    # rclpy is imported only here: the embedded default (`make run`) runs without ROS at all
+    from app.ros2.node import RosNode
+    from app.ros2.outputs import RosOutputs
+
+    ros = getattr(session.backend, "ros", None)  # a ROS 2 backend's node serves the outputs too
+    if ros is None:
+        ros = RosNode("uav_console", domain=config.ros2.domain_id)
+        session._owned.append(ros)
+    session.outputs = RosOutputs(ros, [u.name for u in session.backend.site.ugvs]).observe
 
 
 def run_headless(session: Session, *, max_sim_s: float = 3600.0) -> dict:
@@ -52,7 +80,7 @@ def run_headless(session: Session, *, max_sim_s: float = 3600.0) -> dict:
         mission.launch_survey()
     except MissionConflict as exc:
         mission.crash(exc)
-    run_to_end(mission, max_sim_s=max_sim_s, observers=[session.evaluator.observe])
+    run_to_end(mission, max_sim_s=max_sim_s, observers=[session.observe])
     wall = time.perf_counter() - t0
     report = session.report()
     report["wall_time_s"] = round(wall, 2)

@@ -351,6 +351,17 @@ class Mission:
             return {}
         return {self._ids[m]: (e.x, e.y, e.yaw) for m, e in self.localizer.results().items()}
 
+    def ugv_estimate_details(self) -> dict:
+        """UGV name -> its UgvPoseEstimate (pipeline/localization.py: pose, covariance, readings)."""
+        if self.localizer is None:
+            return {}
+        return {self._ids[m]: e for m, e in self.localizer.results().items()}
+
+    @property
+    def obstacle_version(self) -> int:
+        """Counts the depth frames fused so far (the cloud changes with it)."""
+        return self._obstacle_version
+
     def localization_status(self, marker_id: int) -> tuple[int, str, str]:
         """(readings, state, reason) of one UGV's estimate."""
         if self.localizer is None:

@@ -21,17 +21,14 @@ log = logging.getLogger(__name__)
 Observer = Callable[[Mission], None]
 
 
-class Evaluating(Protocol):
-    def observe(self, mission: Mission) -> None: ...
-
-
 class Session(Protocol):
     """What the runner steps (app/session.py wires a mission to its backend and evaluator)."""
 
     name: str | None
     mission: Mission
-    evaluator: Evaluating
     backend: object  # app.backends.interfaces.Backend: `realtime` says who keeps the time
+
+    def observe(self, mission: Mission) -> None: ...
 
     def close(self) -> None: ...
 MAX_BEHIND_S = 2.0  # a runner this far behind the requested speed lets the clock slip
@@ -161,7 +158,7 @@ class MissionRunner:
                 if not safe_step(mission):
                     self.halted = True
                     continue
-                for observe in [session.evaluator.observe, *self.observers]:
+                for observe in [session.observe, *self.observers]:
                     try:
                         observe(mission)
                     except Exception:  # an observer (recording, evaluation) must not stop the mission

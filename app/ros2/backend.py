@@ -36,6 +36,7 @@ from pipeline.frames import transform
 MAX_QUEUED = 64  # messages kept per topic between two polls (a slow mission drops the oldest)
 WATCH_PERIOD_S = 1.0  # [s of wall time] how often silent topics and lost robots are looked for
 INFO_TOLERANCE = 0.01  # relative: a camera_info focal length this far from config is reported
+CLOCK_STALL_S = 1.0  # [s of wall time] a /clock silent this long is continued on the wall clock
 
 
 class _Events:
@@ -46,10 +47,12 @@ class _Events:
         self._said: set[str] = set()
         self._queue: list[BackendEvent] = []
 
-    def say(self, level: str, source: str, message: str) -> None:
+    def say(self, level: str, source: str, message: str, *, key: str | None = None) -> None:
+        """Queue `message` unless one with the same `key` (default: the message) was said."""
+        key = message if key is None else key
         with self._lock:
-            if message not in self._said:
-                self._said.add(message)
+            if key not in self._said:
+                self._said.add(key)
                 self._queue.append(BackendEvent(level, source, message))
 
     def take(self) -> list[BackendEvent]:
@@ -75,10 +78,16 @@ class _Watched:
 
 
 class RosClock(Clock):
-    def __init__(self, ros: RosNode, use_sim_time: bool, watched: _Watched):
+    """/clock (use_sim_time) or the wall clock. A /clock that falls silent for CLOCK_STALL_S of wall
+    time (the robot side died) is continued on the wall clock, so that the ground link's and the
+    robots' time-outs still fire; it never runs backwards."""
+
+    def __init__(self, ros: RosNode, use_sim_time: bool, watched: _Watched, events: _Events):
         self._sim = use_sim_time
         self._t = 0.0
+        self._heard_wall: float | None = None
         self._cond = threading.Condition()
+        self._events = events
         if use_sim_time:
             ros.node.create_subscription(ClockMsg, watched.expect("/clock", ClockMsg), self._on_clock, COMMAND_QOS)
         self._watched = watched
@@ -86,11 +95,21 @@ class RosClock(Clock):
     def _on_clock(self, msg: ClockMsg) -> None:
         self._watched.hear("/clock")
         with self._cond:
-            self._t = max(self._t, convert.stamp_s(msg.clock))
+            self._t = max(self.now(), convert.stamp_s(msg.clock))
+            self._heard_wall = time.monotonic()
             self._cond.notify_all()
 
     def now(self) -> float:
-        return self._t if self._sim else time.time()
+        if not self._sim:
+            return time.time()
+        if self._heard_wall is None:
+            return self._t
+        silent = time.monotonic() - self._heard_wall
+        if silent <= CLOCK_STALL_S:
+            return self._t
+        self._events.say("error", "/clock", f"/clock silent for {CLOCK_STALL_S:g} s: the robot side stopped? "
+                                            "The mission clock runs on with the wall clock", key="clock_stall")
+        return self._t + (silent - CLOCK_STALL_S)
 
     def wait_past(self, t_s: float, timeout_s: float) -> None:
         """Until the clock passes `t_s`, or `timeout_s` of wall time (a stopped clock stops nobody)."""
@@ -112,6 +131,7 @@ class RosCameras(CameraSource):
         self._depth: deque[DepthImage] = deque(maxlen=MAX_QUEUED)
         self._info: dict[str, CameraInfo] = {}
         self._last: dict[str, float] = {}
+        self._seq = {"color": 0, "depth": 0}
         self.dropped = {"order": 0, "no_info": 0, "unreadable": 0}
         T_color, T_depth = camera_mounts(cam)
         self._kinds = {r.color_topic: ("color", r.color_info_topic, T_color, cam.color_width, cam.color_height,
@@ -142,7 +162,8 @@ class RosCameras(CameraSource):
         if t <= self._last.get(kind, -np.inf):
             self.dropped["order"] += 1
             self._events.say("warning", topic, f"{kind} frame stamped {t:.3f} s arrived after one stamped "
-                                               f"{self._last[kind]:.3f} s (out of order or twice): dropped")
+                                               f"{self._last[kind]:.3f} s (out of order or twice): dropped, "
+                                               "and so will be any such frame", key=f"order/{kind}")
             return
         try:
             a = convert.image_array(msg)
@@ -153,18 +174,20 @@ class RosCameras(CameraSource):
         K, dist = convert.camera_info_K(info)
         self._check_info(kind, info_topic, info, K, width, height, hfov)
         self._last[kind] = t
+        self._seq[kind] += 1
         with self._lock:
             if kind == "color":
-                self._color.append(ColorImage(t, a, K, dist, T_uav_camera, msg.header.stamp.nanosec))
+                self._color.append(ColorImage(t, a, K, dist, T_uav_camera, self._seq[kind]))
             else:
-                self._depth.append(DepthImage(t, a, K, T_uav_camera, msg.header.stamp.nanosec))
+                self._depth.append(DepthImage(t, a, K, T_uav_camera, self._seq[kind]))
 
     def _check_info(self, kind: str, topic: str, info: CameraInfo, K: np.ndarray, width: int, height: int,
                     hfov_deg: float) -> None:
         fx = width / (2.0 * np.tan(np.radians(hfov_deg) / 2.0))
         if (info.width, info.height) != (width, height) or abs(K[0, 0] - fx) > INFO_TOLERANCE * fx:
             self._events.say("warning", topic, f"{topic}: {info.width}x{info.height}, fx {K[0, 0]:.1f} px; config "
-                                               f"says {width}x{height}, fx {fx:.1f} px (camera.{kind}_*): using the driver's")
+                                               f"says {width}x{height}, fx {fx:.1f} px (camera.{kind}_*): using the driver's",
+                             key=f"info/{kind}")
 
     def start(self) -> None:
         self._streaming = True
@@ -256,7 +279,7 @@ class Ros2Backend(Backend):
         self._owns_node = node is None
         self._events = _Events()
         self._watched = _Watched()
-        self.clock = RosClock(self.ros, config.ros2.use_sim_time, self._watched)
+        self.clock = RosClock(self.ros, config.ros2.use_sim_time, self._watched, self._events)
         self.cameras = RosCameras(self.ros, config, self._events, self._watched)
         self.ugvs = {u.name: RosUgv(self.ros, u.name, config, self._watched) for u in site.ugvs}
         m = config.mavlink
@@ -282,9 +305,10 @@ class Ros2Backend(Backend):
         for topic, expected in self._watched.types.items():
             if topic.endswith(("/scan", "/odom")) and not any(getattr(u, "_started", False) for u in self.ugvs.values()):
                 continue  # the UGVs are subscribed to once the exploration starts
-            found = graph.get(topic)
-            if found and expected not in found:
-                self._events.say("error", topic, f"{topic} has type {', '.join(found)}; expected {expected}")
+            found = graph.get(topic, [])
+            others = [t for t in found if t != expected]  # our own subscription lists the expected type
+            if others:
+                self._events.say("error", topic, f"{topic} has type {', '.join(others)}; expected {expected}")
             elif topic not in self._watched.heard and silent_for > self._topic_timeout_s:
                 self._events.say("warning", topic, f"no message on {topic} ({expected}) for "
                                                    f"{self._topic_timeout_s:g} s" + ("" if found else ": no publisher"))

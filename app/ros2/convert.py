@@ -17,6 +17,7 @@ from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
 
 from app.backends.interfaces import LaserScan, Odometry
+from app.export.recording import SAVER_FREE, SAVER_OCCUPIED
 from pipeline.frames import GridMap, pose2d, transform, yaw_of
 
 DEPTH_MM = "16UC1"
@@ -152,13 +153,16 @@ def camera_info_K(msg: CameraInfo) -> tuple[np.ndarray, np.ndarray]:
 # --- what the console publishes ------------------------------------------------------------------
 
 def occupancy_grid_msg(grid: GridMap, data: np.ndarray, t_s: float, frame_id: str = "map") -> OccupancyGrid:
-    """nav_msgs/OccupancyGrid: row-major from the lower-left origin cell, -1 / 0..100."""
+    """nav_msgs/OccupancyGrid: row-major from the lower-left origin cell, trinary -1 / 0 / 100 by
+    map_saver's thresholds (what map_server would load from the PGM export)."""
     m = OccupancyGrid(header=header(t_s, frame_id))
     m.info.map_load_time = ros_time(t_s)
     m.info.resolution = float(grid.resolution)
     m.info.height, m.info.width = int(data.shape[0]), int(data.shape[1])
     m.info.origin = pose_msg(pose2d(float(grid.origin[0]), float(grid.origin[1]), 0.0))
-    m.data = np.asarray(data, np.int8).ravel().tolist()
+    d = np.asarray(data, np.int16)
+    trinary = np.where(d >= SAVER_OCCUPIED, 100, np.where((d >= 0) & (d <= SAVER_FREE), 0, -1))
+    m.data = trinary.astype(np.int8).ravel().tolist()
     return m
 
 

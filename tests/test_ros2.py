@@ -1,0 +1,296 @@
+"""The ROS 2 backend across real process boundaries: `app robots` (the simulated PX4 on MAVLink UDP,
+the UGVs and cameras on ROS 2, /clock) against the console's mission, a plain rclpy UGV node
+written here, the console's ROS outputs, and the faults the backend must report.
+
+Every test runs on its own random ROS_DOMAIN_ID with discovery kept on this machine.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+rclpy = pytest.importorskip("rclpy")
+
+from geometry_msgs.msg import PoseWithCovarianceStamped, Twist  # noqa: E402
+from nav_msgs.msg import OccupancyGrid, Odometry as OdometryMsg  # noqa: E402
+from rosgraph_msgs.msg import Clock as ClockMsg  # noqa: E402
+from sensor_msgs.msg import CameraInfo, Image, LaserScan as LaserScanMsg, PointCloud2  # noqa: E402
+from std_msgs.msg import String  # noqa: E402
+
+from app.backends.interfaces import LaserScan, Odometry  # noqa: E402
+from app.config import load_config  # noqa: E402
+from app.ros2 import convert  # noqa: E402
+from app.ros2.backend import Ros2Provider  # noqa: E402
+from app.ros2.node import COMMAND_QOS, LATCHED_QOS, SENSOR_QOS, RosNode  # noqa: E402
+from app.session import open_session  # noqa: E402
+from app.sim.robots import RemoteTruth  # noqa: E402
+from app.sim.scenario import load_scenario  # noqa: E402
+from app.mission.runner import safe_step  # noqa: E402
+from tests.console_server import wait_for  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture()
+def domain(monkeypatch) -> int:
+    d = random.randint(1, 200)
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(d))
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    return d
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextmanager
+def robots(scenario: str, port: int, *, speed: float = 5.0, extra: tuple[str, ...] = ()):
+    """`python -m app robots` in its own process; SIGTERM at the end (or when the test kills it)."""
+    cmd = [sys.executable, "-m", "app", "robots", "--scenario", scenario, "--speed", str(speed),
+           "--set", f"mavlink.vehicle_connection=udpout:127.0.0.1:{port}", *extra]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=os.environ.copy(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+        proc.communicate(timeout=10)
+
+
+def _ros_config(scenario, port: int, *extra: str):
+    return load_config(None, scenario.site().config_overrides()
+                       + ["mission.backend=ros2", f"mavlink.connection=udpin:127.0.0.1:{port}", *extra])
+
+
+def _session(name: str, port: int, *extra: str):
+    s = load_scenario(name)
+    config = _ros_config(s, port, *extra)
+    return s, open_session(Ros2Provider(s.site(), truth=RemoteTruth(s)), config)
+
+
+def _step_until(mission, predicate, *, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        assert safe_step(mission), mission.last_error
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what} "
+                                 f"(phase {mission.phase}, t={mission.t:.1f} s, {mission.last_error})")
+
+
+class Listener:
+    """A plain rclpy node: the last message heard on each topic."""
+
+    def __init__(self, topics: dict[str, tuple[type, object]]):
+        self.ros = RosNode("test_listener")
+        self.last: dict[str, object] = {}
+        for topic, (msg_type, qos) in topics.items():
+            self.ros.node.create_subscription(msg_type, topic, lambda m, t=topic: self.last.__setitem__(t, m), qos)
+
+    def close(self) -> None:
+        self.ros.close()
+
+
+def test_a_mission_across_processes_localizes_and_is_scored_against_the_scenario(domain, tmp_path):
+    port = free_udp_port()
+    out = tmp_path / "report.json"
+    with robots("localization_single", port):
+        done = subprocess.run([sys.executable, "-m", "app", "mission", "--scenario", "localization_single",
+                               "--set", "mission.backend=ros2", "--set", f"mavlink.connection=udpin:127.0.0.1:{port}",
+                               "--set", "mission.explore=false", "--report", str(out)],
+                              cwd=ROOT, env=os.environ.copy(), capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    r = json.loads(out.read_text())
+    assert r["phase"] == "map_initialised" and r["success"]["ugvs_localized"], r["events"]
+    row = r["localization"]["ugvs"][0]
+    assert row["position_error_m"] < 0.02 and row["yaw_error_deg"] < 2.0 and row["readings"] >= 10
+    assert r["survey"]["link_phase"] == "done" and r["timing"]["aruco_hz"] > 0
+    assert not [e for e in r["events"] if e["level"] == "error"], r["events"]
+
+
+class PlainUgv:
+    """A UGV written with rclpy alone: odometry integrated from cmd_vel, a scan of the arena's
+    walls ray cast from that pose, at 20 Hz / 5 Hz of the robots' /clock."""
+
+    def __init__(self, name: str, start: tuple[float, float, float], arena: tuple[float, float]):
+        self.ros = RosNode(f"test_{name}")
+        n = self.ros.node
+        self.start, self.arena = start, arena
+        self.pose = [0.0, 0.0, 0.0]  # in odom
+        self.cmd = (0.0, 0.0)
+        self.commands: list[tuple[float, float]] = []
+        self.t = None
+        self._last_t = None
+        self._next_scan = 0.0
+        self._scan = n.create_publisher(LaserScanMsg, f"/{name}/scan", SENSOR_QOS)
+        self._odom = n.create_publisher(OdometryMsg, f"/{name}/odom", SENSOR_QOS)
+        n.create_subscription(Twist, f"/{name}/cmd_vel", self._on_cmd, COMMAND_QOS)
+        n.create_subscription(ClockMsg, "/clock", self._on_clock, COMMAND_QOS)
+        self._name = name
+        self._lock = threading.Lock()
+
+    def _on_cmd(self, msg: Twist) -> None:
+        self.cmd = convert.twist_values(msg)
+        self.commands.append(self.cmd)
+
+    def _on_clock(self, msg: ClockMsg) -> None:
+        t = convert.stamp_s(msg.clock)
+        with self._lock:
+            if self._last_t is not None and t - self._last_t < 0.05:
+                return
+            dt = 0.0 if self._last_t is None else t - self._last_t
+            self._last_t = t
+            v, w = self.cmd
+            x, y, yaw = self.pose
+            self.pose = [x + v * dt * math.cos(yaw), y + v * dt * math.sin(yaw), yaw + w * dt]
+            T = np.eye(4)
+            T[:3, :3] = [[math.cos(self.pose[2]), -math.sin(self.pose[2]), 0], [math.sin(self.pose[2]),
+                                                                              math.cos(self.pose[2]), 0], [0, 0, 1]]
+            T[0, 3], T[1, 3] = self.pose[0], self.pose[1]
+            self._odom.publish(convert.odom_msg(Odometry(t, T, v, w, f"{self._name}/odom", f"{self._name}/base_link")))
+            if t >= self._next_scan:
+                self._next_scan = t + 0.2
+                self._scan.publish(convert.scan_msg(LaserScan(t, self._ranges(), 0.0, math.radians(1.0), 0.12, 3.5,
+                                                              np.eye(4)), f"{self._name}/base_scan"))
+
+    def _ranges(self) -> np.ndarray:
+        sx, sy, syaw = self.start
+        ox, oy, oyaw = self.pose
+        x = sx + ox * math.cos(syaw) - oy * math.sin(syaw)
+        y = sy + ox * math.sin(syaw) + oy * math.cos(syaw)
+        th = syaw + oyaw + np.radians(np.arange(360.0))
+        c, s = np.cos(th), np.sin(th)
+        with np.errstate(divide="ignore"):
+            tx = np.where(c > 0, (self.arena[0] - x) / c, np.where(c < 0, -x / c, np.inf))
+            ty = np.where(s > 0, (self.arena[1] - y) / s, np.where(s < 0, -y / s, np.inf))
+        r = np.minimum(tx, ty)
+        return np.where(r > 3.5, np.inf, r).astype(np.float32)
+
+    def moved(self) -> float:
+        return math.hypot(self.pose[0], self.pose[1])
+
+    def close(self) -> None:
+        self.ros.close()
+
+
+def test_a_plain_rclpy_ugv_is_localized_and_driven_and_the_outputs_reach_ros_tools(domain):
+    port = free_udp_port()
+    s = load_scenario("localization_single")
+    u = s.ugvs[0]
+    ugv = PlainUgv(u.name, (u.pose[0], u.pose[1], math.radians(u.pose[2])), s.arena.size)
+    listener = Listener({"/map": (OccupancyGrid, LATCHED_QOS), "/uav/obstacles": (PointCloud2, LATCHED_QOS),
+                         f"/{u.name}/initialpose": (PoseWithCovarianceStamped, LATCHED_QOS)})
+    try:
+        with robots("localization_single", port, extra=("--external-ugv", u.name)):
+            s, session = _session("localization_single", port)
+            m = session.mission
+            try:
+                m.launch_survey()
+                _step_until(m, lambda: m.phase != "survey", timeout_s=300, what="the survey")
+                assert m.phase == "map_initialised", m.last_error
+                x, y, _ = m.ugv_estimates()[u.name]
+                assert math.hypot(x - u.pose[0], y - u.pose[1]) < 0.02
+                m.start_exploration()
+                _step_until(m, lambda: m.fleet.merged is not None, timeout_s=60, what="the first merged map")
+                m.fleet.send(u.name, (u.pose[0], u.pose[1] - 0.6))  # an operator goal 0.6 m away
+                _step_until(m, lambda: ugv.moved() > 0.2, timeout_s=120, what="the rclpy UGV to drive")
+                assert any(abs(v) > 0.01 for v, _ in ugv.commands)
+                session.observe(m)
+                wait_for(lambda: {"/map", "/uav/obstacles", f"/{u.name}/initialpose"} <= set(listener.last),
+                         timeout_s=30, what="the console's outputs")
+                grid = listener.last["/map"]
+                assert grid.header.frame_id == "map" and set(np.unique(grid.data)) <= {-1, 0, 100}
+                assert grid.info.width * grid.info.height == len(grid.data)
+                pose = listener.last[f"/{u.name}/initialpose"].pose
+                assert math.hypot(pose.pose.position.x - u.pose[0], pose.pose.position.y - u.pose[1]) < 0.02
+                assert pose.covariance[0] > 0 and pose.covariance[35] > 0
+                cloud = listener.last["/uav/obstacles"]
+                assert [f.name for f in cloud.fields] == ["x", "y", "z"] and cloud.point_step == 12
+                m.abort()
+                _step_until(m, lambda: ugv.cmd == (0.0, 0.0), timeout_s=30, what="the stop")
+            finally:
+                session.close()
+    finally:
+        ugv.close()
+        listener.close()
+
+
+def test_missing_topics_wrong_types_and_bad_frames_are_reported_once_and_stop_nothing(domain):
+    port = free_udp_port()
+    s, session = _session("localization_single", port, "ros2.topic_timeout_s=1.0", "ros2.use_sim_time=false")
+    m = session.mission
+    fake = RosNode("test_faults")
+    try:
+        wrong = fake.node.create_publisher(String, "/camera/camera/depth/camera_info", SENSOR_QOS)  # a wrong type
+        image = fake.node.create_publisher(Image, "/camera/camera/color/image_raw", SENSOR_QOS)
+        info = fake.node.create_publisher(CameraInfo, "/camera/camera/color/camera_info", SENSOR_QOS)
+        m.backend.cameras.start()
+        wait_for(lambda: image.get_subscription_count() and info.get_subscription_count(), timeout_s=30,
+                 what="the console to subscribe to the camera")
+        for _ in range(3):
+            wrong.publish(String(data="not a camera_info"))
+            info.publish(convert.camera_info_msg(np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]]), 640, 480,
+                                                 0.0, "uav/camera_color_optical"))
+            time.sleep(0.2)
+        for t in (10.0, 9.0, 10.0):  # out of order, then twice
+            image.publish(convert.image_msg(np.zeros((480, 640), np.uint8), t, "uav/camera_color_optical"))
+            time.sleep(0.2)
+
+        def said(text: str) -> bool:
+            return any(text in e.message for e in m.events())
+
+        deadline = time.monotonic() + 60
+        wanted = ("/camera/camera/depth/image_rect_raw (sensor_msgs/msg/Image)",
+                  "/camera/camera/depth/camera_info has type std_msgs/msg/String; expected sensor_msgs/msg/CameraInfo",
+                  "arrived after one stamped", "config says 1280x720")
+        while not all(said(w) for w in wanted):
+            assert safe_step(m) and time.monotonic() < deadline, [e.message for e in m.events()]
+        assert m.phase == "idle" and not m.crashed
+        n = len(m.events())
+        for _ in range(50):
+            safe_step(m)
+        assert all(not said(w) or sum(w in e.message for e in m.events()) == 1 for w in wanted)  # once each
+        assert len(m.events()) - n < 5
+    finally:
+        fake.close()
+        session.close()
+
+
+def test_a_robot_side_killed_mid_exploration_leaves_the_ugv_lost_and_stopped(domain):
+    port = free_udp_port()
+    with robots("localization_single", port) as proc:
+        s, session = _session("localization_single", port)
+        m = session.mission
+        try:
+            m.launch_survey()
+            _step_until(m, lambda: m.phase != "survey", timeout_s=300, what="the survey")
+            m.start_exploration()
+            _step_until(m, lambda: m.fleet.merged is not None, timeout_s=60, what="the first merged map")
+            proc.kill()  # no goodbye: the robots and the vehicle are gone
+            _step_until(m, lambda: "robot_1" in m.status().lost_ugvs, timeout_s=60, what="the UGV to be lost")
+            assert any("robot_1: out of the exploration: lost" in e.message for e in m.events())
+            assert m.fleet.agents["robot_1"].cmd == (0.0, 0.0) and not m.crashed
+            _step_until(m, lambda: not m.link.telemetry.link_up, timeout_s=60, what="the MAVLink link to drop")
+        finally:
+            session.close()
