@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from app.backends.interfaces import Backend, BackendProvider
 from app.config import Config
 from app.evaluation.report import Evaluator
+from app.export.rosbag import RosbagRecorder
 from app.mission.mission import Mission, MissionConflict
 from app.mission.runner import run_to_end
 
@@ -28,11 +29,14 @@ class Session:
     mission: Mission
     evaluator: Evaluator
     outputs: Observer | None = None  # what the console publishes for ROS tools (app/ros2/outputs.py)
+    rosbag: RosbagRecorder | None = None  # the console's recording as a rosbag2
     _owned: list = field(default_factory=list)  # closed with the session
 
     def observe(self, mission: Mission) -> None:
-        """After each step of `mission`: the evaluator's bookkeeping, then the ROS outputs."""
+        """After each step of `mission`: the evaluator's bookkeeping, the rosbag2, the ROS outputs."""
         self.evaluator.observe(mission)
+        if self.rosbag is not None:
+            self.rosbag.observe(mission)
         if self.outputs is not None:
             self.outputs(mission)
 
@@ -46,14 +50,15 @@ class Session:
 
 
 def open_session(provider: BackendProvider, config: Config, name: str | None = None, *, seed: int | None = None,
-                 adopt_site: bool = False) -> Session:
+                 adopt_site: bool = False, record: bool = False) -> Session:
     """A new session on `provider`'s `name`. adopt_site: take the site's survey height and speed
-    into the config (a scenario loaded from the console)."""
+    into the config (a scenario loaded from the console); record: keep a rosbag2 of it."""
     backend = provider.open(name, config, seed=seed)
     if adopt_site:
         site = backend.site
         config = config.with_changes({"uav": {"height_m": site.survey_height_m, "speed_mps": site.survey_speed_mps}})
-    session = Session(name, backend, Mission(config, backend), Evaluator(provider.truth(backend)))
+    session = Session(name, backend, Mission(config, backend), Evaluator(provider.truth(backend)),
+                      rosbag=RosbagRecorder() if record else None)
     if config.mission.backend == "ros2" or config.ros2.publish:
         _publish_outputs(session, config)
     return session

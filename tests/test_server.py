@@ -11,11 +11,14 @@ import io
 import json
 import threading
 import time
+import zipfile
 
 import numpy as np
 import open3d as o3d
 import pytest
 from mcap.reader import make_reader
+from rosbags.highlevel import AnyReader
+from rosbags.typesys import Stores, get_typestore
 from websockets.sync.client import connect
 
 from tests.console_server import FAST, RUNNING, ConsoleServer, wait_for
@@ -207,6 +210,21 @@ def _check_partial_exports(console, tmp_path) -> None:
            if json.loads(m.data)["child_frame_id"] == "uav/base_link"]
     # sampled on simulated time: at 20x the UAV pose is still there every 0.1 s of the flight
     assert len(uav) > 50 and np.median(np.diff(uav)) == pytest.approx(0.1, abs=0.011)
+    bag = console.http.get("/api/record.bag.zip")  # the same mission as a rosbag2, read by rosbags
+    assert bag.status_code == 200 and bag.headers["content-type"] == "application/zip"
+    zipfile.ZipFile(io.BytesIO(bag.content)).extractall(tmp_path)
+    (bag_dir,) = [p for p in tmp_path.iterdir() if p.is_dir()]
+    assert {p.suffix for p in bag_dir.iterdir()} == {".yaml", ".mcap"}
+    with AnyReader([bag_dir], default_typestore=get_typestore(Stores.ROS2_KILTED)) as reader:
+        types = {c.topic: c.msgtype for c in reader.connections}
+        assert types["/tf"] == "tf2_msgs/msg/TFMessage" and types["/rosout"] == "rcl_interfaces/msg/Log"
+        assert types["/uav/obstacles"] == "sensor_msgs/msg/PointCloud2"
+        logs = [reader.deserialize(raw, c.msgtype).msg for c, _, raw in
+                reader.messages(connections=[c for c in reader.connections if c.topic == "/rosout"])]
+        assert any("abort" in m.lower() for m in logs)
+        tf = [reader.deserialize(raw, c.msgtype) for c, _, raw in
+              reader.messages(connections=[c for c in reader.connections if c.topic == "/tf"])]
+        assert len(tf) > 50 and tf[-1].transforms[0].child_frame_id == "uav/base_link"
 
 
 def _ws_client(url: str, out: list, stop: threading.Event, errors: list) -> None:

@@ -34,7 +34,7 @@ class Console:
                  status_hz: float = 20.0, record_hz: float = 10.0):
         self._status_lock = threading.Lock()
         self.provider = provider
-        self.runner = MissionRunner(functools.partial(open_session, provider), config, name, seed=seed)
+        self.runner = MissionRunner(functools.partial(open_session, provider, record=True), config, name, seed=seed)
         self._status_period_s = 1.0 / status_hz
         self._tickets = itertools.count()
         self._sample: tuple[int, dict] | None = None

@@ -375,6 +375,14 @@ def get_record_mcap(console: ConsoleDep) -> Response:
     return _attachment(blob, "application/octet-stream", f"{m.site.name}.mcap")
 
 
+@results.get("/record.bag.zip", response_class=Response, responses={200: {"content": {"application/zip": {}}}},
+             summary="Mission recording as a rosbag2 (MCAP storage, CDR, standard ROS 2 types), zipped")
+def get_record_rosbag(console: ConsoleDep) -> Response:
+    session = console.runner.session
+    name = f"{session.mission.site.name}_bag"
+    return _attachment(session.rosbag.zip_bytes(name), "application/zip", f"{name}.zip")
+
+
 @events.get("/events", response_model=list[Event], summary="Mission events after `since` (WebSocket: WS /api/events)")
 def get_events(console: ConsoleDep, since: Annotated[int, Query(ge=0, le=2**62)] = 0) -> list:
     return plain([e.as_dict() for e in console.mission.events(since) if e.seq >= since])

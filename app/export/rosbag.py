@@ -1,0 +1,150 @@
+"""The mission recorded as a rosbag2 (MCAP storage, CDR), for `ros2 bag info/play`, RViz and Foxglove.
+
+Topics, standard types, all in `map` unless said:
+- /map (nav_msgs/OccupancyGrid, trinary as the live /map), /uav/obstacles (sensor_msgs/PointCloud2,
+  float32 x y z): when they change, at most `grid_hz` / `cloud_hz` per second of mission time;
+- /NAME/initialpose (geometry_msgs/PoseWithCovarianceStamped) when the UAV's estimate changes;
+- /NAME/odom (nav_msgs/Odometry, NAME/odom -> NAME/base_link): the wheel odometry, `pose_hz`;
+- /tf (tf2_msgs/TFMessage): map -> uav/base_link (the vehicle's estimate), map -> NAME/odom (the
+  UAV's initial pose), NAME/odom -> NAME/base_link (scan matched), `pose_hz`;
+- /rosout (rcl_interfaces/Log): every mission event.
+
+Messages are serialized when they are recorded (rosbags' typestore, no ROS install needed) and
+kept at the rates above, so memory grows with mission time only; `zip_bytes()` writes the bag
+directory and returns it zipped.
+"""
+
+from __future__ import annotations
+
+import io
+import tempfile
+import zipfile
+from pathlib import Path
+
+import numpy as np
+from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.typesys import Stores, get_typestore
+from scipy.spatial.transform import Rotation
+
+from app.export.recording import SAVER_FREE, SAVER_OCCUPIED
+from app.mission.mission import Mission
+from pipeline.frames import pose2d
+
+TYPESTORE = get_typestore(Stores.ROS2_KILTED)
+T = TYPESTORE.types
+LOG_LEVEL = {"debug": 10, "info": 20, "warning": 30, "error": 40}
+TOPIC_TYPES = {"/map": "nav_msgs/msg/OccupancyGrid", "/uav/obstacles": "sensor_msgs/msg/PointCloud2",
+               "/tf": "tf2_msgs/msg/TFMessage", "/rosout": "rcl_interfaces/msg/Log"}
+
+
+def _time(t_s: float):
+    ns = max(0, int(round(t_s * 1e9)))
+    return T["builtin_interfaces/msg/Time"](sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+
+
+def _header(t_s: float, frame_id: str):
+    return T["std_msgs/msg/Header"](stamp=_time(t_s), frame_id=frame_id)
+
+
+def _pose(M: np.ndarray):
+    x, y, z, w = Rotation.from_matrix(M[:3, :3]).as_quat()
+    return T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=float(M[0, 3]), y=float(M[1, 3]),
+                                                                           z=float(M[2, 3])),
+                                       orientation=T["geometry_msgs/msg/Quaternion"](x=float(x), y=float(y),
+                                                                                     z=float(z), w=float(w)))
+
+
+def _transform(t_s: float, parent: str, child: str, M: np.ndarray):
+    p = _pose(M)
+    tf = T["geometry_msgs/msg/Transform"](translation=T["geometry_msgs/msg/Vector3"](x=p.position.x, y=p.position.y,
+                                                                                    z=p.position.z),
+                                          rotation=p.orientation)
+    return T["geometry_msgs/msg/TransformStamped"](header=_header(t_s, parent), child_frame_id=child, transform=tf)
+
+
+def _twist(v: float, w: float):
+    vec = T["geometry_msgs/msg/Vector3"]
+    return T["geometry_msgs/msg/Twist"](linear=vec(x=float(v), y=0.0, z=0.0), angular=vec(x=0.0, y=0.0, z=float(w)))
+
+
+class RosbagRecorder:
+    """Records one mission (observe after each step); `zip_bytes()` any time."""
+
+    def __init__(self, *, pose_hz: float = 10.0, cloud_hz: float = 1.0, grid_hz: float = 1.0):
+        self._period = {"pose": 1.0 / pose_hz, "cloud": 1.0 / cloud_hz, "grid": 1.0 / grid_hz}
+        self._next: dict[str, float] = {}
+        self._seen: dict[str, object] = {}
+        self._messages: list[tuple[str, int, bytes]] = []  # (topic, time [ns], CDR)
+        self._types = dict(TOPIC_TYPES)
+        self._events = 0
+
+    def _due(self, key: str, kind: str, t: float, version=None) -> bool:
+        if t < self._next.get(key, -np.inf) or (version is not None and self._seen.get(key) == version):
+            return False
+        self._next[key], self._seen[key] = t + self._period[kind] - 1e-9, version
+        return True
+
+    def _add(self, topic: str, msgtype: str, t_s: float, msg) -> None:
+        self._types.setdefault(topic, msgtype)
+        self._messages.append((topic, int(round(t_s * 1e9)), bytes(TYPESTORE.serialize_cdr(msg, msgtype))))
+
+    def observe(self, mission: Mission) -> None:
+        t = mission.t
+        merged = mission.merged_map()
+        if merged is not None and self._due("/map", "grid", t, mission.fleet.map_version):
+            grid, data = merged
+            d = np.asarray(data, np.int16)
+            trinary = np.where(d >= SAVER_OCCUPIED, 100, np.where((d >= 0) & (d <= SAVER_FREE), 0, -1)).astype(np.int8)
+            info = T["nav_msgs/msg/MapMetaData"](map_load_time=_time(t), resolution=float(grid.resolution),
+                                                 width=int(data.shape[1]), height=int(data.shape[0]),
+                                                 origin=_pose(pose2d(float(grid.origin[0]), float(grid.origin[1]), 0.0)))
+            self._add("/map", TOPIC_TYPES["/map"], t,
+                      T["nav_msgs/msg/OccupancyGrid"](header=_header(t, "map"), info=info, data=trinary.ravel()))
+        if self._due("/uav/obstacles", "cloud", t, mission.obstacle_version):
+            pts = np.ascontiguousarray(np.asarray(mission.obstacle_cloud(), np.float32).reshape(-1, 3))
+            field = T["sensor_msgs/msg/PointField"]
+            fields = [field(name=n, offset=4 * i, datatype=field.FLOAT32, count=1) for i, n in enumerate("xyz")]
+            self._add("/uav/obstacles", TOPIC_TYPES["/uav/obstacles"], t,
+                      T["sensor_msgs/msg/PointCloud2"](header=_header(t, "map"), height=1, width=len(pts), fields=fields,
+                                                       is_bigendian=False, point_step=12, row_step=12 * len(pts),
+                                                       data=pts.view(np.uint8).ravel(), is_dense=True))
+        for name, est in mission.ugv_estimate_details().items():
+            if self._due(f"/{name}/initialpose", "pose", t, (est.x, est.y, est.yaw, est.readings)):
+                cov = np.zeros((6, 6))
+                cov[np.ix_([0, 1, 5], [0, 1, 5])] = est.covariance
+                pwc = T["geometry_msgs/msg/PoseWithCovariance"](pose=_pose(pose2d(est.x, est.y, est.yaw)),
+                                                                covariance=cov.ravel())
+                self._add(f"/{name}/initialpose", "geometry_msgs/msg/PoseWithCovarianceStamped", t,
+                          T["geometry_msgs/msg/PoseWithCovarianceStamped"](header=_header(t, "map"), pose=pwc))
+        if self._due("/tf", "pose", t):
+            tfs = [_transform(t, "map", "uav/base_link", mission.T_map_uav())]
+            for name, a in ({} if mission.fleet is None else mission.fleet.agents).items():
+                tfs += [_transform(t, "map", f"{name}/odom", a.T_map_odom),
+                        _transform(t, f"{name}/odom", f"{name}/base_link", a.T_odom_base)]
+                if a.odom is not None:
+                    cov = T["geometry_msgs/msg/PoseWithCovariance"](pose=_pose(a.odom.T_odom_base), covariance=np.zeros(36))
+                    tw = T["geometry_msgs/msg/TwistWithCovariance"](twist=_twist(a.odom.v, a.odom.w), covariance=np.zeros(36))
+                    self._add(f"/{name}/odom", "nav_msgs/msg/Odometry", t,
+                              T["nav_msgs/msg/Odometry"](header=_header(a.odom.stamp_s, f"{name}/odom"),
+                                                         child_frame_id=f"{name}/base_link", pose=cov, twist=tw))
+            self._add("/tf", TOPIC_TYPES["/tf"], t, T["tf2_msgs/msg/TFMessage"](transforms=tfs))
+        for e in mission.events(self._events):
+            self._events = e.seq + 1
+            self._add("/rosout", TOPIC_TYPES["/rosout"], e.t,
+                      T["rcl_interfaces/msg/Log"](stamp=_time(e.t), level=LOG_LEVEL[e.level], name=e.source, msg=e.message,
+                                                  file="", function="", line=0))
+
+    def zip_bytes(self, name: str) -> bytes:
+        """The bag written to a directory `name/` (metadata.yaml + one .mcap), zipped."""
+        with tempfile.TemporaryDirectory() as tmp:
+            bag = Path(tmp) / name
+            with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+                conns = {topic: writer.add_connection(topic, msgtype, typestore=TYPESTORE)
+                         for topic, msgtype in self._types.items()}
+                for topic, t_ns, raw in sorted(self._messages, key=lambda m: m[1]):
+                    writer.write(conns[topic], t_ns, raw)
+            out = io.BytesIO()
+            with zipfile.ZipFile(out, "w", zipfile.ZIP_DEFLATED) as z:
+                for f in sorted(bag.iterdir()):
+                    z.write(f, f"{name}/{f.name}")
+            return out.getvalue()
