@@ -161,8 +161,10 @@ class Ros2Config:
     use_sim_time: bool = param(True, doc="the mission clock is /clock (rosgraph_msgs/Clock), else the wall clock")
     topic_timeout_s: float = param(10.0, unit="s", lo=0.5, hi=600.0,
                                    doc="a subscribed topic still silent after this is reported, with its type")
-    odom_timeout_s: float = param(2.0, unit="s", lo=0.1, hi=60.0,
-                                  doc="a UGV whose odometry stops this long is lost: stopped and no longer commanded")
+    odom_timeout_s: float = param(5.0, unit="s", lo=0.1, hi=60.0,
+                                  doc="a UGV whose odometry stops this long (wall time) is lost: stopped, no longer commanded")
+    clock_timeout_s: float = param(5.0, unit="s", lo=0.5, hi=60.0,
+                                   doc="a /clock silent this long (wall time) is continued on the wall clock, and reported")
     publish: bool = param(False, doc="publish /map, /uav/obstacles, /NAME/initialpose and /uav/markers (always with the ros2 backend)")
 
 

@@ -24,7 +24,8 @@ import socket
 import statistics
 import subprocess
 import sys
-import time
+import tempfile
+import threading
 from collections import defaultdict
 from pathlib import Path
 
@@ -84,11 +85,20 @@ def across(name: str, speed: float, explore: bool) -> dict:
     port = _port()
     overrides = s.site().config_overrides() + ["mission.backend=ros2", f"mavlink.connection=udpin:127.0.0.1:{port}",
                                                f"mission.explore={str(explore).lower()}"]
-    proc = subprocess.Popen([sys.executable, "-m", "app", "robots", "--scenario", name, "--speed", str(speed),
-                             "--set", f"mavlink.vehicle_connection=udpout:127.0.0.1:{port}"], cwd=ROOT,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    log_path = Path(tempfile.gettempdir()) / f"bench_robots_{name}_{speed:g}.log"
+    with open(log_path, "w") as log_file:
+        proc = subprocess.Popen([sys.executable, "-m", "app", "robots", "--scenario", name, "--speed", str(speed),
+                                 "--set", f"mavlink.vehicle_connection=udpout:127.0.0.1:{port}"], cwd=ROOT,
+                                stdout=log_file, stderr=subprocess.STDOUT)
     wire = Wire([u.name for u in s.ugvs])
     session = open_session(Ros2Provider(s.site(), truth=RemoteTruth(s)), load_config(None, overrides))
+
+    def watch() -> None:  # a robot side that exits ends the run instead of leaving it to time out
+        proc.wait()
+        if session.mission.phase in ("idle", "survey", "exploration"):
+            session.mission.crash(RuntimeError(f"the robot side exited ({proc.returncode}); see {log_path}"))
+
+    threading.Thread(target=watch, daemon=True).start()
     try:
         r = run_headless(session, max_sim_s=3600)
     finally:

@@ -36,7 +36,7 @@ from pipeline.frames import transform
 MAX_QUEUED = 64  # messages kept per topic between two polls (a slow mission drops the oldest)
 WATCH_PERIOD_S = 1.0  # [s of wall time] how often silent topics and lost robots are looked for
 INFO_TOLERANCE = 0.01  # relative: a camera_info focal length this far from config is reported
-CLOCK_STALL_S = 1.0  # [s of wall time] a /clock silent this long is continued on the wall clock
+NO_INFO_FRAMES = 10  # frames dropped for want of a camera_info before it is reported
 
 
 class _Events:
@@ -78,12 +78,13 @@ class _Watched:
 
 
 class RosClock(Clock):
-    """/clock (use_sim_time) or the wall clock. A /clock that falls silent for CLOCK_STALL_S of wall
+    """/clock (use_sim_time) or the wall clock. A /clock that falls silent for `stall_s` of wall
     time (the robot side died) is continued on the wall clock, so that the ground link's and the
     robots' time-outs still fire; it never runs backwards."""
 
-    def __init__(self, ros: RosNode, use_sim_time: bool, watched: _Watched, events: _Events):
+    def __init__(self, ros: RosNode, use_sim_time: bool, watched: _Watched, events: _Events, *, stall_s: float):
         self._sim = use_sim_time
+        self._stall_s = stall_s
         self._t = 0.0
         self._heard_wall: float | None = None
         self._cond = threading.Condition()
@@ -105,11 +106,11 @@ class RosClock(Clock):
         if self._heard_wall is None:
             return self._t
         silent = time.monotonic() - self._heard_wall
-        if silent <= CLOCK_STALL_S:
+        if silent <= self._stall_s:
             return self._t
-        self._events.say("error", "/clock", f"/clock silent for {CLOCK_STALL_S:g} s: the robot side stopped? "
+        self._events.say("error", "/clock", f"/clock silent for {self._stall_s:g} s: the robot side stopped? "
                                             "The mission clock runs on with the wall clock", key="clock_stall")
-        return self._t + (silent - CLOCK_STALL_S)
+        return self._t + (silent - self._stall_s)
 
     def wait_past(self, t_s: float, timeout_s: float) -> None:
         """Until the clock passes `t_s`, or `timeout_s` of wall time (a stopped clock stops nobody)."""
@@ -154,9 +155,11 @@ class RosCameras(CameraSource):
         if not self._streaming:
             return
         info = self._info.get(info_topic)
-        if info is None:
+        if info is None:  # the first frames may beat their camera_info: say so only when it persists
             self.dropped["no_info"] += 1
-            self._events.say("warning", info_topic, f"{kind} frames dropped: no {info_topic} (sensor_msgs/msg/CameraInfo) yet")
+            if self.dropped["no_info"] >= NO_INFO_FRAMES:
+                self._events.say("warning", info_topic, f"{kind} frames dropped: no {info_topic} "
+                                                        "(sensor_msgs/msg/CameraInfo) yet", key=f"no_info/{kind}")
             return
         t = convert.stamp_s(msg.header.stamp)
         if t <= self._last.get(kind, -np.inf):
@@ -279,7 +282,8 @@ class Ros2Backend(Backend):
         self._owns_node = node is None
         self._events = _Events()
         self._watched = _Watched()
-        self.clock = RosClock(self.ros, config.ros2.use_sim_time, self._watched, self._events)
+        self.clock = RosClock(self.ros, config.ros2.use_sim_time, self._watched, self._events,
+                              stall_s=config.ros2.clock_timeout_s)
         self.cameras = RosCameras(self.ros, config, self._events, self._watched)
         self.ugvs = {u.name: RosUgv(self.ros, u.name, config, self._watched) for u in site.ugvs}
         m = config.mavlink

@@ -41,7 +41,7 @@ from scipy.spatial.transform import Rotation
 from app.config import CameraConfig
 from app.site import camera_mounts
 from app.sim.world import BOARD_SIZE_M, FLOOR, MARKER, MARKER_SIZE_M, OBSTACLE, PIT, UGV, WALL, World
-from pipeline.frames import R_BODY_DOWNCAM, invert, transform
+from pipeline.frames import invert, transform
 
 log = logging.getLogger(__name__)
 

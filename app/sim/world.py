@@ -18,7 +18,7 @@ import open3d as o3d
 from scipy import ndimage
 
 from app.sim.scenario import ObstacleSpec, Scenario, segment_distance
-from app.site import BOARD_SIZE_M, MARKER_OFFSET_M, MARKER_SIZE_M, UGV_HEIGHT_M, UGV_RADIUS_M, UGV_TOP_RADIUS_M
+from app.site import BOARD_SIZE_M, MARKER_OFFSET_M, MARKER_SIZE_M, UGV_HEIGHT_M, UGV_RADIUS_M
 from pipeline.frames import GridMap, pose2d
 
 log = logging.getLogger(__name__)
