@@ -42,7 +42,7 @@ from app.backends.sim import run_scenario  # noqa: E402
 from app.config import load_config  # noqa: E402
 from app.ros2 import convert  # noqa: E402
 from app.ros2.backend import Ros2Provider  # noqa: E402
-from app.ros2.node import LATCHED_QOS, SENSOR_QOS, RosNode  # noqa: E402
+from app.ros2.node import CLOCK_QOS, LATCHED_QOS, SENSOR_QOS, RosNode  # noqa: E402
 from app.session import open_session, run_headless  # noqa: E402
 from app.sim.robots import RemoteTruth  # noqa: E402
 from app.sim.scenario import load_scenario  # noqa: E402
@@ -69,7 +69,7 @@ class Wire:
             topics[f"/{u}/scan"], topics[f"/{u}/odom"] = LaserScan, Odometry
         for topic, msg_type in topics.items():
             n.create_subscription(msg_type, topic, lambda raw, t=topic: self._count(t, raw), SENSOR_QOS, raw=True)
-        n.create_subscription(Clock, "/clock", lambda m: setattr(self, "clock", convert.stamp_s(m.clock)), 10)
+        n.create_subscription(Clock, "/clock", lambda m: setattr(self, "clock", convert.stamp_s(m.clock)), CLOCK_QOS)
         n.create_subscription(PointCloud2, "/uav/obstacles", self._cloud, LATCHED_QOS)
 
     def _count(self, topic: str, raw: bytes) -> None:

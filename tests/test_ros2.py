@@ -35,7 +35,7 @@ from app.backends.interfaces import LaserScan, Odometry  # noqa: E402
 from app.config import load_config  # noqa: E402
 from app.ros2 import convert  # noqa: E402
 from app.ros2.backend import Ros2Provider  # noqa: E402
-from app.ros2.node import COMMAND_QOS, LATCHED_QOS, SENSOR_QOS, RosNode  # noqa: E402
+from app.ros2.node import CLOCK_QOS, COMMAND_QOS, LATCHED_QOS, SENSOR_QOS, RosNode  # noqa: E402
 from app.session import open_session  # noqa: E402
 from app.sim.robots import RemoteTruth  # noqa: E402
 from app.sim.scenario import load_scenario  # noqa: E402
@@ -146,7 +146,7 @@ class PlainUgv:
         self._scan = n.create_publisher(LaserScanMsg, f"/{name}/scan", SENSOR_QOS)
         self._odom = n.create_publisher(OdometryMsg, f"/{name}/odom", SENSOR_QOS)
         n.create_subscription(Twist, f"/{name}/cmd_vel", self._on_cmd, COMMAND_QOS)
-        n.create_subscription(ClockMsg, "/clock", self._on_clock, COMMAND_QOS)
+        n.create_subscription(ClockMsg, "/clock", self._on_clock, CLOCK_QOS)
         self._name = name
         self._lock = threading.Lock()
 

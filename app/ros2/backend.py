@@ -14,24 +14,28 @@ no longer commands it).
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections import deque
 
 import numpy as np
+from geometry_msgs.msg import Twist, TwistStamped
 from nav_msgs.msg import Odometry as OdometryMsg
 from rosgraph_msgs.msg import Clock as ClockMsg
+from rclpy.subscription import RCLError  # rclpy exports the binding's error class here
 from sensor_msgs.msg import CameraInfo, Image, LaserScan as LaserScanMsg
-from geometry_msgs.msg import Twist, TwistStamped
 
 from app.backends.interfaces import (Backend, BackendEvent, BackendProvider, CameraSource, Clock, ColorImage,
                                      DepthImage, RobotEvent, Ugv, UgvReadings)
 from app.config import Config
 from app.mavlink.transport import Endpoint, mavlink_endpoint
 from app.ros2 import convert
-from app.ros2.node import COMMAND_QOS, SENSOR_QOS, RosNode
+from app.ros2.node import CLOCK_QOS, COMMAND_QOS, SENSOR_QOS, RosNode
 from app.site import Site, camera_mounts, load_site
 from pipeline.frames import transform
+
+log = logging.getLogger(__name__)
 
 MAX_QUEUED = 64  # messages kept per topic between two polls (a slow mission drops the oldest)
 WATCH_PERIOD_S = 1.0  # [s of wall time] how often silent topics and lost robots are looked for
@@ -90,7 +94,7 @@ class RosClock(Clock):
         self._cond = threading.Condition()
         self._events = events
         if use_sim_time:
-            ros.node.create_subscription(ClockMsg, watched.expect("/clock", ClockMsg), self._on_clock, COMMAND_QOS)
+            ros.node.create_subscription(ClockMsg, watched.expect("/clock", ClockMsg), self._on_clock, CLOCK_QOS)
         self._watched = watched
 
     def _on_clock(self, msg: ClockMsg) -> None:
@@ -265,7 +269,10 @@ class RosUgv(Ugv):
         return r
 
     def cmd_vel(self, v: float, w: float) -> None:
-        self._cmd.publish(convert.twist(v, w, stamped=self._stamped, frame_id=f"{self.name}/base_link"))
+        try:
+            self._cmd.publish(convert.twist(v, w, stamped=self._stamped, frame_id=f"{self.name}/base_link"))
+        except RCLError as exc:  # DDS refused the write (a reliable backlog): the next command is sent anew
+            log.warning("%s: %s not sent: %s", self.name, self._cmd_topic, exc)
 
 
 class Ros2Backend(Backend):

@@ -29,6 +29,7 @@ import threading
 import time
 
 from geometry_msgs.msg import Twist, TwistStamped
+from rclpy.subscription import RCLError  # rclpy exports the binding's error class here
 from nav_msgs.msg import Odometry as OdometryMsg
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import CameraInfo, Image, LaserScan as LaserScanMsg
@@ -37,7 +38,7 @@ from std_msgs.msg import String
 from app.config import Config, load_config
 from app.mavlink.transport import udp_endpoint
 from app.ros2 import convert
-from app.ros2.node import COMMAND_QOS, LATCHED_QOS, SENSOR_QOS, RosNode
+from app.ros2.node import CLOCK_QOS, COMMAND_QOS, LATCHED_QOS, SENSOR_QOS, RosNode
 from app.sim.engine import FrameThrottle, Simulation, StepOutput
 from app.sim.px4 import SimulatedPx4
 from app.sim.scenario import Scenario, ScenarioError, load_scenario
@@ -67,8 +68,9 @@ class RobotSide:
         self.ros = ros
         node = ros.node
         r = config.ros2
+        self.publish_failures = 0
         self.throttle = FrameThrottle(self.sim, config.mission.color_process_hz, config.mission.depth_process_hz)
-        self._clock = node.create_publisher(ClockMsg, "/clock", COMMAND_QOS)
+        self._clock = node.create_publisher(ClockMsg, "/clock", CLOCK_QOS)
         self._truth = node.create_publisher(String, "/sim/truth", LATCHED_QOS)
         self._next_truth = 0.0
         self._images = {"color": node.create_publisher(Image, r.color_topic, SENSOR_QOS),
@@ -97,7 +99,12 @@ class RobotSide:
         color, depth = self.throttle.wanted()
         out = self.sim.step(self.vehicle.true_pose(), color=color, depth=depth)
         self.vehicle.step(out.t_s)
-        self._publish(out)
+        try:
+            self._publish(out)
+        except RCLError as exc:  # a subscriber that cannot keep up must not stop the robots
+            self.publish_failures += 1
+            if self.publish_failures == 1 or self.publish_failures % 1000 == 0:
+                log.warning("publishing failed %d times: %s", self.publish_failures, exc)
 
     def _publish(self, out: StepOutput) -> None:
         cam = self.sim.color_camera, self.sim.depth_camera
@@ -144,13 +151,17 @@ class RemoteTruth:
 def run(side: RobotSide, speed: float, stop: threading.Event) -> None:
     """Step at `speed` times real time until `stop`."""
     wall0, sim0 = time.monotonic(), side.sim.t_s
+    slips, next_say = 0, 0.0
     while not stop.is_set():
         target = sim0 + (time.monotonic() - wall0) * speed
         if side.sim.t_s < target:
             side.step()
             if target - side.sim.t_s > MAX_LAG_S:
-                log.warning("the robot side runs behind %gx: %.1f s late, letting the clock slip", speed,
-                            target - side.sim.t_s)
+                slips += 1
+                if time.monotonic() >= next_say:  # once per 10 s, with the count
+                    next_say = time.monotonic() + 10.0
+                    log.warning("the robot side cannot run at %gx: the clock slipped %d times by %.1f s or more",
+                                speed, slips, MAX_LAG_S)
                 wall0, sim0 = time.monotonic(), side.sim.t_s
         else:
             stop.wait(min(0.002, (side.sim.t_s - target) / speed))
