@@ -12,11 +12,12 @@ CHROMIUM := /usr/bin/chromium
 run: $(STAMP)
 	$(VPY) -m app serve
 
+# ROS 2 discovery stays on this machine in tests and benchmarks (each ROS test picks its own domain)
 test: $(STAMP) $(CHROMIUM)
-	$(VPY) -m pytest
+	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST $(VPY) -m pytest
 
 bench: $(STAMP)
-	for b in bench/*.py; do $(VPY) $$b --quick || exit 1; done
+	for b in bench/*.py; do ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST $(VPY) $$b --quick || exit 1; done
 
 $(VENV)/bin/python:
 	@command -v $(PY) >/dev/null 2>&1 || { echo "Python 3.11 ($(PY)) is required"; exit 1; }
