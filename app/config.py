@@ -64,6 +64,15 @@ class MavlinkConfig:
                                      doc="setpoints streamed before asking for OFFBOARD (PX4 wants > 1 s)")
     setpoint_lead_m: float = param(0.3, unit="m", lo=0.02, hi=5.0,
                                    doc="how far the moving setpoint may run ahead of the vehicle on a lane")
+    signing_key: str = param("", doc="MAVLink 2 signing secret, both ends: 64 hex digits, or a passphrase "
+                             "(its SHA-256, as QGroundControl and MAVProxy make it); empty: unsigned")
+    signing_key_file: str = param("", doc="file whose first line is the signing key (used when signing_key is empty)")
+    peer: str = param("", doc="udpin: accept the vehicle only from HOST:PORT; empty: the first address that "
+                      "sends a valid packet from target_system, for good")
+    max_speed_m_s: float = param(10.0, unit="m/s", lo=0.1, hi=100.0,
+                                 doc="plausibility: a pose whose velocity or jump from the last is faster is dropped")
+    max_time_jump_s: float = param(5.0, unit="s", lo=0.1, hi=3600.0,
+                                   doc="plausibility: vehicle time may run ahead of ours by at most this")
 
 
 @dataclass(frozen=True)
@@ -179,6 +188,16 @@ class Px4Config:
     mpc_yawrauto_max_dps: float = param(45.0, unit="deg/s", lo=5.0, hi=360.0, doc="MPC_YAWRAUTO_MAX")
     mis_takeoff_alt: float = param(1.25, unit="m", lo=0.3, hi=10.0,
                                    doc="MIS_TAKEOFF_ALT: NAV_TAKEOFF height when param7 is NaN")
+    rtl_return_alt: float = param(1.25, unit="m", lo=0.3, hi=120.0,
+                                  doc="RTL_RETURN_ALT: return height above home (kept when flying higher)")
+    mpc_xy_cruise: float = param(1.0, unit="m/s", lo=0.1, hi=20.0,
+                                 doc="MPC_XY_CRUISE: horizontal speed in mission and return")
+    nav_acc_rad: float = param(0.1, unit="m", lo=0.01, hi=10.0,
+                               doc="NAV_ACC_RAD: mission waypoint reached within this (unless the item says)")
+    origin_lat_deg: float = param(47.397742, unit="deg", lo=-90.0, hi=90.0,
+                                  doc="EKF2 origin latitude at the map origin (PX4 SITL's default)")
+    origin_lon_deg: float = param(8.545594, unit="deg", lo=-180.0, hi=180.0, doc="EKF2 origin longitude")
+    origin_alt_m: float = param(488.0, unit="m", lo=-500.0, hi=9000.0, doc="EKF2 origin altitude (AMSL)")
     com_disarm_land_s: float = param(2.0, unit="s", lo=0.1, hi=20.0, doc="COM_DISARM_LAND: auto-disarm after landing")
     com_disarm_prflt_s: float = param(10.0, unit="s", lo=1.0, hi=60.0,
                                       doc="COM_DISARM_PRFLT: auto-disarm when armed but not taking off")

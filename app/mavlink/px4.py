@@ -82,3 +82,53 @@ def attitude_enu_to_ned(R_map_uav: np.ndarray) -> tuple[float, float, float]:
     R = _R_NED_ENU @ np.asarray(R_map_uav) @ _R_FLU_FRD
     pitch = -math.asin(max(-1.0, min(1.0, R[2, 0])))
     return math.atan2(R[2, 1], R[2, 2]), pitch, math.atan2(R[1, 0], R[0, 0])
+
+
+# --- MAVLink command parameters ------------------------------------------------------------------
+
+def command_int(value: float) -> int | None:
+    """A COMMAND_LONG/COMMAND_INT float param holding an integer, or None when it holds none.
+
+    The MAVLink command protocol lets a sender put NaN in a param it does not use (MAVSDK does,
+    for every unused one); inf, or a value outside int32, is no integer either. A handler treats
+    None as "not given" and answers the command, never raises.
+    """
+    if not math.isfinite(value) or abs(value) >= 2**31:
+        return None
+    return int(round(value))
+
+
+# --- local NED <-> WGS84 (PX4 lib/geo: azimuthal equidistant projection about the EKF origin) ----
+
+EARTH_RADIUS_M = 6371000.0  # CONSTANTS_RADIUS_OF_EARTH in PX4 lib/geo/geo.h
+
+
+class LocalProjection:
+    """PX4's map projection (src/lib/geo/geo.cpp MapProjection) about an origin (lat0, lon0) [deg].
+
+    `project(lat, lon)` -> (north, east) [m]; `reproject(north, east)` -> (lat, lon) [deg]. The
+    local frame's origin (LOCAL_POSITION_NED 0, 0) is the origin of the projection.
+    """
+
+    def __init__(self, lat0_deg: float, lon0_deg: float):
+        self.lat0, self.lon0 = math.radians(lat0_deg), math.radians(lon0_deg)
+        self._sin0, self._cos0 = math.sin(self.lat0), math.cos(self.lat0)
+
+    def project(self, lat_deg: float, lon_deg: float) -> tuple[float, float]:
+        lat, dlon = math.radians(lat_deg), math.radians(lon_deg) - self.lon0
+        sin_lat, cos_lat, cos_dlon = math.sin(lat), math.cos(lat), math.cos(dlon)
+        c = math.acos(max(-1.0, min(1.0, self._sin0 * sin_lat + self._cos0 * cos_lat * cos_dlon)))
+        k = c / math.sin(c) if abs(c) > 1e-12 else 1.0
+        north = k * (self._cos0 * sin_lat - self._sin0 * cos_lat * cos_dlon) * EARTH_RADIUS_M
+        east = k * cos_lat * math.sin(dlon) * EARTH_RADIUS_M
+        return north, east
+
+    def reproject(self, north_m: float, east_m: float) -> tuple[float, float]:
+        x, y = north_m / EARTH_RADIUS_M, east_m / EARTH_RADIUS_M
+        c = math.hypot(x, y)
+        if c < 1e-15:
+            return math.degrees(self.lat0), math.degrees(self.lon0)
+        sin_c, cos_c = math.sin(c), math.cos(c)
+        lat = math.asin(cos_c * self._sin0 + x * sin_c * self._cos0 / c)
+        lon = self.lon0 + math.atan2(y * sin_c, c * self._cos0 * cos_c - x * self._sin0 * sin_c)
+        return math.degrees(lat), math.degrees(lon)

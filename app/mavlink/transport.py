@@ -1,26 +1,35 @@
 """Byte transports that carry real MAVLink 2 bytes between the ground link and a vehicle.
 
-Two kinds of endpoint share one small interface (:class:`Endpoint`): `mav` is the pymavlink
+Every endpoint shares one small interface (:class:`Endpoint`): `mav` is the pymavlink
 `MAVLink` object that encodes (`end.mav.heartbeat_send(...)`), `poll()` returns every message
-that has arrived (decoded by pymavlink), `close()` releases the socket.
+that has arrived (decoded by pymavlink), `close()` releases the socket, `enable_signing(key)`
+turns MAVLink 2 signing on (every packet we send is signed; unsigned or badly signed packets
+are dropped and counted in `rx_stats()`).
 
 - :func:`memory_pipe`: an in-memory bidirectional pipe for deterministic, single-threaded,
   faster-than-real-time runs. Bytes written by one end are readable by the other on its next
   `poll()`; no threads, no sleeping.
-- :func:`udp_pair`, :func:`udp_endpoint`, :func:`mavlink_endpoint`: pymavlink's own connections
-  (`udpin:`/`udpout:` as PX4 SITL is reached, or TCP and serial for a real PX4).
+- :class:`UdpEndpoint` (:func:`udp_pair`, :func:`udp_endpoint`): `udpin:HOST:PORT` listens and
+  answers exactly one peer; `udpout:HOST:PORT` sends to one address and hears only it.
+- :func:`mavlink_endpoint`: any pymavlink connection (TCP, or serial for a real PX4); UDP URLs
+  get a :class:`UdpEndpoint`.
 
-Both take an optional :class:`Impairment` that drops packets (seeded, a probability per
+All take an optional :class:`Impairment` that drops packets (seeded, a probability per
 packet and per direction, applied where the packet is sent) and can cut the link for a while
 (`cut()` ... `restore()`, or `cut_until(t)` against the clock the caller passes to `poll`).
 """
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import os
+import socket
+import time
 from collections import deque
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -94,6 +103,8 @@ class Endpoint:
     """One end of a MAVLink link: encode with `mav`, decode with `poll()`."""
 
     mav: mavlink2.MAVLink
+    bad_data: int = 0  # frames pymavlink could not accept (bad CRC, unknown id, bad signature, ...)
+    stray_datagrams: int = 0  # UDP datagrams from an address that is not our peer
 
     def poll(self, now_s: float | None = None) -> list:
         """Every MAVLink message received since the last poll (pymavlink message objects)."""
@@ -106,6 +117,78 @@ class Endpoint:
         """Our MAVLink system and component ids, written into every packet we send."""
         self.mav.srcSystem = system
         self.mav.srcComponent = component
+
+    def enable_signing(self, key: bytes, *, link_id: int = 0) -> None:
+        """MAVLink 2 signing with the 32-byte secret `key`: sign every packet we send, accept only
+        packets signed with the same key and a newer timestamp (https://mavlink.io/en/guide/message_signing.html).
+        """
+        if len(key) != 32:
+            raise ValueError(f"signing key: {len(key)} bytes, MAVLink 2 signing needs 32")
+        sig = self.mav.signing
+        sig.secret_key, sig.sign_outgoing, sig.link_id = bytes(key), True, int(link_id)
+        # the callback refuses every unsigned packet; having one makes pymavlink count them
+        sig.allow_unsigned_callback = lambda _mav, _msg_id: False
+        # timestamp: 10 us units since 2015-01-01, as the signing spec (and pymavlink's mavutil) sets it
+        sig.timestamp = max(sig.timestamp, int((time.time() - 1420070400) * 100_000))
+        _keep_stream_time_on_bad_signature(self.mav)
+
+    def rx_stats(self) -> dict[str, int]:
+        """What was received and refused: `bad_signature` (signed with another key, or replayed),
+        `unsigned` (no signature while signing is on), `bad_data` (every frame refused, these
+        included), `stray_datagrams` (UDP from someone other than our peer)."""
+        sig = self.mav.signing
+        return {"bad_signature": sig.badsig_count, "unsigned": sig.reject_count - sig.badsig_count,
+                "bad_data": self.bad_data, "stray_datagrams": self.stray_datagrams}
+
+    def _decoded(self, msgs) -> list:
+        """The messages of one parse, BAD_DATA counted and left out."""
+        out = []
+        for m in msgs or ():
+            if m.get_type() == "BAD_DATA":
+                self.bad_data += 1
+            else:
+                out.append(m)
+        return out
+
+
+def _keep_stream_time_on_bad_signature(mav: mavlink2.MAVLink) -> None:
+    """pymavlink records a packet's signing timestamp before it checks the signature, so one forged
+    packet with a far-future timestamp would make every genuine packet after it "old". Put the
+    stream's timestamp back when the signature is wrong."""
+    check = mav.check_signature
+
+    def checked(msgbuf, src_system: int, src_component: int) -> bool:
+        key = (msgbuf[-13], src_system, src_component)
+        before = mav.signing.stream_timestamps.get(key)
+        ok = check(msgbuf, src_system, src_component)
+        if not ok:
+            if before is None:
+                mav.signing.stream_timestamps.pop(key, None)
+            else:
+                mav.signing.stream_timestamps[key] = before
+        return ok
+
+    mav.check_signature = checked
+
+
+def signing_key(text: str, key_file: str = "") -> bytes | None:
+    """The 32-byte signing secret from config: 64 hex digits as they are, any other text as a
+    passphrase hashed with SHA-256 (as QGroundControl and MAVProxy derive it); `key_file`'s first
+    line when `text` is empty; None when both are empty (no signing)."""
+    if not text and key_file:
+        try:
+            text = Path(key_file).read_text().splitlines()[0].strip()
+        except (OSError, IndexError) as exc:
+            raise ValueError(f"mavlink.signing_key_file = {key_file!r}: no key in it ({exc})") from None
+    if not text:
+        return None
+    try:
+        raw = bytes.fromhex(text)
+        if len(raw) == 32:
+            return raw
+    except ValueError:
+        pass
+    return hashlib.sha256(text.encode()).digest()
 
 
 class _ImpairedWriter:
@@ -138,9 +221,7 @@ class MemoryEndpoint(Endpoint):
             self.impairment.tick(now_s)
         out = []
         while self._inbox:
-            msgs = self.mav.parse_buffer(self._inbox.popleft())
-            if msgs:
-                out.extend(m for m in msgs if m.get_type() != "BAD_DATA")
+            out.extend(self._decoded(self.mav.parse_buffer(self._inbox.popleft())))
         return out
 
 
@@ -159,8 +240,8 @@ def memory_pipe(*, loss_a_to_b: float = 0.0, loss_b_to_a: float = 0.0, seed: int
 
 
 class MavutilEndpoint(Endpoint):
-    """A pymavlink connection from a URL: `udpin:HOST:PORT` (listen), `udpout:HOST:PORT` (send
-    first), `tcp:HOST:PORT`, or a serial device `/dev/ttyACM0` (with `baud`)."""
+    """A pymavlink connection from a URL: `tcp:HOST:PORT`, or a serial device `/dev/ttyACM0`
+    (with `baud`). UDP goes through :class:`UdpEndpoint`."""
 
     def __init__(self, url: str, *, source_system: int = 255, source_component: int = 0, baud: int = 57600,
                  impairment: Impairment | None = None, direction: str = "a_to_b"):
@@ -176,18 +257,15 @@ class MavutilEndpoint(Endpoint):
         self.mav.robust_parsing = True
         self.mav.file = _ImpairedWriter(self.conn.write, impairment, direction)
 
-    @property
-    def port(self) -> int:
-        """The local UDP/TCP port (useful after binding port 0)."""
-        return int(self.conn.port.getsockname()[1])
-
     def poll(self, now_s: float | None = None) -> list:
         if self.impairment is not None:
             self.impairment.tick(now_s)
         out = []
         while (msg := self.conn.recv_match(blocking=False)) is not None:
+            if msg.get_type() == "BAD_DATA":
+                self.bad_data += 1
             # what arrives while cut models the packets the far end sent into a dead link
-            if msg.get_type() != "BAD_DATA" and (self.impairment is None or self.impairment.is_up):
+            elif self.impairment is None or self.impairment.is_up:
                 out.append(msg)
         return out
 
@@ -195,24 +273,138 @@ class MavutilEndpoint(Endpoint):
         self.conn.close()
 
 
+def _host_port(text: str, what: str) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    if not sep or not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise ValueError(f"{what} {text!r}: needs HOST:PORT")
+    return host or "0.0.0.0", int(port)
+
+
+_RX_BUDGET = 20000  # datagrams read per poll at most, so that a flood cannot keep poll() busy
+
+
+class UdpEndpoint(Endpoint):
+    """MAVLink over UDP, bound to one peer.
+
+    `udpin:HOST:PORT` listens. pymavlink's own udpin adds every address that ever sent it a
+    datagram as a recipient, for good: a stray socket then receives every setpoint. Here the
+    listening end answers exactly one peer: `peer` ("HOST:PORT") when given, otherwise the first
+    address whose datagram decodes into a message that `accept(msg)` approves (set it with
+    :meth:`bind_when`; by default any valid MAVLink message). Until then it sends nothing.
+    `udpout:HOST:PORT` sends to that address and, as a connected socket, hears only it.
+    Datagrams from anyone else are dropped unparsed and counted in `stray_datagrams`.
+    """
+
+    def __init__(self, url: str, *, source_system: int = 255, source_component: int = 0, peer: str = "",
+                 impairment: Impairment | None = None, direction: str = "a_to_b"):
+        self.url = url
+        self.impairment = impairment
+        scheme, _, rest = url.partition(":")
+        if scheme not in ("udpin", "udpout", "udp"):
+            raise ValueError(f"connection {url!r}: a UDP endpoint needs udpin:HOST:PORT or udpout:HOST:PORT")
+        addr = _host_port(rest, "connection")
+        self.peer: tuple[str, int] | None = None
+        self._accept: Callable[[object], bool] = lambda _msg: True
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            # room for a burst of datagrams while the owner is busy (flood or slow step)
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+            if scheme == "udpout":
+                self.sock.connect(addr)
+                self.peer = self.sock.getpeername()
+            else:
+                self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                self.sock.bind(addr)
+                if peer:
+                    peer_host, peer_port = _host_port(peer, "mavlink.peer")
+                    self.peer = (socket.gethostbyname(peer_host), peer_port)
+        except OSError as exc:
+            self.sock.close()
+            raise ValueError(f"connection {url!r}: {exc}") from None
+        self.sock.setblocking(False)
+        self.mav = mavlink2.MAVLink(_ImpairedWriter(self._send, impairment, direction),
+                                    srcSystem=source_system, srcComponent=source_component)
+        self.mav.robust_parsing = True
+
+    @property
+    def port(self) -> int:
+        """The local UDP port (useful after binding port 0)."""
+        return int(self.sock.getsockname()[1])
+
+    def bind_when(self, accept: Callable[[object], bool]) -> None:
+        """Until bound, the peer is the first sender of a message for which `accept(msg)` is true."""
+        self._accept = accept
+
+    def _send(self, buf: bytes) -> None:
+        if self.peer is None:
+            return  # nobody to answer yet: the vehicle speaks first
+        try:
+            self.sock.sendto(buf, self.peer)
+        except OSError:
+            pass  # nobody listening there (yet): UDP is fire and forget
+
+    def poll(self, now_s: float | None = None) -> list:
+        if self.impairment is not None:
+            self.impairment.tick(now_s)
+        out = []
+        for _ in range(_RX_BUDGET):
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                continue  # e.g. ICMP port unreachable reported on a connected socket
+            if self.peer is not None and addr != self.peer:
+                self.stray_datagrams += 1
+                continue
+            # what arrives while cut models the packets the far end sent into a dead link
+            if self.impairment is not None and not self.impairment.is_up:
+                continue
+            if self.peer is None:
+                msgs = self._probe(data)
+                if not any(self._accept(m) for m in msgs):
+                    self.stray_datagrams += 1
+                    continue
+                self.peer = addr
+                log.info("%s: bound to peer %s:%d", self.url, *addr)
+                out.extend(msgs)
+            else:
+                out.extend(self._decoded(self.mav.parse_buffer(data)))
+        return out
+
+    def _probe(self, data: bytes) -> list:
+        """Decode a datagram from an unknown sender with a parser of its own, so that its bytes
+        cannot leave a partial frame in front of our peer's next packet. Signing state is shared."""
+        probe = mavlink2.MAVLink(None)
+        probe.robust_parsing = True
+        probe.signing = self.mav.signing
+        probe.check_signature = self.mav.check_signature  # with the stream-timestamp guard, when signing
+        return self._decoded(probe.parse_buffer(data))
+
+    def close(self) -> None:
+        self.sock.close()
+
+
 def mavlink_endpoint(url: str, *, source_system: int = 255, source_component: int = 0, baud: int = 57600,
-                     impairment: Impairment | None = None, direction: str = "a_to_b") -> MavutilEndpoint:
+                     peer: str = "", impairment: Impairment | None = None,
+                     direction: str = "a_to_b") -> MavutilEndpoint | UdpEndpoint:
     """An endpoint from any pymavlink connection string (config.toml's `mavlink.connection`)."""
+    if url.startswith(("udpin:", "udpout:", "udp:")):
+        return UdpEndpoint(url, source_system=source_system, source_component=source_component, peer=peer,
+                           impairment=impairment, direction=direction)
     return MavutilEndpoint(url, source_system=source_system, source_component=source_component, baud=baud,
                            impairment=impairment, direction=direction)
 
 
-def udp_endpoint(url: str, *, source_system: int = 255, source_component: int = 0,
-                 impairment: Impairment | None = None, direction: str = "a_to_b") -> MavutilEndpoint:
+def udp_endpoint(url: str, *, source_system: int = 255, source_component: int = 0, peer: str = "",
+                 impairment: Impairment | None = None, direction: str = "a_to_b") -> UdpEndpoint:
     """A UDP endpoint (`udpin:HOST:PORT` or `udpout:HOST:PORT`)."""
-    if not url.startswith(("udpin:", "udpout:", "udp:")):
-        raise ValueError(f"connection {url!r}: a UDP endpoint needs udpin:HOST:PORT or udpout:HOST:PORT")
-    return MavutilEndpoint(url, source_system=source_system, source_component=source_component,
-                           impairment=impairment, direction=direction)
+    return UdpEndpoint(url, source_system=source_system, source_component=source_component, peer=peer,
+                       impairment=impairment, direction=direction)
 
 
 def udp_pair(*, host: str = "127.0.0.1", loss_a_to_b: float = 0.0, loss_b_to_a: float = 0.0,
-             seed: int = 0, impairment: Impairment | None = None) -> tuple[MavutilEndpoint, MavutilEndpoint]:
+             seed: int = 0, impairment: Impairment | None = None) -> tuple[UdpEndpoint, UdpEndpoint]:
     """Ground `udpin` on a free loopback port and a vehicle `udpout` to it, sharing one Impairment.
 
     The vehicle must speak first (PX4 does: it sends heartbeats), so the ground side learns
