@@ -132,17 +132,18 @@ def test_heartbeat_and_telemetry_follow_px4():
     assert g.of_type("BATTERY_STATUS")[-1][1].battery_remaining == 100
 
 
-def test_offboard_needs_a_stream_above_2hz_for_over_a_second():
+def test_offboard_needs_a_recent_setpoint_as_px4s_offboard_check():
     g = Ground()
     g.run(1.5)
-    assert g.set_mode("OFFBOARD") == mav.MAV_RESULT_TEMPORARILY_REJECTED  # no stream at all
-    g.sp, g.sp_rate = ((0.0, 0.0, -1.0), None, None), 1.5  # below 2 Hz
-    g.run(3.0)
+    assert g.set_mode("OFFBOARD") == mav.MAV_RESULT_TEMPORARILY_REJECTED  # no setpoint at all
+    g.sp = ((0.0, 0.0, -1.0), None, None)
+    g._send_sp()  # one setpoint, as MAVSDK's offboard.start() sends before it asks
+    assert g.set_mode("OFFBOARD") == mav.MAV_RESULT_ACCEPTED
+    assert g.set_mode("POSCTL") == mav.MAV_RESULT_ACCEPTED
+    g.run(g.cfg.px4.com_of_loss_t_s + 0.1)  # the setpoint is now older than COM_OF_LOSS_T
     assert g.set_mode("OFFBOARD") == mav.MAV_RESULT_TEMPORARILY_REJECTED
     g.sp_rate, g._next_sp = 5.0, g.t
-    g.run(0.6)  # fast enough, but not yet for a second
-    assert g.set_mode("OFFBOARD") == mav.MAV_RESULT_TEMPORARILY_REJECTED
-    g.run(0.6)
+    g.run(0.3)
     assert g.set_mode("OFFBOARD") == mav.MAV_RESULT_ACCEPTED
     g.run(1.1)
     assert px4_mode_name(g.of_type("HEARTBEAT")[-1][1].custom_mode) == "OFFBOARD"
@@ -167,7 +168,8 @@ def test_takeoff_land_and_auto_disarm():
     g = Ground()
     g.run(1.2)
     assert g.arm() == mav.MAV_RESULT_ACCEPTED
-    assert g.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, 0.8) == mav.MAV_RESULT_ACCEPTED
+    amsl = g.cfg.px4.origin_alt_m + 0.8  # param7 is AMSL; home is on the floor at the origin's altitude
+    assert g.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, amsl) == mav.MAV_RESULT_ACCEPTED
     assert g.px4.mode == "AUTO.TAKEOFF"
     g.run(5.0)
     assert abs(g.px4.p[2] - 0.8) < 0.06 and g.px4.mode == "AUTO.LOITER"
