@@ -672,14 +672,15 @@ class SimulatedPx4:
         the ground climbs first; each navigation item is flown to at MPC_XY_CRUISE (or the speed a
         DO_CHANGE_SPEED set), reached within its acceptance radius (NAV_ACC_RAD when it gives
         none), held for its hold time, then MISSION_ITEM_REACHED and the next; DO_ items are
-        skipped (DO_CHANGE_SPEED applied); after the last item the vehicle holds there."""
+        done at once (DO_CHANGE_SPEED applied, the rest skipped) and reported reached too; after the
+        last item the vehicle holds there."""
         zero = np.zeros(3)
         items, ms = self.mission.items, self.mission
         while not self._mis_done and ms.current < len(items) and items[ms.current].command in SKIPPED_COMMANDS:
             it = items[ms.current]
             if it.command == mav.MAV_CMD_DO_CHANGE_SPEED and math.isfinite(it.params[1]) and it.params[1] > 0:
                 self._cruise = min(float(it.params[1]), self.cfg.mpc_xy_vel_max)
-            self._mission_advance()
+            self._mission_reached()  # PX4 reports a DO_ item reached once done, at once
         if self._mis_done or ms.current >= len(items):
             return self._hold.copy(), zero, self._hold_yaw, None
         it = items[ms.current]
@@ -694,8 +695,12 @@ class SimulatedPx4:
                     self._mission_reached()
             return np.array([self._hold[0], self._hold[1], climb_to]), zero, self._hold_yaw, None
         if it.command == mav.MAV_CMD_NAV_RETURN_TO_LAUNCH:
-            self.end.mav.mission_item_reached_send(ms.current)
+            # the mission hands over to RTL and counts as complete from here (MISSION_CURRENT's
+            # mission_state, which MAVSDK's is_mission_finished reads before anything else)
+            self._mission_reached()
+            self._mis_done = True
             self._set_user_mode("AUTO.RTL")
+            self.send_mission_current()
             return self._hold.copy(), zero, self._hold_yaw, None
         if it.command == mav.MAV_CMD_NAV_LAND:
             if self.on_ground and self.p[2] <= 1e-3 and self._landed_at is not None:

@@ -50,8 +50,8 @@ def check_item(m) -> int:
     """MAV_MISSION_RESULT for one MISSION_ITEM_INT (ACCEPTED when this vehicle can fly it)."""
     if m.command not in NAV_COMMANDS + SKIPPED_COMMANDS:
         return mav.MAV_MISSION_UNSUPPORTED
-    if m.command in SKIPPED_COMMANDS:
-        return mav.MAV_MISSION_ACCEPTED
+    if m.command in SKIPPED_COMMANDS or m.command == mav.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+        return mav.MAV_MISSION_ACCEPTED  # no position in them: any frame (MAVSDK sends MAV_FRAME_MISSION)
     if m.frame not in _GLOBAL_FRAMES + _RELATIVE_FRAMES:
         return mav.MAV_MISSION_UNSUPPORTED_FRAME  # PX4 flies no mission in a local frame
     if abs(m.x) > 900_000_000:
@@ -165,6 +165,8 @@ class MissionServer:
         result = check_item(m)
         if result != mav.MAV_MISSION_ACCEPTED:
             self._rx = None  # the stored plan stays as it was
+            self.px4.statustext(mav.MAV_SEVERITY_ERROR, f"Mission item {m.seq}: command {m.command} "
+                                                        f"frame {m.frame} refused ({result})")
             self._ack(peer, result)
             return
         self._rx.append(MissionItem(int(m.command), int(m.frame), (m.param1, m.param2, m.param3, m.param4),

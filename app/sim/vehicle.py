@@ -5,7 +5,9 @@
 By default the vehicle sends to `udpout:127.0.0.1:14540` (config `mavlink.vehicle_connection`),
 where PX4 SITL's offboard link sends, so a pymavlink script listening on `udpin:0.0.0.0:14540`,
 MAVSDK (`udp://:14540`) or QGroundControl (add a UDP link to port 14540) can fly it.
-The vehicle runs on the wall clock, `sim.speed` times real time.
+The vehicle runs on the wall clock, `sim.speed` times real time. With `mavlink.signing_key`
+(or `signing_key_file`) set it signs what it sends and accepts only packets signed with that key.
+Nothing a datagram holds can end the process: a step that raises is logged and the loop goes on.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import time
 from app.config import load_config
 from app.sim.px4 import SimulatedPx4
 from app.sim.scenario import ScenarioError, load_scenario
-from app.mavlink.transport import udp_endpoint
+from app.mavlink.transport import signing_key, udp_endpoint
 from pipeline.params import ParamError
 
 log = logging.getLogger(__name__)
@@ -41,6 +43,9 @@ def main(argv: list[str] | None = None) -> int:
         scenario = load_scenario(args.scenario)
         url = args.connect or config.mavlink.vehicle_connection
         end = udp_endpoint(url)
+        key = signing_key(config.mavlink.signing_key, config.mavlink.signing_key_file)
+        if key is not None:
+            end.enable_signing(key)
     except (ParamError, ScenarioError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -49,9 +54,14 @@ def main(argv: list[str] | None = None) -> int:
              list(scenario.uav.start))
     t0 = time.monotonic()
     mode, armed = None, None
+    failures = 0
     try:
         while args.duration is None or time.monotonic() - t0 < args.duration:
-            vehicle.step((time.monotonic() - t0) * config.sim.speed)
+            try:
+                vehicle.step((time.monotonic() - t0) * config.sim.speed)
+            except Exception:  # noqa: BLE001 - the vehicle flies on; the traceback says what to fix
+                failures += 1
+                log.exception("vehicle step failed (%d so far)", failures)
             if (vehicle.mode, vehicle.armed) != (mode, armed):
                 mode, armed = vehicle.mode, vehicle.armed
                 log.info("mode %s, %s", mode, "armed" if armed else "disarmed")
