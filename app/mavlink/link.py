@@ -19,6 +19,13 @@ off again where the vehicle landed and carries on from that waypoint. A mode cha
 battery failsafe, a return) interrupts the survey: the link reports it and does not fight it;
 `continue_survey()` flies it on from the same waypoint when the operator says so.
 
+Trust: the link believes only its vehicle. With `mavlink.signing_key` (or a key file) every
+packet is MAVLink 2 signed and unsigned or forged ones are dropped; over UDP it answers one peer
+(`mavlink.peer`, or the first address that sends a HEARTBEAT from target_system/component);
+what passes both is checked for plausibility (app/mavlink/trust.py: monotone vehicle time,
+speeds within limits) and a COMMAND_ACK counts only for the command in flight. A packet refused
+at any of these steps changes no state; `rx_stats()` counts each kind of refusal.
+
 Frames: NED/FRD exist only at the MAVLink boundary; the conversions are in app/mavlink/px4.py.
 """
 
@@ -35,7 +42,8 @@ from typing import Callable
 import numpy as np
 
 from app.mavlink.px4 import attitude_ned_to_enu, enu_to_ned, ned_to_enu, px4_custom_mode, px4_mode_name, yaw_enu_to_ned
-from app.mavlink.transport import Endpoint, mavlink2 as mav, mavlink_endpoint
+from app.mavlink.transport import Endpoint, mavlink2 as mav, mavlink_endpoint, signing_key
+from app.mavlink.trust import Plausibility
 from pipeline.frames import PoseBuffer, transform
 from pipeline.survey import SurveyPlan
 
@@ -125,6 +133,13 @@ class UavLink:
         self.survey_params = config.uav
         self.end = transport_end
         self.end.set_source(self.cfg.system_id, self.cfg.component_id)
+        key = signing_key(self.cfg.signing_key, self.cfg.signing_key_file)
+        if key is not None:
+            self.end.enable_signing(key)
+        if hasattr(self.end, "bind_when"):  # UDP: the peer is the first vehicle that answers
+            self.end.bind_when(self._is_our_vehicle)
+        self.trust = Plausibility(self.cfg)
+        self.rx_errors = 0  # messages whose handler raised (logged with the traceback)
         self.lock = threading.RLock()
         self.telemetry = Telemetry()
         self.pose_buffer = PoseBuffer(max_age_s=600.0)
@@ -145,7 +160,8 @@ class UavLink:
     def from_config(cls, config, **kw) -> "UavLink":
         """A link on `config.mavlink.connection` (PX4 SITL: udpin:127.0.0.1:14540)."""
         end = mavlink_endpoint(config.mavlink.connection, source_system=config.mavlink.system_id,
-                               source_component=config.mavlink.component_id, baud=config.mavlink.baud)
+                               source_component=config.mavlink.component_id, baud=config.mavlink.baud,
+                               peer=config.mavlink.peer)
         return cls(config, end, **kw)
 
     # --- public API ----------------------------------------------------------------------
@@ -245,7 +261,11 @@ class UavLink:
             dt = max(0.0, now_s - self.now_s) if self.now_s else 0.0
             self.now_s = now_s
             for msg in self.end.poll(now_s):
-                self._handle(msg)
+                try:
+                    self._handle(msg)
+                except Exception:  # noqa: BLE001 - one datagram must never stop the link
+                    self.rx_errors += 1
+                    log.exception("uav_link: %s not handled", msg.get_type())
             self._check_link()
             if now_s >= self._next_hb:
                 self._next_hb = now_s + 1.0 / self.cfg.gcs_heartbeat_hz
@@ -260,17 +280,55 @@ class UavLink:
     def close(self) -> None:
         self.end.close()
 
+    def rx_stats(self) -> dict[str, int]:
+        """Refused packets by reason: the transport's (bad_signature, unsigned, bad_data,
+        stray_datagrams), then ours (wrong_system, unexpected_ack, and the plausibility checks:
+        not_finite, out_of_limits, time_not_monotone, time_jump, position_jump), handler errors
+        and time-base changes accepted (reanchored)."""
+        with self.lock:
+            return {**self.end.rx_stats(), **self.trust.rejected, "rx_errors": self.rx_errors,
+                    "reanchored": self.trust.reanchored}
+
     # --- telemetry ----------------------------------------------------------------------
 
+    def _is_our_vehicle(self, msg) -> bool:
+        return (msg.get_type() == "HEARTBEAT" and msg.get_srcSystem() == self.cfg.target_system
+                and msg.get_srcComponent() == self.cfg.target_component and msg.type != mav.MAV_TYPE_GCS)
+
+    def _plausible(self, msg, kind: str) -> bool:
+        """The gate in front of every state change (app/mavlink/trust.py)."""
+        tr = self.trust
+        if kind == "HEARTBEAT":
+            return (msg.get_srcComponent() == self.cfg.target_component and msg.type != mav.MAV_TYPE_GCS) \
+                or tr.reject("wrong_system")
+        if kind == "ATTITUDE":
+            return tr.attitude(msg.time_boot_ms / 1000.0, (msg.roll, msg.pitch, msg.yaw, msg.rollspeed,
+                                                          msg.pitchspeed, msg.yawspeed), self.now_s)
+        if kind == "EXTENDED_SYS_STATE":
+            return tr.landed_state(msg.landed_state)
+        if kind in ("BATTERY_STATUS", "SYS_STATUS"):
+            return tr.percent(msg.battery_remaining)
+        if kind == "COMMAND_ACK":
+            c = self._cmd
+            mine = getattr(msg, "target_system", 0) in (0, self.cfg.system_id) and \
+                getattr(msg, "target_component", 0) in (0, self.cfg.component_id)
+            return (mine and c is not None and msg.command == c.command and c.sent_at is not None) \
+                or tr.reject("unexpected_ack")
+        return True
+
     def _handle(self, msg) -> None:
-        if msg.get_srcSystem() != self.cfg.target_system:
-            return
         tel = self.telemetry
         kind = msg.get_type()
+        if msg.get_srcSystem() != self.cfg.target_system:
+            self.trust.reject("wrong_system")
+            return
+        if kind == "LOCAL_POSITION_NED":
+            self._on_position(msg)
+            return
+        if not self._plausible(msg, kind):
+            return
         tel.last_heard_s = self.now_s
         if kind == "HEARTBEAT":
-            if msg.get_srcComponent() != self.cfg.target_component:
-                return
             self._last_hb_rx = self.now_s
             if not tel.connected:
                 tel.connected = True
@@ -278,11 +336,6 @@ class UavLink:
             tel.mode = px4_mode_name(msg.custom_mode)
             tel.armed = bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
             tel.system_status = int(msg.system_status)
-        elif kind == "LOCAL_POSITION_NED":
-            tel.position_enu = ned_to_enu([msg.x, msg.y, msg.z])
-            tel.velocity_enu = ned_to_enu([msg.vx, msg.vy, msg.vz])
-            self._pos_q.append((msg.time_boot_ms / 1000.0, tel.position_enu))
-            self._pair_poses()
         elif kind == "ATTITUDE":
             R = attitude_ned_to_enu(msg.roll, msg.pitch, msg.yaw)
             tel.yaw_rad = float(math.atan2(R[1, 0], R[0, 0]))
@@ -303,6 +356,23 @@ class UavLink:
             self._event("statustext", severity=int(msg.severity), text=tel.statustext)
         elif kind == "COMMAND_ACK":
             self._on_ack(msg)
+
+    def _on_position(self, msg) -> None:
+        t = msg.time_boot_ms / 1000.0
+        p, v = ned_to_enu([msg.x, msg.y, msg.z]), ned_to_enu([msg.vx, msg.vy, msg.vz])
+        verdict = self.trust.pose(t, p, v, self.now_s)
+        if verdict is None:
+            return
+        if verdict == "rebased":  # the vehicle rebooted (or its clock runs apart from ours)
+            self._event("vehicle_time_rebased", time_boot_s=t)
+            self.pose_buffer = PoseBuffer(max_age_s=self.pose_buffer.max_age_s)
+            self._pos_q.clear()
+            self._att_q.clear()
+        tel = self.telemetry
+        tel.last_heard_s = self.now_s
+        tel.position_enu, tel.velocity_enu = p, v
+        self._pos_q.append((t, p))
+        self._pair_poses()
 
     def _pair_poses(self) -> None:
         """Join LOCAL_POSITION_NED with the ATTITUDE nearest in time into poses for the buffer.
@@ -373,9 +443,7 @@ class UavLink:
         c.sent_at = self.now_s
 
     def _on_ack(self, msg) -> None:
-        c = self._cmd
-        if c is None or msg.command != c.command or c.sent_at is None:
-            return
+        c = self._cmd  # _plausible made sure it is the command in flight
         result = int(msg.result)
         if result == mav.MAV_RESULT_IN_PROGRESS:
             c.sent_at = self.now_s  # keep waiting

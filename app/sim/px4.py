@@ -51,7 +51,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from app.mavlink.transport import Endpoint, mavlink2 as mav
+from app.mavlink.transport import Endpoint, mavlink2 as mav, signing_key
 from app.mavlink.px4 import (PX4_MAIN, PX4_SUB_AUTO, LocalProjection, attitude_enu_to_ned, command_int, enu_to_ned,
                              ned_to_enu, px4_custom_mode, yaw_ned_to_enu)
 from app.sim.px4_mission import SKIPPED_COMMANDS, MissionServer, item_target
@@ -166,6 +166,9 @@ class SimulatedPx4:
         self.cfg = config.px4
         self.end = transport_end
         self.end.set_source(self.cfg.sys_id, self.cfg.comp_id)
+        key = signing_key(config.mavlink.signing_key, config.mavlink.signing_key_file)
+        if key is not None:  # PX4 keeps its key from SETUP_SIGNING; ours shares the console's config
+            self.end.enable_signing(key)
         self.rng = np.random.default_rng(seed)
         sx, sy = scenario.uav.start
         self.p = np.array([float(sx), float(sy), 0.0])  # ENU [m]

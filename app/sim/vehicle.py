@@ -20,7 +20,7 @@ import time
 from app.config import load_config
 from app.sim.px4 import SimulatedPx4
 from app.sim.scenario import ScenarioError, load_scenario
-from app.mavlink.transport import signing_key, udp_endpoint
+from app.mavlink.transport import udp_endpoint
 from pipeline.params import ParamError
 
 log = logging.getLogger(__name__)
@@ -43,13 +43,10 @@ def main(argv: list[str] | None = None) -> int:
         scenario = load_scenario(args.scenario)
         url = args.connect or config.mavlink.vehicle_connection
         end = udp_endpoint(url)
-        key = signing_key(config.mavlink.signing_key, config.mavlink.signing_key_file)
-        if key is not None:
-            end.enable_signing(key)
+        vehicle = SimulatedPx4(config, scenario, end, seed=scenario.seed if args.seed is None else args.seed)
     except (ParamError, ScenarioError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    vehicle = SimulatedPx4(config, scenario, end, seed=scenario.seed if args.seed is None else args.seed)
     log.info("simulated PX4 (sys %d) on %s, scenario %s, start %s", config.px4.sys_id, url, scenario.name,
              list(scenario.uav.start))
     t0 = time.monotonic()
