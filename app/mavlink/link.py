@@ -359,7 +359,8 @@ class UavLink:
 
     def _on_position(self, msg) -> None:
         t = msg.time_boot_ms / 1000.0
-        p, v = ned_to_enu([msg.x, msg.y, msg.z]), ned_to_enu([msg.vx, msg.vy, msg.vz])
+        with np.errstate(invalid="ignore"):  # inf/NaN from a bad packet: the trust check refuses it
+            p, v = ned_to_enu([msg.x, msg.y, msg.z]), ned_to_enu([msg.vx, msg.vy, msg.vz])
         verdict = self.trust.pose(t, p, v, self.now_s)
         if verdict is None:
             return
