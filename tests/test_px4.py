@@ -355,3 +355,193 @@ def test_autopilot_version_on_request():
     (_, v), = g.of_type("AUTOPILOT_VERSION")
     assert v.capabilities & mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2
     assert v.capabilities & mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+
+
+# --- issue 13: PX4 as standard clients see it ----------------------------------------------------
+
+def _nan(n: int) -> list[float]:
+    return [math.nan] * n
+
+
+def test_nan_and_inf_params_as_the_command_protocol_defines_them():
+    g = Ground()
+    g.run(1.2)
+    # MAVSDK's arm: param1 = 1 and NaN in every unused param
+    assert g.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, *_nan(6)) == mav.MAV_RESULT_ACCEPTED and g.px4.armed
+    assert g.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, math.inf, *_nan(5)) == mav.MAV_RESULT_ACCEPTED
+    for bad in (math.nan, math.inf, -math.inf, 1e30):  # a value is needed: DENIED, never a crash
+        assert g.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, bad) == mav.MAV_RESULT_DENIED
+        assert g.command(mav.MAV_CMD_DO_SET_MODE, bad, 6, 0) == mav.MAV_RESULT_DENIED
+        assert g.command(mav.MAV_CMD_DO_SET_MODE, 1, bad, 0) == mav.MAV_RESULT_DENIED
+        assert g.command(mav.MAV_CMD_REQUEST_MESSAGE, bad) == mav.MAV_RESULT_DENIED
+        assert g.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, 32, bad) == mav.MAV_RESULT_DENIED
+    assert g.px4.rx_errors == 0 and not g.px4.armed
+
+
+def test_command_int_is_answered_like_command_long():
+    g = Ground()
+    g.run(1.2)
+    n = len(g.acks)
+    g.end.mav.command_int_send(1, 1, mav.MAV_FRAME_GLOBAL, mav.MAV_CMD_NAV_RETURN_TO_LAUNCH, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+    g.end.mav.command_int_send(1, 1, mav.MAV_FRAME_GLOBAL, 4242, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+    g.end.mav.command_int_send(1, 1, mav.MAV_FRAME_GLOBAL, mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0, 0,
+                               g.cfg.px4.origin_alt_m + 0.7)
+    g.run(0.2)
+    assert [(a.command, a.result) for a in g.acks[n:]] == [
+        (mav.MAV_CMD_NAV_RETURN_TO_LAUNCH, mav.MAV_RESULT_ACCEPTED), (4242, mav.MAV_RESULT_UNSUPPORTED),
+        (mav.MAV_CMD_NAV_TAKEOFF, mav.MAV_RESULT_ACCEPTED)]
+    assert all(a.target_system == 245 and a.target_component == 190 for a in g.acks[n:])
+
+
+def test_set_message_interval_and_request_message():
+    g = Ground()
+    g.run(1.5)
+    lpn = mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+    assert g.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, lpn, 100_000) == mav.MAV_RESULT_ACCEPTED  # 10 Hz
+    t0 = g.t
+    g.run(2.0)
+    assert len([1 for t, _ in g.of_type("LOCAL_POSITION_NED") if t > t0]) == pytest.approx(20, abs=2)
+    assert g.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, lpn, -1) == mav.MAV_RESULT_ACCEPTED  # off
+    t0 = g.t
+    g.run(1.0)
+    assert not [1 for t, _ in g.of_type("LOCAL_POSITION_NED") if t > t0]
+    assert g.command(mav.MAV_CMD_GET_MESSAGE_INTERVAL, lpn) == mav.MAV_RESULT_ACCEPTED
+    g.run(0.05)
+    assert g.of_type("MESSAGE_INTERVAL")[-1][1].interval_us == -1
+    assert g.command(mav.MAV_CMD_REQUEST_MESSAGE, lpn) == mav.MAV_RESULT_ACCEPTED  # once, though off
+    g.run(0.05)
+    assert g.of_type("LOCAL_POSITION_NED")[-1][0] > t0
+    assert g.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, lpn, 0) == mav.MAV_RESULT_ACCEPTED  # default again
+    assert g.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, 9999, 1000) == mav.MAV_RESULT_DENIED
+    assert g.command(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN) == mav.MAV_RESULT_ACCEPTED
+
+
+def test_sys_status_prearm_bit_follows_the_prearm_checks():
+    g = Ground("px4.ekf_init_s=1.0")
+    g.run(0.6)
+    s = g.of_type("SYS_STATUS")[-1][1]
+    assert s.onboard_control_sensors_present & mav.MAV_SYS_STATUS_PREARM_CHECK
+    assert not s.onboard_control_sensors_health & mav.MAV_SYS_STATUS_PREARM_CHECK  # no estimate yet
+    g.run(1.0)
+    assert g.of_type("SYS_STATUS")[-1][1].onboard_control_sensors_health & mav.MAV_SYS_STATUS_PREARM_CHECK
+
+
+def test_com_dl_loss_t_is_an_int32_and_a_type_mismatch_is_refused():
+    g = Ground()
+    g.end.mav.param_request_read_send(1, 1, b"COM_DL_LOSS_T", -1)
+    g.run(0.05)
+    v = g.of_type("PARAM_VALUE")[-1][1]
+    assert v.param_type == mav.MAV_PARAM_TYPE_INT32 and _int_param(v.param_value) == 10
+    g.end.mav.param_set_send(1, 1, b"COM_DL_LOSS_T", 12.0, mav.MAV_PARAM_TYPE_REAL32)  # wrong type
+    g.end.mav.param_set_send(1, 1, b"COM_OF_LOSS_T", math.nan, mav.MAV_PARAM_TYPE_REAL32)
+    g.run(0.05)
+    assert g.px4.cfg.com_dl_loss_t_s == 10.0 and g.px4.cfg.com_of_loss_t_s == 1.0
+    g.end.mav.param_set_send(1, 1, b"COM_DL_LOSS_T", struct.unpack("<f", struct.pack("<i", 12))[0],
+                             mav.MAV_PARAM_TYPE_INT32)
+    g.run(0.05)
+    assert g.px4.cfg.com_dl_loss_t_s == 12.0 and _int_param(g.of_type("PARAM_VALUE")[-1][1].param_value) == 12
+
+
+def test_mav_sys_id_change_applies_to_sending_and_listening():
+    g = Ground()
+    g.end.mav.param_set_send(1, 1, b"MAV_SYS_ID", struct.unpack("<f", struct.pack("<i", 7))[0],
+                             mav.MAV_PARAM_TYPE_INT32)
+    g.run(0.05)
+    echo = g.of_type("PARAM_VALUE")[-1][1]
+    assert echo.get_srcSystem() == 7 and _int_param(echo.param_value) == 7
+    g.run(1.1)
+    assert g.of_type("HEARTBEAT")[-1][1].get_srcSystem() == 7
+    n = len(g.acks)
+    g.end.mav.command_long_send(7, 1, mav.MAV_CMD_REQUEST_MESSAGE, 0, mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+                                0, 0, 0, 0, 0, 0)
+    g.end.mav.command_long_send(1, 1, mav.MAV_CMD_REQUEST_MESSAGE, 0, mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+                                0, 0, 0, 0, 0, 0)  # the old id is no longer ours
+    g.run(0.1)
+    assert len(g.acks) == n + 1 and g.acks[-1].get_srcSystem() == 7
+
+
+def test_home_is_set_at_arming_and_rtl_climbs_to_rtl_return_alt():
+    g = Ground("px4.rtl_return_alt=1.5")
+    target = g.take_off_offboard(1.0)
+    home = g.of_type("HOME_POSITION")[-1][1]
+    assert (home.x, home.y, home.z) == pytest.approx(tuple(enu_to_ned(g.px4.home)), abs=1e-4)
+    g.sp = (target + np.array([1.0, 1.0, 0.0]), None, None)
+    g.run(4.0)
+    assert g.command(mav.MAV_CMD_NAV_RETURN_TO_LAUNCH) == mav.MAV_RESULT_ACCEPTED
+    peak = 0.0
+    g.run(20.0, until=lambda: not g.px4.armed)
+    for t, m in g.of_type("LOCAL_POSITION_NED"):
+        peak = max(peak, -m.z)
+    assert peak == pytest.approx(1.5, abs=0.06) and not g.px4.armed
+    assert np.linalg.norm(g.px4.p[:2] - g.px4.home[:2]) < 0.05
+
+
+def test_modes_need_what_px4s_mode_checks_ask():
+    g = Ground("px4.ekf_init_s=3.0")
+    g.run(0.5)
+    for name in ("AUTO.RTL", "AUTO.LOITER", "AUTO.MISSION", "AUTO.LAND", "OFFBOARD"):
+        assert g.set_mode(name) == mav.MAV_RESULT_TEMPORARILY_REJECTED, name  # no position estimate
+    assert g.command(mav.MAV_CMD_NAV_RETURN_TO_LAUNCH) == mav.MAV_RESULT_TEMPORARILY_REJECTED
+    g.run(3.0)
+    assert g.set_mode("AUTO.LOITER") == mav.MAV_RESULT_ACCEPTED
+    assert g.set_mode("AUTO.MISSION") == mav.MAV_RESULT_TEMPORARILY_REJECTED  # no mission
+    assert "no mission" in g.px4.statustexts[-1][1]
+
+
+def _mission_item(seq: int, lat: float, lon: float, alt: float, command: int = mav.MAV_CMD_NAV_WAYPOINT,
+                  frame: int = mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
+    return (1, 1, seq, frame, command, 0, 1, 0.0, 0.1, 0.0, math.nan, int(lat * 1e7), int(lon * 1e7), alt)
+
+
+def _serve_requests(g: Ground, items: list) -> list:
+    """Answer each MISSION_REQUEST_INT with its item until the vehicle's MISSION_ACK."""
+    done = len(g.of_type("MISSION_ACK"))
+    answered = 0
+    for _ in range(200):
+        g.run(0.02)
+        reqs = g.of_type("MISSION_REQUEST_INT")
+        while answered < len(reqs):
+            g.end.mav.mission_item_int_send(*items[reqs[answered][1].seq])
+            answered += 1
+        if len(g.of_type("MISSION_ACK")) > done:
+            return [m for _, m in g.of_type("MISSION_ACK")[done:]]
+    raise AssertionError("no MISSION_ACK")
+
+
+def test_mission_protocol_upload_download_clear_and_fly():
+    g = Ground()
+    g.run(1.2)
+    lat0, lon0 = g.cfg.px4.origin_lat_deg, g.cfg.px4.origin_lon_deg
+    here = g.px4.proj.reproject(*enu_to_ned(g.px4.p)[:2])
+    east = g.px4.proj.reproject(*enu_to_ned(g.px4.p + [0.6, 0.0, 0.0])[:2])
+    items = [_mission_item(0, *here, 1.0, mav.MAV_CMD_NAV_TAKEOFF), _mission_item(1, *east, 1.0),
+             _mission_item(2, 0, 0, math.nan, mav.MAV_CMD_NAV_LAND)]
+    # a bad item ends the upload with the reason; the stored plan does not change
+    g.end.mav.mission_count_send(1, 1, 2)
+    acks = _serve_requests(g, [items[0], _mission_item(1, *east, 1.0, frame=mav.MAV_FRAME_LOCAL_NED)])
+    assert acks[-1].type == mav.MAV_MISSION_UNSUPPORTED_FRAME and g.px4.mission.items == []
+    g.end.mav.mission_count_send(1, 1, 65535)
+    g.run(0.05)
+    assert g.of_type("MISSION_ACK")[-1][1].type == mav.MAV_MISSION_NO_SPACE
+    g.end.mav.mission_count_send(1, 1, len(items))
+    assert _serve_requests(g, items)[-1].type == mav.MAV_MISSION_ACCEPTED
+    # download
+    g.end.mav.mission_request_list_send(1, 1)
+    g.run(0.05)
+    assert g.of_type("MISSION_COUNT")[-1][1].count == 3
+    g.end.mav.mission_request_int_send(1, 1, 1)
+    g.run(0.05)
+    got = g.of_type("MISSION_ITEM_INT")[-1][1]
+    assert (got.seq, got.x, got.y, got.z) == (1, items[1][11], items[1][12], 1.0)
+    g.end.mav.mission_ack_send(1, 1, mav.MAV_MISSION_ACCEPTED)
+    # fly it: arm, AUTO.MISSION, items reached in order, landed where the land item says
+    assert g.arm() == mav.MAV_RESULT_ACCEPTED
+    assert g.set_mode("AUTO.MISSION") == mav.MAV_RESULT_ACCEPTED
+    g.run(30.0, until=lambda: not g.px4.armed)
+    assert [m.seq for _, m in g.of_type("MISSION_ITEM_REACHED")] == [0, 1, 2]
+    assert np.linalg.norm(g.px4.p[:2] - (np.array(g.px4.home[:2]) + [0.6, 0.0])) < 0.1 and g.px4.p[2] == 0.0
+    assert g.of_type("MISSION_CURRENT")[-1][1].mission_state == mav.MISSION_STATE_COMPLETE
+    assert abs(lat0 - here[0]) < 1e-4 and abs(lon0 - here[1]) < 1e-4  # the map origin is the EKF origin
+    g.end.mav.mission_clear_all_send(1, 1)
+    g.run(0.05)
+    assert g.of_type("MISSION_ACK")[-1][1].type == mav.MAV_MISSION_ACCEPTED and g.px4.mission.items == []
