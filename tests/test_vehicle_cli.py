@@ -117,3 +117,60 @@ def test_vehicle_cli_rejects_bad_options(capsys):
     assert "px4.com_of_loss_t_s" in capsys.readouterr().err
     assert main(["--scenario", "no_such_arena"]) == 2
     assert "no_such_arena" in capsys.readouterr().err
+
+
+def _vehicle_process(port: int, *extra: str) -> subprocess.Popen:
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    return subprocess.Popen([sys.executable, "-m", "app", "vehicle", "--connect", f"udpout:127.0.0.1:{port}",
+                             "--set", f"sim.speed={SPEED}", "--duration", "40", *extra],
+                            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def test_no_datagram_stops_the_vehicle_process():
+    """The issue's killers (NaN and inf where the command protocol allows them, as MAVSDK sends
+    them) and a burst of garbage: every command answered, the process flies on."""
+    ground = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=255, source_component=190,
+                                        dialect="common")
+    vehicle = _vehicle_process(ground.port.getsockname()[1])
+    nan, inf = math.nan, math.inf
+    try:
+        assert ground.wait_heartbeat(timeout=15) is not None
+        s = Script(ground)
+        M = mavutil.mavlink
+        assert s.spin(10.0, until=lambda: s.pos is not None), "no position estimate"
+        assert s.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, nan, nan, nan, nan, nan, nan) == M.MAV_RESULT_ACCEPTED
+        assert s.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 0, inf, nan, nan, nan, nan, nan) == M.MAV_RESULT_ACCEPTED
+        assert s.command(M.MAV_CMD_DO_SET_MODE, nan, 6, 0) == M.MAV_RESULT_DENIED
+        assert s.command(M.MAV_CMD_REQUEST_MESSAGE, inf) == M.MAV_RESULT_DENIED
+        for i in range(500):
+            ground.write(bytes([0xFD, i % 256, 0, 0, 0, 1, 1]) + os.urandom(i % 40))
+        assert s.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION) == M.MAV_RESULT_ACCEPTED
+        assert vehicle.poll() is None
+    finally:
+        vehicle.terminate()
+        out, _ = vehicle.communicate(timeout=10)
+        ground.close()
+    assert "Traceback" not in out
+
+
+def test_signed_vehicle_answers_only_signed_commands():
+    key = "vehicle cli signing test"
+    ground = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=255, source_component=190,
+                                        dialect="common")
+    vehicle = _vehicle_process(ground.port.getsockname()[1], "--set", f"mavlink.signing_key={key}")
+    try:
+        assert ground.wait_heartbeat(timeout=15) is not None  # signed packets parse for anyone
+        s = Script(ground)
+        M = mavutil.mavlink
+        n = len(s.acks)
+        ground.mav.command_long_send(1, 1, M.MAV_CMD_REQUEST_MESSAGE, 0, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+                                     0, 0, 0, 0, 0, 0)
+        s.spin(1.0)
+        assert len(s.acks) == n  # unsigned: dropped, no answer
+        import hashlib
+        ground.setup_signing(hashlib.sha256(key.encode()).digest(), sign_outgoing=True)
+        assert s.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION) == M.MAV_RESULT_ACCEPTED
+    finally:
+        vehicle.terminate()
+        vehicle.communicate(timeout=10)
+        ground.close()
