@@ -140,10 +140,17 @@ class Endpoint:
         return {"bad_signature": sig.badsig_count, "unsigned": sig.reject_count - sig.badsig_count,
                 "bad_data": self.bad_data, "stray_datagrams": self.stray_datagrams}
 
-    def _decoded(self, msgs) -> list:
-        """The messages of one parse, BAD_DATA counted and left out."""
+    def _parse(self, data: bytes) -> list:
+        """Decode one datagram with a parser of its own: MAVLink over UDP (and our memory pipe)
+        puts whole packets in a datagram, so a partial frame at its end is garbage and must not
+        swallow the start of the next datagram (a burst of truncated frames would eat every
+        genuine command). Signing state is shared with `mav`. BAD_DATA is counted and left out."""
+        parser = mavlink2.MAVLink(None)  # 1.7 us
+        parser.robust_parsing = True
+        parser.signing = self.mav.signing
+        parser.check_signature = self.mav.check_signature  # with the stream-timestamp guard, when signing
         out = []
-        for m in msgs or ():
+        for m in parser.parse_buffer(data) or ():
             if m.get_type() == "BAD_DATA":
                 self.bad_data += 1
             else:
@@ -221,7 +228,7 @@ class MemoryEndpoint(Endpoint):
             self.impairment.tick(now_s)
         out = []
         while self._inbox:
-            out.extend(self._decoded(self.mav.parse_buffer(self._inbox.popleft())))
+            out.extend(self._parse(self._inbox.popleft()))
         return out
 
 
@@ -360,26 +367,15 @@ class UdpEndpoint(Endpoint):
             # what arrives while cut models the packets the far end sent into a dead link
             if self.impairment is not None and not self.impairment.is_up:
                 continue
+            msgs = self._parse(data)
             if self.peer is None:
-                msgs = self._probe(data)
                 if not any(self._accept(m) for m in msgs):
                     self.stray_datagrams += 1
                     continue
                 self.peer = addr
                 log.info("%s: bound to peer %s:%d", self.url, *addr)
-                out.extend(msgs)
-            else:
-                out.extend(self._decoded(self.mav.parse_buffer(data)))
+            out.extend(msgs)
         return out
-
-    def _probe(self, data: bytes) -> list:
-        """Decode a datagram from an unknown sender with a parser of its own, so that its bytes
-        cannot leave a partial frame in front of our peer's next packet. Signing state is shared."""
-        probe = mavlink2.MAVLink(None)
-        probe.robust_parsing = True
-        probe.signing = self.mav.signing
-        probe.check_signature = self.mav.check_signature  # with the stream-timestamp guard, when signing
-        return self._decoded(probe.parse_buffer(data))
 
     def close(self) -> None:
         self.sock.close()
