@@ -35,6 +35,9 @@ class SurveyParams:
                             doc="least distance from any waypoint to the area boundary")
     min_lanes: int = param(1, lo=1, hi=100, doc="fewest survey lanes")
     return_to_start: bool = param(True, doc="fly back above the take-off point before landing")
+    survey_mode: str = param("offboard", choices=("offboard", "mission"),
+                             doc="offboard: the ground link streams setpoints; mission: it uploads the "
+                                 "lanes as a PX4 mission and PX4 flies them (survives a lossy radio)")
 
 
 @dataclass(frozen=True)

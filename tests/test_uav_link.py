@@ -490,3 +490,16 @@ def test_link_cut_long_enough_for_a_failsafe_landing_takes_off_again_on_the_same
     assert resumed["lane"] == 1 and resumed["reason"] == "taking off again"
     assert [e["command"] for e in rig.events("command_accepted")].count("arm") == 2
     assert [e["lane"] for e in rig.events("lane_complete")] == [0, 1, 2]
+
+
+def test_survey_as_a_px4_mission_reaches_every_waypoint_by_position():
+    rig = Rig(*FAST, "uav.survey_mode=mission")
+    yaw_err = []
+    rig.hooks.append(lambda now: rig.link.phase == "survey" and rig.link.wp > 0 and yaw_err.append(
+        abs((rig.veh.yaw - rig.plan.yaw_rad + math.pi) % (2 * math.pi) - math.pi)))
+    rig.fly()
+    rig.assert_complete()
+    assert [e["type"] for e in rig.link.events if e["type"] in ("mission_uploaded", "takeoff_complete")] == [
+        "mission_uploaded", "takeoff_complete"]
+    assert "OFFBOARD" not in {m for _, m in rig.modes} and "AUTO.MISSION" in {m for _, m in rig.modes}
+    assert yaw_err and max(yaw_err) < 0.05  # the lanes are flown at the plan's heading, as in offboard

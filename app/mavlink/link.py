@@ -42,6 +42,7 @@ from typing import Callable
 import numpy as np
 
 from app.mavlink.px4 import attitude_ned_to_enu, enu_to_ned, ned_to_enu, px4_custom_mode, px4_mode_name, yaw_enu_to_ned
+from app.mavlink.mission_client import MissionUpload, origin_from, survey_items
 from app.mavlink.transport import Endpoint, mavlink2 as mav, mavlink_endpoint, signing_key
 from app.mavlink.trust import Plausibility
 from pipeline.frames import PoseBuffer, transform
@@ -60,6 +61,9 @@ _TYPE_MASK_POS_VEL_YAW = 64 | 128 | 256 | 512 | 2048  # ignore acceleration, for
 # Off the straight path: recover / recover_wait (taking OFFBOARD back after a link loss),
 # interrupted_wait (someone else flies; we wait for the landing). Final phases:
 FINAL_PHASES = ("done", "aborted", "interrupted", "failed")
+# uav.survey_mode = "mission": connect -> upload (the plan as a PX4 mission) -> arming -> survey
+# (PX4 flies it in AUTO.MISSION; MISSION_ITEM_REACHED moves us along) -> landing (its NAV_LAND).
+_MISSION_PHASES = ("connect", "upload", "arming", "survey")
 _ATT_MATCH_S = 0.05  # an attitude farther than this in time from a position is not paired with it
 
 
@@ -182,6 +186,8 @@ class UavLink:
     def pause(self) -> None:
         """Hold position (the setpoint stream keeps going); `resume()` carries on."""
         with self.lock:
+            if self._mission_mode:
+                raise RuntimeError("pause is for offboard surveys: PX4 flies this one as a mission")
             if self.phase in ("takeoff", "survey") and not self.paused:
                 self.paused = True
                 self._hold_at = self._pos().copy()
@@ -199,6 +205,8 @@ class UavLink:
         the air (OFFBOARD again), or take off again where it landed. RuntimeError when no survey is
         interrupted or the battery is low (the interruption that a new flight must not undo)."""
         with self.lock:
+            if self._mission_mode:
+                raise RuntimeError("continue is for offboard surveys: start the mission again")
             if self.phase not in ("interrupted_wait", "interrupted"):
                 raise RuntimeError(f"no interrupted survey to continue (phase {self.phase})")
             tel = self.telemetry
@@ -356,6 +364,12 @@ class UavLink:
             self._event("statustext", severity=int(msg.severity), text=tel.statustext)
         elif kind == "COMMAND_ACK":
             self._on_ack(msg)
+        elif kind == "GPS_GLOBAL_ORIGIN":
+            self._origin = origin_from(msg) or self._origin
+        elif kind == "MISSION_ITEM_REACHED":
+            self._on_item_reached(int(msg.seq))
+        elif self._upload is not None:
+            self._upload.handle(msg, self.now_s)
 
     def _on_position(self, msg) -> None:
         t = msg.time_boot_ms / 1000.0
@@ -497,6 +511,10 @@ class UavLink:
         self._connect_started = 0.0
         self._cmd_queue = []
         self._cmd = None
+        self._mission_mode = self.survey_params.survey_mode == "mission"
+        self._origin = None  # the vehicle's EKF origin (GPS_GLOBAL_ORIGIN), for mission items
+        self._upload: MissionUpload | None = None
+        self._wp_seq: list[int] = []  # mission seq of each plan waypoint
 
     def _event(self, kind: str, **data) -> None:
         ev = {"t": self.now_s, "type": kind, **data}
@@ -555,6 +573,9 @@ class UavLink:
         tel = self.telemetry
         ph = self.phase
         if ph in ("idle",) + FINAL_PHASES:
+            return
+        if self._mission_mode and ph in _MISSION_PHASES:
+            self._tick_mission()
             return
         if ph == "connect":
             if tel.connected and tel.link_up and np.all(np.isfinite(self._pos())):
@@ -622,6 +643,72 @@ class UavLink:
         if ph == "survey":
             self._fly_leg(dt)
 
+    # --- survey as a PX4 mission (uav.survey_mode = "mission") ------------------------------
+
+    def _tick_mission(self) -> None:
+        tel, ph = self.telemetry, self.phase
+        if ph == "connect":
+            if tel.connected and tel.link_up and np.all(np.isfinite(self._pos())):
+                self._command("origin", mav.MAV_CMD_REQUEST_MESSAGE, (mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, 0, 0, 0,
+                                                                     0, 0, 0), lambda: None)
+                self._set_phase("upload")
+            elif self.now_s - self._connect_started > self.cfg.connect_timeout_s:
+                self._fail("no heartbeat and position from the vehicle")
+            return
+        if ph == "upload":
+            if self._upload is None and self._origin is not None:
+                items, self._wp_seq = survey_items(self.plan, self._origin, home_z_m=float(self._pos()[2]),
+                                                   tolerance_m=self.survey_params.waypoint_tolerance_m)
+                self._upload = MissionUpload(self.end, items, self.cfg.target_system, self.cfg.target_component,
+                                             timeout_s=self.cfg.command_timeout_s, retries=self.cfg.command_retries)
+            if self._upload is None:
+                if self._cmd is None and not self._cmd_queue:
+                    self._fail("the vehicle sent no GPS_GLOBAL_ORIGIN")
+                return
+            self._upload.tick(self.now_s)
+            if self._upload.result == "ACCEPTED":
+                self._event("mission_uploaded", items=len(self._upload.items))
+                self._set_phase("arming")
+                self._command("arm", mav.MAV_CMD_COMPONENT_ARM_DISARM, (1, 0, 0, 0, 0, 0, 0), lambda: self._command(
+                    "mission", mav.MAV_CMD_MISSION_START, (0, 0, 0, 0, 0, 0, 0), self._after_mission_start))
+            elif self._upload.result is not None:
+                self._fail(f"mission upload: {self._upload.result}")
+            return
+        if ph == "survey" and tel.link_up:
+            if tel.mode == "AUTO.MISSION":
+                self._offboard_seen = True  # here: the vehicle is flying our mission
+            elif self._offboard_seen:
+                reason = ("battery" if tel.battery_charge_state >= mav.MAV_BATTERY_CHARGE_STATE_LOW
+                          else "mode changed by someone else")
+                self._event("survey_interrupted", mode=tel.mode, reason=reason, lane=self.lane, waypoint=self.wp,
+                            text=tel.statustext)
+                self._set_phase("interrupted_wait")
+
+    def _after_mission_start(self) -> None:
+        self._offboard_seen = False
+        self._set_phase("survey")
+
+    def _on_item_reached(self, seq: int) -> None:
+        """MISSION_ITEM_REACHED: PX4 reached an item of our mission. A waypoint counts only where the
+        estimate says it is (its acceptance radius is our tolerance), as in offboard."""
+        if not (self._mission_mode and self.phase == "survey"):
+            return
+        if seq == 0 and not self._on_path:
+            self._event("takeoff_complete", height_m=float(self._pos()[2]))
+            self._on_path = True
+            self._start_leg()
+            return
+        plan = self.plan
+        if self.wp >= len(plan.waypoints) or seq != self._wp_seq[self.wp]:
+            return
+        if np.linalg.norm(self._pos() - plan.waypoints[self.wp]) > 2 * self.survey_params.waypoint_tolerance_m:
+            self.trust.reject("out_of_limits")
+            return
+        self._mark_reached()
+        self._start_leg()
+        if self.wp >= len(plan.waypoints):
+            self._set_phase("landing")  # the mission's NAV_LAND item lands the vehicle
+
     def _after_offboard(self) -> None:
         self._set_phase("arming")
         self._command("arm", mav.MAV_CMD_COMPONENT_ARM_DISARM, (1, 0, 0, 0, 0, 0, 0), self._after_arm)
@@ -677,11 +764,7 @@ class UavLink:
             return
         pos = self._pos()
         if np.linalg.norm(pos - target) < self.survey_params.waypoint_tolerance_m:
-            self._event("waypoint_reached", waypoint=self.wp, lane=int(plan.lane[self.wp]))
-            if self.wp + 1 < len(plan.waypoints) and plan.lane[self.wp + 1] != plan.lane[self.wp] \
-                    and plan.lane[self.wp] >= 0:
-                self._event("lane_complete", lane=int(plan.lane[self.wp]))
-            self.wp += 1
+            self._mark_reached()
             if self.wp >= len(plan.waypoints):
                 self._sp, self._sp_vel = target.copy(), np.zeros(3)
                 self._begin_landing()
@@ -696,6 +779,15 @@ class UavLink:
         self._carrot = min(L, self._carrot + speed * dt, self._leg_progress() + self.cfg.setpoint_lead_m)
         self._sp = self._leg_start + u * self._carrot
         self._sp_vel = u * speed if self._carrot < L else np.zeros(3)
+
+    def _mark_reached(self) -> None:
+        """The waypoint being flown to is reached: its events (and its lane's), then the next."""
+        plan = self.plan
+        self._event("waypoint_reached", waypoint=self.wp, lane=int(plan.lane[self.wp]))
+        if self.wp + 1 < len(plan.waypoints) and plan.lane[self.wp + 1] != plan.lane[self.wp] \
+                and plan.lane[self.wp] >= 0:
+            self._event("lane_complete", lane=int(plan.lane[self.wp]))
+        self.wp += 1
 
     def _send_setpoint(self) -> None:
         x, y, z = enu_to_ned(self._sp)

@@ -689,6 +689,8 @@ class SimulatedPx4:
         it = items[ms.current]
         target = np.array(item_target(it, self.proj, origin_alt_m=self.cfg.origin_alt_m, home_enu=self.home,
                                       here_enu=self._hold))
+        if math.isfinite(it.params[3]) and it.command in (mav.MAV_CMD_NAV_WAYPOINT, mav.MAV_CMD_NAV_TAKEOFF):
+            self._hold_yaw = yaw_ned_to_enu(math.radians(it.params[3]))  # param4: yaw [deg, NED]
         if self._mis_takeoff or it.command == mav.MAV_CMD_NAV_TAKEOFF:
             climb_to = target[2] if target[2] > self.home[2] + 0.3 else self.home[2] + self.cfg.mis_takeoff_alt
             if abs(self.p[2] - climb_to) < 0.05 and self.armed:
