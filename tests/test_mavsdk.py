@@ -153,8 +153,8 @@ def _offboard_square(drone, side_m: float, height_m: float) -> Offboard:
     for dn, de in ((side_m, 0.0), (side_m, side_m), (0.0, side_m), (0.0, 0.0)):
         corner = (here.north_m + dn, here.east_m + de)
         off.set_position_ned(PositionNedYaw(corner[0], corner[1], -height_m, 0.0))
-        wait_for(f"corner {corner}", lambda: math.hypot(drone.ned().north_m - corner[0],
-                                                         drone.ned().east_m - corner[1]) < 0.08)
+        wait_for(f"corner {corner}", lambda c=corner: math.hypot(drone.ned().north_m - c[0],
+                                                                 drone.ned().east_m - c[1]) < 0.08)
     return off
 
 

@@ -468,10 +468,8 @@ def test_home_is_set_at_arming_and_rtl_climbs_to_rtl_return_alt():
     g.sp = (target + np.array([1.0, 1.0, 0.0]), None, None)
     g.run(4.0)
     assert g.command(mav.MAV_CMD_NAV_RETURN_TO_LAUNCH) == mav.MAV_RESULT_ACCEPTED
-    peak = 0.0
     g.run(20.0, until=lambda: not g.px4.armed)
-    for t, m in g.of_type("LOCAL_POSITION_NED"):
-        peak = max(peak, -m.z)
+    peak = max(-m.z for _, m in g.of_type("LOCAL_POSITION_NED"))
     assert peak == pytest.approx(1.5, abs=0.06) and not g.px4.armed
     assert np.linalg.norm(g.px4.p[:2] - g.px4.home[:2]) < 0.05
 
