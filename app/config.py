@@ -98,6 +98,10 @@ class CameraConfig:
                                         doc="slow log-normal wander of that delay (sigma; periods 20-120 s)")
     color_offset_m: float = param(-0.015, unit="m", lo=-0.2, hi=0.2,
                                   doc="colour optical centre from the depth one along the image x (D435i: 15 mm)")
+    clock_offset_s: float = param(0.0, unit="s", lo=-1.0, hi=1.0,
+                                  doc="camera host clock minus PX4's time_boot (frame stamps are on the host clock)")
+    clock_drift_ppm: float = param(0.0, unit="ppm", lo=-500.0, hi=500.0, doc="camera host clock drift")
+    clock_jitter_ms: float = param(0.0, unit="ms", lo=0.0, hi=50.0, doc="frame stamp jitter (1 sigma, seeded)")
     depth_width: int = param(848, unit="px", lo=32, hi=4096, doc="depth image width")
     depth_height: int = param(480, unit="px", lo=24, hi=4096, doc="depth image height")
     depth_hfov_deg: float = param(87.0, unit="deg", lo=10.0, hi=150.0, doc="depth horizontal FOV")
@@ -140,6 +144,8 @@ class CameraConfig:
 class MissionConfig:
     explore: bool = param(True, doc="run the UGV exploration after the survey")
     uav_obstacles: bool = param(True, doc="feed the UAV obstacle cloud to the UGV costmaps")
+    timesync: bool = param(True, doc="map frame stamps to vehicle time with MAVLink TIMESYNC (false: take "
+                                     "them as vehicle time)")
     transport: str = param("memory", choices=("udp", "memory"),
                            doc="simulator backend: MAVLink between the simulated PX4 and the ground link in memory or over loopback UDP")
     color_process_hz: float = param(5.0, unit="Hz", lo=0.5, hi=120.0,

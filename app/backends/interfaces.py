@@ -167,6 +167,11 @@ class CameraSource(ABC):
     def poll(self) -> tuple[list[ColorImage], list[DepthImage]]:
         """The frames that arrived since the last poll."""
 
+    def host_clock(self, now_s: float) -> float:
+        """The clock frame stamps are on (the camera host's), read at our time `now_s` [s]; the
+        ground link runs TIMESYNC with it. The same clock as ours unless the source says otherwise."""
+        return now_s
+
     def onboard_poses(self) -> PoseBuffer | None:
         """The companion computer's log of the vehicle's pose estimate (map frame, camera clock),
         recorded next to the frames; None when the UAV keeps none. It places frames captured

@@ -54,6 +54,10 @@ class SimCameras(CameraSource):
         self._next = {"color": 0.0, "depth": 0.0}
         self._color: list[ColorImage] = []
         self._depth: list[DepthImage] = []
+        cam = config.camera
+        self._offset_s, self._drift, self._jitter_s = cam.clock_offset_s, cam.clock_drift_ppm * 1e-6, \
+            cam.clock_jitter_ms * 1e-3
+        self._stamp_rng = np.random.default_rng((backend.seed, 13))
         self.stop()
 
     def start(self) -> None:
@@ -76,11 +80,20 @@ class SimCameras(CameraSource):
             out.append(due)
         return out[0], out[1]
 
+    def host_clock(self, now_s: float) -> float:
+        """The companion computer's clock: apart from PX4's (the simulation's) by an offset and a drift."""
+        return now_s + self._offset_s + self._drift * now_s
+
+    def _stamp(self, capture_s: float) -> float:
+        jitter = self._stamp_rng.normal(0.0, self._jitter_s) if self._jitter_s > 0 else 0.0
+        return self.host_clock(capture_s) + jitter
+
     def arrive(self, out: StepOutput) -> None:
         for f in out.color:
-            self._color.append(ColorImage(f.stamp_s, f.image, f.K, f.dist_coeffs, f.T_uav_camera, f.index))
+            self._color.append(ColorImage(self._stamp(f.stamp_s), f.image, f.K, f.dist_coeffs, f.T_uav_camera,
+                                          f.index))
         for f in out.depth:
-            self._depth.append(DepthImage(f.stamp_s, f.depth, f.K, f.T_uav_camera, f.index))
+            self._depth.append(DepthImage(self._stamp(f.stamp_s), f.depth, f.K, f.T_uav_camera, f.index))
 
     def poll(self) -> tuple[list[ColorImage], list[DepthImage]]:
         color, depth = self._color, self._depth

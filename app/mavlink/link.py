@@ -44,6 +44,7 @@ import numpy as np
 from app.mavlink.px4 import attitude_ned_to_enu, enu_to_ned, ned_to_enu, px4_custom_mode, px4_mode_name, yaw_enu_to_ned
 from app.mavlink.mission_client import MissionUpload, origin_from, survey_items
 from app.mavlink.transport import Endpoint, mavlink2 as mav, mavlink_endpoint, signing_key
+from app.mavlink.timesync import TimeSync
 from app.mavlink.trust import Plausibility
 from pipeline.frames import PoseBuffer, transform
 from pipeline.survey import SurveyPlan
@@ -132,7 +133,8 @@ class UavLink:
     config: app.config.Config (uses `config.mavlink` and `config.uav` for the tolerance).
     """
 
-    def __init__(self, config, transport_end: Endpoint, *, on_event: Callable[[dict], None] | None = None):
+    def __init__(self, config, transport_end: Endpoint, *, on_event: Callable[[dict], None] | None = None,
+                 host_clock: Callable[[float], float] | None = None):
         self.cfg = config.mavlink
         self.survey_params = config.uav
         self.end = transport_end
@@ -143,6 +145,8 @@ class UavLink:
         if hasattr(self.end, "bind_when"):  # UDP: the peer is the first vehicle that answers
             self.end.bind_when(self._is_our_vehicle)
         self.trust = Plausibility(self.cfg)
+        # TIMESYNC on the camera host's clock (ours unless given): maps frame stamps to vehicle time
+        self.timesync = TimeSync(host_clock or (lambda t: t), lambda tc1, ts1: self.end.mav.timesync_send(tc1, ts1))
         self.rx_errors = 0  # messages whose handler raised (logged with the traceback)
         self.lock = threading.RLock()
         self.telemetry = Telemetry()
@@ -275,6 +279,8 @@ class UavLink:
                     self.rx_errors += 1
                     log.exception("uav_link: %s not handled", msg.get_type())
             self._check_link()
+            if self.telemetry.link_up:
+                self.timesync.tick(now_s)
             if now_s >= self._next_hb:
                 self._next_hb = now_s + 1.0 / self.cfg.gcs_heartbeat_hz
                 self.end.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE)
@@ -364,6 +370,11 @@ class UavLink:
             self._event("statustext", severity=int(msg.severity), text=tel.statustext)
         elif kind == "COMMAND_ACK":
             self._on_ack(msg)
+        elif kind == "TIMESYNC":
+            if msg.tc1 == 0:  # the vehicle syncing with us: our clock in tc1, its ts1 back
+                self.end.mav.timesync_send(int(round(self.timesync.host_clock(self.now_s) * 1e9)), msg.ts1)
+            elif not self.timesync.answer(msg.tc1, msg.ts1, self.now_s):
+                self.trust.reject("unexpected_timesync")
         elif kind == "GPS_GLOBAL_ORIGIN":
             self._origin = origin_from(msg) or self._origin
         elif kind == "MISSION_ITEM_REACHED":

@@ -22,7 +22,7 @@ REANCHOR_AFTER = 25  # consecutive, self-consistent out-of-base poses (0.5 s at 
 _NOISE_M = 0.2  # jump allowed on top of max speed x time (estimate noise, EKF resets)
 _MAX_ABS_M = 1e5  # no local position is this far from the origin
 _LANDED_STATES = range(0, 5)
-REASONS = ("wrong_system", "unexpected_ack", "not_finite", "out_of_limits", "time_not_monotone", "time_jump",
+REASONS = ("wrong_system", "unexpected_ack", "unexpected_timesync", "not_finite", "out_of_limits", "time_not_monotone", "time_jump",
            "position_jump")
 
 

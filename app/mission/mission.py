@@ -58,7 +58,8 @@ class Mission:
         self.seed = backend.seed
         # Open3D's RANSAC draws from one process-wide generator: seed it so a run repeats
         o3d.utility.random.seed(self.seed)
-        self.link = UavLink(config, backend.mavlink(), on_event=self._link_event)
+        self.link = UavLink(config, backend.mavlink(), on_event=self._link_event,
+                            host_clock=backend.cameras.host_clock)
         self._ids = self.site.marker_ids
         # the colour camera's calibration comes with its frames (camera_info): built on the first
         self.detector: MarkerDetector | None = None
@@ -160,12 +161,21 @@ class Mission:
         dets = self._localization_for(frame).detect(frame.image)
         for mid in dets.duplicate_ids:
             self._event("warning", "localization", f"marker id {mid} seen more than once in one frame: not used")
-        opened = self.localizer.add(dets, stamp_s=frame.stamp_s, now_s=now, poses=self._poses_for(frame.stamp_s))
+        stamp = self._vehicle_time(frame.stamp_s)
+        opened = self.localizer.add(dets, stamp_s=stamp, now_s=now, poses=self._poses_for(stamp))
         for mid in opened:
             est = self.localizer.result(mid)
             self._event("info", "localization",
                         f"{self._ids[mid]} localized: x={est.x:.3f} m, y={est.y:.3f} m, "
                         f"yaw={math.degrees(est.yaw):.1f} deg from {est.readings} readings")
+
+    def _vehicle_time(self, stamp_s: float) -> float:
+        """A frame's stamp (camera host clock) on the vehicle's clock, through the link's TIMESYNC;
+        as it is with `mission.timesync` off, or before the first TIMESYNC answer."""
+        if not self.config.mission.timesync:
+            return stamp_s
+        t = self.link.timesync.to_vehicle(stamp_s)
+        return stamp_s if t is None else t
 
     def _poses_for(self, stamp_s: float) -> PoseBuffer:
         """The UAV pose history to place a frame captured at `stamp_s` with: the ground link's,
@@ -190,12 +200,13 @@ class Mission:
                 for mid, est in self.localizer.results().items()]
 
     def _process_depth(self, frame: DepthImage, now: float) -> None:
-        f = obst.DepthFrame(frame.depth, frame.K, frame.T_uav_camera, frame.stamp_s)
+        stamp = self._vehicle_time(frame.stamp_s)
+        f = obst.DepthFrame(frame.depth, frame.K, frame.T_uav_camera, stamp)
         try:
-            result = self.obstacles.process(f, self._poses_for(frame.stamp_s), now_s=now, ugvs=self._ugv_footprints())
+            result = self.obstacles.process(f, self._poses_for(stamp), now_s=now, ugvs=self._ugv_footprints())
         except obst.NoPose as exc:
             self.frames_unplaced += 1
-            log.debug("depth frame at %.2f s not placed: %s", frame.stamp_s, exc)
+            log.debug("depth frame at %.2f s not placed: %s", stamp, exc)
             return
         self.last_segmentation = result  # the current frame's obstacle points (the console's raw cloud)
         self.segmented_points += len(result.points)
