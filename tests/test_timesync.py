@@ -30,9 +30,8 @@ def test_timesync_estimates_the_host_to_vehicle_offset_and_follows_the_drift():
         t += 0.01
     true_offset = px4.time_boot_s - _host(t - 0.01)  # vehicle - host, now
     assert link.timesync.samples > 50
-    # the lockstep answers one tick late: a round trip of 10 ms, so half of it is the bound
-    assert link.timesync.offset_s == pytest.approx(true_offset, abs=0.006)
-    assert link.timesync.to_vehicle(_host(30.0)) == pytest.approx(30.0 + 12.0, abs=0.006)
+    assert link.timesync.offset_s == pytest.approx(true_offset, abs=0.001)
+    assert link.timesync.to_vehicle(_host(30.0)) == pytest.approx(30.0 + 12.0, abs=0.001)
 
 
 def test_a_forged_timesync_answer_is_refused():

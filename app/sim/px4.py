@@ -217,6 +217,7 @@ class SimulatedPx4:
         self.estimate_log = PoseBuffer(max_age_s=1e9)  # onboard log of what was sent (like a ulog)
         self.commands_received: list[tuple[float, int, int]] = []  # (t, command, result)
         self.rx_errors = 0  # messages whose handler raised (each logged with its traceback)
+        self._timesync_asked: list[int] = []  # ts1 of the TIMESYNC requests that came in this step
         # what arrived from ground stations, for checking a ground link against PX4's rules
         self.rx_log: deque = deque(maxlen=200_000)  # (t, type, src system, src component, msg)
         self.statustexts: list[tuple[float, str]] = []
@@ -249,6 +250,7 @@ class SimulatedPx4:
             self._truth.append((self.time_boot_s, self.p.copy(), self.R.copy()))
         if self.home is None and self._estimate_valid() and not self.armed:
             self._set_home()  # PX4 sets home on the ground once the estimate is valid
+        step_start = self.time_boot_s
         for msg in self.end.poll(now_s):
             try:
                 self._handle(msg)
@@ -266,6 +268,11 @@ class SimulatedPx4:
             self._control(dt)
             self._battery(dt)
             self._truth.append((self.time_boot_s, self.p.copy(), self.R.copy()))
+        # a request came in at some time during this step: answer now, stamped at the step's middle
+        # (stamping it at either end would bias the ground's offset estimate by half a step)
+        for ts1 in self._timesync_asked:
+            self.end.mav.timesync_send(int(round((step_start + self.time_boot_s) / 2 * 1e9)), ts1)
+        self._timesync_asked.clear()
         self._telemetry()
 
     # --- incoming ------------------------------------------------------------------------
@@ -279,8 +286,8 @@ class SimulatedPx4:
                 self._gcs_last = self.now_s
                 self._gcs_seen = True
         elif kind == "TIMESYNC":
-            if msg.tc1 == 0:  # a request: answer with our clock [ns] (PX4 src/modules/mavlink/mavlink_timesync.cpp)
-                self.end.mav.timesync_send(int(self.time_boot_s * 1e9), msg.ts1)
+            if msg.tc1 == 0:  # a request: answered with our clock (PX4 src/modules/mavlink/mavlink_timesync.cpp)
+                self._timesync_asked.append(msg.ts1)
         elif self.mission.handle(msg):
             pass
         elif getattr(msg, "target_system", None) not in (0, self.cfg.sys_id):
