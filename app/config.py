@@ -64,6 +64,15 @@ class MavlinkConfig:
                                      doc="setpoints streamed before asking for OFFBOARD (PX4 wants > 1 s)")
     setpoint_lead_m: float = param(0.3, unit="m", lo=0.02, hi=5.0,
                                    doc="how far the moving setpoint may run ahead of the vehicle on a lane")
+    signing_key: str = param("", doc="MAVLink 2 signing secret, both ends: 64 hex digits, or a passphrase "
+                             "(its SHA-256, as QGroundControl and MAVProxy make it); empty: unsigned")
+    signing_key_file: str = param("", doc="file whose first line is the signing key (used when signing_key is empty)")
+    peer: str = param("", doc="udpin: accept the vehicle only from HOST:PORT; empty: the first address that "
+                      "sends a valid packet from target_system, for good")
+    max_speed_m_s: float = param(10.0, unit="m/s", lo=0.1, hi=100.0,
+                                 doc="plausibility: a pose whose velocity or jump from the last is faster is dropped")
+    max_time_jump_s: float = param(5.0, unit="s", lo=0.1, hi=3600.0,
+                                   doc="plausibility: vehicle time may run ahead of ours by at most this")
 
 
 @dataclass(frozen=True)
@@ -89,6 +98,10 @@ class CameraConfig:
                                         doc="slow log-normal wander of that delay (sigma; periods 20-120 s)")
     color_offset_m: float = param(-0.015, unit="m", lo=-0.2, hi=0.2,
                                   doc="colour optical centre from the depth one along the image x (D435i: 15 mm)")
+    clock_offset_s: float = param(0.0, unit="s", lo=-1.0, hi=1.0,
+                                  doc="camera host clock minus PX4's time_boot (frame stamps are on the host clock)")
+    clock_drift_ppm: float = param(0.0, unit="ppm", lo=-500.0, hi=500.0, doc="camera host clock drift")
+    clock_jitter_ms: float = param(0.0, unit="ms", lo=0.0, hi=50.0, doc="frame stamp jitter (1 sigma, seeded)")
     depth_width: int = param(848, unit="px", lo=32, hi=4096, doc="depth image width")
     depth_height: int = param(480, unit="px", lo=24, hi=4096, doc="depth image height")
     depth_hfov_deg: float = param(87.0, unit="deg", lo=10.0, hi=150.0, doc="depth horizontal FOV")
@@ -133,6 +146,8 @@ class MissionConfig:
                          doc="sim: the embedded simulator in process; ros2: UGVs and cameras on ROS 2, the UAV on mavlink.connection")
     explore: bool = param(True, doc="run the UGV exploration after the survey")
     uav_obstacles: bool = param(True, doc="feed the UAV obstacle cloud to the UGV costmaps")
+    timesync: bool = param(True, doc="map frame stamps to vehicle time with MAVLink TIMESYNC (false: take "
+                                     "them as vehicle time)")
     transport: str = param("memory", choices=("udp", "memory"),
                            doc="simulator backend: MAVLink between the simulated PX4 and the ground link in memory or over loopback UDP")
     color_process_hz: float = param(5.0, unit="Hz", lo=0.5, hi=120.0,
@@ -206,6 +221,16 @@ class Px4Config:
     mpc_yawrauto_max_dps: float = param(45.0, unit="deg/s", lo=5.0, hi=360.0, doc="MPC_YAWRAUTO_MAX")
     mis_takeoff_alt: float = param(1.25, unit="m", lo=0.3, hi=10.0,
                                    doc="MIS_TAKEOFF_ALT: NAV_TAKEOFF height when param7 is NaN")
+    rtl_return_alt: float = param(1.25, unit="m", lo=0.3, hi=120.0,
+                                  doc="RTL_RETURN_ALT: return height above home (kept when flying higher)")
+    mpc_xy_cruise: float = param(1.0, unit="m/s", lo=0.1, hi=20.0,
+                                 doc="MPC_XY_CRUISE: horizontal speed in mission and return")
+    nav_acc_rad: float = param(0.1, unit="m", lo=0.01, hi=10.0,
+                               doc="NAV_ACC_RAD: mission waypoint reached within this (unless the item says)")
+    origin_lat_deg: float = param(47.397742, unit="deg", lo=-90.0, hi=90.0,
+                                  doc="EKF2 origin latitude at the map origin (PX4 SITL's default)")
+    origin_lon_deg: float = param(8.545594, unit="deg", lo=-180.0, hi=180.0, doc="EKF2 origin longitude")
+    origin_alt_m: float = param(488.0, unit="m", lo=-500.0, hi=9000.0, doc="EKF2 origin altitude (AMSL)")
     com_disarm_land_s: float = param(2.0, unit="s", lo=0.1, hi=20.0, doc="COM_DISARM_LAND: auto-disarm after landing")
     com_disarm_prflt_s: float = param(10.0, unit="s", lo=1.0, hi=60.0,
                                       doc="COM_DISARM_PRFLT: auto-disarm when armed but not taking off")

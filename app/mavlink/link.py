@@ -19,6 +19,13 @@ off again where the vehicle landed and carries on from that waypoint. A mode cha
 battery failsafe, a return) interrupts the survey: the link reports it and does not fight it;
 `continue_survey()` flies it on from the same waypoint when the operator says so.
 
+Trust: the link believes only its vehicle. With `mavlink.signing_key` (or a key file) every
+packet is MAVLink 2 signed and unsigned or forged ones are dropped; over UDP it answers one peer
+(`mavlink.peer`, or the first address that sends a HEARTBEAT from target_system/component);
+what passes both is checked for plausibility (app/mavlink/trust.py: monotone vehicle time,
+speeds within limits) and a COMMAND_ACK counts only for the command in flight. A packet refused
+at any of these steps changes no state; `rx_stats()` counts each kind of refusal.
+
 Frames: NED/FRD exist only at the MAVLink boundary; the conversions are in app/mavlink/px4.py.
 """
 
@@ -35,7 +42,10 @@ from typing import Callable
 import numpy as np
 
 from app.mavlink.px4 import attitude_ned_to_enu, enu_to_ned, ned_to_enu, px4_custom_mode, px4_mode_name, yaw_enu_to_ned
-from app.mavlink.transport import Endpoint, mavlink2 as mav, mavlink_endpoint
+from app.mavlink.mission_client import MissionUpload, origin_from, survey_items
+from app.mavlink.transport import Endpoint, mavlink2 as mav, mavlink_endpoint, signing_key
+from app.mavlink.timesync import TimeSync
+from app.mavlink.trust import Plausibility
 from pipeline.frames import PoseBuffer, transform
 from pipeline.survey import SurveyPlan
 
@@ -52,6 +62,9 @@ _TYPE_MASK_POS_VEL_YAW = 64 | 128 | 256 | 512 | 2048  # ignore acceleration, for
 # Off the straight path: recover / recover_wait (taking OFFBOARD back after a link loss),
 # interrupted_wait (someone else flies; we wait for the landing). Final phases:
 FINAL_PHASES = ("done", "aborted", "interrupted", "failed")
+# uav.survey_mode = "mission": connect -> upload (the plan as a PX4 mission) -> arming -> survey
+# (PX4 flies it in AUTO.MISSION; MISSION_ITEM_REACHED moves us along) -> landing (its NAV_LAND).
+_MISSION_PHASES = ("connect", "upload", "arming", "survey")
 _ATT_MATCH_S = 0.05  # an attitude farther than this in time from a position is not paired with it
 
 
@@ -120,11 +133,21 @@ class UavLink:
     config: app.config.Config (uses `config.mavlink` and `config.uav` for the tolerance).
     """
 
-    def __init__(self, config, transport_end: Endpoint, *, on_event: Callable[[dict], None] | None = None):
+    def __init__(self, config, transport_end: Endpoint, *, on_event: Callable[[dict], None] | None = None,
+                 host_clock: Callable[[float], float] | None = None):
         self.cfg = config.mavlink
         self.survey_params = config.uav
         self.end = transport_end
         self.end.set_source(self.cfg.system_id, self.cfg.component_id)
+        key = signing_key(self.cfg.signing_key, self.cfg.signing_key_file)
+        if key is not None:
+            self.end.enable_signing(key)
+        if hasattr(self.end, "bind_when"):  # UDP: the peer is the first vehicle that answers
+            self.end.bind_when(self._is_our_vehicle)
+        self.trust = Plausibility(self.cfg)
+        # TIMESYNC on the camera host's clock (ours unless given): maps frame stamps to vehicle time
+        self.timesync = TimeSync(host_clock or (lambda t: t), lambda tc1, ts1: self.end.mav.timesync_send(tc1, ts1))
+        self.rx_errors = 0  # messages whose handler raised (logged with the traceback)
         self.lock = threading.RLock()
         self.telemetry = Telemetry()
         self.pose_buffer = PoseBuffer(max_age_s=600.0)
@@ -145,7 +168,8 @@ class UavLink:
     def from_config(cls, config, **kw) -> "UavLink":
         """A link on `config.mavlink.connection` (PX4 SITL: udpin:127.0.0.1:14540)."""
         end = mavlink_endpoint(config.mavlink.connection, source_system=config.mavlink.system_id,
-                               source_component=config.mavlink.component_id, baud=config.mavlink.baud)
+                               source_component=config.mavlink.component_id, baud=config.mavlink.baud,
+                               peer=config.mavlink.peer)
         return cls(config, end, **kw)
 
     # --- public API ----------------------------------------------------------------------
@@ -166,6 +190,8 @@ class UavLink:
     def pause(self) -> None:
         """Hold position (the setpoint stream keeps going); `resume()` carries on."""
         with self.lock:
+            if self._mission_mode:
+                raise RuntimeError("pause is for offboard surveys: PX4 flies this one as a mission")
             if self.phase in ("takeoff", "survey") and not self.paused:
                 self.paused = True
                 self._hold_at = self._pos().copy()
@@ -183,6 +209,8 @@ class UavLink:
         the air (OFFBOARD again), or take off again where it landed. RuntimeError when no survey is
         interrupted or the battery is low (the interruption that a new flight must not undo)."""
         with self.lock:
+            if self._mission_mode:
+                raise RuntimeError("continue is for offboard surveys: start the mission again")
             if self.phase not in ("interrupted_wait", "interrupted"):
                 raise RuntimeError(f"no interrupted survey to continue (phase {self.phase})")
             tel = self.telemetry
@@ -245,8 +273,14 @@ class UavLink:
             dt = max(0.0, now_s - self.now_s) if self.now_s else 0.0
             self.now_s = now_s
             for msg in self.end.poll(now_s):
-                self._handle(msg)
+                try:
+                    self._handle(msg)
+                except Exception:  # noqa: BLE001 - one datagram must never stop the link
+                    self.rx_errors += 1
+                    log.exception("uav_link: %s not handled", msg.get_type())
             self._check_link()
+            if self.telemetry.link_up:
+                self.timesync.tick(now_s)
             if now_s >= self._next_hb:
                 self._next_hb = now_s + 1.0 / self.cfg.gcs_heartbeat_hz
                 self.end.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE)
@@ -260,17 +294,55 @@ class UavLink:
     def close(self) -> None:
         self.end.close()
 
+    def rx_stats(self) -> dict[str, int]:
+        """Refused packets by reason: the transport's (bad_signature, unsigned, bad_data,
+        stray_datagrams), then ours (wrong_system, unexpected_ack, and the plausibility checks:
+        not_finite, out_of_limits, time_not_monotone, time_jump, position_jump), handler errors
+        and time-base changes accepted (reanchored)."""
+        with self.lock:
+            return {**self.end.rx_stats(), **self.trust.rejected, "rx_errors": self.rx_errors,
+                    "reanchored": self.trust.reanchored}
+
     # --- telemetry ----------------------------------------------------------------------
 
+    def _is_our_vehicle(self, msg) -> bool:
+        return (msg.get_type() == "HEARTBEAT" and msg.get_srcSystem() == self.cfg.target_system
+                and msg.get_srcComponent() == self.cfg.target_component and msg.type != mav.MAV_TYPE_GCS)
+
+    def _plausible(self, msg, kind: str) -> bool:
+        """The gate in front of every state change (app/mavlink/trust.py)."""
+        tr = self.trust
+        if kind == "HEARTBEAT":
+            return (msg.get_srcComponent() == self.cfg.target_component and msg.type != mav.MAV_TYPE_GCS) \
+                or tr.reject("wrong_system")
+        if kind == "ATTITUDE":
+            return tr.attitude(msg.time_boot_ms / 1000.0, (msg.roll, msg.pitch, msg.yaw, msg.rollspeed,
+                                                          msg.pitchspeed, msg.yawspeed), self.now_s)
+        if kind == "EXTENDED_SYS_STATE":
+            return tr.landed_state(msg.landed_state)
+        if kind in ("BATTERY_STATUS", "SYS_STATUS"):
+            return tr.percent(msg.battery_remaining)
+        if kind == "COMMAND_ACK":
+            c = self._cmd
+            mine = getattr(msg, "target_system", 0) in (0, self.cfg.system_id) and \
+                getattr(msg, "target_component", 0) in (0, self.cfg.component_id)
+            return (mine and c is not None and msg.command == c.command and c.sent_at is not None) \
+                or tr.reject("unexpected_ack")
+        return True
+
     def _handle(self, msg) -> None:
-        if msg.get_srcSystem() != self.cfg.target_system:
-            return
         tel = self.telemetry
         kind = msg.get_type()
+        if msg.get_srcSystem() != self.cfg.target_system:
+            self.trust.reject("wrong_system")
+            return
+        if kind == "LOCAL_POSITION_NED":
+            self._on_position(msg)
+            return
+        if not self._plausible(msg, kind):
+            return
         tel.last_heard_s = self.now_s
         if kind == "HEARTBEAT":
-            if msg.get_srcComponent() != self.cfg.target_component:
-                return
             self._last_hb_rx = self.now_s
             if not tel.connected:
                 tel.connected = True
@@ -278,11 +350,6 @@ class UavLink:
             tel.mode = px4_mode_name(msg.custom_mode)
             tel.armed = bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
             tel.system_status = int(msg.system_status)
-        elif kind == "LOCAL_POSITION_NED":
-            tel.position_enu = ned_to_enu([msg.x, msg.y, msg.z])
-            tel.velocity_enu = ned_to_enu([msg.vx, msg.vy, msg.vz])
-            self._pos_q.append((msg.time_boot_ms / 1000.0, tel.position_enu))
-            self._pair_poses()
         elif kind == "ATTITUDE":
             R = attitude_ned_to_enu(msg.roll, msg.pitch, msg.yaw)
             tel.yaw_rad = float(math.atan2(R[1, 0], R[0, 0]))
@@ -303,6 +370,35 @@ class UavLink:
             self._event("statustext", severity=int(msg.severity), text=tel.statustext)
         elif kind == "COMMAND_ACK":
             self._on_ack(msg)
+        elif kind == "TIMESYNC":
+            if msg.tc1 == 0:  # the vehicle syncing with us: our clock in tc1, its ts1 back
+                self.end.mav.timesync_send(int(round(self.timesync.host_clock(self.now_s) * 1e9)), msg.ts1)
+            elif not self.timesync.answer(msg.tc1, msg.ts1, self.now_s):
+                self.trust.reject("unexpected_timesync")
+        elif kind == "GPS_GLOBAL_ORIGIN":
+            self._origin = origin_from(msg) or self._origin
+        elif kind == "MISSION_ITEM_REACHED":
+            self._on_item_reached(int(msg.seq))
+        elif self._upload is not None:
+            self._upload.handle(msg, self.now_s)
+
+    def _on_position(self, msg) -> None:
+        t = msg.time_boot_ms / 1000.0
+        with np.errstate(invalid="ignore"):  # inf/NaN from a bad packet: the trust check refuses it
+            p, v = ned_to_enu([msg.x, msg.y, msg.z]), ned_to_enu([msg.vx, msg.vy, msg.vz])
+        verdict = self.trust.pose(t, p, v, self.now_s)
+        if verdict is None:
+            return
+        if verdict == "rebased":  # the vehicle rebooted (or its clock runs apart from ours)
+            self._event("vehicle_time_rebased", time_boot_s=t)
+            self.pose_buffer = PoseBuffer(max_age_s=self.pose_buffer.max_age_s)
+            self._pos_q.clear()
+            self._att_q.clear()
+        tel = self.telemetry
+        tel.last_heard_s = self.now_s
+        tel.position_enu, tel.velocity_enu = p, v
+        self._pos_q.append((t, p))
+        self._pair_poses()
 
     def _pair_poses(self) -> None:
         """Join LOCAL_POSITION_NED with the ATTITUDE nearest in time into poses for the buffer.
@@ -373,9 +469,7 @@ class UavLink:
         c.sent_at = self.now_s
 
     def _on_ack(self, msg) -> None:
-        c = self._cmd
-        if c is None or msg.command != c.command or c.sent_at is None:
-            return
+        c = self._cmd  # _plausible made sure it is the command in flight
         result = int(msg.result)
         if result == mav.MAV_RESULT_IN_PROGRESS:
             c.sent_at = self.now_s  # keep waiting
@@ -428,6 +522,10 @@ class UavLink:
         self._connect_started = 0.0
         self._cmd_queue = []
         self._cmd = None
+        self._mission_mode = self.survey_params.survey_mode == "mission"
+        self._origin = None  # the vehicle's EKF origin (GPS_GLOBAL_ORIGIN), for mission items
+        self._upload: MissionUpload | None = None
+        self._wp_seq: list[int] = []  # mission seq of each plan waypoint
 
     def _event(self, kind: str, **data) -> None:
         ev = {"t": self.now_s, "type": kind, **data}
@@ -486,6 +584,9 @@ class UavLink:
         tel = self.telemetry
         ph = self.phase
         if ph in ("idle",) + FINAL_PHASES:
+            return
+        if self._mission_mode and ph in _MISSION_PHASES:
+            self._tick_mission()
             return
         if ph == "connect":
             if tel.connected and tel.link_up and np.all(np.isfinite(self._pos())):
@@ -553,6 +654,72 @@ class UavLink:
         if ph == "survey":
             self._fly_leg(dt)
 
+    # --- survey as a PX4 mission (uav.survey_mode = "mission") ------------------------------
+
+    def _tick_mission(self) -> None:
+        tel, ph = self.telemetry, self.phase
+        if ph == "connect":
+            if tel.connected and tel.link_up and np.all(np.isfinite(self._pos())):
+                self._command("origin", mav.MAV_CMD_REQUEST_MESSAGE, (mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, 0, 0, 0,
+                                                                     0, 0, 0), lambda: None)
+                self._set_phase("upload")
+            elif self.now_s - self._connect_started > self.cfg.connect_timeout_s:
+                self._fail("no heartbeat and position from the vehicle")
+            return
+        if ph == "upload":
+            if self._upload is None and self._origin is not None:
+                items, self._wp_seq = survey_items(self.plan, self._origin, home_z_m=float(self._pos()[2]),
+                                                   tolerance_m=self.survey_params.waypoint_tolerance_m)
+                self._upload = MissionUpload(self.end, items, self.cfg.target_system, self.cfg.target_component,
+                                             timeout_s=self.cfg.command_timeout_s, retries=self.cfg.command_retries)
+            if self._upload is None:
+                if self._cmd is None and not self._cmd_queue:
+                    self._fail("the vehicle sent no GPS_GLOBAL_ORIGIN")
+                return
+            self._upload.tick(self.now_s)
+            if self._upload.result == "ACCEPTED":
+                self._event("mission_uploaded", items=len(self._upload.items))
+                self._set_phase("arming")
+                self._command("arm", mav.MAV_CMD_COMPONENT_ARM_DISARM, (1, 0, 0, 0, 0, 0, 0), lambda: self._command(
+                    "mission", mav.MAV_CMD_MISSION_START, (0, 0, 0, 0, 0, 0, 0), self._after_mission_start))
+            elif self._upload.result is not None:
+                self._fail(f"mission upload: {self._upload.result}")
+            return
+        if ph == "survey" and tel.link_up:
+            if tel.mode == "AUTO.MISSION":
+                self._offboard_seen = True  # here: the vehicle is flying our mission
+            elif self._offboard_seen:
+                reason = ("battery" if tel.battery_charge_state >= mav.MAV_BATTERY_CHARGE_STATE_LOW
+                          else "mode changed by someone else")
+                self._event("survey_interrupted", mode=tel.mode, reason=reason, lane=self.lane, waypoint=self.wp,
+                            text=tel.statustext)
+                self._set_phase("interrupted_wait")
+
+    def _after_mission_start(self) -> None:
+        self._offboard_seen = False
+        self._set_phase("survey")
+
+    def _on_item_reached(self, seq: int) -> None:
+        """MISSION_ITEM_REACHED: PX4 reached an item of our mission. A waypoint counts only where the
+        estimate says it is (its acceptance radius is our tolerance), as in offboard."""
+        if not (self._mission_mode and self.phase == "survey"):
+            return
+        if seq == 0 and not self._on_path:
+            self._event("takeoff_complete", height_m=float(self._pos()[2]))
+            self._on_path = True
+            self._start_leg()
+            return
+        plan = self.plan
+        if self.wp >= len(plan.waypoints) or seq != self._wp_seq[self.wp]:
+            return
+        if np.linalg.norm(self._pos() - plan.waypoints[self.wp]) > 2 * self.survey_params.waypoint_tolerance_m:
+            self.trust.reject("out_of_limits")
+            return
+        self._mark_reached()
+        self._start_leg()
+        if self.wp >= len(plan.waypoints):
+            self._set_phase("landing")  # the mission's NAV_LAND item lands the vehicle
+
     def _after_offboard(self) -> None:
         self._set_phase("arming")
         self._command("arm", mav.MAV_CMD_COMPONENT_ARM_DISARM, (1, 0, 0, 0, 0, 0, 0), self._after_arm)
@@ -608,11 +775,7 @@ class UavLink:
             return
         pos = self._pos()
         if np.linalg.norm(pos - target) < self.survey_params.waypoint_tolerance_m:
-            self._event("waypoint_reached", waypoint=self.wp, lane=int(plan.lane[self.wp]))
-            if self.wp + 1 < len(plan.waypoints) and plan.lane[self.wp + 1] != plan.lane[self.wp] \
-                    and plan.lane[self.wp] >= 0:
-                self._event("lane_complete", lane=int(plan.lane[self.wp]))
-            self.wp += 1
+            self._mark_reached()
             if self.wp >= len(plan.waypoints):
                 self._sp, self._sp_vel = target.copy(), np.zeros(3)
                 self._begin_landing()
@@ -627,6 +790,15 @@ class UavLink:
         self._carrot = min(L, self._carrot + speed * dt, self._leg_progress() + self.cfg.setpoint_lead_m)
         self._sp = self._leg_start + u * self._carrot
         self._sp_vel = u * speed if self._carrot < L else np.zeros(3)
+
+    def _mark_reached(self) -> None:
+        """The waypoint being flown to is reached: its events (and its lane's), then the next."""
+        plan = self.plan
+        self._event("waypoint_reached", waypoint=self.wp, lane=int(plan.lane[self.wp]))
+        if self.wp + 1 < len(plan.waypoints) and plan.lane[self.wp + 1] != plan.lane[self.wp] \
+                and plan.lane[self.wp] >= 0:
+            self._event("lane_complete", lane=int(plan.lane[self.wp]))
+        self.wp += 1
 
     def _send_setpoint(self) -> None:
         x, y, z = enu_to_ned(self._sp)
