@@ -23,6 +23,7 @@ from pipeline.survey import SurveyParams
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_CONFIG = ROOT / "config.toml"
+MASK = "***"  # a secret as responses and reports show it
 
 
 @dataclass(frozen=True)
@@ -31,6 +32,10 @@ class ServerConfig:
     port: int = param(8000, lo=1, hi=65535, doc="operator page and REST API")
     viser_port: int = param(8080, lo=1, hi=65535, doc="viser 3D view")
     token: str = param("", doc="bearer token for mutating routes off loopback (or UAVEXP_TOKEN)")
+    allowed_origins: str = param("", doc="comma-separated browser origins allowed besides the console's own "
+                                         "(e.g. https://ops.example.org)")
+    allowed_hosts: str = param("", doc="comma-separated host names accepted in the Host header besides IP "
+                                       "addresses and localhost (DNS rebinding guard)")
 
 
 @dataclass(frozen=True)
@@ -225,6 +230,9 @@ class SimConfig:
     ugv_max_w_rad_s: float = param(2.84, unit="rad/s", lo=0.1, hi=10.0, doc="top turn rate")
     ugv_accel_mps2: float = param(1.0, unit="m/s^2", lo=0.05, hi=10.0, doc="linear acceleration limit")
     ugv_ang_accel_rad_s2: float = param(4.0, unit="rad/s^2", lo=0.1, hi=50.0, doc="angular acceleration limit")
+    ugv_brake_mps2: float = param(3.0, unit="m/s^2", lo=0.05, hi=20.0,
+                                  doc="deceleration on a stop (abort, emergency stop): 0.22 m/s to rest in 8 mm")
+    ugv_brake_rad_s2: float = param(12.0, unit="rad/s^2", lo=0.1, hi=100.0, doc="angular deceleration on a stop")
 
 
 SECTIONS: dict[str, type] = {
@@ -273,6 +281,13 @@ class Config:
 
     def as_dict(self) -> dict[str, dict[str, Any]]:
         return {name: dataclasses.asdict(getattr(self, name)) for name in SECTIONS}
+
+    def shown(self) -> dict[str, dict[str, Any]]:
+        """as_dict with the secrets masked: what any response, report or log may hold."""
+        values = self.as_dict()
+        if values["server"]["token"]:
+            values["server"]["token"] = MASK
+        return values
 
 
 def parse_override(text: str) -> tuple[str, str, Any]:

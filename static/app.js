@@ -31,6 +31,11 @@ function describeError(status, data) {
   return `${status}: ${typeof d === "string" ? d : JSON.stringify(d)}`;
 }
 
+// What cannot be undone asks first (as QGroundControl does); a stop never waits for a dialog.
+function confirmed(question) {
+  return window.confirm(question);
+}
+
 function say(text, isError = false) {
   const m = $("#message");
   m.textContent = text;
@@ -68,6 +73,9 @@ function renderStatus(s) {
   link.textContent = u.link_up ? "up" : "down";
   link.className = `dot ${u.link_up ? "up" : "down"}`;
   $("#sim-time").textContent = `${fmt(s.sim_time_s, 1)} s`;
+  const achieved = s.achieved_speed, slow = RUNNING.has(s.phase) && achieved > 0 && achieved < 0.8 * s.speed;
+  $("#speed-achieved").textContent = `${fmt(s.speed, 0)}x` + (RUNNING.has(s.phase) ? ` (achieved ${fmt(achieved, 1)}x)` : "");
+  $("#speed-achieved").className = slow ? "warn" : "";
   $("#obstacle-count").textContent = s.obstacle_count ?? "—";
   $("#last-error").textContent = s.last_error || "";
   const p = Math.max(0, Math.min(1, s.progress || 0));
@@ -79,6 +87,9 @@ function renderStatus(s) {
   $("#btn-resume").hidden = !(s.uav && s.uav.survey_interrupted);  // only when PX4 or a pilot took over
   $("#btn-explore").disabled = phase !== "map_initialised";
   $("#btn-abort").disabled = !running;
+  $("#btn-estop").hidden = !!s.estop;
+  $("#btn-release").hidden = !s.estop;
+  document.body.classList.toggle("estopped", !!s.estop);
   $("#scenario").disabled = running;
   document.querySelectorAll("#speed button").forEach((b) => b.classList.toggle("active", Number(b.dataset.speed) === Number(s.speed)));
   if (phase !== state.phase) {
@@ -277,15 +288,28 @@ async function init() {
   $("#token").addEventListener("change", (e) => { state.token = e.target.value; localStorage.setItem("uavexp-token", state.token); });
   const sel = $("#scenario");
   sel.addEventListener("change", async () => {
-    const r = await act("POST", "/api/scenario", { name: sel.value });
+    const r = confirmed(`Load scenario ${sel.value}? This mission ends; its report and recording stay downloadable under "previous mission".`)
+      ? await act("POST", "/api/scenario", { name: sel.value }) : null;
     if (!r) sel.value = (await api("GET", "/api/scenarios")).current;
     loadParams();
   });
-  $("#btn-survey").addEventListener("click", () => act("POST", "/api/survey"));
-  $("#btn-resume").addEventListener("click", () => act("POST", "/api/survey/resume"));
-  $("#btn-explore").addEventListener("click", () => act("POST", "/api/explore"));
-  $("#btn-abort").addEventListener("click", () => act("POST", "/api/abort"));
-  $("#btn-reset").addEventListener("click", () => act("POST", "/api/reset"));
+  $("#btn-survey").addEventListener("click", () => {
+    if (confirmed("Launch the survey flight? The UAV arms and takes off.")) act("POST", "/api/survey", {});
+  });
+  $("#btn-resume").addEventListener("click", () => {
+    if (confirmed("Resume the survey? The UAV flies on from where it stopped.")) act("POST", "/api/survey/resume", {});
+  });
+  $("#btn-explore").addEventListener("click", () => {
+    if (confirmed("Start the exploration? Every UGV starts driving.")) act("POST", "/api/explore", {});
+  });
+  $("#btn-abort").addEventListener("click", () => act("POST", "/api/abort", {}));
+  $("#btn-estop").addEventListener("click", () => act("POST", "/api/estop", {}));
+  $("#btn-release").addEventListener("click", () => {
+    if (confirmed("Release the emergency stop? The vehicles stay at rest until you start anew.")) act("POST", "/api/estop/release", {});
+  });
+  $("#btn-reset").addEventListener("click", () => {
+    if (confirmed("Reset? The mission ends and a new one starts; its report and recording stay downloadable under \"previous mission\".")) act("POST", "/api/reset", {});
+  });
   document.querySelectorAll("#speed button").forEach((b) =>
     b.addEventListener("click", () => act("PUT", "/api/speed", { speed: Number(b.dataset.speed) }, `speed ${b.textContent}`)));
   $("#params-form").addEventListener("submit", submitParams);

@@ -89,6 +89,8 @@ def test_operator_page_flies_the_survey_and_builds_the_map(tmp_path):
             page = browser.new_page(viewport={"width": 1600, "height": 950})
             errors = []
             page.on("pageerror", lambda exc: errors.append(str(exc)))
+            dialogs = []
+            page.on("dialog", lambda d: (dialogs.append(d.message), d.accept()))  # the operator confirms
             page.goto(c.url + "/")
             page.wait_for_selector("body[data-ready]", timeout=30_000)
             sync_api.expect(page.locator("#phase")).to_have_text("idle", timeout=15_000)

@@ -30,7 +30,7 @@ def console():
 @pytest.fixture()
 def idle(console):
     """The console with a fresh, idle mission."""
-    r = console.http.post("/api/reset")
+    r = console.http.post("/api/reset", json={})
     assert r.status_code == 200, r.text
     wait_for(lambda: console.status()["phase"] == "idle", timeout_s=30, what="an idle mission")
     return console
@@ -134,19 +134,19 @@ def test_speed_is_checked(idle):
 
 def test_conflicting_launches_are_409_and_abort_reset_recover(idle):
     http = idle.http
-    assert http.post("/api/explore").status_code == 409  # no map yet
-    resume = http.post("/api/survey/resume")  # nothing interrupted
+    assert http.post("/api/explore", json={}).status_code == 409  # no map yet
+    resume = http.post("/api/survey/resume", json={})  # nothing interrupted
     assert resume.status_code == 409 and "no interrupted survey" in resume.json()["detail"]
     assert idle.status()["uav"]["survey_interrupted"] is False
     assert http.get("/api/map.pgm").status_code == 404
     assert http.get("/api/map.yaml").status_code == 404
-    r = http.post("/api/survey")
+    r = http.post("/api/survey", json={})
     assert r.status_code == 200, r.text
-    assert http.post("/api/survey").status_code == 409
+    assert http.post("/api/survey", json={}).status_code == 409
     conflict = http.post("/api/scenario", json={"name": "full_three_ugvs_trapped"})
     assert conflict.status_code == 409 and "abort" in conflict.json()["detail"]
     assert http.get("/api/scenarios").json()["current"] == "full_two_ugvs"
-    assert http.post("/api/abort").status_code == 200
+    assert http.post("/api/abort", json={}).status_code == 200
     wait_for(lambda: idle.status()["phase"] in ("aborted", "failed"), timeout_s=30, what="the abort")
     events = http.get("/api/events").json()
     assert events and [e["seq"] for e in events] == sorted(e["seq"] for e in events)
@@ -157,13 +157,13 @@ def test_conflicting_launches_are_409_and_abort_reset_recover(idle):
     report = http.get("/api/report").json()  # partial: the survey never finished
     assert {"scenario", "seed", "config", "localization", "obstacles", "exploration", "timing", "success"} <= set(report)
     assert report["scenario"] == "full_two_ugvs" and report["success"]["all"] is False
-    assert http.post("/api/reset").status_code == 200
+    assert http.post("/api/reset", json={}).status_code == 200
     assert idle.status()["phase"] == "idle"
 
 
 def test_a_failure_mid_survey_fails_the_mission_visibly_and_the_console_stays_usable(idle):
     http = idle.http
-    assert http.post("/api/survey").status_code == 200
+    assert http.post("/api/survey", json={}).status_code == 200
     wait_for(lambda: (idle.status()["uav"]["altitude_m"] or 0.0) > 1.0, timeout_s=120, what="the UAV at survey height")
     mission = idle.console.mission
 
@@ -183,13 +183,13 @@ def test_a_failure_mid_survey_fails_the_mission_visibly_and_the_console_stays_us
              timeout_s=60, what="the UAV to land")
     report = http.get("/api/report")
     assert report.status_code == 200 and report.json()["phase"] == "failed"
-    assert http.post("/api/survey/resume").status_code == 409  # a crashed mission is not flown on
-    assert http.post("/api/reset").status_code == 200
+    assert http.post("/api/survey/resume", json={}).status_code == 409  # a crashed mission is not flown on
+    assert http.post("/api/reset", json={}).status_code == 200
     wait_for(lambda: idle.status()["phase"] == "idle" and not idle.status()["last_error"], timeout_s=30,
              what="a fresh mission")
-    assert idle.console.mission is not mission and http.post("/api/survey").status_code == 200
+    assert idle.console.mission is not mission and http.post("/api/survey", json={}).status_code == 200
     wait_for(lambda: idle.status()["progress"] > 0.0, timeout_s=120, what="the new survey to fly")
-    assert http.post("/api/abort").status_code == 200
+    assert http.post("/api/abort", json={}).status_code == 200
 
 
 def _check_partial_exports(console, tmp_path) -> None:
@@ -229,7 +229,7 @@ def test_twenty_websocket_clients_and_status_latency_during_a_survey(idle, tmp_p
         t.start()
     try:
         wait_for(lambda: all(box for box in inboxes), timeout_s=30, what="20 WebSocket hellos")
-        assert idle.http.post("/api/survey").status_code == 200
+        assert idle.http.post("/api/survey", json={}).status_code == 200
         wait_for(lambda: (s := idle.status())["phase"] == "survey" and s["uav"]["armed"], timeout_s=60,
                  what="the UAV to arm for the survey")
         # the segmentation threshold changes live, for the next frames of this flight
@@ -249,7 +249,7 @@ def test_twenty_websocket_clients_and_status_latency_during_a_survey(idle, tmp_p
               f"p99 {1000 * p99:.1f} ms over {len(latencies)} requests")
         n_updates = [sum(m["type"] == "update" for m in box) for box in inboxes]
     finally:
-        idle.http.post("/api/abort")
+        idle.http.post("/api/abort", json={})
         idle.http.patch("/api/params", json={"obstacles": {"plane_threshold_m": 0.02}})
         stop.set()
         for t in threads:
@@ -274,8 +274,8 @@ def test_token_required_off_loopback(monkeypatch):
     with _auth_server(token="s3cret-token") as c:
         assert c.http.get("/api/health").json()["auth_required"] is True
         assert c.http.get("/api/status").status_code == 200  # reading stays open
-        for method, path, body in (("post", "/api/survey", None), ("post", "/api/abort", None),
-                                   ("post", "/api/reset", None), ("post", "/api/explore", None),
+        for method, path, body in (("post", "/api/survey", {}), ("post", "/api/abort", {}),
+                                   ("post", "/api/reset", {}), ("post", "/api/explore", {}),
                                    ("post", "/api/scenario", {"name": "full_two_ugvs"}),
                                    ("put", "/api/speed", {"speed": 5}),
                                    ("patch", "/api/params", {"obstacles": {"plane_threshold_m": 0.01}})):
@@ -296,7 +296,7 @@ def test_token_from_environment_and_none_configured(monkeypatch):
     monkeypatch.delenv("UAVEXP_TOKEN")
     with _auth_server() as c:  # off loopback with no token at all: nothing may change it
         assert c.http.put("/api/speed", json={"speed": 5}, headers={"Authorization": "Bearer anything"}).status_code == 401
-        assert c.http.post("/api/abort").status_code == 401
+        assert c.http.post("/api/abort", json={}).status_code == 401
 
 
 @pytest.mark.slow
@@ -324,12 +324,12 @@ def _fuzz(schemathesis, console: ConsoleServer) -> None:
             calls.append(case.path)
             case.call_and_validate(base_url=console.url, checks=[not_a_server_error, response_schema_conformance])
             if console.status()["phase"] in RUNNING:  # a generated launch must not leave a flight running
-                console.http.post("/api/abort")
+                console.http.post("/api/abort", json={})
 
         try:
             run()
         except (Exception, BaseExceptionGroup) as exc:  # schemathesis reports as an exception group
             failures.append(f"{operation.label}: {exc!r}")
-    console.http.post("/api/abort")
+    console.http.post("/api/abort", json={})
     assert operations >= 15 and len(calls) > 5 * operations
     assert not failures, "\n\n".join(failures[:5])

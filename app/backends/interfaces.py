@@ -192,7 +192,9 @@ class Ugv(ABC):
         """Forward speed [m/s] and turn rate [rad/s] (geometry_msgs/Twist on cmd_vel)."""
 
     def stop(self) -> None:
-        """Zero velocity now."""
+        """Stop now: zero velocity at once and any goal the robot drives to on its own (a nav2
+        action) cancelled; it stays at rest until the next motion command. Safe to repeat every
+        tick (the emergency stop holds this way)."""
         self.cmd_vel(0.0, 0.0)
 
 

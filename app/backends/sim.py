@@ -121,6 +121,9 @@ class SimUgv(Ugv):
     def cmd_vel(self, v: float, w: float) -> None:
         self._backend.sim.cmd_vel(self.name, v, w)
 
+    def stop(self) -> None:
+        self._backend.sim.stop_ugv(self.name)
+
 
 class SimBackend(Backend):
     """The simulated world of one scenario on one clock."""

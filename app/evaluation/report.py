@@ -77,7 +77,7 @@ class Evaluator:
         }
         success["all"] = all(success.values())
         return {"scenario": mission.site.name, "seed": mission.seed, "phase": mission.phase,
-                "config": mission.config.as_dict(), "localization": loc, "obstacles": obs,
+                "config": mission.config.shown(), "localization": loc, "obstacles": obs,
                 "exploration": expl, "timing": mission.timing(), "survey": mission.survey_summary(),
                 "success": success, "ground_truth": known,
                 "events": [e.as_dict() for e in mission.events() if e.level != "info"]}

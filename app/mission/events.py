@@ -56,6 +56,7 @@ class MissionStatus:
     last_error: str
     scenario: str  # the site's name
     lost_ugvs: tuple[str, ...] = field(default=())  # robots out of service (stopped, no longer commanded)
+    estop: bool = False  # the emergency stop is engaged (every vehicle held at rest)
 
     def as_dict(self) -> dict:
         return asdict(self)

@@ -202,12 +202,17 @@ class Fleet:
         a.cmd = (float(v), float(w))
         self.ugvs[a.name].cmd_vel(v, w)
 
+    def _stop(self, a: Agent) -> None:
+        """Goal cancelled, robot braked to rest (Ugv.stop), not a mere zero in the velocity stream."""
+        a.clear_goal()
+        a.cmd = (0.0, 0.0)
+        self.ugvs[a.name].stop()
+
     def halt(self) -> None:
-        """Stop every robot and end the exploration (abort, time-out)."""
+        """Stop every robot and end the exploration (abort, time-out, failure)."""
         self.done = True
         for a in self.agents.values():
-            a.clear_goal()
-            self._cmd(a, 0.0, 0.0)
+            self._stop(a)
 
     # --- the executive ------------------------------------------------------------------------
 
@@ -284,14 +289,13 @@ class Fleet:
 
     def _retire(self, a: Agent, why: str) -> None:
         a.active = False
-        a.clear_goal()
-        self._cmd(a, 0.0, 0.0)
+        self._stop(a)
         self.events.append(("warning", f"{a.name}: out of the exploration: {why}"))
 
     def _finish(self, t: float, why: str) -> None:
         self.done = True
         for a in self.agents.values():
-            self._cmd(a, 0.0, 0.0)
+            self._stop(a)
         self.events.append(("info", f"exploration done: {why} at t={t:.1f} s"))
 
     def _cost_to_go(self, a: Agent, t: float):

@@ -68,6 +68,7 @@ class Mission:
         self.phase = "idle"
         self.last_error = ""
         self.crashed = False  # a step raised: only the world and the link move on (see crash)
+        self.estopped = False  # the emergency stop is engaged: every UGV is stopped on every step
         self._events: list[MissionEvent] = []
         self.frames_placed_onboard = 0  # frames captured during a link loss (see _poses_for)
         self.frames_unplaced = 0
@@ -92,6 +93,8 @@ class Mission:
     def step(self) -> None:
         """Let the backend move on by one tick, then handle what arrived."""
         with self._lock:
+            if self.estopped:  # held on every tick, whatever else commands the robots
+                self._stop_ugvs()
             self.backend.step()
             now = self.t
             self.link.update(now)
@@ -124,15 +127,23 @@ class Mission:
             self._error(message)
 
     def _stop_vehicles(self) -> None:
+        """Every UGV braked with its goal cancelled (the fleet's and the backend's own stop, each
+        robot on its own so that one failure leaves none moving), and the UAV landed."""
+        if self.fleet is not None:
+            try:
+                self.fleet.halt()
+            except Exception:
+                log.exception("halting the fleet failed")
+        self._stop_ugvs()
+        if not self.link.done:
+            self.link.abort()
+
+    def _stop_ugvs(self) -> None:
         for ugv in self.backend.ugvs.values():
             try:
                 ugv.stop()
             except Exception:  # one robot's failure must not keep the others moving
                 log.exception("stopping %s failed", ugv.name)
-        if self.fleet is not None:
-            self.fleet.halt()
-        if not self.link.done:
-            self.link.abort()
 
     def _timed(self, kind: str, fn, frame, now: float) -> None:
         if not self._high_enough():
@@ -203,8 +214,14 @@ class Mission:
 
     # --- commands -----------------------------------------------------------------------------
 
+    def check_released(self, what: str) -> None:
+        """MissionConflict while the emergency stop is engaged (`what` is the refused action)."""
+        if self.estopped:
+            raise MissionConflict(f"cannot {what}: the emergency stop is engaged (release it first)")
+
     def launch_survey(self) -> None:
         with self._lock:
+            self.check_released("launch a survey")
             if self.phase not in ("idle",):
                 raise MissionConflict(f"cannot launch a survey in phase {self.phase!r}")
             cam = self.config.camera
@@ -221,6 +238,7 @@ class Mission:
         """Fly an interrupted survey on (PX4 returned the UAV, or a pilot took it): its readings and
         obstacle map are kept. MissionConflict when there is nothing to resume or it may not fly."""
         with self._lock:
+            self.check_released("resume the survey")
             interrupted = self.link.phase in ("interrupted_wait", "interrupted")
             if not interrupted or self.phase not in ("survey", "failed") or self.crashed:
                 raise MissionConflict(f"no interrupted survey to resume (mission {self.phase!r}, "
@@ -266,6 +284,7 @@ class Mission:
 
     def start_exploration(self) -> None:
         with self._lock:
+            self.check_released("start the exploration")
             if self.phase != "map_initialised":
                 raise MissionConflict(f"exploration needs an initialised map (phase is {self.phase!r})")
             estimates = {self._ids[m]: e.T_map_base for m, e in self.localizer.results().items()}
@@ -303,6 +322,27 @@ class Mission:
             self.backend.cameras.stop()
             self.phase = "aborted"
             self._event("warning", "mission", "aborted by the operator")
+
+    def emergency_stop(self) -> None:
+        """Stop everything now and hold it: every UGV braked and its goal cancelled, the UAV
+        landed, a running mission aborted; from then on every step stops every UGV again, and
+        no command moves anything until `release_stop`."""
+        with self._lock:
+            first = not self.estopped
+            self.estopped = True
+            self._stop_vehicles()
+            self.backend.cameras.stop()
+            if self.phase in ("survey", "map_initialised", "exploration"):
+                self.phase = "aborted"
+            if first:
+                self._event("error", "mission", "EMERGENCY STOP engaged: every vehicle stopped and held")
+
+    def release_stop(self) -> None:
+        """Release the emergency stop; the vehicles stay at rest until the operator starts anew."""
+        with self._lock:
+            if self.estopped:
+                self.estopped = False
+                self._event("warning", "mission", "emergency stop released: vehicles at rest; reset to start anew")
 
     def set_params(self, changes: dict[str, dict]) -> Config:
         """Change live parameters; all-or-nothing (ParamError names the first bad value)."""
@@ -371,7 +411,8 @@ class Mission:
                             self.link.phase in ("interrupted_wait", "interrupted"))
             lost = () if self.fleet is None else tuple(a.name for a in self.fleet.agents.values() if not a.active)
             return MissionStatus(self.phase, self.progress(), round(self.t, 3), uav, tuple(ugvs),
-                                 len(self.obstacles.clusters()), self.last_error, self.site.name, lost)
+                                 len(self.obstacles.clusters()), self.last_error, self.site.name, lost,
+                                 self.estopped)
 
     def progress(self) -> float:
         if self.phase == "survey":

@@ -33,6 +33,7 @@ class Session(Protocol):
 
     def close(self) -> None: ...
 MAX_BEHIND_S = 2.0  # a runner this far behind the requested speed lets the clock slip
+ACHIEVED_WINDOW_S = 2.0  # [s] of wall time the achieved speed is measured over
 
 
 def safe_step(mission: Mission) -> bool:
@@ -85,6 +86,7 @@ class MissionRunner:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.behind_s = 0.0  # how far the mission lags the requested speed
+        self.achieved_speed = 0.0  # simulated seconds per wall second over the last ACHIEVED_WINDOW_S
         self.halted = False  # the current mission could not be stepped any more
         # called in the stepping thread after every step, after the session's evaluator (the
         # console's recording: sampled on mission time, so a 20x mission is recorded as densely as a 1x one)
@@ -120,6 +122,8 @@ class MissionRunner:
     def load(self, name: str, *, seed: int | None = None) -> Mission:
         """A new session on another scenario or site (MissionConflict while a mission runs)."""
         with self._lock:
+            # a new mission would not hold the stop: it is released on the mission that engaged it
+            self.mission.check_released("load another scenario")
             if self.busy():
                 raise MissionConflict(f"a mission is running (phase {self.mission.phase!r}): abort it first")
             self._replace(self._opener(self.mission.config, name, seed=seed, adopt_site=True))
@@ -128,6 +132,7 @@ class MissionRunner:
     def reset(self) -> Mission:
         """A fresh mission on the same scenario, with the current parameters."""
         with self._lock:
+            self.mission.check_released("reset")
             m = self.mission
             if self.busy():
                 m.abort()
@@ -142,14 +147,20 @@ class MissionRunner:
         wall0 = time.perf_counter()
         session = self.session
         mission, sim0 = session.mission, session.mission.t
+        mark = (wall0, sim0)  # start of the achieved-speed window (wall [s], mission [s])
         while not self._stop.is_set():
             with self._lock:
                 if self.session is not session:  # replaced: restart the clock
                     session = self.session
                     mission, wall0, sim0 = session.mission, time.perf_counter(), session.mission.t
+                    mark = (wall0, sim0)
                 # outside a survey or exploration nothing needs more than real time
                 speed = self.speed if self.busy() else 1.0
                 halted = self.halted
+            now = time.perf_counter()
+            if now - mark[0] >= ACHIEVED_WINDOW_S:
+                self.achieved_speed = (mission.t - mark[1]) / (now - mark[0])
+                mark = (now, mission.t)
             if halted:
                 self._stop.wait(0.05)
                 continue

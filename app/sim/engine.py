@@ -142,6 +142,10 @@ class Simulation:
         """Command UGV `name` (see Ugv.cmd_vel)."""
         self.ugvs[name].cmd_vel(v, w)
 
+    def stop_ugv(self, name: str) -> None:
+        """Brake UGV `name` to rest (see SimUgv.stop)."""
+        self.ugvs[name].stop()
+
     def step(self, T_map_uav_true: np.ndarray, *, color: bool = True, depth: bool = True) -> StepOutput:
         """Advance one tick; the UAV is at `T_map_uav_true` (4x4, base_link in map) at its end.
 

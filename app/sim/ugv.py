@@ -62,6 +62,7 @@ class Ugv:
         self._pose = self.start  # ours: the World skips moves under 1e-6
         self.v = self.w = 0.0  # actual twist
         self._cmd = (0.0, 0.0)
+        self._braking = False  # stop(): decelerating at the brake limit until the next motion command
         self._odom = (0.0, 0.0, 0.0)  # (x, y, yaw) in odom
         self._odom_twist = (0.0, 0.0)
         # per-robot calibration errors, fixed for the run
@@ -86,6 +87,14 @@ class Ugv:
             raise ValueError(f"cmd_vel({v!r}, {w!r}): speeds must be finite numbers")
         self._cmd = (float(np.clip(v, -cfg.ugv_max_v_mps, cfg.ugv_max_v_mps)),
                      float(np.clip(w, -cfg.ugv_max_w_rad_s, cfg.ugv_max_w_rad_s)))
+        if self._cmd != (0.0, 0.0):
+            self._braking = False
+
+    def stop(self) -> None:
+        """Stop now: zero velocity at the brake limit (the motors hold, they do not coast at the
+        acceleration limit of a velocity ramp), until the next motion command."""
+        self._cmd = (0.0, 0.0)
+        self._braking = True
 
     def step(self, t_s: float, dt: float) -> list[ContactEvent]:
         """Advance by dt [s] ending at time t_s; returns the contact events of this step."""
@@ -94,8 +103,10 @@ class Ugv:
             self._odom_twist = (0.0, 0.0)
             return []
         cfg = self.config
-        self.v += float(np.clip(self._cmd[0] - self.v, -cfg.ugv_accel_mps2 * dt, cfg.ugv_accel_mps2 * dt))
-        self.w += float(np.clip(self._cmd[1] - self.w, -cfg.ugv_ang_accel_rad_s2 * dt, cfg.ugv_ang_accel_rad_s2 * dt))
+        a, alpha = (cfg.ugv_brake_mps2, cfg.ugv_brake_rad_s2) if self._braking else \
+            (cfg.ugv_accel_mps2, cfg.ugv_ang_accel_rad_s2)
+        self.v += float(np.clip(self._cmd[0] - self.v, -a * dt, a * dt))
+        self.w += float(np.clip(self._cmd[1] - self.w, -alpha * dt, alpha * dt))
         ds, dyaw = self.v * dt, self.w * dt
         if ds == 0.0 and dyaw == 0.0:
             self._odom_twist = (0.0, 0.0)

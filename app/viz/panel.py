@@ -9,6 +9,7 @@ Only this module and app/view.py touch viser.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import math
@@ -20,9 +21,11 @@ import cv2
 import numpy as np
 import viser
 import viser.uplot
+import websockets.asyncio.server
 
 from app.viz.scene import SceneView
 from app.web.console import Console
+from app.web.guard import OriginPolicy
 from pipeline.obstacles import ObstacleParams
 from pipeline.params import ParamError
 
@@ -85,6 +88,9 @@ class GuiPanel:
             self.resume = gui.add_button("Resume survey", color="green", icon=viser.Icon.PLAYER_PLAY, visible=False)
             self.explore = gui.add_button("Start exploration", color="blue", icon=viser.Icon.ROUTE)
             self.abort = gui.add_button("Abort", color="red", icon=viser.Icon.PLAYER_STOP)
+            self.estop = gui.add_button("EMERGENCY STOP", color="red", icon=viser.Icon.HAND_STOP)
+            self.release = gui.add_button("Release emergency stop", color="orange", icon=viser.Icon.LOCK_OPEN,
+                                          visible=False)
             self.reset = gui.add_button("Reset", icon=viser.Icon.REFRESH)
             self.speed = gui.add_button_group("Speed", tuple(SPEED_LABELS))
             self.message = gui.add_markdown("")
@@ -110,6 +116,8 @@ class GuiPanel:
         self.resume.on_click(lambda _: self._act(self.console.resume_survey, "survey resumed"))
         self.explore.on_click(lambda _: self._act(self.console.start_exploration, "exploration started"))
         self.abort.on_click(lambda _: self._act(self.console.abort, "abort requested"))
+        self.estop.on_click(lambda _: self._act(self.console.emergency_stop, "EMERGENCY STOP engaged"))
+        self.release.on_click(lambda _: self._act(self.console.release_stop, "emergency stop released"))
         self.reset.on_click(lambda _: self._act(self.console.reset, "new mission"))
         self.speed.on_click(lambda e: self._act(lambda: self.console.set_speed(SPEED_LABELS[e.target.value]),
                                                 f"speed {e.target.value}"))
@@ -199,6 +207,8 @@ class GuiPanel:
         self.resume.visible = bool(status.get("uav", {}).get("survey_interrupted"))  # PX4 or a pilot took over
         self.explore.disabled = phase != "map_initialised"
         self.abort.disabled = not running
+        held = bool(status.get("estop"))
+        self.estop.visible, self.release.visible = not held, held
         self.scenario.disabled = running
         self._sync_params()
         self._plot(status)
@@ -255,13 +265,46 @@ class GuiPanel:
         self._plot_cols = cols
 
 
+_HANDSHAKE_PATCH = threading.Lock()
+
+
+@contextlib.contextmanager
+def guarded_handshake(policy: OriginPolicy):
+    """Put the console's Host and Origin check in front of the viser server built inside this block.
+
+    viser (1.1) offers no hook on its WebSocket handshake: it builds its server with
+    `websockets.asyncio.server.serve` in ViserServer(), which returns once it listens. For that
+    call only, `serve` gets a `process_request` that answers 403 to a refused handshake (a page
+    of another origin driving the panel) before viser's own HTTP handler sees it.
+    """
+    original = websockets.asyncio.server.serve
+
+    def serve(handler, *args, process_request=None, **kwargs):
+        def guarded(connection, request):
+            why = policy.refusal(request.headers.get("Host"), request.headers.get("Origin"))
+            if why is not None:
+                log.warning("refused a 3D view connection: %s", why)
+                return connection.respond(403, why + "\n")
+            return None if process_request is None else process_request(connection, request)
+
+        return original(handler, *args, process_request=guarded, **kwargs)
+
+    with _HANDSHAKE_PATCH:
+        websockets.asyncio.server.serve = serve
+        try:
+            yield
+        finally:
+            websockets.asyncio.server.serve = original
+
+
 class LiveView:
     """The viser server, its scene and panel, and the thread that feeds them from the mission."""
 
-    def __init__(self, console: Console, *, host: str, port: int, rate_hz: float = 10.0):
+    def __init__(self, console: Console, *, host: str, port: int, policy: OriginPolicy, rate_hz: float = 10.0):
         self.console = console
         self.period_s = 1.0 / rate_hz
-        self.server = viser.ViserServer(host=host, port=port, label="UAV exploration", verbose=False)
+        with guarded_handshake(policy):
+            self.server = viser.ViserServer(host=host, port=port, label="UAV exploration", verbose=False)
         self.port = self.server.get_port()  # viser moves to the next free port when `port` is taken
         self.panel = GuiPanel(self.server, console)
         self._mission = None

@@ -62,7 +62,8 @@ class Console:
             for u in status["ugvs"]:
                 x, y, yaw = ghosts.ugv_poses[u["name"]]
                 u["true_pose"] = [x, y, math.degrees(yaw)]
-        status.update(speed=self.runner.speed, behind_s=round(self.runner.behind_s, 2))
+        status.update(speed=self.runner.speed, behind_s=round(self.runner.behind_s, 2),
+                      achieved_speed=round(self.runner.achieved_speed, 2))
         with self._status_lock:
             if self._sample is None or ticket > self._sample[0]:
                 self._sample = (ticket, status)
@@ -151,6 +152,12 @@ class Console:
 
     def abort(self) -> None:
         self._command(lambda: self.mission.abort())
+
+    def emergency_stop(self) -> None:
+        self._command(lambda: self.mission.emergency_stop())
+
+    def release_stop(self) -> None:
+        self._command(lambda: self.mission.release_stop())
 
     def scenarios(self) -> list[str]:
         return self.provider.names()

@@ -7,7 +7,8 @@ hands them to routes through the `get_console` dependency, which tests may overr
 `serve(config, provider)` runs it under uvicorn on `config.server.host:port`.
 
 Mutating routes need `Authorization: Bearer <token>` whenever the server listens beyond
-loopback; the token comes from `server.token` or the `UAVEXP_TOKEN` environment variable.
+loopback; the token comes from `server.token` or the `UAVEXP_TOKEN` environment variable. Every
+request, both WebSockets and viser's pass app/web/guard.py (Host, Origin, JSON-only writes).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from typing import Annotated, Any, Literal
 
 import numpy as np
 from fastapi import APIRouter, Body, Depends, FastAPI, HTTPException, Query, Request, WebSocket, WebSocketDisconnect
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from fastapi.staticfiles import StaticFiles
@@ -40,6 +42,7 @@ from app.mission.events import Level, Phase
 from app.mission.mission import MissionConflict
 from app.viz.panel import LiveView
 from app.web.console import Console
+from app.web.guard import GuardMiddleware, OriginPolicy
 from pipeline.params import ParamError, describe
 
 log = logging.getLogger(__name__)
@@ -50,10 +53,7 @@ BROADCAST_PERIOD_S = 0.25  # WebSocket status rate: 4 Hz is smooth for a status 
 
 def params_view(config: Config) -> dict[str, dict[str, Any]]:
     """The effective parameters by section, the server token masked."""
-    values = config.as_dict()
-    if values["server"].get("token"):
-        values["server"]["token"] = "***"
-    return values
+    return config.shown()
 
 
 def plain(obj: Any) -> Any:
@@ -106,7 +106,9 @@ class Status(_Open):
     sim_time_s: float = Field(description="simulated time [s]")
     speed: float | None = Field(None, description="requested real-time factor")
     behind_s: float | None = Field(None, description="how far the mission lags the requested speed [s]")
+    achieved_speed: float | None = Field(None, description="real-time factor achieved over the last 2 s of wall time")
     lost_ugvs: list[str] = Field(default_factory=list, description="UGVs out of service (stopped, not commanded)")
+    estop: bool = Field(False, description="the emergency stop is engaged: every vehicle held at rest")
 
 
 class Event(_Open):
@@ -135,7 +137,8 @@ class ScenarioRequest(BaseModel):
 
 
 class SpeedRequest(BaseModel):
-    speed: float = Field(description="real-time factor; the console offers 1, 5 and 20", examples=[5.0])
+    # strict: `true` or `"5"` is a client's mistake, not a speed
+    speed: float = Field(strict=True, description="real-time factor; the console offers 1, 5 and 20", examples=[5.0])
 
 
 class SpeedReply(BaseModel):
@@ -193,6 +196,9 @@ CONFLICT = {409: {"model": Detail, "description": "conflicts with the running mi
 INVALID = {422: {"model": ParamErrorReply, "description": "names the key, the value and the allowed range"}}
 UNAUTHORIZED = {401: {"model": Detail, "description": "bearer token missing or wrong (off loopback)"}}
 NOT_YET = {404: {"model": Detail, "description": "not available yet in this mission"}}
+GUARDED = {400: {"model": Detail, "description": "Host header not accepted (DNS rebinding guard)"},
+           403: {"model": Detail, "description": "Origin not allowed (another site's page)"},
+           415: {"model": Detail, "description": "a write that is not application/json"}}
 
 
 # --- dependencies --------------------------------------------------------------------------
@@ -297,6 +303,20 @@ def post_explore(console: ConsoleDep) -> Accepted:
 def post_abort(console: ConsoleDep) -> Accepted:
     console.abort()
     return Accepted(phase=console.mission.phase, message="abort requested")
+
+
+@mission_routes.post("/estop", response_model=Accepted, dependencies=Mutating, responses=UNAUTHORIZED,
+                     summary="Emergency stop: every vehicle stopped now and held until released")
+def post_estop(console: ConsoleDep) -> Accepted:
+    console.emergency_stop()
+    return Accepted(phase=console.mission.phase, message="emergency stop engaged")
+
+
+@mission_routes.post("/estop/release", response_model=Accepted, dependencies=Mutating, responses=UNAUTHORIZED,
+                     summary="Release the emergency stop (the vehicles stay at rest)")
+def post_estop_release(console: ConsoleDep) -> Accepted:
+    console.release_stop()
+    return Accepted(phase=console.mission.phase, message="emergency stop released")
 
 
 @mission_routes.post("/reset", response_model=Accepted, dependencies=Mutating, responses=UNAUTHORIZED,
@@ -475,7 +495,9 @@ def create_app(config: Config, provider: BackendProvider, *, view: bool = True, 
         app.state.console = console
         app.state.live = None
         if view:
-            app.state.live = LiveView(console, host=config.server.host, port=config.server.viser_port)
+            # loopback only, whatever server.host says: the 3D view's panel has no token check
+            app.state.live = LiveView(console, host="127.0.0.1", port=config.server.viser_port,
+                                      policy=app.state.policy)
         console.start()
         app.state.broadcaster = Broadcaster(console)
         task = asyncio.create_task(app.state.broadcaster.run())
@@ -490,10 +512,13 @@ def create_app(config: Config, provider: BackendProvider, *, view: bool = True, 
             console.stop()
 
     app = FastAPI(title="UAV-assisted multi-UGV exploration console", version="0.1.0", lifespan=lifespan,
+                  responses=GUARDED,
                   description="REST API of the operator console (DESIGN section 6). Live status and events: "
                               "WebSocket `/api/events`. Mutating routes need a bearer token off loopback.")
     app.state.token = configured_token(config)
+    app.state.policy = OriginPolicy.from_config(config.server)
     app.state.live = None
+    app.add_middleware(GuardMiddleware, policy=app.state.policy)
     for router in (pages, health, scenarios, mission_routes, params, results, events):
         app.include_router(router)
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
@@ -507,7 +532,40 @@ def create_app(config: Config, provider: BackendProvider, *, view: bool = True, 
         detail = ParamProblem(key=exc.key, value=plain(exc.value), allowed=exc.allowed, message=str(exc))
         return JSONResponse({"detail": detail.model_dump(mode="json")}, status_code=422)
 
+    @app.exception_handler(RequestValidationError)
+    async def _invalid_request(request: Request, exc: RequestValidationError) -> JSONResponse:
+        # the documented 422 body (ParamProblem) for a malformed request too, with the value cut short
+        first = exc.errors()[0] if exc.errors() else {"loc": ("body",), "msg": "invalid request"}
+        key = ".".join(str(p) for p in first.get("loc", ()) if p != "body") or "body"
+        value = first.get("input")
+        detail = ParamProblem(key=key, value=plain(short(value)), allowed=first.get("msg", ""),
+                              message=f"{key} = {short(value)!r}: {first.get('msg', '')}")
+        return JSONResponse({"detail": detail.model_dump(mode="json")}, status_code=422)
+
     return app
+
+
+MAX_ECHO = 200  # characters of a rejected value echoed back
+
+
+def short(value: Any) -> Any:
+    """A rejected value as an error may echo it: scalars as they are, anything long cut short."""
+    if isinstance(value, (bool, int, float)) or value is None:
+        return value
+    text = value if isinstance(value, str) else repr(value)
+    return text if len(text) <= MAX_ECHO else text[:MAX_ECHO] + f"... ({len(text)} characters)"
+
+
+def write_token(token: str) -> Path:
+    """Keep a generated token where only this user can read it (never in a log line)."""
+    base = Path(os.environ.get("XDG_RUNTIME_DIR") or Path.home() / ".cache")
+    path = base / "uavexp" / "token"
+    path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(token + "\n")
+    os.chmod(path, 0o600)
+    return path
 
 
 def serve(config: Config, provider: BackendProvider) -> int:
@@ -517,8 +575,9 @@ def serve(config: Config, provider: BackendProvider) -> int:
     if configured_token(config) == "":
         token = secrets.token_urlsafe(18)
         os.environ["UAVEXP_TOKEN"] = token
-        log.warning("server.host = %s is not loopback and no token is set: using the generated token %s",
-                    config.server.host, token)
+        path = write_token(token)
+        log.warning("server.host = %s is not loopback and no token is set: a generated token is in %s "
+                    "(readable by this user only)", config.server.host, path)
     app = create_app(config, provider)
     log.info("operator page on http://%s:%d/  (3D view on port %d)", config.server.host, config.server.port,
              config.server.viser_port)
