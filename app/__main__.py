@@ -13,7 +13,7 @@ import sys
 
 from app.backends.sim import SimProvider, run_scenario
 from app.config import load_config, render_toml
-from app.sim.scenario import ScenarioError, load_scenario
+from app.sim.scenario import ScenarioError, check_seed, load_scenario
 from app.sim.vehicle import main as vehicle_main
 from app.web.server import serve as run_server
 from pipeline.params import ParamError
@@ -51,6 +51,8 @@ def main(argv: list[str] | None = None) -> int:
             sys.stdout.write(render_toml(load_config(args.config, args.overrides)))
             return 0
         scenario = load_scenario(args.scenario)
+        if getattr(args, "seed", None) is not None:
+            check_seed("--seed", args.seed)
         # the scenario's flight height and speed, unless --set says otherwise
         config = load_config(args.config, scenario.site().config_overrides() + args.overrides)
     except (ParamError, ScenarioError) as exc:

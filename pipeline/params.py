@@ -9,8 +9,22 @@ rejected change leaves the old parameters untouched (checking is separate from a
 from __future__ import annotations
 
 import dataclasses
+import math
 import typing
 from typing import Any
+
+
+MAX_ECHO = 200  # characters of a rejected value an error message repeats
+MAX_STRING = 4096  # longest string parameter: hosts, URLs, tokens and lists of origins fit
+
+
+def short(value: Any) -> Any:
+    """A rejected value as an error may echo it: numbers, booleans and None as they are, anything
+    else as text cut to MAX_ECHO characters (a 10 MB input must not come back in its error)."""
+    if isinstance(value, (bool, int, float)) or value is None:
+        return value
+    text = value if isinstance(value, str) else repr(value)
+    return text if len(text) <= MAX_ECHO else text[:MAX_ECHO] + f"... ({len(text)} characters)"
 
 
 class ParamError(ValueError):
@@ -20,7 +34,7 @@ class ParamError(ValueError):
         self.key = key
         self.value = value
         self.allowed = allowed
-        super().__init__(f"{key} = {value!r}: {allowed}")
+        super().__init__(f"{key} = {short(value)!r}: {allowed}")
 
 
 def param(default: Any, *, unit: str = "", lo: float | None = None, hi: float | None = None,
@@ -55,10 +69,13 @@ def _check_scalar(key: str, value: Any, tp: type, meta: dict) -> Any:
     elif tp is float:
         ok = isinstance(value, (int, float)) and not isinstance(value, bool)
         if ok:
-            value = float(value)
-            ok = value == value  # NaN is never a valid parameter
+            try:
+                value = float(value)
+            except OverflowError:  # an integer beyond any float
+                raise ParamError(key, value, _allowed(meta, "finite " + kind)) from None
+            ok = math.isfinite(value)  # NaN and infinity are never valid parameters
     else:
-        ok = isinstance(value, str)
+        ok = isinstance(value, str) and len(value) <= MAX_STRING
     if not ok:
         raise ParamError(key, value, _allowed(meta, kind))
     if meta.get("choices") is not None and value not in meta["choices"]:

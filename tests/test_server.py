@@ -333,3 +333,31 @@ def _fuzz(schemathesis, console: ConsoleServer) -> None:
     console.http.post("/api/abort", json={})
     assert operations >= 15 and len(calls) > 5 * operations
     assert not failures, "\n\n".join(failures[:5])
+
+
+def test_malformed_writes_are_refused_with_the_documented_body_and_change_nothing(idle):
+    http = idle.http
+    for bad in (True, "5", None, [5]):
+        r = http.put("/api/speed", json={"speed": bad})
+        assert r.status_code == 422, (bad, r.text)
+        d = r.json()["detail"]
+        assert set(d) == {"key", "value", "allowed", "message"} and d["key"] == "speed"
+    r = http.post("/api/scenario", json={})
+    assert r.status_code == 422 and r.json()["detail"]["key"] == "name"
+    huge = "x" * 10_000_000
+    r = http.patch("/api/params", content=f'{{"obstacles": {{"mode": "{huge}"}}}}',
+                   headers={"Content-Type": "application/json"})
+    assert r.status_code == 413 and len(r.content) < 1000
+    r = http.patch("/api/params", json={"obstacles": {"mode": "y" * 50_000}})
+    assert r.status_code == 422 and len(r.content) < 2000  # echoed once, cut short
+    assert http.post("/api/survey", content=b"", headers={"Content-Type": "text/plain"}).status_code == 415
+    assert idle.status()["speed"] == 20.0 and idle.status()["phase"] == "idle"
+    assert http.get("/api/params").json()["obstacles"]["mode"] == "default"
+
+
+def test_no_response_holds_the_token(monkeypatch):
+    monkeypatch.delenv("UAVEXP_TOKEN", raising=False)
+    with _auth_server(token="s3cret-token") as c:
+        for path in ("/api/report", "/api/params", "/api/status", "/api/health", "/openapi.json"):
+            assert "s3cret-token" not in c.http.get(path).text, path
+        assert c.http.get("/api/report").json()["config"]["server"]["token"] == "***"

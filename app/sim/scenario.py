@@ -16,8 +16,17 @@ from typing import Any
 import numpy as np
 
 from app.site import UGV_RADIUS_M, Site, SiteUgv
+from pipeline.params import short
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
+# Limits, each with its reason:
+MAX_FILE_BYTES = 1_000_000  # a scenario is a page of text; 1 MB is thousands of objects
+MAX_SEED = 2**31 - 1  # Open3D seeds its generator with a signed 32-bit integer
+MAX_UGVS = 32  # one navigation stack per robot in the console's process
+MAX_OBSTACLES = 2000  # each is a mesh in the ray-casting scene; the overlap check is bucketed, linear
+MAX_WALLS = 500  # each is a mesh; rooms need tens
+MAX_YAW_DEG = 720.0  # any heading is within one turn; more is a typo
+MESH_SUFFIXES = (".ply", ".obj", ".stl", ".off", ".gltf", ".glb")  # what Open3D reads as a triangle mesh
 
 
 class ScenarioError(ValueError):
@@ -136,8 +145,9 @@ def _keys(where: str, table: Any, kind: str) -> dict:
 
 
 def _num(where: str, v: Any, lo: float | None = None, hi: float | None = None) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or v != v:
-        raise ScenarioError(f"{where} = {v!r}: must be a number")
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise ScenarioError(f"{where} = {v!r}: must be a finite number"
+                            + (f" in [{lo}, {hi}]" if lo is not None or hi is not None else ""))
     if (lo is not None and v < lo) or (hi is not None and v > hi):
         raise ScenarioError(f"{where} = {v!r}: must be in [{lo}, {hi}]")
     return float(v)
@@ -145,7 +155,7 @@ def _num(where: str, v: Any, lo: float | None = None, hi: float | None = None) -
 
 def _vec(where: str, v: Any, n: int, lo: float | None = None, hi: float | None = None) -> tuple:
     if not isinstance(v, list) or len(v) != n:
-        raise ScenarioError(f"{where} = {v!r}: must be a list of {n} numbers")
+        raise ScenarioError(f"{where} = {short(v)!r}: must be a list of {n} numbers")
     return tuple(_num(f"{where}[{i}]", x, lo, hi) for i, x in enumerate(v))
 
 
@@ -158,11 +168,9 @@ def parse_scenario(data: dict, path: str = "") -> Scenario:
         if k not in data:
             raise ScenarioError(f"[{k}]: missing section")
     sc = _keys("scenario", data["scenario"], "scenario")
-    if not isinstance(sc["name"], str) or not sc["name"]:
-        raise ScenarioError(f"scenario.name = {sc['name']!r}: must be a non-empty string")
-    seed = sc.get("seed", 0)
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise ScenarioError(f"scenario.seed = {seed!r}: must be an integer >= 0")
+    if not isinstance(sc["name"], str) or not 0 < len(sc["name"]) <= 100:
+        raise ScenarioError(f"scenario.name = {short(sc['name'])!r}: must be a string of 1 to 100 characters")
+    seed = check_seed("scenario.seed", sc.get("seed", 0))
 
     a = _keys("arena", data["arena"], "arena")
     size = _vec("arena.size", a["size"], 2, 0.5, 100.0)
@@ -172,10 +180,11 @@ def parse_scenario(data: dict, path: str = "") -> Scenario:
     walls_raw = a.get("walls", [])
     if not isinstance(walls_raw, list):
         raise ScenarioError("arena.walls: must be a list of [[x1, y1], [x2, y2]]")
+    _count("arena.walls", walls_raw, MAX_WALLS)
     walls = []
     for i, w in enumerate(walls_raw):
         if not isinstance(w, list) or len(w) != 2:
-            raise ScenarioError(f"arena.walls[{i}] = {w!r}: must be [[x1, y1], [x2, y2]]")
+            raise ScenarioError(f"arena.walls[{i}] = {short(w)!r}: must be [[x1, y1], [x2, y2]]")
         p = _vec(f"arena.walls[{i}][0]", w[0], 2)
         q = _vec(f"arena.walls[{i}][1]", w[1], 2)
         for j, pt in enumerate((p, q)):
@@ -193,33 +202,36 @@ def parse_scenario(data: dict, path: str = "") -> Scenario:
 
     if not isinstance(data["ugv"], list) or not data["ugv"]:
         raise ScenarioError("[[ugv]]: at least one UGV is required")
+    _count("[[ugv]]", data["ugv"], MAX_UGVS)
     ugvs = []
     for i, u in enumerate(data["ugv"]):
         u = _keys(f"ugv[{i}]", u, "ugv")
         if not isinstance(u["name"], str) or not u["name"].isidentifier():
-            raise ScenarioError(f"ugv[{i}].name = {u['name']!r}: must be an identifier like robot_1")
+            raise ScenarioError(f"ugv[{i}].name = {short(u['name'])!r}: must be an identifier like robot_1")
         mid = u["marker_id"]
         if isinstance(mid, bool) or not isinstance(mid, int) or not 0 <= mid < 1000:
-            raise ScenarioError(f"ugv[{i}].marker_id = {mid!r}: must be an integer in [0, 999]")
+            raise ScenarioError(f"ugv[{i}].marker_id = {short(mid)!r}: must be an integer in [0, 999]")
         pose = _vec(f"ugv[{i}].pose", u["pose"], 3)
+        _num(f"ugv[{i}].pose[2]", pose[2], -MAX_YAW_DEG, MAX_YAW_DEG)
         ugvs.append(UgvSpec(u["name"], mid, pose))
 
     obstacles = []
+    if not isinstance(data.get("obstacle", []), list):
+        raise ScenarioError("[[obstacle]]: must be an array of tables")
+    _count("[[obstacle]]", data.get("obstacle", []), MAX_OBSTACLES)
     for i, o in enumerate(data.get("obstacle", [])):
         o = _keys(f"obstacle[{i}]", o, "obstacle")
         if o["kind"] not in ("box", "cylinder", "hole", "mesh"):
-            raise ScenarioError(f"obstacle[{i}].kind = {o['kind']!r}: must be box, cylinder, hole or mesh")
+            raise ScenarioError(f"obstacle[{i}].kind = {short(o['kind'])!r}: must be box, cylinder, hole or mesh")
         osize = _vec(f"obstacle[{i}].size", o["size"], 3, 0.005, 5.0)
         mesh = o.get("mesh", "")
         if o["kind"] == "mesh":
             if not isinstance(mesh, str) or not mesh:
                 raise ScenarioError(f"obstacle[{i}].mesh: required for kind = 'mesh'")
-            mesh_path = (Path(path).parent / mesh) if path else Path(mesh)
-            if not mesh_path.exists():
-                raise ScenarioError(f"obstacle[{i}].mesh = {mesh!r}: file not found")
-            mesh = str(mesh_path)
+            mesh = str(_mesh_path(f"obstacle[{i}].mesh", mesh, path))
         obstacles.append(ObstacleSpec(kind=o["kind"], center=_vec(f"obstacle[{i}].center", o["center"], 2),
-                                      size=osize, yaw_deg=_num(f"obstacle[{i}].yaw_deg", o.get("yaw_deg", 0.0)),
+                                      size=osize, yaw_deg=_num(f"obstacle[{i}].yaw_deg", o.get("yaw_deg", 0.0),
+                                                                   -MAX_YAW_DEG, MAX_YAW_DEG),
                                       mesh=mesh, scale=_num(f"obstacle[{i}].scale", o.get("scale", 1.0), 0.001, 100.0)))
 
     uv = _keys("uav", data.get("uav", {}), "uav")
@@ -230,6 +242,31 @@ def parse_scenario(data: dict, path: str = "") -> Scenario:
                         obstacles=tuple(obstacles), uav=uav, path=path)
     _check_layout(scenario)
     return scenario
+
+
+def check_seed(where: str, seed: Any) -> int:
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED:
+        raise ScenarioError(f"{where} = {short(seed)!r}: must be an integer in [0, {MAX_SEED}]")
+    return seed
+
+
+def _count(where: str, items: list, limit: int) -> None:
+    if len(items) > limit:
+        raise ScenarioError(f"{where}: {len(items)} entries, at most {limit} allowed")
+
+
+def _mesh_path(where: str, mesh: str, scenario_path: str) -> Path:
+    """A mesh file next to the scenario file or below its directory, nowhere else (a scenario
+    loaded from the console must not make the simulator open any file on the machine)."""
+    base = (Path(scenario_path).parent if scenario_path else Path.cwd()).resolve()
+    p = (base / mesh).resolve()
+    if not p.is_relative_to(base):
+        raise ScenarioError(f"{where} = {short(mesh)!r}: must be a file in or below {base}")
+    if p.suffix.lower() not in MESH_SUFFIXES:
+        raise ScenarioError(f"{where} = {short(mesh)!r}: must be a mesh file ({', '.join(MESH_SUFFIXES)})")
+    if not p.is_file():
+        raise ScenarioError(f"{where} = {short(mesh)!r}: file not found")
+    return p
 
 
 def _inside(pt: tuple[float, float], size: tuple[float, float], margin: float) -> bool:
@@ -275,15 +312,23 @@ def _check_layout(s: Scenario) -> None:
         for j, v in enumerate(s.ugvs[:i]):
             if math.dist(xy, v.pose[:2]) < 2 * UGV_RADIUS_M:
                 raise ScenarioError(f"ugv[{i}].pose = {list(u.pose)}: {u.name} overlaps ugv[{j}] ({v.name})")
+    # overlaps: each obstacle is tested against those in the grid buckets its bounding circle
+    # touches (buckets as large as the largest circle), so n obstacles cost O(n), not O(n^2)
+    cell = 2 * max((_obstacle_radius(o) for o in s.obstacles), default=1.0)
+    buckets: dict[tuple[int, int], list[int]] = {}
     for i, o in enumerate(s.obstacles):
         if not _inside(o.center, size, 0.0) or any(not _inside(c, size, 0.0) for c in o.footprint()):
             raise ScenarioError(f"obstacle[{i}].center = {list(o.center)}: footprint leaves the arena {list(size)}")
-        for j, p in enumerate(s.obstacles[:i]):
+        bx, by = int(o.center[0] // cell), int(o.center[1] // cell)
+        near = sorted(j for dx in (-1, 0, 1) for dy in (-1, 0, 1) for j in buckets.get((bx + dx, by + dy), ()))
+        for j in near:
+            p = s.obstacles[j]
             # conservative overlap test on the bounding circles, refined by the rectangles' corners
             if math.dist(o.center, p.center) < _obstacle_radius(o) + _obstacle_radius(p) and (
                     p.contains(o.footprint()).any() or o.contains(p.footprint()).any()
                     or p.contains(o.center)[0]):
                 raise ScenarioError(f"obstacle[{i}] overlaps obstacle[{j}]")
+        buckets.setdefault((bx, by), []).append(i)
 
 
 def load_scenario(name_or_path: str | Path) -> Scenario:
@@ -291,12 +336,14 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     p = Path(name_or_path)
     if not p.suffix:
         p = SCENARIO_DIR / f"{name_or_path}.toml"
-    if not p.exists():
-        raise ScenarioError(f"scenario {str(name_or_path)!r}: no such file or built-in "
+    if not p.is_file():
+        raise ScenarioError(f"scenario {short(str(name_or_path))!r}: no such file or built-in "
                             f"(built-in: {', '.join(builtin_scenarios())})")
+    if p.stat().st_size > MAX_FILE_BYTES:
+        raise ScenarioError(f"{p}: {p.stat().st_size} bytes, at most {MAX_FILE_BYTES} allowed")
     try:
         data = tomllib.loads(p.read_text())
-    except tomllib.TOMLDecodeError as exc:
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ScenarioError(f"{p}: not valid TOML: {exc}") from None
     return parse_scenario(data, str(p))
 

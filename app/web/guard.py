@@ -6,7 +6,8 @@ handshake; a request without one comes from a program (curl, a script), which a 
 cannot make the browser send. A rebinding attack needs a host *name* in Host (an attacker's domain
 resolving to us), so IP literals, localhost and the configured names are the only hosts accepted.
 Writes must be `application/json`: a form or a bodyless no-cors POST from another site is neither,
-and a cross-origin JSON request needs a CORS preflight that this server never grants.
+and a cross-origin JSON request needs a CORS preflight that this server never grants. A write
+states its length, at most MAX_BODY_BYTES (a chunked upload of unknown size is refused).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from app.config import ServerConfig
 log = logging.getLogger(__name__)
 
 SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
+MAX_BODY_BYTES = 65536  # the largest write (a PATCH of every live parameter) is a few kB
 
 
 def _names(csv: str) -> frozenset[str]:
@@ -80,6 +82,17 @@ def is_json(content_type: str | None) -> bool:
     return (content_type or "").split(";", 1)[0].strip().lower() == "application/json"
 
 
+def _write_refusal(headers: Headers) -> tuple[str | None, int]:
+    if not is_json(headers.get("content-type")):
+        return "write requests must be application/json (send {} when there is nothing to say)", 415
+    length = headers.get("content-length")
+    if length is None or not length.isdigit():
+        return "write requests must state their Content-Length", 411
+    if int(length) > MAX_BODY_BYTES:
+        return f"request body of {length} bytes: at most {MAX_BODY_BYTES} allowed", 413
+    return None, 0
+
+
 class GuardMiddleware:
     """ASGI middleware applying an OriginPolicy to every HTTP request and WebSocket handshake, and
     refusing writes that are not JSON (415)."""
@@ -95,9 +108,8 @@ class GuardMiddleware:
         headers = Headers(scope=scope)
         why = self.policy.refusal(headers.get("host"), headers.get("origin"))
         status = 400 if why and why.startswith("Host") else 403
-        if why is None and scope["type"] == "http" and scope["method"] not in SAFE_METHODS \
-                and not is_json(headers.get("content-type")):
-            why, status = "write requests must be application/json (send {} when there is nothing to say)", 415
+        if why is None and scope["type"] == "http" and scope["method"] not in SAFE_METHODS:
+            why, status = _write_refusal(headers)
         if why is None:
             await self.app(scope, receive, send)
             return

@@ -43,7 +43,7 @@ from app.mission.mission import MissionConflict
 from app.viz.panel import LiveView
 from app.web.console import Console
 from app.web.guard import GuardMiddleware, OriginPolicy
-from pipeline.params import ParamError, describe
+from pipeline.params import ParamError, describe, short
 
 log = logging.getLogger(__name__)
 
@@ -198,6 +198,8 @@ UNAUTHORIZED = {401: {"model": Detail, "description": "bearer token missing or w
 NOT_YET = {404: {"model": Detail, "description": "not available yet in this mission"}}
 GUARDED = {400: {"model": Detail, "description": "Host header not accepted (DNS rebinding guard)"},
            403: {"model": Detail, "description": "Origin not allowed (another site's page)"},
+           411: {"model": Detail, "description": "a write without Content-Length"},
+           413: {"model": Detail, "description": "a write larger than 64 kB"},
            415: {"model": Detail, "description": "a write that is not application/json"}}
 
 
@@ -529,7 +531,7 @@ def create_app(config: Config, provider: BackendProvider, *, view: bool = True, 
 
     @app.exception_handler(ParamError)
     async def _param_error(request: Request, exc: ParamError) -> JSONResponse:
-        detail = ParamProblem(key=exc.key, value=plain(exc.value), allowed=exc.allowed, message=str(exc))
+        detail = ParamProblem(key=exc.key, value=plain(short(exc.value)), allowed=exc.allowed, message=str(exc))
         return JSONResponse({"detail": detail.model_dump(mode="json")}, status_code=422)
 
     @app.exception_handler(RequestValidationError)
@@ -543,17 +545,6 @@ def create_app(config: Config, provider: BackendProvider, *, view: bool = True, 
         return JSONResponse({"detail": detail.model_dump(mode="json")}, status_code=422)
 
     return app
-
-
-MAX_ECHO = 200  # characters of a rejected value echoed back
-
-
-def short(value: Any) -> Any:
-    """A rejected value as an error may echo it: scalars as they are, anything long cut short."""
-    if isinstance(value, (bool, int, float)) or value is None:
-        return value
-    text = value if isinstance(value, str) else repr(value)
-    return text if len(text) <= MAX_ECHO else text[:MAX_ECHO] + f"... ({len(text)} characters)"
 
 
 def write_token(token: str) -> Path:
