@@ -147,6 +147,20 @@ class MissionConfig:
 
 
 @dataclass(frozen=True)
+class RecordingConfig:
+    """The console's mission recording (MCAP, written to disk as it is made; app/web/console.py)."""
+    dir: str = param("", doc="where recordings are written (empty: a fresh temporary directory)")
+    max_mb: float = param(500.0, unit="MB", lo=1.0, hi=100000.0,
+                          doc="a recording stops growing at this size (a 2-UGV mission at the default rates: ~5 MB)")
+    max_duration_s: float = param(14400.0, unit="s", lo=10.0, hi=604800.0,
+                                  doc="a recording stops after this much mission time (4 h: beyond any battery)")
+    pose_hz: float = param(10.0, unit="Hz", lo=0.1, hi=100.0, doc="poses and transforms per mission second")
+    cloud_hz: float = param(0.2, unit="Hz", lo=0.01, hi=10.0,
+                            doc="obstacle cloud, when it changed, at most this often (it is the largest message)")
+    grid_hz: float = param(0.5, unit="Hz", lo=0.01, hi=10.0, doc="merged map, when it changed, at most this often")
+
+
+@dataclass(frozen=True)
 class Px4Config:
     """The simulated PX4 multicopter (app/sim/px4.py): failsafes, dynamics, battery, estimator.
 
@@ -243,6 +257,7 @@ SECTIONS: dict[str, type] = {
     "localization": LocalizationParams,
     "obstacles": ObstacleParams,
     "mission": MissionConfig,
+    "recording": RecordingConfig,
     "mapping": MappingParams,
     "costmap": CostmapParams,
     "planning": PlanningParams,
@@ -261,6 +276,7 @@ class Config:
     localization: LocalizationParams = LocalizationParams()
     obstacles: ObstacleParams = ObstacleParams()
     mission: MissionConfig = MissionConfig()
+    recording: RecordingConfig = RecordingConfig()
     mapping: MappingParams = MappingParams()
     costmap: CostmapParams = CostmapParams()
     planning: PlanningParams = PlanningParams()

@@ -37,6 +37,7 @@ class ObstacleStore(Protocol):
     def cloud(self, params: ObstacleParams) -> np.ndarray: ...
     def clusters(self, params: ObstacleParams) -> tuple[ObstacleCluster, ...]: ...
     def clear(self) -> None: ...
+    def seed(self, points: np.ndarray, heights: np.ndarray, params: ObstacleParams) -> None: ...
     def __len__(self) -> int: ...
 
 
@@ -51,6 +52,10 @@ class PointAccumulator:
 
     def clear(self) -> None:
         self._points = np.zeros((0, 3))
+
+    def seed(self, points: np.ndarray, heights: np.ndarray, params: ObstacleParams) -> None:
+        """Start from obstacle points (N, 3) [m] in map that another store fused (heights unused)."""
+        self._points = np.array(points, dtype=float).reshape(-1, 3)
 
     def integrate(self, result: ObstacleResult, ugvs: Sequence[UgvFootprint], params: ObstacleParams) -> None:
         pts = np.concatenate([self._points, result.points]) if len(result.points) else self._points
@@ -126,6 +131,24 @@ class EvidenceGrid:
         sums = [np.bincount(inv, weights=a, minlength=len(uk)) for a in (self._hits, self._w, self._hw, self._zw)]
         self._keys, self._lo, self._last = uk, lo, last
         self._hits, self._w, self._hw, self._zw = sums
+
+    def seed(self, points: np.ndarray, heights: np.ndarray, params: ObstacleParams) -> None:
+        """Start from obstacle points (N, 3) [m] in map with their heights (N,) [m] that another
+        store kept: each point counts as one depth pixel of one view, each column starts exactly
+        at the obstacle threshold (later views confirm it or clear it)."""
+        self.clear()
+        self.resolution_m = params.voxel_m
+        points = np.asarray(points, dtype=float).reshape(-1, 3)
+        if not len(points):
+            return
+        self._keys, inv = np.unique(self._key(points[:, :2]), return_inverse=True)
+        n = len(self._keys)
+        self._w = np.bincount(inv, minlength=n).astype(float)
+        self._hw = np.bincount(inv, weights=np.asarray(heights, dtype=float), minlength=n)
+        self._zw = np.bincount(inv, weights=points[:, 2], minlength=n)
+        self._hits = np.ones(n)
+        self._lo = np.full(n, params.fusion_threshold)
+        self._last = np.full(n, self.frames, dtype=np.int64)
 
     def integrate(self, result: ObstacleResult, ugvs: Sequence[UgvFootprint], params: ObstacleParams) -> None:
         """Fuse one frame: hits from its obstacle points, misses from its free floor cells."""
@@ -235,12 +258,22 @@ def make_store(params: ObstacleParams) -> ObstacleStore:
     return PointAccumulator() if params.mode == "thesis" else EvidenceGrid(params.voxel_m)
 
 
+def migrate(store: ObstacleStore, old: ObstacleParams, new: ObstacleParams) -> ObstacleStore:
+    """A store of `new.mode` seeded with the obstacles `store` (of `old.mode`) holds: a live mode
+    change keeps the fused map. Heights: the evidence grid's own, else z in map (flat floor)."""
+    points = store.cloud(old)
+    heights = store.heights(old) if isinstance(store, EvidenceGrid) else points[:, 2]
+    target = make_store(new)
+    target.seed(points, heights, new)
+    return target
+
+
 class ObstacleMapper:
     """Segmentation and the obstacle store with one set of live parameters.
 
     `set_params` checks a change with `pipeline.params.updated` (a rejected change raises
     ParamError and changes nothing); the next `process` uses the new values. Changing `mode`
-    starts a new store of that mode's kind.
+    moves the fused obstacles into a store of that mode's kind (`migrate`): nothing is lost.
     """
 
     def __init__(self, params: ObstacleParams = ObstacleParams()) -> None:
@@ -255,8 +288,9 @@ class ObstacleMapper:
     def set_params(self, changes: dict) -> ObstacleParams:
         new = updated(self._params, changes, prefix="obstacles.")
         if new.mode != self._params.mode:
-            log.info("obstacle mode %s -> %s: new store", self._params.mode, new.mode)
-            self.store = make_store(new)
+            self.store = migrate(self.store, self._params, new)
+            log.info("obstacle mode %s -> %s: %d obstacle points carried over", self._params.mode, new.mode,
+                     len(self.store.cloud(new)))
         self._params = new
         self._clusters = None
         return new

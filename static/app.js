@@ -90,6 +90,8 @@ function renderStatus(s) {
   $("#btn-estop").hidden = !!s.estop;
   $("#btn-release").hidden = !s.estop;
   document.body.classList.toggle("estopped", !!s.estop);
+  $("#previous-downloads").hidden = !s.previous_mission;
+  $("#previous-name").textContent = s.previous_mission || "";
   $("#scenario").disabled = running;
   document.querySelectorAll("#speed button").forEach((b) => b.classList.toggle("active", Number(b.dataset.speed) === Number(s.speed)));
   if (phase !== state.phase) {

@@ -203,3 +203,36 @@ def test_fusion_detects_a_2cm_box_without_false_positives():
     assert ev.detected_count == 2 and ev.false_detections == 0
     assert ev.mean_center_error_m < 0.01
     assert len(mapper.cloud()) > 25
+
+
+@pytest.mark.slow
+def test_a_live_mode_change_keeps_the_fused_obstacles_both_ways():
+    from app.backends.sim import SimBackend
+    from app.config import load_config
+    from app.mission.mission import Mission
+    from app.sim.scenario import load_scenario
+    from tests.console_server import FAST
+
+    scenario = load_scenario("full_two_ugvs")
+    config = load_config(None, scenario.site().config_overrides() + [o for o in FAST if not o.startswith("sim.speed")]
+                         + ["mission.explore=false"])
+    mission = Mission(config, SimBackend(config, scenario))
+    mission.launch_survey()
+    while mission.phase == "survey" and mission.link.progress.fraction < 0.6:
+        mission.step()
+
+    def detected() -> set[int]:
+        """The scenario's obstacles a stored cluster overlaps (grown by 5 cm, as the report counts)."""
+        return {i for i, o in enumerate(scenario.obstacles)
+                for c in mission.obstacles.clusters() if o.contains(np.asarray(c.xy), grow=0.05).any()}
+
+    cloud, found = mission.obstacle_cloud(), detected()
+    assert found
+    for mode in ("thesis", "default"):
+        mission.set_params({"obstacles": {"mode": mode}})
+        assert detected() == found, mode
+        moved = mission.obstacle_cloud()  # the same columns, one point each, at their mean z
+        assert len(moved) == len(cloud) and np.allclose(np.sort(moved, axis=0), np.sort(cloud, axis=0), atol=1e-9)
+    while mission.phase == "survey":  # and fusion goes on in the store it was moved to
+        mission.step()
+    assert detected() >= found

@@ -199,6 +199,8 @@ def _check_partial_exports(console, tmp_path) -> None:
     (tmp_path / "obstacles.ply").write_bytes(ply.content)
     pts = np.asarray(o3d.io.read_point_cloud(str(tmp_path / "obstacles.ply")).points)
     np.testing.assert_allclose(pts, console.console.mission.obstacle_cloud(), atol=1e-6)
+    # the recording closes (summary written) at the mission's first step after it ended
+    wait_for(lambda: console.console.recording().finished, timeout_s=30, what="the recording to close")
     rec = console.http.get("/api/record.mcap")
     assert rec.status_code == 200
     reader = make_reader(io.BytesIO(rec.content))
@@ -361,3 +363,35 @@ def test_no_response_holds_the_token(monkeypatch):
         for path in ("/api/report", "/api/params", "/api/status", "/api/health", "/openapi.json"):
             assert "s3cret-token" not in c.http.get(path).text, path
         assert c.http.get("/api/report").json()["config"]["server"]["token"] == "***"
+
+
+def _mcap_topics(content: bytes) -> set[str]:
+    return {ch.topic for _, ch, _ in make_reader(io.BytesIO(content)).iter_messages()}
+
+
+def test_idle_records_nothing_and_reset_keeps_the_last_mission_until_the_next_one_ends(idle):
+    http, console = idle.http, idle.console
+    time.sleep(1.0)
+    assert http.get("/api/record.mcap").status_code == 404  # idle: nothing recorded
+    assert console.recording() is None
+    kept = 0 if console.records.previous is None else 1  # earlier tests' mission, kept after their reset
+    assert len(list(console.records.dir.glob("*.mcap"))) == kept
+    assert http.post("/api/survey", json={}).status_code == 200
+    wait_for(lambda: console.recording() is not None and console.recording().messages > 50, timeout_s=60,
+             what="the survey's first recorded samples")
+    live = http.get("/api/record.mcap")  # mid-mission: the file so far, closed as valid MCAP
+    assert live.status_code == 200 and {"/tf", "/events"} <= _mcap_topics(live.content)
+    assert http.post("/api/reset", json={}).status_code == 200
+    s = idle.status()
+    assert s["phase"] == "idle" and s["previous_mission"] == "full_two_ugvs"
+    kept = http.get("/api/previous/report").json()
+    assert kept["phase"] == "aborted" and kept["config"]["server"]["token"] in ("", "***")
+    prev = http.get("/api/previous/record.mcap")
+    assert prev.status_code == 200 and make_reader(io.BytesIO(prev.content)).get_summary().statistics.message_count > 50
+    assert http.get("/api/record.mcap").status_code == 404  # the new mission has recorded nothing yet
+    # the next mission ends: the previous one is let go, its file deleted
+    assert http.post("/api/survey", json={}).status_code == 200
+    assert http.post("/api/abort", json={}).status_code == 200
+    wait_for(lambda: idle.status()["previous_mission"] is None, timeout_s=30, what="the previous mission to go")
+    assert http.get("/api/previous/report").status_code == 404
+    assert len(list(console.records.dir.glob("*.mcap"))) == 1

@@ -7,10 +7,11 @@
   `jsonschema` schemas, so Foxglove opens it with no extra definitions: `foxglove.FrameTransform`
   on /tf, `foxglove.PoseInFrame`, `foxglove.PointCloud`, `foxglove.Grid` and `foxglove.Log`.
 
-The recording is a list of typed samples (:class:`TransformSample`, :class:`PoseSample`,
+The recording is a stream of typed samples (:class:`TransformSample`, :class:`PoseSample`,
 :class:`CloudSample`, :class:`GridSample`, :class:`LogSample`) stamped in simulated seconds,
 collected at bounded rates by a :class:`Recorder`; :class:`SnapshotRecorder` fills one from the
-mission's view snapshots and events (what the console records while it runs).
+mission's view snapshots and events (what the console records while it runs), and
+:class:`McapStream` writes it to disk as it comes, within a size and a duration cap.
 """
 
 from __future__ import annotations
@@ -18,11 +19,15 @@ from __future__ import annotations
 import base64
 import io
 import json
-from collections.abc import Iterable
+import threading
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
+from pathlib import Path
 from typing import BinaryIO, Union
 
 import numpy as np
+from mcap.records import DataEnd, Footer
+from mcap.data_stream import RecordBuilder
 from mcap.writer import Writer
 from scipy.spatial.transform import Rotation
 
@@ -240,30 +245,127 @@ def _message(s: Sample) -> tuple[str, str, dict]:
     raise TypeError(f"not a recording sample: {type(s).__name__}")
 
 
+def _encoded(s: Sample) -> tuple[float, str, str, bytes]:
+    """(t, topic, schema name, JSON bytes) of one sample; TypeError / ValueError for a bad one."""
+    if not isinstance(s, Sample.__args__):
+        raise TypeError(f"not a recording sample: {type(s).__name__}")
+    topic, schema, msg = _message(s)
+    return s.t, topic, schema, json.dumps(msg, separators=(",", ":")).encode()
+
+
+class _Channels:
+    """An MCAP writer's schemas and channels, registered on first use."""
+
+    def __init__(self, writer: Writer):
+        self.writer = writer
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._seq = 0
+
+    def add(self, t: float, topic: str, schema: str, data: bytes) -> None:
+        if schema not in self._schemas:
+            self._schemas[schema] = self.writer.register_schema(f"foxglove.{schema}", "jsonschema",
+                                                                json.dumps(SCHEMAS[schema]).encode())
+        if topic not in self._channels:
+            self._channels[topic] = self.writer.register_channel(topic, "json", self._schemas[schema])
+        ns = int(round(max(t, 0.0) * 1e9))
+        self.writer.add_message(self._channels[topic], log_time=ns, publish_time=ns, sequence=self._seq, data=data)
+        self._seq += 1
+
+
 def write_mcap(out: BinaryIO, samples: Iterable[Sample], *, metadata: dict[str, str] | None = None) -> None:
     """Write `samples` (any order; written by time) to `out` as an MCAP file Foxglove opens."""
-    samples = list(samples)
-    for s in samples:
-        if not isinstance(s, Sample.__args__):
-            raise TypeError(f"not a recording sample: {type(s).__name__}")
     # encode everything before writing, so a bad sample leaves `out` untouched
-    encoded = [(s.t, *_message(s)) for s in sorted(samples, key=lambda s: s.t)]
+    encoded = sorted((_encoded(s) for s in samples), key=lambda e: e[0])
     writer = Writer(out)
     writer.start(profile="", library="uavexplore")
-    schema_ids: dict[str, int] = {}
-    channels: dict[str, int] = {}
-    for seq, (t, topic, schema, msg) in enumerate(encoded):
-        if schema not in schema_ids:
-            schema_ids[schema] = writer.register_schema(f"foxglove.{schema}", "jsonschema",
-                                                        json.dumps(SCHEMAS[schema]).encode())
-        if topic not in channels:
-            channels[topic] = writer.register_channel(topic, "json", schema_ids[schema])
-        ns = int(round(max(t, 0.0) * 1e9))
-        writer.add_message(channels[topic], log_time=ns, publish_time=ns, sequence=seq,
-                           data=json.dumps(msg, separators=(",", ":")).encode())
+    channels = _Channels(writer)
+    for e in encoded:
+        channels.add(*e)
     if metadata:
         writer.add_metadata("mission", {k: str(v) for k, v in metadata.items()})
     writer.finish()
+
+
+def _open_end() -> bytes:
+    """What closes the data section of an MCAP file still being written: DataEnd, a Footer that
+    points at no summary, and the magic (a valid file, read front to back)."""
+    b = RecordBuilder()
+    DataEnd(data_section_crc=0).write(b)
+    Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(b)
+    return b.end() + b"\x89MCAP0\r\n"
+
+
+class McapStream:
+    """A recording written to `path` as it is made: MCAP in zstd chunks, so memory holds one
+    chunk at most; samples past `max_bytes` of file or `max_duration_s` of recorded time are
+    refused (`full` says so). Thread-safe; `chunks()` reads it back for a download at any time."""
+
+    READ_BYTES = 1 << 20  # download block
+
+    def __init__(self, path: Path, *, max_bytes: int, max_duration_s: float, chunk_bytes: int = 1 << 18):
+        self.path = Path(path)
+        self.max_bytes = max_bytes
+        self.max_duration_s = max_duration_s
+        self._lock = threading.Lock()
+        self._file = open(self.path, "wb")
+        self._writer = Writer(self._file, chunk_size=chunk_bytes)
+        self._writer.start(profile="", library="uavexplore")
+        self._channels = _Channels(self._writer)
+        self._t0: float | None = None
+        self.full = False  # a cap was reached: nothing more is written
+        self.finished = False
+        self.messages = 0
+
+    def add(self, s: Sample) -> bool:
+        """Write one sample; False when it is refused (a cap reached, or finished)."""
+        t, topic, schema, data = _encoded(s)
+        with self._lock:
+            if self.finished or self.full:
+                return False
+            self._t0 = t if self._t0 is None else self._t0
+            if self._file.tell() + len(data) > self.max_bytes or t - self._t0 > self.max_duration_s:
+                self.full = True
+                return False
+            self._channels.add(t, topic, schema, data)
+            self.messages += 1
+            return True
+
+    def finish(self, metadata: dict[str, str] | None = None) -> None:
+        """Write the summary and close the file (it stays for downloads until `delete`)."""
+        with self._lock:
+            if self.finished:
+                return
+            if metadata:
+                self._writer.add_metadata("mission", {k: str(v) for k, v in metadata.items()})
+            self._writer.finish()
+            self._file.close()
+            self.finished = True
+
+    def size(self) -> int:
+        with self._lock:
+            return self.path.stat().st_size if self.finished else self._file.tell()
+
+    def chunks(self) -> Iterator[bytes]:
+        """The recording so far as a valid MCAP file, in blocks of READ_BYTES (for a streamed download)."""
+        with self._lock:
+            if not self.finished:
+                self._writer.flush()  # the chunk in progress goes to the file too
+            size, open_end = (self.path.stat().st_size, b"") if self.finished else (self._file.tell(), _open_end())
+        with open(self.path, "rb") as f:
+            left = size
+            while left > 0:
+                block = f.read(min(self.READ_BYTES, left))
+                if not block:
+                    break
+                left -= len(block)
+                yield block
+        if open_end:
+            yield open_end
+
+    def delete(self) -> None:
+        self.finish()
+        self.path.unlink(missing_ok=True)
 
 
 def mcap_bytes(samples: Iterable[Sample], *, metadata: dict[str, str] | None = None) -> bytes:
@@ -281,10 +383,13 @@ class Recorder:
     line. Memory stays bounded by the rates, whatever the tick rate of the caller.
     """
 
-    def __init__(self, *, pose_hz: float = 10.0, cloud_hz: float = 1.0, grid_hz: float = 1.0):
+    def __init__(self, *, pose_hz: float = 10.0, cloud_hz: float = 1.0, grid_hz: float = 1.0,
+                 sink: Callable[[Sample], object] | None = None):
         self._period = {"pose": 1.0 / pose_hz, "cloud": 1.0 / cloud_hz, "grid": 1.0 / grid_hz}
         self._last: dict[tuple[str, str], tuple[float, int | None]] = {}
         self._samples: list[Sample] = []
+        # where samples go: kept in memory (samples()) by default, or handed on (McapStream.add)
+        self._sink = self._samples.append if sink is None else sink
 
     def _due(self, kind: str, key: str, t: float, version: int | None = None) -> bool:
         last = self._last.get((kind, key))
@@ -296,26 +401,26 @@ class Recorder:
 
     def transform(self, t: float, parent: str, child: str, T: np.ndarray) -> None:
         if self._due("pose", "tf:" + child, t):
-            self._samples.append(TransformSample(t, parent, child, np.array(T, dtype=float)))
+            self._sink(TransformSample(t, parent, child, np.array(T, dtype=float)))
 
     def pose(self, t: float, topic: str, frame_id: str, T: np.ndarray) -> None:
         if self._due("pose", topic, t):
-            self._samples.append(PoseSample(t, topic, frame_id, np.array(T, dtype=float)))
+            self._sink(PoseSample(t, topic, frame_id, np.array(T, dtype=float)))
 
     def cloud(self, t: float, topic: str, frame_id: str, points: np.ndarray, *, version: int,
               rgba: tuple[int, int, int, int] | None = None) -> None:
         if self._due("cloud", topic, t, version):
-            self._samples.append(CloudSample(t, topic, frame_id, np.array(points, dtype=np.float32).reshape(-1, 3), rgba))
+            self._sink(CloudSample(t, topic, frame_id, np.array(points, dtype=np.float32).reshape(-1, 3), rgba))
 
     def grid(self, t: float, topic: str, frame_id: str, grid: GridMap, data: np.ndarray, *, version: int) -> None:
         if self._due("grid", topic, t, version):
-            self._samples.append(GridSample(t, topic, frame_id, grid, np.array(data, dtype=np.int8)))
+            self._sink(GridSample(t, topic, frame_id, grid, np.array(data, dtype=np.int8)))
 
     def log(self, t: float, level: str, source: str, message: str) -> None:
-        self._samples.append(LogSample(t, level, source, message))
+        self._sink(LogSample(t, level, source, message))
 
     def samples(self) -> list[Sample]:
-        """A copy of everything recorded so far (the recording goes on)."""
+        """A copy of everything recorded so far in memory (the recording goes on; empty with a sink)."""
         return list(self._samples)
 
 
@@ -330,8 +435,8 @@ class SnapshotRecorder:
     (the UAV's estimate, PoseInFrame); /obstacles (PointCloud); /map (the merged Grid); /events (Log).
     """
 
-    def __init__(self, **rates: float):
-        self.recorder = Recorder(**rates)
+    def __init__(self, *, sink: Callable[[Sample], object] | None = None, **rates: float):
+        self.recorder = Recorder(sink=sink, **rates)
         self._last_seq = -1
 
     def add(self, t: float, snapshot: dict, events: list) -> None:

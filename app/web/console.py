@@ -16,6 +16,7 @@ from app.export import recording as export
 from app.mission.mission import Mission
 from app.mission.runner import MissionRunner
 from app.session import open_session
+from app.web.records import MissionRecords
 from pipeline.params import ParamError, updated
 
 log = logging.getLogger(__name__)
@@ -31,7 +32,7 @@ class Console:
     """
 
     def __init__(self, config: Config, provider: BackendProvider, name: str | None = None, *, seed: int | None = None,
-                 status_hz: float = 20.0, record_hz: float = 10.0):
+                 status_hz: float = 20.0):
         self._status_lock = threading.Lock()
         self.provider = provider
         self.runner = MissionRunner(functools.partial(open_session, provider), config, name, seed=seed)
@@ -40,10 +41,7 @@ class Console:
         self._sample: tuple[int, dict] | None = None
         self._stop = threading.Event()
         self._poller = threading.Thread(target=self._poll_status, name="status-poller", daemon=True)
-        self._record_period_s = 1.0 / record_hz  # of simulated time
-        self._recording: tuple[Mission, export.SnapshotRecorder] | None = None
-        self._next_record_t = -math.inf
-        self._record_lock = threading.RLock()
+        self.records = MissionRecords(config.recording)
         self.runner.observers.append(self._on_step)
 
     @property
@@ -62,8 +60,10 @@ class Console:
             for u in status["ugvs"]:
                 x, y, yaw = ghosts.ugv_poses[u["name"]]
                 u["true_pose"] = [x, y, math.degrees(yaw)]
+        previous = self.records.previous
         status.update(speed=self.runner.speed, behind_s=round(self.runner.behind_s, 2),
-                      achieved_speed=round(self.runner.achieved_speed, 2))
+                      achieved_speed=round(self.runner.achieved_speed, 2),
+                      previous_mission=None if previous is None else previous.scenario)
         with self._status_lock:
             if self._sample is None or ticket > self._sample[0]:
                 self._sample = (ticket, status)
@@ -84,29 +84,17 @@ class Console:
     # --- recording ----------------------------------------------------------------------------
 
     def _on_step(self, mission: Mission) -> None:
-        """After each mission step (the runner's thread): `record_hz` samples per simulated second."""
-        if mission.t < self._next_record_t and self._recording is not None and self._recording[0] is mission:
+        """After each mission step (the runner's thread): the recording (app/web/records.py)."""
+        if mission is not self.mission:
             return
         try:
-            self.record_once(mission)
+            self.records.observe(mission, lambda: self.snapshot(mission))
         except Exception:  # a failed sample must not end the recording, nor the mission
             log.exception("recording sample failed")
 
-    def record_once(self, mission: Mission | None = None) -> None:
-        """Add the mission's current snapshot and new events to its recording (a new mission starts a new one)."""
-        with self._record_lock:
-            mission = mission or self.mission
-            if self._recording is None or self._recording[0] is not mission:
-                self._recording = (mission, export.SnapshotRecorder())
-            recording = self._recording[1]
-            recording.add(mission.t, self.snapshot(mission), mission.events(recording.next_event))
-            self._next_record_t = mission.t + self._record_period_s
-
-    def record(self) -> list[export.Sample]:
-        """The current mission's recording so far (samples for app.export.mcap_bytes)."""
-        with self._record_lock:
-            self.record_once()
-            return self._recording[1].samples()
+    def recording(self) -> export.McapStream | None:
+        """The current mission's recording (None before its survey)."""
+        return self.records.current(self.mission)
 
     def snapshot(self, mission: Mission | None = None) -> dict:
         """The mission's snapshot, with the backend's ghosts (true poses) where it has them."""
@@ -132,6 +120,7 @@ class Console:
     def stop(self) -> None:
         self._stop.set()
         self.runner.stop()
+        self.records.close()
 
     # --- commands (each one refreshes the status, so the next read sees its effect) -------------
 
@@ -167,11 +156,23 @@ class Console:
         available = self.scenarios()
         if name not in available:
             raise ParamError("name", name, "must be one of " + ", ".join(available))
-        return self._command(lambda: self.runner.load(name))
+        return self._command(lambda: self._replace(lambda: self.runner.load(name), "load another scenario"))
 
     def reset(self) -> None:
         """Abort whatever runs and start a new mission on the same scenario."""
-        self._command(self.runner.reset)
+        self._command(lambda: self._replace(self.runner.reset, "reset", abort=True))
+
+    def _replace(self, replace: Callable[[], Mission], what: str, *, abort: bool = False) -> Mission:
+        """Replace the mission, keeping the old one's report and recording (app/web/records.py);
+        `abort` first, so that the report kept says how the mission ended."""
+        self.mission.check_released(what)
+        if abort:
+            self.mission.abort()
+        session = self.runner.session
+        report = session.report() if session.mission.phase != "idle" else {}
+        new = replace()
+        self.records.retire(session.mission, report)
+        return new
 
     def set_speed(self, speed: float) -> float:
         updated(self.mission.config.sim, {"speed": speed}, prefix="sim.")  # same check as config.toml

@@ -30,7 +30,7 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from fastapi import APIRouter, Body, Depends, FastAPI, HTTPException, Query, Request, WebSocket, WebSocketDisconnect
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import FileResponse, JSONResponse, Response
+from fastapi.responses import FileResponse, JSONResponse, Response, StreamingResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field
@@ -107,6 +107,8 @@ class Status(_Open):
     speed: float | None = Field(None, description="requested real-time factor")
     behind_s: float | None = Field(None, description="how far the mission lags the requested speed [s]")
     achieved_speed: float | None = Field(None, description="real-time factor achieved over the last 2 s of wall time")
+    previous_mission: str | None = Field(None, description="scenario of the replaced mission whose report and "
+                                                           "recording are kept (GET /api/previous/...)")
     lost_ugvs: list[str] = Field(default_factory=list, description="UGVs out of service (stopped, not commanded)")
     estop: bool = Field(False, description="the emergency stop is engaged: every vehicle held at rest")
 
@@ -389,12 +391,40 @@ def get_obstacles_ply(console: ConsoleDep) -> Response:
     return _attachment(export.cloud_ply(cloud), "application/octet-stream", "obstacles.ply")
 
 
-@results.get("/record.mcap", response_class=Response, responses={200: {"content": {"application/octet-stream": {}}}},
-             summary="Mission recording as MCAP (Foxglove schemas)")
-def get_record_mcap(console: ConsoleDep) -> Response:
-    m = console.mission
-    blob = export.mcap_bytes(console.record(), metadata={"scenario": m.site.name, "phase": m.phase})
-    return _attachment(blob, "application/octet-stream", f"{m.site.name}.mcap")
+def _streamed(recording: export.McapStream | None, filename: str) -> StreamingResponse:
+    if recording is None:
+        raise HTTPException(404, "nothing recorded yet: the recording starts with the survey")
+    return StreamingResponse(recording.chunks(), media_type="application/octet-stream",
+                             headers={"Content-Disposition": f'attachment; filename="{filename}"'})
+
+
+@results.get("/record.mcap", response_class=StreamingResponse,
+             responses={**NOT_YET, 200: {"content": {"application/octet-stream": {}}}},
+             summary="Mission recording as MCAP (Foxglove schemas), streamed as it is on disk")
+def get_record_mcap(console: ConsoleDep) -> StreamingResponse:
+    return _streamed(console.recording(), f"{console.mission.site.name}.mcap")
+
+
+def _previous(console: Console):
+    kept = console.records.previous
+    if kept is None:
+        raise HTTPException(404, "no previous mission: it is kept after a Reset or a scenario change "
+                                 "until the next mission ends")
+    return kept
+
+
+@results.get("/previous/report", response_model=Report, responses=NOT_YET,
+             summary="The report of the mission before the current one (kept until the current one ends)")
+def get_previous_report(console: ConsoleDep) -> dict:
+    return plain(_previous(console).report)
+
+
+@results.get("/previous/record.mcap", response_class=StreamingResponse,
+             responses={**NOT_YET, 200: {"content": {"application/octet-stream": {}}}},
+             summary="The recording of the mission before the current one")
+def get_previous_record_mcap(console: ConsoleDep) -> StreamingResponse:
+    kept = _previous(console)
+    return _streamed(kept.recording, f"{kept.scenario}-previous.mcap")
 
 
 @events.get("/events", response_model=list[Event], summary="Mission events after `since` (WebSocket: WS /api/events)")
