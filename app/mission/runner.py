@@ -34,6 +34,12 @@ class Session(Protocol):
     def close(self) -> None: ...
 MAX_BEHIND_S = 2.0  # a runner this far behind the requested speed lets the clock slip
 ACHIEVED_WINDOW_S = 2.0  # [s] of wall time the achieved speed is measured over
+# A mission behind its speed steps flat out, holding the GIL for all but the instants it hands it
+# over; the web server's event loop in the same process then answers at a crawl. So the stepping
+# thread sleeps YIELD_S after every YIELD_EVERY_S of stepping: at most 1/6 of its time, always
+# in one piece long enough for the loop to answer what waits.
+YIELD_EVERY_S = 0.015
+YIELD_S = 0.003
 
 
 def safe_step(mission: Mission) -> bool:
@@ -148,6 +154,7 @@ class MissionRunner:
         session = self.session
         mission, sim0 = session.mission, session.mission.t
         mark = (wall0, sim0)  # start of the achieved-speed window (wall [s], mission [s])
+        busy_since = time.perf_counter()
         while not self._stop.is_set():
             with self._lock:
                 if self.session is not session:  # replaced: restart the clock
@@ -164,6 +171,9 @@ class MissionRunner:
             if halted:
                 self._stop.wait(0.05)
                 continue
+            if now - busy_since >= YIELD_EVERY_S:
+                time.sleep(YIELD_S)
+                busy_since = time.perf_counter()
             target = sim0 + (time.perf_counter() - wall0) * speed
             if mission.t < target:
                 if not safe_step(mission):
@@ -179,5 +189,6 @@ class MissionRunner:
                     wall0, sim0 = time.perf_counter(), mission.t
             else:
                 time.sleep(min(0.005, (mission.t - target) / speed))
+                busy_since = time.perf_counter()
             if speed != (self.speed if self.busy() else 1.0):
                 wall0, sim0 = time.perf_counter(), mission.t

@@ -1,0 +1,179 @@
+"""The console under load: /api/status latency with 50 WebSocket clients and 100 requests/s during a
+survey at 5x and at 20x (where the mission cannot keep up and steps flat out), and the speed the
+mission achieves, on loopback.
+
+    .venv/bin/python bench/console_load.py [--quick]
+
+Starts `python -m app serve` in its own process (the console as an operator runs it: the mission
+thread, the status poller, viser and uvicorn's event loop in one interpreter), launches the survey,
+then for `--seconds` holds 50 WebSocket clients on WS /api/events and sends GET /api/status at a
+fixed 100 requests/s (open loop: a slow answer does not slow the sender down, so queueing shows up
+in the latency); then the same at 20x. The achieved speed is simulated seconds per wall second over
+each window. Bounded: loopback only, a fixed count of clients and requests. Last line: JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import websockets
+
+ROOT = Path(__file__).resolve().parent.parent
+WS_CLIENTS = 50
+RATE_HZ = 100.0
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+async def _wait_up(http: httpx.AsyncClient, proc: subprocess.Popen, timeout_s: float = 120.0) -> None:
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if proc.poll() is not None:
+            raise RuntimeError(f"the console exited with {proc.returncode}")
+        try:
+            if (await http.get("/api/health")).status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        await asyncio.sleep(0.5)
+    raise TimeoutError("the console did not start")
+
+
+async def _ws_client(url: str, stop: asyncio.Event, counts: list[int], i: int) -> None:
+    async with websockets.connect(url, open_timeout=60, max_size=None) as ws:
+        while not stop.is_set():
+            try:
+                await asyncio.wait_for(ws.recv(), timeout=1.0)
+                counts[i] += 1
+            except asyncio.TimeoutError:
+                pass
+
+
+async def _speed(http: httpx.AsyncClient, seconds: float) -> tuple[float, str]:
+    """Simulated seconds per wall second over `seconds`, and the phase at the end."""
+    s0, w0 = (await http.get("/api/status")).json()["sim_time_s"], time.monotonic()
+    await asyncio.sleep(seconds)
+    s = (await http.get("/api/status")).json()
+    return (s["sim_time_s"] - s0) / (time.monotonic() - w0), s["phase"]
+
+
+async def _load(base: str, seconds: float) -> dict:
+    async with httpx.AsyncClient(base_url=base, timeout=30.0, limits=httpx.Limits(max_connections=200)) as http:
+        stop = asyncio.Event()
+        counts = [0] * WS_CLIENTS
+        url = base.replace("http", "ws") + "/api/events"
+        clients = [asyncio.create_task(_ws_client(url, stop, counts, i)) for i in range(WS_CLIENTS)]
+        latencies: list[float] = []
+        errors = 0
+
+        async def one() -> None:
+            nonlocal errors
+            t0 = time.perf_counter()
+            try:
+                r = await http.get("/api/status")
+                r.raise_for_status()
+                latencies.append(time.perf_counter() - t0)
+            except httpx.HTTPError:
+                errors += 1
+
+        s0, w0 = (await http.get("/api/status")).json()["sim_time_s"], time.monotonic()
+        pending = []
+        t_start = time.perf_counter()
+        for k in range(int(seconds * RATE_HZ)):
+            delay = t_start + k / RATE_HZ - time.perf_counter()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            pending.append(asyncio.create_task(one()))
+        await asyncio.gather(*pending)
+        status = (await http.get("/api/status")).json()
+        achieved = (status["sim_time_s"] - s0) / (time.monotonic() - w0)
+        stop.set()
+        await asyncio.gather(*clients, return_exceptions=True)
+        lat = np.array(latencies) * 1000
+        return {"requests": len(latencies), "errors": errors, "p50_ms": float(np.percentile(lat, 50)),
+                "p99_ms": float(np.percentile(lat, 99)), "max_ms": float(lat.max()),
+                "ws_messages_per_client": float(np.mean(counts)), "achieved": achieved,
+                "phase_after": status["phase"], "reported_achieved": status.get("achieved_speed")}
+
+
+async def _run(args) -> dict:
+    port, viser_port = _free_port(), _free_port()
+    env = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
+    cmd = [sys.executable, "-m", "app", "serve", "--scenario", "full_two_ugvs", "--set", f"server.port={port}",
+           "--set", f"server.viser_port={viser_port}", "--set", "sim.speed=5.0"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        async with httpx.AsyncClient(base_url=base, timeout=30.0) as http:
+            await _wait_up(http, proc)
+            rss_idle = _rss_mb(proc.pid)
+            (await http.post("/api/survey", json={})).raise_for_status()
+            await asyncio.sleep(3.0)
+            quiet_5x, _ = await _speed(http, 3.0 if args.quick else 10.0)
+        at5 = await _load(base, args.seconds)
+        async with httpx.AsyncClient(base_url=base, timeout=30.0) as http:
+            (await http.put("/api/speed", json={"speed": 20.0})).raise_for_status()
+            if (await http.get("/api/status")).json()["phase"] == "map_initialised":  # the survey ended: explore
+                (await http.post("/api/explore", json={})).raise_for_status()
+        at20 = await _load(base, args.seconds)  # the mission behind its speed: stepping flat out
+        async with httpx.AsyncClient(base_url=base, timeout=30.0) as http:
+            await http.post("/api/abort", json={})
+        out = {f"{k}_5x": v for k, v in at5.items()} | {f"{k}_20x": v for k, v in at20.items()}
+        out.update(achieved_5x_no_load=quiet_5x, rss_idle_mb=rss_idle, rss_end_mb=_rss_mb(proc.pid),
+                   load_avg_1min=os.getloadavg()[0], seconds=args.seconds)
+        return out
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--quick", action="store_true", help="two 12 s load windows (about a minute in all)")
+    p.add_argument("--seconds", type=float, default=None, help="load window [s] (default 60, quick 12)")
+    args = p.parse_args()
+    args.seconds = args.seconds or (12.0 if args.quick else 60.0)
+    r = asyncio.run(_run(args))
+    rows = [("achieved at 5x, no load", f"{r['achieved_5x_no_load']:.2f}x")]
+    for x in ("5x", "20x"):
+        rows += [(f"{x}: /api/status requests", f"{r['requests_' + x]} ({r['errors_' + x]} errors) at {RATE_HZ:.0f}/s"),
+                 (f"{x}: WebSocket clients", f"{WS_CLIENTS}, {r['ws_messages_per_client_' + x]:.0f} messages each"),
+                 (f"{x}: status latency p50 / p99 / max",
+                  f"{r['p50_ms_' + x]:.1f} / {r['p99_ms_' + x]:.1f} / {r['max_ms_' + x]:.1f} ms"),
+                 (f"{x}: achieved under load", f"{r['achieved_' + x]:.2f}x (status says {r['reported_achieved_' + x]}, "
+                                               f"phase after: {r['phase_after_' + x]})")]
+    rows += [("console RSS idle / end", f"{r['rss_idle_mb']:.0f} / {r['rss_end_mb']:.0f} MB"),
+             ("load average (1 min)", f"{r['load_avg_1min']:.2f}")]
+    width = max(len(k) for k, _ in rows)
+    for k, v in rows:
+        print(f"{k:<{width}}  {v}")
+    print(json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in r.items()}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
