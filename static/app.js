@@ -282,12 +282,25 @@ async function submitParams(ev) {
   }
 }
 
+// --- 3D view through this server (exposed console) --------------------------------------------
+
+async function openView() {
+  if (!state.viserPath || !state.token) return;
+  try {
+    await api("POST", "/api/session", {});  // sets the view cookie; the token stays on this page
+    $("#viser").src = state.viserPath;
+  } catch (e) { say(`3D view: ${e.message}`, true); }
+}
+
 // --- start -----------------------------------------------------------------------------------
 
 async function init() {
   // controls first, so a click never lands on a button without its action
   $("#token").value = state.token;
-  $("#token").addEventListener("change", (e) => { state.token = e.target.value; localStorage.setItem("uavexp-token", state.token); });
+  $("#token").addEventListener("change", (e) => {
+    state.token = e.target.value; localStorage.setItem("uavexp-token", state.token);
+    openView();
+  });
   const sel = $("#scenario");
   sel.addEventListener("change", async () => {
     const r = confirmed(`Load scenario ${sel.value}? This mission ends; its report and recording stay downloadable under "previous mission".`)
@@ -319,7 +332,9 @@ async function init() {
   const health = await api("GET", "/api/health");
   state.authRequired = health.auth_required;
   $("#token-box").hidden = !health.auth_required;
-  if (health.viser_port) $("#viser").src = `${location.protocol}//${location.hostname}:${health.viser_port}/`;
+  state.viserPath = health.viser_path;
+  if (health.viser_path) openView();  // exposed: through this server, behind the token
+  else if (health.viser_port) $("#viser").src = `${location.protocol}//${location.hostname}:${health.viser_port}/`;
   const sc = await api("GET", "/api/scenarios");
   for (const name of sc.available) {
     const o = document.createElement("option");

@@ -147,7 +147,7 @@ def test_operator_page_asks_for_the_token_off_loopback(monkeypatch):
     if not Path(CHROMIUM).exists():
         pytest.skip("Debian chromium is not installed (make test installs it)")
     monkeypatch.delenv("UAVEXP_TOKEN", raising=False)
-    with ConsoleServer(overrides=FAST, config_host="0.0.0.0", token="page-token") as c, \
+    with ConsoleServer(overrides=FAST, config_host="0.0.0.0", token="page-token", view=True) as c, \
             sync_api.sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         try:
@@ -163,5 +163,8 @@ def test_operator_page_asks_for_the_token_off_loopback(monkeypatch):
             page.click('#speed button[data-speed="5"]')
             sync_api.expect(page.locator("#message")).to_contain_text("speed 5x", timeout=10_000)
             wait_for(lambda: c.status()["speed"] == 5.0, timeout_s=10, what="the speed change")
+            # the 3D view comes through this server once the token is known (viser is on loopback only)
+            sync_api.expect(page.locator("#viser")).to_have_attribute("src", "/viser/", timeout=10_000)
+            sync_api.expect(page.frame_locator("#viser").locator("canvas").first).to_be_attached(timeout=60_000)
         finally:
             browser.close()

@@ -18,6 +18,7 @@ import pytest
 from mcap.reader import make_reader
 from websockets.sync.client import connect
 
+from app.web import view_proxy
 from tests.console_server import FAST, RUNNING, ConsoleServer, wait_for
 
 
@@ -395,3 +396,26 @@ def test_idle_records_nothing_and_reset_keeps_the_last_mission_until_the_next_on
     wait_for(lambda: idle.status()["previous_mission"] is None, timeout_s=30, what="the previous mission to go")
     assert http.get("/api/previous/report").status_code == 404
     assert len(list(console.records.dir.glob("*.mcap"))) == 1
+
+
+def test_an_exposed_console_serves_the_3d_view_behind_its_token(monkeypatch):
+    import viser
+    monkeypatch.delenv("UAVEXP_TOKEN", raising=False)
+    with ConsoleServer(overrides=FAST, config_host="0.0.0.0", token="view-token", view=True) as c:
+        health = c.http.get("/api/health").json()
+        assert health["viser_path"] == "/viser/"
+        assert c.http.get("/viser/").status_code == 401  # no cookie
+        assert c.http.post("/api/session", json={}).status_code == 401  # no token
+        r = c.http.post("/api/session", json={}, headers={"Authorization": "Bearer view-token"})
+        assert r.status_code == 200 and "view-token" not in r.headers["set-cookie"]
+        page = c.http.get("/viser/")  # the cookie now travels with the client
+        assert page.status_code == 200 and "<html" in page.text.lower()
+        url = c.url.replace("http", "ws") + "/viser"
+        cookie = {"Cookie": f"{view_proxy.COOKIE}={c.http.cookies[view_proxy.COOKIE]}"}
+        with connect(url, additional_headers=cookie, subprotocols=[f"viser-v{viser.__version__}"],
+                     open_timeout=30) as ws:
+            assert ws.recv(timeout=30)  # viser's first messages, through the proxy
+        for headers in ({}, {**cookie, "Origin": "http://127.0.0.1:1"}):  # no cookie; another site's page
+            with pytest.raises(Exception):
+                with connect(url, additional_headers=headers, open_timeout=30) as ws:
+                    ws.recv(timeout=10)

@@ -43,6 +43,7 @@ from app.mission.mission import MissionConflict
 from app.viz.panel import LiveView
 from app.web.console import Console
 from app.web.guard import GuardMiddleware, OriginPolicy
+from app.web import view_proxy
 from pipeline.params import ParamError, describe, short
 
 log = logging.getLogger(__name__)
@@ -125,7 +126,9 @@ class Health(BaseModel):
     status: Literal["ok"] = "ok"
     phase: Phase
     scenario: str
-    viser_port: int | None = Field(description="port of the 3D view (null when it is off)")
+    viser_port: int | None = Field(description="port of the 3D view on loopback (null when it is off)")
+    viser_path: str | None = Field(None, description="the 3D view through this server (exposed console: "
+                                                     "POST /api/session first), null when reached on viser_port")
     auth_required: bool = Field(description="mutating routes need a bearer token")
 
 
@@ -258,9 +261,21 @@ def index() -> FileResponse:
 @health.get("/health", response_model=Health)
 def get_health(request: Request, console: ConsoleDep) -> Health:
     live = request.app.state.live
+    exposed = request.app.state.token is not None
     return Health(phase=console.mission.phase, scenario=console.mission.site.name,
                   viser_port=live.port if live is not None else None,
-                  auth_required=request.app.state.token is not None)
+                  viser_path="/viser/" if live is not None and exposed else None, auth_required=exposed)
+
+
+@health.post("/session", response_model=Detail, dependencies=Mutating, responses=UNAUTHORIZED,
+             summary="Open the 3D view for this browser (a cookie derived from the token; exposed console)")
+def post_session(request: Request) -> JSONResponse:
+    reply = JSONResponse({"detail": "3D view opened for this browser"})
+    token = request.app.state.token
+    if token:
+        reply.set_cookie(view_proxy.COOKIE, view_proxy.view_cookie(token), httponly=True, samesite="strict",
+                         path="/viser")
+    return reply
 
 
 @health.get("/status", response_model=Status, summary="Mission phase, UAV telemetry, UGV poses, obstacles")
@@ -551,7 +566,7 @@ def create_app(config: Config, provider: BackendProvider, *, view: bool = True, 
     app.state.policy = OriginPolicy.from_config(config.server)
     app.state.live = None
     app.add_middleware(GuardMiddleware, policy=app.state.policy)
-    for router in (pages, health, scenarios, mission_routes, params, results, events):
+    for router in (pages, health, scenarios, mission_routes, params, results, events, view_proxy.router):
         app.include_router(router)
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
 
