@@ -48,8 +48,13 @@ def test_gui_panel_applies_valid_and_shows_rejected_params():
         assert "Refused" in panel.message.content
         panel.survey.value = True
         wait_for(lambda: c.status()["phase"] == "survey", timeout_s=30, what="the GUI survey launch")
-        panel.abort.value = True
-        wait_for(lambda: c.status()["phase"] in ("aborted", "failed"), timeout_s=30, what="the GUI abort")
+        panel.estop.value = True  # the panel's emergency stop: aborts and holds
+        wait_for(lambda: c.status()["phase"] in ("aborted", "failed") and c.status()["estop"], timeout_s=30,
+                 what="the GUI emergency stop")
+        panel.reset.value = True
+        assert "Refused" in panel.message.content and "emergency stop" in panel.message.content
+        panel.release.value = True
+        wait_for(lambda: not c.status()["estop"], timeout_s=30, what="the GUI release")
 
 
 def _check_downloads(c: ConsoleServer, tmp_path: Path) -> None:

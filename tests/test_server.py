@@ -419,3 +419,17 @@ def test_an_exposed_console_serves_the_3d_view_behind_its_token(monkeypatch):
             with pytest.raises(Exception):
                 with connect(url, additional_headers=headers, open_timeout=30) as ws:
                     ws.recv(timeout=10)
+
+
+def test_the_emergency_stop_route_holds_until_released(idle):
+    http = idle.http
+    assert http.post("/api/survey", json={}).status_code == 200
+    assert http.post("/api/estop", json={}).status_code == 200
+    s = idle.status()
+    assert s["estop"] and s["phase"] == "aborted"
+    for path, body in (("/api/survey", {}), ("/api/reset", {}), ("/api/scenario", {"name": "holes"})):
+        r = http.post(path, json=body)
+        assert r.status_code == 409 and "emergency stop" in r.json()["detail"], path
+    assert http.post("/api/estop/release", json={}).status_code == 200
+    assert not idle.status()["estop"]
+    assert http.post("/api/reset", json={}).status_code == 200

@@ -7,12 +7,11 @@ import math
 
 import pytest
 
-from app.backends.sim import SimBackend
+from app.backends.sim import SimBackend, SimProvider
 from app.config import load_config
 from app.mission.mission import Mission, MissionConflict
-from app.mission.runner import MissionRunner
+from app.mission.runner import MissionRunner, safe_step
 from app.session import open_session
-from app.backends.sim import SimProvider
 from app.sim.scenario import load_scenario
 from tests.console_server import FAST
 
@@ -115,8 +114,21 @@ def test_a_failing_step_in_exploration_stops_every_ugv(monkeypatch):
         raise RuntimeError("planner exploded")
 
     monkeypatch.setattr(mission, "_explore", broken)
-    from app.mission.runner import safe_step
     assert safe_step(mission)
     assert mission.phase == "failed" and "planner exploded" in mission.last_error
+    moved, contacts = _watch(mission, backend, HOLD_S)
+    assert moved < STOP_LIMIT_M and contacts == 0
+
+
+@pytest.mark.slow
+def test_a_lost_uav_link_in_exploration_leaves_the_ugvs_controlled_and_abort_still_stops_them():
+    mission, backend = _exploring()
+    backend.mavlink().impairment.cut()  # the UAV (landed) falls silent
+    t_end = mission.t + 10.0
+    while mission.t < t_end:
+        mission.step()
+    assert any("link_lost" in e.message for e in mission.events())
+    assert mission.phase == "exploration"  # the UGVs explore on their own sensors, still commanded
+    mission.abort()  # the UAV cannot hear the land command; the UGVs stop all the same
     moved, contacts = _watch(mission, backend, HOLD_S)
     assert moved < STOP_LIMIT_M and contacts == 0
