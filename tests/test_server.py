@@ -433,3 +433,27 @@ def test_the_emergency_stop_route_holds_until_released(idle):
     assert http.post("/api/estop/release", json={}).status_code == 200
     assert not idle.status()["estop"]
     assert http.post("/api/reset", json={}).status_code == 200
+
+
+def test_a_generated_token_goes_to_a_private_file_not_to_the_log(monkeypatch, tmp_path, caplog):
+    import os
+    import stat
+
+    import uvicorn
+
+    from app.backends.sim import SimProvider
+    from app.config import load_config
+    from app.sim.scenario import load_scenario
+    from app.web.server import serve
+
+    monkeypatch.delenv("UAVEXP_TOKEN", raising=False)
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path))
+    monkeypatch.setattr(uvicorn, "run", lambda *a, **kw: None)  # no server: only what serve() says and writes
+    try:
+        with caplog.at_level("INFO"):
+            serve(load_config(overrides=["server.host=0.0.0.0"]), SimProvider(load_scenario("full_two_ugvs")))
+    finally:
+        token = os.environ.pop("UAVEXP_TOKEN", "")  # serve() sets it for its own process
+    path = tmp_path / "uavexp" / "token"
+    assert path.read_text().strip() == token and stat.S_IMODE(path.stat().st_mode) == 0o600
+    assert str(path) in caplog.text and token not in caplog.text
