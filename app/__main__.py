@@ -50,7 +50,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "config":
             sys.stdout.write(render_toml(load_config(args.config, args.overrides)))
             return 0
-        scenario = load_scenario(args.scenario)
+        # the scenario's limits from the config as given; then its flight height and speed on top
+        scenario = load_scenario(args.scenario, limits=load_config(args.config, args.overrides).sim)
         if getattr(args, "seed", None) is not None:
             check_seed("--seed", args.seed)
         # the scenario's flight height and speed, unless --set says otherwise

@@ -247,6 +247,12 @@ class SimConfig:
     ugv_brake_mps2: float = param(3.0, unit="m/s^2", lo=0.05, hi=20.0,
                                   doc="deceleration on a stop (abort, emergency stop): 0.22 m/s to rest in 8 mm")
     ugv_brake_rad_s2: float = param(12.0, unit="rad/s^2", lo=0.1, hi=100.0, doc="angular deceleration on a stop")
+    scenario_max_bytes: int = param(1_000_000, unit="B", lo=1000, hi=100_000_000,
+                                    doc="largest scenario file (a page of text; 1 MB is thousands of objects)")
+    scenario_max_ugvs: int = param(32, lo=1, hi=1000, doc="UGVs per scenario (one navigation stack each in one process)")
+    scenario_max_obstacles: int = param(2000, lo=0, hi=1_000_000,
+                                        doc="obstacles per scenario (each a mesh in the ray-casting scene)")
+    scenario_max_walls: int = param(500, lo=0, hi=100_000, doc="interior walls per scenario (each a mesh; rooms need tens)")
 
 
 SECTIONS: dict[str, type] = {

@@ -187,19 +187,19 @@ class SimProvider(BackendProvider):
     def names(self) -> list[str]:
         return builtin_scenarios()
 
-    def scenario(self, name: str | None) -> Scenario:
+    def scenario(self, name: str | None, config: Config | None = None) -> Scenario:
         if name is None or name == self.default.name:
             return self.default
         available = self.names()
         if name not in available and not Path(name).suffix:
             raise ParamError("name", name, "must be one of " + ", ".join(available))
         try:
-            return load_scenario(name)
+            return load_scenario(name, limits=(config or Config()).sim)
         except ScenarioError as exc:
             raise ParamError("name", name, str(exc)) from None
 
     def open(self, name: str | None, config: Config, *, seed: int | None = None) -> SimBackend:
-        return SimBackend(config, self.scenario(name), seed=seed)
+        return SimBackend(config, self.scenario(name, config), seed=seed)
 
     def truth(self, backend: Backend) -> SimTruth | None:
         return SimTruth(backend.scenario, backend.sim) if isinstance(backend, SimBackend) else None

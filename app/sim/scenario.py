@@ -15,16 +15,13 @@ from typing import Any
 
 import numpy as np
 
+from app.config import SimConfig
 from app.site import UGV_RADIUS_M, Site, SiteUgv
 from pipeline.params import short
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
-# Limits, each with its reason:
-MAX_FILE_BYTES = 1_000_000  # a scenario is a page of text; 1 MB is thousands of objects
+# Bounds of correctness (the counts and sizes are [sim] scenario_max_* in config.toml, with their reasons):
 MAX_SEED = 2**31 - 1  # Open3D seeds its generator with a signed 32-bit integer
-MAX_UGVS = 32  # one navigation stack per robot in the console's process
-MAX_OBSTACLES = 2000  # each is a mesh in the ray-casting scene; the overlap check is bucketed, linear
-MAX_WALLS = 500  # each is a mesh; rooms need tens
 MAX_YAW_DEG = 720.0  # any heading is within one turn; more is a typo
 MESH_SUFFIXES = (".ply", ".obj", ".stl", ".off", ".gltf", ".glb")  # what Open3D reads as a triangle mesh
 
@@ -159,8 +156,8 @@ def _vec(where: str, v: Any, n: int, lo: float | None = None, hi: float | None =
     return tuple(_num(f"{where}[{i}]", x, lo, hi) for i, x in enumerate(v))
 
 
-def parse_scenario(data: dict, path: str = "") -> Scenario:
-    """Build and check a Scenario from parsed TOML."""
+def parse_scenario(data: dict, path: str = "", *, limits: SimConfig = SimConfig()) -> Scenario:
+    """Build and check a Scenario from parsed TOML, within `limits` (the scenario_max_* counts)."""
     allowed = set(_KEYS)
     for k in data.keys() - allowed:
         raise ScenarioError(f"[{k}]: unknown section (allowed: {', '.join(sorted(allowed))})")
@@ -180,7 +177,7 @@ def parse_scenario(data: dict, path: str = "") -> Scenario:
     walls_raw = a.get("walls", [])
     if not isinstance(walls_raw, list):
         raise ScenarioError("arena.walls: must be a list of [[x1, y1], [x2, y2]]")
-    _count("arena.walls", walls_raw, MAX_WALLS)
+    _count("arena.walls", walls_raw, limits.scenario_max_walls)
     walls = []
     for i, w in enumerate(walls_raw):
         if not isinstance(w, list) or len(w) != 2:
@@ -202,7 +199,7 @@ def parse_scenario(data: dict, path: str = "") -> Scenario:
 
     if not isinstance(data["ugv"], list) or not data["ugv"]:
         raise ScenarioError("[[ugv]]: at least one UGV is required")
-    _count("[[ugv]]", data["ugv"], MAX_UGVS)
+    _count("[[ugv]]", data["ugv"], limits.scenario_max_ugvs)
     ugvs = []
     for i, u in enumerate(data["ugv"]):
         u = _keys(f"ugv[{i}]", u, "ugv")
@@ -218,7 +215,7 @@ def parse_scenario(data: dict, path: str = "") -> Scenario:
     obstacles = []
     if not isinstance(data.get("obstacle", []), list):
         raise ScenarioError("[[obstacle]]: must be an array of tables")
-    _count("[[obstacle]]", data.get("obstacle", []), MAX_OBSTACLES)
+    _count("[[obstacle]]", data.get("obstacle", []), limits.scenario_max_obstacles)
     for i, o in enumerate(data.get("obstacle", [])):
         o = _keys(f"obstacle[{i}]", o, "obstacle")
         if o["kind"] not in ("box", "cylinder", "hole", "mesh"):
@@ -252,7 +249,7 @@ def check_seed(where: str, seed: Any) -> int:
 
 def _count(where: str, items: list, limit: int) -> None:
     if len(items) > limit:
-        raise ScenarioError(f"{where}: {len(items)} entries, at most {limit} allowed")
+        raise ScenarioError(f"{where}: {len(items)} entries, at most {limit} allowed (config.toml [sim])")
 
 
 def _mesh_path(where: str, mesh: str, scenario_path: str) -> Path:
@@ -331,21 +328,22 @@ def _check_layout(s: Scenario) -> None:
         buckets.setdefault((bx, by), []).append(i)
 
 
-def load_scenario(name_or_path: str | Path) -> Scenario:
-    """A built-in scenario by name (app/sim/scenarios/NAME.toml) or a file path."""
+def load_scenario(name_or_path: str | Path, *, limits: SimConfig = SimConfig()) -> Scenario:
+    """A built-in scenario by name (app/sim/scenarios/NAME.toml) or a file path, within `limits`."""
     p = Path(name_or_path)
     if not p.suffix:
         p = SCENARIO_DIR / f"{name_or_path}.toml"
     if not p.is_file():
         raise ScenarioError(f"scenario {short(str(name_or_path))!r}: no such file or built-in "
                             f"(built-in: {', '.join(builtin_scenarios())})")
-    if p.stat().st_size > MAX_FILE_BYTES:
-        raise ScenarioError(f"{p}: {p.stat().st_size} bytes, at most {MAX_FILE_BYTES} allowed")
+    if p.stat().st_size > limits.scenario_max_bytes:
+        raise ScenarioError(f"{p}: {p.stat().st_size} bytes, at most sim.scenario_max_bytes = "
+                            f"{limits.scenario_max_bytes} allowed")
     try:
         data = tomllib.loads(p.read_text())
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ScenarioError(f"{p}: not valid TOML: {exc}") from None
-    return parse_scenario(data, str(p))
+    return parse_scenario(data, str(p), limits=limits)
 
 
 def builtin_scenarios() -> list[str]:
