@@ -48,7 +48,7 @@ def test_page_health_docs_and_openapi(console):
     for asset in ("/static/app.js", "/static/style.css"):
         assert console.http.get(asset).status_code == 200
     h = console.http.get("/api/health").json()
-    assert h == {"status": "ok", "phase": h["phase"], "scenario": "full_two_ugvs", "viser_port": None,
+    assert h == {"status": "ok", "phase": h["phase"], "scenario": "full_two_ugvs", "viser_port": None, "viser_path": None,
                  "auth_required": False}
     assert console.http.get("/docs").status_code == 200
     assert {"/", "/api/health", "/api/status", "/api/scenarios", "/api/scenario", "/api/survey", "/api/explore",
@@ -340,6 +340,7 @@ def _fuzz(schemathesis, console: ConsoleServer) -> None:
 
 def test_malformed_writes_are_refused_with_the_documented_body_and_change_nothing(idle):
     http = idle.http
+    speed = idle.status()["speed"]
     for bad in (True, "5", None, [5]):
         r = http.put("/api/speed", json={"speed": bad})
         assert r.status_code == 422, (bad, r.text)
@@ -354,7 +355,7 @@ def test_malformed_writes_are_refused_with_the_documented_body_and_change_nothin
     r = http.patch("/api/params", json={"obstacles": {"mode": "y" * 50_000}})
     assert r.status_code == 422 and len(r.content) < 2000  # echoed once, cut short
     assert http.post("/api/survey", content=b"", headers={"Content-Type": "text/plain"}).status_code == 415
-    assert idle.status()["speed"] == 20.0 and idle.status()["phase"] == "idle"
+    assert idle.status()["speed"] == speed and idle.status()["phase"] == "idle"
     assert http.get("/api/params").json()["obstacles"]["mode"] == "default"
 
 
