@@ -281,10 +281,10 @@ def guarded_handshake(policy: OriginPolicy):
 
     def serve(handler, *args, process_request=None, **kwargs):
         def guarded(connection, request):
-            why = policy.refusal(request.headers.get("Host"), request.headers.get("Origin"))
-            if why is not None:
-                log.warning("refused a 3D view connection: %s", why)
-                return connection.respond(403, why + "\n")
+            refused = policy.refusal(request.headers.get("Host"), request.headers.get("Origin"))
+            if refused is not None:
+                log.warning("refused a 3D view connection: %s", refused[0])
+                return connection.respond(403, refused[0] + "\n")
             return None if process_request is None else process_request(connection, request)
 
         return original(handler, *args, process_request=guarded, **kwargs)

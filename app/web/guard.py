@@ -21,6 +21,7 @@ from starlette.responses import JSONResponse
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from app.config import ServerConfig
+from pipeline.params import short
 
 log = logging.getLogger(__name__)
 
@@ -69,12 +70,12 @@ class OriginPolicy:
         origin = origin.lower().rstrip("/")
         return origin in self.origins or origin in (f"http://{host_header.lower()}", f"https://{host_header.lower()}")
 
-    def refusal(self, host_header: str | None, origin: str | None) -> str | None:
-        """Why a request with these headers is refused, or None when it may pass."""
+    def refusal(self, host_header: str | None, origin: str | None) -> tuple[str, int] | None:
+        """(why, HTTP status) a request with these headers is refused for, or None when it may pass."""
         if not self.host_ok(host_header):
-            return f"Host {host_header!r} is not accepted here (set server.allowed_hosts to add a name)"
+            return f"Host {short(host_header)!r} is not accepted here (set server.allowed_hosts to add a name)", 400
         if not self.origin_ok(origin, host_header):
-            return f"Origin {origin!r} may not use this console (set server.allowed_origins to add one)"
+            return f"Origin {short(origin)!r} may not use this console (set server.allowed_origins to add one)", 403
         return None
 
 
@@ -82,7 +83,7 @@ def is_json(content_type: str | None) -> bool:
     return (content_type or "").split(";", 1)[0].strip().lower() == "application/json"
 
 
-def _write_refusal(headers: Headers) -> tuple[str | None, int]:
+def _write_refusal(headers: Headers) -> tuple[str, int] | None:
     if not is_json(headers.get("content-type")):
         return "write requests must be application/json (send {} when there is nothing to say)", 415
     length = headers.get("content-length")
@@ -90,7 +91,7 @@ def _write_refusal(headers: Headers) -> tuple[str | None, int]:
         return "write requests must state their Content-Length", 411
     if int(length) > MAX_BODY_BYTES:
         return f"request body of {length} bytes: at most {MAX_BODY_BYTES} allowed", 413
-    return None, 0
+    return None
 
 
 class GuardMiddleware:
@@ -106,13 +107,13 @@ class GuardMiddleware:
             await self.app(scope, receive, send)
             return
         headers = Headers(scope=scope)
-        why = self.policy.refusal(headers.get("host"), headers.get("origin"))
-        status = 400 if why and why.startswith("Host") else 403
-        if why is None and scope["type"] == "http" and scope["method"] not in SAFE_METHODS:
-            why, status = _write_refusal(headers)
-        if why is None:
+        refused = self.policy.refusal(headers.get("host"), headers.get("origin"))
+        if refused is None and scope["type"] == "http" and scope["method"] not in SAFE_METHODS:
+            refused = _write_refusal(headers)
+        if refused is None:
             await self.app(scope, receive, send)
             return
+        why, status = refused
         log.warning("refused %s %s: %s", scope.get("method", "WEBSOCKET"), scope.get("path"), why)
         if scope["type"] == "websocket":
             await receive()  # websocket.connect; closing before accept answers the handshake with 403
