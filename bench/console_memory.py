@@ -104,7 +104,7 @@ def _sample(console: Console, seconds: float, every: float, record_dir: Path) ->
         disk = sum(p.stat().st_size for p in record_dir.glob("*.mcap")) / 1e6
         rows.append({"wall_s": round(time.monotonic() - t0, 1), "rss_mb": round(console.rss(), 1),
                      "sim_s": s["sim_time_s"], "phase": s["phase"], "obstacles": s["obstacle_count"],
-                     "recording_mb": round(disk, 2)})
+                     "recording_mb": round(disk, 2), "last_error": s["last_error"]})
         if time.monotonic() - t0 >= seconds:
             return rows
         time.sleep(every)
@@ -147,6 +147,7 @@ def main() -> int:
            "arena_survey_s": survey_s, "arena_sim_s": survey[-1]["sim_s"],
            "arena_rss_start_mb": survey[0]["rss_mb"], "arena_rss_max_mb": max(r["rss_mb"] for r in survey),
            "arena_rss_end_mb": survey[-1]["rss_mb"], "arena_recording_mb": survey[-1]["recording_mb"],
+           "arena_phase": survey[-1]["phase"], "arena_last_error": survey[-1]["last_error"],
            "load_avg_1min": round(os.getloadavg()[0], 2)}
     print(json.dumps(out))
     return 0

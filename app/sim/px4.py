@@ -159,7 +159,7 @@ class SimulatedPx4:
         self._next: dict[str, float] = {}
         self._truth = deque(maxlen=256)
         self._noise: list = []  # (t, p, R) for the delayed estimate
-        self.estimate_log = PoseBuffer(max_age_s=1e9)  # onboard log of what was sent (like a ulog)
+        self.estimate_log = PoseBuffer(max_age_s=600.0)  # onboard log of what was sent (like a ulog), 10 min
         self.commands_received: list[tuple[float, int, int]] = []  # (t, command, result)
         # what arrived from ground stations, for checking a ground link against PX4's rules
         self.rx_log: deque = deque(maxlen=200_000)  # (t, type, src system, src component, msg)
