@@ -1,6 +1,6 @@
 """The console under load: /api/status latency with 50 WebSocket clients and 100 requests/s during a
-survey at 5x and at 20x (where the mission cannot keep up and steps flat out), and the speed the
-mission achieves, on loopback.
+survey of `rooms_three_ugvs` at 5x and at 20x (where the mission cannot keep up and steps flat
+out), and the speed the mission achieves, on loopback.
 
     .venv/bin/python bench/console_load.py [--quick]
 
@@ -31,6 +31,7 @@ import websockets
 ROOT = Path(__file__).resolve().parent.parent
 WS_CLIENTS = 50
 RATE_HZ = 100.0
+SCENARIO = "rooms_three_ugvs"  # 8 x 6 m: a survey and an exploration long enough to fill both windows
 
 
 def _free_port() -> int:
@@ -85,6 +86,7 @@ async def _load(base: str, seconds: float) -> dict:
         url = base.replace("http", "ws") + "/api/events"
         clients = [asyncio.create_task(_ws_client(url, stop, counts, i)) for i in range(WS_CLIENTS)]
         latencies: list[float] = []
+        sent: list[float] = []  # when each answered request was sent [s into the window]
         errors = 0
 
         async def one() -> None:
@@ -94,6 +96,7 @@ async def _load(base: str, seconds: float) -> dict:
                 r = await http.get("/api/status")
                 r.raise_for_status()
                 latencies.append(time.perf_counter() - t0)
+                sent.append(t0 - t_start)
             except httpx.HTTPError:
                 errors += 1
 
@@ -111,7 +114,11 @@ async def _load(base: str, seconds: float) -> dict:
         stop.set()
         await asyncio.gather(*clients, return_exceptions=True)
         lat = np.array(latencies) * 1000
-        return {"requests": len(latencies), "errors": errors, "p50_ms": float(np.percentile(lat, 50)),
+        at = np.array(sent)
+        # p99 per tenth of the window: a backlog grows, a stall is a spike
+        timeline = [round(float(np.percentile(lat[m], 99)), 1) if (m := (at >= k * seconds / 10) &
+                    (at < (k + 1) * seconds / 10)).any() else None for k in range(10)]
+        return {"p99_timeline_ms": timeline, "requests": len(latencies), "errors": errors, "p50_ms": float(np.percentile(lat, 50)),
                 "p99_ms": float(np.percentile(lat, 99)), "max_ms": float(lat.max()),
                 "ws_messages_per_client": float(np.mean(counts)), "achieved": achieved,
                 "phase_after": status["phase"], "reported_achieved": status.get("achieved_speed")}
@@ -120,7 +127,7 @@ async def _load(base: str, seconds: float) -> dict:
 async def _run(args) -> dict:
     port, viser_port = _free_port(), _free_port()
     env = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
-    cmd = [sys.executable, "-m", "app", "serve", "--scenario", "full_two_ugvs", "--set", f"server.port={port}",
+    cmd = [sys.executable, "-m", "app", "serve", "--scenario", SCENARIO, "--set", f"server.port={port}",
            "--set", f"server.viser_port={viser_port}", "--set", "sim.speed=5.0"]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     base = f"http://127.0.0.1:{port}"
@@ -164,6 +171,7 @@ def main() -> int:
                  (f"{x}: WebSocket clients", f"{WS_CLIENTS}, {r['ws_messages_per_client_' + x]:.0f} messages each"),
                  (f"{x}: status latency p50 / p99 / max",
                   f"{r['p50_ms_' + x]:.1f} / {r['p99_ms_' + x]:.1f} / {r['max_ms_' + x]:.1f} ms"),
+                 (f"{x}: p99 per tenth of the window", " ".join(str(v) for v in r["p99_timeline_ms_" + x]) + " ms"),
                  (f"{x}: achieved under load", f"{r['achieved_' + x]:.2f}x (status says {r['reported_achieved_' + x]}, "
                                                f"phase after: {r['phase_after_' + x]})")]
     rows += [("console RSS idle / end", f"{r['rss_idle_mb']:.0f} / {r['rss_end_mb']:.0f} MB"),
