@@ -327,11 +327,13 @@ def parse_override(text: str) -> tuple[str, str, Any]:
 
 def load_config(path: str | Path | None = None, overrides: list[str] = ()) -> Config:
     """Read config.toml (or `path`), apply `--set` overrides, check every value."""
-    if path and not Path(path).is_file():  # a file the operator named must exist: no silent defaults
+    if path and not Path(path).exists():  # a file the operator named must exist: no silent defaults
         raise ParamError("--config", str(path), "no such file")
     path = Path(path) if path else DEFAULT_CONFIG
     try:
         data = tomllib.loads(path.read_text()) if path.exists() else {}
+    except OSError as exc:  # a directory, no permission
+        raise ParamError("--config", str(path), f"cannot be read: {exc.strerror}") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ParamError(str(path), "", f"is not valid TOML: {exc}") from None
     for text in overrides:
