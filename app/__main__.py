@@ -16,7 +16,7 @@ import sys
 from app.backends.sim import SimProvider
 from app.config import Config, load_config, render_toml
 from app.session import open_session, run_headless
-from app.sim.scenario import Scenario, ScenarioError, load_scenario
+from app.sim.scenario import Scenario, ScenarioError, check_seed, load_scenario
 from app.sim.vehicle import main as vehicle_main
 from app.web.server import serve as run_server
 from pipeline.params import ParamError
@@ -57,7 +57,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "config":
             sys.stdout.write(render_toml(load_config(args.config, args.overrides)))
             return 0
-        scenario = load_scenario(args.scenario)
+        # the scenario's limits from the config as given; then its flight height and speed on top
+        scenario = load_scenario(args.scenario, limits=load_config(args.config, args.overrides).sim)
+        if getattr(args, "seed", None) is not None:
+            check_seed("--seed", args.seed)
         # the scenario's flight height and speed, unless --set says otherwise
         config = load_config(args.config, scenario.site().config_overrides() + args.overrides)
     except (ParamError, ScenarioError) as exc:

@@ -23,6 +23,7 @@ from pipeline.survey import SurveyParams
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_CONFIG = ROOT / "config.toml"
+MASK = "***"  # a secret as responses and reports show it
 
 
 @dataclass(frozen=True)
@@ -31,6 +32,10 @@ class ServerConfig:
     port: int = param(8000, lo=1, hi=65535, doc="operator page and REST API")
     viser_port: int = param(8080, lo=1, hi=65535, doc="viser 3D view")
     token: str = param("", doc="bearer token for mutating routes off loopback (or UAVEXP_TOKEN)")
+    allowed_origins: str = param("", doc="comma-separated browser origins allowed besides the console's own "
+                                         "(e.g. https://ops.example.org)")
+    allowed_hosts: str = param("", doc="comma-separated host names accepted in the Host header besides IP "
+                                       "addresses and localhost (DNS rebinding guard)")
 
 
 @dataclass(frozen=True)
@@ -184,6 +189,20 @@ class Ros2Config:
 
 
 @dataclass(frozen=True)
+class RecordingConfig:
+    """The console's mission recording (MCAP, written to disk as it is made; app/web/console.py)."""
+    dir: str = param("", doc="where recordings are written (empty: a fresh temporary directory)")
+    max_mb: float = param(500.0, unit="MB", lo=1.0, hi=100000.0,
+                          doc="a recording stops growing at this size (a 2-UGV mission at the default rates: ~5 MB)")
+    max_duration_s: float = param(14400.0, unit="s", lo=10.0, hi=604800.0,
+                                  doc="a recording stops after this much mission time (4 h: beyond any battery)")
+    pose_hz: float = param(10.0, unit="Hz", lo=0.1, hi=100.0, doc="poses and transforms per mission second")
+    cloud_hz: float = param(0.2, unit="Hz", lo=0.01, hi=10.0,
+                            doc="obstacle cloud, when it changed, at most this often (it is the largest message)")
+    grid_hz: float = param(0.5, unit="Hz", lo=0.01, hi=10.0, doc="merged map, when it changed, at most this often")
+
+
+@dataclass(frozen=True)
 class Px4Config:
     """The simulated PX4 multicopter (app/sim/px4.py): failsafes, dynamics, battery, estimator.
 
@@ -277,6 +296,15 @@ class SimConfig:
     ugv_max_w_rad_s: float = param(2.84, unit="rad/s", lo=0.1, hi=10.0, doc="top turn rate")
     ugv_accel_mps2: float = param(1.0, unit="m/s^2", lo=0.05, hi=10.0, doc="linear acceleration limit")
     ugv_ang_accel_rad_s2: float = param(4.0, unit="rad/s^2", lo=0.1, hi=50.0, doc="angular acceleration limit")
+    ugv_brake_mps2: float = param(3.0, unit="m/s^2", lo=0.05, hi=20.0,
+                                  doc="deceleration on a stop (abort, emergency stop): 0.22 m/s to rest in 8 mm")
+    ugv_brake_rad_s2: float = param(12.0, unit="rad/s^2", lo=0.1, hi=100.0, doc="angular deceleration on a stop")
+    scenario_max_bytes: int = param(1_000_000, unit="B", lo=1000, hi=100_000_000,
+                                    doc="largest scenario file (a page of text; 1 MB is thousands of objects)")
+    scenario_max_ugvs: int = param(32, lo=1, hi=1000, doc="UGVs per scenario (one navigation stack each in one process)")
+    scenario_max_obstacles: int = param(2000, lo=0, hi=1_000_000,
+                                        doc="obstacles per scenario (each a mesh in the ray-casting scene)")
+    scenario_max_walls: int = param(500, lo=0, hi=100_000, doc="interior walls per scenario (each a mesh; rooms need tens)")
 
 
 SECTIONS: dict[str, type] = {
@@ -287,6 +315,7 @@ SECTIONS: dict[str, type] = {
     "localization": LocalizationParams,
     "obstacles": ObstacleParams,
     "mission": MissionConfig,
+    "recording": RecordingConfig,
     "mapping": MappingParams,
     "costmap": CostmapParams,
     "planning": PlanningParams,
@@ -306,6 +335,7 @@ class Config:
     localization: LocalizationParams = LocalizationParams()
     obstacles: ObstacleParams = ObstacleParams()
     mission: MissionConfig = MissionConfig()
+    recording: RecordingConfig = RecordingConfig()
     mapping: MappingParams = MappingParams()
     costmap: CostmapParams = CostmapParams()
     planning: PlanningParams = PlanningParams()
@@ -328,6 +358,13 @@ class Config:
     def as_dict(self) -> dict[str, dict[str, Any]]:
         return {name: dataclasses.asdict(getattr(self, name)) for name in SECTIONS}
 
+    def shown(self) -> dict[str, dict[str, Any]]:
+        """as_dict with the secrets masked: what any response, report or log may hold."""
+        values = self.as_dict()
+        if values["server"]["token"]:
+            values["server"]["token"] = MASK
+        return values
+
 
 def parse_override(text: str) -> tuple[str, str, Any]:
     """`section.key=value` with a TOML value (bare words are taken as strings)."""
@@ -344,10 +381,14 @@ def parse_override(text: str) -> tuple[str, str, Any]:
 
 def load_config(path: str | Path | None = None, overrides: list[str] = ()) -> Config:
     """Read config.toml (or `path`), apply `--set` overrides, check every value."""
+    if path and not Path(path).exists():  # a file the operator named must exist: no silent defaults
+        raise ParamError("--config", str(path), "no such file")
     path = Path(path) if path else DEFAULT_CONFIG
     try:
         data = tomllib.loads(path.read_text()) if path.exists() else {}
-    except tomllib.TOMLDecodeError as exc:
+    except OSError as exc:  # a directory, no permission
+        raise ParamError("--config", str(path), f"cannot be read: {exc.strerror}") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ParamError(str(path), "", f"is not valid TOML: {exc}") from None
     for text in overrides:
         section, key, value = parse_override(text)

@@ -48,8 +48,13 @@ def test_gui_panel_applies_valid_and_shows_rejected_params():
         assert "Refused" in panel.message.content
         panel.survey.value = True
         wait_for(lambda: c.status()["phase"] == "survey", timeout_s=30, what="the GUI survey launch")
-        panel.abort.value = True
-        wait_for(lambda: c.status()["phase"] in ("aborted", "failed"), timeout_s=30, what="the GUI abort")
+        panel.estop.value = True  # the panel's emergency stop: aborts and holds
+        wait_for(lambda: c.status()["phase"] in ("aborted", "failed") and c.status()["estop"], timeout_s=30,
+                 what="the GUI emergency stop")
+        panel.reset.value = True
+        assert "Refused" in panel.message.content and "emergency stop" in panel.message.content
+        panel.release.value = True
+        wait_for(lambda: not c.status()["estop"], timeout_s=30, what="the GUI release")
 
 
 def _check_downloads(c: ConsoleServer, tmp_path: Path) -> None:
@@ -89,6 +94,8 @@ def test_operator_page_flies_the_survey_and_builds_the_map(tmp_path):
             page = browser.new_page(viewport={"width": 1600, "height": 950})
             errors = []
             page.on("pageerror", lambda exc: errors.append(str(exc)))
+            dialogs = []
+            page.on("dialog", lambda d: (dialogs.append(d.message), d.accept()))  # the operator confirms
             page.goto(c.url + "/")
             page.wait_for_selector("body[data-ready]", timeout=30_000)
             sync_api.expect(page.locator("#phase")).to_have_text("idle", timeout=15_000)
@@ -145,7 +152,7 @@ def test_operator_page_asks_for_the_token_off_loopback(monkeypatch):
     if not Path(CHROMIUM).exists():
         pytest.skip("Debian chromium is not installed (make test installs it)")
     monkeypatch.delenv("UAVEXP_TOKEN", raising=False)
-    with ConsoleServer(overrides=FAST, config_host="0.0.0.0", token="page-token") as c, \
+    with ConsoleServer(overrides=FAST, config_host="0.0.0.0", token="page-token", view=True) as c, \
             sync_api.sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         try:
@@ -161,5 +168,8 @@ def test_operator_page_asks_for_the_token_off_loopback(monkeypatch):
             page.click('#speed button[data-speed="5"]')
             sync_api.expect(page.locator("#message")).to_contain_text("speed 5x", timeout=10_000)
             wait_for(lambda: c.status()["speed"] == 5.0, timeout_s=10, what="the speed change")
+            # the 3D view comes through this server once the token is known (viser is on loopback only)
+            sync_api.expect(page.locator("#viser")).to_have_attribute("src", "/viser/", timeout=10_000)
+            sync_api.expect(page.frame_locator("#viser").locator("canvas").first).to_be_attached(timeout=60_000)
         finally:
             browser.close()

@@ -21,6 +21,7 @@ from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 from websockets.sync.client import connect
 
+from app.web import view_proxy
 from tests.console_server import FAST, RUNNING, ConsoleServer, wait_for
 
 
@@ -33,7 +34,7 @@ def console():
 @pytest.fixture()
 def idle(console):
     """The console with a fresh, idle mission."""
-    r = console.http.post("/api/reset")
+    r = console.http.post("/api/reset", json={})
     assert r.status_code == 200, r.text
     wait_for(lambda: console.status()["phase"] == "idle", timeout_s=30, what="an idle mission")
     return console
@@ -50,7 +51,7 @@ def test_page_health_docs_and_openapi(console):
     for asset in ("/static/app.js", "/static/style.css"):
         assert console.http.get(asset).status_code == 200
     h = console.http.get("/api/health").json()
-    assert h == {"status": "ok", "phase": h["phase"], "scenario": "full_two_ugvs", "viser_port": None,
+    assert h == {"status": "ok", "phase": h["phase"], "scenario": "full_two_ugvs", "viser_port": None, "viser_path": None,
                  "auth_required": False}
     assert console.http.get("/docs").status_code == 200
     assert {"/", "/api/health", "/api/status", "/api/scenarios", "/api/scenario", "/api/survey", "/api/explore",
@@ -137,19 +138,19 @@ def test_speed_is_checked(idle):
 
 def test_conflicting_launches_are_409_and_abort_reset_recover(idle):
     http = idle.http
-    assert http.post("/api/explore").status_code == 409  # no map yet
-    resume = http.post("/api/survey/resume")  # nothing interrupted
+    assert http.post("/api/explore", json={}).status_code == 409  # no map yet
+    resume = http.post("/api/survey/resume", json={})  # nothing interrupted
     assert resume.status_code == 409 and "no interrupted survey" in resume.json()["detail"]
     assert idle.status()["uav"]["survey_interrupted"] is False
     assert http.get("/api/map.pgm").status_code == 404
     assert http.get("/api/map.yaml").status_code == 404
-    r = http.post("/api/survey")
+    r = http.post("/api/survey", json={})
     assert r.status_code == 200, r.text
-    assert http.post("/api/survey").status_code == 409
+    assert http.post("/api/survey", json={}).status_code == 409
     conflict = http.post("/api/scenario", json={"name": "full_three_ugvs_trapped"})
     assert conflict.status_code == 409 and "abort" in conflict.json()["detail"]
     assert http.get("/api/scenarios").json()["current"] == "full_two_ugvs"
-    assert http.post("/api/abort").status_code == 200
+    assert http.post("/api/abort", json={}).status_code == 200
     wait_for(lambda: idle.status()["phase"] in ("aborted", "failed"), timeout_s=30, what="the abort")
     events = http.get("/api/events").json()
     assert events and [e["seq"] for e in events] == sorted(e["seq"] for e in events)
@@ -160,13 +161,13 @@ def test_conflicting_launches_are_409_and_abort_reset_recover(idle):
     report = http.get("/api/report").json()  # partial: the survey never finished
     assert {"scenario", "seed", "config", "localization", "obstacles", "exploration", "timing", "success"} <= set(report)
     assert report["scenario"] == "full_two_ugvs" and report["success"]["all"] is False
-    assert http.post("/api/reset").status_code == 200
+    assert http.post("/api/reset", json={}).status_code == 200
     assert idle.status()["phase"] == "idle"
 
 
 def test_a_failure_mid_survey_fails_the_mission_visibly_and_the_console_stays_usable(idle):
     http = idle.http
-    assert http.post("/api/survey").status_code == 200
+    assert http.post("/api/survey", json={}).status_code == 200
     wait_for(lambda: (idle.status()["uav"]["altitude_m"] or 0.0) > 1.0, timeout_s=120, what="the UAV at survey height")
     mission = idle.console.mission
 
@@ -186,13 +187,13 @@ def test_a_failure_mid_survey_fails_the_mission_visibly_and_the_console_stays_us
              timeout_s=60, what="the UAV to land")
     report = http.get("/api/report")
     assert report.status_code == 200 and report.json()["phase"] == "failed"
-    assert http.post("/api/survey/resume").status_code == 409  # a crashed mission is not flown on
-    assert http.post("/api/reset").status_code == 200
+    assert http.post("/api/survey/resume", json={}).status_code == 409  # a crashed mission is not flown on
+    assert http.post("/api/reset", json={}).status_code == 200
     wait_for(lambda: idle.status()["phase"] == "idle" and not idle.status()["last_error"], timeout_s=30,
              what="a fresh mission")
-    assert idle.console.mission is not mission and http.post("/api/survey").status_code == 200
+    assert idle.console.mission is not mission and http.post("/api/survey", json={}).status_code == 200
     wait_for(lambda: idle.status()["progress"] > 0.0, timeout_s=120, what="the new survey to fly")
-    assert http.post("/api/abort").status_code == 200
+    assert http.post("/api/abort", json={}).status_code == 200
 
 
 def _check_partial_exports(console, tmp_path) -> None:
@@ -202,6 +203,8 @@ def _check_partial_exports(console, tmp_path) -> None:
     (tmp_path / "obstacles.ply").write_bytes(ply.content)
     pts = np.asarray(o3d.io.read_point_cloud(str(tmp_path / "obstacles.ply")).points)
     np.testing.assert_allclose(pts, console.console.mission.obstacle_cloud(), atol=1e-6)
+    # the recording closes (summary written) at the mission's first step after it ended
+    wait_for(lambda: console.console.recording().finished, timeout_s=30, what="the recording to close")
     rec = console.http.get("/api/record.mcap")
     assert rec.status_code == 200
     reader = make_reader(io.BytesIO(rec.content))
@@ -247,7 +250,7 @@ def test_twenty_websocket_clients_and_status_latency_during_a_survey(idle, tmp_p
         t.start()
     try:
         wait_for(lambda: all(box for box in inboxes), timeout_s=30, what="20 WebSocket hellos")
-        assert idle.http.post("/api/survey").status_code == 200
+        assert idle.http.post("/api/survey", json={}).status_code == 200
         wait_for(lambda: (s := idle.status())["phase"] == "survey" and s["uav"]["armed"], timeout_s=60,
                  what="the UAV to arm for the survey")
         # the segmentation threshold changes live, for the next frames of this flight
@@ -267,7 +270,7 @@ def test_twenty_websocket_clients_and_status_latency_during_a_survey(idle, tmp_p
               f"p99 {1000 * p99:.1f} ms over {len(latencies)} requests")
         n_updates = [sum(m["type"] == "update" for m in box) for box in inboxes]
     finally:
-        idle.http.post("/api/abort")
+        idle.http.post("/api/abort", json={})
         idle.http.patch("/api/params", json={"obstacles": {"plane_threshold_m": 0.02}})
         stop.set()
         for t in threads:
@@ -292,8 +295,8 @@ def test_token_required_off_loopback(monkeypatch):
     with _auth_server(token="s3cret-token") as c:
         assert c.http.get("/api/health").json()["auth_required"] is True
         assert c.http.get("/api/status").status_code == 200  # reading stays open
-        for method, path, body in (("post", "/api/survey", None), ("post", "/api/abort", None),
-                                   ("post", "/api/reset", None), ("post", "/api/explore", None),
+        for method, path, body in (("post", "/api/survey", {}), ("post", "/api/abort", {}),
+                                   ("post", "/api/reset", {}), ("post", "/api/explore", {}),
                                    ("post", "/api/scenario", {"name": "full_two_ugvs"}),
                                    ("put", "/api/speed", {"speed": 5}),
                                    ("patch", "/api/params", {"obstacles": {"plane_threshold_m": 0.01}})):
@@ -314,7 +317,7 @@ def test_token_from_environment_and_none_configured(monkeypatch):
     monkeypatch.delenv("UAVEXP_TOKEN")
     with _auth_server() as c:  # off loopback with no token at all: nothing may change it
         assert c.http.put("/api/speed", json={"speed": 5}, headers={"Authorization": "Bearer anything"}).status_code == 401
-        assert c.http.post("/api/abort").status_code == 401
+        assert c.http.post("/api/abort", json={}).status_code == 401
 
 
 @pytest.mark.slow
@@ -342,12 +345,134 @@ def _fuzz(schemathesis, console: ConsoleServer) -> None:
             calls.append(case.path)
             case.call_and_validate(base_url=console.url, checks=[not_a_server_error, response_schema_conformance])
             if console.status()["phase"] in RUNNING:  # a generated launch must not leave a flight running
-                console.http.post("/api/abort")
+                console.http.post("/api/abort", json={})
 
         try:
             run()
         except (Exception, BaseExceptionGroup) as exc:  # schemathesis reports as an exception group
             failures.append(f"{operation.label}: {exc!r}")
-    console.http.post("/api/abort")
+    console.http.post("/api/abort", json={})
     assert operations >= 15 and len(calls) > 5 * operations
     assert not failures, "\n\n".join(failures[:5])
+
+
+def test_malformed_writes_are_refused_with_the_documented_body_and_change_nothing(idle):
+    http = idle.http
+    speed = idle.status()["speed"]
+    for bad in (True, "5", None, [5]):
+        r = http.put("/api/speed", json={"speed": bad})
+        assert r.status_code == 422, (bad, r.text)
+        d = r.json()["detail"]
+        assert set(d) == {"key", "value", "allowed", "message"} and d["key"] == "speed"
+    r = http.post("/api/scenario", json={})
+    assert r.status_code == 422 and r.json()["detail"]["key"] == "name"
+    huge = "x" * 10_000_000
+    r = http.patch("/api/params", content=f'{{"obstacles": {{"mode": "{huge}"}}}}',
+                   headers={"Content-Type": "application/json"})
+    assert r.status_code == 413 and len(r.content) < 1000
+    r = http.patch("/api/params", json={"obstacles": {"mode": "y" * 50_000}})
+    assert r.status_code == 422 and len(r.content) < 2000  # echoed once, cut short
+    assert http.post("/api/survey", content=b"", headers={"Content-Type": "text/plain"}).status_code == 415
+    assert idle.status()["speed"] == speed and idle.status()["phase"] == "idle"
+    assert http.get("/api/params").json()["obstacles"]["mode"] == "default"
+
+
+def test_no_response_holds_the_token(monkeypatch):
+    monkeypatch.delenv("UAVEXP_TOKEN", raising=False)
+    with _auth_server(token="s3cret-token") as c:
+        for path in ("/api/report", "/api/params", "/api/status", "/api/health", "/openapi.json"):
+            assert "s3cret-token" not in c.http.get(path).text, path
+        assert c.http.get("/api/report").json()["config"]["server"]["token"] == "***"
+
+
+def _mcap_topics(content: bytes) -> set[str]:
+    return {ch.topic for _, ch, _ in make_reader(io.BytesIO(content)).iter_messages()}
+
+
+def test_idle_records_nothing_and_reset_keeps_the_last_mission_until_the_next_one_ends(idle):
+    http, console = idle.http, idle.console
+    time.sleep(1.0)
+    assert http.get("/api/record.mcap").status_code == 404  # idle: nothing recorded
+    assert console.recording() is None
+    kept = 0 if console.records.previous is None else 1  # earlier tests' mission, kept after their reset
+    assert len(list(console.records.dir.glob("*.mcap"))) == kept
+    assert http.post("/api/survey", json={}).status_code == 200
+    wait_for(lambda: console.recording() is not None and console.recording().messages > 50, timeout_s=60,
+             what="the survey's first recorded samples")
+    live = http.get("/api/record.mcap")  # mid-mission: the file so far, closed as valid MCAP
+    assert live.status_code == 200 and {"/tf", "/events"} <= _mcap_topics(live.content)
+    assert http.post("/api/reset", json={}).status_code == 200
+    s = idle.status()
+    assert s["phase"] == "idle" and s["previous_mission"] == "full_two_ugvs"
+    kept = http.get("/api/previous/report").json()
+    assert kept["phase"] == "aborted" and kept["config"]["server"]["token"] in ("", "***")
+    prev = http.get("/api/previous/record.mcap")
+    assert prev.status_code == 200 and make_reader(io.BytesIO(prev.content)).get_summary().statistics.message_count > 50
+    assert http.get("/api/record.mcap").status_code == 404  # the new mission has recorded nothing yet
+    # the next mission ends: the previous one is let go, its file deleted
+    assert http.post("/api/survey", json={}).status_code == 200
+    assert http.post("/api/abort", json={}).status_code == 200
+    wait_for(lambda: idle.status()["previous_mission"] is None, timeout_s=30, what="the previous mission to go")
+    assert http.get("/api/previous/report").status_code == 404
+    assert len(list(console.records.dir.glob("*.mcap"))) == 1
+
+
+def test_an_exposed_console_serves_the_3d_view_behind_its_token(monkeypatch):
+    import viser
+    monkeypatch.delenv("UAVEXP_TOKEN", raising=False)
+    with ConsoleServer(overrides=FAST, config_host="0.0.0.0", token="view-token", view=True) as c:
+        health = c.http.get("/api/health").json()
+        assert health["viser_path"] == "/viser/"
+        assert c.http.get("/viser/").status_code == 401  # no cookie
+        assert c.http.post("/api/session", json={}).status_code == 401  # no token
+        r = c.http.post("/api/session", json={}, headers={"Authorization": "Bearer view-token"})
+        assert r.status_code == 200 and "view-token" not in r.headers["set-cookie"]
+        page = c.http.get("/viser/")  # the cookie now travels with the client
+        assert page.status_code == 200 and "<html" in page.text.lower()
+        url = c.url.replace("http", "ws") + "/viser"
+        cookie = {"Cookie": f"{view_proxy.COOKIE}={c.http.cookies[view_proxy.COOKIE]}"}
+        with connect(url, additional_headers=cookie, subprotocols=[f"viser-v{viser.__version__}"],
+                     open_timeout=30) as ws:
+            assert ws.recv(timeout=30)  # viser's first messages, through the proxy
+        for headers in ({}, {**cookie, "Origin": "http://127.0.0.1:1"}):  # no cookie; another site's page
+            with pytest.raises(Exception):
+                with connect(url, additional_headers=headers, open_timeout=30) as ws:
+                    ws.recv(timeout=10)
+
+
+def test_the_emergency_stop_route_holds_until_released(idle):
+    http = idle.http
+    assert http.post("/api/survey", json={}).status_code == 200
+    assert http.post("/api/estop", json={}).status_code == 200
+    s = idle.status()
+    assert s["estop"] and s["phase"] == "aborted"
+    for path, body in (("/api/survey", {}), ("/api/reset", {}), ("/api/scenario", {"name": "holes"})):
+        r = http.post(path, json=body)
+        assert r.status_code == 409 and "emergency stop" in r.json()["detail"], path
+    assert http.post("/api/estop/release", json={}).status_code == 200
+    assert not idle.status()["estop"]
+    assert http.post("/api/reset", json={}).status_code == 200
+
+
+def test_a_generated_token_goes_to_a_private_file_not_to_the_log(monkeypatch, tmp_path, caplog):
+    import os
+    import stat
+
+    import uvicorn
+
+    from app.backends.sim import SimProvider
+    from app.config import load_config
+    from app.sim.scenario import load_scenario
+    from app.web.server import serve
+
+    monkeypatch.delenv("UAVEXP_TOKEN", raising=False)
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path))
+    monkeypatch.setattr(uvicorn, "run", lambda *a, **kw: None)  # no server: only what serve() says and writes
+    try:
+        with caplog.at_level("INFO"):
+            serve(load_config(overrides=["server.host=0.0.0.0"]), SimProvider(load_scenario("full_two_ugvs")))
+    finally:
+        token = os.environ.pop("UAVEXP_TOKEN", "")  # serve() sets it for its own process
+    path = tmp_path / "uavexp" / "token"
+    assert path.read_text().strip() == token and stat.S_IMODE(path.stat().st_mode) == 0o600
+    assert str(path) in caplog.text and token not in caplog.text

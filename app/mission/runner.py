@@ -32,6 +32,13 @@ class Session(Protocol):
 
     def close(self) -> None: ...
 MAX_BEHIND_S = 2.0  # a runner this far behind the requested speed lets the clock slip
+ACHIEVED_WINDOW_S = 2.0  # [s] of wall time the achieved speed is measured over
+# A mission behind its speed steps flat out, holding the GIL for all but the instants it hands it
+# over; the web server's event loop in the same process then answers at a crawl. So the stepping
+# thread sleeps YIELD_S after every YIELD_EVERY_S of stepping: at most 1/6 of its time, always
+# in one piece long enough for the loop to answer what waits.
+YIELD_EVERY_S = 0.015
+YIELD_S = 0.003
 
 
 def safe_step(mission: Mission) -> bool:
@@ -84,6 +91,7 @@ class MissionRunner:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.behind_s = 0.0  # how far the mission lags the requested speed
+        self.achieved_speed = 0.0  # simulated seconds per wall second over the last ACHIEVED_WINDOW_S
         self.halted = False  # the current mission could not be stepped any more
         # called in the stepping thread after every step, after the session's evaluator (the
         # console's recording: sampled on mission time, so a 20x mission is recorded as densely as a 1x one)
@@ -119,6 +127,8 @@ class MissionRunner:
     def load(self, name: str, *, seed: int | None = None) -> Mission:
         """A new session on another scenario or site (MissionConflict while a mission runs)."""
         with self._lock:
+            # a new mission would not hold the stop: it is released on the mission that engaged it
+            self.mission.check_released("load another scenario")
             if self.busy():
                 raise MissionConflict(f"a mission is running (phase {self.mission.phase!r}): abort it first")
             self._replace(self._opener(self.mission.config, name, seed=seed, adopt_site=True))
@@ -127,6 +137,7 @@ class MissionRunner:
     def reset(self) -> Mission:
         """A fresh mission on the same scenario, with the current parameters."""
         with self._lock:
+            self.mission.check_released("reset")
             m = self.mission
             if self.busy():
                 m.abort()
@@ -141,17 +152,27 @@ class MissionRunner:
         wall0 = time.perf_counter()
         session = self.session
         mission, sim0 = session.mission, session.mission.t
+        mark = (wall0, sim0)  # start of the achieved-speed window (wall [s], mission [s])
+        busy_since = time.perf_counter()
         while not self._stop.is_set():
             with self._lock:
                 if self.session is not session:  # replaced: restart the clock
                     session = self.session
                     mission, wall0, sim0 = session.mission, time.perf_counter(), session.mission.t
+                    mark = (wall0, sim0)
                 # outside a survey or exploration nothing needs more than real time
                 speed = self.speed if self.busy() else 1.0
                 halted = self.halted
+            now = time.perf_counter()
+            if now - mark[0] >= ACHIEVED_WINDOW_S:
+                self.achieved_speed = (mission.t - mark[1]) / (now - mark[0])
+                mark = (now, mission.t)
             if halted:
                 self._stop.wait(0.05)
                 continue
+            if now - busy_since >= YIELD_EVERY_S:
+                time.sleep(YIELD_S)
+                busy_since = time.perf_counter()
             # a world on its own clock (real robots, another process) is followed, not paced
             target = math.inf if session.backend.realtime else sim0 + (time.perf_counter() - wall0) * speed
             if mission.t < target:
@@ -168,5 +189,6 @@ class MissionRunner:
                     wall0, sim0 = time.perf_counter(), mission.t
             else:
                 time.sleep(min(0.005, (mission.t - target) / speed))
+                busy_since = time.perf_counter()
             if speed != (self.speed if self.busy() else 1.0):
                 wall0, sim0 = time.perf_counter(), mission.t

@@ -214,7 +214,7 @@ class SimulatedPx4:
         self._next: dict[str, float] = {}
         self._truth = deque(maxlen=256)
         self._noise: list = []  # (t, p, R) for the delayed estimate
-        self.estimate_log = PoseBuffer(max_age_s=1e9)  # onboard log of what was sent (like a ulog)
+        self.estimate_log = PoseBuffer(max_age_s=600.0)  # onboard log of what was sent (like a ulog), 10 min
         self.commands_received: list[tuple[float, int, int]] = []  # (t, command, result)
         self.rx_errors = 0  # messages whose handler raised (each logged with its traceback)
         self._timesync_asked: list[int] = []  # ts1 of the TIMESYNC requests that came in this step

@@ -7,7 +7,8 @@ hands them to routes through the `get_console` dependency, which tests may overr
 `serve(config, provider)` runs it under uvicorn on `config.server.host:port`.
 
 Mutating routes need `Authorization: Bearer <token>` whenever the server listens beyond
-loopback; the token comes from `server.token` or the `UAVEXP_TOKEN` environment variable.
+loopback; the token comes from `server.token` or the `UAVEXP_TOKEN` environment variable. Every
+request, both WebSockets and viser's pass app/web/guard.py (Host, Origin, JSON-only writes).
 """
 
 from __future__ import annotations
@@ -25,7 +26,8 @@ from typing import Annotated, Any, Literal
 
 import numpy as np
 from fastapi import APIRouter, Body, Depends, FastAPI, HTTPException, Query, Request, WebSocket, WebSocketDisconnect
-from fastapi.responses import FileResponse, JSONResponse, Response
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, JSONResponse, Response, StreamingResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field
@@ -37,7 +39,9 @@ from app.mission.events import Level, Phase
 from app.mission.mission import MissionConflict
 from app.viz.panel import LiveView
 from app.web.console import Console
-from pipeline.params import ParamError, describe
+from app.web.guard import GuardMiddleware, OriginPolicy
+from app.web import view_proxy
+from pipeline.params import ParamError, describe, short
 
 log = logging.getLogger(__name__)
 
@@ -47,10 +51,7 @@ BROADCAST_PERIOD_S = 0.25  # WebSocket status rate: 4 Hz is smooth for a status 
 
 def params_view(config: Config) -> dict[str, dict[str, Any]]:
     """The effective parameters by section, the server token masked."""
-    values = config.as_dict()
-    if values["server"].get("token"):
-        values["server"]["token"] = "***"
-    return values
+    return config.shown()
 
 
 def plain(obj: Any) -> Any:
@@ -103,7 +104,11 @@ class Status(_Open):
     sim_time_s: float = Field(description="simulated time [s]")
     speed: float | None = Field(None, description="requested real-time factor")
     behind_s: float | None = Field(None, description="how far the mission lags the requested speed [s]")
+    achieved_speed: float | None = Field(None, description="real-time factor achieved over the last 2 s of wall time")
+    previous_mission: str | None = Field(None, description="scenario of the replaced mission whose report and "
+                                                           "recording are kept (GET /api/previous/...)")
     lost_ugvs: list[str] = Field(default_factory=list, description="UGVs out of service (stopped, not commanded)")
+    estop: bool = Field(False, description="the emergency stop is engaged: every vehicle held at rest")
 
 
 class Event(_Open):
@@ -118,7 +123,9 @@ class Health(BaseModel):
     status: Literal["ok"] = "ok"
     phase: Phase
     scenario: str
-    viser_port: int | None = Field(description="port of the 3D view (null when it is off)")
+    viser_port: int | None = Field(description="port of the 3D view on loopback (null when it is off)")
+    viser_path: str | None = Field(None, description="the 3D view through this server (exposed console: "
+                                                     "POST /api/session first), null when reached on viser_port")
     auth_required: bool = Field(description="mutating routes need a bearer token")
 
 
@@ -132,7 +139,8 @@ class ScenarioRequest(BaseModel):
 
 
 class SpeedRequest(BaseModel):
-    speed: float = Field(description="real-time factor; the console offers 1, 5 and 20", examples=[5.0])
+    # strict: `true` or `"5"` is a client's mistake, not a speed
+    speed: float = Field(strict=True, description="real-time factor; the console offers 1, 5 and 20", examples=[5.0])
 
 
 class SpeedReply(BaseModel):
@@ -190,6 +198,11 @@ CONFLICT = {409: {"model": Detail, "description": "conflicts with the running mi
 INVALID = {422: {"model": ParamErrorReply, "description": "names the key, the value and the allowed range"}}
 UNAUTHORIZED = {401: {"model": Detail, "description": "bearer token missing or wrong (off loopback)"}}
 NOT_YET = {404: {"model": Detail, "description": "not available yet in this mission"}}
+GUARDED = {400: {"model": Detail, "description": "Host header not accepted (DNS rebinding guard)"},
+           403: {"model": Detail, "description": "Origin not allowed (another site's page)"},
+           411: {"model": Detail, "description": "a write without Content-Length"},
+           413: {"model": Detail, "description": "a write larger than 64 kB"},
+           415: {"model": Detail, "description": "a write that is not application/json"}}
 
 
 # --- dependencies --------------------------------------------------------------------------
@@ -245,9 +258,21 @@ def index() -> FileResponse:
 @health.get("/health", response_model=Health)
 def get_health(request: Request, console: ConsoleDep) -> Health:
     live = request.app.state.live
+    exposed = request.app.state.token is not None
     return Health(phase=console.mission.phase, scenario=console.mission.site.name,
                   viser_port=live.port if live is not None else None,
-                  auth_required=request.app.state.token is not None)
+                  viser_path="/viser/" if live is not None and exposed else None, auth_required=exposed)
+
+
+@health.post("/session", response_model=Detail, dependencies=Mutating, responses=UNAUTHORIZED,
+             summary="Open the 3D view for this browser (a cookie derived from the token; exposed console)")
+def post_session(request: Request) -> JSONResponse:
+    reply = JSONResponse({"detail": "3D view opened for this browser"})
+    token = request.app.state.token
+    if token:
+        reply.set_cookie(view_proxy.COOKIE, view_proxy.view_cookie(token), httponly=True, samesite="strict",
+                         path="/viser")
+    return reply
 
 
 @health.get("/status", response_model=Status, summary="Mission phase, UAV telemetry, UGV poses, obstacles")
@@ -294,6 +319,20 @@ def post_explore(console: ConsoleDep) -> Accepted:
 def post_abort(console: ConsoleDep) -> Accepted:
     console.abort()
     return Accepted(phase=console.mission.phase, message="abort requested")
+
+
+@mission_routes.post("/estop", response_model=Accepted, dependencies=Mutating, responses=UNAUTHORIZED,
+                     summary="Emergency stop: every vehicle stopped now and held until released")
+def post_estop(console: ConsoleDep) -> Accepted:
+    console.emergency_stop()
+    return Accepted(phase=console.mission.phase, message="emergency stop engaged")
+
+
+@mission_routes.post("/estop/release", response_model=Accepted, dependencies=Mutating, responses=UNAUTHORIZED,
+                     summary="Release the emergency stop (the vehicles stay at rest)")
+def post_estop_release(console: ConsoleDep) -> Accepted:
+    console.release_stop()
+    return Accepted(phase=console.mission.phase, message="emergency stop released")
 
 
 @mission_routes.post("/reset", response_model=Accepted, dependencies=Mutating, responses=UNAUTHORIZED,
@@ -364,12 +403,40 @@ def get_obstacles_ply(console: ConsoleDep) -> Response:
     return _attachment(export.cloud_ply(cloud), "application/octet-stream", "obstacles.ply")
 
 
-@results.get("/record.mcap", response_class=Response, responses={200: {"content": {"application/octet-stream": {}}}},
-             summary="Mission recording as MCAP (Foxglove schemas)")
-def get_record_mcap(console: ConsoleDep) -> Response:
-    m = console.mission
-    blob = export.mcap_bytes(console.record(), metadata={"scenario": m.site.name, "phase": m.phase})
-    return _attachment(blob, "application/octet-stream", f"{m.site.name}.mcap")
+def _streamed(recording: export.McapStream | None, filename: str) -> StreamingResponse:
+    if recording is None:
+        raise HTTPException(404, "nothing recorded yet: the recording starts with the survey")
+    return StreamingResponse(recording.chunks(), media_type="application/octet-stream",
+                             headers={"Content-Disposition": f'attachment; filename="{filename}"'})
+
+
+@results.get("/record.mcap", response_class=StreamingResponse,
+             responses={**NOT_YET, 200: {"content": {"application/octet-stream": {}}}},
+             summary="Mission recording as MCAP (Foxglove schemas), streamed as it is on disk")
+def get_record_mcap(console: ConsoleDep) -> StreamingResponse:
+    return _streamed(console.recording(), f"{console.mission.site.name}.mcap")
+
+
+def _previous(console: Console):
+    kept = console.records.previous
+    if kept is None:
+        raise HTTPException(404, "no previous mission: it is kept after a Reset or a scenario change "
+                                 "until the next mission ends")
+    return kept
+
+
+@results.get("/previous/report", response_model=Report, responses=NOT_YET,
+             summary="The report of the mission before the current one (kept until the current one ends)")
+def get_previous_report(console: ConsoleDep) -> dict:
+    return plain(_previous(console).report)
+
+
+@results.get("/previous/record.mcap", response_class=StreamingResponse,
+             responses={**NOT_YET, 200: {"content": {"application/octet-stream": {}}}},
+             summary="The recording of the mission before the current one")
+def get_previous_record_mcap(console: ConsoleDep) -> StreamingResponse:
+    kept = _previous(console)
+    return _streamed(kept.recording, f"{kept.scenario}-previous.mcap")
 
 
 @results.get("/record.bag.zip", response_class=Response, responses={200: {"content": {"application/zip": {}}}},
@@ -480,7 +547,9 @@ def create_app(config: Config, provider: BackendProvider, *, view: bool = True, 
         app.state.console = console
         app.state.live = None
         if view:
-            app.state.live = LiveView(console, host=config.server.host, port=config.server.viser_port)
+            # loopback only, whatever server.host says: the 3D view's panel has no token check
+            app.state.live = LiveView(console, host="127.0.0.1", port=config.server.viser_port,
+                                      policy=app.state.policy)
         console.start()
         app.state.broadcaster = Broadcaster(console)
         task = asyncio.create_task(app.state.broadcaster.run())
@@ -495,11 +564,14 @@ def create_app(config: Config, provider: BackendProvider, *, view: bool = True, 
             console.stop()
 
     app = FastAPI(title="UAV-assisted multi-UGV exploration console", version="0.1.0", lifespan=lifespan,
+                  responses=GUARDED,
                   description="REST API of the operator console (DESIGN section 6). Live status and events: "
                               "WebSocket `/api/events`. Mutating routes need a bearer token off loopback.")
     app.state.token = configured_token(config)
+    app.state.policy = OriginPolicy.from_config(config.server)
     app.state.live = None
-    for router in (pages, health, scenarios, mission_routes, params, results, events):
+    app.add_middleware(GuardMiddleware, policy=app.state.policy)
+    for router in (pages, health, scenarios, mission_routes, params, results, events, view_proxy.router):
         app.include_router(router)
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
 
@@ -509,10 +581,32 @@ def create_app(config: Config, provider: BackendProvider, *, view: bool = True, 
 
     @app.exception_handler(ParamError)
     async def _param_error(request: Request, exc: ParamError) -> JSONResponse:
-        detail = ParamProblem(key=exc.key, value=plain(exc.value), allowed=exc.allowed, message=str(exc))
+        detail = ParamProblem(key=exc.key, value=plain(short(exc.value)), allowed=exc.allowed, message=str(exc))
+        return JSONResponse({"detail": detail.model_dump(mode="json")}, status_code=422)
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid_request(request: Request, exc: RequestValidationError) -> JSONResponse:
+        # the documented 422 body (ParamProblem) for a malformed request too, with the value cut short
+        first = exc.errors()[0] if exc.errors() else {"loc": ("body",), "msg": "invalid request"}
+        key = ".".join(str(p) for p in first.get("loc", ()) if p != "body") or "body"
+        value = first.get("input")
+        detail = ParamProblem(key=key, value=plain(short(value)), allowed=first.get("msg", ""),
+                              message=f"{key} = {short(value)!r}: {first.get('msg', '')}")
         return JSONResponse({"detail": detail.model_dump(mode="json")}, status_code=422)
 
     return app
+
+
+def write_token(token: str) -> Path:
+    """Keep a generated token where only this user can read it (never in a log line)."""
+    base = Path(os.environ.get("XDG_RUNTIME_DIR") or Path.home() / ".cache")
+    path = base / "uavexp" / "token"
+    path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(token + "\n")
+    os.chmod(path, 0o600)
+    return path
 
 
 def serve(config: Config, provider: BackendProvider) -> int:
@@ -522,8 +616,9 @@ def serve(config: Config, provider: BackendProvider) -> int:
     if configured_token(config) == "":
         token = secrets.token_urlsafe(18)
         os.environ["UAVEXP_TOKEN"] = token
-        log.warning("server.host = %s is not loopback and no token is set: using the generated token %s",
-                    config.server.host, token)
+        path = write_token(token)
+        log.warning("server.host = %s is not loopback and no token is set: a generated token is in %s "
+                    "(readable by this user only)", config.server.host, path)
     app = create_app(config, provider)
     log.info("operator page on http://%s:%d/  (3D view on port %d)", config.server.host, config.server.port,
              config.server.viser_port)
