@@ -59,7 +59,8 @@ def test_gui_panel_applies_valid_and_shows_rejected_params():
 
 def _check_downloads(c: ConsoleServer, tmp_path: Path) -> None:
     """The page's download links after a whole mission, each read by the rules of the tool it is for."""
-    for link in ("/api/report", "/api/map.pgm", "/api/map.yaml", "/api/obstacles.ply", "/api/record.mcap"):
+    for link in ("/api/report", "/api/map.pgm", "/api/map.yaml", "/api/obstacles.ply", "/api/record.mcap",
+                 "/api/record.bag.zip"):
         assert c.http.get(link).status_code == 200, link
     grid, data = c.console.mission.merged_map()
     meta, loaded = map_server_load(c.http.get("/api/map.pgm").content, c.http.get("/api/map.yaml").text)

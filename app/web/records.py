@@ -66,9 +66,12 @@ class MissionRecords:
                     self._start(mission)
                 if mission.t >= self._next_t:
                     self._add(mission, snapshot())
-            elif self._mission is mission and not self._stream.finished:
-                self._add(mission, snapshot())  # the final state and the last events
-                self._stream.finish(self._metadata(mission))
+            elif mission.phase != "idle":  # it ended
+                if self._mission is not mission and mission.plan is not None:
+                    self._start(mission)  # launched and ended between two steps: its record all the same
+                if self._mission is mission and not self._stream.finished:
+                    self._add(mission, snapshot())  # the final state and the last events
+                    self._stream.finish(self._metadata(mission))
                 self._drop_previous()  # this mission ended: the one before it need not be kept any more
 
     def current(self, mission: Mission) -> McapStream | None:
