@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
 import subprocess
 import sys
 import tempfile
@@ -24,22 +23,12 @@ from pathlib import Path
 import httpx
 import numpy as np
 
+# the load bench's process helpers (bench/ is on sys.path when a bench runs as a script)
+from console_load import _free_port, _rss_mb  # noqa: E402
+
 ROOT = Path(__file__).resolve().parent.parent
 ARENA_M = 100.0  # arena.size's upper bound (app/sim/scenario.py)
 N_OBSTACLES = 400
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    return float("nan")
 
 
 def big_arena(path: Path, seed: int = 7) -> Path:
