@@ -37,6 +37,12 @@ from pipeline.frames import GridMap, pose2d
 # thresholds are the ones map_server uses to read the same values back.
 SAVER_OCCUPIED = 65
 SAVER_FREE = 25
+
+
+def trinary(data: np.ndarray) -> np.ndarray:
+    """(H, W) int8 -1 / 0 / 100 by map_saver's thresholds: what map_server loads from the PGM export."""
+    d = np.asarray(data, np.int16)
+    return np.where(d >= SAVER_OCCUPIED, 100, np.where((d >= 0) & (d <= SAVER_FREE), 0, -1)).astype(np.int8)
 PGM_FREE, PGM_OCCUPIED, PGM_UNKNOWN = 254, 0, 205
 YAML_OCCUPIED_THRESH = 0.65
 YAML_FREE_THRESH = 0.196

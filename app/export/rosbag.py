@@ -26,7 +26,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 from scipy.spatial.transform import Rotation
 
-from app.export.recording import SAVER_FREE, SAVER_OCCUPIED
+from app.export.recording import trinary
 from app.mission.mission import Mission
 from pipeline.frames import pose2d
 
@@ -93,13 +93,11 @@ class RosbagRecorder:
         merged = mission.merged_map()
         if merged is not None and self._due("/map", "grid", t, mission.fleet.map_version):
             grid, data = merged
-            d = np.asarray(data, np.int16)
-            trinary = np.where(d >= SAVER_OCCUPIED, 100, np.where((d >= 0) & (d <= SAVER_FREE), 0, -1)).astype(np.int8)
             info = T["nav_msgs/msg/MapMetaData"](map_load_time=_time(t), resolution=float(grid.resolution),
                                                  width=int(data.shape[1]), height=int(data.shape[0]),
                                                  origin=_pose(pose2d(float(grid.origin[0]), float(grid.origin[1]), 0.0)))
             self._add("/map", TOPIC_TYPES["/map"], t,
-                      T["nav_msgs/msg/OccupancyGrid"](header=_header(t, "map"), info=info, data=trinary.ravel()))
+                      T["nav_msgs/msg/OccupancyGrid"](header=_header(t, "map"), info=info, data=trinary(data).ravel()))
         if self._due("/uav/obstacles", "cloud", t, mission.obstacle_version):
             pts = np.ascontiguousarray(np.asarray(mission.obstacle_cloud(), np.float32).reshape(-1, 3))
             field = T["sensor_msgs/msg/PointField"]

@@ -17,7 +17,7 @@ from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
 
 from app.backends.interfaces import LaserScan, Odometry
-from app.export.recording import SAVER_FREE, SAVER_OCCUPIED
+from app.export.recording import trinary
 from pipeline.frames import GridMap, pose2d, transform, yaw_of
 
 DEPTH_MM = "16UC1"
@@ -160,9 +160,7 @@ def occupancy_grid_msg(grid: GridMap, data: np.ndarray, t_s: float, frame_id: st
     m.info.resolution = float(grid.resolution)
     m.info.height, m.info.width = int(data.shape[0]), int(data.shape[1])
     m.info.origin = pose_msg(pose2d(float(grid.origin[0]), float(grid.origin[1]), 0.0))
-    d = np.asarray(data, np.int16)
-    trinary = np.where(d >= SAVER_OCCUPIED, 100, np.where((d >= 0) & (d <= SAVER_FREE), 0, -1))
-    m.data = trinary.astype(np.int8).ravel().tolist()
+    m.data = trinary(data).ravel().tolist()
     return m
 
 
