@@ -160,3 +160,11 @@ class PoseBuffer:
         rots = Rotation.from_matrix(np.stack([T0[:3, :3], T1[:3, :3]]))
         R = Slerp([0.0, 1.0], rots)(a)
         return transform(R, (1 - a) * T0[:3, 3] + a * T1[:3, 3])
+
+
+def planar_covariance_6x6(cov_xy_yaw: np.ndarray) -> np.ndarray:
+    """(6, 6) covariance over (x, y, z, roll, pitch, yaw), as geometry_msgs has it, from a (3, 3) one
+    over (x, y, yaw); the other axes 0."""
+    out = np.zeros((6, 6))
+    out[np.ix_([0, 1, 5], [0, 1, 5])] = cov_xy_yaw
+    return out

@@ -28,7 +28,7 @@ from scipy.spatial.transform import Rotation
 
 from app.export.recording import trinary
 from app.mission.mission import Mission
-from pipeline.frames import pose2d
+from pipeline.frames import planar_covariance_6x6, pose2d
 
 TYPESTORE = get_typestore(Stores.ROS2_KILTED)
 T = TYPESTORE.types
@@ -108,8 +108,7 @@ class RosbagRecorder:
                                                        data=pts.view(np.uint8).ravel(), is_dense=True))
         for name, est in mission.ugv_estimate_details().items():
             if self._due(f"/{name}/initialpose", "pose", t, (est.x, est.y, est.yaw, est.readings)):
-                cov = np.zeros((6, 6))
-                cov[np.ix_([0, 1, 5], [0, 1, 5])] = est.covariance
+                cov = planar_covariance_6x6(est.covariance)
                 pwc = T["geometry_msgs/msg/PoseWithCovariance"](pose=_pose(pose2d(est.x, est.y, est.yaw)),
                                                                 covariance=cov.ravel())
                 self._add(f"/{name}/initialpose", "geometry_msgs/msg/PoseWithCovarianceStamped", t,

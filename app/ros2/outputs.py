@@ -13,7 +13,6 @@ Maps and poses are reliable and transient local (a late RViz or costmap gets the
 
 from __future__ import annotations
 
-import numpy as np
 from geometry_msgs.msg import PoseWithCovarianceStamped
 from nav_msgs.msg import OccupancyGrid
 from sensor_msgs.msg import PointCloud2
@@ -22,6 +21,7 @@ from visualization_msgs.msg import MarkerArray
 from app.mission.mission import Mission
 from app.ros2 import convert
 from app.ros2.node import LATCHED_QOS, RosNode
+from pipeline.frames import planar_covariance_6x6
 
 MARKERS_PERIOD_S = 1.0  # [s of mission time]
 
@@ -54,8 +54,7 @@ class RosOutputs:
             self._cloud.publish(convert.cloud_msg(mission.obstacle_cloud(), stamp))
         for name, est in mission.ugv_estimate_details().items():
             if name in self._initial and self._changed(f"initial/{name}", (est.x, est.y, est.yaw, est.readings)):
-                cov = np.zeros((6, 6))
-                cov[np.ix_([0, 1, 5], [0, 1, 5])] = est.covariance  # x, y, yaw of (x y z roll pitch yaw)
+                cov = planar_covariance_6x6(est.covariance)
                 self._initial[name].publish(convert.initial_pose_msg(est.x, est.y, est.yaw, cov, est.last_stamp_s))
         if t >= self._next_markers:
             self._next_markers = t + MARKERS_PERIOD_S
