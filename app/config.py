@@ -200,6 +200,23 @@ class RecordingConfig:
     cloud_hz: float = param(0.2, unit="Hz", lo=0.01, hi=10.0,
                             doc="obstacle cloud, when it changed, at most this often (it is the largest message)")
     grid_hz: float = param(0.5, unit="Hz", lo=0.01, hi=10.0, doc="merged map, when it changed, at most this often")
+    image_hz: float = param(0.2, unit="Hz", lo=0.01, hi=30.0,
+                            doc="colour and depth images (each a JPEG, compressed only at this rate), at most this often")
+    image_width: int = param(640, unit="px", lo=32, hi=4096, doc="recorded images are scaled down to this width")
+    jpeg_quality: int = param(75, lo=10, hi=100, doc="JPEG quality of the recorded images")
+    depth_range_m: float = param(3.0, unit="m", lo=0.1, hi=50.0,
+                                 doc="the depth image's colour map spans 0 to this distance")
+    scan_hz: float = param(1.0, unit="Hz", lo=0.01, hi=50.0, doc="each UGV's LaserScan, at most this often")
+    path_hz: float = param(0.5, unit="Hz", lo=0.01, hi=10.0,
+                           doc="the UAV's flown path and the UGVs' plans, when they changed, at most this often")
+
+
+@dataclass(frozen=True)
+class FoxgloveConfig:
+    """The console's live Foxglove WebSocket server (app/web/foxglove_live.py), on loopback only:
+    the recording's topics live, the obstacle segmentation thresholds as parameters."""
+    port: int = param(8765, lo=0, hi=65535,
+                      doc="Foxglove WebSocket port on 127.0.0.1 (ws://127.0.0.1:PORT in Foxglove or Lichtblick); 0: off")
 
 
 @dataclass(frozen=True)
@@ -316,6 +333,7 @@ SECTIONS: dict[str, type] = {
     "obstacles": ObstacleParams,
     "mission": MissionConfig,
     "recording": RecordingConfig,
+    "foxglove": FoxgloveConfig,
     "mapping": MappingParams,
     "costmap": CostmapParams,
     "planning": PlanningParams,
@@ -336,6 +354,7 @@ class Config:
     obstacles: ObstacleParams = ObstacleParams()
     mission: MissionConfig = MissionConfig()
     recording: RecordingConfig = RecordingConfig()
+    foxglove: FoxgloveConfig = FoxgloveConfig()
     mapping: MappingParams = MappingParams()
     costmap: CostmapParams = CostmapParams()
     planning: PlanningParams = PlanningParams()

@@ -75,6 +75,8 @@ class Mission:
         self.frames_unplaced = 0
         self.frames_low = 0  # frames captured below half the survey height (take-off, landing)
         self.last_segmentation = None
+        self.last_color: ColorImage | None = None  # the newest processed frames (recorded, served live)
+        self.last_depth: DepthImage | None = None
         self.segmented_points = 0  # obstacle points over every processed depth frame
         self._uav_path: list[np.ndarray] = []
         self._next_path_s = 0.0
@@ -171,6 +173,7 @@ class Mission:
         return self.detector
 
     def _process_color(self, frame: ColorImage, now: float) -> None:
+        self.last_color = frame
         dets = self._localization_for(frame).detect(frame.image)
         for mid in dets.duplicate_ids:
             self._event("warning", "localization", f"marker id {mid} seen more than once in one frame: not used")
@@ -213,6 +216,7 @@ class Mission:
                 for mid, est in self.localizer.results().items()]
 
     def _process_depth(self, frame: DepthImage, now: float) -> None:
+        self.last_depth = frame
         stamp = self._vehicle_time(frame.stamp_s)
         f = obst.DepthFrame(frame.depth, frame.K, frame.T_uav_camera, stamp)
         try:

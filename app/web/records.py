@@ -4,7 +4,9 @@ scenario change until the next mission ends.
 
 An idle mission, or one that ended, records nothing: a console left alone does not grow. The
 recording is sampled on mission time (a 20x mission is recorded as densely as a 1x one) at the
-`[recording]` rates, and capped in size and duration (app/export/recording.py McapStream).
+`[recording]` rates, and capped in size and duration (app/export/recording.py McapStream). Its
+time base is the wall clock: mission time 0 is put at the wall-clock time of the launch minus the
+mission time then (McapStream's `time_base` metadata keeps the offset).
 """
 
 from __future__ import annotations
@@ -15,18 +17,40 @@ import math
 import shutil
 import tempfile
 import threading
+import time
 import weakref
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 from app.config import RecordingConfig
-from app.export.recording import McapStream, SnapshotRecorder
+from app.export.recording import ImageOptions, McapStream, Sensors, SnapshotRecorder
 from app.mission.mission import Mission
 
 log = logging.getLogger(__name__)
 
 RECORDED = ("survey", "map_initialised", "exploration")  # the phases in which anything moves
+
+
+def sensors_of(mission: Mission) -> Sensors:
+    """The mission's newest camera frames and each UGV's newest scan (called from its stepping thread)."""
+    fleet = mission.fleet
+    scans = {} if fleet is None else {name: a.scan for name, a in fleet.agents.items()}
+    return Sensors(mission.last_color, mission.last_depth, scans)
+
+
+def snapshot_recorder(config: RecordingConfig, mission: Mission, sink: Callable) -> SnapshotRecorder:
+    """The recording's sampler for `mission`, at the `[recording]` rates (the live Foxglove server uses it too)."""
+    c = config
+    return SnapshotRecorder(sink=sink, area=mission.site.area,
+                            images=ImageOptions(c.image_width, c.jpeg_quality, c.depth_range_m),
+                            pose_hz=c.pose_hz, cloud_hz=c.cloud_hz, grid_hz=c.grid_hz, image_hz=c.image_hz,
+                            scan_hz=c.scan_hz, path_hz=c.path_hz)
+
+
+def wall_epoch_ns(mission: Mission) -> int:
+    """The time base that puts mission time `mission.t` at the wall clock now [ns since the Unix epoch]."""
+    return time.time_ns() - int(round(mission.t * 1e9))
 
 
 @dataclass(frozen=True)
@@ -106,8 +130,9 @@ class MissionRecords:
         if self._stream is not None and self._mission is not None and self._mission not in self._retired:
             self._stream.delete()  # a mission replaced without retire (not through the console)
         path = self.dir / f"mission-{next(self._names)}-{mission.site.name}.mcap"
-        self._stream = McapStream(path, max_bytes=int(c.max_mb * 1e6), max_duration_s=c.max_duration_s)
-        self._recorder = SnapshotRecorder(sink=self._sink, pose_hz=c.pose_hz, cloud_hz=c.cloud_hz, grid_hz=c.grid_hz)
+        self._stream = McapStream(path, max_bytes=int(c.max_mb * 1e6), max_duration_s=c.max_duration_s,
+                                  epoch_ns=wall_epoch_ns(mission))
+        self._recorder = snapshot_recorder(c, mission, self._sink)
         self._mission, self._next_t, self._told_full = mission, -math.inf, False
 
     def _sink(self, sample) -> None:
@@ -118,7 +143,7 @@ class MissionRecords:
                         stream.path.name, self.config.max_mb, self.config.max_duration_s)
 
     def _add(self, mission: Mission, snapshot: dict) -> None:
-        self._recorder.add(mission.t, snapshot, mission.events(self._recorder.next_event))
+        self._recorder.add(mission.t, snapshot, mission.events(self._recorder.next_event), sensors_of(mission))
         self._next_t = mission.t + 1.0 / self.config.pose_hz
 
     def _drop_previous(self) -> None:
