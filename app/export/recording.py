@@ -39,6 +39,7 @@ from mcap.data_stream import RecordBuilder
 from mcap.writer import Writer
 from scipy.spatial.transform import Rotation
 
+from pipeline.costmap import INSCRIBED_INFLATED_OBSTACLE, LETHAL_OBSTACLE, NO_INFORMATION
 from pipeline.frames import GridMap, pose2d
 
 # map_saver's defaults: occupancy >= 65 is occupied, <= 25 free, the rest unknown; the YAML's
@@ -82,6 +83,34 @@ def map_yaml(grid: GridMap, *, image: str = "map.pgm") -> str:
             f"occupied_thresh: {YAML_OCCUPIED_THRESH}\n"
             f"free_thresh: {YAML_FREE_THRESH}\n"
             f"mode: trinary\n")
+
+
+# --- costmaps as maps -----------------------------------------------------------------------
+
+def costmap_occupancy(costs: np.ndarray) -> np.ndarray:
+    """A costmap_2d grid (H, W) uint8 as the nav_msgs occupancy grid nav2 publishes for it
+    (costmap_2d_publisher's translation: free 0, 1..252 scaled to 1..98, inscribed 99, lethal 100,
+    no information -1)."""
+    c = np.asarray(costs, dtype=np.uint8)
+    if c.ndim != 2:
+        raise ValueError(f"a costmap must be 2-D (H, W), got shape {c.shape}")
+    table = np.empty(256, np.int8)
+    table[0] = 0
+    table[1:253] = 1 + (97 * (np.arange(1, 253) - 1)) // 251
+    table[INSCRIBED_INFLATED_OBSTACLE], table[LETHAL_OBSTACLE], table[NO_INFORMATION] = 99, 100, -1
+    return table[c]
+
+
+def combined_map(merged: np.ndarray, uav_layer: np.ndarray) -> np.ndarray:
+    """The map the UGVs drove on, as one map_server grid (H, W) int8: the merged occupancy grid
+    (trinary, map_saver's thresholds) with every cell the UAV obstacle layer holds lethal (its
+    boxes and the holes the LiDAR cannot see) occupied. Both grids on the same GridMap."""
+    merged, uav_layer = np.asarray(merged), np.asarray(uav_layer)
+    if merged.shape != uav_layer.shape:
+        raise ValueError(f"merged map {merged.shape} and UAV layer {uav_layer.shape} differ in shape")
+    out = trinary(merged)
+    out[uav_layer == LETHAL_OBSTACLE] = 100
+    return out
 
 
 # --- point cloud ----------------------------------------------------------------------------
@@ -408,6 +437,11 @@ class Encoded:
 
 
 SCHEMA_BYTES = {name: json.dumps(schema).encode() for name, schema in SCHEMAS.items()}
+
+
+def topic_of(s: Sample) -> str:
+    """The topic a sample is written on (without encoding it)."""
+    return {TransformSample: "/tf", LogSample: "/events"}.get(type(s)) or s.topic
 
 
 def encode(s: Sample, *, epoch_ns: int = 0) -> Encoded:
@@ -746,6 +780,17 @@ class SnapshotRecorder:
                           version=np.asarray(scan.T_base_scan, float).tobytes())
             rec.scan(t, f"/{name}/scan", frame, scan.ranges, scan.angle_min, scan.angle_increment,
                      version=scan.stamp_s)
+
+    @staticmethod
+    def topics(ugvs: Iterable[str]) -> dict[str, str]:
+        """Every topic this records for UGVs named `ugvs`, with its schema name (without `foxglove.`)."""
+        out = {"/tf": "FrameTransform", "/arena": "SceneUpdate", "/obstacles": "PointCloud", "/map": "Grid",
+               "/uav/path": "PosesInFrame", COLOR_TOPIC: "CompressedImage", DEPTH_TOPIC: "CompressedImage",
+               "/events": "Log"}
+        for name in ugvs:
+            out.update({f"/{name}/initial_pose": "PoseInFrame", f"/{name}/plan": "PosesInFrame",
+                        f"/{name}/scan": "LaserScan"})
+        return out
 
     @property
     def next_event(self) -> int:

@@ -40,7 +40,7 @@ from app.mission.mission import MissionConflict
 from app.viz.panel import LiveView
 from app.web.console import Console
 from app.web.guard import GuardMiddleware, OriginPolicy
-from app.web import view_proxy
+from app.web import foxglove_live, ugv_map, view_proxy
 from pipeline.params import ParamError, describe, short
 
 log = logging.getLogger(__name__)
@@ -571,7 +571,8 @@ def create_app(config: Config, provider: BackendProvider, *, view: bool = True, 
     app.state.policy = OriginPolicy.from_config(config.server)
     app.state.live = None
     app.add_middleware(GuardMiddleware, policy=app.state.policy)
-    for router in (pages, health, scenarios, mission_routes, params, results, events, view_proxy.router):
+    for router in (pages, health, scenarios, mission_routes, params, results, events, view_proxy.router,
+                   foxglove_live.router, ugv_map.router):
         app.include_router(router)
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
 
