@@ -5,14 +5,19 @@ import io
 import json
 import math
 
+import cv2
 import numpy as np
 import open3d as o3d
 import pytest
 from mcap.reader import make_reader
 
-from app.export.recording import (CloudSample, GridSample, LogSample, PoseSample, Recorder, SnapshotRecorder,
-                                  TransformSample, cloud_ply, map_pgm, map_yaml, mcap_bytes)
+from app.backends.interfaces import ColorImage, DepthImage, LaserScan
+from app.export.recording import (ArenaSample, CloudSample, GridSample, ImageSample, LogSample, McapStream,
+                                  PathSample, PoseSample, Recorder, ScanSample, Sensors, SnapshotRecorder,
+                                  TransformSample, cloud_ply, combined_map, costmap_occupancy, encode, map_pgm,
+                                  map_yaml, mcap_bytes, topic_of)
 from app.mission.events import MissionEvent
+from pipeline.costmap import INSCRIBED_INFLATED_OBSTACLE, LETHAL_OBSTACLE, NO_INFORMATION
 from pipeline.frames import GridMap, pose2d
 from tests.map_server import map_server_load, read_pgm
 
@@ -203,3 +208,132 @@ def test_snapshot_recorder_records_frames_clouds_maps_and_new_events_once():
     assert len(grids) == 1 and np.array_equal(grids[0].data, data)
     reader = make_reader(io.BytesIO(mcap_bytes(samples)))
     assert reader.get_summary().statistics.message_count == len(samples)
+
+
+# --- issue 15: time base, arena, images, scans, paths, constant messages on change ---------------
+
+EPOCH_NS = 1_797_000_000_123_456_789  # December 2026, on the nanosecond: the sum must be exact
+
+
+def _sensor_samples():
+    yy, xx = np.mgrid[0:48, 0:64]  # smooth gradients: what JPEG keeps well, so "this image" is testable
+    bgr = np.dstack([xx * 4, yy * 5, 255 - xx * 2]).astype(np.uint8)
+    ranges = np.array([1.0, np.inf, 0.5, np.nan], np.float32)
+    return [ImageSample(1.0, "/cam", "uav/camera_color_optical", bgr),
+            ImageSample(1.5, "/cam_png", "uav/camera_color_optical", bgr[..., 0], format="png"),
+            ScanSample(2.0, "/robot_1/scan", "robot_1/base_scan", ranges, -math.pi / 2, math.pi / 3),
+            PathSample(2.5, "/uav/path", "map", np.array([[0.2, 0.2, 1.25], [0.3, 0.2, 1.25]])),
+            PathSample(3.0, "/robot_1/plan", "map", np.array([[1.0, 1.0], [1.1, 1.05], [1.2, 1.1]])),
+            ArenaSample(0.0, "/arena", "map", (3.0, 2.0))], bgr
+
+
+def test_new_samples_are_valid_foxglove_messages_on_the_wall_clock():
+    jsonschema = pytest.importorskip("jsonschema")
+    samples, bgr = _sensor_samples()
+    reader = make_reader(io.BytesIO(mcap_bytes(samples, epoch_ns=EPOCH_NS)))
+    assert dict(next(m for m in reader.iter_metadata() if m.name == "time_base").metadata)["epoch_ns"] == str(EPOCH_NS)
+    got = {}
+    for schema, channel, message in reader.iter_messages():
+        msg = json.loads(message.data)
+        jsonschema.validate(msg, json.loads(schema.data))
+        got[channel.topic] = (schema.name, message.log_time, msg)
+    assert {k: v[0] for k, v in got.items()} == {
+        "/cam": "foxglove.CompressedImage", "/cam_png": "foxglove.CompressedImage", "/robot_1/scan": "foxglove.LaserScan",
+        "/uav/path": "foxglove.PosesInFrame", "/robot_1/plan": "foxglove.PosesInFrame", "/arena": "foxglove.SceneUpdate"}
+    # log time and stamp: epoch + mission time, integer exact
+    _, t_ns, scan = got["/robot_1/scan"]
+    assert t_ns == EPOCH_NS + 2_000_000_000
+    assert scan["timestamp"] == {"sec": t_ns // 10**9, "nsec": t_ns % 10**9}
+    assert scan["ranges"] == [1.0, 0.0, 0.5, 0.0]  # no return: 0, JSON has no infinity
+    assert scan["end_angle"] == pytest.approx(-math.pi / 2 + 3 * math.pi / 3)
+    jpeg = cv2.imdecode(np.frombuffer(base64.b64decode(got["/cam"][2]["data"]), np.uint8), cv2.IMREAD_COLOR)
+    assert got["/cam"][2]["format"] == "jpeg" and jpeg.shape == bgr.shape
+    assert np.abs(jpeg.astype(int) - bgr).mean() < 4  # lossy, but this image
+    png = cv2.imdecode(np.frombuffer(base64.b64decode(got["/cam_png"][2]["data"]), np.uint8), cv2.IMREAD_UNCHANGED)
+    np.testing.assert_array_equal(png, bgr[..., 0])  # lossless
+    assert [p["position"]["y"] for p in got["/robot_1/plan"][2]["poses"]] == [1.0, 1.05, 1.1]
+    assert [p["position"]["z"] for p in got["/uav/path"][2]["poses"]] == [1.25, 1.25]
+    (entity,) = got["/arena"][2]["entities"]
+    assert entity["cubes"][0]["size"]["x"] == 3.0 and [(p["x"], p["y"]) for p in entity["lines"][0]["points"]] == [
+        (0.0, 0.0), (3.0, 0.0), (3.0, 2.0), (0.0, 2.0)]
+    assert all(topic_of(s) == encode(s).topic for s in samples)
+
+
+def test_bad_new_samples_are_refused():
+    with pytest.raises(ValueError, match="uint8"):
+        encode(ImageSample(0.0, "/cam", "c", np.zeros((4, 4), np.float32)))
+    with pytest.raises(ValueError, match="jpeg or png"):
+        encode(ImageSample(0.0, "/cam", "c", np.zeros((4, 4), np.uint8), format="bmp"))
+    with pytest.raises(ValueError, match=r"\(N, 2\) or \(N, 3\)"):
+        encode(PathSample(0.0, "/p", "map", np.zeros((3, 4))))
+
+
+def _frames(seq: int, t: float):
+    color = ColorImage(t, np.full((480, 1280, 3), seq % 255, np.uint8), np.eye(3), np.zeros(5), np.eye(4), seq=seq)
+    depth = DepthImage(t, np.full((480, 848), 1.25, np.float32), np.eye(3), np.eye(4), seq=seq)
+    scan = LaserScan(t, np.full(360, 2.0, np.float32), 0.0, math.radians(1.0), 0.12, 3.5, np.eye(4))
+    return Sensors(color, depth, {"robot_1": scan})
+
+
+def test_snapshot_recorder_sends_constants_on_change_and_sensors_at_their_rates():
+    grid, data = _grid()
+    made = []
+    rec = SnapshotRecorder(area=(3.0, 2.0), image_hz=0.5, scan_hz=1.0, path_hz=0.5)
+    original = rec.recorder.image
+
+    def counting_image(*args, **kwargs):  # count the images actually made (compressed later, once each)
+        make = args[3]
+        return original(*args[:3], lambda: made.append(1) or make(), **kwargs)
+    rec.recorder.image = counting_image
+    for k in range(200):  # 20 s of snapshots at 10 Hz, frames at 30 Hz
+        t = 0.1 * k
+        snap = {"T_map_uav": pose2d(t, 1.0, 0.0, z=1.25), "ugv_truth": {},
+                "ugv_estimate": {"robot_1": (0.61, 0.5, 1.01) if k < 100 else (0.62, 0.5, 1.0)},
+                "ugv_pose_estimate_live": {"robot_1": (0.6, 0.5, 1.0)}, "obstacle_cloud": np.zeros((0, 3)),
+                "obstacle_version": 0, "merged_map": (grid, data), "map_version": 1,
+                "uav_path": np.array([[0.1 * j, 0.2, 1.25] for j in range(k // 5 + 1)]),
+                "paths": {"robot_1": np.array([[1.0, 1.0], [2.0, 1.0]])}}
+        rec.add(t, snap, [], _frames(3 * k, t))
+    samples = rec.samples()
+    topics = {}
+    for s in samples:
+        topics.setdefault(topic_of(s), []).append(s)
+    assert len(topics["/robot_1/initial_pose"]) == 2  # one per distinct estimate, not 10 Hz
+    assert len(topics["/arena"]) == 1 and len(topics["/robot_1/plan"]) == 1
+    assert len(topics["/uav/path"]) == 10  # it grows every 0.5 s, sent at most every 2 s
+    assert len(topics["/uav/camera/color/compressed"]) == len(topics["/uav/camera/depth/compressed"]) == 10
+    assert len(made) == 20  # images made only when due: 10 colour + 10 depth of 600 frames
+    assert topics["/uav/camera/color/compressed"][0].image.shape == (240, 640, 3)  # scaled to image_width
+    assert len(topics["/robot_1/scan"]) == 20
+    mounts = [s.child for s in topics["/tf"] if s.parent in ("uav/base_link", "robot_1/base_link")]
+    assert sorted(mounts) == ["robot_1/base_scan", "uav/camera_color_optical", "uav/camera_depth_optical"]  # once each
+    assert set(topics) <= set(SnapshotRecorder.topics(["robot_1"]))
+
+
+def test_a_capped_stream_with_images_stays_under_its_cap_and_reads_back(tmp_path):
+    rng = np.random.default_rng(0)
+    stream = McapStream(tmp_path / "r.mcap", max_bytes=200_000, max_duration_s=3600, chunk_bytes=16_384,
+                        epoch_ns=EPOCH_NS)
+    refused_at = None
+    for k in range(200):  # noise JPEGs of ~10 kB each: the cap is reached
+        if not stream.add(ImageSample(0.5 * k, "/cam", "c", rng.integers(0, 255, (120, 160, 3), dtype=np.uint8))):
+            refused_at = k
+            break
+    assert refused_at is not None and stream.full
+    assert not stream.add(LogSample(999.0, "info", "m", "after the cap"))
+    blob = b"".join(stream.chunks())  # the recording in progress, closed for download
+    assert len(blob) < 200_000 + 20_000
+    messages = list(make_reader(io.BytesIO(blob)).iter_messages())
+    assert len(messages) == refused_at and all(m.log_time >= EPOCH_NS for _, _, m in messages)
+    stream.finish()
+    assert stream.size() < 200_000 + 20_000
+
+
+def test_costmap_layers_as_map_server_grids():
+    costs = np.array([[0, 1, 128, 252], [INSCRIBED_INFLATED_OBSTACLE, LETHAL_OBSTACLE, NO_INFORMATION, 0]], np.uint8)
+    np.testing.assert_array_equal(costmap_occupancy(costs), [[0, 1, 50, 98], [99, 100, -1, 0]])  # nav2's table
+    merged = np.array([[0, 0, -1], [100, 30, 0]], np.int8)
+    uav = np.array([[LETHAL_OBSTACLE, NO_INFORMATION, LETHAL_OBSTACLE], [NO_INFORMATION] * 3], np.uint8)
+    np.testing.assert_array_equal(combined_map(merged, uav), [[100, 0, 100], [100, -1, 0]])
+    with pytest.raises(ValueError, match="differ in shape"):
+        combined_map(merged, uav[:1])

@@ -180,9 +180,10 @@ def test_an_exposed_console_serves_foxglove_parameters_read_only():
             reply = fox.request({"op": "setParameters", "id": "w",
                                  "parameters": [{"name": "obstacles.plane_threshold_m", "value": 0.011}]},
                                 op="parameterValues")
-            assert reply["parameters"] == [{"name": "obstacles.plane_threshold_m", "value": before, "type": "float64"}] \
-                or [p["value"] for p in reply["parameters"]] == [before]
+            assert [(p["name"], p["value"]) for p in reply["parameters"]] == [("obstacles.plane_threshold_m", before)]
             assert c.http.get("/api/params").json()["obstacles"]["plane_threshold_m"] == before
+            wait_for(lambda: any("read-only" in s["message"] for s in fox.statuses()), timeout_s=30,
+                     what="a status saying the parameters are read-only")
         finally:
             fox.close()
 
