@@ -119,6 +119,8 @@ class FoxgloveLive:
                 self._channels[topic] = foxglove.Channel(
                     topic, message_encoding="json", context=self._context,
                     schema=foxglove.Schema(name=enc, encoding="jsonschema", data=SCHEMA_BYTES[schema]))
+        if self._mission is not None:
+            self.server.clear_session()  # a new mission on a new time base: clients drop what they hold
         self._mission, self._epoch_ns = mission, wall_epoch_ns(mission)
         self._fresh(mission, keep_events=False)
 
