@@ -254,3 +254,15 @@ def test_the_ugv_map_holds_the_uav_holes_as_occupied(explored):
             assert any(plain[int((h.center[1] - oy) / res), int((h.center[0] - ox) / res)] != 100 for h in holes), \
                 "the plain merged map already had the holes: nothing to show"
             assert (grid == 0).sum() > 0.3 * (plain == 0).sum()  # the free space stays free
+
+
+def test_a_busy_foxglove_port_leaves_the_console_serving_and_port_zero_turns_it_off():
+    import socket
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        busy = taken.getsockname()[1]
+        for port in (busy, 0):
+            with ConsoleServer(overrides=(*FAST, f"foxglove.port={port}")) as c:
+                assert c.http.get("/api/foxglove").json() == {"port": None, "url": None, "parameters_writable": False}
+                assert c.status()["phase"] == "idle"

@@ -204,7 +204,7 @@ async def lifespan(app: FastAPI):
         try:
             app.state.foxglove = FoxgloveLive(console, port=port, read_only=app.state.token is not None)
         except Exception as exc:  # a busy port must not keep the console from serving
-            log.error("Foxglove live not started on %s:%d: %s", HOST, port, exc)
+            log.warning("Foxglove live not started on %s:%d: %s", HOST, port, exc)
     try:
         yield
     finally:
