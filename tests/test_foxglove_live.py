@@ -12,6 +12,7 @@ import json
 import math
 import struct
 import threading
+import zipfile
 import time
 from collections import defaultdict
 from datetime import datetime, timezone
@@ -20,6 +21,8 @@ import cv2
 import numpy as np
 import pytest
 from mcap.reader import make_reader
+from rosbags.highlevel import AnyReader
+from rosbags.typesys import Stores, get_typestore
 from websockets.sync.client import connect
 
 from app.sim.scenario import load_scenario
@@ -266,3 +269,25 @@ def test_a_busy_foxglove_port_leaves_the_console_serving_and_port_zero_turns_it_
             with ConsoleServer(overrides=(*FAST, f"foxglove.port={port}")) as c:
                 assert c.http.get("/api/foxglove").json() == {"port": None, "url": None, "parameters_writable": False}
                 assert c.status()["phase"] == "idle"
+
+
+def test_the_rosbag_has_the_scans_and_plans_too(explored, tmp_path):
+    c, _ = explored
+    bag = c.http.get("/api/record.bag.zip")
+    assert bag.status_code == 200
+    zipfile.ZipFile(io.BytesIO(bag.content)).extractall(tmp_path)
+    (bag_dir,) = [p for p in tmp_path.iterdir() if p.is_dir()]
+    with AnyReader([bag_dir], default_typestore=get_typestore(Stores.ROS2_KILTED)) as reader:
+        types = {con.topic: con.msgtype for con in reader.connections}
+        assert types["/robot_1/scan"] == "sensor_msgs/msg/LaserScan" and types["/robot_1/plan"] == "nav_msgs/msg/Path"
+        scans = [reader.deserialize(raw, con.msgtype) for con, _, raw in
+                 reader.messages(connections=[x for x in reader.connections if x.topic == "/robot_1/scan"])]
+        plans = [reader.deserialize(raw, con.msgtype) for con, _, raw in
+                 reader.messages(connections=[x for x in reader.connections if x.topic == "/robot_1/plan"])]
+        tf_children = {tf.child_frame_id for con, _, raw in
+                       reader.messages(connections=[x for x in reader.connections if x.topic == "/tf"])
+                       for tf in reader.deserialize(raw, con.msgtype).transforms}
+    assert scans and scans[-1].header.frame_id == "robot_1/base_scan" and len(scans[-1].ranges) > 100
+    assert np.isfinite(scans[-1].ranges).any() and scans[-1].range_max > scans[-1].range_min > 0
+    assert any(len(p.poses) > 1 for p in plans)
+    assert "robot_1/base_scan" in tf_children

@@ -7,7 +7,10 @@ Topics, standard types, all in `map` unless said:
 - /NAME/odom (nav_msgs/Odometry, NAME/odom -> NAME/base_link): the wheel odometry, `pose_hz`;
 - /tf (tf2_msgs/TFMessage): map -> uav/base_link (the vehicle's estimate), map -> NAME/odom (the
   UAV's initial pose), NAME/odom -> NAME/base_link (scan matched), `pose_hz`;
-- /rosout (rcl_interfaces/Log): every mission event.
+- /rosout (rcl_interfaces/Log): every mission event;
+- /NAME/scan (sensor_msgs/LaserScan in NAME/base_scan, with NAME/base_link -> NAME/base_scan on
+  /tf) at most `scan_hz`, and /NAME/plan (nav_msgs/Path, the exploration's plan) when it changes, at
+  most `path_hz`, during the exploration.
 
 Messages are serialized when they are recorded (rosbags' typestore, no ROS install needed) and
 kept at the rates above, so memory grows with mission time only; `zip_bytes()` writes the bag
@@ -70,8 +73,10 @@ def _twist(v: float, w: float):
 class RosbagRecorder:
     """Records one mission (observe after each step); `zip_bytes()` any time."""
 
-    def __init__(self, *, pose_hz: float = 10.0, cloud_hz: float = 1.0, grid_hz: float = 1.0):
-        self._period = {"pose": 1.0 / pose_hz, "cloud": 1.0 / cloud_hz, "grid": 1.0 / grid_hz}
+    def __init__(self, *, pose_hz: float = 10.0, cloud_hz: float = 1.0, grid_hz: float = 1.0, scan_hz: float = 1.0,
+                 path_hz: float = 0.5):
+        self._period = {"pose": 1.0 / pose_hz, "cloud": 1.0 / cloud_hz, "grid": 1.0 / grid_hz,
+                        "scan": 1.0 / scan_hz, "path": 1.0 / path_hz}
         self._next: dict[str, float] = {}
         self._seen: dict[str, object] = {}
         self._messages: list[tuple[str, int, bytes]] = []  # (topic, time [ns], CDR)
@@ -113,11 +118,16 @@ class RosbagRecorder:
                                                                 covariance=cov.ravel())
                 self._add(f"/{name}/initialpose", "geometry_msgs/msg/PoseWithCovarianceStamped", t,
                           T["geometry_msgs/msg/PoseWithCovarianceStamped"](header=_header(t, "map"), pose=pwc))
+        agents = {} if mission.fleet is None else mission.fleet.agents
+        for name, a in agents.items():
+            self._scan_and_plan(t, name, a)
         if self._due("/tf", "pose", t):
             tfs = [_transform(t, "map", "uav/base_link", mission.T_map_uav())]
-            for name, a in ({} if mission.fleet is None else mission.fleet.agents).items():
+            for name, a in agents.items():
                 tfs += [_transform(t, "map", f"{name}/odom", a.T_map_odom),
                         _transform(t, f"{name}/odom", f"{name}/base_link", a.T_odom_base)]
+                if a.scan is not None:
+                    tfs.append(_transform(t, f"{name}/base_link", f"{name}/base_scan", a.scan.T_base_scan))
                 if a.odom is not None:
                     cov = T["geometry_msgs/msg/PoseWithCovariance"](pose=_pose(a.odom.T_odom_base), covariance=np.zeros(36))
                     tw = T["geometry_msgs/msg/TwistWithCovariance"](twist=_twist(a.odom.v, a.odom.w), covariance=np.zeros(36))
@@ -130,6 +140,23 @@ class RosbagRecorder:
             self._add("/rosout", TOPIC_TYPES["/rosout"], e.t,
                       T["rcl_interfaces/msg/Log"](stamp=_time(e.t), level=LOG_LEVEL[e.level], name=e.source, msg=e.message,
                                                   file="", function="", line=0))
+
+    def _scan_and_plan(self, t: float, name: str, a) -> None:
+        scan = a.scan
+        if scan is not None and self._due(f"/{name}/scan", "scan", t, scan.stamp_s):
+            ranges = np.asarray(scan.ranges, np.float32)
+            self._add(f"/{name}/scan", "sensor_msgs/msg/LaserScan", t, T["sensor_msgs/msg/LaserScan"](
+                header=_header(scan.stamp_s, f"{name}/base_scan"), angle_min=float(scan.angle_min),
+                angle_max=float(scan.angle_min + scan.angle_increment * max(len(ranges) - 1, 0)),
+                angle_increment=float(scan.angle_increment), time_increment=0.0, scan_time=0.0,
+                range_min=float(scan.range_min), range_max=float(scan.range_max), ranges=ranges,
+                intensities=np.zeros(0, np.float32)))
+        plan = np.asarray(a.path_xy, float).reshape(-1, 2)
+        if self._due(f"/{name}/plan", "path", t, plan.tobytes()):
+            header = _header(t, "map")
+            poses = [T["geometry_msgs/msg/PoseStamped"](header=header, pose=_pose(pose2d(float(x), float(y), 0.0)))
+                     for x, y in plan]
+            self._add(f"/{name}/plan", "nav_msgs/msg/Path", t, T["nav_msgs/msg/Path"](header=header, poses=poses))
 
     def zip_bytes(self, name: str) -> bytes:
         """The bag written to a directory `name/` (metadata.yaml + one .mcap), zipped."""
