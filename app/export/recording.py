@@ -143,7 +143,17 @@ class LogSample:
     message: str
 
 
-Sample = Union[TransformSample, PoseSample, CloudSample, GridSample, LogSample]
+@dataclass(frozen=True)
+class JsonSample:
+    """A JSON `message` on `topic` under its own JSON `schema` (whose "title" names it in the MCAP):
+    topics defined outside this module, e.g. the console's status (app/export/console_topics.py)."""
+    t: float
+    topic: str
+    schema: dict
+    message: dict
+
+
+Sample = Union[TransformSample, PoseSample, CloudSample, GridSample, LogSample, JsonSample]
 
 _TIME = {"type": "object", "title": "time",
          "properties": {"sec": {"type": "integer", "minimum": 0},
@@ -209,8 +219,8 @@ def _pose_json(T: np.ndarray) -> tuple[dict, dict]:
 _IDENTITY_POSE = {"position": {"x": 0.0, "y": 0.0, "z": 0.0}, "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}
 
 
-def _message(s: Sample) -> tuple[str, str, dict]:
-    """(topic, schema name, JSON message) for one sample."""
+def _message(s: Sample) -> tuple[str, str | dict, dict]:
+    """(topic, schema name in SCHEMAS or the schema itself, JSON message) for one sample."""
     stamp = _stamp(s.t)
     if isinstance(s, TransformSample):
         tr, rot = _pose_json(s.T)
@@ -245,6 +255,8 @@ def _message(s: Sample) -> tuple[str, str, dict]:
             "row_stride": g.width, "cell_stride": 1,
             "fields": [{"name": "occupancy", "offset": 0, "type": INT8}],
             "data": base64.b64encode(np.ascontiguousarray(data).tobytes()).decode()}
+    if isinstance(s, JsonSample):
+        return s.topic, s.schema, s.message
     if isinstance(s, LogSample):
         return "/events", "Log", {"timestamp": stamp, "level": LOG_LEVEL.get(s.level, 0), "message": s.message,
                                   "name": s.source, "file": "", "line": 0}
@@ -268,12 +280,13 @@ class _Channels:
         self._channels: dict[str, int] = {}
         self._seq = 0
 
-    def add(self, t: float, topic: str, schema: str, data: bytes) -> None:
-        if schema not in self._schemas:
-            self._schemas[schema] = self.writer.register_schema(f"foxglove.{schema}", "jsonschema",
-                                                                json.dumps(SCHEMAS[schema]).encode())
+    def add(self, t: float, topic: str, schema: str | dict, data: bytes) -> None:
+        spec = SCHEMAS[schema] if isinstance(schema, str) else schema
+        name = spec["title"]
+        if name not in self._schemas:
+            self._schemas[name] = self.writer.register_schema(name, "jsonschema", json.dumps(spec).encode())
         if topic not in self._channels:
-            self._channels[topic] = self.writer.register_channel(topic, "json", self._schemas[schema])
+            self._channels[topic] = self.writer.register_channel(topic, "json", self._schemas[name])
         ns = int(round(max(t, 0.0) * 1e9))
         self.writer.add_message(self._channels[topic], log_time=ns, publish_time=ns, sequence=self._seq, data=data)
         self._seq += 1

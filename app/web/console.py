@@ -13,6 +13,7 @@ from typing import Any
 from app.backends.interfaces import BackendProvider
 from app.config import Config
 from app.export import recording as export
+from app.export.console_topics import ConsoleTopics
 from app.mission.mission import Mission
 from app.mission.runner import MissionRunner
 from app.session import open_session
@@ -42,6 +43,7 @@ class Console:
         self._stop = threading.Event()
         self._poller = threading.Thread(target=self._poll_status, name="status-poller", daemon=True)
         self.records = MissionRecords(config.recording)
+        self.records.extra.append(ConsoleTopics(self.refresh_status, self.report))  # /console/status and /console/report
         self.runner.observers.append(self._on_step)
 
     @property

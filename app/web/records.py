@@ -55,6 +55,9 @@ class MissionRecords:
         self._told_full = False  # the cap warning was logged for the current recording
         self._retired: weakref.WeakSet[Mission] = weakref.WeakSet()
         self.previous: Kept | None = None
+        # more sources of samples, called at each recorded step with (mission, final), e.g. the
+        # console's status and report (app/export/console_topics.py)
+        self.extra: list[Callable[[Mission, bool], list]] = []
 
     def observe(self, mission: Mission, snapshot: Callable[[], dict]) -> None:
         """After a step of the console's mission: record it while it runs, close its recording when it ends."""
@@ -70,7 +73,7 @@ class MissionRecords:
                 if self._mission is not mission and mission.plan is not None:
                     self._start(mission)  # launched and ended between two steps: its record all the same
                 if self._mission is mission and not self._stream.finished:
-                    self._add(mission, snapshot())  # the final state and the last events
+                    self._add(mission, snapshot(), final=True)  # the final state and the last events
                     self._stream.finish(self._metadata(mission))
                 self._drop_previous()  # this mission ended: the one before it need not be kept any more
 
@@ -117,8 +120,11 @@ class MissionRecords:
             log.warning("recording %s reached its cap (%.0f MB or %.0f s): nothing more is recorded",
                         stream.path.name, self.config.max_mb, self.config.max_duration_s)
 
-    def _add(self, mission: Mission, snapshot: dict) -> None:
+    def _add(self, mission: Mission, snapshot: dict, *, final: bool = False) -> None:
         self._recorder.add(mission.t, snapshot, mission.events(self._recorder.next_event))
+        for source in self.extra:
+            for sample in source(mission, final):
+                self._sink(sample)
         self._next_t = mission.t + 1.0 / self.config.pose_hz
 
     def _drop_previous(self) -> None:
