@@ -33,8 +33,10 @@ from mcap.records import Channel, Chunk, Message, Metadata
 from mcap.stream_reader import breakup_chunk
 from scipy.spatial.transform import Rotation
 
+from app.export.recording import LOG_LEVEL
 from pipeline.frames import GridMap
 
+LEVEL_NAME = {v: k for k, v in LOG_LEVEL.items()}
 MAGIC = b"\x89MCAP0\r\n"
 MAX_MESSAGES = 2_000_000  # ~40 MB of index at most
 MAX_EVENTS = 5000
@@ -193,7 +195,7 @@ class RecordingIndex:
                 self._path(m.log_time, msg["translation"])
         elif topic == "/events" and len(self._events) < MAX_EVENTS:
             msg = json.loads(m.data)
-            self._events.append((m.log_time, {"level": msg.get("level"), "source": msg.get("name", ""),
+            self._events.append((m.log_time, {"level": LEVEL_NAME.get(msg.get("level"), "info"), "source": msg.get("name", ""),
                                               "message": msg.get("message", "")}))
         elif topic == REPORT_TOPIC:
             self.series.append({"t_ns": m.log_time, **_numbers(json.loads(m.data))})

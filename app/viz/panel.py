@@ -309,6 +309,9 @@ class LiveView:
         self.panel = GuiPanel(self.server, console)
         self._mission = None
         self.scene: SceneView | None = None
+        # a recording open for replay (app/replay/view.py ReplayView): drawn instead of the mission
+        self.replay = None
+        self._replay = None
         self._step_lock = threading.Lock()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="live-view", daemon=True)
@@ -333,8 +336,8 @@ class LiveView:
 
     def _step(self) -> None:
         mission = self.console.mission
-        if mission is not self._mission:  # new mission or scenario: redraw the static scene
-            self._mission = mission
+        if mission is not self._mission or self.replay is not self._replay:  # new mission, scenario or replay
+            self._mission, self._replay = mission, self.replay
             self.scene = SceneView(self.server, mission.site, ghosts=self.console.ghost_scene(),
                                    marker_textures=marker_textures(mission.site, mission.config.localization.dictionary))
             sx, sy = mission.site.area
@@ -344,6 +347,10 @@ class LiveView:
             cam.look_at = (0.58 * sx, 0.45 * sy, 0.0)
             cam.position = (0.58 * sx, -0.9 * sy, 1.15 * max(sx, sy))
             cam.up = (0.0, 0.0, 1.0)
+        if self._replay is not None:  # the panel stays the live mission's (its emergency stop too)
+            self._replay.draw(self.scene)
+            self.panel.refresh(self.console.status())
+            return
         snap = self.console.snapshot(mission)
         scene = self.scene
         scene.update_uav(np.asarray(snap["T_map_uav"]))

@@ -40,7 +40,7 @@ from app.mission.mission import MissionConflict
 from app.viz.panel import LiveView
 from app.web.console import Console
 from app.web.guard import GuardMiddleware, OriginPolicy
-from app.web import view_proxy
+from app.web import replay, view_proxy
 from pipeline.params import ParamError, describe, short
 
 log = logging.getLogger(__name__)
@@ -573,6 +573,7 @@ def create_app(config: Config, provider: BackendProvider, *, view: bool = True, 
     app.add_middleware(GuardMiddleware, policy=app.state.policy)
     for router in (pages, health, scenarios, mission_routes, params, results, events, view_proxy.router):
         app.include_router(router)
+    app.include_router(replay.make_router(Mutating))
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
 
     @app.exception_handler(MissionConflict)
