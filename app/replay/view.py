@@ -90,7 +90,7 @@ class ReplayView:
         scene.server.scene.add_label("/replay_label", f"REPLAY {self.name}  t = {state.t:.1f} s",
                                      position=(sx / 2, sy, LABEL_HEIGHT_M))
         self._drawn_key = key
-        self.drawn = {"t": state.t, "uav": None if T_uav is None else [round(float(v), 3) for v in T_uav[:3, 3]],
+        self.drawn = {"t": round(state.t, 3), "uav": None if T_uav is None else [round(float(v), 3) for v in T_uav[:3, 3]],
                       "uav_path_points": int(len(state.uav_path)), "obstacle_points": int(len(state.obstacles)),
                       "map": None if state.grid is None else {
                           "known_cells": int((state.grid[1] >= 0).sum()), "cells": int(state.grid[1].size)},
