@@ -187,9 +187,10 @@
     let legend = pad;
     for (const s of SERIES) {
       const pts = rows.filter((r) => r[s.key] !== null && r[s.key] !== undefined).map((r) => [r.t, s.scale * r[s.key]]);
-      ctx.fillStyle = s.color; ctx.fillText(s.label, legend, 10); legend += ctx.measureText(s.label).width + 12;
+      const top = Math.max(...pts.map((p) => p[1]), 1e-6);  // each series on its own scale, its top in the legend
+      const text = pts.length ? `${s.label} (top ${num(top, 1)})` : `${s.label} (none)`;
+      ctx.fillStyle = s.color; ctx.fillText(text, legend, 10); legend += ctx.measureText(text).width + 12;
       if (!pts.length) continue;
-      const top = Math.max(...pts.map((p) => p[1]), 1e-6);
       const y = (v) => H - pad - (H - 2 * pad) * v / top;
       for (const [alpha, upto] of [[0.25, Infinity], [1, t]]) {  // the whole series faint, up to t strong
         ctx.globalAlpha = alpha; ctx.strokeStyle = s.color; ctx.lineWidth = 2; ctx.beginPath();

@@ -237,6 +237,12 @@ def test_replay_routes_open_scrub_and_close_while_the_mission_stays_live(finishe
     late_view = wait_for(lambda: (v := http.get("/api/replay/state", params={"t": end}).json()["view"]) and
                          v["t"] == end and v, timeout_s=30, what="the 3D view at the end")
     assert late_view["map"]["known_cells"] > 0 and late_view["obstacle_points"] > early_view["obstacle_points"]
+    assert late_view["frames_shown"] == ["/replay/ugv_estimate/robot_1", "/replay/ugv_live/robot_1"]
+    # scrubbed back: what did not exist yet is gone from the view again
+    back = wait_for(lambda: (v := http.get("/api/replay/state", params={"t": 1.0}).json()["view"]) and
+                    v["t"] == 1.0 and v, timeout_s=30, what="the 3D view back at t = 1 s")
+    assert back["map"] is None and back["frames_shown"] == [] and back["obstacle_points"] == early_view["obstacle_points"]
+    assert back["uav_path_points"] == early_view["uav_path_points"] < late_view["uav_path_points"]
     assert http.get("/api/replay/state", params={"t": -1}).status_code == 422
 
     # the live mission is still commanded as before: the emergency stop engages and releases
@@ -324,11 +330,20 @@ def test_the_seek_bar_moves_the_tables_the_plot_and_the_3d_view(finished, tmp_pa
             notice = page.frame_locator("#viser").locator(".mantine-Notification-closeButton")
             if notice.count():  # headless Chromium's software WebGL notice, closed for the picture
                 notice.first.click()
+                expect(notice).to_have_count(0, timeout=10_000)
             shot = tmp_path / "replay.png"
             page.screenshot(path=str(shot))
             if SCREENSHOT_COPY:
                 Path(SCREENSHOT_COPY).parent.mkdir(parents=True, exist_ok=True)
                 shutil.copyfile(shot, SCREENSHOT_COPY)
+
+            page.locator("#replay-seek").fill("1")  # scrubbed back: the tables follow backwards too
+            expect(page.locator("#replay-phase")).to_have_text("survey", timeout=15_000)
+            expect(row.locator("td.pos-err")).to_have_text("—", timeout=15_000)
+            page.click("#replay-play")  # Play moves the seek bar on by itself
+            page.wait_for_function("Number(document.body.dataset.replayT) > 3", timeout=30_000)
+            page.click("#replay-play")
+            expect(page.locator("#replay-play")).to_have_text("Play")
 
             page.click("#replay-live")  # back to live
             expect(page.locator("#replay-banner")).to_be_hidden(timeout=15_000)
