@@ -174,6 +174,8 @@ def test_the_index_is_bounded_and_reads_a_file_still_being_written(recorded, tmp
     assert half.state(half.duration_s).status is not None
     for idx in (full, small, half):
         idx.close()
+    with pytest.raises(RecordingError, match="closed"):  # a state asked for after a close says so
+        full.state(1.0)
 
 
 def test_a_file_that_is_no_recording_is_refused(tmp_path):

@@ -244,7 +244,8 @@ class RecordingIndex:
         return {k: len(v.times) for k, v in sorted(self._topics.items())}
 
     def close(self) -> None:
-        self._file.close()
+        with self._lock:  # not under a state() that is reading
+            self._file.close()
 
     def _chunk_records(self, number: int) -> list:
         records = self._cache.get(number)
@@ -282,6 +283,8 @@ class RecordingIndex:
         t = self.clamp(t)
         t_ns = self.start_ns + int(round(t * 1e9))
         with self._lock:
+            if self._file.closed:
+                raise RecordingError(f"{self.path.name}: the replay was closed")
             latest = {k: self._latest(k, t_ns) for k in self._topics}
             latest = {k: i for k, i in latest.items() if i >= 0 and k != "/events"}
             msgs = {k: self._message(k, i) for k, i in latest.items()}

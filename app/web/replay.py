@@ -192,7 +192,10 @@ def make_router(mutating: list) -> APIRouter:
                   t: Annotated[float, Query(ge=0.0, le=1e7, description="[s] from the recording's start")] = 0.0
                   ) -> ReplayStateReply:
         replay = _open(request)
-        state = replay.index.state(t)
+        try:
+            state = replay.index.state(t)
+        except RecordingError as exc:  # closed or replaced by another request meanwhile
+            raise HTTPException(404, str(exc)) from exc
         replay.view.show(state)
         return ReplayStateReply(t=round(state.t, 3), duration_s=round(replay.index.duration_s, 3),
                                 status=state.status, report=state.report, events=state.events[-EVENTS_SHOWN:],
