@@ -86,7 +86,7 @@ def test_the_recording_gains_the_console_status_and_report_at_their_rates_only_o
         schemas = {s.name for s in make_reader(f).get_summary().schemas.values()}
     assert {"uavexplore.ConsoleStatus", "uavexplore.ConsoleReport", "foxglove.FrameTransform"} <= schemas
     status, report = msgs[STATUS_TOPIC], msgs[REPORT_TOPIC]
-    ts = np.array([t for t, _ in status]) * 1e-9
+    ts = np.array([m["sim_time_s"] for _, m in status])  # mission time, whatever the file's time base
     assert len(status) > 10 and np.diff(ts[:-1]).min() >= 1.0 - 1e-6  # at most 1 Hz of mission time, then the final
     assert all(a != b for (_, a), (_, b) in zip(status, status[1:]))  # only when it changed
     tr = np.array([t for t, _ in report]) * 1e-9

@@ -69,11 +69,13 @@ class MissionRecords:
                     self._start(mission)
                 if mission.t >= self._next_t:
                     self._add(mission, snapshot())
+                    self._add_extra(mission, final=False)
             elif mission.phase != "idle":  # it ended
                 if self._mission is not mission and mission.plan is not None:
                     self._start(mission)  # launched and ended between two steps: its record all the same
                 if self._mission is mission and not self._stream.finished:
-                    self._add(mission, snapshot(), final=True)  # the final state and the last events
+                    self._add(mission, snapshot())  # the final state and the last events
+                    self._add_extra(mission, final=True)
                     self._stream.finish(self._metadata(mission))
                 self._drop_previous()  # this mission ended: the one before it need not be kept any more
 
@@ -120,12 +122,14 @@ class MissionRecords:
             log.warning("recording %s reached its cap (%.0f MB or %.0f s): nothing more is recorded",
                         stream.path.name, self.config.max_mb, self.config.max_duration_s)
 
-    def _add(self, mission: Mission, snapshot: dict, *, final: bool = False) -> None:
+    def _add(self, mission: Mission, snapshot: dict) -> None:
         self._recorder.add(mission.t, snapshot, mission.events(self._recorder.next_event))
+        self._next_t = mission.t + 1.0 / self.config.pose_hz
+
+    def _add_extra(self, mission: Mission, *, final: bool) -> None:
         for source in self.extra:
             for sample in source(mission, final):
                 self._sink(sample)
-        self._next_t = mission.t + 1.0 / self.config.pose_hz
 
     def _drop_previous(self) -> None:
         if self.previous is not None and self.previous.recording is not None:
