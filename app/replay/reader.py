@@ -285,8 +285,8 @@ class RecordingIndex:
         with self._lock:
             if self._file.closed:
                 raise RecordingError(f"{self.path.name}: the replay was closed")
-            latest = {k: self._latest(k, t_ns) for k in self._topics}
-            latest = {k: i for k, i in latest.items() if i >= 0 and k != "/events"}
+            latest = {k: self._latest(k, t_ns) for k in self._topics if _shown(k)}
+            latest = {k: i for k, i in latest.items() if i >= 0}
             msgs = {k: self._message(k, i) for k, i in latest.items()}
         transforms = {k[4:]: _matrix(m["translation"], m["rotation"]) for k, m in msgs.items() if k.startswith("/tf:")}
         poses = {k: _matrix(m["pose"]["position"], m["pose"]["orientation"]) for k, m in msgs.items()
@@ -299,6 +299,12 @@ class RecordingIndex:
                            status=msgs.get(STATUS_TOPIC), report=msgs.get(REPORT_TOPIC),
                            events=[e for _, e in self._events[:n_events]], uav_path=self._path_arr[:n_path],
                            versions=latest)
+
+
+def _shown(key: str) -> bool:
+    """A topic the replay shows from its latest message (the others, images and scans among them, are not read)."""
+    return key.startswith("/tf:") or key.endswith("/initial_pose") or key in (
+        "/obstacles", "/map", STATUS_TOPIC, REPORT_TOPIC)
 
 
 def _numbers(report: dict) -> dict:
