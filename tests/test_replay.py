@@ -354,3 +354,21 @@ def test_the_seek_bar_moves_the_tables_the_plot_and_the_3d_view(finished, tmp_pa
             assert not errors, errors
         finally:
             browser.close()
+
+
+def test_after_a_reset_the_previous_mission_and_files_by_name_replay(finished):
+    c, http = finished, finished.http
+    paths = set(http.get("/openapi.json").json()["paths"])
+    assert {"/api/replay/recordings", "/api/replay/open", "/api/replay/state", "/api/replay/close"} <= paths
+    assert http.post("/api/reset", json={}).status_code == 200
+    wait_for(lambda: c.status()["phase"] == "idle", timeout_s=30, what="a new, idle mission")
+    kept = c.console.records.previous.recording.path
+    shutil.copyfile(kept, c.rec_dir / "copy-of-holes.mcap")  # a file left in recording.dir, chosen by name
+    names = [r["name"] for r in http.get("/api/replay/recordings").json()["recordings"]]
+    assert names == ["previous", "copy-of-holes.mcap"]  # the new mission has recorded nothing yet
+    for name in names:
+        info = http.post("/api/replay/open", json={"name": name}).json()
+        assert info["name"] == name and info["phases"][-1][1] == "done"
+        state = http.get("/api/replay/state", params={"t": info["duration_s"]}).json()
+        assert state["status"]["phase"] == "done" and state["report"]["obstacles"]["detected_count"] == 3
+    assert http.post("/api/replay/close", json={}).json() == {"detail": "replay closed"}
