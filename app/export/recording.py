@@ -224,7 +224,17 @@ class ArenaSample:
     area: tuple[float, float]
 
 
-Sample = Union[TransformSample, PoseSample, CloudSample, GridSample, LogSample, ImageSample, ScanSample,
+@dataclass(frozen=True)
+class JsonSample:
+    """A JSON `message` on `topic` under its own JSON `schema` (whose "title" names it in the MCAP):
+    topics defined outside this module, e.g. the console's status (app/export/console_topics.py)."""
+    t: float
+    topic: str
+    schema: dict
+    message: dict
+
+
+Sample = Union[TransformSample, PoseSample, CloudSample, GridSample, LogSample, JsonSample, ImageSample, ScanSample,
                PathSample, ArenaSample]
 
 _TIME = {"type": "object", "title": "time",
@@ -426,14 +436,15 @@ class Encoded:
     topic: str
     schema: str
     data: bytes
+    own_schema: bytes | None = None  # a JsonSample's schema; its `schema` is then the schema's full name
 
     @property
     def schema_name(self) -> str:
-        return f"foxglove.{self.schema}"
+        return self.schema if self.own_schema is not None else f"foxglove.{self.schema}"
 
     @property
     def schema_data(self) -> bytes:
-        return SCHEMA_BYTES[self.schema]
+        return self.own_schema if self.own_schema is not None else SCHEMA_BYTES[self.schema]
 
 
 SCHEMA_BYTES = {name: json.dumps(schema).encode() for name, schema in SCHEMAS.items()}
@@ -450,6 +461,9 @@ def encode(s: Sample, *, epoch_ns: int = 0) -> Encoded:
     if not isinstance(s, Sample.__args__):
         raise TypeError(f"not a recording sample: {type(s).__name__}")
     ns = log_time_ns(s.t, epoch_ns)
+    if isinstance(s, JsonSample):  # a topic under its own schema (app/export/console_topics.py)
+        return Encoded(ns, s.topic, s.schema["title"], json.dumps(s.message, separators=(",", ":")).encode(),
+                       own_schema=json.dumps(s.schema).encode())
     topic, schema, msg = _message(s, _stamp(ns))
     return Encoded(ns, topic, schema, json.dumps(msg, separators=(",", ":")).encode())
 

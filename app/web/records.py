@@ -79,6 +79,9 @@ class MissionRecords:
         self._told_full = False  # the cap warning was logged for the current recording
         self._retired: weakref.WeakSet[Mission] = weakref.WeakSet()
         self.previous: Kept | None = None
+        # more sources of samples, called at each recorded step with (mission, final), e.g. the
+        # console's status and report (app/export/console_topics.py)
+        self.extra: list[Callable[[Mission, bool], list]] = []
 
     def observe(self, mission: Mission, snapshot: Callable[[], dict]) -> None:
         """After a step of the console's mission: record it while it runs, close its recording when it ends."""
@@ -90,11 +93,13 @@ class MissionRecords:
                     self._start(mission)
                 if mission.t >= self._next_t:
                     self._add(mission, snapshot())
+                    self._add_extra(mission, final=False)
             elif mission.phase != "idle":  # it ended
                 if self._mission is not mission and mission.plan is not None:
                     self._start(mission)  # launched and ended between two steps: its record all the same
                 if self._mission is mission and not self._stream.finished:
                     self._add(mission, snapshot())  # the final state and the last events
+                    self._add_extra(mission, final=True)
                     self._stream.finish(self._metadata(mission))
                 self._drop_previous()  # this mission ended: the one before it need not be kept any more
 
@@ -145,6 +150,11 @@ class MissionRecords:
     def _add(self, mission: Mission, snapshot: dict) -> None:
         self._recorder.add(mission.t, snapshot, mission.events(self._recorder.next_event), sensors_of(mission))
         self._next_t = mission.t + 1.0 / self.config.pose_hz
+
+    def _add_extra(self, mission: Mission, *, final: bool) -> None:
+        for source in self.extra:
+            for sample in source(mission, final):
+                self._sink(sample)
 
     def _drop_previous(self) -> None:
         if self.previous is not None and self.previous.recording is not None:
