@@ -161,6 +161,13 @@ class MissionConfig:
                                          doc="simulated time after which exploration stops with frontiers left")
     depth_process_hz: float = param(1.0, unit="Hz", lo=0.2, hi=120.0,
                                     doc="depth frames the mission processes per simulated second (camera runs at depth_rate_hz)")
+    min_launch_battery_pct: float = param(30.0, unit="%", lo=0.0, hi=100.0,
+                                          doc="preflight: the console launches a survey only with at least this charge")
+    preflight_camera_s: float = param(2.0, unit="s", lo=0.2, hi=60.0,
+                                      doc="preflight: colour and depth frames must have arrived within this")
+    wall_margin_m: float = param(0.08, unit="m", lo=0.0, hi=1.0,
+                                 doc="obstacle clusters mostly this close to the surveyed area's boundary (or "
+                                     "beyond it) are arena wall bases, counted apart from obstacles")
 
 
 @dataclass(frozen=True)

@@ -62,25 +62,70 @@ class Evaluator:
     # --- the report ---------------------------------------------------------------------------
 
     def report(self, mission: Mission) -> dict:
+        # under the mission's lock: one consistent instant (the stepping thread builds the fleet
+        # and its merged map while a request reads them)
+        with mission._lock:
+            return self._report(mission)
+
+    def _report(self, mission: Mission) -> dict:
         loc = self._localization(mission)
         obs = self._obstacles(mission)
-        expl = None if mission.fleet is None else self.exploration(mission.fleet, mission.t)
-        known = self.truth is not None
-        success = {
-            "ugvs_localized": all(u["estimated_pose"] is not None for u in loc["ugvs"]),
-            "poses_support_merging": known and bool(loc["ugvs"]) and all(
-                u["position_error_m"] is not None and u["position_error_m"] <= 0.10
-                and u["yaw_error_deg"] <= 5.0 for u in loc["ugvs"]),
-            "obstacles_detected": known and all(o["detected"] for o in obs["truth"]),
-            "obstacles_in_costmaps": self._obstacles_in_costmaps(mission),
-            "safe_traversal": known and expl is not None and expl["collisions"] == 0 and expl["hole_falls"] == 0,
-        }
-        success["all"] = all(success.values())
+        fleet = mission.fleet
+        # the exploration's figures at its end once it ended, so that its time stops there
+        t_end = mission.exploration_end_t
+        expl = None if fleet is None else self.exploration(fleet, mission.t if t_end is None else t_end)
+        state = self.success_state(mission, loc, obs, expl)
         return {"scenario": mission.site.name, "seed": mission.seed, "phase": mission.phase,
                 "config": mission.config.shown(), "localization": loc, "obstacles": obs,
-                "exploration": expl, "timing": mission.timing(), "survey": mission.survey_summary(),
-                "success": success, "ground_truth": known,
+                "exploration": expl, "timing": {**mission.timing(), **mission.timers(),
+                                                "mission_time_s": mission.mission_time_s()},
+                "survey": mission.survey_summary(),
+                "success": {k: v == "pass" for k, v in state.items()}, "success_state": state,
+                "ground_truth": self.truth is not None,
                 "events": [e.as_dict() for e in mission.events() if e.level != "info"]}
+
+    def success_state(self, mission: Mission, loc: dict, obs: dict, expl: dict | None) -> dict[str, str]:
+        """DESIGN section 6's criteria as pending / pass / fail. A criterion is pending until the
+        phase that decides it is over (the survey for localization and obstacles, the start of the
+        exploration for the costmaps, its end for the traversal), and fails the moment it cannot
+        pass any more: a contact or fall, an abort, a failure. `success` is `state == "pass"`."""
+        phase = mission.phase
+        # nothing pending can pass any more (an interrupted survey that can resume still may)
+        over = phase == "aborted" or (phase == "failed" and mission.why_not_resume() is not None)
+        surveyed = phase in ("map_initialised", "exploration", "done") or over
+        known = self.truth is not None
+        ugvs = loc["ugvs"]
+
+        def decide(ok: bool | None, decided: bool) -> str:
+            if ok:
+                return "pass" if decided else "pending"
+            return "fail" if decided or over else "pending"
+
+        localized = bool(ugvs) and all(u["estimated_pose"] is not None for u in ugvs)
+        state = {"ugvs_localized": "pass" if localized else decide(False, surveyed)}
+        if known:
+            merging = localized and all(u["position_error_m"] is not None and u["position_error_m"] <= 0.10
+                                        and u["yaw_error_deg"] <= 5.0 for u in ugvs)
+            state["poses_support_merging"] = decide(merging, surveyed)
+            state["obstacles_detected"] = decide(all(o["detected"] for o in obs["truth"]), surveyed)
+        else:  # no truth to score against: never decidable
+            state["poses_support_merging"] = state["obstacles_detected"] = "fail" if over else "pending"
+        started = mission.fleet is not None
+        state["obstacles_in_costmaps"] = decide(self._obstacles_in_costmaps(mission), started)
+        # contacts as the robots' own bumpers and cliff sensors said, and as the truth counted them
+        touched = started and bool(mission.fleet.contacts)
+        if expl is not None and known and ((expl["collisions"] or 0) > 0 or (expl["hole_falls"] or 0) > 0):
+            touched = True
+        if touched:
+            state["safe_traversal"] = "fail"
+        elif phase == "done" and started:
+            state["safe_traversal"] = "pass" if known and expl is not None and expl["collisions"] == 0 \
+                and expl["hole_falls"] == 0 else "pending"
+        else:
+            state["safe_traversal"] = "fail" if over else "pending"
+        values = list(state.values())
+        state["all"] = "fail" if "fail" in values else "pass" if all(v == "pass" for v in values) else "pending"
+        return state
 
     def _localization(self, mission: Mission) -> dict:
         rows, perr, yerr = [], [], []
@@ -108,9 +153,12 @@ class Evaluator:
 
     def _obstacles(self, mission: Mission) -> dict:
         clusters = mission.obstacles.clusters()
+        obstacles, walls = mission.obstacle_split()
         out = {"mode": mission.config.obstacles.mode, "truth": [], "detected_count": None,
                "false_detections": None, "mean_center_error_m": None,
-               "clusters": len(clusters), "cloud_points": int(len(mission.obstacle_cloud()))}
+               "clusters": len(obstacles), "wall_clusters": len(walls),
+               "cloud_points": int(len(mission.obstacle_cloud())),
+               "wall_points": int(len(mission.obstacle_cloud()) - len(mission.obstacle_cloud_without_walls()))}
         if self.truth is None:
             return out
         truth = [TruthObstacle(o.center, np.array(o.footprint()), o.height, o.kind) for o in self.truth.obstacles]

@@ -66,6 +66,12 @@ FINAL_PHASES = ("done", "aborted", "interrupted", "failed")
 # (PX4 flies it in AUTO.MISSION; MISSION_ITEM_REACHED moves us along) -> landing (its NAV_LAND).
 _MISSION_PHASES = ("connect", "upload", "arming", "survey")
 _ATT_MATCH_S = 0.05  # an attitude farther than this in time from a position is not paired with it
+# the operator's guided commands, as QGroundControl sends them to PX4: Hold is AUTO.LOITER
+_LOITER = (mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, *px4_custom_mode("AUTO.LOITER"), 0, 0, 0, 0)
+_NAN4 = (float("nan"),) * 4
+GUIDED = {"hold": (mav.MAV_CMD_DO_SET_MODE, _LOITER),
+          "return": (mav.MAV_CMD_NAV_RETURN_TO_LAUNCH, (0, 0, 0, 0, 0, 0, 0)),
+          "land": (mav.MAV_CMD_NAV_LAND, (0, 0, 0, *_NAN4))}
 
 
 @dataclass
@@ -86,7 +92,28 @@ class Telemetry:
     yaw_rad: float = float("nan")
     time_boot_s: float = float("nan")
     last_heard_s: float = float("nan")
+    heartbeat_heard_s: float = float("nan")  # our clock: the newest HEARTBEAT from the vehicle
+    position_heard_s: float = float("nan")  # our clock: the newest LOCAL_POSITION_NED that passed the checks
     statustext: str = ""
+    failsafe_text: str = ""  # the newest STATUSTEXT that names a failsafe (what the alarm shows)
+
+    @property
+    def failsafe(self) -> bool:
+        """PX4 reports a failsafe: HEARTBEAT system_status CRITICAL or EMERGENCY (PX4's
+        mavlink heartbeat sets it while vehicle_status.failsafe holds)."""
+        return self.link_up and self.system_status in (mav.MAV_STATE_CRITICAL, mav.MAV_STATE_EMERGENCY)
+
+    @property
+    def heading_deg(self) -> float:
+        """ENU yaw [deg] in (-180, 180] from ATTITUDE (NaN before the first)."""
+        return math.degrees(self.yaw_rad) if math.isfinite(self.yaw_rad) else float("nan")
+
+    @property
+    def ground_speed_mps(self) -> float:
+        """Horizontal speed [m/s] from LOCAL_POSITION_NED's velocity (NaN before the first)."""
+        if not math.isfinite(self.position_heard_s):
+            return float("nan")
+        return float(math.hypot(self.velocity_enu[0], self.velocity_enu[1]))
 
     @property
     def altitude_m(self) -> float:
@@ -204,20 +231,59 @@ class UavLink:
                 self._start_leg()
                 self._event("survey_resumed", lane=self.lane, waypoint=self.wp, reason="operator")
 
-    def continue_survey(self) -> None:
-        """Fly an interrupted survey on from the waypoint it stopped at: take the vehicle back in
-        the air (OFFBOARD again), or take off again where it landed. RuntimeError when no survey is
-        interrupted or the battery is low (the interruption that a new flight must not undo)."""
+    def why_not_continue(self) -> str | None:
+        """Why `continue_survey()` would refuse now (None: it would fly on). One rule for the
+        command and for the console offering it."""
         with self.lock:
             if self._mission_mode:
-                raise RuntimeError("continue is for offboard surveys: start the mission again")
+                return "continue is for offboard surveys: start the mission again"
             if self.phase not in ("interrupted_wait", "interrupted"):
-                raise RuntimeError(f"no interrupted survey to continue (phase {self.phase})")
+                return f"no interrupted survey to continue (phase {self.phase})"
             tel = self.telemetry
             if tel.battery_charge_state >= mav.MAV_BATTERY_CHARGE_STATE_LOW:
-                raise RuntimeError(f"battery low ({tel.battery_pct:.0f} %): change it before flying again")
+                return f"battery low ({tel.battery_pct:.0f} %): change it before flying again"
             if not tel.link_up:
-                raise RuntimeError("the vehicle is not heard: wait for the link")
+                return "the vehicle is not heard: wait for the link"
+            if self.guided_action in ("return", "land") and tel.airborne:
+                # the operator sent it home or down: taking OFFBOARD back mid-way would undo that
+                return f"the vehicle is on its way down ({self.guided_action} by the operator): resume once it has landed"
+            return None
+
+    def guided(self, action: str) -> None:
+        """An operator's command to the flying vehicle, as a ground station sends it: `hold`
+        (DO_SET_MODE AUTO.LOITER), `return` (NAV_RETURN_TO_LAUNCH), `land` (NAV_LAND). A survey
+        in flight sees the vehicle leave OFFBOARD and is interrupted (it does not fight the
+        operator). RuntimeError when the vehicle is not heard or not flying, or when it lands
+        already and the command is not `land`."""
+        with self.lock:
+            if action not in GUIDED:
+                raise ValueError(f"guided action {action!r}: one of {', '.join(GUIDED)}")
+            tel = self.telemetry
+            if not tel.link_up:
+                raise RuntimeError("the vehicle is not heard: no command can reach it")
+            if not tel.airborne:
+                raise RuntimeError(f"the vehicle is not flying ({'armed' if tel.armed else 'disarmed'}, "
+                                   f"{tel.landed_state.lower()})")
+            if self.phase == "landing" and action != "land":
+                raise RuntimeError("the vehicle is landing at the end of the survey (or an abort): only Land")
+            command, params = GUIDED[action]
+            self.guided_action = action
+            # ahead of whatever the survey queued: the operator's word comes first
+            self._cmd_queue.insert(0, _Command(f"guided_{action}", command, params, lambda: None))
+            self._event("guided", action=action, phase=self.phase)
+
+    def continue_survey(self) -> None:
+        """Fly an interrupted survey on from the waypoint it stopped at: take the vehicle back in
+        the air (OFFBOARD again), or take off again where it landed. RuntimeError saying why
+        (`why_not_continue`) when it cannot: no survey interrupted, the battery low (the
+        interruption a new flight must not undo), no link, or the operator's return or landing
+        still under way."""
+        with self.lock:
+            why = self.why_not_continue()
+            if why is not None:
+                raise RuntimeError(why)
+            tel = self.telemetry
+            self.guided_action = None
             self._offboard_seen = False
             self._had_loss = False
             self._streaming = False  # a fresh warm-up: PX4 wants the stream before OFFBOARD
@@ -343,7 +409,7 @@ class UavLink:
             return
         tel.last_heard_s = self.now_s
         if kind == "HEARTBEAT":
-            self._last_hb_rx = self.now_s
+            self._last_hb_rx = tel.heartbeat_heard_s = self.now_s
             if not tel.connected:
                 tel.connected = True
                 self._event("connected", autopilot=int(msg.autopilot), vehicle_type=int(msg.type))
@@ -367,6 +433,8 @@ class UavLink:
         elif kind == "STATUSTEXT":
             text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
             tel.statustext = text.rstrip("\x00")
+            if "failsafe" in tel.statustext.lower() and msg.severity <= mav.MAV_SEVERITY_WARNING:
+                tel.failsafe_text = tel.statustext
             self._event("statustext", severity=int(msg.severity), text=tel.statustext)
         elif kind == "COMMAND_ACK":
             self._on_ack(msg)
@@ -395,7 +463,7 @@ class UavLink:
             self._pos_q.clear()
             self._att_q.clear()
         tel = self.telemetry
-        tel.last_heard_s = self.now_s
+        tel.last_heard_s = tel.position_heard_s = self.now_s
         tel.position_enu, tel.velocity_enu = p, v
         self._pos_q.append((t, p))
         self._pair_poses()
@@ -492,6 +560,8 @@ class UavLink:
     def _command_failed(self, c: _Command, why: str) -> None:
         self._cmd = None
         self._event("command_failed", command=c.name, reason=why)
+        if c.name.startswith("guided_"):
+            return  # the operator's command was refused: the survey goes on as the vehicle flies it
         if self.phase not in ("idle",) + FINAL_PHASES:
             self._fail(f"{c.name} failed: {why}")
 
@@ -526,6 +596,7 @@ class UavLink:
         self._origin = None  # the vehicle's EKF origin (GPS_GLOBAL_ORIGIN), for mission items
         self._upload: MissionUpload | None = None
         self._wp_seq: list[int] = []  # mission seq of each plan waypoint
+        self.guided_action: str | None = None  # the operator's last hold / return / land in this flight
 
     def _event(self, kind: str, **data) -> None:
         ev = {"t": self.now_s, "type": kind, **data}
@@ -690,6 +761,7 @@ class UavLink:
                 self._offboard_seen = True  # here: the vehicle is flying our mission
             elif self._offboard_seen:
                 reason = ("battery" if tel.battery_charge_state >= mav.MAV_BATTERY_CHARGE_STATE_LOW
+                          else f"operator {self.guided_action}" if self.guided_action
                           else "mode changed by someone else")
                 self._event("survey_interrupted", mode=tel.mode, reason=reason, lane=self.lane, waypoint=self.wp,
                             text=tel.statustext)
@@ -750,6 +822,7 @@ class UavLink:
             self._take_back(airborne=tel.airborne)
             return
         reason = ("battery" if tel.battery_charge_state >= mav.MAV_BATTERY_CHARGE_STATE_LOW else
+                  f"operator {self.guided_action}" if self.guided_action else
                   "failsafe" if self._had_loss else "mode changed by someone else")
         self._event("survey_interrupted", mode=tel.mode, reason=reason, lane=self.lane, waypoint=self.wp,
                     text=tel.statustext)

@@ -33,6 +33,8 @@ class UavStatus:
     position: tuple[float | None, float | None, float | None]  # [m] in map, from the vehicle's estimate
     link_up: bool
     survey_interrupted: bool
+    heading_deg: float | None = None  # ENU yaw [deg] from ATTITUDE
+    ground_speed_mps: float | None = None  # horizontal speed [m/s] from LOCAL_POSITION_NED
 
 
 @dataclass(frozen=True)
@@ -57,6 +59,12 @@ class MissionStatus:
     scenario: str  # the site's name
     lost_ugvs: tuple[str, ...] = field(default=())  # robots out of service (stopped, no longer commanded)
     estop: bool = False  # the emergency stop is engaged (every vehicle held at rest)
+    wall_cluster_count: int = 0  # clusters on the surveyed area's boundary: arena wall bases, not obstacles
+    mission_time_s: float | None = None  # simulated seconds since the launch (None when idle)
+    timers: dict = field(default_factory=lambda: {"survey_s": None, "exploration_s": None})
+    alarms: tuple[dict, ...] = ()  # active alarms (app/mission/health.py Alarm)
+    preflight: tuple[dict, ...] = ()  # the launch checks (app/mission/health.py Check)
+    resume_available: bool = False  # POST /api/survey/resume would succeed now
 
     def as_dict(self) -> dict:
         return asdict(self)

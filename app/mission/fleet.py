@@ -84,6 +84,8 @@ class Agent:
     stall_pose: tuple[float, float, float] | None = None  # odometry pose when that began
     cliff: bool = False  # its cliff sensor fired (wheels over a drop)
     lost: bool = False  # the backend hears nothing from it any more
+    out_reason: str = ""  # why it left the assignment
+    contact_s: float | None = None  # its bumper's last press [s]
 
     @property
     def T_map_base(self) -> np.ndarray:
@@ -138,6 +140,7 @@ class Fleet:
         self.frontiers = np.zeros((0, 2))
         self.done = False
         self.events: list[tuple[str, str]] = []  # (level, message) for the mission's log
+        self.contacts: list[tuple[str, str, float]] = []  # (robot, bumper | cliff, t [s]) as its sensors said
         self.t0 = t0  # exploration start [s]
         self._next_merge = 0.0
         self._next_control = 0.0
@@ -190,6 +193,10 @@ class Fleet:
             for e in r.events:
                 if e.kind == "cliff":
                     a.cliff = True
+                elif e.kind == "bumper":
+                    a.contact_s = e.stamp_s
+                if e.kind in ("bumper", "cliff"):
+                    self.contacts.append((name, e.kind, e.stamp_s))
                 elif e.kind == "lost":
                     a.lost = True
                 self.events.append(("warning", f"{name}: {e.kind}" + (f" ({e.detail})" if e.detail else "")
@@ -295,6 +302,7 @@ class Fleet:
 
     def _retire(self, a: Agent, why: str) -> None:
         a.active = False
+        a.out_reason = why
         self._stop(a)
         self.events.append(("warning", f"{a.name}: out of the exploration: {why}"))
 

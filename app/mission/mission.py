@@ -27,6 +27,7 @@ from app.config import Config
 from app.mavlink.link import UavLink
 from app.mission.events import Level, MissionEvent, MissionStatus, UavStatus, UgvStatus
 from app.mission.fleet import Fleet
+from app.mission import health
 from app.site import UGV_TOP_RADIUS_M
 from pipeline import obstacles as obst
 from pipeline.frames import PoseBuffer, pose2d
@@ -82,6 +83,16 @@ class Mission:
         self._obstacle_version = 0
         self.plan = None
         self._explore_t0 = 0.0
+        # when each phase began and ended [s of mission time] (None: not yet): timers stop with their phase
+        self._launch_t: float | None = None
+        self._survey_span: list[float | None] = [None, None]
+        self._explore_span: list[float | None] = [None, None]
+        self._alarms: dict[str, health.Alarm] = {}
+        self._frames_seen = {"color": math.nan, "depth": math.nan}  # arrival [s] of the newest frame
+        self._walls_cache: tuple[int, tuple, tuple] | None = None  # (obstacle version, obstacles, walls)
+        # The camera streams from the start, as a powered camera does, so that the preflight sees
+        # its frames arrive; they are processed during the survey only.
+        self.backend.cameras.start()
         self._event("info", "mission", f"site {self.site.name} loaded (seed {self.seed})")
 
     # --- time ---------------------------------------------------------------------------------
@@ -101,9 +112,14 @@ class Mission:
             self.link.update(now)
             for ev in self.backend.poll_events():
                 self._event(ev.level, ev.source, ev.message)
+            self._update_alarms(now)
             if self.crashed:
                 return
             color, depth = self.backend.cameras.poll()
+            if color:
+                self._frames_seen["color"] = now
+            if depth:
+                self._frames_seen["depth"] = now
             for frame in color:
                 self._timed("aruco", self._process_color, frame, now)
             for frame in depth:
@@ -126,7 +142,7 @@ class Mission:
             message = f"internal error in phase {self.phase} at t={self.t:.2f} s: {type(exc).__name__}: {exc}"
             log.error("mission step failed", exc_info=exc)
             self._stop_vehicles()
-            self.phase = "failed"
+            self._set_phase("failed")
             self._error(message)
 
     def _stop_vehicles(self) -> None:
@@ -149,6 +165,8 @@ class Mission:
                 log.exception("stopping %s failed", ugv.name)
 
     def _timed(self, kind: str, fn, frame, now: float) -> None:
+        if self.phase != "survey":
+            return  # the camera streams in every phase; the survey's frames are the ones used
         if not self._high_enough():
             self.frames_low += 1
             return
@@ -232,36 +250,64 @@ class Mission:
         if self.estopped:
             raise MissionConflict(f"cannot {what}: the emergency stop is engaged (release it first)")
 
-    def launch_survey(self) -> None:
+    def preflight(self) -> list[health.Check]:
+        """The checks a launch needs (battery, link, estimate, camera), from what the backends report."""
+        with self._lock:
+            mcfg = self.config.mission
+            return health.preflight(self.link.telemetry, now_s=self.t, min_battery_pct=mcfg.min_launch_battery_pct,
+                                    link_timeout_s=self.config.mavlink.heartbeat_timeout_s,
+                                    frames_seen_s=dict(self._frames_seen), camera_timeout_s=mcfg.preflight_camera_s)
+
+    def launch_survey(self, *, preflight: bool = False) -> None:
+        """Plan and fly the survey. With `preflight` (the console) a failed preflight check refuses
+        the launch (MissionConflict naming every failed check); headless runs launch at t=0, before
+        the vehicle is heard, and the link waits for it."""
         with self._lock:
             self.check_released("launch a survey")
             if self.phase not in ("idle",):
                 raise MissionConflict(f"cannot launch a survey in phase {self.phase!r}")
+            if preflight:
+                failed = health.failed_checks(self.preflight())
+                if failed:
+                    self._event("warning", "mission", f"launch refused by the preflight checks: {failed}")
+                    raise MissionConflict(f"preflight failed: {failed}")
             cam = self.config.camera
             cameras = [CameraFov(cam.color_hfov_deg, cam.color_width, cam.color_height),
                        CameraFov(cam.depth_hfov_deg, cam.depth_width, cam.depth_height)]
             self.plan = plan_survey(self.site.area, self.config.uav, cameras=cameras, start_xy=self.site.uav_start)
             self.link.fly_survey(self.plan)
             self.backend.cameras.start()
-            self.phase = "survey"
+            self._launch_t = self.t
+            self._survey_span = [self.t, None]
+            self._set_phase("survey")
             self._event("info", "mission", f"survey launched: {self.plan.n_lanes} lanes, "
                                            f"{self.plan.length_m:.1f} m, about {self.plan.duration_s:.0f} s")
 
+    def why_not_resume(self) -> str | None:
+        """Why `resume_survey` would refuse now (None: it would succeed): the console offers
+        Resume exactly when this is None."""
+        with self._lock:
+            if self.estopped:
+                return "the emergency stop is engaged (release it first)"
+            if self.phase not in ("survey", "failed") or self.crashed or self.plan is None:
+                return f"no interrupted survey to resume (mission {self.phase!r}, link {self.link.phase!r})"
+            return self.link.why_not_continue()
+
     def resume_survey(self) -> None:
-        """Fly an interrupted survey on (PX4 returned the UAV, or a pilot took it): its readings and
-        obstacle map are kept. MissionConflict when there is nothing to resume or it may not fly."""
+        """Fly an interrupted survey on (PX4 returned the UAV, the operator held it, or a pilot took
+        it): its readings and obstacle map are kept. MissionConflict naming why when it cannot."""
         with self._lock:
             self.check_released("resume the survey")
-            interrupted = self.link.phase in ("interrupted_wait", "interrupted")
-            if not interrupted or self.phase not in ("survey", "failed") or self.crashed:
-                raise MissionConflict(f"no interrupted survey to resume (mission {self.phase!r}, "
-                                      f"link {self.link.phase!r})")
+            why = self.why_not_resume()
+            if why is not None:
+                raise MissionConflict(f"cannot resume the survey: {why}")
             try:
                 self.link.continue_survey()
             except RuntimeError as exc:
                 raise MissionConflict(f"cannot resume the survey: {exc}") from None
             self.backend.cameras.start()
-            self.phase = "survey"
+            self._survey_span[1] = None  # the survey's timer runs on
+            self._set_phase("survey")
             self.last_error = ""
             self._event("info", "mission", f"survey resumed by the operator at lane {self.link.lane}")
 
@@ -269,12 +315,12 @@ class Mission:
         self.backend.cameras.stop()
         if self.link.phase == "interrupted":
             ev = next((e for e in reversed(self.link.events) if e["type"] == "survey_interrupted"), {})
-            self.phase = "failed"
+            self._set_phase("failed")
             self._error(f"survey interrupted ({ev.get('reason', 'unknown')}, {ev.get('mode', '?')}) at lane "
                         f"{ev.get('lane', '?')}: resume it (readings kept) or reset")
             return
         if self.link.phase != "done":
-            self.phase = "aborted" if self.link.phase == "aborted" else "failed"
+            self._set_phase("aborted" if self.link.phase == "aborted" else "failed")
             self._error(f"survey ended in phase {self.link.phase}")
             return
         missing = []
@@ -284,10 +330,10 @@ class Mission:
             except NotLocalized as exc:
                 missing.append(f"{name} (marker {mid}): {exc.reason}")
         if missing:
-            self.phase = "failed"
+            self._set_phase("failed")
             self._error("survey done but not every UGV was localized: " + "; ".join(missing))
             return
-        self.phase = "map_initialised"
+        self._set_phase("map_initialised")
         self._event("info", "mission", "every UGV localized: merged map initialised")
 
     def _result(self, marker_id: int):
@@ -304,8 +350,9 @@ class Mission:
             cloud = self.obstacles.cloud() if self.config.mission.uav_obstacles else None
             self.fleet = Fleet(self.config, self.backend.ugvs, estimates, uav_obstacles=cloud,
                                area=self.site.area, t0=self.t)
-            self.phase = "exploration"
             self._explore_t0 = self.t
+            self._explore_span = [self.t, None]
+            self._set_phase("exploration")
             n = 0 if cloud is None else len(cloud)
             self._event("info", "mission", f"exploration started with {len(estimates)} UGVs; "
                                            f"{n} UAV obstacle points in every costmap")
@@ -318,11 +365,11 @@ class Mission:
             self._event(level, "exploration", message)
         fleet.events.clear()
         if fleet.done:
-            self.phase = "done"
+            self._set_phase("done")
             self._event("info", "mission", "mission complete")
         elif now - self._explore_t0 > self.config.mission.exploration_timeout_s:
             fleet.halt()
-            self.phase = "done"
+            self._set_phase("done")
             self._event("warning", "mission", f"exploration stopped after {self.config.mission.exploration_timeout_s:.0f} s "
                                               "with frontiers left")
 
@@ -333,7 +380,7 @@ class Mission:
                 return
             self._stop_vehicles()
             self.backend.cameras.stop()
-            self.phase = "aborted"
+            self._set_phase("aborted")
             self._event("warning", "mission", "aborted by the operator")
 
     def emergency_stop(self) -> None:
@@ -346,7 +393,8 @@ class Mission:
             self._stop_vehicles()
             self.backend.cameras.stop()
             if self.phase in ("survey", "map_initialised", "exploration"):
-                self.phase = "aborted"
+                self._set_phase("aborted")
+            self._update_alarms(self.t)
             if first:
                 self._event("error", "mission", "EMERGENCY STOP engaged: every vehicle stopped and held")
 
@@ -356,6 +404,23 @@ class Mission:
             if self.estopped:
                 self.estopped = False
                 self._event("warning", "mission", "emergency stop released: vehicles at rest; reset to start anew")
+                self._update_alarms(self.t)
+                if self.phase == "idle":
+                    self.backend.cameras.start()  # the stop switched it off; the preflight needs it again
+
+    def guided(self, action: str) -> None:
+        """The operator's Hold, Return or Land for the flying UAV (app/mavlink/link.py `guided`).
+        A survey in flight is interrupted: Hold keeps it resumable in the air, Return and Land end
+        it as interrupted (resumable once landed). MissionConflict when the UAV is not flying, or
+        (Hold, Return) while the emergency stop holds every vehicle."""
+        with self._lock:
+            if action != "land":
+                self.check_released(f"{action} the UAV")
+            try:
+                self.link.guided(action)
+            except RuntimeError as exc:
+                raise MissionConflict(f"cannot {action}: {exc}") from None
+            self._event("warning", "mission", f"operator: UAV {action}")
 
     def set_params(self, changes: dict[str, dict]) -> Config:
         """Change live parameters; all-or-nothing (ParamError names the first bad value)."""
@@ -372,6 +437,79 @@ class Mission:
             self.config = new
             self._event("info", "params", f"parameters changed: {changes}")
             return new
+
+    # --- phases, timers, alarms ------------------------------------------------------------------
+
+    def _set_phase(self, phase: str) -> None:
+        """Every phase change goes here: the timer of the phase left stops at this instant."""
+        if phase == self.phase:
+            return
+        if self.phase == "survey":
+            self._survey_span[1] = self.t
+        if self.phase == "exploration":
+            self._explore_span[1] = self.t
+        self.phase = phase
+
+    @staticmethod
+    def _span_s(span: list[float | None], now: float) -> float | None:
+        start, end = span
+        return None if start is None else round((now if end is None else end) - start, 3)
+
+    def timers(self) -> dict[str, float | None]:
+        """Simulated seconds of the survey and of the exploration, each frozen when its phase ended."""
+        with self._lock:
+            return {"survey_s": self._span_s(self._survey_span, self.t),
+                    "exploration_s": self._span_s(self._explore_span, self.t)}
+
+    @property
+    def exploration_end_t(self) -> float | None:
+        """Mission time [s] the exploration ended (None while it runs or before it began)."""
+        return self._explore_span[1]
+
+    def mission_time_s(self) -> float | None:
+        """Simulated seconds since the launch (None before it), frozen when the mission ended."""
+        if self._launch_t is None:
+            return None
+        ends = [e for e in (self._survey_span[1], self._explore_span[1]) if e is not None]
+        over = self.phase in ("done", "aborted", "failed") and ends
+        return round((max(ends) if over else self.t) - self._launch_t, 3)
+
+    def _update_alarms(self, now: float) -> None:
+        """Raise the alarms whose cause is active, clear the others; each change is an event."""
+        want = health.wanted_alarms(self.link.telemetry, now_s=now, estopped=self.estopped, fleet=self.fleet)
+        for aid in [a for a in self._alarms if a not in want]:
+            gone = self._alarms.pop(aid)
+            self._event("info", "alarm", f"cleared: {gone.text}")
+        for aid, (severity, text) in want.items():
+            old = self._alarms.get(aid)
+            if old is None or old.severity != severity:
+                self._event("error" if severity == "critical" else "warning", "alarm", text)
+            self._alarms[aid] = health.Alarm(aid, severity, text, now if old is None else old.since_s)
+
+    def alarms(self) -> list[health.Alarm]:
+        """The active alarms, oldest first."""
+        with self._lock:
+            return sorted(self._alarms.values(), key=lambda a: a.since_s)
+
+    def obstacle_split(self) -> tuple[tuple, tuple]:
+        """(obstacle clusters, wall clusters) of the obstacle store: a cluster on the surveyed
+        area's boundary is a base of the arena's walls (`mission.wall_margin_m`)."""
+        with self._lock:
+            version = self._obstacle_version
+            if self._walls_cache is None or self._walls_cache[0] != version:
+                margin = self.config.mission.wall_margin_m
+                obstacles, walls = [], []
+                for c in self.obstacles.clusters():
+                    (walls if health.is_wall(c, self.site.area, margin) else obstacles).append(c)
+                self._walls_cache = (version, tuple(obstacles), tuple(walls))
+            return self._walls_cache[1], self._walls_cache[2]
+
+    def obstacle_cloud_without_walls(self) -> np.ndarray:
+        """The obstacle cloud without the points on the surveyed area's boundary (the walls)."""
+        with self._lock:
+            cloud = self.obstacles.cloud()
+            return cloud[~health.wall_mask(cloud[:, :2], self.site.area, self.config.mission.wall_margin_m)] \
+                if len(cloud) else cloud
 
     # --- events -------------------------------------------------------------------------------
 
@@ -432,11 +570,17 @@ class Mission:
                                       readings, state))
             uav = UavStatus(tel.mode, tel.armed, tel.landed_state, _finite(tel.battery_pct), _finite(tel.altitude_m),
                             tuple(_finite(v) for v in tel.position_enu), tel.link_up,
-                            self.link.phase in ("interrupted_wait", "interrupted"))
+                            self.link.phase in ("interrupted_wait", "interrupted"),
+                            _rounded(tel.heading_deg, 1), _rounded(tel.ground_speed_mps, 3))
             lost = () if self.fleet is None else tuple(a.name for a in self.fleet.agents.values() if not a.active)
+            obstacles, walls = self.obstacle_split()
             return MissionStatus(self.phase, self.progress(), round(self.t, 3), uav, tuple(ugvs),
-                                 len(self.obstacles.clusters()), self.last_error, self.site.name, lost,
-                                 self.estopped)
+                                 len(obstacles), self.last_error, self.site.name, lost,
+                                 self.estopped, wall_cluster_count=len(walls),
+                                 mission_time_s=self.mission_time_s(), timers=self.timers(),
+                                 alarms=tuple(a.as_dict() for a in self.alarms()),
+                                 preflight=tuple(c.as_dict() for c in self.preflight()),
+                                 resume_available=self.why_not_resume() is None)
 
     def progress(self) -> float:
         if self.phase == "survey":
@@ -504,3 +648,8 @@ class Mission:
 def _finite(v) -> float | None:
     v = float(v)
     return v if math.isfinite(v) else None
+
+
+def _rounded(v, digits: int) -> float | None:
+    v = _finite(v)
+    return None if v is None else round(v, digits)

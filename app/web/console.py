@@ -131,7 +131,10 @@ class Console:
             self.refresh_status()
 
     def launch_survey(self) -> None:
-        self._command(lambda: self.mission.launch_survey())
+        self._command(lambda: self.mission.launch_survey(preflight=True))  # an operator's launch: preflight first
+
+    def guided(self, action: str) -> None:
+        self._command(lambda: self.mission.guided(action))
 
     def resume_survey(self) -> None:
         self._command(lambda: self.mission.resume_survey())

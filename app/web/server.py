@@ -83,7 +83,10 @@ class UavStatus(_Open):
     altitude_m: float | None = Field(None, description="height above the floor [m]")
     position: list[float | None] | None = Field(None, description="[x, y, z] in map [m] (null parts: no estimate yet)")
     link_up: bool = False
-    survey_interrupted: bool = Field(False, description="PX4 or a pilot took the survey over: POST /api/survey/resume")
+    survey_interrupted: bool = Field(False, description="PX4, the operator or a pilot took the survey over "
+                                                        "(resume_available says whether it can fly on)")
+    heading_deg: float | None = Field(None, description="ENU yaw [deg] from ATTITUDE (0 = +x, counter-clockwise)")
+    ground_speed_mps: float | None = Field(None, description="horizontal speed [m/s] from LOCAL_POSITION_NED")
 
 
 class UgvStatus(_Open):
@@ -94,12 +97,39 @@ class UgvStatus(_Open):
     readings: int = Field(0, description="marker readings used by the estimate")
 
 
+class Alarm(BaseModel):
+    id: str = Field(description="battery_low, px4_failsafe, link_lost, ugv_lost:NAME, ugv_retired:NAME, "
+                                "contact:NAME, estop")
+    severity: Literal["warning", "critical"]
+    text: str
+    since_s: float = Field(description="mission time [s] it was raised")
+
+
+class PreflightCheck(BaseModel):
+    name: Literal["battery", "link", "estimate", "camera"]
+    ok: bool
+    detail: str
+
+
+class Timers(BaseModel):
+    survey_s: float | None = Field(None, description="simulated seconds of the survey, frozen when it ended")
+    exploration_s: float | None = Field(None, description="simulated seconds of the exploration, frozen when it ended")
+
+
 class Status(_Open):
     phase: Phase
     progress: float = Field(description="0..1 of the current phase")
     uav: UavStatus
     ugvs: list[UgvStatus]
-    obstacle_count: int
+    obstacle_count: int = Field(description="obstacle and hole clusters the UAV found, arena wall bases excluded")
+    wall_cluster_count: int = Field(0, description="clusters on the surveyed area's boundary: the arena's wall bases")
+    mission_time_s: float | None = Field(None, description="simulated seconds since the launch (null when idle), "
+                                                           "frozen when the mission ended")
+    timers: Timers = Field(default_factory=Timers)
+    alarms: list[Alarm] = Field(default_factory=list, description="active alarms only; one disappears when its "
+                                                                  "cause clears")
+    preflight: list[PreflightCheck] = Field(default_factory=list, description="the checks POST /api/survey needs")
+    resume_available: bool = Field(False, description="POST /api/survey/resume would succeed now")
     last_error: str | None = None
     sim_time_s: float = Field(description="simulated time [s]")
     speed: float | None = Field(None, description="requested real-time factor")
@@ -192,6 +222,8 @@ class Report(_Open):
     exploration: dict[str, Any] | None = None
     timing: dict[str, Any] | None = None
     success: dict[str, Any] | None = None
+    success_state: dict[str, Literal["pending", "pass", "fail"]] | None = Field(
+        None, description="each success criterion: pending until decidable, fail the moment it fails")
 
 
 CONFLICT = {409: {"model": Detail, "description": "conflicts with the running mission"}}
@@ -294,7 +326,8 @@ def post_scenario(body: ScenarioRequest, console: ConsoleDep) -> Accepted:
 
 
 @mission_routes.post("/survey", response_model=Accepted, dependencies=Mutating,
-                     responses={**CONFLICT, **UNAUTHORIZED}, summary="Launch the survey flight")
+                     responses={**CONFLICT, **UNAUTHORIZED},
+                     summary="Launch the survey flight (409 naming every failed preflight check)")
 def post_survey(console: ConsoleDep) -> Accepted:
     console.launch_survey()
     return Accepted(phase=console.mission.phase, message="survey launched")
@@ -397,9 +430,10 @@ def get_map_yaml(console: ConsoleDep) -> Response:
 
 
 @results.get("/obstacles.ply", response_class=Response, responses={200: {"content": {"application/octet-stream": {}}}},
-             summary="Obstacle cloud (map frame) as binary PLY")
-def get_obstacles_ply(console: ConsoleDep) -> Response:
-    cloud = console.mission.obstacle_cloud()
+             summary="Obstacle cloud (map frame) as binary PLY, the arena's wall bases left out unless walls=true")
+def get_obstacles_ply(console: ConsoleDep, walls: bool = False) -> Response:
+    mission = console.mission
+    cloud = mission.obstacle_cloud() if walls else mission.obstacle_cloud_without_walls()
     return _attachment(export.cloud_ply(cloud), "application/octet-stream", "obstacles.ply")
 
 
@@ -571,7 +605,9 @@ def create_app(config: Config, provider: BackendProvider, *, view: bool = True, 
     app.state.policy = OriginPolicy.from_config(config.server)
     app.state.live = None
     app.add_middleware(GuardMiddleware, policy=app.state.policy)
-    for router in (pages, health, scenarios, mission_routes, params, results, events, view_proxy.router):
+    from app.web import guided  # its routes take this module's dependencies and schemas
+    for router in (pages, health, scenarios, mission_routes, params, results, events, view_proxy.router,
+                   guided.router):
         app.include_router(router)
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
 

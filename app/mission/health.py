@@ -1,0 +1,112 @@
+"""What the operator must see before and during a mission: preflight checks and alarms.
+
+Both read only what the backends report (the vehicle's MAVLink telemetry, the camera source's
+frames, the UGVs' own sensor events, the fleet's bookkeeping), never the simulator's truth, so
+they mean the same on real robots. The arena's walls are told apart from obstacles by the one
+thing the mission knows about them: the surveyed area's boundary (app/site.py).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Literal
+
+import numpy as np
+
+from app.mavlink.transport import mavlink2 as mav
+
+Severity = Literal["warning", "critical"]
+CONTACT_HOLD_S = 5.0  # a bumper reports presses, not releases: its alarm holds this long after the last one
+
+
+@dataclass(frozen=True)
+class Check:
+    name: str  # battery | link | estimate | camera
+    ok: bool
+    detail: str
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class Alarm:
+    id: str  # battery_low, px4_failsafe, link_lost, ugv_lost:NAME, ugv_retired:NAME, contact:NAME, estop
+    severity: Severity
+    text: str
+    since_s: float  # mission time [s] it was raised
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def preflight(tel, *, now_s: float, min_battery_pct: float, link_timeout_s: float,
+              frames_seen_s: dict[str, float], camera_timeout_s: float) -> list[Check]:
+    """The checks before a launch, from the link's telemetry `tel` (app/mavlink/link.Telemetry,
+    its times on our clock) and when colour and depth frames last arrived (`frames_seen_s`)."""
+    pct = tel.battery_pct
+    if not math.isfinite(pct):
+        battery = Check("battery", False, "no battery report from the vehicle")
+    else:
+        battery = Check("battery", pct >= min_battery_pct,
+                        f"{pct:.0f} % ({'>=' if pct >= min_battery_pct else 'below'} {min_battery_pct:.0f} % "
+                        "needed to launch)")
+    hb = now_s - tel.heartbeat_heard_s if math.isfinite(tel.heartbeat_heard_s) else math.inf
+    link = Check("link", bool(tel.link_up and hb <= link_timeout_s),
+                 f"heartbeat {hb:.1f} s ago" if math.isfinite(hb) else "no heartbeat from the vehicle yet")
+    pos_age = now_s - tel.position_heard_s if math.isfinite(tel.position_heard_s) else math.inf
+    est_ok = pos_age <= link_timeout_s and bool(np.isfinite(tel.position_enu).all())
+    estimate = Check("estimate", est_ok,
+                     f"local position {pos_age:.1f} s old" if math.isfinite(pos_age)
+                     else "PX4 reports no local position estimate yet")
+    ages = {k: now_s - t if math.isfinite(t) else math.inf for k, t in frames_seen_s.items()}
+    stale = [k for k, a in ages.items() if a > camera_timeout_s]
+    camera = Check("camera", not stale,
+                   "; ".join(f"{k} {'last frame %.1f s ago' % a if math.isfinite(a) else 'no frame yet'}"
+                             for k, a in ages.items()))
+    return [battery, link, estimate, camera]
+
+
+def failed_checks(checks: list[Check]) -> str:
+    """The 409 detail of a refused launch: every failed check by name."""
+    return "; ".join(f"{c.name}: {c.detail}" for c in checks if not c.ok)
+
+
+def wanted_alarms(tel, *, now_s: float, estopped: bool, fleet) -> dict[str, tuple[Severity, str]]:
+    """Alarm id -> (severity, text) for every cause active now."""
+    out: dict[str, tuple[Severity, str]] = {}
+    if estopped:
+        out["estop"] = ("critical", "emergency stop engaged: every vehicle held at rest")
+    if tel.connected and not tel.link_up:
+        out["link_lost"] = ("critical", f"UAV link lost: nothing heard since t={tel.last_heard_s:.1f} s")
+    if tel.failsafe:
+        out["px4_failsafe"] = ("critical", f"PX4 failsafe ({tel.mode})" + (f": {tel.failsafe_text}"
+                                                                         if tel.failsafe_text else ""))
+    if tel.link_up and tel.battery_charge_state >= mav.MAV_BATTERY_CHARGE_STATE_LOW:
+        critical = tel.battery_charge_state >= mav.MAV_BATTERY_CHARGE_STATE_CRITICAL
+        pct = f"{tel.battery_pct:.0f} %" if math.isfinite(tel.battery_pct) else "?"
+        out["battery_low"] = ("critical" if critical else "warning",
+                              f"UAV battery {'critical' if critical else 'low'}: {pct}")
+    if fleet is not None:
+        for a in fleet.agents.values():
+            if a.lost:
+                out[f"ugv_lost:{a.name}"] = ("critical", f"{a.name} lost: nothing heard from it")
+            elif not a.active:
+                out[f"ugv_retired:{a.name}"] = ("warning", f"{a.name} out of the exploration: {a.out_reason}")
+            if a.contact_s is not None and now_s - a.contact_s <= CONTACT_HOLD_S:
+                out[f"contact:{a.name}"] = ("critical", f"{a.name} bumper pressed at t={a.contact_s:.1f} s")
+    return out
+
+
+def wall_mask(xy: np.ndarray, area: tuple[float, float], margin_m: float) -> np.ndarray:
+    """(N,) bool: planar points within `margin_m` of the surveyed area's boundary, or outside it
+    (the arena's walls stand on that boundary)."""
+    xy = np.asarray(xy, float).reshape(-1, 2)
+    inner = np.minimum.reduce([xy[:, 0], area[0] - xy[:, 0], xy[:, 1], area[1] - xy[:, 1]])
+    return inner <= margin_m
+
+
+def is_wall(cluster, area: tuple[float, float], margin_m: float) -> bool:
+    """A cluster most of whose points lie on the area's boundary is a wall base, not an obstacle."""
+    return bool(len(cluster.xy)) and float(wall_mask(cluster.xy, area, margin_m).mean()) >= 0.5
