@@ -31,9 +31,11 @@ class Evaluator:
     # --- over time ----------------------------------------------------------------------------
 
     def observe(self, mission: Mission) -> None:
-        """After a mission step (cheap unless the merged map changed)."""
+        """After a mission step (cheap unless the merged map changed); under the mission's lock, as
+        `report` is, since a request's report and the stepping thread share this bookkeeping."""
         if mission.fleet is not None:
-            self.observe_fleet(mission.fleet, mission.t)
+            with mission.lock:
+                self.observe_fleet(mission.fleet, mission.t)
 
     def observe_fleet(self, fleet: Fleet, t: float) -> None:
         if self.truth is None or fleet.merged is None:
@@ -64,7 +66,7 @@ class Evaluator:
     def report(self, mission: Mission) -> dict:
         # under the mission's lock: one consistent instant (the stepping thread builds the fleet
         # and its merged map while a request reads them)
-        with mission._lock:
+        with mission.lock:
             return self._report(mission)
 
     def _report(self, mission: Mission) -> dict:

@@ -95,6 +95,11 @@ class Mission:
         self.backend.cameras.start()
         self._event("info", "mission", f"site {self.site.name} loaded (seed {self.seed})")
 
+    @property
+    def lock(self) -> threading.RLock:
+        """Held by every step and command: readers that need one consistent instant take it too."""
+        return self._lock
+
     # --- time ---------------------------------------------------------------------------------
 
     @property
