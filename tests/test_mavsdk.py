@@ -183,6 +183,36 @@ def test_return_to_launch(drone):
     assert abs(pos.longitude_deg - home.longitude_deg) * 111_320 * math.cos(math.radians(home.latitude_deg)) < 0.1
 
 
+def test_hold_return_and_land_as_a_ground_station_sends_them(drone):
+    """The guided commands of the console (Hold, Return, Land) from MAVSDK: each is accepted
+    (MAVSDK raises on any other COMMAND_ACK) and the vehicle does what PX4 does."""
+    home = drone.ned()
+    drone.take_off(1.0)
+    off = Offboard(drone.system)
+    off.set_position_ned(PositionNedYaw(home.north_m + 1.0, home.east_m + 0.6, -1.0, 0.0))
+    off.start()
+    wait_for("on its way", lambda: math.hypot(drone.ned().north_m - home.north_m, drone.ned().east_m - home.east_m) > 0.4)
+    drone.action.hold()  # DO_SET_MODE AUTO.LOITER
+    wait_for("HOLD", lambda: drone.telemetry.flight_mode() == FlightMode.HOLD)
+    speed = lambda: math.hypot(*(lambda v: (v.north_m_s, v.east_m_s))(drone.telemetry.position_velocity_ned().velocity))
+    wait_for("holding still", lambda: speed() < 0.03)
+    samples = []
+    wait_for("100 samples of the hold", lambda: samples.append(drone.ned()) or len(samples) >= 100)
+    spread = max(math.hypot(a.north_m - samples[0].north_m, a.east_m - samples[0].east_m) for a in samples)
+    assert spread < 0.05 and drone.telemetry.in_air(), spread
+    off.destroy()
+    drone.action.return_to_launch()
+    wait_for("RTL", lambda: drone.telemetry.flight_mode() == FlightMode.RETURN_TO_LAUNCH)
+    wait_for("returning", lambda: speed() > 0.2)
+    drone.action.land()  # on the way home: land where it is
+    wait_for("LAND", lambda: drone.telemetry.flight_mode() == FlightMode.LAND)
+    at = drone.ned()
+    wait_for("landed and disarmed", drone.landed_and_disarmed)
+    end = drone.ned()
+    assert math.hypot(end.north_m - at.north_m, end.east_m - at.east_m) < 0.3  # landed in place (after braking)
+    assert math.hypot(end.north_m - home.north_m, end.east_m - home.east_m) > 0.2  # not flown home
+
+
 def test_offboard_loss_failsafe(drone):
     """The setpoint stream stops (the offboard plugin goes away): PX4 holds, then lands."""
     drone.take_off(1.0)
