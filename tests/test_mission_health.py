@@ -1,0 +1,199 @@
+"""Results that never mislead, alarms and guided commands, headless: the real mission, simulated
+PX4 and ground link over MAVLink bytes (app/mission/health.py, Mission.guided, the report's
+success_state)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from app.config import load_config
+from app.backends.sim import SimBackend
+from app.evaluation.report import Evaluator
+from app.mission import health
+from app.mission.mission import Mission, MissionConflict
+from app.sim.scenario import load_scenario
+from app.sim.truth import SimTruth
+from pipeline.obstacles import ObstacleCluster
+
+QUICK = ("uav.speed_mps=0.3", "camera.color_width=640", "camera.color_height=480")
+
+
+def _mission(name: str, *extra: str, seed: int | None = 1) -> tuple[Mission, Evaluator]:
+    s = load_scenario(name)
+    config = load_config(None, s.site().config_overrides() + list(QUICK) + list(extra))
+    backend = SimBackend(config, s, seed=seed)
+    return Mission(config, backend), Evaluator(SimTruth(s, backend.sim.world, backend.sim.truth))
+
+
+def _step_until(m: Mission, cond, *, max_s: float, what: str, ev: Evaluator | None = None) -> None:
+    t_end = m.t + max_s
+    while not cond():
+        if m.t > t_end:
+            raise AssertionError(f"not within {max_s} s of mission time: {what} (phase {m.phase}, "
+                                 f"link {m.link.phase}, {m.last_error})")
+        m.step()
+        if ev is not None:
+            ev.observe(m)
+
+
+def _flying(m: Mission) -> bool:
+    tel = m.link.telemetry
+    return m.link.phase == "survey" and tel.airborne and tel.altitude_m > 1.0
+
+
+def _ids(m: Mission) -> set[str]:
+    return {a.id for a in m.alarms()}
+
+
+def test_preflight_names_each_check_from_what_the_vehicle_and_camera_report():
+    m, _ = _mission("localization_single", "px4.bat_initial_pct=18")
+    checks = {c.name: c for c in m.preflight()}
+    assert set(checks) == {"battery", "link", "estimate", "camera"} and not any(c.ok for c in checks.values())
+    with pytest.raises(MissionConflict, match="preflight failed: battery: no battery report") as err:
+        m.launch_survey(preflight=True)
+    assert all(name in str(err.value) for name in ("link:", "estimate:", "camera:"))
+    _step_until(m, lambda: all(c.ok for c in m.preflight() if c.name != "battery"), max_s=10, what="checks pass")
+    checks = {c.name: c for c in m.preflight()}
+    assert not checks["battery"].ok and "18 %" in checks["battery"].detail
+    with pytest.raises(MissionConflict) as err:
+        m.launch_survey(preflight=True)
+    assert "battery: 18 %" in str(err.value) and "camera:" not in str(err.value) and m.phase == "idle"
+    m.link.end.impairment.cut()  # the vehicle falls silent: link and estimate go stale
+    _step_until(m, lambda: not {c.name: c.ok for c in m.preflight()}["link"], max_s=10, what="link check fails")
+    assert not {c.name: c.ok for c in m.preflight()}["estimate"]
+    assert "link_lost" in _ids(m)
+    m.link.end.impairment.restore()
+    _step_until(m, lambda: "link_lost" not in _ids(m), max_s=10, what="the link alarm to clear")
+    msgs = [(e.level, e.message) for e in m.events() if e.source == "alarm"]
+    assert any(lv == "error" and "link lost" in msg for lv, msg in msgs) and any("cleared" in msg for _, msg in msgs)
+
+
+def test_low_battery_failsafe_is_an_alarm_and_blocks_the_resume_it_would_undo():
+    # 15.4 % at boot: PX4's low-battery failsafe (BAT_LOW_THR 15 %, COM_LOW_BAT_ACT return) in the survey
+    m, _ = _mission("localization_single", "px4.bat_initial_pct=15.4", "mission.explore=false")
+    m.launch_survey()
+    _step_until(m, lambda: "px4_failsafe" in _ids(m), max_s=120, what="the failsafe alarm")
+    alarms = {a.id: a for a in m.alarms()}
+    assert alarms["px4_failsafe"].severity == "critical" and "Failsafe" in alarms["px4_failsafe"].text
+    assert "battery_low" in alarms and m.status().alarms  # in the status the console serves
+    assert any(e.source == "alarm" and e.level == "error" and "failsafe" in e.message.lower() for e in m.events())
+    _step_until(m, lambda: m.phase != "survey", max_s=200, what="the survey to end")
+    assert m.phase == "failed" and "battery" in m.last_error
+    # landed and disarmed: the failsafe is over, the low battery is not, and Resume is not offered
+    _step_until(m, lambda: "px4_failsafe" not in _ids(m), max_s=30, what="the failsafe to clear")
+    assert "battery_low" in _ids(m)
+    assert m.status().resume_available is False and "battery low" in m.why_not_resume()
+    with pytest.raises(MissionConflict, match="battery low"):
+        m.resume_survey()
+
+
+def test_guided_return_ends_the_survey_as_interrupted_and_resume_is_offered_only_when_it_flies():
+    m, _ = _mission("localization_single", "mission.explore=false")
+    with pytest.raises(MissionConflict, match="not heard"):
+        m.guided("land")
+    _step_until(m, lambda: m.link.telemetry.link_up, max_s=5, what="the vehicle heard")
+    with pytest.raises(MissionConflict, match="not flying"):
+        m.guided("hold")  # on the ground
+    m.launch_survey()
+    start = np.array(m.site.uav_start)
+    _step_until(m, lambda: _flying(m) and np.hypot(*(m.link.telemetry.position_enu[:2] - start)) > 0.5,
+                max_s=60, what="the UAV on its lane, away from home")
+    away = m.link.telemetry.position_enu.copy()
+    m.guided("return")
+    _step_until(m, lambda: m.link.telemetry.mode == "AUTO.RTL", max_s=10, what="PX4 in RTL")
+    assert m.status().resume_available is False and "on its way down" in m.why_not_resume()
+    assert m.status().uav.survey_interrupted
+    _step_until(m, lambda: m.phase != "survey", max_s=120, what="the landing at home")
+    landed = m.link.telemetry.position_enu
+    assert np.hypot(*(landed[:2] - start)) < 0.15 < np.hypot(*(away[:2] - start))  # home, not where it was
+    assert m.phase == "failed" and "operator return" in m.last_error
+    survey_s = m.timers()["survey_s"]
+    for _ in range(300):
+        m.step()
+    assert m.timers()["survey_s"] == survey_s and m.mission_time_s() == survey_s  # stopped with the survey
+    assert m.status().resume_available and m.why_not_resume() is None
+    m.resume_survey()  # offered, and it succeeds: takes off again and flies the survey to its end
+    _step_until(m, lambda: m.phase != "survey", max_s=300, what="the resumed survey to end")
+    assert m.phase == "map_initialised", m.last_error
+    assert m.timers()["survey_s"] > survey_s
+
+
+def test_success_states_are_pending_until_decided_and_fail_on_an_abort():
+    m, ev = _mission("localization_single", "mission.exploration_timeout_s=10")
+    r = ev.report(m)
+    assert all(v == "pending" for v in r["success_state"].values()) and not any(r["success"].values())
+    m.launch_survey()
+    _step_until(m, lambda: m.phase != "survey", max_s=300, what="the survey", ev=ev)
+    state = ev.report(m)["success_state"]
+    assert m.phase == "map_initialised" and state["ugvs_localized"] == "pass"
+    assert state["obstacles_in_costmaps"] == state["safe_traversal"] == state["all"] == "pending"
+    m.start_exploration()
+    for _ in range(3):  # the report before the first merge of the map (was an HTTP 500)
+        m.step()
+        r = ev.report(m)
+        assert r["success_state"]["safe_traversal"] == "pending" and not r["success"]["safe_traversal"]
+    _step_until(m, lambda: m.fleet.merged is not None, max_s=30, what="the first merge", ev=ev)
+    m.abort()
+    r = ev.report(m)
+    assert r["success_state"]["safe_traversal"] == "fail" and r["success_state"]["all"] == "fail"
+    assert r["success"]["all"] is False and r["success"]["ugvs_localized"] is True
+    t_expl = r["exploration"]["time_s"]
+    for _ in range(500):
+        m.step()
+        ev.observe(m)
+    again = ev.report(m)
+    assert again["exploration"]["time_s"] == t_expl == again["timing"]["exploration_s"]
+
+
+def test_a_bumper_contact_is_an_alarm_and_fails_safe_traversal_at_once():
+    m, ev = _mission("localization_single", "mission.exploration_timeout_s=120")
+    m.launch_survey()
+    _step_until(m, lambda: m.phase != "survey", max_s=300, what="the survey", ev=ev)
+    m.start_exploration()
+    name = m.site.ugvs[0].name
+
+    def straight_on() -> bool:  # after every step, override the fleet's command: into whatever is ahead
+        m.backend.ugvs[name].cmd_vel(0.2, 0.0)
+        return bool(m.fleet.contacts)
+
+    _step_until(m, lambda: m.step() or ev.observe(m) or straight_on(), max_s=60, what="a bumper press")
+    _step_until(m, lambda: f"contact:{name}" in _ids(m), max_s=1, what="the contact alarm")
+    alarm = next(a for a in m.alarms() if a.id == f"contact:{name}")
+    assert alarm.severity == "critical" and name in alarm.text
+    assert any(e.source == "alarm" and e.level == "error" and "bumper" in e.message for e in m.events())
+    r = ev.report(m)
+    assert m.phase == "exploration" and r["success_state"]["safe_traversal"] == "fail"
+    assert r["success_state"]["all"] == "fail" and r["success"]["safe_traversal"] is False
+    m.backend.ugvs[name].stop()
+    _step_until(m, lambda: f"contact:{name}" not in _ids(m), max_s=health.CONTACT_HOLD_S + 20,
+                what="the contact alarm to clear once no press comes")
+
+
+def test_wall_bases_are_counted_apart_from_obstacles():
+    area = (4.0, 3.0)
+
+    def cluster(xy):
+        xy = np.asarray(xy)
+        return ObstacleCluster(0, tuple(xy.mean(axis=0)), (*xy.min(axis=0), *xy.max(axis=0)), 0.3, len(xy), xy)
+
+    wall = cluster(np.c_[np.linspace(0.5, 3.5, 50), np.full(50, 2.99)])
+    box = cluster(np.c_[np.linspace(1.9, 2.1, 20), np.full(20, 1.5)])
+    corner_box = cluster(np.c_[np.linspace(0.05, 0.25, 20), np.full(20, 0.2)])  # mostly off the wall
+    assert health.is_wall(wall, area, 0.08) and not health.is_wall(box, area, 0.08)
+    assert not health.is_wall(corner_box, area, 0.08)
+    assert health.wall_mask(np.array([[-0.05, 1.0], [4.1, 1.0], [2.0, 0.05], [2.0, 0.2]]), area, 0.08).tolist() \
+        == [True, True, True, False]
+
+
+@pytest.mark.slow
+def test_the_status_counts_the_obstacles_the_report_scores_and_the_walls_apart():
+    m, ev = _mission("full_two_ugvs", "mission.explore=false", "mission.depth_process_hz=1")
+    m.launch_survey()
+    _step_until(m, lambda: m.phase != "survey", max_s=900, what="the survey", ev=ev)
+    st, r = m.status(), ev.report(m)
+    assert st.obstacle_count == r["obstacles"]["clusters"] and st.wall_cluster_count == r["obstacles"]["wall_clusters"]
+    assert st.wall_cluster_count >= 1  # the arena's walls are seen from 1.25 m
+    assert r["obstacles"]["detected_count"] == 3 and st.obstacle_count == 3, (st.obstacle_count, r["obstacles"])
+    inner = m.obstacle_cloud_without_walls()
+    assert len(inner) < len(m.obstacle_cloud()) and not health.wall_mask(inner[:, :2], m.site.area, 0.08).any()
