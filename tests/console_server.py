@@ -74,10 +74,19 @@ class ConsoleServer:
         assert r.status_code == 200, r.text
         return r.json()
 
+    def wait_preflight(self, *, timeout_s: float = 60.0) -> None:
+        """Until the idle mission's preflight checks that time settles pass (the vehicle heard, its
+        estimate, camera frames: about a simulated second after a start or reset), so that a launch
+        is not refused; the battery check is left as the config makes it."""
+        def settled() -> bool:
+            return all(c["ok"] for c in self.status()["preflight"] if c["name"] != "battery")
+        wait_for(settled, timeout_s=timeout_s, what="the preflight checks (link, estimate, camera) to pass")
+
     def __enter__(self) -> "ConsoleServer":
         self._thread.start()
         wait_for(lambda: self._server.started or not self._thread.is_alive(), timeout_s=60, what="uvicorn to start")
         assert self._server.started, "uvicorn did not start"
+        self.wait_preflight()
         return self
 
     def __exit__(self, *exc) -> None:

@@ -37,6 +37,7 @@ def idle(console):
     r = console.http.post("/api/reset", json={})
     assert r.status_code == 200, r.text
     wait_for(lambda: console.status()["phase"] == "idle", timeout_s=30, what="an idle mission")
+    console.wait_preflight()  # a launch before the vehicle and camera are heard is refused (409)
     return console
 
 
@@ -191,6 +192,7 @@ def test_a_failure_mid_survey_fails_the_mission_visibly_and_the_console_stays_us
     assert http.post("/api/reset", json={}).status_code == 200
     wait_for(lambda: idle.status()["phase"] == "idle" and not idle.status()["last_error"], timeout_s=30,
              what="a fresh mission")
+    idle.wait_preflight()
     assert idle.console.mission is not mission and http.post("/api/survey", json={}).status_code == 200
     wait_for(lambda: idle.status()["progress"] > 0.0, timeout_s=120, what="the new survey to fly")
     assert http.post("/api/abort", json={}).status_code == 200
@@ -202,7 +204,11 @@ def _check_partial_exports(console, tmp_path) -> None:
     assert ply.status_code == 200 and ply.headers["content-disposition"] == 'attachment; filename="obstacles.ply"'
     (tmp_path / "obstacles.ply").write_bytes(ply.content)
     pts = np.asarray(o3d.io.read_point_cloud(str(tmp_path / "obstacles.ply")).points)
-    np.testing.assert_allclose(pts, console.console.mission.obstacle_cloud(), atol=1e-6)
+    # the arena's wall bases are left out by default, and come with ?walls=true
+    np.testing.assert_allclose(pts, console.console.mission.obstacle_cloud_without_walls(), atol=1e-6)
+    (tmp_path / "all.ply").write_bytes(console.http.get("/api/obstacles.ply", params={"walls": "true"}).content)
+    every = np.asarray(o3d.io.read_point_cloud(str(tmp_path / "all.ply")).points)
+    np.testing.assert_allclose(every, console.console.mission.obstacle_cloud(), atol=1e-6)
     # the recording closes (summary written) at the mission's first step after it ended
     wait_for(lambda: console.console.recording().finished, timeout_s=30, what="the recording to close")
     rec = console.http.get("/api/record.mcap")
@@ -410,6 +416,7 @@ def test_idle_records_nothing_and_reset_keeps_the_last_mission_until_the_next_on
     assert prev.status_code == 200 and make_reader(io.BytesIO(prev.content)).get_summary().statistics.message_count > 50
     assert http.get("/api/record.mcap").status_code == 404  # the new mission has recorded nothing yet
     # the next mission ends: the previous one is let go, its file deleted
+    idle.wait_preflight()
     assert http.post("/api/survey", json={}).status_code == 200
     assert http.post("/api/abort", json={}).status_code == 200
     wait_for(lambda: idle.status()["previous_mission"] is None, timeout_s=30, what="the previous mission to go")
