@@ -40,7 +40,7 @@ from app.mission.mission import MissionConflict
 from app.viz.panel import LiveView
 from app.web.console import Console
 from app.web.guard import GuardMiddleware, OriginPolicy
-from app.web import view_proxy
+from app.web import guided, view_proxy
 from pipeline.params import ParamError, describe, short
 
 log = logging.getLogger(__name__)
@@ -605,9 +605,9 @@ def create_app(config: Config, provider: BackendProvider, *, view: bool = True, 
     app.state.policy = OriginPolicy.from_config(config.server)
     app.state.live = None
     app.add_middleware(GuardMiddleware, policy=app.state.policy)
-    from app.web import guided  # its routes take this module's dependencies and schemas
     for router in (pages, health, scenarios, mission_routes, params, results, events, view_proxy.router,
-                   guided.router):
+                   guided.router(console_dep=ConsoleDep, mutating=Mutating, accepted=Accepted,
+                                 responses={**CONFLICT, **UNAUTHORIZED})):
         app.include_router(router)
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
 
