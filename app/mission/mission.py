@@ -85,6 +85,7 @@ class Mission:
         self._explore_t0 = 0.0
         # when each phase began and ended [s of mission time] (None: not yet): timers stop with their phase
         self._launch_t: float | None = None
+        self._ended_t: float | None = None  # when the mission reached done, aborted or failed
         self._survey_span: list[float | None] = [None, None]
         self._explore_span: list[float | None] = [None, None]
         self._alarms: dict[str, health.Alarm] = {}
@@ -453,6 +454,7 @@ class Mission:
             self._survey_span[1] = self.t
         if self.phase == "exploration":
             self._explore_span[1] = self.t
+        self._ended_t = self.t if phase in ("done", "aborted", "failed") else None  # a resume runs on
         self.phase = phase
 
     @staticmethod
@@ -475,9 +477,7 @@ class Mission:
         """Simulated seconds since the launch (None before it), frozen when the mission ended."""
         if self._launch_t is None:
             return None
-        ends = [e for e in (self._survey_span[1], self._explore_span[1]) if e is not None]
-        over = self.phase in ("done", "aborted", "failed") and ends
-        return round((max(ends) if over else self.t) - self._launch_t, 3)
+        return round((self.t if self._ended_t is None else self._ended_t) - self._launch_t, 3)
 
     def _update_alarms(self, now: float) -> None:
         """Raise the alarms whose cause is active, clear the others; each change is an event."""
