@@ -128,7 +128,7 @@ def test_console_topics_write_the_final_state_at_once_and_refuse_bad_periods():
 def test_state_at_t_is_the_latest_message_of_each_topic_as_the_mcap_library_reads_it(recorded):
     index = RecordingIndex(recorded["path"])
     truth = _by_key(recorded["path"])
-    start = min(t for rows in truth.values() for t, _ in rows)
+    start = min(t for t, _ in truth[STATUS_TOPIC])  # the launch: idle events come before it
     end = max(t for rows in truth.values() for t, _ in rows)
     assert index.start_ns == start and index.end_ns == end
     assert index.topics == {k: len(v) for k, v in sorted(truth.items())}

@@ -131,8 +131,11 @@ class RecordingIndex:
         if self.messages == 0:
             self._file.close()
             raise RecordingError(f"{self.path.name}: no messages recorded")
-        starts = [tp.times[0] for tp in self._topics.values()]
         ends = [tp.times[-1] for tp in self._topics.values()]
+        # the seek bar starts at the launch (the first status): the events logged while the
+        # console sat idle before it are recorded at their own, earlier times
+        status = self._topics.get(STATUS_TOPIC)
+        starts = [status.times[0]] if status is not None else [tp.times[0] for tp in self._topics.values()]
         self.start_ns, self.end_ns = min(starts), max(ends)
         self._rel()
         self._cache: OrderedDict[int, list] = OrderedDict()
