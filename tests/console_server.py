@@ -54,7 +54,9 @@ class ConsoleServer:
                  config_host: str = "127.0.0.1", token: str = ""):
         self.port = free_port()
         self.viser_port = free_port() if view else None
-        sets = [f"server.host={config_host}", f"server.port={self.port}", f'server.token="{token}"', *overrides]
+        # the live Foxglove server off unless a test asks for it: test consoles must not race for its port
+        sets = [f"server.host={config_host}", f"server.port={self.port}", f'server.token="{token}"',
+                "foxglove.port=0", *overrides]
         if view:
             sets.append(f"server.viser_port={self.viser_port}")
         self.config = load_config(overrides=sets)
