@@ -27,6 +27,7 @@ them, hence the approximate core test in `_dbscan_cells`).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import logging
 import math
@@ -163,6 +164,46 @@ class FloorObservation:
     seen: np.ndarray
 
 
+LAYERS = ("ground", "kept", "too_small", "on_ugv", "above_cap")  # SegmentationLayers' fields, in drawing order
+
+
+@dataclass(frozen=True)
+class SegmentationLayers:
+    """What one frame's segmentation made of its points, each layer (N, 3) float32 in `map` [m].
+
+    The same run that feeds fusion fills it, so drawing it costs no second segmentation.
+    ground: plane inliers (thesis: voxels; default: cells within `plane_threshold_m` of the
+    local ground); kept: the obstacle and hole points that go to fusion (`ObstacleResult.points`);
+    too_small: off the ground but dropped by DBSCAN (noise) or under `min_cluster_points`;
+    on_ugv: off the ground but dropped as a UGV (its footprint, its gated rim, or the thesis's
+    nearest cluster); above_cap: higher than `max_height_m` (default: per depth block, before
+    the height map; thesis: per depth pixel, subsampled to at most `ABOVE_CAP_MAX` points).
+    """
+    ground: np.ndarray
+    kept: np.ndarray
+    too_small: np.ndarray
+    on_ugv: np.ndarray
+    above_cap: np.ndarray
+
+    def sizes(self) -> dict[str, int]:
+        """Points per layer, in `LAYERS` order."""
+        return {name: len(getattr(self, name)) for name in LAYERS}
+
+
+ABOVE_CAP_MAX = 20000  # thesis: above-cap pixels kept for display (every k-th)
+
+
+def _xyz(*cols: np.ndarray) -> np.ndarray:
+    return np.stack(cols, axis=1).astype(np.float32, copy=False) if len(cols[0]) else np.zeros((0, 3), np.float32)
+
+
+def _f32(points: np.ndarray) -> np.ndarray:
+    return np.asarray(points, dtype=np.float32).reshape(-1, 3)
+
+
+NO_LAYERS = SegmentationLayers(*(np.zeros((0, 3), np.float32) for _ in LAYERS))
+
+
 @dataclass(frozen=True)
 class ObstacleResult:
     """One frame's obstacles in `map`.
@@ -170,7 +211,8 @@ class ObstacleResult:
     points: (N, 3) [m]; labels: (N,) cluster label per point (index into `clusters`);
     heights: (N,) signed height above the local ground [m] (negative in holes);
     weights: (N,) depth pixels behind each point; floor: free-floor cells (default mode only);
-    timings: stage -> seconds of processing.
+    timings: stage -> seconds of processing; layers: every point of the frame by what became
+    of it (ground, kept, dropped and why), for display.
     """
     mode: str
     stamp_s: float
@@ -182,6 +224,7 @@ class ObstacleResult:
     clusters: tuple[ObstacleCluster, ...]
     floor: FloorObservation | None
     timings: dict[str, float]
+    layers: SegmentationLayers = NO_LAYERS
 
 
 class NoPose(LookupError):
@@ -274,10 +317,11 @@ def _percentile_sorted(srt: np.ndarray, first: np.ndarray, last: np.ndarray, q: 
     return np.where(gamma >= 0.5, b - diff * (1 - gamma), a + diff * gamma)
 
 
-def _empty(mode: str, stamp: float, T: np.ndarray, timings: dict, floor=None) -> ObstacleResult:
+def _empty(mode: str, stamp: float, T: np.ndarray, timings: dict, floor=None,
+           layers: SegmentationLayers = NO_LAYERS) -> ObstacleResult:
     return ObstacleResult(mode=mode, stamp_s=stamp, T_map_camera=T, points=np.zeros((0, 3)),
                           labels=np.zeros(0, dtype=np.int64), heights=np.zeros(0), weights=np.zeros(0),
-                          clusters=(), floor=floor, timings=timings)
+                          clusters=(), floor=floor, timings=timings, layers=layers)
 
 
 def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
@@ -301,16 +345,20 @@ def segment_thesis(frame: DepthFrame, poses: PoseBuffer, *, now_s: float,
     T = T_map_uav @ np.asarray(frame.T_uav_camera, dtype=float)
     pts = deproject(depth_to_metres(frame.depth), np.asarray(frame.K, dtype=float))
     pts = pts @ T[:3, :3].T + T[:3, 3]
-    pts = pts[pts[:, 2] <= params.max_height_m]
+    high = pts[:, 2] > params.max_height_m
+    above = pts[high]
+    above = _f32(above[::max(1, -(-len(above) // ABOVE_CAP_MAX))])
+    pts = pts[~high]
     timings["deproject"] = clock() - t0
     if len(pts) < params.ransac_n:
         timings["total"] = clock() - t0
-        return _empty("thesis", frame.stamp_s, T, timings)
+        return _empty("thesis", frame.stamp_s, T, timings, layers=dataclasses.replace(NO_LAYERS, above_cap=above))
 
     t = clock()
     pcd = _cloud(pts).voxel_down_sample(params.voxel_m)
     timings["voxel"] = clock() - t
     t = clock()
+    ground = np.zeros((0, 3))
     if len(pcd.points) >= params.ransac_n:
         # probability 1: all `ransac_iterations` run, as the thesis states. With Open3D's default
         # (>= 0.16) it stops after ~7 samples on a floor-filled cloud and may keep a plane 2 cm
@@ -318,6 +366,7 @@ def segment_thesis(frame: DepthFrame, poses: PoseBuffer, *, now_s: float,
         _, inliers = pcd.segment_plane(distance_threshold=params.plane_threshold_m,
                                        ransac_n=params.ransac_n, num_iterations=params.ransac_iterations,
                                        probability=params.ransac_probability)
+        ground = np.asarray(pcd.points)[np.asarray(inliers, dtype=np.intp)]
         pcd = pcd.select_by_index(inliers, invert=True)
     timings["plane"] = clock() - t
 
@@ -329,10 +378,12 @@ def segment_thesis(frame: DepthFrame, poses: PoseBuffer, *, now_s: float,
     if keep.any():
         sizes = np.bincount(labels[keep])
         keep &= sizes[np.maximum(labels, 0)] >= params.min_cluster_points
+    small = obst[~keep]
     obst, labels = obst[keep], labels[keep]
     timings["dbscan"] = clock() - t
 
     t = clock()
+    on_ugv = np.zeros((0, 3))
     if len(obst) and ugvs:
         tree = o3d.geometry.KDTreeFlann(_cloud(obst))
         drop = set()
@@ -340,15 +391,18 @@ def segment_thesis(frame: DepthFrame, poses: PoseBuffer, *, now_s: float,
             _, idx, _ = tree.search_knn_vector_3d(np.array([u.x, u.y, 0.0]), 1)
             drop.add(int(labels[idx[0]]))
         keep = ~np.isin(labels, list(drop))
+        on_ugv = obst[~keep]
         obst, labels = obst[keep], labels[keep]
     timings["ugv_removal"] = clock() - t
     _, labels = np.unique(labels, return_inverse=True)
     heights = obst[:, 2].copy()
     clusters = cluster_summaries(obst, labels, heights)
+    layers = SegmentationLayers(ground=_f32(ground), kept=_f32(obst), too_small=_f32(small), on_ugv=_f32(on_ugv),
+                                above_cap=above)
     timings["total"] = clock() - t0
     return ObstacleResult(mode="thesis", stamp_s=frame.stamp_s, T_map_camera=T, points=obst,
                           labels=labels.astype(np.int64), heights=heights, weights=np.ones(len(obst)),
-                          clusters=clusters, floor=None, timings=timings)
+                          clusters=clusters, floor=None, timings=timings, layers=layers)
 
 
 # --- default ---------------------------------------------------------------------------------
@@ -518,11 +572,14 @@ def segment_default(frame: DepthFrame, poses: PoseBuffer, *, ugvs: tuple[UgvFoot
 
     Zm = to_map(2)
     keep = wpx > 0
-    keep &= Zm <= params.max_height_m
+    high = keep & (Zm > params.max_height_m)
+    keep &= ~high
+    Xf, Yf = to_map(0), to_map(1)
+    above = _xyz(Xf[high], Yf[high], Zm[high])  # for display only: the height map never sees them
     if not keep.any():
         timings["deproject"] = timings["total"] = clock() - t0
-        return _empty("default", frame.stamp_s, T, timings)
-    X, Y, Zm, wv = to_map(0)[keep], to_map(1)[keep], Zm[keep], wpx[keep]
+        return _empty("default", frame.stamp_s, T, timings, layers=dataclasses.replace(NO_LAYERS, above_cap=above))
+    X, Y, Zm, wv = Xf[keep], Yf[keep], Zm[keep], wpx[keep]
     timings["deproject"] = clock() - t0
 
     # 2.5D height map: per voxel_m column, the pixel-weighted mean z
@@ -573,26 +630,42 @@ def segment_default(frame: DepthFrame, poses: PoseBuffer, *, ugvs: tuple[UgvFoot
         in_ugv[r0:r1, c0:c1] |= np.hypot(cx[None, c0:c1] - u.x, cy[r0:r1, None] - u.y) <= grown
     absr = np.abs(r)  # NaN where no data: neither free nor a candidate
     free = (absr < thr / 2) & ~in_ugv
-    cand = np.flatnonzero((absr > thr) & ~in_ugv)
+    off = absr > thr
+    cand = np.flatnonzero(off & ~in_ugv)
     rows, cols = np.divmod(cand, gw)
     cxy = np.stack([cx[cols], cy[rows]], axis=1)
-    r, weight, cz = r.ravel()[cand], n.ravel()[cand], cz.ravel()[cand]
+    czc = cz.ravel()[cand]
+    r, weight = r.ravel()[cand], n.ravel()[cand]
     labels = _dbscan_cells(cxy, r, weight, params)
     keep = labels >= 0
-    cxy, r, weight, cz, labels = cxy[keep], r[keep], weight[keep], cz[keep], labels[keep]
+    small = _xyz(cxy[~keep, 0], cxy[~keep, 1], czc[~keep])
+    cxy, r, weight, czc, labels = cxy[keep], r[keep], weight[keep], czc[keep], labels[keep]
+    gated = np.zeros((0, 3), np.float32)
     if len(labels) and ugvs:
         keep = _gate_ugv_remnants(cxy, labels, ugvs, params)
-        cxy, r, weight, cz, labels = cxy[keep], r[keep], weight[keep], cz[keep], labels[keep]
+        gated = _xyz(cxy[~keep, 0], cxy[~keep, 1], czc[~keep])
+        cxy, r, weight, czc, labels = cxy[keep], r[keep], weight[keep], czc[keep], labels[keep]
     labels = _compact(labels)
     timings["cluster"] = clock() - t
 
-    pts = np.concatenate([cxy, cz[:, None]], axis=1)
+    pts = np.concatenate([cxy, czc[:, None]], axis=1)
     floor = FloorObservation(grid=grid, free=free, seen=seen)
     clusters = cluster_summaries(pts, labels, r)
+    t = clock()
+    layers = SegmentationLayers(ground=_cells(absr <= thr, cx, cy, cz), kept=_f32(pts), too_small=small,
+                                on_ugv=np.concatenate([_cells(off & in_ugv, cx, cy, cz), gated]),
+                                above_cap=above)
+    timings["layers"] = clock() - t
     timings["total"] = clock() - t0
     return ObstacleResult(mode="default", stamp_s=frame.stamp_s, T_map_camera=T, points=pts,
                           labels=labels.astype(np.int64), heights=r, weights=weight, clusters=clusters,
-                          floor=floor, timings=timings)
+                          floor=floor, timings=timings, layers=layers)
+
+
+def _cells(mask: np.ndarray, cx: np.ndarray, cy: np.ndarray, cz: np.ndarray) -> np.ndarray:
+    """(N, 3) float32 centres and heights of the (gh, gw) grid cells where `mask` holds."""
+    rows, cols = np.nonzero(mask)
+    return _xyz(cx[cols], cy[rows], cz[rows, cols])
 
 
 def _dbscan_cells(xy: np.ndarray, r: np.ndarray, weight: np.ndarray, params: ObstacleParams) -> np.ndarray:
