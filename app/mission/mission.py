@@ -34,6 +34,7 @@ from pipeline.localization import NotLocalized, make_estimator
 from pipeline.markers import MarkerDetector
 from pipeline.obstacle_map import ObstacleMapper
 from pipeline.params import ParamError
+from pipeline.segmentation import LatestDepth
 from pipeline.survey import CameraFov, plan_survey
 
 log = logging.getLogger(__name__)
@@ -75,6 +76,8 @@ class Mission:
         self.frames_unplaced = 0
         self.frames_low = 0  # frames captured below half the survey height (take-off, landing)
         self.last_segmentation = None
+        self.latest_depth: LatestDepth | None = None  # the console's segmentation preview (app/viz/layers.py)
+        self.latest_color = None  # (ColorImage, FrameDetections) of the last processed frame (app/web/camera.py)
         self.segmented_points = 0  # obstacle points over every processed depth frame
         self._uav_path: list[np.ndarray] = []
         self._next_path_s = 0.0
@@ -175,6 +178,7 @@ class Mission:
         for mid in dets.duplicate_ids:
             self._event("warning", "localization", f"marker id {mid} seen more than once in one frame: not used")
         stamp = self._vehicle_time(frame.stamp_s)
+        self.latest_color = (frame, dets)
         opened = self.localizer.add(dets, stamp_s=stamp, now_s=now, poses=self._poses_for(stamp))
         for mid in opened:
             est = self.localizer.result(mid)
@@ -216,7 +220,7 @@ class Mission:
         stamp = self._vehicle_time(frame.stamp_s)
         f = obst.DepthFrame(frame.depth, frame.K, frame.T_uav_camera, stamp)
         try:
-            result = self.obstacles.process(f, self._poses_for(stamp), now_s=now, ugvs=self._ugv_footprints())
+            result = self.obstacles.process(f, self._poses_for(stamp), now_s=now, ugvs=(ugvs := tuple(self._ugv_footprints())))
         except obst.NoPose as exc:
             self.frames_unplaced += 1
             log.debug("depth frame at %.2f s not placed: %s", stamp, exc)
@@ -224,6 +228,7 @@ class Mission:
         self.last_segmentation = result  # the current frame's obstacle points (the console's raw cloud)
         self.segmented_points += len(result.points)
         self._obstacle_version += 1
+        self.latest_depth = LatestDepth(f, result, ugvs, self.obstacles.params, now, self._obstacle_version)
 
     # --- commands -----------------------------------------------------------------------------
 

@@ -23,6 +23,7 @@ import viser
 import viser.uplot
 import websockets.asyncio.server
 
+from app.viz.layers import add_layer_controls, segmentation_of
 from app.viz.scene import SceneView
 from app.web.console import Console
 from app.web.guard import OriginPolicy
@@ -337,6 +338,7 @@ class LiveView:
             self._mission = mission
             self.scene = SceneView(self.server, mission.site, ghosts=self.console.ghost_scene(),
                                    marker_textures=marker_textures(mission.site, mission.config.localization.dictionary))
+            add_layer_controls(self.server, self.scene)  # see helper: the page helper owns where this goes
             sx, sy = mission.site.area
             # an oblique view of the whole arena from its -y side, aimed a little right of its centre
             # so that the arena sits in the part of the view the docked panel leaves free
@@ -353,6 +355,7 @@ class LiveView:
         for name, (x, y, yaw) in snap["ugv_estimate"].items():
             scene.update_ugv_estimate(name, x, y, yaw)
         scene.update_obstacle_cloud(np.asarray(snap["obstacle_cloud"]).reshape(-1, 3), snap["obstacle_version"])
+        scene.update_segmentation(segmentation_of(mission))
         if snap.get("merged_map") is not None:
             grid, data = snap["merged_map"]
             scene.update_map(grid, data, snap["map_version"])

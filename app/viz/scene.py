@@ -9,12 +9,14 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 
 import numpy as np
 import viser
 
 from app.backends.interfaces import GhostScene
 from app.site import MARKER_OFFSET_M, MARKER_SIZE_M, UGV_HEIGHT_M, Site
+from app.viz.layers import DEFAULT_VISIBLE, LAYER_STYLE, PreviewFrame
 from pipeline.frames import GridMap
 
 log = logging.getLogger(__name__)
@@ -28,6 +30,14 @@ OBSTACLE_CLOUD_RGB = (30, 200, 60)
 UAV_RGB = (220, 120, 30)
 FRONTIER_RGB = (40, 110, 230)
 PLAN_RGB = (200, 40, 160)
+MAX_LAYER_POINTS = 15000  # per segmentation layer drawn (every k-th): ~30k floor cells at 1 cm are a lot of traffic
+LAYER_PERIOD_S = 0.2  # live layers resent at most at 5 Hz (each resend is ~5 clouds of up to MAX_LAYER_POINTS)
+LAYER_LIFT_M = 0.004  # segmentation points drawn this much higher, so the floor box does not hide the ground layer
+# A UGV's estimate and truth labels are anchored on opposite corners (the estimate's text above and
+# right of a point higher up, the truth's below and left of a lower one), so they never overlap
+# however close the two poses are, from above or from the side.
+ESTIMATE_LABEL_Z_M = 0.35  # above the estimate frame (at the UGV's top)
+TRUTH_LABEL_Z_M = 0.12  # above the ghost's base
 
 
 def _wxyz_yaw(yaw: float) -> tuple[float, float, float, float]:
@@ -62,6 +72,11 @@ class SceneView:
         self._plans_key = None
         self._path = None
         self._path_len = 0
+        self._seg: dict[str, viser.PointCloudHandle] = {}
+        self._seg_version = -1
+        self._seg_sent = -math.inf
+        self._visible = dict(DEFAULT_VISIBLE)
+        self.layer_controls = None  # app/viz/layers.LayerControls bound to this scene, if any
         self.draw_static()
 
     # --- static scene --------------------------------------------------------------------------
@@ -114,7 +129,9 @@ class SceneView:
             if tex is not None:
                 scene.add_image(f"/ugv/{name}/truth/marker", tex, MARKER_SIZE_M, MARKER_SIZE_M,
                                 position=(-MARKER_OFFSET_M, 0.0, UGV_HEIGHT_M + 0.005))
-            scene.add_label(f"/ugv/{name}/truth/label", f"{name} (id {marker_id})", position=(0.0, 0.0, 0.3))
+            scene.add_label(f"/ugv/{name}/truth/label", f"{name} truth (id {marker_id})", anchor="top-right",
+                            position=(0.0, 0.0, TRUTH_LABEL_Z_M))
+            h.visible = self._visible["truth"]
             self._ghosts[name] = h
         return h
 
@@ -147,7 +164,9 @@ class SceneView:
         h = self._ugv.get(name)
         if h is None:
             h = self.server.scene.add_frame(f"/ugv_estimate/{name}", axes_length=0.2, axes_radius=0.01)
-            self.server.scene.add_label(f"/ugv_estimate/{name}/label", f"{name} estimate", position=(0, 0, 0.35))
+            self.server.scene.add_label(f"/ugv_estimate/{name}/label", f"{name} estimate", anchor="bottom-left",
+                                        position=(0, 0, ESTIMATE_LABEL_Z_M))
+            h.visible = self._visible["estimates"]
             self._ugv[name] = h
         h.position = (x, y, UGV_HEIGHT_M + 0.01)
         h.wxyz = _wxyz_yaw(yaw)
@@ -162,7 +181,40 @@ class SceneView:
             self._cloud = None
         if len(points):
             self._cloud = self.server.scene.add_point_cloud("/obstacles", points.astype(np.float32),
-                                                            colors=OBSTACLE_CLOUD_RGB, point_size=0.012)
+                                                            colors=OBSTACLE_CLOUD_RGB, point_size=0.012,
+                                                            visible=self._visible["fused"])
+
+    def update_segmentation(self, frame: PreviewFrame | None) -> None:
+        """The latest depth frame's segmentation (app/viz/layers.py), one point cloud per layer in
+        its legend colour; resent only when its version changed."""
+        if frame is None or frame.version == self._seg_version:
+            return
+        now = time.monotonic()
+        if not frame.preview and now - self._seg_sent < LAYER_PERIOD_S:  # a preview goes at once
+            return
+        self._seg_version, self._seg_sent = frame.version, now
+        for key, (_, rgb) in LAYER_STYLE.items():
+            pts = getattr(frame.layers, key)
+            pts = pts[::max(1, -(-len(pts) // MAX_LAYER_POINTS))]
+            old = self._seg.pop(key, None)
+            if old is not None:
+                old.remove()
+            if len(pts):
+                pts = pts + np.float32((0.0, 0.0, LAYER_LIFT_M))
+                self._seg[key] = self.server.scene.add_point_cloud(
+                    f"/segmentation/{key}", pts, colors=rgb, point_size=0.01, point_shape="square",
+                    visible=self._visible[key])
+        if self.layer_controls is not None:
+            self.layer_controls.show_counts(frame)
+
+    def set_layer_visible(self, key: str, visible: bool) -> None:
+        """Show or hide one layer of app/viz/layers.py (a segmentation layer, `fused`, `truth`, `estimates`)."""
+        self._visible[key] = visible
+        handles = {"fused": [self._cloud], "truth": list(self._ghosts.values()),
+                   "estimates": list(self._ugv.values())}.get(key, [self._seg.get(key)])
+        for h in handles:
+            if h is not None:
+                h.visible = visible
 
     def update_map(self, grid: GridMap, data: np.ndarray, version: int) -> None:
         """An occupancy grid (nav_msgs conventions) drawn as a textured plane just above the floor."""

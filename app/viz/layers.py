@@ -1,0 +1,168 @@
+"""The live segmentation layers of the 3D view: what the latest depth frame's segmentation made of
+its points, previewed with the parameters in force, and the viser GUI folder "Layers" that
+toggles each drawn layer and gives its colour (issue 15, section 2).
+
+`SegmentationPreview` keeps the segmentation to show: the mission's own result for its latest
+frame while the parameters are those it ran with, else that frame segmented again with the new
+ones (pipeline/segmentation.py), once per (frame, parameters), in the caller's thread (the
+live view's or an API request's), never in the mission's step. `add_layer_controls` adds the
+GUI; `SceneView.update_segmentation` (app/viz/scene.py) draws what the preview gives.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+import weakref
+from dataclasses import dataclass
+
+import viser
+
+from pipeline.obstacles import LAYERS, ObstacleParams, SegmentationLayers
+from pipeline.segmentation import SEGMENTATION_KEYS, LatestDepth, preview
+
+log = logging.getLogger(__name__)
+
+# (key, label, RGB): the segmentation layers, then the other toggleable nodes of app/viz/scene.py
+LAYER_STYLE = {
+    "ground": ("ground (plane inliers)", (95, 150, 235)),
+    "kept": ("kept clusters (to fusion)", (250, 200, 0)),
+    "too_small": ("dropped: too small / noise", (230, 40, 40)),
+    "on_ugv": ("dropped: on a UGV", (160, 70, 230)),
+    "above_cap": ("dropped: above the height cap", (150, 95, 45)),
+}
+OTHER_LAYERS = {
+    "fused": ("fused obstacle cloud", (30, 200, 60)),  # scene.OBSTACLE_CLOUD_RGB
+    "truth": ("ground truth ghosts (sim)", (50, 60, 70)),  # scene.UGV_RGB
+    "estimates": ("UGV estimates", (220, 220, 220)),
+}
+assert tuple(LAYER_STYLE) == LAYERS
+DEFAULT_VISIBLE = {"ground": True, "kept": True, "too_small": True, "on_ugv": True, "above_cap": False,
+                   "fused": True, "truth": True, "estimates": True}
+
+
+@dataclass(frozen=True)
+class PreviewFrame:
+    """The segmentation to draw. version: changes whenever the layers do (new frame or new
+    parameters); seq: the mission's frame counter; preview: re-segmented with parameters the
+    frame was not processed with; compute_s: wall time of that re-segmentation (0: none)."""
+    layers: SegmentationLayers
+    version: int
+    seq: int
+    stamp_s: float
+    params: ObstacleParams
+    preview: bool
+    compute_s: float
+
+    def as_dict(self) -> dict:
+        return {"version": self.version, "frame_seq": self.seq, "stamp_s": round(self.stamp_s, 3),
+                "preview": self.preview, "compute_ms": round(1000 * self.compute_s, 1),
+                "layers": self.layers.sizes(),
+                "params": {k: getattr(self.params, k) for k in SEGMENTATION_KEYS}}
+
+
+class SegmentationPreview:
+    """The latest frame's segmentation under the parameters in force, computed at most once per
+    (frame, parameters). Thread-safe: the live view and the API ask concurrently."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._latest: LatestDepth | None = None
+        self._params: tuple | None = None
+        self._frame: PreviewFrame | None = None
+        self._version = 0
+
+    def current(self, latest: LatestDepth | None, params: ObstacleParams) -> PreviewFrame | None:
+        """None before the first processed depth frame."""
+        if latest is None:
+            return None
+        key = tuple(getattr(params, k) for k in SEGMENTATION_KEYS)
+        with self._lock:  # held while re-segmenting: a second caller waits for it instead of repeating it
+            if self._frame is not None and latest is self._latest and key == self._params:
+                return self._frame
+            t0 = time.perf_counter()
+            result = preview(latest, params)
+            dt = 0.0 if result is latest.result else time.perf_counter() - t0
+            if dt:
+                log.info("frame %d re-segmented with the new parameters in %.0f ms", latest.seq, 1000 * dt)
+            self._version += 1
+            self._latest, self._params = latest, key
+            self._frame = PreviewFrame(result.layers, self._version, latest.seq, latest.frame.stamp_s, params,
+                                       result is not latest.result, dt)
+            return self._frame
+
+
+_previews: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_previews_lock = threading.Lock()
+
+
+def segmentation_of(mission) -> PreviewFrame | None:
+    """The segmentation to show for `mission` (app/mission/mission.py: `latest_depth` and the
+    obstacle parameters in force); one SegmentationPreview per mission, dropped with it."""
+    with _previews_lock:
+        p = _previews.get(mission)
+        if p is None:
+            p = _previews[mission] = SegmentationPreview()
+    return p.current(mission.latest_depth, mission.obstacles.params)
+
+
+class LayerControls:
+    """The "Layers" folder of one viser server: a checkbox per layer with its colour; the scene
+    it drives can be replaced (a new mission draws a new SceneView)."""
+
+    def __init__(self, server: viser.ViserServer):
+        self.server = server
+        self.scene = None
+        self.visible = dict(DEFAULT_VISIBLE)
+        self.boxes: dict[str, viser.GuiCheckboxHandle] = {}
+        gui = server.gui
+        with gui.add_folder("Layers"):
+            gui.add_html(_legend_html())
+            for key, (label, _) in {**LAYER_STYLE, **OTHER_LAYERS}.items():
+                box = gui.add_checkbox(label, initial_value=self.visible[key])
+                box.on_update(lambda _e, key=key, box=box: self._toggle(key, box.value))
+                self.boxes[key] = box
+            self.counts = gui.add_markdown("no depth frame yet")
+
+    def _toggle(self, key: str, value: bool) -> None:
+        self.visible[key] = bool(value)
+        if self.scene is not None:
+            self.scene.set_layer_visible(key, bool(value))
+
+    def bind(self, scene) -> None:
+        self.scene = scene
+        if scene is not None:
+            scene.layer_controls = self
+            for key, value in self.visible.items():
+                scene.set_layer_visible(key, value)
+
+    def show_counts(self, frame: PreviewFrame | None) -> None:
+        if frame is None:
+            return
+        sizes = frame.layers.sizes()
+        text = ", ".join(f"{k.replace('_', ' ')} {n}" for k, n in sizes.items())
+        tag = f"preview ({1000 * frame.compute_s:.0f} ms)" if frame.preview else "live"
+        self.counts.content = f"frame {frame.seq}, {tag}: {text}"
+
+
+_controls: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def add_layer_controls(server: viser.ViserServer, scene) -> LayerControls:
+    """The "Layers" GUI folder (toggles and legend) on `server`, driving `scene` (a SceneView).
+    Called again with a new scene (a new mission), it rebinds the same folder to it."""
+    controls = _controls.get(server)
+    if controls is None:
+        controls = _controls[server] = LayerControls(server)
+    controls.bind(scene)
+    return controls
+
+
+def _legend_html() -> str:
+    rows = "".join(
+        f'<div style="display:flex;align-items:center;gap:6px;margin:1px 0">'
+        f'<span style="display:inline-block;width:12px;height:12px;border-radius:2px;'
+        f'background:rgb{rgb}"></span><span>{label}</span></div>'
+        for label, rgb in (*LAYER_STYLE.values(), OTHER_LAYERS["fused"]))
+    return f'<div style="font-size:0.8em;padding:2px 0">{rows}</div>'
