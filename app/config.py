@@ -137,6 +137,13 @@ class CameraConfig:
     depth_latency_jitter_s: float = param(0.08, unit="s", lo=0.0, hi=2.0, doc="per-frame sigma of that delay")
     depth_latency_wander: float = param(0.3, lo=0.0, hi=2.0,
                                         doc="slow log-normal wander of that delay (sigma; periods 20-120 s)")
+    # the console's camera panel (app/web/camera.py): what the browser is sent, not what the pipeline sees
+    preview_hz: float = param(5.0, unit="Hz", lo=0.2, hi=30.0,
+                              doc="console camera stream: at most this many frames per second per viewer")
+    preview_width_px: int = param(640, unit="px", lo=64, hi=1920,
+                                  doc="console camera images scaled down to this width (never up)")
+    preview_depth_max_m: float = param(2.0, unit="m", lo=0.2, hi=20.0,
+                                       doc="console depth image: colour scale from 0 to this range")
     mount_xyz_m: tuple[float, float, float] = param((0.05, 0.0, -0.06), unit="m", lo=-1.0, hi=1.0,
                                                     doc="depth optical centre in uav/base_link (x fwd, y left, z up)")
     mount_error_deg: tuple[float, float, float] = param((0.0, 0.0, 0.0), unit="deg", lo=-10.0, hi=10.0,

@@ -41,6 +41,7 @@ from app.viz.panel import LiveView
 from app.web.console import Console
 from app.web.guard import GuardMiddleware, OriginPolicy
 from app.web import view_proxy
+from app.web import camera, segmentation  # see helper
 from pipeline.params import ParamError, describe, short
 
 log = logging.getLogger(__name__)
@@ -572,6 +573,8 @@ def create_app(config: Config, provider: BackendProvider, *, view: bool = True, 
     app.state.live = None
     app.add_middleware(GuardMiddleware, policy=app.state.policy)
     for router in (pages, health, scenarios, mission_routes, params, results, events, view_proxy.router):
+        app.include_router(router)
+    for router in (camera.router, segmentation.router):  # see helper: camera panel, segmentation layers
         app.include_router(router)
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
 

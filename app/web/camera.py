@@ -1,0 +1,190 @@
+"""What the UAV sees, for the console's camera panel (issue 15, section 5): the latest colour frame
+with the markers the localization detected in it (outlines and ids drawn on the very detections
+it used, no second detection), and the latest depth frame, colourised.
+
+The mission only keeps references to its last processed frames (`Mission.latest_color`,
+`Mission.latest_depth`); the JPEG is made here, on request, at most once per frame and kind,
+scaled to `[camera] preview_width_px`: frames nobody watches cost the mission nothing.
+
+    GET /api/camera            what is there (sequence numbers, stamps, marker ids), and the stream rate
+    GET /api/camera/color.jpg  latest colour frame, markers drawn (404 before the first frame)
+    GET /api/camera/depth.jpg  latest depth frame, colour map over [0, preview_depth_max_m]
+    WS  /api/camera/color.ws, /api/camera/depth.ws
+        the client sends any text message when it has shown the previous image ("next"); the
+        server answers with the newest frame (binary JPEG) as soon as there is one it has not
+        sent, at most `[camera] preview_hz` per second: a slow browser is sent fewer frames,
+        never a queue of stale ones.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import threading
+import time
+from typing import Literal
+
+import cv2
+import numpy as np
+from fastapi import APIRouter, HTTPException, Request, Response, WebSocket, WebSocketDisconnect
+
+log = logging.getLogger(__name__)
+
+router = APIRouter(prefix="/api/camera", tags=["camera"])
+
+Kind = Literal["color", "depth"]
+ACCEPTED_BGR = (0, 255, 0)  # outline of a marker the localization used (OpenCV's default green)
+REJECTED_BGR = (0, 0, 255)  # decoded but not used (border, oblique, ambiguous...): red
+ID_BGR = (255, 0, 0)
+JPEG_QUALITY = 80
+
+
+class CameraPreview:
+    """JPEGs of a mission's latest frames, encoded at most once per frame (thread-safe)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._cache: dict[str, tuple[object, int, bytes]] = {}  # kind -> (source, seq, jpeg)
+
+    @staticmethod
+    def source(mission, kind: Kind):
+        """The mission's latest frame of `kind` (an object whose identity changes per frame), or None."""
+        return mission.latest_color if kind == "color" else mission.latest_depth
+
+    def jpeg(self, mission, kind: Kind) -> tuple[int, bytes] | None:
+        """(frame seq, JPEG bytes) of the latest `kind` frame, or None before the first one."""
+        src = self.source(mission, kind)
+        if src is None:
+            return None
+        with self._lock:
+            hit = self._cache.get(kind)
+            if hit is not None and hit[0] is src:
+                return hit[1], hit[2]
+        cam = mission.config.camera
+        if kind == "color":
+            frame, dets = src
+            seq, img = frame.seq, draw_markers(frame.image, dets, width_px=cam.preview_width_px)
+        else:
+            seq, img = src.seq, colorize_depth(src.frame.depth, max_m=cam.preview_depth_max_m,
+                                               width_px=cam.preview_width_px)
+        ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+        if not ok:
+            raise RuntimeError(f"JPEG encoding of the {kind} frame failed")
+        with self._lock:
+            self._cache[kind] = (src, seq, buf.tobytes())
+        return seq, buf.tobytes()
+
+
+def _scaled(img: np.ndarray, width_px: int, interpolation: int) -> tuple[np.ndarray, float]:
+    """`img` scaled down to `width_px` wide (never up), and the scale applied."""
+    w = img.shape[1]
+    if w <= width_px:
+        return img, 1.0
+    s = width_px / w
+    return cv2.resize(img, (width_px, max(1, round(img.shape[0] * s))), interpolation=interpolation), s
+
+
+def draw_markers(image: np.ndarray, dets, *, width_px: int) -> np.ndarray:
+    """BGR (h, w, 3) of a grey or BGR frame scaled to `width_px`, with `dets` (a FrameDetections:
+    what the localization was given) drawn: used markers green with their ids, rejected red.
+    Scaled first and the corners with it, so the outlines stay one crisp pixel wide."""
+    img, s = _scaled(image, width_px, cv2.INTER_AREA)
+    img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR) if img.ndim == 2 else img.copy()
+    for items, colour in ((dets.detections, ACCEPTED_BGR), (dets.rejected, REJECTED_BGR)):
+        if items:
+            corners = [np.asarray(d.corners, np.float32).reshape(1, 4, 2) * s for d in items]
+            ids = np.array([[d.marker_id] for d in items], np.int32)
+            cv2.aruco.drawDetectedMarkers(img, corners, ids, borderColor=colour)
+    return img
+
+
+def colorize_depth(depth: np.ndarray, *, max_m: float, width_px: int) -> np.ndarray:
+    """BGR (h, w, 3) of a depth image [m] (float; uint16 [mm]) clipped to [0, max_m] through the
+    turbo colour map, near blue and far red; invalid pixels (0, NaN) black."""
+    d = np.asarray(depth)
+    d = d.astype(np.float32) * np.float32(0.001) if d.dtype == np.uint16 else d.astype(np.float32, copy=False)
+    d, _ = _scaled(d, width_px, cv2.INTER_NEAREST)  # no blend of an edge's two depths
+    valid = np.isfinite(d) & (d > 0)
+    level = np.where(valid, d, 0) * np.float32(254.0 / max_m) + 1  # a new array: the frame stays as it is
+    out = cv2.applyColorMap(np.clip(level, 1, 255).astype(np.uint8), cv2.COLORMAP_TURBO)
+    out[~valid] = 0
+    return out
+
+
+def _preview(app) -> CameraPreview:
+    """The app's CameraPreview (made on first use: nothing heavy happens at import)."""
+    p = getattr(app.state, "camera_preview", None)
+    if p is None:
+        p = app.state.camera_preview = CameraPreview()
+    return p
+
+
+def _jpeg_response(request: Request, kind: Kind) -> Response:
+    got = _preview(request.app).jpeg(request.app.state.console.mission, kind)
+    if got is None:
+        raise HTTPException(404, f"no {kind} frame yet: frames are processed from half the survey height up")
+    seq, jpeg = got
+    return Response(jpeg, media_type="image/jpeg", headers={"Cache-Control": "no-store", "X-Frame-Seq": str(seq)})
+
+
+@router.get("", summary="The latest camera frames the mission processed: sequence numbers, stamps, marker ids")
+def camera_info(request: Request) -> dict:
+    mission = request.app.state.console.mission
+    cam = mission.config.camera
+    color, depth = mission.latest_color, mission.latest_depth
+    return {"preview_hz": cam.preview_hz, "preview_width_px": cam.preview_width_px,
+            "depth_range_m": [0.0, cam.preview_depth_max_m],
+            "color": None if color is None else {
+                "seq": color[0].seq, "stamp_s": round(color[0].stamp_s, 3),
+                "markers": sorted(d.marker_id for d in color[1].detections),
+                "rejected": sorted(r.marker_id for r in color[1].rejected)},
+            "depth": None if depth is None else {"seq": depth.seq, "stamp_s": round(depth.frame.stamp_s, 3)}}
+
+
+@router.get("/color.jpg", response_class=Response, responses={200: {"content": {"image/jpeg": {}}}, 404: {}},
+            summary="Latest colour frame, JPEG, with the detected markers and their ids drawn")
+def color_jpg(request: Request) -> Response:
+    return _jpeg_response(request, "color")
+
+
+@router.get("/depth.jpg", response_class=Response, responses={200: {"content": {"image/jpeg": {}}}, 404: {}},
+            summary="Latest depth frame, JPEG, colourised over [0, camera.preview_depth_max_m]")
+def depth_jpg(request: Request) -> Response:
+    return _jpeg_response(request, "depth")
+
+
+async def _stream(ws: WebSocket, kind: Kind) -> None:
+    await ws.accept()
+    preview = _preview(ws.app)
+    sent_src, sent_at = None, -float("inf")
+    try:
+        while True:
+            await ws.receive_text()  # the client has shown the previous image: backpressure
+            while True:
+                mission = ws.app.state.console.mission
+                period = 1.0 / mission.config.camera.preview_hz
+                wait = sent_at + period - time.monotonic()
+                if wait > 0:
+                    await asyncio.sleep(wait)
+                src = preview.source(mission, kind)
+                if src is not None and src is not sent_src:
+                    got = await asyncio.to_thread(preview.jpeg, mission, kind)
+                    if got is not None:
+                        await ws.send_bytes(got[1])
+                        sent_src, sent_at = src, time.monotonic()
+                        break
+                await asyncio.sleep(period)  # nothing new yet (idle, landed, before the survey)
+    except (WebSocketDisconnect, RuntimeError):
+        pass
+
+
+@router.websocket("/color.ws")
+async def color_ws(ws: WebSocket) -> None:
+    """Colour frames as binary JPEG messages, one per text message the client sends (see module doc)."""
+    await _stream(ws, "color")
+
+
+@router.websocket("/depth.ws")
+async def depth_ws(ws: WebSocket) -> None:
+    """Depth frames as binary JPEG messages, one per text message the client sends (see module doc)."""
+    await _stream(ws, "depth")
