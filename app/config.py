@@ -142,8 +142,11 @@ class CameraConfig:
                               doc="console camera stream: at most this many frames per second per viewer")
     preview_width_px: int = param(640, unit="px", lo=64, hi=1920,
                                   doc="console camera images scaled down to this width (never up)")
-    preview_depth_max_m: float = param(2.0, unit="m", lo=0.2, hi=20.0,
-                                       doc="console depth image: colour scale from 0 to this range")
+    preview_depth_min_m: float = param(0.8, unit="m", lo=0.0, hi=20.0,
+                                       doc="console depth image: nearest depth of its colour scale (blue)")
+    preview_depth_max_m: float = param(1.5, unit="m", lo=0.1, hi=20.0,
+                                       doc="console depth image: farthest depth of its colour scale (red); "
+                                           "0.8-1.5 m puts a 10 cm box on the floor 1.25 m down a seventh of the scale apart")
     mount_xyz_m: tuple[float, float, float] = param((0.05, 0.0, -0.06), unit="m", lo=-1.0, hi=1.0,
                                                     doc="depth optical centre in uav/base_link (x fwd, y left, z up)")
     mount_error_deg: tuple[float, float, float] = param((0.0, 0.0, 0.0), unit="deg", lo=-10.0, hi=10.0,

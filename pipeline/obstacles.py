@@ -178,12 +178,15 @@ class SegmentationLayers:
     on_ugv: off the ground but dropped as a UGV (its footprint, its gated rim, or the thesis's
     nearest cluster); above_cap: higher than `max_height_m` (default: per depth block, before
     the height map; thesis: per depth pixel, subsampled to at most `ABOVE_CAP_MAX` points).
+    ground_height: (len(ground),) float32 signed height of each ground point above the ground
+    (default: the local ground; thesis: the RANSAC plane) [m]: how near it came to the threshold.
     """
     ground: np.ndarray
     kept: np.ndarray
     too_small: np.ndarray
     on_ugv: np.ndarray
     above_cap: np.ndarray
+    ground_height: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
 
     def sizes(self) -> dict[str, int]:
         """Points per layer, in `LAYERS` order."""
@@ -358,15 +361,17 @@ def segment_thesis(frame: DepthFrame, poses: PoseBuffer, *, now_s: float,
     pcd = _cloud(pts).voxel_down_sample(params.voxel_m)
     timings["voxel"] = clock() - t
     t = clock()
-    ground = np.zeros((0, 3))
+    ground, ground_h = np.zeros((0, 3)), np.zeros(0)
     if len(pcd.points) >= params.ransac_n:
         # probability 1: all `ransac_iterations` run, as the thesis states. With Open3D's default
         # (>= 0.16) it stops after ~7 samples on a floor-filled cloud and may keep a plane 2 cm
         # off at the image corners (bench/obstacles.py reports that variant too)
-        _, inliers = pcd.segment_plane(distance_threshold=params.plane_threshold_m,
+        plane, inliers = pcd.segment_plane(distance_threshold=params.plane_threshold_m,
                                        ransac_n=params.ransac_n, num_iterations=params.ransac_iterations,
                                        probability=params.ransac_probability)
         ground = np.asarray(pcd.points)[np.asarray(inliers, dtype=np.intp)]
+        ground_h = (ground @ np.asarray(plane[:3]) + plane[3]) / np.linalg.norm(plane[:3])
+        ground_h *= 1.0 if plane[2] >= 0 else -1.0  # up is up, whichever way Open3D's normal points
         pcd = pcd.select_by_index(inliers, invert=True)
     timings["plane"] = clock() - t
 
@@ -398,7 +403,7 @@ def segment_thesis(frame: DepthFrame, poses: PoseBuffer, *, now_s: float,
     heights = obst[:, 2].copy()
     clusters = cluster_summaries(obst, labels, heights)
     layers = SegmentationLayers(ground=_f32(ground), kept=_f32(obst), too_small=_f32(small), on_ugv=_f32(on_ugv),
-                                above_cap=above)
+                                above_cap=above, ground_height=ground_h.astype(np.float32))
     timings["total"] = clock() - t0
     return ObstacleResult(mode="thesis", stamp_s=frame.stamp_s, T_map_camera=T, points=obst,
                           labels=labels.astype(np.int64), heights=heights, weights=np.ones(len(obst)),
@@ -628,6 +633,7 @@ def segment_default(frame: DepthFrame, poses: PoseBuffer, *, ugvs: tuple[UgvFoot
         r0, r1 = np.searchsorted(cy, (u.y - grown - res, u.y + grown + res))
         c0, c1 = np.searchsorted(cx, (u.x - grown - res, u.x + grown + res))
         in_ugv[r0:r1, c0:c1] |= np.hypot(cx[None, c0:c1] - u.x, cy[r0:r1, None] - u.y) <= grown
+    rgrid = r
     absr = np.abs(r)  # NaN where no data: neither free nor a candidate
     free = (absr < thr / 2) & ~in_ugv
     off = absr > thr
@@ -652,9 +658,10 @@ def segment_default(frame: DepthFrame, poses: PoseBuffer, *, ugvs: tuple[UgvFoot
     floor = FloorObservation(grid=grid, free=free, seen=seen)
     clusters = cluster_summaries(pts, labels, r)
     t = clock()
-    layers = SegmentationLayers(ground=_cells(absr <= thr, cx, cy, cz), kept=_f32(pts), too_small=small,
+    on_ground = absr <= thr
+    layers = SegmentationLayers(ground=_cells(on_ground, cx, cy, cz), kept=_f32(pts), too_small=small,
                                 on_ugv=np.concatenate([_cells(off & in_ugv, cx, cy, cz), gated]),
-                                above_cap=above)
+                                above_cap=above, ground_height=rgrid[on_ground].astype(np.float32))
     timings["layers"] = clock() - t
     timings["total"] = clock() - t0
     return ObstacleResult(mode="default", stamp_s=frame.stamp_s, T_map_camera=T, points=pts,

@@ -122,3 +122,17 @@ def test_thesis_preview_uses_the_pose_the_frame_was_placed_with(world):
     assert math.isclose(float(np.median(shown.layers.ground[:, 2])), float(np.median(res.layers.ground[:, 2])),
                         abs_tol=0.002)
     assert len(shown.layers.too_small) < len(res.layers.too_small)
+
+
+@pytest.mark.parametrize("mode", ["default", "thesis"])
+def test_ground_heights_are_within_the_threshold_and_scale_with_it(world, mode):
+    """Each ground point's height above the ground: what the 3D view shades, so that a threshold
+    change shows on the ground layer even where no cell crosses it."""
+    poses = hover()
+    fr = frame(world, poses, seed=5)
+    for thr in (0.02, 0.012):
+        L = segment(fr, poses, now_s=0.5, ugvs=ESTIMATE, params=ObstacleParams(mode=mode, plane_threshold_m=thr)).layers
+        assert L.ground_height.shape == (len(L.ground),)
+        # thesis: Open3D refits its plane to the inliers after RANSAC, so a few lie a little beyond
+        assert np.abs(L.ground_height).max() <= (1.0 if mode == "default" else 1.25) * thr + 1e-6
+        assert 0.0005 < float(np.median(np.abs(L.ground_height))) < thr / 2  # noise, centred on the ground

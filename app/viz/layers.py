@@ -26,7 +26,7 @@ log = logging.getLogger(__name__)
 
 # (key, label, RGB): the segmentation layers, then the other toggleable nodes of app/viz/scene.py
 LAYER_STYLE = {
-    "ground": ("ground (plane inliers)", (95, 150, 235)),
+    "ground": ("ground (plane inliers; paler: higher above it)", (95, 150, 235)),
     "kept": ("kept clusters (to fusion)", (250, 200, 0)),
     "too_small": ("dropped: too small / noise", (230, 40, 40)),
     "on_ugv": ("dropped: on a UGV", (160, 70, 230)),
@@ -38,6 +38,9 @@ OTHER_LAYERS = {
     "estimates": ("UGV estimates", (220, 220, 220)),
 }
 assert tuple(LAYER_STYLE) == LAYERS
+SHORT_LABELS = {"ground": "Ground", "kept": "Kept", "too_small": "Too small", "on_ugv": "On a UGV",
+                "above_cap": "Above the cap", "fused": "Fused cloud", "truth": "Truth ghosts", "estimates": "UGV estimates"}
+BAND_LEGEND = ("ground beyond half the threshold (not free floor)", (255, 255, 255))
 DEFAULT_VISIBLE = {"ground": True, "kept": True, "too_small": True, "on_ugv": True, "above_cap": False,
                    "fused": True, "truth": True, "estimates": True}
 
@@ -119,16 +122,32 @@ class LayerControls:
         gui = server.gui
         with gui.add_folder("Layers"):
             gui.add_html(_legend_html())
-            for key, (label, _) in {**LAYER_STYLE, **OTHER_LAYERS}.items():
-                box = gui.add_checkbox(label, initial_value=self.visible[key])
+            for key in (*LAYER_STYLE, *OTHER_LAYERS):
+                box = gui.add_checkbox(SHORT_LABELS[key], initial_value=self.visible[key])
                 box.on_update(lambda _e, key=key, box=box: self._toggle(key, box.value))
                 self.boxes[key] = box
+            self.focus = gui.add_button("Look at the depth frame", icon=viser.Icon.FOCUS_2)
+            self.focus.on_click(self._look_at_frame)
             self.counts = gui.add_markdown("no depth frame yet")
 
     def _toggle(self, key: str, value: bool) -> None:
         self.visible[key] = bool(value)
         if self.scene is not None:
             self.scene.set_layer_visible(key, bool(value))
+
+    def _look_at_frame(self, event) -> None:
+        """Move the clicking operator's camera over the latest segmented frame, close enough to see
+        its cells (from the whole arena they are a few pixels each)."""
+        box = None if self.scene is None else self.scene.segmentation_bounds()
+        if box is None or event.client is None:
+            return
+        (x0, y0, x1, y1) = box
+        cx, cy, extent = (x0 + x1) / 2, (y0 + y1) / 2, max(x1 - x0, y1 - y0, 0.5)
+        cam = event.client.camera
+        with event.client.atomic():
+            cam.look_at = (cx, cy, 0.0)
+            cam.position = (cx, cy - 0.45 * extent, 0.95 * extent)
+            cam.up_direction = (0.0, 0.0, 1.0)
 
     def bind(self, scene) -> None:
         self.scene = scene
@@ -159,10 +178,21 @@ def add_layer_controls(server: viser.ViserServer, scene) -> LayerControls:
     return controls
 
 
+def _ramp(key: str) -> str | None:
+    """The ground layer's swatch: its shading from on the ground to at the threshold (scene.ground_colors)."""
+    from app.viz.scene import GROUND_BAND_RGB, GROUND_HIGH_RGB, GROUND_LOW_RGB  # the scene imports this module
+    if key == "band":
+        return f"rgb{GROUND_BAND_RGB};border:1px solid #999"
+    if key != "ground":
+        return None
+    return f"linear-gradient(90deg, rgb{GROUND_LOW_RGB}, rgb{GROUND_HIGH_RGB})"
+
+
 def _legend_html() -> str:
     rows = "".join(
         f'<div style="display:flex;align-items:center;gap:6px;margin:1px 0">'
         f'<span style="display:inline-block;width:12px;height:12px;border-radius:2px;'
-        f'background:rgb{rgb}"></span><span>{label}</span></div>'
-        for label, rgb in (*LAYER_STYLE.values(), OTHER_LAYERS["fused"]))
+        f'background:{swatch}"></span><span>{label}</span></div>'
+        for label, swatch in ((label, _ramp(key) or f"rgb{rgb}") for key, (label, rgb)
+                              in (*LAYER_STYLE.items(), ("band", BAND_LEGEND), ("fused", OTHER_LAYERS["fused"]))))
     return f'<div style="font-size:0.8em;padding:2px 0">{rows}</div>'

@@ -30,7 +30,10 @@ OBSTACLE_CLOUD_RGB = (30, 200, 60)
 UAV_RGB = (220, 120, 30)
 FRONTIER_RGB = (40, 110, 230)
 PLAN_RGB = (200, 40, 160)
-MAX_LAYER_POINTS = 15000  # per segmentation layer drawn (every k-th): ~30k floor cells at 1 cm are a lot of traffic
+GROUND_LOW_RGB = (25, 60, 190)  # a ground cell on the ground ...
+GROUND_HIGH_RGB = (150, 215, 255)  # ... one at half the threshold ...
+GROUND_BAND_RGB = (255, 255, 255)  # ... and one beyond, within it (not free floor for the default pipeline's fusion)
+MAX_LAYER_POINTS = 40000  # per segmentation layer drawn (every k-th beyond): a frame has ~30k floor cells at 1 cm
 LAYER_PERIOD_S = 0.2  # live layers resent at most at 5 Hz (each resend is ~5 clouds of up to MAX_LAYER_POINTS)
 LAYER_LIFT_M = 0.004  # segmentation points drawn this much higher, so the floor box does not hide the ground layer
 # A UGV's estimate and truth labels are anchored on opposite corners (the estimate's text above and
@@ -38,6 +41,20 @@ LAYER_LIFT_M = 0.004  # segmentation points drawn this much higher, so the floor
 # however close the two poses are, from above or from the side.
 ESTIMATE_LABEL_Z_M = 0.35  # above the estimate frame (at the UGV's top)
 TRUTH_LABEL_Z_M = 0.12  # above the ghost's base
+
+
+def ground_colors(height_m: np.ndarray, threshold_m: float) -> np.ndarray:
+    """(N, 3) uint8 colours of ground points from their heights above the ground [m]: GROUND_LOW_RGB on
+    it, shading to GROUND_HIGH_RGB at half the threshold, GROUND_BAND_RGB beyond (the default
+    pipeline's band that is neither free floor nor obstacle). A threshold change thus shows on every
+    ground point, not only on the few cells that cross it: at 1.25 m the cells' noise is ~1.3 mm
+    (median), so 0.02 -> 0.012 m moves few cells off the ground but lights up the band."""
+    r = np.abs(height_m) / (threshold_m / 2)
+    t = np.sqrt(np.clip(r, 0.0, 1.0))[:, None]
+    lo, hi = np.array(GROUND_LOW_RGB, np.float32), np.array(GROUND_HIGH_RGB, np.float32)
+    out = (lo + t * (hi - lo)).astype(np.uint8)
+    out[r > 1] = GROUND_BAND_RGB
+    return out
 
 
 def _wxyz_yaw(yaw: float) -> tuple[float, float, float, float]:
@@ -75,6 +92,8 @@ class SceneView:
         self._seg: dict[str, viser.PointCloudHandle] = {}
         self._seg_version = -1
         self._seg_sent = -math.inf
+        self._seg_frame: PreviewFrame | None = None
+        self._seg_drawn: dict[str, tuple[np.ndarray, object]] = {}  # layer -> (points, colours) on screen
         self._visible = dict(DEFAULT_VISIBLE)
         self.layer_controls = None  # app/viz/layers.LayerControls bound to this scene, if any
         self.draw_static()
@@ -186,30 +205,57 @@ class SceneView:
 
     def update_segmentation(self, frame: PreviewFrame | None) -> None:
         """The latest depth frame's segmentation (app/viz/layers.py), one point cloud per layer in
-        its legend colour; resent only when its version changed."""
+        its legend colour. Only the layers that are shown and whose points (or, for the ground, its
+        shading) changed are resent: a preview's new threshold mostly recolours the ground alone."""
         if frame is None or frame.version == self._seg_version:
             return
         now = time.monotonic()
         if not frame.preview and now - self._seg_sent < LAYER_PERIOD_S:  # a preview goes at once
             return
-        self._seg_version, self._seg_sent = frame.version, now
-        for key, (_, rgb) in LAYER_STYLE.items():
-            pts = getattr(frame.layers, key)
-            pts = pts[::max(1, -(-len(pts) // MAX_LAYER_POINTS))]
-            old = self._seg.pop(key, None)
-            if old is not None:
-                old.remove()
-            if len(pts):
-                pts = pts + np.float32((0.0, 0.0, LAYER_LIFT_M))
-                self._seg[key] = self.server.scene.add_point_cloud(
-                    f"/segmentation/{key}", pts, colors=rgb, point_size=0.01, point_shape="square",
-                    visible=self._visible[key])
+        self._seg_version, self._seg_sent, self._seg_frame = frame.version, now, frame
+        for key in LAYER_STYLE:
+            if self._visible[key]:
+                self._draw_layer(key)
         if self.layer_controls is not None:
             self.layer_controls.show_counts(frame)
+
+    def _draw_layer(self, key: str) -> None:
+        """Layer `key` of the current segmentation frame, unless what is drawn already shows it."""
+        frame = self._seg_frame
+        pts = getattr(frame.layers, key)
+        k = max(1, -(-len(pts) // MAX_LAYER_POINTS))
+        pts = pts[::k]
+        colors = LAYER_STYLE[key][1]
+        if key == "ground" and len(pts):  # shaded by how near each cell came to the threshold
+            colors = ground_colors(frame.layers.ground_height[::k], frame.params.plane_threshold_m)
+        drawn = self._seg_drawn.get(key)
+        if drawn is not None and np.array_equal(drawn[0], pts) and np.array_equal(drawn[1], colors):
+            return
+        old = self._seg.pop(key, None)
+        if old is not None:
+            old.remove()
+        self._seg_drawn[key] = (pts, colors)
+        if len(pts):
+            self._seg[key] = self.server.scene.add_point_cloud(
+                f"/segmentation/{key}", pts + np.float32((0.0, 0.0, LAYER_LIFT_M)), colors=colors,
+                point_size=0.012, point_shape="square", visible=True)
+
+    def segmentation_bounds(self) -> tuple[float, float, float, float] | None:
+        """(xmin, ymin, xmax, ymax) [m] of the drawn segmentation's ground and kept points, or None."""
+        if self._seg_frame is None:
+            return None
+        L = self._seg_frame.layers
+        pts = np.concatenate([L.ground, L.kept])
+        if not len(pts):
+            return None
+        lo, hi = pts[:, :2].min(axis=0), pts[:, :2].max(axis=0)
+        return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
 
     def set_layer_visible(self, key: str, visible: bool) -> None:
         """Show or hide one layer of app/viz/layers.py (a segmentation layer, `fused`, `truth`, `estimates`)."""
         self._visible[key] = visible
+        if visible and key in LAYER_STYLE and self._seg_frame is not None:
+            self._draw_layer(key)  # hidden layers are not sent: brought up to date when shown
         handles = {"fused": [self._cloud], "truth": list(self._ghosts.values()),
                    "estimates": list(self._ugv.values())}.get(key, [self._seg.get(key)])
         for h in handles:

@@ -8,7 +8,7 @@ scaled to `[camera] preview_width_px`: frames nobody watches cost the mission no
 
     GET /api/camera            what is there (sequence numbers, stamps, marker ids), and the stream rate
     GET /api/camera/color.jpg  latest colour frame, markers drawn (404 before the first frame)
-    GET /api/camera/depth.jpg  latest depth frame, colour map over [0, preview_depth_max_m]
+    GET /api/camera/depth.jpg  latest depth frame, colour map over [preview_depth_min_m, preview_depth_max_m]
     WS  /api/camera/color.ws, /api/camera/depth.ws
         the client sends any text message when it has shown the previous image ("next"); the
         server answers with the newest frame (binary JPEG) as soon as there is one it has not
@@ -65,8 +65,8 @@ class CameraPreview:
             frame, dets = src
             seq, img = frame.seq, draw_markers(frame.image, dets, width_px=cam.preview_width_px)
         else:
-            seq, img = src.seq, colorize_depth(src.frame.depth, max_m=cam.preview_depth_max_m,
-                                               width_px=cam.preview_width_px)
+            seq, img = src.seq, colorize_depth(src.frame.depth, min_m=cam.preview_depth_min_m,
+                                               max_m=cam.preview_depth_max_m, width_px=cam.preview_width_px)
         ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
         if not ok:
             raise RuntimeError(f"JPEG encoding of the {kind} frame failed")
@@ -98,15 +98,16 @@ def draw_markers(image: np.ndarray, dets, *, width_px: int) -> np.ndarray:
     return img
 
 
-def colorize_depth(depth: np.ndarray, *, max_m: float, width_px: int) -> np.ndarray:
-    """BGR (h, w, 3) of a depth image [m] (float; uint16 [mm]) clipped to [0, max_m] through the
+def colorize_depth(depth: np.ndarray, *, min_m: float, max_m: float, width_px: int) -> np.ndarray:
+    """BGR (h, w, 3) of a depth image [m] (float; uint16 [mm]) clipped to [min_m, max_m] through the
     turbo colour map, near blue and far red; invalid pixels (0, NaN) black."""
     d = np.asarray(depth)
     d = d.astype(np.float32) * np.float32(0.001) if d.dtype == np.uint16 else d.astype(np.float32, copy=False)
     d, _ = _scaled(d, width_px, cv2.INTER_NEAREST)  # no blend of an edge's two depths
     valid = np.isfinite(d) & (d > 0)
-    level = np.where(valid, d, 0) * np.float32(254.0 / max_m) + 1  # a new array: the frame stays as it is
-    out = cv2.applyColorMap(np.clip(level, 1, 255).astype(np.uint8), cv2.COLORMAP_TURBO)
+    span = max(max_m - min_m, 1e-3)
+    level = (np.where(valid, d, min_m) - np.float32(min_m)) * np.float32(255.0 / span)  # a new array: the frame stays
+    out = cv2.applyColorMap(np.clip(level, 0, 255).astype(np.uint8), cv2.COLORMAP_TURBO)
     out[~valid] = 0
     return out
 
@@ -133,7 +134,7 @@ def camera_info(request: Request) -> dict:
     cam = mission.config.camera
     color, depth = mission.latest_color, mission.latest_depth
     return {"preview_hz": cam.preview_hz, "preview_width_px": cam.preview_width_px,
-            "depth_range_m": [0.0, cam.preview_depth_max_m],
+            "depth_range_m": [cam.preview_depth_min_m, cam.preview_depth_max_m],
             "color": None if color is None else {
                 "seq": color[0].seq, "stamp_s": round(color[0].stamp_s, 3),
                 "markers": sorted(d.marker_id for d in color[1].detections),
@@ -148,7 +149,7 @@ def color_jpg(request: Request) -> Response:
 
 
 @router.get("/depth.jpg", response_class=Response, responses={200: {"content": {"image/jpeg": {}}}, 404: {}},
-            summary="Latest depth frame, JPEG, colourised over [0, camera.preview_depth_max_m]")
+            summary="Latest depth frame, JPEG, colourised over [camera.preview_depth_min_m, preview_depth_max_m]")
 def depth_jpg(request: Request) -> Response:
     return _jpeg_response(request, "depth")
 

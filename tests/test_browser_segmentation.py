@@ -1,0 +1,148 @@
+"""Tuning you can see, in real headless Chromium (Playwright) on a real console with its viser view:
+a threshold change re-segments the landed UAV's last depth frame and the 3D view's segmentation
+layer changes (API counts and pixels of the canvas), and the camera panel shows both images."""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.console_server import FAST, ConsoleServer, wait_for
+from tests.test_browser import CHROMIUM, CHROMIUM_ARGS
+
+# UAVEXP_SEE_DOCS=docs refreshes docs/segmentation-layers.png and docs/camera-panel.png
+DOCS = os.environ.get("UAVEXP_SEE_DOCS")
+PREVIEW_BOUND_S = 2.0  # issue 15: the change shows within 2 s
+# Pixels of the 3D view that must change; a still view changes by up to ~2500 between two
+# screenshots (software WebGL: the UAV's translucent rotors flicker over the points under them)
+SETTLED_PX = 5000
+CHANGED_PX = 15000
+
+
+def _png(data: bytes) -> np.ndarray:
+    import cv2
+    return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR).astype(np.int16)
+
+
+def _changed_px(a: np.ndarray, b: np.ndarray) -> int:
+    """Pixels that changed by more than 12 levels in a channel: the ground layer's shading moves by
+    ~20 levels for 0.02 -> 0.012 m (app/viz/scene.py ground_colors)."""
+    return int((np.abs(a - b).max(axis=2) > 12).sum())
+
+
+def test_threshold_change_visibly_changes_the_segmentation_layer_and_the_camera_panel_shows(tmp_path):
+    sync_api = pytest.importorskip("playwright.sync_api")
+    if not Path(CHROMIUM).exists():
+        pytest.skip("Debian chromium is not installed (make test installs it)")
+    # 1x: the marker is in view for ~4 s of the survey, long enough for the page to show it at any load
+    with ConsoleServer(scenario="localization_single", overrides=(*FAST, "sim.speed=1.0"), view=True) as c, \
+            sync_api.sync_playwright() as pw:
+        http = c.http
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 1600, "height": 950})
+            errors = []
+            page.on("pageerror", lambda exc: errors.append(str(exc)))
+            page.goto(c.url + "/")
+            page.wait_for_selector("body[data-ready]", timeout=30_000)
+            assert http.post("/api/survey", json={}).status_code == 200
+
+            # the camera panel during the survey: both images streamed and shown, a marker in view
+            for sel in ("#camera-color", "#camera-depth"):
+                page.wait_for_function(f"document.querySelector('{sel}').naturalWidth > 0", timeout=120_000)
+            sync_api.expect(page.locator("#camera-caption")).to_contain_text("markers 3", timeout=240_000)
+            shown = int(page.locator("#camera-color").get_attribute("data-frames"))
+            page.wait_for_function(f"Number(document.querySelector('#camera-color').dataset.frames) > {shown}",
+                                   timeout=30_000)  # an image at least as new as that caption
+            panel = page.locator("#camera-slot")
+            panel.scroll_into_view_if_needed()
+            cam_shot = panel.screenshot()
+            assert _png(cam_shot).std() > 10  # an image, not a blank box
+            assert int(page.locator("#camera-color").get_attribute("data-frames")) >= 2  # a stream, not one image
+
+            wait_for(lambda: c.status()["phase"] in ("map_initialised", "failed", "aborted"), timeout_s=300,
+                     what="the survey's end")
+            assert c.status()["phase"] == "map_initialised", c.status()["last_error"]
+            before = http.get("/api/segmentation").json()
+
+            # the 3D view with the Layers folder and the layers drawn
+            view = page.frame_locator("#viser")
+            sync_api.expect(view.get_by_text("Layers").first).to_be_visible(timeout=30_000)
+            notice = view.locator(".mantine-Notification-closeButton")
+            if notice.count():
+                notice.first.click()  # headless Chromium renders WebGL in software and viser says so
+            # the frame's cells are a few pixels each from the whole arena: the operator's zoom button
+            view.get_by_role("button", name="Look at the depth frame").click(no_wait_after=True)
+            canvas = view.locator("canvas").first
+            page.locator("#viser").scroll_into_view_if_needed()
+            box = canvas.bounding_box()
+            panel_box = view.locator(".mantine-Paper-root").first.bounding_box()
+            right = panel_box["x"] if panel_box and panel_box["x"] > box["x"] + 100 else box["x"] + box["width"]
+            clip = {"x": box["x"], "y": box["y"], "width": right - box["x"], "height": box["height"]}
+
+            def settled():  # two screenshots alike: viser has drawn what it has been sent
+                a = page.screenshot(clip=clip)
+                page.wait_for_timeout(300)
+                b = page.screenshot(clip=clip)
+                return b if _changed_px(_png(a), _png(b)) < SETTLED_PX else None
+
+            still_png = wait_for(settled, timeout_s=60, what="the 3D view to settle", period_s=0.2)
+            still = _png(still_png)
+
+            # when the live view hands the preview to viser (same process): the browser's share is the rest
+            scene, sent = c.app.state.live.scene, {}
+            draw = scene.update_segmentation
+
+            def spy(frame):
+                draw(frame)
+                if frame is not None and frame.preview:
+                    sent.setdefault("t", time.monotonic())
+
+            scene.update_segmentation = spy
+            t0 = time.monotonic()
+            assert http.patch("/api/params", json={"obstacles": {"plane_threshold_m": 0.012}}).status_code == 200
+            after = wait_for(lambda: (s := http.get("/api/segmentation").json())["params"]["plane_threshold_m"] == 0.012
+                             and s, timeout_s=30, what="the re-segmented layers", period_s=0.02)
+            api_delay = time.monotonic() - t0
+            last = {}
+
+            def changed():
+                last["start"] = time.monotonic()  # the screenshot shows the view as drawn after this
+                last["png"] = page.screenshot(clip=clip)
+                last["took"] = time.monotonic() - last["start"]
+                n = _changed_px(still, _png(last["png"]))
+                return n if n > CHANGED_PX else None
+
+            try:
+                seen = wait_for(changed, timeout_s=30, what="the 3D view to show the new segmentation", period_s=0.05)
+            finally:  # what the view showed, to look at when it did not change
+                (tmp_path / "view-after.png").write_bytes(last["png"])
+                (tmp_path / "view-before.png").write_bytes(still_png)
+            view_delay = last["start"] - t0  # the view had changed by the screenshot (under `took` later)
+            print(f"\npreview: API after {1000 * api_delay:.0f} ms (re-segmentation {after['compute_ms']} ms), "
+                  f"sent to viser after {1000 * (sent.get('t', math.nan) - t0):.0f} ms, "
+                  f"3D view after {1000 * view_delay:.0f} ms + a screenshot of {1000 * last['took']:.0f} ms "
+                  f"({seen} pixels changed); layers "
+                  f"{before['layers']} -> {after['layers']}")
+            assert after["preview"] and after["version"] > before["version"]
+            assert after["layers"] != before["layers"]
+            # The browser's share is recorded, not bounded: a screenshot of software-rendered WebGL
+            # takes 0.3 s idle and over 4 s at load 13, so the view is known to have changed only
+            # somewhere between the screenshot's start and end. What the console controls is bounded.
+            assert sent["t"] - t0 < PREVIEW_BOUND_S, f"the preview reached viser {sent['t'] - t0:.2f} s after the change"
+
+            shot = tmp_path / "segmentation.png"
+            page.screenshot(path=str(shot))
+            if DOCS:
+                Path(DOCS).mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(shot, Path(DOCS) / "segmentation-layers.png")
+                (Path(DOCS) / "camera-panel.png").write_bytes(cam_shot)
+            assert not errors, errors
+        finally:
+            browser.close()
