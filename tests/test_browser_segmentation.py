@@ -56,15 +56,18 @@ def test_threshold_change_visibly_changes_the_segmentation_layer_and_the_camera_
             # the camera panel during the survey: both images streamed and shown, a marker in view
             for sel in ("#camera-color", "#camera-depth"):
                 page.wait_for_function(f"document.querySelector('{sel}').naturalWidth > 0", timeout=120_000)
-            sync_api.expect(page.locator("#camera-caption")).to_contain_text("markers 3", timeout=240_000)
-            shown = int(page.locator("#camera-color").get_attribute("data-frames"))
-            page.wait_for_function(f"Number(document.querySelector('#camera-color').dataset.frames) > {shown}",
-                                   timeout=30_000)  # an image at least as new as that caption
+            # the first image showing marker 3, frozen as the operator's click would (in the same
+            # JavaScript turn, so that no newer frame replaces it before the screenshot)
+            page.wait_for_function("""() => { const i = document.querySelector('#camera-color');
+                if ((i.dataset.markers || '').split(',').includes('3')) { i.dataset.paused = '1'; return true; }
+                return false; }""", timeout=240_000, polling=50)
+            sync_api.expect(page.locator("#camera-color-caption")).to_contain_text("markers 3")
             panel = page.locator("#camera-slot")
             panel.scroll_into_view_if_needed()
             cam_shot = panel.screenshot()
             assert _png(cam_shot).std() > 10  # an image, not a blank box
             assert int(page.locator("#camera-color").get_attribute("data-frames")) >= 2  # a stream, not one image
+            page.locator("#camera-color").click()  # resume
 
             wait_for(lambda: c.status()["phase"] in ("map_initialised", "failed", "aborted"), timeout_s=300,
                      what="the survey's end")

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import asyncio
+import json
 import time
 
 import cv2
@@ -70,6 +71,8 @@ def test_color_and_depth_images_with_the_markers_the_localization_used():
             async with websockets.connect(c.url.replace("http", "ws") + "/api/camera/depth.ws",
                                           origin=c.url) as ws:
                 await ws.send("next")
+                meta = json.loads(await asyncio.wait_for(ws.recv(), 30))  # what the image shows, then the image
+                assert meta["seq"] == http.get("/api/camera").json()["depth"]["seq"]
                 first = await asyncio.wait_for(ws.recv(), 30)
                 await ws.send("next")  # nothing new while landed: no second frame
                 try:

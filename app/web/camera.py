@@ -11,9 +11,10 @@ scaled to `[camera] preview_width_px`: frames nobody watches cost the mission no
     GET /api/camera/depth.jpg  latest depth frame, colour map over [preview_depth_min_m, preview_depth_max_m]
     WS  /api/camera/color.ws, /api/camera/depth.ws
         the client sends any text message when it has shown the previous image ("next"); the
-        server answers with the newest frame (binary JPEG) as soon as there is one it has not
-        sent, at most `[camera] preview_hz` per second: a slow browser is sent fewer frames,
-        never a queue of stale ones.
+        server answers with the newest frame as soon as there is one it has not sent, at most
+        `[camera] preview_hz` per second: a JSON text message (seq, stamp_s, for colour the
+        marker ids used and rejected), then the binary JPEG. A slow browser is sent fewer
+        frames, never a queue of stale ones.
 """
 
 from __future__ import annotations
@@ -128,6 +129,16 @@ def _jpeg_response(request: Request, kind: Kind) -> Response:
     return Response(jpeg, media_type="image/jpeg", headers={"Cache-Control": "no-store", "X-Frame-Seq": str(seq)})
 
 
+def _meta(src, kind: Kind) -> dict:
+    """The frame's sequence number and stamp, and for colour the marker ids used and rejected."""
+    if kind == "depth":
+        return {"seq": src.seq, "stamp_s": round(src.frame.stamp_s, 3)}
+    frame, dets = src
+    return {"seq": frame.seq, "stamp_s": round(frame.stamp_s, 3),
+            "markers": sorted(d.marker_id for d in dets.detections),
+            "rejected": sorted(r.marker_id for r in dets.rejected)}
+
+
 @router.get("", summary="The latest camera frames the mission processed: sequence numbers, stamps, marker ids")
 def camera_info(request: Request) -> dict:
     mission = request.app.state.console.mission
@@ -135,11 +146,8 @@ def camera_info(request: Request) -> dict:
     color, depth = mission.latest_color, mission.latest_depth
     return {"preview_hz": cam.preview_hz, "preview_width_px": cam.preview_width_px,
             "depth_range_m": [cam.preview_depth_min_m, cam.preview_depth_max_m],
-            "color": None if color is None else {
-                "seq": color[0].seq, "stamp_s": round(color[0].stamp_s, 3),
-                "markers": sorted(d.marker_id for d in color[1].detections),
-                "rejected": sorted(r.marker_id for r in color[1].rejected)},
-            "depth": None if depth is None else {"seq": depth.seq, "stamp_s": round(depth.frame.stamp_s, 3)}}
+            "color": None if color is None else _meta(color, "color"),
+            "depth": None if depth is None else _meta(depth, "depth")}
 
 
 @router.get("/color.jpg", response_class=Response, responses={200: {"content": {"image/jpeg": {}}}, 404: {}},
@@ -171,6 +179,7 @@ async def _stream(ws: WebSocket, kind: Kind) -> None:
                 if src is not None and src is not sent_src:
                     got = await asyncio.to_thread(preview.jpeg, mission, kind)
                     if got is not None:
+                        await ws.send_json(_meta(src, kind))  # what the image that follows shows
                         await ws.send_bytes(got[1])
                         sent_src, sent_at = src, time.monotonic()
                         break
