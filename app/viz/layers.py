@@ -17,6 +17,7 @@ import time
 import weakref
 from dataclasses import dataclass
 
+import numpy as np
 import viser
 
 from pipeline.obstacles import LAYERS, ObstacleParams, SegmentationLayers
@@ -38,6 +39,9 @@ OTHER_LAYERS = {
     "estimates": ("UGV estimates", (220, 220, 220)),
 }
 assert tuple(LAYER_STYLE) == LAYERS
+GROUND_LOW_RGB = (25, 60, 190)  # a ground cell on the ground ...
+GROUND_HIGH_RGB = (150, 215, 255)  # ... one at half the threshold ...
+GROUND_BAND_RGB = (255, 255, 255)  # ... and one beyond, within it (not free floor for the default pipeline's fusion)
 SHORT_LABELS = {"ground": "Ground", "kept": "Kept", "too_small": "Too small", "on_ugv": "On a UGV",
                 "above_cap": "Above the cap", "fused": "Fused cloud", "truth": "Truth ghosts", "estimates": "UGV estimates"}
 BAND_LEGEND = ("ground beyond half the threshold (not free floor)", (255, 255, 255))
@@ -178,9 +182,22 @@ def add_layer_controls(server: viser.ViserServer, scene) -> LayerControls:
     return controls
 
 
+def ground_colors(height_m: np.ndarray, threshold_m: float) -> np.ndarray:
+    """(N, 3) uint8 colours of ground points from their heights above the ground [m]: GROUND_LOW_RGB on
+    it, shading to GROUND_HIGH_RGB at half the threshold, GROUND_BAND_RGB beyond (the default
+    pipeline's band that is neither free floor nor obstacle). A threshold change thus shows on every
+    ground point, not only on the few cells that cross it: at 1.25 m the cells' noise is ~1.3 mm
+    (median), so 0.02 -> 0.012 m moves few cells off the ground but lights up the band."""
+    r = np.abs(height_m) / (threshold_m / 2)
+    t = np.sqrt(np.clip(r, 0.0, 1.0))[:, None]
+    lo, hi = np.array(GROUND_LOW_RGB, np.float32), np.array(GROUND_HIGH_RGB, np.float32)
+    out = (lo + t * (hi - lo)).astype(np.uint8)
+    out[r > 1] = GROUND_BAND_RGB
+    return out
+
+
 def _ramp(key: str) -> str | None:
-    """The ground layer's swatch: its shading from on the ground to at the threshold (scene.ground_colors)."""
-    from app.viz.scene import GROUND_BAND_RGB, GROUND_HIGH_RGB, GROUND_LOW_RGB  # the scene imports this module
+    """The ground layer's swatch: its shading from on the ground to at the threshold (ground_colors)."""
     if key == "band":
         return f"rgb{GROUND_BAND_RGB};border:1px solid #999"
     if key != "ground":

@@ -16,7 +16,7 @@ import viser
 
 from app.backends.interfaces import GhostScene
 from app.site import MARKER_OFFSET_M, MARKER_SIZE_M, UGV_HEIGHT_M, Site
-from app.viz.layers import DEFAULT_VISIBLE, LAYER_STYLE, PreviewFrame
+from app.viz.layers import DEFAULT_VISIBLE, LAYER_STYLE, PreviewFrame, ground_colors
 from pipeline.frames import GridMap
 
 log = logging.getLogger(__name__)
@@ -30,9 +30,6 @@ OBSTACLE_CLOUD_RGB = (30, 200, 60)
 UAV_RGB = (220, 120, 30)
 FRONTIER_RGB = (40, 110, 230)
 PLAN_RGB = (200, 40, 160)
-GROUND_LOW_RGB = (25, 60, 190)  # a ground cell on the ground ...
-GROUND_HIGH_RGB = (150, 215, 255)  # ... one at half the threshold ...
-GROUND_BAND_RGB = (255, 255, 255)  # ... and one beyond, within it (not free floor for the default pipeline's fusion)
 MAX_LAYER_POINTS = 40000  # per segmentation layer drawn (every k-th beyond): a frame has ~30k floor cells at 1 cm
 LAYER_PERIOD_S = 0.2  # live layers resent at most at 5 Hz (each resend is ~5 clouds of up to MAX_LAYER_POINTS)
 LAYER_LIFT_M = 0.004  # segmentation points drawn this much higher, so the floor box does not hide the ground layer
@@ -41,20 +38,6 @@ LAYER_LIFT_M = 0.004  # segmentation points drawn this much higher, so the floor
 # however close the two poses are, from above or from the side.
 ESTIMATE_LABEL_Z_M = 0.35  # above the estimate frame (at the UGV's top)
 TRUTH_LABEL_Z_M = 0.12  # above the ghost's base
-
-
-def ground_colors(height_m: np.ndarray, threshold_m: float) -> np.ndarray:
-    """(N, 3) uint8 colours of ground points from their heights above the ground [m]: GROUND_LOW_RGB on
-    it, shading to GROUND_HIGH_RGB at half the threshold, GROUND_BAND_RGB beyond (the default
-    pipeline's band that is neither free floor nor obstacle). A threshold change thus shows on every
-    ground point, not only on the few cells that cross it: at 1.25 m the cells' noise is ~1.3 mm
-    (median), so 0.02 -> 0.012 m moves few cells off the ground but lights up the band."""
-    r = np.abs(height_m) / (threshold_m / 2)
-    t = np.sqrt(np.clip(r, 0.0, 1.0))[:, None]
-    lo, hi = np.array(GROUND_LOW_RGB, np.float32), np.array(GROUND_HIGH_RGB, np.float32)
-    out = (lo + t * (hi - lo)).astype(np.uint8)
-    out[r > 1] = GROUND_BAND_RGB
-    return out
 
 
 def _wxyz_yaw(yaw: float) -> tuple[float, float, float, float]:
