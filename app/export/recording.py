@@ -41,6 +41,7 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.costmap import INSCRIBED_INFLATED_OBSTACLE, LETHAL_OBSTACLE, NO_INFORMATION
 from pipeline.frames import GridMap, pose2d
+from pipeline.images import colorize_depth, fit_width
 
 # map_saver's defaults: occupancy >= 65 is occupied, <= 25 free, the rest unknown; the YAML's
 # thresholds are the ones map_server uses to read the same values back.
@@ -682,25 +683,6 @@ class Recorder:
 OBSTACLE_RGBA = (30, 200, 60, 255)  # the console's green obstacle cloud
 
 
-def depth_preview(depth: np.ndarray, *, range_m: float) -> np.ndarray:
-    """A depth image (H, W) float32 [m] (0 invalid) as (H, W, 3) uint8 BGR for viewing: OpenCV's
-    TURBO colour map over [0, range_m], invalid pixels black."""
-    d = np.asarray(depth, dtype=np.float32)
-    u8 = (np.clip(d / range_m, 0.0, 1.0) * 255).astype(np.uint8)
-    out = cv2.applyColorMap(u8, cv2.COLORMAP_TURBO)
-    out[~(d > 0)] = 0
-    return out
-
-
-def fit_width(image: np.ndarray, width: int, *, nearest: bool = False) -> np.ndarray:
-    """`image` scaled down (aspect kept) to at most `width` pixels wide; as it is when narrower."""
-    h, w = image.shape[:2]
-    if w <= width:
-        return image
-    return cv2.resize(image, (width, max(1, round(h * width / w))),
-                      interpolation=cv2.INTER_NEAREST if nearest else cv2.INTER_AREA)
-
-
 @dataclass(frozen=True)
 class Sensors:
     """The newest raw readings the mission took in: its latest processed colour and depth frames
@@ -781,10 +763,9 @@ class SnapshotRecorder:
             rec.transform(t, "uav/base_link", frame.frame_id, frame.T_uav_camera,
                           version=np.asarray(frame.T_uav_camera, float).tobytes())
             if depth:
-                make = lambda f=frame: fit_width(depth_preview(f.depth, range_m=opt.depth_range_m), opt.width,
-                                                 nearest=True)
+                make = lambda f=frame: colorize_depth(f.depth, min_m=0.0, max_m=opt.depth_range_m, width_px=opt.width)
             else:
-                make = lambda f=frame: fit_width(f.image, opt.width)
+                make = lambda f=frame: fit_width(f.image, opt.width)[0]
             rec.image(t, topic, frame.frame_id, make, version=(frame.stamp_s, frame.seq), quality=opt.quality)
         for name, scan in (sensors.scans or {}).items():
             if scan is None:

@@ -9,12 +9,14 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 
 import numpy as np
 import viser
 
 from app.backends.interfaces import GhostScene
 from app.site import MARKER_OFFSET_M, MARKER_SIZE_M, UGV_HEIGHT_M, Site
+from app.viz.layers import DEFAULT_VISIBLE, LAYER_STYLE, PreviewFrame, ground_colors
 from pipeline.frames import GridMap
 
 log = logging.getLogger(__name__)
@@ -28,6 +30,14 @@ OBSTACLE_CLOUD_RGB = (30, 200, 60)
 UAV_RGB = (220, 120, 30)
 FRONTIER_RGB = (40, 110, 230)
 PLAN_RGB = (200, 40, 160)
+MAX_LAYER_POINTS = 40000  # per segmentation layer drawn (every k-th beyond): a frame has ~30k floor cells at 1 cm
+LAYER_PERIOD_S = 0.2  # live layers resent at most at 5 Hz (each resend is ~5 clouds of up to MAX_LAYER_POINTS)
+LAYER_LIFT_M = 0.004  # segmentation points drawn this much higher, so the floor box does not hide the ground layer
+# A UGV's estimate and truth labels are anchored on opposite corners (the estimate's text above and
+# right of a point higher up, the truth's below and left of a lower one), so they never overlap
+# however close the two poses are, from above or from the side.
+ESTIMATE_LABEL_Z_M = 0.35  # above the estimate frame (at the UGV's top)
+TRUTH_LABEL_Z_M = 0.12  # above the ghost's base
 
 
 def _wxyz_yaw(yaw: float) -> tuple[float, float, float, float]:
@@ -62,6 +72,13 @@ class SceneView:
         self._plans_key = None
         self._path = None
         self._path_len = 0
+        self._seg: dict[str, viser.PointCloudHandle] = {}
+        self._seg_version = -1
+        self._seg_sent = -math.inf
+        self._seg_frame: PreviewFrame | None = None
+        self._seg_drawn: dict[str, tuple[np.ndarray, object]] = {}  # layer -> (points, colours) on screen
+        self._visible = dict(DEFAULT_VISIBLE)
+        self.layer_controls = None  # app/viz/layers.LayerControls bound to this scene, if any
         self.draw_static()
 
     # --- static scene --------------------------------------------------------------------------
@@ -114,7 +131,9 @@ class SceneView:
             if tex is not None:
                 scene.add_image(f"/ugv/{name}/truth/marker", tex, MARKER_SIZE_M, MARKER_SIZE_M,
                                 position=(-MARKER_OFFSET_M, 0.0, UGV_HEIGHT_M + 0.005))
-            scene.add_label(f"/ugv/{name}/truth/label", f"{name} (id {marker_id})", position=(0.0, 0.0, 0.3))
+            scene.add_label(f"/ugv/{name}/truth/label", f"{name} truth (id {marker_id})", anchor="top-right",
+                            position=(0.0, 0.0, TRUTH_LABEL_Z_M))
+            h.visible = self._visible["truth"]
             self._ghosts[name] = h
         return h
 
@@ -147,7 +166,9 @@ class SceneView:
         h = self._ugv.get(name)
         if h is None:
             h = self.server.scene.add_frame(f"/ugv_estimate/{name}", axes_length=0.2, axes_radius=0.01)
-            self.server.scene.add_label(f"/ugv_estimate/{name}/label", f"{name} estimate", position=(0, 0, 0.35))
+            self.server.scene.add_label(f"/ugv_estimate/{name}/label", f"{name} estimate", anchor="bottom-left",
+                                        position=(0, 0, ESTIMATE_LABEL_Z_M))
+            h.visible = self._visible["estimates"]
             self._ugv[name] = h
         h.position = (x, y, UGV_HEIGHT_M + 0.01)
         h.wxyz = _wxyz_yaw(yaw)
@@ -162,7 +183,67 @@ class SceneView:
             self._cloud = None
         if len(points):
             self._cloud = self.server.scene.add_point_cloud("/obstacles", points.astype(np.float32),
-                                                            colors=OBSTACLE_CLOUD_RGB, point_size=0.012)
+                                                            colors=OBSTACLE_CLOUD_RGB, point_size=0.012,
+                                                            visible=self._visible["fused"])
+
+    def update_segmentation(self, frame: PreviewFrame | None) -> None:
+        """The latest depth frame's segmentation (app/viz/layers.py), one point cloud per layer in
+        its legend colour. Only the layers that are shown and whose points (or, for the ground, its
+        shading) changed are resent: a preview's new threshold mostly recolours the ground alone."""
+        if frame is None or frame.version == self._seg_version:
+            return
+        now = time.monotonic()
+        if not frame.preview and now - self._seg_sent < LAYER_PERIOD_S:  # a preview goes at once
+            return
+        self._seg_version, self._seg_sent, self._seg_frame = frame.version, now, frame
+        for key in LAYER_STYLE:
+            if self._visible[key]:
+                self._draw_layer(key)
+        if self.layer_controls is not None:
+            self.layer_controls.show_counts(frame)
+
+    def _draw_layer(self, key: str) -> None:
+        """Layer `key` of the current segmentation frame, unless what is drawn already shows it."""
+        frame = self._seg_frame
+        pts = getattr(frame.layers, key)
+        k = max(1, -(-len(pts) // MAX_LAYER_POINTS))
+        pts = pts[::k]
+        colors = LAYER_STYLE[key][1]
+        if key == "ground" and len(pts):  # shaded by how near each cell came to the threshold
+            colors = ground_colors(frame.layers.ground_height[::k], frame.params.plane_threshold_m)
+        drawn = self._seg_drawn.get(key)
+        if drawn is not None and np.array_equal(drawn[0], pts) and np.array_equal(drawn[1], colors):
+            return
+        old = self._seg.pop(key, None)
+        if old is not None:
+            old.remove()
+        self._seg_drawn[key] = (pts, colors)
+        if len(pts):
+            self._seg[key] = self.server.scene.add_point_cloud(
+                f"/segmentation/{key}", pts + np.float32((0.0, 0.0, LAYER_LIFT_M)), colors=colors,
+                point_size=0.012, point_shape="square", visible=True)
+
+    def segmentation_bounds(self) -> tuple[float, float, float, float] | None:
+        """(xmin, ymin, xmax, ymax) [m] of the drawn segmentation's ground and kept points, or None."""
+        if self._seg_frame is None:
+            return None
+        L = self._seg_frame.layers
+        pts = np.concatenate([L.ground, L.kept])
+        if not len(pts):
+            return None
+        lo, hi = pts[:, :2].min(axis=0), pts[:, :2].max(axis=0)
+        return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
+
+    def set_layer_visible(self, key: str, visible: bool) -> None:
+        """Show or hide one layer of app/viz/layers.py (a segmentation layer, `fused`, `truth`, `estimates`)."""
+        self._visible[key] = visible
+        if visible and key in LAYER_STYLE and self._seg_frame is not None:
+            self._draw_layer(key)  # hidden layers are not sent: brought up to date when shown
+        handles = {"fused": [self._cloud], "truth": list(self._ghosts.values()),
+                   "estimates": list(self._ugv.values())}.get(key, [self._seg.get(key)])
+        for h in handles:
+            if h is not None:
+                h.visible = visible
 
     def update_map(self, grid: GridMap, data: np.ndarray, version: int) -> None:
         """An occupancy grid (nav_msgs conventions) drawn as a textured plane just above the floor."""

@@ -36,7 +36,8 @@ def sensors_of(mission: Mission) -> Sensors:
     """The mission's newest camera frames and each UGV's newest scan (called from its stepping thread)."""
     fleet = mission.fleet
     scans = {} if fleet is None else {name: a.scan for name, a in fleet.agents.items()}
-    return Sensors(mission.last_color, mission.last_depth, scans)
+    color = None if mission.latest_color is None else mission.latest_color[0]
+    return Sensors(color, mission.latest_depth_image, scans)
 
 
 def snapshot_recorder(config: RecordingConfig, mission: Mission, sink: Callable) -> SnapshotRecorder:

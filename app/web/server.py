@@ -40,7 +40,7 @@ from app.mission.mission import MissionConflict
 from app.viz.panel import LiveView
 from app.web.console import Console
 from app.web.guard import GuardMiddleware, OriginPolicy
-from app.web import foxglove_live, guided, replay, ugv_map, view_proxy
+from app.web import camera, foxglove_live, guided, replay, segmentation, ugv_map, view_proxy
 from pipeline.params import ParamError, describe, short
 
 log = logging.getLogger(__name__)
@@ -610,7 +610,8 @@ def create_app(config: Config, provider: BackendProvider, *, view: bool = True, 
                    guided.router(console_dep=ConsoleDep, mutating=Mutating, accepted=Accepted,
                                  responses={**CONFLICT, **UNAUTHORIZED})):
         app.include_router(router)
-    app.include_router(replay.make_router(Mutating))
+    for router in (camera.router, segmentation.router, replay.make_router(Mutating)):
+        app.include_router(router)
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
 
     @app.exception_handler(MissionConflict)
