@@ -152,8 +152,9 @@ def _resolve(console, name: str) -> tuple[Path, str]:
     raise ParamError("name", name, f"one of {allowed}")
 
 
-def make_router(mutating: list) -> APIRouter:
-    """The replay routes; `mutating`: the console's dependencies of a write (its token check)."""
+def make_router(mutating: list, *, open_responses: dict, state_responses: dict) -> APIRouter:
+    """The replay routes; `mutating`: the console's dependencies of a write (its token check);
+    the error replies of open and of state, as the server documents them."""
     router = APIRouter(prefix="/api/replay", tags=["replay"])
 
     def _open(request: Request) -> Replay:
@@ -175,7 +176,7 @@ def make_router(mutating: list) -> APIRouter:
         replay = _replays(request.app).current
         return RecordingList(recordings=entries, open=None if replay is None else replay.info())
 
-    @router.post("/open", response_model=ReplayInfo, dependencies=mutating,
+    @router.post("/open", response_model=ReplayInfo, dependencies=mutating, responses=open_responses,
                  summary="Open a recording for replay (the 3D view shows it; the mission runs on)")
     def post_open(body: OpenRequest, request: Request) -> ReplayInfo:
         console = request.app.state.console
@@ -187,7 +188,8 @@ def make_router(mutating: list) -> APIRouter:
         log.info("replay of %s opened (%s, %.1f s)", name, path.name, replay.index.duration_s)
         return replay.info()
 
-    @router.get("/state", response_model=ReplayStateReply, summary="The recording at time t")
+    @router.get("/state", response_model=ReplayStateReply, responses=state_responses,
+                summary="The recording at time t")
     def get_state(request: Request,
                   t: Annotated[float, Query(ge=0.0, le=1e7, description="[s] from the recording's start")] = 0.0
                   ) -> ReplayStateReply:

@@ -610,7 +610,8 @@ def create_app(config: Config, provider: BackendProvider, *, view: bool = True, 
                    guided.router(console_dep=ConsoleDep, mutating=Mutating, accepted=Accepted,
                                  responses={**CONFLICT, **UNAUTHORIZED})):
         app.include_router(router)
-    for router in (camera.router, segmentation.router, replay.make_router(Mutating)):
+    for router in (camera.router, segmentation.router, replay.make_router(
+            Mutating, open_responses={**INVALID, **CONFLICT, **UNAUTHORIZED}, state_responses={**INVALID, **NOT_YET})):
         app.include_router(router)
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
 
