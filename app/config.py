@@ -36,6 +36,8 @@ class ServerConfig:
                                          "(e.g. https://ops.example.org)")
     allowed_hosts: str = param("", doc="comma-separated host names accepted in the Host header besides IP "
                                        "addresses and localhost (DNS rebinding guard)")
+    param_sets_dir: str = param("", doc="where named segmentation parameter sets are saved, one JSON file each "
+                                        "(empty: $XDG_DATA_HOME/uavexp/param_sets, or ~/.local/share/uavexp/param_sets)")
 
 
 @dataclass(frozen=True)

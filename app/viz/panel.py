@@ -1,21 +1,20 @@
-"""The viser side of the console: the live 3D view fed from mission snapshots, and the GUI panel.
+"""The viser side of the console: the live 3D view fed from mission snapshots, and its panel.
 
 :class:`LiveView` owns the viser server, the :class:`~app.viz.scene.SceneView` (scene drawing) and the
-:class:`GuiPanel` (sliders, buttons, progress, error plot), and a thread that pushes mission
-snapshots into them at `rate_hz`. Every action goes through the same :class:`~app.web.console.Console`
-methods as the REST API, so a value the API would reject is rejected here too, shown, not applied.
-Only this module and app/view.py touch viser.
+:class:`GuiPanel` (view options and the error plot; the controls are on the operator page only), and
+a thread that pushes mission snapshots into them at `rate_hz`. It fits every client's camera to the
+arena when a client connects and whenever the mission (scenario) changes.
+Only app/viz touches viser.
 """
 
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import logging
 import math
 import threading
 import time
-from typing import Any
+from collections.abc import Callable
 
 import cv2
 import numpy as np
@@ -26,26 +25,18 @@ import websockets.asyncio.server
 from app.viz.scene import SceneView
 from app.web.console import Console
 from app.web.guard import OriginPolicy
-from pipeline.obstacles import ObstacleParams
-from pipeline.params import ParamError
 
 
 log = logging.getLogger(__name__)
 
-SPEED_LABELS = {"1x": 1.0, "5x": 5.0, "20x": 20.0}
-# (key, slider min, slider max, step): the operator's useful span, inside each parameter's valid range
-SEGMENTATION_SLIDERS = (
-    ("plane_threshold_m", 0.002, 0.06, 0.001),
-    ("voxel_m", 0.002, 0.05, 0.001),
-    ("dbscan_eps_m", 0.005, 0.15, 0.001),
-    ("dbscan_min_points", 1, 100, 1),
-    ("min_cluster_points", 1, 500, 1),
-)
-FUSION_PREFIX = "fusion_"
-MAX_SLIDER_SPAN = 1000  # wider integer ranges get a number box instead of a slider
 PLOT_POINTS = 600  # samples kept in the error plot
 PLOT_SERIES = (("UGV mean [cm]", "#1f77b4"), ("UGV max [cm]", "#ff7f0e"), ("obstacle centre [cm]", "#2ca02c"))
 REPORT_PERIOD_S = 1.0  # the errors come from the (partial) report, which costs more than a status
+# the arena as the camera must show it: its floor corners, and its walls' tops [m]
+ARENA_HEIGHTS_M = (0.0, 0.5)
+VIEW_ELEVATION_DEG = 55.0  # the oblique default view, from the arena's -y side
+VIEW_MARGIN = 0.9  # the arena fills at most this fraction of the view's width and height
+ASSUMED_ASPECT = 1.3  # a client's canvas before it reports its own (then it is fitted again)
 
 
 def marker_textures(site, dictionary: str) -> dict[int, np.ndarray]:
@@ -58,16 +49,44 @@ def marker_textures(site, dictionary: str) -> dict[int, np.ndarray]:
     return out
 
 
-class GuiPanel:
-    """The control panel in viser's sidebar; `refresh(status)` keeps it in step with the mission."""
+def arena_view(area: tuple[float, float], *, fov_rad: float, aspect: float, top: bool = False,
+               elevation_deg: float = VIEW_ELEVATION_DEG, margin: float = VIEW_MARGIN
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """(position, look_at) [m] in map of a camera that shows the whole arena `area` = (sx, sy).
 
-    def __init__(self, server: viser.ViserServer, console: Console):
+    The camera looks at the arena's centre from its -y side at `elevation_deg` (straight down
+    with `top`), as close as it can while every corner of the arena's floor and wall tops stays
+    inside `margin` of a pinhole view of vertical field of view `fov_rad` and width/height `aspect`.
+    For a point q (relative to the centre) and the view direction u (centre to camera), the
+    camera at distance d sees q at depth d - q.u, so q fits when d >= q.u + |q.r| / tan(hfov/2)
+    (and likewise with the camera's up axis and the vertical fov): d is the largest such bound.
+    """
+    sx, sy = area
+    centre = np.array([0.5 * sx, 0.5 * sy, 0.0])
+    el = math.radians(89.0 if top else elevation_deg)  # not quite 90: the camera's up stays +y
+    u = np.array([0.0, -math.cos(el), math.sin(el)])  # centre -> camera
+    right = np.array([1.0, 0.0, 0.0])  # the camera looks along -u; its right is +x, its up v
+    v = np.cross(right, -u)
+    v /= np.linalg.norm(v)
+    tan_v = margin * math.tan(fov_rad / 2.0)
+    tan_h = margin * math.tan(fov_rad / 2.0) * aspect
+    corners = np.array([(x, y, z) for x in (0.0, sx) for y in (0.0, sy) for z in ARENA_HEIGHTS_M]) - centre
+    along = corners @ u
+    d = float(np.max(np.maximum(along + np.abs(corners @ right) / tan_h, along + np.abs(corners @ v) / tan_v)))
+    return centre + d * u, centre
+
+
+class GuiPanel:
+    """viser's sidebar: view options and the error plot only.
+
+    The mission controls and the segmentation thresholds live on the operator page alone, so two
+    sets of controls can never disagree (issue 15); this panel starts minimized to a rail so the
+    3D view gets the whole frame. `refresh(status)` keeps the plot in step with the mission.
+    """
+
+    def __init__(self, server: viser.ViserServer, console: Console, *, fit_view: Callable[[bool], None]):
         self.server = server
         self.console = console
-        # Set while this thread assigns values itself (viser runs the callbacks of a Python-side
-        # assignment synchronously in the assigning thread), so they are not applied back;
-        # thread-local, so an operator's change arriving meanwhile on viser's thread still counts.
-        self._local = threading.local()
         self._plot_t: list[float] = []
         self._plot_rows: list[tuple[float, float, float]] = []
         self._last_report = 0.0
@@ -75,119 +94,23 @@ class GuiPanel:
         gui = server.gui
         gui.configure_theme(control_width="medium", show_share_button=False)
         gui.main_panel.dock_right()  # beside the scene, not over it
-        gui.main_panel.set_width(280)
+        gui.main_panel.set_width(260)
+        gui.main_panel.minimize()  # the 3D view first: one click opens the view options and the plot
 
-        with gui.add_folder("Mission"):
-            self.phase = gui.add_markdown("**Phase:** idle")
-            self.progress = gui.add_progress_bar(0.0, animated=False)
-            names = console.scenarios()
-            current = console.mission.site.name
-            self.scenario = gui.add_dropdown("Scenario", names or [current],
-                                             initial_value=current if current in names else None)
-            self.survey = gui.add_button("Launch survey", color="green", icon=viser.Icon.DRONE)
-            self.resume = gui.add_button("Resume survey", color="green", icon=viser.Icon.PLAYER_PLAY, visible=False)
-            self.explore = gui.add_button("Start exploration", color="blue", icon=viser.Icon.ROUTE)
-            self.abort = gui.add_button("Abort", color="red", icon=viser.Icon.PLAYER_STOP)
-            self.estop = gui.add_button("EMERGENCY STOP", color="red", icon=viser.Icon.HAND_STOP)
-            self.release = gui.add_button("Release emergency stop", color="orange", icon=viser.Icon.LOCK_OPEN,
-                                          visible=False)
-            self.reset = gui.add_button("Reset", icon=viser.Icon.REFRESH)
-            self.speed = gui.add_button_group("Speed", tuple(SPEED_LABELS))
-            self.message = gui.add_markdown("")
-
-        with gui.add_folder("Segmentation"):
-            self.params: dict[tuple[str, str], Any] = {}
-            self.mode = gui.add_dropdown("Mode", ("default", "thesis"), initial_value=console.mission.config.obstacles.mode)
-            self._bind(self.mode, "obstacles", "mode")
-            for key, lo, hi, step in SEGMENTATION_SLIDERS:
-                self._add_number("obstacles", key, lo, hi, step)
-        with gui.add_folder("Fusion", expand_by_default=False):
-            for f in dataclasses.fields(ObstacleParams):
-                if f.name.startswith(FUSION_PREFIX) and f.metadata.get("lo") is not None:
-                    lo, hi = f.metadata["lo"], f.metadata["hi"]
-                    step = 1 if f.type in (int, "int") else 0.01
-                    self._add_number("obstacles", f.name, lo, hi, step)
+        with gui.add_folder("View"):
+            self.fit = gui.add_button("Fit the arena", icon=viser.Icon.FOCUS_2)
+            self.top = gui.add_button("Top view", icon=viser.Icon.ARROWS_MAXIMIZE)
+            gui.add_markdown("Mission controls and tuning: on the console page.")
+        # TODO(merge): app/viz/layers.add_layer_controls(server, scene) adds the "Layers" folder here
         with gui.add_folder("Errors") as self.errors_folder:
             self.plot = None  # added with the first finite sample: viser's uPlot draws nothing after empty or NaN data
             self._plot_cols: list[int] = []
             self.errors = gui.add_markdown("no estimates yet")
 
-        self.survey.on_click(lambda _: self._act(self.console.launch_survey, "survey launched"))
-        self.resume.on_click(lambda _: self._act(self.console.resume_survey, "survey resumed"))
-        self.explore.on_click(lambda _: self._act(self.console.start_exploration, "exploration started"))
-        self.abort.on_click(lambda _: self._act(self.console.abort, "abort requested"))
-        self.estop.on_click(lambda _: self._act(self.console.emergency_stop, "EMERGENCY STOP engaged"))
-        self.release.on_click(lambda _: self._act(self.console.release_stop, "emergency stop released"))
-        self.reset.on_click(lambda _: self._act(self.console.reset, "new mission"))
-        self.speed.on_click(lambda e: self._act(lambda: self.console.set_speed(SPEED_LABELS[e.target.value]),
-                                                f"speed {e.target.value}"))
-        self.scenario.on_update(self._on_scenario)
-
-    # --- inputs ------------------------------------------------------------------------------
-
-    def _add_number(self, section: str, key: str, lo: float, hi: float, step: float) -> None:
-        value = getattr(getattr(self.console.mission.config, section), key)
-        label = key.replace("_", " ")
-        if step == 1 and hi - lo > MAX_SLIDER_SPAN:
-            handle = self.server.gui.add_number(label, int(value), min=int(lo), max=int(hi), step=1)
-        else:
-            handle = self.server.gui.add_slider(label, lo, hi, step, min(max(value, lo), hi))
-        self._bind(handle, section, key)
-
-    def _bind(self, handle, section: str, key: str) -> None:
-        self.params[(section, key)] = handle
-
-        def apply(_event) -> None:
-            if self._syncing:
-                return
-            value = handle.value
-            if isinstance(getattr(getattr(self.console.mission.config, section), key), int) and not isinstance(value, str):
-                value = int(round(value))
-            try:
-                self.console.set_params({section: {key: value}})
-                self._say(f"{section}.{key} = {value}")
-            except ParamError as exc:
-                self._say(f"**Rejected:** {exc}", error=True)
-                self._sync_params(force=True)  # the slider goes back to the value in force
-
-        handle.on_update(apply)
-
-    @property
-    def _syncing(self) -> bool:
-        return getattr(self._local, "syncing", False)
-
-    def _on_scenario(self, _event) -> None:
-        if self._syncing or self.scenario.value == self.console.mission.site.name:
-            return
-        self._act(lambda: self.console.load_scenario(self.scenario.value), f"scenario {self.scenario.value} loaded")
-
-    def _act(self, action, done: str) -> None:
-        try:
-            action()
-            self._say(done)
-        except (RuntimeError, ValueError) as exc:  # MissionConflict; ParamError and ScenarioError
-            self._say(f"**Refused:** {exc}", error=True)
-            self._sync_params(force=True)
-
-    def _say(self, text: str, *, error: bool = False) -> None:
-        self.message.content = f"<span style='color:{'#c0392b' if error else '#2c3e50'}'>{text}</span>"
+        self.fit.on_click(lambda _: fit_view(False))
+        self.top.on_click(lambda _: fit_view(True))
 
     # --- outputs -----------------------------------------------------------------------------
-
-    def _sync_params(self, *, force: bool = False) -> None:
-        """Show the parameters in force (a PATCH from the web page changes them too)."""
-        config = self.console.mission.config
-        self._local.syncing = True
-        try:
-            for (section, key), handle in self.params.items():
-                value = getattr(getattr(config, section), key)
-                if force or handle.value != value:
-                    handle.value = value
-            if self.scenario.value != self.console.mission.site.name and \
-                    self.console.mission.site.name in self.scenario.options:
-                self.scenario.value = self.console.mission.site.name
-        finally:
-            self._local.syncing = False
 
     def refresh(self, status: dict) -> None:
         mission = self.console.mission
@@ -198,19 +121,6 @@ class GuiPanel:
                 self.plot.remove()
                 self.plot, self._plot_cols = None, []
             self.errors.content = "no estimates yet"
-        phase = status["phase"]
-        self.phase.content = (f"**Phase:** {phase.replace('_', ' ')} &nbsp; **t** = {status.get('sim_time_s', 0.0):.1f} s"
-                              f" &nbsp; **speed** {status.get('speed', 1.0):g}x")
-        self.progress.value = float(min(max(status.get("progress") or 0.0, 0.0), 1.0)) * 100.0
-        running = phase in ("survey", "exploration")
-        self.survey.disabled = phase != "idle"
-        self.resume.visible = bool(status.get("uav", {}).get("survey_interrupted"))  # PX4 or a pilot took over
-        self.explore.disabled = phase != "map_initialised"
-        self.abort.disabled = not running
-        held = bool(status.get("estop"))
-        self.estop.visible, self.release.visible = not held, held
-        self.scenario.disabled = running
-        self._sync_params()
         self._plot(status)
 
     def _plot(self, status: dict) -> None:
@@ -306,13 +216,54 @@ class LiveView:
         with guarded_handshake(policy):
             self.server = viser.ViserServer(host=host, port=port, label="UAV exploration", verbose=False)
         self.port = self.server.get_port()  # viser moves to the next free port when `port` is taken
-        self.panel = GuiPanel(self.server, console)
+        self.panel = GuiPanel(self.server, console, fit_view=self.fit_cameras)
         self._mission = None
         self.scene: SceneView | None = None
         self._step_lock = threading.Lock()
+        # clients whose camera was fitted to the current arena; a new arena empties it
+        self._fitted: set[int] = set()
+        self._fit_lock = threading.Lock()
+        self.server.on_client_connect(self._on_connect)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="live-view", daemon=True)
         self._thread.start()
+
+    # --- camera ------------------------------------------------------------------------------
+
+    def fit_cameras(self, top: bool = False) -> None:
+        """Fit the camera of every client (and of those yet to connect) to the current arena."""
+        area = self.console.mission.site.area
+        initial = self.server.initial_camera
+        position, look_at = arena_view(area, fov_rad=initial.fov, aspect=ASSUMED_ASPECT, top=top)
+        initial.up = (0.0, 0.0, 1.0)
+        initial.look_at = tuple(look_at)
+        initial.position = tuple(position)
+        with self._fit_lock:
+            self._fitted.clear()
+        for client in self.server.get_clients().values():
+            self._fit_client(client, top=top)
+
+    def _on_connect(self, client: viser.ClientHandle) -> None:
+        # its canvas size (aspect) is known with its first camera report: fit it then
+        client.camera.on_update(lambda camera: self._fit_client(camera.client, once=True))
+
+    def _fit_client(self, client: viser.ClientHandle, *, top: bool = False, once: bool = False) -> None:
+        with self._fit_lock:
+            if once and client.client_id in self._fitted:
+                return
+            self._fitted.add(client.client_id)
+        camera = client.camera
+        try:
+            aspect = camera.aspect
+        except AssertionError:  # viser asserts until the client has reported its camera: fitted on that report
+            with self._fit_lock:
+                self._fitted.discard(client.client_id)
+            return
+        position, look_at = arena_view(self.console.mission.site.area, fov_rad=camera.fov, aspect=aspect, top=top)
+        with client.atomic():
+            camera.up_direction = (0.0, 0.0, 1.0)
+            camera.position = tuple(position)  # moves look_at along; set it after (viser's rule)
+            camera.look_at = tuple(look_at)
 
     def stop(self) -> None:
         self._stop.set()
@@ -337,13 +288,7 @@ class LiveView:
             self._mission = mission
             self.scene = SceneView(self.server, mission.site, ghosts=self.console.ghost_scene(),
                                    marker_textures=marker_textures(mission.site, mission.config.localization.dictionary))
-            sx, sy = mission.site.area
-            # an oblique view of the whole arena from its -y side, aimed a little right of its centre
-            # so that the arena sits in the part of the view the docked panel leaves free
-            cam = self.server.initial_camera
-            cam.look_at = (0.58 * sx, 0.45 * sy, 0.0)
-            cam.position = (0.58 * sx, -0.9 * sy, 1.15 * max(sx, sy))
-            cam.up = (0.0, 0.0, 1.0)
+            self.fit_cameras(top=False)  # a new arena: every view shows all of it (an 8x6 m one too)
         snap = self.console.snapshot(mission)
         scene = self.scene
         scene.update_uav(np.asarray(snap["T_map_uav"]))

@@ -30,6 +30,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, Response, StreamingResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from fastapi.staticfiles import StaticFiles
+from fastapi_offline import FastAPIOffline
 from pydantic import BaseModel, ConfigDict, Field
 
 from app.backends.interfaces import BackendProvider
@@ -40,7 +41,7 @@ from app.mission.mission import MissionConflict
 from app.viz.panel import LiveView
 from app.web.console import Console
 from app.web.guard import GuardMiddleware, OriginPolicy
-from app.web import view_proxy
+from app.web import param_sets, view_proxy
 from pipeline.params import ParamError, describe, short
 
 log = logging.getLogger(__name__)
@@ -563,7 +564,8 @@ def create_app(config: Config, provider: BackendProvider, *, view: bool = True, 
                 app.state.live.stop()
             console.stop()
 
-    app = FastAPI(title="UAV-assisted multi-UGV exploration console", version="0.1.0", lifespan=lifespan,
+    # FastAPIOffline: /docs and /redoc with their assets served from the package, never from a CDN
+    app = FastAPIOffline(title="UAV-assisted multi-UGV exploration console", version="0.1.0", lifespan=lifespan,
                   responses=GUARDED,
                   description="REST API of the operator console (DESIGN section 6). Live status and events: "
                               "WebSocket `/api/events`. Mutating routes need a bearer token off loopback.")
@@ -573,6 +575,7 @@ def create_app(config: Config, provider: BackendProvider, *, view: bool = True, 
     app.add_middleware(GuardMiddleware, policy=app.state.policy)
     for router in (pages, health, scenarios, mission_routes, params, results, events, view_proxy.router):
         app.include_router(router)
+    app.include_router(param_sets.router(config, mutating=Mutating, get_console=get_console))
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
 
     @app.exception_handler(MissionConflict)
