@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import math
 import os
 import re
 import shutil
@@ -13,6 +14,7 @@ import open3d as o3d
 import pytest
 from mcap.reader import make_reader
 
+from app.viz.panel import VIEW_MARGIN, arena_view
 from tests.console_server import FAST, ConsoleServer, wait_for
 from tests.map_server import map_server_load
 
@@ -23,38 +25,44 @@ CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic"
 SCREENSHOT_COPY = os.environ.get("UAVEXP_SCREENSHOT")
 
 
-def test_gui_panel_applies_valid_and_shows_rejected_params():
+def test_gui_panel_offers_view_options_only_and_fits_the_arena():
+    """One set of controls, on the page: viser's panel has view options and the error plot, and
+    its cameras show the whole arena after every scenario change (an 8x6 m one too)."""
     with ConsoleServer(overrides=FAST, view=True) as c:
-        panel = c.app.state.live.panel
-        plane = panel.params[("obstacles", "plane_threshold_m")]
-        plane.value = 0.012
-        assert c.console.mission.config.obstacles.plane_threshold_m == 0.012
-        assert c.http.get("/api/params").json()["obstacles"]["plane_threshold_m"] == 0.012
+        live = c.app.state.live
+        panel = live.panel
+        for gone in ("survey", "explore", "abort", "estop", "reset", "speed", "scenario", "params"):
+            assert not hasattr(panel, gone), gone
+        live.step()
+        for area in ((4.0, 3.0), (8.0, 6.0), (100.0, 100.0)):
+            for aspect in (0.7, 1.3, 2.4):
+                position, look_at = arena_view(area, fov_rad=math.radians(50), aspect=aspect)
+                assert look_at == pytest.approx([area[0] / 2, area[1] / 2, 0.0])
+                corners = np.array([(x, y, z) for x in (0, area[0]) for y in (0, area[1]) for z in (0.0, 0.5)])
+                shown = _projected(position, look_at, corners, math.radians(50), aspect)
+                assert np.abs(shown).max() == pytest.approx(VIEW_MARGIN, abs=1e-6)  # all in, and no wider than needed
+        assert np.asarray(live.server.initial_camera.look_at) == pytest.approx([2.0, 1.5, 0.0])  # full_two_ugvs: 4x3 m
+        c.console.load_scenario("rooms_three_ugvs")
+        live.step()
+        assert np.asarray(live.server.initial_camera.look_at) == pytest.approx([4.0, 3.0, 0.0])
+        panel.top.value = True  # the "Top view" button: from above, the arena still whole
+        position = np.asarray(live.server.initial_camera.position)
+        assert position[2] > 10 * abs(position[1] - 3.0)
 
-        minpts = panel.params[("obstacles", "dbscan_min_points")]
-        minpts.value = 0  # below its range [1, 1000]: shown as rejected, not applied
-        assert c.console.mission.config.obstacles.dbscan_min_points == 10
-        assert "Rejected" in panel.message.content and "obstacles.dbscan_min_points" in panel.message.content
-        assert minpts.value == 10  # the slider shows the value in force again
 
-        # a change through the API shows on the panel at its next refresh
-        assert c.http.patch("/api/params", json={"obstacles": {"voxel_m": 0.015}}).status_code == 200
-        c.app.state.live.step()
-        assert panel.params[("obstacles", "voxel_m")].value == 0.015
-
-        panel.speed.value = "5x"
-        wait_for(lambda: c.status()["speed"] == 5.0, timeout_s=10, what="the GUI speed change")
-        panel.explore.value = True  # clicking "Start exploration" before the survey is refused
-        assert "Refused" in panel.message.content
-        panel.survey.value = True
-        wait_for(lambda: c.status()["phase"] == "survey", timeout_s=30, what="the GUI survey launch")
-        panel.estop.value = True  # the panel's emergency stop: aborts and holds
-        wait_for(lambda: c.status()["phase"] in ("aborted", "failed") and c.status()["estop"], timeout_s=30,
-                 what="the GUI emergency stop")
-        panel.reset.value = True
-        assert "Refused" in panel.message.content and "emergency stop" in panel.message.content
-        panel.release.value = True
-        wait_for(lambda: not c.status()["estop"], timeout_s=30, what="the GUI release")
+def _projected(position, look_at, points, fov, aspect):
+    """Pinhole image coordinates / tan(half fov) of `points` for a camera at `position` aiming at
+    `look_at` with +z up (as viser's orbit camera)."""
+    forward = np.asarray(look_at) - np.asarray(position)
+    forward /= np.linalg.norm(forward)
+    right = np.cross(forward, (0.0, 0.0, 1.0))
+    right /= np.linalg.norm(right)
+    up = np.cross(right, forward)
+    q = points - np.asarray(position)
+    z = q @ forward
+    assert (z > 0).all()
+    t = math.tan(fov / 2)
+    return np.stack([(q @ right) / z / (t * aspect), (q @ up) / z / t], axis=1)
 
 
 def _check_downloads(c: ConsoleServer, tmp_path: Path) -> None:
