@@ -331,7 +331,12 @@ def test_alarms_preflight_readouts_and_results_render(browser, tmp_path):
         page.context.add_init_script(BEEP_COUNTER)
         page.route_web_socket(re.compile(r".*/api/events.*"), augment)
 
+        report_fails = []  # set: the report route answers 500, as fleet.score once did
+
         def report_with_states(route):
+            if report_fails:
+                route.fulfill(status=500, json={"detail": "fleet.score failed"})
+                return
             body = route.fetch().json()
             body["success_state"] = {k: "pending" for k in body.get("success") or {}}
             body["success_state"]["safe_traversal"] = "fail"
@@ -375,8 +380,7 @@ def test_alarms_preflight_readouts_and_results_render(browser, tmp_path):
         page.evaluate("document.querySelector('#btn-survey').disabled = false")  # as a page a moment behind
         page.click("#btn-survey")
         sync_api_expect(page.locator("#message")).to_contain_text("launch refused", timeout=30_000)
-        page.unroute("**/api/report")
-        page.route("**/api/report", lambda route: route.fulfill(status=500, json={"detail": "fleet.score failed"}))
+        report_fails.append(True)
         page.click('.tabs [data-tab="results"]')
         page.evaluate("document.querySelector('#btn-abort').click()")  # a phase change refreshes the report
         sync_api_expect(page.locator("#report-error")).to_contain_text("500", timeout=60_000)
