@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import socket
+import tempfile
 import threading
 import time
 from collections.abc import Callable
@@ -54,7 +55,11 @@ class ConsoleServer:
                  config_host: str = "127.0.0.1", token: str = ""):
         self.port = free_port()
         self.viser_port = free_port() if view else None
-        sets = [f"server.host={config_host}", f"server.port={self.port}", f'server.token="{token}"', *overrides]
+        # named parameter sets (app/web/param_sets.py) go to a directory of this console's own, never
+        # to the user's data directory, unless the test names one
+        self._sets_dir = tempfile.TemporaryDirectory(prefix="uavexp-sets-")
+        sets = [f"server.host={config_host}", f"server.port={self.port}", f'server.token="{token}"',
+                f'server.param_sets_dir="{self._sets_dir.name}"', *overrides]
         if view:
             sets.append(f"server.viser_port={self.viser_port}")
         self.config = load_config(overrides=sets)
@@ -84,4 +89,5 @@ class ConsoleServer:
         self.http.close()
         self._server.should_exit = True
         self._thread.join(timeout=30)
+        self._sets_dir.cleanup()
 

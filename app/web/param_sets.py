@@ -142,6 +142,7 @@ def router(config: Config, *, mutating: list, get_console: Callable[..., Any]) -
     store = ParamSetStore(directory, dataclasses.asdict(getattr(config, SECTION)))
     r = APIRouter(prefix="/api/params/sets", tags=["params"])
     refused = {404: {"description": "no set of that name"},
+               409: {"description": f"{MAX_SETS} sets saved already (PUT of a new name)"},
                422: {"description": "a bad name, or a set whose values are refused: names the key, the value "
                                     "and the allowed range"}}
 
