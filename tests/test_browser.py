@@ -65,6 +65,13 @@ def _projected(position, look_at, points, fov, aspect):
     return np.stack([(q @ right) / z / (t * aspect), (q @ up) / z / t], axis=1)
 
 
+def drop_webgl_notice(page) -> None:
+    """Headless Chromium renders WebGL in software and viser says so in a notice: removed for a picture.
+    (Not clicked: a click waits on the software-rendered frame, which at high load takes longer than any timeout.)"""
+    for frame in page.frames:
+        frame.evaluate("document.querySelectorAll('.mantine-Notification-root').forEach((e) => e.remove())")
+
+
 def _check_downloads(c: ConsoleServer, tmp_path: Path) -> None:
     """The page's download links after a whole mission, each read by the rules of the tool it is for."""
     for link in ("/api/report", "/api/map.pgm", "/api/map.yaml", "/api/obstacles.ply", "/api/record.mcap",
@@ -140,10 +147,7 @@ def test_operator_page_flies_the_survey_and_builds_the_map(tmp_path):
             sync_api.expect(page.locator("#exploration")).to_contain_text("coverage", timeout=10_000)
             _check_downloads(c, tmp_path)
 
-            # headless Chromium renders WebGL in software and viser says so: close its notice for the picture
-            notice = page.frame_locator("#viser").locator(".mantine-Notification-closeButton")
-            if notice.count():
-                notice.first.click()
+            drop_webgl_notice(page)
             page.wait_for_timeout(2500)  # let the 3D view draw the final map
             shot = tmp_path / "console.png"
             page.screenshot(path=str(shot))

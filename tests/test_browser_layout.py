@@ -22,7 +22,7 @@ import pytest
 import viser.transforms as vtf
 
 from tests.console_server import FAST, ConsoleServer, free_port, wait_for
-from tests.test_browser import CHROMIUM, CHROMIUM_ARGS
+from tests.test_browser import CHROMIUM, CHROMIUM_ARGS, drop_webgl_notice
 
 ROOT = Path(__file__).resolve().parent.parent
 SIZES = [(1366, 768), (1920, 1080)]
@@ -159,9 +159,7 @@ def test_the_3d_view_takes_most_of_the_screen_and_no_control_covers_it(browser, 
 
 
 def _screenshot(page, target: Path, tmp_path: Path) -> None:
-    notice = page.frame_locator("#viser").locator(".mantine-Notification-closeButton")
-    if notice.count():  # headless Chromium renders WebGL in software and viser says so
-        notice.first.click(timeout=10_000)
+    drop_webgl_notice(page)
     page.wait_for_timeout(2000)  # let the 3D view draw the fitted camera (a picture, not a check)
     shot = tmp_path / target.name
     page.screenshot(path=str(shot))
