@@ -21,7 +21,7 @@ from tests.map_server import map_server_load
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                  "--disable-background-networking", "--disable-component-update", "--disable-sync"]
-# UAVEXP_SCREENSHOT=docs/console.png refreshes the README's picture with this test's screenshot
+# UAVEXP_SCREENSHOT=PATH keeps this test's screenshot of the console after a whole mission
 SCREENSHOT_COPY = os.environ.get("UAVEXP_SCREENSHOT")
 
 

@@ -26,7 +26,7 @@ from tests.test_browser import CHROMIUM, CHROMIUM_ARGS, drop_webgl_notice
 
 ROOT = Path(__file__).resolve().parent.parent
 SIZES = [(1366, 768), (1920, 1080)]
-# UAVEXP_SCREENSHOTS=docs refreshes the README's pictures (docs/console-1366.png, docs/console-1920.png)
+# UAVEXP_SCREENSHOTS=DIR keeps this test's pictures (DIR/console-1366.png, DIR/console-1920.png: the 8x6 m arena fitted)
 SCREENSHOT_DIR = os.environ.get("UAVEXP_SCREENSHOTS")
 CONTROLS = "button, input, select, textarea, a[href], summary, [role=tab]"
 READY_S = 120  # the page's first load on a loaded machine (CI may run at load 7 and more)
