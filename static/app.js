@@ -124,7 +124,11 @@ function renderStatus(s) {
   document.body.classList.toggle("estopped", !!s.estop);
   $("#previous-downloads").hidden = !s.previous_mission;
   $("#previous-name").textContent = s.previous_mission || "";
-  $("#scenario").disabled = running;
+  const sel = $("#scenario");
+  sel.disabled = running;
+  // a scenario loaded anywhere (another page, the API) shows here too, unless this one is mid-choice
+  if (s.scenario && sel.value !== s.scenario && document.activeElement !== sel
+      && [...sel.options].some((o) => o.value === s.scenario)) sel.value = s.scenario;
   document.querySelectorAll("#speed button").forEach((b) => b.classList.toggle("active", Number(b.dataset.speed) === Number(s.speed)));
   renderPreflight(s.preflight);
   renderAlarms(s.alarms);
@@ -644,8 +648,9 @@ async function init() {
   });
   const sel = $("#scenario");
   sel.addEventListener("change", async () => {
-    const r = confirmed(`Load scenario ${sel.value}? This mission ends; its report and recording stay downloadable under "previous mission".`)
-      ? await act("POST", "/api/scenario", { name: sel.value }) : null;
+    const wanted = sel.value;  // the status may set the selector back meanwhile
+    const r = confirmed(`Load scenario ${wanted}? This mission ends; its report and recording stay downloadable under "previous mission".`)
+      ? await act("POST", "/api/scenario", { name: wanted }) : null;
     if (!r) sel.value = (await api("GET", "/api/scenarios")).current;
     loadParams();
   });

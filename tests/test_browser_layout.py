@@ -284,6 +284,10 @@ def test_parameter_sets_save_and_load_round_trip(browser, tmp_path):
         page.click('#param-sets li[data-set="fine-1"] button.delete')
         sync_api_expect(page.locator('#param-sets li[data-set="fine-1"]')).to_have_count(0, timeout=30_000)
         assert not (tmp_path / "fine-1.json").exists()
+
+        # one set of controls that never disagree: a scenario loaded elsewhere shows on the page
+        assert c.http.post("/api/scenario", json={"name": "holes"}).status_code == 200
+        sync_api_expect(page.locator("#scenario")).to_have_value("holes", timeout=60_000)
         assert not page.errors, page.errors
         page.context.close()
 
