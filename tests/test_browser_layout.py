@@ -119,6 +119,8 @@ def test_the_3d_view_takes_most_of_the_screen_and_no_control_covers_it(browser, 
         page = _open(browser, c.url, size)
         w, h = size
         frame = page.locator("#viser").bounding_box()
+        print(f"3D view at {w}x{h}: {frame['width']:.0f}x{frame['height']:.0f} px, "
+              f"{frame['width'] * frame['height'] / (w * h):.0%} of the viewport")
         assert frame["width"] * frame["height"] >= 0.5 * w * h, (frame, size)
         assert page.evaluate("document.documentElement.scrollWidth") <= w  # nothing beyond the right edge
         assert page.locator("#statusbar").bounding_box()["height"] < 60  # one row: the e-stop never wraps away
@@ -192,6 +194,7 @@ def test_killing_the_server_shows_disconnected_within_2_s(browser, tmp_path):
         banner = page.locator("#conn-banner")
         sync_api_expect(banner).to_be_visible(timeout=30_000)
         delay_ms = int(banner.get_attribute("data-since")) - killed_at
+        print(f"'console disconnected' shown {delay_ms} ms after the kill")
         assert delay_ms <= 2000, f"'disconnected' shown {delay_ms} ms after the kill"
         sync_api_expect(banner).to_contain_text("disconnected")
         sync_api_expect(page.locator("#link")).to_have_text("console lost")  # not a green "up" any more
