@@ -101,7 +101,6 @@ class GuiPanel:
             self.fit = gui.add_button("Fit the arena", icon=viser.Icon.FOCUS_2)
             self.top = gui.add_button("Top view", icon=viser.Icon.ARROWS_MAXIMIZE)
             gui.add_markdown("Mission controls and tuning: on the console page.")
-        # TODO(merge): app/viz/layers.add_layer_controls(server, scene) adds the "Layers" folder here
         with gui.add_folder("Errors") as self.errors_folder:
             self.plot = None  # added with the first finite sample: viser's uPlot draws nothing after empty or NaN data
             self._plot_cols: list[int] = []
@@ -288,6 +287,8 @@ class LiveView:
             self._mission = mission
             self.scene = SceneView(self.server, mission.site, ghosts=self.console.ghost_scene(),
                                    marker_textures=marker_textures(mission.site, mission.config.localization.dictionary))
+            # TODO(merge): app/viz/layers.add_layer_controls(self.server, self.scene) here, once per scene
+            # (the see helper's "Layers" folder: toggles and legend in this panel)
             self.fit_cameras(top=False)  # a new arena: every view shows all of it (an 8x6 m one too)
         snap = self.console.snapshot(mission)
         scene = self.scene
