@@ -224,6 +224,17 @@ class UavLink:
             self._take_back(airborne=self.phase == "interrupted_wait" and tel.airborne)
             self._event("survey_resumed", lane=self.lane, waypoint=self.wp, reason="operator")
 
+    def land_now(self) -> bool:
+        """Send NAV_LAND at once, from any thread, changing nothing else: the emergency path that
+        must not wait for a mission step (app/mission/runner.py); `abort()` follows it with the
+        bookkeeping. False when nothing flies (no survey, or it ended)."""
+        with self.lock:
+            if self.phase in ("idle",) + FINAL_PHASES:
+                return False
+            self.end.mav.command_long_send(self.cfg.target_system, self.cfg.target_component, mav.MAV_CMD_NAV_LAND,
+                                           0, 0, 0, 0, float("nan"), float("nan"), float("nan"), float("nan"))
+            return True
+
     def abort(self) -> None:
         """Stop the survey and land where the vehicle is (NAV_LAND)."""
         with self.lock:

@@ -1,6 +1,13 @@
 """Stepping a mission: to its end as fast as the machine allows, or in a thread at N times real
 time for the console. Neither dies silently: a step that raises ends the mission in phase
 `failed` with the error in `last_error` and an event (Mission.crash), and the console stays usable.
+
+Stop does not wait for a step. A step holds the mission's lock for as long as it processes a
+camera frame or plans (up to seconds on a loaded machine), so Abort and the emergency stop go
+around it: `MissionRunner.stop_now` zeroes every UGV at once through the session's `StopHold`
+(which also turns every motion command the running step still sends into a stop) and sends the
+UAV its NAV_LAND from the caller's thread; the stepping thread then applies the mission's own
+abort (phase, events, the link's landing) before its next step.
 """
 
 from __future__ import annotations
@@ -12,6 +19,7 @@ import time
 from collections.abc import Callable
 from typing import Protocol
 
+from app.backends.interfaces import Ugv, UgvReadings
 from app.mission.events import RUNNING
 from app.mission.mission import Mission, MissionConflict
 from pipeline.params import ParamError
@@ -74,6 +82,107 @@ def run_to_end(mission: Mission, *, max_sim_s: float = 3600.0, observers: list[O
         mission.crash(TimeoutError(f"the {mission.phase} did not finish within {max_sim_s:.0f} s of mission time"))
 
 
+class StopHold:
+    """Every UGV of one session reached through a `HeldUgv`: `engage` stops each at once, from
+    whichever thread calls it, and from then on every motion command (the fleet's, from a step
+    still running) becomes a stop, until each reason it was engaged for is released.
+
+    One lock orders the stops against the commands: a command that passed the check before the
+    hold was engaged is sent before the hold's stop, never after it.
+    """
+
+    def __init__(self, ugvs: dict[str, Ugv]):
+        self._lock = threading.Lock()
+        self._reasons: set[str] = set()
+        self._inner = dict(ugvs)
+        self.ugvs: dict[str, Ugv] = {name: HeldUgv(ugv, self) for name, ugv in ugvs.items()}
+
+    @property
+    def engaged(self) -> bool:
+        return bool(self._reasons)
+
+    def engage(self, reason: str) -> None:
+        with self._lock:
+            self._reasons.add(reason)
+            for ugv in self._inner.values():
+                _stop(ugv)
+
+    def release(self, reason: str) -> None:
+        with self._lock:
+            self._reasons.discard(reason)
+
+    def command(self, ugv: Ugv, v: float, w: float) -> None:
+        with self._lock:
+            if self._reasons:
+                _stop(ugv)
+            else:
+                ugv.cmd_vel(v, w)
+
+    def stop(self, ugv: Ugv) -> None:
+        with self._lock:
+            ugv.stop()
+
+
+def _stop(ugv: Ugv) -> None:
+    try:
+        ugv.stop()
+    except Exception:  # one robot's failure must not keep the others moving
+        log.exception("stopping %s failed", ugv.name)
+
+
+class HeldUgv(Ugv):
+    """A backend's UGV behind a StopHold; everything but the commands passes through."""
+
+    def __init__(self, ugv: Ugv, hold: StopHold):
+        self._ugv = ugv
+        self._hold = hold
+        self.name = ugv.name
+
+    def __getattr__(self, name: str):  # the backend's own calls (SimUgv.arrive, RosUgv.watch)
+        return getattr(self._ugv, name)
+
+    def start(self) -> None:
+        self._ugv.start()
+
+    def poll(self) -> UgvReadings:
+        return self._ugv.poll()
+
+    def cmd_vel(self, v: float, w: float) -> None:
+        self._hold.command(self._ugv, v, w)
+
+    def stop(self) -> None:
+        self._hold.stop(self._ugv)
+
+
+class _Request:
+    """A command the stepping thread applies between two steps (or the caller, if that thread
+    does not come to it); whoever claims it first runs it, once."""
+
+    def __init__(self, action: Callable[[], None]):
+        self._action = action
+        self._claimed = threading.Lock()
+        self.done = threading.Event()
+        self.error: BaseException | None = None
+
+    def run(self) -> None:
+        if not self._claimed.acquire(blocking=False):
+            return
+        try:
+            self._action()
+        except BaseException as exc:  # noqa: BLE001 - handed to the caller, in its thread
+            self.error = exc
+        finally:
+            self.done.set()
+
+
+def hold_session(session: Session) -> StopHold:
+    """Put the session's UGVs behind a StopHold (the mission and its fleet command them through
+    `backend.ugvs`, so they get the held ones)."""
+    hold = StopHold(session.backend.ugvs)
+    session.backend.ugvs = hold.ugvs
+    return hold
+
+
 class MissionRunner:
     """Steps the current session's mission in a background thread at `speed` times real time.
 
@@ -87,6 +196,8 @@ class MissionRunner:
         self._lock = threading.RLock()
         self._opener = opener
         self.session = opener(config, name, seed=seed)
+        self.hold = hold_session(self.session)
+        self._requests: list[_Request] = []  # applied by the stepping thread before its next step
         self.speed = float(speed if speed is not None else config.sim.speed)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -145,8 +256,52 @@ class MissionRunner:
             return self.mission
 
     def _replace(self, session: Session) -> None:
-        old, self.session, self.halted = self.session, session, False
+        hold = hold_session(session)
+        old, self.session, self.hold, self.halted = self.session, session, hold, False
         old.close()
+
+    # --- stop without waiting for a step ------------------------------------------------------
+
+    def stop_now(self, kind: str = "abort", *, timeout_s: float = 30.0) -> None:
+        """Abort (`kind` "abort") or engage the emergency stop ("estop") without waiting for the
+        step in progress: every UGV is told zero velocity and the UAV NAV_LAND before this
+        returns (and before that step does); the mission's own abort or emergency stop follows
+        between two steps, and this returns once it did (or after `timeout_s`, applying it here)."""
+        session, hold = self.session, self.hold
+        mission = session.mission
+        hold.engage(kind)
+        try:
+            mission.link.land_now()
+        except Exception:  # the UGVs are stopped whatever the link does
+            log.exception("sending NAV_LAND failed")
+        self._apply(mission.abort if kind == "abort" else mission.emergency_stop, timeout_s=timeout_s)
+        # an abort that ended nothing (idle, done, a failed survey that can still be resumed)
+        # leaves the robots free for what comes next; an aborted mission never drives them again
+        if kind == "abort" and mission.phase != "aborted":
+            hold.release("abort")
+
+    def release_stop(self) -> None:
+        """Release the emergency stop (the vehicles stay at rest)."""
+        self.mission.release_stop()
+        self.hold.release("estop")
+
+    def _apply(self, action: Callable[[], None], *, timeout_s: float) -> None:
+        request = _Request(action)
+        thread = self._thread
+        if thread is not None and thread.is_alive() and thread is not threading.current_thread():
+            with self._lock:
+                self._requests.append(request)
+            request.done.wait(timeout_s)
+        request.run()  # nobody stepping, or the stepping thread did not come to it in time
+        request.done.wait()
+        if request.error is not None:
+            raise request.error
+
+    def _take_requests(self) -> None:
+        with self._lock:
+            requests, self._requests = self._requests, []
+        for request in requests:
+            request.run()
 
     def _run(self) -> None:
         wall0 = time.perf_counter()
@@ -155,6 +310,7 @@ class MissionRunner:
         mark = (wall0, sim0)  # start of the achieved-speed window (wall [s], mission [s])
         busy_since = time.perf_counter()
         while not self._stop.is_set():
+            self._take_requests()
             with self._lock:
                 if self.session is not session:  # replaced: restart the clock
                     session = self.session

@@ -80,6 +80,11 @@ class Ugv:
         """True (x [m], y [m], yaw [rad]) in map."""
         return self._pose
 
+    @property
+    def command(self) -> tuple[float, float, bool]:
+        """What the motors are told now: (v [m/s], w [rad/s], braking) (tests of the stop path)."""
+        return (*self._cmd, self._braking)
+
     def cmd_vel(self, v: float, w: float) -> None:
         """Command a forward speed [m/s] and turn rate [rad/s]; clipped to the robot's limits."""
         cfg = self.config

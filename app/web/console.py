@@ -139,14 +139,16 @@ class Console:
     def start_exploration(self) -> None:
         self._command(lambda: self.mission.start_exploration())
 
+    # Abort and the emergency stop reach the vehicles before any step in progress ends (the
+    # runner's stop_now); the mission's bookkeeping follows between two steps.
     def abort(self) -> None:
-        self._command(lambda: self.mission.abort())
+        self._command(lambda: self.runner.stop_now("abort"))
 
     def emergency_stop(self) -> None:
-        self._command(lambda: self.mission.emergency_stop())
+        self._command(lambda: self.runner.stop_now("estop"))
 
     def release_stop(self) -> None:
-        self._command(lambda: self.mission.release_stop())
+        self._command(self.runner.release_stop)
 
     def scenarios(self) -> list[str]:
         return self.provider.names()
