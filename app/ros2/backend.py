@@ -6,6 +6,12 @@
 - the clock: `/clock` (rosgraph_msgs/Clock) with `ros2.use_sim_time`, else the wall clock;
 - the UAV: `mavlink.connection` (UDP, serial or TCP: PX4 SITL, a real PX4, or `app robots`).
 
+A UGV is driven by cmd_vel alone: the mission plans and follows its own paths, and sends no nav2
+action (NavigateToPose), so no goal runs on the robot that a stop would have to cancel. A stop
+publishes zero velocity at once and again every STOP_REPEAT_S until the robot's odometry reports
+it at rest (REST_READINGS readings in a row): a zero lost on the way, or missed by a driver that
+only acts on a fresh command, is sent again; the next motion command ends the repetition.
+
 What can go wrong is reported as BackendEvents, each once: a topic that never appears (with its
 expected type), a topic of another type, a camera_info that disagrees with config, frames out of
 order or twice (dropped), a UGV whose odometry stops (a `lost` RobotEvent: the fleet stops it and
@@ -41,6 +47,9 @@ MAX_QUEUED = 64  # messages kept per topic between two polls (a slow mission dro
 WATCH_PERIOD_S = 1.0  # [s of wall time] how often silent topics and lost robots are looked for
 INFO_TOLERANCE = 0.01  # relative: a camera_info focal length this far from config is reported
 NO_INFO_FRAMES = 10  # frames dropped for want of a camera_info before it is reported
+STOP_REPEAT_S = 0.1  # [s of wall time] a stop not yet seen in the odometry is published again this often
+REST_MPS, REST_RAD_S = 0.005, 0.01  # odometry twist at or below both: the robot is at rest
+REST_READINGS = 3  # consecutive at-rest odometry readings after a stop acknowledge it (not one stale message)
 
 
 class _Events:
@@ -230,6 +239,13 @@ class RosUgv(Ugv):
         self._cmd_topic = f"/{name}/{r.cmd_vel_topic}"
         self._lost = False
         self._cmd = ros.node.create_publisher(TwistStamped if self._stamped else Twist, self._cmd_topic, COMMAND_QOS)
+        # the mission's thread, the stop path (any thread) and the repeat timer (the node's executor)
+        # all publish: one lock orders them, so a repeated zero never lands after a newer motion command
+        self._cmd_lock = threading.Lock()
+        self._stopping = False  # a stop not yet acknowledged by the odometry
+        self._rest_readings = 0
+        self.stops_repeated = 0  # zero commands sent again by the timer
+        ros.node.create_timer(STOP_REPEAT_S, self._repeat_stop)
 
     def start(self) -> None:
         if self._started:
@@ -252,6 +268,17 @@ class RosUgv(Ugv):
         with self._lock:
             self._readings.odometry.append(odom)
             del self._readings.odometry[:-MAX_QUEUED]
+        with self._cmd_lock:
+            if self._stopping:
+                at_rest = abs(odom.v) <= REST_MPS and abs(odom.w) <= REST_RAD_S
+                self._rest_readings = self._rest_readings + 1 if at_rest else 0
+                if self._rest_readings >= REST_READINGS:
+                    self._stopping = False
+
+    @property
+    def stop_pending(self) -> bool:
+        """A stop was sent and the odometry has not yet shown the robot at rest (zero is repeated)."""
+        return self._stopping
 
     def watch(self, now_s: float) -> None:
         """A robot whose odometry stopped for `ros2.odom_timeout_s` of wall time is lost (said once)."""
@@ -269,6 +296,26 @@ class RosUgv(Ugv):
         return r
 
     def cmd_vel(self, v: float, w: float) -> None:
+        with self._cmd_lock:
+            if v != 0.0 or w != 0.0:  # a motion command ends a stop; a zero one keeps repeating it
+                self._stopping = False
+            self._publish(v, w)
+
+    def stop(self) -> None:
+        """Zero velocity now, and again every STOP_REPEAT_S until the odometry shows the robot at
+        rest (no nav2 goal to cancel: this backend sends none)."""
+        with self._cmd_lock:
+            if not self._stopping:  # the emergency stop repeats this every tick: keep counting the rest
+                self._stopping, self._rest_readings = True, 0
+            self._publish(0.0, 0.0)
+
+    def _repeat_stop(self) -> None:
+        with self._cmd_lock:
+            if self._stopping:
+                self.stops_repeated += 1
+                self._publish(0.0, 0.0)
+
+    def _publish(self, v: float, w: float) -> None:
         try:
             self._cmd.publish(convert.twist(v, w, stamped=self._stamped, frame_id=f"{self.name}/base_link"))
         except RCLError as exc:  # DDS refused the write (a reliable backlog): the next command is sent anew
