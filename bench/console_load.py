@@ -2,7 +2,7 @@
 survey of `rooms_three_ugvs` at 5x and at 20x (where the mission cannot keep up and steps flat
 out), and the speed the mission achieves, on loopback.
 
-    .venv/bin/python bench/console_load.py [--quick]
+    nice -n 10 .venv/bin/python bench/console_load.py [--quick] [--switch-interval S] [--asyncio-log FILE]
 
 Starts `python -m app serve` in its own process (the console as an operator runs it: the mission
 thread, the status poller, viser and uvicorn's event loop in one interpreter), launches the survey,
@@ -127,9 +127,18 @@ async def _load(base: str, seconds: float) -> dict:
 async def _run(args) -> dict:
     port, viser_port = _free_port(), _free_port()
     env = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
-    cmd = [sys.executable, "-m", "app", "serve", "--scenario", SCENARIO, "--set", f"server.port={port}",
+    # the console as `python -m app serve` runs it, with the GIL's switch interval set first
+    # (--switch-interval: how long the mission thread may keep the GIL from the event loop)
+    launcher = ["-c", f"import sys; sys.setswitchinterval({args.switch_interval}); from app.__main__ import main; "
+                      "sys.exit(main(sys.argv[1:]))"] if args.switch_interval else ["-m", "app"]
+    cmd = [sys.executable, *launcher, "serve", "--scenario", SCENARIO, "--set", f"server.port={port}",
            "--set", f"server.viser_port={viser_port}", "--set", "sim.speed=5.0"]
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    log_file = None
+    if args.asyncio_log:  # asyncio's debug mode logs every event-loop callback slower than 100 ms
+        env["PYTHONASYNCIODEBUG"] = "1"
+        log_file = open(args.asyncio_log, "w")
+    load_start = os.getloadavg()[0]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=log_file or subprocess.DEVNULL)
     base = f"http://127.0.0.1:{port}"
     try:
         async with httpx.AsyncClient(base_url=base, timeout=30.0) as http:
@@ -148,7 +157,8 @@ async def _run(args) -> dict:
             await http.post("/api/abort", json={})
         out = {f"{k}_5x": v for k, v in at5.items()} | {f"{k}_20x": v for k, v in at20.items()}
         out.update(achieved_5x_no_load=quiet_5x, rss_idle_mb=rss_idle, rss_end_mb=_rss_mb(proc.pid),
-                   load_avg_1min=os.getloadavg()[0], seconds=args.seconds)
+                   load_avg_1min_start=load_start, load_avg_1min=os.getloadavg()[0], seconds=args.seconds,
+                   switch_interval_s=args.switch_interval or sys.getswitchinterval())
         return out
     finally:
         proc.terminate()
@@ -156,12 +166,18 @@ async def _run(args) -> dict:
             proc.wait(timeout=20)
         except subprocess.TimeoutExpired:
             proc.kill()
+        if log_file is not None:
+            log_file.close()
 
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="two 12 s load windows (about a minute in all)")
     p.add_argument("--seconds", type=float, default=None, help="load window [s] (default 60, quick 12)")
+    p.add_argument("--switch-interval", type=float, default=None,
+                   help="sys.setswitchinterval in the console [s] (default: Python's 0.005)")
+    p.add_argument("--asyncio-log", default=None,
+                   help="run the console with PYTHONASYNCIODEBUG=1 and its stderr to this file (slow callbacks)")
     args = p.parse_args()
     args.seconds = args.seconds or (12.0 if args.quick else 60.0)
     r = asyncio.run(_run(args))
@@ -175,7 +191,8 @@ def main() -> int:
                  (f"{x}: achieved under load", f"{r['achieved_' + x]:.2f}x (status says {r['reported_achieved_' + x]}, "
                                                f"phase after: {r['phase_after_' + x]})")]
     rows += [("console RSS idle / end", f"{r['rss_idle_mb']:.0f} / {r['rss_end_mb']:.0f} MB"),
-             ("load average (1 min)", f"{r['load_avg_1min']:.2f}")]
+             ("load average (1 min) start / end", f"{r['load_avg_1min_start']:.2f} / {r['load_avg_1min']:.2f}"),
+             ("GIL switch interval", f"{1000 * r['switch_interval_s']:g} ms")]
     width = max(len(k) for k, _ in rows)
     for k, v in rows:
         print(f"{k:<{width}}  {v}")
