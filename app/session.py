@@ -18,6 +18,7 @@ from app.evaluation.report import Evaluator
 from app.export.rosbag import RosbagRecorder
 from app.mission.mission import Mission, MissionConflict
 from app.mission.runner import run_to_end
+from app.web.records import RECORDED
 
 Observer = Callable[[Mission], None]
 
@@ -31,14 +32,26 @@ class Session:
     outputs: Observer | None = None  # what the console publishes for ROS tools (app/ros2/outputs.py)
     rosbag: RosbagRecorder | None = None  # the console's recording as a rosbag2
     _owned: list = field(default_factory=list)  # closed with the session
+    _rosbag_ended: bool = False  # the rosbag2 holds the mission's final state: nothing more until it runs again
 
     def observe(self, mission: Mission) -> None:
         """After each step of `mission`: the evaluator's bookkeeping, the rosbag2, the ROS outputs."""
         self.evaluator.observe(mission)
         if self.rosbag is not None:
-            self.rosbag.observe(mission)
+            self._record(mission)
         if self.outputs is not None:
             self.outputs(mission)
+
+    def _record(self, mission: Mission) -> None:
+        """The rosbag2 keeps what the MCAP recording keeps (app/web/records.py): the phases in which
+        anything moves, then the final state once. Idle, or after the end, nothing: the rosbag2 is
+        held in memory, and its /tf at 10 Hz grew an idle console by 0.15 MB a minute without end."""
+        if mission.phase == "idle":
+            return
+        running = mission.phase in RECORDED
+        if running or not self._rosbag_ended:
+            self.rosbag.observe(mission)
+        self._rosbag_ended = not running
 
     def report(self) -> dict:
         return self.evaluator.report(self.mission)
