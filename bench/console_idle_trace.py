@@ -1,15 +1,18 @@
 """Hours of an idle console in minutes, with tracemalloc: what grows, and where it was allocated.
 
-    nice -n 10 .venv/bin/python bench/console_idle_trace.py [--scenario full_two_ugvs] [--warm-s 700] [--idle-s 3600]
+    nice -n 10 .venv/bin/python bench/console_idle_trace.py [--scenario full_two_ugvs] [--idle-s 120] [--rss-only]
 
 The console's own parts in this process (Console, MissionRunner's step and observers, the status
 sample, the 3D view's scene and panel on a real viser server, the event fan-out), with the mission
 stepped as fast as the machine allows instead of at 1x: the status sampled every 50 ms and the 3D
 view fed every 100 ms of mission time, as their threads do in wall time when `python -m app serve`
-sits idle. tracemalloc starts after `--untraced-s`; after `--warm-s` more (longer than the 600 s
-pose histories, so that a full ring buffer shows no growth) a tracemalloc snapshot; after `--idle-s`
-more another; the top allocation sites by traceback that grew between them are printed, with the
-sizes of the console's own buffers. Last line: JSON.
+sits idle. tracemalloc starts after `--untraced-s` (at full speed: past the 600 s pose histories,
+so every ring buffer is full); after `--warm-s` more a tracemalloc snapshot; after `--idle-s` more
+another; the top allocation sites by traceback that grew between them are printed, with the lengths
+of the console's own buffers. A full ring buffer replaces untraced entries with traced ones, so its
+site shows a "growth" that is none: its length stays the same (printed); a leak's does not.
+Long traced windows (`--warm-s` past 600 s) hide the ring buffers but cost hours on a loaded machine.
+Last line: JSON.
 """
 
 from __future__ import annotations
@@ -63,6 +66,9 @@ def buffers(console: Console) -> dict[str, int]:
     onboard = m.backend.cameras.onboard_poses()
     if onboard is not None:
         out["onboard_pose_buffer"] = len(onboard)
+    rosbag = console.runner.session.rosbag
+    if rosbag is not None:
+        out["rosbag_messages"] = len(rosbag._messages)
     return out
 
 
@@ -104,18 +110,41 @@ class IdleConsole:
         self.console.runner.session.close()
 
 
+def rss_only(args) -> int:
+    idle = IdleConsole(args.scenario, view=not args.no_view)
+    try:
+        idle.run(args.untraced_s)
+        gc.collect()
+        rss0, buf0, t0 = _rss_mb(), buffers(idle.console), time.perf_counter()
+        idle.run(args.idle_s)
+        gc.collect()
+        rss1, buf1, t1 = _rss_mb(), buffers(idle.console), time.perf_counter()
+    finally:
+        idle.close()
+    per_min = (rss1 - rss0) / (args.idle_s / 60)
+    print(f"RSS {rss0:.1f} -> {rss1:.1f} MB over {args.idle_s:.0f} s of idle mission time ({per_min:+.3f} MB/min), "
+          f"wall {t1 - t0:.0f} s; buffers {buf0} -> {buf1}")
+    print(json.dumps({"scenario": args.scenario, "idle_s": args.idle_s, "rss_before_mb": round(rss0, 1),
+                      "rss_after_mb": round(rss1, 1), "rss_mb_per_idle_min": round(per_min, 4),
+                      "buffers_before": buf0, "buffers_after": buf1, "load_avg_1min": round(os.getloadavg()[0], 2)}))
+    return 0
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--scenario", default="full_two_ugvs")
-    p.add_argument("--untraced-s", type=float, default=650.0,
+    p.add_argument("--untraced-s", type=float, default=610.0,
                    help="mission time stepped before tracemalloc starts (at full speed) [s]")
-    p.add_argument("--warm-s", type=float, default=650.0,
-                   help="mission time traced before the first snapshot (longer than any ring buffer's horizon) [s]")
-    p.add_argument("--idle-s", type=float, default=3600.0, help="mission time between the snapshots [s]")
+    p.add_argument("--warm-s", type=float, default=5.0, help="mission time traced before the first snapshot [s]")
+    p.add_argument("--idle-s", type=float, default=120.0, help="mission time between the snapshots [s]")
     p.add_argument("--top", type=int, default=12)
-    p.add_argument("--frames", type=int, default=12, help="traceback depth kept by tracemalloc")
+    p.add_argument("--frames", type=int, default=3, help="traceback depth kept by tracemalloc (deeper: slower)")
     p.add_argument("--no-view", action="store_true", help="without the viser server")
+    p.add_argument("--rss-only", action="store_true",
+                   help="no tracemalloc (its own tables swamp RSS): RSS and buffers after --untraced-s and after --idle-s more")
     args = p.parse_args()
+    if args.rss_only:
+        return rss_only(args)
     idle = IdleConsole(args.scenario, view=not args.no_view)
     try:
         idle.run(args.untraced_s)
