@@ -139,6 +139,8 @@ class HeldUgv(Ugv):
         self.name = ugv.name
 
     def __getattr__(self, name: str):  # the backend's own calls (SimUgv.arrive, RosUgv.watch)
+        if name.startswith("__") or name in ("_ugv", "_hold"):  # copy/pickle probe a bare instance
+            raise AttributeError(name)
         return getattr(self._ugv, name)
 
     def start(self) -> None:
