@@ -218,8 +218,10 @@ class SimulatedPx4:
         self.commands_received: list[tuple[float, int, int]] = []  # (t, command, result)
         self.rx_errors = 0  # messages whose handler raised (each logged with its traceback)
         self._timesync_asked: list[int] = []  # ts1 of the TIMESYNC requests that came in this step
-        # what arrived from ground stations, for checking a ground link against PX4's rules
-        self.rx_log: deque = deque(maxlen=200_000)  # (t, type, src system, src component, msg)
+        # what arrived from ground stations, for checking a ground link against PX4's rules: the last
+        # 10k messages (~7 simulated minutes of a ground link's traffic, ~11 MB) -- it grew with a
+        # long survey's flight by ~1.4 MB a minute up to 220 MB
+        self.rx_log: deque = deque(maxlen=10_000)  # (t, type, src system, src component, msg)
         self.statustexts: list[tuple[float, str]] = []
 
     # --- public ------------------------------------------------------------------------
