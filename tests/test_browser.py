@@ -86,7 +86,7 @@ def _check_downloads(c: ConsoleServer, tmp_path: Path) -> None:
 
     (tmp_path / "obstacles.ply").write_bytes(c.http.get("/api/obstacles.ply").content)
     pts = np.asarray(o3d.io.read_point_cloud(str(tmp_path / "obstacles.ply")).points)
-    np.testing.assert_allclose(pts, c.console.mission.obstacle_cloud(), atol=1e-6)
+    np.testing.assert_allclose(pts, c.console.mission.obstacle_cloud_without_walls(), atol=1e-6)  # walls apart
 
     reader = make_reader(io.BytesIO(c.http.get("/api/record.mcap").content))
     summary = reader.get_summary()

@@ -51,6 +51,7 @@ def test_threshold_change_visibly_changes_the_segmentation_layer_and_the_camera_
             page.on("pageerror", lambda exc: errors.append(str(exc)))
             page.goto(c.url + "/")
             page.wait_for_selector("body[data-ready]", timeout=30_000)
+            page.click('button[data-tab="camera"]')  # the operator opens the sidebar's Camera tab
             assert http.post("/api/survey", json={}).status_code == 200
 
             # the camera panel during the survey: both images streamed and shown, a marker in view
@@ -76,6 +77,7 @@ def test_threshold_change_visibly_changes_the_segmentation_layer_and_the_camera_
 
             # the 3D view with the Layers folder and the layers drawn
             view = page.frame_locator("#viser")
+            c.app.state.live.server.gui.main_panel.expand()  # as the operator's click on its rail (it starts minimized)
             sync_api.expect(view.get_by_text("Layers").first).to_be_visible(timeout=30_000)
             notice = view.locator(".mantine-Notification-closeButton")
             if notice.count():
