@@ -234,8 +234,12 @@ class RecordingConfig:
 class FoxgloveConfig:
     """The console's live Foxglove WebSocket server (app/web/foxglove_live.py), on loopback only:
     the recording's topics live, the obstacle segmentation thresholds as parameters."""
-    port: int = param(8765, lo=0, hi=65535,
-                      doc="Foxglove WebSocket port on 127.0.0.1 (ws://127.0.0.1:PORT in Foxglove or Lichtblick); 0: off")
+    # off by default: the Foxglove protocol has no token and the SDK's server checks no Origin, so
+    # while it runs any process or browser page on this machine can read the topics and set the
+    # thresholds (the console's own routes refuse other origins)
+    port: int = param(0, lo=0, hi=65535,
+                      doc="Foxglove WebSocket port on 127.0.0.1 (ws://127.0.0.1:PORT in Foxglove or Lichtblick, e.g. "
+                          "8765); 0: off. No token or Origin check: turn it on only on a machine you trust")
 
 
 @dataclass(frozen=True)
