@@ -47,13 +47,20 @@ def _rss_mb(pid: int) -> float:
     return float("nan")
 
 
+def ready(status: dict) -> bool:
+    """The idle console's preflight passes (a launch before it is refused with 409)."""
+    return all(check["ok"] for check in status.get("preflight", []))
+
+
 async def _wait_up(http: httpx.AsyncClient, proc: subprocess.Popen, timeout_s: float = 120.0) -> None:
+    """Until the console answers and its preflight passes."""
     t_end = time.monotonic() + timeout_s
     while time.monotonic() < t_end:
         if proc.poll() is not None:
             raise RuntimeError(f"the console exited with {proc.returncode}")
         try:
-            if (await http.get("/api/health")).status_code == 200:
+            r = await http.get("/api/status")
+            if r.status_code == 200 and ready(r.json()):
                 return
         except httpx.TransportError:
             pass

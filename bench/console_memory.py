@@ -34,7 +34,7 @@ import httpx
 import numpy as np
 
 # the load bench's process helpers (bench/ is on sys.path when a bench runs as a script)
-from console_load import _free_port, _rss_mb  # noqa: E402
+from console_load import _free_port, _rss_mb, ready  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))  # this checkout's app/ (the venv's editable install may be another one)
@@ -106,7 +106,8 @@ class Console:
             if self.proc.poll() is not None:
                 raise RuntimeError(f"the console exited with {self.proc.returncode}")
             try:
-                if self.http.get("/api/health").status_code == 200:
+                r = self.http.get("/api/status")
+                if r.status_code == 200 and ready(r.json()):  # up, and its preflight passes
                     return
             except httpx.TransportError:
                 pass
