@@ -20,6 +20,7 @@ scaled to `[camera] preview_width_px`: frames nobody watches cost the mission no
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import threading
 import time
@@ -141,6 +142,14 @@ def depth_jpg(request: Request) -> Response:
     return _jpeg_response(request, "depth")
 
 
+async def _wait_or_close(ws: WebSocket, seconds: float) -> None:
+    """Wait `seconds`, reading the socket meanwhile, so that a close by the client or by the server's
+    shutdown ends the stream at once: a landed UAV brings no new frame, and a handler that never reads
+    again kept uvicorn's shutdown (and its console's mission thread) waiting for ever."""
+    with contextlib.suppress(asyncio.TimeoutError):
+        await asyncio.wait_for(ws.receive_text(), timeout=seconds)
+
+
 async def _stream(ws: WebSocket, kind: Kind) -> None:
     await ws.accept()
     preview = _preview(ws.app)
@@ -153,7 +162,7 @@ async def _stream(ws: WebSocket, kind: Kind) -> None:
                 period = 1.0 / mission.config.camera.preview_hz
                 wait = sent_at + period - time.monotonic()
                 if wait > 0:
-                    await asyncio.sleep(wait)
+                    await _wait_or_close(ws, wait)
                 src = preview.source(mission, kind)
                 if src is not None and src is not sent_src:
                     got = await asyncio.to_thread(preview.jpeg, mission, kind)
@@ -162,7 +171,7 @@ async def _stream(ws: WebSocket, kind: Kind) -> None:
                         await ws.send_bytes(got[1])
                         sent_src, sent_at = src, time.monotonic()
                         break
-                await asyncio.sleep(period)  # nothing new yet (idle, landed, before the survey)
+                await _wait_or_close(ws, period)  # nothing new yet (idle, landed, before the survey)
     except (WebSocketDisconnect, RuntimeError):
         pass
 
