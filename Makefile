@@ -14,8 +14,8 @@ run: $(STAMP)
 
 # ROS 2 discovery stays on this machine in tests and benchmarks (each ROS test picks its own domain).
 # The cross-process ROS 2 tests run first, in a pytest process of their own: they fly the simulated
-# PX4 in real time, and late in the whole suite (after ~400 tests' threads) their offboard stream
-# starved into PX4's offboard-loss hold (both failed in a fresh-clone run, both pass alone).
+# PX4 in real time, so nothing the other tests leave behind may starve them (late in a whole-suite
+# run, leaked test consoles starved their offboard stream into PX4's offboard-loss hold).
 test: $(STAMP) $(CHROMIUM)
 	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST $(VPY) -m pytest tests/test_ros2.py
 	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST $(VPY) -m pytest --ignore=tests/test_ros2.py
