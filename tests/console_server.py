@@ -101,3 +101,14 @@ class ConsoleServer:
         self._thread.join(timeout=30)
         self._sets_dir.cleanup()
 
+
+
+def open_console_page(browser, url: str, *, width: int = 1600, height: int = 950):
+    """A Playwright page on the console at `url`, loaded (body[data-ready]); the page's JavaScript
+    errors collect in `page.errors`."""
+    page = browser.new_page(viewport={"width": width, "height": height})
+    page.errors = []
+    page.on("pageerror", lambda exc: page.errors.append(str(exc)))
+    page.goto(url + "/")
+    page.wait_for_selector("body[data-ready]", timeout=30_000)
+    return page

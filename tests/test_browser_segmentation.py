@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.console_server import FAST, ConsoleServer, wait_for
+from tests.console_server import FAST, ConsoleServer, open_console_page, wait_for
 from tests.test_browser import CHROMIUM, CHROMIUM_ARGS
 
 # UAVEXP_SEE_DOCS=docs refreshes docs/segmentation-layers.png and docs/camera-panel.png
@@ -46,11 +46,7 @@ def test_threshold_change_visibly_changes_the_segmentation_layer_and_the_camera_
         http = c.http
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         try:
-            page = browser.new_page(viewport={"width": 1600, "height": 950})
-            errors = []
-            page.on("pageerror", lambda exc: errors.append(str(exc)))
-            page.goto(c.url + "/")
-            page.wait_for_selector("body[data-ready]", timeout=30_000)
+            page = open_console_page(browser, c.url)
             page.click('button[data-tab="camera"]')  # the operator opens the sidebar's Camera tab
             assert http.post("/api/survey", json={}).status_code == 200
 
@@ -148,6 +144,6 @@ def test_threshold_change_visibly_changes_the_segmentation_layer_and_the_camera_
                 Path(DOCS).mkdir(parents=True, exist_ok=True)
                 shutil.copyfile(shot, Path(DOCS) / "segmentation-layers.png")
                 (Path(DOCS) / "camera-panel.png").write_bytes(cam_shot)
-            assert not errors, errors
+            assert not page.errors, page.errors
         finally:
             browser.close()

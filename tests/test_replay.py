@@ -23,7 +23,7 @@ from app.replay.reader import RecordingError, RecordingIndex, cloud_points, grid
 from app.session import open_session, run_headless
 from app.sim.scenario import load_scenario
 from app.web.records import MissionRecords
-from tests.console_server import FAST, ConsoleServer, wait_for
+from tests.console_server import FAST, ConsoleServer, open_console_page, wait_for
 from tests.test_browser import CHROMIUM, CHROMIUM_ARGS
 
 SCENARIO = "holes"  # three obstacles found during the survey, then a short exploration: ~15 s headless
@@ -282,11 +282,7 @@ def test_the_seek_bar_moves_the_tables_the_plot_and_the_3d_view(finished, tmp_pa
     with sync_api.sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         try:
-            page = browser.new_page(viewport={"width": 1600, "height": 950})
-            errors = []
-            page.on("pageerror", lambda exc: errors.append(str(exc)))
-            page.goto(c.url + "/")
-            page.wait_for_selector("body[data-ready]", timeout=30_000)
+            page = open_console_page(browser, c.url)
             expect(page.frame_locator("#viser").locator("canvas").first).to_be_attached(timeout=60_000)
             expect(page.locator("#replay-pick option[value=current]")).to_be_attached(timeout=15_000)
             expect(page.locator("#replay-banner")).to_be_hidden()
@@ -351,7 +347,7 @@ def test_the_seek_bar_moves_the_tables_the_plot_and_the_3d_view(finished, tmp_pa
             expect(page.locator("#replay-banner")).to_be_hidden(timeout=15_000)
             wait_for(lambda: c.http.get("/api/replay/state").status_code == 404, timeout_s=15, what="the replay to close")
             assert not page.evaluate("document.body.classList.contains('replaying')")
-            assert not errors, errors
+            assert not page.errors, page.errors
         finally:
             browser.close()
 
