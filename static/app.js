@@ -584,7 +584,19 @@ async function saveSet() {
   }
 }
 
-// --- 3D view through this server (exposed console) --------------------------------------------
+// --- 3D view ---------------------------------------------------------------------------------
+
+// On loopback the 3D view is loaded from the other name of this machine (127.0.0.1 <-> localhost):
+// another site, so Site Isolation gives it a renderer process of its own. Same-site, its WebGL ran
+// on this page's thread: software-rendered it held that thread ~90 % of the time, and the stop
+// button, the link watch and the "console disconnected" banner waited behind it (up to 17 s).
+function siblingHost(hostname) {
+  if (hostname === "127.0.0.1") return "localhost";
+  if (hostname === "localhost") return "127.0.0.1";
+  return hostname;
+}
+
+// exposed console: through this server, behind the token
 
 async function openView() {
   if (!state.viserPath || !state.token) return;
@@ -707,7 +719,7 @@ async function init() {
   $("#token-box").hidden = !health.auth_required;
   state.viserPath = health.viser_path;
   if (health.viser_path) openView();  // exposed: through this server, behind the token
-  else if (health.viser_port) $("#viser").src = `${location.protocol}//${location.hostname}:${health.viser_port}/`;
+  else if (health.viser_port) $("#viser").src = `${location.protocol}//${siblingHost(location.hostname)}:${health.viser_port}/`;
   const sc = await api("GET", "/api/scenarios");
   for (const name of sc.available) {
     const o = document.createElement("option");

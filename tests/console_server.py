@@ -103,10 +103,12 @@ class ConsoleServer:
 
 
 
-def open_console_page(browser, url: str, *, width: int = 1600, height: int = 950):
+def open_console_page(browser, url: str, *, width: int = 1600, height: int = 950, init_script: str | None = None):
     """A Playwright page on the console at `url`, loaded (body[data-ready]); the page's JavaScript
-    errors collect in `page.errors`."""
+    errors collect in `page.errors`. `init_script` runs first in every frame (the 3D view's too)."""
     page = browser.new_page(viewport={"width": width, "height": height})
+    if init_script:
+        page.add_init_script(init_script)
     page.errors = []
     page.on("pageerror", lambda exc: page.errors.append(str(exc)))
     page.goto(url + "/")

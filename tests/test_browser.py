@@ -117,7 +117,8 @@ def test_operator_page_flies_the_survey_and_builds_the_map(tmp_path):
             sync_api.expect(page.locator("#phase")).to_have_text("idle", timeout=15_000)
             sync_api.expect(page.locator("#link")).to_have_text(re.compile("up|down"))
             assert page.locator("#scenario").input_value() == "full_two_ugvs"
-            assert page.locator("#viser").get_attribute("src") == f"http://127.0.0.1:{c.viser_port}/"
+            # another site than the page (its own renderer process: static/app.js siblingHost)
+            assert page.locator("#viser").get_attribute("src") == f"http://localhost:{c.viser_port}/"
             assert page.locator("#btn-explore").is_disabled()
 
             page.click("#btn-survey")  # the phases pass quickly: the event log keeps what happened

@@ -54,13 +54,10 @@ def sync_api_expect(locator):
     return expect(locator)
 
 
-def _open(browser, url: str, size=(1366, 768), *, init_script: str | None = None, blank_view_port: int | None = None):
+def _open(browser, url: str, size=(1366, 768), *, init_script: str | None = None):
     context = browser.new_context(viewport={"width": size[0], "height": size[1]})
     if init_script:
         context.add_init_script(init_script)
-    if blank_view_port:  # the 3D view's iframe gets an empty page (see the disconnect test)
-        context.route(f"http://127.0.0.1:{blank_view_port}/**",
-                      lambda route: route.fulfill(body="<!doctype html><title>3D view</title>", content_type="text/html"))
     page = context.new_page()
     page.set_default_timeout(READY_S * 1000)  # software WebGL at 1920x1080 on a loaded machine is slow to answer
     page.errors = []
@@ -172,7 +169,8 @@ def _screenshot(page, target: Path, tmp_path: Path) -> None:
     shutil.copyfile(shot, target)
 
 
-def test_killing_the_server_shows_disconnected_within_2_s(browser, tmp_path):
+@pytest.mark.parametrize("size", SIZES, ids=[f"{w}x{h}" for w, h in SIZES])
+def test_killing_the_server_shows_disconnected_within_2_s(browser, size, tmp_path):
     port, viser_port = free_port(), free_port()
     sets = [f"server.port={port}", f"server.viser_port={viser_port}", f'server.param_sets_dir="{tmp_path}"', *FAST]
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
@@ -187,10 +185,10 @@ def test_killing_the_server_shows_disconnected_within_2_s(browser, tmp_path):
                 return proc.poll() is not None  # a console that died is reported below
         wait_for(up, timeout_s=READY_S, what="the console subprocess")
         assert proc.poll() is None, "the console subprocess exited"
-        # Headless Chromium renders viser's WebGL in software, in the same renderer thread as the page
-        # (same site): on a loaded machine that starved the page's timers for 7 to 17 s. Measured here
-        # is the page's own detection, so the 3D view is an empty page in this test.
-        page = _open(browser, url, blank_view_port=viser_port)
+        # with the 3D view drawing (software WebGL in headless Chromium): in its own renderer process
+        # it no longer delays the page (same-site, it did by 7 to 17 s on a loaded machine)
+        page = _open(browser, url, size)
+        sync_api_expect(page.frame_locator("#viser").locator("canvas").first).to_be_visible(timeout=READY_S * 1000)
         sync_api_expect(page.locator("#phase")).to_have_text("idle", timeout=30_000)
         sync_api_expect(page.locator("#link")).to_have_text("up", timeout=30_000)
         assert page.locator("#conn-banner").is_hidden()

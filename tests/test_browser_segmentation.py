@@ -23,6 +23,49 @@ PREVIEW_BOUND_S = 2.0  # issue 15: the change shows within 2 s
 # screenshots (software WebGL: the UAV's translucent rotors flicker over the points under them)
 SETTLED_PX = 5000
 CHANGED_PX = 15000
+# Inside the 3D view's frame: every drawn frame, the WebGL canvas scaled down by PROBE_SCALE a side
+# is compared with the one before the change (same 12-level test); the first frame that differs by
+# CHANGED_PX / PROBE_SCALE^2 pixels gives the browser's own time (Date.now) the change was drawn.
+# The drawing buffer is kept for the read (preserveDrawingBuffer): the test's only change to viser.
+PROBE_SCALE = 4
+VIEW_PROBE = """
+if (location.port === "%(port)d") {
+  const getContext = HTMLCanvasElement.prototype.getContext;
+  HTMLCanvasElement.prototype.getContext = function (type, attrs) {
+    if (type === "webgl2" || type === "webgl") {
+      attrs = Object.assign({}, attrs, { preserveDrawingBuffer: true });
+      window.__viewCanvas = this;
+    }
+    return getContext.call(this, type, attrs);
+  };
+  const small = document.createElement("canvas");
+  const sample = () => {
+    const gl = window.__viewCanvas;
+    small.width = Math.max(1, Math.floor(gl.width / %(scale)d));
+    small.height = Math.max(1, Math.floor(gl.height / %(scale)d));
+    const ctx = small.getContext("2d", { willReadFrequently: true });
+    ctx.drawImage(gl, 0, 0, small.width, small.height);
+    return ctx.getImageData(0, 0, small.width, small.height).data;
+  };
+  window.__viewProbe = {
+    changedAt: null, changedPx: 0,
+    arm() {  // the drawn view now is the one before the change
+      const before = sample();
+      this.changedAt = null;
+      const watch = () => {
+        const now = sample();
+        let n = 0;
+        for (let i = 0; i < now.length; i += 4) {
+          if (Math.max(Math.abs(now[i] - before[i]), Math.abs(now[i + 1] - before[i + 1]),
+                       Math.abs(now[i + 2] - before[i + 2])) > 12) n++;
+        }
+        if (n > %(changed)d) { this.changedAt = Date.now(); this.changedPx = n; } else requestAnimationFrame(watch);
+      };
+      requestAnimationFrame(watch);
+    },
+  };
+}
+"""
 
 
 def _png(data: bytes) -> np.ndarray:
@@ -46,7 +89,8 @@ def test_threshold_change_visibly_changes_the_segmentation_layer_and_the_camera_
         http = c.http
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         try:
-            page = open_console_page(browser, c.url)
+            probe = VIEW_PROBE % {"port": c.viser_port, "scale": PROBE_SCALE, "changed": CHANGED_PX // PROBE_SCALE ** 2}
+            page = open_console_page(browser, c.url, init_script=probe)
             page.click('button[data-tab="camera"]')  # the operator opens the sidebar's Camera tab
             assert http.post("/api/survey", json={}).status_code == 200
 
@@ -103,40 +147,35 @@ def test_threshold_change_visibly_changes_the_segmentation_layer_and_the_camera_
             def spy(frame):
                 draw(frame)
                 if frame is not None and frame.preview:
-                    sent.setdefault("t", time.monotonic())
+                    sent.setdefault("ms", 1000 * time.time())  # the wall clock, as the page's Date.now
 
             scene.update_segmentation = spy
-            t0 = time.monotonic()
+            view_frame = next(f for f in page.frames if f.url.rstrip("/").endswith(f":{c.viser_port}"))
+            view_frame.evaluate("window.__viewProbe.arm()")
+            t0_ms, t0 = page.evaluate("Date.now()"), time.monotonic()
             assert http.patch("/api/params", json={"obstacles": {"plane_threshold_m": 0.012}}).status_code == 200
             after = wait_for(lambda: (s := http.get("/api/segmentation").json())["params"]["plane_threshold_m"] == 0.012
                              and s, timeout_s=30, what="the re-segmented layers", period_s=0.02)
             api_delay = time.monotonic() - t0
-            last = {}
-
-            def changed():
-                last["start"] = time.monotonic()  # the screenshot shows the view as drawn after this
-                last["png"] = page.screenshot(clip=clip)
-                last["took"] = time.monotonic() - last["start"]
-                n = _changed_px(still, _png(last["png"]))
-                return n if n > CHANGED_PX else None
-
-            try:
-                seen = wait_for(changed, timeout_s=30, what="the 3D view to show the new segmentation", period_s=0.05)
-            finally:  # what the view showed, to look at when it did not change
-                (tmp_path / "view-after.png").write_bytes(last["png"])
-                (tmp_path / "view-before.png").write_bytes(still_png)
-            view_delay = last["start"] - t0  # the view had changed by the screenshot (under `took` later)
+            drawn_ms = wait_for(lambda: view_frame.evaluate("window.__viewProbe.changedAt"), timeout_s=30,
+                                what="the 3D view to draw the new segmentation", period_s=0.05)
+            view_px = view_frame.evaluate("window.__viewProbe.changedPx")
+            # the same change at full size, seen from outside the browser (a picture, not a time)
+            after_png = wait_for(lambda: (png := page.screenshot(clip=clip)) and
+                                 _changed_px(still, _png(png)) > CHANGED_PX and png, timeout_s=30,
+                                 what="the changed view in a screenshot", period_s=0.05)
+            (tmp_path / "view-after.png").write_bytes(after_png)
+            (tmp_path / "view-before.png").write_bytes(still_png)
             print(f"\npreview: API after {1000 * api_delay:.0f} ms (re-segmentation {after['compute_ms']} ms), "
-                  f"sent to viser after {1000 * (sent.get('t', math.nan) - t0):.0f} ms, "
-                  f"3D view after {1000 * view_delay:.0f} ms + a screenshot of {1000 * last['took']:.0f} ms "
-                  f"({seen} pixels changed); layers "
-                  f"{before['layers']} -> {after['layers']}")
+                  f"sent to viser after {sent.get('ms', math.nan) - t0_ms:.0f} ms, "
+                  f"drawn by the 3D view after {drawn_ms - t0_ms:.0f} ms ({view_px} of its pixels at 1/{PROBE_SCALE} "
+                  f"changed); layers {before['layers']} -> {after['layers']}")
             assert after["preview"] and after["version"] > before["version"]
             assert after["layers"] != before["layers"]
-            # The browser's share is recorded, not bounded: a screenshot of software-rendered WebGL
-            # takes 0.3 s idle and over 4 s at load 13, so the view is known to have changed only
-            # somewhere between the screenshot's start and end. What the console controls is bounded.
-            assert sent["t"] - t0 < PREVIEW_BOUND_S, f"the preview reached viser {sent['t'] - t0:.2f} s after the change"
+            assert sent["ms"] - t0_ms < 1000 * PREVIEW_BOUND_S, f"the preview reached viser {sent['ms'] - t0_ms:.0f} ms after the change"
+            # the frame that changed came after the preview reached viser (not a flicker before it)
+            assert drawn_ms >= sent["ms"] - 50, f"the view changed {sent['ms'] - drawn_ms:.0f} ms before the preview was sent"
+            assert drawn_ms - t0_ms < 1000 * PREVIEW_BOUND_S, f"the 3D view drew the change {drawn_ms - t0_ms:.0f} ms after it"
 
             shot = tmp_path / "segmentation.png"
             page.screenshot(path=str(shot))
