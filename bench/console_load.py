@@ -8,8 +8,10 @@ Starts `python -m app serve` in its own process (the console as an operator runs
 thread, the status poller, viser and uvicorn's event loop in one interpreter), launches the survey,
 then for `--seconds` holds 50 WebSocket clients on WS /api/events and sends GET /api/status at a
 fixed 100 requests/s (open loop: a slow answer does not slow the sender down, so queueing shows up
-in the latency); then the same at 20x. The achieved speed is simulated seconds per wall second over
-each window. Bounded: loopback only, a fixed count of clients and requests. Last line: JSON.
+in the latency); then the same at 20x. The achieved speed is simulated seconds per wall second in
+each window while the mission flies or explores (the 20x window starts the exploration as soon as
+the survey ends, as the operator would). Bounded: loopback only, a fixed count of clients and
+requests. Last line: JSON.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ ROOT = Path(__file__).resolve().parent.parent
 WS_CLIENTS = 50
 RATE_HZ = 100.0
 SCENARIO = "rooms_three_ugvs"  # 8 x 6 m: a survey and an exploration long enough to fill both windows
+RUNNING = ("survey", "exploration")  # the phases whose speed is measured
 
 
 def _free_port() -> int:
@@ -86,7 +89,8 @@ async def _speed(http: httpx.AsyncClient, seconds: float) -> tuple[float, str]:
     return (s["sim_time_s"] - s0) / (time.monotonic() - w0), s["phase"]
 
 
-async def _load(base: str, seconds: float) -> dict:
+async def _load(base: str, seconds: float, *, explore: bool = False) -> dict:
+    """`explore`: start the exploration as soon as the survey has ended (the window stays a mission)."""
     async with httpx.AsyncClient(base_url=base, timeout=30.0, limits=httpx.Limits(max_connections=200)) as http:
         stop = asyncio.Event()
         counts = [0] * WS_CLIENTS
@@ -94,6 +98,7 @@ async def _load(base: str, seconds: float) -> dict:
         clients = [asyncio.create_task(_ws_client(url, stop, counts, i)) for i in range(WS_CLIENTS)]
         latencies: list[float] = []
         sent: list[float] = []  # when each answered request was sent [s into the window]
+        samples: list[tuple[float, float, str]] = []  # (wall s, simulated s, phase) of each answer
         errors = 0
 
         async def one() -> None:
@@ -104,10 +109,14 @@ async def _load(base: str, seconds: float) -> dict:
                 r.raise_for_status()
                 latencies.append(time.perf_counter() - t0)
                 sent.append(t0 - t_start)
+                s = r.json()
+                samples.append((time.perf_counter(), s["sim_time_s"], s["phase"]))
+                if explore and s["phase"] == "map_initialised" and not explore_sent:  # as the operator would
+                    explore_sent.append(asyncio.create_task(http.post("/api/explore", json={})))
             except httpx.HTTPError:
                 errors += 1
 
-        s0, w0 = (await http.get("/api/status")).json()["sim_time_s"], time.monotonic()
+        explore_sent: list[asyncio.Task] = []
         pending = []
         t_start = time.perf_counter()
         for k in range(int(seconds * RATE_HZ)):
@@ -115,9 +124,8 @@ async def _load(base: str, seconds: float) -> dict:
             if delay > 0:
                 await asyncio.sleep(delay)
             pending.append(asyncio.create_task(one()))
-        await asyncio.gather(*pending)
+        await asyncio.gather(*pending, *explore_sent)
         status = (await http.get("/api/status")).json()
-        achieved = (status["sim_time_s"] - s0) / (time.monotonic() - w0)
         stop.set()
         await asyncio.gather(*clients, return_exceptions=True)
         lat = np.array(latencies) * 1000
@@ -127,8 +135,19 @@ async def _load(base: str, seconds: float) -> dict:
                     (at < (k + 1) * seconds / 10)).any() else None for k in range(10)]
         return {"p99_timeline_ms": timeline, "requests": len(latencies), "errors": errors, "p50_ms": float(np.percentile(lat, 50)),
                 "p99_ms": float(np.percentile(lat, 99)), "max_ms": float(lat.max()),
-                "ws_messages_per_client": float(np.mean(counts)), "achieved": achieved,
+                "ws_messages_per_client": float(np.mean(counts)), "achieved": _achieved(samples),
                 "phase_after": status["phase"], "reported_achieved": status.get("achieved_speed")}
+
+
+def _achieved(samples: list[tuple[float, float, str]]) -> float:
+    """Simulated seconds per wall second while the mission flies or explores: the waits between
+    phases (map_initialised runs at 1x, nothing moves) are left out."""
+    samples = sorted(samples)
+    sim = wall = 0.0
+    for (w0, s0, p0), (w1, s1, p1) in zip(samples, samples[1:]):
+        if p0 == p1 and p0 in RUNNING:
+            sim, wall = sim + s1 - s0, wall + w1 - w0
+    return sim / wall if wall > 0 else float("nan")
 
 
 async def _run(args) -> dict:
@@ -157,9 +176,7 @@ async def _run(args) -> dict:
         at5 = await _load(base, args.seconds)
         async with httpx.AsyncClient(base_url=base, timeout=30.0) as http:
             (await http.put("/api/speed", json={"speed": 20.0})).raise_for_status()
-            if (await http.get("/api/status")).json()["phase"] == "map_initialised":  # the survey ended: explore
-                (await http.post("/api/explore", json={})).raise_for_status()
-        at20 = await _load(base, args.seconds)  # the mission behind its speed: stepping flat out
+        at20 = await _load(base, args.seconds, explore=True)  # the mission behind its speed: stepping flat out
         async with httpx.AsyncClient(base_url=base, timeout=30.0) as http:
             await http.post("/api/abort", json={})
         out = {f"{k}_5x": v for k, v in at5.items()} | {f"{k}_20x": v for k, v in at20.items()}
