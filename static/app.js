@@ -92,7 +92,8 @@ function renderStatus(s) {
   setText("#altitude", missing(u.altitude_m) ? "—" : `${fmt(u.altitude_m, 2)} m`);
   const pos = Array.isArray(u.position) ? u.position : null;
   setText("#position", pos && !missing(pos[0]) && !missing(pos[1]) ? `${fmt(pos[0], 2)}, ${fmt(pos[1], 2)}` : "—");
-  setText("#heading", missing(u.heading_deg) ? "—" : `${fmt(((u.heading_deg % 360) + 360) % 360, 0)}°`);
+  // rounded before the wrap: 359.7° reads 0°, not 360°
+  setText("#heading", missing(u.heading_deg) ? "—" : `${((Math.round(u.heading_deg) % 360) + 360) % 360}°`);
   setText("#ground-speed", missing(u.ground_speed_mps) ? "—" : `${fmt(u.ground_speed_mps, 2)} m/s`);
   setText("#link", u.link_up ? "up" : "down", `dot live ${u.link_up ? "up" : "down"}`);
   setText("#mission-time", seconds(s.mission_time_s));

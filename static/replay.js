@@ -10,6 +10,7 @@
   const slot = document.getElementById("replay-slot");
   if (!slot) return;
   const PLAY_TICK_MS = 250;
+  const PLOT_H = 90;  // px: the plot and the event list beside it
   const TABLES = ["renderUgvRows", "renderObstacles", "renderExploration"];
   const rp = { info: null, t: 0, playing: false, speed: 5, busy: false, wanted: null, timer: null, live: {} };
   const el = (tag, props = {}, ...kids) => {
@@ -30,15 +31,18 @@
   }
 
   // --- the panel -------------------------------------------------------------------------------
+  // closed, the panel is one row under the 3D view; open, two more (controls, then the plot beside
+  // the events), so that the view keeps most of the screen
   const style = el("style", { textContent: `
-    #replay-panel { border: 1px solid #ccd; border-radius: 6px; padding: 6px 8px; margin-bottom: 8px; }
-    #replay-panel h2 { margin: 0 0 4px 0; }
-    #replay-panel .row { display: flex; gap: 6px; align-items: center; flex-wrap: wrap; margin: 3px 0; }
+    #replay-panel .row { display: flex; gap: 6px; align-items: center; justify-content: flex-start; flex-wrap: wrap; margin: 2px 0; }
+    #replay-panel h2 { margin: 0 4px 0 0; font-size: 11.5px; text-transform: uppercase; letter-spacing: .06em; color: #5b6670; }
+    #replay-message:empty { display: none; }
     #replay-seek { flex: 1; min-width: 160px; }
-    #replay-banner { background: #d35400; color: #fff; font-weight: 600; padding: 6px 8px; border-radius: 4px; }
+    #replay-banner { background: #d35400; color: #fff; font-weight: 600; padding: 4px 8px; border-radius: 4px; }
     #replay-banner button { margin-left: 8px; }
-    #replay-plot { width: 100%; height: 110px; display: block; background: #fafafa; }
-    #replay-events { max-height: 90px; overflow-y: auto; font-size: 12px; margin: 2px 0; padding-left: 18px; }
+    #replay-lower { display: flex; gap: 8px; }
+    #replay-plot { flex: 2; min-width: 0; height: ${PLOT_H}px; display: block; background: #fafafa; }
+    #replay-events { flex: 1; min-width: 0; height: ${PLOT_H}px; overflow-y: auto; font-size: 12px; margin: 0; padding-left: 18px; }
     body.replaying #ugv-table, body.replaying #obstacle-table, body.replaying #exploration,
     body.replaying #success { outline: 3px solid #d35400; outline-offset: 2px; }
   ` });
@@ -52,15 +56,14 @@
   const seek = el("input", { id: "replay-seek", type: "range", min: "0", max: "0", step: "any", value: "0", disabled: true });
   const time = el("span", { id: "replay-time", textContent: "—" });
   const phase = el("span", { id: "replay-phase", className: "pill", textContent: "—" });
-  const canvas = el("canvas", { id: "replay-plot", width: 600, height: 110 });
+  const canvas = el("canvas", { id: "replay-plot", width: 600, height: PLOT_H });
   const events = el("ol", { id: "replay-events" });
-  const msg = el("div", { id: "replay-message", className: "message" });
+  const msg = el("span", { id: "replay-message", className: "message" });
   const body = el("div", { id: "replay-body", hidden: true },
-    el("div", { className: "row" }, playBtn, speedSel, seek),
-    el("div", { className: "row" }, el("span", { textContent: "t" }), time, el("span", { textContent: "phase" }), phase),
-    canvas, events);
-  slot.append(style, el("section", { id: "replay-panel" }, banner, el("h2", { textContent: "Replay" }),
-    el("div", { className: "row" }, pick, openBtn, liveBtn), body, msg));
+    el("div", { className: "row" }, playBtn, speedSel, seek, el("span", { textContent: "t" }), time, phase),
+    el("div", { id: "replay-lower" }, canvas, events));
+  slot.append(style, el("section", { id: "replay-panel" }, banner,
+    el("div", { className: "row" }, el("h2", { textContent: "Replay" }), pick, openBtn, liveBtn, msg), body));
 
   // --- holding the live tables back while replaying ----------------------------------------------
   for (const name of TABLES) {
@@ -174,6 +177,7 @@
   ];
 
   function plot(t) {
+    if (canvas.clientWidth && canvas.width !== canvas.clientWidth) canvas.width = canvas.clientWidth;  // drawn 1:1, text unstretched
     const ctx = canvas.getContext("2d");
     const W = canvas.width, H = canvas.height, pad = 18;
     ctx.clearRect(0, 0, W, H);

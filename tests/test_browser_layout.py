@@ -26,7 +26,9 @@ from tests.test_browser import CHROMIUM, CHROMIUM_ARGS, drop_webgl_notice
 
 ROOT = Path(__file__).resolve().parent.parent
 SIZES = [(1366, 768), (1920, 1080)]
-# UAVEXP_SCREENSHOTS=DIR keeps this test's pictures (DIR/console-1366.png, DIR/console-1920.png: the 8x6 m arena fitted)
+# UAVEXP_SCREENSHOTS=DIR keeps this test's pictures (DIR/console-1366-8x6-idle.png and -1920-: the 8x6 m
+# arena fitted; DIR/console-disconnected.png: the page after its server was killed). The README's
+# pictures after a whole mission are docs/screenshots.py's.
 SCREENSHOT_DIR = os.environ.get("UAVEXP_SCREENSHOTS")
 CONTROLS = "button, input, select, textarea, a[href], summary, [role=tab]"
 READY_S = 120  # the page's first load on a loaded machine (CI may run at load 7 and more)
@@ -154,7 +156,7 @@ def test_the_3d_view_takes_most_of_the_screen_and_no_control_covers_it(browser, 
         assert c.console.mission.site.area == (8.0, 6.0)
         wait_for(lambda: _camera_shows(c, (4.0, 3.0)), timeout_s=READY_S, what="the camera fitted to the 8x6 m arena")
         if SCREENSHOT_DIR:
-            _screenshot(page, Path(SCREENSHOT_DIR) / f"console-{w}.png", tmp_path)
+            _screenshot(page, Path(SCREENSHOT_DIR) / f"console-{w}-8x6-idle.png", tmp_path)
         assert not page.errors, page.errors
         page.context.close()
 
@@ -203,6 +205,8 @@ def test_killing_the_server_shows_disconnected_within_2_s(browser, size, tmp_pat
         sync_api_expect(banner).to_contain_text("disconnected")
         sync_api_expect(page.locator("#link")).to_have_text("console lost")  # not a green "up" any more
         assert "disconnected" in page.locator("body").get_attribute("class")  # the bar's values shown stale
+        if SCREENSHOT_DIR and size == SIZES[0]:
+            _screenshot(page, Path(SCREENSHOT_DIR) / "console-disconnected.png", tmp_path)
         page.context.close()
     finally:
         if proc.poll() is None:
