@@ -179,7 +179,8 @@ class MissionConfig:
                                       doc="preflight: colour and depth frames must have arrived within this")
     wall_margin_m: float = param(0.08, unit="m", lo=0.0, hi=1.0,
                                  doc="obstacle clusters mostly this close to the surveyed area's boundary (or "
-                                     "beyond it) are arena wall bases, counted apart from obstacles")
+                                     "beyond it), or to a structure seen taller than obstacles.max_height_m "
+                                     "(an inner wall), are wall bases, counted apart from obstacles")
 
 
 @dataclass(frozen=True)

@@ -21,6 +21,7 @@ import logging
 from typing import Protocol, Sequence
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from pipeline.frames import PoseBuffer
 from pipeline.obstacles import (DepthFrame, ObstacleCluster, ObstacleParams, ObstacleResult, Timer, UgvFootprint,
@@ -251,6 +252,51 @@ class EvidenceGrid:
             labels[idx[ok]] = lab[ok] + nxt
             nxt += int(lab.max()) + 1
         return cluster_summaries(pts, labels, h)
+
+
+class TallStructures:
+    """Map columns where the UAV saw points above the height cap (the frames' `above_cap` layer):
+    walls and whatever else stands taller than `max_height_m`, which the UGVs' 2D LiDARs see
+    themselves. A kept cluster standing under them is a wall's base, not an obstacle of its own
+    (the arena's inner walls as much as its boundary).
+
+    A column counts once `min_points` above-cap points fell in it, so a stray pixel marks
+    nothing. Bounded by the surveyed area: one int64 key and one count per `resolution_m` column.
+    """
+
+    def __init__(self, resolution_m: float = 0.05, min_points: int = 3) -> None:
+        self.resolution_m, self.min_points = resolution_m, min_points
+        self._keys = np.zeros(0, dtype=np.int64)
+        self._counts = np.zeros(0, dtype=np.int64)
+        self._tree = None  # scipy cKDTree of the counted columns' centres, built when asked
+
+    def add(self, points: np.ndarray) -> None:
+        """Fold in one frame's above-cap points, (N, 2 or 3) in `map` [m]."""
+        if not len(points):
+            return
+        ij = np.floor(np.asarray(points, dtype=float)[:, :2] / self.resolution_m).astype(np.int64) + _OFFSET
+        keys, counts = np.unique(np.concatenate([self._keys, (ij[:, 0] << 32) | ij[:, 1]]), return_counts=True)
+        # the stored counts, plus one per new point (np.unique counted each stored key once)
+        old = np.isin(keys, self._keys, assume_unique=True)
+        counts[old] += self._counts - 1
+        self._keys, self._counts, self._tree = keys, counts, None
+
+    def columns(self) -> np.ndarray:
+        """(M, 2) [m] centres of the columns that count."""
+        keys = self._keys[self._counts >= self.min_points]
+        i, j = (keys >> 32) - _OFFSET, (keys & np.int64(0xFFFFFFFF)) - _OFFSET
+        return (np.stack([i, j], axis=1) + 0.5) * self.resolution_m
+
+    def under(self, xy: np.ndarray, radius_m: float) -> np.ndarray:
+        """(N,) bool: planar points within `radius_m` of a counted column (half a column's
+        diagonal added: a column is known only to its resolution)."""
+        xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+        if self._tree is None:
+            self._tree = cKDTree(self.columns())
+        if not len(xy) or not self._tree.n:
+            return np.zeros(len(xy), dtype=bool)
+        d, _ = self._tree.query(xy, distance_upper_bound=radius_m + self.resolution_m * 0.7072)
+        return np.isfinite(d)
 
 
 def make_store(params: ObstacleParams) -> ObstacleStore:

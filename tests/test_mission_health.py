@@ -14,6 +14,7 @@ from app.mission import health
 from app.mission.mission import Mission, MissionConflict
 from app.sim.scenario import load_scenario
 from app.sim.truth import SimTruth
+from pipeline.obstacle_map import TallStructures
 from pipeline.obstacles import ObstacleCluster
 
 QUICK = ("uav.speed_mps=0.3", "camera.color_width=640", "camera.color_height=480")
@@ -184,6 +185,38 @@ def test_wall_bases_are_counted_apart_from_obstacles():
     assert not health.is_wall(corner_box, area, 0.08)
     assert health.wall_mask(np.array([[-0.05, 1.0], [4.1, 1.0], [2.0, 0.05], [2.0, 0.2]]), area, 0.08).tolist() \
         == [True, True, True, False]
+
+
+def test_the_base_of_an_inner_wall_the_uav_saw_standing_tall_is_a_wall_not_an_obstacle():
+    area = (8.0, 6.0)
+
+    def cluster(xy):
+        xy = np.asarray(xy)
+        return ObstacleCluster(0, tuple(xy.mean(axis=0)), (*xy.min(axis=0), *xy.max(axis=0)), 0.1, len(xy), xy)
+
+    tall = TallStructures()
+    y = np.linspace(0.0, 3.0, 300)
+    for _ in range(2):  # two frames' above-cap points along an inner wall at x = 4 m, 4 cm thick
+        tall.add(np.c_[4.0 + 0.04 * np.random.default_rng(1).random(300), y, np.full(300, 0.4)])
+    tall.add(np.array([[6.0, 5.0, 0.5]]))  # one stray pixel marks nothing
+    base = cluster(np.c_[np.full(40, 3.97), np.linspace(0.5, 2.5, 40)])
+    box_beside = cluster(np.c_[np.linspace(4.15, 4.45, 30), np.full(30, 1.5)])  # 11 cm off the wall's face
+    box_under_the_stray = cluster(np.c_[np.linspace(5.9, 6.1, 20), np.full(20, 5.0)])
+    assert not health.is_wall(base, area, 0.08), "without the UAV's tall evidence only the boundary counts"
+    assert health.is_wall(base, area, 0.08, tall)
+    assert not health.is_wall(box_beside, area, 0.08, tall)
+    assert not health.is_wall(box_under_the_stray, area, 0.08, tall)
+    assert health.wall_mask(np.array([[4.02, 1.0], [4.2, 1.0], [4.0, 4.0]]), area, 0.08, tall).tolist() == [True, False, False]
+
+
+@pytest.mark.slow
+def test_the_inner_walls_of_rooms_three_ugvs_are_not_counted_as_obstacles():
+    m, ev = _mission("rooms_three_ugvs", "mission.explore=false", "mission.depth_process_hz=1")
+    m.launch_survey()
+    _step_until(m, lambda: m.phase != "survey", max_s=1200, what="the survey", ev=ev)
+    st, r = m.status(), ev.report(m)
+    assert r["obstacles"]["detected_count"] == len(r["obstacles"]["truth"]) == 9, r["obstacles"]
+    assert st.obstacle_count == 9, (st.obstacle_count, st.wall_cluster_count)  # was 11: two inner-wall bases
 
 
 @pytest.mark.slow

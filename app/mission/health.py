@@ -15,6 +15,7 @@ from typing import Literal
 import numpy as np
 
 from app.mavlink.transport import mavlink2 as mav
+from pipeline.obstacle_map import TallStructures
 
 Severity = Literal["warning", "critical"]
 CONTACT_HOLD_S = 5.0  # a bumper reports presses, not releases: its alarm holds this long after the last one
@@ -99,14 +100,20 @@ def wanted_alarms(tel, *, now_s: float, estopped: bool, fleet) -> dict[str, tupl
     return out
 
 
-def wall_mask(xy: np.ndarray, area: tuple[float, float], margin_m: float) -> np.ndarray:
+def wall_mask(xy: np.ndarray, area: tuple[float, float], margin_m: float,
+              tall: TallStructures | None = None) -> np.ndarray:
     """(N,) bool: planar points within `margin_m` of the surveyed area's boundary, or outside it
-    (the arena's walls stand on that boundary)."""
+    (the arena's walls stand on that boundary), or of a structure the UAV saw standing taller
+    than the height cap (`tall`: the inner walls)."""
     xy = np.asarray(xy, float).reshape(-1, 2)
     inner = np.minimum.reduce([xy[:, 0], area[0] - xy[:, 0], xy[:, 1], area[1] - xy[:, 1]])
-    return inner <= margin_m
+    out = inner <= margin_m
+    if tall is not None:
+        out |= tall.under(xy, margin_m)
+    return out
 
 
-def is_wall(cluster, area: tuple[float, float], margin_m: float) -> bool:
-    """A cluster most of whose points lie on the area's boundary is a wall base, not an obstacle."""
-    return bool(len(cluster.xy)) and float(wall_mask(cluster.xy, area, margin_m).mean()) >= 0.5
+def is_wall(cluster, area: tuple[float, float], margin_m: float, tall: TallStructures | None = None) -> bool:
+    """A cluster most of whose points lie on the area's boundary or under a wall is a wall base,
+    not an obstacle."""
+    return bool(len(cluster.xy)) and float(wall_mask(cluster.xy, area, margin_m, tall).mean()) >= 0.5

@@ -33,7 +33,7 @@ from pipeline import obstacles as obst
 from pipeline.frames import PoseBuffer, pose2d
 from pipeline.localization import NotLocalized, make_estimator
 from pipeline.markers import MarkerDetector
-from pipeline.obstacle_map import ObstacleMapper
+from pipeline.obstacle_map import ObstacleMapper, TallStructures
 from pipeline.params import ParamError
 from pipeline.segmentation import LatestDepth
 from pipeline.survey import CameraFov, plan_survey
@@ -67,6 +67,7 @@ class Mission:
         self.detector: MarkerDetector | None = None
         self.localizer = None
         self.obstacles = ObstacleMapper(config.obstacles)
+        self.tall = TallStructures()  # where the UAV saw walls: their bases are not obstacles
         self.fleet: Fleet | None = None
         self.phase = "idle"
         self.last_error = ""
@@ -253,6 +254,7 @@ class Mission:
             self.frames_unplaced += 1
             log.debug("depth frame at %.2f s not placed: %s", stamp, exc)
             return
+        self.tall.add(result.layers.above_cap)
         self.last_segmentation = result  # the current frame's obstacle points (the console's raw cloud)
         self.segmented_points += len(result.points)
         self._obstacle_version += 1
@@ -514,7 +516,7 @@ class Mission:
                 margin = self.config.mission.wall_margin_m
                 obstacles, walls = [], []
                 for c in self.obstacles.clusters():
-                    (walls if health.is_wall(c, self.site.area, margin) else obstacles).append(c)
+                    (walls if health.is_wall(c, self.site.area, margin, self.tall) else obstacles).append(c)
                 self._walls_cache = (version, tuple(obstacles), tuple(walls))
             return self._walls_cache[1], self._walls_cache[2]
 
@@ -522,7 +524,7 @@ class Mission:
         """The obstacle cloud without the points on the surveyed area's boundary (the walls)."""
         with self._lock:
             cloud = self.obstacles.cloud()
-            return cloud[~health.wall_mask(cloud[:, :2], self.site.area, self.config.mission.wall_margin_m)] \
+            return cloud[~health.wall_mask(cloud[:, :2], self.site.area, self.config.mission.wall_margin_m, self.tall)] \
                 if len(cloud) else cloud
 
     # --- events -------------------------------------------------------------------------------
