@@ -260,21 +260,25 @@ class TallStructures:
     themselves. A kept cluster standing under them is a wall's base, not an obstacle of its own
     (the arena's inner walls as much as its boundary).
 
-    A column counts once `min_points` above-cap points fell in it, so a stray pixel marks
-    nothing. Bounded by the surveyed area: one int64 key and one count per `resolution_m` column.
+    A column counts once `min_points` points at least `margin_m` above the cap fell in it: a
+    stray pixel marks nothing, nor does the noisy top of an obstacle as tall as the cap (a 0.2 m
+    box under the 0.2 m cap of twenty_boxes is an obstacle). Bounded by the surveyed area: one
+    int64 key and one count per `resolution_m` column.
     """
 
-    def __init__(self, resolution_m: float = 0.05, min_points: int = 3) -> None:
-        self.resolution_m, self.min_points = resolution_m, min_points
+    def __init__(self, resolution_m: float = 0.05, min_points: int = 3, margin_m: float = 0.05) -> None:
+        self.resolution_m, self.min_points, self.margin_m = resolution_m, min_points, margin_m
         self._keys = np.zeros(0, dtype=np.int64)
         self._counts = np.zeros(0, dtype=np.int64)
         self._tree = None  # scipy cKDTree of the counted columns' centres, built when asked
 
-    def add(self, points: np.ndarray) -> None:
-        """Fold in one frame's above-cap points, (N, 2 or 3) in `map` [m]."""
+    def add(self, points: np.ndarray, cap_m: float) -> None:
+        """Fold in one frame's above-cap points, (N, 3) in `map` [m], under the height cap `cap_m`."""
+        points = np.asarray(points, dtype=float).reshape(-1, 3)
+        points = points[points[:, 2] > cap_m + self.margin_m]
         if not len(points):
             return
-        ij = np.floor(np.asarray(points, dtype=float)[:, :2] / self.resolution_m).astype(np.int64) + _OFFSET
+        ij = np.floor(points[:, :2] / self.resolution_m).astype(np.int64) + _OFFSET
         keys, counts = np.unique(np.concatenate([self._keys, (ij[:, 0] << 32) | ij[:, 1]]), return_counts=True)
         # the stored counts, plus one per new point (np.unique counted each stored key once)
         old = np.isin(keys, self._keys, assume_unique=True)

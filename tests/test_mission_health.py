@@ -196,9 +196,11 @@ def test_the_base_of_an_inner_wall_the_uav_saw_standing_tall_is_a_wall_not_an_ob
 
     tall = TallStructures()
     y = np.linspace(0.0, 3.0, 300)
-    for _ in range(2):  # two frames' above-cap points along an inner wall at x = 4 m, 4 cm thick
-        tall.add(np.c_[4.0 + 0.04 * np.random.default_rng(1).random(300), y, np.full(300, 0.4)])
-    tall.add(np.array([[6.0, 5.0, 0.5]]))  # one stray pixel marks nothing
+    for _ in range(2):  # two frames' above-cap points along an inner wall at x = 4 m, 4 cm thick, 0.3 m tall
+        tall.add(np.c_[4.0 + 0.04 * np.random.default_rng(1).random(300), y, np.full(300, 0.3)], 0.2)
+    tall.add(np.array([[6.0, 5.0, 0.5]]), 0.2)  # one stray pixel marks nothing
+    tall.add(np.c_[np.full(50, 1.0), np.linspace(4.0, 4.2, 50), np.full(50, 0.21)], 0.2)  # a box's top at the cap
+    box_at_the_cap = cluster(np.c_[np.full(20, 1.0), np.linspace(4.0, 4.2, 20)])
     base = cluster(np.c_[np.full(40, 3.97), np.linspace(0.5, 2.5, 40)])
     box_beside = cluster(np.c_[np.linspace(4.15, 4.45, 30), np.full(30, 1.5)])  # 11 cm off the wall's face
     box_under_the_stray = cluster(np.c_[np.linspace(5.9, 6.1, 20), np.full(20, 5.0)])
@@ -206,6 +208,7 @@ def test_the_base_of_an_inner_wall_the_uav_saw_standing_tall_is_a_wall_not_an_ob
     assert health.is_wall(base, area, 0.08, tall)
     assert not health.is_wall(box_beside, area, 0.08, tall)
     assert not health.is_wall(box_under_the_stray, area, 0.08, tall)
+    assert not health.is_wall(box_at_the_cap, area, 0.08, tall)
     assert health.wall_mask(np.array([[4.02, 1.0], [4.2, 1.0], [4.0, 4.0]]), area, 0.08, tall).tolist() == [True, False, False]
 
 

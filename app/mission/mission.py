@@ -254,7 +254,7 @@ class Mission:
             self.frames_unplaced += 1
             log.debug("depth frame at %.2f s not placed: %s", stamp, exc)
             return
-        self.tall.add(result.layers.above_cap)
+        self.tall.add(result.layers.above_cap, self.obstacles.params.max_height_m)
         self.last_segmentation = result  # the current frame's obstacle points (the console's raw cloud)
         self.segmented_points += len(result.points)
         self._obstacle_version += 1
