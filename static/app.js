@@ -636,7 +636,7 @@ function onKey(ev) {
     ev.preventDefault();  // no page scroll, no click on a focused button: the stop alone
     act("POST", "/api/estop", {}, "EMERGENCY STOP engaged (Space)");
   } else if (ev.key === "h" || ev.key === "H") {
-    act("POST", "/api/uav/hold", {}, "UAV holding (H)");
+    act("POST", "/api/uav/hold", {});  // the vehicle's answer is said
   } else if (ev.key === "p" || ev.key === "P") {
     setPanel(document.body.classList.contains("panel-hidden"));
   } else if (ev.key >= "1" && ev.key <= String(TABS.length)) {
@@ -691,12 +691,12 @@ async function init() {
   $("#btn-reset").addEventListener("click", () => {
     if (confirmed("Reset? The mission ends and a new one starts; its report and recording stay downloadable under \"previous mission\".")) act("POST", "/api/reset", {});
   });
-  $("#btn-hold").addEventListener("click", () => act("POST", "/api/uav/hold", {}, "UAV holding"));
+  $("#btn-hold").addEventListener("click", () => act("POST", "/api/uav/hold", {}));
   $("#btn-return").addEventListener("click", () => {
-    if (confirmed("Return the UAV to its take-off point and land?")) act("POST", "/api/uav/return", {}, "UAV returning");
+    if (confirmed("Return the UAV to its take-off point and land?")) act("POST", "/api/uav/return", {});
   });
   $("#btn-land").addEventListener("click", () => {
-    if (confirmed("Land the UAV where it is?")) act("POST", "/api/uav/land", {}, "UAV landing");
+    if (confirmed("Land the UAV where it is?")) act("POST", "/api/uav/land", {});
   });
   document.querySelectorAll("#speed button").forEach((b) =>
     b.addEventListener("click", () => act("PUT", "/api/speed", { speed: Number(b.dataset.speed) }, `speed ${b.textContent}`)));

@@ -101,8 +101,8 @@ def test_every_route_in_every_phase(console):
     _refused(c, "survey", "/api/survey", "/api/explore", "/api/survey/resume")
     assert c.http.post("/api/scenario", json={"name": SCENARIO}).status_code == 409
 
-    # --- survey held by the operator: interrupted in the air, resumable
-    _post(c, "/api/uav/hold")
+    # --- survey held by the operator: interrupted in the air, resumable; the answer is PX4's
+    assert _post(c, "/api/uav/hold")["message"] == "UAV hold accepted by the vehicle"
     wait_for(lambda: c.status()["uav"]["mode"] == "AUTO.LOITER" and c.status()["resume_available"],
              timeout_s=60, what="the UAV holding with Resume offered")
     assert c.status()["uav"]["survey_interrupted"]
@@ -110,7 +110,7 @@ def test_every_route_in_every_phase(console):
     _refused(c, "survey held", "/api/survey", "/api/explore")
 
     # --- land it: the survey ends as interrupted (phase failed), resumable on the ground
-    _post(c, "/api/uav/land")
+    assert _post(c, "/api/uav/land")["message"] == "UAV land accepted by the vehicle"
     wait_for(lambda: not c.status()["resume_available"], timeout_s=30, what="Resume withdrawn while landing")
     wait_for(lambda: c.status()["phase"] == "failed", timeout_s=120, what="the interrupted survey on the ground")
     wait_for(lambda: c.status()["resume_available"], timeout_s=30, what="Resume offered once landed")

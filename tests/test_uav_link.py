@@ -361,8 +361,8 @@ def test_busy_link_refuses_a_second_survey():
 class ScriptedVehicle:
     """A bare MAVLink vehicle: heartbeat, pose, and a fixed answer (or none) to every command."""
 
-    def __init__(self, end, result):
-        self.end, self.result = end, result
+    def __init__(self, end, result, *, airborne: bool = False):
+        self.end, self.result, self.airborne = end, result, airborne
         end.set_source(1, 1)
         self.commands = []
         self._next = 0.0
@@ -375,7 +375,10 @@ class ScriptedVehicle:
                     self.end.mav.command_ack_send(m.command, self.result, 0, 0, 245, 190)
         if now >= self._next:
             self._next = now + 0.1
-            self.end.mav.heartbeat_send(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, 1, 3 << 16, 3)
+            armed = mav.MAV_MODE_FLAG_SAFETY_ARMED if self.airborne else 0
+            self.end.mav.heartbeat_send(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, 1 | armed, 3 << 16, 3)
+            if self.airborne:
+                self.end.mav.extended_sys_state_send(0, mav.MAV_LANDED_STATE_IN_AIR)
             self.end.mav.local_position_ned_send(int(now * 1000), 0, 0, 0, 0, 0, 0)
             self.end.mav.attitude_send(int(now * 1000), 0, 0, 0, 0, 0, 0)
 
@@ -398,6 +401,22 @@ def test_unanswered_or_denied_command_fails_the_survey(result):
     else:  # DENIED is final: no retry
         assert len(sent) == 1
         assert [e["result"] for e in link.events if e["type"] == "command_rejected"] == ["DENIED"]
+
+
+@pytest.mark.parametrize("result, answer", [(mav.MAV_RESULT_ACCEPTED, "ACCEPTED"), (mav.MAV_RESULT_DENIED, "DENIED"),
+                                            (None, "no COMMAND_ACK")])
+def test_a_guided_command_keeps_the_vehicles_answer_for_the_operator(result, answer):
+    cfg = load_config("/dev/null")
+    a, b = memory_pipe()
+    veh = ScriptedVehicle(b, result, airborne=True)
+    link = UavLink(cfg, a)
+    t = run_lockstep(veh.step, link.update, stop=lambda: link.telemetry.airborne, max_s=10)
+    ticket = link.guided("hold")
+    assert link.guided_answer(ticket) is None  # sent, not answered yet
+    run_lockstep(veh.step, link.update, stop=lambda: link.guided_answer(ticket) is not None, t0_s=t, max_s=60)
+    assert link.guided_answer(ticket) == answer
+    assert [c for _, c, _ in veh.commands] == [mav.MAV_CMD_DO_SET_MODE] * (1 if result is not None else cfg.mavlink.command_retries + 1)
+    assert link.phase == "idle"  # a refused operator's command fails no survey
 
 
 # --- real UDP sockets on loopback (simulated clock 4x the wall clock) ---------------------------

@@ -35,7 +35,7 @@ import logging
 import math
 import threading
 import time
-from collections import deque
+from collections import OrderedDict, deque
 from dataclasses import asdict, dataclass, field
 from typing import Callable
 
@@ -72,6 +72,7 @@ _NAN4 = (float("nan"),) * 4
 GUIDED = {"hold": (mav.MAV_CMD_DO_SET_MODE, _LOITER),
           "return": (mav.MAV_CMD_NAV_RETURN_TO_LAUNCH, (0, 0, 0, 0, 0, 0, 0)),
           "land": (mav.MAV_CMD_NAV_LAND, (0, 0, 0, *_NAN4))}
+GUIDED_ANSWERS_KEPT = 32  # the answers to the newest guided commands (one ground station's worth)
 
 
 @dataclass
@@ -148,6 +149,7 @@ class _Command:
     command: int
     params: tuple
     on_accept: Callable[[], None]
+    ticket: int | None = None  # an operator's guided command: its answer is kept under this number
     attempts: int = 0  # transmissions of the current try (first + retransmissions)
     rejections: int = 0
     sent_at: float | None = None
@@ -189,6 +191,9 @@ class UavLink:
         self._last_hb_rx = 0.0
         self._cmd: _Command | None = None
         self._cmd_queue: list[_Command] = []
+        # the vehicle's answers to the operator's guided commands, by ticket (None: not yet)
+        self._guided_answers: OrderedDict[int, str | None] = OrderedDict()
+        self._guided_tickets = 0
         self._reset_flight()
 
     @classmethod
@@ -249,12 +254,13 @@ class UavLink:
                 return f"the vehicle is on its way down ({self.guided_action} by the operator): resume once it has landed"
             return None
 
-    def guided(self, action: str) -> None:
+    def guided(self, action: str) -> int:
         """An operator's command to the flying vehicle, as a ground station sends it: `hold`
         (DO_SET_MODE AUTO.LOITER), `return` (NAV_RETURN_TO_LAUNCH), `land` (NAV_LAND). A survey
         in flight sees the vehicle leave OFFBOARD and is interrupted (it does not fight the
-        operator). RuntimeError when the vehicle is not heard or not flying, or when it lands
-        already and the command is not `land`."""
+        operator). Returns the ticket its answer is kept under (`guided_answer`). RuntimeError
+        when the vehicle is not heard or not flying, or when it lands already and the command is
+        not `land`."""
         with self.lock:
             if action not in GUIDED:
                 raise ValueError(f"guided action {action!r}: one of {', '.join(GUIDED)}")
@@ -268,9 +274,27 @@ class UavLink:
                 raise RuntimeError("the vehicle is landing at the end of the survey (or an abort): only Land")
             command, params = GUIDED[action]
             self.guided_action = action
+            self._guided_tickets += 1
+            ticket = self._guided_tickets
+            self._guided_answers[ticket] = None
+            while len(self._guided_answers) > GUIDED_ANSWERS_KEPT:
+                self._guided_answers.popitem(last=False)
             # ahead of whatever the survey queued: the operator's word comes first
-            self._cmd_queue.insert(0, _Command(f"guided_{action}", command, params, lambda: None))
+            self._cmd_queue.insert(0, _Command(f"guided_{action}", command, params,
+                                               lambda: self._answer(ticket, "ACCEPTED"), ticket))
             self._event("guided", action=action, phase=self.phase)
+            return ticket
+
+    def guided_answer(self, ticket: int) -> str | None:
+        """The vehicle's answer to guided command `ticket`: "ACCEPTED", why it failed (PX4's
+        result, e.g. "DENIED", or "no COMMAND_ACK" after the retries), or None while it is
+        pending (or when the command was dropped unsent, by a reset)."""
+        with self.lock:
+            return self._guided_answers.get(ticket)
+
+    def _answer(self, ticket: int, answer: str) -> None:
+        if ticket in self._guided_answers:  # not yet dropped as one of the oldest
+            self._guided_answers[ticket] = answer
 
     def continue_survey(self) -> None:
         """Fly an interrupted survey on from the waypoint it stopped at: take the vehicle back in
@@ -571,7 +595,8 @@ class UavLink:
     def _command_failed(self, c: _Command, why: str) -> None:
         self._cmd = None
         self._event("command_failed", command=c.name, reason=why)
-        if c.name.startswith("guided_"):
+        if c.ticket is not None:
+            self._answer(c.ticket, why)
             return  # the operator's command was refused: the survey goes on as the vehicle flies it
         if self.phase not in ("idle",) + FINAL_PHASES:
             self._fail(f"{c.name} failed: {why}")

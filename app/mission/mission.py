@@ -425,19 +425,21 @@ class Mission:
                 if self.phase == "idle":
                     self.backend.cameras.start()  # the stop switched it off; the preflight needs it again
 
-    def guided(self, action: str) -> None:
+    def guided(self, action: str) -> int:
         """The operator's Hold, Return or Land for the flying UAV (app/mavlink/link.py `guided`).
         A survey in flight is interrupted: Hold keeps it resumable in the air, Return and Land end
-        it as interrupted (resumable once landed). MissionConflict when the UAV is not flying, or
-        (Hold, Return) while the emergency stop holds every vehicle."""
+        it as interrupted (resumable once landed). Returns the ticket of the vehicle's answer
+        (`self.link.guided_answer`). MissionConflict when the UAV is not flying, or (Hold, Return)
+        while the emergency stop holds every vehicle."""
         with self._lock:
             if action != "land":
                 self.check_released(f"{action} the UAV")
             try:
-                self.link.guided(action)
+                ticket = self.link.guided(action)
             except RuntimeError as exc:
                 raise MissionConflict(f"cannot {action}: {exc}") from None
             self._event("warning", "mission", f"operator: UAV {action}")
+            return ticket
 
     def set_params(self, changes: dict[str, dict]) -> Config:
         """Change live parameters; all-or-nothing (ParamError names the first bad value)."""

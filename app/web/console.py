@@ -7,6 +7,7 @@ import itertools
 import logging
 import math
 import threading
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -21,6 +22,8 @@ from app.web.records import MissionRecords
 from pipeline.params import ParamError, updated
 
 log = logging.getLogger(__name__)
+
+GUIDED_POLL_S = 0.02  # how often a guided command's caller looks for the vehicle's answer [s]
 
 
 class Console:
@@ -135,8 +138,17 @@ class Console:
     def launch_survey(self) -> None:
         self._command(lambda: self.mission.launch_survey(preflight=True))  # an operator's launch: preflight first
 
-    def guided(self, action: str) -> None:
-        self._command(lambda: self.mission.guided(action))
+    def guided(self, action: str, *, answer_s: float) -> str | None:
+        """Send the UAV's Hold, Return or Land and wait up to `answer_s` of wall time for the
+        vehicle's answer, as a ground station does: "ACCEPTED", why it refused, or None (no answer
+        yet; it shows in the log when it comes)."""
+        mission = self.mission
+        ticket = self._command(lambda: mission.guided(action))
+        deadline = time.monotonic() + answer_s
+        while (answer := mission.link.guided_answer(ticket)) is None and time.monotonic() < deadline \
+                and mission is self.mission:
+            time.sleep(GUIDED_POLL_S)
+        return answer
 
     def resume_survey(self) -> None:
         self._command(lambda: self.mission.resume_survey())
