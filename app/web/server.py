@@ -16,6 +16,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import ipaddress
+import json
 import logging
 import math
 import os
@@ -495,9 +496,9 @@ async def ws_events(ws: WebSocket, since: int = 0) -> None:
     hub: Broadcaster = ws.app.state.broadcaster
     queue = hub.subscribe()
     try:
-        await ws.send_json(await hub.hello(since))
+        await ws.send_text(await hub.hello(since))
         while True:
-            await ws.send_json(await queue.get())
+            await ws.send_text(await queue.get())
     except (WebSocketDisconnect, RuntimeError):
         pass
     finally:
@@ -506,11 +507,18 @@ async def ws_events(ws: WebSocket, since: int = 0) -> None:
 
 # --- live fan-out --------------------------------------------------------------------------
 
+def _json(msg: dict) -> str:
+    """A WebSocket message's text, as Starlette's send_json writes it."""
+    return json.dumps(plain(msg), separators=(",", ":"), ensure_ascii=False)
+
+
 class Broadcaster:
     """Polls the mission once per period and fans the same message out to every WebSocket client.
 
     One poll for all clients, off the event loop (the mission's lock may be held by its stepping
-    thread); a slow client's queue drops its oldest message rather than grow or stall the others.
+    thread), and one JSON encoding of each message for all of them, off the loop too (50 clients
+    at 4 Hz encoded the same status 200 times a second on it); a slow client's queue drops its
+    oldest message rather than grow or stall the others.
     """
 
     def __init__(self, console: Console, *, period_s: float = BROADCAST_PERIOD_S, queue_size: int = 16):
@@ -529,26 +537,26 @@ class Broadcaster:
     def unsubscribe(self, q: asyncio.Queue) -> None:
         self._queues.discard(q)
 
-    async def hello(self, since: int) -> dict:
+    async def hello(self, since: int) -> str:
         m = self.console.mission
-        status, evs = await asyncio.to_thread(lambda: (self.console.status(), m.events(since)))
-        return plain({"type": "hello", "status": status, "events": [e.as_dict() for e in evs if e.seq >= since]})
+        return await asyncio.to_thread(lambda: _json({"type": "hello", "status": self.console.status(),
+                                                      "events": [e.as_dict() for e in m.events(since) if e.seq >= since]}))
 
-    def _poll(self) -> list[dict]:
+    def _poll(self) -> list[str]:
         m = self.console.mission
         out = []
         if m is not self._mission:
             if self._mission is not None:
-                out.append({"type": "reset"})
+                out.append(_json({"type": "reset"}))
             self._mission, self._last_seq = m, -1
         status = self.console.status()
         new = [e for e in m.events(max(self._last_seq, 0)) if e.seq > self._last_seq]
         if new:
             self._last_seq = new[-1].seq
-        out.append(plain({"type": "update", "status": status, "events": [e.as_dict() for e in new]}))
+        out.append(_json({"type": "update", "status": status, "events": [e.as_dict() for e in new]}))
         return out
 
-    def _publish(self, msg: dict) -> None:
+    def _publish(self, msg: str) -> None:
         for q in list(self._queues):
             if q.full():
                 q.get_nowait()
