@@ -101,11 +101,6 @@ def _arena_points(console) -> np.ndarray:
     return np.array(corners + ugvs, dtype=float)
 
 
-def _cameras_report_aspect(c: ConsoleServer, aspect: float) -> bool:
-    clients = list(c.app.state.live.server.get_clients().values())
-    return bool(clients) and all(abs(client.camera.aspect - aspect) < 0.02 * aspect for client in clients)
-
-
 def _camera_shows(c: ConsoleServer, centre: tuple[float, float]) -> bool:
     """Every connected client's camera aims at `centre` and sees every arena corner and every UGV."""
     clients = list(c.app.state.live.server.get_clients().values())
@@ -160,14 +155,6 @@ def test_the_3d_view_takes_most_of_the_screen_and_no_control_covers_it(browser, 
         wait_for(lambda: c.console.mission.site.name == "rooms_three_ugvs", timeout_s=READY_S, what="the new scenario")
         assert c.console.mission.site.area == (8.0, 6.0)
         wait_for(lambda: _camera_shows(c, (4.0, 3.0)), timeout_s=READY_S, what="the camera fitted to the 8x6 m arena")
-        # the view made narrower (a smaller window; the side panel shown is the same): the camera the
-        # operator left where it was fitted is fitted again, the whole arena stays in view
-        for width in (1000, w):
-            page.set_viewport_size({"width": width, "height": h})
-            box = page.frame_locator("#viser").locator("canvas").first.bounding_box()  # beside viser's panel rail
-            wait_for(lambda: _cameras_report_aspect(c, box["width"] / box["height"]), timeout_s=READY_S,
-                     what="the viser client to report its new aspect")
-            wait_for(lambda: _camera_shows(c, (4.0, 3.0)), timeout_s=READY_S, what=f"the camera fitted at {width} px")
         if SCREENSHOT_DIR:
             _screenshot(page, Path(SCREENSHOT_DIR) / f"console-{w}-8x6-idle.png", tmp_path)
         assert not page.errors, page.errors

@@ -223,9 +223,8 @@ class LiveView:
         self.replay = None
         self._replay = None
         self._step_lock = threading.Lock()
-        # client id -> (aspect, position, look_at, top) of its camera as fitted to the current
-        # arena (None while being fitted); a new arena empties it
-        self._fits: dict[int, tuple[float, np.ndarray, np.ndarray, bool] | None] = {}
+        # clients whose camera was fitted to the current arena; a new arena empties it
+        self._fitted: set[int] = set()
         self._fit_lock = threading.Lock()
         self.server.on_client_connect(self._on_connect)
         self._stop = threading.Event()
@@ -243,44 +242,31 @@ class LiveView:
         initial.look_at = tuple(look_at)
         initial.position = tuple(position)
         with self._fit_lock:
-            self._fits.clear()
+            self._fitted.clear()
         for client in self.server.get_clients().values():
             self._fit_client(client, top=top)
 
     def _on_connect(self, client: viser.ClientHandle) -> None:
         # its canvas size (aspect) is known with its first camera report: fit it then
-        client.camera.on_update(self._on_camera)
+        client.camera.on_update(lambda camera: self._fit_client(camera.client, once=True))
 
-    def _on_camera(self, camera: viser.CameraHandle) -> None:
-        """A client's camera report: fit it if it was not yet; fit it again if its view changed shape
-        (the side panel shown or hidden, a banner) while the operator left the camera where it was
-        fitted, so the whole arena stays in view. A camera the operator moved is theirs."""
-        client = camera.client
+    def _fit_client(self, client: viser.ClientHandle, *, top: bool = False, once: bool = False) -> None:
         with self._fit_lock:
-            fit = self._fits.get(client.client_id, False)
-        if fit is False:
-            self._fit_client(client)
-        elif fit is not None:
-            aspect, position, look_at, top = fit
-            if abs(camera.aspect - aspect) > 0.01 * aspect and np.allclose(camera.position, position, atol=1e-3) \
-                    and np.allclose(camera.look_at, look_at, atol=1e-3):
-                self._fit_client(client, top=top)
-
-    def _fit_client(self, client: viser.ClientHandle, *, top: bool = False) -> None:
+            if once and client.client_id in self._fitted:
+                return
+            self._fitted.add(client.client_id)
         camera = client.camera
         try:
             aspect = camera.aspect
         except AssertionError:  # viser asserts until the client has reported its camera: fitted on that report
+            with self._fit_lock:
+                self._fitted.discard(client.client_id)
             return
-        with self._fit_lock:
-            self._fits[client.client_id] = None  # being fitted: its reports until then change nothing
         position, look_at = arena_view(self.console.mission.site.area, fov_rad=camera.fov, aspect=aspect, top=top)
         with client.atomic():
             camera.up_direction = (0.0, 0.0, 1.0)
             camera.position = tuple(position)  # moves look_at along; set it after (viser's rule)
             camera.look_at = tuple(look_at)
-        with self._fit_lock:
-            self._fits[client.client_id] = (aspect, np.asarray(position, float), np.asarray(look_at, float), top)
 
     def stop(self) -> None:
         self._stop.set()
