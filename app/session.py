@@ -44,8 +44,9 @@ class Session:
 
     def _record(self, mission: Mission) -> None:
         """The rosbag2 keeps what the MCAP recording keeps (app/web/records.py): the phases in which
-        anything moves, then the final state once. Idle, or after the end, nothing: the rosbag2 is
-        held in memory, and its /tf at 10 Hz grew an idle console by 0.15 MB a minute without end."""
+        anything moves, then the final state once. Idle, or after the end, nothing: its /tf at 10 Hz
+        grew an idle console by 0.15 MB a minute without end when the rosbag2 was held in memory,
+        and would grow its spool on disk now."""
         if mission.phase == "idle":
             return
         running = mission.phase in RECORDED
@@ -58,6 +59,8 @@ class Session:
 
     def close(self) -> None:
         self.backend.close()
+        if self.rosbag is not None:
+            self.rosbag.close()
         for thing in self._owned:
             thing.close()
 
@@ -71,7 +74,7 @@ def open_session(provider: BackendProvider, config: Config, name: str | None = N
         site = backend.site
         config = config.with_changes({"uav": {"height_m": site.survey_height_m, "speed_mps": site.survey_speed_mps}})
     session = Session(name, backend, Mission(config, backend), Evaluator(provider.truth(backend)),
-                      rosbag=RosbagRecorder() if record else None)
+                      rosbag=RosbagRecorder.from_config(config.recording) if record else None)
     if config.mission.backend == "ros2" or config.ros2.publish:
         _publish_outputs(session, config)
     return session

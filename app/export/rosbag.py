@@ -13,14 +13,21 @@ Topics, standard types, all in `map` unless said:
   most `path_hz`, during the exploration.
 
 Messages are serialized when they are recorded (rosbags' typestore, no ROS install needed) and
-kept at the rates above, so memory grows with mission time only; `zip_bytes()` writes the bag
-directory and returns it zipped.
+appended to a spool file on disk at the rates above, so memory stays flat however long the mission
+(held in memory, the bag grew a survey of the 100 x 100 m arena by about 10 MB per mission minute:
+its obstacle cloud, resent whole at each change); the spool stops at the recording's caps on size
+and duration, as the MCAP recording does. `zip_bytes()` writes the bag directory from the spool
+and returns it zipped.
 """
 
 from __future__ import annotations
 
 import io
+import math
+import os
+import struct
 import tempfile
+import threading
 import zipfile
 from pathlib import Path
 
@@ -70,18 +77,41 @@ def _twist(v: float, w: float):
     return T["geometry_msgs/msg/Twist"](linear=vec(x=float(v), y=0.0, z=0.0), angular=vec(x=0.0, y=0.0, z=float(w)))
 
 
+_ENTRY = struct.Struct("<qHI")  # a spooled message's head: time [ns], topic length, CDR length
+
+
 class RosbagRecorder:
-    """Records one mission (observe after each step); `zip_bytes()` any time."""
+    """Records one mission (observe after each step); `zip_bytes()` any time, from any thread.
+
+    At most `max_bytes` of spooled messages and `max_duration_s` of mission time from the first
+    (then `full`, and nothing more is recorded); `close()` deletes the spool."""
 
     def __init__(self, *, pose_hz: float = 10.0, cloud_hz: float = 1.0, grid_hz: float = 1.0, scan_hz: float = 1.0,
-                 path_hz: float = 0.5):
+                 path_hz: float = 0.5, max_bytes: float = math.inf, max_duration_s: float = math.inf):
         self._period = {"pose": 1.0 / pose_hz, "cloud": 1.0 / cloud_hz, "grid": 1.0 / grid_hz,
                         "scan": 1.0 / scan_hz, "path": 1.0 / path_hz}
         self._next: dict[str, float] = {}
         self._seen: dict[str, object] = {}
-        self._messages: list[tuple[str, int, bytes]] = []  # (topic, time [ns], CDR)
+        # (time [ns], topic, CDR) entries, appended as recorded; an anonymous file, gone when closed
+        self._spool = tempfile.TemporaryFile(prefix="uavexp-rosbag-")
+        self._lock = threading.Lock()  # the mission thread appends while a web thread zips
         self._types = dict(TOPIC_TYPES)
         self._events = 0
+        self.max_bytes, self.max_duration_s = max_bytes, max_duration_s
+        self._t0: float | None = None
+        self.full = False
+        self.messages = 0
+
+    @classmethod
+    def from_config(cls, c) -> RosbagRecorder:
+        """At the `[recording]` rates and caps (app/config.py RecordingConfig), as the MCAP recording."""
+        return cls(pose_hz=c.pose_hz, cloud_hz=c.cloud_hz, grid_hz=c.grid_hz, scan_hz=c.scan_hz, path_hz=c.path_hz,
+                   max_bytes=c.max_mb * 1e6, max_duration_s=c.max_duration_s)
+
+    @property
+    def spooled_bytes(self) -> int:
+        with self._lock:
+            return self._spool.tell()
 
     def _due(self, key: str, kind: str, t: float, version=None) -> bool:
         if t < self._next.get(key, -np.inf) or (version is not None and self._seen.get(key) == version):
@@ -90,8 +120,38 @@ class RosbagRecorder:
         return True
 
     def _add(self, topic: str, msgtype: str, t_s: float, msg) -> None:
-        self._types.setdefault(topic, msgtype)
-        self._messages.append((topic, int(round(t_s * 1e9)), bytes(TYPESTORE.serialize_cdr(msg, msgtype))))
+        raw = TYPESTORE.serialize_cdr(msg, msgtype)
+        name = topic.encode()
+        with self._lock:
+            if self.full:
+                return
+            self._t0 = t_s if self._t0 is None else self._t0
+            if self._spool.tell() + _ENTRY.size + len(name) + len(raw) > self.max_bytes \
+                    or t_s - self._t0 > self.max_duration_s:
+                self.full = True
+                return
+            self._types.setdefault(topic, msgtype)
+            self._spool.write(_ENTRY.pack(int(round(t_s * 1e9)), len(name), len(raw)) + name + bytes(raw))
+            self.messages += 1
+
+    def _spooled(self) -> tuple[dict[str, str], list[tuple[int, str, int, int]]]:
+        """The topics' types, and (time [ns], topic, offset, length) of every spooled message's CDR
+        in the order recorded."""
+        with self._lock:
+            self._spool.flush()
+            size, types = self._spool.tell(), dict(self._types)
+        fd, out, offset = self._spool.fileno(), [], 0
+        while offset < size:  # pread: the mission thread's appends go on at the file's own position
+            t_ns, n_name, n_raw = _ENTRY.unpack(os.pread(fd, _ENTRY.size, offset))
+            topic = os.pread(fd, n_name, offset + _ENTRY.size).decode()
+            out.append((t_ns, topic, offset + _ENTRY.size + n_name, n_raw))
+            offset += _ENTRY.size + n_name + n_raw
+        return types, out
+
+    def close(self) -> None:
+        with self._lock:
+            self._spool.close()
+            self.full = True
 
     def observe(self, mission: Mission) -> None:
         t = mission.t
@@ -160,13 +220,15 @@ class RosbagRecorder:
 
     def zip_bytes(self, name: str) -> bytes:
         """The bag written to a directory `name/` (metadata.yaml + one .mcap), zipped."""
+        types, spooled = self._spooled()
         with tempfile.TemporaryDirectory() as tmp:
             bag = Path(tmp) / name
             with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
                 conns = {topic: writer.add_connection(topic, msgtype, typestore=TYPESTORE)
-                         for topic, msgtype in self._types.items()}
-                for topic, t_ns, raw in sorted(self._messages, key=lambda m: m[1]):
-                    writer.write(conns[topic], t_ns, raw)
+                         for topic, msgtype in types.items()}
+                fd = self._spool.fileno()
+                for t_ns, topic, offset, n in sorted(spooled, key=lambda m: m[0]):
+                    writer.write(conns[topic], t_ns, os.pread(fd, n, offset))
             out = io.BytesIO()
             with zipfile.ZipFile(out, "w", zipfile.ZIP_DEFLATED) as z:
                 for f in sorted(bag.iterdir()):
