@@ -228,6 +228,10 @@ class RecordingConfig:
     scan_hz: float = param(1.0, unit="Hz", lo=0.01, hi=50.0, doc="each UGV's LaserScan, at most this often")
     path_hz: float = param(0.5, unit="Hz", lo=0.01, hi=10.0,
                            doc="the UAV's flown path and the UGVs' plans, when they changed, at most this often")
+    # the whole path goes in each /uav/path message (Foxglove draws the newest one): unbounded, a
+    # 100 x 100 m survey's 9000 positions made each message 0.9 MB and the file grow with the square of time
+    path_max_points: int = param(1000, lo=2, hi=100000,
+                                 doc="the UAV's flown path is recorded with at most about this many points (a longer one thinned evenly)")
 
 
 @dataclass(frozen=True)

@@ -337,3 +337,28 @@ def test_costmap_layers_as_map_server_grids():
     np.testing.assert_array_equal(combined_map(merged, uav), [[100, 0, 100], [100, -1, 0]])
     with pytest.raises(ValueError, match="differ in shape"):
         combined_map(merged, uav[:1])
+
+
+# --- issue 14: bounded recordings ----------------------------------------------------------------
+
+def test_the_recorded_uav_path_stays_bounded_and_ends_at_the_vehicle():
+    """The whole path went into every /uav/path message: a 100 x 100 m survey's 9000 positions
+    made the recording grow with the square of mission time. Now each message holds at most about
+    `path_max_points`, the first and the newest position always, the same ones while the path grows."""
+    rec = SnapshotRecorder(path_max_points=100, path_hz=0.5)
+    flown = np.array([[0.01 * j, 0.5 * (j // 400), 2.0] for j in range(4000)])  # 2000 s at 2 positions/s
+    for k in range(4000):  # one snapshot per new position (0.5 s), as the console's 10 Hz would see it
+        t = 0.5 * k
+        snap = {"T_map_uav": pose2d(*flown[k, :2], 0.0, z=2.0), "ugv_truth": {}, "ugv_estimate": {},
+                "obstacle_cloud": np.zeros((0, 3)), "obstacle_version": 0, "uav_path": flown[:k + 1]}
+        rec.add(t, snap, [])
+    paths = [s for s in rec.samples() if isinstance(s, PathSample)]
+    assert len(paths) == 1000  # every 2 s
+    assert max(len(p.points) for p in paths) <= 101
+    assert sum(len(p.points) for p in paths) < 1000 * 101  # was 2 million positions: 4000 * 1000 / 2
+    for p in (paths[-1], paths[500]):
+        newest = flown[round(p.t / 0.5)]
+        assert np.array_equal(p.points[0], flown[0]) and np.array_equal(p.points[-1], newest)
+    # while the path has not doubled, the positions kept are the same ones (the drawn path does not flicker)
+    a, b = paths[-2].points[:-1], paths[-1].points[:-1]
+    assert np.array_equal(a, b[:len(a)])

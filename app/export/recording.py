@@ -26,6 +26,7 @@ from __future__ import annotations
 import base64
 import io
 import json
+import math
 import threading
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
@@ -705,6 +706,18 @@ COLOR_TOPIC = "/uav/camera/color/compressed"
 DEPTH_TOPIC = "/uav/camera/depth/compressed"
 
 
+def thinned(points: np.ndarray, max_points: int) -> np.ndarray:
+    """`points` (N, k) with at most `max_points` + 1 of them: every 2**j-th, and the last one. A power
+    of two, so that the points kept stay the same from one call to the next while the path grows
+    (a recorded path does not flicker), until the path doubles."""
+    n = len(points)
+    if n <= max_points:
+        return points
+    step = 1 << math.ceil(math.log2(n / max_points))
+    kept = points[::step]
+    return kept if (n - 1) % step == 0 else np.concatenate([kept, points[-1:]])
+
+
 class SnapshotRecorder:
     """A mission's recording taken from its view snapshots (`Mission.snapshot()`), sensors and events.
 
@@ -718,9 +731,10 @@ class SnapshotRecorder:
     """
 
     def __init__(self, *, sink: Callable[[Sample], object] | None = None, area: tuple[float, float] | None = None,
-                 images: ImageOptions = ImageOptions(), **rates: float):
+                 images: ImageOptions = ImageOptions(), path_max_points: int = 1000, **rates: float):
         self.recorder = Recorder(sink=sink, **rates)
         self.area = area
+        self.path_max_points = path_max_points
         self.images = images
         self._last_seq = -1
 
@@ -744,7 +758,9 @@ class SnapshotRecorder:
             rec.grid(t, "/map", "map", grid, data, version=snapshot["map_version"])
         path = snapshot.get("uav_path")
         if path is not None and len(path):
-            rec.path(t, "/uav/path", "map", path, version=len(path))  # it only grows
+            # it only grows: its length is its version; each message carries it whole (a PosesInFrame
+            # is drawn alone), so at a bounded size, or the recording grows with the square of time
+            rec.path(t, "/uav/path", "map", thinned(path, self.path_max_points), version=len(path))
         for name, plan in (snapshot.get("paths") or {}).items():
             plan = np.asarray(plan, dtype=float).reshape(-1, 2)
             rec.path(t, f"/{name}/plan", "map", plan, version=plan.tobytes())
