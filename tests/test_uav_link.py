@@ -167,6 +167,18 @@ def test_pose_buffer_holds_the_lagging_estimate(builtin_flight):
     assert np.median(errs_lag) < np.median(errs_now)  # the estimate is the truth, a little late
 
 
+def test_an_idle_ground_links_heartbeats_keep_the_received_log_bounded():
+    """The simulated PX4 keeps RX_LOG_S (10 min) of what ground stations sent: the 10k messages it
+    kept before filled with an idle console's 1 Hz heartbeats over 2.8 h, growing it all along."""
+    rig = Rig()
+    for k in range(1300):  # 1300 s of an idle ground station, one step per heartbeat
+        rig.ground_end.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        rig.veh.step(float(k))
+    log = rig.veh.rx_log
+    assert [k for _, k, *_ in log] == ["HEARTBEAT"] * len(log)
+    assert 590 <= len(log) <= 602 and log[-1][0] - log[0][0] <= 600.0
+
+
 def test_message_sequence_follows_px4_rules(builtin_flight):
     rig = builtin_flight
     log = list(rig.veh.rx_log)

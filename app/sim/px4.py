@@ -78,6 +78,7 @@ _STREAMS: dict[int, float | None] = {
     mav.MAVLINK_MSG_ID_MISSION_CURRENT: 1.0,
 }
 _SUBSTEP_S = 0.01
+RX_LOG_S = 600.0  # [s] of received messages kept in `rx_log` (10 min, as the onboard pose log)
 
 MODE_NAMES = {
     (PX4_MAIN["MANUAL"], 0): "MANUAL", (PX4_MAIN["ALTCTL"], 0): "ALTCTL",
@@ -220,7 +221,8 @@ class SimulatedPx4:
         self._timesync_asked: list[int] = []  # ts1 of the TIMESYNC requests that came in this step
         # what arrived from ground stations, for checking a ground link against PX4's rules: the last
         # 10k messages (~7 simulated minutes of a ground link's traffic, ~11 MB) -- it grew with a
-        # long survey's flight by ~1.4 MB a minute up to 220 MB
+        # long survey's flight by ~1.4 MB a minute up to 220 MB -- and of these only the last
+        # RX_LOG_S: an idle link's 1 Hz heartbeats alone filled the 10k in 2.8 h, ~6 MB of growth
         self.rx_log: deque = deque(maxlen=10_000)  # (t, type, src system, src component, msg)
         self.statustexts: list[tuple[float, str]] = []
 
@@ -283,6 +285,8 @@ class SimulatedPx4:
         kind = msg.get_type()
         if kind in ("HEARTBEAT", "COMMAND_LONG", "COMMAND_INT", "SET_POSITION_TARGET_LOCAL_NED"):
             self.rx_log.append((self.now_s, kind, msg.get_srcSystem(), msg.get_srcComponent(), msg))
+            while self.rx_log[0][0] < self.now_s - RX_LOG_S:
+                self.rx_log.popleft()
         if kind == "HEARTBEAT":
             if msg.get_srcSystem() != self.cfg.sys_id:
                 self._gcs_last = self.now_s
