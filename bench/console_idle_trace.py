@@ -12,6 +12,10 @@ another; the top allocation sites by traceback that grew between them are printe
 of the console's own buffers. A full ring buffer replaces untraced entries with traced ones, so its
 site shows a "growth" that is none: its length stays the same (printed); a leak's does not.
 Long traced windows (`--warm-s` past 600 s) hide the ring buffers but cost hours on a loaded machine.
+`--survey`: the same over the survey of the largest arena (bench/console_memory.py's 100 x 100 m
+scenario, its height, speed, colour rate and battery): `--untraced-s` of survey after the launch,
+then the two snapshots. What grows there and is not bounded by the arena (the obstacle map, the
+occupancy grids) is a leak; the buffers printed say which is which.
 Last line: JSON.
 """
 
@@ -21,11 +25,15 @@ import argparse
 import gc
 import json
 import os
-import socket
 import sys
+import tempfile
 import time
 import tracemalloc
 from pathlib import Path
+
+# the memory bench's arena and the load bench's helpers (bench/ is on sys.path when a bench runs as a script)
+from console_load import _free_port, _rss_mb, ready  # noqa: E402
+from console_memory import ARENA_HEIGHT_M, ARENA_SETS, ARENA_SPEED_MPS, battery_for, big_arena  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))  # this checkout's app/ (the venv's editable install may be another one)
@@ -44,37 +52,31 @@ VIEW_PERIOD_S = 0.1  # LiveView's thread (10 Hz)
 BROADCAST_PERIOD_S = 0.25
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _rss_mb() -> float:
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    return float("nan")
-
-
 def buffers(console: Console) -> dict[str, int]:
     """Lengths of the console's own growable buffers (what a leak would most likely be)."""
     m = console.mission
     link = m.link
     out = {"events": len(m._events), "uav_path": len(m._uav_path), "link_events": len(link.events),
-           "link_pose_buffer": len(link.pose_buffer)}
+           "link_pose_buffer": len(link.pose_buffer), "obstacle_points": len(m.obstacles.cloud())}
     onboard = m.backend.cameras.onboard_poses()
     if onboard is not None:
         out["onboard_pose_buffer"] = len(onboard)
     rosbag = console.runner.session.rosbag
     if rosbag is not None:
-        out["rosbag_messages"] = len(rosbag._messages)
+        out["rosbag_messages"] = rosbag.messages
+        out["rosbag_spool_kb"] = rosbag.spooled_bytes // 1000  # on disk, not in memory
+    stream = console.recording()
+    if stream is not None:
+        out["recording_kb"] = stream.size() // 1000
     return out
 
 
-class IdleConsole:
-    def __init__(self, scenario: str, *, view: bool = True):
-        config = load_config(None, [f"server.viser_port={_free_port()}"])
+class SteppedConsole:
+    """The console's parts stepped on mission time in this process (see the module's docstring)."""
+
+    def __init__(self, scenario: str, *sets: str, view: bool = True):
+        self.tmp = tempfile.TemporaryDirectory(prefix="uavexp-trace-")
+        config = load_config(None, [f"server.viser_port={_free_port()}", f'recording.dir="{self.tmp.name}"', *sets])
         self.console = Console(config, SimProvider(load_scenario(scenario)))
         self.live = None
         if view:
@@ -85,11 +87,22 @@ class IdleConsole:
         self.broadcaster = Broadcaster(self.console)
         self._next = {"status": 0.0, "view": 0.0, "broadcast": 0.0}
 
-    def run(self, sim_s: float) -> None:
+    def shorten_histories(self, max_age_s: float) -> None:
+        """The ground link's and the simulated PX4's 600 s pose histories cut to `max_age_s`, so
+        that they are full before tracing starts without stepping 600 s first (a survey steps
+        slowly): the ring buffers then show as what they are, and what still grows is the rest."""
+        m = self.console.mission
+        m.link.pose_buffer.max_age_s = max_age_s
+        onboard = m.backend.cameras.onboard_poses()
+        if onboard is not None:
+            onboard.max_age_s = max_age_s
+
+    def run(self, sim_s: float, *, until=None) -> None:
+        """`sim_s` of mission time, or until `until(console)` holds."""
         runner, session = self.console.runner, self.console.runner.session
         m = session.mission
         t_end = m.t + sim_s
-        while m.t < t_end:
+        while m.t < t_end and not (until is not None and until(self.console)):
             safe_step(m)
             for observe in [session.observe, *runner.observers]:
                 observe(m)
@@ -104,28 +117,61 @@ class IdleConsole:
                 self._next["broadcast"] = t + BROADCAST_PERIOD_S
                 self.broadcaster._poll()
 
+    def launch_survey(self, timeout_s: float = 60.0) -> None:
+        """As the operator does: once the preflight passes (the camera's frames arrive, the vehicle is heard)."""
+        self.run(timeout_s, until=lambda c: ready(c.refresh_status()))
+        self.console.launch_survey()
+
     def close(self) -> None:
         if self.live is not None:
             self.live.server.stop()
         self.console.runner.session.close()
+        self.console.records.close()
+        self.tmp.cleanup()
+
+
+def open_console(args) -> SteppedConsole:
+    """The console on `--scenario`, or with `--survey` on the big arena with its survey launched."""
+    sets: list[str] = []
+    scenario = args.scenario
+    if args.survey:
+        arena = big_arena(Path(tempfile.mkdtemp(prefix="uavexp-arena-")) / "arena_100m.toml",
+                          height_m=ARENA_HEIGHT_M, speed_mps=ARENA_SPEED_MPS)
+        capacity_mah, _ = battery_for(arena)
+        # the scenario's height and speed, as `app serve --scenario` takes them
+        sets = [*ARENA_SETS, f"uav.height_m={ARENA_HEIGHT_M}", f"uav.speed_mps={ARENA_SPEED_MPS}",
+                f"px4.bat_capacity_mah={capacity_mah}"]
+        scenario = str(arena)
+    stepped = SteppedConsole(scenario, *sets, view=not args.no_view)
+    if args.history_s is not None:
+        stepped.shorten_histories(args.history_s)
+    if args.survey:
+        stepped.launch_survey()
+    return stepped
+
+
+def _window(args) -> str:
+    return "survey" if args.survey else "idle"
 
 
 def rss_only(args) -> int:
-    idle = IdleConsole(args.scenario, view=not args.no_view)
+    stepped = open_console(args)
     try:
-        idle.run(args.untraced_s)
+        stepped.run(args.untraced_s)
         gc.collect()
-        rss0, buf0, t0 = _rss_mb(), buffers(idle.console), time.perf_counter()
-        idle.run(args.idle_s)
+        rss0, buf0, t0, sim0 = _rss_mb(os.getpid()), buffers(stepped.console), time.perf_counter(), stepped.console.mission.t
+        stepped.run(args.idle_s)
         gc.collect()
-        rss1, buf1, t1 = _rss_mb(), buffers(idle.console), time.perf_counter()
+        rss1, buf1, t1 = _rss_mb(os.getpid()), buffers(stepped.console), time.perf_counter()
+        sim_s, phase = stepped.console.mission.t - sim0, stepped.console.mission.phase
     finally:
-        idle.close()
-    per_min = (rss1 - rss0) / (args.idle_s / 60)
-    print(f"RSS {rss0:.1f} -> {rss1:.1f} MB over {args.idle_s:.0f} s of idle mission time ({per_min:+.3f} MB/min), "
-          f"wall {t1 - t0:.0f} s; buffers {buf0} -> {buf1}")
-    print(json.dumps({"scenario": args.scenario, "idle_s": args.idle_s, "rss_before_mb": round(rss0, 1),
-                      "rss_after_mb": round(rss1, 1), "rss_mb_per_idle_min": round(per_min, 4),
+        stepped.close()
+    per_min = (rss1 - rss0) / (sim_s / 60)
+    print(f"RSS {rss0:.1f} -> {rss1:.1f} MB over {sim_s:.0f} s of {_window(args)} mission time ({per_min:+.3f} MB/min), "
+          f"wall {t1 - t0:.0f} s, phase {phase}; buffers {buf0} -> {buf1}")
+    print(json.dumps({"scenario": "arena_100m" if args.survey else args.scenario, "window": _window(args),
+                      "sim_s": round(sim_s, 1), "phase_after": phase, "rss_before_mb": round(rss0, 1),
+                      "rss_after_mb": round(rss1, 1), "rss_mb_per_sim_min": round(per_min, 4),
                       "buffers_before": buf0, "buffers_after": buf1, "load_avg_1min": round(os.getloadavg()[0], 2)}))
     return 0
 
@@ -133,6 +179,7 @@ def rss_only(args) -> int:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--scenario", default="full_two_ugvs")
+    p.add_argument("--survey", action="store_true", help="the big arena's survey instead of an idle console")
     p.add_argument("--untraced-s", type=float, default=610.0,
                    help="mission time stepped before tracemalloc starts (at full speed) [s]")
     p.add_argument("--warm-s", type=float, default=5.0, help="mission time traced before the first snapshot [s]")
@@ -140,41 +187,46 @@ def main() -> int:
     p.add_argument("--top", type=int, default=12)
     p.add_argument("--frames", type=int, default=3, help="traceback depth kept by tracemalloc (deeper: slower)")
     p.add_argument("--no-view", action="store_true", help="without the viser server")
+    p.add_argument("--history-s", type=float, default=None,
+                   help="cut the 600 s pose histories to this [s] (then a short --untraced-s fills them)")
     p.add_argument("--rss-only", action="store_true",
                    help="no tracemalloc (its own tables swamp RSS): RSS and buffers after --untraced-s and after --idle-s more")
     args = p.parse_args()
     if args.rss_only:
         return rss_only(args)
-    idle = IdleConsole(args.scenario, view=not args.no_view)
+    stepped = open_console(args)
     try:
-        idle.run(args.untraced_s)
+        stepped.run(args.untraced_s)
         tracemalloc.start(args.frames)
         t0 = time.perf_counter()
-        idle.run(args.warm_s)
+        stepped.run(args.warm_s)
         gc.collect()
-        before, rss0, buf0 = tracemalloc.take_snapshot(), _rss_mb(), buffers(idle.console)
-        t1 = time.perf_counter()
-        idle.run(args.idle_s)
+        before, rss0, buf0 = tracemalloc.take_snapshot(), _rss_mb(os.getpid()), buffers(stepped.console)
+        t1, sim0 = time.perf_counter(), stepped.console.mission.t
+        stepped.run(args.idle_s)
         gc.collect()
-        after, rss1, buf1 = tracemalloc.take_snapshot(), _rss_mb(), buffers(idle.console)
-        t2 = time.perf_counter()
+        after, rss1, buf1 = tracemalloc.take_snapshot(), _rss_mb(os.getpid()), buffers(stepped.console)
+        t2, sim_s, phase = time.perf_counter(), stepped.console.mission.t - sim0, stepped.console.mission.phase
     finally:
-        idle.close()
+        stepped.close()
     keep = [tracemalloc.Filter(False, tracemalloc.__file__)]
     stats = after.filter_traces(keep).compare_to(before.filter_traces(keep), "traceback")
     grown = [s for s in stats if s.size_diff > 0]
-    print(f"mission time {args.warm_s:.0f} s -> +{args.idle_s:.0f} s idle, wall {t1 - t0:.0f} s + {t2 - t1:.0f} s")
+    print(f"mission time {args.warm_s:.0f} s -> +{sim_s:.0f} s {_window(args)} (phase {phase} after), "
+          f"wall {t1 - t0:.0f} s + {t2 - t1:.0f} s")
     print(f"RSS {rss0:.1f} -> {rss1:.1f} MB; buffers {buf0} -> {buf1}")
     total = sum(s.size_diff for s in stats)
-    print(f"traced memory change {total / 1e6:+.3f} MB ({total / 1e3 / (args.idle_s / 60):+.1f} kB per idle minute)")
+    print(f"traced memory change {total / 1e6:+.3f} MB ({total / 1e3 / (sim_s / 60):+.1f} kB per mission minute)")
     for s in grown[:args.top]:
         print(f"\n{s.size_diff / 1e3:+.1f} kB in {s.count_diff:+d} blocks (now {s.size / 1e3:.1f} kB):")
         for line in s.traceback.format(most_recent_first=True)[:2 * min(args.frames, 8)]:
             print("   ", line)
     top = [{"kb": round(s.size_diff / 1e3, 1), "blocks": s.count_diff,
             "at": f"{s.traceback[-1].filename}:{s.traceback[-1].lineno}"} for s in grown[:args.top]]
-    print(json.dumps({"scenario": args.scenario, "idle_s": args.idle_s, "rss_before_mb": round(rss0, 1),
+    print(json.dumps({"scenario": "arena_100m" if args.survey else args.scenario, "window": _window(args),
+                      "sim_s": round(sim_s, 1), "phase_after": phase, "rss_before_mb": round(rss0, 1),
                       "rss_after_mb": round(rss1, 1), "traced_change_mb": round(total / 1e6, 3),
+                      "traced_kb_per_sim_min": round(total / 1e3 / (sim_s / 60), 1),
                       "buffers_before": buf0, "buffers_after": buf1, "top": top,
                       "load_avg_1min": round(os.getloadavg()[0], 2)}))
     return 0
