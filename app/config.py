@@ -234,6 +234,11 @@ class RecordingConfig:
     path_max_points: int = param(1000, lo=2, hi=100000,
                                  doc="the UAV's flown path is recorded with at most about this many points (a longer one thinned evenly)")
 
+    def rates(self) -> dict[str, float]:
+        """The per-kind rates both recordings (MCAP and rosbag2) take, as keyword arguments."""
+        return {"pose_hz": self.pose_hz, "cloud_hz": self.cloud_hz, "grid_hz": self.grid_hz,
+                "scan_hz": self.scan_hz, "path_hz": self.path_hz}
+
 
 @dataclass(frozen=True)
 class FoxgloveConfig:

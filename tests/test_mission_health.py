@@ -171,12 +171,14 @@ def test_a_bumper_contact_is_an_alarm_and_fails_safe_traversal_at_once():
                 what="the contact alarm to clear once no press comes")
 
 
+def cluster(xy) -> ObstacleCluster:
+    """A 0.3 m obstacle cluster of the planar points `xy` (what a wall test needs of one)."""
+    xy = np.asarray(xy)
+    return ObstacleCluster(0, tuple(xy.mean(axis=0)), (*xy.min(axis=0), *xy.max(axis=0)), 0.3, len(xy), xy)
+
+
 def test_wall_bases_are_counted_apart_from_obstacles():
     area = (4.0, 3.0)
-
-    def cluster(xy):
-        xy = np.asarray(xy)
-        return ObstacleCluster(0, tuple(xy.mean(axis=0)), (*xy.min(axis=0), *xy.max(axis=0)), 0.3, len(xy), xy)
 
     wall = cluster(np.c_[np.linspace(0.5, 3.5, 50), np.full(50, 2.99)])
     box = cluster(np.c_[np.linspace(1.9, 2.1, 20), np.full(20, 1.5)])
@@ -189,11 +191,6 @@ def test_wall_bases_are_counted_apart_from_obstacles():
 
 def test_the_base_of_an_inner_wall_the_uav_saw_standing_tall_is_a_wall_not_an_obstacle():
     area = (8.0, 6.0)
-
-    def cluster(xy):
-        xy = np.asarray(xy)
-        return ObstacleCluster(0, tuple(xy.mean(axis=0)), (*xy.min(axis=0), *xy.max(axis=0)), 0.1, len(xy), xy)
-
     tall = TallStructures()
     y = np.linspace(0.0, 3.0, 300)
     for _ in range(2):  # two frames' above-cap points along an inner wall at x = 4 m, 4 cm thick, 0.3 m tall
@@ -212,22 +209,24 @@ def test_the_base_of_an_inner_wall_the_uav_saw_standing_tall_is_a_wall_not_an_ob
     assert health.wall_mask(np.array([[4.02, 1.0], [4.2, 1.0], [4.0, 4.0]]), area, 0.08, tall).tolist() == [True, False, False]
 
 
+def _surveyed(name: str, max_s: float):
+    """A mission on `name` after its survey (no exploration): the mission, its status, its report."""
+    m, ev = _mission(name, "mission.explore=false", "mission.depth_process_hz=1")
+    m.launch_survey()
+    _step_until(m, lambda: m.phase != "survey", max_s=max_s, what="the survey", ev=ev)
+    return m, m.status(), ev.report(m)
+
+
 @pytest.mark.slow
 def test_the_inner_walls_of_rooms_three_ugvs_are_not_counted_as_obstacles():
-    m, ev = _mission("rooms_three_ugvs", "mission.explore=false", "mission.depth_process_hz=1")
-    m.launch_survey()
-    _step_until(m, lambda: m.phase != "survey", max_s=1200, what="the survey", ev=ev)
-    st, r = m.status(), ev.report(m)
+    _, st, r = _surveyed("rooms_three_ugvs", max_s=1200)
     assert r["obstacles"]["detected_count"] == len(r["obstacles"]["truth"]) == 9, r["obstacles"]
     assert st.obstacle_count == 9, (st.obstacle_count, st.wall_cluster_count)  # was 11: two inner-wall bases
 
 
 @pytest.mark.slow
 def test_the_status_counts_the_obstacles_the_report_scores_and_the_walls_apart():
-    m, ev = _mission("full_two_ugvs", "mission.explore=false", "mission.depth_process_hz=1")
-    m.launch_survey()
-    _step_until(m, lambda: m.phase != "survey", max_s=900, what="the survey", ev=ev)
-    st, r = m.status(), ev.report(m)
+    m, st, r = _surveyed("full_two_ugvs", max_s=900)
     assert st.obstacle_count == r["obstacles"]["clusters"] and st.wall_cluster_count == r["obstacles"]["wall_clusters"]
     assert st.wall_cluster_count >= 1  # the arena's walls are seen from 1.25 m
     assert r["obstacles"]["detected_count"] == 3 and st.obstacle_count == 3, (st.obstacle_count, r["obstacles"])

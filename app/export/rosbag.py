@@ -105,8 +105,7 @@ class RosbagRecorder:
     @classmethod
     def from_config(cls, c) -> RosbagRecorder:
         """At the `[recording]` rates and caps (app/config.py RecordingConfig), as the MCAP recording."""
-        return cls(pose_hz=c.pose_hz, cloud_hz=c.cloud_hz, grid_hz=c.grid_hz, scan_hz=c.scan_hz, path_hz=c.path_hz,
-                   max_bytes=c.max_mb * 1e6, max_duration_s=c.max_duration_s)
+        return cls(**c.rates(), max_bytes=c.max_mb * 1e6, max_duration_s=c.max_duration_s)
 
     @property
     def spooled_bytes(self) -> int:

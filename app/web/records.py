@@ -45,9 +45,7 @@ def snapshot_recorder(config: RecordingConfig, mission: Mission, sink: Callable)
     c = config
     return SnapshotRecorder(sink=sink, area=mission.site.area,
                             images=ImageOptions(c.image_width, c.jpeg_quality, c.depth_range_m),
-                            path_max_points=c.path_max_points,
-                            pose_hz=c.pose_hz, cloud_hz=c.cloud_hz, grid_hz=c.grid_hz, image_hz=c.image_hz,
-                            scan_hz=c.scan_hz, path_hz=c.path_hz)
+                            path_max_points=c.path_max_points, image_hz=c.image_hz, **c.rates())
 
 
 def wall_epoch_ns(mission: Mission) -> int:
