@@ -138,6 +138,7 @@ def _sample(console: Console, seconds: float, every: float, record_dir: Path, *,
                      "recording_mb": round(disk, 2), "last_error": s["last_error"],
                      "battery_pct": s["uav"]["battery_pct"], "achieved_speed": s.get("achieved_speed"),
                      "resumes": resumes})
+        print(json.dumps(rows[-1]), file=sys.stderr, flush=True)  # progress: a long run's rows survive its interruption
         if time.monotonic() - t0 >= seconds:
             return rows
         if until_end and s["phase"] not in ("survey",):
