@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage
+from scipy.spatial import cKDTree
 
 from pipeline.frames import GridMap, wrap_angle
 from pipeline.obstacles import ObstacleCluster
@@ -99,7 +100,7 @@ def distance_to_polygon(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
     # even-odd rule: a ray to +x crosses the boundary an odd number of times from inside
     py = P[:, 1:2]
     crosses = ((A[None, :, 1] > py) != (B[None, :, 1] > py))
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # only rows that cross are used
         xint = A[None, :, 0] + (py - A[None, :, 1]) * (B[None, :, 0] - A[None, :, 0]) / (B[None, :, 1] - A[None, :, 1])
     inside = (np.sum(crosses & (P[:, 0:1] < xint), axis=1) % 2) == 1
     return np.where(inside, 0.0, d)
@@ -124,6 +125,25 @@ def arena_walls(size: tuple[float, float], interior: Sequence = ()) -> np.ndarra
     return np.array(walls + [tuple(map(tuple, s)) for s in interior], dtype=float)
 
 
+def _candidate_pairs(cluster_xy: Sequence[np.ndarray], polygons: Sequence[np.ndarray], grow_m: float):
+    """(cluster, truth) index pairs that may lie within `grow_m` of each other: their bounding
+    circles do. The exact test is per pair; a 100 x 100 m arena's 400 obstacles against its
+    hundreds of clusters would otherwise cost every report seconds."""
+    if not len(cluster_xy) or not len(polygons):
+        return []
+
+    def circles(shapes):
+        lo = np.array([np.min(s, axis=0) for s in shapes])
+        hi = np.array([np.max(s, axis=0) for s in shapes])
+        return (lo + hi) / 2.0, np.hypot(*((hi - lo) / 2.0).T)
+
+    c_mid, c_r = circles([np.asarray(xy, dtype=float).reshape(-1, 2) for xy in cluster_xy])
+    t_mid, t_r = circles([np.asarray(p, dtype=float).reshape(-1, 2) for p in polygons])
+    near = cKDTree(t_mid).query_ball_point(c_mid, c_r + t_r.max() + grow_m)
+    return [(i, int(j)) for i, js in enumerate(near) for j in js
+            if np.hypot(*(c_mid[i] - t_mid[j])) <= c_r[i] + t_r[j] + grow_m]
+
+
 def evaluate(clusters: Sequence[ObstacleCluster], truth: Sequence[TruthObstacle], walls: np.ndarray,
              ugv_poses: Sequence[Sequence[float]], *, grow_m: float = 0.05,
              ugv_radius_m: float = 0.105) -> ObstacleEvaluation:
@@ -134,9 +154,8 @@ def evaluate(clusters: Sequence[ObstacleCluster], truth: Sequence[TruthObstacle]
     UGV centre). walls: (K, 2, 2) segments; ugv_poses: true (x, y[, yaw]) per UGV."""
     walls = np.asarray(walls, dtype=float).reshape(-1, 2, 2)
     near_truth = np.zeros((len(clusters), len(truth)), dtype=bool)
-    for i, c in enumerate(clusters):
-        for j, t in enumerate(truth):
-            near_truth[i, j] = distance_to_polygon(c.xy, t.polygon).min() <= grow_m
+    for i, j in _candidate_pairs([c.xy for c in clusters], [t.polygon for t in truth], grow_m):
+        near_truth[i, j] = distance_to_polygon(clusters[i].xy, truth[j].polygon).min() <= grow_m
     results, errors = [], []
     for j, t in enumerate(truth):
         hits = np.flatnonzero(near_truth[:, j])

@@ -7,10 +7,12 @@ import math
 import numpy as np
 import open3d as o3d
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from obstacle_synth import T_UAV_CAMERA, Scene, Thing, build_raycaster, intrinsics, render_depth, straight_poses
 from pipeline.frames import GridMap
-from pipeline.evaluation import TruthObstacle, arena_walls, distance_to_polygon, evaluate
+from pipeline.evaluation import TruthObstacle, _candidate_pairs, arena_walls, distance_to_polygon, evaluate
 from pipeline.obstacle_map import EvidenceGrid, ObstacleMapper, PointAccumulator
 from pipeline.obstacles import (DepthFrame, FloorObservation, ObstacleCluster, ObstacleParams, ObstacleResult,
                                 UgvFootprint)
@@ -180,6 +182,21 @@ def test_evaluate_detections_centre_error_and_false_detections():
     assert ev.truth[2].center_error_m is None and ev.detected_count == 2
     assert ev.false_detections == 1 and ev.false_clusters == (4,)
     assert abs(ev.mean_center_error_m - 0.035) < 1e-9
+
+
+_xy = st.tuples(st.floats(0.0, 4.0), st.floats(0.0, 4.0))
+
+
+@settings(max_examples=200, deadline=None, database=None, derandomize=True)
+@given(clusters=st.lists(st.lists(_xy, min_size=1, max_size=6), max_size=8),
+       polygons=st.lists(st.lists(_xy, min_size=3, max_size=5), max_size=8),
+       grow_m=st.sampled_from([0.0, 0.05, 0.5]))
+def test_the_evaluation_pruning_keeps_every_pair_within_grow(clusters, polygons, grow_m):
+    """The bounding-circle pruning may keep far pairs, never drop a near one."""
+    kept = set(_candidate_pairs([np.array(c) for c in clusters], [np.array(p) for p in polygons], grow_m))
+    near = {(i, j) for i, c in enumerate(clusters) for j, p in enumerate(polygons)
+            if distance_to_polygon(np.array(c), np.array(p)).min() <= grow_m}
+    assert near <= kept
 
 
 # --- fusion on rendered frames ---------------------------------------------------------------
