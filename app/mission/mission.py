@@ -84,7 +84,8 @@ class Mission:
         self.latest_depth: LatestDepth | None = None  # the last depth frame placed in the map, segmented
         self.latest_depth_image: DepthImage | None = None  # the last one taken in, placed or not
         self.segmented_points = 0  # obstacle points over every processed depth frame
-        self._uav_path: list[np.ndarray] = []
+        self._uav_path = np.empty((64, 3))  # rows [:_uav_path_n] hold the flown path; grown by doubling
+        self._uav_path_n = 0
         self._next_path_s = 0.0
         self._wall = {"aruco": [0, 0.0], "pointcloud": [0, 0.0]}
         self._obstacle_version = 0
@@ -145,7 +146,12 @@ class Mission:
                 self._next_path_s = now + PATH_PERIOD_S
                 p = np.asarray(self.link.telemetry.position_enu, float)
                 if np.isfinite(p).all():
-                    self._uav_path.append(p.copy())
+                    # every status and recorded snapshot reads the path: a list rebuilt into an array
+                    # each time cost 15 % of a 100 x 100 m survey's process late in the flight
+                    if self._uav_path_n == len(self._uav_path):
+                        self._uav_path = np.concatenate([self._uav_path, np.empty_like(self._uav_path)])
+                    self._uav_path[self._uav_path_n] = p
+                    self._uav_path_n += 1
 
     def crash(self, exc: BaseException) -> None:
         """A step raised: the mission fails with the error shown, the UGVs stop, the UAV lands.
@@ -620,7 +626,7 @@ class Mission:
 
     def uav_path(self) -> np.ndarray:
         """(N, 3) [m] the flown path in map, from the vehicle's estimate."""
-        return np.array(self._uav_path).reshape(-1, 3)
+        return self._uav_path[:self._uav_path_n].copy()
 
     def timing(self) -> dict[str, float | None]:
         """Processing rates of this run [frames/s of wall time] (the report's `timing`)."""

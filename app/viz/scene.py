@@ -28,6 +28,7 @@ HOLE_RGB = (40, 30, 30)
 UGV_RGB = (50, 60, 70)
 OBSTACLE_CLOUD_RGB = (30, 200, 60)
 UAV_RGB = (220, 120, 30)
+PATH_CHUNK = 256  # segments per node of the drawn UAV path
 FRONTIER_RGB = (40, 110, 230)
 PLAN_RGB = (200, 40, 160)
 MAX_LAYER_POINTS = 40000  # per segmentation layer drawn (every k-th beyond): a frame has ~30k floor cells at 1 cm
@@ -70,8 +71,7 @@ class SceneView:
         self._live = {}
         self._plans = []
         self._plans_key = None
-        self._path = None
-        self._path_len = 0
+        self._path_chunks: list[tuple[np.ndarray, viser.LineSegmentsHandle]] = []  # (points drawn, node)
         self._seg: dict[str, viser.PointCloudHandle] = {}
         self._seg_version = -1
         self._seg_sent = -math.inf
@@ -144,15 +144,30 @@ class SceneView:
         self._uav.wxyz = _wxyz_from_matrix(T_map_uav[:3, :3])
 
     def update_uav_path(self, points: np.ndarray) -> None:
-        """Flown path (N, 3) in map; resent only when it grew."""
-        if len(points) < 2 or len(points) == self._path_len:
-            return
-        seg = np.stack([points[:-1], points[1:]], axis=1).astype(np.float32)
-        if self._path is not None:
-            self._path.remove()
-        self._path = self.server.scene.add_line_segments("/uav_path", seg, colors=UAV_RGB, thickness=3.0,
-                                                         thickness_units="screen")
-        self._path_len = len(points)
+        """Flown path (N, 3) in map, drawn in chunks of PATH_CHUNK segments: a path that grew resends
+        only its last chunk (a 100 x 100 m survey's whole path was ~0.5 MB to every client, twice a
+        second); a chunk whose points changed (another mission, a replay's seek) is redrawn."""
+        points = np.asarray(points, dtype=np.float32).reshape(-1, 3)
+        keep = 0  # chunks still drawn as they should be
+        for k, (drawn, _) in enumerate(self._path_chunks):
+            start = k * PATH_CHUNK
+            if not np.array_equal(points[start:start + len(drawn)], drawn):
+                break
+            keep = k + 1
+        drawn_n = (len(self._path_chunks) - 1) * PATH_CHUNK + len(self._path_chunks[-1][0]) if self._path_chunks else 0
+        if keep == len(self._path_chunks) and drawn_n == len(points):
+            return  # nothing new
+        if keep and len(self._path_chunks[keep - 1][0]) < PATH_CHUNK + 1:
+            keep -= 1  # the open chunk grows: redrawn
+        for _, node in self._path_chunks[keep:]:
+            node.remove()
+        del self._path_chunks[keep:]
+        for start in range(keep * PATH_CHUNK, len(points) - 1, PATH_CHUNK):
+            chunk = points[start:start + PATH_CHUNK + 1]
+            node = self.server.scene.add_line_segments(f"/uav_path/{start // PATH_CHUNK}",
+                                                       np.stack([chunk[:-1], chunk[1:]], axis=1),
+                                                       colors=UAV_RGB, thickness=3.0, thickness_units="screen")
+            self._path_chunks.append((chunk.copy(), node))
 
     def update_ugv_truth(self, name: str, x: float, y: float, yaw: float) -> None:
         h = self._ghost(name)
