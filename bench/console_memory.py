@@ -44,10 +44,12 @@ ARENA_HEIGHT_M = 2.0  # the depth camera's footprint at 2 m (2.2 m along track) 
 ARENA_SPEED_MPS = 1.5  # 0.3 m between colour frames at 5 Hz, 1.5 m between depth frames at 1 Hz
 BATTERY_MARGIN = 1.3  # flight time the battery is sized for, over the planned survey (take-off, turns, landing)
 MAX_RESUMES = 3
-# colour frames at 2 Hz instead of 5 (documented key: the simulator renders only what is processed):
-# 0.75 m between frames at 1.5 m/s still sees each UGV several times; the depth frames (the obstacle
-# cloud, what grows) stay at 1 Hz. Rendering and detecting 1280x720 frames is most of a survey's cost.
-ARENA_SETS = ("sim.speed=20.0", "mission.color_process_hz=2.0")
+# From 2 m a 0.1 m marker is ~46 px wide in the 1280 px colour frame: the half-scale marker search
+# (`localization.detect_scale` 0.5) misses it (a first run at 2 Hz colour saw marker 3 in none of
+# 8907 frames), so the search runs at full scale. Colour stays at its default 5 Hz: each pass over a
+# UGV gives ~5 readings and the localization needs 10 (`localization.min_readings`), hence UGV_Y_M.
+ARENA_SETS = ("sim.speed=20.0", "localization.detect_scale=1.0")
+UGV_Y_M = 1.9  # between the first two lanes flown at 2 m (y 0.96 and 2.89 m): both see the UGVs
 
 
 def big_arena(path: Path, seed: int = 7, *, height_m: float = 1.25, speed_mps: float = 0.3) -> Path:
@@ -55,8 +57,8 @@ def big_arena(path: Path, seed: int = 7, *, height_m: float = 1.25, speed_mps: f
     rng = np.random.default_rng(seed)
     side = int(np.ceil(np.sqrt(N_OBSTACLES)))
     lines = ['[scenario]', 'name = "arena_100m"', f'seed = {seed}', '[arena]', f'size = [{ARENA_M}, {ARENA_M}]',
-             '[[ugv]]', 'name = "robot_1"', 'marker_id = 3', 'pose = [1.5, 1.0, 90.0]',
-             '[[ugv]]', 'name = "robot_2"', 'marker_id = 7', 'pose = [2.5, 1.0, 90.0]',
+             '[[ugv]]', 'name = "robot_1"', 'marker_id = 3', f'pose = [1.5, {UGV_Y_M}, 90.0]',
+             '[[ugv]]', 'name = "robot_2"', 'marker_id = 7', f'pose = [2.5, {UGV_Y_M}, 90.0]',
              '[uav]', 'start = [0.5, 0.5]', f'height = {height_m}', f'speed = {speed_mps}']
     for k in range(N_OBSTACLES):
         i, j = divmod(k, side)
