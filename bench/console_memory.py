@@ -46,9 +46,10 @@ BATTERY_MARGIN = 1.3  # flight time the battery is sized for, over the planned s
 MAX_RESUMES = 3
 # From 2 m a 0.1 m marker is ~46 px wide in the 1280 px colour frame: the half-scale marker search
 # (`localization.detect_scale` 0.5) misses it (a first run at 2 Hz colour saw marker 3 in none of
-# 8907 frames), so the search runs at full scale. Colour stays at its default 5 Hz: each pass over a
-# UGV gives ~5 readings and the localization needs 10 (`localization.min_readings`), hence UGV_Y_M.
-ARENA_SETS = ("sim.speed=20.0", "localization.detect_scale=1.0")
+# 8907 frames), so the search runs at full scale. Colour stays at its default 5 Hz; at 1.5 m/s the two
+# passes over the UGVs (UGV_Y_M) gave 7 and 8 readings, under the default 10 that the slow built-in
+# surveys gather, so a pose is published from 5 (`localization.min_readings`).
+ARENA_SETS = ("sim.speed=20.0", "localization.detect_scale=1.0", "localization.min_readings=5")
 UGV_Y_M = 1.9  # between the first two lanes flown at 2 m (y 0.96 and 2.89 m): both see the UGVs
 
 
