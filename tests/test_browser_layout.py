@@ -110,7 +110,11 @@ def _camera_shows(c: ConsoleServer, centre: tuple[float, float]) -> bool:
         cam = client.camera
         if not np.allclose(np.asarray(cam.look_at)[:2], centre, atol=0.05):
             return False
-        if np.abs(_in_view(cam, _arena_points(c.console))).max() > 1.0:
+        try:
+            shown = _in_view(cam, _arena_points(c.console))
+        except AssertionError:  # a report made mid-move (the viser client's look_at ahead of its camera)
+            return False
+        if np.abs(shown).max() > 1.0:
             return False
     return True
 

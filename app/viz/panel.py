@@ -3,13 +3,15 @@
 :class:`LiveView` owns the viser server, the :class:`~app.viz.scene.SceneView` (scene drawing) and the
 :class:`GuiPanel` (view options and the error plot; the controls are on the operator page only), and
 a thread that pushes mission snapshots into them at `rate_hz`. It fits every client's camera to the
-arena when a client connects and whenever the mission (scenario) changes.
+arena when a client connects and whenever the mission (scenario) changes, and holds it there until
+the operator moves it.
 Only app/viz touches viser.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import math
 import threading
@@ -19,6 +21,7 @@ from collections.abc import Callable
 import cv2
 import numpy as np
 import viser
+import viser.transforms as vtf
 import viser.uplot
 import websockets.asyncio.server
 
@@ -38,6 +41,9 @@ ARENA_HEIGHTS_M = (0.0, 0.5)
 VIEW_ELEVATION_DEG = 55.0  # the oblique default view, from the arena's -y side
 VIEW_MARGIN = 0.9  # the arena fills at most this fraction of the view's width and height
 ASSUMED_ASPECT = 1.3  # a client's canvas before it reports its own (then it is fitted again)
+POSE_ATOL_M = 1e-3  # a reported camera pose within this of one the server set is that one
+ASPECT_RTOL = 0.01  # a view whose width/height changed by more than this has changed shape
+PUT_KEPT = 8  # poses remembered per client that a late report from it may still show
 
 
 def marker_textures(site, dictionary: str) -> dict[int, np.ndarray]:
@@ -207,6 +213,42 @@ def guarded_handshake(policy: OriginPolicy):
             websockets.asyncio.server.serve = original
 
 
+def _aspect(client: viser.ClientHandle) -> float | None:
+    """A client's canvas width / height, None until it has reported its camera (viser asserts)."""
+    try:
+        return client.camera.aspect
+    except AssertionError:
+        return None
+
+
+def _settled(camera: viser.CameraHandle) -> bool:
+    """The report's look_at lies ahead of its camera. The viser client reports the camera-controls'
+    target as it will be but the camera as drawn, so a report made between a move's start and the
+    next frame (a canvas resize then, or its connect timer: CameraControls.tsx sendCamera) shows a
+    pose no one set or chose."""
+    forward = vtf.SO3(np.asarray(camera.wxyz)).as_matrix()[:, 2]  # OpenCV: +z forward
+    ahead = np.asarray(camera.look_at) - np.asarray(camera.position)
+    return float(forward @ ahead) > (1.0 - 1e-6) * float(np.linalg.norm(ahead))
+
+
+def _same_pose(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray]) -> bool:
+    """Two (position, look_at) camera poses [m] the same within POSE_ATOL_M."""
+    return all(np.allclose(u, v, rtol=0.0, atol=POSE_ATOL_M) for u, v in zip(a, b))
+
+
+@dataclasses.dataclass
+class _Hold:
+    """A client's camera as fitted: (position, look_at) for its view's aspect."""
+
+    position: np.ndarray
+    look_at: np.ndarray
+    aspect: float
+    top: bool
+
+    def shows(self, camera: viser.CameraHandle) -> bool:
+        return _same_pose((camera.position, camera.look_at), (self.position, self.look_at))
+
+
 class LiveView:
     """The viser server, its scene and panel, and the thread that feeds them from the mission."""
 
@@ -223,10 +265,17 @@ class LiveView:
         self.replay = None
         self._replay = None
         self._step_lock = threading.Lock()
-        # clients whose camera was fitted to the current arena; a new arena empties it
-        self._fitted: set[int] = set()
-        self._fit_lock = threading.Lock()
+        # client id -> its camera's fit to the current arena (_Hold), or None once the operator moved
+        # it (theirs from then on); a client not in it is fitted on its next report; a new arena empties it
+        self._holds: dict[int, _Hold | None] = {}
+        # client id -> the poses the server put its camera in, or found it in when fitting it (newest
+        # last, PUT_KEPT of them): a late report may show any; with the initial camera's, old and new
+        self._put: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
+        self._initial_poses: list[tuple[np.ndarray, np.ndarray]] = []
+        self._top = False
+        self._fit_lock = threading.RLock()
         self.server.on_client_connect(self._on_connect)
+        self.server.on_client_disconnect(self._on_disconnect)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="live-view", daemon=True)
         self._thread.start()
@@ -235,38 +284,82 @@ class LiveView:
 
     def fit_cameras(self, top: bool = False) -> None:
         """Fit the camera of every client (and of those yet to connect) to the current arena."""
-        area = self.console.mission.site.area
+        self._fit_initial(top)
+        self._fit_clients(top)
+
+    def _fit_initial(self, top: bool) -> None:
+        """Fit viser's initial camera: a new client's first view, its "Reset View", and where the
+        viser client puts every camera whenever the scene's up direction is set (its
+        InitialCameraSetter), as SceneView does for every new scene. Set before such a scene, the
+        reset lands on this arena; fitted to the narrowest connected view, it shows all of it in each."""
+        aspects = [a for a in map(_aspect, self.server.get_clients().values()) if a is not None]
         initial = self.server.initial_camera
-        position, look_at = arena_view(area, fov_rad=initial.fov, aspect=ASSUMED_ASPECT, top=top)
-        initial.up = (0.0, 0.0, 1.0)
-        initial.look_at = tuple(look_at)
-        initial.position = tuple(position)
+        position, look_at = arena_view(self.console.mission.site.area, fov_rad=initial.fov,
+                                       aspect=min(aspects, default=ASSUMED_ASPECT), top=top)
         with self._fit_lock:
-            self._fitted.clear()
+            self._top = top
+            self._holds.clear()
+            # a reset lands on the old or the new one (or, had their messages come apart, a mix)
+            self._initial_poses = [(p, q) for p in (np.array(initial.position, float), position)
+                                   for q in (np.array(initial.look_at, float), look_at)]
+        with self.server.atomic():  # one message window: a client's reset never sees half of it
+            initial.up = (0.0, 0.0, 1.0)
+            initial.look_at = tuple(look_at)
+            initial.position = tuple(position)
+
+    def _fit_clients(self, top: bool) -> None:
         for client in self.server.get_clients().values():
             self._fit_client(client, top=top)
 
     def _on_connect(self, client: viser.ClientHandle) -> None:
-        # its canvas size (aspect) is known with its first camera report: fit it then
-        client.camera.on_update(lambda camera: self._fit_client(camera.client, once=True))
+        client.camera.on_update(self._on_camera)
 
-    def _fit_client(self, client: viser.ClientHandle, *, top: bool = False, once: bool = False) -> None:
+    def _on_disconnect(self, client: viser.ClientHandle) -> None:
         with self._fit_lock:
-            if once and client.client_id in self._fitted:
+            self._holds.pop(client.client_id, None)
+            self._put.pop(client.client_id, None)
+
+    def _on_camera(self, camera: viser.CameraHandle) -> None:
+        """A client's camera report (its canvas size too). Not yet fitted to this arena: fit it
+        (the aspect is known now). Fitted and still there: fitted again if its view changed shape
+        (the side panel, a banner), so the whole arena stays in it. At a pose the server put it in
+        before: the viser client's doing (a report made before it applied the fit, or its camera
+        reset to the initial one when a scene sets the up direction; that reset and the fit come on
+        two unordered message streams), so the fit is sent again. Any other pose is the operator's,
+        and the camera is theirs until the next fit."""
+        client = camera.client
+        with self._fit_lock:
+            if client.client_id not in self._holds:
+                self._fit_client(client, top=self._top)
                 return
-            self._fitted.add(client.client_id)
+            hold = self._holds[client.client_id]
+            if hold is None or not _settled(camera):  # the operator's; or mid-move: the next report tells
+                return
+            if hold.shows(camera):
+                if abs(camera.aspect - hold.aspect) > ASPECT_RTOL * hold.aspect:
+                    self._fit_client(client, top=hold.top)
+                return
+            pose = (camera.position, camera.look_at)
+            if any(_same_pose(pose, p) for p in self._put.get(client.client_id, []) + self._initial_poses):
+                self._fit_client(client, top=hold.top)
+            else:
+                self._holds[client.client_id] = None
+
+    def _fit_client(self, client: viser.ClientHandle, *, top: bool = False) -> None:
         camera = client.camera
-        try:
-            aspect = camera.aspect
-        except AssertionError:  # viser asserts until the client has reported its camera: fitted on that report
-            with self._fit_lock:
-                self._fitted.discard(client.client_id)
+        aspect = _aspect(client)
+        if aspect is None:  # not reported yet: fitted on its first report
             return
         position, look_at = arena_view(self.console.mission.site.area, fov_rad=camera.fov, aspect=aspect, top=top)
-        with client.atomic():
-            camera.up_direction = (0.0, 0.0, 1.0)
-            camera.position = tuple(position)  # moves look_at along; set it after (viser's rule)
-            camera.look_at = tuple(look_at)
+        with self._fit_lock:
+            before = (np.array(camera.position, float), np.array(camera.look_at, float))
+            put = self._put.get(client.client_id, []) + [before, (position, look_at)]
+            self._put[client.client_id] = put[-PUT_KEPT:]
+            self._holds[client.client_id] = _Hold(position, look_at, aspect, top)
+            with client.atomic():
+                camera.up_direction = (0.0, 0.0, 1.0)
+                camera.position = tuple(position)  # moves look_at along; set it after (viser's rule)
+                camera.look_at = tuple(look_at)
 
     def stop(self) -> None:
         self._stop.set()
@@ -290,11 +383,13 @@ class LiveView:
         new_mission = mission is not self._mission
         if new_mission or self.replay is not self._replay:  # new mission, scenario or replay
             self._mission, self._replay = mission, self.replay
+            if new_mission:  # before the scene, whose up direction puts every camera at the initial one
+                self._fit_initial(top=False)
             self.scene = SceneView(self.server, mission.site, ghosts=self.console.ghost_scene(),
                                    marker_textures=marker_textures(mission.site, mission.config.localization.dictionary))
             add_layer_controls(self.server, self.scene)  # the "Layers" folder, bound to this scene
             if new_mission:
-                self.fit_cameras(top=False)  # a new arena: every view shows all of it (an 8x6 m one too)
+                self._fit_clients(top=False)  # a new arena: every view shows all of it (an 8x6 m one too)
         if self._replay is not None:  # the panel stays the live mission's (its emergency stop too)
             self._replay.draw(self.scene)
             self.panel.refresh(self.console.status())
