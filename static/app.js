@@ -131,7 +131,7 @@ function renderStatus(s) {
   if (s.scenario && sel.value !== s.scenario && document.activeElement !== sel
       && [...sel.options].some((o) => o.value === s.scenario)) sel.value = s.scenario;
   document.querySelectorAll("#speed button").forEach((b) => b.classList.toggle("active", Number(b.dataset.speed) === Number(s.speed)));
-  renderPreflight(s.preflight);
+  renderPreflight(s.preflight, phase === "idle" || !!resumable);
   renderAlarms(s.alarms);
   if (phase !== state.phase) {
     state.phase = phase;
@@ -140,9 +140,13 @@ function renderStatus(s) {
   if (!state.estimates) renderUgvRows(s.ugvs || [], null);
 }
 
-function renderPreflight(checks) {
+function renderPreflight(checks, due) {
   const ul = $("#preflight");
   ul.innerHTML = "";
+  // no launch possible in this phase: the checks are shown, greyed, not as failures to act on
+  // (after a survey the simulator renders no frame the mission does not process: "camera" fails)
+  ul.classList.toggle("not-due", !due);
+  ul.title = due ? "" : "checked before a launch: none is possible in this phase";
   if (!Array.isArray(checks)) {
     ul.innerHTML = `<li class="pending">— not reported by this console</li>`;
     return;

@@ -373,6 +373,7 @@ def test_alarms_preflight_readouts_and_results_render(browser, tmp_path):
         sync_api_expect(failed).to_have_class(re.compile("fail"))
         sync_api_expect(failed).to_contain_text("18 % < 30 %")
         sync_api_expect(page.locator('#preflight li[data-check="link"]')).to_have_class(re.compile("ok"))
+        sync_api_expect(page.locator("#preflight")).not_to_have_class(re.compile("not-due"))  # idle: a launch is due
 
         page.click('.tabs [data-tab="results"]')
         sync_api_expect(page.locator('#success li[data-criterion="safe_traversal"]')).to_have_class("fail", timeout=30_000)
@@ -394,6 +395,8 @@ def test_alarms_preflight_readouts_and_results_render(browser, tmp_path):
         c.console.launch_survey()
         page.click('.tabs [data-tab="mission"]')
         wait_for(lambda: c.status()["phase"] != "idle", timeout_s=60, what="the survey")
+        # no launch possible now: the checks greyed, not red
+        sync_api_expect(page.locator("#preflight")).to_have_class(re.compile("not-due"), timeout=30_000)
         page.evaluate("document.querySelector('#btn-survey').disabled = false")  # as a page a moment behind
         page.click("#btn-survey")
         sync_api_expect(page.locator("#message")).to_contain_text("launch refused", timeout=30_000)
