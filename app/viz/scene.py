@@ -145,8 +145,8 @@ class SceneView:
 
     def update_uav_path(self, points: np.ndarray) -> None:
         """Flown path (N, 3) in map, drawn in chunks of PATH_CHUNK segments: a path that grew resends
-        only its last chunk (a 100 x 100 m survey's whole path was ~0.5 MB to every client, twice a
-        second); a chunk whose points changed (another mission, a replay's seek) is redrawn."""
+        only its last chunk (a 100 x 100 m survey's whole path, ~9000 points, was ~0.2 MB to every
+        client each time it grew); a chunk whose points changed (another mission, a replay's seek) is redrawn."""
         points = np.asarray(points, dtype=np.float32).reshape(-1, 3)
         keep = 0  # chunks still drawn as they should be
         for k, (drawn, _) in enumerate(self._path_chunks):
