@@ -125,20 +125,26 @@ def arena_walls(size: tuple[float, float], interior: Sequence = ()) -> np.ndarra
     return np.array(walls + [tuple(map(tuple, s)) for s in interior], dtype=float)
 
 
-def _candidate_pairs(cluster_xy: Sequence[np.ndarray], polygons: Sequence[np.ndarray], grow_m: float):
-    """(cluster, truth) index pairs that may lie within `grow_m` of each other: their bounding
-    circles do. The exact test is per pair; a 100 x 100 m arena's 400 obstacles against its
-    hundreds of clusters would otherwise cost every report seconds."""
-    if not len(cluster_xy) or not len(polygons):
+def bbox(points: np.ndarray) -> tuple[float, float, float, float]:
+    """(xmin, ymin, xmax, ymax) [m] of (N, 2+) points, as ObstacleCluster.bbox."""
+    P = np.asarray(points, dtype=float).reshape(len(points), -1)[:, :2]
+    return (*P.min(axis=0), *P.max(axis=0))
+
+
+def _candidate_pairs(cluster_boxes: np.ndarray, truth_boxes: np.ndarray, grow_m: float):
+    """(cluster, truth) index pairs that may lie within `grow_m` of each other: the bounding
+    circles of their boxes, (N, 4) (xmin, ymin, xmax, ymax) each, do. The exact test is per pair;
+    a 100 x 100 m arena's 400 obstacles against its hundreds of clusters would otherwise cost
+    every report seconds."""
+    if not len(cluster_boxes) or not len(truth_boxes):
         return []
 
-    def circles(shapes):
-        lo = np.array([np.min(s, axis=0) for s in shapes])
-        hi = np.array([np.max(s, axis=0) for s in shapes])
-        return (lo + hi) / 2.0, np.hypot(*((hi - lo) / 2.0).T)
+    def circles(boxes):
+        b = np.asarray(boxes, dtype=float).reshape(-1, 4)
+        return (b[:, :2] + b[:, 2:]) / 2.0, np.hypot(*((b[:, 2:] - b[:, :2]) / 2.0).T)
 
-    c_mid, c_r = circles([np.asarray(xy, dtype=float).reshape(-1, 2) for xy in cluster_xy])
-    t_mid, t_r = circles([np.asarray(p, dtype=float).reshape(-1, 2) for p in polygons])
+    c_mid, c_r = circles(cluster_boxes)
+    t_mid, t_r = circles(truth_boxes)
     near = cKDTree(t_mid).query_ball_point(c_mid, c_r + t_r.max() + grow_m)
     return [(i, int(j)) for i, js in enumerate(near) for j in js
             if np.hypot(*(c_mid[i] - t_mid[j])) <= c_r[i] + t_r[j] + grow_m]
@@ -154,7 +160,7 @@ def evaluate(clusters: Sequence[ObstacleCluster], truth: Sequence[TruthObstacle]
     UGV centre). walls: (K, 2, 2) segments; ugv_poses: true (x, y[, yaw]) per UGV."""
     walls = np.asarray(walls, dtype=float).reshape(-1, 2, 2)
     near_truth = np.zeros((len(clusters), len(truth)), dtype=bool)
-    for i, j in _candidate_pairs([c.xy for c in clusters], [t.polygon for t in truth], grow_m):
+    for i, j in _candidate_pairs([c.bbox for c in clusters], [bbox(t.polygon) for t in truth], grow_m):
         near_truth[i, j] = distance_to_polygon(clusters[i].xy, truth[j].polygon).min() <= grow_m
     results, errors = [], []
     for j, t in enumerate(truth):

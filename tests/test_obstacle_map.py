@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from obstacle_synth import T_UAV_CAMERA, Scene, Thing, build_raycaster, intrinsics, render_depth, straight_poses
 from pipeline.frames import GridMap
-from pipeline.evaluation import TruthObstacle, _candidate_pairs, arena_walls, distance_to_polygon, evaluate
+from pipeline.evaluation import TruthObstacle, _candidate_pairs, arena_walls, bbox, distance_to_polygon, evaluate
 from pipeline.obstacle_map import EvidenceGrid, ObstacleMapper, PointAccumulator
 from pipeline.obstacles import (DepthFrame, FloorObservation, ObstacleCluster, ObstacleParams, ObstacleResult,
                                 UgvFootprint)
@@ -157,7 +157,7 @@ def test_thesis_store_grows_without_bound_and_erases_04m_around_ugvs():
 def cluster(xy, label=0, h=0.05) -> ObstacleCluster:
     xy = np.asarray(xy, dtype=float).reshape(-1, 2)
     c = xy.mean(axis=0)
-    return ObstacleCluster(label=label, center=(float(c[0]), float(c[1])), bbox=(0, 0, 0, 0),
+    return ObstacleCluster(label=label, center=(float(c[0]), float(c[1])), bbox=bbox(xy),
                            height_m=h, n_points=len(xy), xy=xy)
 
 
@@ -193,7 +193,7 @@ _xy = st.tuples(st.floats(0.0, 4.0), st.floats(0.0, 4.0))
        grow_m=st.sampled_from([0.0, 0.05, 0.5]))
 def test_the_evaluation_pruning_keeps_every_pair_within_grow(clusters, polygons, grow_m):
     """The bounding-circle pruning may keep far pairs, never drop a near one."""
-    kept = set(_candidate_pairs([np.array(c) for c in clusters], [np.array(p) for p in polygons], grow_m))
+    kept = set(_candidate_pairs([bbox(c) for c in clusters], [bbox(p) for p in polygons], grow_m))
     near = {(i, j) for i, c in enumerate(clusters) for j, p in enumerate(polygons)
             if distance_to_polygon(np.array(c), np.array(p)).min() <= grow_m}
     assert near <= kept

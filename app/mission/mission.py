@@ -146,8 +146,8 @@ class Mission:
                 self._next_path_s = now + PATH_PERIOD_S
                 p = np.asarray(self.link.telemetry.position_enu, float)
                 if np.isfinite(p).all():
-                    # every status and recorded snapshot reads the path: a list rebuilt into an array
-                    # each time cost 15 % of a 100 x 100 m survey's process late in the flight
+                    # every snapshot (3D view, recording) and the report's survey summary read the path:
+                    # a list rebuilt into an array each time cost 15 % of a 100 x 100 m survey's process late in the flight
                     if self._uav_path_n == len(self._uav_path):
                         self._uav_path = np.concatenate([self._uav_path, np.empty_like(self._uav_path)])
                     self._uav_path[self._uav_path_n] = p
