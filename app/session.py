@@ -75,9 +75,24 @@ def open_session(provider: BackendProvider, config: Config, name: str | None = N
         config = config.with_changes({"uav": {"height_m": site.survey_height_m, "speed_mps": site.survey_speed_mps}})
     session = Session(name, backend, Mission(config, backend), Evaluator(provider.truth(backend)),
                       rosbag=RosbagRecorder.from_config(config.recording) if record else None)
-    if config.mission.backend == "ros2" or config.ros2.publish:
+    if _speaks_ros2(config):
         _publish_outputs(session, config)
     return session
+
+
+def _speaks_ros2(config: Config) -> bool:
+    """The console is on ROS 2: the ros2 backend, or the simulator with `ros2.publish`."""
+    return config.mission.backend == "ros2" or config.ros2.publish
+
+
+def open_ros_estop(config: Config, engage: Callable[[], None], engaged: Callable[[], bool]):
+    """/console/estop and /console/estop_state (app/ros2/estop.py) when the console speaks ROS 2, else None:
+    an emergency stop that needs no web server (a joystick, a hardware button)."""
+    if not _speaks_ros2(config):
+        return None
+    from app.ros2.estop import RosEstop  # rclpy only when the console speaks ROS 2, as for the outputs
+
+    return RosEstop(engage, engaged, domain=config.ros2.domain_id)
 
 
 def _publish_outputs(session: Session, config: Config) -> None:

@@ -17,7 +17,7 @@ from app.export import recording as export
 from app.export.console_topics import ConsoleTopics
 from app.mission.mission import Mission
 from app.mission.runner import MissionRunner
-from app.session import open_session
+from app.session import open_ros_estop, open_session
 from app.web.records import MissionRecords
 from pipeline.params import ParamError, updated
 
@@ -48,6 +48,10 @@ class Console:
         self.records = MissionRecords(config.recording)
         self.records.extra.append(ConsoleTopics(self.refresh_status, self.report))  # /console/status and /console/report
         self.runner.observers.append(self._on_step)
+        # refresh_status reads it: a true that comes while RosEstop is being built finds None here, and
+        # its state goes out with the first poll
+        self._ros_estop = None
+        self._ros_estop = open_ros_estop(config, self.emergency_stop, lambda: self.mission.estopped)
 
     @property
     def mission(self) -> Mission:
@@ -69,6 +73,8 @@ class Console:
         status.update(speed=self.runner.speed, behind_s=round(self.runner.behind_s, 2),
                       achieved_speed=round(self.runner.achieved_speed, 2),
                       previous_mission=None if previous is None else previous.scenario)
+        if self._ros_estop is not None:  # every command and every poll samples here: the E-stop's state too
+            self._ros_estop.sync()
         with self._status_lock:
             if self._sample is None or ticket > self._sample[0]:
                 self._sample = (ticket, status)
@@ -124,6 +130,8 @@ class Console:
 
     def stop(self) -> None:
         self._stop.set()
+        if self._ros_estop is not None:  # before the session closes: no stop is then sent to a closed backend
+            self._ros_estop.close()
         self.runner.stop()
         self.records.close()
 
