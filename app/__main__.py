@@ -15,6 +15,7 @@ import sys
 
 from app.backends.sim import SimProvider
 from app.config import Config, load_config, render_toml
+from app.mavlink.transport import TransportError
 from app.session import open_session, run_headless
 from app.sim.scenario import Scenario, ScenarioError, check_seed, load_scenario
 from app.sim.vehicle import main as vehicle_main
@@ -69,7 +70,11 @@ def main(argv: list[str] | None = None) -> int:
     provider = _provider(config, scenario)
     if args.command == "serve":
         return run_server(config, provider)
-    session = open_session(provider, config, seed=args.seed)
+    try:
+        session = open_session(provider, config, seed=args.seed)
+    except TransportError as exc:  # e.g. mavlink.connection's port held by another process
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     try:
         report = run_headless(session)
     finally:

@@ -4,7 +4,8 @@ Each forged packet claims to be the vehicle (system 1, component 1). Signed link
 packets are put on the vehicle's own path (an attacker on the radio), unsigned or signed with
 another key, or a genuine packet replayed; none may be believed. UDP: a stray socket sends the
 same forgeries and a flood; it must never become a recipient nor be believed. Unsigned link:
-the plausibility checks alone stop absurd time and positions.
+the plausibility checks alone stop absurd time and positions. A udpin link neither signed nor
+given `mavlink.peer` (issue 21): one forged HEARTBEAT does not take it for good, and it warns.
 """
 
 from __future__ import annotations
@@ -14,9 +15,15 @@ import time
 
 import numpy as np
 
+from app.backends.sim import SimBackend
+from app.config import load_config
+from app.mavlink.link import UavLink
 from app.mavlink.px4 import enu_to_ned, px4_custom_mode
-from app.mavlink.transport import mavlink2 as mav
-from test_uav_link import FAST, Rig
+from app.mavlink.transport import mavlink2 as mav, udp_endpoint
+from app.mission.mission import Mission
+from app.sim.px4 import SimulatedPx4
+from app.sim.scenario import load_scenario
+from test_uav_link import FAST, SMALL, Rig
 
 KEY = "mavlink.signing_key=correct horse battery staple"
 LOITER = px4_custom_mode("AUTO.LOITER")
@@ -185,3 +192,117 @@ def test_a_vehicle_reboot_is_taken_as_a_new_time_base():
         t += 0.01
     assert rig.link.rx_stats()["reanchored"] == 1
     assert abs(rig.link.pose_buffer.latest()[0] - rig.veh.time_boot_s) < 0.1
+
+
+# --- whom an unsigned udpin link answers (issue 21) ----------------------------------------------------
+
+def _stray_forger(port: int) -> tuple[socket.socket, mav.MAVLink]:
+    """A socket of its own on loopback and an encoder that sends, as the vehicle, to `port`."""
+    stray = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    stray.bind(("127.0.0.1", 0))
+    stray.setblocking(False)
+    return stray, _forger(lambda buf: stray.sendto(buf, ("127.0.0.1", port)))
+
+
+def _forged_heartbeat(f: mav.MAVLink) -> None:
+    f.heartbeat_send(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+                     | mav.MAV_MODE_FLAG_SAFETY_ARMED, (LOITER[1] << 24) | (LOITER[0] << 16), mav.MAV_STATE_ACTIVE)
+
+
+def _run_until(cond, *steppers, timeout_s: float = 30.0) -> bool:
+    """Step everything on the wall clock until `cond()` (False at the timeout)."""
+    t0 = time.monotonic()
+    while not cond():
+        now = time.monotonic() - t0
+        if now > timeout_s:
+            return False
+        for step in steppers:
+            step(now)
+        time.sleep(0.002)
+    return True
+
+
+def _ground_heard_by(veh: SimulatedPx4) -> bool:
+    return any(kind == "HEARTBEAT" and sysid == 245 for _, kind, sysid, _, _ in veh.rx_log)
+
+
+def test_unsigned_udpin_link_without_peer_is_not_taken_for_good_by_a_forged_heartbeat_and_warns():
+    cfg = load_config("/dev/null", ["mavlink.connection=udpin:127.0.0.1:0"])
+    link = UavLink.from_config(cfg)
+    stray, forger = _stray_forger(link.end.port)
+    vehicle_end = udp_endpoint(f"udpout:127.0.0.1:{link.end.port}")
+    veh = SimulatedPx4(cfg, SMALL, vehicle_end, seed=1)
+    try:
+        warning = link.trust_warning
+        assert warning and link.end.url in warning and "unsigned" in warning
+        assert "mavlink.signing_key_file" in warning and "mavlink.peer" in warning
+        _forged_heartbeat(forger)  # before the vehicle speaks: the old rule bound the stray for good
+        assert _run_until(lambda: link.end.peer == stray.getsockname(), link.update)
+        # the real vehicle speaks: the link follows it, believes its mode and answers it
+        assert _run_until(lambda: link.end.peer == vehicle_end.sock.getsockname() and _ground_heard_by(veh)
+                          and link.telemetry.mode == veh.mode, veh.step, link.update)
+        assert not link.telemetry.armed and link.end.rx_stats()["peer_changes"] == 1
+        assert link.trust_warning == warning  # following is not trusting: it still warns
+    finally:
+        for s in (link, vehicle_end, stray):
+            s.close()
+
+
+def test_udpin_link_with_a_peer_ignores_every_other_address():
+    vehicle_end = udp_endpoint("udpin:127.0.0.1:0")  # the vehicle sends from a known port, as PX4's 14580
+    cfg = load_config("/dev/null", ["mavlink.connection=udpin:127.0.0.1:0",
+                                    f"mavlink.peer=127.0.0.1:{vehicle_end.port}"])
+    link = UavLink.from_config(cfg)
+    vehicle_end.pin(("127.0.0.1", link.end.port))
+    veh = SimulatedPx4(cfg, SMALL, vehicle_end, seed=1)
+    stray, forger = _stray_forger(link.end.port)
+    state = {"next": 0.0}
+
+    def attack(now: float) -> None:
+        if now >= state["next"]:
+            state["next"] = now + 0.1
+            _forged_heartbeat(forger)
+            forger.local_position_ned_send(int(veh.time_boot_s * 1000) + 5, 9.0, 9.0, -3.0, 0.0, 0.0, 0.0)
+    try:
+        assert link.trust_warning is None
+        assert _run_until(lambda: forger.file.sent >= 40 and np.isfinite(link.telemetry.position_enu).all(),
+                          attack, veh.step, link.update)
+        assert _run_until(lambda: link.end.stray_datagrams >= forger.file.sent, link.update, timeout_s=10.0)
+        assert link.end.peer == vehicle_end.sock.getsockname() and link.end.rx_stats()["peer_changes"] == 0
+        assert not link.telemetry.armed and link.telemetry.mode == veh.mode  # no forged LOITER, armed
+        assert np.linalg.norm(link.telemetry.position_enu[:2] - veh.p[:2]) < 0.5  # no forged position
+        try:
+            got = stray.recv(65535)
+        except BlockingIOError:
+            got = None
+        assert got is None  # never answered
+    finally:
+        for s in (link, vehicle_end, stray):
+            s.close()
+
+
+def test_trust_warning_only_where_anyone_could_speak_for_the_vehicle():
+    assert Rig(*FAST).link.trust_warning is None  # the in-process pipe
+    assert Rig(*FAST, transport="udp").link.trust_warning is None  # udp_pair: pinned to its vehicle
+    signed = UavLink.from_config(load_config("/dev/null", ["mavlink.connection=udpin:127.0.0.1:0", KEY]))
+    try:
+        assert signed.trust_warning is None
+    finally:
+        signed.close()
+
+
+def test_mission_raises_a_warning_alarm_for_an_untrusted_link(monkeypatch):
+    s = load_scenario("localization_single")
+    config = load_config(None, s.site().config_overrides())
+    backend = SimBackend(config, s, seed=1)
+    untrusted = udp_endpoint("udpin:127.0.0.1:0")  # as a ros2 backend's PX4 without signing or peer
+    monkeypatch.setattr(backend, "mavlink", lambda: untrusted)
+    try:
+        m = Mission(config, backend)
+        m.step()
+        (alarm,) = [a for a in m.alarms() if a.id == "link_untrusted"]
+        assert alarm.severity == "warning" and alarm.text == m.link.trust_warning
+        assert [e.level for e in m.events() if e.source == "alarm" and e.message == alarm.text] == ["warning"]
+    finally:
+        untrusted.close()
+        backend.close()

@@ -20,11 +20,14 @@ battery failsafe, a return) interrupts the survey: the link reports it and does 
 `continue_survey()` flies it on from the same waypoint when the operator says so.
 
 Trust: the link believes only its vehicle. With `mavlink.signing_key` (or a key file) every
-packet is MAVLink 2 signed and unsigned or forged ones are dropped; over UDP it answers one peer
-(`mavlink.peer`, or the first address that sends a HEARTBEAT from target_system/component);
-what passes both is checked for plausibility (app/mavlink/trust.py: monotone vehicle time,
-speeds within limits) and a COMMAND_ACK counts only for the command in flight. A packet refused
-at any of these steps changes no state; `rx_stats()` counts each kind of refusal.
+packet is MAVLink 2 signed and unsigned or forged ones are dropped; over UDP it answers one peer:
+`mavlink.peer`, or the first address that sends a signed HEARTBEAT from target_system/component.
+Neither signed nor pinned, nothing proves who speaks: the link follows the latest sender of such a
+HEARTBEAT, as any unauthenticated ground station does, and says so (`trust_warning`, logged at
+start and raised as an alarm by the mission). What passes is checked for plausibility
+(app/mavlink/trust.py: monotone vehicle time, speeds within limits) and a COMMAND_ACK counts only
+for the command in flight. A packet refused at any of these steps changes no state; `rx_stats()`
+counts each kind of refusal.
 
 Frames: NED/FRD exist only at the MAVLink boundary; the conversions are in app/mavlink/px4.py.
 """
@@ -43,7 +46,7 @@ import numpy as np
 
 from app.mavlink.px4 import attitude_ned_to_enu, enu_to_ned, ned_to_enu, px4_custom_mode, px4_mode_name, yaw_enu_to_ned
 from app.mavlink.mission_client import MissionUpload, origin_from, survey_items
-from app.mavlink.transport import Endpoint, mavlink2 as mav, mavlink_endpoint, signing_key
+from app.mavlink.transport import Endpoint, UdpEndpoint, mavlink2 as mav, mavlink_endpoint, signing_key
 from app.mavlink.timesync import TimeSync
 from app.mavlink.trust import Plausibility
 from pipeline.frames import PoseBuffer, transform
@@ -171,8 +174,10 @@ class UavLink:
         key = signing_key(self.cfg.signing_key, self.cfg.signing_key_file)
         if key is not None:
             self.end.enable_signing(key)
-        if hasattr(self.end, "bind_when"):  # UDP: the peer is the first vehicle that answers
+        if hasattr(self.end, "bind_when"):  # UDP: the peer is the vehicle that answers
             self.end.bind_when(self._is_our_vehicle)
+        if self.trust_warning:
+            log.warning("%s", self.trust_warning)
         self.trust = Plausibility(self.cfg)
         # TIMESYNC on the camera host's clock (ours unless given): maps frame stamps to vehicle time
         self.timesync = TimeSync(host_clock or (lambda t: t), lambda tc1, ts1: self.end.mav.timesync_send(tc1, ts1))
@@ -394,6 +399,18 @@ class UavLink:
 
     def close(self) -> None:
         self.end.close()
+
+    @property
+    def trust_warning(self) -> str | None:
+        """Why anyone who can reach this link could speak for the vehicle, with the fix; None when
+        it is signed or has exactly one possible peer (in process, `mavlink.peer`, udpout)."""
+        if self.end.signed or self.end.pinned:
+            return None
+        what, fix = "unsigned", "mavlink.signing_key_file (the vehicle's key)"
+        if isinstance(self.end, UdpEndpoint):  # a UDP peer can also be pinned by its address
+            what, fix = what + " and has no mavlink.peer", fix + " or mavlink.peer (the vehicle's HOST:PORT)"
+        return (f"MAVLink link {self.end.url} is {what}: anyone who can send to it can impersonate the vehicle "
+                f"and command it; set {fix}")
 
     def rx_stats(self) -> dict[str, int]:
         """Refused packets by reason: the transport's (bad_signature, unsigned, bad_data,

@@ -9,8 +9,9 @@ are dropped and counted in `rx_stats()`).
 - :func:`memory_pipe`: an in-memory bidirectional pipe for deterministic, single-threaded,
   faster-than-real-time runs. Bytes written by one end are readable by the other on its next
   `poll()`; no threads, no sleeping.
-- :class:`UdpEndpoint` (:func:`udp_pair`, :func:`udp_endpoint`): `udpin:HOST:PORT` listens and
-  answers exactly one peer; `udpout:HOST:PORT` sends to one address and hears only it.
+- :class:`UdpEndpoint` (:func:`udp_pair`, :func:`udp_endpoint`): `udpin:HOST:PORT` listens (on a
+  port no other socket may share) and answers exactly one peer; `udpout:HOST:PORT` sends to one
+  address and hears only it.
 - :func:`mavlink_endpoint`: any pymavlink connection (TCP, or serial for a real PX4); UDP URLs
   get a :class:`UdpEndpoint`.
 
@@ -21,6 +22,7 @@ packet and per direction, applied where the packet is sent) and can cut the link
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import logging
 import os
@@ -41,6 +43,10 @@ from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 log = logging.getLogger(__name__)
 
 DIALECT = "common"
+
+
+class TransportError(ValueError):
+    """A MAVLink connection that cannot be opened; the message names the URL and why."""
 
 
 @dataclass
@@ -105,6 +111,8 @@ class Endpoint:
     mav: mavlink2.MAVLink
     bad_data: int = 0  # frames pymavlink could not accept (bad CRC, unknown id, bad signature, ...)
     stray_datagrams: int = 0  # UDP datagrams from an address that is not our peer
+    peer_changes: int = 0  # an unpinned UDP link answering a new sender instead of the one before
+    pinned: bool = False  # only one other end can ever be heard and answered (see UdpEndpoint)
 
     def poll(self, now_s: float | None = None) -> list:
         """Every MAVLink message received since the last poll (pymavlink message objects)."""
@@ -132,13 +140,20 @@ class Endpoint:
         sig.timestamp = max(sig.timestamp, int((time.time() - 1420070400) * 100_000))
         _keep_stream_time_on_bad_signature(self.mav)
 
+    @property
+    def signed(self) -> bool:
+        """Signing is on: every message `poll()` returns was signed with our key."""
+        return self.mav.signing.secret_key is not None
+
     def rx_stats(self) -> dict[str, int]:
         """What was received and refused: `bad_signature` (signed with another key, or replayed),
         `unsigned` (no signature while signing is on), `bad_data` (every frame refused, these
-        included), `stray_datagrams` (UDP from someone other than our peer)."""
+        included), `stray_datagrams` (UDP from someone other than our peer); and `peer_changes`
+        (an unpinned UDP link that went on answering another sender)."""
         sig = self.mav.signing
         return {"bad_signature": sig.badsig_count, "unsigned": sig.reject_count - sig.badsig_count,
-                "bad_data": self.bad_data, "stray_datagrams": self.stray_datagrams}
+                "bad_data": self.bad_data, "stray_datagrams": self.stray_datagrams,
+                "peer_changes": self.peer_changes}
 
     def _parse(self, data: bytes) -> list:
         """Decode one datagram with a parser of its own: MAVLink over UDP (and our memory pipe)
@@ -217,6 +232,8 @@ PIPE_DATAGRAMS = 4096  # per direction of a memory pipe
 class MemoryEndpoint(Endpoint):
     """An end of :func:`memory_pipe`."""
 
+    pinned = True  # an in-process pipe has exactly one other end
+
     def __init__(self, inbox: deque, outbox: deque, impairment: Impairment | None, direction: str):
         self._inbox = inbox
         self.impairment = impairment
@@ -258,7 +275,7 @@ class MavutilEndpoint(Endpoint):
             self.conn = mavutil.mavlink_connection(url, baud=baud, source_system=source_system,
                                                    source_component=source_component, dialect=DIALECT)
         except (OSError, ValueError) as exc:
-            raise ValueError(f"connection {url!r}: {exc}") from None
+            raise TransportError(f"connection {url!r}: {exc}") from None
         self.conn.first_byte = False  # we speak MAVLink 2 from the start
         self.mav = self.conn.mav
         self.mav.robust_parsing = True
@@ -283,22 +300,34 @@ class MavutilEndpoint(Endpoint):
 def _host_port(text: str, what: str) -> tuple[str, int]:
     host, sep, port = text.rpartition(":")
     if not sep or not port.isdigit() or not 0 <= int(port) <= 65535:
-        raise ValueError(f"{what} {text!r}: needs HOST:PORT")
+        raise TransportError(f"{what} {text!r}: needs HOST:PORT")
     return host or "0.0.0.0", int(port)
+
+
+def _open_error(url: str, addr: tuple[str, int], exc: OSError) -> TransportError:
+    if exc.errno == errno.EADDRINUSE:
+        return TransportError(f"{url}: port {addr[0]}:{addr[1]} already in use by another process "
+                              "(another ground station, or another user's); stop it or choose another port")
+    return TransportError(f"connection {url!r}: {exc}")
 
 
 _RX_BUDGET = 20000  # datagrams read per poll at most, so that a flood cannot keep poll() busy
 
 
 class UdpEndpoint(Endpoint):
-    """MAVLink over UDP, bound to one peer.
+    """MAVLink over UDP, answering one peer at a time.
 
-    `udpin:HOST:PORT` listens. pymavlink's own udpin adds every address that ever sent it a
-    datagram as a recipient, for good: a stray socket then receives every setpoint. Here the
-    listening end answers exactly one peer: `peer` ("HOST:PORT") when given, otherwise the first
-    address whose datagram decodes into a message that `accept(msg)` approves (set it with
-    :meth:`bind_when`; by default any valid MAVLink message). Until then it sends nothing.
-    `udpout:HOST:PORT` sends to that address and, as a connected socket, hears only it.
+    `udpin:HOST:PORT` listens, without SO_REUSEADDR (which pymavlink's udpin sets): another
+    socket, of any user, cannot bind the port beside us to read the vehicle's traffic and speak
+    from our address, and a port already taken is an error that names it. pymavlink's udpin also
+    adds every address that ever sent it a datagram as a recipient, for good. Here the peer is
+    `peer` ("HOST:PORT", pinned) when given; otherwise the sender of a datagram that decodes into
+    a message `accept(msg)` approves (set it with :meth:`bind_when`; by default any valid MAVLink
+    message). With signing on, that first sender is pinned for good: its messages were signed with
+    our key. Unsigned, nothing proves who a sender is, so the endpoint follows the latest such
+    sender, as any unauthenticated link does (counted in `peer_changes`): a forged message
+    takes the link only until the vehicle speaks again. Until there is a peer it sends nothing.
+    `udpout:HOST:PORT` sends to that address and, as a connected socket, hears only it (pinned).
     Datagrams from anyone else are dropped unparsed and counted in `stray_datagrams`.
     """
 
@@ -308,8 +337,9 @@ class UdpEndpoint(Endpoint):
         self.impairment = impairment
         scheme, _, rest = url.partition(":")
         if scheme not in ("udpin", "udpout", "udp"):
-            raise ValueError(f"connection {url!r}: a UDP endpoint needs udpin:HOST:PORT or udpout:HOST:PORT")
+            raise TransportError(f"connection {url!r}: a UDP endpoint needs udpin:HOST:PORT or udpout:HOST:PORT")
         addr = _host_port(rest, "connection")
+        peer_addr = _host_port(peer, "mavlink.peer") if peer else None
         self.peer: tuple[str, int] | None = None
         self._accept: Callable[[object], bool] = lambda _msg: True
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -318,16 +348,14 @@ class UdpEndpoint(Endpoint):
             self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
             if scheme == "udpout":
                 self.sock.connect(addr)
-                self.peer = self.sock.getpeername()
+                self.pin(self.sock.getpeername())
             else:
-                self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
                 self.sock.bind(addr)
-                if peer:
-                    peer_host, peer_port = _host_port(peer, "mavlink.peer")
-                    self.peer = (socket.gethostbyname(peer_host), peer_port)
+                if peer_addr is not None:
+                    self.pin((socket.gethostbyname(peer_addr[0]), peer_addr[1]))
         except OSError as exc:
             self.sock.close()
-            raise ValueError(f"connection {url!r}: {exc}") from None
+            raise _open_error(url, addr, exc) from None
         self.sock.setblocking(False)
         self.mav = mavlink2.MAVLink(_ImpairedWriter(self._send, impairment, direction),
                                     srcSystem=source_system, srcComponent=source_component)
@@ -339,8 +367,27 @@ class UdpEndpoint(Endpoint):
         return int(self.sock.getsockname()[1])
 
     def bind_when(self, accept: Callable[[object], bool]) -> None:
-        """Until bound, the peer is the first sender of a message for which `accept(msg)` is true."""
+        """Unless pinned, the peer is a sender of a message for which `accept(msg)` is true."""
         self._accept = accept
+
+    def pin(self, addr: tuple[str, int]) -> None:
+        """Hear and answer only `addr` from now on."""
+        self.peer, self.pinned = addr, True
+
+    def _take_peer(self, addr: tuple[str, int]) -> None:
+        """`addr` sent a message we accept: answer it, for good when it was signed."""
+        if self.signed:
+            self.pin(addr)
+            log.info("%s: bound to peer %s:%d (signed)", self.url, *addr)
+            return
+        if self.peer is None:
+            log.info("%s: answering %s:%d (unsigned: the latest sender of a valid message)", self.url, *addr)
+        else:
+            self.peer_changes += 1
+            if self.peer_changes == 1:  # once: a sender flapping the link must not flood the log
+                log.warning("%s: unsigned link now answers %s:%d instead of %s:%d (changes are counted in "
+                            "rx_stats()['peer_changes'])", self.url, *addr, *self.peer)
+        self.peer = addr
 
     def _send(self, buf: bytes) -> None:
         if self.peer is None:
@@ -361,19 +408,18 @@ class UdpEndpoint(Endpoint):
                 break
             except OSError:
                 continue  # e.g. ICMP port unreachable reported on a connected socket
-            if self.peer is not None and addr != self.peer:
+            if self.pinned and addr != self.peer:
                 self.stray_datagrams += 1
                 continue
             # what arrives while cut models the packets the far end sent into a dead link
             if self.impairment is not None and not self.impairment.is_up:
                 continue
             msgs = self._parse(data)
-            if self.peer is None:
+            if addr != self.peer:
                 if not any(self._accept(m) for m in msgs):
                     self.stray_datagrams += 1
                     continue
-                self.peer = addr
-                log.info("%s: bound to peer %s:%d", self.url, *addr)
+                self._take_peer(addr)
             out.extend(msgs)
         return out
 
@@ -403,10 +449,11 @@ def udp_pair(*, host: str = "127.0.0.1", loss_a_to_b: float = 0.0, loss_b_to_a: 
              seed: int = 0, impairment: Impairment | None = None) -> tuple[UdpEndpoint, UdpEndpoint]:
     """Ground `udpin` on a free loopback port and a vehicle `udpout` to it, sharing one Impairment.
 
-    The vehicle must speak first (PX4 does: it sends heartbeats), so the ground side learns
-    where to answer, exactly as with PX4 SITL.
+    The ground is pinned to the vehicle's address, as `mavlink.peer` would pin it: the pair knows
+    both ends, so any third socket sending to the port is a stray.
     """
     imp = impairment or Impairment(loss_a_to_b, loss_b_to_a, seed)
     ground = udp_endpoint(f"udpin:{host}:0", impairment=imp, direction="a_to_b")
     vehicle = udp_endpoint(f"udpout:{host}:{ground.port}", impairment=imp, direction="b_to_a")
+    ground.pin(vehicle.sock.getsockname())
     return ground, vehicle

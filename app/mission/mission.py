@@ -501,6 +501,8 @@ class Mission:
     def _update_alarms(self, now: float) -> None:
         """Raise the alarms whose cause is active, clear the others; each change is an event."""
         want = health.wanted_alarms(self.link.telemetry, now_s=now, estopped=self.estopped, fleet=self.fleet)
+        if self.link.trust_warning:
+            want["link_untrusted"] = ("warning", self.link.trust_warning)
         for aid in [a for a in self._alarms if a not in want]:
             gone = self._alarms.pop(aid)
             self._event("info", "alarm", f"cleared: {gone.text}")

@@ -328,6 +328,10 @@ class Ros2Backend(Backend):
     realtime = True
 
     def __init__(self, config: Config, site: Site, *, seed: int = 0, node: RosNode | None = None):
+        m = config.mavlink
+        # first: a port in use fails here, before any ROS node or thread is started
+        self._end = mavlink_endpoint(m.connection, source_system=m.system_id, source_component=m.component_id,
+                                     baud=m.baud, peer=m.peer)
         self.site = site
         self.seed = int(seed)
         self.tick_s = config.sim.tick_s
@@ -340,9 +344,6 @@ class Ros2Backend(Backend):
                               stall_s=config.ros2.clock_timeout_s)
         self.cameras = RosCameras(self.ros, config, self._events, self._watched)
         self.ugvs = {u.name: RosUgv(self.ros, u.name, config, self._watched) for u in site.ugvs}
-        m = config.mavlink
-        self._end = mavlink_endpoint(m.connection, source_system=m.system_id, source_component=m.component_id,
-                                     baud=m.baud)
         self._next_watch = 0.0
         self._t_step = -np.inf
 
