@@ -1,4 +1,4 @@
-"""Command line: `python -m app {serve,mission,vehicle,config}` (DESIGN section 6).
+"""Command line: `python -m app {serve,mission,vehicle,robots,config,cert}` (DESIGN section 6).
 
 The wiring: which backend provider the console and the headless mission run on:
 `mission.backend = "sim"`, the embedded simulator (app/backends/sim.py) on a scenario, or "ros2",
@@ -14,7 +14,7 @@ import logging
 import sys
 
 from app.backends.sim import SimProvider
-from app.config import Config, load_config, render_toml
+from app.config import Config, load_config, render_toml, warn_command_line_secrets
 from app.mavlink.transport import TransportError
 from app.session import open_session, run_headless
 from app.sim.scenario import Scenario, ScenarioError, check_seed, load_scenario
@@ -44,16 +44,21 @@ def main(argv: list[str] | None = None) -> int:
     mission.add_argument("--report", default=None, help="write the JSON report here")
     sub.add_parser("vehicle", help="the simulated PX4 and its world alone, over UDP", add_help=False)
     sub.add_parser("robots", help="the simulated robot side in its own process (MAVLink UDP, ROS 2)", add_help=False)
+    sub.add_parser("cert", help="a self-signed TLS certificate and key for an exposed console", add_help=False)
     cfg = sub.add_parser("config", help="print config.toml with every key, unit and range")
     _common(cfg)
 
     if argv[:1] == ["vehicle"]:  # the vehicle and the robots parse their own options
         return vehicle_main(argv[1:])
+    if argv[:1] == ["cert"]:
+        from app.web.tls import main as cert_main
+        return cert_main(argv[1:])
     if argv[:1] == ["robots"]:
         from app.sim.robots import main as robots_main  # rclpy only for the commands that speak ROS 2
         return robots_main(argv[1:])
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
+    warn_command_line_secrets(args.overrides)
     try:
         if args.command == "config":
             sys.stdout.write(render_toml(load_config(args.config, args.overrides)))

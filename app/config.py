@@ -7,6 +7,7 @@ Pipeline sections reuse the pipeline's own parameter dataclasses, so a value is 
 from __future__ import annotations
 
 import dataclasses
+import logging
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,12 +19,12 @@ from pipeline.localization import LocalizationParams
 from pipeline.occupancy import MappingParams
 from pipeline.planning import PlanningParams
 from pipeline.obstacles import ObstacleParams
-from pipeline.params import ParamError, from_mapping, param, updated
+from pipeline.params import MASK, ParamError, from_mapping, param, updated
 from pipeline.survey import SurveyParams
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_CONFIG = ROOT / "config.toml"
-MASK = "***"  # a secret as responses and reports show it
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -31,7 +32,13 @@ class ServerConfig:
     host: str = param("127.0.0.1", doc="address the web API listens on")
     port: int = param(8000, lo=1, hi=65535, doc="operator page and REST API")
     viser_port: int = param(8080, lo=1, hi=65535, doc="viser 3D view")
-    token: str = param("", doc="bearer token for mutating routes off loopback (or UAVEXP_TOKEN)")
+    token: str = param("", secret=True,
+                       doc="the operator's token, needed by every route, loopback too (or UAVEXP_TOKEN; empty: one "
+                           "is generated into $XDG_RUNTIME_DIR/uavexp/token, 0600)")
+    session_hours: float = param(12.0, unit="h", lo=0.01, hi=720.0,
+                                 doc="how long the browser's session cookie (from the printed /?token= URL) lasts")
+    tls_cert: str = param("", doc="PEM certificate: serve HTTPS (`python -m app cert` makes a self-signed one)")
+    tls_key: str = param("", doc="PEM private key of tls_cert (keep it 0600)")
     allowed_origins: str = param("", doc="comma-separated browser origins allowed besides the console's own "
                                          "(e.g. https://ops.example.org)")
     allowed_hosts: str = param("", doc="comma-separated host names accepted in the Host header besides IP "
@@ -71,11 +78,12 @@ class MavlinkConfig:
                                      doc="setpoints streamed before asking for OFFBOARD (PX4 wants > 1 s)")
     setpoint_lead_m: float = param(0.3, unit="m", lo=0.02, hi=5.0,
                                    doc="how far the moving setpoint may run ahead of the vehicle on a lane")
-    signing_key: str = param("", doc="MAVLink 2 signing secret, both ends: 64 hex digits, or a passphrase "
+    signing_key: str = param("", secret=True, doc="MAVLink 2 signing secret, both ends: 64 hex digits, or a passphrase "
                              "(its SHA-256, as QGroundControl and MAVProxy make it); empty: unsigned")
     signing_key_file: str = param("", doc="file whose first line is the signing key (used when signing_key is empty)")
-    peer: str = param("", doc="udpin: accept the vehicle only from HOST:PORT; empty: the first address that "
-                      "sends a valid packet from target_system, for good")
+    peer: str = param("", doc="udpin: accept the vehicle only from HOST:PORT (PX4 SITL sends from 127.0.0.1:14580); "
+                      "empty: the first address that sends a signed HEARTBEAT from target_system, for good, or "
+                      "unsigned the latest one to send a valid HEARTBEAT (the console warns)")
     max_speed_m_s: float = param(10.0, unit="m/s", lo=0.1, hi=100.0,
                                  doc="plausibility: a pose whose velocity or jump from the last is faster is dropped")
     max_time_jump_s: float = param(5.0, unit="s", lo=0.1, hi=3600.0,
@@ -250,6 +258,8 @@ class FoxgloveConfig:
     port: int = param(0, lo=0, hi=65535,
                       doc="Foxglove WebSocket port on 127.0.0.1 (ws://127.0.0.1:PORT in Foxglove or Lichtblick, e.g. "
                           "8765); 0: off. No token or Origin check: turn it on only on a machine you trust")
+    writable: bool = param(False, doc="Foxglove clients may set the [obstacles] thresholds (never when the console "
+                                      "listens beyond loopback); off: read-only, as any local process can connect")
 
 
 @dataclass(frozen=True)
@@ -413,8 +423,10 @@ class Config:
     def shown(self) -> dict[str, dict[str, Any]]:
         """as_dict with the secrets masked: what any response, report or log may hold."""
         values = self.as_dict()
-        if values["server"]["token"]:
-            values["server"]["token"] = MASK
+        for name, cls in SECTIONS.items():
+            for f in dataclasses.fields(cls):
+                if f.metadata.get("secret") and values[name][f.name]:
+                    values[name][f.name] = MASK
         return values
 
 
@@ -429,6 +441,20 @@ def parse_override(text: str) -> tuple[str, str, Any]:
     except tomllib.TOMLDecodeError:
         value = raw.strip()
     return section, key, value
+
+
+# where each secret belongs instead of a command line, which every user of the machine reads in `ps`
+SECRET_HOMES = {"server.token": "the UAVEXP_TOKEN environment variable or the token file ($XDG_RUNTIME_DIR/uavexp/token)",
+                "mavlink.signing_key": "mavlink.signing_key_file (a 0600 file) or a config file only you can read"}
+
+
+def warn_command_line_secrets(overrides: list[str]) -> None:
+    """Say so when a `--set` carries a secret (the value itself is never repeated)."""
+    for text in overrides:
+        key = text.split("=", 1)[0].strip()
+        if key in SECRET_HOMES and text.split("=", 1)[1:] not in ([], [""], ['""']):
+            log.warning("--set %s=...: a secret on the command line is readable by every user of this machine "
+                        "(ps, /proc); give it in %s", key, SECRET_HOMES[key])
 
 
 def load_config(path: str | Path | None = None, overrides: list[str] = ()) -> Config:
@@ -476,7 +502,10 @@ def render_toml(config: Config | None = None) -> str:
                 rng = f"[{m.get('lo', '')} .. {m.get('hi', '')}]".replace("None", "")
             unit = f" [{m['unit']}]" if m.get("unit") else ""
             comment = "; ".join(p for p in (m.get("doc", ""), rng) if p)
-            lines.append(f"{f.name} = {_toml_value(getattr(section, f.name))}  #{unit} {comment}".rstrip())
+            value = getattr(section, f.name)
+            if m.get("secret") and value:  # `app config` output lands in terminals, files and tickets
+                value = MASK
+            lines.append(f"{f.name} = {_toml_value(value)}  #{unit} {comment}".rstrip())
     return "\n".join(lines) + "\n"
 
 

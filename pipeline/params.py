@@ -27,6 +27,9 @@ def short(value: Any) -> Any:
     return text if len(text) <= MAX_ECHO else text[:MAX_ECHO] + f"... ({len(text)} characters)"
 
 
+MASK = "***"  # a secret as responses, reports and logs show it
+
+
 class ParamError(ValueError):
     """A parameter value that is missing, unknown, of the wrong type or out of range."""
 
@@ -38,9 +41,10 @@ class ParamError(ValueError):
 
 
 def param(default: Any, *, unit: str = "", lo: float | None = None, hi: float | None = None,
-          choices: tuple | None = None, doc: str = "") -> Any:
-    """Declare a parameter field: `lo`/`hi` are inclusive bounds, `choices` the allowed values."""
-    meta = {"unit": unit, "lo": lo, "hi": hi, "choices": choices, "doc": doc}
+          choices: tuple | None = None, doc: str = "", secret: bool = False) -> Any:
+    """Declare a parameter field: `lo`/`hi` are inclusive bounds, `choices` the allowed values; a
+    `secret` (a token, a key) is shown masked wherever the parameters are shown."""
+    meta = {"unit": unit, "lo": lo, "hi": hi, "choices": choices, "doc": doc, "secret": secret}
     if isinstance(default, (list, dict)):
         raise TypeError("use a tuple for sequence defaults (dataclasses are frozen)")
     return dataclasses.field(default=default, metadata=meta)
@@ -61,6 +65,17 @@ def _allowed(meta: dict, kind: str) -> str:
 
 
 def _check_scalar(key: str, value: Any, tp: type, meta: dict) -> Any:
+    try:
+        return _checked_scalar(key, value, tp, meta)
+    except ParamError as exc:
+        if meta.get("secret"):  # the refusal names the key, never the secret itself
+            raise ParamError(key, MASK, exc.allowed) from None
+        raise
+
+
+def _checked_scalar(key: str, value: Any, tp: type, meta: dict) -> Any:
+    if meta.get("secret") and value == MASK:  # a view's copy (`app config`, GET /api/params) fed back
+        raise ParamError(key, value, "is the mask every view shows, not a secret: give the real value")
     kind = {float: "number", int: "integer", bool: "boolean", str: "string"}[tp]
     if tp is bool:
         ok = isinstance(value, bool)

@@ -4,7 +4,7 @@
 
 const $ = (sel) => document.querySelector(sel);
 const state = {
-  phase: null, lastSeq: -1, token: localStorage.getItem("uavexp-token") || "", authRequired: false,
+  phase: null, lastSeq: -1,
   lastMessageAt: 0, ws: null, disconnected: false, probing: false, alarmIds: new Set(), audio: null,
   inForce: {}, schema: [], loaded: null, status: null,
 };
@@ -24,15 +24,16 @@ const seconds = (v) => (missing(v) ? "—" : `${fmt(v, 1)} s`);
 // --- REST ----------------------------------------------------------------------------------
 
 async function api(method, path, body, { timeoutMs } = {}) {
+  // the session cookie (HttpOnly, from the printed /?token= URL or the login form) goes with every
+  // request: no token is ever in this page
   const headers = { "Content-Type": "application/json" };
-  if (state.token) headers.Authorization = `Bearer ${state.token}`;
   const opts = { method, headers, body: body === undefined ? undefined : JSON.stringify(body) };
   if (timeoutMs) opts.signal = AbortSignal.timeout(timeoutMs);
   const res = await fetch(path, opts);
   let data = null;
   try { data = await res.json(); } catch (_) { /* empty body */ }
   if (!res.ok) {
-    if (res.status === 401) { $("#token-box").hidden = false; $("#token").focus(); }
+    if (res.status === 401) location.assign("/login?expired=1");  // the session ended: log in again
     const err = new Error(describeError(res.status, data));
     err.status = res.status; err.data = data;
     throw err;
@@ -601,13 +602,12 @@ function siblingHost(hostname) {
   return hostname;
 }
 
-// exposed console: through this server, behind the token
-
-async function openView() {
-  if (!state.viserPath || !state.token) return;
+// viser itself answers only this server's proxy; the proxy's path carries this session's view
+// ticket, since no cookie of this site goes to the other name
+async function openView(ticketPath) {
   try {
-    await api("POST", "/api/session", {});  // sets the view cookie; the token stays on this page
-    $("#viser").src = state.viserPath;
+    const { path } = await api("GET", ticketPath);
+    $("#viser").src = `${location.protocol}//${siblingHost(location.hostname)}${location.port ? ":" + location.port : ""}${path}`;
   } catch (e) { say(`3D view: ${e.message}`, true); }
 }
 
@@ -658,11 +658,6 @@ function onKey(ev) {
 
 async function init() {
   // controls first, so a click never lands on a button without its action
-  $("#token").value = state.token;
-  $("#token").addEventListener("change", (e) => {
-    state.token = e.target.value; localStorage.setItem("uavexp-token", state.token);
-    openView();
-  });
   const sel = $("#scenario");
   sel.addEventListener("change", async () => {
     const wanted = sel.value;  // the status may set the selector back meanwhile
@@ -720,11 +715,12 @@ async function init() {
   setPanel(localStorage.getItem("uavexp-panel") !== "hidden");
 
   const health = await api("GET", "/api/health");
-  state.authRequired = health.auth_required;
-  $("#token-box").hidden = !health.auth_required;
-  state.viserPath = health.viser_path;
-  if (health.viser_path) openView();  // exposed: through this server, behind the token
-  else if (health.viser_port) $("#viser").src = `${location.protocol}//${siblingHost(location.hostname)}:${health.viser_port}/`;
+  for (const w of health.warnings || []) {
+    const b = document.createElement("div");
+    b.className = "banner warning"; b.setAttribute("role", "alert"); b.textContent = w;
+    $("#banners").prepend(b);
+  }
+  if (health.viser_path) openView(health.viser_path);
   const sc = await api("GET", "/api/scenarios");
   for (const name of sc.available) {
     const o = document.createElement("option");

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import secrets
 import socket
+import ssl
 import tempfile
 import threading
 import time
@@ -14,6 +16,7 @@ import uvicorn
 from app.config import load_config
 from app.backends.sim import SimProvider
 from app.sim.scenario import load_scenario
+from app.web.auth import resolve_token
 from app.web.server import create_app
 
 
@@ -47,29 +50,42 @@ def wait_for(predicate: Callable[[], object], *, timeout_s: float, what: str, pe
 class ConsoleServer:
     """`with ConsoleServer(...) as c:` runs the whole console (mission runner, optionally viser) until exit.
 
-    `config_host` is what `server.host` says (it decides whether a token is needed); the socket is
-    always bound on 127.0.0.1, so a test of the off-loopback rules never listens beyond loopback.
+    `config_host` is what `server.host` says; the socket is always bound on 127.0.0.1, so a test of
+    the off-loopback rules never listens beyond loopback. The console has a token (a random one
+    unless `token` is given): `http` sends it as a script would, `anon` is a client without it, and
+    `login_url` is the URL the console prints, which logs a browser in.
     """
 
     def __init__(self, *, scenario: str = "full_two_ugvs", overrides: tuple[str, ...] = (), view: bool = False,
-                 config_host: str = "127.0.0.1", token: str = ""):
+                 config_host: str = "127.0.0.1", token: str | None = None):
         self.port = free_port()
         self.viser_port = free_port() if view else None
         # named parameter sets (app/web/param_sets.py) go to a directory of this console's own, never
         # to the user's data directory, unless the test names one; the live Foxglove server is off
         # unless a test asks for it (test consoles must not race for its port)
         self._sets_dir = tempfile.TemporaryDirectory(prefix="uavexp-sets-")
-        sets = [f"server.host={config_host}", f"server.port={self.port}", f'server.token="{token}"',
+        # "": none configured (the console takes UAVEXP_TOKEN or its token file, as `serve` does)
+        self.token = secrets.token_urlsafe(16) if token is None else token
+        sets = [f"server.host={config_host}", f"server.port={self.port}", f'server.token="{self.token}"',
                 f'server.param_sets_dir="{self._sets_dir.name}"', "foxglove.port=0", *overrides]
         if view:
             sets.append(f"server.viser_port={self.viser_port}")
         self.config = load_config(overrides=sets)
         self.app = create_app(self.config, SimProvider(load_scenario(scenario)), view=view)
-        self.url = f"http://127.0.0.1:{self.port}"
+        server = self.config.server
+        self.url = f"{'https' if server.tls_cert else 'http'}://127.0.0.1:{self.port}"
+        if not self.token:  # where a user's script finds it: the environment or the token file
+            self.token, _ = resolve_token(self.config.server)
+        tls = {"ssl_certfile": server.tls_cert, "ssl_keyfile": server.tls_key} if server.tls_cert else {}
         self._server = uvicorn.Server(uvicorn.Config(self.app, host="127.0.0.1", port=self.port,
-                                                     log_level="warning", lifespan="on"))
+                                                     log_level="warning", lifespan="on", **tls))
         self._thread = threading.Thread(target=self._server.run, name="uvicorn-test", daemon=True)
-        self.http = httpx.Client(base_url=self.url, timeout=30.0)
+        self.login_url = f"{self.url}/?token={self.token}"
+        # a self-signed console is trusted by its own certificate
+        verify = ssl.create_default_context(cafile=server.tls_cert) if server.tls_cert else True
+        self.http = httpx.Client(base_url=self.url, timeout=30.0, headers={"Authorization": f"Bearer {self.token}"},
+                                 verify=verify)
+        self.anon = httpx.Client(base_url=self.url, timeout=30.0, verify=verify)
 
     @property
     def console(self):
@@ -97,6 +113,7 @@ class ConsoleServer:
 
     def __exit__(self, *exc) -> None:
         self.http.close()
+        self.anon.close()
         self._server.should_exit = True
         self._thread.join(timeout=30)
         self._sets_dir.cleanup()
@@ -104,13 +121,14 @@ class ConsoleServer:
 
 
 def open_console_page(browser, url: str, *, width: int = 1600, height: int = 950, init_script: str | None = None):
-    """A Playwright page on the console at `url`, loaded (body[data-ready]); the page's JavaScript
-    errors collect in `page.errors`. `init_script` runs first in every frame (the 3D view's too)."""
+    """A Playwright page on the console, logged in through `url` (a ConsoleServer's login_url) and
+    loaded (body[data-ready]); the page's JavaScript errors collect in `page.errors`. `init_script`
+    runs first in every frame (the 3D view's too)."""
     page = browser.new_page(viewport={"width": width, "height": height})
     if init_script:
         page.add_init_script(init_script)
     page.errors = []
     page.on("pageerror", lambda exc: page.errors.append(str(exc)))
-    page.goto(url + "/")
+    page.goto(url)
     page.wait_for_selector("body[data-ready]", timeout=30_000)
     return page

@@ -112,13 +112,15 @@ def test_operator_page_flies_the_survey_and_builds_the_map(tmp_path):
             page.on("pageerror", lambda exc: errors.append(str(exc)))
             dialogs = []
             page.on("dialog", lambda d: (dialogs.append(d.message), d.accept()))  # the operator confirms
-            page.goto(c.url + "/")
+            page.goto(c.login_url)
             page.wait_for_selector("body[data-ready]", timeout=30_000)
+            assert "token" not in page.url  # the token left the address bar for the session cookie
             sync_api.expect(page.locator("#phase")).to_have_text("idle", timeout=15_000)
             sync_api.expect(page.locator("#link")).to_have_text(re.compile("up|down"))
             assert page.locator("#scenario").input_value() == "full_two_ugvs"
             # another site than the page (its own renderer process: static/app.js siblingHost)
-            assert page.locator("#viser").get_attribute("src") == f"http://localhost:{c.viser_port}/"
+            src = page.locator("#viser").get_attribute("src")
+            assert re.fullmatch(rf"http://localhost:{c.port}/view/[^/]+/", src), src
             assert page.locator("#btn-explore").is_disabled()
 
             page.click("#btn-survey")  # the phases pass quickly: the event log keeps what happened
@@ -161,29 +163,36 @@ def test_operator_page_flies_the_survey_and_builds_the_map(tmp_path):
             browser.close()
 
 
-def test_operator_page_asks_for_the_token_off_loopback(monkeypatch):
+@pytest.mark.parametrize("host", ["127.0.0.1", "0.0.0.0"])
+def test_the_page_logs_in_with_the_token_and_nothing_opens_without_it(host):
     sync_api = pytest.importorskip("playwright.sync_api")
     if not Path(CHROMIUM).exists():
         pytest.skip("Debian chromium is not installed (make test installs it)")
-    monkeypatch.delenv("UAVEXP_TOKEN", raising=False)
-    with ConsoleServer(overrides=FAST, config_host="0.0.0.0", token="page-token", view=True) as c, \
-            sync_api.sync_playwright() as pw:
+    with ConsoleServer(overrides=FAST, config_host=host, view=True) as c, sync_api.sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         try:
             page = browser.new_page()
-            page.goto(c.url + "/")
-            page.wait_for_selector("body[data-ready]", timeout=15_000)
-            sync_api.expect(page.locator("#token-box")).to_be_visible()
+            page.goto(c.url + "/")  # no token, no cookie: the login form, and nothing of the console
+            sync_api.expect(page.locator("#login")).to_be_visible(timeout=15_000)
+            assert page.evaluate("fetch('/api/status').then(r => r.status)") == 401
+            page.fill("#token", "not-the-token")
+            page.click("button[type=submit]")
+            sync_api.expect(page.locator("#why")).to_contain_text("not this console's", timeout=10_000)
+            page.fill("#token", c.token)
+            page.click("button[type=submit]")
+            page.wait_for_selector("body[data-ready]", timeout=30_000)
             page.click('#speed button[data-speed="5"]')
-            sync_api.expect(page.locator("#message")).to_contain_text("401", timeout=10_000)
-            assert c.status()["speed"] == 20.0  # refused: nothing changed
-            page.fill("#token", "page-token")
-            page.locator("#token").dispatch_event("change")
-            page.click('#speed button[data-speed="5"]')
-            sync_api.expect(page.locator("#message")).to_contain_text("speed 5x", timeout=10_000)
-            wait_for(lambda: c.status()["speed"] == 5.0, timeout_s=10, what="the speed change")
-            # the 3D view comes through this server once the token is known (viser is on loopback only)
-            sync_api.expect(page.locator("#viser")).to_have_attribute("src", "/viser/", timeout=10_000)
+            wait_for(lambda: c.status()["speed"] == 5.0, timeout_s=30, what="the speed change")
+            cookie = next(k for k in page.context.cookies() if k["name"] == "uavexp_session")
+            assert cookie["httpOnly"] and cookie["sameSite"] == "Strict" and c.token not in cookie["value"]
+            # the 3D view: framed from the other loopback name, through this server, with its ticket
             sync_api.expect(page.frame_locator("#viser").locator("canvas").first).to_be_attached(timeout=60_000)
+            assert page.evaluate("document.documentElement.innerHTML").find(c.token) < 0
+            # logged out: the cookie opens nothing any more, and the 3D view's ticket neither
+            ticket_path = page.locator("#viser").get_attribute("src").split(f":{c.port}", 1)[1]
+            assert page.evaluate("fetch('/api/session/logout', {method: 'POST', headers: "
+                                 "{'Content-Type': 'application/json'}, body: '{}'}).then(r => r.status)") == 200
+            assert page.evaluate("fetch('/api/status').then(r => r.status)") == 401
+            assert c.anon.get(ticket_path).status_code == 401
         finally:
             browser.close()

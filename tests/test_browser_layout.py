@@ -11,6 +11,7 @@ import json
 import math
 import os
 import re
+import secrets
 import shutil
 import subprocess
 import sys
@@ -65,7 +66,7 @@ def _open(browser, url: str, size=(1366, 768), *, init_script: str | None = None
     page.errors = []
     page.on("pageerror", lambda exc: page.errors.append(str(exc)))
     page.on("dialog", lambda d: d.accept())  # the operator confirms
-    page.goto(url + "/")
+    page.goto(url)  # the login URL: the page, logged in
     page.wait_for_selector("body[data-ready]", timeout=READY_S * 1000)
     return page
 
@@ -122,7 +123,7 @@ def _camera_shows(c: ConsoleServer, centre: tuple[float, float]) -> bool:
 @pytest.mark.parametrize("size", SIZES, ids=[f"{w}x{h}" for w, h in SIZES])
 def test_the_3d_view_takes_most_of_the_screen_and_no_control_covers_it(browser, size, tmp_path):
     with ConsoleServer(overrides=FAST + (f'server.param_sets_dir="{tmp_path}"',), view=True) as c:
-        page = _open(browser, c.url, size)
+        page = _open(browser, c.login_url, size)
         w, h = size
         frame = page.locator("#viser").bounding_box()
         print(f"3D view at {w}x{h}: {frame['width']:.0f}x{frame['height']:.0f} px, "
@@ -179,21 +180,23 @@ def _screenshot(page, target: Path, tmp_path: Path) -> None:
 def test_killing_the_server_shows_disconnected_within_2_s(browser, size, tmp_path):
     port, viser_port = free_port(), free_port()
     sets = [f"server.port={port}", f"server.viser_port={viser_port}", f'server.param_sets_dir="{tmp_path}"', *FAST]
-    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    token = secrets.token_urlsafe(16)  # as a user's script hands it over: the environment
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", UAVEXP_TOKEN=token)
     proc = subprocess.Popen([sys.executable, "-m", "app", "serve", *sum((["--set", s] for s in sets), [])],
                             cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     url = f"http://127.0.0.1:{port}"
     try:
         def up() -> bool:
             try:
-                return httpx.get(url + "/api/health", timeout=2.0).status_code == 200
+                return httpx.get(url + "/api/health", timeout=2.0,
+                                 headers={"Authorization": f"Bearer {token}"}).status_code == 200
             except httpx.HTTPError:
                 return proc.poll() is not None  # a console that died is reported below
         wait_for(up, timeout_s=READY_S, what="the console subprocess")
         assert proc.poll() is None, "the console subprocess exited"
         # with the 3D view drawing (software WebGL in headless Chromium): in its own renderer process
         # it no longer delays the page (same-site, it did by 7 to 17 s on a loaded machine)
-        page = _open(browser, url, size)
+        page = _open(browser, f"{url}/?token={token}", size)
         sync_api_expect(page.frame_locator("#viser").locator("canvas").first).to_be_visible(timeout=READY_S * 1000)
         sync_api_expect(page.locator("#phase")).to_have_text("idle", timeout=30_000)
         sync_api_expect(page.locator("#link")).to_have_text("up", timeout=30_000)
@@ -228,7 +231,7 @@ def _responses_to(page, path: str, n: int, timeout_s: float = 60):
 
 def test_typed_values_stay_until_apply_or_cancel(browser, tmp_path):
     with ConsoleServer(overrides=FAST + (f'server.param_sets_dir="{tmp_path}"',)) as c:
-        page = _open(browser, c.url)
+        page = _open(browser, c.login_url)
         page.click('.tabs [data-tab="tuning"]')
         plane = page.locator('#params-form [name="plane_threshold_m"]')
         assert plane.input_value() == "0.02"
@@ -276,7 +279,7 @@ def test_typed_values_stay_until_apply_or_cancel(browser, tmp_path):
 
 def test_parameter_sets_save_and_load_round_trip(browser, tmp_path):
     with ConsoleServer(overrides=FAST + (f'server.param_sets_dir="{tmp_path}"',)) as c:
-        page = _open(browser, c.url)
+        page = _open(browser, c.login_url)
         page.click('.tabs [data-tab="tuning"]')
         plane = page.locator('#params-form [name="plane_threshold_m"]')
         plane.fill("0.012")
@@ -336,7 +339,7 @@ def test_alarms_preflight_readouts_and_results_render(browser, tmp_path):
         server.on_message(forward)
 
     with ConsoleServer(overrides=FAST + (f'server.param_sets_dir="{tmp_path}"',)) as c:
-        page = _open(browser, c.url, init_script=BEEP_COUNTER)
+        page = _open(browser, c.login_url, init_script=BEEP_COUNTER)
         # before anything ran: no red anywhere in the results
         page.click('.tabs [data-tab="results"]')
         sync_api_expect(page.locator("#success li").first).to_be_visible(timeout=30_000)
@@ -344,7 +347,7 @@ def test_alarms_preflight_readouts_and_results_render(browser, tmp_path):
         assert page.locator("#obstacle-table td.no").count() == 0
         page.context.close()
 
-        page = _open(browser, c.url)  # a second page, on the augmented wire
+        page = _open(browser, c.login_url)  # a second page, on the augmented wire
         page.context.add_init_script(BEEP_COUNTER)
         page.route_web_socket(re.compile(r".*/api/events.*"), augment)
 
@@ -417,6 +420,7 @@ def test_api_docs_work_offline(browser):
             assert c.http.get(u).status_code == 200, u
         context = browser.new_context()
         page = context.new_page()
+        page.goto(c.login_url)  # /docs, like every page but the login form, needs the session
         requested = []
         page.on("request", lambda r: requested.append(r.url))
         page.goto(c.url + "/docs")

@@ -90,7 +90,7 @@ def test_threshold_change_visibly_changes_the_segmentation_layer_and_the_camera_
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         try:
             probe = VIEW_PROBE % {"port": c.viser_port, "scale": PROBE_SCALE, "changed": CHANGED_PX // PROBE_SCALE ** 2}
-            page = open_console_page(browser, c.url, init_script=probe)
+            page = open_console_page(browser, c.login_url, init_script=probe)
             page.click('button[data-tab="camera"]')  # the operator opens the sidebar's Camera tab
             assert http.post("/api/survey", json={}).status_code == 200
 

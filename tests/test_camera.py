@@ -68,8 +68,8 @@ def test_color_and_depth_images_with_the_markers_the_localization_used():
 
         # the stream: one frame per request of the client, the newest
         async def two_frames() -> list[bytes]:
-            async with websockets.connect(c.url.replace("http", "ws") + "/api/camera/depth.ws",
-                                          origin=c.url) as ws:
+            async with websockets.connect(c.url.replace("http", "ws") + "/api/camera/depth.ws", origin=c.url,
+                                          additional_headers={"Authorization": f"Bearer {c.token}"}) as ws:
                 await ws.send("next")
                 meta = json.loads(await asyncio.wait_for(ws.recv(), 30))  # what the image shows, then the image
                 assert meta["seq"] == http.get("/api/camera").json()["depth"]["seq"]

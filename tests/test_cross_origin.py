@@ -109,3 +109,41 @@ def test_a_page_of_another_origin_can_neither_change_nor_read_the_mission():
         own = {"Origin": c.url}
         assert c.http.post("/api/abort", json={}, headers=own).status_code == 200
         assert c.http.post("/api/abort", headers=own).status_code == 415  # not JSON
+
+
+FRAMER = """<!doctype html><html><body>
+<iframe name="victim" src="%(page)s" style="opacity:0.01"></iframe>
+<iframe name="view" src="%(view)s"></iframe>
+</body></html>"""
+
+
+@pytest.mark.slow
+def test_no_other_site_frames_the_console_or_its_3d_view_even_for_a_logged_in_browser():
+    sync_api = pytest.importorskip("playwright.sync_api")
+    if not Path(CHROMIUM).exists():
+        pytest.skip("Debian chromium is not installed (make test installs it)")
+    with ConsoleServer(overrides=FAST, view=True) as c, sync_api.sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        evil = None
+        try:
+            page = browser.new_context().new_page()
+            page.goto(c.login_url)  # the operator is logged in: the session cookie is in this browser
+            page.wait_for_selector("body[data-ready]", timeout=30_000)
+            view_src = page.locator("#viser").get_attribute("src")
+            # the console's own page frames its 3D view (from the other loopback name): it draws
+            sync_api.expect(page.frame_locator("#viser").locator("canvas").first).to_be_attached(timeout=60_000)
+            _Page.body = (FRAMER % {"page": c.url + "/", "view": view_src}).encode()
+            evil = http.server.ThreadingHTTPServer(("127.0.0.1", free_port()), _Page)
+            threading.Thread(target=evil.serve_forever, daemon=True).start()
+            attacker = page.context.new_page()  # the same browser profile: the operator's cookie is there
+            attacker.goto(f"http://127.0.0.1:{evil.server_address[1]}/")
+            attacker.wait_for_load_state("load")
+            for name in ("victim", "view"):
+                frame = attacker.frame(name=name)
+                wait_for(lambda: frame.url != "about:blank", timeout_s=30, what=f"the {name} frame to settle")
+                # refused by frame-ancestors: Chromium shows its error page, none of the console's
+                assert not frame.url.startswith(("http://127.0.0.1", "http://localhost")), (name, frame.url)
+        finally:
+            browser.close()
+            if evil is not None:
+                evil.shutdown()

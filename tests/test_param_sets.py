@@ -59,16 +59,15 @@ def test_sets_round_trip_and_refuse_bad_names_and_bad_files(tmp_path, monkeypatc
         assert c.http.request("DELETE", "/api/params/sets/fine_1", json={}).status_code == 404
 
 
-def test_sets_writes_need_the_token_off_loopback(tmp_path, monkeypatch):
+def test_sets_need_the_token(tmp_path, monkeypatch):
     monkeypatch.delenv("UAVEXP_TOKEN", raising=False)
     with ConsoleServer(overrides=FAST + (f'server.param_sets_dir="{tmp_path}"',), config_host="0.0.0.0",
                        token="sets-token") as c:
-        assert c.http.get("/api/params/sets").status_code == 200  # reading is open, as GET /api/params
-        for method, path in (("PUT", "/api/params/sets/a"), ("POST", "/api/params/sets/a/load"),
-                             ("DELETE", "/api/params/sets/a")):
-            assert c.http.request(method, path, json={}).status_code == 401, (method, path)
+        for method, path in (("GET", "/api/params/sets"), ("PUT", "/api/params/sets/a"),
+                             ("POST", "/api/params/sets/a/load"), ("DELETE", "/api/params/sets/a")):
+            assert c.anon.request(method, path, json={}).status_code == 401, (method, path)
         assert not any(tmp_path.iterdir())
-        ok = c.http.put("/api/params/sets/a", json={}, headers={"Authorization": "Bearer sets-token"})
+        ok = c.http.put("/api/params/sets/a", json={})
         assert ok.status_code == 200
 
 

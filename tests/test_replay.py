@@ -282,7 +282,7 @@ def test_the_seek_bar_moves_the_tables_the_plot_and_the_3d_view(finished, tmp_pa
     with sync_api.sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         try:
-            page = open_console_page(browser, c.url)
+            page = open_console_page(browser, c.login_url)
             expect(page.frame_locator("#viser").locator("canvas").first).to_be_attached(timeout=60_000)
             expect(page.locator("#replay-pick option[value=current]")).to_be_attached(timeout=15_000)
             expect(page.locator("#replay-banner")).to_be_hidden()

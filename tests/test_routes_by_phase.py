@@ -198,10 +198,10 @@ def test_a_failed_preflight_check_refuses_the_launch_and_names_it():
         assert any("preflight" in e["message"] and e["level"] == "warning" for e in events)
 
 
-def test_guided_commands_need_the_token_off_loopback(monkeypatch):
+def test_guided_commands_need_the_token(monkeypatch):
     monkeypatch.delenv("UAVEXP_TOKEN", raising=False)
     with ConsoleServer(scenario=SCENARIO, overrides=FAST, config_host="0.0.0.0", token="guided-token") as c:
         for path in UAV:
-            assert c.http.post(path, json={}).status_code == 401
-            r = c.http.post(path, json={}, headers={"Authorization": "Bearer guided-token"})
+            assert c.anon.post(path, json={}).status_code == 401
+            r = c.http.post(path, json={})
             assert r.status_code == 409 and "not flying" in r.json()["detail"]  # on the ground, idle

@@ -1,7 +1,7 @@
 """The web API against a real console (uvicorn on loopback, the real mission and simulator).
 
-Every route; bad input (422 naming key, value and range; 409 on a conflicting launch; 401 off
-loopback without the token); 20 WebSocket clients during a mission; schemathesis over OpenAPI.
+Every route; bad input (422 naming key, value and range; 409 on a conflicting launch; 401 without
+the token, loopback too); 20 WebSocket clients during a mission; schemathesis over OpenAPI.
 The whole mission through to the merged-map downloads runs once, in tests/test_browser.py.
 """
 
@@ -21,7 +21,6 @@ from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 from websockets.sync.client import connect
 
-from app.web import view_proxy
 from tests.console_server import FAST, RUNNING, ConsoleServer, wait_for
 
 
@@ -53,7 +52,7 @@ def test_page_health_docs_and_openapi(console):
         assert console.http.get(asset).status_code == 200
     h = console.http.get("/api/health").json()
     assert h == {"status": "ok", "phase": h["phase"], "scenario": "full_two_ugvs", "viser_port": None, "viser_path": None,
-                 "auth_required": False}
+                 "auth_required": True, "exposed": False, "tls": False, "warnings": []}
     assert console.http.get("/docs").status_code == 200
     assert {"/", "/api/health", "/api/status", "/api/scenarios", "/api/scenario", "/api/survey", "/api/explore",
             "/api/abort", "/api/reset", "/api/speed", "/api/params", "/api/params/schema", "/api/report",
@@ -94,7 +93,7 @@ def test_scenarios_list_and_load(idle):
 def test_params_patch_is_checked_and_all_or_nothing(idle):
     http = idle.http
     before = http.get("/api/params").json()
-    assert before["obstacles"]["plane_threshold_m"] == 0.02 and before["server"]["token"] == ""
+    assert before["obstacles"]["plane_threshold_m"] == 0.02 and before["server"]["token"] == "***"
     schema = http.get("/api/params/schema").json()
     plane = next(p for p in schema["obstacles"] if p["key"] == "plane_threshold_m")
     assert (plane["min"], plane["max"], plane["unit"]) == (0.002, 0.1, "m")
@@ -236,9 +235,9 @@ def _check_partial_exports(console, tmp_path) -> None:
         assert len(tf) > 50 and tf[-1].transforms[0].child_frame_id == "uav/base_link"
 
 
-def _ws_client(url: str, out: list, stop: threading.Event, errors: list) -> None:
+def _ws_client(url: str, token: str, out: list, stop: threading.Event, errors: list) -> None:
     try:
-        with connect(url, open_timeout=30) as ws:
+        with connect(url, open_timeout=30, additional_headers={"Authorization": f"Bearer {token}"}) as ws:
             while not stop.is_set():
                 out.append(json.loads(ws.recv(timeout=10)))
     except Exception as exc:  # reported by the test
@@ -253,7 +252,7 @@ def test_twenty_websocket_clients_and_status_during_a_survey(idle, tmp_path):
     url = idle.url.replace("http", "ws") + "/api/events"
     stop, errors = threading.Event(), []
     inboxes = [[] for _ in range(20)]
-    threads = [threading.Thread(target=_ws_client, args=(url, box, stop, errors), daemon=True) for box in inboxes]
+    threads = [threading.Thread(target=_ws_client, args=(url, idle.token, box, stop, errors), daemon=True) for box in inboxes]
     for t in threads:
         t.start()
     try:
@@ -293,38 +292,97 @@ def test_twenty_websocket_clients_and_status_during_a_survey(idle, tmp_path):
     assert any("survey" in e["message"].lower() for box in inboxes for m in box for e in m.get("events", []))
 
 
-def _auth_server(**kw) -> ConsoleServer:
-    return ConsoleServer(overrides=FAST, config_host="0.0.0.0", **kw)
+# what a visitor without the token may reach: the page's redirect to the login form, the form, the login
+PUBLIC = {("GET", "/"), ("GET", "/login"), ("POST", "/api/session")}
 
 
-def test_token_required_off_loopback(monkeypatch):
+def _operations(c: ConsoleServer) -> list[tuple[str, str]]:
+    """(method, path) of every documented route, path parameters filled with a harmless value."""
+    out = []
+    for path, ops in c.http.get("/openapi.json").json()["paths"].items():
+        filled = path.replace("{name}", "a").replace("{path}", "x")
+        out += [(m.upper(), filled) for m in ops if m in ("get", "post", "put", "patch", "delete")]
+    return out
+
+
+@pytest.mark.parametrize("host", ["127.0.0.1", "0.0.0.0"])
+def test_every_route_needs_the_token_loopback_too(host, monkeypatch):
     monkeypatch.delenv("UAVEXP_TOKEN", raising=False)
-    with _auth_server(token="s3cret-token") as c:
-        assert c.http.get("/api/health").json()["auth_required"] is True
-        assert c.http.get("/api/status").status_code == 200  # reading stays open
-        for method, path, body in (("post", "/api/survey", {}), ("post", "/api/abort", {}),
-                                   ("post", "/api/reset", {}), ("post", "/api/explore", {}),
-                                   ("post", "/api/scenario", {"name": "full_two_ugvs"}),
-                                   ("put", "/api/speed", {"speed": 5}),
-                                   ("patch", "/api/params", {"obstacles": {"plane_threshold_m": 0.01}})):
-            r = c.http.request(method, path, json=body)
-            assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer", (path, r.text)
-            r = c.http.request(method, path, json=body, headers={"Authorization": "Bearer wrong"})
-            assert r.status_code == 401, path
+    with ConsoleServer(overrides=FAST, config_host=host, token="s3cret-token") as c:
+        operations = _operations(c)
+        assert len(operations) > 30
+        for method, path in operations:
+            for client, headers in ((c.anon, {}), (c.anon, {"Authorization": "Bearer wrong"}),
+                                    (c.anon, {"Cookie": "uavexp_session=1.forged.00"})):
+                r = client.request(method, path, json={} if method != "GET" else None, headers=headers)
+                if (method, path) in PUBLIC and path != "/api/session":
+                    assert r.status_code in (200, 303), (method, path, r.status_code)
+                    continue
+                assert r.status_code == 401, (method, path, r.status_code, r.text)
+                assert "s3cret-token" not in r.text
+        for path in ("/api/events", "/api/camera/depth.ws", "/view/forged/"):  # the WebSockets too
+            with pytest.raises(Exception):
+                with connect(c.url.replace("http", "ws") + path, open_timeout=30) as ws:
+                    ws.recv(timeout=10)
         assert c.console.mission.config.obstacles.plane_threshold_m == 0.02 and c.status()["phase"] == "idle"
-        ok = c.http.put("/api/speed", json={"speed": 5}, headers={"Authorization": "Bearer s3cret-token"})
-        assert ok.status_code == 200
+        assert c.anon.get("/", follow_redirects=False).headers["location"] == "/login"
+        # the printed URL: a session cookie (HttpOnly, no token in it) and the token out of the address
+        r = c.anon.get("/?token=s3cret-token", follow_redirects=False)
+        assert r.status_code == 303 and r.headers["location"] == "/"
+        cookie = r.headers["set-cookie"]
+        assert "HttpOnly" in cookie and "SameSite=strict" in cookie and "s3cret-token" not in cookie
+        assert c.anon.get("/api/status").status_code == 200  # the cookie travels with the client
+        assert c.anon.post("/api/session/logout", json={}).status_code == 200
+        c.anon.cookies.clear()
+        assert c.anon.get("/?token=wrong", follow_redirects=False).headers["location"].startswith("/login")
 
 
-def test_token_from_environment_and_none_configured(monkeypatch):
+def test_a_logged_out_session_cookie_opens_nothing(idle):
+    r = idle.anon.post("/api/session", json={"token": idle.token})
+    assert r.status_code == 200
+    value = idle.anon.cookies["uavexp_session"]
+    assert idle.anon.get("/api/report").status_code == 200
+    assert idle.anon.post("/api/session/logout", json={}).status_code == 200
+    replayed = {"Cookie": f"uavexp_session={value}"}  # a copy of the cookie, kept by someone
+    assert idle.anon.get("/api/report", headers=replayed).status_code == 401
+
+
+def test_a_session_cookie_expires(monkeypatch):
+    import app.web.auth as auth
+
+    with ConsoleServer(overrides=FAST) as c:
+        assert c.anon.post("/api/session", json={"token": c.token}).status_code == 200
+        assert c.anon.get("/api/status").status_code == 200
+        hours = c.config.server.session_hours
+        later = time.time() + hours * 3600 + 60
+        monkeypatch.setattr(auth.time, "time", lambda: later)
+        assert c.anon.get("/api/status").status_code == 401
+        assert c.http.get("/api/status").status_code == 200  # the bearer token does not expire
+
+
+def test_token_from_the_environment_or_the_private_file(monkeypatch, tmp_path):
+    import os
+    import stat
+
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path))
     monkeypatch.setenv("UAVEXP_TOKEN", "from-env")
-    with _auth_server() as c:
-        assert c.http.put("/api/speed", json={"speed": 5}).status_code == 401
-        assert c.http.put("/api/speed", json={"speed": 5}, headers={"Authorization": "Bearer from-env"}).status_code == 200
+    with ConsoleServer(overrides=FAST, token="") as c:  # none configured
+        assert c.anon.put("/api/speed", json={"speed": 5}).status_code == 401
+        r = c.anon.put("/api/speed", json={"speed": 5}, headers={"Authorization": "Bearer from-env"})
+        assert r.status_code == 200
     monkeypatch.delenv("UAVEXP_TOKEN")
-    with _auth_server() as c:  # off loopback with no token at all: nothing may change it
-        assert c.http.put("/api/speed", json={"speed": 5}, headers={"Authorization": "Bearer anything"}).status_code == 401
-        assert c.http.post("/api/abort", json={}).status_code == 401
+    with ConsoleServer(overrides=FAST, token="") as c:  # nothing given: generated into the private file
+        path = tmp_path / "uavexp" / "token"
+        token = path.read_text().strip()
+        assert len(token) >= 24 and stat.S_IMODE(path.stat().st_mode) == 0o600
+        assert c.anon.put("/api/speed", json={"speed": 5},
+                          headers={"Authorization": f"Bearer {token}"}).status_code == 200
+    with ConsoleServer(overrides=FAST, token="") as c:  # a restarted console keeps the file's token
+        assert path.read_text().strip() == token
+        assert c.anon.get("/api/status", headers={"Authorization": f"Bearer {token}"}).status_code == 200
+    os.chmod(path, 0o644)  # readable by others: not trusted, a new one is made
+    with ConsoleServer(overrides=FAST, token=""):
+        assert path.read_text().strip() != token and stat.S_IMODE(path.stat().st_mode) == 0o600
 
 
 @pytest.mark.slow
@@ -339,7 +397,8 @@ def _fuzz(schemathesis, console: ConsoleServer) -> None:
     from hypothesis import HealthCheck, given, settings
     from schemathesis.checks import not_a_server_error, response_schema_conformance
 
-    schema = schemathesis.openapi.from_url(console.url + "/openapi.json")
+    auth = {"Authorization": f"Bearer {console.token}"}
+    schema = schemathesis.openapi.from_url(console.url + "/openapi.json", headers=auth)
     failures, operations, calls = [], 0, []
     for result in schema.get_all_operations():
         operation = result.ok()
@@ -350,7 +409,8 @@ def _fuzz(schemathesis, console: ConsoleServer) -> None:
         @given(case=operation.as_strategy())
         def run(case):
             calls.append(case.path)
-            case.call_and_validate(base_url=console.url, checks=[not_a_server_error, response_schema_conformance])
+            case.call_and_validate(base_url=console.url, headers=auth,
+                                   checks=[not_a_server_error, response_schema_conformance])
             if console.status()["phase"] in RUNNING:  # a generated launch must not leave a flight running
                 console.http.post("/api/abort", json={})
 
@@ -382,14 +442,6 @@ def test_malformed_writes_are_refused_with_the_documented_body_and_change_nothin
     assert http.post("/api/survey", content=b"", headers={"Content-Type": "text/plain"}).status_code == 415
     assert idle.status()["speed"] == speed and idle.status()["phase"] == "idle"
     assert http.get("/api/params").json()["obstacles"]["mode"] == "default"
-
-
-def test_no_response_holds_the_token(monkeypatch):
-    monkeypatch.delenv("UAVEXP_TOKEN", raising=False)
-    with _auth_server(token="s3cret-token") as c:
-        for path in ("/api/report", "/api/params", "/api/status", "/api/health", "/openapi.json"):
-            assert "s3cret-token" not in c.http.get(path).text, path
-        assert c.http.get("/api/report").json()["config"]["server"]["token"] == "***"
 
 
 def _mcap_topics(content: bytes) -> set[str]:
@@ -425,27 +477,31 @@ def test_idle_records_nothing_and_reset_keeps_the_last_mission_until_the_next_on
     assert len(list(console.records.dir.glob("*.mcap"))) == 1
 
 
-def test_an_exposed_console_serves_the_3d_view_behind_its_token(monkeypatch):
+def test_the_3d_view_opens_only_through_this_server_with_the_sessions_ticket(monkeypatch):
+    import httpx
     import viser
-    monkeypatch.delenv("UAVEXP_TOKEN", raising=False)
-    with ConsoleServer(overrides=FAST, config_host="0.0.0.0", token="view-token", view=True) as c:
+
+    with ConsoleServer(overrides=FAST, view=True) as c:
         health = c.http.get("/api/health").json()
-        assert health["viser_path"] == "/viser/"
-        assert c.http.get("/viser/").status_code == 401  # no cookie
-        assert c.http.post("/api/session", json={}).status_code == 401  # no token
-        r = c.http.post("/api/session", json={}, headers={"Authorization": "Bearer view-token"})
-        assert r.status_code == 200 and "view-token" not in r.headers["set-cookie"]
-        page = c.http.get("/viser/")  # the cookie now travels with the client
-        assert page.status_code == 200 and "<html" in page.text.lower()
-        url = c.url.replace("http", "ws") + "/viser"
-        cookie = {"Cookie": f"{view_proxy.COOKIE}={c.http.cookies[view_proxy.COOKIE]}"}
-        with connect(url, additional_headers=cookie, subprotocols=[f"viser-v{viser.__version__}"],
-                     open_timeout=30) as ws:
+        assert health["viser_path"] == "/api/view"
+        # viser's own port answers no one but this server's proxy (another local user, a page)
+        assert httpx.get(f"http://127.0.0.1:{c.viser_port}/", timeout=30).status_code == 403
+        with pytest.raises(Exception):
+            with connect(f"ws://127.0.0.1:{c.viser_port}", open_timeout=30) as ws:
+                ws.recv(timeout=10)
+        assert c.anon.get("/api/view").status_code == 401
+        assert c.anon.get("/view/1.forged.00/").status_code == 401
+        path = c.http.get("/api/view").json()["path"]
+        page = c.anon.get(path)  # the ticket alone opens the view (the frame gets no cookie of the page's)
+        assert page.status_code == 200 and "<html" in page.text.lower() and c.token not in path
+        # framed by the console's page under either loopback name, and by no other site
+        assert page.headers["content-security-policy"] == f"frame-ancestors 'self' http://localhost:{c.port}"
+        url = c.url.replace("http", "ws") + path.rstrip("/")
+        with connect(url, subprotocols=[f"viser-v{viser.__version__}"], open_timeout=30) as ws:
             assert ws.recv(timeout=30)  # viser's first messages, through the proxy
-        for headers in ({}, {**cookie, "Origin": "http://127.0.0.1:1"}):  # no cookie; another site's page
-            with pytest.raises(Exception):
-                with connect(url, additional_headers=headers, open_timeout=30) as ws:
-                    ws.recv(timeout=10)
+        with pytest.raises(Exception):  # another site's page
+            with connect(url, additional_headers={"Origin": "http://127.0.0.1:1"}, open_timeout=30) as ws:
+                ws.recv(timeout=10)
 
 
 def test_the_emergency_stop_route_holds_until_released(idle):
@@ -462,10 +518,7 @@ def test_the_emergency_stop_route_holds_until_released(idle):
     assert http.post("/api/reset", json={}).status_code == 200
 
 
-def test_a_generated_token_goes_to_a_private_file_not_to_the_log(monkeypatch, tmp_path, caplog):
-    import os
-    import stat
-
+def test_serve_prints_the_login_url_and_logs_no_secret(monkeypatch, tmp_path, caplog, capsys):
     import uvicorn
 
     from app.backends.sim import SimProvider
@@ -475,12 +528,50 @@ def test_a_generated_token_goes_to_a_private_file_not_to_the_log(monkeypatch, tm
 
     monkeypatch.delenv("UAVEXP_TOKEN", raising=False)
     monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path))
-    monkeypatch.setattr(uvicorn, "run", lambda *a, **kw: None)  # no server: only what serve() says and writes
-    try:
-        with caplog.at_level("INFO"):
-            serve(load_config(overrides=["server.host=0.0.0.0"]), SimProvider(load_scenario("full_two_ugvs")))
-    finally:
-        token = os.environ.pop("UAVEXP_TOKEN", "")  # serve() sets it for its own process
-    path = tmp_path / "uavexp" / "token"
-    assert path.read_text().strip() == token and stat.S_IMODE(path.stat().st_mode) == 0o600
-    assert str(path) in caplog.text and token not in caplog.text
+    ran = {}
+    monkeypatch.setattr(uvicorn, "run", lambda *a, **kw: ran.update(kw))  # no server: what serve() says
+    with caplog.at_level("INFO"):
+        serve(load_config(overrides=["server.host=0.0.0.0", "mavlink.signing_key=0123abcd" * 8]),
+              SimProvider(load_scenario("full_two_ugvs")))
+    token = (tmp_path / "uavexp" / "token").read_text().strip()
+    out = capsys.readouterr().out
+    assert f"http://127.0.0.1:8000/?token={token}" in out and str(tmp_path / "uavexp" / "token") in out
+    assert token not in caplog.text and "0123abcd" not in caplog.text
+    assert "without TLS" in caplog.text and "ssl_certfile" not in ran
+
+
+def _rss_bytes() -> int:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * 4096
+
+
+def _raw_request(c: ConsoleServer, head: str, body_bytes: int) -> tuple[str, int]:
+    """Send `head` then up to `body_bytes` of chunked body; (the status line, bytes the server let in)."""
+    import socket
+
+    sent = 0
+    with socket.create_connection(("127.0.0.1", c.port), timeout=30) as s:
+        s.sendall(head.encode())
+        status = s.makefile("rb").readline().decode().strip()  # answered on the headers alone
+        chunk = b"%x\r\n" % 65536 + b"x" * 65536 + b"\r\n"
+        try:
+            while sent < body_bytes:
+                s.sendall(chunk)
+                sent += 65536
+        except OSError:  # closed by the server: the rest was never read
+            pass
+    return status, sent
+
+
+def test_a_chunked_body_is_refused_on_its_headers_and_never_read(idle):
+    head = ("PATCH /api/params HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
+            "Transfer-Encoding: chunked\r\n{auth}\r\n")
+    rss = _rss_bytes()
+    status, _ = _raw_request(idle, head.format(auth=""), 10 * 2 ** 20)  # a stranger's 10 MiB
+    assert status.startswith("HTTP/1.1 401"), status
+    status, _ = _raw_request(idle, head.format(auth=f"Authorization: Bearer {idle.token}\r\n"), 10 * 2 ** 20)
+    assert status.startswith("HTTP/1.1 411"), status  # the operator's: no length stated, refused too
+    assert _rss_bytes() - rss < 8 * 2 ** 20  # neither body was buffered (the old guard parsed 10 MiB: +20 MB)
+    assert idle.console.mission.config.obstacles.plane_threshold_m == 0.02
+    r = idle.anon.patch("/api/params", json={"obstacles": {"plane_threshold_m": 0.01}})
+    assert r.status_code == 401  # the token first, then the body: never a 422 to a stranger

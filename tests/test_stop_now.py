@@ -47,7 +47,7 @@ def _post_in_thread(c: ConsoleServer, path: str) -> tuple[threading.Thread, dict
     out: dict = {}
 
     def post() -> None:
-        with httpx.Client(base_url=c.url, timeout=120.0) as http:
+        with httpx.Client(base_url=c.url, timeout=120.0, headers={"Authorization": f"Bearer {c.token}"}) as http:
             out["response"] = http.post(path, json={})
 
     t = threading.Thread(target=post, daemon=True)

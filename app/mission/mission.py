@@ -452,8 +452,9 @@ class Mission:
         with self._lock:
             for section in changes:
                 if section not in LIVE_SECTIONS:
-                    raise ParamError(section, changes[section],
-                                     "not a live section; live: " + ", ".join(LIVE_SECTIONS))
+                    # the keys, not the values: a refused section may hold a secret
+                    keys = sorted(changes[section]) if isinstance(changes[section], dict) else changes[section]
+                    raise ParamError(section, keys, "not a live section; live: " + ", ".join(LIVE_SECTIONS))
             new = self.config.with_changes(changes)
             if "obstacles" in changes:
                 self.obstacles.set_params(changes["obstacles"])

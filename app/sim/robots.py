@@ -35,7 +35,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import CameraInfo, Image, LaserScan as LaserScanMsg
 from std_msgs.msg import String
 
-from app.config import Config, load_config
+from app.config import Config, load_config, warn_command_line_secrets
 from app.mavlink.transport import udp_endpoint
 from app.ros2 import convert
 from app.ros2.node import CLOCK_QOS, COMMAND_QOS, LATCHED_QOS, SENSOR_QOS, RosNode
@@ -178,6 +178,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="leave this UGV's topics to another node (repeatable)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
+    warn_command_line_secrets(args.overrides)
     try:
         if not 0.1 <= args.speed <= 50.0:
             raise ParamError("--speed", args.speed, "in [0.1 .. 50]")

@@ -17,7 +17,7 @@ import logging
 import sys
 import time
 
-from app.config import load_config
+from app.config import load_config, warn_command_line_secrets
 from app.sim.px4 import SimulatedPx4
 from app.sim.scenario import ScenarioError, load_scenario
 from app.mavlink.transport import udp_endpoint
@@ -37,6 +37,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=None, help="stop after this many seconds of wall time")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    warn_command_line_secrets(args.overrides)
 
     try:
         config = load_config(args.config, args.overrides)

@@ -11,6 +11,7 @@ Only app/viz touches viser.
 from __future__ import annotations
 
 import contextlib
+import secrets
 import dataclasses
 import logging
 import math
@@ -29,6 +30,7 @@ from app.viz.layers import add_layer_controls, segmentation_of
 from app.viz.scene import SceneView
 from app.web.console import Console
 from app.web.guard import OriginPolicy
+from app.web.view_proxy import PROXY_HEADER
 
 
 log = logging.getLogger(__name__)
@@ -185,19 +187,24 @@ _HANDSHAKE_PATCH = threading.Lock()
 
 
 @contextlib.contextmanager
-def guarded_handshake(policy: OriginPolicy):
-    """Put the console's Host and Origin check in front of the viser server built inside this block.
+def guarded_handshake(policy: OriginPolicy, proxy_secret: str):
+    """Put the console's Host and Origin check, and the proxy's secret, in front of the viser
+    server built inside this block.
 
     viser (1.1) offers no hook on its WebSocket handshake: it builds its server with
     `websockets.asyncio.server.serve` in ViserServer(), which returns once it listens. For that
-    call only, `serve` gets a `process_request` that answers 403 to a refused handshake (a page
-    of another origin driving the panel) before viser's own HTTP handler sees it.
+    call only, `serve` gets a `process_request` that answers 403 to a refused request (a page of
+    another origin driving the panel, or anything but the console's own proxy, app/web/view_proxy.py:
+    another local user) before viser's own HTTP handler sees it.
     """
     original = websockets.asyncio.server.serve
 
     def serve(handler, *args, process_request=None, **kwargs):
         def guarded(connection, request):
             refused = policy.refusal(request.headers.get("Host"), request.headers.get("Origin"))
+            if refused is None and not secrets.compare_digest(
+                    (request.headers.get(PROXY_HEADER) or "").encode(), proxy_secret.encode()):
+                refused = ("the 3D view opens through the console's page (its /viser/ path), with the token", 403)
             if refused is not None:
                 log.warning("refused a 3D view connection: %s", refused[0])
                 return connection.respond(403, refused[0] + "\n")
@@ -252,10 +259,11 @@ class _Hold:
 class LiveView:
     """The viser server, its scene and panel, and the thread that feeds them from the mission."""
 
-    def __init__(self, console: Console, *, host: str, port: int, policy: OriginPolicy, rate_hz: float = 10.0):
+    def __init__(self, console: Console, *, host: str, port: int, policy: OriginPolicy, proxy_secret: str,
+                 rate_hz: float = 10.0):
         self.console = console
         self.period_s = 1.0 / rate_hz
-        with guarded_handshake(policy):
+        with guarded_handshake(policy, proxy_secret):
             self.server = viser.ViserServer(host=host, port=port, label="UAV exploration", verbose=False)
         self.port = self.server.get_port()  # viser moves to the next free port when `port` is taken
         self.panel = GuiPanel(self.server, console, fit_view=self.fit_cameras)

@@ -10,8 +10,8 @@ connect to ws://127.0.0.1:PORT and see the mission as it runs.
 - The obstacle segmentation parameters (`[obstacles]`, as `obstacles.<key>`) as Foxglove
   parameters. A client's change goes through the console exactly as PATCH /api/params does: all
   or nothing, an invalid value refused with the key, value and allowed range in a status message,
-  nothing applied. When the console listens beyond loopback (a bearer token guards its writes)
-  the parameters are read-only here: this socket has no token check.
+  nothing applied. This socket has no token check, so the parameters are read-only unless
+  `foxglove.writable` says otherwise, and always when the console listens beyond loopback.
 
 The server listens on 127.0.0.1 only, on `[foxglove] port` (0: off); it starts and stops with the
 console (this router's lifespan, nested in the app's). GET /api/foxglove says where it is.
@@ -32,6 +32,7 @@ from pydantic import BaseModel, Field
 
 from app.export.recording import SCHEMA_BYTES, SnapshotRecorder, encode, topic_of
 from app.mission.mission import Mission, MissionConflict
+from app.web.auth import is_loopback
 from app.web.console import Console
 from app.web.records import sensors_of, snapshot_recorder, wall_epoch_ns
 from pipeline.params import ParamError
@@ -202,7 +203,9 @@ async def lifespan(app: FastAPI):
     app.state.foxglove = None
     if port:
         try:
-            app.state.foxglove = FoxgloveLive(console, port=port, read_only=app.state.token is not None)
+            config = console.mission.config
+            read_only = not config.foxglove.writable or not is_loopback(config.server.host)
+            app.state.foxglove = FoxgloveLive(console, port=port, read_only=read_only)
         except Exception as exc:  # a busy port must not keep the console from serving
             log.warning("Foxglove live not started on %s:%d: %s", HOST, port, exc)
     try:

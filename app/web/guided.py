@@ -25,7 +25,7 @@ SUMMARY = {"hold": "Hold position (PX4 AUTO.LOITER); a survey in flight can resu
            "land": "Land where the UAV is (PX4 AUTO.LAND); ends a survey as interrupted"}
 
 
-def router(*, console_dep: Any, mutating: list, accepted: type, responses: dict) -> APIRouter:
+def router(*, console_dep: Any, accepted: type, responses: dict) -> APIRouter:
     """POST /api/uav/hold | return | land on the console that `console_dep` resolves."""
     out = APIRouter(prefix="/api/uav", tags=["uav"])
 
@@ -42,7 +42,7 @@ def router(*, console_dep: Any, mutating: list, accepted: type, responses: dict)
 
         post.__annotations__ = {"console": console_dep}  # the dependency, as an object (not a string)
         post.__name__ = f"post_uav_{action}"
-        out.add_api_route(f"/{action}", post, methods=["POST"], response_model=accepted, dependencies=mutating,
+        out.add_api_route(f"/{action}", post, methods=["POST"], response_model=accepted,
                           responses=responses, summary=SUMMARY[action])
 
     for action in SUMMARY:

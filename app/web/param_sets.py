@@ -136,8 +136,8 @@ class ParamSetStore:
         self._loaded = LoadedValues(source=name, obstacles=dict(values))
 
 
-def router(config: Config, *, mutating: list, get_console: Callable[..., Any]) -> APIRouter:
-    """The /api/params/sets routes; `mutating` is the server's token check, `get_console` its console dependency."""
+def router(config: Config, *, get_console: Callable[..., Any]) -> APIRouter:
+    """The /api/params/sets routes; `get_console` is the server's console dependency."""
     directory = Path(config.server.param_sets_dir) if config.server.param_sets_dir else default_dir()
     store = ParamSetStore(directory, dataclasses.asdict(getattr(config, SECTION)))
     r = APIRouter(prefix="/api/params/sets", tags=["params"])
@@ -150,13 +150,13 @@ def router(config: Config, *, mutating: list, get_console: Callable[..., Any]) -
     def list_sets() -> ParamSetList:
         return ParamSetList(sets=store.all(), loaded=store.loaded)
 
-    @r.put("/{name}", response_model=ParamSet, dependencies=mutating, responses=refused,
+    @r.put("/{name}", response_model=ParamSet, responses=refused,
            summary="Save the [obstacles] values in force as set NAME (replacing one of that name)")
     def put_set(name: str, console: Console = Depends(get_console)) -> ParamSet:
         mission = console.mission
         return store.save(check_name(name), dataclasses.asdict(getattr(mission.config, SECTION)), mission.site.name)
 
-    @r.post("/{name}/load", response_model=dict[str, dict[str, Any]], dependencies=mutating, responses=refused,
+    @r.post("/{name}/load", response_model=dict[str, dict[str, Any]], responses=refused,
             summary="Apply set NAME to the running mission, as PATCH /api/params does (all or nothing)")
     def load_set(name: str, console: Console = Depends(get_console)) -> dict:
         entry = store.read(check_name(name))
@@ -164,7 +164,7 @@ def router(config: Config, *, mutating: list, get_console: Callable[..., Any]) -
         store.mark_loaded(name, dataclasses.asdict(getattr(new, SECTION)))
         return new.shown()
 
-    @r.delete("/{name}", response_model=dict[str, str], dependencies=mutating, responses=refused,
+    @r.delete("/{name}", response_model=dict[str, str], responses=refused,
               summary="Delete set NAME")
     def delete_set(name: str) -> dict:
         store.delete(check_name(name))

@@ -9,8 +9,7 @@
 - POST /api/replay/close: back to the live mission in the 3D view.
 
 A replay changes nothing of the mission: it keeps running, and every command (Stop, the
-emergency stop) acts on it as before. `make_router(mutating)` takes the console's token check, so
-opening and closing need the token off loopback like every other write.
+emergency stop) acts on it as before; like every route, these need the operator's token.
 """
 
 from __future__ import annotations
@@ -152,9 +151,8 @@ def _resolve(console, name: str) -> tuple[Path, str]:
     raise ParamError("name", name, f"one of {allowed}")
 
 
-def make_router(mutating: list, *, open_responses: dict, state_responses: dict) -> APIRouter:
-    """The replay routes; `mutating`: the console's dependencies of a write (its token check);
-    the error replies of open and of state, as the server documents them."""
+def make_router(*, open_responses: dict, state_responses: dict) -> APIRouter:
+    """The replay routes; the error replies of open and of state, as the server documents them."""
     router = APIRouter(prefix="/api/replay", tags=["replay"])
 
     def _open(request: Request) -> Replay:
@@ -176,7 +174,7 @@ def make_router(mutating: list, *, open_responses: dict, state_responses: dict) 
         replay = _replays(request.app).current
         return RecordingList(recordings=entries, open=None if replay is None else replay.info())
 
-    @router.post("/open", response_model=ReplayInfo, dependencies=mutating, responses=open_responses,
+    @router.post("/open", response_model=ReplayInfo, responses=open_responses,
                  summary="Open a recording for replay (the 3D view shows it; the mission runs on)")
     def post_open(body: OpenRequest, request: Request) -> ReplayInfo:
         console = request.app.state.console
@@ -203,7 +201,7 @@ def make_router(mutating: list, *, open_responses: dict, state_responses: dict) 
                                 status=state.status, report=state.report, events=state.events[-EVENTS_SHOWN:],
                                 event_count=len(state.events), view=replay.view.drawn)
 
-    @router.post("/close", response_model=dict[str, str], dependencies=mutating,
+    @router.post("/close", response_model=dict[str, str],
                  summary="Close the replay: the 3D view shows the live mission again")
     def post_close(request: Request) -> dict:
         closed = _replays(request.app).close(request.app)

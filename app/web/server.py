@@ -6,21 +6,23 @@ app/web/console.py around the mission runner, the viser view and GUI, the event 
 hands them to routes through the `get_console` dependency, which tests may override.
 `serve(config, provider)` runs it under uvicorn on `config.server.host:port`.
 
-Mutating routes need `Authorization: Bearer <token>` whenever the server listens beyond
-loopback; the token comes from `server.token` or the `UAVEXP_TOKEN` environment variable. Every
-request, both WebSockets and viser's pass app/web/guard.py (Host, Origin, JSON-only writes).
+Every route and WebSocket needs the operator's token, loopback too (app/web/auth.py: the bearer
+header or the session cookie the printed `/?token=` URL sets); every request passes
+app/web/guard.py (Host, Origin, token, JSON-only bounded writes, frame protection) before any
+body is read. The stop path (E-stop, release, Abort) runs on threads of its own, never in the
+worker pool the slow reads share, and a client may hold only a few slow reads at a time.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
-import ipaddress
 import json
 import logging
 import math
-import os
 import secrets
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -28,8 +30,8 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from fastapi import APIRouter, Body, Depends, FastAPI, HTTPException, Query, Request, WebSocket, WebSocketDisconnect
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import FileResponse, JSONResponse, Response, StreamingResponse
-from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from fastapi.responses import FileResponse, JSONResponse, RedirectResponse, Response, StreamingResponse
+from fastapi.security import HTTPBearer
 from fastapi.staticfiles import StaticFiles
 from fastapi_offline import FastAPIOffline
 from pydantic import BaseModel, ConfigDict, Field
@@ -40,8 +42,10 @@ from app.export import recording as export
 from app.mission.events import Level, Phase
 from app.mission.mission import MissionConflict
 from app.viz.panel import LiveView
+from app.web import auth
+from app.web.auth import Sessions, is_loopback, resolve_token
 from app.web.console import Console
-from app.web.guard import GuardMiddleware, OriginPolicy
+from app.web.guard import GuardMiddleware, OriginPolicy, view_ticket
 from app.web import camera, foxglove_live, guided, param_sets, replay, segmentation, ugv_map, view_proxy
 from pipeline.params import ParamError, describe, short
 
@@ -49,10 +53,12 @@ log = logging.getLogger(__name__)
 
 STATIC_DIR = Path(__file__).resolve().parents[2] / "static"
 BROADCAST_PERIOD_S = 0.25  # WebSocket status rate: 4 Hz is smooth for a status bar
+STOP_THREADS = 8  # stop-path requests in flight at once; each waits at most for one mission step
+SLOW_READS_PER_CLIENT = 4  # recordings, reports and event lists a client may have in flight at once
 
 
 def params_view(config: Config) -> dict[str, dict[str, Any]]:
-    """The effective parameters by section, the server token masked."""
+    """The effective parameters by section, every secret masked."""
     return config.shown()
 
 
@@ -156,9 +162,11 @@ class Health(BaseModel):
     phase: Phase
     scenario: str
     viser_port: int | None = Field(description="port of the 3D view on loopback (null when it is off)")
-    viser_path: str | None = Field(None, description="the 3D view through this server (exposed console: "
-                                                     "POST /api/session first), null when reached on viser_port")
-    auth_required: bool = Field(description="mutating routes need a bearer token")
+    viser_path: str | None = Field(None, description="GET this for the 3D view's path on this server (null when it is off)")
+    auth_required: bool = Field(True, description="every route needs the token or the session cookie")
+    exposed: bool = Field(description="the console listens beyond loopback")
+    tls: bool = Field(description="served over HTTPS (server.tls_cert)")
+    warnings: list[str] = Field(default_factory=list, description="what makes this console unsafe as set up")
 
 
 class ScenarioList(BaseModel):
@@ -230,7 +238,8 @@ class Report(_Open):
 
 CONFLICT = {409: {"model": Detail, "description": "conflicts with the running mission"}}
 INVALID = {422: {"model": ParamErrorReply, "description": "names the key, the value and the allowed range"}}
-UNAUTHORIZED = {401: {"model": Detail, "description": "bearer token missing or wrong (off loopback)"}}
+UNAUTHORIZED = {401: {"model": Detail, "description": "the token or a live session cookie is missing"}}
+BUSY = {429: {"model": Detail, "description": "this client already has SLOW_READS_PER_CLIENT slow reads in flight"}}
 NOT_YET = {404: {"model": Detail, "description": "not available yet in this mission"}}
 GUARDED = {400: {"model": Detail, "description": "Host header not accepted (DNS rebinding guard)"},
            403: {"model": Detail, "description": "Origin not allowed (another site's page)"},
@@ -247,30 +256,46 @@ async def get_console(request: Request) -> Console:
 
 
 ConsoleDep = Annotated[Console, Depends(get_console)]
-_bearer = HTTPBearer(auto_error=False, description="needed on mutating routes when the server is not on loopback")
+# the OpenAPI security scheme (/docs' Authorize button); the guard middleware enforces it
+_bearer = HTTPBearer(auto_error=False, description="every route; a browser uses the session cookie instead")
 
 
-def is_loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
+class SlowReads:
+    """At most `per_client` slow reads in flight for each client address; the next is told 429 at
+    once rather than queued, so no client can fill the worker pool the other routes share."""
+
+    def __init__(self, per_client: int = SLOW_READS_PER_CLIENT):
+        self.per_client = per_client
+        self._in_flight: dict[tuple[str, str], int] = {}  # only clients with a read in flight: bounded by the pool
+
+    async def __call__(self, request: Request):
+        # one operator's browser and scripts share an address (loopback), not a session
+        client = (request.client.host if request.client else "?", request.cookies.get(auth.COOKIE, ""))
+        if self._in_flight.get(client, 0) >= self.per_client:
+            raise HTTPException(429, f"at most {self.per_client} recordings, reports or event lists at a time "
+                                     "per client: wait for the ones in flight")
+        self._in_flight[client] = self._in_flight.get(client, 0) + 1
+        try:
+            yield
+        finally:
+            left = self._in_flight[client] - 1
+            if left:
+                self._in_flight[client] = left
+            else:
+                del self._in_flight[client]
 
 
-def require_token(request: Request,
-                  credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]) -> None:
-    """Open on loopback; elsewhere `Authorization: Bearer <token>` must match the configured token."""
-    token = request.app.state.token
-    if token is None:
-        return
-    if not token or credentials is None or not secrets.compare_digest(credentials.credentials.encode(), token.encode()):
-        raise HTTPException(401, "this console listens beyond loopback: send Authorization: Bearer <token>",
-                            headers={"WWW-Authenticate": "Bearer"})
+async def slow_read(request: Request):
+    async for _ in request.app.state.slow_reads(request):
+        yield
 
 
-Mutating = [Depends(require_token)]
+Slow = [Depends(slow_read)]
+
+
+async def on_stop_path(request: Request, action: Callable[[], None]) -> None:
+    """Run a stop-path action on the stop path's own threads, never in the shared worker pool."""
+    await asyncio.get_running_loop().run_in_executor(request.app.state.stop_pool, action)
 
 
 # --- routes --------------------------------------------------------------------------------
@@ -280,32 +305,63 @@ health = APIRouter(prefix="/api", tags=["status"])
 scenarios = APIRouter(prefix="/api", tags=["scenario"])
 mission_routes = APIRouter(prefix="/api", tags=["mission"])
 params = APIRouter(prefix="/api", tags=["params"])
-results = APIRouter(prefix="/api", tags=["results"])
+results = APIRouter(prefix="/api", tags=["results"], dependencies=Slow, responses=BUSY)
 events = APIRouter(prefix="/api", tags=["events"])
 
 
-@pages.get("/", response_class=FileResponse, summary="The operator page")
-def index() -> FileResponse:
+@pages.get("/", response_class=FileResponse, summary="The operator page (from the printed /?token= URL: logs in)")
+async def index(request: Request, token: str | None = None) -> Response:
+    sessions: Sessions = request.app.state.sessions
+    if token is not None:
+        if not sessions.token_ok(token):
+            return RedirectResponse("/login?failed=1", status_code=303)
+        # the token leaves the address bar (and the history) at once; the cookie carries the session
+        reply = RedirectResponse("/", status_code=303)
+        sessions.set_cookie(reply)
+        return reply
+    if not sessions.allows(request.headers):
+        return RedirectResponse("/login", status_code=303)
     return FileResponse(STATIC_DIR / "index.html", media_type="text/html")
+
+
+@pages.get("/login", response_class=FileResponse, summary="The login form (the token, once per browser session)")
+async def login_page() -> FileResponse:
+    return FileResponse(STATIC_DIR / "login.html", media_type="text/html")
 
 
 @health.get("/health", response_model=Health)
 def get_health(request: Request, console: ConsoleDep) -> Health:
     live = request.app.state.live
-    exposed = request.app.state.token is not None
+    server = request.app.state.server
     return Health(phase=console.mission.phase, scenario=console.mission.site.name,
                   viser_port=live.port if live is not None else None,
-                  viser_path="/viser/" if live is not None and exposed else None, auth_required=exposed)
+                  viser_path="/api/view" if live is not None else None, exposed=not is_loopback(server.host),
+                  tls=bool(server.tls_cert), warnings=list(request.app.state.warnings))
 
 
-@health.post("/session", response_model=Detail, dependencies=Mutating, responses=UNAUTHORIZED,
-             summary="Open the 3D view for this browser (a cookie derived from the token; exposed console)")
-def post_session(request: Request) -> JSONResponse:
-    reply = JSONResponse({"detail": "3D view opened for this browser"})
-    token = request.app.state.token
-    if token:
-        reply.set_cookie(view_proxy.COOKIE, view_proxy.view_cookie(token), httponly=True, samesite="strict",
-                         path="/viser")
+class Login(BaseModel):
+    token: str | None = Field(None, description="the console's token (or send it as the bearer header)",
+                              max_length=512)
+
+
+@health.post("/session", response_model=Detail, responses=UNAUTHORIZED,
+             summary="Log this browser in: the token (in the body or the bearer header) for a session cookie")
+async def post_session(request: Request, body: Login) -> JSONResponse:
+    sessions: Sessions = request.app.state.sessions
+    if not (sessions.token_ok(body.token) or sessions.allows(request.headers)):
+        raise HTTPException(401, "wrong token", headers={"WWW-Authenticate": "Bearer"})
+    reply = JSONResponse({"detail": f"logged in for {sessions.max_age_s / 3600:g} h"})
+    sessions.set_cookie(reply)
+    return reply
+
+
+@health.post("/session/logout", response_model=Detail, responses=UNAUTHORIZED,
+             summary="End this browser's session (its cookie no longer opens the console)")
+async def post_logout(request: Request) -> JSONResponse:
+    sessions: Sessions = request.app.state.sessions
+    sessions.revoke(request.cookies.get(auth.COOKIE))
+    reply = JSONResponse({"detail": "logged out"})
+    reply.delete_cookie(auth.COOKIE, path="/")
     return reply
 
 
@@ -320,14 +376,14 @@ def get_scenarios(console: ConsoleDep) -> ScenarioList:
     return ScenarioList(current=console.mission.site.name, available=console.scenarios())
 
 
-@scenarios.post("/scenario", response_model=Accepted, dependencies=Mutating,
+@scenarios.post("/scenario", response_model=Accepted,
                 responses={**CONFLICT, **INVALID, **UNAUTHORIZED}, summary="Load a built-in scenario (new mission)")
 def post_scenario(body: ScenarioRequest, console: ConsoleDep) -> Accepted:
     mission = console.load_scenario(body.name)
     return Accepted(phase=mission.phase, message=f"scenario {mission.site.name} loaded")
 
 
-@mission_routes.post("/survey", response_model=Accepted, dependencies=Mutating,
+@mission_routes.post("/survey", response_model=Accepted,
                      responses={**CONFLICT, **UNAUTHORIZED},
                      summary="Launch the survey flight (409 naming every failed preflight check)")
 def post_survey(console: ConsoleDep) -> Accepted:
@@ -335,7 +391,7 @@ def post_survey(console: ConsoleDep) -> Accepted:
     return Accepted(phase=console.mission.phase, message="survey launched")
 
 
-@mission_routes.post("/survey/resume", response_model=Accepted, dependencies=Mutating,
+@mission_routes.post("/survey/resume", response_model=Accepted,
                      responses={**CONFLICT, **UNAUTHORIZED},
                      summary="Fly an interrupted survey on from where it stopped (PX4 returned the UAV, a pilot took it)")
 def post_survey_resume(console: ConsoleDep) -> Accepted:
@@ -343,41 +399,41 @@ def post_survey_resume(console: ConsoleDep) -> Accepted:
     return Accepted(phase=console.mission.phase, message="survey resumed")
 
 
-@mission_routes.post("/explore", response_model=Accepted, dependencies=Mutating,
+@mission_routes.post("/explore", response_model=Accepted,
                      responses={**CONFLICT, **UNAUTHORIZED}, summary="Start the UGV exploration (map initialised)")
 def post_explore(console: ConsoleDep) -> Accepted:
     console.start_exploration()
     return Accepted(phase=console.mission.phase, message="exploration started")
 
 
-@mission_routes.post("/abort", response_model=Accepted, dependencies=Mutating, responses=UNAUTHORIZED)
-def post_abort(console: ConsoleDep) -> Accepted:
-    console.abort()
+@mission_routes.post("/abort", response_model=Accepted, responses=UNAUTHORIZED)
+async def post_abort(request: Request, console: ConsoleDep) -> Accepted:
+    await on_stop_path(request, console.abort)
     return Accepted(phase=console.mission.phase, message="abort requested")
 
 
-@mission_routes.post("/estop", response_model=Accepted, dependencies=Mutating, responses=UNAUTHORIZED,
+@mission_routes.post("/estop", response_model=Accepted, responses=UNAUTHORIZED,
                      summary="Emergency stop: every vehicle stopped now and held until released")
-def post_estop(console: ConsoleDep) -> Accepted:
-    console.emergency_stop()
+async def post_estop(request: Request, console: ConsoleDep) -> Accepted:
+    await on_stop_path(request, console.emergency_stop)
     return Accepted(phase=console.mission.phase, message="emergency stop engaged")
 
 
-@mission_routes.post("/estop/release", response_model=Accepted, dependencies=Mutating, responses=UNAUTHORIZED,
+@mission_routes.post("/estop/release", response_model=Accepted, responses=UNAUTHORIZED,
                      summary="Release the emergency stop (the vehicles stay at rest)")
-def post_estop_release(console: ConsoleDep) -> Accepted:
-    console.release_stop()
+async def post_estop_release(request: Request, console: ConsoleDep) -> Accepted:
+    await on_stop_path(request, console.release_stop)
     return Accepted(phase=console.mission.phase, message="emergency stop released")
 
 
-@mission_routes.post("/reset", response_model=Accepted, dependencies=Mutating, responses=UNAUTHORIZED,
+@mission_routes.post("/reset", response_model=Accepted, responses=UNAUTHORIZED,
                      summary="A new mission on the same scenario (aborts a running one)")
 def post_reset(console: ConsoleDep) -> Accepted:
     console.reset()
     return Accepted(phase=console.mission.phase, message="new mission")
 
 
-@mission_routes.put("/speed", response_model=SpeedReply, dependencies=Mutating, responses={**INVALID, **UNAUTHORIZED},
+@mission_routes.put("/speed", response_model=SpeedReply, responses={**INVALID, **UNAUTHORIZED},
                     summary="Simulation speed (real-time factor)")
 def put_speed(body: SpeedRequest, console: ConsoleDep) -> SpeedReply:
     return SpeedReply(speed=console.set_speed(body.speed))
@@ -394,7 +450,7 @@ def get_params_schema() -> dict:
     return plain({name: describe(cls) for name, cls in SECTIONS.items()})
 
 
-@params.patch("/params", response_model=ParamValues, dependencies=Mutating, responses={**INVALID, **UNAUTHORIZED},
+@params.patch("/params", response_model=ParamValues, responses={**INVALID, **UNAUTHORIZED},
               summary="Change parameters of the running mission; all or nothing")
 def patch_params(console: ConsoleDep,
                  changes: Annotated[ParamValues, Body(examples=[{"obstacles": {"plane_threshold_m": 0.01}}])]) -> dict:
@@ -483,7 +539,7 @@ def get_record_rosbag(console: ConsoleDep) -> Response:
     return _attachment(session.rosbag.zip_bytes(name), "application/zip", f"{name}.zip")
 
 
-@events.get("/events", response_model=list[Event], summary="Mission events after `since` (WebSocket: WS /api/events)")
+@events.get("/events", response_model=list[Event], dependencies=Slow, responses=BUSY, summary="Mission events after `since` (WebSocket: WS /api/events)")
 def get_events(console: ConsoleDep, since: Annotated[int, Query(ge=0, le=2**62)] = 0) -> list:
     return plain([e.as_dict() for e in console.mission.events(since) if e.seq >= since])
 
@@ -574,15 +630,17 @@ class Broadcaster:
 
 # --- the app -------------------------------------------------------------------------------
 
-def configured_token(config: Config) -> str | None:
-    """The bearer token mutating routes need, or None on loopback (open)."""
-    if is_loopback(config.server.host):
-        return None
-    return config.server.token or os.environ.get("UAVEXP_TOKEN") or ""
+def safety_warnings(server) -> list[str]:
+    """What an operator must hear about this console's exposure (log and page)."""
+    if is_loopback(server.host) or server.tls_cert:
+        return []
+    return [f"server.host = {server.host} without TLS: the token and every reading cross the network in clear "
+            "(set server.tls_cert and server.tls_key; `python -m app cert` makes a self-signed pair)"]
 
 
 def create_app(config: Config, provider: BackendProvider, *, view: bool = True, seed: int | None = None) -> FastAPI:
-    """The console's FastAPI app; `view=False` leaves out the viser server (API-only tests)."""
+    """The console's FastAPI app; `view=False` leaves out the viser server (API-only tests).
+    The token is `server.token`, `UAVEXP_TOKEN` or the token file's (app/web/auth.py)."""
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -590,9 +648,10 @@ def create_app(config: Config, provider: BackendProvider, *, view: bool = True, 
         app.state.console = console
         app.state.live = None
         if view:
-            # loopback only, whatever server.host says: the 3D view's panel has no token check
+            # loopback only, whatever server.host says, and open only to this server's proxy
+            # (app/web/view_proxy.py), which the guard puts behind the token
             app.state.live = LiveView(console, host="127.0.0.1", port=config.server.viser_port,
-                                      policy=app.state.policy)
+                                      policy=app.state.policy, proxy_secret=app.state.view_secret)
         console.start()
         app.state.broadcaster = Broadcaster(console)
         task = asyncio.create_task(app.state.broadcaster.run())
@@ -605,25 +664,33 @@ def create_app(config: Config, provider: BackendProvider, *, view: bool = True, 
             if app.state.live is not None:
                 app.state.live.stop()
             console.stop()
+            app.state.stop_pool.shutdown(wait=False)
 
     # FastAPIOffline: /docs and /redoc with their assets served from the package, never from a CDN
     app = FastAPIOffline(title="UAV-assisted multi-UGV exploration console", version="0.1.0", lifespan=lifespan,
                   responses=GUARDED,
                   description="REST API of the operator console (DESIGN section 6). Live status and events: "
-                              "WebSocket `/api/events`. Mutating routes need a bearer token off loopback.")
-    app.state.token = configured_token(config)
+                              "WebSocket `/api/events`. Every route needs the token (bearer) or the session cookie.",
+                  dependencies=[Depends(_bearer)])
+    token, _ = resolve_token(config.server)
+    app.state.sessions = Sessions(token, hours=config.server.session_hours, secure=bool(config.server.tls_cert))
+    app.state.view_secret = secrets.token_urlsafe(24)
+    app.state.server = config.server
+    app.state.warnings = safety_warnings(config.server)
+    app.state.slow_reads = SlowReads()
+    # the stop path's own threads: an E-stop never queues behind the worker pool's slow reads
+    app.state.stop_pool = ThreadPoolExecutor(STOP_THREADS, thread_name_prefix="stop-path")
     app.state.policy = OriginPolicy.from_config(config.server)
     app.state.live = None
-    app.add_middleware(GuardMiddleware, policy=app.state.policy)
-    for router in (pages, health, scenarios, mission_routes, params, results, events, view_proxy.router,
+    app.add_middleware(GuardMiddleware, policy=app.state.policy, sessions=app.state.sessions)
+    for router in (pages, health, scenarios, mission_routes, params, results, events, view_proxy.router, view_proxy.api,
                    foxglove_live.router, ugv_map.router,
-                   guided.router(console_dep=ConsoleDep, mutating=Mutating, accepted=Accepted,
-                                 responses={**CONFLICT, **UNAUTHORIZED})):
+                   guided.router(console_dep=ConsoleDep, accepted=Accepted, responses={**CONFLICT, **UNAUTHORIZED})):
         app.include_router(router)
     for router in (camera.router, segmentation.router, replay.make_router(
-            Mutating, open_responses={**INVALID, **CONFLICT, **UNAUTHORIZED}, state_responses={**INVALID, **NOT_YET})):
+            open_responses={**INVALID, **CONFLICT, **UNAUTHORIZED}, state_responses={**INVALID, **NOT_YET})):
         app.include_router(router)
-    app.include_router(param_sets.router(config, mutating=Mutating, get_console=get_console))
+    app.include_router(param_sets.router(config, get_console=get_console))
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
 
     @app.exception_handler(MissionConflict)
@@ -648,30 +715,45 @@ def create_app(config: Config, provider: BackendProvider, *, view: bool = True, 
     return app
 
 
-def write_token(token: str) -> Path:
-    """Keep a generated token where only this user can read it (never in a log line)."""
-    base = Path(os.environ.get("XDG_RUNTIME_DIR") or Path.home() / ".cache")
-    path = base / "uavexp" / "token"
-    path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "w") as f:
-        f.write(token + "\n")
-    os.chmod(path, 0o600)
-    return path
+def _redacted(text: str) -> str:
+    """A request path as a log may show it: the login URL's token and the 3D view's ticket cut out."""
+    if "token=" in text:
+        text = text.partition("?")[0] + "?token=***"
+    if view_ticket(text) is not None:
+        text = "/view/***/" + text[len("/view/"):].partition("/")[2]
+    return text
+
+
+class _NoTokenInLog(logging.Filter):
+    """uvicorn logs each request's path and query (access log, WebSocket lines)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if isinstance(record.args, tuple):
+            record.args = tuple(_redacted(a) if isinstance(a, str) else a for a in record.args)
+        return True
 
 
 def serve(config: Config, provider: BackendProvider) -> int:
     """Run the console under uvicorn on config.server.host:port until interrupted (`python -m app serve`)."""
     import uvicorn
 
-    if configured_token(config) == "":
-        token = secrets.token_urlsafe(18)
-        os.environ["UAVEXP_TOKEN"] = token
-        path = write_token(token)
-        log.warning("server.host = %s is not loopback and no token is set: a generated token is in %s "
-                    "(readable by this user only)", config.server.host, path)
+    server = config.server
+    for key in ("tls_cert", "tls_key"):
+        name = getattr(server, key)
+        if name and not Path(name).is_file():
+            log.error("server.%s = %r: no such file (`python -m app cert` makes a pair)", key, name)
+            return 2
+    token, source = resolve_token(server)
+    for warning in safety_warnings(server):
+        log.warning("%s", warning)
     app = create_app(config, provider)
-    log.info("operator page on http://%s:%d/  (3D view on port %d)", config.server.host, config.server.port,
-             config.server.viser_port)
-    uvicorn.run(app, host=config.server.host, port=config.server.port, log_level="info")
+    scheme = "https" if server.tls_cert else "http"
+    host = "127.0.0.1" if server.host in ("0.0.0.0", "::") else server.host
+    # the one line that carries the token: printed to this terminal, never logged
+    print(f"\n  Operator page (logs this browser in):\n    {scheme}://{host}:{server.port}/?token={token}\n"
+          f"  The token is in {source}.\n", flush=True)
+    for name in ("uvicorn.access", "uvicorn.error"):
+        logging.getLogger(name).addFilter(_NoTokenInLog())
+    tls = {"ssl_certfile": server.tls_cert, "ssl_keyfile": server.tls_key or None} if server.tls_cert else {}
+    uvicorn.run(app, host=server.host, port=server.port, log_level="info", timeout_keep_alive=5, **tls)
     return 0

@@ -1,43 +1,39 @@
-"""The 3D view through the API server, for a console exposed beyond loopback.
+"""The 3D view through the API server: GET /view/<ticket>/... forwards viser's page, WS
+/view/<ticket> its WebSocket; GET /api/view gives this session's ticket.
 
-viser listens on loopback only and has no token check of its own, so an operator on another
-machine reaches it here: GET /viser/... forwards its page, WS /viser its WebSocket, both behind the
-console's Host/Origin guard (app/web/guard.py) and its token. Neither an iframe nor a browser
-WebSocket can send `Authorization`, so POST /api/session (with the bearer token) sets an HttpOnly,
-SameSite=Strict cookie holding a value derived from the token, never the token itself.
+viser listens on loopback only and has no token check of its own, and any local user can reach a
+loopback port, so viser answers only requests that carry this server's per-process proxy secret
+(app/viz/panel.py guarded_handshake), and the page reaches the 3D view here, behind the console's
+guard (Host, Origin, and the view ticket in the path: app/web/auth.py says why a ticket).
 """
 
 from __future__ import annotations
 
 import asyncio
-import hashlib
-import hmac
 import logging
-import secrets
 
 import httpx
 import websockets
 from fastapi import APIRouter, HTTPException, Request, WebSocket
 from fastapi.responses import Response
+from pydantic import BaseModel, Field
 from starlette.websockets import WebSocketDisconnect
 
 log = logging.getLogger(__name__)
 
-COOKIE = "uavexp_view"
+PROXY_HEADER = "x-uavexp-view"  # carries the per-process secret viser requires (never to a browser)
 router = APIRouter(include_in_schema=False)
+api = APIRouter(prefix="/api", tags=["status"])
 
 
-def view_cookie(token: str) -> str:
-    """The cookie value that opens the 3D view: an HMAC of the token (the token never leaves the page)."""
-    return hmac.new(token.encode(), b"uavexp 3D view", hashlib.sha256).hexdigest()
+class ViewPath(BaseModel):
+    path: str = Field(description="the 3D view's path on this server, valid while this session is")
 
 
-def _allowed(app, cookies: dict[str, str]) -> bool:
-    token = app.state.token
-    if token is None:  # loopback console: open, like its other routes
-        return True
-    got = cookies.get(COOKIE, "")
-    return bool(token) and secrets.compare_digest(got.encode(), view_cookie(token).encode())
+@api.get("/view", response_model=ViewPath, summary="Where this session opens the 3D view (404 when it is off)")
+async def get_view(request: Request) -> ViewPath:
+    _port(request.app)
+    return ViewPath(path=f"/view/{request.app.state.sessions.view_ticket(request.headers)}/")
 
 
 def _port(app) -> int:
@@ -47,22 +43,19 @@ def _port(app) -> int:
     return live.port
 
 
-@router.get("/viser/{path:path}")
-async def view_page(path: str, request: Request) -> Response:
-    if not _allowed(request.app, request.cookies):
-        raise HTTPException(401, "the 3D view needs the console's token: POST /api/session with it first")
+@router.get("/view/{ticket}/{path:path}")
+async def view_page(ticket: str, path: str, request: Request) -> Response:
     port = _port(request.app)
     async with httpx.AsyncClient(timeout=30.0) as client:
-        r = await client.get(f"http://127.0.0.1:{port}/{path}", params=request.query_params)
+        r = await client.get(f"http://127.0.0.1:{port}/{path}", params=request.query_params,
+                             headers={PROXY_HEADER: request.app.state.view_secret})
     headers = {k: v for k, v in r.headers.items() if k.lower() in ("content-type", "cache-control")}
     return Response(r.content, status_code=r.status_code, headers=headers)
 
 
-@router.websocket("/viser")
-async def view_socket(ws: WebSocket) -> None:
-    if not _allowed(ws.app, ws.cookies):
-        await ws.close(code=1008, reason="the 3D view needs the console's token")
-        return
+@router.websocket("/view/{ticket}")
+@router.websocket("/view/{ticket}/")
+async def view_socket(ws: WebSocket, ticket: str) -> None:
     port = ws.app.state.live.port if ws.app.state.live is not None else None
     if port is None:
         await ws.close(code=1011, reason="the 3D view is off")
@@ -70,7 +63,7 @@ async def view_socket(ws: WebSocket) -> None:
     protocols = ws.scope.get("subprotocols") or []
     # loopback upstream, introduced with viser's own origin (which its handshake guard accepts)
     async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=protocols, origin=f"http://127.0.0.1:{port}",
-                                  max_size=None, compression=None, open_timeout=30) as upstream:
+                                  additional_headers={PROXY_HEADER: ws.app.state.view_secret}, max_size=None, compression=None, open_timeout=30) as upstream:
         await ws.accept(subprotocol=upstream.subprotocol)
         await _pump(ws, upstream)
 
