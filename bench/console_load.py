@@ -20,6 +20,7 @@ import argparse
 import asyncio
 import json
 import os
+import secrets
 import socket
 import subprocess
 import sys
@@ -35,6 +36,9 @@ WS_CLIENTS = 50
 RATE_HZ = 100.0
 SCENARIO = "rooms_three_ugvs"  # 8 x 6 m: a survey and an exploration long enough to fill both windows
 RUNNING = ("survey", "exploration")  # the phases whose speed is measured
+# the console's token, handed over as a user's script would: in the environment
+TOKEN = secrets.token_urlsafe(24)
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
 
 def _free_port() -> int:
@@ -48,6 +52,20 @@ def _rss_mb(pid: int) -> float:
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024
     return float("nan")
+
+
+def console_env() -> dict[str, str]:
+    """The environment a benchmarked console runs in: DDS on this machine, the bench's token."""
+    return {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "UAVEXP_TOKEN": TOKEN}
+
+
+def stop_console(proc: subprocess.Popen) -> None:
+    """SIGTERM, then SIGKILL if it has not ended after 20 s."""
+    proc.terminate()
+    try:
+        proc.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        proc.kill()
 
 
 def ready(status: dict) -> bool:
@@ -72,7 +90,7 @@ async def _wait_up(http: httpx.AsyncClient, proc: subprocess.Popen, timeout_s: f
 
 
 async def _ws_client(url: str, stop: asyncio.Event, counts: list[int], i: int) -> None:
-    async with websockets.connect(url, open_timeout=60, max_size=None) as ws:
+    async with websockets.connect(url, open_timeout=60, max_size=None, additional_headers=AUTH) as ws:
         while not stop.is_set():
             try:
                 await asyncio.wait_for(ws.recv(), timeout=1.0)
@@ -91,7 +109,7 @@ async def _speed(http: httpx.AsyncClient, seconds: float) -> tuple[float, str]:
 
 async def _load(base: str, seconds: float, *, explore: bool = False) -> dict:
     """`explore`: start the exploration as soon as the survey has ended (the window stays a mission)."""
-    async with httpx.AsyncClient(base_url=base, timeout=30.0, limits=httpx.Limits(max_connections=200)) as http:
+    async with httpx.AsyncClient(base_url=base, timeout=30.0, headers=AUTH, limits=httpx.Limits(max_connections=200)) as http:
         stop = asyncio.Event()
         counts = [0] * WS_CLIENTS
         url = base.replace("http", "ws") + "/api/events"
@@ -152,7 +170,7 @@ def _achieved(samples: list[tuple[float, float, str]]) -> float:
 
 async def _run(args) -> dict:
     port, viser_port = _free_port(), _free_port()
-    env = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
+    env = console_env()
     # the console as `python -m app serve` runs it, with the GIL's switch interval set first
     # (--switch-interval: how long the mission thread may keep the GIL from the event loop)
     launcher = ["-c", f"import sys; sys.setswitchinterval({args.switch_interval}); from app.__main__ import main; "
@@ -167,17 +185,17 @@ async def _run(args) -> dict:
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=log_file or subprocess.DEVNULL)
     base = f"http://127.0.0.1:{port}"
     try:
-        async with httpx.AsyncClient(base_url=base, timeout=30.0) as http:
+        async with httpx.AsyncClient(base_url=base, timeout=30.0, headers=AUTH) as http:
             await _wait_up(http, proc)
             rss_idle = _rss_mb(proc.pid)
             (await http.post("/api/survey", json={})).raise_for_status()
             await asyncio.sleep(3.0)
             quiet_5x, _ = await _speed(http, 3.0 if args.quick else 10.0)
         at5 = await _load(base, args.seconds)
-        async with httpx.AsyncClient(base_url=base, timeout=30.0) as http:
+        async with httpx.AsyncClient(base_url=base, timeout=30.0, headers=AUTH) as http:
             (await http.put("/api/speed", json={"speed": 20.0})).raise_for_status()
         at20 = await _load(base, args.seconds, explore=True)  # the mission behind its speed: stepping flat out
-        async with httpx.AsyncClient(base_url=base, timeout=30.0) as http:
+        async with httpx.AsyncClient(base_url=base, timeout=30.0, headers=AUTH) as http:
             await http.post("/api/abort", json={})
         out = {f"{k}_5x": v for k, v in at5.items()} | {f"{k}_20x": v for k, v in at20.items()}
         out.update(achieved_5x_no_load=quiet_5x, rss_idle_mb=rss_idle, rss_end_mb=_rss_mb(proc.pid),
@@ -185,11 +203,7 @@ async def _run(args) -> dict:
                    switch_interval_s=args.switch_interval or sys.getswitchinterval())
         return out
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_console(proc)
         if log_file is not None:
             log_file.close()
 

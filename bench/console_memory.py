@@ -34,7 +34,7 @@ import httpx
 import numpy as np
 
 # the load bench's process helpers (bench/ is on sys.path when a bench runs as a script)
-from console_load import _free_port, _rss_mb, ready  # noqa: E402
+from console_load import AUTH, _free_port, _rss_mb, console_env, ready  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))  # this checkout's app/ (the venv's editable install may be another one)
@@ -101,9 +101,9 @@ class Console:
                "--set", f"server.viser_port={_free_port()}", "--set", f'recording.dir="{record_dir}"']
         for s in sets:
             cmd += ["--set", s]
-        env = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
+        env = console_env()
         self.proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        self.http = httpx.Client(base_url=f"http://127.0.0.1:{self.port}", timeout=60.0)
+        self.http = httpx.Client(base_url=f"http://127.0.0.1:{self.port}", timeout=60.0, headers=AUTH)
         t_end = time.monotonic() + 180
         while time.monotonic() < t_end:
             if self.proc.poll() is not None:

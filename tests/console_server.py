@@ -17,7 +17,7 @@ from app.config import load_config
 from app.backends.sim import SimProvider
 from app.sim.scenario import load_scenario
 from app.web.auth import resolve_token
-from app.web.server import create_app
+from app.web.server import SERVER_OPTIONS, create_app
 
 
 # A quick console for tests: 20x real time (the console's fastest button; the survey's frame
@@ -78,7 +78,7 @@ class ConsoleServer:
             self.token, _ = resolve_token(self.config.server)
         tls = {"ssl_certfile": server.tls_cert, "ssl_keyfile": server.tls_key} if server.tls_cert else {}
         self._server = uvicorn.Server(uvicorn.Config(self.app, host="127.0.0.1", port=self.port,
-                                                     log_level="warning", lifespan="on", **tls))
+                                                     log_level="warning", lifespan="on", **SERVER_OPTIONS, **tls))
         self._thread = threading.Thread(target=self._server.run, name="uvicorn-test", daemon=True)
         self.login_url = f"{self.url}/?token={self.token}"
         # a self-signed console is trusted by its own certificate

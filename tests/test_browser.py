@@ -181,6 +181,8 @@ def test_the_page_logs_in_with_the_token_and_nothing_opens_without_it(host):
             page.fill("#token", c.token)
             page.click("button[type=submit]")
             page.wait_for_selector("body[data-ready]", timeout=30_000)
+            warning = page.locator(".banner.warning", has_text="without TLS")  # exposed in clear: said
+            sync_api.expect(warning).to_have_count(1 if host == "0.0.0.0" else 0, timeout=10_000)
             page.click('#speed button[data-speed="5"]')
             wait_for(lambda: c.status()["speed"] == 5.0, timeout_s=30, what="the speed change")
             cookie = next(k for k in page.context.cookies() if k["name"] == "uavexp_session")

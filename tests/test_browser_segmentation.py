@@ -29,7 +29,7 @@ CHANGED_PX = 15000
 # The drawing buffer is kept for the read (preserveDrawingBuffer): the test's only change to viser.
 PROBE_SCALE = 4
 VIEW_PROBE = """
-if (location.port === "%(port)d") {
+if (location.pathname.startsWith("/view/")) {
   const getContext = HTMLCanvasElement.prototype.getContext;
   HTMLCanvasElement.prototype.getContext = function (type, attrs) {
     if (type === "webgl2" || type === "webgl") {
@@ -89,7 +89,7 @@ def test_threshold_change_visibly_changes_the_segmentation_layer_and_the_camera_
         http = c.http
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         try:
-            probe = VIEW_PROBE % {"port": c.viser_port, "scale": PROBE_SCALE, "changed": CHANGED_PX // PROBE_SCALE ** 2}
+            probe = VIEW_PROBE % {"scale": PROBE_SCALE, "changed": CHANGED_PX // PROBE_SCALE ** 2}
             page = open_console_page(browser, c.login_url, init_script=probe)
             page.click('button[data-tab="camera"]')  # the operator opens the sidebar's Camera tab
             assert http.post("/api/survey", json={}).status_code == 200
@@ -150,7 +150,7 @@ def test_threshold_change_visibly_changes_the_segmentation_layer_and_the_camera_
                     sent.setdefault("ms", 1000 * time.time())  # the wall clock, as the page's Date.now
 
             scene.update_segmentation = spy
-            view_frame = next(f for f in page.frames if f.url.rstrip("/").endswith(f":{c.viser_port}"))
+            view_frame = next(f for f in page.frames if "/view/" in f.url)
             view_frame.evaluate("window.__viewProbe.arm()")
             t0_ms, t0 = page.evaluate("Date.now()"), time.monotonic()
             assert http.patch("/api/params", json={"obstacles": {"plane_threshold_m": 0.012}}).status_code == 200

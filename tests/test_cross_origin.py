@@ -65,6 +65,14 @@ class _Page(http.server.BaseHTTPRequestHandler):
         pass
 
 
+def _serve(page: str) -> http.server.ThreadingHTTPServer:
+    """Another site: `page` served on another port of loopback until shutdown()."""
+    _Page.body = page.encode()
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", free_port()), _Page)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    return server
+
+
 @pytest.mark.slow
 def test_a_page_of_another_origin_can_neither_change_nor_read_the_mission():
     sync_api = pytest.importorskip("playwright.sync_api")
@@ -75,9 +83,7 @@ def test_a_page_of_another_origin_can_neither_change_nor_read_the_mission():
         c.http.put("/api/speed", json={"speed": 5})
         mission, n_events = c.console.mission, len(c.console.mission.events())
 
-        _Page.body = (ATTACK % {"port": c.port, "viser": c.viser_port, "viser_version": viser.__version__}).encode()
-        evil = http.server.ThreadingHTTPServer(("127.0.0.1", free_port()), _Page)
-        threading.Thread(target=evil.serve_forever, daemon=True).start()
+        evil = _serve(ATTACK % {"port": c.port, "viser": c.viser_port, "viser_version": viser.__version__})
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         try:
             page = browser.new_page()
@@ -132,9 +138,7 @@ def test_no_other_site_frames_the_console_or_its_3d_view_even_for_a_logged_in_br
             view_src = page.locator("#viser").get_attribute("src")
             # the console's own page frames its 3D view (from the other loopback name): it draws
             sync_api.expect(page.frame_locator("#viser").locator("canvas").first).to_be_attached(timeout=60_000)
-            _Page.body = (FRAMER % {"page": c.url + "/", "view": view_src}).encode()
-            evil = http.server.ThreadingHTTPServer(("127.0.0.1", free_port()), _Page)
-            threading.Thread(target=evil.serve_forever, daemon=True).start()
+            evil = _serve(FRAMER % {"page": c.url + "/", "view": view_src})
             attacker = page.context.new_page()  # the same browser profile: the operator's cookie is there
             attacker.goto(f"http://127.0.0.1:{evil.server_address[1]}/")
             attacker.wait_for_load_state("load")

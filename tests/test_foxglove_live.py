@@ -101,7 +101,7 @@ class FoxgloveClient:
 def explored():
     """The `holes` mission flown and explored to its end, with a Foxglove client listening throughout."""
     port = free_port()
-    with ConsoleServer(scenario="holes", overrides=(*FAST, f"foxglove.port={port}")) as c:
+    with ConsoleServer(scenario="holes", overrides=(*FAST, f"foxglove.port={port}", "foxglove.writable=true")) as c:
         info = c.http.get("/api/foxglove").json()
         assert info == {"port": port, "url": f"ws://127.0.0.1:{port}", "parameters_writable": True}
         fox = FoxgloveClient(port)

@@ -259,13 +259,14 @@ def test_replay_routes_open_scrub_and_close_while_the_mission_stays_live(finishe
     assert http.post("/api/replay/close", json={}).json() == {"detail": "no replay was open"}
 
 
-def test_opening_and_closing_a_replay_need_the_token_off_loopback(monkeypatch):
+def test_the_replay_routes_need_the_token(monkeypatch):
     monkeypatch.delenv("UAVEXP_TOKEN", raising=False)
     with ConsoleServer(overrides=FAST, config_host="0.0.0.0", token="replay-token") as c:
-        assert c.http.post("/api/replay/open", json={"name": "current"}).status_code == 401
-        assert c.http.post("/api/replay/close", json={}).status_code == 401
-        assert c.http.get("/api/replay/recordings").status_code == 200  # reading needs none, as elsewhere
-        r = c.http.post("/api/replay/open", json={"name": "current"}, headers={"Authorization": "Bearer replay-token"})
+        assert c.anon.post("/api/replay/open", json={"name": "current"}).status_code == 401
+        assert c.anon.post("/api/replay/close", json={}).status_code == 401
+        assert c.anon.get("/api/replay/recordings").status_code == 401
+        assert c.http.get("/api/replay/recordings").status_code == 200
+        r = c.http.post("/api/replay/open", json={"name": "current"})
         assert r.status_code == 422  # past the token: nothing recorded on this idle console
 
 

@@ -540,11 +540,6 @@ def test_serve_prints_the_login_url_and_logs_no_secret(monkeypatch, tmp_path, ca
     assert "without TLS" in caplog.text and "ssl_certfile" not in ran
 
 
-def _rss_bytes() -> int:
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * 4096
-
-
 def _raw_request(c: ConsoleServer, head: str, body_bytes: int) -> tuple[str, int]:
     """Send `head` then up to `body_bytes` of chunked body; (the status line, bytes the server let in)."""
     import socket
@@ -566,12 +561,24 @@ def _raw_request(c: ConsoleServer, head: str, body_bytes: int) -> tuple[str, int
 def test_a_chunked_body_is_refused_on_its_headers_and_never_read(idle):
     head = ("PATCH /api/params HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
             "Transfer-Encoding: chunked\r\n{auth}\r\n")
-    rss = _rss_bytes()
-    status, _ = _raw_request(idle, head.format(auth=""), 10 * 2 ** 20)  # a stranger's 10 MiB
-    assert status.startswith("HTTP/1.1 401"), status
-    status, _ = _raw_request(idle, head.format(auth=f"Authorization: Bearer {idle.token}\r\n"), 10 * 2 ** 20)
-    assert status.startswith("HTTP/1.1 411"), status  # the operator's: no length stated, refused too
-    assert _rss_bytes() - rss < 8 * 2 ** 20  # neither body was buffered (the old guard parsed 10 MiB: +20 MB)
+    size = 10 * 2 ** 20
+    status, sent = _raw_request(idle, head.format(auth=""), size)  # a stranger's 10 MiB
+    # answered on the headers, and the connection closed before the body could all go in (the old
+    # guard read and parsed all 10 MiB: RSS +20 MB)
+    assert status.startswith("HTTP/1.1 401") and sent < size, (status, sent)
+    status, sent = _raw_request(idle, head.format(auth=f"Authorization: Bearer {idle.token}\r\n"), size)
+    assert status.startswith("HTTP/1.1 411") and sent < size, (status, sent)  # the operator's: no length, refused
     assert idle.console.mission.config.obstacles.plane_threshold_m == 0.02
     r = idle.anon.patch("/api/params", json={"obstacles": {"plane_threshold_m": 0.01}})
     assert r.status_code == 401  # the token first, then the body: never a 422 to a stranger
+
+
+def test_a_request_whose_headers_never_end_is_closed(console):
+    import socket
+
+    from app.web.slow_clients import HEADER_TIMEOUT_S
+
+    with socket.create_connection(("127.0.0.1", console.port), timeout=HEADER_TIMEOUT_S * 6) as s:
+        s.sendall(b"GET /api/status HTTP/1.1\r\nHost: 127.0.0.1\r\n")  # and never the blank line
+        assert s.recv(1024) == b""  # closed by the console, not by this client's timeout
+    assert console.http.get("/api/status").status_code == 200  # others are served meanwhile and after

@@ -192,7 +192,9 @@ class GuardMiddleware:
             await receive()  # websocket.connect; closing before accept answers the handshake with 403
             await send({"type": "websocket.close", "code": 1008, "reason": why[:120]})
             return
-        extra = {"WWW-Authenticate": "Bearer"} if status == 401 else None
+        extra = {"WWW-Authenticate": "Bearer"} if status == 401 else {}
+        if "content-length" in headers or "transfer-encoding" in headers:
+            extra["Connection"] = "close"  # a refused upload's body is never read, not even to be thrown away
         await JSONResponse({"detail": why}, status_code=status, headers=extra)(scope, receive, send)
 
     def _authorized(self, method: str, path: str, headers: Headers) -> bool:

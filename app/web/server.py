@@ -46,6 +46,7 @@ from app.web import auth
 from app.web.auth import Sessions, is_loopback, resolve_token
 from app.web.console import Console
 from app.web.guard import GuardMiddleware, OriginPolicy, view_ticket
+from app.web.slow_clients import HeadersInTime
 from app.web import camera, foxglove_live, guided, param_sets, replay, segmentation, ugv_map, view_proxy
 from pipeline.params import ParamError, describe, short
 
@@ -55,6 +56,8 @@ STATIC_DIR = Path(__file__).resolve().parents[2] / "static"
 BROADCAST_PERIOD_S = 0.25  # WebSocket status rate: 4 Hz is smooth for a status bar
 STOP_THREADS = 8  # stop-path requests in flight at once; each waits at most for one mission step
 SLOW_READS_PER_CLIENT = 4  # recordings, reports and event lists a client may have in flight at once
+# uvicorn's settings for the console: a deadline on each request's headers, a short keep-alive
+SERVER_OPTIONS = {"http": HeadersInTime, "timeout_keep_alive": 5}
 
 
 def params_view(config: Config) -> dict[str, dict[str, Any]]:
@@ -755,5 +758,5 @@ def serve(config: Config, provider: BackendProvider) -> int:
     for name in ("uvicorn.access", "uvicorn.error"):
         logging.getLogger(name).addFilter(_NoTokenInLog())
     tls = {"ssl_certfile": server.tls_cert, "ssl_keyfile": server.tls_key or None} if server.tls_cert else {}
-    uvicorn.run(app, host=server.host, port=server.port, log_level="info", timeout_keep_alive=5, **tls)
+    uvicorn.run(app, host=server.host, port=server.port, log_level="info", **SERVER_OPTIONS, **tls)
     return 0
