@@ -11,6 +11,7 @@ import json
 import math
 import os
 import random
+import secrets
 import signal
 import socket
 import subprocess
@@ -112,16 +113,23 @@ class Listener:
         self.ros.close()
 
 
-def test_a_mission_across_processes_localizes_and_is_scored_against_the_scenario(domain, tmp_path):
+def test_a_signed_mission_across_processes_localizes_is_scored_and_shows_no_secret(domain, tmp_path):
     port = free_udp_port()
     out = tmp_path / "report.json"
-    with robots("localization_single", port):
+    key = secrets.token_hex(32)  # both ends sign, the key in a 0600 file as the README says
+    key_file = tmp_path / "signing.key"
+    key_file.write_text(key + "\n")
+    key_file.chmod(0o600)
+    signed = f"mavlink.signing_key_file={key_file}"
+    with robots("localization_single", port, extra=("--set", signed)):
         done = subprocess.run([sys.executable, "-m", "app", "mission", "--scenario", "localization_single",
                                "--set", "mission.backend=ros2", "--set", f"mavlink.connection=udpin:127.0.0.1:{port}",
-                               "--set", "mission.explore=false", "--report", str(out)],
+                               "--set", "mission.explore=false", "--set", signed, "--report", str(out)],
                               cwd=ROOT, env=os.environ.copy(), capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
+    assert key not in out.read_text() + done.stdout + done.stderr
     r = json.loads(out.read_text())
+    assert r["survey"]["link_phase"] == "done" and "link_untrusted" not in out.read_text()
     assert r["phase"] == "map_initialised" and r["success"]["ugvs_localized"], r["events"]
     row = r["localization"]["ugvs"][0]
     assert row["position_error_m"] < 0.02 and row["yaw_error_deg"] < 2.0 and row["readings"] >= 10

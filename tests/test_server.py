@@ -582,3 +582,24 @@ def test_a_request_whose_headers_never_end_is_closed(console):
         s.sendall(b"GET /api/status HTTP/1.1\r\nHost: 127.0.0.1\r\n")  # and never the blank line
         assert s.recv(1024) == b""  # closed by the console, not by this client's timeout
     assert console.http.get("/api/status").status_code == 200  # others are served meanwhile and after
+
+
+def test_an_exposed_console_with_a_certificate_serves_https_only(tmp_path, monkeypatch):
+    import httpx
+
+    from app.web.tls import main as cert_main
+
+    monkeypatch.delenv("UAVEXP_TOKEN", raising=False)
+    assert cert_main(["--out", str(tmp_path), "--host", "ops.example"]) == 0  # what the README says to run
+    cert, key = tmp_path / "console-cert.pem", tmp_path / "console-key.pem"
+    assert oct(key.stat().st_mode & 0o777) == "0o600"
+    assert cert_main(["--out", str(tmp_path)]) == 2  # an existing pair is the operator's: kept
+    tls = (f'server.tls_cert="{cert}"', f'server.tls_key="{key}"')
+    with ConsoleServer(overrides=(*FAST, *tls), config_host="0.0.0.0") as c:
+        assert c.url.startswith("https://")
+        health = c.http.get("/api/health").json()
+        assert health["tls"] and health["exposed"] and health["warnings"] == []  # no "in clear" warning
+        r = c.anon.get(f"/?token={c.token}", follow_redirects=False)
+        assert r.status_code == 303 and "Secure" in r.headers["set-cookie"]  # the cookie never goes in clear
+        with pytest.raises(httpx.HTTPError):  # nothing answers in clear on the console's port
+            httpx.get(c.url.replace("https", "http") + "/api/health", timeout=30)
