@@ -16,9 +16,9 @@ from app.backends.interfaces import Backend, BackendProvider
 from app.config import Config
 from app.evaluation.report import Evaluator
 from app.export.rosbag import RosbagRecorder
+from app.mission.events import RECORDED
 from app.mission.mission import Mission, MissionConflict
 from app.mission.runner import run_to_end
-from app.web.records import RECORDED
 
 Observer = Callable[[Mission], None]
 

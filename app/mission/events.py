@@ -7,6 +7,7 @@ from typing import Literal
 
 Level = Literal["debug", "info", "warning", "error"]
 Phase = Literal["idle", "survey", "map_initialised", "exploration", "done", "aborted", "failed"]
+RECORDED = ("survey", "map_initialised", "exploration")  # the phases in which anything moves (and is recorded)
 PHASES: tuple[str, ...] = ("idle", "survey", "map_initialised", "exploration", "done", "aborted", "failed")
 RUNNING: tuple[str, ...] = ("survey", "exploration")
 

@@ -30,7 +30,6 @@ from app.viz.layers import add_layer_controls, segmentation_of
 from app.viz.scene import SceneView
 from app.web.console import Console
 from app.web.guard import OriginPolicy
-from app.web.view_proxy import PROXY_HEADER
 
 
 log = logging.getLogger(__name__)
@@ -184,6 +183,7 @@ class GuiPanel:
 
 
 _HANDSHAKE_PATCH = threading.Lock()
+PROXY_HEADER = "x-uavexp-view"  # carries the per-process secret viser requires (never to a browser)
 
 
 @contextlib.contextmanager

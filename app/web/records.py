@@ -25,11 +25,11 @@ from pathlib import Path
 
 from app.config import RecordingConfig
 from app.export.recording import ImageOptions, McapStream, Sensors, SnapshotRecorder
+from app.mission.events import RECORDED
 from app.mission.mission import Mission
 
 log = logging.getLogger(__name__)
 
-RECORDED = ("survey", "map_initialised", "exploration")  # the phases in which anything moves
 
 
 def sensors_of(mission: Mission) -> Sensors:

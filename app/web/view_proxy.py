@@ -19,9 +19,10 @@ from fastapi.responses import Response
 from pydantic import BaseModel, Field
 from starlette.websockets import WebSocketDisconnect
 
+from app.viz.panel import PROXY_HEADER
+
 log = logging.getLogger(__name__)
 
-PROXY_HEADER = "x-uavexp-view"  # carries the per-process secret viser requires (never to a browser)
 router = APIRouter(include_in_schema=False)
 api = APIRouter(prefix="/api", tags=["status"])
 
