@@ -25,6 +25,7 @@ import argparse
 import gc
 import json
 import os
+import secrets
 import sys
 import tempfile
 import time
@@ -81,7 +82,8 @@ class SteppedConsole:
         self.live = None
         if view:
             self.live = LiveView(self.console, host="127.0.0.1", port=config.server.viser_port,
-                                 policy=OriginPolicy.from_config(config.server))
+                                 refusal=OriginPolicy.from_config(config.server).refusal,
+                                 proxy_secret=secrets.token_urlsafe(24))
             self.live._stop.set()  # its thread runs on wall time: this bench feeds it on mission time
             self.live._thread.join()
         self.broadcaster = Broadcaster(self.console)

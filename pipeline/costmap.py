@@ -171,6 +171,18 @@ class Costmap:
         self.uav[rc[:, 0], rc[:, 1]] = LETHAL_OBSTACLE
         return int((self.uav == LETHAL_OBSTACLE).sum()) - before
 
+    def uav_share(self, xy: np.ndarray) -> float:
+        """Share of the planar points (M, 2) [m] in `map` whose cells the UAV layer marks lethal
+        (points outside the grid count as unmarked); 1.0 for no points."""
+        pts = np.asarray(xy, dtype=float).reshape(-1, 2)
+        if len(pts) == 0:
+            return 1.0
+        rc = self.grid.world_to_cell(pts)
+        inside = self.grid.contains(rc)
+        marked = np.zeros(len(pts), bool)
+        marked[inside] = self.uav[rc[inside, 0], rc[inside, 1]] == LETHAL_OBSTACLE
+        return float(marked.mean())
+
     def reset_uav_layer(self) -> None:
         """Forget the UAV marks (e.g. to restamp from a rebuilt obstacle store)."""
         self.uav[:] = NO_INFORMATION

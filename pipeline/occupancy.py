@@ -31,6 +31,13 @@ FREE_THRESHOLD = 25
 OCCUPIED_THRESHOLD = 65
 
 
+def trinary(data: np.ndarray) -> np.ndarray:
+    """(H, W) int8 -1 / 0 / 100 by those thresholds: what map_server loads from a PGM export
+    (its trinary mode), and what a live /map publishes."""
+    d = np.asarray(data, np.int16)
+    return np.where(d >= OCCUPIED_THRESHOLD, 100, np.where((d >= 0) & (d <= FREE_THRESHOLD), 0, -1)).astype(np.int8)
+
+
 @dataclass(frozen=True)
 class MappingParams:
     resolution_m: float = param(0.05, unit="m/cell", lo=0.01, hi=0.5, doc="occupancy grid resolution")

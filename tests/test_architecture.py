@@ -1,6 +1,7 @@
-"""The layout's rules, read from the source (ast): no import cycles; only the simulator, the
-evaluation and the CLI's wiring import the simulator; pipeline/ is pure; the mission reaches the
-world only through the backend interfaces."""
+"""The layout's rules, read from the source (ast): the packages in one layer order, every import
+running down it (so no cycle, by package, not only by module); only the simulator, its backend,
+the evaluation and the wiring import the simulator; one package touches rclpy; pipeline/ is pure;
+the mission reaches the world only through the backend interfaces."""
 
 from __future__ import annotations
 
@@ -11,7 +12,28 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("app", "pipeline")
-WIRING = {"app/__main__.py"}  # the CLI chooses the backend provider
+# the CLI chooses the backend provider; the session composes a headless run (run_scenario's type)
+WIRING = {"app/__main__.py", "app/session.py"}
+# every package (pipeline/, each app/ package, each app/*.py module) in its layer, lowest first: a
+# module imports only from its own package or from a lower layer
+LAYERS = (
+    ("pipeline",),
+    ("app.config",),
+    ("app.site",),
+    ("app.interfaces",),  # the boundary: message dataclasses and the device interfaces
+    ("app.mavlink",),
+    ("app.ros2",),  # the only package that touches rclpy
+    ("app.sim",),
+    ("app.backends",),
+    ("app.mission",),
+    ("app.evaluation", "app.export"),
+    ("app.session",),
+    ("app.replay",),
+    ("app.viz",),
+    ("app.web",),
+    ("app.__main__", "app"),
+)
+SIMULATOR_USERS = ("app.sim", "app.backends.sim", "app.evaluation")  # and WIRING
 PURE_FORBIDDEN = {"time", "threading", "socket", "asyncio", "multiprocessing", "app", "fastapi", "viser", "pymavlink",
                   "uvicorn", "rclpy"}
 
@@ -70,15 +92,57 @@ def test_there_is_no_import_cycle():
             visit(m, [])
 
 
+def package(module: str) -> str:
+    """pipeline/ is one package; under app/, each subpackage and each module."""
+    parts = module.split(".")
+    return "pipeline" if parts[0] == "pipeline" else ".".join(parts[:2])
+
+
+LEVEL = {p: i for i, layer in enumerate(LAYERS) for p in layer}
+
+
+def test_every_package_has_a_layer():
+    assert sorted({package(m) for m in MODULES} - set(LEVEL)) == []
+
+
+def _upward(graph: dict[str, set[str]]) -> list[str]:
+    """The edges of a module import graph that run up (or across) the layer order."""
+    return sorted(f"{m} -> {n}" for m, ns in graph.items() for n in ns
+                  if package(m) != package(n) and LEVEL[package(n)] >= LEVEL[package(m)])
+
+
+# the one edge left: the 3D view's panel drives the console service, which still lives in app/web
+# (it moves below the view with the mission records, app/web/records.py)
+KNOWN_UPWARD = {"app.viz.panel -> app.web.console"}
+
+
+def test_every_import_runs_down_the_layers():
+    upward = [e for e in _upward({m: _project_imports(m) for m in MODULES}) if e not in KNOWN_UPWARD]
+    assert not upward, "imports that run up (or across) the layer order:\n" + "\n".join(upward)
+
+
+def test_the_layer_check_finds_an_upward_and_a_sideways_import():
+    graph = {"app.mission.mission": {"app.web.server", "app.mission.events", "app.interfaces"},
+             "app.export.rosbag": {"app.evaluation.report", "app.mission.mission"}}
+    assert _upward(graph) == ["app.export.rosbag -> app.evaluation.report", "app.mission.mission -> app.web.server"]
+
+
 def _may_import_the_simulator(path: Path) -> bool:
     rel = path.relative_to(ROOT).as_posix()
-    return rel.startswith("app/sim/") or "sim" in rel or "eval" in rel or rel in WIRING
+    module = ".".join(Path(rel).with_suffix("").parts)
+    return rel in WIRING or any(module == u or module.startswith(u + ".") for u in SIMULATOR_USERS)
 
 
-def test_only_the_simulator_the_evaluation_and_the_wiring_import_app_sim():
+def test_only_the_simulator_its_backend_the_evaluation_and_the_wiring_import_app_sim():
     offenders = sorted(f"{p.relative_to(ROOT)} imports {imp}" for m, p in MODULES.items()
                        if not _may_import_the_simulator(p)
                        for imp in _imports(p) if imp == "app.sim" or imp.startswith("app.sim."))
+    assert not offenders, offenders
+
+
+def test_only_app_ros2_touches_rclpy():
+    offenders = sorted(f"{p.relative_to(ROOT)}" for m, p in MODULES.items() if package(m) != "app.ros2"
+                       for imp in _imports(p) if imp.split(".")[0] == "rclpy")
     assert not offenders, offenders
 
 

@@ -11,7 +11,7 @@ import open3d as o3d
 import pytest
 from mcap.reader import make_reader
 
-from app.backends.interfaces import ColorImage, DepthImage, LaserScan
+from app.interfaces import ColorImage, DepthImage, LaserScan
 from app.export.recording import (ArenaSample, CloudSample, GridSample, ImageSample, LogSample, McapStream,
                                   PathSample, PoseSample, Recorder, ScanSample, Sensors, SnapshotRecorder,
                                   TransformSample, cloud_ply, combined_map, costmap_occupancy, encode, map_pgm,

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from app.backends.interfaces import RobotEvent
+from app.interfaces import RobotEvent
 from app.backends.sim import SimBackend
 from app.config import Config
 from app.evaluation.exploration import explore_from_truth

@@ -232,3 +232,22 @@ def test_the_status_counts_the_obstacles_the_report_scores_and_the_walls_apart()
     assert r["obstacles"]["detected_count"] == 3 and st.obstacle_count == 3, (st.obstacle_count, r["obstacles"])
     inner = m.obstacle_cloud_without_walls()
     assert len(inner) < len(m.obstacle_cloud()) and not health.wall_mask(inner[:, :2], m.site.area, 0.08).any()
+
+
+def test_obstacles_in_costmaps_needs_every_found_obstacle_in_every_ugv_costmap():
+    m, ev = _mission("holes")
+    m.launch_survey()
+    _step_until(m, lambda: m.phase != "survey", max_s=600, what="the survey", ev=ev)
+    assert m.phase == "map_initialised", m.last_error
+    m.start_exploration()
+    m.step()
+    obstacles, _ = m.obstacle_split()
+    assert len(obstacles) >= 3  # the three holes
+    assert ev.report(m)["success_state"]["obstacles_in_costmaps"] == "pass"
+    # one UGV's costmap loses one hole (as a costmap that missed the UAV layer's update would)
+    agent = next(iter(m.fleet.agents.values()))
+    cm = agent.costmap
+    rc = cm.grid.world_to_cell(obstacles[0].xy)
+    cm.uav[rc[:, 0], rc[:, 1]] = 0
+    assert cm.uav_share(obstacles[0].xy) == 0.0
+    assert ev.report(m)["success_state"]["obstacles_in_costmaps"] == "fail"

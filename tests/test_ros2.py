@@ -32,7 +32,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg  # noqa: E402
 from sensor_msgs.msg import CameraInfo, Image, LaserScan as LaserScanMsg, PointCloud2  # noqa: E402
 from std_msgs.msg import String  # noqa: E402
 
-from app.backends.interfaces import LaserScan, Odometry  # noqa: E402
+from app.interfaces import LaserScan, Odometry  # noqa: E402
 from app.config import load_config  # noqa: E402
 from app.ros2 import convert  # noqa: E402
 from app.ros2.backend import Ros2Provider  # noqa: E402

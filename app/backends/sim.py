@@ -18,12 +18,11 @@ from pathlib import Path
 
 import numpy as np
 
-from app.backends.interfaces import (Backend, BackendProvider, CameraSource, Clock, ColorImage, DepthImage, Ghosts,
+from app.interfaces import (Backend, BackendProvider, CameraSource, Clock, ColorImage, DepthImage, Ghosts,
                                      GhostScene, RobotEvent, Ugv, UgvReadings)
 from app.config import Config
 from app.sim.truth import SimTruth
 from app.mavlink.transport import Endpoint, memory_pipe, udp_pair
-from app.session import open_session, run_headless
 from app.sim.engine import FrameThrottle, Simulation, StepOutput
 from app.sim.px4 import SimulatedPx4
 from app.sim.scenario import Scenario, ScenarioError, builtin_scenarios, load_scenario
@@ -207,9 +206,3 @@ class SimProvider(BackendProvider):
         if not isinstance(backend, SimBackend):
             return None
         return SimTruth(backend.scenario, backend.sim.world, backend.sim.truth)
-
-
-
-def run_scenario(config: Config, scenario: Scenario, *, seed: int | None = None, max_sim_s: float = 3600.0) -> dict:
-    """A whole headless mission on `scenario` (`python -m app mission`, tests, benchmarks): the report."""
-    return run_headless(open_session(SimProvider(scenario), config, seed=seed), max_sim_s=max_sim_s)

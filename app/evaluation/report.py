@@ -19,6 +19,10 @@ from pipeline.evaluation import TruthObstacle, arena_walls, evaluate, pose_error
 from pipeline.frames import GridMap
 from pipeline.merge import resample
 
+# a found obstacle is in a costmap when this share of its points' cells are marked (points at the
+# edge of the costmap's height window are not marked, by the costmap's own rule)
+IN_COSTMAP_SHARE = 0.9
+
 
 class Evaluator:
     def __init__(self, truth: SimTruth | None):
@@ -200,8 +204,16 @@ class Evaluator:
                 **out}
 
     def _obstacles_in_costmaps(self, mission: Mission) -> bool:
-        """Every UGV costmap holds the UAV obstacles (trivially true with none to hold)."""
+        """Every obstacle and hole the UAV found (the arena's wall bases apart) is in every UGV's
+        costmap: IN_COSTMAP_SHARE of its points' cells marked by the UAV layer. With nothing found,
+        right only where the truth says there is nothing to find."""
         fleet = mission.fleet
-        if self.truth is not None and not self.truth.obstacles:
-            return fleet is not None
-        return fleet is not None and mission.config.mission.uav_obstacles and fleet.uav_cells > 0
+        if fleet is None:
+            return False
+        obstacles, _ = mission.obstacle_split()
+        if not obstacles:
+            return self.truth is not None and not self.truth.obstacles
+        if not mission.config.mission.uav_obstacles:
+            return False
+        return all(agent.costmap.uav_share(c.xy) >= IN_COSTMAP_SHARE
+                   for agent in fleet.agents.values() for c in obstacles)

@@ -42,18 +42,9 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.costmap import INSCRIBED_INFLATED_OBSTACLE, LETHAL_OBSTACLE, NO_INFORMATION
 from pipeline.frames import GridMap, pose2d
+from pipeline.occupancy import FREE_THRESHOLD, OCCUPIED_THRESHOLD, trinary
 from pipeline.images import colorize_depth, fit_width
 
-# map_saver's defaults: occupancy >= 65 is occupied, <= 25 free, the rest unknown; the YAML's
-# thresholds are the ones map_server uses to read the same values back.
-SAVER_OCCUPIED = 65
-SAVER_FREE = 25
-
-
-def trinary(data: np.ndarray) -> np.ndarray:
-    """(H, W) int8 -1 / 0 / 100 by map_saver's thresholds: what map_server loads from the PGM export."""
-    d = np.asarray(data, np.int16)
-    return np.where(d >= SAVER_OCCUPIED, 100, np.where((d >= 0) & (d <= SAVER_FREE), 0, -1)).astype(np.int8)
 PGM_FREE, PGM_OCCUPIED, PGM_UNKNOWN = 254, 0, 205
 YAML_OCCUPIED_THRESH = 0.65
 YAML_FREE_THRESH = 0.196
@@ -61,7 +52,7 @@ YAML_FREE_THRESH = 0.196
 
 # --- occupancy map --------------------------------------------------------------------------
 
-def map_pgm(data: np.ndarray, *, occupied: int = SAVER_OCCUPIED, free: int = SAVER_FREE) -> bytes:
+def map_pgm(data: np.ndarray, *, occupied: int = OCCUPIED_THRESHOLD, free: int = FREE_THRESHOLD) -> bytes:
     """A nav_msgs occupancy grid (H, W) int8 (-1 unknown, 0..100) as a binary PGM (P5), map_saver style.
 
     Row 0 of `data` is the lowest y (nav_msgs); row 0 of the image is its top, so rows are flipped.
@@ -687,7 +678,7 @@ OBSTACLE_RGBA = (30, 200, 60, 255)  # the console's green obstacle cloud
 @dataclass(frozen=True)
 class Sensors:
     """The newest raw readings the mission took in: its latest processed colour and depth frames
-    (app/backends/interfaces.py ColorImage / DepthImage, or None) and each UGV's latest LaserScan."""
+    (app/interfaces.py ColorImage / DepthImage, or None) and each UGV's latest LaserScan."""
     color: object = None
     depth: object = None
     scans: dict = None

@@ -36,9 +36,9 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 from scipy.spatial.transform import Rotation
 
-from app.export.recording import trinary
 from app.mission.mission import Mission
 from pipeline.frames import planar_covariance_6x6, pose2d
+from pipeline.occupancy import trinary
 
 TYPESTORE = get_typestore(Stores.ROS2_KILTED)
 T = TYPESTORE.types

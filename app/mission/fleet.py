@@ -6,7 +6,7 @@ its own LiDAR as the obstacle layer, the UAV obstacle cloud as a marking-only la
 planner and a pure-pursuit controller with recovery. The executive (the thesis's K-means frontier
 node and multirobot_map_merge with the UAV's initial poses) merges the maps, finds frontiers and
 assigns them, blacklisting goals that fail. The robots are the backend's UGVs
-(app/backends/interfaces.py): the fleet subscribes to their scans and odometry, sends cmd_vel
+(app/interfaces.py): the fleet subscribes to their scans and odometry, sends cmd_vel
 and hears what their own sensors report; it knows nothing else of them.
 
 Robustness, so that the exploration always ends: a robot whose cell is lethal plans from the
@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from app.backends.interfaces import LaserScan, Odometry, Ugv
+from app.interfaces import LaserScan, Odometry, Ugv
 from app.config import Config
 from pipeline.costmap import LETHAL_OBSTACLE, Costmap
 from pipeline.exploration import assign_frontiers

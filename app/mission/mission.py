@@ -22,7 +22,7 @@ import time
 import numpy as np
 import open3d as o3d
 
-from app.backends.interfaces import Backend, ColorImage, DepthImage
+from app.interfaces import Backend, ColorImage, DepthImage
 from app.config import Config
 from app.mavlink.link import UavLink
 from app.mission.events import Level, MissionEvent, MissionStatus, UavStatus, UgvStatus

@@ -19,7 +19,7 @@ import time
 from collections.abc import Callable
 from typing import Protocol
 
-from app.backends.interfaces import Ugv, UgvReadings
+from app.interfaces import Ugv, UgvReadings
 from app.mission.events import RUNNING
 from app.mission.mission import Mission, MissionConflict
 from pipeline.params import ParamError
@@ -34,7 +34,7 @@ class Session(Protocol):
 
     name: str | None
     mission: Mission
-    backend: object  # app.backends.interfaces.Backend: `realtime` says who keeps the time
+    backend: object  # app.interfaces.Backend: `realtime` says who keeps the time
 
     def observe(self, mission: Mission) -> None: ...
 

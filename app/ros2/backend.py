@@ -29,15 +29,14 @@ import numpy as np
 from geometry_msgs.msg import Twist, TwistStamped
 from nav_msgs.msg import Odometry as OdometryMsg
 from rosgraph_msgs.msg import Clock as ClockMsg
-from rclpy.subscription import RCLError  # rclpy exports the binding's error class here
 from sensor_msgs.msg import CameraInfo, Image, LaserScan as LaserScanMsg
 
-from app.backends.interfaces import (Backend, BackendEvent, BackendProvider, CameraSource, Clock, ColorImage,
+from app.interfaces import (Backend, BackendEvent, BackendProvider, CameraSource, Clock, ColorImage,
                                      DepthImage, RobotEvent, Ugv, UgvReadings)
 from app.config import Config
 from app.mavlink.transport import Endpoint, mavlink_endpoint
 from app.ros2 import convert
-from app.ros2.node import CLOCK_QOS, COMMAND_QOS, SENSOR_QOS, RosNode
+from app.ros2.node import CLOCK_QOS, COMMAND_QOS, SENSOR_QOS, RCLError, RosNode
 from app.site import Site, camera_mounts, load_site
 from pipeline.frames import transform
 

@@ -16,9 +16,9 @@ from sensor_msgs.msg import CameraInfo, Image, LaserScan as LaserScanMsg, PointC
 from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
 
-from app.backends.interfaces import LaserScan, Odometry
-from app.export.recording import trinary
+from app.interfaces import LaserScan, Odometry
 from pipeline.frames import GridMap, pose2d, transform, yaw_of
+from pipeline.occupancy import trinary
 
 DEPTH_MM = "16UC1"
 

@@ -17,6 +17,9 @@ from rclpy.context import Context
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+# re-exported (rclpy exports the binding's error class there): the robot side and the backend
+# catch a refused DDS write without touching rclpy themselves
+from rclpy.subscription import RCLError  # noqa: F401
 
 log = logging.getLogger(__name__)
 

@@ -13,17 +13,37 @@ Maps and poses are reliable and transient local (a late RViz or costmap gets the
 
 from __future__ import annotations
 
+from typing import Any, Protocol
+
+import numpy as np
 from geometry_msgs.msg import PoseWithCovarianceStamped
 from nav_msgs.msg import OccupancyGrid
 from sensor_msgs.msg import PointCloud2
 from visualization_msgs.msg import MarkerArray
 
-from app.mission.mission import Mission
 from app.ros2 import convert
 from app.ros2.node import LATCHED_QOS, RosNode
 from pipeline.frames import planar_covariance_6x6
 
 MARKERS_PERIOD_S = 1.0  # [s of mission time]
+
+
+class ObservedMission(Protocol):
+    """What these publishers read of the mission (app.mission.mission.Mission is one); declared
+    here because app/ros2 sits below the mission in the layers (tests/test_architecture.py)."""
+
+    t: float
+    fleet: Any  # its map_version
+    obstacle_version: int
+    last_segmentation: Any  # its stamp_s
+
+    def merged_map(self) -> Any: ...
+
+    def obstacle_cloud(self) -> np.ndarray: ...
+
+    def ugv_estimate_details(self) -> dict: ...
+
+    def snapshot(self) -> dict: ...
 
 
 class RosOutputs:
@@ -43,7 +63,7 @@ class RosOutputs:
         self._sent[key] = value
         return True
 
-    def observe(self, mission: Mission) -> None:
+    def observe(self, mission: ObservedMission) -> None:
         """After a mission step: publish what changed."""
         t = mission.t
         merged = mission.merged_map()

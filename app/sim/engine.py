@@ -25,7 +25,7 @@ import numpy as np
 
 from app.config import Config
 from app.sim.camera import ColorCamera, ColorFrame, DepthCamera, DepthFrame
-from app.backends.interfaces import LaserScan, Odometry
+from app.interfaces import LaserScan, Odometry
 from app.sim.lidar import Lidar
 from app.sim.scenario import Scenario
 from app.sim.ugv import ContactEvent, Ugv

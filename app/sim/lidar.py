@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 import numpy as np
 
-from app.backends.interfaces import LaserScan
+from app.interfaces import LaserScan
 from app.config import SimConfig
 from app.sim.world import World
 from pipeline.frames import pose2d

@@ -29,7 +29,6 @@ import threading
 import time
 
 from geometry_msgs.msg import Twist, TwistStamped
-from rclpy.subscription import RCLError  # rclpy exports the binding's error class here
 from nav_msgs.msg import Odometry as OdometryMsg
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import CameraInfo, Image, LaserScan as LaserScanMsg
@@ -38,7 +37,7 @@ from std_msgs.msg import String
 from app.config import Config, load_config, warn_command_line_secrets
 from app.mavlink.transport import udp_endpoint
 from app.ros2 import convert
-from app.ros2.node import CLOCK_QOS, COMMAND_QOS, LATCHED_QOS, SENSOR_QOS, RosNode
+from app.ros2.node import CLOCK_QOS, COMMAND_QOS, LATCHED_QOS, SENSOR_QOS, RCLError, RosNode
 from app.sim.engine import FrameThrottle, Simulation, StepOutput
 from app.sim.px4 import SimulatedPx4
 from app.sim.scenario import Scenario, ScenarioError, load_scenario

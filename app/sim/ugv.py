@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from app.backends.interfaces import Odometry
+from app.interfaces import Odometry
 from app.config import SimConfig
 from app.site import UGV_RADIUS_M
 from app.sim.world import World

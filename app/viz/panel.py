@@ -29,7 +29,6 @@ import websockets.asyncio.server
 from app.viz.layers import add_layer_controls, segmentation_of
 from app.viz.scene import SceneView
 from app.web.console import Console
-from app.web.guard import OriginPolicy
 
 
 log = logging.getLogger(__name__)
@@ -186,8 +185,12 @@ _HANDSHAKE_PATCH = threading.Lock()
 PROXY_HEADER = "x-uavexp-view"  # carries the per-process secret viser requires (never to a browser)
 
 
+# the console's Host/Origin check (app/web/guard.py OriginPolicy.refusal): (why, status) or None
+Refusal = Callable[[str | None, str | None], tuple[str, int] | None]
+
+
 @contextlib.contextmanager
-def guarded_handshake(policy: OriginPolicy, proxy_secret: str):
+def guarded_handshake(refusal: Refusal, proxy_secret: str):
     """Put the console's Host and Origin check, and the proxy's secret, in front of the viser
     server built inside this block.
 
@@ -201,7 +204,7 @@ def guarded_handshake(policy: OriginPolicy, proxy_secret: str):
 
     def serve(handler, *args, process_request=None, **kwargs):
         def guarded(connection, request):
-            refused = policy.refusal(request.headers.get("Host"), request.headers.get("Origin"))
+            refused = refusal(request.headers.get("Host"), request.headers.get("Origin"))
             if refused is None and not secrets.compare_digest(
                     (request.headers.get(PROXY_HEADER) or "").encode(), proxy_secret.encode()):
                 refused = ("the 3D view opens through the console's page (its /viser/ path), with the token", 403)
@@ -259,11 +262,11 @@ class _Hold:
 class LiveView:
     """The viser server, its scene and panel, and the thread that feeds them from the mission."""
 
-    def __init__(self, console: Console, *, host: str, port: int, policy: OriginPolicy, proxy_secret: str,
+    def __init__(self, console: Console, *, host: str, port: int, refusal: Refusal, proxy_secret: str,
                  rate_hz: float = 10.0):
         self.console = console
         self.period_s = 1.0 / rate_hz
-        with guarded_handshake(policy, proxy_secret):
+        with guarded_handshake(refusal, proxy_secret):
             self.server = viser.ViserServer(host=host, port=port, label="UAV exploration", verbose=False)
         self.port = self.server.get_port()  # viser moves to the next free port when `port` is taken
         self.panel = GuiPanel(self.server, console, fit_view=self.fit_cameras)

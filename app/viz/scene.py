@@ -14,7 +14,7 @@ import time
 import numpy as np
 import viser
 
-from app.backends.interfaces import GhostScene
+from app.interfaces import GhostScene
 from app.site import MARKER_OFFSET_M, MARKER_SIZE_M, UGV_HEIGHT_M, Site
 from app.viz.layers import DEFAULT_VISIBLE, LAYER_STYLE, PreviewFrame, ground_colors
 from pipeline.frames import GridMap

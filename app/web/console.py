@@ -11,7 +11,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from app.backends.interfaces import BackendProvider
+from app.interfaces import BackendProvider
 from app.config import Config
 from app.export import recording as export
 from app.export.console_topics import ConsoleTopics

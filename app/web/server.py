@@ -36,7 +36,7 @@ from fastapi.staticfiles import StaticFiles
 from fastapi_offline import FastAPIOffline
 from pydantic import BaseModel, ConfigDict, Field
 
-from app.backends.interfaces import BackendProvider
+from app.interfaces import BackendProvider
 from app.config import SECTIONS, Config
 from app.export import recording as export
 from app.mission.events import Level, Phase
@@ -654,7 +654,7 @@ def create_app(config: Config, provider: BackendProvider, *, view: bool = True, 
             # loopback only, whatever server.host says, and open only to this server's proxy
             # (app/web/view_proxy.py), which the guard puts behind the token
             app.state.live = LiveView(console, host="127.0.0.1", port=config.server.viser_port,
-                                      policy=app.state.policy, proxy_secret=app.state.view_secret)
+                                      refusal=app.state.policy.refusal, proxy_secret=app.state.view_secret)
         console.start()
         app.state.broadcaster = Broadcaster(console)
         task = asyncio.create_task(app.state.broadcaster.run())

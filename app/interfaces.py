@@ -20,15 +20,23 @@ from __future__ import annotations
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, Protocol
 
 import numpy as np
 
-from app.mavlink.transport import Endpoint
 from app.site import Site
 from pipeline.frames import PoseBuffer
 
 # --- messages ---------------------------------------------------------------------------------
+
+
+class Endpoint(Protocol):
+    """What the mission's ground link needs of a vehicle transport (app.mavlink.transport.Endpoint is
+    one): declared here so that the boundary does not depend on the MAVLink package."""
+
+    def poll(self, now_s: float | None = None) -> list: ...
+
+    def close(self) -> None: ...
 
 
 @dataclass
