@@ -219,9 +219,16 @@ class Ros2Config:
 @dataclass(frozen=True)
 class RecordingConfig:
     """The console's mission recording (MCAP, written to disk as it is made; app/web/console.py)."""
-    dir: str = param("", doc="where recordings are written (empty: a fresh temporary directory)")
+    dir: str = param("", doc="where recordings are written, one file per mission, never overwritten nor deleted by "
+                             "the console (empty: a scratch directory, removed when the console exits)")
     max_mb: float = param(500.0, unit="MB", lo=1.0, hi=100000.0,
                           doc="a recording stops growing at this size (a 2-UGV mission at the default rates: ~5 MB)")
+    max_total_mb: float = param(10000.0, unit="MB", lo=1.0, hi=100_000_000.0,
+                                doc="disk budget: when the recordings (*.mcap) in `dir` reach this together, recording "
+                                    "stops with the warning alarm recording_stopped; nothing is ever deleted")
+    min_free_mb: float = param(500.0, unit="MB", lo=0.0, hi=100_000_000.0,
+                               doc="recording stops (warning alarm recording_stopped) when the disk holding `dir` has "
+                                   "less free space than this")
     max_duration_s: float = param(14400.0, unit="s", lo=10.0, hi=604800.0,
                                   doc="a recording stops after this much mission time (4 h: beyond any battery)")
     pose_hz: float = param(10.0, unit="Hz", lo=0.1, hi=100.0, doc="poses and transforms per mission second")

@@ -449,15 +449,19 @@ def _mcap_topics(content: bytes) -> set[str]:
 
 
 def test_idle_records_nothing_and_reset_keeps_the_last_mission_until_the_next_one_ends(idle):
+    """The previous mission's links last until the next mission ends; its file is never deleted
+    (issue 22: recordings are the operator's), and each mission has a file of its own."""
     http, console = idle.http, idle.console
+    before = {p.name for p in console.records.dir.glob("*.mcap")}  # earlier tests' missions: all kept
     time.sleep(1.0)
     assert http.get("/api/record.mcap").status_code == 404  # idle: nothing recorded
     assert console.recording() is None
-    kept = 0 if console.records.previous is None else 1  # earlier tests' mission, kept after their reset
-    assert len(list(console.records.dir.glob("*.mcap"))) == kept
+    assert {p.name for p in console.records.dir.glob("*.mcap")} == before
     assert http.post("/api/survey", json={}).status_code == 200
     wait_for(lambda: console.recording() is not None and console.recording().messages > 50, timeout_s=60,
              what="the survey's first recorded samples")
+    first = console.recording().path
+    assert first.name not in before
     live = http.get("/api/record.mcap")  # mid-mission: the file so far, closed as valid MCAP
     assert live.status_code == 200 and {"/tf", "/events"} <= _mcap_topics(live.content)
     assert http.post("/api/reset", json={}).status_code == 200
@@ -467,14 +471,19 @@ def test_idle_records_nothing_and_reset_keeps_the_last_mission_until_the_next_on
     assert kept["phase"] == "aborted" and kept["config"]["server"]["token"] in ("", "***")
     prev = http.get("/api/previous/record.mcap")
     assert prev.status_code == 200 and make_reader(io.BytesIO(prev.content)).get_summary().statistics.message_count > 50
+    assert prev.content == first.read_bytes()  # the file on disk, closed
     assert http.get("/api/record.mcap").status_code == 404  # the new mission has recorded nothing yet
-    # the next mission ends: the previous one is let go, its file deleted
+    # the next mission ends: the previous one is let go, its file stays as it was
     idle.wait_preflight()
     assert http.post("/api/survey", json={}).status_code == 200
     assert http.post("/api/abort", json={}).status_code == 200
     wait_for(lambda: idle.status()["previous_mission"] is None, timeout_s=30, what="the previous mission to go")
     assert http.get("/api/previous/report").status_code == 404
-    assert len(list(console.records.dir.glob("*.mcap"))) == 1
+    second = console.recording().path
+    assert second != first and first.read_bytes() == prev.content
+    assert {p.name for p in console.records.dir.glob("*.mcap")} == before | {first.name, second.name}
+    listed = [r["name"] for r in http.get("/api/replay/recordings").json()["recordings"]]
+    assert listed[0] == "current" and first.name in listed  # the let-go mission, replayable by name
 
 
 def test_the_3d_view_opens_only_through_this_server_with_the_sessions_ticket(monkeypatch):

@@ -515,7 +515,8 @@ def _open_end() -> bytes:
 class McapStream:
     """A recording written to `path` as it is made: MCAP in zstd chunks, so memory holds one
     chunk at most; samples past `max_bytes` of file or `max_duration_s` of recorded time are
-    refused (`full` says so). Thread-safe; `chunks()` reads it back for a download at any time."""
+    refused (`full` says so). The file must not exist yet: a recording never overwrites one.
+    Thread-safe; `chunks()` reads it back for a download at any time."""
 
     READ_BYTES = 1 << 20  # download block
 
@@ -526,7 +527,7 @@ class McapStream:
         self.max_duration_s = max_duration_s
         self.epoch_ns = epoch_ns
         self._lock = threading.Lock()
-        self._file = open(self.path, "wb")
+        self._file = open(self.path, "xb")  # never over another file: FileExistsError instead
         self._writer = Writer(self._file, chunk_size=chunk_bytes)
         self._writer.start(profile="", library="uavexplore")
         # first, so that a download of the recording in progress has it too

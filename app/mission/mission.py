@@ -97,6 +97,9 @@ class Mission:
         self._survey_span: list[float | None] = [None, None]
         self._explore_span: list[float | None] = [None, None]
         self._alarms: dict[str, health.Alarm] = {}
+        # why the console does not record this mission (app/web/records.py: its disk budget), or "":
+        # raised as the warning alarm recording_stopped
+        self.recording_warning = ""
         self._frames_seen = {"color": math.nan, "depth": math.nan}  # arrival [s] of the newest frame
         self._walls_cache: tuple[int, tuple, tuple] | None = None  # (obstacle version, obstacles, walls)
         # The camera streams from the start, as a powered camera does, so that the preflight sees
@@ -504,6 +507,8 @@ class Mission:
         want = health.wanted_alarms(self.link.telemetry, now_s=now, estopped=self.estopped, fleet=self.fleet)
         if self.link.trust_warning:
             want["link_untrusted"] = ("warning", self.link.trust_warning)
+        if self.recording_warning:
+            want["recording_stopped"] = ("warning", self.recording_warning)
         for aid in [a for a in self._alarms if a not in want]:
             gone = self._alarms.pop(aid)
             self._event("info", "alarm", f"cleared: {gone.text}")

@@ -7,13 +7,24 @@ recording is sampled on mission time (a 20x mission is recorded as densely as a 
 `[recording]` rates, and capped in size and duration (app/export/recording.py McapStream). Its
 time base is the wall clock: mission time 0 is put at the wall-clock time of the launch minus the
 mission time then (McapStream's `time_base` metadata keeps the offset).
+
+Recordings are the operator's (issue 22): each mission's file has a name of its own (UTC time of
+its start, scenario, a short random id: `2026-12-24T013512Z_full_two_ugvs_3f9a.mcap`), is created
+exclusively (never over another file, across restarts too), and is never deleted by the console;
+letting the previous mission go only forgets it. Instead of deleting, a disk budget
+(`recording.max_total_mb` over the directory's recordings, `recording.min_free_mb` of its disk) is
+checked as the recording grows: when it is reached the recording is closed and the mission raises
+the warning alarm `recording_stopped` saying why and where. Only the console's own scratch
+directory (`recording.dir` empty) goes when the console exits.
 """
 
 from __future__ import annotations
 
-import itertools
 import logging
 import math
+import os
+import re
+import secrets
 import shutil
 import tempfile
 import threading
@@ -30,6 +41,97 @@ from app.mission.mission import Mission
 
 log = logging.getLogger(__name__)
 
+MCAP_MAGIC = b"\x89MCAP0\r\n"  # an MCAP file starts with it and, once closed (footer written), ends with it
+NAME = re.compile(r"^(\d{4}-\d{2}-\d{2})T(\d{2})(\d{2})(\d{2})Z_(.+)_([0-9a-f]{4})\.mcap$")
+CHECK_PERIOD_S = 1.0  # the directory and the disk are looked at at most this often while recording [s wall]
+IDLE_CHECK_PERIOD_S = 5.0  # ... and while idle, to warn before a launch that nothing would be recorded
+NAME_TRIES = 16
+
+
+def recording_name(scenario: str, *, wall_s: float | None = None) -> str:
+    """A new recording's file name: UTC time, scenario, a short random id (unique with O_EXCL)."""
+    stamp = time.strftime("%Y-%m-%dT%H%M%SZ", time.gmtime(wall_s))
+    safe = re.sub(r"[^A-Za-z0-9._-]+", "-", scenario).strip("-._")[:100] or "mission"
+    return f"{stamp}_{safe}_{secrets.token_hex(2)}.mcap"
+
+
+def recording_label(name: str) -> str:
+    """How the replay bar names a file: its start and scenario for the console's names, else the name."""
+    m = NAME.match(name)
+    if m is None:
+        return name
+    day, hh, mm, ss, scenario, short = m.groups()
+    return f"{day} {hh}:{mm}:{ss} UTC · {scenario} · {short}"
+
+
+def is_closed(path: Path) -> bool:
+    """The MCAP file was finished (it ends with the magic after its footer); False for one still
+    written, or left open by a console that was killed."""
+    try:
+        with open(path, "rb") as f:
+            f.seek(0, os.SEEK_END)
+            if f.tell() < 2 * len(MCAP_MAGIC):
+                return False
+            f.seek(-len(MCAP_MAGIC), os.SEEK_END)
+            return f.read() == MCAP_MAGIC
+    except OSError:
+        return False
+
+
+def recordings_in(directory: Path) -> list[os.DirEntry]:
+    """The *.mcap files of `directory` (not following links out of it)."""
+    try:
+        with os.scandir(directory) as it:
+            return [e for e in it if e.name.endswith(".mcap") and e.is_file(follow_symlinks=False)]
+    except OSError:
+        return []
+
+
+def _size(entry: os.DirEntry) -> int:
+    try:
+        return entry.stat(follow_symlinks=False).st_size
+    except OSError:  # removed meanwhile
+        return 0
+
+
+class DiskBudget:
+    """`recording.max_total_mb` over the recordings in the directory and `recording.min_free_mb` of
+    its disk. The directory and the disk are read at most every `period_s` of wall time; in between
+    the recording's own growth is added (the file's size is a cheap tell())."""
+
+    def __init__(self, config: RecordingConfig, directory: Path, *, period_s: float = CHECK_PERIOD_S):
+        self.config, self.dir, self.period_s = config, directory, period_s
+        self._next = -math.inf
+        self._others = 0  # bytes of the other recordings at the last look
+        self._free = 0  # free bytes at the last look
+        self._own = 0  # the current recording's size then
+
+    def refusal(self, current: Path | None = None, size: int = 0, *, fresh: bool = False) -> str:
+        """Why recording must stop (or not start), or "": the budget or the floor reached. `current`
+        is the recording being written (`size` bytes so far); `fresh` looks at the directory now."""
+        now = time.monotonic()
+        if fresh or now >= self._next:
+            self._next = now + self.period_s
+            own = None if current is None else current.name
+            self._others = sum(_size(e) for e in recordings_in(self.dir) if e.name != own)
+            try:
+                self._free = shutil.disk_usage(self.dir).free
+            except OSError:
+                self._free = 0
+            self._own = size
+        c = self.config
+        total = self._others + size
+        if total >= c.max_total_mb * 1e6:
+            return (f"the recordings in {self.dir} hold {total / 1e6:.1f} MB, at the disk budget "
+                    f"recording.max_total_mb = {c.max_total_mb:g} MB")
+        free = self._free - max(0, size - self._own)
+        if free < c.min_free_mb * 1e6:
+            return (f"the disk of {self.dir} has {max(free, 0) / 1e6:.0f} MB free, under "
+                    f"recording.min_free_mb = {c.min_free_mb:g} MB")
+        return ""
+
+
+ADVICE = "nothing was deleted: move or remove recordings there, or raise the limit"
 
 
 def sensors_of(mission: Mission) -> Sensors:
@@ -70,13 +172,20 @@ class MissionRecords:
         self._own_dir = not config.dir
         self.dir = Path(tempfile.mkdtemp(prefix="uavexp-rec-")) if self._own_dir else Path(config.dir)
         self.dir.mkdir(parents=True, exist_ok=True)
+        if self._own_dir:
+            log.warning("recording.dir is empty: recordings go to %s, removed when the console exits "
+                        "(set recording.dir to keep them)", self.dir)
+        self.budget = DiskBudget(config, self.dir)
+        self._idle_budget = DiskBudget(config, self.dir, period_s=IDLE_CHECK_PERIOD_S)
+        self._idle: weakref.ref | None = None  # the idle mission last observed
         self._lock = threading.RLock()
-        self._names = itertools.count(1)
         self._mission: Mission | None = None
         self._recorder: SnapshotRecorder | None = None
         self._stream: McapStream | None = None
+        self._writing = False  # the current mission's recording takes samples
+        self._stopped = ""  # why the current mission's recording was stopped early (or never started)
         self._next_t = -math.inf
-        self._told_full = False  # the cap warning was logged for the current recording
+        self._told_full = False  # the cap warning was given for the current recording
         self._retired: weakref.WeakSet[Mission] = weakref.WeakSet()
         self.previous: Kept | None = None
         # more sources of samples, called at each recorded step with (mission, final), e.g. the
@@ -91,61 +200,122 @@ class MissionRecords:
             if mission.phase in RECORDED:
                 if self._mission is not mission:
                     self._start(mission)
-                if mission.t >= self._next_t:
-                    self._add(mission, snapshot())
-                    self._add_extra(mission, final=False)
+                if self._writing and mission.t >= self._next_t:
+                    self._record(mission, snapshot, final=False)
             elif mission.phase != "idle":  # it ended
                 if self._mission is not mission and mission.plan is not None:
                     self._start(mission)  # launched and ended between two steps: its record all the same
-                if self._mission is mission and not self._stream.finished:
-                    self._add(mission, snapshot())  # the final state and the last events
-                    self._add_extra(mission, final=True)
-                    self._stream.finish(self._metadata(mission))
-                self._drop_previous()  # this mission ended: the one before it need not be kept any more
+                if self._mission is mission and self._writing:
+                    self._record(mission, snapshot, final=True)  # the final state and the last events
+                    self._finish(mission)
+                self.previous = None  # this mission ended: the one before it is let go (its file stays)
+            else:  # idle: say before a launch that it would not be recorded (and clear it once it would)
+                first = self._idle is None or self._idle() is not mission
+                if first:
+                    self._idle = weakref.ref(mission)
+                reason = self._idle_budget.refusal(fresh=first)
+                mission.recording_warning = f"the next mission will not be recorded: {reason}; {ADVICE}" \
+                    if reason else ""
 
     def current(self, mission: Mission) -> McapStream | None:
-        """The recording of `mission` (None before its survey)."""
+        """The recording of `mission` (None before its survey, or when the disk budget refused it)."""
         with self._lock:
             return self._stream if self._mission is mission else None
 
     def retire(self, mission: Mission, report: dict) -> None:
         """`mission` was replaced: keep its report and recording as the previous mission's. A
-        mission that never left idle leaves the earlier one kept."""
+        mission that never left idle leaves the earlier one kept. Nothing is deleted."""
         with self._lock:
             self._retired.add(mission)
             recording = self._stream if self._mission is mission else None
             if recording is None and mission.phase == "idle":
                 return
-            self._drop_previous()
-            if recording is not None:
-                recording.finish(self._metadata(mission))
+            if self._mission is mission:
+                self._finish(mission)
             self.previous = Kept(mission.site.name, report, recording)
             self._mission = self._recorder = self._stream = None
+            self._writing, self._stopped = False, ""
 
     def close(self) -> None:
+        """The console stops: the recording in progress is closed (a valid MCAP file, kept)."""
         with self._lock:
-            self._drop_previous()
-            if self._stream is not None:
-                self._stream.delete()
-            if self._own_dir:
+            if self._mission is not None:
+                self._finish(self._mission)
+            if self._own_dir:  # the console's scratch directory, never a directory the operator chose
                 shutil.rmtree(self.dir, ignore_errors=True)
 
     def _start(self, mission: Mission) -> None:
         c = self.config
-        if self._stream is not None and self._mission is not None and self._mission not in self._retired:
-            self._stream.delete()  # a mission replaced without retire (not through the console)
-        path = self.dir / f"mission-{next(self._names)}-{mission.site.name}.mcap"
-        self._stream = McapStream(path, max_bytes=int(c.max_mb * 1e6), max_duration_s=c.max_duration_s,
-                                  epoch_ns=wall_epoch_ns(mission))
+        if self._mission is not None and self._mission not in self._retired:
+            self._finish(self._mission)  # a mission replaced without retire (not through the console): kept
+        self._mission, self._stream, self._recorder = mission, None, None
+        self._next_t, self._told_full, self._writing, self._stopped = -math.inf, False, False, ""
+        mission.recording_warning = ""  # what the idle mission said is checked again now
+        reason = self.budget.refusal(fresh=True)
+        if reason:
+            self._stop(mission, f"not recording this mission: {reason}")
+            return
+        for _ in range(NAME_TRIES):
+            path = self.dir / recording_name(mission.site.name)
+            try:
+                self._stream = McapStream(path, max_bytes=int(c.max_mb * 1e6), max_duration_s=c.max_duration_s,
+                                          epoch_ns=wall_epoch_ns(mission))
+                break
+            except FileExistsError:  # the same second, scenario and id: draw another id
+                continue
+            except OSError as exc:
+                self._stop(mission, f"not recording this mission: cannot write in {self.dir}: {exc.strerror or exc}")
+                return
+        else:
+            self._stop(mission, f"not recording this mission: no free name in {self.dir}")
+            return
         self._recorder = snapshot_recorder(c, mission, self._sink)
-        self._mission, self._next_t, self._told_full = mission, -math.inf, False
+        self._writing = True
+        log.info("recording mission on %s to %s", mission.site.name, self._stream.path)
+
+    def _record(self, mission: Mission, snapshot: Callable[[], dict], *, final: bool) -> None:
+        """One recorded step, then the disk budget with what it added."""
+        try:
+            self._add(mission, snapshot())
+            self._add_extra(mission, final=final)
+        except OSError as exc:  # the disk is full, the directory went away
+            self._stop(mission, f"writing {self._stream.path} failed: {exc.strerror or exc}")
+            return
+        if self._writing:
+            reason = self.budget.refusal(self._stream.path, self._stream.size())
+            if reason:
+                self._stop(mission, reason)
+
+    def _stop(self, mission: Mission, reason: str) -> None:
+        """Stop recording `mission`, closing its file, and say so (the alarm recording_stopped)."""
+        self._stopped = reason
+        if self._stream is not None:
+            text = f"recording {self._stream.path.name} stopped at mission t = {mission.t:.1f} s: {reason}; {ADVICE}"
+        else:
+            text = f"{reason}; {ADVICE}"
+        mission.recording_warning = text
+        log.warning("%s", text)
+        self._finish(mission)
+
+    def _finish(self, mission: Mission) -> None:
+        self._writing = False
+        if self._stream is not None and not self._stream.finished:
+            try:
+                self._stream.finish(self._metadata(mission))
+            except OSError as exc:  # no room for the summary: the file stays, readable up to its last chunk
+                log.warning("recording %s could not be closed: %s", self._stream.path, exc)
 
     def _sink(self, sample) -> None:
         stream = self._stream
         if not stream.add(sample) and stream.full and not self._told_full:
             self._told_full = True
-            log.warning("recording %s reached its cap (%.0f MB or %.0f s): nothing more is recorded",
-                        stream.path.name, self.config.max_mb, self.config.max_duration_s)
+            c = self.config
+            text = (f"recording {stream.path.name} reached its cap (recording.max_mb = {c.max_mb:g} MB or "
+                    f"recording.max_duration_s = {c.max_duration_s:g} s): nothing more is recorded")
+            self._stopped = text
+            if self._mission is not None:
+                self._mission.recording_warning = text
+            log.warning("%s", text)
 
     def _add(self, mission: Mission, snapshot: dict) -> None:
         self._recorder.add(mission.t, snapshot, mission.events(self._recorder.next_event), sensors_of(mission))
@@ -156,11 +326,8 @@ class MissionRecords:
             for sample in source(mission, final):
                 self._sink(sample)
 
-    def _drop_previous(self) -> None:
-        if self.previous is not None and self.previous.recording is not None:
-            self.previous.recording.delete()
-        self.previous = None
-
-    @staticmethod
-    def _metadata(mission: Mission) -> dict[str, str]:
-        return {"scenario": mission.site.name, "seed": str(mission.seed), "phase": mission.phase}
+    def _metadata(self, mission: Mission) -> dict[str, str]:
+        meta = {"scenario": mission.site.name, "seed": str(mission.seed), "phase": mission.phase}
+        if self._stopped:
+            meta["stopped"] = self._stopped
+        return meta

@@ -1,7 +1,8 @@
 """Replay of a recording in the console (issue 15, section 6): open one, scrub it, go back to live.
 
-- GET /api/replay/recordings: the current mission's recording, the previous mission's, and the
-  files in `recording.dir`; and the replay open now, if any.
+- GET /api/replay/recordings: the current mission's recording, the previous mission's, and every
+  file in `recording.dir`, newest first (across restarts: the console never deletes one), each with
+  a label, its size and whether it was closed; and the replay open now, if any.
 - POST /api/replay/open {name}: "current", "previous" or a file name from that list (a bare
   name: no path, no traversal). Indexes it (app/replay/reader.py) and shows it in the 3D view.
 - GET /api/replay/state?t=: status, report and events as recorded at `t` [s from the recording's
@@ -25,6 +26,7 @@ from pydantic import BaseModel, Field
 
 from app.replay.reader import RecordingError, RecordingIndex
 from app.replay.view import ReplayView
+from app.web.records import is_closed, recording_label, recordings_in
 from pipeline.params import ParamError
 
 log = logging.getLogger(__name__)
@@ -38,7 +40,8 @@ class RecordingEntry(BaseModel):
     name: str = Field(description='what POST /api/replay/open takes: "current", "previous" or a file name')
     label: str
     size_bytes: int
-    finished: bool = Field(description="closed (summary written); an open one is read up to its last record")
+    finished: bool = Field(description="closed (summary written); an open one (being written, or left open by a "
+                                       "console that was killed) is read up to its last record")
 
 
 class ReplayInfo(BaseModel):
@@ -121,22 +124,30 @@ def _replays(app) -> Replays:
 
 
 def _files(console) -> dict[str, tuple[Path, str, bool]]:
-    """name -> (path, label, finished) of every recording the console may replay."""
+    """name -> (path, label, finished) of every recording the console may replay: the current
+    mission's, the previous mission's, then every file in `recording.dir`, newest first (those of
+    earlier missions and earlier runs of the console: nothing there is ever deleted)."""
     out: dict[str, tuple[Path, str, bool]] = {}
     current = console.recording()
     previous = console.records.previous
-    special = {}
+    special = set()
     if current is not None:
-        special[current.path.resolve()] = "current"
+        special.add(current.path.resolve())
         out["current"] = (current.path, f"current mission ({console.mission.site.name})", current.finished)
     if previous is not None and previous.recording is not None:
-        special[previous.recording.path.resolve()] = "previous"
+        special.add(previous.recording.path.resolve())
         out["previous"] = (previous.recording.path, f"previous mission ({previous.scenario})",
                            previous.recording.finished)
-    directory = Path(console.records.dir)
-    for path in sorted(directory.glob("*.mcap")):
-        if FILE_NAME.match(path.name) and path.is_file() and path.resolve() not in special:
-            out[path.name] = (path, path.name, True)
+    past = []
+    for entry in recordings_in(Path(console.records.dir)):
+        path = Path(entry.path)
+        if FILE_NAME.match(entry.name) and path.resolve() not in special:
+            try:
+                past.append((entry.stat(follow_symlinks=False).st_mtime, entry.name, path))
+            except OSError:  # gone meanwhile
+                continue
+    for _, name, path in sorted(past, reverse=True):  # the newest written first
+        out[name] = (path, recording_label(name), is_closed(path))
     return out
 
 
@@ -168,7 +179,7 @@ def make_router(*, open_responses: dict, state_responses: dict) -> APIRouter:
         for name, (path, label, finished) in _files(console).items():
             try:
                 size = path.stat().st_size
-            except FileNotFoundError:  # deleted (a mission let go) between the listing and now
+            except FileNotFoundError:  # removed (by the operator) between the listing and now
                 continue
             entries.append(RecordingEntry(name=name, label=label, size_bytes=size, finished=finished))
         replay = _replays(request.app).current
