@@ -218,7 +218,7 @@ class Ros2Config:
 
 @dataclass(frozen=True)
 class RecordingConfig:
-    """The console's mission recording (MCAP, written to disk as it is made; app/web/console.py)."""
+    """The console's mission recording (MCAP, written to disk as it is made; app/console.py)."""
     dir: str = param("", doc="where recordings are written, one file per mission, never overwritten nor deleted by "
                              "the console (empty: a scratch directory, removed when the console exits)")
     max_mb: float = param(500.0, unit="MB", lo=1.0, hi=100000.0,

@@ -45,7 +45,7 @@ class Session:
             self.outputs(mission)
 
     def _record(self, mission: Mission) -> None:
-        """The rosbag2 keeps what the MCAP recording keeps (app/web/records.py): the phases in which
+        """The rosbag2 keeps what the MCAP recording keeps (app/export/records.py): the phases in which
         anything moves, then the final state once. Idle, or after the end, nothing: its /tf at 10 Hz
         grew an idle console by 0.15 MB a minute without end when the rosbag2 was held in memory,
         and would grow its spool on disk now."""

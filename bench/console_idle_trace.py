@@ -44,7 +44,7 @@ from app.config import load_config  # noqa: E402
 from app.mission.runner import safe_step  # noqa: E402
 from app.sim.scenario import load_scenario  # noqa: E402
 from app.viz.panel import LiveView  # noqa: E402
-from app.web.console import Console  # noqa: E402
+from app.console import Console  # noqa: E402
 from app.web.guard import OriginPolicy  # noqa: E402
 from app.web.server import Broadcaster  # noqa: E402
 

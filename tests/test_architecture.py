@@ -29,6 +29,7 @@ LAYERS = (
     ("app.evaluation", "app.export"),
     ("app.session",),
     ("app.replay",),
+    ("app.console",),  # the console service: the mission runner and the actions of the page and the 3D view
     ("app.viz",),
     ("app.web",),
     ("app.__main__", "app"),
@@ -111,13 +112,8 @@ def _upward(graph: dict[str, set[str]]) -> list[str]:
                   if package(m) != package(n) and LEVEL[package(n)] >= LEVEL[package(m)])
 
 
-# the one edge left: the 3D view's panel drives the console service, which still lives in app/web
-# (it moves below the view with the mission records, app/web/records.py)
-KNOWN_UPWARD = {"app.viz.panel -> app.web.console"}
-
-
 def test_every_import_runs_down_the_layers():
-    upward = [e for e in _upward({m: _project_imports(m) for m in MODULES}) if e not in KNOWN_UPWARD]
+    upward = _upward({m: _project_imports(m) for m in MODULES})
     assert not upward, "imports that run up (or across) the layer order:\n" + "\n".join(upward)
 
 

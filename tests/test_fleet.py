@@ -168,7 +168,7 @@ def test_a_robot_whose_wheels_do_not_follow_its_commands_is_found_stalled_and_st
     a = fleet.agents["robot_1"]
     t = backend.clock.now()
     while a.active and backend.clock.now() < t + 15.0:
-        fleet._cmd(a, 0.1, 0.0)  # what its controller keeps asking for
+        a.nav._send(0.1, 0.0)  # what its controller keeps asking for
         backend.step()
         fleet.on_readings()
         fleet._check_health(backend.clock.now())

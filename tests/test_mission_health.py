@@ -246,7 +246,7 @@ def test_obstacles_in_costmaps_needs_every_found_obstacle_in_every_ugv_costmap()
     assert ev.report(m)["success_state"]["obstacles_in_costmaps"] == "pass"
     # one UGV's costmap loses one hole (as a costmap that missed the UAV layer's update would)
     agent = next(iter(m.fleet.agents.values()))
-    cm = agent.costmap
+    cm = agent.nav.costmap
     rc = cm.grid.world_to_cell(obstacles[0].xy)
     cm.uav[rc[:, 0], rc[:, 1]] = 0
     assert cm.uav_share(obstacles[0].xy) == 0.0

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-import app.web.records as records
+import app.export.records as records
 from app.config import RecordingConfig, load_config
 from app.export.recording import LogSample, McapStream
 from pipeline.params import ParamError

@@ -22,7 +22,7 @@ from app.export.console_topics import REPORT_TOPIC, STATUS_TOPIC, ConsoleTopics
 from app.replay.reader import RecordingError, RecordingIndex, cloud_points, grid_of
 from app.session import open_session, run_headless
 from app.sim.scenario import load_scenario
-from app.web.records import MissionRecords
+from app.export.records import MissionRecords
 from tests.console_server import FAST, ConsoleServer, open_console_page, wait_for
 from tests.test_browser import CHROMIUM, CHROMIUM_ARGS
 

@@ -29,7 +29,7 @@ from app.ros2.estop import STATE_TOPIC  # noqa: E402
 from app.ros2.node import LATCHED_QOS, SENSOR_QOS, RosNode  # noqa: E402
 from app.sim.robots import RemoteTruth  # noqa: E402
 from app.sim.scenario import load_scenario  # noqa: E402
-from app.web.console import Console  # noqa: E402
+from app.console import Console  # noqa: E402
 from tests.console_server import wait_for  # noqa: E402
 from tests.test_ros2 import ROOT, Listener, _ros_config, domain, free_udp_port, robots  # noqa: E402,F401
 from tests.test_stop_now import SlowCall  # noqa: E402

@@ -57,7 +57,7 @@ def test_abort_mid_exploration_stops_every_ugv_within_2_cm_and_no_contact_follow
     mission, backend = _exploring()
     mission.abort()
     assert mission.phase == "aborted"
-    assert all(a.goal is None and a.follower is None for a in mission.fleet.agents.values())  # goals cancelled
+    assert all(a.nav.handle is None for a in mission.fleet.agents.values())  # goals cancelled
     moved, contacts = _watch(mission, backend, HOLD_S)
     assert moved < STOP_LIMIT_M, f"a UGV moved {100 * moved:.1f} cm after Abort"
     assert contacts == 0

@@ -215,5 +215,5 @@ class Evaluator:
             return self.truth is not None and not self.truth.obstacles
         if not mission.config.mission.uav_obstacles:
             return False
-        return all(agent.costmap.uav_share(c.xy) >= IN_COSTMAP_SHARE
+        return all(agent.nav.costmap.uav_share(c.xy) >= IN_COSTMAP_SHARE
                    for agent in fleet.agents.values() for c in obstacles)

@@ -7,7 +7,7 @@ Two topics, JSON under their own JSON schemas (Foxglove's Raw Messages panel ope
 - `/console/report`: the JSON of GET /api/report, when it changed, at most every
   `report_period_s` (5 s) of mission time, and once more when the mission ends.
 
-:class:`ConsoleTopics` is one of the recording's extra sources (app/web/records.py
+:class:`ConsoleTopics` is one of the recording's extra sources (app/export/records.py
 `MissionRecords.extra`): called after each recorded step, it returns the samples due. It is called
 only while the recording runs, so an idle or ended mission adds nothing, and what it returns
 goes through the recording's size and duration caps like every other sample.

@@ -210,7 +210,7 @@ class RosbagRecorder:
                 angle_increment=float(scan.angle_increment), time_increment=0.0, scan_time=0.0,
                 range_min=float(scan.range_min), range_max=float(scan.range_max), ranges=ranges,
                 intensities=np.zeros(0, np.float32)))
-        plan = np.asarray(a.path_xy, float).reshape(-1, 2)
+        plan = np.asarray(a.nav.path_xy, float).reshape(-1, 2)
         if self._due(f"/{name}/plan", "path", t, plan.tobytes()):
             header = _header(t, "map")
             poses = [T["geometry_msgs/msg/PoseStamped"](header=header, pose=_pose(pose2d(float(x), float(y), 0.0)))

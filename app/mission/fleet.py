@@ -1,25 +1,22 @@
-"""The UGV fleet during exploration: each robot maps, plans and drives; one executive assigns.
+"""The UGV fleet during exploration: each robot maps and navigates; one executive assigns.
 
-Per robot (the thesis's Gmapping + move_base): a log-odds grid in its odom frame from its LiDAR,
-with scan matching against that grid; a costmap in `map` (the merged map as its static layer,
-its own LiDAR as the obstacle layer, the UAV obstacle cloud as a marking-only layer); a global
-planner and a pure-pursuit controller with recovery. The executive (the thesis's K-means frontier
-node and multirobot_map_merge with the UAV's initial poses) merges the maps, finds frontiers and
-assigns them, blacklisting goals that fail. The robots are the backend's UGVs
-(app/interfaces.py): the fleet subscribes to their scans and odometry, sends cmd_vel
-and hears what their own sensors report; it knows nothing else of them.
+Per robot, its map (the thesis's Gmapping): a log-odds grid in its odom frame from its LiDAR, with
+scan matching against that grid; and its navigator (app/mission/navigation.py, the thesis's
+move_base behind nav2's NavigateToPose shape: costmap, planner, controller, recovery). The
+executive (the thesis's K-means frontier node and multirobot_map_merge with the UAV's initial
+poses) merges the maps, finds frontiers and gives each robot's navigator its goal, blacklisting
+goals that fail. The robots are the backend's UGVs (app/interfaces.py): the fleet subscribes to
+their scans and odometry and hears what their own sensors report; it knows nothing else of them.
 
-Robustness, so that the exploration always ends: a robot whose cell is lethal plans from the
-nearest free cell; a path that the costmap blocks is replanned, and its goal blacklisted when no
-path is left; robots keep clear of each other (shared poses: a robot yields to the ones before
-it in the fleet's order, or replans around them); robots whose cliff sensor fired, whose wheels
-stall (commands not followed by odometry), that gave up goal after goal or cannot plan at all
-leave the assignment (`Agent.active`) and are stopped.
+Robustness, so that the exploration always ends: a goal the navigator aborts is blacklisted; the
+executive shares the robots' poses so that they keep clear of each other (a robot yields to the
+ones before it in the fleet's order); robots whose cliff sensor fired, whose wheels stall
+(commands not followed by odometry), that gave up goal after goal or cannot plan at all leave the
+assignment (`Agent.active`) and are stopped.
 """
 
 from __future__ import annotations
 
-import copy
 import logging
 import math
 from dataclasses import dataclass, field
@@ -28,12 +25,13 @@ import numpy as np
 
 from app.interfaces import LaserScan, Odometry, Ugv
 from app.config import Config
+from app.mission.navigation import CostmapNavigator, NavigationHandle, Neighbour, UgvNavigator
 from pipeline.costmap import LETHAL_OBSTACLE, Costmap
 from pipeline.exploration import assign_frontiers
 from pipeline.frames import GridMap, yaw_of
 from pipeline.merge import merge_maps
 from pipeline.occupancy import LogOddsGrid, OccupancyGrid, ScanMatcher
-from pipeline.planning import GlobalPlanner, Path, PlanningError, PurePursuit, Recovery, StartOccupied
+from pipeline.planning import GlobalPlanner, Path, PlanningError
 
 log = logging.getLogger(__name__)
 
@@ -41,15 +39,10 @@ MERGE_PERIOD_S = 1.0  # map merge, costmap refresh and coverage bookkeeping
 CONTROL_PERIOD_S = 0.1  # controller rate (move_base's controller_frequency 10 Hz)
 MAP_MARGIN_M = 0.5  # the merged map reaches this far beyond the surveyed arena
 ASSIGN_MIN_PERIOD_S = 0.5  # an idle robot asks for a goal at most this often
-ESCAPE_RADIUS_M = 0.3  # a robot on a lethal cell plans from the nearest free cell this close
 MAX_FAILED_GOALS = 3  # goals given up in a row without progress before a robot is taken out
 PROGRESS_M = 0.2  # driving this far counts as progress (resets the failed-goal count)
 NO_PLAN_TIMEOUT_S = 20.0  # a robot that cannot plan from its pose this long is taken out
-ROBOT_NEAR_M = 1.0  # other robots closer than this are checked against the path ahead
-ROBOT_LOOKAHEAD_M = 0.6  # the part of the path checked for other robots
-ROBOT_CLEARANCE_M = 0.35  # centre distance kept from another robot (two radii + 0.14 m)
-YIELD_WAIT_S = 4.0  # a robot with lower priority waits this long before replanning around
-YIELD_GIVE_UP_S = 12.0  # a robot blocked by others this long gives its goal up
+ROBOT_NEAR_M = 1.0  # other robots closer than this are shared with a navigator as neighbours
 STALL_S = 10.0  # commands this long without the odometry moving: the wheels are stalled
 STALL_CMD_V = 0.02  # [m/s] commands at least this fast (or STALL_CMD_W) count for a stall
 STALL_CMD_W = 0.2  # [rad/s]
@@ -59,27 +52,19 @@ STALL_MOVED_RAD = 0.05
 
 @dataclass
 class Agent:
-    """One UGV's navigation stack."""
+    """One UGV in the fleet: its map and pose, its navigator, and its health."""
 
     name: str
     T_map_odom: np.ndarray  # initial pose estimated by the UAV
     grid: LogOddsGrid
     matcher: ScanMatcher
-    costmap: Costmap
-    recovery: Recovery
+    nav: UgvNavigator
     T_odom_base: np.ndarray = field(default_factory=lambda: np.eye(4))  # scan-matched
     scan: LaserScan | None = None
-    goal: np.ndarray | None = None
-    follower: PurePursuit | None = None
-    path_xy: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     active: bool = True  # False once out of the assignment (fell in a hole, stuck for good)
     failed_goals: int = 0  # goals given up in a row since the last progress
     progress_xy: np.ndarray | None = None  # where the failed-goal count was last reset
-    no_plan_since: float | None = None  # first failed cost_to_go of the current streak [s]
-    operator_goal: bool = False  # the current goal came from send(), not from the assignment
-    waiting_since: float | None = None  # waiting for another robot to pass [s]
     odom: Odometry | None = None  # the newest wheel odometry
-    cmd: tuple[float, float] = (0.0, 0.0)  # the last velocity command (v [m/s], w [rad/s])
     stall_since: float | None = None  # commanded to move since then without the odometry moving [s]
     stall_pose: tuple[float, float, float] | None = None  # odometry pose when that began
     cliff: bool = False  # its cliff sensor fired (wheels over a drop)
@@ -94,10 +79,6 @@ class Agent:
     def pose(self) -> tuple[float, float, float]:
         T = self.T_map_base
         return float(T[0, 3]), float(T[1, 3]), yaw_of(T)
-
-    def clear_goal(self) -> None:
-        self.follower, self.goal, self.path_xy = None, None, np.zeros((0, 2))
-        self.operator_goal = False
 
 
 class Fleet:
@@ -131,9 +112,9 @@ class Fleet:
             if uav_obstacles is not None and len(uav_obstacles):
                 cm.mark_uav_obstacles(uav_obstacles)
                 self.uav_cells = int((cm.uav == LETHAL_OBSTACLE).sum())
-            self.agents[name] = Agent(name, T, LogOddsGrid(params=config.mapping),
-                                      ScanMatcher(params=config.mapping), cm,
-                                      Recovery(params=config.planning))
+            nav = CostmapNavigator(self.ugvs[name], cm, self.planner, config, event=self._robot_event(name))
+            self.agents[name] = Agent(name, T, LogOddsGrid(params=config.mapping), ScanMatcher(params=config.mapping),
+                                      nav)
         self.merged: OccupancyGrid | None = None
         self.map_version = 0
         self.blacklist: list[np.ndarray] = []
@@ -150,13 +131,15 @@ class Fleet:
         for ugv in self.ugvs.values():
             ugv.start()
 
+    def _robot_event(self, name: str):
+        return lambda level, text: self.events.append((level, f"{name}: {text}"))
+
     def set_config(self, config: Config) -> None:
         """Live parameter changes (already validated) for the costmaps, planner and assignment."""
         self.config = config
         self.planner.params = config.planning
         for a in self.agents.values():
-            a.costmap.set_params(config.costmap)
-            a.recovery.params = config.planning
+            a.nav.set_config(config)
 
     def send(self, name: str, goal_xy) -> Path:
         """An operator goal: robot `name` plans to `goal_xy` (2,) [m in `map`] on its costmap and
@@ -167,10 +150,9 @@ class Fleet:
         a = self.agents[name]
         if self.merged is None:
             raise RuntimeError("no map yet: the fleet needs its first scans before goals")
-        path = self.planner.plan(a.costmap, a.T_map_base[:2, 3], np.asarray(goal_xy, float))
-        a.goal, a.follower, a.path_xy = np.asarray(goal_xy, float), PurePursuit(path, params=self.config.planning), path.xy
-        a.operator_goal, a.active = True, True
-        a.recovery.reset()
+        path = a.nav.plan(a.T_map_base[:2, 3], np.asarray(goal_xy, float))
+        a.nav.navigate_to(goal_xy, path, operator=True)
+        a.active = True
         self.done = False
         return path
 
@@ -208,21 +190,11 @@ class Fleet:
         a.grid.update(scan.ranges, scan.angles, a.T_odom_base, T_base_laser=scan.T_base_scan)
         a.scan = scan
 
-    def _cmd(self, a: Agent, v: float, w: float) -> None:
-        a.cmd = (float(v), float(w))
-        self.ugvs[a.name].cmd_vel(v, w)
-
-    def _stop(self, a: Agent) -> None:
-        """Goal cancelled, robot braked to rest (Ugv.stop), not a mere zero in the velocity stream."""
-        a.clear_goal()
-        a.cmd = (0.0, 0.0)
-        self.ugvs[a.name].stop()
-
     def halt(self) -> None:
         """Stop every robot and end the exploration (abort, time-out, failure)."""
         self.done = True
         for a in self.agents.values():
-            self._stop(a)
+            a.nav.cancel("halted")
 
     # --- the executive ------------------------------------------------------------------------
 
@@ -242,7 +214,7 @@ class Fleet:
         if not self.active:
             self._finish(t, "no robot left in service")
             return
-        idle = any(a.follower is None for a in self.active)
+        idle = any(a.nav.handle is None for a in self.active)
         if t >= self._next_assign or (idle and t - self._last_assign >= ASSIGN_MIN_PERIOD_S):
             self._assign(t)
             if self.done:
@@ -257,10 +229,7 @@ class Fleet:
         self.merged = merge_maps([a.grid.to_msg() for a in agents], [a.T_map_odom for a in agents], self.map_grid)
         self.map_version += 1
         for a in agents:
-            a.costmap.update_static(self.merged)
-            if a.scan is not None:
-                a.costmap.update_scan(a.scan.ranges, a.scan.angles, a.T_map_base @ a.scan.T_base_scan)
-            a.costmap.update()
+            a.nav.update_costmap(self.merged, a.scan, a.T_map_base)
 
     def _check_health(self, t: float) -> None:
         """Take robots out of the assignment that cannot take part any more."""
@@ -279,14 +248,15 @@ class Fleet:
                 a.progress_xy, a.failed_goals = xy.copy(), 0
             if a.failed_goals >= MAX_FAILED_GOALS:
                 self._retire(a, f"gave up {a.failed_goals} goals in a row without progress")
-            elif a.no_plan_since is not None and t - a.no_plan_since >= NO_PLAN_TIMEOUT_S:
-                self._retire(a, f"no plan from its pose for {t - a.no_plan_since:.0f} s")
+            elif a.nav.no_plan_since is not None and t - a.nav.no_plan_since >= NO_PLAN_TIMEOUT_S:
+                self._retire(a, f"no plan from its pose for {t - a.nav.no_plan_since:.0f} s")
 
     def _stalled(self, a: Agent, t: float) -> bool:
         """Commands to move, for STALL_S, that the wheel odometry does not follow."""
         if a.odom is None:
             return False
-        moving = abs(a.cmd[0]) >= STALL_CMD_V or abs(a.cmd[1]) >= STALL_CMD_W
+        cmd = a.nav.cmd
+        moving = abs(cmd[0]) >= STALL_CMD_V or abs(cmd[1]) >= STALL_CMD_W
         x, y, yaw = a.odom.pose
         if not moving:
             a.stall_since = None
@@ -303,51 +273,14 @@ class Fleet:
     def _retire(self, a: Agent, why: str) -> None:
         a.active = False
         a.out_reason = why
-        self._stop(a)
+        a.nav.cancel(why)
         self.events.append(("warning", f"{a.name}: out of the exploration: {why}"))
 
     def _finish(self, t: float, why: str) -> None:
         self.done = True
         for a in self.agents.values():
-            self._stop(a)
+            a.nav.cancel("exploration done")
         self.events.append(("info", f"exploration done: {why} at t={t:.1f} s"))
-
-    def _cost_to_go(self, a: Agent, t: float):
-        """The robot's cost-to-go field, from its pose or, when that cell is lethal (a LiDAR
-        return or a UAV mark under it), from the cheapest cell within ESCAPE_RADIUS_M."""
-        xy = a.T_map_base[:2, 3]
-        try:
-            f = self.planner.cost_to_go(a.costmap, xy)
-        except PlanningError as exc:
-            f = None
-            start = self._escape_cell(a.costmap, xy)
-            if start is not None:
-                try:
-                    f = self.planner.cost_to_go(a.costmap, start)
-                except PlanningError:
-                    f = None
-            if f is None:
-                if a.no_plan_since is None:
-                    a.no_plan_since = t
-                    self.events.append(("warning", f"{a.name}: cannot plan from its pose: {exc}"))
-                return None
-        a.no_plan_since = None
-        return f
-
-    def _escape_cell(self, cm: Costmap, xy: np.ndarray) -> np.ndarray | None:
-        grid = cm.grid
-        rc = grid.world_to_cell(xy)[0]
-        r = int(math.ceil(ESCAPE_RADIUS_M / grid.resolution))
-        dr, dc = np.mgrid[-r:r + 1, -r:r + 1]
-        cells = np.stack([rc[0] + dr.ravel(), rc[1] + dc.ravel()], axis=1)
-        cells = cells[grid.contains(cells)]
-        cost = cm.costs[cells[:, 0], cells[:, 1]].astype(float)
-        dist = np.hypot(*(cells - rc).T)
-        ok = (cost < self.config.planning.lethal_cost) & (dist * grid.resolution <= ESCAPE_RADIUS_M)
-        if not ok.any():
-            return None
-        best = np.argmin(np.where(ok, dist, np.inf))
-        return grid.cell_to_world(cells[best][None])[0]
 
     def _frontier_map(self) -> OccupancyGrid:
         data = self.merged.data.copy()
@@ -358,7 +291,7 @@ class Fleet:
         self._next_assign = t + self.config.exploration.reassign_period_s
         self._last_assign = t
         agents = self.active
-        fields = [self._cost_to_go(a, t) for a in agents]
+        fields = [a.nav.cost_to_go(t, a.T_map_base[:2, 3]) for a in agents]
         usable = [f for f in fields if f is not None]
         if not usable:
             return  # _check_health retires robots that stay without a plan
@@ -366,7 +299,7 @@ class Fleet:
         assignment = assign_frontiers(self._frontier_map(), usable, self.config.exploration, blacklist=blacklist)
         self.frontiers = np.vstack([f.xy for f in assignment.frontiers]) if assignment.frontiers else np.zeros((0, 2))
         if assignment.done:
-            if all(a.follower is None for a in agents):
+            if all(a.nav.handle is None for a in agents):
                 self._finish(t, "no reachable frontier left")
             return
         goals = iter(zip(assignment.goals, usable))
@@ -374,9 +307,10 @@ class Fleet:
             if f is None:
                 continue
             goal, field_ = next(goals)
-            if goal is None or a.operator_goal:
+            driving = a.nav.handle
+            if goal is None or (driving is not None and driving.operator):
                 continue
-            if a.goal is not None and a.follower is not None and np.hypot(*(goal - a.goal)) < 0.3:
+            if driving is not None and np.hypot(*(goal - driving.goal)) < 0.3:
                 continue  # same target: keep the current path
             try:
                 path = field_.path_to(goal, tolerance_m=self.config.planning.goal_tolerance_m)
@@ -384,104 +318,28 @@ class Fleet:
                 self.blacklist.append(np.asarray(goal, float))
                 self.events.append(("info", f"{a.name}: goal {np.round(goal, 2).tolist()} blacklisted: {exc}"))
                 continue
-            a.goal, a.follower, a.path_xy = np.asarray(goal, float), PurePursuit(path, params=self.config.planning), path.xy
-            a.recovery.reset()
+            a.nav.navigate_to(goal, path)
 
     def _control(self, a: Agent, t: float) -> None:
-        if a.follower is None:
-            self._cmd(a, 0.0, 0.0)
-            return
-        x, y, yaw = a.pose()
-        if self._yield_to_robots(a, t):
-            return
-        if self.planner.path_blocked(a.follower.path, a.costmap, from_index=a.follower.index):
-            self._replan(a)
-            if a.follower is None:
-                return
-        rec = a.recovery.update(t, x, y, yaw)
-        if rec is not None:
-            if rec.done:  # recovery gave up on this goal
-                self._give_up(a, "stuck")
-                return
-            self._cmd(a, rec.v, rec.w)
-            return
-        cmd = a.follower.command(x, y, yaw)
-        if cmd.done:
-            a.clear_goal()
-            self._cmd(a, 0.0, 0.0)
-            return
-        self._cmd(a, cmd.v, cmd.w)
+        """One controller tick of `a`'s navigator, with the robots near it; a goal it aborts is
+        blacklisted."""
+        handle = a.nav.handle
+        a.nav.control(t, a.T_map_base, self._neighbours(a))
+        if handle is not None and handle.status == "aborted":
+            self._gave_up(a, handle)
 
-    def _yield_to_robots(self, a: Agent, t: float) -> bool:
-        """Keep clear of the other robots (their poses are shared in the fleet; their LiDAR
-        returns reach the costmap only at the merge rate). When one stands within
-        ROBOT_CLEARANCE_M of the path ahead, a robot that another moving robot has priority over
-        (first in the fleet's order) waits up to YIELD_WAIT_S; otherwise it replans around the
-        robots near it, and waits when there is no way around. True when it waits this tick."""
+    def _neighbours(self, a: Agent) -> list[Neighbour]:
+        """The robots within ROBOT_NEAR_M of `a`: those earlier in the fleet's order go first."""
         xy = a.T_map_base[:2, 3]
         names = list(self.agents)
-        near = [b for b in self.agents.values()
-                if b is not a and np.hypot(*(b.T_map_base[:2, 3] - xy)) < ROBOT_NEAR_M]
-        if not near:
-            a.waiting_since = None
-            return False
-        ahead = a.follower.path.xy[a.follower.index:]
-        ahead = ahead[np.cumsum(np.r_[0.0, np.hypot(*np.diff(ahead, axis=0).T)]) <= ROBOT_LOOKAHEAD_M]
-        others = np.array([b.T_map_base[:2, 3] for b in near])
-        if len(ahead) == 0 or np.hypot(ahead[:, None, 0] - others[None, :, 0],
-                                       ahead[:, None, 1] - others[None, :, 1]).min() >= ROBOT_CLEARANCE_M:
-            a.waiting_since = None
-            return False
-        if a.waiting_since is None:
-            a.waiting_since = t
-        elif t - a.waiting_since >= YIELD_GIVE_UP_S:
-            self._give_up(a, f"blocked by another robot for {t - a.waiting_since:.0f} s")
-            a.waiting_since = None
-            return True
-        moving = [b for b in near if b.active and b.follower is not None and b.waiting_since is None]
-        if any(names.index(b.name) < names.index(a.name) for b in moving) and t - a.waiting_since < YIELD_WAIT_S:
-            return self._wait(a)
-        costmap = copy.copy(a.costmap)
-        costmap.costs = a.costmap.costs.copy()
-        centres = self.map_grid.cell_centers()
-        for b in near:
-            bx, by = b.T_map_base[:2, 3]
-            costmap.costs[np.hypot(centres[..., 0] - bx, centres[..., 1] - by) < ROBOT_CLEARANCE_M] = LETHAL_OBSTACLE
-        try:
-            path = self.planner.plan(costmap, xy, a.goal)
-        except PlanningError:
-            return self._wait(a)
-        a.follower, a.path_xy = PurePursuit(path, params=self.config.planning), path.xy
-        a.waiting_since = None
-        return False
+        return [Neighbour(b.T_map_base[:2, 3], moving=b.active and b.nav.handle is not None and b.nav.waiting_since is None,
+                          first=names.index(b.name) < names.index(a.name))
+                for b in self.agents.values() if b is not a and np.hypot(*(b.T_map_base[:2, 3] - xy)) < ROBOT_NEAR_M]
 
-    def _wait(self, a: Agent) -> bool:
-        a.recovery.reset()  # waiting is not being stuck
-        self._cmd(a, 0.0, 0.0)
-        return True
-
-    def _replan(self, a: Agent) -> None:
-        start = a.T_map_base[:2, 3]
-        try:
-            try:
-                path = self.planner.plan(a.costmap, start, a.goal)
-            except StartOccupied:
-                escape = self._escape_cell(a.costmap, start)
-                if escape is None:
-                    raise
-                path = self.planner.plan(a.costmap, escape, a.goal)
-        except PlanningError as exc:
-            self._give_up(a, str(exc))
-            return
-        a.follower, a.path_xy = PurePursuit(path, params=self.config.planning), path.xy
-
-    def _give_up(self, a: Agent, why: str) -> None:
-        if a.goal is not None:
-            self.blacklist.append(a.goal)
-            self.events.append(("info", f"{a.name}: goal {np.round(a.goal, 2).tolist()} blacklisted ({why})"))
+    def _gave_up(self, a: Agent, handle: NavigationHandle) -> None:
+        self.blacklist.append(handle.goal)
+        self.events.append(("info", f"{a.name}: goal {np.round(handle.goal, 2).tolist()} blacklisted ({handle.reason})"))
         a.failed_goals += 1
-        a.clear_goal()
-        self._cmd(a, 0.0, 0.0)
 
     # --- what it reports -------------------------------------------------------------------
 

@@ -79,7 +79,7 @@ class Mission:
         self.frames_low = 0  # frames captured below half the survey height (take-off, landing)
         self.last_segmentation = None
         # the newest processed frames: the segmentation preview (app/viz/layers.py), the camera panel
-        # (app/web/camera.py), the recording's images (app/web/records.py)
+        # (app/web/camera.py), the recording's images (app/export/records.py)
         self.latest_color = None  # (ColorImage, FrameDetections)
         self.latest_depth: LatestDepth | None = None  # the last depth frame placed in the map, segmented
         self.latest_depth_image: DepthImage | None = None  # the last one taken in, placed or not
@@ -97,7 +97,7 @@ class Mission:
         self._survey_span: list[float | None] = [None, None]
         self._explore_span: list[float | None] = [None, None]
         self._alarms: dict[str, health.Alarm] = {}
-        # why the console does not record this mission (app/web/records.py: its disk budget), or "":
+        # why the console does not record this mission (app/export/records.py: its disk budget), or "":
         # raised as the warning alarm recording_stopped
         self.recording_warning = ""
         self._frames_seen = {"color": math.nan, "depth": math.nan}  # arrival [s] of the newest frame
@@ -655,7 +655,7 @@ class Mission:
                     "merged_map": self.merged_map(),
                     "map_version": 0 if fleet is None else fleet.map_version,
                     "frontiers": np.zeros((0, 2)) if fleet is None else fleet.frontiers,
-                    "paths": {} if fleet is None else {n: a.path_xy for n, a in fleet.agents.items()},
+                    "paths": {} if fleet is None else {n: a.nav.path_xy for n, a in fleet.agents.items()},
                     "ugv_pose_estimate_live": {} if fleet is None else {n: a.pose() for n, a in fleet.agents.items()},
                     "raw_cloud": None if self.last_segmentation is None else self.last_segmentation.points}
 

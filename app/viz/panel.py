@@ -28,7 +28,7 @@ import websockets.asyncio.server
 
 from app.viz.layers import add_layer_controls, segmentation_of
 from app.viz.scene import SceneView
-from app.web.console import Console
+from app.console import Console
 
 
 log = logging.getLogger(__name__)

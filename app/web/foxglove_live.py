@@ -1,7 +1,7 @@
 """Foxglove live: the console as a Foxglove WebSocket server (foxglove-sdk), so Foxglove or Lichtblick
 connect to ws://127.0.0.1:PORT and see the mission as it runs.
 
-- The same topics and messages as the recording: the recording's sampler (app/web/records.py
+- The same topics and messages as the recording: the recording's sampler (app/export/records.py
   `snapshot_recorder`) and its one encoding (app/export/recording.py `encode`) feed both, at the
   `[recording]` rates. Channels are advertised when a mission is loaded; nothing is sampled while
   no client subscribes, and a sample is encoded only for a channel a client listens to. A new
@@ -33,8 +33,8 @@ from pydantic import BaseModel, Field
 from app.export.recording import SCHEMA_BYTES, SnapshotRecorder, encode, topic_of
 from app.mission.mission import Mission, MissionConflict
 from app.web.auth import is_loopback
-from app.web.console import Console
-from app.web.records import sensors_of, snapshot_recorder, wall_epoch_ns
+from app.console import Console
+from app.export.records import sensors_of, snapshot_recorder, wall_epoch_ns
 from pipeline.params import ParamError
 
 log = logging.getLogger(__name__)

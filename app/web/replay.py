@@ -26,7 +26,7 @@ from pydantic import BaseModel, Field
 
 from app.replay.reader import RecordingError, RecordingIndex
 from app.replay.view import ReplayView
-from app.web.records import is_closed, recording_label, recordings_in
+from app.export.records import is_closed, recording_label, recordings_in
 from pipeline.params import ParamError
 
 log = logging.getLogger(__name__)

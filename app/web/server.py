@@ -2,7 +2,7 @@
 
 `create_app(config, provider)` builds the app on a backend provider (app/backends: the embedded
 simulator's scenarios); its `lifespan` creates the long-lived things (the console service of
-app/web/console.py around the mission runner, the viser view and GUI, the event broadcaster) and
+app/console.py around the mission runner, the viser view and GUI, the event broadcaster) and
 hands them to routes through the `get_console` dependency, which tests may override.
 `serve(config, provider)` runs it under uvicorn on `config.server.host:port`.
 
@@ -44,7 +44,7 @@ from app.mission.mission import MissionConflict
 from app.viz.panel import LiveView
 from app.web import auth
 from app.web.auth import Sessions, is_loopback, resolve_token
-from app.web.console import Console
+from app.console import Console
 from app.web.guard import GuardMiddleware, OriginPolicy, view_ticket
 from app.web.slow_clients import HeadersInTime
 from app.web import camera, foxglove_live, guided, param_sets, replay, segmentation, ugv_map, view_proxy

@@ -37,7 +37,7 @@ def uav_layer(request: Request) -> tuple[GridMap, np.ndarray]:
     fleet = mission.fleet
     if fleet is None or not fleet.agents:
         raise HTTPException(404, "no UGV map yet: the costmaps are built when the exploration starts")
-    costmap = next(iter(fleet.agents.values())).costmap
+    costmap = next(iter(fleet.agents.values())).nav.costmap
     return costmap.grid, costmap.uav.copy()
 
 

@@ -18,7 +18,7 @@ from app.export.console_topics import ConsoleTopics
 from app.mission.mission import Mission
 from app.mission.runner import MissionRunner
 from app.session import open_ros_estop, open_session
-from app.web.records import MissionRecords
+from app.export.records import MissionRecords
 from pipeline.params import ParamError, updated
 
 log = logging.getLogger(__name__)
@@ -95,7 +95,7 @@ class Console:
     # --- recording ----------------------------------------------------------------------------
 
     def _on_step(self, mission: Mission) -> None:
-        """After each mission step (the runner's thread): the recording (app/web/records.py)."""
+        """After each mission step (the runner's thread): the recording (app/export/records.py)."""
         if mission is not self.mission:
             return
         try:
@@ -190,7 +190,7 @@ class Console:
         self._command(lambda: self._replace(self.runner.reset, "reset", abort=True))
 
     def _replace(self, replace: Callable[[], Mission], what: str, *, abort: bool = False) -> Mission:
-        """Replace the mission, keeping the old one's report and recording (app/web/records.py);
+        """Replace the mission, keeping the old one's report and recording (app/export/records.py);
         `abort` first, so that the report kept says how the mission ended."""
         self.mission.check_released(what)
         if abort:
