@@ -54,6 +54,12 @@ from pipeline.survey import SurveyPlan
 
 log = logging.getLogger(__name__)
 
+
+class Refused(RuntimeError):
+    """The link refuses an operator's or the mission's request, saying why (the vehicle is not
+    heard, not flying, a survey already runs, ...): a refusal to report, not a fault. Callers
+    catch this, never a bare RuntimeError, so that a bug does not pass for a refusal."""
+
 # --- telemetry and progress ---------------------------------------------------------------------
 
 _LANDED = {0: "UNDEFINED", 1: "ON_GROUND", 2: "IN_AIR", 3: "TAKEOFF", 4: "LANDING"}
@@ -215,7 +221,7 @@ class UavLink:
         """Start flying `plan` (take-off where the vehicle is, every waypoint, landing)."""
         with self.lock:
             if self.phase not in ("idle",) + FINAL_PHASES:
-                raise RuntimeError(f"a survey is already running (phase {self.phase})")
+                raise Refused(f"a survey is already running (phase {self.phase})")
             self._reset_flight()
             self.plan = plan
             start = np.append(plan.start[:2], plan.height_m)
@@ -228,7 +234,7 @@ class UavLink:
         """Hold position (the setpoint stream keeps going); `resume()` carries on."""
         with self.lock:
             if self._mission_mode:
-                raise RuntimeError("pause is for offboard surveys: PX4 flies this one as a mission")
+                raise Refused("pause is for offboard surveys: PX4 flies this one as a mission")
             if self.phase in ("takeoff", "survey") and not self.paused:
                 self.paused = True
                 self._hold_at = self._pos().copy()
@@ -263,7 +269,7 @@ class UavLink:
         """An operator's command to the flying vehicle, as a ground station sends it: `hold`
         (DO_SET_MODE AUTO.LOITER), `return` (NAV_RETURN_TO_LAUNCH), `land` (NAV_LAND). A survey
         in flight sees the vehicle leave OFFBOARD and is interrupted (it does not fight the
-        operator). Returns the ticket its answer is kept under (`guided_answer`). RuntimeError
+        operator). Returns the ticket its answer is kept under (`guided_answer`). Refused
         when the vehicle is not heard or not flying, or when it lands already and the command is
         not `land`."""
         with self.lock:
@@ -271,12 +277,12 @@ class UavLink:
                 raise ValueError(f"guided action {action!r}: one of {', '.join(GUIDED)}")
             tel = self.telemetry
             if not tel.link_up:
-                raise RuntimeError("the vehicle is not heard: no command can reach it")
+                raise Refused("the vehicle is not heard: no command can reach it")
             if not tel.airborne:
-                raise RuntimeError(f"the vehicle is not flying ({'armed' if tel.armed else 'disarmed'}, "
+                raise Refused(f"the vehicle is not flying ({'armed' if tel.armed else 'disarmed'}, "
                                    f"{tel.landed_state.lower()})")
             if self.phase == "landing" and action != "land":
-                raise RuntimeError("the vehicle is landing at the end of the survey (or an abort): only Land")
+                raise Refused("the vehicle is landing at the end of the survey (or an abort): only Land")
             command, params = GUIDED[action]
             self.guided_action = action
             self._guided_tickets += 1
@@ -303,14 +309,14 @@ class UavLink:
 
     def continue_survey(self) -> None:
         """Fly an interrupted survey on from the waypoint it stopped at: take the vehicle back in
-        the air (OFFBOARD again), or take off again where it landed. RuntimeError saying why
+        the air (OFFBOARD again), or take off again where it landed. Refused saying why
         (`why_not_continue`) when it cannot: no survey interrupted, the battery low (the
         interruption a new flight must not undo), no link, or the operator's return or landing
         still under way."""
         with self.lock:
             why = self.why_not_continue()
             if why is not None:
-                raise RuntimeError(why)
+                raise Refused(why)
             tel = self.telemetry
             self.guided_action = None
             self._offboard_seen = False

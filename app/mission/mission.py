@@ -24,27 +24,26 @@ import open3d as o3d
 
 from app.interfaces import Backend, ColorImage, DepthImage
 from app.config import Config
-from app.mavlink.link import UavLink
+from app.mavlink.link import Refused, UavLink
+from app.mission.uav import UavAgent
 from app.mission.events import Level, MissionEvent, MissionStatus, UavStatus, UgvStatus
 from app.mission.fleet import Fleet
 from app.mission import health
 from app.site import UGV_TOP_RADIUS_M
 from pipeline import obstacles as obst
-from pipeline.frames import PoseBuffer, pose2d
 from pipeline.localization import NotLocalized, make_estimator
 from pipeline.markers import MarkerDetector
 from pipeline.obstacle_map import ObstacleMapper, TallStructures
 from pipeline.params import ParamError
 from pipeline.segmentation import LatestDepth
-from pipeline.survey import CameraFov, plan_survey
+from pipeline.survey import SurveyPlan
 
 log = logging.getLogger(__name__)
 
 LIVE_SECTIONS = ("obstacles", "costmap", "planning", "exploration")  # applied to the running mission
-PATH_PERIOD_S = 0.5  # the flown path keeps one estimated position per this
 
 
-class MissionConflict(RuntimeError):
+class MissionConflict(Exception):
     """A command that the current phase does not allow (the API answers 409)."""
 
 
@@ -60,8 +59,7 @@ class Mission:
         self.seed = backend.seed
         # Open3D's RANSAC draws from one process-wide generator: seed it so a run repeats
         o3d.utility.random.seed(self.seed)
-        self.link = UavLink(config, backend.mavlink(), on_event=self._link_event,
-                            host_clock=backend.cameras.host_clock)
+        self.uav = UavAgent(config, backend.mavlink(), backend.cameras, on_event=self._link_event)
         self._ids = self.site.marker_ids
         # the colour camera's calibration comes with its frames (camera_info): built on the first
         self.detector: MarkerDetector | None = None
@@ -74,8 +72,7 @@ class Mission:
         self.crashed = False  # a step raised: only the world and the link move on (see crash)
         self.estopped = False  # the emergency stop is engaged: every UGV is stopped on every step
         self._events: list[MissionEvent] = []
-        self.frames_placed_onboard = 0  # frames captured during a link loss (see _poses_for)
-        self.frames_unplaced = 0
+        self.frames_unplaced = 0  # depth frames no pose history could place
         self.frames_low = 0  # frames captured below half the survey height (take-off, landing)
         self.last_segmentation = None
         # the newest processed frames: the segmentation preview (app/viz/layers.py), the camera panel
@@ -84,12 +81,8 @@ class Mission:
         self.latest_depth: LatestDepth | None = None  # the last depth frame placed in the map, segmented
         self.latest_depth_image: DepthImage | None = None  # the last one taken in, placed or not
         self.segmented_points = 0  # obstacle points over every processed depth frame
-        self._uav_path = np.empty((64, 3))  # rows [:_uav_path_n] hold the flown path; grown by doubling
-        self._uav_path_n = 0
-        self._next_path_s = 0.0
         self._wall = {"aruco": [0, 0.0], "pointcloud": [0, 0.0]}
         self._obstacle_version = 0
-        self.plan = None
         self._explore_t0 = 0.0
         # when each phase began and ended [s of mission time] (None: not yet): timers stop with their phase
         self._launch_t: float | None = None
@@ -100,12 +93,21 @@ class Mission:
         # why the console does not record this mission (app/export/records.py: its disk budget), or "":
         # raised as the warning alarm recording_stopped
         self.recording_warning = ""
-        self._frames_seen = {"color": math.nan, "depth": math.nan}  # arrival [s] of the newest frame
         self._walls_cache: tuple[int, tuple, tuple] | None = None  # (obstacle version, obstacles, walls)
         # The camera streams from the start, as a powered camera does, so that the preflight sees
         # its frames arrive; they are processed during the survey only.
         self.backend.cameras.start()
         self._event("info", "mission", f"site {self.site.name} loaded (seed {self.seed})")
+
+    @property
+    def link(self) -> UavLink:
+        """The UAV's ground link (its agent's)."""
+        return self.uav.link
+
+    @property
+    def plan(self) -> SurveyPlan | None:
+        """The survey being flown, or None before the launch."""
+        return self.uav.plan
 
     @property
     def lock(self) -> threading.RLock:
@@ -126,17 +128,13 @@ class Mission:
                 self._stop_ugvs()
             self.backend.step()
             now = self.t
-            self.link.update(now)
+            self.uav.update(now)
             for ev in self.backend.poll_events():
                 self._event(ev.level, ev.source, ev.message)
             self._update_alarms(now)
             if self.crashed:
                 return
-            color, depth = self.backend.cameras.poll()
-            if color:
-                self._frames_seen["color"] = now
-            if depth:
-                self._frames_seen["depth"] = now
+            color, depth = self.uav.frames(now)
             for frame in color:
                 self._timed("aruco", self._process_color, frame, now)
             for frame in depth:
@@ -145,16 +143,7 @@ class Mission:
                 self._end_survey()
             elif self.phase == "exploration":
                 self._explore(now)
-            if self.link.telemetry.armed and now >= self._next_path_s:
-                self._next_path_s = now + PATH_PERIOD_S
-                p = np.asarray(self.link.telemetry.position_enu, float)
-                if np.isfinite(p).all():
-                    # every snapshot (3D view, recording) and the report's survey summary read the path:
-                    # a list rebuilt into an array each time cost 15 % of a 100 x 100 m survey's process late in the flight
-                    if self._uav_path_n == len(self._uav_path):
-                        self._uav_path = np.concatenate([self._uav_path, np.empty_like(self._uav_path)])
-                    self._uav_path[self._uav_path_n] = p
-                    self._uav_path_n += 1
+            self.uav.record_path(now)
 
     def crash(self, exc: BaseException) -> None:
         """A step raised: the mission fails with the error shown, the UGVs stop, the UAV lands.
@@ -199,9 +188,7 @@ class Mission:
         counter[1] += time.perf_counter() - t0
 
     def _high_enough(self) -> bool:
-        """Frames count from half the survey height up (the vehicle's own altitude estimate)."""
-        alt = self.link.telemetry.altitude_m
-        return self.phase == "survey" and math.isfinite(alt) and alt >= 0.5 * self.config.uav.height_m
+        return self.phase == "survey" and self.uav.high_enough()
 
     def _localization_for(self, frame: ColorImage) -> MarkerDetector:
         if self.detector is None or not np.array_equal(self.detector.K, frame.K):
@@ -214,38 +201,14 @@ class Mission:
         dets = self._localization_for(frame).detect(frame.image)
         for mid in dets.duplicate_ids:
             self._event("warning", "localization", f"marker id {mid} seen more than once in one frame: not used")
-        stamp = self._vehicle_time(frame.stamp_s)
+        stamp = self.uav.vehicle_time(frame.stamp_s)
         self.latest_color = (frame, dets)
-        opened = self.localizer.add(dets, stamp_s=stamp, now_s=now, poses=self._poses_for(stamp))
+        opened = self.localizer.add(dets, stamp_s=stamp, now_s=now, poses=self.uav.poses_for(stamp))
         for mid in opened:
             est = self.localizer.result(mid)
             self._event("info", "localization",
                         f"{self._ids[mid]} localized: x={est.x:.3f} m, y={est.y:.3f} m, "
                         f"yaw={math.degrees(est.yaw):.1f} deg from {est.readings} readings")
-
-    def _vehicle_time(self, stamp_s: float) -> float:
-        """A frame's stamp (camera host clock) on the vehicle's clock, through the link's TIMESYNC;
-        as it is with `mission.timesync` off, or before the first TIMESYNC answer."""
-        if not self.config.mission.timesync:
-            return stamp_s
-        t = self.link.timesync.to_vehicle(stamp_s)
-        return stamp_s if t is None else t
-
-    def _poses_for(self, stamp_s: float) -> PoseBuffer:
-        """The UAV pose history to place a frame captured at `stamp_s` with: the ground link's,
-        unless the frame was captured while the link was down (a gap in that history). The
-        companion computer that runs the camera keeps its own log of the vehicle's pose, so such
-        frames are placed with that log and none is lost."""
-        buf = self.link.pose_buffer
-        try:
-            buf.at(stamp_s)
-            return buf
-        except LookupError:
-            onboard = self.backend.cameras.onboard_poses()
-            if onboard is None:
-                return buf
-            self.frames_placed_onboard += 1
-            return onboard
 
     def _ugv_footprints(self) -> list[obst.UgvFootprint]:
         if self.localizer is None:
@@ -255,10 +218,10 @@ class Mission:
 
     def _process_depth(self, frame: DepthImage, now: float) -> None:
         self.latest_depth_image = frame
-        stamp = self._vehicle_time(frame.stamp_s)
+        stamp = self.uav.vehicle_time(frame.stamp_s)
         f = obst.DepthFrame(frame.depth, frame.K, frame.T_uav_camera, stamp)
         try:
-            result = self.obstacles.process(f, self._poses_for(stamp), now_s=now, ugvs=(ugvs := tuple(self._ugv_footprints())))
+            result = self.obstacles.process(f, self.uav.poses_for(stamp), now_s=now, ugvs=(ugvs := tuple(self._ugv_footprints())))
         except obst.NoPose as exc:
             self.frames_unplaced += 1
             log.debug("depth frame at %.2f s not placed: %s", stamp, exc)
@@ -282,7 +245,7 @@ class Mission:
             mcfg = self.config.mission
             return health.preflight(self.link.telemetry, now_s=self.t, min_battery_pct=mcfg.min_launch_battery_pct,
                                     link_timeout_s=self.config.mavlink.heartbeat_timeout_s,
-                                    frames_seen_s=dict(self._frames_seen), camera_timeout_s=mcfg.preflight_camera_s)
+                                    frames_seen_s=self.uav.frames_seen(), camera_timeout_s=mcfg.preflight_camera_s)
 
     def launch_survey(self, *, preflight: bool = False) -> None:
         """Plan and fly the survey. With `preflight` (the console) a failed preflight check refuses
@@ -297,17 +260,12 @@ class Mission:
                 if failed:
                     self._event("warning", "mission", f"launch refused by the preflight checks: {failed}")
                     raise MissionConflict(f"preflight failed: {failed}")
-            cam = self.config.camera
-            cameras = [CameraFov(cam.color_hfov_deg, cam.color_width, cam.color_height),
-                       CameraFov(cam.depth_hfov_deg, cam.depth_width, cam.depth_height)]
-            self.plan = plan_survey(self.site.area, self.config.uav, cameras=cameras, start_xy=self.site.uav_start)
-            self.link.fly_survey(self.plan)
-            self.backend.cameras.start()
+            plan = self.uav.fly_survey(self.site.area, self.site.uav_start)
             self._launch_t = self.t
             self._survey_span = [self.t, None]
             self._set_phase("survey")
-            self._event("info", "mission", f"survey launched: {self.plan.n_lanes} lanes, "
-                                           f"{self.plan.length_m:.1f} m, about {self.plan.duration_s:.0f} s")
+            self._event("info", "mission", f"survey launched: {plan.n_lanes} lanes, "
+                                           f"{plan.length_m:.1f} m, about {plan.duration_s:.0f} s")
 
     def why_not_resume(self) -> str | None:
         """Why `resume_survey` would refuse now (None: it would succeed): the console offers
@@ -329,7 +287,7 @@ class Mission:
                 raise MissionConflict(f"cannot resume the survey: {why}")
             try:
                 self.link.continue_survey()
-            except RuntimeError as exc:
+            except Refused as exc:
                 raise MissionConflict(f"cannot resume the survey: {exc}") from None
             self.backend.cameras.start()
             self._survey_span[1] = None  # the survey's timer runs on
@@ -445,7 +403,7 @@ class Mission:
                 self.check_released(f"{action} the UAV")
             try:
                 ticket = self.link.guided(action)
-            except RuntimeError as exc:
+            except Refused as exc:
                 raise MissionConflict(f"cannot {action}: {exc}") from None
             self._event("warning", "mission", f"operator: UAV {action}")
             return ticket
@@ -627,14 +585,11 @@ class Mission:
 
     def T_map_uav(self) -> np.ndarray:
         """The UAV's pose as the vehicle estimates it (the take-off point before it is heard)."""
-        try:
-            return self.link.pose_buffer.latest()[1]
-        except LookupError:
-            return pose2d(*self.site.uav_start, 0.0)
+        return self.uav.pose(self.site.uav_start)
 
     def uav_path(self) -> np.ndarray:
         """(N, 3) [m] the flown path in map, from the vehicle's estimate."""
-        return self._uav_path[:self._uav_path_n].copy()
+        return self.uav.path()
 
     def timing(self) -> dict[str, float | None]:
         """Processing rates of this run [frames/s of wall time] (the report's `timing`)."""
@@ -666,15 +621,8 @@ class Mission:
 
     def survey_summary(self) -> dict | None:
         """The flown survey (the report's `survey`), or None before one was launched."""
-        if self.plan is None:
-            return None
-        path = self.uav_path()
-        return {"lanes": self.plan.n_lanes, "planned_length_m": round(self.plan.length_m, 3),
-                "planned_duration_s": round(self.plan.duration_s, 2),
-                "flown_length_m": round(float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())
-                                        if len(path) > 1 else 0.0, 3),
-                "link_phase": self.link.phase, "frames_placed_onboard": self.frames_placed_onboard,
-                "frames_unplaced": self.frames_unplaced}
+        summary = self.uav.survey_summary()
+        return None if summary is None else {**summary, "frames_unplaced": self.frames_unplaced}
 
 
 def _finite(v) -> float | None:
