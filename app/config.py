@@ -49,7 +49,7 @@ class ServerConfig:
 
 @dataclass(frozen=True)
 class MavlinkConfig:
-    """The ground link (app/uav_link.py): where the vehicle is and how we talk to it."""
+    """The ground link (app/mavlink/link.py): where the vehicle is and how we talk to it."""
     connection: str = param("udpin:127.0.0.1:14540",
                             doc="ground link (pymavlink URL); PX4 SITL's offboard port is 14540")
     vehicle_connection: str = param("udpout:127.0.0.1:14540",
