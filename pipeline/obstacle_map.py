@@ -346,9 +346,10 @@ class ObstacleMapper:
         return new
 
     def process(self, frame: DepthFrame, poses: PoseBuffer, *, now_s: float,
-                ugvs: Sequence[UgvFootprint] = (), timer: Timer | None = None) -> ObstacleResult:
-        """Segment one frame (raises obstacles.NoPose if it cannot be placed) and fuse it."""
-        result = segment(frame, poses, now_s=now_s, ugvs=tuple(ugvs), params=self._params, timer=timer)
+                ugvs: Sequence[UgvFootprint] = (), timer: Timer | None = None, seed: int | None = None) -> ObstacleResult:
+        """Segment one frame (raises obstacles.NoPose if it cannot be placed; `seed` as in
+        obstacles.segment) and fuse it."""
+        result = segment(frame, poses, now_s=now_s, ugvs=tuple(ugvs), params=self._params, timer=timer, seed=seed)
         self.store.integrate(result, tuple(ugvs), self._params)
         self._clusters = None
         return result

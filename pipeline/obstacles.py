@@ -735,13 +735,18 @@ def _gate_ugv_remnants(xy: np.ndarray, labels: np.ndarray, ugvs: tuple[UgvFootpr
 
 
 def segment(frame: DepthFrame, poses: PoseBuffer, *, now_s: float, ugvs: tuple[UgvFootprint, ...] = (),
-            params: ObstacleParams = ObstacleParams(), timer: Timer | None = None) -> ObstacleResult:
+            params: ObstacleParams = ObstacleParams(), timer: Timer | None = None,
+            seed: int | None = None) -> ObstacleResult:
     """One frame through the pipeline `params.mode` names; raises NoPose if it cannot be placed.
 
     now_s: processing time (the thesis looks its transform up then; default uses the stamp).
     timer: a clock [s] (e.g. time.perf_counter) for the result's per-stage `timings`; all 0 without.
+    seed: Open3D's RANSAC draws from one process-wide generator; seeded here per frame, a frame's
+    result does not depend on who drew from it before (the caller keeps other threads out meanwhile).
     Empty, all-NaN or all-invalid frames give an empty result, not an error.
     """
+    if seed is not None:
+        o3d.utility.random.seed(seed)
     if params.mode == "thesis":
         return segment_thesis(frame, poses, now_s=now_s, ugvs=ugvs, params=params, timer=timer)
     return segment_default(frame, poses, ugvs=ugvs, params=params, timer=timer)

@@ -46,13 +46,14 @@ def same_segmentation(a: ObstacleParams, b: ObstacleParams) -> bool:
     return all(getattr(a, k) == getattr(b, k) for k in SEGMENTATION_KEYS)
 
 
-def preview(latest: LatestDepth, params: ObstacleParams) -> ObstacleResult:
+def preview(latest: LatestDepth, params: ObstacleParams, *, seed: int | None = None) -> ObstacleResult:
     """`latest`'s frame segmented with `params`: its own result when they segment alike, else a
     fresh run with the same pose (at the frame's stamp, also the thesis's 'latest' one: the pose
-    it was placed with) and the same UGV footprints. Never raises NoPose."""
+    it was placed with) and the same UGV footprints (`seed` as in obstacles.segment). Never
+    raises NoPose."""
     if same_segmentation(latest.params, params):
         return latest.result
     poses = PoseBuffer(max_age_s=float("inf"))
     poses.insert(latest.frame.stamp_s, latest.T_map_uav)
     return segment(latest.frame, poses, now_s=max(latest.now_s, latest.frame.stamp_s), ugvs=latest.ugvs,
-                   params=params)
+                   params=params, seed=seed)

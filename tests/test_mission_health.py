@@ -251,3 +251,33 @@ def test_obstacles_in_costmaps_needs_every_found_obstacle_in_every_ugv_costmap()
     cm.uav[rc[:, 0], rc[:, 1]] = 0
     assert cm.uav_share(obstacles[0].xy) == 0.0
     assert ev.report(m)["success_state"]["obstacles_in_costmaps"] == "fail"
+
+
+def _surveyed_cloud(*, previews: bool) -> tuple[np.ndarray, int]:
+    """The holes survey's obstacle cloud (thesis mode: its RANSAC over the whole cloud depends on
+    the draws), with or without the live preview (app/viz/layers.py)
+    re-segmenting every new depth frame with other thresholds, as the Tuning tab's trial values
+    do, between the mission's steps."""
+    import dataclasses
+
+    from app.viz.layers import SegmentationPreview
+
+    m, _ = _mission("holes", "mission.explore=false", "obstacles.mode=thesis", seed=4)
+    m.launch_survey()
+    view, drawn, seen = SegmentationPreview(), 0, None
+    trial = dataclasses.replace(m.obstacles.params, plane_threshold_m=0.012)
+    while m.phase == "survey" and m.t < 600:
+        m.step()
+        if previews and m.latest_depth is not None and m.latest_depth is not seen:
+            seen = m.latest_depth
+            drawn += view.current(seen, trial).preview
+    assert m.phase == "map_initialised", m.last_error
+    return m.obstacle_cloud(), drawn
+
+
+@pytest.mark.slow
+def test_a_mission_repeats_whatever_the_live_preview_draws_from_open3d():
+    alone, _ = _surveyed_cloud(previews=False)
+    beside, drawn = _surveyed_cloud(previews=True)
+    assert drawn > 5  # the preview ran RANSAC on its own between the mission's frames
+    assert len(alone) > 100 and np.array_equal(alone, beside)

@@ -20,7 +20,6 @@ import threading
 import time
 
 import numpy as np
-import open3d as o3d
 
 from app.interfaces import Backend, ColorImage, DepthImage
 from app.config import Config
@@ -41,6 +40,10 @@ from pipeline.survey import SurveyPlan
 log = logging.getLogger(__name__)
 
 LIVE_SECTIONS = ("obstacles", "costmap", "planning", "exploration")  # applied to the running mission
+# Open3D's RANSAC draws from one process-wide generator, seeded per frame by each consumer (the
+# mission's depth frames here, the live preview in app/viz/layers.py): held from the seed to the
+# result, so that no other thread draws in between and a mission repeats whatever the preview does
+OPEN3D_RANDOM = threading.Lock()
 
 
 class MissionConflict(Exception):
@@ -57,8 +60,6 @@ class Mission:
         self.site = backend.site
         self.clock = backend.clock
         self.seed = backend.seed
-        # Open3D's RANSAC draws from one process-wide generator: seed it so a run repeats
-        o3d.utility.random.seed(self.seed)
         self.uav = UavAgent(config, backend.mavlink(), backend.cameras, on_event=self._link_event)
         self._ids = self.site.marker_ids
         # the colour camera's calibration comes with its frames (camera_info): built on the first
@@ -81,6 +82,7 @@ class Mission:
         self.latest_depth: LatestDepth | None = None  # the last depth frame placed in the map, segmented
         self.latest_depth_image: DepthImage | None = None  # the last one taken in, placed or not
         self.segmented_points = 0  # obstacle points over every processed depth frame
+        self._depth_frames = 0  # depth frames taken in for processing (each one's RANSAC seed)
         self._wall = {"aruco": [0, 0.0], "pointcloud": [0, 0.0]}
         self._obstacle_version = 0
         self._explore_t0 = 0.0
@@ -218,10 +220,14 @@ class Mission:
 
     def _process_depth(self, frame: DepthImage, now: float) -> None:
         self.latest_depth_image = frame
+        self._depth_frames += 1
         stamp = self.uav.vehicle_time(frame.stamp_s)
         f = obst.DepthFrame(frame.depth, frame.K, frame.T_uav_camera, stamp)
         try:
-            result = self.obstacles.process(f, self.uav.poses_for(stamp), now_s=now, ugvs=(ugvs := tuple(self._ugv_footprints())))
+            ugvs = tuple(self._ugv_footprints())
+            with OPEN3D_RANDOM:
+                result = self.obstacles.process(f, self.uav.poses_for(stamp), now_s=now, ugvs=ugvs,
+                                                seed=_frame_seed(self.seed, self._depth_frames))
         except obst.NoPose as exc:
             self.frames_unplaced += 1
             log.debug("depth frame at %.2f s not placed: %s", stamp, exc)
@@ -623,6 +629,11 @@ class Mission:
         """The flown survey (the report's `survey`), or None before one was launched."""
         summary = self.uav.survey_summary()
         return None if summary is None else {**summary, "frames_unplaced": self.frames_unplaced}
+
+
+def _frame_seed(seed: int, k: int) -> int:
+    """The RANSAC seed of the mission's k-th depth frame: a run repeats, frames differ."""
+    return (seed * 1_000_003 + k) % 2 ** 31
 
 
 def _finite(v) -> float | None:

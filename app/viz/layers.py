@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 import viser
 
+from app.mission.mission import OPEN3D_RANDOM
 from pipeline.obstacles import LAYERS, ObstacleParams, SegmentationLayers
 from pipeline.segmentation import SEGMENTATION_KEYS, LatestDepth, preview
 
@@ -89,7 +90,8 @@ class SegmentationPreview:
             if self._frame is not None and latest is self._latest and key == self._params:
                 return self._frame
             t0 = time.perf_counter()
-            result = preview(latest, params)
+            with OPEN3D_RANDOM:  # the same frame, the same draws, whatever the mission does meanwhile
+                result = preview(latest, params, seed=latest.seq)
             dt = 0.0 if result is latest.result else time.perf_counter() - t0
             if dt:
                 log.info("frame %d re-segmented with the new parameters in %.0f ms", latest.seq, 1000 * dt)
