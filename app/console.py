@@ -64,7 +64,7 @@ class Console:
         ticket = next(self._tickets)
         session = self.runner.session
         status = session.mission.status().as_dict()
-        ghosts = session.backend.ghosts()  # the simulator's true poses, for display beside the estimates
+        ghosts = None if session.display is None else session.display.ghosts()  # beside the estimates
         if ghosts is not None:
             for u in status["ugvs"]:
                 x, y, yaw = ghosts.ugv_poses[u["name"]]
@@ -108,17 +108,18 @@ class Console:
         return self.records.current(self.mission)
 
     def snapshot(self, mission: Mission | None = None) -> dict:
-        """The mission's snapshot, with the backend's ghosts (true poses) where it has them."""
+        """The mission's snapshot, with the simulator's ghosts (true poses) where there are any."""
         session = self.runner.session
         mission = mission or session.mission
         snap = mission.snapshot()
-        ghosts = session.backend.ghosts() if mission is session.mission else None
+        ghosts = session.display.ghosts() if mission is session.mission and session.display is not None else None
         snap["ugv_truth"] = {} if ghosts is None else dict(ghosts.ugv_poses)
         snap["T_map_uav_true"] = None if ghosts is None else ghosts.T_map_uav
         return snap
 
     def ghost_scene(self):
-        return self.runner.session.backend.ghost_scene()
+        display = self.runner.session.display
+        return None if display is None else display.ghost_scene()
 
     def report(self) -> dict:
         """The current mission's report (scored against ground truth where the backend has it)."""

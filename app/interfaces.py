@@ -12,7 +12,9 @@ fleet never know whether the other side is the embedded simulator, ROS 2 robots 
   own sensors report (bumper, cliff, wheel stall), as a TurtleBot3 on ROS gives them.
 
 No true pose, true obstacle, contact flag or "is a marker in view" crosses this boundary.
-`Backend.ghosts()` exists for the 3D view alone (a simulator's true poses drawn as ghosts).
+A simulator's truth reaches the console's display (`BackendProvider.display`) and the evaluation
+(`BackendProvider.truth`) as objects of their own, beside the backend: the mission, which holds
+only the backend, cannot reach it.
 """
 
 from __future__ import annotations
@@ -248,14 +250,6 @@ class Backend(ABC):
         """What happened to the connection since the last poll."""
         return []
 
-    def ghosts(self) -> Ghosts | None:
-        """True poses for display, where the backend knows them (a simulator); never for the mission."""
-        return None
-
-    def ghost_scene(self) -> GhostScene | None:
-        """The true arena for display, where the backend knows it; never for the mission."""
-        return None
-
     def close(self) -> None:
         """Release sockets and subscriptions."""
 
@@ -274,3 +268,20 @@ class BackendProvider(ABC):
     def truth(self, backend: Backend):
         """The ground truth of a backend it opened, for the evaluation alone (None: unknown)."""
         return None
+
+    def display(self, backend: Backend) -> "TruthDisplay | None":
+        """What the console may draw of a backend's truth (a simulator's), never handed to the
+        mission (None: nothing known)."""
+        return None
+
+
+class TruthDisplay(ABC):
+    """A simulator's truth for the console's display (3D view, status, recording) alone."""
+
+    @abstractmethod
+    def ghosts(self) -> Ghosts:
+        """The vehicles' true poses now."""
+
+    @abstractmethod
+    def ghost_scene(self) -> GhostScene:
+        """The true arena."""

@@ -12,7 +12,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from app.interfaces import Backend, BackendProvider
+from app.interfaces import Backend, BackendProvider, TruthDisplay
 from app.backends.sim import SimProvider
 from app.config import Config
 from app.sim.scenario import Scenario
@@ -31,6 +31,7 @@ class Session:
     backend: Backend
     mission: Mission
     evaluator: Evaluator
+    display: TruthDisplay | None = None  # the simulator's truth for the console's display, beside the mission
     outputs: Observer | None = None  # what the console publishes for ROS tools (app/ros2/outputs.py)
     rosbag: RosbagRecorder | None = None  # the console's recording as a rosbag2
     _owned: list = field(default_factory=list)  # closed with the session
@@ -76,7 +77,7 @@ def open_session(provider: BackendProvider, config: Config, name: str | None = N
         site = backend.site
         config = config.with_changes({"uav": {"height_m": site.survey_height_m, "speed_mps": site.survey_speed_mps}})
     session = Session(name, backend, Mission(config, backend), Evaluator(provider.truth(backend)),
-                      rosbag=RosbagRecorder.from_config(config.recording) if record else None)
+                      display=provider.display(backend), rosbag=RosbagRecorder.from_config(config.recording) if record else None)
     if _speaks_ros2(config):
         _publish_outputs(session, config)
     return session

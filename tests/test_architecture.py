@@ -149,8 +149,12 @@ def test_pipeline_is_pure():
 
 
 def test_the_mission_asks_the_backend_for_no_ground_truth():
-    """ghosts() and ghost_scene() are for the 3D view; truth() is the evaluation's."""
+    """ghosts() and ghost_scene() are the display's, truth() the evaluation's: the backend the
+    mission holds has none of them (app/interfaces.py), and the mission asks for none."""
+    from app.interfaces import Backend
+
+    assert not {"ghosts", "ghost_scene", "truth", "display"} & set(dir(Backend))
     for path in (ROOT / "app" / "mission").rglob("*.py"):
         for node in ast.walk(ast.parse(path.read_text())):
-            if isinstance(node, ast.Attribute) and node.attr in ("ghosts", "ghost_scene", "truth", "true_pose"):
+            if isinstance(node, ast.Attribute) and node.attr in ("ghosts", "ghost_scene", "truth", "true_pose", "display"):
                 pytest.fail(f"{path.relative_to(ROOT)}:{node.lineno} reads .{node.attr}")

@@ -50,7 +50,7 @@ def recorded(tmp_path_factory):
 
     def snapshot() -> dict:  # what Console.snapshot adds: the simulator's true poses, for display
         snap = session.mission.snapshot()
-        snap["ugv_truth"] = dict(session.backend.ghosts().ugv_poses)
+        snap["ugv_truth"] = dict(session.display.ghosts().ugv_poses)
         return snap
 
     records = {}

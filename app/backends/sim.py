@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from app.interfaces import (Backend, BackendProvider, CameraSource, Clock, ColorImage, DepthImage, Ghosts,
-                                     GhostScene, RobotEvent, Ugv, UgvReadings)
+                            GhostScene, RobotEvent, TruthDisplay, Ugv, UgvReadings)
 from app.config import Config
 from app.sim.truth import SimTruth
 from app.mavlink.transport import Endpoint, memory_pipe, udp_pair
@@ -161,11 +161,20 @@ class SimBackend(Backend):
         for end in (self._ground_end, self._vehicle_end):
             end.close()
 
+
+
+class SimDisplay(TruthDisplay):
+    """The embedded simulator's truth, drawn as ghosts beside the mission's estimates."""
+
+    def __init__(self, backend: SimBackend):
+        self._backend = backend
+
     def ghosts(self) -> Ghosts:
-        return Ghosts(self.vehicle.true_pose(), dict(self.sim.world.ugv_poses))
+        b = self._backend
+        return Ghosts(b.vehicle.true_pose(), dict(b.sim.world.ugv_poses))
 
     def ghost_scene(self) -> GhostScene:
-        return ghost_scene(self.scenario)
+        return ghost_scene(self._backend.scenario)
 
 
 def ghost_scene(scenario: Scenario) -> GhostScene:
@@ -206,3 +215,6 @@ class SimProvider(BackendProvider):
         if not isinstance(backend, SimBackend):
             return None
         return SimTruth(backend.scenario, backend.sim.world, backend.sim.truth)
+
+    def display(self, backend: Backend) -> SimDisplay | None:
+        return SimDisplay(backend) if isinstance(backend, SimBackend) else None
