@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import os
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -220,7 +221,7 @@ class Ros2Config:
 class RecordingConfig:
     """The console's mission recording (MCAP, written to disk as it is made; app/console.py)."""
     dir: str = param("", doc="where recordings are written, one file per mission, never overwritten nor deleted by "
-                             "the console (empty: a scratch directory, removed when the console exits)")
+                             "the console (empty: $XDG_DATA_HOME/uavexp/recordings, or ~/.local/share/uavexp/recordings)")
     max_mb: float = param(500.0, unit="MB", lo=1.0, hi=100000.0,
                           doc="a recording stops growing at this size (a 2-UGV mission at the default rates: ~5 MB)")
     max_total_mb: float = param(10000.0, unit="MB", lo=1.0, hi=100_000_000.0,
@@ -435,6 +436,11 @@ class Config:
                 if f.metadata.get("secret") and values[name][f.name]:
                     values[name][f.name] = MASK
         return values
+
+
+def user_data_dir() -> Path:
+    """Where the console keeps what is the operator's across runs (recordings, parameter sets)."""
+    return Path(os.environ.get("XDG_DATA_HOME") or Path.home() / ".local" / "share") / "uavexp"
 
 
 def parse_override(text: str) -> tuple[str, str, Any]:

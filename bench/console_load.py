@@ -24,6 +24,7 @@ import secrets
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -39,6 +40,8 @@ RUNNING = ("survey", "exploration")  # the phases whose speed is measured
 # the console's token, handed over as a user's script would: in the environment
 TOKEN = secrets.token_urlsafe(24)
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
+# the benchmarked console's recordings: a directory of the bench's own, gone with it (never the user's)
+RECORDINGS = tempfile.TemporaryDirectory(prefix="uavexp-bench-rec-")
 
 
 def _free_port() -> int:
@@ -176,7 +179,8 @@ async def _run(args) -> dict:
     launcher = ["-c", f"import sys; sys.setswitchinterval({args.switch_interval}); from app.__main__ import main; "
                       "sys.exit(main(sys.argv[1:]))"] if args.switch_interval else ["-m", "app"]
     cmd = [sys.executable, *launcher, "serve", "--scenario", SCENARIO, "--set", f"server.port={port}",
-           "--set", f"server.viser_port={viser_port}", "--set", "sim.speed=5.0"]
+           "--set", f"server.viser_port={viser_port}", "--set", "sim.speed=5.0",
+           "--set", f'recording.dir="{RECORDINGS.name}"']
     log_file = None
     if args.asyncio_log:  # asyncio's debug mode logs every event-loop callback slower than 100 ms
         env["PYTHONASYNCIODEBUG"] = "1"

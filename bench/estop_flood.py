@@ -28,7 +28,7 @@ import httpx
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from console_load import AUTH, ROOT, _free_port, _wait_up, console_env, stop_console  # noqa: E402
+from console_load import AUTH, RECORDINGS, ROOT, _free_port, _wait_up, console_env, stop_console  # noqa: E402
 
 FLOOD_CLIENTS = 60
 SLOW_READS = ("/api/record.bag.zip", "/api/events", "/api/report")
@@ -96,7 +96,8 @@ def _summary(ms: list[float]) -> dict:
 async def _run(args) -> dict:
     port = _free_port()
     cmd = [sys.executable, "-m", "app", "serve", "--scenario", SCENARIO, "--set", f"server.port={port}",
-           "--set", f"server.viser_port={_free_port()}", "--set", "sim.speed=5.0"]
+           "--set", f"server.viser_port={_free_port()}", "--set", "sim.speed=5.0",
+           "--set", f'recording.dir="{RECORDINGS.name}"']
     load_start = os.getloadavg()[0]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=console_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     base = f"http://127.0.0.1:{port}"

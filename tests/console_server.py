@@ -64,10 +64,13 @@ class ConsoleServer:
         # to the user's data directory, unless the test names one; the live Foxglove server is off
         # unless a test asks for it (test consoles must not race for its port)
         self._sets_dir = tempfile.TemporaryDirectory(prefix="uavexp-sets-")
+        # and its recordings to one of its own (unless the test names one): never the user's
+        self._rec_dir = tempfile.TemporaryDirectory(prefix="uavexp-rec-")
         # "": none configured (the console takes UAVEXP_TOKEN or its token file, as `serve` does)
         self.token = secrets.token_urlsafe(16) if token is None else token
         sets = [f"server.host={config_host}", f"server.port={self.port}", f'server.token="{self.token}"',
-                f'server.param_sets_dir="{self._sets_dir.name}"', "foxglove.port=0", *overrides]
+                f'server.param_sets_dir="{self._sets_dir.name}"', "foxglove.port=0",
+                f'recording.dir="{self._rec_dir.name}"', *overrides]
         if view:
             sets.append(f"server.viser_port={self.viser_port}")
         self.config = load_config(overrides=sets)
@@ -117,6 +120,7 @@ class ConsoleServer:
         self._server.should_exit = True
         self._thread.join(timeout=30)
         self._sets_dir.cleanup()
+        self._rec_dir.cleanup()
 
 
 

@@ -23,7 +23,7 @@ import pytest
 import viser.transforms as vtf
 
 from tests.console_server import FAST, ConsoleServer, free_port, wait_for
-from tests.test_browser import CHROMIUM, CHROMIUM_ARGS, drop_webgl_notice
+from tests.test_browser import CHROMIUM, CHROMIUM_ARGS, confirm_on_page, drop_webgl_notice
 
 ROOT = Path(__file__).resolve().parent.parent
 SIZES = [(1366, 768), (1920, 1080)]
@@ -65,7 +65,8 @@ def _open(browser, url: str, size=(1366, 768), *, init_script: str | None = None
     page.set_default_timeout(READY_S * 1000)  # software WebGL at 1920x1080 on a loaded machine is slow to answer
     page.errors = []
     page.on("pageerror", lambda exc: page.errors.append(str(exc)))
-    page.on("dialog", lambda d: d.accept())  # the operator confirms
+    # the page asks in the page (confirm_on_page), never with window.confirm: a native dialog is an error
+    page.on("dialog", lambda d: (page.errors.append(f"a native dialog opened: {d.message}"), d.dismiss()))
     page.goto(url)  # the login URL: the page, logged in
     page.wait_for_selector("body[data-ready]", timeout=READY_S * 1000)
     return page
@@ -156,7 +157,8 @@ def test_the_3d_view_takes_most_of_the_screen_and_no_control_covers_it(browser, 
         sx, sy = c.console.mission.site.area
         wait_for(lambda: _camera_shows(c, (sx / 2, sy / 2)), timeout_s=READY_S, what="the camera fitted to the arena")
         page.click('.tabs [data-tab="mission"]')
-        page.select_option("#scenario", "rooms_three_ugvs")  # confirmed by the dialog handler
+        page.select_option("#scenario", "rooms_three_ugvs")
+        confirm_on_page(page, "Load scenario rooms_three_ugvs")
         wait_for(lambda: c.console.mission.site.name == "rooms_three_ugvs", timeout_s=READY_S, what="the new scenario")
         assert c.console.mission.site.area == (8.0, 6.0)
         wait_for(lambda: _camera_shows(c, (4.0, 3.0)), timeout_s=READY_S, what="the camera fitted to the 8x6 m arena")
@@ -300,6 +302,7 @@ def test_parameter_sets_save_and_load_round_trip(browser, tmp_path):
         sync_api_expect(page.locator("#loaded-source")).to_contain_text("fine-1", timeout=30_000)
 
         page.click('#param-sets li[data-set="fine-1"] button.delete')
+        confirm_on_page(page, 'Delete the parameter set "fine-1"')
         sync_api_expect(page.locator('#param-sets li[data-set="fine-1"]')).to_have_count(0, timeout=30_000)
         assert not (tmp_path / "fine-1.json").exists()
 
@@ -402,6 +405,7 @@ def test_alarms_preflight_readouts_and_results_render(browser, tmp_path):
         sync_api_expect(page.locator("#preflight")).to_have_class(re.compile("not-due"), timeout=30_000)
         page.evaluate("document.querySelector('#btn-survey').disabled = false")  # as a page a moment behind
         page.click("#btn-survey")
+        confirm_on_page(page, "Launch the survey")
         sync_api_expect(page.locator("#message")).to_contain_text("launch refused", timeout=30_000)
         report_fails.append(True)
         page.click('.tabs [data-tab="results"]')

@@ -93,14 +93,15 @@ class StateListener:
         self.ros.close()
 
 
-def test_a_button_node_engages_the_estop_past_a_stuck_step_and_its_false_releases_nothing(domain, caplog,
-                                                                                          monkeypatch):
+@pytest.mark.usefixtures("domain")
+def test_a_button_node_engages_the_estop_past_a_stuck_step_and_its_false_releases_nothing(caplog, monkeypatch,
+                                                                                           tmp_path):
     slow = SlowCall(fleet_module.merge_maps)
     monkeypatch.setattr(fleet_module, "merge_maps", slow)  # the fleet's map merge, every 1 s of mission time
     port = free_udp_port()
     s = load_scenario(SCENARIO)
     with robots(SCENARIO, port):
-        console = Console(_ros_config(s, port), Ros2Provider(s.site(), truth=RemoteTruth(s)))
+        console = Console(_ros_config(s, port, f'recording.dir="{tmp_path}"'), Ros2Provider(s.site(), truth=RemoteTruth(s)))
         states, odom = StateListener("test_estop_state"), Listener({f"/{UGV}/odom": (OdometryMsg, SENSOR_QOS)})
         button = None
         try:

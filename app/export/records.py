@@ -14,8 +14,8 @@ exclusively (never over another file, across restarts too), and is never deleted
 letting the previous mission go only forgets it. Instead of deleting, a disk budget
 (`recording.max_total_mb` over the directory's recordings, `recording.min_free_mb` of its disk) is
 checked as the recording grows: when it is reached the recording is closed and the mission raises
-the warning alarm `recording_stopped` saying why and where. Only the console's own scratch
-directory (`recording.dir` empty) goes when the console exits.
+the warning alarm `recording_stopped` saying why and where. The directory is `recording.dir`, or
+the user's data directory ($XDG_DATA_HOME/uavexp/recordings): kept across runs either way.
 """
 
 from __future__ import annotations
@@ -26,7 +26,6 @@ import os
 import re
 import secrets
 import shutil
-import tempfile
 import threading
 import time
 import weakref
@@ -34,7 +33,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from app.config import RecordingConfig
+from app.config import RecordingConfig, user_data_dir
 from app.export.recording import ImageOptions, McapStream, Sensors, SnapshotRecorder
 from app.mission.events import RECORDED
 from app.mission.mission import Mission
@@ -169,12 +168,9 @@ class MissionRecords:
 
     def __init__(self, config: RecordingConfig):
         self.config = config
-        self._own_dir = not config.dir
-        self.dir = Path(tempfile.mkdtemp(prefix="uavexp-rec-")) if self._own_dir else Path(config.dir)
+        self.dir = Path(config.dir) if config.dir else user_data_dir() / "recordings"
         self.dir.mkdir(parents=True, exist_ok=True)
-        if self._own_dir:
-            log.warning("recording.dir is empty: recordings go to %s, removed when the console exits "
-                        "(set recording.dir to keep them)", self.dir)
+        log.info("recordings go to %s (recording.dir), and stay there", self.dir)
         self.budget = DiskBudget(config, self.dir)
         self._idle_budget = DiskBudget(config, self.dir, period_s=IDLE_CHECK_PERIOD_S)
         self._idle: weakref.ref | None = None  # the idle mission last observed
@@ -241,8 +237,6 @@ class MissionRecords:
         with self._lock:
             if self._mission is not None:
                 self._finish(self._mission)
-            if self._own_dir:  # the console's scratch directory, never a directory the operator chose
-                shutil.rmtree(self.dir, ignore_errors=True)
 
     def _start(self, mission: Mission) -> None:
         c = self.config

@@ -27,7 +27,7 @@ from typing import Any
 from fastapi import APIRouter, Depends, HTTPException
 from pydantic import BaseModel, Field
 
-from app.config import Config
+from app.config import Config, user_data_dir
 from app.console import Console
 from pipeline.params import ParamError
 
@@ -40,8 +40,7 @@ STARTUP = "startup configuration"  # the name of the values the console started 
 
 def default_dir() -> Path:
     """Where sets live when `server.param_sets_dir` is empty: the user's data directory (kept across runs)."""
-    base = Path(os.environ.get("XDG_DATA_HOME") or Path.home() / ".local" / "share")
-    return base / "uavexp" / "param_sets"
+    return user_data_dir() / "param_sets"
 
 
 def check_name(name: str) -> str:
