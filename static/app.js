@@ -7,6 +7,8 @@ const state = {
   phase: null, lastSeq: -1,
   lastMessageAt: 0, ws: null, disconnected: false, probing: false, alarmIds: new Set(), audio: null,
   inForce: {}, schema: [], loaded: null, status: null,
+  instanceId: null,  // GET /api/health's: a new one in the events' hello means the server restarted
+  viewPath: null, viewOrigin: null,  // the 3D view: where its ticket comes from, the origin it is framed from
 };
 const RUNNING = new Set(["survey", "exploration"]);
 const FINISHED = new Set(["done", "aborted", "failed"]);
@@ -15,6 +17,10 @@ const PROBE_TIMEOUT_MS = 800;  // then GET /api/status must answer within this, 
 const PARAMS_PERIOD_MS = 5000;
 const MAIN_PARAMS = ["mode", "plane_threshold_m", "voxel_m", "dbscan_eps_m", "dbscan_min_points", "min_cluster_points"];
 const RECENT_EVENTS = 6;
+const MESSAGE_MS = 8000, ERROR_MESSAGE_MS = 15000;  // what the page says expires, an error later
+// the emergency stop: each try has this long to be answered, then it is tried again every
+// ESTOP_RETRY_MS for ESTOP_RETRY_FOR_MS; the page says loudly, beside the button, while it is not sent
+const ESTOP_TRY_MS = 1500, ESTOP_RETRY_MS = 500, ESTOP_RETRY_FOR_MS = 15000;
 const TABS = ["mission", "tuning", "results", "camera", "log"];
 const missing = (v) => v === null || v === undefined || Number.isNaN(v);
 const fmt = (v, d = 1) => missing(v) ? "—"
@@ -23,7 +29,7 @@ const seconds = (v) => (missing(v) ? "—" : `${fmt(v, 1)} s`);
 
 // --- REST ----------------------------------------------------------------------------------
 
-async function api(method, path, body, { timeoutMs } = {}) {
+async function api(method, path, body, { timeoutMs, loginOnExpiry = true } = {}) {
   // the session cookie (HttpOnly, from the printed /?token= URL or the login form) goes with every
   // request: no token is ever in this page
   const headers = { "Content-Type": "application/json" };
@@ -33,7 +39,7 @@ async function api(method, path, body, { timeoutMs } = {}) {
   let data = null;
   try { data = await res.json(); } catch (_) { /* empty body */ }
   if (!res.ok) {
-    if (res.status === 401) location.assign("/login?expired=1");  // the session ended: log in again
+    if (res.status === 401 && loginOnExpiry) location.assign("/login?expired=1");  // the session ended: log in again
     const err = new Error(describeError(res.status, data));
     err.status = res.status; err.data = data;
     throw err;
@@ -48,15 +54,17 @@ function describeError(status, data) {
   return `${status}: ${typeof d === "string" ? d : JSON.stringify(d)}`;
 }
 
-// What cannot be undone asks first (as QGroundControl does); a stop never waits for a dialog.
-function confirmed(question) {
-  return window.confirm(question);
-}
+const sleep = (ms) => new Promise((resolve) => setTimeout(resolve, ms));
 
+let sayTimer = null;
 function say(text, isError = false) {
+  // a message expires: an old refusal never stays beside a later success, and any new message replaces it
   const m = $("#message");
   m.textContent = text;
   m.classList.toggle("error", isError);
+  clearTimeout(sayTimer);
+  sayTimer = setTimeout(() => { m.textContent = ""; m.classList.remove("error"); $("#preflight").classList.remove("refused"); },
+    isError ? ERROR_MESSAGE_MS : MESSAGE_MS);
 }
 
 async function act(method, path, body, done) {
@@ -67,6 +75,148 @@ async function act(method, path, body, done) {
   } catch (e) {
     say(e.message, true);
     return null;
+  }
+}
+
+// --- buttons busy from the click until the server's answer ----------------------------------------
+// A button's own rule (the phase, the e-stop) sets data-off through enable(); busy() holds it
+// disabled while its request is out, so a double-click sends one request, whatever the status says.
+
+function enable(button, on) {
+  button.dataset.off = on ? "" : "1";
+  button.disabled = !on || !!button.dataset.busy;
+}
+
+async function busy(button, run) {
+  if (button.dataset.busy) return null;  // its request is out already
+  button.dataset.busy = "1";
+  button.disabled = true;
+  try {
+    return await run();
+  } finally {
+    button.dataset.busy = "";
+    button.disabled = button.dataset.off === "1";
+  }
+}
+
+// --- confirmations: in the page, never window.confirm ---------------------------------------------
+// What cannot be undone asks first (as QGroundControl does); a stop never waits for a question. The
+// question does not block the page: telemetry goes on behind it, Space is still the emergency stop
+// and the stop button stays in reach. Confirmed, it stays up ("sending…") until the server answers.
+
+const question = { id: 0, resolve: null, button: null };
+
+function ask(text, { yes = "Confirm", tone = "go" } = {}, button = null) {
+  if (question.resolve) question.resolve(false);  // one question at a time: a newer one replaces it
+  const id = ++question.id;
+  question.button = button;
+  $("#confirm-text").textContent = text;
+  $("#confirm-state").textContent = "";
+  const y = $("#confirm-yes"), n = $("#confirm-no");
+  y.textContent = yes; y.className = tone; y.disabled = false; n.disabled = false;
+  $("#confirm").hidden = false;
+  y.focus({ preventScroll: true });  // Enter confirms; Space stays the emergency stop
+  return new Promise((resolve) => { question.resolve = (ok) => { question.resolve = null; resolve(ok ? id : 0); }; });
+}
+
+function answer(ok) {
+  if (!question.resolve) return;
+  question.button = null;
+  if (ok) {
+    $("#confirm-yes").disabled = true; $("#confirm-no").disabled = true;
+    $("#confirm-state").textContent = "sending…";
+  } else {
+    closeQuestion(question.id);
+  }
+  question.resolve(ok);
+}
+
+function closeQuestion(id) {
+  if (id !== question.id) return;  // a newer question is up: it stays
+  $("#confirm").hidden = true;
+  const box = $("#confirm");
+  if (box.contains(document.activeElement)) document.activeElement.blur();  // the keys are the page's again
+}
+
+const asking = () => !$("#confirm").hidden;
+
+function withdrawMoot(held) {
+  // the emergency stop engaged while a question was open, and made its action one the console
+  // refuses (a launch, Reset, a scenario change): taken back rather than left to earn a 409
+  const b = question.button;
+  if (held && b && question.resolve && b.dataset.off === "1") {
+    answer(false);
+    say("the question was withdrawn: the emergency stop is engaged", true);
+  }
+}
+
+// `run` once the operator confirms; `button` disabled from the click until the answer
+function confirmThen(button, text, run, opts) {
+  return busy(button, async () => {
+    const id = await ask(text, opts, button);
+    if (!id) return null;
+    try { return await run(); } finally { closeQuestion(id); }
+  });
+}
+
+// --- the emergency stop: sent at once, retried while it is not answered, said loudly if not sent ---
+
+const estop = { running: false, tries: 0, shownTimer: null };
+
+function estopState(text, kind) {
+  const el = $("#estop-state");
+  clearTimeout(estop.shownTimer);
+  el.hidden = !text;
+  el.textContent = text || "";
+  el.className = `estop-state ${kind || ""}`;
+  el.dataset.tries = String(estop.tries);
+  if (kind === "sent") estop.shownTimer = setTimeout(() => { el.hidden = true; }, MESSAGE_MS);
+}
+
+function whyUnsent(e) {
+  if (e.name === "TimeoutError" || e.name === "AbortError") return `no answer within ${ESTOP_TRY_MS / 1000} s`;
+  if (!e.status) return "the console does not answer";
+  return e.message;
+}
+
+async function engageEstop(how) {
+  if (estop.running) return;  // it is being sent, and retried: another press adds nothing
+  estop.running = true;
+  estop.tries = 0;
+  const t0 = Date.now();
+  try {
+    for (;;) {
+      estop.tries += 1;
+      try {
+        const r = await api("POST", "/api/estop", {}, { timeoutMs: ESTOP_TRY_MS, loginOnExpiry: false });
+        sessionStorage.removeItem("uavexp-estop-unsent");
+        if (estop.tries > 1) estopState(`EMERGENCY STOP ENGAGED (sent on try ${estop.tries})`, "sent");
+        else estopState("", "");
+        say(`EMERGENCY STOP engaged${how ? ` (${how})` : ""}`);
+        return r;
+      } catch (e) {
+        sessionStorage.setItem("uavexp-estop-unsent", String(t0));  // the login page says so too
+        if (e.status === 401) {
+          estopState("E-STOP NOT SENT: this browser's session ended (the console restarted?). Log in again and stop.", "unsent");
+          return null;
+        }
+        if (e.status && e.status < 500) {  // the console answered, and refused: trying again changes nothing
+          estopState(`E-STOP NOT SENT: ${e.message}`, "unsent");
+          return null;
+        }
+        const waited = Date.now() - t0;
+        if (waited >= ESTOP_RETRY_FOR_MS) {
+          estopState(`E-STOP NOT SENT: ${whyUnsent(e)} after ${estop.tries} tries in ${Math.round(waited / 1000)} s. `
+            + "Stop the vehicles another way; press again to retry.", "unsent");
+          return null;
+        }
+        // not confirmed: perhaps never sent, perhaps its answer lost (the stop holds either way)
+        estopState(`E-STOP NOT CONFIRMED: ${whyUnsent(e)}. Sending it again (try ${estop.tries + 1})…`, "unsent");
+        await sleep(ESTOP_RETRY_MS);
+      }
+    }
+  } finally {
+    estop.running = false;
   }
 }
 
@@ -113,25 +263,34 @@ function renderStatus(s) {
   $("#timer-survey").textContent = seconds(timers.survey_s);
   $("#timer-exploration").textContent = seconds(timers.exploration_s);
 
-  $("#btn-survey").disabled = phase !== "idle";
+  // under the emergency stop the console refuses a launch, Reset and a scenario change until the
+  // release: offered, they would only answer 409
+  const held = !!s.estop;
+  const heldWhy = held ? "refused under the emergency stop: release it first" : "";
+  enable($("#btn-survey"), phase === "idle" && !held);
   // Resume only when it can succeed (resume_available); an older console says survey_interrupted
   const resumable = s.resume_available ?? u.survey_interrupted;
   $("#btn-resume").hidden = !resumable;
-  $("#btn-explore").disabled = phase !== "map_initialised";
-  $("#btn-abort").disabled = !running;
+  enable($("#btn-resume"), !!resumable);
+  enable($("#btn-explore"), phase === "map_initialised" && !held);
+  enable($("#btn-abort"), running);
+  enable($("#btn-reset"), !held);
+  for (const b of ["#btn-survey", "#btn-explore", "#btn-reset", "#scenario"]) $(b).title = heldWhy;
   const flying = !!u.armed && String(u.landed_state || "").indexOf("ON_GROUND") < 0;
-  for (const b of ["#btn-hold", "#btn-return", "#btn-land"]) $(b).disabled = !flying;
-  $("#btn-estop").hidden = !!s.estop;
-  $("#btn-release").hidden = !s.estop;
-  document.body.classList.toggle("estopped", !!s.estop);
+  for (const b of ["#btn-hold", "#btn-return", "#btn-land"]) enable($(b), flying);
+  $("#btn-estop").hidden = held;
+  $("#btn-release").hidden = !held;
+  enable($("#btn-release"), held);
+  document.body.classList.toggle("estopped", held);
   $("#previous-downloads").hidden = !s.previous_mission;
   $("#previous-name").textContent = s.previous_mission || "";
   const sel = $("#scenario");
-  sel.disabled = running;
+  enable(sel, !running && !held);
   // a scenario loaded anywhere (another page, the API) shows here too, unless this one is mid-choice
-  if (s.scenario && sel.value !== s.scenario && document.activeElement !== sel
+  if (s.scenario && sel.value !== s.scenario && document.activeElement !== sel && !sel.dataset.busy
       && [...sel.options].some((o) => o.value === s.scenario)) sel.value = s.scenario;
   document.querySelectorAll("#speed button").forEach((b) => b.classList.toggle("active", Number(b.dataset.speed) === Number(s.speed)));
+  withdrawMoot(held);
   renderPreflight(s.preflight, phase === "idle" || !!resumable);
   renderAlarms(s.alarms);
   if (phase !== state.phase) {
@@ -272,6 +431,13 @@ function connect() {
     state.lastMessageAt = Date.now();
     setDisconnected(false);
     const msg = JSON.parse(m.data);
+    if (msg.type === "hello" && restarted(msg.instance_id)) {
+      // another server: its events count from 0, and this hello gave only those after our old lastSeq
+      ws.onclose = null;
+      ws.close();
+      connect();
+      return;
+    }
     if (msg.type === "reset") {
       state.lastSeq = -1; state.estimates = null;
       $("#event-log").innerHTML = "";
@@ -287,6 +453,37 @@ function connect() {
     probe();  // at once: a killed server shows as disconnected now, not at the next heartbeat
     setTimeout(connect, 1000);
   };
+}
+
+// --- a restarted server: another instance id ------------------------------------------------------
+
+function restarted(instanceId) {
+  // true when the server answering is not the one this page loaded from (its state is all new)
+  if (!instanceId) return false;  // an older console: no instance id to go by
+  if (!state.instanceId) { state.instanceId = instanceId; return false; }
+  if (instanceId === state.instanceId) return false;
+  state.instanceId = instanceId;
+  state.lastSeq = -1; state.estimates = null; state.phase = null;
+  $("#event-log").innerHTML = "";
+  $("#recent-events").innerHTML = "";
+  $("#preflight").classList.remove("refused");
+  say("the console restarted: the log, the scenario and the parameters are the new server's; the 3D view reconnects");
+  if (state.viewPath) {
+    viewStale("the console restarted: the 3D view shows the old server's scene until it has reconnected…");
+    openView(state.viewPath);  // the old server's view ticket is dead: a new one, and the view loaded anew
+  }
+  reloadConsoleState();
+  return true;
+}
+
+async function reloadConsoleState() {
+  try {
+    await loadScenarios();
+    buildParamsForm((await api("GET", "/api/params/schema")).obstacles || []);
+  } catch (e) { say(`reloading after the restart: ${e.message}`, true); }
+  await loadParams();
+  await loadSets();
+  await refreshReport();
 }
 
 // --- results (thesis Tables 4.1 and 6.1) ------------------------------------------------------
@@ -490,8 +687,8 @@ function markDirty(input) {
 
 function updateParamButtons() {
   const n = paramInputs().filter((i) => i.classList.contains("dirty")).length;
-  $("#btn-apply").disabled = n === 0;
-  $("#btn-cancel").disabled = n === 0;
+  enable($("#btn-apply"), n > 0);
+  enable($("#btn-cancel"), n > 0);
   $("#params-state").textContent = n ? `(${n} typed, not applied)` : "(in force)";
 }
 
@@ -565,16 +762,22 @@ async function loadSets() {
     li.innerHTML = `<span class="name"></span><span class="when"></span><button class="load">Load</button><button class="delete">Delete</button>`;
     li.querySelector(".name").textContent = s.name;
     li.querySelector(".when").textContent = `${s.saved_at.replace("T", " ").replace("+00:00", " UTC")}${s.scenario ? ` · ${s.scenario}` : ""}`;
-    li.querySelector(".load").addEventListener("click", async () => {
-      const typed = paramInputs().some((i) => i.classList.contains("dirty"));
-      if (typed && !confirmed(`Load "${s.name}"? The values typed and not applied are dropped.`)) return;
+    const load = async () => {
       const p = await act("POST", `/api/params/sets/${encodeURIComponent(s.name)}/load`, {}, `parameter set "${s.name}" loaded and applied`);
       if (p) { showInForce(p.obstacles, { all: true }); loadSets(); }
+      return p;
+    };
+    li.querySelector(".load").addEventListener("click", (ev) => {
+      const typed = paramInputs().some((i) => i.classList.contains("dirty"));
+      if (!typed) return busy(ev.currentTarget, load);
+      return confirmThen(ev.currentTarget, `Load "${s.name}"? The values typed and not applied are dropped.`, load, { yes: "Load" });
     });
-    li.querySelector(".delete").addEventListener("click", async () => {
-      if (!confirmed(`Delete the parameter set "${s.name}"?`)) return;
-      if (await act("DELETE", `/api/params/sets/${encodeURIComponent(s.name)}`, {})) loadSets();
-    });
+    li.querySelector(".delete").addEventListener("click", (ev) => confirmThen(ev.currentTarget,
+      `Delete the parameter set "${s.name}"?`, async () => {
+        const r = await act("DELETE", `/api/params/sets/${encodeURIComponent(s.name)}`, {});
+        if (r) loadSets();
+        return r;
+      }, { yes: "Delete", tone: "stop" }));
     ul.appendChild(li);
   }
   if (!data.sets.length) ul.innerHTML = `<li class="empty">no saved sets</li>`;
@@ -605,10 +808,43 @@ function siblingHost(hostname) {
 // viser itself answers only this server's proxy; the proxy's path carries this session's view
 // ticket, since no cookie of this site goes to the other name
 async function openView(ticketPath) {
+  state.viewPath = ticketPath;
   try {
     const { path } = await api("GET", ticketPath);
-    $("#viser").src = `${location.protocol}//${siblingHost(location.hostname)}${location.port ? ":" + location.port : ""}${path}`;
+    state.viewOrigin = `${location.protocol}//${siblingHost(location.hostname)}${location.port ? ":" + location.port : ""}`;
+    $("#viser").src = `${state.viewOrigin}${path}`;
   } catch (e) { say(`3D view: ${e.message}`, true); }
+}
+
+// The view's page (app/web/view_proxy.py KEYS_SCRIPT) says when its WebSocket to viser opens and
+// closes: what it shows while closed is old, and the page says so over it.
+function viewStale(text) {
+  const el = $("#view-stale");
+  el.textContent = text || "";
+  el.hidden = !text;
+  $(".view").classList.toggle("stale", !!text);
+}
+
+function fromView(ev) {
+  // only the 3D view's frame, from the origin it is framed from, may speak to the page
+  const frame = $("#viser");
+  if (!state.viewOrigin || ev.origin !== state.viewOrigin || ev.source !== frame.contentWindow) return;
+  const m = ev.data;
+  if (!m || m.uavexp !== 1) return;
+  if (m.type === "key" && typeof m.key === "string") {
+    shortcut(m.key, m.code, !!m.repeat, "3D view");
+  } else if (m.type === "view") {
+    $(".view").dataset.link = m.state === "open" ? "open" : "closed";  // the view's link to viser (tests read it)
+    if (m.state === "open") viewStale("");
+    else viewStale("3D view disconnected: what it shows is old. Reconnecting…");
+  }
+}
+
+async function loadScenarios() {
+  const sel = $("#scenario");
+  const sc = await api("GET", "/api/scenarios");
+  sel.replaceChildren(...sc.available.map((name) => Object.assign(document.createElement("option"), { value: name, textContent: name })));
+  sel.value = sc.current;
 }
 
 // --- layout: tabs, the collapsible panel, keyboard shortcuts -----------------------------------
@@ -629,29 +865,42 @@ function setPanel(shown) {
   localStorage.setItem("uavexp-panel", shown ? "shown" : "hidden");
 }
 
-function typing(target) {
-  return target instanceof HTMLElement && (target.isContentEditable || ["INPUT", "SELECT", "TEXTAREA"].includes(target.tagName));
+// Fields where a key types: text fields, not a select, a slider, a checkbox or a button. A select
+// keeps its letters (they pick an option), but not Space: that is the stop's, wherever the focus is.
+const NOT_TEXT = new Set(["button", "checkbox", "radio", "range", "color", "file", "submit", "reset", "image"]);
+function typing(target, key) {
+  if (!(target instanceof HTMLElement)) return false;
+  if (target.isContentEditable || target.tagName === "TEXTAREA") return true;
+  if (target.tagName === "INPUT") return !NOT_TEXT.has(target.type);
+  if (target.tagName === "SELECT") return key !== " ";
+  return false;
 }
 
 function onKey(ev) {
-  if (ev.ctrlKey || ev.metaKey || ev.altKey || typing(ev.target)) return;
+  if (ev.key === "Escape" && asking()) { answer(false); ev.preventDefault(); return; }
+  if (ev.ctrlKey || ev.metaKey || ev.altKey || typing(ev.target, ev.key)) return;
+  // Space: no page scroll, no click on a focused button (nor the confirmation's): the stop alone
+  if (shortcut(ev.key, ev.code, ev.repeat, "")) ev.preventDefault();
+}
+
+// the page's keys, and those the 3D view forwards (fromView); true when the key was one
+function shortcut(key, code, repeat, where) {
   const help = $("#help");
-  if (ev.key === " " || ev.code === "Space") {
-    ev.preventDefault();  // no page scroll, no click on a focused button: the stop alone
-    act("POST", "/api/estop", {}, "EMERGENCY STOP engaged (Space)");
-  } else if (ev.key === "h" || ev.key === "H") {
-    act("POST", "/api/uav/hold", {});  // the vehicle's answer is said
-  } else if (ev.key === "p" || ev.key === "P") {
+  if (key === " " || code === "Space") {
+    if (!repeat) engageEstop(where ? `Space, in the ${where}` : "Space");  // held down: one stop
+  } else if (key === "h" || key === "H") {
+    if (!repeat) busy($("#btn-hold"), () => act("POST", "/api/uav/hold", {}));  // the vehicle's answer is said
+  } else if (key === "p" || key === "P") {
     setPanel(document.body.classList.contains("panel-hidden"));
-  } else if (ev.key >= "1" && ev.key <= String(TABS.length)) {
+  } else if (key >= "1" && key <= String(TABS.length) && key.length === 1) {
     setPanel(true);
-    showTab(TABS[Number(ev.key) - 1]);
-  } else if (ev.key === "?") {
+    showTab(TABS[Number(key) - 1]);
+  } else if (key === "?") {
     if (!help.open) help.showModal();
   } else {
-    return;
+    return false;
   }
-  ev.preventDefault();
+  return true;
 }
 
 // --- start -----------------------------------------------------------------------------------
@@ -661,73 +910,76 @@ async function init() {
   const sel = $("#scenario");
   sel.addEventListener("change", async () => {
     const wanted = sel.value;  // the status may set the selector back meanwhile
-    const r = confirmed(`Load scenario ${wanted}? This mission ends; its report and recording stay downloadable under "previous mission".`)
-      ? await act("POST", "/api/scenario", { name: wanted }) : null;
+    sel.blur();  // chosen: the keys are the page's again (Space is the stop, not the select's)
+    const r = await confirmThen(sel, `Load scenario ${wanted}? This mission ends; its report and recording stay `
+      + "downloadable under \"previous mission\".", () => act("POST", "/api/scenario", { name: wanted }), { yes: "Load" });
     if (!r) sel.value = (await api("GET", "/api/scenarios")).current;
     loadParams();
   });
-  $("#btn-survey").addEventListener("click", async () => {
-    if (!confirmed("Launch the survey flight? The UAV arms and takes off.")) return;
+  const button = (sel, text, run, opts) => $(sel).addEventListener("click", (ev) =>
+    (text ? confirmThen(ev.currentTarget, text, run, opts) : busy(ev.currentTarget, run)));
+  button("#btn-survey", "Launch the survey flight? The UAV arms and takes off.", async () => {
     try {
       const r = await api("POST", "/api/survey", {});
+      $("#preflight").classList.remove("refused");  // a success clears the last refusal's marks
       say(r.message || "survey launched");
+      return r;
     } catch (e) {
       say(e.status === 409 ? `launch refused: ${e.message.replace(/^409: /, "")}` : e.message, true);
       $("#preflight").classList.toggle("refused", e.status === 409);
+      return null;
     }
-  });
-  $("#btn-resume").addEventListener("click", () => {
-    if (confirmed("Resume the survey? The UAV flies on from where it stopped.")) act("POST", "/api/survey/resume", {});
-  });
-  $("#btn-explore").addEventListener("click", () => {
-    if (confirmed("Start the exploration? Every UGV starts driving.")) act("POST", "/api/explore", {});
-  });
-  $("#btn-abort").addEventListener("click", () => act("POST", "/api/abort", {}));
-  $("#btn-estop").addEventListener("click", () => act("POST", "/api/estop", {}));
-  $("#btn-release").addEventListener("click", () => {
-    if (confirmed("Release the emergency stop? The vehicles stay at rest until you start anew.")) act("POST", "/api/estop/release", {});
-  });
-  $("#btn-reset").addEventListener("click", () => {
-    if (confirmed("Reset? The mission ends and a new one starts; its report and recording stay downloadable under \"previous mission\".")) act("POST", "/api/reset", {});
-  });
-  $("#btn-hold").addEventListener("click", () => act("POST", "/api/uav/hold", {}));
-  $("#btn-return").addEventListener("click", () => {
-    if (confirmed("Return the UAV to its take-off point and land?")) act("POST", "/api/uav/return", {});
-  });
-  $("#btn-land").addEventListener("click", () => {
-    if (confirmed("Land the UAV where it is?")) act("POST", "/api/uav/land", {});
-  });
-  document.querySelectorAll("#speed button").forEach((b) =>
-    b.addEventListener("click", () => act("PUT", "/api/speed", { speed: Number(b.dataset.speed) }, `speed ${b.textContent}`)));
-  $("#params-form").addEventListener("submit", submitParams);
+  }, { yes: "Launch" });
+  button("#btn-resume", "Resume the survey? The UAV flies on from where it stopped.",
+    () => act("POST", "/api/survey/resume", {}), { yes: "Resume" });
+  button("#btn-explore", "Start the exploration? Every UGV starts driving.", () => act("POST", "/api/explore", {}),
+    { yes: "Start", tone: "blue" });
+  button("#btn-abort", null, () => act("POST", "/api/abort", {}));
+  $("#btn-estop").addEventListener("click", () => engageEstop(""));
+  button("#btn-release", "Release the emergency stop? The vehicles stay at rest until you start anew.",
+    () => act("POST", "/api/estop/release", {}), { yes: "Release", tone: "warn" });
+  button("#btn-reset", "Reset? The mission ends and a new one starts; its report and recording stay downloadable "
+    + "under \"previous mission\".", () => act("POST", "/api/reset", {}), { yes: "Reset", tone: "stop" });
+  button("#btn-hold", null, () => act("POST", "/api/uav/hold", {}));
+  button("#btn-return", "Return the UAV to its take-off point and land?", () => act("POST", "/api/uav/return", {}),
+    { yes: "Return" });
+  button("#btn-land", "Land the UAV where it is?", () => act("POST", "/api/uav/land", {}), { yes: "Land" });
+  $("#confirm-yes").addEventListener("click", () => answer(true));
+  $("#confirm-no").addEventListener("click", () => answer(false));
+  document.querySelectorAll("#speed button").forEach((b) => b.addEventListener("click", () =>
+    busy(b, () => act("PUT", "/api/speed", { speed: Number(b.dataset.speed) }, `speed ${b.textContent}`))));
+  $("#params-form").addEventListener("submit", (ev) => { ev.preventDefault(); busy($("#btn-apply"), () => submitParams(ev)); });
   $("#btn-cancel").addEventListener("click", cancelParams);
   $("#btn-loaded").addEventListener("click", fillLoaded);
-  $("#btn-set-save").addEventListener("click", saveSet);
-  $("#set-name").addEventListener("keydown", (e) => { if (e.key === "Enter") { e.preventDefault(); saveSet(); } });
+  $("#btn-set-save").addEventListener("click", () => busy($("#btn-set-save"), saveSet));
+  $("#set-name").addEventListener("keydown", (e) => { if (e.key === "Enter") { e.preventDefault(); busy($("#btn-set-save"), saveSet); } });
   document.querySelectorAll(".tabs button").forEach((b) => b.addEventListener("click", () => showTab(b.dataset.tab)));
   $("#btn-panel").addEventListener("click", () => setPanel(document.body.classList.contains("panel-hidden")));
   $("#btn-help").addEventListener("click", () => $("#help").showModal());
   document.addEventListener("keydown", onKey);
   // a focused button is clicked by Space on keyup: that key is the stop's alone
-  document.addEventListener("keyup", (ev) => { if (ev.code === "Space" && !typing(ev.target)) ev.preventDefault(); });
+  document.addEventListener("keyup", (ev) => { if (ev.code === "Space" && !typing(ev.target, " ")) ev.preventDefault(); });
+  window.addEventListener("message", fromView);  // the keys pressed in the 3D view, and its link
+  $("#estop-state").addEventListener("click", () => { if (!estop.running) estopState("", ""); });  // read: dismissed
+  const unsent = Number(sessionStorage.getItem("uavexp-estop-unsent"));
+  if (unsent) {  // pressed before this page loaded (the session ended meanwhile), and never sent
+    sessionStorage.removeItem("uavexp-estop-unsent");
+    estopState(`The E-STOP pressed at ${new Date(unsent).toLocaleTimeString()} was NOT sent: press it again if the `
+      + "vehicles must stop. (Click to dismiss.)", "unsent");
+  }
   for (const ev of ["pointerdown", "keydown"]) document.addEventListener(ev, unlockAudio, { capture: true });
   showTab(TABS.includes(localStorage.getItem("uavexp-tab")) ? localStorage.getItem("uavexp-tab") : "mission");
   setPanel(localStorage.getItem("uavexp-panel") !== "hidden");
 
   const health = await api("GET", "/api/health");
+  state.instanceId = health.instance_id || null;
   for (const w of health.warnings || []) {
     const b = document.createElement("div");
     b.className = "banner warning"; b.setAttribute("role", "alert"); b.textContent = w;
     $("#banners").prepend(b);
   }
   if (health.viser_path) openView(health.viser_path);
-  const sc = await api("GET", "/api/scenarios");
-  for (const name of sc.available) {
-    const o = document.createElement("option");
-    o.value = o.textContent = name;
-    sel.appendChild(o);
-  }
-  sel.value = sc.current;
+  await loadScenarios();
   buildParamsForm((await api("GET", "/api/params/schema")).obstacles || []);
   await loadParams();
   await loadSets();

@@ -72,6 +72,15 @@ def drop_webgl_notice(page) -> None:
         frame.evaluate("document.querySelectorAll('.mantine-Notification-root').forEach((e) => e.remove())")
 
 
+def confirm_on_page(page, containing: str) -> None:
+    """The operator confirms the page's own question (static/app.js ask: in the page, not window.confirm)."""
+    from playwright.sync_api import expect  # imported once the test found Playwright
+    box = page.locator("#confirm")
+    expect(box).to_be_visible(timeout=60_000)
+    expect(box).to_contain_text(containing)
+    page.click("#confirm-yes")
+
+
 def _check_downloads(c: ConsoleServer, tmp_path: Path) -> None:
     """The page's download links after a whole mission, each read by the rules of the tool it is for."""
     for link in ("/api/report", "/api/map.pgm", "/api/map.yaml", "/api/obstacles.ply", "/api/record.mcap",
@@ -110,8 +119,8 @@ def test_operator_page_flies_the_survey_and_builds_the_map(tmp_path):
             page = browser.new_page(viewport={"width": 1600, "height": 950})
             errors = []
             page.on("pageerror", lambda exc: errors.append(str(exc)))
-            dialogs = []
-            page.on("dialog", lambda d: (dialogs.append(d.message), d.accept()))  # the operator confirms
+            dialogs = []  # none: the page asks in the page (confirm_on_page)
+            page.on("dialog", lambda d: (dialogs.append(d.message), d.dismiss()))
             page.goto(c.login_url)
             page.wait_for_selector("body[data-ready]", timeout=30_000)
             assert "token" not in page.url  # the token left the address bar for the session cookie
@@ -124,6 +133,7 @@ def test_operator_page_flies_the_survey_and_builds_the_map(tmp_path):
             assert page.locator("#btn-explore").is_disabled()
 
             page.click("#btn-survey")  # the phases pass quickly: the event log keeps what happened
+            confirm_on_page(page, "Launch the survey")
             sync_api.expect(page.locator("#event-log")).to_contain_text("survey launched", timeout=30_000)
             sync_api.expect(page.locator("#phase")).to_have_text(re.compile("map initialised|failed|aborted"),
                                                                  timeout=240_000)
@@ -140,6 +150,7 @@ def test_operator_page_flies_the_survey_and_builds_the_map(tmp_path):
             sync_api.expect(page.locator("#obstacle-table tbody")).to_contain_text("yes", timeout=10_000)
 
             page.click("#btn-explore")
+            confirm_on_page(page, "Start the exploration")
             sync_api.expect(page.locator("#event-log")).to_contain_text("exploration started", timeout=30_000)
             sync_api.expect(page.locator("#phase")).to_have_text(re.compile("done|failed|aborted"), timeout=300_000)
             assert page.locator("#phase").inner_text() == "done"
@@ -158,7 +169,7 @@ def test_operator_page_flies_the_survey_and_builds_the_map(tmp_path):
             if SCREENSHOT_COPY:
                 Path(SCREENSHOT_COPY).parent.mkdir(parents=True, exist_ok=True)
                 shutil.copyfile(shot, SCREENSHOT_COPY)
-            assert not errors, errors
+            assert not errors and not dialogs, (errors, dialogs)
         finally:
             browser.close()
 

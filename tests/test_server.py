@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import io
 import json
+import re
 import threading
 import time
 import zipfile
@@ -52,7 +53,9 @@ def test_page_health_docs_and_openapi(console):
         assert console.http.get(asset).status_code == 200
     h = console.http.get("/api/health").json()
     assert h == {"status": "ok", "phase": h["phase"], "scenario": "full_two_ugvs", "viser_port": None, "viser_path": None,
-                 "auth_required": True, "exposed": False, "tls": False, "warnings": []}
+                 "auth_required": True, "exposed": False, "tls": False, "warnings": [],
+                 "instance_id": h["instance_id"]}
+    assert re.fullmatch(r"[0-9a-f]{16}", h["instance_id"])  # random per server: the page tells a restart by it
     assert console.http.get("/docs").status_code == 200
     assert {"/", "/api/health", "/api/status", "/api/scenarios", "/api/scenario", "/api/survey", "/api/explore",
             "/api/abort", "/api/reset", "/api/speed", "/api/params", "/api/params/schema", "/api/report",
@@ -286,6 +289,7 @@ def test_twenty_websocket_clients_and_status_during_a_survey(idle, tmp_path):
     wait_for(lambda: idle.status()["phase"] not in RUNNING, timeout_s=30, what="the abort")
     _check_partial_exports(idle, tmp_path)
     assert all(box[0]["type"] == "hello" for box in inboxes)
+    assert {box[0]["instance_id"] for box in inboxes} == {idle.http.get("/api/health").json()["instance_id"]}
     assert min(n_updates) >= 5, n_updates  # every client kept receiving the live feed
     phases = {m["status"]["phase"] for box in inboxes for m in box if "status" in m}
     assert "survey" in phases

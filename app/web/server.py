@@ -171,6 +171,7 @@ class Health(BaseModel):
     tls: bool = Field(description="served over HTTPS (server.tls_cert)")
     warnings: list[str] = Field(default_factory=list, description="what makes this console unsafe as set up")
 
+    instance_id: str = Field(description="random per server process: a new one means the console restarted")
 
 class ScenarioList(BaseModel):
     current: str
@@ -339,7 +340,8 @@ def get_health(request: Request, console: ConsoleDep) -> Health:
     return Health(phase=console.mission.phase, scenario=console.mission.site.name,
                   viser_port=live.port if live is not None else None,
                   viser_path="/api/view" if live is not None else None, exposed=not is_loopback(server.host),
-                  tls=bool(server.tls_cert), warnings=list(request.app.state.warnings))
+                  tls=bool(server.tls_cert), warnings=list(request.app.state.warnings),
+                  instance_id=request.app.state.instance_id)
 
 
 class Login(BaseModel):
@@ -549,8 +551,9 @@ def get_events(console: ConsoleDep, since: Annotated[int, Query(ge=0, le=2**62)]
 
 @events.websocket("/events")
 async def ws_events(ws: WebSocket, since: int = 0) -> None:
-    """Live status and events: first `{"type": "hello", status, events}`, then `{"type": "update", status, events}`
-    at 4 Hz with the events since the previous message; `{"type": "reset"}` when a new mission replaces the old."""
+    """Live status and events: first `{"type": "hello", instance_id, status, events}` (instance_id as in
+    GET /api/health), then `{"type": "update", status, events}` at 4 Hz with the events since the previous
+    message; `{"type": "reset"}` when a new mission replaces the old."""
     await ws.accept()
     hub: Broadcaster = ws.app.state.broadcaster
     queue = hub.subscribe()
@@ -580,9 +583,11 @@ class Broadcaster:
     oldest message rather than grow or stall the others.
     """
 
-    def __init__(self, console: Console, *, period_s: float = BROADCAST_PERIOD_S, queue_size: int = 16):
+    def __init__(self, console: Console, *, period_s: float = BROADCAST_PERIOD_S, queue_size: int = 16,
+                 instance_id: str = ""):
         self.console = console
         self.period_s = period_s
+        self.instance_id = instance_id  # GET /api/health's: the page tells a restarted server by it
         self.queue_size = queue_size
         self._queues: set[asyncio.Queue] = set()
         self._mission = None
@@ -598,7 +603,8 @@ class Broadcaster:
 
     async def hello(self, since: int) -> str:
         m = self.console.mission
-        return await asyncio.to_thread(lambda: _json({"type": "hello", "status": self.console.status(),
+        return await asyncio.to_thread(lambda: _json({"type": "hello", "instance_id": self.instance_id,
+                                                      "status": self.console.status(),
                                                       "events": [e.as_dict() for e in m.events(since) if e.seq >= since]}))
 
     def _poll(self) -> list[str]:
@@ -656,7 +662,7 @@ def create_app(config: Config, provider: BackendProvider, *, view: bool = True, 
             app.state.live = LiveView(console, host="127.0.0.1", port=config.server.viser_port,
                                       refusal=app.state.policy.refusal, proxy_secret=app.state.view_secret)
         console.start()
-        app.state.broadcaster = Broadcaster(console)
+        app.state.broadcaster = Broadcaster(console, instance_id=app.state.instance_id)
         task = asyncio.create_task(app.state.broadcaster.run())
         try:
             yield
@@ -683,6 +689,7 @@ def create_app(config: Config, provider: BackendProvider, *, view: bool = True, 
     app.state.slow_reads = SlowReads()
     # the stop path's own threads: an E-stop never queues behind the worker pool's slow reads
     app.state.stop_pool = ThreadPoolExecutor(STOP_THREADS, thread_name_prefix="stop-path")
+    app.state.instance_id = secrets.token_hex(8)
     app.state.policy = OriginPolicy.from_config(config.server)
     app.state.live = None
     app.add_middleware(GuardMiddleware, policy=app.state.policy, sessions=app.state.sessions)
