@@ -43,6 +43,7 @@ from app.mission.events import Level, Phase
 from app.mission.mission import MissionConflict
 from app.viz.panel import LiveView
 from app.web import auth
+from app.mavlink.transport import TransportError
 from app.web.auth import Sessions, is_loopback, resolve_token
 from app.console import Console
 from app.web.guard import GuardMiddleware, OriginPolicy, view_ticket
@@ -647,13 +648,17 @@ def safety_warnings(server) -> list[str]:
             "(set server.tls_cert and server.tls_key; `python -m app cert` makes a self-signed pair)"]
 
 
-def create_app(config: Config, provider: BackendProvider, *, view: bool = True, seed: int | None = None) -> FastAPI:
-    """The console's FastAPI app; `view=False` leaves out the viser server (API-only tests).
-    The token is `server.token`, `UAVEXP_TOKEN` or the token file's (app/web/auth.py)."""
+def create_app(config: Config, provider: BackendProvider, *, view: bool = True, seed: int | None = None,
+               console: Console | None = None) -> FastAPI:
+    """The console's FastAPI app; `view=False` leaves out the viser server (API-only tests);
+    `console`: one made already (serve() makes it first, to say plainly what keeps it from
+    starting), else the lifespan makes it. The token is `server.token`, `UAVEXP_TOKEN` or the token
+    file's (app/web/auth.py)."""
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        console = Console(config, provider, seed=seed)
+        nonlocal console
+        console = console or Console(config, provider, seed=seed)
         app.state.console = console
         app.state.live = None
         if view:
@@ -756,7 +761,12 @@ def serve(config: Config, provider: BackendProvider) -> int:
     token, source = resolve_token(server)
     for warning in safety_warnings(server):
         log.warning("%s", warning)
-    app = create_app(config, provider)
+    try:  # the ground link's port taken, a serial device missing: one line, no traceback
+        console = Console(config, provider)
+    except TransportError as exc:
+        log.error("the console cannot start: %s", exc)
+        return 2
+    app = create_app(config, provider, console=console)
     scheme = "https" if server.tls_cert else "http"
     host = "127.0.0.1" if server.host in ("0.0.0.0", "::") else server.host
     # the one line that carries the token: printed to this terminal, never logged
