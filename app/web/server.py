@@ -171,8 +171,8 @@ class Health(BaseModel):
     exposed: bool = Field(description="the console listens beyond loopback")
     tls: bool = Field(description="served over HTTPS (server.tls_cert)")
     warnings: list[str] = Field(default_factory=list, description="what makes this console unsafe as set up")
-
     instance_id: str = Field(description="random per server process: a new one means the console restarted")
+
 
 class ScenarioList(BaseModel):
     current: str
@@ -587,8 +587,8 @@ class Broadcaster:
     def __init__(self, console: Console, *, period_s: float = BROADCAST_PERIOD_S, queue_size: int = 16,
                  instance_id: str = ""):
         self.console = console
-        self.period_s = period_s
         self.instance_id = instance_id  # GET /api/health's: the page tells a restarted server by it
+        self.period_s = period_s
         self.queue_size = queue_size
         self._queues: set[asyncio.Queue] = set()
         self._mission = None
@@ -689,12 +689,12 @@ def create_app(config: Config, provider: BackendProvider, *, view: bool = True, 
     token, _ = resolve_token(config.server)
     app.state.sessions = Sessions(token, hours=config.server.session_hours, secure=bool(config.server.tls_cert))
     app.state.view_secret = secrets.token_urlsafe(24)
+    app.state.instance_id = secrets.token_hex(8)
     app.state.server = config.server
     app.state.warnings = safety_warnings(config.server)
     app.state.slow_reads = SlowReads()
     # the stop path's own threads: an E-stop never queues behind the worker pool's slow reads
     app.state.stop_pool = ThreadPoolExecutor(STOP_THREADS, thread_name_prefix="stop-path")
-    app.state.instance_id = secrets.token_hex(8)
     app.state.policy = OriginPolicy.from_config(config.server)
     app.state.live = None
     app.add_middleware(GuardMiddleware, policy=app.state.policy, sessions=app.state.sessions)
