@@ -51,7 +51,7 @@ class UgvStatus:
 @dataclass(frozen=True)
 class MissionStatus:
     phase: Phase
-    progress: float  # 0..1 over the whole mission
+    progress: float  # 0..1 of the current phase (survey_progress in the survey, exploration_progress in the exploration)
     sim_time_s: float  # mission time [s]
     uav: UavStatus
     ugvs: tuple[UgvStatus, ...]
@@ -66,6 +66,10 @@ class MissionStatus:
     alarms: tuple[dict, ...] = ()  # active alarms (app/mission/health.py Alarm)
     preflight: tuple[dict, ...] = ()  # the launch checks (app/mission/health.py Check)
     resume_available: bool = False  # POST /api/survey/resume would succeed now
+    survey_progress: float | None = None  # 0..1 of the planned survey path flown, never decreasing; None before a launch
+    exploration_progress: float | None = None  # 0..1 of the area the merged map knows, never decreasing; None before
+    survey_lane: int | None = None  # the lane being flown, 1-based (None on the climb, the way home, before a launch)
+    survey_lanes: int | None = None  # lanes in the plan
 
     def as_dict(self) -> dict:
         return asdict(self)

@@ -68,6 +68,7 @@ class Mission:
         self.obstacles = ObstacleMapper(config.obstacles)
         self.tall = TallStructures()  # where the UAV saw walls: their bases are not obstacles
         self.fleet: Fleet | None = None
+        self._progress_max = {"survey": 0.0, "exploration": 0.0}  # each bar only ever grows (issue 22, 9)
         self.phase = "idle"
         self.last_error = ""
         self.crashed = False  # a step raised: only the world and the link move on (see crash)
@@ -570,22 +571,49 @@ class Mission:
                             _rounded(tel.heading_deg, 1), _rounded(tel.ground_speed_mps, 3))
             lost = () if self.fleet is None else tuple(a.name for a in self.fleet.agents.values() if not a.active)
             obstacles, walls = self.obstacle_split()
+            lanes = None if self.plan is None else self.plan.n_lanes
+            lane = self.link.progress.lane
+            lane = None if lanes is None or lane < 0 else lane + 1  # 1-based, None on the climb and the way home
             return MissionStatus(self.phase, self.progress(), round(self.t, 3), uav, tuple(ugvs),
                                  len(obstacles), self.last_error, self.site.name, lost,
                                  self.estopped, wall_cluster_count=len(walls),
                                  mission_time_s=self.mission_time_s(), timers=self.timers(),
                                  alarms=tuple(a.as_dict() for a in self.alarms()),
                                  preflight=tuple(c.as_dict() for c in self.preflight()),
-                                 resume_available=self.why_not_resume() is None)
+                                 resume_available=self.why_not_resume() is None,
+                                 survey_progress=self.survey_progress(),
+                                 exploration_progress=self.exploration_progress(),
+                                 survey_lane=lane, survey_lanes=lanes)
+
+    def _grown(self, key: str, value: float) -> float:
+        """The largest `value` seen for this bar: a Hold's drift or a resumed leg never runs it back."""
+        self._progress_max[key] = max(self._progress_max[key], min(max(value, 0.0), 1.0))
+        return self._progress_max[key]
+
+    def survey_progress(self) -> float | None:
+        """0..1 of the planned survey path flown (lanes and waypoints passed, the current leg
+        along it), None before a launch; 1 once the link says the survey is complete."""
+        with self._lock:
+            if self.plan is None:
+                return None
+            p = self.link.progress
+            return self._grown("survey", 1.0 if p.phase == "done" else p.fraction)
+
+    def exploration_progress(self) -> float | None:
+        """0..1 of the surveyed area the merged map knows (free or occupied), None before the
+        exploration started; never less than it was."""
+        with self._lock:
+            if self.fleet is None:
+                return None
+            return self._grown("exploration", self.fleet.known_fraction())
 
     def progress(self) -> float:
+        """0..1 of the current phase (status.progress): the survey's or the exploration's own bar."""
         if self.phase == "survey":
-            return 0.5 * self.link.progress.fraction
-        if self.phase in ("map_initialised",):
-            return 0.5
-        if self.phase == "exploration" and self.fleet is not None:
-            return 0.5 + 0.5 * self.fleet.known_fraction()
-        if self.phase == "done":
+            return self.survey_progress() or 0.0
+        if self.phase == "exploration":
+            return self.exploration_progress() or 0.0
+        if self.phase in ("map_initialised", "done"):
             return 1.0
         return 0.0
 

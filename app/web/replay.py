@@ -8,6 +8,9 @@
 - GET /api/replay/state?t=: status, report and events as recorded at `t` [s from the recording's
   start]; the 3D view follows the latest state asked for, and `view` says what it draws now.
 - POST /api/replay/close: back to the live mission in the 3D view.
+- GET /api/replay/recordings/{name}: download a past recording of that list by its file name (the
+  current and the previous mission's are GET /api/record.mcap and /api/previous/record.mcap); a
+  name that is not a file listed in `recording.dir` is 404.
 
 A replay changes nothing of the mission: it keeps running, and every command (Stop, the
 emergency stop) acts on it as before; like every route, these need the operator's token.
@@ -21,7 +24,8 @@ import threading
 from pathlib import Path
 from typing import Annotated, Any
 
-from fastapi import APIRouter, HTTPException, Query, Request
+from fastapi import APIRouter, HTTPException, Path as PathParam, Query, Request
+from fastapi.responses import FileResponse
 from pydantic import BaseModel, Field
 
 from app.replay.reader import RecordingError, RecordingIndex
@@ -184,6 +188,25 @@ def make_router(*, open_responses: dict, state_responses: dict) -> APIRouter:
             entries.append(RecordingEntry(name=name, label=label, size_bytes=size, finished=finished))
         replay = _replays(request.app).current
         return RecordingList(recordings=entries, open=None if replay is None else replay.info())
+
+    @router.get("/recordings/{name}", response_class=FileResponse,
+                responses={404: {"description": "no such past recording in recording.dir"},
+                           200: {"content": {"application/octet-stream": {}}}},
+                summary="Download a past recording (a file name from GET /api/replay/recordings)")
+    def get_recording_file(request: Request,
+                           name: Annotated[str, PathParam(max_length=210, description="a file name from the list")]
+                           ) -> FileResponse:
+        console = request.app.state.console
+        if name in SPECIAL or not FILE_NAME.match(name):
+            raise HTTPException(404, f"{name!r} is not a past recording's file name: the current and previous "
+                                     "missions' are GET /api/record.mcap and /api/previous/record.mcap")
+        try:
+            path, _ = _resolve(console, name)  # listed, and inside recording.dir (no traversal, no symlink out)
+        except ParamError:
+            raise HTTPException(404, f"no past recording {name!r} in the recordings directory") from None
+        if not path.is_file():
+            raise HTTPException(404, f"recording {name!r} is gone")
+        return FileResponse(path, media_type="application/octet-stream", filename=name)
 
     @router.post("/open", response_model=ReplayInfo, responses=open_responses,
                  summary="Open a recording for replay (the 3D view shows it; the mission runs on)")

@@ -130,7 +130,17 @@ class Timers(BaseModel):
 
 class Status(_Open):
     phase: Phase
-    progress: float = Field(description="0..1 of the current phase")
+    progress: float = Field(description="0..1 of the current phase (in the survey survey_progress, in the "
+                                        "exploration exploration_progress; 1 once a phase is over)")
+    survey_progress: float | None = Field(None, description="0..1 of the planned survey path flown (lanes and "
+                                                            "waypoints passed, the current leg along it), never "
+                                                            "decreasing (a Hold does not run it back); null before a launch")
+    exploration_progress: float | None = Field(None, description="0..1 of the surveyed area the merged map knows "
+                                                                 "(free or occupied), never decreasing; null before "
+                                                                 "the exploration")
+    survey_lane: int | None = Field(None, description="the survey lane being flown, from 1 (null on the climb, the "
+                                                      "way back and before a launch)")
+    survey_lanes: int | None = Field(None, description="lanes in the survey plan (null before a launch)")
     uav: UavStatus
     ugvs: list[UgvStatus]
     obstacle_count: int = Field(description="obstacle and hole clusters the UAV found, arena wall bases excluded")
