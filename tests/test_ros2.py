@@ -298,7 +298,7 @@ def test_a_robot_side_killed_mid_exploration_leaves_the_ugv_lost_and_stopped(dom
             proc.kill()  # no goodbye: the robots and the vehicle are gone
             _step_until(m, lambda: "robot_1" in m.status().lost_ugvs, timeout_s=60, what="the UGV to be lost")
             assert any("robot_1: out of the exploration: lost" in e.message for e in m.events())
-            assert m.fleet.agents["robot_1"].cmd == (0.0, 0.0) and not m.crashed
+            assert m.fleet.agents["robot_1"].nav.cmd == (0.0, 0.0) and not m.crashed
             _step_until(m, lambda: not m.link.telemetry.link_up, timeout_s=60, what="the MAVLink link to drop")
         finally:
             session.close()
