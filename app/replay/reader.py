@@ -10,6 +10,8 @@ The index is bounded: at most `max_messages` messages are indexed (the recording
 console's files far below it); a longer file is indexed up to there and says so (`truncated`).
 A file still being written (the current mission's) is read up to its last complete record.
 On /tf, each child frame is its own topic ("/tf:uav/base_link"), since they share one channel.
+The recording's arena (/arena, a foxglove.SceneUpdate, recorded once) is read with the index
+(`arena`), so that a replay draws the arena it was recorded in, not the live one.
 """
 
 from __future__ import annotations
@@ -43,6 +45,7 @@ MAX_EVENTS = 5000
 MAX_PATH_POINTS = 4000  # the UAV path kept for drawing; a longer flight is thinned evenly
 CHUNK_CACHE = 4  # decompressed chunks kept while scrubbing
 STATUS_TOPIC, REPORT_TOPIC = "/console/status", "/console/report"
+ARENA_TOPIC = "/arena"
 
 
 class RecordingError(ValueError):
@@ -101,6 +104,7 @@ class ReplayState:
     events: list[dict]  # every event at or before t (oldest first)
     uav_path: np.ndarray  # (K, 3) the UAV's recorded positions up to t
     versions: dict[str, int]  # topic -> the index of the message shown (changes when it does)
+    arena: dict | None = None  # the recorded arena (foxglove.SceneUpdate, RecordingIndex.arena)
 
 
 class RecordingIndex:
@@ -140,6 +144,10 @@ class RecordingIndex:
         self._rel()
         self._cache: OrderedDict[int, list] = OrderedDict()
         self._lock = threading.Lock()
+        # the recorded arena (foxglove.SceneUpdate), None in a recording without one: its last message
+        self.arena: dict | None = None
+        if ARENA_TOPIC in self._topics:
+            self.arena = self._message(ARENA_TOPIC, len(self._topics[ARENA_TOPIC].times) - 1)
 
     # --- the one pass ---------------------------------------------------------------------------
 
@@ -301,7 +309,24 @@ class RecordingIndex:
         return ReplayState(t=t, transforms=transforms, poses=poses, obstacles=cloud, grid=grid,
                            status=msgs.get(STATUS_TOPIC), report=msgs.get(REPORT_TOPIC),
                            events=[e for _, e in self._events[:n_events]], uav_path=self._path_arr[:n_path],
-                           versions=latest)
+                           versions=latest, arena=self.arena)
+
+
+def arena_bounds(update: dict | None) -> tuple[float, float, float, float] | None:
+    """(xmin, ymin, xmax, ymax) [m] of a SceneUpdate's cubes and line points, None if it has none."""
+    xs, ys = [], []
+    for entity in (update or {}).get("entities", []):
+        for cube in entity.get("cubes", []):
+            p, s = cube["pose"]["position"], cube["size"]
+            xs += [p["x"] - s["x"] / 2, p["x"] + s["x"] / 2]
+            ys += [p["y"] - s["y"] / 2, p["y"] + s["y"] / 2]
+        for line in entity.get("lines", []):
+            o = line.get("pose", {}).get("position", {"x": 0.0, "y": 0.0})
+            xs += [o["x"] + q["x"] for q in line.get("points", [])]
+            ys += [o["y"] + q["y"] for q in line.get("points", [])]
+    if not xs:
+        return None
+    return float(min(xs)), float(min(ys)), float(max(xs)), float(max(ys))
 
 
 def _shown(key: str) -> bool:

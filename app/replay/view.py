@@ -3,7 +3,9 @@
 While a replay is open the live view (app/viz/panel.py `LiveView.replay`) redraws its scene and
 calls :meth:`ReplayView.draw` instead of drawing the mission: the UAV, its path, the UGVs' true
 poses, their estimates and own localization, the obstacle cloud and the merged map, all as
-recorded at the replay's time, under a "REPLAY" label. The estimates and the UGVs' own poses are
+recorded at the replay's time, under a "REPLAY" label, in the arena the recording holds (/arena:
+`arena`, which the live view draws its replay scene with, so that a recording of another scenario
+is never drawn over the live arena; "Back to live" redraws the live one). The estimates and the UGVs' own poses are
 this module's frames (under /replay), not SceneView's: scrubbed back to before they existed, they
 are hidden, where SceneView's would stay at their last place. The mission goes on underneath, and
 viser's panel (with its emergency stop) stays the live mission's. Closing the replay redraws
@@ -17,8 +19,7 @@ import threading
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from app.replay.reader import ReplayState, pose2d_of
-from app.site import UGV_HEIGHT_M
+from app.replay.reader import ReplayState, arena_bounds, pose2d_of
 
 LABEL_HEIGHT_M = 0.9  # the REPLAY label floats above the arena's far edge
 # versions passed to SceneView for replayed clouds and maps: negative, so never a live one's
@@ -33,19 +34,19 @@ class ReplayView:
         self._lock = threading.Lock()
         self._pending: ReplayState | None = None
         self._drawn_key = None
-        self._scene_id = None
+        self._scene = None
+        self.arena: dict | None = None  # the recording's arena, known from the first state shown
         self._map_shown = False
         self._plans_cleared = False
         self._frames: dict = {}  # node name -> viser frame handle (estimates, UGVs' own poses)
         self.drawn: dict | None = None  # what the scene shows now (GET /api/replay/state reports it)
 
-    def _frame(self, scene, node: str, label: str | None, position, yaw: float, size: float) -> str:
-        """A pose frame (with a label) of this module's, added once and then moved; returns its node name."""
+    def _frame(self, scene, node: str, add, position, yaw: float) -> str:
+        """A pose frame of this module's, added once by `add(node)` (one of the SceneView's node
+        makers: styled as the live scene's) and then moved; returns its node name."""
         handle = self._frames.get(node)
         if handle is None:
-            handle = scene.server.scene.add_frame(node, axes_length=size, axes_radius=size / 20)
-            if label:
-                scene.server.scene.add_label(node + "/label", label, position=(0.0, 0.0, 0.35))
+            handle = add(node)
             self._frames[node] = handle
         handle.position = position
         handle.wxyz = Rotation.from_euler("z", yaw).as_quat(scalar_first=True)  # viser: wxyz
@@ -54,6 +55,7 @@ class ReplayView:
     def show(self, state: ReplayState) -> None:
         with self._lock:
             self._pending = state
+            self.arena = state.arena
 
     def draw(self, scene) -> None:
         """Draw the newest state shown into `scene` (a SceneView), if it is not drawn yet."""
@@ -61,12 +63,12 @@ class ReplayView:
             state = self._pending
         if state is None:
             return
-        key = (id(scene), state.t, tuple(sorted(state.versions.items())))
+        if scene is not self._scene:  # a new scene (the live view redrew it): nothing of ours in it yet
+            self._scene, self._map_shown, self._plans_cleared, self._frames = scene, False, False, {}
+            self._drawn_key = None
+        key = (state.t, tuple(sorted(state.versions.items())))
         if key == self._drawn_key:
             return
-        if id(scene) != self._scene_id:  # a new scene (the live view redrew it): nothing of ours in it yet
-            self._scene_id, self._map_shown, self._plans_cleared, self._frames = id(scene), False, False, {}
-        known = {u.name for u in scene.site.ugvs}  # a UGV the scene's site does not have is not drawn
         T_uav = state.transforms.get("uav/base_link")
         if T_uav is not None:
             scene.update_uav(T_uav)
@@ -78,21 +80,25 @@ class ReplayView:
         ugvs, shown = {}, set()
         for frame, T in state.transforms.items():
             name, _, kind = frame.partition("/")
-            if name not in known:
+            if name == "uav" or kind not in ("ground_truth", "base_link"):
                 continue
             x, y, yaw = pose2d_of(T)
             if kind == "ground_truth":
-                scene.update_ugv_truth(name, x, y, yaw)
-            elif kind == "base_link":  # its own localization during the exploration
-                shown.add(self._frame(scene, f"/replay/ugv_live/{name}", None, (x, y, 0.02), yaw, 0.12))
+                if scene.ghosts is not None:  # the simulator's body, translucent, labelled truth
+                    scene.update_ugv_truth(name, x, y, yaw)
+                else:  # a console on real robots replaying a simulated mission: a frame labelled truth
+                    shown.add(self._frame(scene, f"/replay/ugv_truth/{name}", lambda n: scene.add_truth_node(n, name),
+                                          (x, y, 0.0), yaw))
+            else:  # its own localization during the exploration
+                shown.add(self._frame(scene, f"/replay/ugv_live/{name}", lambda n: scene.add_live_node(n, name)[0],
+                                      (x, y, scene.LIVE_Z_M), yaw))
             ugvs.setdefault(name, {})[kind] = [round(x, 3), round(y, 3)]
         for topic, T in state.poses.items():
             name = topic.strip("/").split("/")[0]
-            if name in known:  # the UAV's estimate of its initial pose
-                x, y, yaw = pose2d_of(T)
-                shown.add(self._frame(scene, f"/replay/ugv_estimate/{name}", f"{name} estimate",
-                                      (x, y, UGV_HEIGHT_M + 0.01), yaw, 0.2))
-                ugvs.setdefault(name, {})["estimate"] = [round(x, 3), round(y, 3)]
+            x, y, yaw = pose2d_of(T)  # the UAV's estimate of its initial pose
+            shown.add(self._frame(scene, f"/replay/ugv_estimate/{name}", lambda n: scene.add_start_node(n, name),
+                                  (x, y, scene.START_Z_M), yaw))
+            ugvs.setdefault(name, {})["estimate"] = [round(x, 3), round(y, 3)]
         for node, handle in self._frames.items():
             handle.visible = node in shown  # not recorded yet at this time: not shown
         scene.update_obstacle_cloud(np.asarray(state.obstacles, np.float32).reshape(-1, 3),
@@ -109,7 +115,7 @@ class ReplayView:
         if not self._plans_cleared:  # the plans are not recorded: none shown rather than live ones
             scene.update_plans(np.zeros((0, 2)), {}, _UNKNOWN_MAP)
             self._plans_cleared = True
-        sx, sy = scene.site.area
+        sx, sy = scene.area
         # a label node re-added under the same name replaces the previous one (viser)
         scene.server.scene.add_label("/replay_label", f"REPLAY {self.name}  t = {state.t:.1f} s",
                                      position=(sx / 2, sy, LABEL_HEIGHT_M))
@@ -118,4 +124,7 @@ class ReplayView:
                       "uav_path_points": int(len(state.uav_path)), "obstacle_points": int(len(state.obstacles)),
                       "map": None if state.grid is None else {
                           "known_cells": int((state.grid[1] >= 0).sum()), "cells": int(state.grid[1].size)},
-                      "ugvs": ugvs, "frames_shown": sorted(shown), "site": scene.site.name}
+                      "ugvs": ugvs, "frames_shown": sorted(shown), "site": scene.site.name,
+                      "arena": {"recorded": scene.arena is not None, "area": [round(float(v), 3) for v in scene.area],
+                                "bounds": arena_bounds(scene.arena)}}
+

@@ -27,7 +27,7 @@ import viser.uplot
 import websockets.asyncio.server
 
 from app.viz.layers import add_layer_controls, segmentation_of
-from app.viz.scene import SceneView
+from app.viz.scene import STATE_ESTIMATE, STATE_LOCATED, SceneView, scene_area
 from app.console import Console
 
 
@@ -272,6 +272,7 @@ class LiveView:
         self.panel = GuiPanel(self.server, console, fit_view=self.fit_cameras)
         self._mission = None
         self.scene: SceneView | None = None
+        self._area: tuple[float, float] | None = None  # what the scene covers (a replay's arena, or the site's)
         # a recording open for replay (app/replay/view.py ReplayView): drawn instead of the mission
         self.replay = None
         self._replay = None
@@ -305,7 +306,7 @@ class LiveView:
         reset lands on this arena; fitted to the narrowest connected view, it shows all of it in each."""
         aspects = [a for a in map(_aspect, self.server.get_clients().values()) if a is not None]
         initial = self.server.initial_camera
-        position, look_at = arena_view(self.console.mission.site.area, fov_rad=initial.fov,
+        position, look_at = arena_view(self._area or self.console.mission.site.area, fov_rad=initial.fov,
                                        aspect=min(aspects, default=ASSUMED_ASPECT), top=top)
         with self._fit_lock:
             self._top = top
@@ -361,7 +362,8 @@ class LiveView:
         aspect = _aspect(client)
         if aspect is None:  # not reported yet: fitted on its first report
             return
-        position, look_at = arena_view(self.console.mission.site.area, fov_rad=camera.fov, aspect=aspect, top=top)
+        position, look_at = arena_view(self._area or self.console.mission.site.area, fov_rad=camera.fov, aspect=aspect,
+                                       top=top)
         with self._fit_lock:
             before = (np.array(camera.position, float), np.array(camera.look_at, float))
             put = self._put.get(client.client_id, []) + [before, (position, look_at)]
@@ -392,14 +394,21 @@ class LiveView:
     def _step(self) -> None:
         mission = self.console.mission
         new_mission = mission is not self._mission
-        if new_mission or self.replay is not self._replay:  # new mission, scenario or replay
+        # a new mission, scenario or replay, or the replay's arena known (from its first state)
+        if new_mission or self.replay is not self._replay or (
+                self._replay is not None and getattr(self._replay, "arena", None) is not self.scene.arena):
             self._mission, self._replay = mission, self.replay
-            if new_mission:  # before the scene, whose up direction puts every camera at the initial one
+            # a replay draws the arena it recorded (app/replay/view.py), the live one is back after it
+            arena = None if self._replay is None else getattr(self._replay, "arena", None)
+            area = scene_area(mission.site, arena)
+            refit = new_mission or area != self._area
+            self._area = area
+            if refit:  # before the scene, whose up direction puts every camera at the initial one
                 self._fit_initial(top=False)
-            self.scene = SceneView(self.server, mission.site, ghosts=self.console.ghost_scene(),
+            self.scene = SceneView(self.server, mission.site, ghosts=self.console.ghost_scene(), arena=arena,
                                    marker_textures=marker_textures(mission.site, mission.config.localization.dictionary))
             add_layer_controls(self.server, self.scene)  # the "Layers" folder, bound to this scene
-            if new_mission:
+            if refit:
                 self._fit_clients(top=False)  # a new arena: every view shows all of it (an 8x6 m one too)
         if self._replay is not None:  # the panel stays the live mission's (its emergency stop too)
             self._replay.draw(self.scene)
@@ -411,14 +420,17 @@ class LiveView:
         scene.update_uav_path(np.asarray(snap["uav_path"]).reshape(-1, 3))
         for name, (x, y, yaw) in snap["ugv_truth"].items():
             scene.update_ugv_truth(name, x, y, yaw)
+        live = snap.get("ugv_pose_estimate_live") or {}
         for name, (x, y, yaw) in snap["ugv_estimate"].items():
-            scene.update_ugv_estimate(name, x, y, yaw)
+            scene.update_ugv_estimate(name, x, y, yaw)  # the start estimate, where it stays
+            if name not in live:  # its current pose: the UAV's fix until its own estimate runs
+                scene.update_ugv_live(name, x, y, yaw, STATE_LOCATED)
+        for name, (x, y, yaw) in live.items():
+            scene.update_ugv_live(name, x, y, yaw, STATE_ESTIMATE)
         scene.update_obstacle_cloud(np.asarray(snap["obstacle_cloud"]).reshape(-1, 3), snap["obstacle_version"])
         scene.update_segmentation(segmentation_of(mission))
         if snap.get("merged_map") is not None:
             grid, data = snap["merged_map"]
             scene.update_map(grid, data, snap["map_version"])
-            for name, (x, y, yaw) in snap["ugv_pose_estimate_live"].items():
-                scene.update_ugv_live(name, x, y, yaw)
             scene.update_plans(np.asarray(snap["frontiers"]).reshape(-1, 2), snap["paths"], snap["map_version"])
         self.panel.refresh(self.console.status())

@@ -1,6 +1,13 @@
 """The viser 3D scene: the survey area, the UAV, the UGVs' estimates, obstacles, map and plans, and
 in simulation the arena and the UGVs' true poses as ghosts (handed over by the simulator backend).
 
+Each UGV is drawn three ways, told apart at a glance: its current estimated pose (a large frame
+at the robot's top, labelled with its name and how it is localized, e.g. "robot_1 (estimate)"),
+the UAV's estimate of its start pose (a small frame on the floor, labelled "robot_1 start", where
+it stays), and, in simulation only, its true pose (a translucent body labelled "truth").
+A replay's scene (app/replay/view.py) draws the recorded arena (`arena`, a foxglove.SceneUpdate)
+instead of the site's and the simulator's.
+
 Only this module touches viser. Nodes are added once and then moved through their handles;
 clouds and maps are resent only when they changed (STYLE: never re-add a node every frame).
 """
@@ -15,6 +22,7 @@ import numpy as np
 import viser
 
 from app.interfaces import GhostScene
+from app.replay.reader import arena_bounds
 from app.site import MARKER_OFFSET_M, MARKER_SIZE_M, UGV_HEIGHT_M, Site
 from app.viz.layers import DEFAULT_VISIBLE, LAYER_STYLE, PreviewFrame, ground_colors
 from pipeline.frames import GridMap
@@ -39,6 +47,26 @@ LAYER_LIFT_M = 0.004  # segmentation points drawn this much higher, so the floor
 # however close the two poses are, from above or from the side.
 ESTIMATE_LABEL_Z_M = 0.35  # above the estimate frame (at the UGV's top)
 TRUTH_LABEL_Z_M = 0.12  # above the ghost's base
+START_Z_M = 0.01  # the start estimate lies on the floor, under the robot's body
+START_LABEL_Z_M = 0.03  # its label below and right of it: clear of the other two
+LIVE_AXES_M, START_AXES_M = 0.25, 0.1  # the current estimate stands out, the start one is small
+START_ORIGIN_RGB = (150, 150, 150)  # and dim
+# how a UGV's current pose is known: the UAV's marker fix until its exploration starts, then its own
+STATE_LOCATED = "located by UAV"
+STATE_ESTIMATE = "estimate"
+
+LIVE_Z_M = UGV_HEIGHT_M + 0.01  # the current estimate's frame, at the robot's top
+
+
+def scene_area(site: Site, arena: dict | None) -> tuple[float, float]:
+    """(x, y) [m] the scene covers from the origin: the recorded arena's, else the site's area."""
+    bounds = arena_bounds(arena)
+    return site.area if bounds is None else (max(bounds[2], 0.1), max(bounds[3], 0.1))
+
+
+def _rgb(c: dict) -> tuple[int, int, int]:
+    """A foxglove Color (0..1 floats) as RGB bytes."""
+    return tuple(int(round(255 * min(max(float(c.get(k, 0.0)), 0.0), 1.0))) for k in "rgb")
 
 
 def _wxyz_yaw(yaw: float) -> tuple[float, float, float, float]:
@@ -55,11 +83,16 @@ class SceneView:
     """Owns the viser scene for one site; `update_*` methods move or refresh the nodes. `ghosts`:
     the simulator's arena and robot body, drawn with the UGVs' true poses (None: real robots)."""
 
+    START_Z_M, LIVE_Z_M = START_Z_M, LIVE_Z_M  # for a replay's nodes (app/replay/view.py)
+
     def __init__(self, server: viser.ViserServer, site: Site, *, ghosts: GhostScene | None = None,
-                 marker_textures: dict[int, np.ndarray] | None = None):
+                 marker_textures: dict[int, np.ndarray] | None = None, arena: dict | None = None):
         self.server = server
         self.site = site
         self.ghosts = ghosts
+        self.arena = arena  # a recorded arena (foxglove.SceneUpdate) drawn instead of the site's and ghosts'
+        self.area = scene_area(site, arena)
+        self._live_labels = {}  # name -> (label handle, its text)
         self._marker_textures = marker_textures or {}
         self._ugv = {}
         self._ghosts = {}
@@ -86,13 +119,16 @@ class SceneView:
     def draw_static(self) -> None:
         scene = self.server.scene
         scene.reset()
-        sx, sy = self.site.area
+        sx, sy = self.area
         scene.set_up_direction("+z")
         scene.add_grid("/grid", width=sx + 1, height=sy + 1, position=(sx / 2, sy / 2, -0.002),
                        cell_size=0.5, section_size=1.0, plane="xy")
-        scene.add_box("/arena/floor", dimensions=(sx, sy, 0.002), color=FLOOR_RGB, position=(sx / 2, sy / 2, -0.001))
-        if self.ghosts is not None:
-            self._draw_arena(self.ghosts)
+        if self.arena is not None:  # a replay's: its floor and outline as recorded
+            self._draw_recorded_arena(self.arena)
+        else:
+            scene.add_box("/arena/floor", dimensions=(sx, sy, 0.002), color=FLOOR_RGB, position=(sx / 2, sy / 2, -0.001))
+            if self.ghosts is not None:
+                self._draw_arena(self.ghosts)
         self._uav = scene.add_frame("/uav", axes_length=0.15, axes_radius=0.008, position=(*self.site.uav_start, 0.05))
         scene.add_box("/uav/body", dimensions=(0.25, 0.25, 0.06), color=UAV_RGB)
         for k, (dx, dy) in enumerate(((0.17, 0.17), (-0.17, 0.17), (-0.17, -0.17), (0.17, -0.17))):
@@ -119,6 +155,53 @@ class SceneView:
                 scene.add_box(f"/arena/obstacles/{i}", dimensions=size, color=OBSTACLE_RGB,
                               position=(center[0], center[1], size[2] / 2), wxyz=_wxyz_yaw(yaw))
 
+    def _draw_recorded_arena(self, update: dict) -> None:
+        """A recorded foxglove.SceneUpdate's cubes (boxes) and lines (segments), in its colours."""
+        scene = self.server.scene
+        for e, entity in enumerate(update.get("entities", [])):
+            for i, cube in enumerate(entity.get("cubes", [])):
+                p, o, d, c = cube["pose"]["position"], cube["pose"]["orientation"], cube["size"], cube["color"]
+                scene.add_box(f"/arena/recorded/{e}/cube{i}", dimensions=(d["x"], d["y"], d["z"]),
+                              color=_rgb(c), opacity=max(float(c.get("a", 1.0)), 0.35),
+                              position=(p["x"], p["y"], p["z"]), wxyz=(o["w"], o["x"], o["y"], o["z"]))
+            for i, line in enumerate(entity.get("lines", [])):
+                pts = np.array([(q["x"], q["y"], q["z"]) for q in line.get("points", [])], np.float32).reshape(-1, 3)
+                o = line.get("pose", {}).get("position", {"x": 0.0, "y": 0.0, "z": 0.0})
+                pts = pts + np.float32((o["x"], o["y"], o["z"]))
+                kind = int(line.get("type", 0))  # 0: strip, 1: loop, 2: list of pairs
+                if kind == 1 and len(pts):
+                    pts = np.concatenate([pts, pts[:1]])
+                seg = pts.reshape(-1, 2, 3) if kind == 2 else np.stack([pts[:-1], pts[1:]], axis=1)
+                if len(seg):
+                    scene.add_line_segments(f"/arena/recorded/{e}/line{i}", seg, colors=_rgb(line["color"]),
+                                            thickness=3.0, thickness_units="screen")
+
+    # --- a UGV's nodes, styled alike in the live scene and a replay's -----------------------------
+
+    def add_live_node(self, node: str, name: str, state: str = STATE_ESTIMATE):
+        """A UGV's current estimated pose: a large frame labelled "NAME (STATE)"; (frame, label)."""
+        api = self.server.scene
+        h = api.add_frame(node, axes_length=LIVE_AXES_M, axes_radius=0.012)
+        label = api.add_label(node + "/label", f"{name} ({state})", anchor="bottom-left",
+                              position=(0, 0, ESTIMATE_LABEL_Z_M))
+        return h, label
+
+    def add_start_node(self, node: str, name: str):
+        """The UAV's estimate of a UGV's start pose: a small, dim frame on the floor labelled "NAME start"."""
+        api = self.server.scene
+        h = api.add_frame(node, axes_length=START_AXES_M, axes_radius=0.004, origin_radius=0.008,
+                          origin_color=START_ORIGIN_RGB)
+        api.add_label(node + "/label", f"{name} start", anchor="top-left", font_screen_scale=0.8,
+                      position=(0, 0, START_LABEL_Z_M - START_Z_M))
+        return h
+
+    def add_truth_node(self, node: str, name: str):
+        """A UGV's true pose without the simulator's body (a replay on a console of real robots)."""
+        api = self.server.scene
+        h = api.add_frame(node, axes_length=0.15, axes_radius=0.006)
+        api.add_label(node + "/label", f"{name} truth", anchor="top-right", position=(0.0, 0.0, TRUTH_LABEL_Z_M))
+        return h
+
     def _ghost(self, name: str):
         """A UGV's true-pose ghost, added when the simulator first reports the pose."""
         h = self._ghosts.get(name)
@@ -126,13 +209,14 @@ class SceneView:
             scene = self.server.scene
             h = scene.add_mesh_simple(f"/ugv/{name}/truth", self.ghosts.ugv_vertices, self.ghosts.ugv_triangles,
                                       color=UGV_RGB, opacity=0.35)
-            marker_id = next(u.marker_id for u in self.site.ugvs if u.name == name)
+            # a replay's robot the live site does not have: no marker drawn
+            marker_id = next((u.marker_id for u in self.site.ugvs if u.name == name), None)
             tex = self._marker_textures.get(marker_id)
             if tex is not None:
                 scene.add_image(f"/ugv/{name}/truth/marker", tex, MARKER_SIZE_M, MARKER_SIZE_M,
                                 position=(-MARKER_OFFSET_M, 0.0, UGV_HEIGHT_M + 0.005))
-            scene.add_label(f"/ugv/{name}/truth/label", f"{name} truth (id {marker_id})", anchor="top-right",
-                            position=(0.0, 0.0, TRUTH_LABEL_Z_M))
+            text = f"{name} truth" + ("" if marker_id is None else f" (id {marker_id})")
+            scene.add_label(f"/ugv/{name}/truth/label", text, anchor="top-right", position=(0.0, 0.0, TRUTH_LABEL_Z_M))
             h.visible = self._visible["truth"]
             self._ghosts[name] = h
         return h
@@ -177,15 +261,13 @@ class SceneView:
         h.wxyz = _wxyz_yaw(yaw)
 
     def update_ugv_estimate(self, name: str, x: float, y: float, yaw: float) -> None:
-        """The UAV's estimate of a UGV pose, drawn as a frame once it exists."""
+        """The UAV's estimate of a UGV's start pose, drawn small and dim on the floor once it exists."""
         h = self._ugv.get(name)
         if h is None:
-            h = self.server.scene.add_frame(f"/ugv_estimate/{name}", axes_length=0.2, axes_radius=0.01)
-            self.server.scene.add_label(f"/ugv_estimate/{name}/label", f"{name} estimate", anchor="bottom-left",
-                                        position=(0, 0, ESTIMATE_LABEL_Z_M))
+            h = self.add_start_node(f"/ugv_estimate/{name}", name)
             h.visible = self._visible["estimates"]
             self._ugv[name] = h
-        h.position = (x, y, UGV_HEIGHT_M + 0.01)
+        h.position = (x, y, START_Z_M)
         h.wxyz = _wxyz_yaw(yaw)
 
     def update_obstacle_cloud(self, points: np.ndarray, version: int) -> None:
@@ -255,7 +337,7 @@ class SceneView:
         if visible and key in LAYER_STYLE and self._seg_frame is not None:
             self._draw_layer(key)  # hidden layers are not sent: brought up to date when shown
         handles = {"fused": [self._cloud], "truth": list(self._ghosts.values()),
-                   "estimates": list(self._ugv.values())}.get(key, [self._seg.get(key)])
+                   "estimates": list(self._ugv.values()) + list(self._live.values())}.get(key, [self._seg.get(key)])
         for h in handles:
             if h is not None:
                 h.visible = visible
@@ -276,14 +358,25 @@ class SceneView:
         else:
             self._map.image = img
 
-    def update_ugv_live(self, name: str, x: float, y: float, yaw: float) -> None:
-        """A UGV's own pose estimate during exploration (UAV initial pose + odometry + scan matching)."""
+    def update_ugv_live(self, name: str, x: float, y: float, yaw: float, state: str = STATE_ESTIMATE) -> None:
+        """A UGV's current estimated pose, labelled "NAME (STATE)": the UAV's fix of it before its
+        exploration (STATE_LOCATED), then its own (UAV initial pose + odometry + scan matching)."""
         h = self._live.get(name)
         if h is None:
-            h = self.server.scene.add_frame(f"/ugv_live/{name}", axes_length=0.12, axes_radius=0.006)
+            h, label = self.add_live_node(f"/ugv_live/{name}", name, state)
+            h.visible = self._visible["estimates"]
             self._live[name] = h
-        h.position = (x, y, 0.02)
+            self._live_labels[name] = [label, state]
+        elif self._live_labels[name][1] != state:
+            self._live_labels[name][0].text = f"{name} ({state})"
+            self._live_labels[name][1] = state
+        h.position = (x, y, LIVE_Z_M)
         h.wxyz = _wxyz_yaw(yaw)
+
+    def live_label(self, name: str) -> str | None:
+        """The text of a UGV's current-pose label, None before it is drawn."""
+        entry = self._live_labels.get(name)
+        return None if entry is None else f"{name} ({entry[1]})"
 
     def update_plans(self, frontiers: np.ndarray, paths: dict[str, np.ndarray], version: int) -> None:
         """Frontier cells (M, 2) and each UGV's planned path (K, 2) in map; resent when they change."""
