@@ -256,9 +256,7 @@ function renderStatus(s) {
   $("#obstacle-count").textContent = s.obstacle_count ?? "—";
   $("#wall-count").textContent = missing(s.wall_cluster_count) ? "" : `+ ${s.wall_cluster_count} wall`;
   $("#last-error").textContent = s.last_error || "";
-  const p = Math.max(0, Math.min(1, s.progress || 0));
-  $("#progress-bar").style.width = `${(100 * p).toFixed(1)}%`;
-  $("#progress-text").textContent = `${phase.replace("_", " ")} ${(100 * p).toFixed(0)}%`;
+  renderProgress(s);
   const timers = s.timers || {};
   $("#timer-survey").textContent = seconds(timers.survey_s);
   $("#timer-exploration").textContent = seconds(timers.exploration_s);
@@ -296,6 +294,7 @@ function renderStatus(s) {
   if (phase !== state.phase) {
     state.phase = phase;
     refreshReport();
+    loadRecordings();
   }
   if (!state.estimates) renderUgvRows(s.ugvs || [], null);
 }
@@ -401,26 +400,133 @@ function watchLink() {
   if (!open || Date.now() - state.lastMessageAt > HEARTBEAT_MS) probe();
 }
 
+// --- the event log: every event kept (up to LOG_KEPT), shown filtered, readable ---------------------
+
+const LOG_KEPT = 5000, LOG_SHOWN = 1000;
+const LEVELS = { debug: 0, info: 1, warning: 2, error: 3 };
+const logEvents = [];
+
+function pyValue(text) {
+  // a Python repr ({'obstacles': {'voxel_m': 0.01}}, True, None, tuples) as JSON, or undefined
+  try {
+    return JSON.parse(text.replace(/'/g, '"').replace(/\(/g, "[").replace(/\)/g, "]")
+      .replace(/\bTrue\b/g, "true").replace(/\bFalse\b/g, "false").replace(/\bNone\b/g, "null"));
+  } catch { return undefined; }
+}
+
+function readableValue(v) {
+  if (typeof v === "number") return Number.isInteger(v) ? String(v) : String(Number(v.toPrecision(4)));
+  if (Array.isArray(v)) return v.map(readableValue).join(" → ");
+  if (v === null) return "none";
+  return String(v);
+}
+
+function flatten(obj, prefix = "") {
+  // {'obstacles': {'voxel_m': 0.01}} -> ["obstacles.voxel_m = 0.01"]: the names the Tuning tab and the API use
+  return Object.entries(obj).flatMap(([k, v]) => (v && typeof v === "object" && !Array.isArray(v))
+    ? flatten(v, `${prefix}${k}.`) : [`${prefix}${k} = ${readableValue(v)}`]);
+}
+
+function readable(message) {
+  // raw `key=value` lists and dict syntax as text a person reads; the raw text stays in the title
+  let m = String(message);
+  m = m.replace(/\{[^{}]*(\{[^{}]*\}[^{}]*)*\}/g, (dict) => {
+    const v = pyValue(dict);
+    return v && typeof v === "object" && !Array.isArray(v) ? flatten(v).join(", ") : dict;
+  });
+  // a link event: `survey_paused (lane=2, waypoint=5)` -> `survey paused: lane 2, waypoint 5`
+  const ev = m.match(/^([a-z]+(?:_[a-z0-9]+)+)(?: \((.*)\))?$/);
+  if (ev) {
+    const detail = (ev[2] || "").split(/, (?=[a-z_]+=)/).filter(Boolean).map((kv) => {
+      const i = kv.indexOf("=");
+      if (i < 0) return kv;
+      const raw = kv.slice(i + 1), num = Number(raw);
+      const [, name, unit] = kv.slice(0, i).match(/^(.*?)(?:_(s|m|deg|pct))?$/);  // down_s=3.2 -> down 3.2 s
+      const value = raw !== "" && Number.isFinite(num) ? readableValue(num) : raw.replaceAll("_", " ");
+      return `${name.replaceAll("_", " ")} ${value}${unit ? ` ${unit === "pct" ? "%" : unit}` : ""}`;
+    });
+    m = ev[1].replaceAll("_", " ") + (detail.length ? `: ${detail.join(", ")}` : "");
+  }
+  return m;
+}
+
+function logFilter() {
+  return { level: LEVELS[$("#log-level").value] ?? 0, source: $("#log-source").value,
+    text: $("#log-search").value.trim().toLowerCase(), newest: $("#log-newest").checked };
+}
+
+function logShows(e, f) {
+  if ((LEVELS[e.level] ?? 1) < f.level) return false;
+  if (f.source && e.source !== f.source) return false;
+  return !f.text || `${e.source} ${e.readable} ${e.message}`.toLowerCase().includes(f.text);
+}
+
+function logItem(e) {
+  const li = document.createElement("li");
+  li.className = e.level;
+  li.dataset.seq = e.seq;
+  li.innerHTML = `<span class="t"></span><span class="src"></span><span class="msg"></span>`;
+  li.querySelector(".t").textContent = `${fmt(e.t, 1)}s`;
+  li.querySelector(".src").textContent = e.source;
+  li.querySelector(".msg").textContent = e.readable;
+  if (e.readable !== e.message) li.title = e.message;
+  return li;
+}
+
+function renderLogCount(shown) {
+  $("#log-count").textContent = shown === logEvents.length ? `${shown} events` : `${shown} of ${logEvents.length}`;
+}
+
+function renderLog() {
+  // the whole list again: a filter, the search or the order changed
+  const f = logFilter();
+  const shown = logEvents.filter((e) => logShows(e, f));
+  const items = shown.slice(-LOG_SHOWN).map(logItem);
+  if (f.newest) items.reverse();
+  $("#event-log").replaceChildren(...items);
+  renderLogCount(shown.length);
+  const pane = $("#tab-log");
+  pane.scrollTop = f.newest ? 0 : pane.scrollHeight;
+}
+
+function clearLog() {
+  logEvents.length = 0;
+  $("#event-log").innerHTML = "";
+  $("#recent-events").innerHTML = "";
+  const src = $("#log-source");
+  for (const o of [...src.options]) if (o.value && o.value !== src.value) o.remove();
+  renderLogCount(0);
+}
+
 function addEvents(events) {
   const log = $("#event-log");
   const pane = $("#tab-log");
-  const atBottom = pane.scrollTop + pane.clientHeight >= pane.scrollHeight - 4;
+  const f = logFilter();
+  const atEnd = f.newest ? pane.scrollTop <= 4 : pane.scrollTop + pane.clientHeight >= pane.scrollHeight - 4;
+  const sources = new Set([...$("#log-source").options].map((o) => o.value));
+  let added = 0;
   for (const e of events) {
     if (e.seq <= state.lastSeq) continue;
     state.lastSeq = e.seq;
-    const li = document.createElement("li");
-    li.className = e.level;
-    li.innerHTML = `<span class="t"></span><span class="src"></span><span class="msg"></span>`;
-    li.querySelector(".t").textContent = `${fmt(e.t, 1)}s`;
-    li.querySelector(".src").textContent = e.source;
-    li.querySelector(".msg").textContent = e.message;
-    log.appendChild(li);
+    const item = { ...e, readable: readable(e.message) };
+    logEvents.push(item);
+    added++;
+    if (!sources.has(e.source)) {
+      sources.add(e.source);
+      const o = document.createElement("option");
+      o.value = o.textContent = e.source;
+      $("#log-source").appendChild(o);
+    }
+    if (!logShows(item, f)) continue;
+    if (f.newest) log.prepend(logItem(item)); else log.appendChild(logItem(item));
   }
-  while (log.children.length > 500) log.removeChild(log.firstChild);
-  if (atBottom) pane.scrollTop = pane.scrollHeight;
-  // the Mission tab shows the newest few, so the log need not be open while flying
-  const recent = $("#recent-events");
-  recent.replaceChildren(...[...log.children].slice(-RECENT_EVENTS).map((li) => li.cloneNode(true)));
+  if (!added) return;
+  if (logEvents.length > LOG_KEPT) logEvents.splice(0, logEvents.length - LOG_KEPT);
+  while (log.children.length > LOG_SHOWN) log.removeChild(f.newest ? log.lastChild : log.firstChild);
+  renderLogCount(logEvents.filter((e) => logShows(e, f)).length);
+  if (atEnd) pane.scrollTop = f.newest ? 0 : pane.scrollHeight;
+  // the Mission tab shows the newest few, whatever the Log tab's filters, so it need not be open while flying
+  $("#recent-events").replaceChildren(...logEvents.slice(-RECENT_EVENTS).map(logItem));
 }
 
 function connect() {
@@ -440,8 +546,7 @@ function connect() {
     }
     if (msg.type === "reset") {
       state.lastSeq = -1; state.estimates = null;
-      $("#event-log").innerHTML = "";
-      $("#recent-events").innerHTML = "";
+      clearLog();
       refreshReport();
       loadParams();
       return;
@@ -464,8 +569,7 @@ function restarted(instanceId) {
   if (instanceId === state.instanceId) return false;
   state.instanceId = instanceId;
   state.lastSeq = -1; state.estimates = null; state.phase = null;
-  $("#event-log").innerHTML = "";
-  $("#recent-events").innerHTML = "";
+  clearLog();
   $("#preflight").classList.remove("refused");
   say("the console restarted: the log, the scenario and the parameters are the new server's; the 3D view reconnects");
   if (state.viewPath) {
@@ -603,6 +707,28 @@ function renderExploration(ex, success, states) {
   badge.title = all ? `all criteria: ${all}` : "";
 }
 
+// --- past recordings (GET /api/replay/recordings), each downloadable ---------------------------------
+
+const bytes = (n) => (n >= 1e6 ? `${fmt(n / 1e6, 1)} MB` : `${fmt(n / 1e3, 0)} kB`);
+async function loadRecordings() {
+  let data;
+  try { data = await api("GET", "/api/replay/recordings"); } catch (e) { return; }  // an older console: none listed
+  const past = (data.recordings || []).filter((r) => r.name !== "current" && r.name !== "previous");
+  const ul = $("#past-recordings");
+  if (!past.length) { ul.innerHTML = '<li class="label">— none yet (each mission writes one when it ends)</li>'; return; }
+  ul.replaceChildren(...past.map((r) => {
+    const li = document.createElement("li"), a = document.createElement("a"), size = document.createElement("span");
+    a.href = `/api/replay/recordings/${encodeURIComponent(r.name)}`;
+    a.download = r.name;
+    a.textContent = r.label || r.name;
+    a.title = r.name;
+    size.className = "size";
+    size.textContent = `${bytes(r.size_bytes)}${r.finished ? "" : ", not closed"}`;
+    li.append(a, size);
+    return li;
+  }));
+}
+
 let reportBusy = false;
 async function refreshReport() {
   if (reportBusy) return;
@@ -623,6 +749,32 @@ async function refreshReport() {
   } finally {
     reportBusy = false;
   }
+}
+
+// --- progress: each phase its own bar, never running back --------------------------------------
+
+const barMax = { survey: 0, exploration: 0 };  // the page's own guard too: a bar never shrinks within a mission
+function renderProgress(s) {
+  // an older console sends only `progress` (of the current phase): it then fills the running phase's bar
+  const phase = s.phase;
+  let sv = s.survey_progress, ex = s.exploration_progress;
+  if (sv === undefined && ex === undefined) {
+    sv = phase === "survey" ? s.progress : null;
+    ex = phase === "exploration" ? s.progress : null;
+  }
+  if (phase === "idle") { barMax.survey = 0; barMax.exploration = 0; }  // a new mission: new bars
+  const bar = (key, value, text) => {
+    const known = !missing(value);
+    if (known) barMax[key] = Math.max(barMax[key], Math.max(0, Math.min(1, value)));
+    const v = known ? barMax[key] : 0;
+    $(`#${key}-bar`).style.width = `${(100 * v).toFixed(1)}%`;
+    $(`#${key}-text`).textContent = known ? text(v) : `${key} — not started`;
+    $(`#${key}-progress`).classList.toggle("idle", !known);
+  };
+  const lane = !missing(s.survey_lane) && s.survey_lanes ? ` · lane ${s.survey_lane} of ${s.survey_lanes}`
+    : (!missing(s.survey_lanes) ? ` · ${s.survey_lanes} lanes` : "");
+  bar("survey", sv, (v) => `survey ${(100 * v).toFixed(0)} % of the path flown${v < 1 ? lane : ""}`);
+  bar("exploration", ex, (v) => `exploration: ${(100 * v).toFixed(0)} % of the area known`);
 }
 
 // --- parameters: typed values stay until Apply or Cancel ----------------------------------------
@@ -653,8 +805,8 @@ function paramInput(d) {
   }
   input.name = d.key;
   input.dataset.type = d.type;
-  input.addEventListener("input", () => markDirty(input));
-  input.addEventListener("change", () => markDirty(input));
+  input.addEventListener("input", () => markDirty(input, true));
+  input.addEventListener("change", () => markDirty(input, true));
   label.append(text, input);
   return label;
 }
@@ -678,10 +830,11 @@ function parseInput(input) {
   return input.value;
 }
 
-function markDirty(input) {
+function markDirty(input, edited = false) {
+  // a refused value stays marked (red) until the operator edits that field: the 5 s reload never clears it
   const dirty = String(parseInput(input)) !== String(state.inForce[input.name]);
   input.classList.toggle("dirty", dirty);
-  input.classList.remove("invalid");
+  if (edited) { input.classList.remove("invalid"); input.removeAttribute("aria-invalid"); }
   updateParamButtons();
 }
 
@@ -699,6 +852,7 @@ function showInForce(values, { all = false } = {}) {
     if (all || !input.classList.contains("dirty")) {
       if (values[input.name] !== undefined) input.value = values[input.name];
       input.classList.remove("dirty", "invalid");
+      input.removeAttribute("aria-invalid");
     } else {
       markDirty(input);  // still different from the value in force?
     }
@@ -722,13 +876,14 @@ async function submitParams(ev) {
     const p = await api("PATCH", "/api/params", { obstacles: changes });
     say(`applied: ${Object.entries(changes).map(([k, v]) => `${k} = ${v}`).join(", ")}`);
     showInForce(p.obstacles, { all: true });
+    awaitPreview(p.obstacles);
   } catch (e) {
     say(`rejected: ${e.message}`, true);  // the server changed nothing; the typed values stay
     const key = e.data && e.data.detail && e.data.detail.key;
     if (key) {
       const name = String(key).split(".").pop();
       const input = $("#params-form").querySelector(`[name="${name}"]`);
-      if (input) input.classList.add("invalid");
+      if (input) { input.classList.add("invalid"); input.setAttribute("aria-invalid", "true"); }
     }
   }
 }
@@ -745,6 +900,87 @@ function fillLoaded() {
     if (v !== undefined) { input.value = v; markDirty(input); }
   }
   say(`the values of "${state.loaded.source}" are filled in: Apply to apply them`);
+}
+
+// --- the segmentation layers (GET /api/segmentation) and the preview's way to the 3D view ----------
+
+const SEG_LAYERS = [["ground", "ground", "#5f96eb"], ["kept", "kept clusters", "#fac800"],
+  ["too_small", "removed: too small", "#e62828"], ["on_ugv", "removed: on a UGV", "#a046e6"],
+  ["above_cap", "removed: above the cap", "#965f2d"]];
+const PREVIEW_POLL_MS = 500, PREVIEW_WAIT_MS = 20000;
+const seg = { frame: null, wanted: null, since: 0, timer: null, sentAt: null, sentVersion: null };
+
+function missionClock() {
+  // the status bar's mission time; while idle (no mission time) the world's clock, said as such
+  const s = state.status || {};
+  return !missing(s.mission_time_s) ? `mission t = ${fmt(s.mission_time_s, 1)} s`
+    : (!missing(s.sim_time_s) ? `t = ${fmt(s.sim_time_s, 1)} s (idle, simulated clock)` : "—");
+}
+
+function renderSegmentation(f) {
+  const dl = $("#seg-layers");
+  if (!f) {
+    dl.innerHTML = "<dt>—</dt><dd>no depth frame segmented yet (frames count from half the survey height up)</dd>";
+    $("#seg-frame").textContent = "(the depth frame that last fed fusion)";
+    return;
+  }
+  const sizes = f.layers || {};
+  dl.replaceChildren(...SEG_LAYERS.flatMap(([key, label, colour]) => {
+    const dt = document.createElement("dt"), dd = document.createElement("dd");
+    dt.innerHTML = `<span class="swatch"></span>`;
+    dt.firstChild.style.background = colour;
+    dt.append(label);
+    dd.textContent = missing(sizes[key]) ? "—" : `${sizes[key]} pts`;
+    dd.dataset.layer = key;
+    return [dt, dd];
+  }));
+  const removed = ["too_small", "on_ugv", "above_cap"].reduce((a, k) => a + (sizes[k] || 0), 0);
+  $("#seg-frame").textContent = `(frame ${f.frame_seq}, ${f.preview ? `preview, re-segmented in ${fmt(f.compute_ms, 0)} ms` : "as fused"}; `
+    + `${removed} pts removed)`;
+}
+
+function samePreviewParams(f, values) {
+  // the frame is segmented with the values just applied (those of them the segmentation uses)
+  return f && f.params && Object.entries(f.params).every(([k, v]) => values[k] === undefined || String(values[k]) === String(v));
+}
+
+async function loadSegmentation() {
+  let f = null;
+  try { f = await api("GET", "/api/segmentation"); } catch (e) { if (e.status !== 404) return; }
+  seg.frame = f;
+  renderSegmentation(f);
+  const line = $("#seg-preview");
+  if (!seg.wanted) return;
+  if (!f) { line.textContent = "applied; no depth frame to preview it on yet"; line.className = "summary"; seg.wanted = null; return; }
+  if (!samePreviewParams(f, seg.wanted)) {
+    if (Date.now() - seg.since > PREVIEW_WAIT_MS) {
+      line.textContent = "applied; the preview has not been segmented yet"; line.className = "summary pending"; seg.wanted = null;
+    }
+    return;
+  }
+  if (f.view_version === null || f.view_version === undefined) {
+    line.textContent = `preview of frame ${f.frame_seq} computed at ${missionClock()} (no 3D view to send it to)`;
+    line.className = "summary"; seg.wanted = null; return;
+  }
+  if (f.view_version >= f.version) {
+    // the view is another origin's frame: this page cannot see it drawn, only that the server sent it
+    line.textContent = `preview of frame ${f.frame_seq} sent to the 3D view by ${missionClock()}`
+      + ` (re-segmented in ${fmt(f.compute_ms, 0)} ms)`;
+    line.title = "the 3D view is framed from another origin: the page knows the server sent the layers, not when the browser drew them";
+    line.className = "summary"; seg.wanted = null;
+  } else if (Date.now() - seg.since > PREVIEW_WAIT_MS) {
+    line.textContent = "applied; the 3D view has not been sent the preview yet"; line.className = "summary pending"; seg.wanted = null;
+  }
+}
+
+function awaitPreview(values) {
+  // after an Apply: poll until the re-segmented frame has gone to the 3D view (or give up, saying so)
+  seg.wanted = values; seg.since = Date.now();
+  const line = $("#seg-preview");
+  line.textContent = "applied: re-segmenting the last depth frame…"; line.className = "summary pending";
+  clearInterval(seg.timer);
+  seg.timer = setInterval(() => { if (!seg.wanted) { clearInterval(seg.timer); return; } loadSegmentation(); }, PREVIEW_POLL_MS);
+  loadSegmentation();
 }
 
 // --- parameter sets (QGroundControl's save/load of tuning values) --------------------------------
@@ -855,7 +1091,8 @@ function showTab(name) {
     $(`.tabs [data-tab="${t}"]`).setAttribute("aria-selected", String(t === name));
   }
   localStorage.setItem("uavexp-tab", name);
-  if (name === "tuning") loadSets();
+  if (name === "tuning") { loadSets(); loadSegmentation(); }
+  if (name === "results") loadRecordings();
 }
 
 function setPanel(shown) {
@@ -950,6 +1187,10 @@ async function init() {
     busy(b, () => act("PUT", "/api/speed", { speed: Number(b.dataset.speed) }, `speed ${b.textContent}`))));
   $("#params-form").addEventListener("submit", (ev) => { ev.preventDefault(); busy($("#btn-apply"), () => submitParams(ev)); });
   $("#btn-cancel").addEventListener("click", cancelParams);
+  for (const id of ["#log-level", "#log-source", "#log-newest"]) $(id).addEventListener("change", renderLog);
+  $("#log-search").addEventListener("input", renderLog);
+  $("#log-newest").checked = localStorage.getItem("uavexp-log-newest") === "1";
+  $("#log-newest").addEventListener("change", () => localStorage.setItem("uavexp-log-newest", $("#log-newest").checked ? "1" : "0"));
   $("#btn-loaded").addEventListener("click", fillLoaded);
   $("#btn-set-save").addEventListener("click", () => busy($("#btn-set-save"), saveSet));
   $("#set-name").addEventListener("keydown", (e) => { if (e.key === "Enter") { e.preventDefault(); busy($("#btn-set-save"), saveSet); } });
@@ -984,11 +1225,13 @@ async function init() {
   await loadParams();
   await loadSets();
   await refreshReport();
+  loadRecordings();
   state.lastMessageAt = Date.now();
   connect();
   setInterval(watchLink, 250);
   setInterval(() => { if (RUNNING.has(state.phase)) refreshReport(); }, 2000);
   setInterval(() => { if (!state.disconnected) loadParams(); }, PARAMS_PERIOD_MS);
+  setInterval(() => { if (!state.disconnected && !$("#tab-tuning").hidden && !seg.wanted) loadSegmentation(); }, PARAMS_PERIOD_MS);
   document.body.dataset.ready = "1";
 }
 
