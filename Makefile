@@ -1,4 +1,5 @@
-# make run: start the console on the embedded simulator. make test: the whole suite.
+# make run: start the console on the embedded simulator. make test: lint, types, then the whole suite.
+# make test-fast: lint, types and the tests that are not slow, browser or ros (minutes, no Chromium).
 # Both create .venv/ and install what is missing, once: the stamp files make a second run skip it.
 PY      := python3.11
 VENV    := .venv
@@ -7,7 +8,7 @@ STAMP   := $(VENV)/.installed
 SYSSTAMP := $(VENV)/.system-libs
 CHROMIUM := /usr/bin/chromium
 
-.PHONY: run test bench clean
+.PHONY: run test test-fast lint bench clean
 
 run: $(STAMP)
 	$(VPY) -m app serve
@@ -16,9 +17,18 @@ run: $(STAMP)
 # The cross-process ROS 2 tests run first, in a pytest process of their own: they fly the simulated
 # PX4 in real time, so nothing the other tests leave behind may starve them (late in a whole-suite
 # run, leaked test consoles starved their offboard stream into PX4's offboard-loss hold).
-test: $(STAMP) $(CHROMIUM)
+test: lint $(CHROMIUM)
 	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST $(VPY) -m pytest tests/test_ros2.py
 	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST $(VPY) -m pytest --ignore=tests/test_ros2.py
+
+# the markers are applied in tests/conftest.py and registered in pyproject.toml
+test-fast: lint
+	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST $(VPY) -m pytest -m "not slow and not browser and not ros"
+
+# ruff and mypy as pinned in the test extra, configured in pyproject.toml ([tool.ruff], [tool.mypy])
+lint: $(STAMP)
+	$(VPY) -m ruff check .
+	$(VPY) -m mypy
 
 bench: $(STAMP)
 	for b in bench/*.py; do ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST $(VPY) $$b --quick || exit 1; done
@@ -45,4 +55,4 @@ $(CHROMIUM):
 	else echo "Missing browser: install the Debian package chromium"; exit 1; fi
 
 clean:
-	rm -rf $(VENV) .pytest_cache
+	rm -rf $(VENV) .pytest_cache .ruff_cache .mypy_cache

@@ -44,8 +44,8 @@ def score_map(truth_grid: GridMap, truth_occupied: np.ndarray, truth_free: np.nd
     m_free = (m >= 0) & (m < 50)
     inter = np.count_nonzero(m_free & t_free)
     union = np.count_nonzero(m_free | t_free)
-    coverage = inter / max(np.count_nonzero(t_free), 1)
-    iou = inter / max(union, 1)
+    coverage = inter / max(int(np.count_nonzero(t_free)), 1)
+    iou = inter / max(int(union), 1)
     # distance from each occupied map cell to the nearest true occupied cell (truth grid metric)
     occ = m > 50
     if occ.any():
@@ -131,7 +131,8 @@ def bbox(points: np.ndarray) -> tuple[float, float, float, float]:
     return (*P.min(axis=0), *P.max(axis=0))
 
 
-def _candidate_pairs(cluster_boxes: np.ndarray, truth_boxes: np.ndarray, grow_m: float):
+def _candidate_pairs(cluster_boxes: Sequence[Sequence[float]] | np.ndarray,
+                     truth_boxes: Sequence[Sequence[float]] | np.ndarray, grow_m: float):
     """(cluster, truth) index pairs that may lie within `grow_m` of each other: the bounding
     circles of their boxes, (N, 4) (xmin, ymin, xmax, ymax) each, do. The exact test is per pair;
     a 100 x 100 m arena's 400 obstacles against its hundreds of clusters would otherwise cost
@@ -167,7 +168,7 @@ def evaluate(clusters: Sequence[ObstacleCluster], truth: Sequence[TruthObstacle]
         hits = np.flatnonzero(near_truth[:, j])
         err, centre = None, None
         if len(hits):
-            centre = clusters[int(max(hits, key=lambda i: clusters[i].n_points))].center
+            centre = clusters[int(max(hits, key=lambda i: clusters[int(i)].n_points))].center
             err = float(np.hypot(centre[0] - t.center[0], centre[1] - t.center[1]))
             errors.append(err)
         results.append(TruthResult(index=j, kind=t.kind, height_m=float(t.height_m),

@@ -22,6 +22,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 from scipy import ndimage
@@ -140,7 +141,9 @@ def assign_frontiers(merged: OccupancyGrid, fields: Sequence[CostToGo], params: 
         return empty
     xy, group, cost, reachable = xy[keep], group[keep], cost[:, keep], reachable[:, keep]
     if params.strategy == "nearest":
-        goals, costs, group_of = [], [], []
+        goals: list[np.ndarray | None] = []
+        costs: list[float] = []
+        group_of: list[int | None] = []
         for i in range(n_robots):
             if not reachable[i].any():
                 goals.append(None)
@@ -167,7 +170,7 @@ def assign_frontiers(merged: OccupancyGrid, fields: Sequence[CostToGo], params: 
     to_centroid = np.hypot(xy[:, 0:1] - centroids[None, :, 0], xy[:, 1:2] - centroids[None, :, 1])
     for j in range(k):
         members = np.nonzero(labels == j)[0]
-        for i in active:
+        for i in active.tolist():
             ok = members[reachable[i, members]]
             if len(ok):
                 g = ok[np.argmin(to_centroid[ok, j])]
@@ -193,4 +196,4 @@ def _kmeans(xy: np.ndarray, k: int, *, seed: int, n_init: int) -> np.ndarray:
         inertia = float(((xy - centres[labels]) ** 2).sum())
         if inertia < best_inertia:
             best, best_inertia = labels, inertia
-    return np.unique(best, return_inverse=True)[1]
+    return np.unique(cast(np.ndarray, best), return_inverse=True)[1]  # n_init >= 1: best is set

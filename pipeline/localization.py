@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
-from typing import Iterable
+from typing import Iterable, cast
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -115,7 +115,7 @@ class _Track:
     @property
     def seconds(self) -> float:
         """Gate clock elapsed since the first reading [s]."""
-        return 0.0 if not self.stamps else float(self.last_clock - self.first_clock)
+        return 0.0 if not self.stamps else float(cast(float, self.last_clock) - self.first_clock)
 
 
 def _marker_yaw(T: np.ndarray) -> float:
@@ -231,7 +231,7 @@ class _Estimator:
                                           f"{list(self.expected_ids)}") from None
 
     def _current(self, marker_id: int) -> UgvPoseEstimate:
-        return self._track(marker_id).published
+        return cast(UgvPoseEstimate, self._track(marker_id).published)  # result() asks only once localized
 
     # -- hooks ---------------------------------------------------------------------------------
     def _clock(self, stamp_s: float, now_s: float) -> float:

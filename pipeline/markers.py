@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
-from typing import Iterable
+from typing import Iterable, cast
 
 import cv2
 import numpy as np
@@ -290,21 +290,23 @@ class MarkerDetector:
         p = self.params
         s = p.detect_scale
         small = gray if s >= 1.0 else cv2.resize(gray, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
-        corners, ids, _ = self._detector.detectMarkers(small)
-        if ids is None or len(ids) == 0:
+        corners, found, _ = self._detector.detectMarkers(small)
+        if found is None or len(found) == 0:
             return FrameDetections()
-        ids = [int(i) for i in ids.reshape(-1)]
+        ids = [int(i) for i in found.reshape(-1)]
         counts: dict[int, int] = {}
         for i in ids:
             counts[i] = counts.get(i, 0) + 1
         unknown = sorted({i for i in ids if self.expected_ids is not None and i not in self.expected_ids})
         duplicates = sorted({i for i in ids if counts[i] > 1 and i not in unknown})
         for i in unknown:
-            self._warn_once(i, f"marker id {i} is not one of the expected ids {sorted(self.expected_ids)}: ignored")
+            self._warn_once(i, f"marker id {i} is not one of the expected ids "
+                                f"{sorted(cast(frozenset[int], self.expected_ids))}: ignored")
         for i in duplicates:
             self._warn_once(i, f"marker id {i} seen {counts[i]} times in one image: not used")
         h, w = gray.shape
-        dets, rejected = [], []
+        dets: list[MarkerDetection] = []
+        rejected: list[Rejection] = []
         for mid, c in zip(ids, corners):
             if mid in unknown or mid in duplicates:
                 continue
@@ -313,7 +315,10 @@ class MarkerDetector:
                 c = (c + 0.5) / s - 0.5  # pixel centres sit at integer coordinates at both scales
             c = self._refine(gray, c)
             result = solve_marker_pose(mid, c, K=self.K, dist=self.dist, params=p, image_size=(w, h))
-            (dets if isinstance(result, MarkerDetection) else rejected).append(result)
+            if isinstance(result, MarkerDetection):
+                dets.append(result)
+            else:
+                rejected.append(result)
         return FrameDetections(tuple(dets), tuple(rejected), tuple(unknown), tuple(duplicates))
 
     def _refine(self, gray: np.ndarray, c: np.ndarray) -> np.ndarray:

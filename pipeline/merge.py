@@ -126,9 +126,9 @@ def estimate_relative_pose(a: OccupancyGrid, b: OccupancyGrid, *, detector: str 
     Raises MergeFailed with fewer than `min_inliers` consistent matches.
     """
     if detector == "orb":
-        feat, norm = cv2.ORB_create(nfeatures=2000, edgeThreshold=15, patchSize=15), cv2.NORM_HAMMING
+        feat, norm = cv2.ORB_create(nfeatures=2000, edgeThreshold=15, patchSize=15), cv2.NORM_HAMMING  # type: ignore[attr-defined]
     elif detector == "sift":  # OpenCV 5 moved AKAZE to contrib; SIFT is in the main module
-        feat, norm = cv2.SIFT_create(), cv2.NORM_L2
+        feat, norm = cv2.SIFT_create(), cv2.NORM_L2  # type: ignore[attr-defined]  # not in OpenCV 5's stubs
     else:
         raise ValueError(f"detector = {detector!r}: must be 'orb' or 'sift'")
 
@@ -145,8 +145,8 @@ def estimate_relative_pose(a: OccupancyGrid, b: OccupancyGrid, *, detector: str 
     good = [m[0] for m in pairs if len(m) == 2 and m[0].distance < 0.8 * m[1].distance]
     if len(good) < min_inliers:
         raise MergeFailed(f"{len(good)} feature matches, need {min_inliers}")
-    pb = np.float32([kb[m.queryIdx].pt for m in good])
-    pa = np.float32([ka[m.trainIdx].pt for m in good])
+    pb = np.array([kb[m.queryIdx].pt for m in good], dtype=np.float32)
+    pa = np.array([ka[m.trainIdx].pt for m in good], dtype=np.float32)
     M, mask = cv2.estimateAffinePartial2D(pb, pa, method=cv2.RANSAC,
                                           ransacReprojThreshold=ransac_threshold_px,
                                           maxIters=5000, confidence=0.999)

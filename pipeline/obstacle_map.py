@@ -94,13 +94,13 @@ class EvidenceGrid:
         return len(self._keys)
 
     def clear(self) -> None:
-        self._keys = np.zeros(0, dtype=np.int64)
-        self._lo = np.zeros(0)
-        self._hits = np.zeros(0)
-        self._w = np.zeros(0)  # depth pixels behind all hits
-        self._hw = np.zeros(0)  # sum of weight * height
-        self._zw = np.zeros(0)  # sum of weight * z
-        self._last = np.zeros(0, dtype=np.int64)
+        self._keys: np.ndarray = np.zeros(0, dtype=np.int64)
+        self._lo: np.ndarray = np.zeros(0)
+        self._hits: np.ndarray = np.zeros(0)
+        self._w: np.ndarray = np.zeros(0)  # depth pixels behind all hits
+        self._hw: np.ndarray = np.zeros(0)  # sum of weight * height
+        self._zw: np.ndarray = np.zeros(0)  # sum of weight * z
+        self._last: np.ndarray = np.zeros(0, dtype=np.int64)
 
     # keys: column (i, j) = floor(xy / resolution), packed in one int64
     def _key(self, xy: np.ndarray) -> np.ndarray:
@@ -270,7 +270,7 @@ class TallStructures:
         self.resolution_m, self.min_points, self.margin_m = resolution_m, min_points, margin_m
         self._keys = np.zeros(0, dtype=np.int64)
         self._counts = np.zeros(0, dtype=np.int64)
-        self._tree = None  # scipy cKDTree of the counted columns' centres, built when asked
+        self._tree: cKDTree | None = None  # scipy cKDTree of the counted columns' centres, built when asked
 
     def add(self, points: np.ndarray, cap_m: float) -> None:
         """Fold in one frame's above-cap points, (N, 3) in `map` [m], under the height cap `cap_m`."""

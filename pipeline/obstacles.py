@@ -254,7 +254,7 @@ def depth_to_metres(depth: np.ndarray) -> np.ndarray:
 def _metres(depth: np.ndarray) -> np.ndarray:
     """depth_to_metres of an image `_depth_image` accepted."""
     if depth.dtype == np.uint16:
-        m = depth.astype(np.float32)
+        m: np.ndarray = depth.astype(np.float32)
         m *= np.float32(0.001)
         return m
     if depth.size == 0:  # OpenCV rejects some empty shapes

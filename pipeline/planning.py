@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 import scipy.sparse as sp
@@ -130,8 +131,8 @@ class CostToGo:
         while node != start:
             node = int(self._pred[node])
             nodes.append(node)
-        nodes = np.array(nodes[::-1])
-        cells = np.stack([nodes // wp - 1, nodes % wp - 1], axis=1)
+        along = np.array(nodes[::-1])
+        cells = np.stack([along // wp - 1, along % wp - 1], axis=1)
         return Path(self.grid.cell_to_world(cells), cells, float(self.dist[r, c]))
 
     def path_to(self, goal_xy, *, tolerance_m: float = 0.0) -> Path:
@@ -405,7 +406,7 @@ class Recovery:
             self.state = "backup"
             self._phase_start = (t_s, pos, yaw)
             log.info("stuck: recovery round %d (back up, then rotate)", self.rounds)
-        t0, xy0, yaw0 = self._phase_start
+        t0, xy0, yaw0 = cast(tuple[float, np.ndarray, float], self._phase_start)  # set when the recovery began
         if self.state == "backup":
             # Time-bounded as well: backing into something must not hang the robot.
             if (np.hypot(*(pos - xy0)) < p.backup_m

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 from scipy.spatial import ConvexHull
@@ -99,7 +100,7 @@ def _as_polygon(area) -> np.ndarray:
 def _lane_axis(poly: np.ndarray) -> float:
     """Angle [rad] of the longer side of the polygon's minimum-area bounding rectangle."""
     hull = poly[ConvexHull(poly).vertices]
-    best = None
+    best: tuple[float, float] | None = None
     for i in range(len(hull)):
         e = hull[(i + 1) % len(hull)] - hull[i]
         a = math.atan2(e[1], e[0])
@@ -110,7 +111,7 @@ def _lane_axis(poly: np.ndarray) -> float:
         area = du * dv
         if best is None or area < best[0] - 1e-9:
             best = (area, a if du >= dv else a + math.pi / 2)
-    ang = best[1] % math.pi
+    ang = cast(tuple[float, float], best)[1] % math.pi  # a hull has edges: best is set
     # prefer the map axes when the rectangle is axis-aligned (numerical ties)
     for axis in (0.0, math.pi / 2):
         if abs(ang - axis) < 1e-9:

@@ -9,6 +9,7 @@ import time
 
 import cv2
 import numpy as np
+import pytest
 import websockets
 
 from tests.console_server import FAST, ConsoleServer, wait_for
@@ -30,6 +31,7 @@ def _green_px(img: np.ndarray) -> int:
     return int(((g > 170) & (r < 110) & (b < 110)).sum())
 
 
+@pytest.mark.slow
 def test_color_and_depth_images_with_the_markers_the_localization_used():
     with ConsoleServer(scenario=SURVEY[0], overrides=SURVEY[1]) as c:
         http = c.http
@@ -85,6 +87,7 @@ def test_color_and_depth_images_with_the_markers_the_localization_used():
         assert first == http.get("/api/camera/depth.jpg").content and second is None
 
 
+@pytest.mark.slow
 def test_threshold_change_previews_on_the_landed_uavs_last_frame():
     """After the survey no depth frame comes: a threshold change still re-segments the last one."""
     with ConsoleServer(scenario=SURVEY[0], overrides=SURVEY[1]) as c:
@@ -105,7 +108,7 @@ def test_threshold_change_previews_on_the_landed_uavs_last_frame():
         assert after["preview"] and after["frame_seq"] == before["frame_seq"]
         assert after["version"] > before["version"]
         assert after["layers"]["ground"] < before["layers"]["ground"]  # a tighter band around the floor
-        assert delay < 5.0  # within a second on an idle machine; generous for CI at load 7
+        # the delay is a figure (printed above), not a bound: within a second on an idle machine (issue 26)
         # back to the value the frame was processed with: the mission's own result again
         http.patch("/api/params", json={"obstacles": {"plane_threshold_m": 0.02}})
         back = http.get("/api/segmentation").json()

@@ -74,6 +74,7 @@ def _serve(page: str) -> http.server.ThreadingHTTPServer:
 
 
 @pytest.mark.slow
+@pytest.mark.browser
 def test_a_page_of_another_origin_can_neither_change_nor_read_the_mission():
     sync_api = pytest.importorskip("playwright.sync_api")
     if not Path(CHROMIUM).exists():
@@ -124,6 +125,7 @@ FRAMER = """<!doctype html><html><body>
 
 
 @pytest.mark.slow
+@pytest.mark.browser
 def test_no_other_site_frames_the_console_or_its_3d_view_even_for_a_logged_in_browser():
     sync_api = pytest.importorskip("playwright.sync_api")
     if not Path(CHROMIUM).exists():

@@ -9,7 +9,6 @@ from __future__ import annotations
 import base64
 import io
 import json
-import math
 import struct
 import threading
 import zipfile
@@ -120,6 +119,7 @@ def explored():
             fox.close()
 
 
+@pytest.mark.slow
 def test_a_foxglove_client_receives_the_recordings_topics_live(explored):
     c, fox = explored
     assert fox.ws.subprotocol in SUBPROTOCOLS and "parameters" in fox.server_info["capabilities"]
@@ -147,6 +147,7 @@ def test_a_foxglove_client_receives_the_recordings_topics_live(explored):
     assert len(fox.topic("/robot_1/initial_pose")) < 200  # sent when it changes, not at 10 Hz
 
 
+@pytest.mark.slow
 def test_thresholds_are_foxglove_parameters_set_like_patch_params(explored):
     c, fox = explored
     got = fox.request({"op": "getParameters", "parameterNames": [], "id": "all"}, op="parameterValues")
@@ -191,6 +192,7 @@ def test_an_exposed_console_serves_foxglove_parameters_read_only():
             fox.close()
 
 
+@pytest.mark.slow
 def test_the_recording_has_wall_clock_time_arena_images_scans_and_plans(explored):
     c, _ = explored
     blob = c.http.get("/api/record.mcap").content
@@ -235,6 +237,7 @@ def test_the_recording_has_wall_clock_time_arena_images_scans_and_plans(explored
     assert {"uav/base_link", "robot_1/base_link", "robot_1/base_scan", "uav/camera_color_optical"} <= children
 
 
+@pytest.mark.slow
 def test_the_ugv_map_holds_the_uav_holes_as_occupied(explored):
     c, _ = explored
     for name in ("costmap", "combined_map"):
@@ -271,6 +274,7 @@ def test_a_busy_foxglove_port_leaves_the_console_serving_and_port_zero_turns_it_
                 assert c.status()["phase"] == "idle"
 
 
+@pytest.mark.slow
 def test_the_rosbag_has_the_scans_and_plans_too(explored, tmp_path):
     c, _ = explored
     bag = c.http.get("/api/record.bag.zip")

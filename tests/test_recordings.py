@@ -101,6 +101,7 @@ def test_bad_budget_values_name_the_key_the_value_and_the_range(key, value, allo
 
 # --- a real console, restarted ----------------------------------------------------------------
 
+@pytest.mark.slow
 def test_recordings_survive_two_restarts_and_two_missions_each(tmp_path, monkeypatch):
     rec_dir = tmp_path / "recordings"
     rec_dir.mkdir()

@@ -4,7 +4,6 @@ in real Chromium moving the tables, the plot and the 3D view."""
 
 from __future__ import annotations
 
-import io
 import json
 import os
 import shutil
@@ -79,6 +78,7 @@ def _by_key(path: Path) -> dict[str, list[tuple[int, dict]]]:
     return out
 
 
+@pytest.mark.slow
 def test_the_recording_gains_the_console_status_and_report_at_their_rates_only_on_change(recorded):
     assert recorded["idle_calls"] == 0 and recorded["finished"] and recorded["report"]["phase"] == "done"
     msgs = _by_key(recorded["path"])
@@ -98,6 +98,7 @@ def test_the_recording_gains_the_console_status_and_report_at_their_rates_only_o
     assert report[0][1]["localization"]["ugvs"][0]["position_error_m"] is None  # before the UAV saw the marker
 
 
+@pytest.mark.slow
 def test_the_console_topics_go_through_the_recording_caps(recorded):
     capped = _by_key(recorded["capped"])
     times = [t for rows in capped.values() for t, _ in rows]
@@ -125,6 +126,7 @@ def test_console_topics_write_the_final_state_at_once_and_refuse_bad_periods():
         ConsoleTopics(dict, dict, status_period_s=0.0)
 
 
+@pytest.mark.slow
 def test_state_at_t_is_the_latest_message_of_each_topic_as_the_mcap_library_reads_it(recorded):
     index = RecordingIndex(recorded["path"])
     truth = _by_key(recorded["path"])
@@ -162,6 +164,7 @@ def test_state_at_t_is_the_latest_message_of_each_topic_as_the_mcap_library_read
     index.close()
 
 
+@pytest.mark.slow
 def test_the_index_is_bounded_and_reads_a_file_still_being_written(recorded, tmp_path):
     full = RecordingIndex(recorded["path"])
     small = RecordingIndex(recorded["path"], max_messages=100)
@@ -209,6 +212,7 @@ def finished(tmp_path_factory):
         yield c
 
 
+@pytest.mark.slow
 def test_replay_routes_open_scrub_and_close_while_the_mission_stays_live(finished, tmp_path):
     c, http = finished, finished.http
     listed = http.get("/api/replay/recordings").json()
@@ -275,6 +279,7 @@ def _png(data: bytes) -> np.ndarray:
 
 
 @pytest.mark.slow
+@pytest.mark.browser
 def test_the_seek_bar_moves_the_tables_the_plot_and_the_3d_view(finished, tmp_path):
     sync_api = pytest.importorskip("playwright.sync_api")
     if not Path(CHROMIUM).exists():
@@ -353,6 +358,7 @@ def test_the_seek_bar_moves_the_tables_the_plot_and_the_3d_view(finished, tmp_pa
             browser.close()
 
 
+@pytest.mark.slow
 def test_after_a_reset_the_previous_mission_and_files_by_name_replay(finished):
     c, http = finished, finished.http
     paths = set(http.get("/openapi.json").json()["paths"])

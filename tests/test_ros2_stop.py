@@ -72,7 +72,8 @@ ROBOT = textwrap.dedent('''
 ''')
 
 
-def test_stop_repeats_zero_velocity_until_the_odometry_shows_the_robot_at_rest(domain):
+@pytest.mark.usefixtures("domain")
+def test_stop_repeats_zero_velocity_until_the_odometry_shows_the_robot_at_rest():
     robot = subprocess.Popen([sys.executable, "-c", ROBOT, str(MISSED_ZEROS)], env=os.environ.copy(), cwd=ROOT,
                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     ros = RosNode("test_console")

@@ -78,6 +78,7 @@ def _flying(c) -> bool:
     return s["phase"] == "survey" and s["uav"]["landed_state"] == "IN_AIR" and (s["uav"]["altitude_m"] or 0) > 0.5
 
 
+@pytest.mark.slow
 def test_every_route_in_every_phase(console):
     c = console
     # --- idle: nothing runs; the simulated world does (heartbeats, camera), the mission clock does not

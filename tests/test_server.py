@@ -586,6 +586,7 @@ def test_a_chunked_body_is_refused_on_its_headers_and_never_read(idle):
     assert r.status_code == 401  # the token first, then the body: never a 422 to a stranger
 
 
+@pytest.mark.slow
 def test_a_request_whose_headers_never_end_is_closed(console):
     import socket
 

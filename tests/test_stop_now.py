@@ -9,6 +9,7 @@ import math
 import threading
 
 import httpx
+import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 import app.mission.fleet as fleet_module
@@ -55,6 +56,7 @@ def _post_in_thread(c: ConsoleServer, path: str) -> tuple[threading.Thread, dict
     return t, out
 
 
+@pytest.mark.slow
 def test_abort_zeroes_every_ugv_before_a_slow_step_returns_and_the_rest_of_that_step_moves_nothing(monkeypatch):
     slow = SlowCall(fleet_module.merge_maps)
     monkeypatch.setattr(fleet_module, "merge_maps", slow)  # the fleet's map merge, every 1 s of mission time
@@ -103,6 +105,7 @@ def _land_commands(backend) -> int:
     return sum(1 for m in msgs if m.get_type() == "COMMAND_LONG" and m.command == mavlink2.MAV_CMD_NAV_LAND)
 
 
+@pytest.mark.slow
 def test_the_emergency_stop_reaches_the_uav_and_the_ugvs_while_a_marker_detection_is_stuck(monkeypatch):
     slow = SlowCall(MarkerDetector.detect)
     monkeypatch.setattr(MarkerDetector, "detect", lambda self, image: slow(self, image))
@@ -110,7 +113,6 @@ def test_the_emergency_stop_reaches_the_uav_and_the_ugvs_while_a_marker_detectio
         assert c.http.post("/api/survey", json={}).status_code == 200
         wait_for(lambda: (c.status()["uav"]["altitude_m"] or 0.0) > 1.0, timeout_s=300, what="the UAV in the air")
         backend = c.console.runner.session.backend
-        mission = c.console.mission
         assert _land_commands(backend) == 0
         slow.arm()
         wait_for(slow.entered.is_set, timeout_s=60, what="the stepping thread to enter the slow detection")
