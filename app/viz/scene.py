@@ -48,7 +48,10 @@ LAYER_LIFT_M = 0.004  # segmentation points drawn this much higher, so the floor
 ESTIMATE_LABEL_Z_M = 0.35  # above the estimate frame (at the UGV's top)
 TRUTH_LABEL_Z_M = 0.12  # above the ghost's base
 START_Z_M = 0.01  # the start estimate lies on the floor, under the robot's body
-START_LABEL_Z_M = 0.03  # its label below and right of it: clear of the other two
+# its label above and left of a point higher than the truth's (whose label is below and left of
+# it) and lower than the current estimate's (above and right): the three stay apart, from above or
+# from the side, while the robot has not moved
+START_LABEL_Z_M = 0.2
 LIVE_AXES_M, START_AXES_M = 0.25, 0.1  # the current estimate stands out, the start one is small
 START_ORIGIN_RGB = (150, 150, 150)  # and dim
 # how a UGV's current pose is known: the UAV's marker fix until its exploration starts, then its own
@@ -191,7 +194,7 @@ class SceneView:
         api = self.server.scene
         h = api.add_frame(node, axes_length=START_AXES_M, axes_radius=0.004, origin_radius=0.008,
                           origin_color=START_ORIGIN_RGB)
-        api.add_label(node + "/label", f"{name} start", anchor="top-left", font_screen_scale=0.8,
+        api.add_label(node + "/label", f"{name} start", anchor="bottom-right", font_screen_scale=0.8,
                       position=(0, 0, START_LABEL_Z_M - START_Z_M))
         return h
 
