@@ -17,6 +17,7 @@ from tests.console_server import FAST, ConsoleServer, wait_for
 
 SCENARIO = "holes"  # a short survey, then a short exploration
 OTHER_AREA = (8.0, 6.0)  # the recorded mission's arena, not the live one's
+pytestmark = pytest.mark.slow  # a survey and an exploration on a real console
 
 
 def _nodes(c) -> dict:
