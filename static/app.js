@@ -435,7 +435,7 @@ function readable(message) {
     return v && typeof v === "object" && !Array.isArray(v) ? flatten(v).join(", ") : dict;
   });
   // a link event: `survey_paused (lane=2, waypoint=5)` -> `survey paused: lane 2, waypoint 5`
-  const ev = m.match(/^([a-z]+(?:_[a-z0-9]+)+)(?: \((.*)\))?$/);
+  const ev = m.match(/^([a-z][a-z0-9]*(?:_[a-z0-9]+)+)$/) || m.match(/^([a-z][a-z0-9_]*) \(([a-z_]+=.*)\)$/);
   if (ev) {
     const detail = (ev[2] || "").split(/, (?=[a-z_]+=)/).filter(Boolean).map((kv) => {
       const i = kv.indexOf("=");
@@ -445,9 +445,11 @@ function readable(message) {
       const value = raw !== "" && Number.isFinite(num) ? readableValue(num) : raw.replaceAll("_", " ");
       return `${name.replaceAll("_", " ")} ${value}${unit ? ` ${unit === "pct" ? "%" : unit}` : ""}`;
     });
-    m = ev[1].replaceAll("_", " ") + (detail.length ? `: ${detail.join(", ")}` : "");
+    const phase = ev[1] === "phase" && (ev[2] || "").match(/^phase=(\w+), previous=(\w+)$/);  // the link's phases
+    m = phase ? `link phase ${phase[1]} (was ${phase[2]})`
+      : ev[1].replaceAll("_", " ") + (detail.length ? `: ${detail.join(", ")}` : "");
   }
-  return m;
+  return m.replace(/\b([a-z][a-z_]*)=(?=\S)/g, (_, k) => `${k.replaceAll("_", " ")} `);  // x=0.5 m -> x 0.5 m
 }
 
 function logFilter() {
