@@ -15,7 +15,10 @@ from pathlib import Path
 import pytest
 
 from tests.console_server import FAST, ConsoleServer, open_console_page, wait_for
-from tests.test_browser_stop import browser, expect  # noqa: F401  (the module's Chromium, Playwright's expect)
+from tests import test_browser_stop
+from tests.test_browser_stop import expect
+
+browser = test_browser_stop.browser  # the module's Chromium (a fixture of the same name)
 
 READY_S = 120
 # UAVEXP_PANELS_SHOTS=DIR keeps the screenshots at 1366x768 (Mission, Tuning, Results, Log)
