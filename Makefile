@@ -14,12 +14,12 @@ run: $(STAMP)
 	$(VPY) -m app serve
 
 # ROS 2 discovery stays on this machine in tests and benchmarks (each ROS test picks its own domain).
-# The cross-process ROS 2 tests run first, in a pytest process of their own: they fly the simulated
+# The ROS 2 tests (marker ros, tests/conftest.py) run first, in a pytest process of their own: they fly the simulated
 # PX4 in real time, so nothing the other tests leave behind may starve them (late in a whole-suite
 # run, leaked test consoles starved their offboard stream into PX4's offboard-loss hold).
 test: lint $(CHROMIUM)
-	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST $(VPY) -m pytest tests/test_ros2.py
-	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST $(VPY) -m pytest --ignore=tests/test_ros2.py
+	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST $(VPY) -m pytest -m ros
+	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST $(VPY) -m pytest -m "not ros"
 
 # the markers are applied in tests/conftest.py and registered in pyproject.toml
 test-fast: lint

@@ -72,9 +72,15 @@ def test_the_live_node_follows_the_estimate_and_the_start_node_stays(console):
     name = wait_for(moved, timeout_s=300, what="a robot's labelled live node to move off its start")
     nodes = _nodes(c)
     assert nodes[f"/ugv_live/{name}/label"].text == f"{name} ({STATE_ESTIMATE})"
-    # the live node is where the estimate is (within what the robot moves between two view frames)
-    est = (c.console.snapshot(c.console.mission)["ugv_pose_estimate_live"])[name]
-    assert math.dist(_xy(nodes[f"/ugv_live/{name}"]), est[:2]) < 0.3
+    # the live node comes to where the estimate is: it trails it by what the robot moves between two
+    # view frames, which depends on the machine's load, so this waits for it (at the latest the
+    # robots stop when the exploration ends) instead of bounding the lag
+
+    def drawn_at_estimate() -> bool:
+        est = c.console.snapshot(c.console.mission)["ugv_pose_estimate_live"][name]
+        return math.dist(_xy(_nodes(c)[f"/ugv_live/{name}"]), est[:2]) < 0.05
+
+    wait_for(drawn_at_estimate, timeout_s=300, what=f"{name}'s live node drawn at its estimate")
     for n, (x, y, _) in starts.items():  # the start nodes stay where the UAV located the robots
         np.testing.assert_allclose(_xy(nodes[f"/ugv_estimate/{n}"]), (x, y), atol=1e-6)
 
