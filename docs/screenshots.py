@@ -37,7 +37,7 @@ def main() -> int:
         wait_for(lambda: c.status()["phase"] in ("done", "aborted", "failed"), timeout_s=900, what="the mission's end")
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         for w, h in SIZES:
-            page = open_console_page(browser, c.url, width=w, height=h)
+            page = open_console_page(browser, c.login_url, width=w, height=h)
             page.click('button[data-tab="results"]')
             page.wait_for_selector("#success li", timeout=60_000)
             page.frame_locator("#viser").locator("canvas").first.wait_for(timeout=120_000)
