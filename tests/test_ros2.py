@@ -61,11 +61,21 @@ def free_udp_port() -> int:
         return s.getsockname()[1]
 
 
+# Both sides of a cross-process test use VGA colour frames (307 kB): Fast DDS's default shared-memory
+# segment (~0.5 MB) is smaller than a 1280x720 frame (0.9 MB), and at 5x real time such frames were
+# dropped until a survey had 5 to 8 of its 10 marker readings (issue 28 is the product's fix)
+SMALL_FRAMES = ("camera.color_width=640", "camera.color_height=480")
+
+
+def _sets(values) -> list[str]:
+    return [a for v in values for a in ("--set", v)]
+
+
 @contextmanager
 def robots(scenario: str, port: int, *, speed: float = 5.0, extra: tuple[str, ...] = ()):
     """`python -m app robots` in its own process; SIGTERM at the end (or when the test kills it)."""
     cmd = [sys.executable, "-m", "app", "robots", "--scenario", scenario, "--speed", str(speed),
-           "--set", f"mavlink.vehicle_connection=udpout:127.0.0.1:{port}", *extra]
+           "--set", f"mavlink.vehicle_connection=udpout:127.0.0.1:{port}", *_sets(SMALL_FRAMES), *extra]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=os.environ.copy(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True)
     try:
@@ -82,7 +92,7 @@ def robots(scenario: str, port: int, *, speed: float = 5.0, extra: tuple[str, ..
 
 def _ros_config(scenario, port: int, *extra: str):
     return load_config(None, scenario.site().config_overrides()
-                       + ["mission.backend=ros2", f"mavlink.connection=udpin:127.0.0.1:{port}", *extra])
+                       + ["mission.backend=ros2", f"mavlink.connection=udpin:127.0.0.1:{port}", *SMALL_FRAMES, *extra])
 
 
 def _session(name: str, port: int, *extra: str):
@@ -124,7 +134,8 @@ def test_a_signed_mission_across_processes_localizes_is_scored_and_shows_no_secr
     with robots("localization_single", port, extra=("--set", signed)):
         done = subprocess.run([sys.executable, "-m", "app", "mission", "--scenario", "localization_single",
                                "--set", "mission.backend=ros2", "--set", f"mavlink.connection=udpin:127.0.0.1:{port}",
-                               "--set", "mission.explore=false", "--set", signed, "--report", str(out)],
+                               "--set", "mission.explore=false", "--set", signed, *_sets(SMALL_FRAMES),
+                               "--report", str(out)],
                               cwd=ROOT, env=os.environ.copy(), capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     assert key not in out.read_text() + done.stdout + done.stderr
@@ -246,7 +257,9 @@ def test_a_plain_rclpy_ugv_is_localized_and_driven_and_the_outputs_reach_ros_too
 
 def test_missing_topics_wrong_types_and_bad_frames_are_reported_once_and_stop_nothing(domain):
     port = free_udp_port()
-    s, session = _session("localization_single", port, "ros2.topic_timeout_s=1.0", "ros2.use_sim_time=false")
+    # the console expects the full-size colour camera, which the fake's 640x480 camera_info contradicts
+    s, session = _session("localization_single", port, "ros2.topic_timeout_s=1.0", "ros2.use_sim_time=false",
+                          "camera.color_width=1280", "camera.color_height=720")
     m = session.mission
     fake = RosNode("test_faults")
     try:
