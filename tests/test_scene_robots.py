@@ -43,15 +43,22 @@ def test_the_live_node_follows_the_estimate_and_the_start_node_stays(console):
     assert c.status()["phase"] == "map_initialised"
     starts = c.console.snapshot(c.console.mission)["ugv_estimate"]
     assert starts, "the survey located no UGV"
-    # before the exploration: the current pose is the UAV's fix, labelled so; the start node under it
-    wait_for(lambda: all(live.scene.live_label(n) == f"{n} ({STATE_LOCATED})" for n in starts), timeout_s=30,
-             what="the located robots' labelled nodes")
+
+    def drawn_at_the_fix() -> bool:
+        """Before the exploration the current pose is the UAV's fix, labelled so (the view draws
+        the newest snapshot on its own clock: this waits for it, it does not race it)."""
+        fixes = c.console.snapshot(c.console.mission)["ugv_estimate"]
+        nodes = _nodes(c)
+        return all(live.scene.live_label(n) == f"{n} ({STATE_LOCATED})" and f"/ugv_live/{n}" in nodes
+                   and np.allclose(_xy(nodes[f"/ugv_live/{n}"]), fixes[n][:2], atol=1e-6) for n in fixes)
+
+    wait_for(drawn_at_the_fix, timeout_s=30, what="the located robots' labelled nodes at the UAV's fixes")
+    starts = c.console.snapshot(c.console.mission)["ugv_estimate"]
     nodes = _nodes(c)
-    for name, (x, y, _) in starts.items():
+    for name in starts:
         assert f"/ugv_live/{name}/label" in nodes and f"/ugv_estimate/{name}/label" in nodes
         assert nodes[f"/ugv_estimate/{name}/label"].text == f"{name} start"
         assert nodes[f"/ugv_live/{name}"].axes_length > nodes[f"/ugv_estimate/{name}"].axes_length  # start: smaller
-        np.testing.assert_allclose(_xy(nodes[f"/ugv_live/{name}"]), (x, y), atol=1e-6)
         # in simulation the truth is there too, translucent and labelled truth
         truth = wait_for(lambda: nodes.get(f"/ugv/{name}/truth"), timeout_s=30, what=f"{name}'s ghost")
         assert truth.opacity < 1.0 and "truth" in nodes[f"/ugv/{name}/truth/label"].text
