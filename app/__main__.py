@@ -93,6 +93,11 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def run_scenario(config: Config, scenario: Scenario, *, seed: int | None = None, max_sim_s: float = 3600.0) -> dict:
+    """A whole headless mission on the embedded simulator's `scenario` (tests, benchmarks): the report."""
+    return run_headless(open_session(SimProvider(scenario), config, seed=seed), max_sim_s=max_sim_s)
+
+
 def _provider(config: Config, scenario: Scenario):
     if config.mission.backend == "sim":
         return SimProvider(scenario)

@@ -13,9 +13,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from app.interfaces import Backend, BackendProvider, TruthDisplay
-from app.backends.sim import SimProvider
 from app.config import Config
-from app.sim.scenario import Scenario
 from app.evaluation.report import Evaluator
 from app.export.rosbag import RosbagRecorder
 from app.mission.events import RECORDED
@@ -126,8 +124,3 @@ def run_headless(session: Session, *, max_sim_s: float = 3600.0) -> dict:
     report["sim_time_s"] = round(mission.t, 2)
     report["real_time_factor"] = round(mission.t / wall, 2) if wall > 0 else None
     return report
-
-
-def run_scenario(config: Config, scenario: Scenario, *, seed: int | None = None, max_sim_s: float = 3600.0) -> dict:
-    """A whole headless mission on the embedded simulator's `scenario` (tests, benchmarks): the report."""
-    return run_headless(open_session(SimProvider(scenario), config, seed=seed), max_sim_s=max_sim_s)

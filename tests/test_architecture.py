@@ -12,8 +12,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("app", "pipeline")
-# the CLI chooses the backend provider; the session composes a headless run (run_scenario's type)
-WIRING = {"app/__main__.py", "app/session.py"}
+WIRING = {"app/__main__.py"}  # the CLI chooses the backend provider (and runs scenarios headless)
 # every package (pipeline/, each app/ package, each app/*.py module) in its layer, lowest first: a
 # module imports only from its own package or from a lower layer
 LAYERS = (
