@@ -18,7 +18,7 @@ import copy
 import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
@@ -47,11 +47,16 @@ class NavigationHandle:
     operator: bool = False  # sent by the operator (Fleet.send), not by the assignment
     status: Status = "active"
     reason: str = ""  # why it was aborted or canceled
-    distance_remaining_m: float = math.nan  # feedback: along the path from the robot's progress
+    # feedback, computed when asked (not on every controller tick): [m] along the path still to drive
+    remaining: Callable[[], float] = field(default=lambda: math.nan, repr=False)
 
     @property
     def active(self) -> bool:
         return self.status == "active"
+
+    @property
+    def distance_remaining_m(self) -> float:
+        return self.remaining() if self.active else math.nan
 
 
 @dataclass(frozen=True)
@@ -152,9 +157,13 @@ class CostmapNavigator(UgvNavigator):
 
     def navigate_to(self, goal_xy, path: Path, *, operator: bool = False) -> NavigationHandle:
         self._follow(path)
-        self.handle = NavigationHandle(np.asarray(goal_xy, float), operator=operator)
+        self.handle = NavigationHandle(np.asarray(goal_xy, float), operator=operator, remaining=self._remaining)
         self.recovery.reset()
         return self.handle
+
+    def _remaining(self) -> float:
+        f = self.follower
+        return math.nan if f is None else _length(f.path.xy[f.index:])
 
     def _follow(self, path: Path) -> None:
         self.follower, self._path_xy = PurePursuit(path, params=self.config.planning), path.xy
@@ -237,7 +246,6 @@ class CostmapNavigator(UgvNavigator):
             self._end("succeeded")
             self._send(0.0, 0.0)
             return
-        self.handle.distance_remaining_m = _length(self.follower.path.xy[self.follower.index:])
         self._send(cmd.v, cmd.w)
 
     def _yield_to_robots(self, xy: np.ndarray, t: float, near: list[Neighbour]) -> bool:
