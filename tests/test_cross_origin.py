@@ -8,6 +8,7 @@ from __future__ import annotations
 import http.server
 import json
 import threading
+from contextlib import contextmanager
 from pathlib import Path
 
 import httpx
@@ -73,19 +74,29 @@ def _serve(page: str) -> http.server.ThreadingHTTPServer:
     return server
 
 
-@pytest.mark.slow
-@pytest.mark.browser
-def test_a_page_of_another_origin_can_neither_change_nor_read_the_mission():
+@contextmanager
+def _console_and_chromium():
+    """(playwright's sync_api, a console with its 3D view, a headless Chromium), closed in order."""
     sync_api = pytest.importorskip("playwright.sync_api")
     if not Path(CHROMIUM).exists():
         pytest.skip("Debian chromium is not installed (make test installs it)")
     with ConsoleServer(overrides=FAST, view=True) as c, sync_api.sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            yield sync_api, c, browser
+        finally:
+            browser.close()
+
+
+@pytest.mark.slow
+@pytest.mark.browser
+def test_a_page_of_another_origin_can_neither_change_nor_read_the_mission():
+    with _console_and_chromium() as (_, c, browser):
         wait_for(lambda: c.status()["phase"] == "idle", timeout_s=30, what="an idle mission")
         c.http.put("/api/speed", json={"speed": 5})
         mission, n_events = c.console.mission, len(c.console.mission.events())
 
         evil = _serve(ATTACK % {"port": c.port, "viser": c.viser_port, "viser_version": viser.__version__})
-        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         try:
             page = browser.new_page()
             page.goto(f"http://127.0.0.1:{evil.server_address[1]}/")
@@ -93,7 +104,6 @@ def test_a_page_of_another_origin_can_neither_change_nor_read_the_mission():
             results = json.loads(page.locator("body").get_attribute("data-results"))
             print("cross-origin attempts:", results)
         finally:
-            browser.close()
             evil.shutdown()
 
         # nothing changed: the same mission, idle, at the same speed, with no new event, no stop engaged
@@ -127,11 +137,7 @@ FRAMER = """<!doctype html><html><body>
 @pytest.mark.slow
 @pytest.mark.browser
 def test_no_other_site_frames_the_console_or_its_3d_view_even_for_a_logged_in_browser():
-    sync_api = pytest.importorskip("playwright.sync_api")
-    if not Path(CHROMIUM).exists():
-        pytest.skip("Debian chromium is not installed (make test installs it)")
-    with ConsoleServer(overrides=FAST, view=True) as c, sync_api.sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+    with _console_and_chromium() as (sync_api, c, browser):
         evil = None
         try:
             page = browser.new_context().new_page()
@@ -150,6 +156,5 @@ def test_no_other_site_frames_the_console_or_its_3d_view_even_for_a_logged_in_br
                 # refused by frame-ancestors: Chromium shows its error page, none of the console's
                 assert not frame.url.startswith(("http://127.0.0.1", "http://localhost")), (name, frame.url)
         finally:
-            browser.close()
             if evil is not None:
                 evil.shutdown()
