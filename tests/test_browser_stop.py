@@ -107,10 +107,11 @@ def test_space_after_a_click_in_the_3d_view_or_a_scenario_choice_engages_the_est
         _confirm(page, "Load scenario holes")
         wait_for(lambda: c.console.mission.site.name == "holes", timeout_s=READY_S, what="the scenario change")
         assert page.evaluate("document.activeElement.id") != "scenario"
+        assert not estops, estops  # the forged message sent none (the scenario change took long enough)
         page.keyboard.press("Space")
         wait_for(lambda: c.status()["estop"], timeout_s=60, what="the emergency stop (Space after the select)")
+        # at least one request: a stop answered later than the page's 1.5 s is sent again, harmlessly
         wait_for(lambda: estops, timeout_s=30, what="the stop's request seen by the browser")
-        assert len(estops) == 1, estops  # the forged message sent none
 
         # under the stop, what the console would refuse is not offered (point 12)
         for sel in ("#btn-reset", "#scenario", "#btn-survey"):
@@ -126,9 +127,10 @@ def test_space_after_a_click_in_the_3d_view_or_a_scenario_choice_engages_the_est
         page.mouse.click(frame["x"] + frame["width"] * 0.4, frame["y"] + frame["height"] * 0.6)
         wait_for(lambda: page.evaluate("document.activeElement.tagName") == "IFRAME", timeout_s=60,
                  what="the focus in the 3D view")
+        sent = len(estops)
         page.keyboard.press("Space")
         wait_for(lambda: c.status()["estop"], timeout_s=60, what="the emergency stop (Space in the 3D view)")
-        wait_for(lambda: len(estops) == 2, timeout_s=30, what="the second stop's request seen by the browser")
+        wait_for(lambda: len(estops) > sent, timeout_s=30, what="the second stop's request seen by the browser")
         expect(page.locator("body")).to_have_class(re.compile("estopped"), timeout=30_000)
         # and the other shortcuts: a tab, the side panel
         page.keyboard.press("3")
