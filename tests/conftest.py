@@ -15,11 +15,21 @@
 from __future__ import annotations
 
 import ast
+import atexit
 import functools
 import inspect
+import os
+import shutil
+import tempfile
 from pathlib import Path
 
 import pytest
+
+# The token file and cookie secret of every console the suite starts (app/web/auth.py) go to a
+# runtime folder of the suite's, never the operator's: a test's logout or new secret ends none of
+# the operator's sessions. Set before any console starts, so subprocesses inherit it too.
+os.environ["XDG_RUNTIME_DIR"] = tempfile.mkdtemp(prefix="uavexp-tests-")
+atexit.register(shutil.rmtree, os.environ["XDG_RUNTIME_DIR"], True)
 
 # modules where only some tests drive a browser: those carry @pytest.mark.browser themselves
 MIXED = frozenset({"test_cross_origin.py", "test_replay.py"})

@@ -248,16 +248,13 @@ def test_a_restarted_server_is_known_by_its_instance_id(browser, monkeypatch):
         log = page.locator("#event-log")
         expect(log).to_contain_text("site holes loaded", timeout=60_000)
         old_id = first.http.get("/api/health").json()["instance_id"]
-        key = first.app.state.sessions._key
     expect(page.locator("#conn-banner")).to_be_visible(timeout=60_000)
     expect(page.locator("#view-stale")).to_be_visible(timeout=60_000)  # the old scene, said to be old
 
-    # the same port and, here, a session key that outlives the restart: the page's cookie still
-    # opens the new server, which is another instance with events of its own from seq 0
+    # the same port and token: the page's cookie outlives the restart (app/web/auth.py) and opens
+    # the new server, which is another instance with events of its own from seq 0
     _ports(monkeypatch, port, viser_port)
-    second = ConsoleServer(overrides=FAST, view=True, token=token)
-    second.app.state.sessions._key = key
-    with second:
+    with ConsoleServer(overrides=FAST, view=True, token=token) as second:
         assert second.http.get("/api/health").json()["instance_id"] != old_id
         expect(page.locator("#conn-banner")).to_be_hidden(timeout=READY_S * 1000)
         expect(log).to_contain_text("site full_two_ugvs loaded", timeout=60_000)
@@ -278,9 +275,10 @@ def test_a_restarted_server_is_known_by_its_instance_id(browser, monkeypatch):
     assert page.evaluate("getComputedStyle(document.querySelector('#estop-state')).backgroundColor") == "rgb(208, 2, 27)"
     wait_for(lambda: int(state.get_attribute("data-tries") or 0) >= 3, timeout_s=60, what="the stop retried")
 
-    # as consoles restart today, the session ends with the server: the page goes to the login
-    # form, which says the stop was not sent; logged in again, the page holds the new server's events
+    # restarted on a new token, the session ends: the page goes to the login form, which says the
+    # stop was not sent; logged in again, the page holds the new server's events
     _ports(monkeypatch, port, viser_port)
+    token = secrets.token_urlsafe(16)
     with ConsoleServer(overrides=FAST, view=True, token=token) as third:
         page.wait_for_url(re.compile(r"/login"), timeout=READY_S * 1000)
         expect(page.locator("#estop-unsent")).to_contain_text("was NOT sent", timeout=30_000)

@@ -351,6 +351,28 @@ def test_a_logged_out_session_cookie_opens_nothing(idle):
     assert idle.anon.get("/api/report", headers=replayed).status_code == 401
 
 
+def test_a_session_outlives_a_restart_of_the_console_but_not_a_logout_or_a_new_token(tmp_path):
+    import stat
+
+    from app.web.auth import Sessions
+
+    def console(token="t0ken", keep=tmp_path):  # one console process's sessions
+        return Sessions(token, hours=1, secure=False, keep=keep)
+
+    first = console()
+    kept, dropped = first.issue(), first.issue()
+    assert console().cookie_ok(kept) and console().cookie_ok(dropped)  # restarted: the operator stays in
+    assert stat.S_IMODE((tmp_path / "cookie_secret").stat().st_mode) == 0o600
+    assert "t0ken" not in (tmp_path / "cookie_secret").read_text()
+    first.revoke(dropped)
+    again = console()
+    assert again.cookie_ok(kept) and not again.cookie_ok(dropped)  # the logout is remembered
+    assert not console(token="another").cookie_ok(kept)  # a new token ends every session
+    assert not console(keep=None).cookie_ok(kept)  # nothing kept: sessions end with the process
+    (tmp_path / "cookie_secret").chmod(0o644)  # readable by others: not trusted, a new secret
+    assert not console().cookie_ok(kept)
+
+
 def test_a_session_cookie_expires(monkeypatch):
     import app.web.auth as auth
 

@@ -3,9 +3,11 @@
 Another local user is not the operator, and a browser page of another site is not either, so every
 route and WebSocket needs the token: `Authorization: Bearer <token>` from a script, or the session
 cookie a browser gets from the printed `/?token=...` URL (or the login page). The cookie holds no
-token: it is `<expiry>.<nonce>.<HMAC>` under a key of this process, HttpOnly and SameSite=Strict,
-so it expires (`server.session_hours`), ends with `POST /api/session/logout`, and ends for every
-browser when the console restarts or the token changes.
+token: it is `<expiry>.<nonce>.<HMAC>`, HttpOnly and SameSite=Strict, under a key drawn from the
+token and a cookie secret kept beside the token file (0600, as Jupyter keeps its cookie secret), so
+it outlives a restart of the console (an operator mid-mission is not sent to the login form), it
+expires (`server.session_hours`), ends with `POST /api/session/logout` (remembered across restarts
+too), and ends for every browser when the token changes.
 
 The 3D view is framed from the machine's other loopback name (another site, so Chromium renders it
 in a process of its own and its WebGL never holds up the page's stop button); no cookie of this
@@ -22,6 +24,7 @@ from __future__ import annotations
 import hashlib
 import hmac
 import ipaddress
+import json
 import logging
 import os
 import secrets
@@ -38,7 +41,7 @@ log = logging.getLogger(__name__)
 
 COOKIE = "uavexp_session"
 TOKEN_ENV = "UAVEXP_TOKEN"
-MAX_REVOKED = 4096  # logged-out sessions remembered until they expire; past that the key rotates
+MAX_REVOKED = 4096  # logged-out sessions remembered until they expire; past that the cookie secret rotates
 
 
 def is_loopback(host: str) -> bool:
@@ -70,12 +73,14 @@ def _read_own(path: Path) -> str | None:
 
 
 def write_token(token: str, path: Path) -> Path:
-    """Keep a generated token where only this user can read it (never in a log line)."""
+    """Keep a generated token (or the cookie secret) where only this user can read it (never in a
+    log line); written aside and renamed, so a reader never sees half of it."""
     path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    aside = path.with_name(f".{path.name}.{secrets.token_hex(4)}")
+    fd = os.open(aside, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
     with os.fdopen(fd, "w") as f:
         f.write(token + "\n")
-    os.chmod(path, 0o600)
+    os.replace(aside, path)
     return path
 
 
@@ -96,14 +101,43 @@ def resolve_token(server: ServerConfig) -> tuple[str, str]:
 class Sessions:
     """The token check and the browsers' session cookies."""
 
-    def __init__(self, token: str, *, hours: float, secure: bool):
+    def __init__(self, token: str, *, hours: float, secure: bool, keep: Path | None = None):
+        """`keep`: the folder of the cookie secret and of the logged-out sessions (None: this
+        process alone, sessions end with it)."""
         if not token:
             raise ValueError("server.token: an empty token would open the console to anyone")
         self._token = token.encode()
         self.max_age_s = int(hours * 3600)
         self.secure = secure  # served over TLS: the cookie never travels in clear
-        self._key = secrets.token_bytes(32)
-        self._revoked: dict[str, float] = {}  # nonce -> expiry [unix s]
+        self._keep = keep
+        self._key = self._session_key(rotate=False)
+        self._revoked: dict[str, float] = self._read_revoked()  # nonce -> expiry [unix s]
+
+    def _session_key(self, *, rotate: bool) -> bytes:
+        # bound to the token: another console of this user, on another token, takes none of these cookies
+        if self._keep is None:
+            return secrets.token_bytes(32)
+        path = self._keep / "cookie_secret"
+        secret = None if rotate else _read_own(path)
+        if secret is None:
+            secret = secrets.token_hex(32)
+            write_token(secret, path)
+        return hmac.new(secret.encode(), self._token, hashlib.sha256).digest()
+
+    def _revoked_path(self) -> Path | None:
+        tag = hashlib.sha256(self._key).hexdigest()[:16]  # one file per key: no other console's nonces
+        return None if self._keep is None else self._keep / f"revoked-{tag}.json"
+
+    def _read_revoked(self) -> dict[str, float]:
+        path = self._revoked_path()
+        text = None if path is None else _read_own(path)
+        try:
+            kept = json.loads(text) if text else {}
+        except ValueError:
+            log.warning("ignoring %s: not the logged-out sessions' JSON", path)
+            return {}
+        now = time.time()
+        return {str(n): float(e) for n, e in kept.items() if isinstance(e, (int, float)) and e >= now}
 
     def token_ok(self, given: str | None) -> bool:
         return given is not None and secrets.compare_digest(given.encode(), self._token)
@@ -148,9 +182,12 @@ class Sessions:
         now = time.time()
         self._revoked = {n: e for n, e in self._revoked.items() if e >= now}
         if len(self._revoked) >= MAX_REVOKED:  # bounded: every browser logs in again, none stays open
-            self._key, self._revoked = secrets.token_bytes(32), {}
+            self._key, self._revoked = self._session_key(rotate=True), {}
             return
         self._revoked[parsed[1]] = float(parsed[0])
+        path = self._revoked_path()
+        if path is not None:
+            write_token(json.dumps(self._revoked), path)
 
     def allows(self, headers: Headers) -> bool:
         """A request (or WebSocket handshake) from the operator: the bearer token or a live cookie."""

@@ -44,7 +44,7 @@ from app.mission.mission import MissionConflict
 from app.viz.panel import LiveView
 from app.web import auth
 from app.mavlink.transport import TransportError
-from app.web.auth import Sessions, is_loopback, resolve_token
+from app.web.auth import Sessions, is_loopback, resolve_token, token_path
 from app.console import Console
 from app.web.guard import GuardMiddleware, OriginPolicy, view_ticket
 from app.web.slow_clients import HeadersInTime
@@ -697,7 +697,8 @@ def create_app(config: Config, provider: BackendProvider, *, view: bool = True, 
                               "WebSocket `/api/events`. Every route needs the token (bearer) or the session cookie.",
                   dependencies=[Depends(_bearer)])
     token, _ = resolve_token(config.server)
-    app.state.sessions = Sessions(token, hours=config.server.session_hours, secure=bool(config.server.tls_cert))
+    app.state.sessions = Sessions(token, hours=config.server.session_hours, secure=bool(config.server.tls_cert),
+                                  keep=token_path().parent)
     app.state.view_secret = secrets.token_urlsafe(24)
     app.state.instance_id = secrets.token_hex(8)
     app.state.server = config.server
