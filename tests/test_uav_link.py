@@ -427,6 +427,8 @@ def test_a_guided_command_keeps_the_vehicles_answer_for_the_operator(result, ans
     assert link.guided_answer(ticket) is None  # sent, not answered yet
     run_lockstep(veh.step, link.update, stop=lambda: link.guided_answer(ticket) is not None, t0_s=t, max_s=60)
     assert link.guided_answer(ticket) == answer
+    said = [e for e in link.events if e["type"] == "guided_answer"]
+    assert [(e["ticket"], e["answer"]) for e in said] == [(ticket, answer)]  # once, for the log and the page
     assert [c for _, c, _ in veh.commands] == [mav.MAV_CMD_DO_SET_MODE] * (1 if result is not None else cfg.mavlink.command_retries + 1)
     assert link.phase == "idle"  # a refused operator's command fails no survey
 

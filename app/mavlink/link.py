@@ -293,7 +293,7 @@ class UavLink:
             # ahead of whatever the survey queued: the operator's word comes first
             self._cmd_queue.insert(0, _Command(f"guided_{action}", command, params,
                                                lambda: self._answer(ticket, "ACCEPTED"), ticket))
-            self._event("guided", action=action, phase=self.phase)
+            self._event("guided", action=action, phase=self.phase, ticket=ticket)
             return ticket
 
     def guided_answer(self, ticket: int) -> str | None:
@@ -306,6 +306,9 @@ class UavLink:
     def _answer(self, ticket: int, answer: str) -> None:
         if ticket in self._guided_answers:  # not yet dropped as one of the oldest
             self._guided_answers[ticket] = answer
+            # in the event log too: an answer that comes after the operator's request has returned
+            # (a slow simulated clock, retries) still reaches the page, which matches it by ticket
+            self._event("guided_answer", ticket=ticket, answer=answer)
 
     def continue_survey(self) -> None:
         """Fly an interrupted survey on from the waypoint it stopped at: take the vehicle back in
