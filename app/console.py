@@ -147,17 +147,20 @@ class Console:
     def launch_survey(self) -> None:
         self._command(lambda: self.mission.launch_survey(preflight=True))  # an operator's launch: preflight first
 
-    def guided(self, action: str, *, answer_s: float) -> str | None:
-        """Send the UAV's Hold, Return or Land and wait up to `answer_s` of wall time for the
-        vehicle's answer, as a ground station does: "ACCEPTED", why it refused, or None (no answer
-        yet; it shows in the log when it comes)."""
+    def guided(self, action: str, *, answer_s: float, wall_s: float) -> tuple[int, str | None]:
+        """Send the UAV's Hold, Return or Land and wait for the vehicle's answer, as a ground
+        station does: up to `answer_s` of mission time (the vehicle answers on its clock), and
+        never more than `wall_s` of wall time (a slow simulated clock holds no request). Returns
+        the command's ticket and "ACCEPTED", why it refused, or None (no answer yet: it comes as
+        the link's `guided_answer` event with this ticket)."""
         mission = self.mission
         ticket = self._command(lambda: mission.guided(action))
-        deadline = time.monotonic() + answer_s
-        while (answer := mission.link.guided_answer(ticket)) is None and time.monotonic() < deadline \
-                and mission is self.mission:
+        until_t = mission.t + answer_s
+        deadline = time.monotonic() + wall_s
+        while (answer := mission.link.guided_answer(ticket)) is None and mission.t < until_t \
+                and time.monotonic() < deadline and mission is self.mission:
             time.sleep(GUIDED_POLL_S)
-        return answer
+        return ticket, answer
 
     def resume_survey(self) -> None:
         self._command(lambda: self.mission.resume_survey())

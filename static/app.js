@@ -27,6 +27,18 @@ const fmt = (v, d = 1) => missing(v) ? "—"
   : (Math.abs(v) < 0.5 * 10 ** -d ? 0 : Number(v)).toFixed(d);  // no "-0.00"
 const seconds = (v) => (missing(v) ? "—" : `${fmt(v, 1)} s`);
 
+// One time base on the page: mission time, from the launch (T+), as the status bar's Mission
+// counts. Events, captions and alarms carry the world's clock (from the scenario's load); before
+// any launch they read "pre-launch", the clock said beside it.
+function missionT(t) {
+  if (missing(t)) return "—";
+  const launch = (state.status || {}).launch_t_s;
+  if (missing(launch)) return "pre-launch";
+  const dt = t - launch;
+  return `T${dt < 0 ? "−" : "+"}${fmt(Math.abs(dt), 1)} s`;
+}
+const utc = (wall) => (missing(wall) ? "" : `${new Date(wall * 1000).toISOString().slice(11, 19)} UTC`);
+
 // --- REST ----------------------------------------------------------------------------------
 
 async function api(method, path, body, { timeoutMs, loginOnExpiry = true } = {}) {
@@ -76,6 +88,38 @@ async function act(method, path, body, done) {
     say(e.message, true);
     return null;
   }
+}
+
+// --- guided UAV commands: the vehicle's answer is said when it comes -----------------------------
+// The server waits a little for it (PX4 answers in ms); an answer later than that (a slow simulated
+// clock, retries) comes as a guided_answer event with the command's ticket, and is said then.
+// The event may also reach the page before the request's own answer: the newest are kept for that.
+const guidedPending = new Map(), guidedAnswers = new Map();  // ticket -> action; ticket -> event
+const GUIDED_KEPT = 32;
+
+async function guided(action) {
+  const r = await act("POST", `/api/uav/${action}`, {});
+  if (r && !missing(r.ticket) && r.answer === null) {
+    guidedPending.set(r.ticket, action);
+    if (guidedAnswers.has(r.ticket)) guidedSay(r.ticket, guidedAnswers.get(r.ticket));
+  }
+  return r;
+}
+
+function guidedAnswered(e) {
+  const m = e.source === "uav_link" && e.message.match(/^guided_answer \(ticket=(\d+), answer=(.*)\)$/);
+  if (!m) return;
+  const ticket = Number(m[1]);
+  guidedAnswers.set(ticket, { ...e, answer: m[2] });
+  if (guidedAnswers.size > GUIDED_KEPT) guidedAnswers.delete(guidedAnswers.keys().next().value);
+  if (guidedPending.has(ticket)) guidedSay(ticket, guidedAnswers.get(ticket));
+}
+
+function guidedSay(ticket, e) {
+  const action = guidedPending.get(ticket);
+  guidedPending.delete(ticket);
+  if (e.answer === "ACCEPTED") say(`UAV ${action} accepted by the vehicle (${missionT(e.t)})`);
+  else say(`the vehicle refused ${action}: ${e.answer} (${missionT(e.t)})`, true);
 }
 
 // --- buttons busy from the click until the server's answer ----------------------------------------
@@ -229,7 +273,9 @@ function setText(sel, text, cls) {
 }
 
 function renderStatus(s) {
+  const relaunched = (state.status || {}).launch_t_s !== s.launch_t_s;
   state.status = s;
+  if (relaunched) { renderLog(); renderRecent(); }  // every time in them counts from the new launch
   const phase = s.phase;
   const pill = $("#phase");
   pill.textContent = phase.replace("_", " ");
@@ -247,7 +293,7 @@ function renderStatus(s) {
   setText("#heading", missing(u.heading_deg) ? "—" : `${((Math.round(u.heading_deg) % 360) + 360) % 360}°`);
   setText("#ground-speed", missing(u.ground_speed_mps) ? "—" : `${fmt(u.ground_speed_mps, 2)} m/s`);
   setText("#link", u.link_up ? "up" : "down", `dot live ${u.link_up ? "up" : "down"}`);
-  setText("#mission-time", seconds(s.mission_time_s));
+  setText("#mission-time", missing(s.mission_time_s) ? "—" : `T+${fmt(s.mission_time_s, 1)} s`);
   // the speed asked for, and beside it the one this machine achieves (a loaded CI runs 20x at ~3x)
   const achieved = s.achieved_speed, running = RUNNING.has(phase);
   const slow = running && achieved > 0 && achieved < 0.8 * s.speed;
@@ -359,7 +405,7 @@ function renderAlarms(alarms) {
     li.innerHTML = `<span class="sev"></span><span class="text"></span><span class="since"></span>`;
     li.querySelector(".sev").textContent = a.severity || "warning";
     li.querySelector(".text").textContent = a.text || a.id;
-    li.querySelector(".since").textContent = missing(a.since_s) ? "" : `since ${fmt(a.since_s, 1)} s`;
+    li.querySelector(".since").textContent = missing(a.since_s) ? "" : `since ${missionT(a.since_s)}`;
     ul.appendChild(li);
   }
 }
@@ -468,10 +514,12 @@ function logItem(e) {
   li.className = e.level;
   li.dataset.seq = e.seq;
   li.innerHTML = `<span class="t"></span><span class="src"></span><span class="msg"></span>`;
-  li.querySelector(".t").textContent = `${fmt(e.t, 1)}s`;
+  li.querySelector(".t").textContent = missionT(e.t);
+  // the wall clock, to match other logs of the day, and the world's clock the time is counted on
+  li.querySelector(".t").title = `${utc(e.wall_s)} · clock ${fmt(e.t, 1)} s`;
   li.querySelector(".src").textContent = e.source;
   li.querySelector(".msg").textContent = e.readable;
-  if (e.readable !== e.message) li.title = e.message;
+  if (e.readable !== e.message) li.querySelector(".msg").title = e.message;
   return li;
 }
 
@@ -492,6 +540,8 @@ function renderLog() {
 }
 
 function clearLog() {
+  guidedPending.clear();  // tickets of the server that is gone
+  guidedAnswers.clear();
   logEvents.length = 0;
   $("#event-log").innerHTML = "";
   $("#recent-events").innerHTML = "";
@@ -512,6 +562,7 @@ function addEvents(events) {
     state.lastSeq = e.seq;
     const item = { ...e, readable: readable(e.message) };
     logEvents.push(item);
+    guidedAnswered(e);
     added++;
     if (!sources.has(e.source)) {
       sources.add(e.source);
@@ -527,6 +578,10 @@ function addEvents(events) {
   while (log.children.length > LOG_SHOWN) log.removeChild(f.newest ? log.lastChild : log.firstChild);
   renderLogCount(logEvents.filter((e) => logShows(e, f)).length);
   if (atEnd) pane.scrollTop = f.newest ? 0 : pane.scrollHeight;
+  renderRecent();
+}
+
+function renderRecent() {
   // the Mission tab shows the newest few, whatever the Log tab's filters, so it need not be open while flying
   $("#recent-events").replaceChildren(...logEvents.slice(-RECENT_EVENTS).map(logItem));
 }
@@ -912,12 +967,7 @@ const SEG_LAYERS = [["ground", "ground", "#5f96eb"], ["kept", "kept clusters", "
 const PREVIEW_POLL_MS = 500, PREVIEW_WAIT_MS = 20000;
 const seg = { frame: null, wanted: null, since: 0, timer: null, sentAt: null, sentVersion: null };
 
-function missionClock() {
-  // the status bar's mission time; while idle (no mission time) the world's clock, said as such
-  const s = state.status || {};
-  return !missing(s.mission_time_s) ? `mission t = ${fmt(s.mission_time_s, 1)} s`
-    : (!missing(s.sim_time_s) ? `t = ${fmt(s.sim_time_s, 1)} s (idle, simulated clock)` : "—");
-}
+const missionClock = () => missionT((state.status || {}).sim_time_s);  // now, on the page's one time base
 
 function renderSegmentation(f) {
   const dl = $("#seg-layers");
@@ -1128,7 +1178,7 @@ function shortcut(key, code, repeat, where) {
   if (key === " " || code === "Space") {
     if (!repeat) engageEstop(where ? `Space, in the ${where}` : "Space");  // held down: one stop
   } else if (key === "h" || key === "H") {
-    if (!repeat) busy($("#btn-hold"), () => act("POST", "/api/uav/hold", {}));  // the vehicle's answer is said
+    if (!repeat) busy($("#btn-hold"), () => guided("hold"));  // the vehicle's answer is said
   } else if (key === "p" || key === "P") {
     setPanel(document.body.classList.contains("panel-hidden"));
   } else if (key >= "1" && key <= String(TABS.length) && key.length === 1) {
@@ -1179,10 +1229,10 @@ async function init() {
     () => act("POST", "/api/estop/release", {}), { yes: "Release", tone: "warn" });
   button("#btn-reset", "Reset? The mission ends and a new one starts; its report and recording stay downloadable "
     + "under \"previous mission\".", () => act("POST", "/api/reset", {}), { yes: "Reset", tone: "stop" });
-  button("#btn-hold", null, () => act("POST", "/api/uav/hold", {}));
-  button("#btn-return", "Return the UAV to its take-off point and land?", () => act("POST", "/api/uav/return", {}),
+  button("#btn-hold", null, () => guided("hold"));
+  button("#btn-return", "Return the UAV to its take-off point and land?", () => guided("return"),
     { yes: "Return" });
-  button("#btn-land", "Land the UAV where it is?", () => act("POST", "/api/uav/land", {}), { yes: "Land" });
+  button("#btn-land", "Land the UAV where it is?", () => guided("land"), { yes: "Land" });
   $("#confirm-yes").addEventListener("click", () => answer(true));
   $("#confirm-no").addEventListener("click", () => answer(false));
   document.querySelectorAll("#speed button").forEach((b) => b.addEventListener("click", () =>

@@ -30,10 +30,10 @@
 
   function describe(kind, meta, paused) {
     const pause = paused ? " (frozen: click to resume)" : "";
-    if (kind === "depth") return `depth #${meta.seq} at ${meta.stamp_s.toFixed(1)} s${depthRange}${pause}`;
+    if (kind === "depth") return `depth #${meta.seq} at ${missionT(meta.stamp_s)}${depthRange}${pause}`;
     const ids = meta.markers.length ? `markers ${meta.markers.join(", ")}` : "no marker";
     const rej = meta.rejected.length ? `, rejected ${meta.rejected.join(", ")}` : "";
-    return `colour #${meta.seq} at ${meta.stamp_s.toFixed(1)} s: ${ids}${rej}${pause}`;
+    return `colour #${meta.seq} at ${missionT(meta.stamp_s)}: ${ids}${rej}${pause}`;
   }
 
   function stream(kind) {

@@ -368,7 +368,7 @@ def test_alarms_preflight_readouts_and_results_render(browser, tmp_path):
         page.reload()
         page.wait_for_selector("body[data-ready]", timeout=READY_S * 1000)
         page.mouse.click(5, 300)  # a gesture: the page may make sound from now on
-        sync_api_expect(page.locator("#mission-time")).to_have_text("12.5 s", timeout=30_000)
+        sync_api_expect(page.locator("#mission-time")).to_have_text("T+12.5 s", timeout=30_000)
         sync_api_expect(page.locator("#heading")).to_have_text("92°")
         sync_api_expect(page.locator("#ground-speed")).to_have_text("0.31 m/s")
         sync_api_expect(page.locator("#position")).not_to_have_text("—")

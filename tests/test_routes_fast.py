@@ -35,6 +35,7 @@ class FakeConsole:
         self.mission = SimpleNamespace(phase="idle", site=SimpleNamespace(name="fake_site"), config=config,
                                        events=lambda since=0: [])
         self.conflict: str | None = None  # launch_survey raises MissionConflict(conflict) when set
+        self.answer: str | None = "ACCEPTED"  # what guided() says the vehicle answered
 
     def _call(self, name: str) -> None:
         self.calls.append((name, threading.current_thread().name))
@@ -64,6 +65,10 @@ class FakeConsole:
 
     def emergency_stop(self) -> None:
         self._call("emergency_stop")
+
+    def guided(self, action: str, *, answer_s: float, wall_s: float) -> tuple[int, str | None]:
+        self._call(f"guided {action}")
+        return 7, self.answer  # the vehicle's answer (None: not yet)
 
     def scenarios(self) -> list[str]:
         return ["fake_site"]
@@ -157,6 +162,20 @@ def test_a_mission_conflict_is_409_with_its_reason(client, fake):
     fake.conflict = None
     r = client.post("/api/survey", headers=AUTH, json={})
     assert r.status_code == 200 and r.json() == {"phase": "survey", "message": "survey launched"}
+
+
+@pytest.mark.parametrize("answer, code, said", [
+    ("ACCEPTED", 200, "UAV land accepted by the vehicle"),
+    (None, 200, "UAV land sent; the vehicle's answer is said when it comes"),
+    ("DENIED", 409, "the vehicle refused land: DENIED")])
+def test_a_guided_command_returns_its_ticket_and_the_vehicles_answer(client, fake, answer, code, said):
+    fake.answer = answer
+    r = client.post("/api/uav/land", json={}, headers=AUTH)
+    assert r.status_code == code, r.text
+    assert said in r.text
+    if code == 200:
+        assert r.json()["ticket"] == 7 and r.json()["answer"] == answer  # the page waits on ticket 7's event
+    assert [name for name, _ in fake.calls] == ["guided land"]
 
 
 def test_the_estop_route_calls_emergency_stop_on_the_stop_path(client, fake):

@@ -19,6 +19,7 @@ class MissionEvent:
     level: Level
     source: str  # mission, uav_link, localization, exploration, params, robot
     message: str
+    wall_s: float = 0.0  # the wall clock (UTC, unix s) when it happened, to match other logs of the day
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -70,6 +71,7 @@ class MissionStatus:
     exploration_progress: float | None = None  # 0..1 of the area the merged map knows, never decreasing; None before
     survey_lane: int | None = None  # the lane being flown, 1-based (None on the climb, the way home, before a launch)
     survey_lanes: int | None = None  # lanes in the plan
+    launch_t_s: float | None = None  # the clock's time [s] at the launch: mission time T+ counts from it
 
     def as_dict(self) -> dict:
         return asdict(self)

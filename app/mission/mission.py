@@ -511,7 +511,8 @@ class Mission:
     # --- events -------------------------------------------------------------------------------
 
     def _event(self, level: Level, source: str, message: str) -> None:
-        self._events.append(MissionEvent(len(self._events), round(self.t, 3), level, source, message))
+        self._events.append(MissionEvent(len(self._events), round(self.t, 3), level, source, message,
+                                         round(time.time(), 3)))
         log.log(logging.WARNING if level == "warning" else logging.ERROR if level == "error" else logging.INFO,
                 "[%s t=%.2f] %s", source, self.t, message)
 
@@ -583,7 +584,7 @@ class Mission:
                                  resume_available=self.why_not_resume() is None,
                                  survey_progress=self.survey_progress(),
                                  exploration_progress=self.exploration_progress(),
-                                 survey_lane=lane, survey_lanes=lanes)
+                                 survey_lane=lane, survey_lanes=lanes, launch_t_s=self._launch_t)
 
     def _grown(self, key: str, value: float) -> float:
         """The largest `value` seen for this bar: a Hold's drift or a resumed leg never runs it back."""

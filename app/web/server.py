@@ -141,6 +141,8 @@ class Status(_Open):
     survey_lane: int | None = Field(None, description="the survey lane being flown, from 1 (null on the climb, the "
                                                       "way back and before a launch)")
     survey_lanes: int | None = Field(None, description="lanes in the survey plan (null before a launch)")
+    launch_t_s: float | None = Field(None, description="the clock's time [s] (as sim_time_s) at the launch, from "
+                                                       "which mission time (T+) counts (null before a launch)")
     uav: UavStatus
     ugvs: list[UgvStatus]
     obstacle_count: int = Field(description="obstacle and hole clusters the UAV found, arena wall bases excluded")
@@ -165,10 +167,11 @@ class Status(_Open):
 
 class Event(_Open):
     seq: int
-    t: float = Field(description="simulated time [s]")
+    t: float = Field(description="the clock's time [s] (as sim_time_s); mission time is t - launch_t_s")
     level: Level
     source: str
     message: str
+    wall_s: float = Field(0.0, description="the wall clock when it happened (UTC, unix s)")
 
 
 class Health(BaseModel):
