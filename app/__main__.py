@@ -1,9 +1,10 @@
 """Command line: `python -m app {serve,mission,vehicle,robots,config,cert}` (DESIGN section 6).
 
-The wiring: which backend provider the console and the headless mission run on:
-`mission.backend = "sim"`, the embedded simulator (app/backends/sim.py) on a scenario, or "ros2",
-robots on ROS 2 and the UAV on `mavlink.connection` (app/ros2/backend.py) on the scenario's site or
-`ros2.site`; `python -m app robots` is the simulated robot side for it, in its own process.
+The wiring: the console and the headless mission run on the backend parts `[backend]` names
+(app/backends/compose.py; `mission.backend` is the shorthand: "sim", the embedded simulator on a
+scenario, or "ros2", robots and cameras on ROS 2 and the UAV on `mavlink.connection`, on the
+scenario's site or `ros2.site`); `python -m app robots` is the simulated robot side for real
+parts, in its own process.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import json
 import logging
 import sys
 
-from app.backends.sim import SimProvider
+from app.backends.compose import SimProvider, provider, uses_ros
 from app.config import Config, load_config, render_toml, warn_command_line_secrets
 from app.mavlink.transport import TransportError
 from app.session import open_session, run_headless
@@ -64,19 +65,19 @@ def main(argv: list[str] | None = None) -> int:
             sys.stdout.write(render_toml(load_config(args.config, args.overrides)))
             return 0
         # the scenario's limits from the config as given; then its flight height and speed on top
-        scenario = load_scenario(args.scenario, limits=load_config(args.config, args.overrides).sim)
+        scenario = load_scenario(args.scenario, limits=load_config(args.config, args.overrides).sim.world)
         if getattr(args, "seed", None) is not None:
             check_seed("--seed", args.seed)
         # the scenario's flight height and speed, unless --set says otherwise
         config = load_config(args.config, scenario.site().config_overrides() + args.overrides)
+        backends = _provider(config, scenario)
     except (ParamError, ScenarioError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    provider = _provider(config, scenario)
     if args.command == "serve":
-        return run_server(config, provider)
+        return run_server(config, backends)
     try:
-        session = open_session(provider, config, seed=args.seed)
+        session = open_session(backends, config, seed=args.seed)
     except TransportError as exc:  # e.g. mavlink.connection's port held by another process
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -99,15 +100,13 @@ def run_scenario(config: Config, scenario: Scenario, *, seed: int | None = None,
 
 
 def _provider(config: Config, scenario: Scenario):
-    if config.mission.backend == "sim":
-        return SimProvider(scenario)
-    # rclpy only for the ros2 backend: `make run` starts the embedded default with no ROS at all
-    from app.ros2.backend import Ros2Provider
+    if not uses_ros(config) or config.ros2.site:
+        return provider(config, scenario)
+    # rclpy only for ROS parts: `make run` starts the embedded default with no ROS at all
     from app.sim.robots import RemoteTruth
 
-    # the scenario's truth scores a simulated robot side (`app robots`); a site file has none
-    truth = None if config.ros2.site else RemoteTruth(scenario)
-    return Ros2Provider.from_config(config, scenario.site(), truth=truth)
+    # the scenario's truth scores a simulated robot side (`app robots`, heard on ROS); a site file has none
+    return provider(config, scenario, truth=RemoteTruth(scenario))
 
 
 if __name__ == "__main__":

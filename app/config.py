@@ -11,6 +11,7 @@ import logging
 import os
 import tomllib
 from dataclasses import dataclass
+from operator import attrgetter
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +31,7 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class ServerConfig:
+    """The console's web API and 3D view: where they listen and who may use them."""
     host: str = param("127.0.0.1", doc="address the web API listens on")
     port: int = param(8000, lo=1, hi=65535, doc="operator page and REST API")
     viser_port: int = param(8080, lo=1, hi=65535, doc="viser 3D view")
@@ -53,8 +55,6 @@ class MavlinkConfig:
     """The ground link (app/mavlink/link.py): where the vehicle is and how we talk to it."""
     connection: str = param("udpin:127.0.0.1:14540",
                             doc="ground link (pymavlink URL); PX4 SITL's offboard port is 14540")
-    vehicle_connection: str = param("udpout:127.0.0.1:14540",
-                                    doc="where the simulated vehicle sends (python -m app vehicle)")
     baud: int = param(921600, unit="bit/s", lo=1200, hi=3000000,
                       doc="serial rate when `connection` is a device such as /dev/ttyACM0")
     system_id: int = param(245, lo=1, hi=255, doc="our MAVLink system id")
@@ -93,61 +93,16 @@ class MavlinkConfig:
 
 @dataclass(frozen=True)
 class CameraConfig:
-    """The UAV's downward D435i-like camera (app/sim/camera.py): optics, noise, latency, mount."""
+    """The UAV's downward colour and depth camera as a deployment knows it: intrinsics, mount, and
+    what the console shows of it (the simulated one's sensor models are [sim.camera])."""
     color_width: int = param(1280, unit="px", lo=64, hi=4096, doc="colour image width")
     color_height: int = param(720, unit="px", lo=48, hi=4096, doc="colour image height")
     color_hfov_deg: float = param(69.0, unit="deg", lo=10.0, hi=150.0, doc="colour horizontal FOV")
-    color_rate_hz: float = param(30.0, unit="Hz", lo=0.1, hi=120.0, doc="colour frame rate")
-    color_bgr: bool = param(False, doc="colour frames as BGR (H, W, 3) instead of grayscale (H, W)")
-    color_shading_scale: int = param(3, lo=1, hi=8,
-                                     doc="shade the scene at 1/this resolution, markers always at full (1: all full)")
-    color_blur_px: float = param(0.8, unit="px", lo=0.0, hi=10.0, doc="optical blur (Gaussian sigma)")
-    color_read_noise: float = param(2.0, unit="DN", lo=0.0, hi=50.0, doc="sensor read noise (sigma)")
-    color_shot_noise: float = param(0.05, unit="DN", lo=0.0, hi=5.0,
-                                    doc="shot noise: variance grows by this per DN of signal")
-    color_exposure: float = param(0.9, lo=0.05, hi=4.0, doc="exposure gain (1: white paper at full scale)")
-    color_exposure_sd: float = param(0.04, lo=0.0, hi=0.5, doc="auto-exposure jitter per frame (relative sigma)")
-    color_latency_s: float = param(0.40, unit="s", lo=0.0, hi=5.0,
-                                   doc="mean capture-to-ground-station delay of a colour frame")
-    color_latency_jitter_s: float = param(0.08, unit="s", lo=0.0, hi=2.0, doc="per-frame sigma of that delay")
-    color_latency_wander: float = param(0.4, lo=0.0, hi=2.0,
-                                        doc="slow log-normal wander of that delay (sigma; periods 20-120 s)")
     color_offset_m: float = param(-0.015, unit="m", lo=-0.2, hi=0.2,
                                   doc="colour optical centre from the depth one along the image x (D435i: 15 mm)")
-    clock_offset_s: float = param(0.0, unit="s", lo=-1.0, hi=1.0,
-                                  doc="camera host clock minus PX4's time_boot (frame stamps are on the host clock)")
-    clock_drift_ppm: float = param(0.0, unit="ppm", lo=-500.0, hi=500.0, doc="camera host clock drift")
-    clock_jitter_ms: float = param(0.0, unit="ms", lo=0.0, hi=50.0, doc="frame stamp jitter (1 sigma, seeded)")
     depth_width: int = param(848, unit="px", lo=32, hi=4096, doc="depth image width")
     depth_height: int = param(480, unit="px", lo=24, hi=4096, doc="depth image height")
     depth_hfov_deg: float = param(87.0, unit="deg", lo=10.0, hi=150.0, doc="depth horizontal FOV")
-    depth_rate_hz: float = param(30.0, unit="Hz", lo=0.1, hi=120.0, doc="depth frame rate")
-    depth_subpixel: float = param(0.06, unit="px", lo=0.0, hi=1.0,
-                                  doc="stereo subpixel error s of a good match: RMS = Z^2 s / (f_px B)")
-    depth_baseline_m: float = param(0.05, unit="m", lo=0.01, hi=0.5, doc="stereo baseline B")
-    depth_correlated: float = param(0.2, lo=0.0, hi=1.0,
-                                    doc="share of the depth noise variance that is spatially correlated")
-    depth_correlated_px: float = param(24.0, unit="px", lo=2.0, hi=500.0,
-                                       doc="size of the correlated noise blobs")
-    depth_outlier: float = param(0.003, lo=0.0, hi=0.5,
-                                 doc="share of pixels whose stereo match is poor (their noise is depth_outlier_scale larger)")
-    depth_outlier_scale: float = param(2.5, lo=1.0, hi=20.0, doc="noise RMS of a poor match over a good one")
-    depth_window_px: int = param(7, unit="px", lo=1, hi=15,
-                                 doc="stereo matching window: true depth averaged over it, edges kept (1: none)")
-    depth_quantum_m: float = param(0.001, unit="m", lo=0.0, hi=0.05, doc="depth quantisation (0: none)")
-    depth_dropout: float = param(0.01, lo=0.0, hi=0.9, doc="fraction of pixels randomly invalid (0)")
-    depth_edge_m: float = param(0.03, unit="m", lo=0.001, hi=1.0,
-                                doc="depth jump to a neighbour that makes an edge pixel")
-    depth_edge_dropout: float = param(0.5, lo=0.0, hi=1.0, doc="share of edge pixels invalid")
-    depth_max_incidence_deg: float = param(80.0, unit="deg", lo=10.0, hi=90.0,
-                                           doc="surfaces seen more obliquely than this are invalid")
-    depth_min_m: float = param(0.2, unit="m", lo=0.0, hi=5.0, doc="minimum valid depth (Z)")
-    depth_max_m: float = param(6.0, unit="m", lo=0.5, hi=50.0, doc="maximum valid depth (Z)")
-    depth_latency_s: float = param(0.25, unit="s", lo=0.0, hi=5.0,
-                                   doc="mean capture-to-ground-station delay of a depth frame")
-    depth_latency_jitter_s: float = param(0.08, unit="s", lo=0.0, hi=2.0, doc="per-frame sigma of that delay")
-    depth_latency_wander: float = param(0.3, lo=0.0, hi=2.0,
-                                        doc="slow log-normal wander of that delay (sigma; periods 20-120 s)")
     # the console's camera panel (app/web/camera.py): what the browser is sent, not what the pipeline sees
     preview_hz: float = param(5.0, unit="Hz", lo=0.2, hi=30.0,
                               doc="console camera stream: at most this many frames per second per viewer")
@@ -160,28 +115,35 @@ class CameraConfig:
                                            "0.8-1.5 m puts a 10 cm box on the floor 1.25 m down a seventh of the scale apart")
     mount_xyz_m: tuple[float, float, float] = param((0.05, 0.0, -0.06), unit="m", lo=-1.0, hi=1.0,
                                                     doc="depth optical centre in uav/base_link (x fwd, y left, z up)")
-    mount_error_deg: tuple[float, float, float] = param((0.0, 0.0, 0.0), unit="deg", lo=-10.0, hi=10.0,
-                                                        doc="true mount minus nominal: roll, pitch, yaw [body x y z]")
-    render_tile_px: int = param(4, unit="px", lo=1, hi=32,
-                                doc="ray-cast tile: corners cast, planar tiles filled exactly (1: every pixel)")
+
+@dataclass(frozen=True)
+class BackendConfig:
+    """Where each device kind the mission uses comes from (app/backends/parts.py lists the parts and
+    which combine); an empty part is the one `mission.backend` names."""
+    clock: str = param("", doc="the mission's time: sim (the simulated world's), ros2 (/clock with ros2.use_sim_time, "
+                               "else the system time) or wall; empty: mission.backend's")
+    cameras: str = param("", doc="the UAV's colour and depth frames: sim or ros2 (realsense-ros topics, [ros2]); "
+                                 "empty: mission.backend's")
+    vehicle: str = param("", doc="the MAVLink transport to the UAV: sim (the simulated PX4, [sim.px4]) or mavlink "
+                                 "(mavlink.connection: UDP, serial or TCP); empty: mission.backend's")
+    ugvs: str = param("", doc="the ground robots: sim or ros2 (scan, odom and cmd_vel per namespace, [ros2]); "
+                              "empty: mission.backend's")
+    tick_s: float = param(0.01, unit="s", lo=0.001, hi=0.05,
+                          doc="the mission's fixed step: the simulated world's tick, or what a real-time clock is waited for")
 
 
 @dataclass(frozen=True)
 class MissionConfig:
+    """What the mission does, and the checks before it flies."""
     backend: str = param("sim", choices=("sim", "ros2"),
-                         doc="sim: the embedded simulator in process; ros2: UGVs and cameras on ROS 2, the UAV on mavlink.connection")
+                         doc="shorthand for the [backend] parts left empty: sim, all of them the embedded simulator's; "
+                             "ros2, the clock, cameras and UGVs on ROS 2 and the vehicle on mavlink.connection")
     explore: bool = param(True, doc="run the UGV exploration after the survey")
     uav_obstacles: bool = param(True, doc="feed the UAV obstacle cloud to the UGV costmaps")
     timesync: bool = param(True, doc="map frame stamps to vehicle time with MAVLink TIMESYNC (false: take "
                                      "them as vehicle time)")
-    transport: str = param("memory", choices=("udp", "memory"),
-                           doc="simulator backend: MAVLink between the simulated PX4 and the ground link in memory or over loopback UDP")
-    color_process_hz: float = param(5.0, unit="Hz", lo=0.5, hi=120.0,
-                                    doc="colour frames the mission processes per simulated second (camera runs at color_rate_hz)")
     exploration_timeout_s: float = param(900.0, unit="s", lo=10.0, hi=36000.0,
                                          doc="simulated time after which exploration stops with frontiers left")
-    depth_process_hz: float = param(1.0, unit="Hz", lo=0.2, hi=120.0,
-                                    doc="depth frames the mission processes per simulated second (camera runs at depth_rate_hz)")
     min_launch_battery_pct: float = param(30.0, unit="%", lo=0.0, hi=100.0,
                                           doc="preflight: the console launches a survey only with at least this charge")
     preflight_camera_s: float = param(2.0, unit="s", lo=0.2, hi=60.0,
@@ -276,6 +238,10 @@ class Px4Config:
 
     Field names follow the PX4 parameter they model (COM_OF_LOSS_T -> com_of_loss_t_s, ...).
     """
+    transport: str = param("memory", choices=("udp", "memory"),
+                           doc="the in-process simulated PX4 speaks MAVLink to the ground link in memory or over loopback UDP")
+    connection: str = param("udpout:127.0.0.1:14540",
+                            doc="where the simulated vehicle sends (python -m app vehicle)")
     sys_id: int = param(1, lo=1, hi=255, doc="MAV_SYS_ID: the vehicle's MAVLink system id")
     comp_id: int = param(1, lo=1, hi=255, doc="the autopilot's component id (MAV_COMP_ID_AUTOPILOT1)")
     com_of_loss_t_s: float = param(1.0, unit="s", lo=0.1, hi=60.0,
@@ -334,15 +300,74 @@ class Px4Config:
 
     def __post_init__(self):
         if self.bat_crit_thr >= self.bat_low_thr:
-            raise ParamError("px4.bat_crit_thr", self.bat_crit_thr,
-                             f"must be below px4.bat_low_thr = {self.bat_low_thr}")
+            raise ParamError("sim.px4.bat_crit_thr", self.bat_crit_thr,
+                             f"must be below sim.px4.bat_low_thr = {self.bat_low_thr}")
 
 
 @dataclass(frozen=True)
-class SimConfig:
-    """The embedded simulator's clock, the UGVs' LiDAR, odometry and drive (app/sim)."""
-    tick_s: float = param(0.01, unit="s", lo=0.001, hi=0.05, doc="fixed world step")
-    speed: float = param(1.0, lo=0.1, hi=100.0, doc="console real-time factor (1x, 5x, 20x)")
+class SimCameraConfig:
+    """The simulated D435i (app/sim/camera.py): rates, noise, latency, the host clock, the mount's true error."""
+    color_rate_hz: float = param(30.0, unit="Hz", lo=0.1, hi=120.0, doc="colour frame rate")
+    color_bgr: bool = param(False, doc="colour frames as BGR (H, W, 3) instead of grayscale (H, W)")
+    color_shading_scale: int = param(3, lo=1, hi=8,
+                                     doc="shade the scene at 1/this resolution, markers always at full (1: all full)")
+    color_blur_px: float = param(0.8, unit="px", lo=0.0, hi=10.0, doc="optical blur (Gaussian sigma)")
+    color_read_noise: float = param(2.0, unit="DN", lo=0.0, hi=50.0, doc="sensor read noise (sigma)")
+    color_shot_noise: float = param(0.05, unit="DN", lo=0.0, hi=5.0,
+                                    doc="shot noise: variance grows by this per DN of signal")
+    color_exposure: float = param(0.9, lo=0.05, hi=4.0, doc="exposure gain (1: white paper at full scale)")
+    color_exposure_sd: float = param(0.04, lo=0.0, hi=0.5, doc="auto-exposure jitter per frame (relative sigma)")
+    color_latency_s: float = param(0.40, unit="s", lo=0.0, hi=5.0,
+                                   doc="mean capture-to-ground-station delay of a colour frame")
+    color_latency_jitter_s: float = param(0.08, unit="s", lo=0.0, hi=2.0, doc="per-frame sigma of that delay")
+    color_latency_wander: float = param(0.4, lo=0.0, hi=2.0,
+                                        doc="slow log-normal wander of that delay (sigma; periods 20-120 s)")
+    clock_offset_s: float = param(0.0, unit="s", lo=-1.0, hi=1.0,
+                                  doc="camera host clock minus PX4's time_boot (frame stamps are on the host clock)")
+    clock_drift_ppm: float = param(0.0, unit="ppm", lo=-500.0, hi=500.0, doc="camera host clock drift")
+    clock_jitter_ms: float = param(0.0, unit="ms", lo=0.0, hi=50.0, doc="frame stamp jitter (1 sigma, seeded)")
+    depth_rate_hz: float = param(30.0, unit="Hz", lo=0.1, hi=120.0, doc="depth frame rate")
+    depth_subpixel: float = param(0.06, unit="px", lo=0.0, hi=1.0,
+                                  doc="stereo subpixel error s of a good match: RMS = Z^2 s / (f_px B)")
+    depth_baseline_m: float = param(0.05, unit="m", lo=0.01, hi=0.5, doc="stereo baseline B")
+    depth_correlated: float = param(0.2, lo=0.0, hi=1.0,
+                                    doc="share of the depth noise variance that is spatially correlated")
+    depth_correlated_px: float = param(24.0, unit="px", lo=2.0, hi=500.0,
+                                       doc="size of the correlated noise blobs")
+    depth_outlier: float = param(0.003, lo=0.0, hi=0.5,
+                                 doc="share of pixels whose stereo match is poor (their noise is depth_outlier_scale larger)")
+    depth_outlier_scale: float = param(2.5, lo=1.0, hi=20.0, doc="noise RMS of a poor match over a good one")
+    depth_window_px: int = param(7, unit="px", lo=1, hi=15,
+                                 doc="stereo matching window: true depth averaged over it, edges kept (1: none)")
+    depth_quantum_m: float = param(0.001, unit="m", lo=0.0, hi=0.05, doc="depth quantisation (0: none)")
+    depth_dropout: float = param(0.01, lo=0.0, hi=0.9, doc="fraction of pixels randomly invalid (0)")
+    depth_edge_m: float = param(0.03, unit="m", lo=0.001, hi=1.0,
+                                doc="depth jump to a neighbour that makes an edge pixel")
+    depth_edge_dropout: float = param(0.5, lo=0.0, hi=1.0, doc="share of edge pixels invalid")
+    depth_max_incidence_deg: float = param(80.0, unit="deg", lo=10.0, hi=90.0,
+                                           doc="surfaces seen more obliquely than this are invalid")
+    depth_min_m: float = param(0.2, unit="m", lo=0.0, hi=5.0, doc="minimum valid depth (Z)")
+    depth_max_m: float = param(6.0, unit="m", lo=0.5, hi=50.0, doc="maximum valid depth (Z)")
+    depth_latency_s: float = param(0.25, unit="s", lo=0.0, hi=5.0,
+                                   doc="mean capture-to-ground-station delay of a depth frame")
+    depth_latency_jitter_s: float = param(0.08, unit="s", lo=0.0, hi=2.0, doc="per-frame sigma of that delay")
+    depth_latency_wander: float = param(0.3, lo=0.0, hi=2.0,
+                                        doc="slow log-normal wander of that delay (sigma; periods 20-120 s)")
+    mount_error_deg: tuple[float, float, float] = param((0.0, 0.0, 0.0), unit="deg", lo=-10.0, hi=10.0,
+                                                        doc="true mount minus nominal: roll, pitch, yaw [body x y z]")
+    render_tile_px: int = param(4, unit="px", lo=1, hi=32,
+                                doc="ray-cast tile: corners cast, planar tiles filled exactly (1: every pixel)")
+    color_process_hz: float = param(5.0, unit="Hz", lo=0.5, hi=120.0,
+                                    doc="colour frames the mission processes per simulated second (the camera "
+                                        "runs at color_rate_hz and renders only these)")
+    depth_process_hz: float = param(1.0, unit="Hz", lo=0.2, hi=120.0,
+                                    doc="depth frames the mission processes per simulated second (the camera "
+                                        "runs at depth_rate_hz and renders only these)")
+
+
+@dataclass(frozen=True)
+class SimUgvConfig:
+    """The simulated TurtleBot3 Burgers (app/sim/ugv.py, app/sim/lidar.py): LiDAR, wheel odometry, drive."""
     lidar_rate_hz: float = param(5.0, unit="Hz", lo=0.1, hi=50.0, doc="LDS-01 scan rate")
     lidar_beams: int = param(360, lo=8, hi=7200, doc="beams per scan over 360 deg")
     lidar_range_min_m: float = param(0.12, unit="m", lo=0.0, hi=1.0, doc="closest return")
@@ -367,6 +392,12 @@ class SimConfig:
     ugv_brake_mps2: float = param(3.0, unit="m/s^2", lo=0.05, hi=20.0,
                                   doc="deceleration on a stop (abort, emergency stop): 0.22 m/s to rest in 8 mm")
     ugv_brake_rad_s2: float = param(12.0, unit="rad/s^2", lo=0.1, hi=100.0, doc="angular deceleration on a stop")
+
+
+@dataclass(frozen=True)
+class SimWorldConfig:
+    """The embedded simulator's world: its pace on the console and the bounds of a scenario file (app/sim/scenario.py)."""
+    speed: float = param(1.0, lo=0.1, hi=100.0, doc="console real-time factor (1x, 5x, 20x)")
     scenario_max_bytes: int = param(1_000_000, unit="B", lo=1000, hi=100_000_000,
                                     doc="largest scenario file (a page of text; 1 MB is thousands of objects)")
     scenario_max_ugvs: int = param(32, lo=1, hi=1000, doc="UGVs per scenario (one navigation stack each in one process)")
@@ -375,7 +406,18 @@ class SimConfig:
     scenario_max_walls: int = param(500, lo=0, hi=100_000, doc="interior walls per scenario (each a mesh; rooms need tens)")
 
 
-SECTIONS: dict[str, type] = {
+
+@dataclass(frozen=True)
+class SimConfig:
+    """The embedded simulator's models, [sim.*]: nothing here matters to a real deployment, and only
+    app/sim, its backend (app/backends/sim.py) and the evaluation read it."""
+    world: SimWorldConfig = SimWorldConfig()
+    camera: SimCameraConfig = SimCameraConfig()
+    px4: Px4Config = Px4Config()
+    ugv: SimUgvConfig = SimUgvConfig()
+
+
+SECTIONS: dict[str, type] = {  # in the order config.toml lists them; a dotted name is a table in a table
     "server": ServerConfig,
     "mavlink": MavlinkConfig,
     "uav": SurveyParams,
@@ -383,16 +425,100 @@ SECTIONS: dict[str, type] = {
     "localization": LocalizationParams,
     "obstacles": ObstacleParams,
     "mission": MissionConfig,
+    "backend": BackendConfig,
     "recording": RecordingConfig,
     "foxglove": FoxgloveConfig,
     "mapping": MappingParams,
     "costmap": CostmapParams,
     "planning": PlanningParams,
     "exploration": ExplorationParams,
-    "px4": Px4Config,
-    "sim": SimConfig,
     "ros2": Ros2Config,
+    "sim.world": SimWorldConfig,
+    "sim.camera": SimCameraConfig,
+    "sim.px4": Px4Config,
+    "sim.ugv": SimUgvConfig,
 }
+
+
+def _moved(old: str, new: str, cls: type, keys: tuple[str, ...] = ()) -> dict[str, str]:
+    """`old.KEY` -> `new.KEY` for `keys` (default: every field of `cls`)."""
+    return {f"{old}.{k}": f"{new}.{k}" for k in keys or [f.name for f in dataclasses.fields(cls)]}
+
+
+# the simulator's keys once sat among the mission's: an operator's config.toml, --set or saved
+# change with an old name still works, with a warning naming the new one
+RENAMED: dict[str, str] = {
+    **_moved("camera", "sim.camera", SimCameraConfig,
+             tuple(f.name for f in dataclasses.fields(SimCameraConfig) if not f.name.endswith("_process_hz"))),
+    **_moved("mission", "sim.camera", SimCameraConfig, ("color_process_hz", "depth_process_hz")),
+    **_moved("px4", "sim.px4", Px4Config, tuple(f.name for f in dataclasses.fields(Px4Config)
+                                                 if f.name not in ("transport", "connection"))),
+    "mission.transport": "sim.px4.transport",
+    "mavlink.vehicle_connection": "sim.px4.connection",
+    **_moved("sim", "sim.ugv", SimUgvConfig),
+    **_moved("sim", "sim.world", SimWorldConfig),
+    "sim.tick_s": "backend.tick_s",
+}
+
+
+def _renamed(changes: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """`{section: {key: value}}` with every old name moved to its new place (said once per key)."""
+    out: dict[str, dict[str, Any]] = {}
+    for section, values in changes.items():
+        if not isinstance(values, dict):
+            raise ParamError(section, values, "must be a table of key = value")
+        for key, value in values.items():
+            new = RENAMED.get(f"{section}.{key}")
+            if new is None:
+                out.setdefault(section, {})[key] = value
+                continue
+            _warn_renamed(f"{section}.{key}", new)
+            new_section, _, new_key = new.rpartition(".")
+            out.setdefault(new_section, {})[new_key] = value
+    return out
+
+
+_warned: set[str] = set()
+
+
+def _warn_renamed(old: str, new: str) -> None:
+    if old not in _warned:
+        _warned.add(old)
+        log.warning("config: %s is now %s (the old name still works; rename it)", old, new)
+
+
+def _flattened(data: dict[str, Any]) -> dict[str, Any]:
+    """Parsed TOML with each table of tables (`[sim.camera]`) under its dotted section name; the keys
+    such a parent holds itself (an old `[sim] tick_s`) stay under the parent's name."""
+    out: dict[str, Any] = {}
+    for name, values in data.items():
+        if not (isinstance(values, dict) and any(s.startswith(name + ".") for s in SECTIONS)):
+            out[name] = values
+            continue
+        for key, value in values.items():
+            if isinstance(value, dict) and f"{name}.{key}" in SECTIONS:
+                out[f"{name}.{key}"] = value
+            else:
+                out.setdefault(name, {})[key] = value
+    return out
+
+
+def _checked_names(changes: dict[str, Any]) -> None:
+    for section, values in changes.items():
+        if section in SECTIONS:
+            continue
+        tables = [s for s in SECTIONS if s.startswith(section + ".")]
+        if tables:  # an old key of a parent that now holds only tables, unknown to the rename table
+            key = next(iter(values))
+            raise ParamError(f"{section}.{key}", values[key],
+                             f"unknown key: [{section}] holds only the tables " + ", ".join(tables))
+        raise ParamError(section, values, "unknown section; known: " + ", ".join(SECTIONS))
+
+
+def _replaced(obj: Any, path: str, value: Any) -> Any:
+    """`obj` with the (dotted) attribute `path` replaced by `value` (frozen dataclasses all the way)."""
+    head, _, rest = path.partition(".")
+    return dataclasses.replace(obj, **{head: _replaced(getattr(obj, head), rest, value) if rest else value})
 
 
 @dataclass(frozen=True)
@@ -404,29 +530,31 @@ class Config:
     localization: LocalizationParams = LocalizationParams()
     obstacles: ObstacleParams = ObstacleParams()
     mission: MissionConfig = MissionConfig()
+    backend: BackendConfig = BackendConfig()
     recording: RecordingConfig = RecordingConfig()
     foxglove: FoxgloveConfig = FoxgloveConfig()
     mapping: MappingParams = MappingParams()
     costmap: CostmapParams = CostmapParams()
     planning: PlanningParams = PlanningParams()
     exploration: ExplorationParams = ExplorationParams()
-    px4: Px4Config = Px4Config()
-    sim: SimConfig = SimConfig()
     ros2: Ros2Config = Ros2Config()
+    sim: SimConfig = SimConfig()
+
+    def section(self, name: str) -> Any:
+        """The section `name` of SECTIONS (`sim.camera`: self.sim.camera)."""
+        return attrgetter(name)(self)
 
     def with_changes(self, changes: dict[str, dict[str, Any]]) -> "Config":
-        """A new checked Config with `{section: {key: value}}` applied; raises ParamError."""
-        new = {}
+        """A new checked Config with `{section: {key: value}}` applied (old names too); raises ParamError."""
+        changes = _renamed(changes)
+        _checked_names(changes)
+        new = self
         for section, values in changes.items():
-            if section not in SECTIONS:
-                raise ParamError(section, values, "unknown section; known: " + ", ".join(SECTIONS))
-            if not isinstance(values, dict):
-                raise ParamError(section, values, "must be a table of key = value")
-            new[section] = updated(getattr(self, section), values, prefix=f"{section}.")
-        return dataclasses.replace(self, **new)
+            new = _replaced(new, section, updated(self.section(section), values, prefix=f"{section}."))
+        return new
 
     def as_dict(self) -> dict[str, dict[str, Any]]:
-        return {name: dataclasses.asdict(getattr(self, name)) for name in SECTIONS}
+        return {name: dataclasses.asdict(self.section(name)) for name in SECTIONS}
 
     def shown(self) -> dict[str, dict[str, Any]]:
         """as_dict with the secrets masked: what any response, report or log may hold."""
@@ -448,7 +576,7 @@ def parse_override(text: str) -> tuple[str, str, Any]:
     if "=" not in text or "." not in text.split("=", 1)[0]:
         raise ParamError(text, text, "an override must look like section.key=value")
     path, raw = text.split("=", 1)
-    section, key = path.strip().split(".", 1)
+    section, _, key = path.strip().rpartition(".")  # `sim.camera.color_blur_px`: the last name is the key
     try:
         value = tomllib.loads(f"v = {raw.strip()}")["v"]
     except tomllib.TOMLDecodeError:
@@ -481,20 +609,18 @@ def load_config(path: str | Path | None = None, overrides: list[str] = ()) -> Co
         raise ParamError("--config", str(path), f"cannot be read: {exc.strerror}") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ParamError(str(path), "", f"is not valid TOML: {exc}") from None
-    for text in overrides:
+    if not isinstance(data, dict):
+        raise ParamError(str(path), "", "must hold tables of key = value")
+    changes = _renamed(_flattened(data))
+    for text in overrides:  # after the file's: the command line wins over the file, old names or new
         section, key, value = parse_override(text)
-        data.setdefault(section, {})
-        if not isinstance(data[section], dict):
-            raise ParamError(section, data[section], "must be a table of key = value")
-        data[section][key] = value
-    sections = {}
-    for name, values in data.items():
-        if name not in SECTIONS:
-            raise ParamError(name, values, "unknown section; known: " + ", ".join(SECTIONS))
-        if not isinstance(values, dict):
-            raise ParamError(name, values, "must be a table of key = value")
-        sections[name] = from_mapping(SECTIONS[name], values, prefix=f"{name}.")
-    return Config(**sections)
+        for new_section, values in _renamed({section: {key: value}}).items():
+            changes.setdefault(new_section, {}).update(values)
+    _checked_names(changes)
+    config = Config()
+    for name, values in changes.items():
+        config = _replaced(config, name, from_mapping(SECTIONS[name], values, prefix=f"{name}."))
+    return config
 
 
 def render_toml(config: Config | None = None) -> str:
@@ -504,8 +630,10 @@ def render_toml(config: Config | None = None) -> str:
              "# Defaults follow the thesis (../shared/reference/thesis.txt) unless noted.",
              "# Regenerate with `python -m app config > config.toml`; override with --set section.key=value."]
     for name, cls in SECTIONS.items():
-        lines += ["", f"[{name}]"]
-        section = getattr(config, name)
+        if name == "sim.world":
+            lines += ["", "# ---- the embedded simulator alone: a real deployment sets nothing below ----"]
+        lines += ["", *_summary(cls), f"[{name}]"]
+        section = config.section(name)
         for f in dataclasses.fields(cls):
             m = f.metadata
             rng = ""
@@ -520,6 +648,14 @@ def render_toml(config: Config | None = None) -> str:
                 value = MASK
             lines.append(f"{f.name} = {_toml_value(value)}  #{unit} {comment}".rstrip())
     return "\n".join(lines) + "\n"
+
+
+def _summary(cls: type) -> list[str]:
+    """A section's docstring up to its first blank line, as one comment line (none for the pipeline's
+    parameter classes: their docstrings are dataclasses' generated signatures)."""
+    if cls.__module__ != __name__:
+        return []
+    return ["# " + " ".join(cls.__doc__.strip().split("\n\n")[0].split())]
 
 
 def _toml_value(value: Any) -> str:

@@ -203,7 +203,7 @@ class Console:
         return new
 
     def set_speed(self, speed: float) -> float:
-        updated(self.mission.config.sim, {"speed": speed}, prefix="sim.")  # same check as config.toml
+        updated(self.mission.config.sim.world, {"speed": speed}, prefix="sim.world.")  # same check as config.toml
         self._command(lambda: self.runner.set_speed(float(speed)))
         return float(speed)
 

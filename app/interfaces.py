@@ -172,6 +172,15 @@ class Clock(ABC):
         """The mission's time [s]."""
 
 
+class RealtimeClock(Clock):
+    """A clock that runs on its own (the wall's, ROS's /clock): a backend on it waits for it to
+    pass each tick; any other clock is moved on by its backend's step (a simulator's)."""
+
+    @abstractmethod
+    def wait_past(self, t_s: float, timeout_s: float) -> None:
+        """Until now() passes `t_s`, or `timeout_s` of wall time (a stopped clock stops nobody)."""
+
+
 class CameraSource(ABC):
     """The UAV's colour and depth cameras. Frames are delivered in capture order, at the rate the
     source is configured for, whatever they show."""
@@ -255,7 +264,8 @@ class Backend(ABC):
 
 
 class BackendProvider(ABC):
-    """Opens backends by name: the simulator's scenarios, or the sites of real robots."""
+    """Opens backends by name: the simulator's scenarios, or the sites of real robots
+    (app/backends/compose.py: a backend of the parts config names)."""
 
     @abstractmethod
     def names(self) -> list[str]:

@@ -12,6 +12,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from app.backends.compose import uses_ros
 from app.interfaces import Backend, BackendProvider, TruthDisplay
 from app.config import Config
 from app.evaluation.report import Evaluator
@@ -82,8 +83,8 @@ def open_session(provider: BackendProvider, config: Config, name: str | None = N
 
 
 def _speaks_ros2(config: Config) -> bool:
-    """The console is on ROS 2: the ros2 backend, or the simulator with `ros2.publish`."""
-    return config.mission.backend == "ros2" or config.ros2.publish
+    """The console is on ROS 2: a backend part on ROS 2, or the simulator with `ros2.publish`."""
+    return uses_ros(config) or config.ros2.publish
 
 
 def open_ros_estop(config: Config, engage: Callable[[], None], engaged: Callable[[], bool]):

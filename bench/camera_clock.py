@@ -32,8 +32,8 @@ def errors(scenario: str, offset_s: float, timesync: bool, estimator: str) -> li
     """Each UGV's position error [m], None for a UGV left unlocalized."""
     cfg = load_config("/dev/null", overrides=[
         "mission.explore=false", f"localization.estimator={estimator}", f"mission.timesync={str(timesync).lower()}",
-        f"camera.clock_offset_s={offset_s}", f"camera.clock_drift_ppm={DRIFT_PPM}",
-        f"camera.clock_jitter_ms={JITTER_MS}"])
+        f"sim.camera.clock_offset_s={offset_s}", f"sim.camera.clock_drift_ppm={DRIFT_PPM}",
+        f"sim.camera.clock_jitter_ms={JITTER_MS}"])
     report = run_scenario(cfg, load_scenario(scenario))
     return [u["position_error_m"] for u in report["localization"]["ugvs"]]
 

@@ -39,7 +39,7 @@ from console_memory import ARENA_HEIGHT_M, ARENA_SETS, ARENA_SPEED_MPS, battery_
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))  # this checkout's app/ (the venv's editable install may be another one)
 
-from app.backends.sim import SimProvider  # noqa: E402
+from app.backends.compose import SimProvider  # noqa: E402
 from app.config import load_config  # noqa: E402
 from app.mission.runner import safe_step  # noqa: E402
 from app.sim.scenario import load_scenario  # noqa: E402
@@ -142,7 +142,7 @@ def open_console(args) -> SteppedConsole:
         capacity_mah, _ = battery_for(arena)
         # the scenario's height and speed, as `app serve --scenario` takes them
         sets = [*ARENA_SETS, f"uav.height_m={ARENA_HEIGHT_M}", f"uav.speed_mps={ARENA_SPEED_MPS}",
-                f"px4.bat_capacity_mah={capacity_mah}"]
+                f"sim.px4.bat_capacity_mah={capacity_mah}"]
         scenario = str(arena)
     stepped = SteppedConsole(scenario, *sets, view=not args.no_view)
     if args.history_s is not None:

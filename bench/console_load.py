@@ -179,7 +179,7 @@ async def _run(args) -> dict:
     launcher = ["-c", f"import sys; sys.setswitchinterval({args.switch_interval}); from app.__main__ import main; "
                       "sys.exit(main(sys.argv[1:]))"] if args.switch_interval else ["-m", "app"]
     cmd = [sys.executable, *launcher, "serve", "--scenario", SCENARIO, "--set", f"server.port={port}",
-           "--set", f"server.viser_port={viser_port}", "--set", "sim.speed=5.0",
+           "--set", f"server.viser_port={viser_port}", "--set", "sim.world.speed=5.0",
            "--set", f'recording.dir="{RECORDINGS.name}"']
     log_file = None
     if args.asyncio_log:  # asyncio's debug mode logs every event-loop callback slower than 100 ms

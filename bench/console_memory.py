@@ -14,7 +14,7 @@ The whole survey, and a battery for it: 100 x 100 m of lanes at the built-in sce
 So the arena is flown as an operator would plan a field that size: higher and faster
 (`ARENA_HEIGHT_M` 2 m, `ARENA_SPEED_MPS` 1.5 m/s), 52 lanes, about 4500 s. The simulated PX4's battery (3000 mAh
 at 10 A: 18 min, its low-battery failsafe at 15 % returns the vehicle) is sized for that flight
-through the documented key `px4.bat_capacity_mah` (BAT1_CAPACITY): what a bigger pack, or a battery
+through the documented key `sim.px4.bat_capacity_mah` (BAT1_CAPACITY): what a bigger pack, or a battery
 swap and Resume every 15 min, gives a real survey. Should PX4 still interrupt the survey, the bench
 does what the operator would: it resumes it (POST /api/survey/resume), at most `MAX_RESUMES` times.
 """
@@ -49,7 +49,7 @@ MAX_RESUMES = 3
 # 8907 frames), so the search runs at full scale. Colour stays at its default 5 Hz; at 1.5 m/s the two
 # passes over the UGVs (UGV_Y_M) gave 7 and 8 readings, under the default 10 that the slow built-in
 # surveys gather, so a pose is published from 5 (`localization.min_readings`).
-ARENA_SETS = ("sim.speed=20.0", "localization.detect_scale=1.0", "localization.min_readings=5")
+ARENA_SETS = ("sim.world.speed=20.0", "localization.detect_scale=1.0", "localization.min_readings=5")
 UGV_Y_M = 1.9  # between the first two lanes flown at 2 m (y 0.96 and 2.89 m): both see the UGVs
 
 
@@ -73,7 +73,7 @@ def big_arena(path: Path, seed: int = 7, *, height_m: float = 1.25, speed_mps: f
 
 
 def battery_for(scenario: Path) -> tuple[float, float]:
-    """(px4.bat_capacity_mah that flies the scenario's planned survey with BATTERY_MARGIN before the
+    """(sim.px4.bat_capacity_mah that flies the scenario's planned survey with BATTERY_MARGIN before the
     low-battery failsafe, the planned survey duration [s]), from the same planner the mission uses."""
     from app.config import Config
     from app.sim.scenario import load_scenario
@@ -86,7 +86,7 @@ def battery_for(scenario: Path) -> tuple[float, float]:
     plan = plan_survey(site.area, cfg.uav, cameras=[CameraFov(cam.color_hfov_deg, cam.color_width, cam.color_height),
                                                     CameraFov(cam.depth_hfov_deg, cam.depth_width, cam.depth_height)],
                        start_xy=site.uav_start)
-    px4 = cfg.px4
+    px4 = cfg.sim.px4
     # drain: hover current over the capacity (app/sim/px4.py _battery); usable down to BAT_LOW_THR
     amp_hours = px4.bat_hover_current_a * BATTERY_MARGIN * plan.duration_s / 3600.0 / (1.0 - px4.bat_low_thr)
     return round(amp_hours * 1000.0, -2) + 100.0, plan.duration_s
@@ -179,7 +179,7 @@ def main() -> int:
         arena = big_arena(tmp / "arena_100m.toml", height_m=ARENA_HEIGHT_M, speed_mps=ARENA_SPEED_MPS)
         capacity_mah, planned_s = battery_for(arena)
         t0 = time.monotonic()
-        c = Console(str(arena), rec, *ARENA_SETS, f"px4.bat_capacity_mah={capacity_mah}")
+        c = Console(str(arena), rec, *ARENA_SETS, f"sim.px4.bat_capacity_mah={capacity_mah}")
         try:
             c.http.post("/api/survey", json={}).raise_for_status()
             survey = _sample(c, survey_s, every, rec, until_end=True)

@@ -96,7 +96,7 @@ def _summary(ms: list[float]) -> dict:
 async def _run(args) -> dict:
     port = _free_port()
     cmd = [sys.executable, "-m", "app", "serve", "--scenario", SCENARIO, "--set", f"server.port={port}",
-           "--set", f"server.viser_port={_free_port()}", "--set", "sim.speed=5.0",
+           "--set", f"server.viser_port={_free_port()}", "--set", "sim.world.speed=5.0",
            "--set", f'recording.dir="{RECORDINGS.name}"']
     load_start = os.getloadavg()[0]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=console_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

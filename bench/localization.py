@@ -5,7 +5,7 @@
 A UAV flies a straight lane along +y over one UGV at constant speed (thesis Fig. 4.1) with a
 small attitude wobble. Every colour frame is stamped at capture and reaches the estimators after
 the camera's delivery latency with jitter; the UAV pose history holds the UAV pose estimate
-(the truth `px4.est_lag_s` ago plus noise, 50 Hz). Both estimators get the very same
+(the truth `sim.px4.est_lag_s` ago plus noise, 50 Hz). Both estimators get the very same
 detections: `thesis` looks the UAV pose up at "latest" when the frame arrives, `default` at the
 frame's capture stamp.
 
@@ -35,7 +35,7 @@ from scipy.spatial.transform import Rotation
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from app.config import CameraConfig, Px4Config  # noqa: E402
+from app.config import CameraConfig, Px4Config, SimCameraConfig  # noqa: E402
 
 from pipeline.frames import R_BODY_DOWNCAM, PoseBuffer, invert, pose2d, transform, wrap_angle  # noqa: E402
 from pipeline.localization import LocalizationParams, NotLocalized, make_estimator  # noqa: E402
@@ -49,13 +49,13 @@ MARKER_ID = 3
 T_UAV_CAMERA = transform(R_BODY_DOWNCAM, np.array([0.05, 0.0, -0.06]) + R_BODY_DOWNCAM @ [-0.015, 0.0, 0.0])
 
 
-CAMERA, PX4 = CameraConfig(), Px4Config()
+CAMERA, PX4 = SimCameraConfig(), Px4Config()
 
 
 @dataclass(frozen=True)
 class Flight:
     """One lane over one UGV and the error sources the thesis names, from config.toml's
-    defaults (camera.color_*, px4.est_*) so that this bench follows the simulator's calibration."""
+    defaults (sim.camera.color_*, sim.px4.est_*) so that this bench follows the simulator's calibration."""
 
     height_m: float = 1.25  # UAV above the floor
     speed_mps: float = 0.10
@@ -124,7 +124,7 @@ class SimCamera:
         })
         self.world = World(scenario)
         camera = replace(CAMERA, color_latency_s=flight.latency_s, color_latency_jitter_s=flight.latency_jitter_s)
-        self.cam = ColorCamera(self.world, camera, dictionary=params.dictionary,
+        self.cam = ColorCamera(self.world, CameraConfig(), camera, dictionary=params.dictionary,
                                noise_seed=int(rng.integers(1 << 30)))
         self.K, self.T_uav_camera, self.rng = self.cam.K, self.cam.T_uav_camera, rng
         self.T_map_base = self.world.T_map_base("robot_1")
@@ -288,7 +288,7 @@ def main() -> None:
     ap.add_argument("--camera", choices=("interim", "sim"), default="sim",
                     help="sim: app/sim/camera.py (default); interim: pipeline.markers.render_markers")
     ap.add_argument("--latency", type=float, default=None,
-                    help=f"colour frame delivery latency [s] (default: camera.color_latency_s, {CAMERA.color_latency_s})")
+                    help=f"colour frame delivery latency [s] (default: sim.camera.color_latency_s, {CAMERA.color_latency_s})")
     args = ap.parse_args()
     cv2.setNumThreads(1)  # "on one core"
     params = LocalizationParams()

@@ -40,7 +40,7 @@ def survey_only(config, scenario) -> dict:
     link = UavLink(config, ground)
     link.fly_survey(plan)
     t0 = time.perf_counter()
-    t = run_lockstep(vehicle.step, link.update, stop=lambda: link.done, dt_s=config.sim.tick_s)
+    t = run_lockstep(vehicle.step, link.update, stop=lambda: link.done, dt_s=config.backend.tick_s)
     wall = time.perf_counter() - t0
     return {"lanes": plan.n_lanes, "length_m": round(plan.length_m, 2), "sim_s": round(t, 1),
             "wall_s": round(wall, 2), "rtf": round(t / wall, 1), "phase": link.phase}

@@ -41,7 +41,7 @@ from sensor_msgs.msg import CameraInfo, Image, LaserScan, PointCloud2  # noqa: E
 from app.__main__ import run_scenario  # noqa: E402
 from app.config import load_config  # noqa: E402
 from app.ros2 import convert  # noqa: E402
-from app.ros2.backend import Ros2Provider  # noqa: E402
+from app.backends.compose import Ros2Provider  # noqa: E402
 from app.ros2.node import CLOCK_QOS, LATCHED_QOS, SENSOR_QOS, RosNode  # noqa: E402
 from app.session import open_session, run_headless  # noqa: E402
 from app.sim.robots import RemoteTruth  # noqa: E402
@@ -88,7 +88,7 @@ def across(name: str, speed: float, explore: bool) -> dict:
     log_path = Path(tempfile.gettempdir()) / f"bench_robots_{name}_{speed:g}.log"
     with open(log_path, "w") as log_file:
         proc = subprocess.Popen([sys.executable, "-m", "app", "robots", "--scenario", name, "--speed", str(speed),
-                                 "--set", f"mavlink.vehicle_connection=udpout:127.0.0.1:{port}"], cwd=ROOT,
+                                 "--set", f"sim.px4.connection=udpout:127.0.0.1:{port}"], cwd=ROOT,
                                 stdout=log_file, stderr=subprocess.STDOUT)
     wire = Wire([u.name for u in s.ugvs])
     session = open_session(Ros2Provider(s.site(), truth=RemoteTruth(s)), load_config(None, overrides))

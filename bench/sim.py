@@ -67,7 +67,7 @@ def main() -> None:
     args = ap.parse_args()
     frames, runs, sim_s = (10, 3, 3.0) if args.quick else (30, 5, 10.0)
     config = Config()
-    full = config.with_changes({"camera": {"render_tile_px": 1, "color_shading_scale": 1}})
+    full = config.with_changes({"sim.camera": {"render_tile_px": 1, "color_shading_scale": 1}})
     vga = config.with_changes({"camera": {"color_width": 640, "color_height": 480}})
     world = World(load_scenario(SCENARIO))
     rng = np.random.default_rng(0)
@@ -75,8 +75,8 @@ def main() -> None:
     views = _over_ugvs(world, frames)
     out = {}
     for tag, cfg in (("", config), ("_full", full)):
-        depth = DepthCamera(world, cfg.camera)
-        color = ColorCamera(world, cfg.camera, dictionary=cfg.localization.dictionary)
+        depth = DepthCamera(world, cfg.camera, cfg.sim.camera)
+        color = ColorCamera(world, cfg.camera, cfg.sim.camera, dictionary=cfg.localization.dictionary)
         depth.render(depth.T_map_camera(poses[0]), rng)  # warm-up
         color.render(color.T_map_camera(poses[0]), rng)
         n = frames if not tag else max(3, frames // 3)
@@ -84,7 +84,7 @@ def main() -> None:
         out[f"color{tag}_hz"] = _rate(lambda T: color.render(color.T_map_camera(T), rng), views[:n], runs)
     color = ColorCamera(world, vga.camera, dictionary=vga.localization.dictionary)
     out["color_640x480_hz"] = _rate(lambda T: color.render(color.T_map_camera(T), rng), views, runs)
-    lidar = Lidar(world, config.sim)
+    lidar = Lidar(world, config.sim.ugv)
     bases = [world.T_map_base(name) @ pose2d(0.05 * k, 0.0, 0.1 * k) for k in range(20) for name in world.ugv_poses]
     out["lidar_hz"] = _rate(lambda T: lidar.scan(0.0, T, rng), bases, runs)
 

@@ -14,7 +14,7 @@ import httpx
 import uvicorn
 
 from app.config import load_config
-from app.backends.sim import SimProvider
+from app.backends.compose import SimProvider
 from app.sim.scenario import load_scenario
 from app.web.auth import resolve_token
 from app.web.server import SERVER_OPTIONS, create_app
@@ -24,8 +24,8 @@ from app.web.server import SERVER_OPTIONS, create_app
 # processing is slower than that here, so it runs flat out), in-memory MAVLink, and a lighter survey
 # (3x the thesis speed, VGA colour, fewer processed frames) over the same code; the thesis-speed
 # flight is what the mission benchmarks measure.
-FAST = ("sim.speed=20.0", "mission.transport=memory", "uav.speed_mps=0.3", "camera.color_width=640",
-        "camera.color_height=480", "mission.color_process_hz=5", "mission.depth_process_hz=1")
+FAST = ("sim.world.speed=20.0", "sim.px4.transport=memory", "uav.speed_mps=0.3", "camera.color_width=640",
+        "camera.color_height=480", "sim.camera.color_process_hz=5", "sim.camera.depth_process_hz=1")
 RUNNING = ("survey", "exploration")
 
 

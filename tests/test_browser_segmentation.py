@@ -84,7 +84,7 @@ def test_threshold_change_visibly_changes_the_segmentation_layer_and_the_camera_
     if not Path(CHROMIUM).exists():
         pytest.skip("Debian chromium is not installed (make test installs it)")
     # 1x: the marker is in view for ~4 s of the survey, long enough for the page to show it at any load
-    with ConsoleServer(scenario="localization_single", overrides=(*FAST, "sim.speed=1.0"), view=True) as c, \
+    with ConsoleServer(scenario="localization_single", overrides=(*FAST, "sim.world.speed=1.0"), view=True) as c, \
             sync_api.sync_playwright() as pw:
         http = c.http
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)

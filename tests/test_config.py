@@ -11,9 +11,12 @@ from pipeline.params import ParamError
 
 def test_config_toml_is_complete_and_holds_the_defaults():
     data = tomllib.loads(DEFAULT_CONFIG.read_text())
-    assert set(data) == set(SECTIONS)
+    assert set(data) == {name.split(".")[0] for name in SECTIONS}
     for name, cls in SECTIONS.items():
-        assert set(data[name]) == {f.name for f in dataclasses.fields(cls)}, name
+        table = data
+        for part in name.split("."):  # [sim.camera] is the table camera in the table sim
+            table = table[part]
+        assert set(table) == {f.name for f in dataclasses.fields(cls)}, name
     assert load_config() == Config()
     assert DEFAULT_CONFIG.read_text() == render_toml(), "regenerate config.toml: python -m app config > config.toml"
 

@@ -14,7 +14,7 @@ import numpy as np
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
-from app.backends.sim import SimProvider
+from app.backends.compose import SimProvider
 from app.config import load_config
 from app.export.rosbag import RosbagRecorder
 from app.mission.runner import safe_step

@@ -12,11 +12,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from app.config import SECTIONS, SimConfig, load_config
+from app.config import SECTIONS, SimWorldConfig, load_config
 from app.sim.scenario import MAX_SEED, SCENARIO_DIR, ScenarioError, load_scenario, parse_scenario
 from pipeline.params import MAX_ECHO, ParamError, from_mapping
 
-MAX_OBSTACLES = SimConfig().scenario_max_obstacles
+MAX_OBSTACLES = SimWorldConfig().scenario_max_obstacles
 BASE = tomllib.loads((SCENARIO_DIR / "full_two_ugvs.toml").read_text())
 FUZZ = settings(max_examples=300, deadline=None, database=None, derandomize=True,
                 suppress_health_check=[HealthCheck.too_slow])

@@ -78,7 +78,7 @@ def drone():
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
     log = open(f"/tmp/mavsdk_vehicle_{port}.log", "w")
     proc = subprocess.Popen([sys.executable, "-m", "app", "vehicle", "--connect", f"udpout:127.0.0.1:{port}",
-                             "--set", f"sim.speed={SPEED}", "--set", "px4.com_fail_act_t_s=1.0",
+                             "--set", f"sim.world.speed={SPEED}", "--set", "sim.px4.com_fail_act_t_s=1.0",
                              "--duration", "600"], cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
     sdk = mavsdk.Mavsdk(mavsdk.Configuration.create_with_component_type(mavsdk.ComponentType.GROUND_STATION))
     try:

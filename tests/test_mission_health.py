@@ -48,7 +48,7 @@ def _ids(m: Mission) -> set[str]:
 
 
 def test_preflight_names_each_check_from_what_the_vehicle_and_camera_report():
-    m, _ = _mission("localization_single", "px4.bat_initial_pct=18")
+    m, _ = _mission("localization_single", "sim.px4.bat_initial_pct=18")
     checks = {c.name: c for c in m.preflight()}
     assert set(checks) == {"battery", "link", "estimate", "camera"} and not any(c.ok for c in checks.values())
     with pytest.raises(MissionConflict, match="preflight failed: battery: no battery report") as err:
@@ -72,7 +72,7 @@ def test_preflight_names_each_check_from_what_the_vehicle_and_camera_report():
 
 def test_low_battery_failsafe_is_an_alarm_and_blocks_the_resume_it_would_undo():
     # 15.4 % at boot: PX4's low-battery failsafe (BAT_LOW_THR 15 %, COM_LOW_BAT_ACT return) in the survey
-    m, _ = _mission("localization_single", "px4.bat_initial_pct=15.4", "mission.explore=false")
+    m, _ = _mission("localization_single", "sim.px4.bat_initial_pct=15.4", "mission.explore=false")
     m.launch_survey()
     _step_until(m, lambda: "px4_failsafe" in _ids(m), max_s=120, what="the failsafe alarm")
     alarms = {a.id: a for a in m.alarms()}
@@ -211,7 +211,7 @@ def test_the_base_of_an_inner_wall_the_uav_saw_standing_tall_is_a_wall_not_an_ob
 
 def _surveyed(name: str, max_s: float):
     """A mission on `name` after its survey (no exploration): the mission, its status, its report."""
-    m, ev = _mission(name, "mission.explore=false", "mission.depth_process_hz=1")
+    m, ev = _mission(name, "mission.explore=false", "sim.camera.depth_process_hz=1")
     m.launch_survey()
     _step_until(m, lambda: m.phase != "survey", max_s=max_s, what="the survey", ev=ev)
     return m, m.status(), ev.report(m)

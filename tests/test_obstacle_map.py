@@ -231,7 +231,7 @@ def test_a_live_mode_change_keeps_the_fused_obstacles_both_ways():
     from tests.console_server import FAST
 
     scenario = load_scenario("full_two_ugvs")
-    config = load_config(None, scenario.site().config_overrides() + [o for o in FAST if not o.startswith("sim.speed")]
+    config = load_config(None, scenario.site().config_overrides() + [o for o in FAST if not o.startswith("sim.world.speed")]
                          + ["mission.explore=false"])
     mission = Mission(config, SimBackend(config, scenario))
     mission.launch_survey()

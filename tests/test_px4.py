@@ -140,7 +140,7 @@ def test_offboard_needs_a_recent_setpoint_as_px4s_offboard_check():
     g._send_sp()  # one setpoint, as MAVSDK's offboard.start() sends before it asks
     assert g.set_mode("OFFBOARD") == mav.MAV_RESULT_ACCEPTED
     assert g.set_mode("POSCTL") == mav.MAV_RESULT_ACCEPTED
-    g.run(g.cfg.px4.com_of_loss_t_s + 0.1)  # the setpoint is now older than COM_OF_LOSS_T
+    g.run(g.cfg.sim.px4.com_of_loss_t_s + 0.1)  # the setpoint is now older than COM_OF_LOSS_T
     assert g.set_mode("OFFBOARD") == mav.MAV_RESULT_TEMPORARILY_REJECTED
     g.sp_rate, g._next_sp = 5.0, g.t
     g.run(0.3)
@@ -150,7 +150,7 @@ def test_offboard_needs_a_recent_setpoint_as_px4s_offboard_check():
 
 
 def test_command_results_follow_px4():
-    g = Ground("px4.ekf_init_s=2.0")
+    g = Ground("sim.px4.ekf_init_s=2.0")
     g.run(0.5)
     assert g.arm() == mav.MAV_RESULT_TEMPORARILY_REJECTED  # no position estimate yet
     assert "position" in g.px4.statustexts[-1][1]
@@ -168,7 +168,7 @@ def test_takeoff_land_and_auto_disarm():
     g = Ground()
     g.run(1.2)
     assert g.arm() == mav.MAV_RESULT_ACCEPTED
-    amsl = g.cfg.px4.origin_alt_m + 0.8  # param7 is AMSL; home is on the floor at the origin's altitude
+    amsl = g.cfg.sim.px4.origin_alt_m + 0.8  # param7 is AMSL; home is on the floor at the origin's altitude
     assert g.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, amsl) == mav.MAV_RESULT_ACCEPTED
     assert g.px4.mode == "AUTO.TAKEOFF"
     g.run(5.0)
@@ -201,7 +201,7 @@ def test_type_mask_position_velocity_and_yaw():
 
 
 def test_speed_and_acceleration_limits_and_tilt():
-    g = Ground("px4.mpc_xy_vel_max=1.0", "px4.mpc_acc_hor=1.5")
+    g = Ground("sim.px4.mpc_xy_vel_max=1.0", "sim.px4.mpc_acc_hor=1.5")
     target = g.take_off_offboard(1.0)
     far = target + np.array([0.0, 4.0, 0.0])  # 4 m along ENU x
     g.sp = (far, None, None)
@@ -220,7 +220,7 @@ def test_speed_and_acceleration_limits_and_tilt():
 
 
 def test_estimate_is_noisy_and_lagging_truth():
-    g = Ground("px4.est_lag_s=0.1")
+    g = Ground("sim.px4.est_lag_s=0.1")
     g.take_off_offboard(1.0)
     g.sp = (None, (0.0, 0.5, 0.0), None)  # 0.5 m/s along ENU x
     g.run(3.0)
@@ -263,7 +263,7 @@ def test_offboard_loss_clears_when_the_stream_returns():
 
 
 def test_datalink_loss_returns_home_and_lands():
-    g = Ground("px4.com_dl_loss_t_s=2.0", "px4.com_fail_act_t_s=1.0", "px4.nav_dll_act=return")
+    g = Ground("sim.px4.com_dl_loss_t_s=2.0", "sim.px4.com_fail_act_t_s=1.0", "sim.px4.nav_dll_act=return")
     target = g.take_off_offboard(1.0)
     g.sp = (target + np.array([1.0, 1.0, 0.0]), None, None)
     g.run(3.0)
@@ -278,7 +278,7 @@ def test_datalink_loss_returns_home_and_lands():
 
 
 def test_low_battery_returns_and_critical_lands():
-    g = Ground("px4.bat_initial_pct=20.0", "px4.bat_hover_current_a=60.0", "px4.com_fail_act_t_s=0.5")
+    g = Ground("sim.px4.bat_initial_pct=20.0", "sim.px4.bat_hover_current_a=60.0", "sim.px4.com_fail_act_t_s=0.5")
     target = g.take_off_offboard(1.0)
     g.sp = (target + np.array([1.5, 1.5, 0.0]), None, None)  # fly away from home
     g.run(30.0, until=lambda: g.px4.mode == "AUTO.RTL")
@@ -385,7 +385,7 @@ def test_command_int_is_answered_like_command_long():
     g.end.mav.command_int_send(1, 1, mav.MAV_FRAME_GLOBAL, mav.MAV_CMD_NAV_RETURN_TO_LAUNCH, 0, 0, 0, 0, 0, 0, 0, 0, 0)
     g.end.mav.command_int_send(1, 1, mav.MAV_FRAME_GLOBAL, 4242, 0, 0, 0, 0, 0, 0, 0, 0, 0)
     g.end.mav.command_int_send(1, 1, mav.MAV_FRAME_GLOBAL, mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0, 0,
-                               g.cfg.px4.origin_alt_m + 0.7)
+                               g.cfg.sim.px4.origin_alt_m + 0.7)
     g.run(0.2)
     assert [(a.command, a.result) for a in g.acks[n:]] == [
         (mav.MAV_CMD_NAV_RETURN_TO_LAUNCH, mav.MAV_RESULT_ACCEPTED), (4242, mav.MAV_RESULT_UNSUPPORTED),
@@ -417,7 +417,7 @@ def test_set_message_interval_and_request_message():
 
 
 def test_sys_status_prearm_bit_follows_the_prearm_checks():
-    g = Ground("px4.ekf_init_s=1.0")
+    g = Ground("sim.px4.ekf_init_s=1.0")
     g.run(0.6)
     s = g.of_type("SYS_STATUS")[-1][1]
     assert s.onboard_control_sensors_present & mav.MAV_SYS_STATUS_PREARM_CHECK
@@ -461,7 +461,7 @@ def test_mav_sys_id_change_applies_to_sending_and_listening():
 
 
 def test_home_is_set_at_arming_and_rtl_climbs_to_rtl_return_alt():
-    g = Ground("px4.rtl_return_alt=1.5")
+    g = Ground("sim.px4.rtl_return_alt=1.5")
     target = g.take_off_offboard(1.0)
     home = g.of_type("HOME_POSITION")[-1][1]
     assert (home.x, home.y, home.z) == pytest.approx(tuple(enu_to_ned(g.px4.home)), abs=1e-4)
@@ -475,7 +475,7 @@ def test_home_is_set_at_arming_and_rtl_climbs_to_rtl_return_alt():
 
 
 def test_modes_need_what_px4s_mode_checks_ask():
-    g = Ground("px4.ekf_init_s=3.0")
+    g = Ground("sim.px4.ekf_init_s=3.0")
     g.run(0.5)
     for name in ("AUTO.RTL", "AUTO.LOITER", "AUTO.MISSION", "AUTO.LAND", "OFFBOARD"):
         assert g.set_mode(name) == mav.MAV_RESULT_TEMPORARILY_REJECTED, name  # no position estimate
@@ -509,7 +509,7 @@ def _serve_requests(g: Ground, items: list) -> list:
 def test_mission_protocol_upload_download_clear_and_fly():
     g = Ground()
     g.run(1.2)
-    lat0, lon0 = g.cfg.px4.origin_lat_deg, g.cfg.px4.origin_lon_deg
+    lat0, lon0 = g.cfg.sim.px4.origin_lat_deg, g.cfg.sim.px4.origin_lon_deg
     here = g.px4.proj.reproject(*enu_to_ned(g.px4.p)[:2])
     east = g.px4.proj.reproject(*enu_to_ned(g.px4.p + [0.6, 0.0, 0.0])[:2])
     items = [_mission_item(0, *here, 1.0, mav.MAV_CMD_NAV_TAKEOFF), _mission_item(1, *east, 1.0),

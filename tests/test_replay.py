@@ -15,7 +15,7 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
-from app.backends.sim import SimProvider
+from app.backends.compose import SimProvider
 from app.config import load_config
 from app.export.console_topics import REPORT_TOPIC, STATUS_TOPIC, ConsoleTopics
 from app.replay.reader import RecordingError, RecordingIndex, cloud_points, grid_of
@@ -26,7 +26,7 @@ from tests.console_server import FAST, ConsoleServer, open_console_page, wait_fo
 from tests.test_browser import CHROMIUM, CHROMIUM_ARGS
 
 SCENARIO = "holes"  # three obstacles found during the survey, then a short exploration: ~15 s headless
-HEADLESS = tuple(o for o in FAST if not o.startswith("sim.speed"))
+HEADLESS = tuple(o for o in FAST if not o.startswith("sim.world.speed"))
 # UAVEXP_REPLAY_SCREENSHOT=docs/replay.png keeps the browser test's screenshot for the README
 SCREENSHOT_COPY = os.environ.get("UAVEXP_REPLAY_SCREENSHOT")
 

@@ -35,7 +35,7 @@ from std_msgs.msg import String  # noqa: E402
 from app.interfaces import LaserScan, Odometry  # noqa: E402
 from app.config import load_config  # noqa: E402
 from app.ros2 import convert  # noqa: E402
-from app.ros2.backend import Ros2Provider  # noqa: E402
+from app.backends.compose import Ros2Provider  # noqa: E402
 from app.ros2.node import CLOCK_QOS, COMMAND_QOS, LATCHED_QOS, SENSOR_QOS, RosNode  # noqa: E402
 from app.session import open_session  # noqa: E402
 from app.sim.robots import RemoteTruth  # noqa: E402
@@ -75,7 +75,7 @@ def _sets(values) -> list[str]:
 def robots(scenario: str, port: int, *, speed: float = 5.0, extra: tuple[str, ...] = ()):
     """`python -m app robots` in its own process; SIGTERM at the end (or when the test kills it)."""
     cmd = [sys.executable, "-m", "app", "robots", "--scenario", scenario, "--speed", str(speed),
-           "--set", f"mavlink.vehicle_connection=udpout:127.0.0.1:{port}", *_sets(SMALL_FRAMES), *extra]
+           "--set", f"sim.px4.connection=udpout:127.0.0.1:{port}", *_sets(SMALL_FRAMES), *extra]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=os.environ.copy(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True)
     try:

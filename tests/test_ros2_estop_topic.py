@@ -24,7 +24,8 @@ from nav_msgs.msg import Odometry as OdometryMsg  # noqa: E402
 from std_msgs.msg import Bool  # noqa: E402
 
 import app.mission.fleet as fleet_module  # noqa: E402
-from app.ros2.backend import REST_MPS, REST_RAD_S, Ros2Provider  # noqa: E402
+from app.backends.compose import Ros2Provider  # noqa: E402
+from app.ros2.backend import REST_MPS, REST_RAD_S  # noqa: E402
 from app.ros2.estop import STATE_TOPIC  # noqa: E402
 from app.ros2.node import LATCHED_QOS, SENSOR_QOS, RosNode  # noqa: E402
 from app.sim.robots import RemoteTruth  # noqa: E402

@@ -184,7 +184,7 @@ def test_every_route_in_every_phase(console):
 
 def test_a_failed_preflight_check_refuses_the_launch_and_names_it():
     # 18 % charge: PX4 would fly (it is above its critical threshold), the console must not launch
-    with ConsoleServer(scenario=SCENARIO, overrides=(*FAST, "px4.bat_initial_pct=18")) as c:
+    with ConsoleServer(scenario=SCENARIO, overrides=(*FAST, "sim.px4.bat_initial_pct=18")) as c:
         wait_for(lambda: {ch["name"]: ch["ok"] for ch in c.status()["preflight"]}.get("link"), timeout_s=60,
                  what="the vehicle heard")
         wait_for(lambda: {ch["name"]: ch["ok"] for ch in c.status()["preflight"]}.get("camera"), timeout_s=60,

@@ -133,7 +133,7 @@ def test_speed_is_checked(idle):
     assert idle.status()["speed"] == 5.0
     for bad in (0.0, -1.0, 1000.0):
         r = idle.http.put("/api/speed", json={"speed": bad})
-        assert r.status_code == 422 and r.json()["detail"]["key"] == "sim.speed", r.text
+        assert r.status_code == 422 and r.json()["detail"]["key"] == "sim.world.speed", r.text
     assert idle.http.put("/api/speed", json={"speed": "fast"}).status_code == 422
     assert idle.status()["speed"] == 5.0
     assert idle.http.put("/api/speed", json={"speed": 100}).status_code == 200
@@ -534,7 +534,7 @@ def test_the_emergency_stop_route_holds_until_released(idle):
 def test_serve_prints_the_login_url_and_logs_no_secret(monkeypatch, tmp_path, caplog, capsys):
     import uvicorn
 
-    from app.backends.sim import SimProvider
+    from app.backends.compose import SimProvider
     from app.config import load_config
     from app.sim.scenario import load_scenario
     from app.web.server import serve

@@ -54,8 +54,8 @@ def test_skipping_colour_frames_changes_no_other_stream():
 
 
 def test_sensors_fire_at_their_rates_on_integer_ticks():
-    cfg = SMALL.with_changes({"camera": {"color_rate_hz": 30.0, "depth_rate_hz": 15.0},
-                              "sim": {"lidar_rate_hz": 5.0, "odom_rate_hz": 30.0}})
+    cfg = SMALL.with_changes({"sim.camera": {"color_rate_hz": 30.0, "depth_rate_hz": 15.0},
+                              "sim.ugv": {"lidar_rate_hz": 5.0, "odom_rate_hz": 30.0}})
     sim = Simulation(cfg, load_scenario("map_init_three"), seed=1)
     sim.enable("color", False)
     counts = {"lidar": 0, "odom": 0, "depth_captured": 0}
@@ -75,8 +75,8 @@ def test_sensors_fire_at_their_rates_on_integer_ticks():
 
 
 def test_frames_arrive_late_and_in_order():
-    cfg = SMALL.with_changes({"camera": {"color_latency_s": 0.25, "color_latency_jitter_s": 0.08,
-                                         "color_latency_wander": 0.0}})
+    cfg = SMALL.with_changes({"sim.camera": {"color_latency_s": 0.25, "color_latency_jitter_s": 0.08,
+                                             "color_latency_wander": 0.0}})
     sim = Simulation(cfg, load_scenario("map_init_three"), seed=2)
     sim.enable("depth", False)
     got = []

@@ -8,14 +8,14 @@ import cv2
 import numpy as np
 import pytest
 
-from app.config import CameraConfig, SimConfig
+from app.config import CameraConfig, SimCameraConfig, SimUgvConfig
 from app.sim.camera import DepthCamera, mount_transforms
 from app.sim.lidar import Lidar
 from app.sim.scenario import parse_scenario
 from app.sim.world import World
 from pipeline.frames import apply, invert, pose2d, transform
 
-QUIET = dataclasses.replace(SimConfig(), lidar_noise_m=0.0, lidar_dropout=0.0)
+QUIET = dataclasses.replace(SimUgvConfig(), lidar_noise_m=0.0, lidar_dropout=0.0)
 
 
 def world_with(obstacles=(), ugvs=(("robot_1", 3, (0.5, 0.5, 0.0)),)) -> World:
@@ -72,7 +72,7 @@ def test_tiled_cast_equals_per_pixel_cast(T_map_cam):
                         {"kind": "hole", "center": [2.6, 1.8], "size": [0.2, 0.2, 0.1]}],
                        ugvs=(("robot_1", 3, (1.6, 1.8, 1.0)),))
     tiled = DepthCamera(world, CameraConfig())
-    exact = DepthCamera(world, dataclasses.replace(CameraConfig(), render_tile_px=1))
+    exact = DepthCamera(world, CameraConfig(), dataclasses.replace(SimCameraConfig(), render_tile_px=1))
     a = tiled.render_true(T_map_cam)
     b = exact.render_true(T_map_cam)
     assert a.cast_fraction < 0.3

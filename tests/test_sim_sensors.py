@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from app.config import CameraConfig, Config, SimConfig
+from app.config import CameraConfig, Config, SimCameraConfig, SimUgvConfig
 from app.sim.camera import ColorCamera, DepthCamera
 from app.sim.scenario import load_scenario, parse_scenario
 from app.site import UGV_RADIUS_M
@@ -83,8 +83,8 @@ def _flat_world() -> World:
 
 def test_depth_noise_follows_the_model():
     world = _flat_world()
-    cfg = CameraConfig()
-    cam = DepthCamera(world, cfg)
+    cfg = SimCameraConfig()
+    cam = DepthCamera(world, CameraConfig(), cfg)
     T_map_uav = pose2d(2.0, 1.5, 0.3, z=1.25)
     truth = cam.render_true(cam.T_map_camera(T_map_uav))
     assert np.isfinite(truth.z).all()  # all floor
@@ -101,7 +101,7 @@ def test_depth_noise_follows_the_model():
     np.testing.assert_allclose(q, np.round(q), atol=1e-3)  # 1 mm steps
     assert frame.delivered_s > frame.stamp_s
     np.testing.assert_allclose(frame.T_uav_camera[:3, :3], R_BODY_DOWNCAM)
-    np.testing.assert_allclose(frame.T_uav_camera[:3, 3], cfg.mount_xyz_m)
+    np.testing.assert_allclose(frame.T_uav_camera[:3, 3], CameraConfig().mount_xyz_m)
 
 
 def test_depth_noise_is_spatially_correlated():
@@ -114,15 +114,15 @@ def test_depth_noise_is_spatially_correlated():
     # pixels 10 apart share the correlated part of the noise; far apart they do not
     near = np.nanmean(e[:, :-10] * e[:, 10:]) / np.nanmean(e ** 2)
     far = np.nanmean(e[:, :-400] * e[:, 400:]) / np.nanmean(e ** 2)
-    share = CameraConfig().depth_correlated
+    share = SimCameraConfig().depth_correlated
     assert 0.5 * share < near < 1.2 * share
     assert abs(far) < 0.5 * share
 
 
 def test_poor_stereo_matches_give_rare_large_depth_errors():
-    cfg = dataclasses.replace(CameraConfig(), depth_correlated=0.0, depth_window_px=1, depth_quantum_m=0.0,
+    cfg = dataclasses.replace(SimCameraConfig(), depth_correlated=0.0, depth_window_px=1, depth_quantum_m=0.0,
                               depth_outlier=0.05, depth_outlier_scale=4.0)
-    cam = DepthCamera(_flat_world(), cfg)
+    cam = DepthCamera(_flat_world(), CameraConfig(), cfg)
     T = cam.T_map_camera(pose2d(2.0, 1.5, 0.0, z=1.25))
     truth = cam.render_true(T).z
     d = cam.render(T, np.random.default_rng(3))
@@ -139,9 +139,9 @@ def test_matching_window_smooths_low_relief_and_keeps_depth_edges():
         "ugv": [{"name": "robot_1", "marker_id": 3, "pose": [0.3, 0.3, 0.0]}],
         "obstacle": [{"kind": "box", "center": [1.7, 1.5], "size": [0.2, 0.2, 0.02]},
                      {"kind": "box", "center": [2.3, 1.5], "size": [0.2, 0.2, 0.20]}]}))
-    cfg = dataclasses.replace(CameraConfig(), depth_subpixel=0.0, depth_quantum_m=0.0, depth_dropout=0.0,
+    cfg = dataclasses.replace(SimCameraConfig(), depth_subpixel=0.0, depth_quantum_m=0.0, depth_dropout=0.0,
                               depth_edge_dropout=0.0)
-    cam = DepthCamera(world, cfg)
+    cam = DepthCamera(world, CameraConfig(), cfg)
     T = cam.T_map_camera(pose2d(2.0, 1.5, 0.0, z=1.25))
     truth = cam.render_true(T).z
     d = cam.render(T, np.random.default_rng(3))
@@ -162,7 +162,7 @@ def test_matching_window_smooths_low_relief_and_keeps_depth_edges():
 def test_depth_noise_grows_with_the_square_of_range():
     cam = DepthCamera(_flat_world(), CameraConfig())
     assert cam.noise_rms(2.5) / cam.noise_rms(1.25) == pytest.approx(4.0)
-    cfg = CameraConfig()
+    cfg = SimCameraConfig()
     assert cam.noise_rms(1.25) == pytest.approx(1.25 ** 2 * cfg.depth_subpixel / (cam.K[0, 0] * cfg.depth_baseline_m))
 
 
@@ -181,7 +181,7 @@ def _drive(ugv: Ugv, seconds: float, dt: float = 0.005, t0: float = 0.0) -> floa
 
 
 def test_ugv_respects_speed_and_acceleration_limits():
-    cfg = SimConfig()
+    cfg = SimUgvConfig()
     ugv = Ugv(_ugv_world(), "robot_1", cfg, np.random.default_rng(0))
     ugv.cmd_vel(1.0, 10.0)
     _drive(ugv, 0.05)
@@ -193,7 +193,7 @@ def test_ugv_respects_speed_and_acceleration_limits():
 
 
 def test_ugv_drives_the_commanded_distance_and_odometry_drifts():
-    cfg = SimConfig()
+    cfg = SimUgvConfig()
     along, heading = [], []
     for seed in range(12):
         world = _ugv_world()
@@ -215,7 +215,7 @@ def test_ugv_drives_the_commanded_distance_and_odometry_drifts():
 
 def test_collision_stops_the_robot_once_per_contact():
     world = _ugv_world([{"kind": "box", "center": [1.6, 1.5], "size": [0.2, 0.2, 0.08]}])
-    ugv = Ugv(world, "robot_1", SimConfig(), np.random.default_rng(0))
+    ugv = Ugv(world, "robot_1", SimUgvConfig(), np.random.default_rng(0))
     ugv.cmd_vel(0.2, 0.0)
     t = _drive(ugv, 4.0)  # keeps pushing against the box
     x = ugv.pose[0]
@@ -229,7 +229,7 @@ def test_collision_stops_the_robot_once_per_contact():
 def test_short_box_is_driven_over_and_a_hole_swallows_the_robot():
     world = _ugv_world([{"kind": "box", "center": [1.4, 1.5], "size": [0.1, 0.4, 0.005]},
                         {"kind": "hole", "center": [2.2, 1.5], "size": [0.3, 0.4, 0.1]}])
-    ugv = Ugv(world, "robot_1", SimConfig(), np.random.default_rng(0))
+    ugv = Ugv(world, "robot_1", SimUgvConfig(), np.random.default_rng(0))
     ugv.cmd_vel(0.2, 0.0)
     t = _drive(ugv, 8.0)
     assert ugv.collisions == 0 and ugv.stuck
@@ -244,7 +244,7 @@ def test_short_box_is_driven_over_and_a_hole_swallows_the_robot():
 def test_a_misaligned_mount_renders_through_the_true_mount_and_reports_the_nominal_one():
     cfg = Config()
     world = World(load_scenario("map_init_three"))
-    cam = ColorCamera(world, dataclasses.replace(cfg.camera, mount_error_deg=(0.0, 2.0, 0.0)))
+    cam = ColorCamera(world, cfg.camera, dataclasses.replace(cfg.sim.camera, mount_error_deg=(0.0, 2.0, 0.0)))
     x, y, _ = world.ugv_poses["robot_1"]
     T_map_uav = pose2d(x - 0.1, y, 0.2, z=1.25)
     frame = cam.frame(0.0, T_map_uav, np.random.default_rng(2))

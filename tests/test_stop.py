@@ -7,7 +7,8 @@ import math
 
 import pytest
 
-from app.backends.sim import SimBackend, SimProvider
+from app.backends.compose import SimProvider
+from app.backends.sim import SimBackend
 from app.config import load_config
 from app.mission.mission import Mission, MissionConflict
 from app.mission.runner import MissionRunner, safe_step
@@ -22,7 +23,7 @@ HOLD_S = 10.0  # simulated time watched after the stop
 def _exploring(*extra: str) -> tuple[Mission, SimBackend]:
     """A mission on full_two_ugvs in exploration, both UGVs driving at speed (true speed from the simulator)."""
     scenario = load_scenario("full_two_ugvs")
-    config = load_config(None, scenario.site().config_overrides() + [o for o in FAST if not o.startswith("sim.speed")]
+    config = load_config(None, scenario.site().config_overrides() + [o for o in FAST if not o.startswith("sim.world.speed")]
                          + list(extra))
     backend = SimBackend(config, scenario)
     mission = Mission(config, backend)

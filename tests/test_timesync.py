@@ -55,8 +55,8 @@ def test_camera_clock_offset_is_undone_by_timesync_in_a_whole_survey(timesync):
     TIMESYNC, and visibly worse when the stamps are taken as vehicle time."""
     from app.__main__ import run_scenario
     cfg = load_config("/dev/null", overrides=[
-        "mission.explore=false", f"mission.timesync={str(timesync).lower()}", "camera.clock_offset_s=0.3",
-        "camera.clock_drift_ppm=20", "camera.clock_jitter_ms=5"])
+        "mission.explore=false", f"mission.timesync={str(timesync).lower()}", "sim.camera.clock_offset_s=0.3",
+        "sim.camera.clock_drift_ppm=20", "sim.camera.clock_jitter_ms=5"])
     report = run_scenario(cfg, load_scenario("localization_single"))
     err = report["localization"]["max_position_error_m"]
     if timesync:

@@ -155,7 +155,7 @@ def test_builtin_survey_completes(builtin_flight):
 def test_pose_buffer_holds_the_lagging_estimate(builtin_flight):
     rig = builtin_flight
     buf = rig.link.pose_buffer
-    lag = rig.cfg.px4.est_lag_s
+    lag = rig.cfg.sim.px4.est_lag_s
     errs_now, errs_lag = [], []
     truth_t = np.array([t for t, _ in rig.truth])
     for t, T in rig.truth[2000:6000:50]:
@@ -238,7 +238,7 @@ def test_link_cut_holds_then_resumes_the_same_lane_memory():
 
 
 def test_long_link_cut_after_failsafe_landing_begins_resumes_the_lane():
-    rig = Rig(*FAST, "px4.com_fail_act_t_s=2.0")
+    rig = Rig(*FAST, "sim.px4.com_fail_act_t_s=2.0")
     cut = rig.cut_on_lane(1, 4.0)
     rig.fly()
     rig.assert_complete()
@@ -249,7 +249,7 @@ def test_long_link_cut_after_failsafe_landing_begins_resumes_the_lane():
 
 
 def test_low_battery_interrupts_and_lands():
-    rig = Rig(*FAST, "px4.bat_initial_pct=17.0", "px4.bat_hover_current_a=20.0", "px4.com_fail_act_t_s=1.0")
+    rig = Rig(*FAST, "sim.px4.bat_initial_pct=17.0", "sim.px4.bat_hover_current_a=20.0", "sim.px4.com_fail_act_t_s=1.0")
     rig.fly()
     assert rig.link.phase == "interrupted"
     ev = rig.events("survey_interrupted")
@@ -261,7 +261,7 @@ def test_low_battery_interrupts_and_lands():
 
 
 def test_low_battery_interruption_cannot_be_resumed():
-    rig = Rig(*FAST, "px4.bat_initial_pct=17.0", "px4.bat_hover_current_a=20.0", "px4.com_fail_act_t_s=1.0")
+    rig = Rig(*FAST, "sim.px4.bat_initial_pct=17.0", "sim.px4.bat_hover_current_a=20.0", "sim.px4.com_fail_act_t_s=1.0")
     rig.fly()
     assert rig.link.phase == "interrupted"
     with pytest.raises(RuntimeError, match="battery low"):
@@ -435,7 +435,7 @@ def test_a_guided_command_keeps_the_vehicles_answer_for_the_operator(result, ans
 
 @pytest.mark.slow
 def test_udp_survey_completes_with_a_rejected_arm_retried():
-    rig = Rig(*FAST, "px4.preflight_s=5.0", transport="udp")
+    rig = Rig(*FAST, "sim.px4.preflight_s=5.0", transport="udp")
     rig.fly_udp()
     rig.assert_complete()
     rejected = [e for e in rig.events("command_rejected") if e["command"] == "arm"]
@@ -507,7 +507,7 @@ def test_link_from_config_connects_over_udp():
 
 
 def test_link_cut_long_enough_for_a_failsafe_landing_takes_off_again_on_the_same_lane():
-    rig = Rig(*FAST, "px4.com_fail_act_t_s=2.0")
+    rig = Rig(*FAST, "sim.px4.com_fail_act_t_s=2.0")
     cut = rig.cut_on_lane(1, 12.0)
     rig.fly()
     rig.assert_complete()

@@ -77,7 +77,7 @@ def test_plain_pymavlink_script_flies_the_vehicle():
     port = ground.port.getsockname()[1]
     vehicle = subprocess.Popen(
         [sys.executable, "-m", "app", "vehicle", "--scenario", "full_two_ugvs", "--connect",
-         f"udpout:127.0.0.1:{port}", "--set", f"sim.speed={SPEED}", "--duration", "40"],
+         f"udpout:127.0.0.1:{port}", "--set", f"sim.world.speed={SPEED}", "--duration", "40"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         hb = ground.wait_heartbeat(timeout=15)
@@ -113,8 +113,8 @@ def test_plain_pymavlink_script_flies_the_vehicle():
 
 def test_vehicle_cli_rejects_bad_options(capsys):
     from app.sim.vehicle import main
-    assert main(["--set", "px4.com_of_loss_t_s=-1"]) == 2
-    assert "px4.com_of_loss_t_s" in capsys.readouterr().err
+    assert main(["--set", "sim.px4.com_of_loss_t_s=-1"]) == 2
+    assert "sim.px4.com_of_loss_t_s" in capsys.readouterr().err
     assert main(["--scenario", "no_such_arena"]) == 2
     assert "no_such_arena" in capsys.readouterr().err
 
@@ -122,7 +122,7 @@ def test_vehicle_cli_rejects_bad_options(capsys):
 def _vehicle_process(port: int, *extra: str) -> subprocess.Popen:
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
     return subprocess.Popen([sys.executable, "-m", "app", "vehicle", "--connect", f"udpout:127.0.0.1:{port}",
-                             "--set", f"sim.speed={SPEED}", "--duration", "40", *extra],
+                             "--set", f"sim.world.speed={SPEED}", "--duration", "40", *extra],
                             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 

@@ -1,14 +1,17 @@
-"""The embedded simulator behind the backend interfaces (the fast headless default).
+"""The embedded simulator's parts of a backend (the fast headless default; app/backends/compose.py
+puts them together).
 
-`SimBackend` runs the simulated world (app/sim) on its fixed tick: the simulated PX4 speaks real
-MAVLink bytes to the mission over an in-memory pipe (`mission.transport = "memory"`) or over UDP
-sockets on loopback (`"udp"`), the cameras deliver every frame falling due
-at the processing rates (`mission.color_process_hz`, `mission.depth_process_hz`) with their
-latency, and each UGV delivers its scans, odometry and what its bumper and cliff sensors report.
-Which frames are rendered depends on the clock alone, never on what they show.
+`SimBackend` is the simulated world (app/sim) of one scenario on its fixed tick, and the host of
+the four `sim` parts: its clock; the simulated PX4, which speaks real MAVLink bytes to the mission
+over an in-memory pipe (`sim.px4.transport = "memory"`) or over UDP sockets on loopback (`"udp"`);
+the cameras, which deliver every frame falling due at the processing rates
+(`sim.camera.color_process_hz`, `sim.camera.depth_process_hz`) with their latency; and each UGV,
+which delivers its scans, odometry and what its bumper and cliff sensors report. Which frames are
+rendered depends on the clock alone, never on what they show. It is a whole Backend on its own too
+(tests, the evaluation's exploration runs).
 
-`SimProvider` opens a backend per built-in scenario or scenario file, and hands the evaluation
-the ground truth of a backend it opened (`truth`): nothing else reads it.
+Its truth leaves only through `sim_truth` (the evaluation) and `SimDisplay` (the console's
+display), which the provider hands out beside the backend the mission holds.
 """
 
 from __future__ import annotations
@@ -18,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from app.interfaces import (Backend, BackendProvider, CameraSource, Clock, ColorImage, DepthImage, Ghosts,
-                            GhostScene, RobotEvent, TruthDisplay, Ugv, UgvReadings)
+from app.interfaces import (Backend, CameraSource, Clock, ColorImage, DepthImage, Ghosts, GhostScene, RobotEvent,
+                            TruthDisplay, Ugv, UgvReadings)
 from app.config import Config
 from app.sim.truth import SimTruth
 from app.mavlink.transport import Endpoint, memory_pipe, udp_pair
@@ -49,10 +52,10 @@ class SimCameras(CameraSource):
     def __init__(self, backend: "SimBackend", config: Config):
         self._backend = backend
         self._sim = backend.sim
-        self.throttle = FrameThrottle(self._sim, config.mission.color_process_hz, config.mission.depth_process_hz)
+        cam = config.sim.camera
+        self.throttle = FrameThrottle(self._sim, cam.color_process_hz, cam.depth_process_hz)
         self._color: list[ColorImage] = []
         self._depth: list[DepthImage] = []
-        cam = config.camera
         self._offset_s, self._drift, self._jitter_s = cam.clock_offset_s, cam.clock_drift_ppm * 1e-6, \
             cam.clock_jitter_ms * 1e-3
         self._stamp_rng = np.random.default_rng((backend.seed, 13))
@@ -136,7 +139,7 @@ class SimBackend(Backend):
         self.sim = Simulation(config, scenario, seed=self.seed)
         self.tick_s = self.sim.tick_s
         self.clock = SimClock(self.sim)
-        pipe = udp_pair if config.mission.transport == "udp" else memory_pipe
+        pipe = udp_pair if config.sim.px4.transport == "udp" else memory_pipe
         self._ground_end, self._vehicle_end = pipe(seed=self.seed)
         self.vehicle = SimulatedPx4(config, scenario, self._vehicle_end, seed=self.seed)
         for sensor in ("lidar", "odom"):  # the UGVs' sensors stream once the fleet subscribes
@@ -160,7 +163,6 @@ class SimBackend(Backend):
     def close(self) -> None:
         for end in (self._ground_end, self._vehicle_end):
             end.close()
-
 
 
 class SimDisplay(TruthDisplay):
@@ -188,33 +190,25 @@ def ghost_scene(scenario: Scenario) -> GhostScene:
                       ugv_vertices=np.asarray(body.vertices), ugv_triangles=np.asarray(body.triangles))
 
 
-class SimProvider(BackendProvider):
-    """Backends on the embedded simulator: the built-in scenarios, or a scenario file."""
+def scenario_names() -> list[str]:
+    """What the operator may open on the simulator (GET /api/scenarios)."""
+    return builtin_scenarios()
 
-    def __init__(self, default: Scenario):
-        self.default = default
 
-    def names(self) -> list[str]:
-        return builtin_scenarios()
+def find_scenario(name: str | None, default: Scenario, config: Config) -> Scenario:
+    """A built-in scenario by name or a scenario file (None or `default`'s name: `default`);
+    ParamError names a bad name."""
+    if name is None or name == default.name:
+        return default
+    available = scenario_names()
+    if name not in available and not Path(name).suffix:
+        raise ParamError("name", name, "must be one of " + ", ".join(available))
+    try:
+        return load_scenario(name, limits=config.sim.world)
+    except ScenarioError as exc:
+        raise ParamError("name", name, str(exc)) from None
 
-    def scenario(self, name: str | None, config: Config | None = None) -> Scenario:
-        if name is None or name == self.default.name:
-            return self.default
-        available = self.names()
-        if name not in available and not Path(name).suffix:
-            raise ParamError("name", name, "must be one of " + ", ".join(available))
-        try:
-            return load_scenario(name, limits=(config or Config()).sim)
-        except ScenarioError as exc:
-            raise ParamError("name", name, str(exc)) from None
 
-    def open(self, name: str | None, config: Config, *, seed: int | None = None) -> SimBackend:
-        return SimBackend(config, self.scenario(name, config), seed=seed)
-
-    def truth(self, backend: Backend) -> SimTruth | None:
-        if not isinstance(backend, SimBackend):
-            return None
-        return SimTruth(backend.scenario, backend.sim.world, backend.sim.truth)
-
-    def display(self, backend: Backend) -> SimDisplay | None:
-        return SimDisplay(backend) if isinstance(backend, SimBackend) else None
+def sim_truth(world: SimBackend) -> SimTruth:
+    """The ground truth of a simulated world, for the evaluation alone."""
+    return SimTruth(world.scenario, world.sim.world, world.sim.truth)

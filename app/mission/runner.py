@@ -200,7 +200,7 @@ class MissionRunner:
         self.session = opener(config, name, seed=seed)
         self.hold = hold_session(self.session)
         self._requests: list[_Request] = []  # applied by the stepping thread before its next step
-        self.speed = float(speed if speed is not None else config.sim.speed)
+        self.speed = float(speed if speed is not None else config.sim.world.speed)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.behind_s = 0.0  # how far the mission lags the requested speed

@@ -1,10 +1,11 @@
-"""Real robots behind the backend interfaces: UGVs and the UAV's cameras on ROS 2, the UAV over MAVLink.
+"""The ROS 2 parts of a backend (app/backends/compose.py puts them together): UGVs, the UAV's
+cameras and the clock on ROS 2, all on one node (`RosGraph`).
 
 - each UGV (namespace = its name): `/<name>/scan` (sensor_msgs/LaserScan), `/<name>/odom`
   (nav_msgs/Odometry), commands on `/<name>/cmd_vel` (geometry_msgs/Twist, or TwistStamped);
 - the cameras (realsense-ros names): colour Image + CameraInfo, depth Image (16UC1 mm) + CameraInfo;
-- the clock: `/clock` (rosgraph_msgs/Clock) with `ros2.use_sim_time`, else the wall clock;
-- the UAV: `mavlink.connection` (UDP, serial or TCP: PX4 SITL, a real PX4, or `app robots`).
+- the clock: `/clock` (rosgraph_msgs/Clock) with `ros2.use_sim_time` (without it, ROS time is the
+  system time: the composer takes the wall clock).
 
 A UGV is driven by cmd_vel alone: the mission plans and follows its own paths, and sends no nav2
 action (NavigateToPose), so no goal runs on the robot that a stop would have to cancel. A stop
@@ -31,13 +32,14 @@ from nav_msgs.msg import Odometry as OdometryMsg
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import CameraInfo, Image, LaserScan as LaserScanMsg
 
-from app.interfaces import (Backend, BackendEvent, BackendProvider, CameraSource, Clock, ColorImage,
-                                     DepthImage, RobotEvent, Ugv, UgvReadings)
+from collections.abc import Callable
+
+from app.interfaces import (BackendEvent, CameraSource, ColorImage, DepthImage, RealtimeClock, RobotEvent, Ugv,
+                            UgvReadings)
 from app.config import Config
-from app.mavlink.transport import Endpoint, mavlink_endpoint
 from app.ros2 import convert
 from app.ros2.node import CLOCK_QOS, COMMAND_QOS, SENSOR_QOS, RCLError, RosNode
-from app.site import Site, camera_mounts, load_site
+from app.site import camera_mounts
 from pipeline.frames import transform
 
 log = logging.getLogger(__name__)
@@ -89,20 +91,18 @@ class _Watched:
         self.heard[topic] = time.monotonic()
 
 
-class RosClock(Clock):
-    """/clock (use_sim_time) or the wall clock. A /clock that falls silent for `stall_s` of wall
-    time (the robot side died) is continued on the wall clock, so that the ground link's and the
-    robots' time-outs still fire; it never runs backwards."""
+class RosClock(RealtimeClock):
+    """/clock (use_sim_time). A /clock that falls silent for `stall_s` of wall time (the robot side
+    died) is continued on the wall clock, so that the ground link's and the robots' time-outs still
+    fire; it never runs backwards."""
 
-    def __init__(self, ros: RosNode, use_sim_time: bool, watched: _Watched, events: _Events, *, stall_s: float):
-        self._sim = use_sim_time
+    def __init__(self, ros: RosNode, watched: _Watched, events: _Events, *, stall_s: float):
         self._stall_s = stall_s
         self._t = 0.0
         self._heard_wall: float | None = None
         self._cond = threading.Condition()
         self._events = events
-        if use_sim_time:
-            ros.node.create_subscription(ClockMsg, watched.expect("/clock", ClockMsg), self._on_clock, CLOCK_QOS)
+        ros.node.create_subscription(ClockMsg, watched.expect("/clock", ClockMsg), self._on_clock, CLOCK_QOS)
         self._watched = watched
 
     def _on_clock(self, msg: ClockMsg) -> None:
@@ -113,8 +113,6 @@ class RosClock(Clock):
             self._cond.notify_all()
 
     def now(self) -> float:
-        if not self._sim:
-            return time.time()
         if self._heard_wall is None:
             return self._t
         silent = time.monotonic() - self._heard_wall
@@ -126,9 +124,6 @@ class RosClock(Clock):
 
     def wait_past(self, t_s: float, timeout_s: float) -> None:
         """Until the clock passes `t_s`, or `timeout_s` of wall time (a stopped clock stops nobody)."""
-        if not self._sim:
-            time.sleep(max(0.0, min(timeout_s, t_s - time.time())))
-            return
         with self._cond:
             self._cond.wait_for(lambda: self._t >= t_s, timeout=timeout_s)
 
@@ -232,7 +227,7 @@ class RosUgv(Ugv):
         self._watched = watched
         self._lock = threading.Lock()
         self._readings = UgvReadings()
-        self._started = False
+        self.started = False
         self._scan_topic = watched.expect(f"/{name}/{r.scan_topic}", LaserScanMsg)
         self._odom_topic = watched.expect(f"/{name}/{r.odom_topic}", OdometryMsg)
         self._cmd_topic = f"/{name}/{r.cmd_vel_topic}"
@@ -247,9 +242,9 @@ class RosUgv(Ugv):
         ros.node.create_timer(STOP_REPEAT_S, self._repeat_stop)
 
     def start(self) -> None:
-        if self._started:
+        if self.started:
             return
-        self._started = True
+        self.started = True
         node = self._ros.node
         node.create_subscription(LaserScanMsg, self._scan_topic, self._on_scan, SENSOR_QOS)
         node.create_subscription(OdometryMsg, self._odom_topic, self._on_odom, SENSOR_QOS)
@@ -282,7 +277,7 @@ class RosUgv(Ugv):
     def watch(self, now_s: float) -> None:
         """A robot whose odometry stopped for `ros2.odom_timeout_s` of wall time is lost (said once)."""
         heard = self._watched.heard.get(self._odom_topic)
-        if self._started and not self._lost and heard is not None \
+        if self.started and not self._lost and heard is not None \
                 and time.monotonic() - heard > self._odom_timeout_s:
             self._lost = True
             with self._lock:
@@ -321,83 +316,56 @@ class RosUgv(Ugv):
             log.warning("%s: %s not sent: %s", self.name, self._cmd_topic, exc)
 
 
-class Ros2Backend(Backend):
-    """The world as ROS 2 and MAVLink present it; `step()` follows its clock."""
+class RosGraph:
+    """The console's ROS 2 node and what the ROS parts on it share: the events (each said once) and
+    the topics watched. `step()` looks for silent topics, topics of another type and lost robots,
+    once a WATCH_PERIOD_S of wall time; `now` is the mission's clock (a lost robot's stamp)."""
 
-    realtime = True
-
-    def __init__(self, config: Config, site: Site, *, seed: int = 0, node: RosNode | None = None):
-        m = config.mavlink
-        # first: a port in use fails here, before any ROS node or thread is started
-        self._end = mavlink_endpoint(m.connection, source_system=m.system_id, source_component=m.component_id,
-                                     baud=m.baud, peer=m.peer)
-        self.site = site
-        self.seed = int(seed)
-        self.tick_s = config.sim.tick_s
-        self._topic_timeout_s = config.ros2.topic_timeout_s
+    def __init__(self, config: Config, now: Callable[[], float], *, node: RosNode | None = None):
         self.ros = node or RosNode("uav_console", domain=config.ros2.domain_id)
         self._owns_node = node is None
-        self._events = _Events()
-        self._watched = _Watched()
-        self.clock = RosClock(self.ros, config.ros2.use_sim_time, self._watched, self._events,
-                              stall_s=config.ros2.clock_timeout_s)
-        self.cameras = RosCameras(self.ros, config, self._events, self._watched)
-        self.ugvs = {u.name: RosUgv(self.ros, u.name, config, self._watched) for u in site.ugvs}
+        self._config = config
+        self._now = now
+        self._topic_timeout_s = config.ros2.topic_timeout_s
+        self.events = _Events()
+        self.watched = _Watched()
+        self.ugvs: dict[str, RosUgv] = {}
         self._next_watch = 0.0
-        self._t_step = -np.inf
 
-    def mavlink(self) -> Endpoint:
-        return self._end
+    def clock(self) -> RosClock:
+        return RosClock(self.ros, self.watched, self.events, stall_s=self._config.ros2.clock_timeout_s)
+
+    def cameras(self) -> RosCameras:
+        return RosCameras(self.ros, self._config, self.events, self.watched)
+
+    def ugv(self, name: str) -> RosUgv:
+        self.ugvs[name] = RosUgv(self.ros, name, self._config, self.watched)
+        return self.ugvs[name]
 
     def step(self) -> None:
-        now = self.clock.now()
-        self.clock.wait_past(max(now, self._t_step) + self.tick_s, timeout_s=min(0.05, 5 * self.tick_s))
-        self._t_step = self.clock.now()
         if time.monotonic() >= self._next_watch:
             self._next_watch = time.monotonic() + WATCH_PERIOD_S
             self._watch()
 
     def _watch(self) -> None:
-        silent_for = time.monotonic() - self._watched.t0
+        silent_for = time.monotonic() - self.watched.t0
         graph = self.ros.topic_types()
-        for topic, expected in self._watched.types.items():
-            if topic.endswith(("/scan", "/odom")) and not any(getattr(u, "_started", False) for u in self.ugvs.values()):
+        for topic, expected in self.watched.types.items():
+            if topic.endswith(("/scan", "/odom")) and not any(u.started for u in self.ugvs.values()):
                 continue  # the UGVs are subscribed to once the exploration starts
             found = graph.get(topic, [])
             others = [t for t in found if t != expected]  # our own subscription lists the expected type
             if others:
-                self._events.say("error", topic, f"{topic} has type {', '.join(others)}; expected {expected}")
-            elif topic not in self._watched.heard and silent_for > self._topic_timeout_s:
-                self._events.say("warning", topic, f"no message on {topic} ({expected}) for "
-                                                   f"{self._topic_timeout_s:g} s" + ("" if found else ": no publisher"))
+                self.events.say("error", topic, f"{topic} has type {', '.join(others)}; expected {expected}")
+            elif topic not in self.watched.heard and silent_for > self._topic_timeout_s:
+                self.events.say("warning", topic, f"no message on {topic} ({expected}) for "
+                                                  f"{self._topic_timeout_s:g} s" + ("" if found else ": no publisher"))
         for ugv in self.ugvs.values():
-            ugv.watch(self.clock.now())
+            ugv.watch(self._now())
 
     def poll_events(self) -> list[BackendEvent]:
-        return self._events.take()
+        return self.events.take()
 
     def close(self) -> None:
-        self._end.close()
         if self._owns_node:
             self.ros.close()
-
-
-class Ros2Provider(BackendProvider):
-    """One site (a scenario's, or `ros2.site`): the robots are whatever answers on the topics."""
-
-    def __init__(self, site: Site, *, truth=None):
-        self.site = site
-        self._truth = truth  # evaluation only: how to learn the truth of a simulated robot side
-
-    @classmethod
-    def from_config(cls, config: Config, default: Site | None = None, **kw) -> "Ros2Provider":
-        return cls(load_site(config.ros2.site) if config.ros2.site else default, **kw)
-
-    def names(self) -> list[str]:
-        return [self.site.name]
-
-    def open(self, name: str | None, config: Config, *, seed: int | None = None) -> Ros2Backend:
-        return Ros2Backend(config, self.site, seed=0 if seed is None else seed)
-
-    def truth(self, backend: Backend):
-        return None if self._truth is None else self._truth(backend)

@@ -38,7 +38,7 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from app.config import CameraConfig
+from app.config import CameraConfig, SimCameraConfig
 from app.site import camera_mounts
 from app.sim.world import BOARD_SIZE_M, FLOOR, MARKER, MARKER_SIZE_M, OBSTACLE, PIT, UGV, WALL, World
 from pipeline.frames import invert, transform
@@ -204,16 +204,17 @@ class PinholeRays:
         return uv, p[:, 2]
 
 
-def mount_transforms(config: CameraConfig, *, true: bool = False) -> tuple[np.ndarray, np.ndarray]:
+def mount_transforms(config: CameraConfig, error_deg: tuple[float, float, float] | None = None
+                     ) -> tuple[np.ndarray, np.ndarray]:
     """(T_uav_color, T_uav_depth): the optical frames in uav/base_link, looking straight down.
 
-    Nominal (what the frames report and a ground station assumes), or `true`: turned by the
-    mount's misalignment `camera.mount_error_deg` (roll, pitch, yaw about the body axes)."""
+    Nominal (what the frames report and a ground station assumes), or the true ones, turned by the
+    mount's misalignment `error_deg` (`sim.camera.mount_error_deg`: roll, pitch, yaw about the body axes)."""
     T_uav_color, T_uav_depth = camera_mounts(config)
-    if not true:
+    if error_deg is None:
         return T_uav_color, T_uav_depth
     # the misalignment turns the mount about uav/base_link's axes at the mount point
-    R_err = transform(Rotation.from_euler("xyz", config.mount_error_deg, degrees=True).as_matrix(), (0.0, 0.0, 0.0))
+    R_err = transform(Rotation.from_euler("xyz", error_deg, degrees=True).as_matrix(), (0.0, 0.0, 0.0))
     T_err = transform(np.eye(3), config.mount_xyz_m) @ R_err @ transform(np.eye(3), -np.asarray(config.mount_xyz_m))
     return T_err @ T_uav_color, T_err @ T_uav_depth
 
@@ -298,16 +299,16 @@ class _NoiseBank:
 
 
 class _Camera:
-    def __init__(self, world: World, config: CameraConfig, width: int, height: int, hfov_deg: float,
-                 mount_index: int, noise_seed: int, latency: Latency):
+    def __init__(self, world: World, config: CameraConfig, model: SimCameraConfig, width: int, height: int,
+                 hfov_deg: float, mount_index: int, noise_seed: int, latency: Latency):
         self.world = world
-        self.config = config
+        self.model = model  # the sensor's imperfections; `config` only places and sizes it
         self.K = intrinsics(width, height, hfov_deg)
         self.width, self.height = width, height
         # mount_index: 0 colour, 1 depth (see mount_transforms)
         self.T_uav_camera = mount_transforms(config)[mount_index]  # nominal: what frames report
-        self.T_uav_camera_true = mount_transforms(config, true=True)[mount_index]  # what renders
-        self.rays = PinholeRays(self.K, width, height, tile=config.render_tile_px)
+        self.T_uav_camera_true = mount_transforms(config, model.mount_error_deg)[mount_index]  # what renders
+        self.rays = PinholeRays(self.K, width, height, tile=model.render_tile_px)
         self._noise = _NoiseBank(width * height, noise_seed)
         self.latency = latency
 
@@ -319,17 +320,17 @@ class _Camera:
 class ColorCamera(_Camera):
     """D435i RGB: renders what the world looks like, markers textured on, with sensor effects."""
 
-    def __init__(self, world: World, config: CameraConfig, *, dictionary: str = "DICT_5X5_1000",
-                 noise_seed: int = 0):
-        super().__init__(world, config, config.color_width, config.color_height, config.color_hfov_deg,
-                         0, noise_seed, Latency(config.color_latency_s, config.color_latency_jitter_s,
-                                                      config.color_latency_wander, (noise_seed, 1)))
-        k = config.color_shading_scale
+    def __init__(self, world: World, config: CameraConfig, model: SimCameraConfig = SimCameraConfig(), *,
+                 dictionary: str = "DICT_5X5_1000", noise_seed: int = 0):
+        super().__init__(world, config, model, config.color_width, config.color_height, config.color_hfov_deg,
+                         0, noise_seed, Latency(model.color_latency_s, model.color_latency_jitter_s,
+                                                model.color_latency_wander, (noise_seed, 1)))
+        k = model.color_shading_scale
         wl, hl = -(-self.width // k), -(-self.height // k)
         Kl = self.K.copy()  # same rays, fewer of them: cv2.resize's pixel-centre convention
         Kl[0, 0], Kl[1, 1] = self.K[0, 0] * wl / self.width, self.K[1, 1] * hl / self.height
         Kl[0, 2], Kl[1, 2] = (self.K[0, 2] + 0.5) * wl / self.width - 0.5, (self.K[1, 2] + 0.5) * hl / self.height - 0.5
-        self._shading_rays = self.rays if k == 1 else PinholeRays(Kl, wl, hl, tile=config.render_tile_px)
+        self._shading_rays = self.rays if k == 1 else PinholeRays(Kl, wl, hl, tile=model.render_tile_px)
         d = aruco_dictionary(dictionary)
         bits = d.markerSize + 2
         self._textures = {}
@@ -358,7 +359,7 @@ class ColorCamera(_Camera):
 
     def render(self, T_map_camera: np.ndarray, rng: np.random.Generator, *, bgr: bool | None = None) -> np.ndarray:
         """The image seen from the optical frame pose `T_map_camera`: (H, W) or (H, W, 3) uint8."""
-        bgr = self.config.color_bgr if bgr is None else bgr
+        bgr = self.model.color_bgr if bgr is None else bgr
         albedo = self._albedo if bgr else self._grey
         img = self._radiance(self._shading_rays.cast_image(self.world, T_map_camera, depth=False), albedo)
         if img.shape[:2] != (self.height, self.width):
@@ -419,7 +420,7 @@ class ColorCamera(_Camera):
 
     def _sensor(self, radiance: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Optics and sensor: blur, exposure, shot and read noise, 8-bit clipping (cv2 for speed)."""
-        cfg = self.config
+        cfg = self.model
         img = radiance.astype(np.float32, copy=False)
         if cfg.color_blur_px > 0:
             img = cv2.GaussianBlur(img, (0, 0), cfg.color_blur_px)
@@ -447,10 +448,11 @@ class ColorCamera(_Camera):
 class DepthCamera(_Camera):
     """D435i depth: Z image with the stereo noise model and invalid pixels."""
 
-    def __init__(self, world: World, config: CameraConfig, *, noise_seed: int = 1):
-        super().__init__(world, config, config.depth_width, config.depth_height, config.depth_hfov_deg,
-                         1, noise_seed, Latency(config.depth_latency_s, config.depth_latency_jitter_s,
-                                                      config.depth_latency_wander, (noise_seed, 1)))
+    def __init__(self, world: World, config: CameraConfig, model: SimCameraConfig = SimCameraConfig(), *,
+                 noise_seed: int = 1):
+        super().__init__(world, config, model, config.depth_width, config.depth_height, config.depth_hfov_deg,
+                         1, noise_seed, Latency(model.depth_latency_s, model.depth_latency_jitter_s,
+                                                model.depth_latency_wander, (noise_seed, 1)))
 
     @property
     def f_px(self) -> float:
@@ -458,7 +460,7 @@ class DepthCamera(_Camera):
 
     def noise_rms(self, z: np.ndarray | float) -> np.ndarray | float:
         """Depth RMS error [m] at depth z [m]: Z^2 s / (f_px B)."""
-        cfg = self.config
+        cfg = self.model
         return np.square(z) * cfg.depth_subpixel / (self.f_px * cfg.depth_baseline_m)
 
     def render_true(self, T_map_camera: np.ndarray) -> ImageHits:
@@ -467,7 +469,7 @@ class DepthCamera(_Camera):
 
     def render(self, T_map_camera: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """(H, W) float32 depth [m] from the optical frame pose `T_map_camera`; 0 = invalid."""
-        cfg = self.config
+        cfg = self.model
         hits = self.rays.cast_image(self.world, T_map_camera)
         z = hits.z
         H, W = z.shape

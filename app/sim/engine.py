@@ -1,6 +1,6 @@
 """The one simulation clock: the World, the UAV's cameras, the UGVs with their LiDARs and odometry.
 
-Time advances in fixed ticks (`sim.tick_s`); t = tick * tick_s, never accumulated. Each sensor
+Time advances in fixed ticks (`backend.tick_s`); t = tick * tick_s, never accumulated. Each sensor
 fires at its own rate: frame n of a sensor at rate f is due at the first tick at or after n / f.
 
 Randomness: one `np.random.SeedSequence(seed)` and, under it, a stream per sensor keyed by the
@@ -106,20 +106,20 @@ class Simulation:
         self.scenario = scenario
         self.seed = scenario.seed if seed is None else int(seed)
         self.world = World(scenario)
-        self.tick_s = config.sim.tick_s
+        self.tick_s = config.backend.tick_s
         self.tick = 0
-        cam = config.camera
-        self.color_camera = ColorCamera(self.world, cam, dictionary=config.localization.dictionary,
+        cam, ugv = config.sim.camera, config.sim.ugv
+        self.color_camera = ColorCamera(self.world, config.camera, cam, dictionary=config.localization.dictionary,
                                         noise_seed=self._seed_int("color/noise"))
-        self.depth_camera = DepthCamera(self.world, cam, noise_seed=self._seed_int("depth/noise"))
-        self.ugvs = {u.name: Ugv(self.world, u.name, config.sim, self._stream(f"ugv/{u.name}"))
+        self.depth_camera = DepthCamera(self.world, config.camera, cam, noise_seed=self._seed_int("depth/noise"))
+        self.ugvs = {u.name: Ugv(self.world, u.name, ugv, self._stream(f"ugv/{u.name}"))
                      for u in scenario.ugvs}
-        self.lidars = {name: Lidar(self.world, config.sim, frame_id=f"{name}/base_scan") for name in self.ugvs}
+        self.lidars = {name: Lidar(self.world, ugv, frame_id=f"{name}/base_scan") for name in self.ugvs}
         self.enabled = dict.fromkeys(SENSORS, True)
         self._schedules = {"color": _Schedule(cam.color_rate_hz, self.tick_s),
                            "depth": _Schedule(cam.depth_rate_hz, self.tick_s),
-                           "lidar": _Schedule(config.sim.lidar_rate_hz, self.tick_s),
-                           "odom": _Schedule(config.sim.odom_rate_hz, self.tick_s)}
+                           "lidar": _Schedule(ugv.lidar_rate_hz, self.tick_s),
+                           "odom": _Schedule(ugv.odom_rate_hz, self.tick_s)}
         self._in_flight: dict[str, list] = {"color": [], "depth": []}
         self._last_delivery = {"color": -math.inf, "depth": -math.inf}
         self._on_demand = 0

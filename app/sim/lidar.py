@@ -1,6 +1,6 @@
 """LDS-01-like 2D LiDAR on a UGV: one horizontal fan of beams ray cast in the World.
 
-The scan plane is `sim.lidar_height_m` above the floor under the robot, so the short obstacles
+The scan plane is `sim.ugv.lidar_height_m` above the floor under the robot, so the short obstacles
 and the holes the UAV must find are invisible to it (the point of the thesis). Beams start at
 `lidar_range_min_m` from the scanner centre, outside the robot's own body (footprint radius
 0.105 m), so a robot never sees itself; another robot closer than that is not seen either.
@@ -17,7 +17,7 @@ import math
 import numpy as np
 
 from app.interfaces import LaserScan
-from app.config import SimConfig
+from app.config import SimUgvConfig
 from app.sim.world import World
 from pipeline.frames import pose2d
 
@@ -25,7 +25,7 @@ from pipeline.frames import pose2d
 class Lidar:
     """LDS-01-like scanner; `scan(T_map_base)` ray casts one scan from a base_link pose."""
 
-    def __init__(self, world: World, config: SimConfig, *, frame_id: str = "base_scan"):
+    def __init__(self, world: World, config: SimUgvConfig, *, frame_id: str = "base_scan"):
         self.world = world
         self.config = config
         self.frame_id = frame_id

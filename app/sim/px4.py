@@ -157,14 +157,14 @@ class _Failsafe:
 class SimulatedPx4:
     """PX4 multicopter on one MAVLink endpoint; see the module docstring.
 
-    config: app.config.Config (uses `config.px4`); scenario: takes off from `scenario.uav.start`
+    config: app.config.Config (uses `config.sim.px4`); scenario: takes off from `scenario.uav.start`
     on the floor; transport_end: an app.mavlink.transport Endpoint; seed: estimate noise; boot_s: the
     simulation time [s] at which the autopilot booted, so time_boot_ms = (now - boot_s) * 1000
     (the default 0 makes the vehicle clock the simulation clock).
     """
 
     def __init__(self, config, scenario, transport_end: Endpoint, *, seed: int, boot_s: float = 0.0):
-        self.cfg = config.px4
+        self.cfg = config.sim.px4
         self.end = transport_end
         self.end.set_source(self.cfg.sys_id, self.cfg.comp_id)
         key = signing_key(config.mavlink.signing_key, config.mavlink.signing_key_file)
@@ -336,7 +336,7 @@ class SimulatedPx4:
         value = self._param_decoded(name, m, kind, enum)
         if value is not None:
             try:
-                self.cfg = updated(self.cfg, {field: value}, prefix="px4.")
+                self.cfg = updated(self.cfg, {field: value}, prefix="sim.px4.")
             except ParamError as exc:
                 self.statustext(mav.MAV_SEVERITY_ERROR, f"{name}: {exc.allowed}")
         if field == "sys_id":

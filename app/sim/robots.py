@@ -3,11 +3,11 @@ hardware speaks.
 
     python -m app robots --scenario NAME [--speed X] [--seed N] [--set key=value ...] [--external-ugv NAME ...]
 
-- the simulated PX4 over MAVLink UDP, sending where PX4 SITL sends (`mavlink.vehicle_connection`,
+- the simulated PX4 over MAVLink UDP, sending where PX4 SITL sends (`sim.px4.connection`,
   udpout:127.0.0.1:14540);
 - every UGV as a TurtleBot3 on ROS 2: `/<name>/scan`, `/<name>/odom`, obeying `/<name>/cmd_vel`;
 - the UAV's cameras as realsense-ros: colour and depth Image + CameraInfo at the processing rates
-  (`mission.color_process_hz`, `mission.depth_process_hz`), stamped at capture and published when
+  (`sim.camera.color_process_hz`, `sim.camera.depth_process_hz`), stamped at capture and published when
   their latency has passed, rendered only while someone subscribes;
 - `/clock` at `--speed` times real time (the console runs on it with `ros2.use_sim_time`);
 - `/sim/truth` (std_msgs/String, JSON: each UGV's path length, collisions, hole falls) for the
@@ -62,13 +62,13 @@ class RobotSide:
                                                         + ", ".join(u.name for u in scenario.ugvs))
         self.config = config
         self.sim = Simulation(config, scenario, seed=seed)
-        self.end = udp_endpoint(config.mavlink.vehicle_connection)
+        self.end = udp_endpoint(config.sim.px4.connection)
         self.vehicle = SimulatedPx4(config, scenario, self.end, seed=self.sim.seed)
         self.ros = ros
         node = ros.node
         r = config.ros2
         self.publish_failures = 0
-        self.throttle = FrameThrottle(self.sim, config.mission.color_process_hz, config.mission.depth_process_hz)
+        self.throttle = FrameThrottle(self.sim, config.sim.camera.color_process_hz, config.sim.camera.depth_process_hz)
         self._clock = node.create_publisher(ClockMsg, "/clock", CLOCK_QOS)
         self._truth = node.create_publisher(String, "/sim/truth", LATCHED_QOS)
         self._next_truth = 0.0
@@ -131,7 +131,7 @@ class RobotSide:
 
 class RemoteTruth:
     """The evaluation's view of a robot side in another process: the scenario it runs and what it
-    reports on /sim/truth, heard on the console's node (`Ros2Provider(truth=RemoteTruth(s))`)."""
+    reports on /sim/truth, heard on the console's node (`Ros2Provider(site, truth=RemoteTruth(s))`, app/backends/compose.py)."""
 
     def __init__(self, scenario: Scenario):
         self.scenario = scenario
@@ -196,7 +196,7 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     log.info("robots of %s: %s on ROS 2, the simulated PX4 on %s, /clock at %gx", scenario.name,
-             ", ".join(side.ugvs) or "none", config.mavlink.vehicle_connection, args.speed)
+             ", ".join(side.ugvs) or "none", config.sim.px4.connection, args.speed)
     try:
         run(side, args.speed, stop)
     except KeyboardInterrupt:

@@ -15,12 +15,12 @@ from typing import Any
 
 import numpy as np
 
-from app.config import SimConfig
+from app.config import SimWorldConfig
 from app.site import UGV_RADIUS_M, Site, SiteUgv
 from pipeline.params import short
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
-# Bounds of correctness (the counts and sizes are [sim] scenario_max_* in config.toml, with their reasons):
+# Bounds of correctness (the counts and sizes are [sim.world] scenario_max_* in config.toml, with their reasons):
 MAX_SEED = 2**31 - 1  # Open3D seeds its generator with a signed 32-bit integer
 MAX_YAW_DEG = 720.0  # any heading is within one turn; more is a typo
 MESH_SUFFIXES = (".ply", ".obj", ".stl", ".off", ".gltf", ".glb")  # what Open3D reads as a triangle mesh
@@ -156,7 +156,7 @@ def _vec(where: str, v: Any, n: int, lo: float | None = None, hi: float | None =
     return tuple(_num(f"{where}[{i}]", x, lo, hi) for i, x in enumerate(v))
 
 
-def parse_scenario(data: dict, path: str = "", *, limits: SimConfig = SimConfig()) -> Scenario:
+def parse_scenario(data: dict, path: str = "", *, limits: SimWorldConfig = SimWorldConfig()) -> Scenario:
     """Build and check a Scenario from parsed TOML, within `limits` (the scenario_max_* counts)."""
     allowed = set(_KEYS)
     for k in data.keys() - allowed:
@@ -249,7 +249,7 @@ def check_seed(where: str, seed: Any) -> int:
 
 def _count(where: str, items: list, limit: int) -> None:
     if len(items) > limit:
-        raise ScenarioError(f"{where}: {len(items)} entries, at most {limit} allowed (config.toml [sim])")
+        raise ScenarioError(f"{where}: {len(items)} entries, at most {limit} allowed (config.toml [sim.world])")
 
 
 def _mesh_path(where: str, mesh: str, scenario_path: str) -> Path:
@@ -328,7 +328,7 @@ def _check_layout(s: Scenario) -> None:
         buckets.setdefault((bx, by), []).append(i)
 
 
-def load_scenario(name_or_path: str | Path, *, limits: SimConfig = SimConfig()) -> Scenario:
+def load_scenario(name_or_path: str | Path, *, limits: SimWorldConfig = SimWorldConfig()) -> Scenario:
     """A built-in scenario by name (app/sim/scenarios/NAME.toml) or a file path, within `limits`."""
     p = Path(name_or_path)
     if not p.suffix:
@@ -337,7 +337,7 @@ def load_scenario(name_or_path: str | Path, *, limits: SimConfig = SimConfig()) 
         raise ScenarioError(f"scenario {short(str(name_or_path))!r}: no such file or built-in "
                             f"(built-in: {', '.join(builtin_scenarios())})")
     if p.stat().st_size > limits.scenario_max_bytes:
-        raise ScenarioError(f"{p}: {p.stat().st_size} bytes, at most sim.scenario_max_bytes = "
+        raise ScenarioError(f"{p}: {p.stat().st_size} bytes, at most sim.world.scenario_max_bytes = "
                             f"{limits.scenario_max_bytes} allowed")
     try:
         data = tomllib.loads(p.read_text())

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from app.interfaces import Odometry
-from app.config import SimConfig
+from app.config import SimUgvConfig
 from app.site import UGV_RADIUS_M
 from app.sim.world import World
 from pipeline.frames import pose2d, wrap_angle
@@ -53,7 +53,7 @@ def _integrate(x: float, y: float, yaw: float, ds: float, dyaw: float) -> tuple[
 class Ugv:
     """One simulated UGV in a World; `rng` is its own stream (odometry errors and noise)."""
 
-    def __init__(self, world: World, name: str, config: SimConfig, rng: np.random.Generator):
+    def __init__(self, world: World, name: str, config: SimUgvConfig, rng: np.random.Generator):
         self.world = world
         self.name = name
         self.config = config
