@@ -118,14 +118,14 @@ def selected(config: Config) -> dict[str, str]:
                 f"{n!r} ({p.doc})" for n, p in PARTS[kind].items()) + " (empty: mission.backend's)")
     simulated = [kind for kind in KINDS if PARTS[kind][parts[kind]].simulated]
     if simulated and len(simulated) < len(KINDS):
-        real = ", ".join(f"{k} = {parts[k]!r}" for k in KINDS if k not in simulated)
+        real = ", ".join(f"backend.{k} = {parts[k]!r}" for k in KINDS if k not in simulated)
+        others = ", ".join(f"{k} " + " or ".join(repr(n) for n, p in PARTS[k].items() if not p.simulated) for k in KINDS)
         raise ParamError("backend", ", ".join(f"{k} = {parts[k]!r}" for k in KINDS),
                          f"backend.{', backend.'.join(simulated)} = 'sim' cannot be combined with {real}: the "
                          "simulated world renders its cameras from its own vehicle and steps its robots on its own "
                          "clock, so either all of backend.clock, backend.cameras, backend.vehicle and backend.ugvs "
-                         "are 'sim' (mission.backend = 'sim') or none is (clock 'ros2' or 'wall', cameras 'ros2', "
-                         "vehicle 'mavlink', ugvs 'ros2', in any mix); a simulated world with an external PX4 SITL "
-                         "is not supported")
+                         f"are 'sim' (mission.backend = 'sim') or none is ({others}, in any mix); a simulated world "
+                         "with an external PX4 SITL is not supported")
     return parts
 
 
