@@ -74,7 +74,8 @@ class ConsoleServer:
         if view:
             sets.append(f"server.viser_port={self.viser_port}")
         self.config = load_config(overrides=sets)
-        self.app = create_app(self.config, SimProvider(load_scenario(scenario)), view=view)
+        self.provider = SimProvider(load_scenario(scenario))
+        self.app = create_app(self.config, self.provider, view=view)
         server = self.config.server
         self.url = f"{'https' if server.tls_cert else 'http'}://127.0.0.1:{self.port}"
         if not self.token:  # where a user's script finds it: the environment or the token file

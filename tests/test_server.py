@@ -66,7 +66,7 @@ def test_status_reports_the_scenario_truth(idle):
     s = idle.status()
     assert s["phase"] == "idle" and 0.0 <= s["progress"] <= 1.0
     assert {"mode", "armed", "landed_state", "battery_pct", "altitude_m", "position", "link_up"} <= set(s["uav"])
-    truth = {u.name: u for u in idle.console.runner.session.backend.scenario.ugvs}
+    truth = {u.name: u for u in idle.provider.world(idle.console.runner.session.backend).scenario.ugvs}
     assert {u["name"] for u in s["ugvs"]} == set(truth)
     for u in s["ugvs"]:
         assert u["marker_id"] == truth[u["name"]].marker_id

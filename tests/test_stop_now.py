@@ -64,7 +64,7 @@ def test_abort_zeroes_every_ugv_before_a_slow_step_returns_and_the_rest_of_that_
         assert c.http.post("/api/survey", json={}).status_code == 200
         wait_for(lambda: c.status()["phase"] == "map_initialised", timeout_s=600, what="the survey")
         assert c.http.post("/api/explore", json={}).status_code == 200
-        backend = c.console.runner.session.backend
+        backend = c.provider.world(c.console.runner.session.backend)  # the simulated world under it
         ugvs = backend.sim.ugvs
         wait_for(lambda: all(abs(u.v) > 0.15 for u in ugvs.values()), timeout_s=300, what="both UGVs driving")
         slow.arm()
@@ -112,7 +112,7 @@ def test_the_emergency_stop_reaches_the_uav_and_the_ugvs_while_a_marker_detectio
     with ConsoleServer(overrides=FAST) as c:
         assert c.http.post("/api/survey", json={}).status_code == 200
         wait_for(lambda: (c.status()["uav"]["altitude_m"] or 0.0) > 1.0, timeout_s=300, what="the UAV in the air")
-        backend = c.console.runner.session.backend
+        backend = c.provider.world(c.console.runner.session.backend)  # the simulated world under it
         assert _land_commands(backend) == 0
         slow.arm()
         wait_for(slow.entered.is_set, timeout_s=60, what="the stepping thread to enter the slow detection")

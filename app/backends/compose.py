@@ -68,7 +68,7 @@ class Assembly:
         if "ros2" not in self.hosts:
             from app.ros2.backend import RosGraph  # rclpy only for the ROS parts: `make run` starts without ROS
 
-            self.hosts["ros2"] = RosGraph(self.config, lambda: self.now(), node=self.node)
+            self.hosts["ros2"] = RosGraph(self.config, self.now, node=self.node)
         return self.hosts["ros2"]
 
     def now(self) -> float:
@@ -206,13 +206,20 @@ class PartsProvider(BackendProvider):
         self._worlds[backend] = a.sim()
         return backend
 
+    def world(self, backend: Backend) -> SimBackend | None:
+        """The simulated world a backend it opened runs on (tests and benchmarks that inspect or push
+        it; the console and the mission never ask), else None."""
+        return self._worlds.get(backend)
+
     def truth(self, backend: Backend):
-        if backend in self._worlds:
-            return sim_truth(self._worlds[backend])
+        world = self.world(backend)
+        if world is not None:
+            return sim_truth(world)
         return None if self._remote_truth is None else self._remote_truth(backend)
 
     def display(self, backend: Backend) -> TruthDisplay | None:
-        return SimDisplay(self._worlds[backend]) if backend in self._worlds else None
+        world = self.world(backend)
+        return None if world is None else SimDisplay(world)
 
 
 def provider(config: Config, scenario: Any, *, truth: Callable[[Backend], Any] | None = None) -> PartsProvider:
