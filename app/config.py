@@ -118,7 +118,7 @@ class CameraConfig:
 
 @dataclass(frozen=True)
 class BackendConfig:
-    """Where each device kind the mission uses comes from (app/backends/parts.py lists the parts and
+    """Where each device kind the mission uses comes from (app/backends/compose.py lists the parts and
     which combine); an empty part is the one `mission.backend` names."""
     clock: str = param("", doc="the mission's time: sim (the simulated world's), ros2 (/clock with ros2.use_sim_time, "
                                "else the system time) or wall; empty: mission.backend's")
