@@ -112,7 +112,8 @@ def test_the_emergency_stop_reaches_the_uav_and_the_ugvs_while_a_marker_detectio
     with ConsoleServer(overrides=FAST) as c:
         assert c.http.post("/api/survey", json={}).status_code == 200
         wait_for(lambda: (c.status()["uav"]["altitude_m"] or 0.0) > 1.0, timeout_s=300, what="the UAV in the air")
-        backend = c.provider.world(c.console.runner.session.backend)  # the simulated world under it
+        held = c.console.runner.session.backend  # what the mission commands, its UGVs behind the stop hold
+        backend = c.provider.world(held)  # the simulated world under it
         assert _land_commands(backend) == 0
         slow.arm()
         wait_for(slow.entered.is_set, timeout_s=60, what="the stepping thread to enter the slow detection")
@@ -130,7 +131,7 @@ def test_the_emergency_stop_reaches_the_uav_and_the_ugvs_while_a_marker_detectio
         assert s["estop"] and s["phase"] == "aborted"
         wait_for(lambda: c.status()["uav"]["landed_state"] == "ON_GROUND", timeout_s=300, what="the UAV landed")
         # held until released, whatever commands a robot meanwhile (a stale controller)
-        for ugv in backend.ugvs.values():
+        for ugv in held.ugvs.values():
             ugv.cmd_vel(0.22, 0.0)
         assert all(u.command[:2] == (0.0, 0.0) for u in backend.sim.ugvs.values())
         assert c.http.post("/api/estop/release", json={}).status_code == 200
