@@ -66,7 +66,7 @@ def test_status_reports_the_scenario_truth(idle):
     s = idle.status()
     assert s["phase"] == "idle" and 0.0 <= s["progress"] <= 1.0
     assert {"mode", "armed", "landed_state", "battery_pct", "altitude_m", "position", "link_up"} <= set(s["uav"])
-    truth = {u.name: u for u in idle.console.runner.session.backend.scenario.ugvs}
+    truth = {u.name: u for u in idle.provider.world(idle.console.runner.session.backend).scenario.ugvs}
     assert {u["name"] for u in s["ugvs"]} == set(truth)
     for u in s["ugvs"]:
         assert u["marker_id"] == truth[u["name"]].marker_id
@@ -133,7 +133,7 @@ def test_speed_is_checked(idle):
     assert idle.status()["speed"] == 5.0
     for bad in (0.0, -1.0, 1000.0):
         r = idle.http.put("/api/speed", json={"speed": bad})
-        assert r.status_code == 422 and r.json()["detail"]["key"] == "sim.speed", r.text
+        assert r.status_code == 422 and r.json()["detail"]["key"] == "sim.world.speed", r.text
     assert idle.http.put("/api/speed", json={"speed": "fast"}).status_code == 422
     assert idle.status()["speed"] == 5.0
     assert idle.http.put("/api/speed", json={"speed": 100}).status_code == 200
@@ -556,7 +556,7 @@ def test_the_emergency_stop_route_holds_until_released(idle):
 def test_serve_prints_the_login_url_and_logs_no_secret(monkeypatch, tmp_path, caplog, capsys):
     import uvicorn
 
-    from app.backends.sim import SimProvider
+    from app.backends.compose import SimProvider
     from app.config import load_config
     from app.sim.scenario import load_scenario
     from app.web.server import serve
