@@ -15,7 +15,7 @@ from app.interfaces import BackendProvider
 from app.config import Config
 from app.export import recording as export
 from app.export.console_topics import ConsoleTopics
-from app.mission.mission import Mission
+from app.mission.mission import Mission, refuse_while_stopped
 from app.mission.runner import MissionRunner
 from app.session import open_ros_estop, open_session
 from app.export.records import MissionRecords
@@ -51,7 +51,7 @@ class Console:
         # refresh_status reads it: a true that comes while RosEstop is being built finds None here, and
         # its state goes out with the first poll
         self._ros_estop = None
-        self._ros_estop = open_ros_estop(config, self.emergency_stop, lambda: self.mission.estopped)
+        self._ros_estop = open_ros_estop(config, self.emergency_stop, lambda: bool(self.status()["estop"]))
 
     @property
     def mission(self) -> Mission:
@@ -73,12 +73,13 @@ class Console:
         status.update(speed=self.runner.speed, behind_s=round(self.runner.behind_s, 2),
                       achieved_speed=round(self.runner.achieved_speed, 2),
                       previous_mission=None if previous is None else previous.scenario)
-        if self._ros_estop is not None:  # every command and every poll samples here: the E-stop's state too
-            self._ros_estop.sync()
         with self._status_lock:
             if self._sample is None or ticket > self._sample[0]:
                 self._sample = (ticket, status)
-            return self._sample[1]
+            newest = self._sample[1]
+        if self._ros_estop is not None:  # every command and every poll samples here: the E-stop's state too
+            self._ros_estop.sync()
+        return newest
 
     def status(self) -> dict:
         """The newest status sample (at most about one poll period old)."""
@@ -108,10 +109,11 @@ class Console:
         return self.records.current(self.mission)
 
     def snapshot(self, mission: Mission | None = None) -> dict:
-        """The mission's snapshot, with the simulator's ghosts (true poses) where there are any."""
+        """The mission's snapshot (app/mission/views.py MissionSnapshot, by field name), with the
+        simulator's ghosts (true poses) where there are any."""
         session = self.runner.session
         mission = mission or session.mission
-        snap = mission.snapshot()
+        snap = mission.snapshot().as_dict()
         ghosts = session.display.ghosts() if mission is session.mission and session.display is not None else None
         snap["ugv_truth"] = {} if ghosts is None else dict(ghosts.ugv_poses)
         snap["T_map_uav_true"] = None if ghosts is None else ghosts.T_map_uav
@@ -152,9 +154,9 @@ class Console:
         vehicle's answer, as a ground station does: "ACCEPTED", why it refused, or None (no answer
         yet; it shows in the log when it comes)."""
         mission = self.mission
-        ticket = self._command(lambda: mission.guided(action))
+        handle = self._command(lambda: mission.guided(action))
         deadline = time.monotonic() + answer_s
-        while (answer := mission.link.guided_answer(ticket)) is None and time.monotonic() < deadline \
+        while (answer := handle.answer()) is None and time.monotonic() < deadline \
                 and mission is self.mission:
             time.sleep(GUIDED_POLL_S)
         return answer
@@ -193,11 +195,11 @@ class Console:
     def _replace(self, replace: Callable[[], Mission], what: str, *, abort: bool = False) -> Mission:
         """Replace the mission, keeping the old one's report and recording (app/export/records.py);
         `abort` first, so that the report kept says how the mission ended."""
-        self.mission.check_released(what)
+        refuse_while_stopped(self.mission.snapshot().estop, what)
         if abort:
             self.mission.abort()
         session = self.runner.session
-        report = session.report() if session.mission.phase != "idle" else {}
+        report = session.report() if session.mission.snapshot().phase != "idle" else {}
         new = replace()
         self.records.retire(session.mission, report)
         return new

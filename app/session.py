@@ -16,7 +16,7 @@ from app.interfaces import Backend, BackendProvider, TruthDisplay
 from app.config import Config
 from app.evaluation.report import Evaluator
 from app.export.rosbag import RosbagRecorder
-from app.mission.events import RECORDED
+from app.mission.events import RECORDED, Phase
 from app.mission.mission import Mission, MissionConflict
 from app.mission.runner import run_to_end
 
@@ -37,20 +37,21 @@ class Session:
 
     def observe(self, mission: Mission) -> None:
         """After each step of `mission`: the evaluator's bookkeeping, the rosbag2, the ROS outputs."""
-        self.evaluator.observe(mission)
+        snapshot = mission.snapshot()
+        self.evaluator.observe(snapshot)
         if self.rosbag is not None:
-            self._record(mission)
+            self._record(mission, snapshot.phase)
         if self.outputs is not None:
             self.outputs(mission)
 
-    def _record(self, mission: Mission) -> None:
+    def _record(self, mission: Mission, phase: Phase) -> None:
         """The rosbag2 keeps what the MCAP recording keeps (app/export/records.py): the phases in which
         anything moves, then the final state once. Idle, or after the end, nothing: its /tf at 10 Hz
         grew an idle console by 0.15 MB a minute without end when the rosbag2 was held in memory,
         and would grow its spool on disk now."""
-        if mission.phase == "idle":
+        if phase == "idle":
             return
-        running = mission.phase in RECORDED
+        running = phase in RECORDED
         if running or not self._rosbag_ended:
             self.rosbag.observe(mission)
         self._rosbag_ended = not running
@@ -121,6 +122,7 @@ def run_headless(session: Session, *, max_sim_s: float = 3600.0) -> dict:
     wall = time.perf_counter() - t0
     report = session.report()
     report["wall_time_s"] = round(wall, 2)
-    report["sim_time_s"] = round(mission.t, 2)
-    report["real_time_factor"] = round(mission.t / wall, 2) if wall > 0 else None
+    t = session.backend.clock.now()
+    report["sim_time_s"] = round(t, 2)
+    report["real_time_factor"] = round(t / wall, 2) if wall > 0 else None
     return report

@@ -56,10 +56,11 @@ BROADCAST_PERIOD_S = 0.25
 def buffers(console: Console) -> dict[str, int]:
     """Lengths of the console's own growable buffers (what a leak would most likely be)."""
     m = console.mission
-    link = m.link
-    out = {"events": len(m._events), "uav_path": len(m._uav_path), "link_events": len(link.events),
-           "link_pose_buffer": len(link.pose_buffer), "obstacle_points": len(m.obstacles.cloud())}
-    onboard = m.backend.cameras.onboard_poses()
+    snapshot = m.snapshot()
+    link = m._uav.link  # a leak trace measures the ground link's own buffers
+    out = {"events": len(m.events()), "uav_path": len(snapshot.uav_path), "link_events": len(link.events),
+           "link_pose_buffer": len(link.pose_buffer), "obstacle_points": len(snapshot.obstacle_cloud)}
+    onboard = console.runner.session.backend.cameras.onboard_poses()
     if onboard is not None:
         out["onboard_pose_buffer"] = len(onboard)
     rosbag = console.runner.session.rosbag
@@ -94,21 +95,21 @@ class SteppedConsole:
         that they are full before tracing starts without stepping 600 s first (a survey steps
         slowly): the ring buffers then show as what they are, and what still grows is the rest."""
         m = self.console.mission
-        m.link.pose_buffer.max_age_s = max_age_s
-        onboard = m.backend.cameras.onboard_poses()
+        m._uav.link.pose_buffer.max_age_s = max_age_s
+        onboard = self.console.runner.session.backend.cameras.onboard_poses()
         if onboard is not None:
             onboard.max_age_s = max_age_s
 
     def run(self, sim_s: float, *, until=None) -> None:
         """`sim_s` of mission time, or until `until(console)` holds."""
         runner, session = self.console.runner, self.console.runner.session
-        m = session.mission
-        t_end = m.t + sim_s
-        while m.t < t_end and not (until is not None and until(self.console)):
+        m, clock = session.mission, session.backend.clock
+        t_end = clock.now() + sim_s
+        while clock.now() < t_end and not (until is not None and until(self.console)):
             safe_step(m)
             for observe in [session.observe, *runner.observers]:
                 observe(m)
-            t = m.t
+            t = clock.now()
             if t >= self._next["status"]:
                 self._next["status"] = t + STATUS_PERIOD_S
                 self.console.refresh_status()
@@ -161,11 +162,11 @@ def rss_only(args) -> int:
     try:
         stepped.run(args.untraced_s)
         gc.collect()
-        rss0, buf0, t0, sim0 = _rss_mb(os.getpid()), buffers(stepped.console), time.perf_counter(), stepped.console.mission.t
+        rss0, buf0, t0, sim0 = _rss_mb(os.getpid()), buffers(stepped.console), time.perf_counter(), stepped.console.mission.snapshot().t
         stepped.run(args.idle_s)
         gc.collect()
         rss1, buf1, t1 = _rss_mb(os.getpid()), buffers(stepped.console), time.perf_counter()
-        sim_s, phase = stepped.console.mission.t - sim0, stepped.console.mission.phase
+        sim_s, phase = stepped.console.mission.snapshot().t - sim0, stepped.console.mission.snapshot().phase
     finally:
         stepped.close()
     per_min = (rss1 - rss0) / (sim_s / 60)
@@ -204,11 +205,11 @@ def main() -> int:
         stepped.run(args.warm_s)
         gc.collect()
         before, rss0, buf0 = tracemalloc.take_snapshot(), _rss_mb(os.getpid()), buffers(stepped.console)
-        t1, sim0 = time.perf_counter(), stepped.console.mission.t
+        t1, sim0 = time.perf_counter(), stepped.console.mission.snapshot().t
         stepped.run(args.idle_s)
         gc.collect()
         after, rss1, buf1 = tracemalloc.take_snapshot(), _rss_mb(os.getpid()), buffers(stepped.console)
-        t2, sim_s, phase = time.perf_counter(), stepped.console.mission.t - sim0, stepped.console.mission.phase
+        t2, sim_s, phase = time.perf_counter(), stepped.console.mission.snapshot().t - sim0, stepped.console.mission.snapshot().phase
     finally:
         stepped.close()
     keep = [tracemalloc.Filter(False, tracemalloc.__file__)]

@@ -95,7 +95,7 @@ def across(name: str, speed: float, explore: bool) -> dict:
 
     def watch() -> None:  # a robot side that exits ends the run instead of leaving it to time out
         proc.wait()
-        if session.mission.phase in ("idle", "survey", "exploration"):
+        if session.mission.snapshot().phase in ("idle", "survey", "exploration"):
             session.mission.crash(RuntimeError(f"the robot side exited ({proc.returncode}); see {log_path}"))
 
     threading.Thread(target=watch, daemon=True).start()

@@ -32,7 +32,8 @@ def explore_from_truth(config: Config, scenario: Scenario, *, seed: int | None =
         t = backend.clock.now()
         fleet.on_readings()
         fleet.step(t)
-        evaluator.observe_fleet(fleet, t)
+        evaluator.observe_map(t, t0=fleet.t0, map_grid=fleet.map_grid,
+                              merged=None if fleet.merged is None else fleet.merged.data, version=fleet.map_version)
         if on_step is not None:
             on_step(backend, fleet)
-    return evaluator.exploration(fleet, backend.clock.now()), fleet
+    return evaluator.exploration(fleet.figures(), backend.clock.now()), fleet

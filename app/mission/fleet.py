@@ -19,12 +19,15 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from app.interfaces import LaserScan, Odometry, Ugv
 from app.config import Config
+from app.mission.events import Level
+from app.mission.views import FleetFigures, RobotMap
 from app.mission.navigation import CostmapNavigator, NavigationHandle, Neighbour, UgvNavigator
 from pipeline.costmap import LETHAL_OBSTACLE, Costmap
 from pipeline.exploration import assign_frontiers
@@ -120,7 +123,7 @@ class Fleet:
         self.blacklist: list[np.ndarray] = []
         self.frontiers = np.zeros((0, 2))
         self.done = False
-        self.events: list[tuple[str, str]] = []  # (level, message) for the mission's log
+        self.events: list[tuple[Level, str]] = []  # (level, message) for the mission's log
         self.contacts: list[tuple[str, str, float]] = []  # (robot, bumper | cliff, t [s]) as its sensors said
         self.t0 = t0  # exploration start [s]
         self._next_merge = 0.0
@@ -131,7 +134,7 @@ class Fleet:
         for ugv in self.ugvs.values():
             ugv.start()
 
-    def _robot_event(self, name: str):
+    def _robot_event(self, name: str) -> Callable[[Level, str], None]:
         return lambda level, text: self.events.append((level, f"{name}: {text}"))
 
     def set_config(self, config: Config) -> None:
@@ -208,7 +211,8 @@ class Fleet:
         if t >= self._next_merge:
             self._next_merge = t + MERGE_PERIOD_S
             self._merge_and_refresh(t)
-        if self.merged is None:
+        merged = self.merged
+        if merged is None:
             return
         self._check_health(t)
         if not self.active:
@@ -216,7 +220,7 @@ class Fleet:
             return
         idle = any(a.nav.handle is None for a in self.active)
         if t >= self._next_assign or (idle and t - self._last_assign >= ASSIGN_MIN_PERIOD_S):
-            self._assign(t)
+            self._assign(t, merged)
             if self.done:
                 return
         if t >= self._next_control:
@@ -282,12 +286,12 @@ class Fleet:
             a.nav.cancel("exploration done")
         self.events.append(("info", f"exploration done: {why} at t={t:.1f} s"))
 
-    def _frontier_map(self) -> OccupancyGrid:
-        data = self.merged.data.copy()
+    def _frontier_map(self, merged: OccupancyGrid) -> OccupancyGrid:
+        data = merged.data.copy()
         data[self._outside] = 100
-        return OccupancyGrid(data, self.merged.grid)
+        return OccupancyGrid(data, merged.grid)
 
-    def _assign(self, t: float) -> None:
+    def _assign(self, t: float, merged: OccupancyGrid) -> None:
         self._next_assign = t + self.config.exploration.reassign_period_s
         self._last_assign = t
         agents = self.active
@@ -296,7 +300,7 @@ class Fleet:
         if not usable:
             return  # _check_health retires robots that stay without a plan
         blacklist = np.array(self.blacklist).reshape(-1, 2)
-        assignment = assign_frontiers(self._frontier_map(), usable, self.config.exploration, blacklist=blacklist)
+        assignment = assign_frontiers(self._frontier_map(merged), usable, self.config.exploration, blacklist=blacklist)
         self.frontiers = np.vstack([f.xy for f in assignment.frontiers]) if assignment.frontiers else np.zeros((0, 2))
         if assignment.done:
             if all(a.nav.handle is None for a in agents):
@@ -357,3 +361,22 @@ class Fleet:
 
     def merged_with_origin(self) -> tuple[GridMap, np.ndarray] | None:
         return None if self.merged is None else (self.map_grid, self.merged.data)
+
+    def uav_layer(self) -> tuple[GridMap, np.ndarray] | None:
+        """(geometry, (H, W) uint8 costs) of the UAV obstacle layer (every robot's costmap holds the
+        same one), or None without robots."""
+        for a in self.agents.values():
+            costmap = a.nav.costmap
+            return costmap.grid, costmap.uav
+        return None
+
+    def figures(self, obstacles_xy: Sequence[np.ndarray] = ()) -> FleetFigures:
+        """The exploration's figures now; `obstacles_xy`: found obstacles' points (M, 2) [m] whose
+        share in each robot's costmap UAV layer is asked."""
+        return FleetFigures(
+            t0=self.t0, map_grid=self.map_grid, merged=None if self.merged is None else self.merged.data,
+            map_version=self.map_version,
+            robots=tuple(RobotMap(a.name, a.grid.to_msg(), a.T_map_odom) for a in self.agents.values()),
+            contacts=tuple(self.contacts), summary=self.summary(),
+            uav_shares={a.name: tuple(a.nav.costmap.uav_share(xy) for xy in obstacles_xy)
+                        for a in self.agents.values()})

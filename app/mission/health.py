@@ -9,12 +9,14 @@ thing the mission knows about them: the surveyed area's boundary (app/site.py).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Literal
 
 import numpy as np
 
 from app.mavlink.transport import mavlink2 as mav
+from app.mission.events import Level
 from pipeline.obstacle_map import TallStructures
 
 Severity = Literal["warning", "critical"]
@@ -98,6 +100,29 @@ def wanted_alarms(tel, *, now_s: float, estopped: bool, fleet) -> dict[str, tupl
             if a.contact_s is not None and now_s - a.contact_s <= CONTACT_HOLD_S:
                 out[f"contact:{a.name}"] = ("critical", f"{a.name} bumper pressed at t={a.contact_s:.1f} s")
     return out
+
+
+class Alarms:
+    """The active alarms: `update` raises those whose cause is active and clears the others, and
+    tells each change to `event(level, source, message)` (the mission's log)."""
+
+    def __init__(self, event: Callable[[Level, str, str], None]):
+        self._active: dict[str, Alarm] = {}
+        self._event = event
+
+    def update(self, want: dict[str, tuple[Severity, str]], now_s: float) -> None:
+        for aid in [a for a in self._active if a not in want]:
+            gone = self._active.pop(aid)
+            self._event("info", "alarm", f"cleared: {gone.text}")
+        for aid, (severity, text) in want.items():
+            old = self._active.get(aid)
+            if old is None or old.severity != severity:
+                self._event("error" if severity == "critical" else "warning", "alarm", text)
+            self._active[aid] = Alarm(aid, severity, text, now_s if old is None else old.since_s)
+
+    def active(self) -> list[Alarm]:
+        """The active alarms, oldest first."""
+        return sorted(self._active.values(), key=lambda a: a.since_s)
 
 
 def wall_mask(xy: np.ndarray, area: tuple[float, float], margin_m: float,

@@ -25,6 +25,7 @@ import numpy as np
 
 from app.interfaces import LaserScan, Ugv
 from app.config import Config
+from app.mission.events import Level
 from pipeline.costmap import LETHAL_OBSTACLE, Costmap
 from pipeline.frames import yaw_of
 from pipeline.occupancy import OccupancyGrid
@@ -73,6 +74,7 @@ class UgvNavigator(ABC):
     """What the executive asks of one robot's navigation."""
 
     handle: NavigationHandle | None  # the goal being driven, or None
+    costmap: Costmap  # the robot's layered costmap (nav2's global_costmap), UAV layer included
     cmd: tuple[float, float]  # the last velocity command sent (v [m/s], w [rad/s])
     waiting_since: float | None  # waiting for another robot to pass since then [s]
     no_plan_since: float | None  # cost_to_go has failed since then, in a row [s]
@@ -119,7 +121,7 @@ class CostmapNavigator(UgvNavigator):
     """Today's stack: layered costmap, global planner, pure pursuit and recovery on one robot."""
 
     def __init__(self, ugv: Ugv, costmap: Costmap, planner: GlobalPlanner, config: Config, *,
-                 event: Callable[[str, str], None]):
+                 event: Callable[[Level, str], None]):
         self.ugv = ugv
         self.costmap = costmap
         self.planner = planner
@@ -254,7 +256,7 @@ class CostmapNavigator(UgvNavigator):
         ROBOT_CLEARANCE_M of the path ahead, a robot that another moving robot goes before waits
         up to YIELD_WAIT_S; otherwise it replans around the robots near it, and waits when there
         is no way around. True when it waits this tick."""
-        if not near:
+        if not near or self.follower is None:
             self.waiting_since = None
             return False
         ahead = self.follower.path.xy[self.follower.index:]

@@ -16,12 +16,12 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Protocol
 
-from app.interfaces import Ugv, UgvReadings
-from app.mission.events import RUNNING
-from app.mission.mission import Mission, MissionConflict
+from app.interfaces import Backend, Ugv, UgvReadings
+from app.mission.events import RUNNING, Phase
+from app.mission.mission import Mission, MissionConflict, refuse_while_stopped
 from pipeline.params import ParamError
 
 log = logging.getLogger(__name__)
@@ -34,7 +34,7 @@ class Session(Protocol):
 
     name: str | None
     mission: Mission
-    backend: object  # app.interfaces.Backend: `realtime` says who keeps the time
+    backend: Backend  # `realtime` says who keeps the time, `clock` is the mission's
 
     def observe(self, mission: Mission) -> None: ...
 
@@ -56,30 +56,31 @@ def safe_step(mission: Mission) -> bool:
         mission.step()
         return True
     except Exception as exc:  # noqa: BLE001 - any failure must reach the operator, not kill the runner
-        if mission.crashed:
+        if mission.snapshot().crashed:
             log.exception("a crashed mission failed to step again: it stops here")
             return False
         mission.crash(exc)
         return True
 
 
-def run_to_end(mission: Mission, *, max_sim_s: float = 3600.0, observers: list[Observer] = ()) -> None:
+def run_to_end(mission: Mission, *, max_sim_s: float = 3600.0, observers: Sequence[Observer] = ()) -> None:
     """The launched survey, then (with `mission.explore`) the exploration, to the end."""
 
-    def run(phase: str) -> None:
-        while mission.phase == phase and mission.t < max_sim_s and safe_step(mission):
+    def run(phase: Phase) -> Phase:
+        while (now := mission.snapshot()).phase == phase and now.t < max_sim_s and safe_step(mission):
             for observe in observers:
                 observe(mission)
+        return now.phase
 
-    run("survey")
-    if mission.phase == "map_initialised" and mission.config.mission.explore:
+    phase = run("survey")
+    if phase == "map_initialised" and mission.config.mission.explore:
         try:
             mission.start_exploration()
         except MissionConflict as exc:
             mission.crash(exc)
-        run("exploration")
-    if mission.phase in RUNNING:
-        mission.crash(TimeoutError(f"the {mission.phase} did not finish within {max_sim_s:.0f} s of mission time"))
+        phase = run("exploration")
+    if phase in RUNNING:
+        mission.crash(TimeoutError(f"the {phase} did not finish within {max_sim_s:.0f} s of mission time"))
 
 
 class StopHold:
@@ -235,22 +236,22 @@ class MissionRunner:
             self.speed = float(speed)
 
     def busy(self) -> bool:
-        return self.mission.phase in RUNNING
+        return self.mission.snapshot().phase in RUNNING
 
     def load(self, name: str, *, seed: int | None = None) -> Mission:
         """A new session on another scenario or site (MissionConflict while a mission runs)."""
         with self._lock:
             # a new mission would not hold the stop: it is released on the mission that engaged it
-            self.mission.check_released("load another scenario")
+            refuse_while_stopped(self.mission.snapshot().estop, "load another scenario")
             if self.busy():
-                raise MissionConflict(f"a mission is running (phase {self.mission.phase!r}): abort it first")
+                raise MissionConflict(f"a mission is running (phase {self.mission.snapshot().phase!r}): abort it first")
             self._replace(self._opener(self.mission.config, name, seed=seed, adopt_site=True))
             return self.mission
 
     def reset(self) -> Mission:
         """A fresh mission on the same scenario, with the current parameters."""
         with self._lock:
-            self.mission.check_released("reset")
+            refuse_while_stopped(self.mission.snapshot().estop, "reset")
             m = self.mission
             if self.busy():
                 m.abort()
@@ -273,13 +274,19 @@ class MissionRunner:
         mission = session.mission
         hold.engage(kind)
         try:
-            mission.link.land_now()
+            mission.land_now()
         except Exception:  # the UGVs are stopped whatever the link does
             log.exception("sending NAV_LAND failed")
-        self._apply(mission.abort if kind == "abort" else mission.emergency_stop, timeout_s=timeout_s)
+        phase: list[Phase] = []  # the phase it left the mission in (read where it ran: no wait for a step)
+
+        def stop() -> None:
+            (mission.abort if kind == "abort" else mission.emergency_stop)()
+            phase.append(mission.snapshot().phase)
+
+        self._apply(stop, timeout_s=timeout_s)
         # an abort that ended nothing (idle, done, a failed survey that can still be resumed)
         # leaves the robots free for what comes next; an aborted mission never drives them again
-        if kind == "abort" and mission.phase != "aborted":
+        if kind == "abort" and phase[-1] != "aborted":
             hold.release("abort")
 
     def release_stop(self) -> None:
@@ -308,7 +315,8 @@ class MissionRunner:
     def _run(self) -> None:
         wall0 = time.perf_counter()
         session = self.session
-        mission, sim0 = session.mission, session.mission.t
+        mission, clock = session.mission, session.backend.clock
+        sim0 = clock.now()
         mark = (wall0, sim0)  # start of the achieved-speed window (wall [s], mission [s])
         busy_since = time.perf_counter()
         while not self._stop.is_set():
@@ -316,15 +324,16 @@ class MissionRunner:
             with self._lock:
                 if self.session is not session:  # replaced: restart the clock
                     session = self.session
-                    mission, wall0, sim0 = session.mission, time.perf_counter(), session.mission.t
+                    mission, clock = session.mission, session.backend.clock
+                    wall0, sim0 = time.perf_counter(), clock.now()
                     mark = (wall0, sim0)
                 # outside a survey or exploration nothing needs more than real time
                 speed = self.speed if self.busy() else 1.0
                 halted = self.halted
             now = time.perf_counter()
             if now - mark[0] >= ACHIEVED_WINDOW_S:
-                self.achieved_speed = (mission.t - mark[1]) / (now - mark[0])
-                mark = (now, mission.t)
+                self.achieved_speed = (clock.now() - mark[1]) / (now - mark[0])
+                mark = (now, clock.now())
             if halted:
                 self._stop.wait(0.05)
                 continue
@@ -333,7 +342,7 @@ class MissionRunner:
                 busy_since = time.perf_counter()
             # a world on its own clock (real robots, another process) is followed, not paced
             target = math.inf if session.backend.realtime else sim0 + (time.perf_counter() - wall0) * speed
-            if mission.t < target:
+            if clock.now() < target:
                 if not safe_step(mission):
                     self.halted = True
                     continue
@@ -342,11 +351,11 @@ class MissionRunner:
                         observe(mission)
                     except Exception:  # an observer (recording, evaluation) must not stop the mission
                         log.exception("mission observer failed")
-                self.behind_s = 0.0 if session.backend.realtime else max(0.0, target - mission.t)
+                self.behind_s = 0.0 if session.backend.realtime else max(0.0, target - clock.now())
                 if self.behind_s > MAX_BEHIND_S:  # cannot keep up: let the clock slip instead of spiralling
-                    wall0, sim0 = time.perf_counter(), mission.t
+                    wall0, sim0 = time.perf_counter(), clock.now()
             else:
-                time.sleep(min(0.005, (mission.t - target) / speed))
+                time.sleep(min(0.005, (clock.now() - target) / speed))
                 busy_since = time.perf_counter()
             if speed != (self.speed if self.busy() else 1.0):
-                wall0, sim0 = time.perf_counter(), mission.t
+                wall0, sim0 = time.perf_counter(), clock.now()

@@ -16,6 +16,7 @@ import numpy as np
 
 from app.config import Config
 from app.interfaces import CameraSource, ColorImage, DepthImage, Endpoint
+from app.mavlink import transport
 from app.mavlink.link import UavLink
 from pipeline.frames import PoseBuffer, pose2d
 from pipeline.survey import CameraFov, SurveyPlan, plan_survey
@@ -29,6 +30,8 @@ class UavAgent:
 
     def __init__(self, config: Config, mavlink: Endpoint, cameras: CameraSource, *,
                  on_event: Callable[[dict], None]):
+        if not isinstance(mavlink, transport.Endpoint):  # the boundary's protocol; the link speaks pymavlink
+            raise TypeError(f"the UAV link needs an app.mavlink.transport.Endpoint, got {type(mavlink).__name__}")
         self.config = config
         self.cameras = cameras
         self.link = UavLink(config, mavlink, on_event=on_event, host_clock=cameras.host_clock)

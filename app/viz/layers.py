@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 import viser
 
-from app.mission.mission import OPEN3D_RANDOM
+from app.mission.mission import OPEN3D_RANDOM, Mission
 from pipeline.obstacles import LAYERS, ObstacleParams, SegmentationLayers
 from pipeline.segmentation import SEGMENTATION_KEYS, LatestDepth, preview
 
@@ -106,14 +106,15 @@ _previews: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 _previews_lock = threading.Lock()
 
 
-def segmentation_of(mission) -> PreviewFrame | None:
-    """The segmentation to show for `mission` (app/mission/mission.py: `latest_depth` and the
-    obstacle parameters in force); one SegmentationPreview per mission, dropped with it."""
+def segmentation_of(mission: Mission) -> PreviewFrame | None:
+    """The segmentation to show for `mission` (its snapshot's `latest_depth` and the obstacle
+    parameters in force); one SegmentationPreview per mission, dropped with it."""
     with _previews_lock:
         p = _previews.get(mission)
         if p is None:
             p = _previews[mission] = SegmentationPreview()
-    return p.current(mission.latest_depth, mission.obstacles.params)
+    snapshot = mission.snapshot()
+    return p.current(snapshot.latest_depth, snapshot.obstacle_params)
 
 
 class LayerControls:

@@ -2,8 +2,8 @@
 with the markers the localization detected in it (outlines and ids drawn on the very detections
 it used, no second detection), and the latest depth frame, colourised.
 
-The mission only keeps references to its last processed frames (`Mission.latest_color`,
-`Mission.latest_depth`); the JPEG is made here, on request, at most once per frame and kind,
+The mission only keeps references to its last processed frames (its snapshot's `latest_color`,
+`latest_depth`); the JPEG is made here, on request, at most once per frame and kind,
 scaled to `[camera] preview_width_px`: frames nobody watches cost the mission nothing.
 
     GET /api/camera            what is there (sequence numbers, stamps, marker ids), and the stream rate
@@ -30,13 +30,19 @@ import cv2
 import numpy as np
 from fastapi import APIRouter, HTTPException, Request, Response, WebSocket, WebSocketDisconnect
 
+from app.config import CameraConfig
+from app.interfaces import ColorImage
+from app.mission.mission import Mission
 from pipeline.images import colorize_depth, fit_width
+from pipeline.markers import FrameDetections
+from pipeline.segmentation import LatestDepth
 
 log = logging.getLogger(__name__)
 
 router = APIRouter(prefix="/api/camera", tags=["camera"])
 
 Kind = Literal["color", "depth"]
+Frame = tuple[ColorImage, FrameDetections] | LatestDepth  # the snapshot's latest_color or latest_depth
 ACCEPTED_BGR = (0, 255, 0)  # outline of a marker the localization used (OpenCV's default green)
 REJECTED_BGR = (0, 0, 255)  # decoded but not used (border, oblique, ambiguous...): red
 ID_BGR = (255, 0, 0)
@@ -51,20 +57,18 @@ class CameraPreview:
         self._cache: dict[str, tuple[object, int, bytes]] = {}  # kind -> (source, seq, jpeg)
 
     @staticmethod
-    def source(mission, kind: Kind):
-        """The mission's latest frame of `kind` (an object whose identity changes per frame), or None."""
-        return mission.latest_color if kind == "color" else mission.latest_depth
+    def source(mission: Mission, kind: Kind) -> Frame | None:
+        """The mission's latest frame of `kind` (an object whose identity changes per frame), or None.
+        It waits for the mission's step in progress: call it off the event loop."""
+        snapshot = mission.snapshot()
+        return snapshot.latest_color if kind == "color" else snapshot.latest_depth
 
-    def jpeg(self, mission, kind: Kind) -> tuple[int, bytes] | None:
-        """(frame seq, JPEG bytes) of the latest `kind` frame, or None before the first one."""
-        src = self.source(mission, kind)
-        if src is None:
-            return None
+    def jpeg(self, src: Frame, kind: Kind, cam: CameraConfig) -> tuple[int, bytes]:
+        """(frame seq, JPEG bytes) of the frame `src` of `kind` (from `source`)."""
         with self._lock:
             hit = self._cache.get(kind)
             if hit is not None and hit[0] is src:
                 return hit[1], hit[2]
-        cam = mission.config.camera
         if kind == "color":
             frame, dets = src
             seq, img = frame.seq, draw_markers(frame.image, dets, width_px=cam.preview_width_px)
@@ -102,10 +106,12 @@ def _preview(app) -> CameraPreview:
 
 
 def _jpeg_response(request: Request, kind: Kind) -> Response:
-    got = _preview(request.app).jpeg(request.app.state.console.mission, kind)
-    if got is None:
+    mission = request.app.state.console.mission
+    preview = _preview(request.app)
+    src = preview.source(mission, kind)
+    if src is None:
         raise HTTPException(404, f"no {kind} frame yet: frames are processed from half the survey height up")
-    seq, jpeg = got
+    seq, jpeg = preview.jpeg(src, kind, mission.config.camera)
     return Response(jpeg, media_type="image/jpeg", headers={"Cache-Control": "no-store", "X-Frame-Seq": str(seq)})
 
 
@@ -123,7 +129,8 @@ def _meta(src, kind: Kind) -> dict:
 def camera_info(request: Request) -> dict:
     mission = request.app.state.console.mission
     cam = mission.config.camera
-    color, depth = mission.latest_color, mission.latest_depth
+    snapshot = mission.snapshot()
+    color, depth = snapshot.latest_color, snapshot.latest_depth
     return {"preview_hz": cam.preview_hz, "preview_width_px": cam.preview_width_px,
             "depth_range_m": [cam.preview_depth_min_m, cam.preview_depth_max_m],
             "color": None if color is None else _meta(color, "color"),
@@ -163,14 +170,13 @@ async def _stream(ws: WebSocket, kind: Kind) -> None:
                 wait = sent_at + period - time.monotonic()
                 if wait > 0:
                     await _wait_or_close(ws, wait)
-                src = preview.source(mission, kind)
+                src = await asyncio.to_thread(preview.source, mission, kind)
                 if src is not None and src is not sent_src:
-                    got = await asyncio.to_thread(preview.jpeg, mission, kind)
-                    if got is not None:
-                        await ws.send_json(_meta(src, kind))  # what the image that follows shows
-                        await ws.send_bytes(got[1])
-                        sent_src, sent_at = src, time.monotonic()
-                        break
+                    _, jpeg = await asyncio.to_thread(preview.jpeg, src, kind, mission.config.camera)
+                    await ws.send_json(_meta(src, kind))  # what the image that follows shows
+                    await ws.send_bytes(jpeg)
+                    sent_src, sent_at = src, time.monotonic()
+                    break
                 await _wait_or_close(ws, period)  # nothing new yet (idle, landed, before the survey)
     except (WebSocketDisconnect, RuntimeError):
         pass

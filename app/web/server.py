@@ -41,6 +41,7 @@ from app.config import SECTIONS, Config
 from app.export import recording as export
 from app.mission.events import Level, Phase
 from app.mission.mission import MissionConflict
+from app.mission.views import MapImage
 from app.viz.panel import LiveView
 from app.web import auth
 from app.mavlink.transport import TransportError
@@ -348,7 +349,7 @@ async def login_page() -> FileResponse:
 def get_health(request: Request, console: ConsoleDep) -> Health:
     live = request.app.state.live
     server = request.app.state.server
-    return Health(phase=console.mission.phase, scenario=console.mission.site.name,
+    return Health(phase=_phase(console), scenario=console.mission.site.name,
                   viser_port=live.port if live is not None else None,
                   viser_path="/api/view" if live is not None else None, exposed=not is_loopback(server.host),
                   tls=bool(server.tls_cert), warnings=list(request.app.state.warnings),
@@ -396,7 +397,7 @@ def get_scenarios(console: ConsoleDep) -> ScenarioList:
                 responses={**CONFLICT, **INVALID, **UNAUTHORIZED}, summary="Load a built-in scenario (new mission)")
 def post_scenario(body: ScenarioRequest, console: ConsoleDep) -> Accepted:
     mission = console.load_scenario(body.name)
-    return Accepted(phase=mission.phase, message=f"scenario {mission.site.name} loaded")
+    return Accepted(phase=_phase(console), message=f"scenario {mission.site.name} loaded")
 
 
 @mission_routes.post("/survey", response_model=Accepted,
@@ -404,7 +405,7 @@ def post_scenario(body: ScenarioRequest, console: ConsoleDep) -> Accepted:
                      summary="Launch the survey flight (409 naming every failed preflight check)")
 def post_survey(console: ConsoleDep) -> Accepted:
     console.launch_survey()
-    return Accepted(phase=console.mission.phase, message="survey launched")
+    return Accepted(phase=_phase(console), message="survey launched")
 
 
 @mission_routes.post("/survey/resume", response_model=Accepted,
@@ -412,41 +413,41 @@ def post_survey(console: ConsoleDep) -> Accepted:
                      summary="Fly an interrupted survey on from where it stopped (PX4 returned the UAV, a pilot took it)")
 def post_survey_resume(console: ConsoleDep) -> Accepted:
     console.resume_survey()
-    return Accepted(phase=console.mission.phase, message="survey resumed")
+    return Accepted(phase=_phase(console), message="survey resumed")
 
 
 @mission_routes.post("/explore", response_model=Accepted,
                      responses={**CONFLICT, **UNAUTHORIZED}, summary="Start the UGV exploration (map initialised)")
 def post_explore(console: ConsoleDep) -> Accepted:
     console.start_exploration()
-    return Accepted(phase=console.mission.phase, message="exploration started")
+    return Accepted(phase=_phase(console), message="exploration started")
 
 
 @mission_routes.post("/abort", response_model=Accepted, responses=UNAUTHORIZED)
 async def post_abort(request: Request, console: ConsoleDep) -> Accepted:
     await on_stop_path(request, console.abort)
-    return Accepted(phase=console.mission.phase, message="abort requested")
+    return Accepted(phase=_phase(console), message="abort requested")
 
 
 @mission_routes.post("/estop", response_model=Accepted, responses=UNAUTHORIZED,
                      summary="Emergency stop: every vehicle stopped now and held until released")
 async def post_estop(request: Request, console: ConsoleDep) -> Accepted:
     await on_stop_path(request, console.emergency_stop)
-    return Accepted(phase=console.mission.phase, message="emergency stop engaged")
+    return Accepted(phase=_phase(console), message="emergency stop engaged")
 
 
 @mission_routes.post("/estop/release", response_model=Accepted, responses=UNAUTHORIZED,
                      summary="Release the emergency stop (the vehicles stay at rest)")
 async def post_estop_release(request: Request, console: ConsoleDep) -> Accepted:
     await on_stop_path(request, console.release_stop)
-    return Accepted(phase=console.mission.phase, message="emergency stop released")
+    return Accepted(phase=_phase(console), message="emergency stop released")
 
 
 @mission_routes.post("/reset", response_model=Accepted, responses=UNAUTHORIZED,
                      summary="A new mission on the same scenario (aborts a running one)")
 def post_reset(console: ConsoleDep) -> Accepted:
     console.reset()
-    return Accepted(phase=console.mission.phase, message="new mission")
+    return Accepted(phase=_phase(console), message="new mission")
 
 
 @mission_routes.put("/speed", response_model=SpeedReply, responses={**INVALID, **UNAUTHORIZED},
@@ -478,12 +479,17 @@ def get_report(console: ConsoleDep) -> dict:
     return plain(console.report())
 
 
+def _phase(console: Console) -> Phase:
+    """The mission's phase in the newest status sample (a command refreshes it before it returns)."""
+    return console.status()["phase"]
+
+
 def _attachment(content: bytes, media_type: str, filename: str) -> Response:
     return Response(content, media_type=media_type, headers={"Content-Disposition": f'attachment; filename="{filename}"'})
 
 
-def _merged_map(console: Console):
-    merged = console.mission.merged_map()
+def _merged_map(console: Console) -> MapImage:
+    merged = console.mission.snapshot().merged_map
     if merged is None:
         raise HTTPException(404, "no merged map yet: it exists once the UGV poses initialise it")
     return merged
@@ -506,8 +512,8 @@ def get_map_yaml(console: ConsoleDep) -> Response:
 @results.get("/obstacles.ply", response_class=Response, responses={200: {"content": {"application/octet-stream": {}}}},
              summary="Obstacle cloud (map frame) as binary PLY, the arena's wall bases left out unless walls=true")
 def get_obstacles_ply(console: ConsoleDep, walls: bool = False) -> Response:
-    mission = console.mission
-    cloud = mission.obstacle_cloud() if walls else mission.obstacle_cloud_without_walls()
+    snapshot = console.mission.snapshot()
+    cloud = snapshot.obstacle_cloud if walls else snapshot.obstacle_cloud_without_walls
     return _attachment(export.cloud_ply(cloud), "application/octet-stream", "obstacles.ply")
 
 

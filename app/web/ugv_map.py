@@ -18,6 +18,7 @@ from fastapi import APIRouter, HTTPException, Request
 from fastapi.responses import Response
 
 from app.export import recording as export
+from app.mission.views import MissionSnapshot
 from pipeline.frames import GridMap
 
 router = APIRouter(prefix="/api", tags=["results"])
@@ -33,17 +34,20 @@ def _file(content: bytes, media_type: str, filename: str) -> Response:
 
 def uav_layer(request: Request) -> tuple[GridMap, np.ndarray]:
     """(GridMap, (H, W) uint8 costs) of the UAV obstacle layer the UGVs' costmaps hold."""
-    mission = request.app.state.console.mission
-    fleet = mission.fleet
-    if fleet is None or not fleet.agents:
+    return _uav_layer(request.app.state.console.mission.snapshot())
+
+
+def _uav_layer(snapshot: MissionSnapshot) -> tuple[GridMap, np.ndarray]:
+    if snapshot.uav_layer is None:
         raise HTTPException(404, "no UGV map yet: the costmaps are built when the exploration starts")
-    costmap = next(iter(fleet.agents.values())).nav.costmap
-    return costmap.grid, costmap.uav.copy()
+    grid, layer = snapshot.uav_layer
+    return grid, layer.copy()
 
 
 def _combined(request: Request) -> tuple[GridMap, np.ndarray]:
-    grid, layer = uav_layer(request)
-    merged = request.app.state.console.mission.merged_map()
+    snapshot = request.app.state.console.mission.snapshot()
+    grid, layer = _uav_layer(snapshot)
+    merged = snapshot.merged_map
     if merged is None:
         raise HTTPException(404, "no merged map yet: it exists once the UGVs' first scans are merged")
     merged_grid, data = merged
