@@ -157,3 +157,116 @@ def test_the_mission_asks_the_backend_for_no_ground_truth():
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, ast.Attribute) and node.attr in ("ghosts", "ghost_scene", "truth", "true_pose", "display"):
                 pytest.fail(f"{path.relative_to(ROOT)}:{node.lineno} reads .{node.attr}")
+
+
+# --- the mission behind its views --------------------------------------------------------------
+
+MISSION_API = {"step", "crash", "launch_survey", "resume_survey", "start_exploration", "abort", "land_now",
+               "emergency_stop", "release_stop", "guided", "set_params",  # commands
+               "status", "snapshot", "findings", "events"}  # views
+MISSION_SETUP = {"config", "site", "seed"}  # its given setup: the only public attributes
+# Read by modules another session owns until the lead re-points them at snapshot() (issue 26
+# follow-up): each of these files may read these names, no other file may
+TRANSITIONAL = {"t", "phase", "plan", "fleet", "latest_color", "latest_depth_image", "last_segmentation",
+                "obstacle_version", "recording_warning", "T_map_uav", "merged_map", "obstacle_cloud",
+                "ugv_estimate_details"}
+TRANSITIONAL_FILES = {"app/export/records.py", "app/export/rosbag.py", "app/export/console_topics.py",
+                      "app/ros2/outputs.py", "app/web/foxglove_live.py", "app/web/guided.py"}
+WHITE_BOX = {"bench/console_idle_trace.py": {"_uav"}}  # a leak trace measures the ground link's own buffers
+HOLDERS = {"console", "session", "runner", "_console", "_session", "_runner"}  # what holds `.mission`
+
+
+class _MissionReads:
+    """By the code base's naming: a Mission is `console.mission` (session, runner), `self._mission`,
+    `self.mission` in a module that imports Mission, a parameter `mission` or one annotated
+    Mission, or a local name assigned from one of these (and from nothing else in its function)."""
+
+    def __init__(self, tree: ast.Module):
+        self.imports_mission = any(isinstance(n, ast.ImportFrom) and n.module == "app.mission.mission"
+                                   and any(a.name == "Mission" for a in n.names) for n in ast.walk(tree))
+        self.reads: list[tuple[int, str]] = []
+        scopes = [tree, *(n for n in ast.walk(tree) if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef)))]
+        for scope in scopes:
+            names = self._names(scope)
+            body = scope.body if isinstance(scope, ast.Module) else [*scope.body]
+            for node in (n for stmt in body for n in ast.walk(stmt)):
+                if isinstance(node, ast.Attribute) and self._is_mission(node.value, names):
+                    self.reads.append((node.lineno, node.attr))
+        self.reads = sorted(set(self.reads))
+
+    def _is_mission(self, node: ast.expr, names: set[str]) -> bool:
+        if isinstance(node, ast.Name):
+            return node.id in names
+        if isinstance(node, ast.BoolOp):
+            return all(self._is_mission(v, names) for v in node.values)
+        if isinstance(node, ast.Attribute) and node.attr in ("mission", "_mission"):
+            holder = node.value
+            if isinstance(holder, ast.Name) and holder.id == "self":
+                return node.attr == "_mission" or self.imports_mission
+            return (holder.attr if isinstance(holder, ast.Attribute) else getattr(holder, "id", None)) in HOLDERS
+        return False
+
+    def _names(self, scope: ast.AST) -> set[str]:
+        names: set[str] = set()
+        if isinstance(scope, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            for arg in (*scope.args.posonlyargs, *scope.args.args, *scope.args.kwonlyargs):
+                annotation = ast.unparse(arg.annotation) if arg.annotation is not None else ""
+                if arg.arg in ("mission", "_mission") or annotation in ("Mission", "Mission | None"):
+                    names.add(arg.arg)
+        assigned = [(t, v) for n in ast.walk(scope) if isinstance(n, ast.Assign) for target in n.targets
+                    for t, v in (zip(target.elts, n.value.elts) if isinstance(target, ast.Tuple)
+                                 and isinstance(n.value, ast.Tuple) else [(target, n.value)])
+                    if isinstance(t, ast.Name)]
+        for _ in range(2):  # a name assigned from a name assigned from a mission
+            names |= {t.id for t, v in assigned if self._is_mission(v, names)}
+        return names - {t.id for t, v in assigned if not self._is_mission(v, names)}
+
+
+def mission_reads(source: str) -> list[tuple[int, str]]:
+    """(line, attribute) of every attribute read on a Mission in `source`."""
+    return _MissionReads(ast.parse(source)).reads
+
+
+def _outside_reads(rel: str, source: str) -> list[str]:
+    allowed = MISSION_API | MISSION_SETUP | WHITE_BOX.get(rel, set())
+    if rel in TRANSITIONAL_FILES:
+        allowed |= TRANSITIONAL
+    return [f"{rel}:{line} reads mission.{attr}" for line, attr in mission_reads(source) if attr not in allowed]
+
+
+def test_nothing_outside_app_mission_reads_the_missions_insides():
+    """app/ and bench/ read a Mission through its commands, views and setup only (tests are
+    white-box: they inject faults into its parts)."""
+    offenders = []
+    for top in ("app", "bench"):
+        for path in sorted((ROOT / top).rglob("*.py")):
+            rel = str(path.relative_to(ROOT))
+            if not rel.startswith("app/mission/"):
+                offenders += _outside_reads(rel, path.read_text())
+    assert not offenders, offenders
+
+
+def test_the_read_check_finds_an_inside_read():
+    source = ("def f(console, runner):\n"
+              "    m = console.mission\n"
+              "    m.snapshot(); console.mission.status(); runner.mission.config.mission.explore\n"
+              "    return m.fleet, console.mission._uav, config.mission.explore\n")
+    assert _outside_reads("app/web/new.py", source) == ["app/web/new.py:4 reads mission._uav",
+                                                        "app/web/new.py:4 reads mission.fleet"]
+    assert _outside_reads("app/export/records.py", source) == ["app/export/records.py:4 reads mission._uav"]
+
+
+def _mission_class() -> ast.ClassDef:
+    tree = ast.parse((ROOT / "app" / "mission" / "mission.py").read_text())
+    return next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "Mission")
+
+
+def test_mission_has_at_most_15_public_methods_and_no_public_state():
+    cls = _mission_class()
+    methods = {n.name for n in cls.body if isinstance(n, ast.FunctionDef) and not n.name.startswith("_")}
+    assert methods - TRANSITIONAL == MISSION_API and len(MISSION_API) <= 15
+    assert methods & TRANSITIONAL == TRANSITIONAL  # none left behind once its readers moved: drop it here too
+    init = next(n for n in cls.body if isinstance(n, ast.FunctionDef) and n.name == "__init__")
+    attributes = {t.attr for n in ast.walk(init) if isinstance(n, ast.Assign) for t in n.targets
+                  if isinstance(t, ast.Attribute) and isinstance(t.value, ast.Name) and t.value.id == "self"}
+    assert {a for a in attributes if not a.startswith("_")} == MISSION_SETUP

@@ -10,38 +10,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
-from typing import Literal
 
 import numpy as np
 
 from app.mavlink.transport import mavlink2 as mav
-from app.mission.events import Level
+from app.mission.events import Alarm, Check, Level, Severity
 from pipeline.obstacle_map import TallStructures
 
-Severity = Literal["warning", "critical"]
 CONTACT_HOLD_S = 5.0  # a bumper reports presses, not releases: its alarm holds this long after the last one
-
-
-@dataclass(frozen=True)
-class Check:
-    name: str  # battery | link | estimate | camera
-    ok: bool
-    detail: str
-
-    def as_dict(self) -> dict:
-        return asdict(self)
-
-
-@dataclass(frozen=True)
-class Alarm:
-    id: str  # battery_low, px4_failsafe, link_lost, ugv_lost:NAME, ugv_retired:NAME, contact:NAME, estop
-    severity: Severity
-    text: str
-    since_s: float  # mission time [s] it was raised
-
-    def as_dict(self) -> dict:
-        return asdict(self)
 
 
 def preflight(tel, *, now_s: float, min_battery_pct: float, link_timeout_s: float,

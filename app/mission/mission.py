@@ -27,7 +27,7 @@ from app.interfaces import Backend, ColorImage, DepthImage
 from app.config import Config
 from app.mavlink.link import Refused, UavLink
 from app.mission.uav import UavAgent
-from app.mission.events import Level, MissionEvent, MissionStatus, Phase, UavStatus, UgvStatus
+from app.mission.events import Check, Level, MissionEvent, MissionStatus, Phase, Timers, UavStatus, UgvStatus
 from app.mission.fleet import Fleet
 from app.mission import health
 from app.mission.timers import PhaseTimers
@@ -241,7 +241,7 @@ class Mission:
 
     # --- commands -----------------------------------------------------------------------------
 
-    def _preflight(self) -> list[health.Check]:
+    def _preflight(self) -> list[Check]:
         """The checks a launch needs (battery, link, estimate, camera), from what the backends report."""
         mcfg = self.config.mission
         return health.preflight(self._link.telemetry, now_s=self._t, min_battery_pct=mcfg.min_launch_battery_pct,
@@ -574,9 +574,8 @@ class Mission:
             return MissionStatus(self._phase, self._progress(survey, exploration), round(now, 3), uav, ugvs,
                                  len(obstacles), self._last_error, self.site.name, lost,
                                  self._estopped, wall_cluster_count=len(walls),
-                                 mission_time_s=self._timers.mission_time_s(now), timers=self._timers.timers(now),
-                                 alarms=tuple(a.as_dict() for a in self._alarms.active()),
-                                 preflight=tuple(c.as_dict() for c in self._preflight()),
+                                 mission_time_s=self._timers.mission_time_s(now), timers=Timers(**self._timers.timers(now)),
+                                 alarms=tuple(self._alarms.active()), preflight=tuple(self._preflight()),
                                  resume_available=self._why_not_resume() is None,
                                  survey_progress=survey, exploration_progress=exploration,
                                  survey_lane=lane, survey_lanes=lanes)

@@ -24,6 +24,7 @@ import secrets
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -39,7 +40,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from app.interfaces import BackendProvider
 from app.config import SECTIONS, Config
 from app.export import recording as export
-from app.mission.events import Level, Phase
+from app.mission.events import MissionEvent, MissionStatus, Phase
 from app.mission.mission import MissionConflict
 from app.mission.views import MapImage
 from app.viz.panel import LiveView
@@ -88,88 +89,17 @@ class _Open(BaseModel):
     model_config = ConfigDict(extra="allow")
 
 
-class UavStatus(_Open):
-    mode: str | None = Field(None, description="PX4 flight mode (e.g. OFFBOARD, AUTO_LAND)")
-    armed: bool = False
-    landed_state: str | None = Field(None, description="MAV_LANDED_STATE name (ON_GROUND, IN_AIR, ...)")
-    battery_pct: float | None = Field(None, description="remaining charge [%]")
-    altitude_m: float | None = Field(None, description="height above the floor [m]")
-    position: list[float | None] | None = Field(None, description="[x, y, z] in map [m] (null parts: no estimate yet)")
-    link_up: bool = False
-    survey_interrupted: bool = Field(False, description="PX4, the operator or a pilot took the survey over "
-                                                        "(resume_available says whether it can fly on)")
-    heading_deg: float | None = Field(None, description="ENU yaw [deg] from ATTITUDE (0 = +x, counter-clockwise)")
-    ground_speed_mps: float | None = Field(None, description="horizontal speed [m/s] from LOCAL_POSITION_NED")
+@dataclass(frozen=True)
+class ConsoleStatus(MissionStatus):
+    """GET /api/status and the WebSocket's `status`: the mission's status (app/mission/events.py)
+    with the console's own figures."""
 
-
-class UgvStatus(_Open):
-    name: str
-    marker_id: int
-    true_pose: list[float] | None = Field(None, description="[x m, y m, yaw deg] in map (simulated truth)")
-    estimated_pose: list[float] | None = Field(None, description="[x m, y m, yaw deg] from the UAV, or null")
-    readings: int = Field(0, description="marker readings used by the estimate")
-
-
-class Alarm(BaseModel):
-    id: str = Field(description="battery_low, px4_failsafe, link_lost, ugv_lost:NAME, ugv_retired:NAME, "
-                                "contact:NAME, estop")
-    severity: Literal["warning", "critical"]
-    text: str
-    since_s: float = Field(description="mission time [s] it was raised")
-
-
-class PreflightCheck(BaseModel):
-    name: Literal["battery", "link", "estimate", "camera"]
-    ok: bool
-    detail: str
-
-
-class Timers(BaseModel):
-    survey_s: float | None = Field(None, description="simulated seconds of the survey, frozen when it ended")
-    exploration_s: float | None = Field(None, description="simulated seconds of the exploration, frozen when it ended")
-
-
-class Status(_Open):
-    phase: Phase
-    progress: float = Field(description="0..1 of the current phase (in the survey survey_progress, in the "
-                                        "exploration exploration_progress; 1 once a phase is over)")
-    survey_progress: float | None = Field(None, description="0..1 of the planned survey path flown (lanes and "
-                                                            "waypoints passed, the current leg along it), never "
-                                                            "decreasing (a Hold does not run it back); null before a launch")
-    exploration_progress: float | None = Field(None, description="0..1 of the surveyed area the merged map knows "
-                                                                 "(free or occupied), never decreasing; null before "
-                                                                 "the exploration")
-    survey_lane: int | None = Field(None, description="the survey lane being flown, from 1 (null on the climb, the "
-                                                      "way back and before a launch)")
-    survey_lanes: int | None = Field(None, description="lanes in the survey plan (null before a launch)")
-    uav: UavStatus
-    ugvs: list[UgvStatus]
-    obstacle_count: int = Field(description="obstacle and hole clusters the UAV found, arena wall bases excluded")
-    wall_cluster_count: int = Field(0, description="clusters on the surveyed area's boundary: the arena's wall bases")
-    mission_time_s: float | None = Field(None, description="simulated seconds since the launch (null when idle), "
-                                                           "frozen when the mission ended")
-    timers: Timers = Field(default_factory=Timers)
-    alarms: list[Alarm] = Field(default_factory=list, description="active alarms only; one disappears when its "
-                                                                  "cause clears")
-    preflight: list[PreflightCheck] = Field(default_factory=list, description="the checks POST /api/survey needs")
-    resume_available: bool = Field(False, description="POST /api/survey/resume would succeed now")
-    last_error: str | None = None
-    sim_time_s: float = Field(description="simulated time [s]")
-    speed: float | None = Field(None, description="requested real-time factor")
-    behind_s: float | None = Field(None, description="how far the mission lags the requested speed [s]")
-    achieved_speed: float | None = Field(None, description="real-time factor achieved over the last 2 s of wall time")
-    previous_mission: str | None = Field(None, description="scenario of the replaced mission whose report and "
-                                                           "recording are kept (GET /api/previous/...)")
-    lost_ugvs: list[str] = Field(default_factory=list, description="UGVs out of service (stopped, not commanded)")
-    estop: bool = Field(False, description="the emergency stop is engaged: every vehicle held at rest")
-
-
-class Event(_Open):
-    seq: int
-    t: float = Field(description="simulated time [s]")
-    level: Level
-    source: str
-    message: str
+    speed: Annotated[float | None, Field(description="requested real-time factor")] = None
+    behind_s: Annotated[float | None, Field(description="how far the mission lags the requested speed [s]")] = None
+    achieved_speed: Annotated[float | None, Field(description="real-time factor achieved over the last 2 s of "
+                                                              "wall time")] = None
+    previous_mission: Annotated[str | None, Field(description="scenario of the replaced mission whose report and "
+                                                              "recording are kept (GET /api/previous/...)")] = None
 
 
 class Health(BaseModel):
@@ -382,7 +312,7 @@ async def post_logout(request: Request) -> JSONResponse:
     return reply
 
 
-@health.get("/status", response_model=Status, summary="Mission phase, UAV telemetry, UGV poses, obstacles")
+@health.get("/status", response_model=ConsoleStatus, summary="Mission phase, UAV telemetry, UGV poses, obstacles")
 async def get_status(console: ConsoleDep) -> dict:
     # a cached sample: answered on the event loop, no worker thread, never waits for the mission
     return plain(console.status())
@@ -561,7 +491,7 @@ def get_record_rosbag(console: ConsoleDep) -> Response:
     return _attachment(session.rosbag.zip_bytes(name), "application/zip", f"{name}.zip")
 
 
-@events.get("/events", response_model=list[Event], dependencies=Slow, responses=BUSY, summary="Mission events after `since` (WebSocket: WS /api/events)")
+@events.get("/events", response_model=list[MissionEvent], dependencies=Slow, responses=BUSY, summary="Mission events after `since` (WebSocket: WS /api/events)")
 def get_events(console: ConsoleDep, since: Annotated[int, Query(ge=0, le=2**62)] = 0) -> list:
     return plain([e.as_dict() for e in console.mission.events(since) if e.seq >= since])
 
