@@ -86,7 +86,7 @@ def _check_downloads(c: ConsoleServer, tmp_path: Path) -> None:
     for link in ("/api/report", "/api/map.pgm", "/api/map.yaml", "/api/obstacles.ply", "/api/record.mcap",
                  "/api/record.bag.zip"):
         assert c.http.get(link).status_code == 200, link
-    grid, data = c.console.mission.merged_map()
+    grid, data = c.console.mission.snapshot().merged_map
     meta, loaded = map_server_load(c.http.get("/api/map.pgm").content, c.http.get("/api/map.yaml").text)
     assert meta["resolution"] == pytest.approx(grid.resolution)
     assert meta["origin"][:2] == pytest.approx(list(grid.origin))
@@ -95,7 +95,7 @@ def _check_downloads(c: ConsoleServer, tmp_path: Path) -> None:
 
     (tmp_path / "obstacles.ply").write_bytes(c.http.get("/api/obstacles.ply").content)
     pts = np.asarray(o3d.io.read_point_cloud(str(tmp_path / "obstacles.ply")).points)
-    np.testing.assert_allclose(pts, c.console.mission.obstacle_cloud_without_walls(), atol=1e-6)  # walls apart
+    np.testing.assert_allclose(pts, c.console.mission.snapshot().obstacle_cloud_without_walls, atol=1e-6)  # walls apart
 
     reader = make_reader(io.BytesIO(c.http.get("/api/record.mcap").content))
     summary = reader.get_summary()
@@ -154,7 +154,7 @@ def test_operator_page_flies_the_survey_and_builds_the_map(tmp_path):
             sync_api.expect(page.locator("#event-log")).to_contain_text("exploration started", timeout=30_000)
             sync_api.expect(page.locator("#phase")).to_have_text(re.compile("done|failed|aborted"), timeout=300_000)
             assert page.locator("#phase").inner_text() == "done"
-            grid, data = c.console.mission.merged_map()
+            grid, data = c.console.mission.snapshot().merged_map
             sx, sy = c.console.mission.site.area
             free = (data >= 0) & (data <= 25)  # map_saver's free
             assert free.sum() * grid.resolution ** 2 > 0.6 * sx * sy  # the UGVs mapped most of the arena

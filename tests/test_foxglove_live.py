@@ -132,7 +132,7 @@ def test_a_foxglove_client_receives_the_recordings_topics_live(explored):
     assert clouds, "no obstacle cloud arrived"
     t_ns, last = clouds[-1]
     points = np.frombuffer(base64.b64decode(last["data"]), dtype=[("xyz", "<f4", 3), ("rgba", "u1", 4)])
-    final = np.asarray(c.console.mission.obstacle_cloud(), np.float32).reshape(-1, 3)
+    final = np.asarray(c.console.mission.snapshot().obstacle_cloud, np.float32).reshape(-1, 3)
     assert len(points) == len(final) > 0  # the cloud the mission holds, point for point
     np.testing.assert_allclose(points["xyz"], final, atol=1e-6)
     assert datetime.fromtimestamp(t_ns / 1e9, timezone.utc).year >= 2026  # the wall-clock time base
@@ -140,7 +140,7 @@ def test_a_foxglove_client_receives_the_recordings_topics_live(explored):
     grids = fox.topic("/map")
     assert grids, "no map arrived"
     g = grids[-1][1]
-    grid, data = c.console.mission.merged_map()
+    grid, data = c.console.mission.snapshot().merged_map
     assert g["column_count"] == grid.width
     assert np.frombuffer(base64.b64decode(g["data"]), np.int8).size == data.size
     assert fox.topic("/tf") and fox.topic("/arena") and fox.topic("/robot_1/scan")

@@ -36,9 +36,10 @@ def test_the_rosbag_records_nothing_idle_nor_after_the_end(tmp_path):
     m = session.mission
 
     def run(seconds: float) -> None:  # of mission time, stepped as the console's runner does
-        t_end = m.t + seconds
-        while m.t < t_end:
-            assert safe_step(m), m.last_error
+        clock = session.backend.clock
+        t_end = clock.now() + seconds
+        while clock.now() < t_end:
+            assert safe_step(m), m.snapshot().last_error
             session.observe(m)
 
     try:

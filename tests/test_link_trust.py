@@ -300,8 +300,8 @@ def test_mission_raises_a_warning_alarm_for_an_untrusted_link(monkeypatch):
     try:
         m = Mission(config, backend)
         m.step()
-        (alarm,) = [a for a in m.alarms() if a.id == "link_untrusted"]
-        assert alarm.severity == "warning" and alarm.text == m.link.trust_warning
+        (alarm,) = [a for a in m.status().alarms if a.id == "link_untrusted"]
+        assert alarm.severity == "warning" and alarm.text == m._uav.link.trust_warning
         assert [e.level for e in m.events() if e.source == "alarm" and e.message == alarm.text] == ["warning"]
     finally:
         untrusted.close()

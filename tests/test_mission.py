@@ -29,7 +29,7 @@ def _config(scenario, *extra):
 def _position_error(mission, scenario) -> float:
     """The first UGV's initial-pose error against the scenario's truth [m]."""
     u = scenario.ugvs[0]
-    x, y, _ = mission.ugv_estimates()[u.name]
+    x, y, _ = mission.snapshot().ugv_estimate[u.name]
     return math.hypot(x - u.pose[0], y - u.pose[1])
 
 
@@ -92,7 +92,7 @@ def test_commands_respect_the_phase():
     assert st.phase == "survey" and st.uav.link_up and 0 < st.progress < 0.5
     assert math.isclose(st.sim_time_s, 15.0, abs_tol=0.02)
     m.abort()
-    assert m.phase == "aborted"
+    assert m.snapshot().phase == "aborted"
 
 
 @pytest.mark.slow
@@ -100,16 +100,16 @@ def test_link_cut_mid_survey_loses_no_recorded_frame():
     s = load_scenario("localization_single")
     m = _mission(s, "mission.explore=false")
     m.launch_survey()
-    while m.t < 20.0:
+    while m.snapshot().t < 20.0:
         m.step()
-    lane = m.link.lane
-    m.link.end.impairment.cut_until(25.0)  # both directions dropped for 5 s
-    while m.phase == "survey" and m.t < 300:
+    lane = m._uav.link.lane
+    m._uav.link.end.impairment.cut_until(25.0)  # both directions dropped for 5 s
+    while m.snapshot().phase == "survey" and m.snapshot().t < 300:
         m.step()
-    kinds = [e.get("type") for e in m.link.events]
+    kinds = [e.get("type") for e in m._uav.link.events]
     assert "link_lost" in kinds and "link_restored" in kinds
-    assert lane >= 0 and m.phase == "map_initialised", m.last_error
-    r = m.survey_summary()
+    assert lane >= 0 and m.snapshot().phase == "map_initialised", m.snapshot().last_error
+    r = m.findings().survey
     assert r["frames_placed_onboard"] > 0 and r["frames_unplaced"] == 0
     assert _position_error(m, s) < 0.015
 
@@ -121,19 +121,19 @@ def test_a_survey_returned_home_by_the_pilot_is_resumed_and_localizes_every_ugv(
     with pytest.raises(MissionConflict, match="no interrupted survey"):
         m.resume_survey()
     m.launch_survey()
-    while m.t < 20.0:
+    while m.snapshot().t < 20.0:
         m.step()
     readings = m.status().ugvs[0].readings
-    m.backend.vehicle._request_mode("AUTO.RTL")  # the pilot's return switch
-    while m.phase == "survey" and m.t < 300:
+    m._backend.vehicle._request_mode("AUTO.RTL")  # the pilot's return switch
+    while m.snapshot().phase == "survey" and m.snapshot().t < 300:
         m.step()
     st = m.status()
-    assert m.phase == "failed" and st.uav.survey_interrupted and "resume it" in m.last_error
+    assert m.snapshot().phase == "failed" and st.uav.survey_interrupted and "resume it" in m.snapshot().last_error
     m.resume_survey()  # what POST /api/survey/resume calls: the readings so far are kept
-    assert m.phase == "survey" and m.status().ugvs[0].readings >= readings
-    while m.phase == "survey" and m.t < 600:
+    assert m.snapshot().phase == "survey" and m.status().ugvs[0].readings >= readings
+    while m.snapshot().phase == "survey" and m.snapshot().t < 600:
         m.step()
-    assert m.phase == "map_initialised", m.last_error
+    assert m.snapshot().phase == "map_initialised", m.snapshot().last_error
     assert _position_error(m, s) < 0.015
 
 
@@ -143,17 +143,17 @@ def test_a_lower_plane_threshold_mid_survey_segments_more_of_the_next_frames():
     a, b = (_mission(s, "mission.explore=false", seed=2) for _ in range(2))
     for m in (a, b):
         m.launch_survey()
-        while m.t < 40.0:
+        while m.snapshot().t < 40.0:
             m.step()
     # same frames, same parameters so far (Open3D's RANSAC shares one generator between the two)
-    assert abs(a.segmented_points - b.segmented_points) <= 0.01 * a.segmented_points
-    before_a, before_b = a.segmented_points, b.segmented_points
+    assert abs(a._segmented_points - b._segmented_points) <= 0.01 * a._segmented_points
+    before_a, before_b = a._segmented_points, b._segmented_points
     b.set_params({"obstacles": {"plane_threshold_m": 0.01}})  # what PATCH /api/params and the slider call
     for m in (a, b):
-        while m.t < 60.0:
+        while m.snapshot().t < 60.0:
             m.step()
     assert b.config.obstacles.plane_threshold_m == 0.01 and a.config.obstacles.plane_threshold_m == 0.02
-    assert b.segmented_points - before_b > 1.08 * (a.segmented_points - before_a) > 0
+    assert b._segmented_points - before_b > 1.08 * (a._segmented_points - before_a) > 0
 
 
 def test_a_step_that_raises_ends_the_mission_failed_with_the_error_and_the_vehicles_stopped():
@@ -166,9 +166,9 @@ def test_a_step_that_raises_ends_the_mission_failed_with_the_error_and_the_vehic
 
     m._process_color = broken
     run_to_end(m, max_sim_s=120)
-    assert m.phase == "failed" and m.crashed and "ValueError: bad colour frame" in m.last_error
+    assert m.snapshot().phase == "failed" and m.snapshot().crashed and "ValueError: bad colour frame" in m.snapshot().last_error
     assert any(e.level == "error" and "bad colour frame" in e.message for e in m.events())
-    assert m.link.phase in ("landing", "aborted", "done")  # the UAV was told to land
+    assert m._uav.link.phase in ("landing", "aborted", "done")  # the UAV was told to land
     for _ in range(200):  # a crashed mission still steps its world and link (heartbeats, the landing)
         m.step()
-    assert m.phase == "failed"
+    assert m.snapshot().phase == "failed"

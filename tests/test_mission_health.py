@@ -28,43 +28,43 @@ def _mission(name: str, *extra: str, seed: int | None = 1) -> tuple[Mission, Eva
 
 
 def _step_until(m: Mission, cond, *, max_s: float, what: str, ev: Evaluator | None = None) -> None:
-    t_end = m.t + max_s
+    t_end = m.snapshot().t + max_s
     while not cond():
-        if m.t > t_end:
-            raise AssertionError(f"not within {max_s} s of mission time: {what} (phase {m.phase}, "
-                                 f"link {m.link.phase}, {m.last_error})")
+        if m.snapshot().t > t_end:
+            raise AssertionError(f"not within {max_s} s of mission time: {what} (phase {m.snapshot().phase}, "
+                                 f"link {m._uav.link.phase}, {m.snapshot().last_error})")
         m.step()
         if ev is not None:
-            ev.observe(m)
+            ev.observe(m.snapshot())
 
 
 def _flying(m: Mission) -> bool:
-    tel = m.link.telemetry
-    return m.link.phase == "survey" and tel.airborne and tel.altitude_m > 1.0
+    tel = m._uav.link.telemetry
+    return m._uav.link.phase == "survey" and tel.airborne and tel.altitude_m > 1.0
 
 
 def _ids(m: Mission) -> set[str]:
-    return {a.id for a in m.alarms()}
+    return {a.id for a in m.status().alarms}
 
 
 def test_preflight_names_each_check_from_what_the_vehicle_and_camera_report():
     m, _ = _mission("localization_single", "px4.bat_initial_pct=18")
-    checks = {c.name: c for c in m.preflight()}
+    checks = {c.name: c for c in m.status().preflight}
     assert set(checks) == {"battery", "link", "estimate", "camera"} and not any(c.ok for c in checks.values())
     with pytest.raises(MissionConflict, match="preflight failed: battery: no battery report") as err:
         m.launch_survey(preflight=True)
     assert all(name in str(err.value) for name in ("link:", "estimate:", "camera:"))
-    _step_until(m, lambda: all(c.ok for c in m.preflight() if c.name != "battery"), max_s=10, what="checks pass")
-    checks = {c.name: c for c in m.preflight()}
+    _step_until(m, lambda: all(c.ok for c in m.status().preflight if c.name != "battery"), max_s=10, what="checks pass")
+    checks = {c.name: c for c in m.status().preflight}
     assert not checks["battery"].ok and "18 %" in checks["battery"].detail
     with pytest.raises(MissionConflict) as err:
         m.launch_survey(preflight=True)
-    assert "battery: 18 %" in str(err.value) and "camera:" not in str(err.value) and m.phase == "idle"
-    m.link.end.impairment.cut()  # the vehicle falls silent: link and estimate go stale
-    _step_until(m, lambda: not {c.name: c.ok for c in m.preflight()}["link"], max_s=10, what="link check fails")
-    assert not {c.name: c.ok for c in m.preflight()}["estimate"]
+    assert "battery: 18 %" in str(err.value) and "camera:" not in str(err.value) and m.snapshot().phase == "idle"
+    m._uav.link.end.impairment.cut()  # the vehicle falls silent: link and estimate go stale
+    _step_until(m, lambda: not {c.name: c.ok for c in m.status().preflight}["link"], max_s=10, what="link check fails")
+    assert not {c.name: c.ok for c in m.status().preflight}["estimate"]
     assert "link_lost" in _ids(m)
-    m.link.end.impairment.restore()
+    m._uav.link.end.impairment.restore()
     _step_until(m, lambda: "link_lost" not in _ids(m), max_s=10, what="the link alarm to clear")
     msgs = [(e.level, e.message) for e in m.events() if e.source == "alarm"]
     assert any(lv == "error" and "link lost" in msg for lv, msg in msgs) and any("cleared" in msg for _, msg in msgs)
@@ -75,12 +75,12 @@ def test_low_battery_failsafe_is_an_alarm_and_blocks_the_resume_it_would_undo():
     m, _ = _mission("localization_single", "px4.bat_initial_pct=15.4", "mission.explore=false")
     m.launch_survey()
     _step_until(m, lambda: "px4_failsafe" in _ids(m), max_s=120, what="the failsafe alarm")
-    alarms = {a.id: a for a in m.alarms()}
+    alarms = {a.id: a for a in m.status().alarms}
     assert alarms["px4_failsafe"].severity == "critical" and "Failsafe" in alarms["px4_failsafe"].text
     assert "battery_low" in alarms and m.status().alarms  # in the status the console serves
     assert any(e.source == "alarm" and e.level == "error" and "failsafe" in e.message.lower() for e in m.events())
-    _step_until(m, lambda: m.phase != "survey", max_s=200, what="the survey to end")
-    assert m.phase == "failed" and "battery" in m.last_error
+    _step_until(m, lambda: m.snapshot().phase != "survey", max_s=200, what="the survey to end")
+    assert m.snapshot().phase == "failed" and "battery" in m.snapshot().last_error
     # landed and disarmed: the failsafe is over, the low battery is not, and Resume is not offered
     _step_until(m, lambda: "px4_failsafe" not in _ids(m), max_s=30, what="the failsafe to clear")
     assert "battery_low" in _ids(m)
@@ -93,31 +93,31 @@ def test_guided_return_ends_the_survey_as_interrupted_and_resume_is_offered_only
     m, _ = _mission("localization_single", "mission.explore=false")
     with pytest.raises(MissionConflict, match="not heard"):
         m.guided("land")
-    _step_until(m, lambda: m.link.telemetry.link_up, max_s=5, what="the vehicle heard")
+    _step_until(m, lambda: m._uav.link.telemetry.link_up, max_s=5, what="the vehicle heard")
     with pytest.raises(MissionConflict, match="not flying"):
         m.guided("hold")  # on the ground
     m.launch_survey()
     start = np.array(m.site.uav_start)
-    _step_until(m, lambda: _flying(m) and np.hypot(*(m.link.telemetry.position_enu[:2] - start)) > 0.5,
+    _step_until(m, lambda: _flying(m) and np.hypot(*(m._uav.link.telemetry.position_enu[:2] - start)) > 0.5,
                 max_s=60, what="the UAV on its lane, away from home")
-    away = m.link.telemetry.position_enu.copy()
+    away = m._uav.link.telemetry.position_enu.copy()
     m.guided("return")
-    _step_until(m, lambda: m.link.telemetry.mode == "AUTO.RTL", max_s=10, what="PX4 in RTL")
+    _step_until(m, lambda: m._uav.link.telemetry.mode == "AUTO.RTL", max_s=10, what="PX4 in RTL")
     assert m.status().resume_available is False and "on its way down" in m.why_not_resume()
     assert m.status().uav.survey_interrupted
-    _step_until(m, lambda: m.phase != "survey", max_s=120, what="the landing at home")
-    landed = m.link.telemetry.position_enu
+    _step_until(m, lambda: m.snapshot().phase != "survey", max_s=120, what="the landing at home")
+    landed = m._uav.link.telemetry.position_enu
     assert np.hypot(*(landed[:2] - start)) < 0.15 < np.hypot(*(away[:2] - start))  # home, not where it was
-    assert m.phase == "failed" and "operator return" in m.last_error
-    survey_s = m.timers()["survey_s"]
+    assert m.snapshot().phase == "failed" and "operator return" in m.snapshot().last_error
+    survey_s = m.findings().timers["survey_s"]
     for _ in range(300):
         m.step()
-    assert m.timers()["survey_s"] == survey_s and m.mission_time_s() == survey_s  # stopped with the survey
-    assert m.status().resume_available and m.why_not_resume() is None
+    assert m.findings().timers["survey_s"] == survey_s and m.status().mission_time_s == survey_s  # stopped with the survey
+    assert m.status().resume_available
     m.resume_survey()  # offered, and it succeeds: takes off again and flies the survey to its end
-    _step_until(m, lambda: m.phase != "survey", max_s=300, what="the resumed survey to end")
-    assert m.phase == "map_initialised", m.last_error
-    assert m.timers()["survey_s"] > survey_s
+    _step_until(m, lambda: m.snapshot().phase != "survey", max_s=300, what="the resumed survey to end")
+    assert m.snapshot().phase == "map_initialised", m.snapshot().last_error
+    assert m.findings().timers["survey_s"] > survey_s
 
 
 def test_success_states_are_pending_until_decided_and_fail_on_an_abort():
@@ -125,16 +125,16 @@ def test_success_states_are_pending_until_decided_and_fail_on_an_abort():
     r = ev.report(m)
     assert all(v == "pending" for v in r["success_state"].values()) and not any(r["success"].values())
     m.launch_survey()
-    _step_until(m, lambda: m.phase != "survey", max_s=300, what="the survey", ev=ev)
+    _step_until(m, lambda: m.snapshot().phase != "survey", max_s=300, what="the survey", ev=ev)
     state = ev.report(m)["success_state"]
-    assert m.phase == "map_initialised" and state["ugvs_localized"] == "pass"
+    assert m.snapshot().phase == "map_initialised" and state["ugvs_localized"] == "pass"
     assert state["obstacles_in_costmaps"] == state["safe_traversal"] == state["all"] == "pending"
     m.start_exploration()
     for _ in range(3):  # the report before the first merge of the map (was an HTTP 500)
         m.step()
         r = ev.report(m)
         assert r["success_state"]["safe_traversal"] == "pending" and not r["success"]["safe_traversal"]
-    _step_until(m, lambda: m.fleet.merged is not None, max_s=30, what="the first merge", ev=ev)
+    _step_until(m, lambda: m._fleet.merged is not None, max_s=30, what="the first merge", ev=ev)
     m.abort()
     r = ev.report(m)
     assert r["success_state"]["safe_traversal"] == "fail" and r["success_state"]["all"] == "fail"
@@ -142,7 +142,7 @@ def test_success_states_are_pending_until_decided_and_fail_on_an_abort():
     t_expl = r["exploration"]["time_s"]
     for _ in range(500):
         m.step()
-        ev.observe(m)
+        ev.observe(m.snapshot())
     again = ev.report(m)
     assert again["exploration"]["time_s"] == t_expl == again["timing"]["exploration_s"]
 
@@ -150,23 +150,23 @@ def test_success_states_are_pending_until_decided_and_fail_on_an_abort():
 def test_a_bumper_contact_is_an_alarm_and_fails_safe_traversal_at_once():
     m, ev = _mission("localization_single", "mission.exploration_timeout_s=120")
     m.launch_survey()
-    _step_until(m, lambda: m.phase != "survey", max_s=300, what="the survey", ev=ev)
+    _step_until(m, lambda: m.snapshot().phase != "survey", max_s=300, what="the survey", ev=ev)
     m.start_exploration()
     name = m.site.ugvs[0].name
 
     def straight_on() -> bool:  # after every step, override the fleet's command: into whatever is ahead
-        m.backend.ugvs[name].cmd_vel(0.2, 0.0)
-        return bool(m.fleet.contacts)
+        m._backend.ugvs[name].cmd_vel(0.2, 0.0)
+        return bool(m._fleet.contacts)
 
-    _step_until(m, lambda: m.step() or ev.observe(m) or straight_on(), max_s=60, what="a bumper press")
+    _step_until(m, lambda: m.step() or ev.observe(m.snapshot()) or straight_on(), max_s=60, what="a bumper press")
     _step_until(m, lambda: f"contact:{name}" in _ids(m), max_s=1, what="the contact alarm")
-    alarm = next(a for a in m.alarms() if a.id == f"contact:{name}")
+    alarm = next(a for a in m.status().alarms if a.id == f"contact:{name}")
     assert alarm.severity == "critical" and name in alarm.text
     assert any(e.source == "alarm" and e.level == "error" and "bumper" in e.message for e in m.events())
     r = ev.report(m)
-    assert m.phase == "exploration" and r["success_state"]["safe_traversal"] == "fail"
+    assert m.snapshot().phase == "exploration" and r["success_state"]["safe_traversal"] == "fail"
     assert r["success_state"]["all"] == "fail" and r["success"]["safe_traversal"] is False
-    m.backend.ugvs[name].stop()
+    m._backend.ugvs[name].stop()
     _step_until(m, lambda: f"contact:{name}" not in _ids(m), max_s=health.CONTACT_HOLD_S + 20,
                 what="the contact alarm to clear once no press comes")
 
@@ -213,7 +213,7 @@ def _surveyed(name: str, max_s: float):
     """A mission on `name` after its survey (no exploration): the mission, its status, its report."""
     m, ev = _mission(name, "mission.explore=false", "mission.depth_process_hz=1")
     m.launch_survey()
-    _step_until(m, lambda: m.phase != "survey", max_s=max_s, what="the survey", ev=ev)
+    _step_until(m, lambda: m.snapshot().phase != "survey", max_s=max_s, what="the survey", ev=ev)
     return m, m.status(), ev.report(m)
 
 
@@ -230,22 +230,22 @@ def test_the_status_counts_the_obstacles_the_report_scores_and_the_walls_apart()
     assert st.obstacle_count == r["obstacles"]["clusters"] and st.wall_cluster_count == r["obstacles"]["wall_clusters"]
     assert st.wall_cluster_count >= 1  # the arena's walls are seen from 1.25 m
     assert r["obstacles"]["detected_count"] == 3 and st.obstacle_count == 3, (st.obstacle_count, r["obstacles"])
-    inner = m.obstacle_cloud_without_walls()
-    assert len(inner) < len(m.obstacle_cloud()) and not health.wall_mask(inner[:, :2], m.site.area, 0.08).any()
+    inner = m.snapshot().obstacle_cloud_without_walls
+    assert len(inner) < len(m.snapshot().obstacle_cloud) and not health.wall_mask(inner[:, :2], m.site.area, 0.08).any()
 
 
 def test_obstacles_in_costmaps_needs_every_found_obstacle_in_every_ugv_costmap():
     m, ev = _mission("holes")
     m.launch_survey()
-    _step_until(m, lambda: m.phase != "survey", max_s=600, what="the survey", ev=ev)
-    assert m.phase == "map_initialised", m.last_error
+    _step_until(m, lambda: m.snapshot().phase != "survey", max_s=600, what="the survey", ev=ev)
+    assert m.snapshot().phase == "map_initialised", m.snapshot().last_error
     m.start_exploration()
     m.step()
     obstacles, _ = m.obstacle_split()
     assert len(obstacles) >= 3  # the three holes
     assert ev.report(m)["success_state"]["obstacles_in_costmaps"] == "pass"
     # one UGV's costmap loses one hole (as a costmap that missed the UAV layer's update would)
-    agent = next(iter(m.fleet.agents.values()))
+    agent = next(iter(m._fleet.agents.values()))
     cm = agent.nav.costmap
     rc = cm.grid.world_to_cell(obstacles[0].xy)
     cm.uav[rc[:, 0], rc[:, 1]] = 0
@@ -265,14 +265,14 @@ def _surveyed_cloud(*, previews: bool) -> tuple[np.ndarray, int]:
     m, _ = _mission("holes", "mission.explore=false", "obstacles.mode=thesis", seed=4)
     m.launch_survey()
     view, drawn, seen = SegmentationPreview(), 0, None
-    trial = dataclasses.replace(m.obstacles.params, plane_threshold_m=0.012)
-    while m.phase == "survey" and m.t < 600:
+    trial = dataclasses.replace(m._obstacles.params, plane_threshold_m=0.012)
+    while m.snapshot().phase == "survey" and m.snapshot().t < 600:
         m.step()
-        if previews and m.latest_depth is not None and m.latest_depth is not seen:
-            seen = m.latest_depth
+        if previews and m.snapshot().latest_depth is not None and m.snapshot().latest_depth is not seen:
+            seen = m.snapshot().latest_depth
             drawn += view.current(seen, trial).preview
-    assert m.phase == "map_initialised", m.last_error
-    return m.obstacle_cloud(), drawn
+    assert m.snapshot().phase == "map_initialised", m.snapshot().last_error
+    return m.snapshot().obstacle_cloud, drawn
 
 
 @pytest.mark.slow

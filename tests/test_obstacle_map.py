@@ -235,21 +235,21 @@ def test_a_live_mode_change_keeps_the_fused_obstacles_both_ways():
                          + ["mission.explore=false"])
     mission = Mission(config, SimBackend(config, scenario))
     mission.launch_survey()
-    while mission.phase == "survey" and mission.link.progress.fraction < 0.6:
+    while mission.snapshot().phase == "survey" and mission._uav.link.progress.fraction < 0.6:
         mission.step()
 
     def detected() -> set[int]:
         """The scenario's obstacles a stored cluster overlaps (grown by 5 cm, as the report counts)."""
         return {i for i, o in enumerate(scenario.obstacles)
-                for c in mission.obstacles.clusters() if o.contains(np.asarray(c.xy), grow=0.05).any()}
+                for c in mission._obstacles.clusters() if o.contains(np.asarray(c.xy), grow=0.05).any()}
 
-    cloud, found = mission.obstacle_cloud(), detected()
+    cloud, found = mission.snapshot().obstacle_cloud, detected()
     assert found
     for mode in ("thesis", "default"):
         mission.set_params({"obstacles": {"mode": mode}})
         assert detected() == found, mode
-        moved = mission.obstacle_cloud()  # the same columns, one point each, at their mean z
+        moved = mission.snapshot().obstacle_cloud  # the same columns, one point each, at their mean z
         assert len(moved) == len(cloud) and np.allclose(np.sort(moved, axis=0), np.sort(cloud, axis=0), atol=1e-9)
-    while mission.phase == "survey":  # and fusion goes on in the store it was moved to
+    while mission.snapshot().phase == "survey":  # and fusion goes on in the store it was moved to
         mission.step()
     assert detected() >= found

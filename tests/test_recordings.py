@@ -178,8 +178,8 @@ def test_the_disk_budget_stops_the_recording_with_a_warning_and_deletes_nothing(
                    for e in events)
         size = stream.path.stat().st_size
         # the mission flies on (20 simulated seconds more), and the file does not grow
-        t0 = c.console.mission.t
-        wait_for(lambda: c.console.mission.t > t0 + 20 or c.status()["phase"] not in ("survey", "map_initialised"),
+        t0 = c.console.mission.snapshot().t
+        wait_for(lambda: c.console.mission.snapshot().t > t0 + 20 or c.status()["phase"] not in ("survey", "map_initialised"),
                  timeout_s=300, what="20 more simulated seconds")
         assert stream.path.stat().st_size == size and c.console.recording() is stream
         with open(stream.path, "rb") as f:
@@ -202,7 +202,7 @@ def test_the_disk_budget_stops_the_recording_with_a_warning_and_deletes_nothing(
         assert c.http.post("/api/abort", json={}).status_code in (200, 409)
         (rec_dir / "earlier.mcap").unlink()
         _reset(c)  # a new mission looks at the directory at its first step
-        t0 = c.console.mission.t
-        wait_for(lambda: c.console.mission.t > t0 + 1.0, timeout_s=60, what="the new mission's first steps")
+        t0 = c.console.mission.snapshot().t
+        wait_for(lambda: c.console.mission.snapshot().t > t0 + 1.0, timeout_s=60, what="the new mission's first steps")
         assert _alarm(c) is None
     assert _files(rec_dir).keys() == {stream.path.name} and stream.path.stat().st_size == size

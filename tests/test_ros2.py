@@ -104,10 +104,10 @@ def _session(name: str, port: int, *extra: str):
 def _step_until(mission, predicate, *, timeout_s: float, what: str) -> None:
     deadline = time.monotonic() + timeout_s
     while not predicate():
-        assert safe_step(mission), mission.last_error
+        assert safe_step(mission), mission.snapshot().last_error
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what} "
-                                 f"(phase {mission.phase}, t={mission.t:.1f} s, {mission.last_error})")
+                                 f"(phase {mission.snapshot().phase}, t={mission.snapshot().t:.1f} s, {mission.snapshot().last_error})")
 
 
 class Listener:
@@ -226,13 +226,13 @@ def test_a_plain_rclpy_ugv_is_localized_and_driven_and_the_outputs_reach_ros_too
             m = session.mission
             try:
                 m.launch_survey()
-                _step_until(m, lambda: m.phase != "survey", timeout_s=300, what="the survey")
-                assert m.phase == "map_initialised", m.last_error
-                x, y, _ = m.ugv_estimates()[u.name]
+                _step_until(m, lambda: m.snapshot().phase != "survey", timeout_s=300, what="the survey")
+                assert m.snapshot().phase == "map_initialised", m.snapshot().last_error
+                x, y, _ = m.snapshot().ugv_estimate[u.name]
                 assert math.hypot(x - u.pose[0], y - u.pose[1]) < 0.02
                 m.start_exploration()
-                _step_until(m, lambda: m.fleet.merged is not None, timeout_s=60, what="the first merged map")
-                m.fleet.send(u.name, (u.pose[0], u.pose[1] - 0.6))  # an operator goal 0.6 m away
+                _step_until(m, lambda: m._fleet.merged is not None, timeout_s=60, what="the first merged map")
+                m._fleet.send(u.name, (u.pose[0], u.pose[1] - 0.6))  # an operator goal 0.6 m away
                 _step_until(m, lambda: ugv.moved() > 0.2, timeout_s=120, what="the rclpy UGV to drive")
                 assert any(abs(v) > 0.01 for v, _ in ugv.commands)
                 session.observe(m)
@@ -266,7 +266,7 @@ def test_missing_topics_wrong_types_and_bad_frames_are_reported_once_and_stop_no
         wrong = fake.node.create_publisher(String, "/camera/camera/depth/camera_info", SENSOR_QOS)  # a wrong type
         image = fake.node.create_publisher(Image, "/camera/camera/color/image_raw", SENSOR_QOS)
         info = fake.node.create_publisher(CameraInfo, "/camera/camera/color/camera_info", SENSOR_QOS)
-        m.backend.cameras.start()
+        m._backend.cameras.start()
         wait_for(lambda: image.get_subscription_count() and info.get_subscription_count(), timeout_s=30,
                  what="the console to subscribe to the camera")
         for _ in range(3):
@@ -287,7 +287,7 @@ def test_missing_topics_wrong_types_and_bad_frames_are_reported_once_and_stop_no
                   "arrived after one stamped", "config says 1280x720")
         while not all(said(w) for w in wanted):
             assert safe_step(m) and time.monotonic() < deadline, [e.message for e in m.events()]
-        assert m.phase == "idle" and not m.crashed
+        assert m.snapshot().phase == "idle" and not m.snapshot().crashed
         n = len(m.events())
         for _ in range(50):
             safe_step(m)
@@ -305,13 +305,13 @@ def test_a_robot_side_killed_mid_exploration_leaves_the_ugv_lost_and_stopped(dom
         m = session.mission
         try:
             m.launch_survey()
-            _step_until(m, lambda: m.phase != "survey", timeout_s=300, what="the survey")
+            _step_until(m, lambda: m.snapshot().phase != "survey", timeout_s=300, what="the survey")
             m.start_exploration()
-            _step_until(m, lambda: m.fleet.merged is not None, timeout_s=60, what="the first merged map")
+            _step_until(m, lambda: m._fleet.merged is not None, timeout_s=60, what="the first merged map")
             proc.kill()  # no goodbye: the robots and the vehicle are gone
             _step_until(m, lambda: "robot_1" in m.status().lost_ugvs, timeout_s=60, what="the UGV to be lost")
             assert any("robot_1: out of the exploration: lost" in e.message for e in m.events())
-            assert m.fleet.agents["robot_1"].nav.cmd == (0.0, 0.0) and not m.crashed
-            _step_until(m, lambda: not m.link.telemetry.link_up, timeout_s=60, what="the MAVLink link to drop")
+            assert m._fleet.agents["robot_1"].nav.cmd == (0.0, 0.0) and not m.snapshot().crashed
+            _step_until(m, lambda: not m._uav.link.telemetry.link_up, timeout_s=60, what="the MAVLink link to drop")
         finally:
             session.close()

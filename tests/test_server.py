@@ -177,7 +177,7 @@ def test_a_failure_mid_survey_fails_the_mission_visibly_and_the_console_stays_us
     def broken(*args, **kwargs):
         raise RuntimeError("injected depth pipeline failure")
 
-    mission.obstacles.process = broken  # the next depth frame raises inside the mission's step
+    mission._obstacles.process = broken  # the next depth frame raises inside the mission's step
     wait_for(lambda: idle.status()["phase"] == "failed", timeout_s=120, what="the mission to fail")
     s = idle.status()
     assert "RuntimeError: injected depth pipeline failure" in s["last_error"] and "phase survey" in s["last_error"]
@@ -207,10 +207,10 @@ def _check_partial_exports(console, tmp_path) -> None:
     (tmp_path / "obstacles.ply").write_bytes(ply.content)
     pts = np.asarray(o3d.io.read_point_cloud(str(tmp_path / "obstacles.ply")).points)
     # the arena's wall bases are left out by default, and come with ?walls=true
-    np.testing.assert_allclose(pts, console.console.mission.obstacle_cloud_without_walls(), atol=1e-6)
+    np.testing.assert_allclose(pts, console.console.mission.snapshot().obstacle_cloud_without_walls, atol=1e-6)
     (tmp_path / "all.ply").write_bytes(console.http.get("/api/obstacles.ply", params={"walls": "true"}).content)
     every = np.asarray(o3d.io.read_point_cloud(str(tmp_path / "all.ply")).points)
-    np.testing.assert_allclose(every, console.console.mission.obstacle_cloud(), atol=1e-6)
+    np.testing.assert_allclose(every, console.console.mission.snapshot().obstacle_cloud, atol=1e-6)
     # the recording closes (summary written) at the mission's first step after it ended
     wait_for(lambda: console.console.recording().finished, timeout_s=30, what="the recording to close")
     rec = console.http.get("/api/record.mcap")
@@ -266,7 +266,7 @@ def test_twenty_websocket_clients_and_status_during_a_survey(idle, tmp_path):
         # the segmentation threshold changes live, for the next frames of this flight
         r = idle.http.patch("/api/params", json={"obstacles": {"plane_threshold_m": 0.01}})
         assert r.status_code == 200, r.text
-        assert idle.console.mission.obstacles.params.plane_threshold_m == 0.01
+        assert idle.console.mission._obstacles.params.plane_threshold_m == 0.01
         latencies = []
         for _ in range(300):
             t0 = time.perf_counter()

@@ -27,15 +27,15 @@ def _exploring(*extra: str) -> tuple[Mission, SimBackend]:
     backend = SimBackend(config, scenario)
     mission = Mission(config, backend)
     mission.launch_survey()
-    while mission.phase == "survey":
+    while mission.snapshot().phase == "survey":
         mission.step()
-    assert mission.phase == "map_initialised", mission.last_error
+    assert mission.snapshot().phase == "map_initialised", mission.snapshot().last_error
     mission.start_exploration()
     ugvs = backend.sim.ugvs
-    t_end = mission.t + 120.0
+    t_end = mission.snapshot().t + 120.0
     while not all(abs(u.v) > 0.15 for u in ugvs.values()):
         mission.step()
-        assert mission.phase == "exploration" and mission.t < t_end, "the UGVs never drove at speed"
+        assert mission.snapshot().phase == "exploration" and mission.snapshot().t < t_end, "the UGVs never drove at speed"
     return mission, backend
 
 
@@ -43,9 +43,9 @@ def _watch(mission: Mission, backend: SimBackend, seconds: float) -> tuple[float
     """Step for `seconds` of simulated time: (largest true displacement of any UGV [m], new contacts)."""
     start = {n: u.pose for n, u in backend.sim.ugvs.items()}
     contacts = sum(len(u.events) for u in backend.sim.ugvs.values())
-    t_end = mission.t + seconds
+    t_end = mission.snapshot().t + seconds
     moved = 0.0
-    while mission.t < t_end:
+    while mission.snapshot().t < t_end:
         mission.step()
         for n, u in backend.sim.ugvs.items():
             moved = max(moved, math.hypot(u.pose[0] - start[n][0], u.pose[1] - start[n][1]))
@@ -56,8 +56,8 @@ def _watch(mission: Mission, backend: SimBackend, seconds: float) -> tuple[float
 def test_abort_mid_exploration_stops_every_ugv_within_2_cm_and_no_contact_follows():
     mission, backend = _exploring()
     mission.abort()
-    assert mission.phase == "aborted"
-    assert all(a.nav.handle is None for a in mission.fleet.agents.values())  # goals cancelled
+    assert mission.snapshot().phase == "aborted"
+    assert all(a.nav.handle is None for a in mission._fleet.agents.values())  # goals cancelled
     moved, contacts = _watch(mission, backend, HOLD_S)
     assert moved < STOP_LIMIT_M, f"a UGV moved {100 * moved:.1f} cm after Abort"
     assert contacts == 0
@@ -68,7 +68,7 @@ def test_abort_mid_exploration_stops_every_ugv_within_2_cm_and_no_contact_follow
 def test_emergency_stop_holds_against_any_command_until_released():
     mission, backend = _exploring()
     mission.emergency_stop()
-    assert mission.phase == "aborted" and mission.status().estop
+    assert mission.snapshot().phase == "aborted" and mission.status().estop
     # whatever still commands a robot (a stale controller, another client), the stop holds on the next tick
     for ugv in backend.ugvs.values():
         ugv.cmd_vel(0.22, 0.0)
@@ -93,16 +93,16 @@ def test_the_emergency_stop_blocks_reset_and_scenario_change_until_released():
         with pytest.raises(MissionConflict, match="emergency stop"):
             runner.load("holes")
         runner.mission.release_stop()
-        assert runner.reset().estopped is False
+        assert runner.reset().snapshot().estop is False
     finally:
         runner.stop()
 
 
 def test_exploration_timeout_stops_every_ugv():
     mission, backend = _exploring("mission.exploration_timeout_s=10")
-    while mission.phase == "exploration":
+    while mission.snapshot().phase == "exploration":
         mission.step()
-    assert mission.phase == "done" and "stopped after" in mission.events()[-1].message
+    assert mission.snapshot().phase == "done" and "stopped after" in mission.events()[-1].message
     moved, contacts = _watch(mission, backend, HOLD_S)
     assert moved < STOP_LIMIT_M and contacts == 0
 
@@ -115,7 +115,7 @@ def test_a_failing_step_in_exploration_stops_every_ugv(monkeypatch):
 
     monkeypatch.setattr(mission, "_explore", broken)
     assert safe_step(mission)
-    assert mission.phase == "failed" and "planner exploded" in mission.last_error
+    assert mission.snapshot().phase == "failed" and "planner exploded" in mission.snapshot().last_error
     moved, contacts = _watch(mission, backend, HOLD_S)
     assert moved < STOP_LIMIT_M and contacts == 0
 
@@ -124,11 +124,11 @@ def test_a_failing_step_in_exploration_stops_every_ugv(monkeypatch):
 def test_a_lost_uav_link_in_exploration_leaves_the_ugvs_controlled_and_abort_still_stops_them():
     mission, backend = _exploring()
     backend.mavlink().impairment.cut()  # the UAV (landed) falls silent
-    t_end = mission.t + 10.0
-    while mission.t < t_end:
+    t_end = mission.snapshot().t + 10.0
+    while mission.snapshot().t < t_end:
         mission.step()
     assert any("link_lost" in e.message for e in mission.events())
-    assert mission.phase == "exploration"  # the UGVs explore on their own sensors, still commanded
+    assert mission.snapshot().phase == "exploration"  # the UGVs explore on their own sensors, still commanded
     mission.abort()  # the UAV cannot hear the land command; the UGVs stop all the same
     moved, contacts = _watch(mission, backend, HOLD_S)
     assert moved < STOP_LIMIT_M and contacts == 0

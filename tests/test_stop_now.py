@@ -71,22 +71,22 @@ def test_abort_zeroes_every_ugv_before_a_slow_step_returns_and_the_rest_of_that_
         wait_for(slow.entered.is_set, timeout_s=60, what="the stepping thread to enter the slow merge")
         mission = c.console.mission
         contacts = sum(len(u.events) for u in ugvs.values())
-        t_stop = mission.t  # the world stands still while the step is stuck: nothing has moved yet
+        t_stop = backend.clock.now()  # the world stands still while the step is stuck: nothing has moved yet
         start = {n: u.pose for n, u in ugvs.items()}
         post, answer = _post_in_thread(c, "/api/abort")
         try:
             wait_for(lambda: all(u.command == (0.0, 0.0, True) for u in ugvs.values()), timeout_s=30,
                      what="zero velocity (braking) on every UGV's motors")
             assert not slow.returned.is_set(), "the stop had to wait for the step"
-            assert mission.phase == "exploration"  # the mission's own abort follows the step
+            assert mission._phase == "exploration"  # the mission's own abort follows the step (its lock is the step's)
         finally:
             slow.release.set()
         post.join(120.0)
         assert answer["response"].status_code == 200
-        assert slow.returned.is_set() and mission.phase == "aborted"
+        assert slow.returned.is_set() and mission.snapshot().phase == "aborted"
         # the rest of the stuck step commanded the robots on (the fleet did not know yet): held as stops
         assert all(u.command[:2] == (0.0, 0.0) for u in ugvs.values())
-        wait_for(lambda: mission.t > t_stop + 5.0, timeout_s=120, what="5 s of mission time after the stop")
+        wait_for(lambda: backend.clock.now() > t_stop + 5.0, timeout_s=120, what="5 s of mission time after the stop")
         moved = max(math.hypot(u.pose[0] - start[n][0], u.pose[1] - start[n][1]) for n, u in ugvs.items())
         assert moved < STOP_LIMIT_M, f"a UGV moved {100 * moved:.1f} cm after Abort"
         assert sum(len(u.events) for u in ugvs.values()) == contacts

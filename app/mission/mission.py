@@ -100,6 +100,7 @@ class Mission:
         self._latest_depth: LatestDepth | None = None  # the last depth frame placed in the map, segmented
         self._latest_depth_image: DepthImage | None = None  # the last one taken in, placed or not
         self._depth_frames = 0  # depth frames taken in for processing (each one's RANSAC seed)
+        self._segmented_points = 0  # obstacle points over every processed depth frame
         self._wall: dict[str, list[float]] = {"aruco": [0, 0.0], "pointcloud": [0, 0.0]}
         self._obstacle_version = 0
         self._timers = PhaseTimers()
@@ -236,6 +237,7 @@ class Mission:
             return
         self._tall.add(result.layers.above_cap, self._obstacles.params.max_height_m)
         self._last_segmentation = result  # the current frame's obstacle points (the console's raw cloud)
+        self._segmented_points += len(result.points)
         self._obstacle_version += 1
         self._latest_depth = LatestDepth(f, result, ugvs, self._obstacles.params, now, self._obstacle_version)
 
