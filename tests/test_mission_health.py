@@ -84,7 +84,7 @@ def test_low_battery_failsafe_is_an_alarm_and_blocks_the_resume_it_would_undo():
     # landed and disarmed: the failsafe is over, the low battery is not, and Resume is not offered
     _step_until(m, lambda: "px4_failsafe" not in _ids(m), max_s=30, what="the failsafe to clear")
     assert "battery_low" in _ids(m)
-    assert m.status().resume_available is False and "battery low" in m.why_not_resume()
+    assert m.status().resume_available is False  # and why, as the refusal says:
     with pytest.raises(MissionConflict, match="battery low"):
         m.resume_survey()
 
@@ -103,7 +103,9 @@ def test_guided_return_ends_the_survey_as_interrupted_and_resume_is_offered_only
     away = m._uav.link.telemetry.position_enu.copy()
     m.guided("return")
     _step_until(m, lambda: m._uav.link.telemetry.mode == "AUTO.RTL", max_s=10, what="PX4 in RTL")
-    assert m.status().resume_available is False and "on its way down" in m.why_not_resume()
+    assert m.status().resume_available is False
+    with pytest.raises(MissionConflict, match="on its way down"):
+        m.resume_survey()  # refused, nothing changed
     assert m.status().uav.survey_interrupted
     _step_until(m, lambda: m.snapshot().phase != "survey", max_s=120, what="the landing at home")
     landed = m._uav.link.telemetry.position_enu
@@ -241,7 +243,7 @@ def test_obstacles_in_costmaps_needs_every_found_obstacle_in_every_ugv_costmap()
     assert m.snapshot().phase == "map_initialised", m.snapshot().last_error
     m.start_exploration()
     m.step()
-    obstacles, _ = m.obstacle_split()
+    obstacles = m.findings().obstacles
     assert len(obstacles) >= 3  # the three holes
     assert ev.report(m)["success_state"]["obstacles_in_costmaps"] == "pass"
     # one UGV's costmap loses one hole (as a costmap that missed the UAV layer's update would)
