@@ -48,7 +48,7 @@ def recorded(tmp_path_factory):
         return session.mission.status().as_dict()
 
     def snapshot() -> dict:  # what Console.snapshot adds: the simulator's true poses, for display
-        snap = session.mission.snapshot()
+        snap = session.mission.snapshot().as_dict()
         snap["ugv_truth"] = dict(session.display.ghosts().ugv_poses)
         return snap
 
