@@ -217,6 +217,16 @@ class Mission:
     def _estimates(self) -> dict[int, UgvPoseEstimate]:
         return {} if self._localizer is None else self._localizer.results()
 
+    def _estimate_details(self) -> dict[str, UgvPoseEstimate]:
+        return {self._ids[m]: e for m, e in self._estimates().items()}
+
+    def _T_map_uav(self) -> np.ndarray:
+        """The UAV's pose as the vehicle estimates it (the take-off point before it is heard)."""
+        return self._uav.pose(self.site.uav_start)
+
+    def _merged_map(self) -> MapImage | None:
+        return None if self._fleet is None else self._fleet.merged_with_origin()
+
     def _ugv_footprints(self) -> list[obst.UgvFootprint]:
         return [obst.UgvFootprint(self._ids[mid], est.x, est.y, UGV_TOP_RADIUS_M)
                 for mid, est in self._estimates().items()]
@@ -593,16 +603,16 @@ class Mission:
             return MissionSnapshot(
                 t=self._t, phase=self._phase, estop=self._estopped, crashed=self._crashed,
                 last_error=self._last_error,
-                T_map_uav=self._uav.pose(self.site.uav_start), uav_path=self._uav.path(), plan=self._uav.plan,
+                T_map_uav=self._T_map_uav(), uav_path=self._uav.path(), plan=self._uav.plan,
                 ugv_estimate={self._ids[m]: (e.x, e.y, e.yaw) for m, e in est.items()},
-                ugv_estimate_details={self._ids[m]: e for m, e in est.items()},
+                ugv_estimate_details=self._estimate_details(),
                 obstacle_cloud=cloud, obstacle_cloud_without_walls=without_walls,
                 obstacle_version=self._obstacle_version,
                 obstacle_params=self._obstacles.params,
                 raw_cloud=None if self._last_segmentation is None else self._last_segmentation.points,
                 latest_color=self._latest_color, latest_depth=self._latest_depth,
                 latest_depth_image=self._latest_depth_image,
-                merged_map=None if fleet is None else fleet.merged_with_origin(),
+                merged_map=self._merged_map(),
                 map_version=0 if fleet is None else fleet.map_version,
                 frontiers=np.zeros((0, 2)) if fleet is None else fleet.frontiers,
                 paths={n: a.nav.path_xy for n, a in agents.items()},
@@ -678,16 +688,17 @@ class Mission:
         self._recording_warning = text
 
     def T_map_uav(self) -> np.ndarray:
-        return self.snapshot().T_map_uav
+        return self._T_map_uav()
 
     def merged_map(self) -> MapImage | None:
-        return self.snapshot().merged_map
+        return self._merged_map()
 
     def obstacle_cloud(self) -> np.ndarray:
-        return self.snapshot().obstacle_cloud
+        with self._lock:
+            return self._cloud()[0]
 
     def ugv_estimate_details(self) -> dict[str, UgvPoseEstimate]:
-        return self.snapshot().ugv_estimate_details
+        return self._estimate_details()
 
 
 def _frame_seed(seed: int, k: int) -> int:
