@@ -101,8 +101,10 @@ def test_guided_return_ends_the_survey_as_interrupted_and_resume_is_offered_only
     _step_until(m, lambda: _flying(m) and np.hypot(*(m._uav.link.telemetry.position_enu[:2] - start)) > 0.5,
                 max_s=60, what="the UAV on its lane, away from home")
     away = m._uav.link.telemetry.position_enu.copy()
-    m.guided("return")
+    handle = m.guided("return")
+    assert handle.answer() is None  # sent, not yet answered: the vehicle answers in a later step
     _step_until(m, lambda: m._uav.link.telemetry.mode == "AUTO.RTL", max_s=10, what="PX4 in RTL")
+    assert handle.answer() == "ACCEPTED"
     assert m.status().resume_available is False
     with pytest.raises(MissionConflict, match="on its way down"):
         m.resume_survey()  # refused, nothing changed
