@@ -2,9 +2,10 @@
 frozen views taken under the mission's lock, so that a reader sees one instant of it.
 
 `MissionSnapshot` (`Mission.snapshot()`) is cheap enough for every step: it holds references to the
-mission's newest arrays and frames, which the mission replaces and never writes in place once
-shown (readers must not write them either). `MissionFindings` (`Mission.findings()`) is what the
-report scores: the obstacle clusters and every robot's own map, computed when asked.
+mission's newest arrays and frames, not copies (a reader copies what it keeps, e.g. the UAV layer,
+which a live parameter change may restamp, and writes none of them). `MissionFindings`
+(`Mission.findings()`) is what the report scores: the obstacle clusters and every robot's own map,
+computed when asked.
 Status and events, the console's JSON, are in app/mission/events.py.
 """
 
