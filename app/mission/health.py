@@ -9,37 +9,15 @@ thing the mission knows about them: the surveyed area's boundary (app/site.py).
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
-from typing import Literal
+from collections.abc import Callable
 
 import numpy as np
 
 from app.mavlink.transport import mavlink2 as mav
+from app.mission.events import Alarm, Check, Level, Severity
 from pipeline.obstacle_map import TallStructures
 
-Severity = Literal["warning", "critical"]
 CONTACT_HOLD_S = 5.0  # a bumper reports presses, not releases: its alarm holds this long after the last one
-
-
-@dataclass(frozen=True)
-class Check:
-    name: str  # battery | link | estimate | camera
-    ok: bool
-    detail: str
-
-    def as_dict(self) -> dict:
-        return asdict(self)
-
-
-@dataclass(frozen=True)
-class Alarm:
-    id: str  # battery_low, px4_failsafe, link_lost, ugv_lost:NAME, ugv_retired:NAME, contact:NAME, estop
-    severity: Severity
-    text: str
-    since_s: float  # mission time [s] it was raised
-
-    def as_dict(self) -> dict:
-        return asdict(self)
 
 
 def preflight(tel, *, now_s: float, min_battery_pct: float, link_timeout_s: float,
@@ -98,6 +76,29 @@ def wanted_alarms(tel, *, now_s: float, estopped: bool, fleet) -> dict[str, tupl
             if a.contact_s is not None and now_s - a.contact_s <= CONTACT_HOLD_S:
                 out[f"contact:{a.name}"] = ("critical", f"{a.name} bumper pressed at t={a.contact_s:.1f} s")
     return out
+
+
+class Alarms:
+    """The active alarms: `update` raises those whose cause is active and clears the others, and
+    tells each change to `event(level, source, message)` (the mission's log)."""
+
+    def __init__(self, event: Callable[[Level, str, str], None]):
+        self._active: dict[str, Alarm] = {}
+        self._event = event
+
+    def update(self, want: dict[str, tuple[Severity, str]], now_s: float) -> None:
+        for aid in [a for a in self._active if a not in want]:
+            gone = self._active.pop(aid)
+            self._event("info", "alarm", f"cleared: {gone.text}")
+        for aid, (severity, text) in want.items():
+            old = self._active.get(aid)
+            if old is None or old.severity != severity:
+                self._event("error" if severity == "critical" else "warning", "alarm", text)
+            self._active[aid] = Alarm(aid, severity, text, now_s if old is None else old.since_s)
+
+    def active(self) -> list[Alarm]:
+        """The active alarms, oldest first."""
+        return sorted(self._active.values(), key=lambda a: a.since_s)
 
 
 def wall_mask(xy: np.ndarray, area: tuple[float, float], margin_m: float,
