@@ -13,7 +13,7 @@ from typing import Any
 
 from app.interfaces import BackendProvider
 from app.config import Config
-from app.export import recording as export
+from app.export.mcap_sink import McapStream
 from app.export.console_topics import ConsoleTopics
 from app.mission.mission import Mission
 from app.mission.runner import MissionRunner
@@ -103,7 +103,7 @@ class Console:
         except Exception:  # a failed sample must not end the recording, nor the mission
             log.exception("recording sample failed")
 
-    def recording(self) -> export.McapStream | None:
+    def recording(self) -> McapStream | None:
         """The current mission's recording (None before its survey)."""
         return self.records.current(self.mission)
 

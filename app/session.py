@@ -16,6 +16,7 @@ from app.interfaces import Backend, BackendProvider, TruthDisplay
 from app.config import Config
 from app.evaluation.report import Evaluator
 from app.export.rosbag import RosbagRecorder
+from app.export.sampler import Sampler
 from app.mission.events import RECORDED
 from app.mission.mission import Mission, MissionConflict
 from app.mission.runner import run_to_end
@@ -52,7 +53,7 @@ class Session:
             return
         running = mission.phase in RECORDED
         if running or not self._rosbag_ended:
-            self.rosbag.observe(mission)
+            self.rosbag.observe(mission, final=not running)
         self._rosbag_ended = not running
 
     def report(self) -> dict:
@@ -105,7 +106,8 @@ def _publish_outputs(session: Session, config: Config) -> None:
     if ros is None:
         ros = RosNode("uav_console", domain=config.ros2.domain_id)
         session._owned.append(ros)
-    session.outputs = RosOutputs(ros, [u.name for u in session.backend.site.ugvs]).observe
+    outputs = RosOutputs(ros, [u.name for u in session.backend.site.ugvs])
+    session.outputs = Sampler.from_config(config.recording, outputs.add, images=False).observe
 
 
 def run_headless(session: Session, *, max_sim_s: float = 3600.0) -> dict:

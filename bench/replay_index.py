@@ -21,7 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from app.export.console_topics import REPORT_SCHEMA, REPORT_TOPIC, STATUS_SCHEMA, STATUS_TOPIC
-from app.export.recording import CloudSample, GridSample, JsonSample, McapStream, PoseSample, TransformSample
+from app.export.mcap_sink import McapStream
+from app.samples import CloudSample, GridSample, JsonSample, PoseSample, TransformSample
 from app.replay.reader import RecordingIndex
 from pipeline.frames import GridMap, pose2d
 

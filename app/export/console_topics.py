@@ -21,7 +21,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from app.export.recording import JsonSample
+from app.samples import JsonSample
 
 STATUS_TOPIC = "/console/status"
 REPORT_TOPIC = "/console/report"

@@ -4,9 +4,10 @@ scenario change until the next mission ends.
 
 An idle mission, or one that ended, records nothing: a console left alone does not grow. The
 recording is sampled on mission time (a 20x mission is recorded as densely as a 1x one) at the
-`[recording]` rates, and capped in size and duration (app/export/recording.py McapStream). Its
-time base is the wall clock: mission time 0 is put at the wall-clock time of the launch minus the
-mission time then (McapStream's `time_base` metadata keeps the offset).
+`[recording]` rates by the one sampler (app/export/sampler.py), and capped in size and duration
+(app/export/mcap_sink.py McapStream). Its time base is the wall clock: mission time 0 is put at
+the wall-clock time of the launch minus the mission time then (McapStream's `time_base` metadata
+keeps the offset).
 
 Recordings are the operator's (issue 22): each mission's file has a name of its own (UTC time of
 its start, scenario, a short random id: `2026-12-24T013512Z_full_two_ugvs_3f9a.mcap`), is created
@@ -34,7 +35,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from app.config import RecordingConfig, user_data_dir
-from app.export.recording import ImageOptions, McapStream, Sensors, SnapshotRecorder
+from app.export.mcap_sink import McapStream
+from app.export.sampler import Sampler
 from app.mission.events import RECORDED
 from app.mission.mission import Mission
 
@@ -133,22 +135,6 @@ class DiskBudget:
 ADVICE = "nothing was deleted: move or remove recordings there, or raise the limit"
 
 
-def sensors_of(mission: Mission) -> Sensors:
-    """The mission's newest camera frames and each UGV's newest scan (called from its stepping thread)."""
-    fleet = mission.fleet
-    scans = {} if fleet is None else {name: a.scan for name, a in fleet.agents.items()}
-    color = None if mission.latest_color is None else mission.latest_color[0]
-    return Sensors(color, mission.latest_depth_image, scans)
-
-
-def snapshot_recorder(config: RecordingConfig, mission: Mission, sink: Callable) -> SnapshotRecorder:
-    """The recording's sampler for `mission`, at the `[recording]` rates (the live Foxglove server uses it too)."""
-    c = config
-    return SnapshotRecorder(sink=sink, area=mission.site.area,
-                            images=ImageOptions(c.image_width, c.jpeg_quality, c.depth_range_m),
-                            path_max_points=c.path_max_points, image_hz=c.image_hz, **c.rates())
-
-
 def wall_epoch_ns(mission: Mission) -> int:
     """The time base that puts mission time `mission.t` at the wall clock now [ns since the Unix epoch]."""
     return time.time_ns() - int(round(mission.t * 1e9))
@@ -176,11 +162,10 @@ class MissionRecords:
         self._idle: weakref.ref | None = None  # the idle mission last observed
         self._lock = threading.RLock()
         self._mission: Mission | None = None
-        self._recorder: SnapshotRecorder | None = None
+        self._recorder: Sampler | None = None
         self._stream: McapStream | None = None
         self._writing = False  # the current mission's recording takes samples
         self._stopped = ""  # why the current mission's recording was stopped early (or never started)
-        self._next_t = -math.inf
         self._told_full = False  # the cap warning was given for the current recording
         self._retired: weakref.WeakSet[Mission] = weakref.WeakSet()
         self.previous: Kept | None = None
@@ -196,7 +181,7 @@ class MissionRecords:
             if mission.phase in RECORDED:
                 if self._mission is not mission:
                     self._start(mission)
-                if self._writing and mission.t >= self._next_t:
+                if self._writing and self._recorder.due(mission.t):
                     self._record(mission, snapshot, final=False)
             elif mission.phase != "idle":  # it ended
                 if self._mission is not mission and mission.plan is not None:
@@ -243,7 +228,7 @@ class MissionRecords:
         if self._mission is not None and self._mission not in self._retired:
             self._finish(self._mission)  # a mission replaced without retire (not through the console): kept
         self._mission, self._stream, self._recorder = mission, None, None
-        self._next_t, self._told_full, self._writing, self._stopped = -math.inf, False, False, ""
+        self._told_full, self._writing, self._stopped = False, False, ""
         mission.recording_warning = ""  # what the idle mission said is checked again now
         reason = self.budget.refusal(fresh=True)
         if reason:
@@ -263,14 +248,14 @@ class MissionRecords:
         else:
             self._stop(mission, f"not recording this mission: no free name in {self.dir}")
             return
-        self._recorder = snapshot_recorder(c, mission, self._sink)
+        self._recorder = Sampler.from_config(c, self._sink)
         self._writing = True
         log.info("recording mission on %s to %s", mission.site.name, self._stream.path)
 
     def _record(self, mission: Mission, snapshot: Callable[[], dict], *, final: bool) -> None:
         """One recorded step, then the disk budget with what it added."""
         try:
-            self._add(mission, snapshot())
+            self._recorder.observe(mission, snapshot, final=final)
             self._add_extra(mission, final=final)
         except OSError as exc:  # the disk is full, the directory went away
             self._stop(mission, f"writing {self._stream.path} failed: {exc.strerror or exc}")
@@ -310,10 +295,6 @@ class MissionRecords:
             if self._mission is not None:
                 self._mission.recording_warning = text
             log.warning("%s", text)
-
-    def _add(self, mission: Mission, snapshot: dict) -> None:
-        self._recorder.add(mission.t, snapshot, mission.events(self._recorder.next_event), sensors_of(mission))
-        self._next_t = mission.t + 1.0 / self.config.pose_hz
 
     def _add_extra(self, mission: Mission, *, final: bool) -> None:
         for source in self.extra:

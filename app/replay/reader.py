@@ -1,4 +1,10 @@
-"""A mission recording (MCAP, app/export/recording.py) read back for a replay: the state at any time.
+"""A mission recording (MCAP, app/export/mcap_sink.py) read back for a replay: the state at any time.
+
+Both encodings the console has written are read: foxglove-sdk's protobuf messages (decoded with the
+protobuf descriptors in the file's Schema records, through mcap-protobuf-support) and the JSON
+messages of recordings made before them (JSON schemas, base64 bytes). Each message is read as the
+same dict (protobuf fields by their names, bytes as base64, enums as numbers), so one reading
+serves both.
 
 :class:`RecordingIndex` reads the file once, chunk by chunk (one decompressed chunk in memory at a
 time), and keeps per topic the log time and the place (chunk, position) of every message, plus
@@ -31,14 +37,16 @@ from pathlib import Path
 import numpy as np
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
-from mcap.records import Channel, Chunk, Message, Metadata
+from google.protobuf.json_format import MessageToDict
+from mcap.records import Channel, Chunk, Message, Metadata, Schema
 from mcap.stream_reader import breakup_chunk
+from mcap_protobuf.decoder import DecoderFactory
 from scipy.spatial.transform import Rotation
 
-from app.export.recording import LOG_LEVEL
+from app.export.mcap_sink import LOG_LEVEL
 from pipeline.frames import GridMap
 
-LEVEL_NAME = {v: k for k, v in LOG_LEVEL.items()}
+LEVEL_NAME = {int(v): k for k, v in LOG_LEVEL.items()}  # foxglove.LogLevel's numbers, in both encodings
 MAGIC = b"\x89MCAP0\r\n"
 MAX_MESSAGES = 2_000_000  # ~40 MB of index at most
 MAX_EVENTS = 5000
@@ -72,7 +80,7 @@ def pose2d_of(T: np.ndarray) -> tuple[float, float, float]:
 
 
 def cloud_points(msg: dict) -> np.ndarray:
-    """A foxglove.PointCloud (JSON) as (N, 3) float32 x, y, z in its frame."""
+    """A foxglove.PointCloud (as read: bytes in base64) as (N, 3) float32 x, y, z in its frame."""
     raw = base64.b64decode(msg["data"])
     stride = int(msg["point_stride"])
     offsets = {f["name"]: int(f["offset"]) for f in msg["fields"]}
@@ -82,7 +90,7 @@ def cloud_points(msg: dict) -> np.ndarray:
 
 
 def grid_of(msg: dict) -> tuple[GridMap, np.ndarray]:
-    """A foxglove.Grid (JSON, one int8 occupancy field) as (GridMap, (H, W) int8)."""
+    """A foxglove.Grid (as read, one int8 occupancy field) as (GridMap, (H, W) int8)."""
     data = np.frombuffer(base64.b64decode(msg["data"]), dtype=np.int8)
     w = int(msg["column_count"])
     h = len(data) // max(w, 1)
@@ -119,7 +127,9 @@ class RecordingIndex:
         try:
             self._topics: dict[str, _Topic] = {}
             self._chunks = array("q")  # file offset of each chunk record
-            self._channels: dict[int, str] = {}
+            self._channels: dict[int, Channel] = {}
+            self._schemas: dict[int, Schema] = {}
+            self._decoders = DecoderFactory()
             self._events: list[tuple[int, dict]] = []
             self._path_t: list[int] = []
             self._path_xyz: list[tuple[float, float, float]] = []
@@ -173,14 +183,19 @@ class RecordingIndex:
                 k = 0
                 for record in breakup_chunk(chunk):
                     if isinstance(record, Channel):
-                        self._channels[record.id] = record.topic
+                        self._channels[record.id] = record
+                    elif isinstance(record, Schema):
+                        self._schemas[record.id] = record
                     elif isinstance(record, Message):
                         if not self._add(record, number, k):
                             return
                     k += 1
             elif opcode == Opcode.CHANNEL:
                 c = Channel.read(ReadDataStream(io.BytesIO(f.read(length))))
-                self._channels[c.id] = c.topic
+                self._channels[c.id] = c
+            elif opcode == Opcode.SCHEMA:
+                schema = Schema.read(ReadDataStream(io.BytesIO(f.read(length))))
+                self._schemas[schema.id] = schema
             elif opcode == Opcode.MESSAGE:
                 m = Message.read(ReadDataStream(io.BytesIO(f.read(length))), length)
                 if not self._add(m, -1, pos):
@@ -195,23 +210,23 @@ class RecordingIndex:
         if self.messages >= self.max_messages:
             self.truncated = True
             return False
-        topic = self._channels.get(m.channel_id)
-        if topic is None:
+        channel = self._channels.get(m.channel_id)
+        if channel is None:
             return True  # a message before its channel: not a file this writer makes; skipped
-        key = topic
+        topic = key = channel.topic
         if topic == "/tf":
-            msg = json.loads(m.data)
+            msg = self._decode(m)
             key = "/tf:" + msg["child_frame_id"]
             if msg["child_frame_id"] == "uav/base_link":
                 self._path(m.log_time, msg["translation"])
         elif topic == "/events" and len(self._events) < MAX_EVENTS:
-            msg = json.loads(m.data)
+            msg = self._decode(m)
             self._events.append((m.log_time, {"level": LEVEL_NAME.get(msg.get("level"), "info"), "source": msg.get("name", ""),
                                               "message": msg.get("message", "")}))
         elif topic == REPORT_TOPIC:
-            self.series.append({"t_ns": m.log_time, **_numbers(json.loads(m.data))})
+            self.series.append({"t_ns": m.log_time, **_numbers(self._decode(m))})
         elif topic == STATUS_TOPIC:
-            phase = json.loads(m.data).get("phase")
+            phase = self._decode(m).get("phase")
             if not self.phases or self.phases[-1][1] != phase:
                 self.phases.append((m.log_time, phase))
         tp = self._topics.setdefault(key, _Topic())
@@ -280,7 +295,19 @@ class RecordingIndex:
             m = Message.read(ReadDataStream(io.BytesIO(self._file.read(length))), length)
         else:
             m = self._chunk_records(chunk)[place]
-        return json.loads(m.data)
+        return self._decode(m)
+
+    def _decode(self, m: Message) -> dict:
+        """A message as a dict, whichever encoding its channel has (see the module's docstring)."""
+        channel = self._channels[m.channel_id]
+        if channel.message_encoding == "json":
+            return json.loads(m.data)
+        decode = self._decoders.decoder_for(channel.message_encoding, self._schemas.get(channel.schema_id))
+        if decode is None:
+            raise RecordingError(f"{self.path.name}: {channel.topic} is {channel.message_encoding!r} "
+                                 "without a schema this console reads (json, or protobuf with its descriptors)")
+        return MessageToDict(decode(m.data), preserving_proto_field_name=True, use_integers_for_enums=True,
+                             always_print_fields_with_no_presence=True)
 
     def _latest(self, key: str, t_ns: int) -> int:
         """Index of the last message of `key` at or before t_ns (-1: none yet)."""

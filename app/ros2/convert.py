@@ -9,16 +9,15 @@ from __future__ import annotations
 
 import numpy as np
 from builtin_interfaces.msg import Time
-from geometry_msgs.msg import Point, Pose, PoseWithCovarianceStamped, Quaternion, Twist, TwistStamped
-from nav_msgs.msg import OccupancyGrid, Odometry as OdometryMsg
+from geometry_msgs.msg import Point, Pose, Quaternion, Twist, TwistStamped
+from nav_msgs.msg import Odometry as OdometryMsg
 from scipy.spatial.transform import Rotation
-from sensor_msgs.msg import CameraInfo, Image, LaserScan as LaserScanMsg, PointCloud2, PointField
+from sensor_msgs.msg import CameraInfo, Image, LaserScan as LaserScanMsg
 from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
 
 from app.interfaces import LaserScan, Odometry
-from pipeline.frames import GridMap, pose2d, transform, yaw_of
-from pipeline.occupancy import trinary
+from pipeline.frames import pose2d, transform, yaw_of
 
 DEPTH_MM = "16UC1"
 
@@ -150,43 +149,7 @@ def camera_info_K(msg: CameraInfo) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(msg.k, float).reshape(3, 3), d
 
 
-# --- what the console publishes ------------------------------------------------------------------
-
-def occupancy_grid_msg(grid: GridMap, data: np.ndarray, t_s: float, frame_id: str = "map") -> OccupancyGrid:
-    """nav_msgs/OccupancyGrid: row-major from the lower-left origin cell, trinary -1 / 0 / 100 by
-    map_saver's thresholds (what map_server would load from the PGM export)."""
-    m = OccupancyGrid(header=header(t_s, frame_id))
-    m.info.map_load_time = ros_time(t_s)
-    m.info.resolution = float(grid.resolution)
-    m.info.height, m.info.width = int(data.shape[0]), int(data.shape[1])
-    m.info.origin = pose_msg(pose2d(float(grid.origin[0]), float(grid.origin[1]), 0.0))
-    m.data = trinary(data).ravel().tolist()
-    return m
-
-
-CLOUD_FIELDS = [PointField(name=n, offset=4 * i, datatype=PointField.FLOAT32, count=1) for i, n in enumerate("xyz")]
-
-
-def cloud_msg(points: np.ndarray, t_s: float, frame_id: str = "map") -> PointCloud2:
-    """sensor_msgs/PointCloud2, float32 x, y, z (what a nav2 observation source takes)."""
-    pts = np.ascontiguousarray(np.asarray(points, np.float32).reshape(-1, 3))
-    return PointCloud2(header=header(t_s, frame_id), height=1, width=len(pts), fields=CLOUD_FIELDS,
-                       is_bigendian=False, point_step=12, row_step=12 * len(pts), data=pts.tobytes(), is_dense=True)
-
-
-def cloud_points(msg: PointCloud2) -> np.ndarray:
-    """(N, 3) float32 from a PointCloud2 with float32 x, y, z fields."""
-    offsets = {f.name: f.offset for f in msg.fields}
-    raw = np.frombuffer(bytes(msg.data), np.uint8).reshape(-1, msg.point_step)
-    return np.stack([raw[:, offsets[k]:offsets[k] + 4].copy().view("<f4")[:, 0] for k in "xyz"], 1)
-
-
-def initial_pose_msg(x: float, y: float, yaw: float, covariance: np.ndarray, t_s: float) -> PoseWithCovarianceStamped:
-    m = PoseWithCovarianceStamped(header=header(t_s, "map"))
-    m.pose.pose = pose_msg(pose2d(x, y, yaw))
-    m.pose.covariance = np.asarray(covariance, float).reshape(36).tolist()
-    return m
-
+# --- what the console publishes (its maps, cloud and poses: app/ros2/cdr.py) -----------------------
 
 def markers_msg(t_s: float, *, ugvs: dict[str, tuple[float, float, float]], frontiers: np.ndarray,
                 paths: dict[str, np.ndarray]) -> MarkerArray:

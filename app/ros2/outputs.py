@@ -1,19 +1,20 @@
-"""What the console publishes for ROS tools and nav2, from the mission's own estimates:
+"""What the console publishes for ROS tools and nav2, from the mission's own estimates: a sink of the
+one sampler (app/export/sampler.py), at the `[recording]` rates of mission time, each sample
+published in its one ROS 2 form (app/ros2/cdr.py, serialized: rclpy publishes it as it is):
 
-- `/map` (nav_msgs/OccupancyGrid, frame `map`, -1/0/100), at each merge;
+- `/map` (nav_msgs/OccupancyGrid, frame `map`, -1/0/100), when the merged map changed;
 - `/uav/obstacles` (sensor_msgs/PointCloud2, float32 x y z, frame `map`), when the fused cloud
   changes, stamped with the capture time of the newest depth frame in it: a nav2 costmap takes it
   as an observation source (`data_type: PointCloud2, marking: true, clearing: false`);
 - `/<name>/initialpose` (geometry_msgs/PoseWithCovarianceStamped, frame `map`, the estimator's
   covariance over x, y, yaw), when the estimate changes;
-- `/uav/markers` (visualization_msgs/MarkerArray: UGV estimates, frontiers, planned paths), 1 Hz.
+- `/uav/markers` (visualization_msgs/MarkerArray: UGV estimates, frontiers, planned paths), when
+  one of them changed, at most every MARKERS_PERIOD_S.
 
 Maps and poses are reliable and transient local (a late RViz or costmap gets the last one).
 """
 
 from __future__ import annotations
-
-from typing import Any, Protocol
 
 import numpy as np
 from geometry_msgs.msg import PoseWithCovarianceStamped
@@ -22,62 +23,52 @@ from sensor_msgs.msg import PointCloud2
 from visualization_msgs.msg import MarkerArray
 
 from app.ros2 import convert
+from app.ros2.cdr import ros_message
 from app.ros2.node import LATCHED_QOS, RosNode
-from pipeline.frames import planar_covariance_6x6
+from app.samples import (FRONTIERS_TOPIC, INITIAL_POSE, MAP_TOPIC, OBSTACLES_TOPIC, CloudSample, PathSample,
+                         PoseSample, Sample, ros_topic)
+from pipeline.frames import yaw_of
 
 MARKERS_PERIOD_S = 1.0  # [s of mission time]
 
 
-class ObservedMission(Protocol):
-    """What these publishers read of the mission (app.mission.mission.Mission is one); declared
-    here because app/ros2 sits below the mission in the layers (tests/test_architecture.py)."""
-
-    t: float
-    fleet: Any  # its map_version
-    obstacle_version: int
-    last_segmentation: Any  # its stamp_s
-
-    def merged_map(self) -> Any: ...
-
-    def obstacle_cloud(self) -> np.ndarray: ...
-
-    def ugv_estimate_details(self) -> dict: ...
-
-    def snapshot(self) -> dict: ...
-
-
 class RosOutputs:
+    """`add` is the sampler's sink (called from the mission's stepping thread)."""
+
     def __init__(self, ros: RosNode, ugv_names: list[str]):
         node = ros.node
-        self._map = node.create_publisher(OccupancyGrid, "/map", LATCHED_QOS)
-        self._cloud = node.create_publisher(PointCloud2, "/uav/obstacles", LATCHED_QOS)
+        self._publishers = {ros_topic(MAP_TOPIC): node.create_publisher(OccupancyGrid, ros_topic(MAP_TOPIC), LATCHED_QOS),
+                            ros_topic(OBSTACLES_TOPIC): node.create_publisher(PointCloud2, ros_topic(OBSTACLES_TOPIC),
+                                                                              LATCHED_QOS)}
+        for n in ugv_names:
+            topic = ros_topic(f"/{n}{INITIAL_POSE}")
+            self._publishers[topic] = node.create_publisher(PoseWithCovarianceStamped, topic, LATCHED_QOS)
         self._markers = node.create_publisher(MarkerArray, "/uav/markers", LATCHED_QOS)
-        self._initial = {n: node.create_publisher(PoseWithCovarianceStamped, f"/{n}/initialpose", LATCHED_QOS)
-                         for n in ugv_names}
-        self._sent: dict[str, object] = {}
-        self._next_markers = 0.0
+        self._ugvs: dict[str, tuple[float, float, float]] = {}
+        self._plans: dict[str, np.ndarray] = {}
+        self._frontiers = np.zeros((0, 2))
+        self._markers_changed = False
+        self._next_markers = -np.inf
 
-    def _changed(self, key: str, value) -> bool:
-        if self._sent.get(key) == value:
-            return False
-        self._sent[key] = value
-        return True
+    def add(self, s: Sample) -> None:
+        self._markers_from(s)
+        publisher = self._publishers.get(ros_topic(getattr(s, "topic", "")))
+        if publisher is not None:
+            m = ros_message(s)
+            if m is not None:
+                publisher.publish(m.cdr)
+        if self._markers_changed and s.t >= self._next_markers:
+            self._next_markers, self._markers_changed = s.t + MARKERS_PERIOD_S, False
+            self._markers.publish(convert.markers_msg(s.t, ugvs=self._ugvs, frontiers=self._frontiers, paths=self._plans))
 
-    def observe(self, mission: ObservedMission) -> None:
-        """After a mission step: publish what changed."""
-        t = mission.t
-        merged = mission.merged_map()
-        if merged is not None and self._changed("map", mission.fleet.map_version):
-            self._map.publish(convert.occupancy_grid_msg(*merged, t))
-        if self._changed("cloud", mission.obstacle_version):
-            stamp = t if mission.last_segmentation is None else mission.last_segmentation.stamp_s
-            self._cloud.publish(convert.cloud_msg(mission.obstacle_cloud(), stamp))
-        for name, est in mission.ugv_estimate_details().items():
-            if name in self._initial and self._changed(f"initial/{name}", (est.x, est.y, est.yaw, est.readings)):
-                cov = planar_covariance_6x6(est.covariance)
-                self._initial[name].publish(convert.initial_pose_msg(est.x, est.y, est.yaw, cov, est.last_stamp_s))
-        if t >= self._next_markers:
-            self._next_markers = t + MARKERS_PERIOD_S
-            snap = mission.snapshot()
-            self._markers.publish(convert.markers_msg(t, ugvs=snap["ugv_estimate"], frontiers=snap["frontiers"],
-                                                      paths=snap["paths"]))
+    def _markers_from(self, s: Sample) -> None:
+        """Keep what the markers draw: the estimates, the frontiers and the plans."""
+        if isinstance(s, PoseSample) and s.topic.endswith(INITIAL_POSE):
+            self._ugvs[s.topic.strip("/").split("/")[0]] = (float(s.T[0, 3]), float(s.T[1, 3]), yaw_of(s.T))
+        elif isinstance(s, CloudSample) and s.topic == FRONTIERS_TOPIC:
+            self._frontiers = np.asarray(s.points)[:, :2]
+        elif isinstance(s, PathSample) and s.topic.endswith("/plan"):
+            self._plans[s.topic.strip("/").split("/")[0]] = np.asarray(s.points)[:, :2]
+        else:
+            return
+        self._markers_changed = True

@@ -1,9 +1,9 @@
 """Foxglove live: the console as a Foxglove WebSocket server (foxglove-sdk), so Foxglove or Lichtblick
 connect to ws://127.0.0.1:PORT and see the mission as it runs.
 
-- The same topics and messages as the recording: the recording's sampler (app/export/records.py
-  `snapshot_recorder`) and its one encoding (app/export/recording.py `encode`) feed both, at the
-  `[recording]` rates. Channels are advertised when a mission is loaded; nothing is sampled while
+- The same topics and messages as the recording: the one sampler (app/export/sampler.py) and the
+  one encoding (app/export/mcap_sink.py `encode`: foxglove-sdk's protobuf messages) feed both, at
+  the `[recording]` rates. Channels are advertised when a mission is loaded; nothing is sampled while
   no client subscribes, and a sample is encoded only for a channel a client listens to. A new
   subscription makes the next sample resend everything sent only on change (the arena, the map,
   the initial poses), so a client that joins late sees them too.
@@ -21,20 +21,22 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import math
 import threading
 from contextlib import asynccontextmanager
 
 import foxglove
+import foxglove.messages as fm
 from fastapi import APIRouter, FastAPI, Request
 from foxglove.websocket import Capability, ChannelView, Client
 from pydantic import BaseModel, Field
 
-from app.export.recording import SCHEMA_BYTES, SnapshotRecorder, encode, topic_of
+from app.export.mcap_sink import encode
+from app.export.sampler import Sampler
 from app.mission.mission import Mission, MissionConflict
 from app.web.auth import is_loopback
 from app.console import Console
-from app.export.records import sensors_of, snapshot_recorder, wall_epoch_ns
+from app.export.records import wall_epoch_ns
+from app.samples import topic_of
 from pipeline.params import ParamError
 
 log = logging.getLogger(__name__)
@@ -60,9 +62,8 @@ class FoxgloveLive:
         self._context = foxglove.Context()  # its own: two consoles in one process never share channels
         self._channels: dict[str, foxglove.Channel] = {}
         self._mission: Mission | None = None
-        self._recorder: SnapshotRecorder | None = None
+        self._recorder: Sampler | None = None
         self._epoch_ns = 0
-        self._next_t = -math.inf
         self._subscriptions = 0
         self._resend = False
         self._params_seen = None
@@ -100,26 +101,20 @@ class FoxgloveLive:
                     return
                 if self._resend:
                     self._fresh(mission, keep_events=True)
-                if mission.t < self._next_t:
-                    return
-                self._next_t = mission.t + 1.0 / self.console.records.config.pose_hz
                 recorder = self._recorder
-            recorder.add(mission.t, self.console.snapshot(mission), mission.events(recorder.next_event),
-                         sensors_of(mission))
+            recorder.observe(mission, lambda: self.console.snapshot(mission))
         except Exception:  # a failed live sample must not stop the mission nor its recording
             log.exception("Foxglove live sample failed")
 
     def _load(self, mission: Mission) -> None:
         """A new mission: its channels advertised (a new scenario may name other UGVs), its sampler fresh."""
-        topics = SnapshotRecorder.topics(u.name for u in mission.site.ugvs)
+        topics = Sampler.topics(u.name for u in mission.site.ugvs)
         for topic in [t for t in self._channels if t not in topics]:
             self._channels.pop(topic).close()
-        for topic, schema in topics.items():
+        for topic, message in topics.items():
             if topic not in self._channels:
-                enc = f"foxglove.{schema}"
-                self._channels[topic] = foxglove.Channel(
-                    topic, message_encoding="json", context=self._context,
-                    schema=foxglove.Schema(name=enc, encoding="jsonschema", data=SCHEMA_BYTES[schema]))
+                self._channels[topic] = foxglove.Channel(topic, message_encoding="protobuf", context=self._context,
+                                                         schema=getattr(fm, message).get_schema())
         if self._mission is not None:
             self.server.clear_session()  # a new mission on a new time base: clients drop what they hold
         self._mission, self._epoch_ns = mission, wall_epoch_ns(mission)
@@ -127,9 +122,9 @@ class FoxgloveLive:
 
     def _fresh(self, mission: Mission, *, keep_events: bool) -> None:
         seq = self._recorder.next_event if keep_events and self._recorder is not None else 0
-        self._recorder = snapshot_recorder(self.console.records.config, mission, self._send)
+        self._recorder = Sampler.from_config(self.console.records.config, self._send)
         self._recorder.next_event = seq
-        self._next_t, self._resend = -math.inf, False
+        self._resend = False
 
     def _send(self, sample) -> None:
         channel = self._channels.get(topic_of(sample))

@@ -38,7 +38,8 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from app.interfaces import BackendProvider
 from app.config import SECTIONS, Config
-from app.export import recording as export
+from app.export import maps as export
+from app.export.mcap_sink import McapStream
 from app.mission.events import Level, Phase
 from app.mission.mission import MissionConflict
 from app.viz.panel import LiveView
@@ -511,7 +512,7 @@ def get_obstacles_ply(console: ConsoleDep, walls: bool = False) -> Response:
     return _attachment(export.cloud_ply(cloud), "application/octet-stream", "obstacles.ply")
 
 
-def _streamed(recording: export.McapStream | None, filename: str) -> StreamingResponse:
+def _streamed(recording: McapStream | None, filename: str) -> StreamingResponse:
     if recording is None:
         raise HTTPException(404, "nothing recorded yet: the recording starts with the survey")
     return StreamingResponse(recording.chunks(), media_type="application/octet-stream",

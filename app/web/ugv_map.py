@@ -17,7 +17,7 @@ import numpy as np
 from fastapi import APIRouter, HTTPException, Request
 from fastapi.responses import Response
 
-from app.export import recording as export
+from app.export import maps as export
 from pipeline.frames import GridMap
 
 router = APIRouter(prefix="/api", tags=["results"])
