@@ -20,6 +20,7 @@ LAYERS = (
     ("app.config",),
     ("app.site",),
     ("app.interfaces",),  # the boundary: message dataclasses and the device interfaces
+    ("app.samples",),  # the mission as typed samples: what every recording sink (ROS 2 ones too) takes
     ("app.mavlink",),
     ("app.ros2",),  # the only package that touches rclpy
     ("app.sim",),

@@ -1,8 +1,8 @@
-"""Exports load in the tools they are for: map_server's rules, Open3D's PLY reader, the mcap reader."""
+"""Exports load in the tools they are for: map_server's rules, Open3D's PLY reader, the mcap reader
+with protobuf decoding (mcap-protobuf-support), as Foxglove reads them."""
 
 import base64
 import io
-import json
 import math
 
 import cv2
@@ -10,15 +10,19 @@ import numpy as np
 import open3d as o3d
 import pytest
 from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
 
 from app.interfaces import ColorImage, DepthImage, LaserScan
-from app.export.recording import (ArenaSample, CloudSample, GridSample, ImageSample, LogSample, McapStream,
-                                  PathSample, PoseSample, Recorder, ScanSample, Sensors, SnapshotRecorder,
-                                  TransformSample, cloud_ply, combined_map, costmap_occupancy, encode, map_pgm,
-                                  map_yaml, mcap_bytes, topic_of)
+from app.export.maps import cloud_ply, combined_map, costmap_occupancy, map_pgm, map_yaml
+from app.export.mcap_sink import McapStream, encode, mcap_bytes
+from app.export.sampler import Reading, Recorder, Sampler, Sensors
+from app.samples import (ArenaSample, CloudSample, GridSample, ImageSample, LogSample, PathSample, PoseSample,
+                         ScanSample, TransformSample, topic_of)
 from app.mission.events import MissionEvent
 from pipeline.costmap import INSCRIBED_INFLATED_OBSTACLE, LETHAL_OBSTACLE, NO_INFORMATION
 from pipeline.frames import GridMap, pose2d
+from pipeline.localization import UgvPoseEstimate
+from tests.foxglove_decode import as_dict
 from tests.map_server import map_server_load, read_pgm
 
 
@@ -97,35 +101,42 @@ def _recording():
     ], grid, data, T_uav, cloud
 
 
-def test_mcap_reads_back_with_foxglove_schemas():
-    jsonschema = pytest.importorskip("jsonschema")
+def _decoded(blob: bytes) -> list[tuple]:
+    """(schema name, topic, log time, the protobuf message, it as a dict) of every message, decoded as
+    a `mcap` reader with protobuf support decodes them (bytes in base64 in the dict)."""
+    reader = make_reader(io.BytesIO(blob), decoder_factories=[DecoderFactory()])
+    return [(schema.name, channel.topic, message.log_time, proto, as_dict(proto))
+            for schema, channel, message, proto in reader.iter_decoded_messages()]
+
+
+def test_mcap_reads_back_with_foxglove_protobuf_schemas():
     samples, grid, data, T_uav, cloud = _recording()
     blob = mcap_bytes(samples, metadata={"scenario": "full_two_ugvs", "seed": 1})
     reader = make_reader(io.BytesIO(blob))
     summary = reader.get_summary()
     assert {s.name for s in summary.schemas.values()} == {
         "foxglove.FrameTransform", "foxglove.PoseInFrame", "foxglove.PointCloud", "foxglove.Grid", "foxglove.Log"}
-    assert all(s.encoding == "jsonschema" for s in summary.schemas.values())
-    assert all(c.message_encoding == "json" for c in summary.channels.values())
+    assert all(s.encoding == "protobuf" for s in summary.schemas.values())
+    assert all(c.message_encoding == "protobuf" for c in summary.channels.values())
     assert summary.statistics.message_count == len(samples)
-    assert {m.name: dict(m.metadata) for m in reader.iter_metadata()} == {
-        "mission": {"scenario": "full_two_ugvs", "seed": "1"}}
+    metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+    assert metadata["mission"] == {"scenario": "full_two_ugvs", "seed": "1"}
+    assert metadata["time_base"]["format"] == "foxglove-protobuf"
 
     by_topic: dict[str, list] = {}
     last = -1
-    for schema, channel, message in reader.iter_messages():
-        assert message.log_time >= last, "messages are written in time order"
-        last = message.log_time
-        msg = json.loads(message.data)
-        jsonschema.validate(msg, json.loads(schema.data))
-        by_topic.setdefault(channel.topic, []).append((schema.name, message.log_time, msg))
+    for name, topic, log_time, proto, msg in _decoded(blob):
+        assert message_is_foxglove(proto, name)
+        assert log_time >= last, "messages are written in time order"
+        last = log_time
+        by_topic.setdefault(topic, []).append((name, log_time, msg, proto))
 
     assert [m[2]["message"] for m in by_topic["/events"]] == ["survey launched", "robot_2 has no frontier"]
-    assert [m[2]["level"] for m in by_topic["/events"]] == [2, 3]
+    assert [m[2]["level"] for m in by_topic["/events"]] == [2, 3]  # foxglove.LogLevel INFO, WARNING
 
-    name, t_ns, tf = by_topic["/tf"][0]
+    name, t_ns, tf, proto = by_topic["/tf"][0]
     assert name == "foxglove.FrameTransform" and t_ns == 500_000_000
-    assert tf["timestamp"] == {"sec": 0, "nsec": 500_000_000}
+    assert (proto.timestamp.seconds, proto.timestamp.nanos) == (0, 500_000_000)
     assert (tf["parent_frame_id"], tf["child_frame_id"]) == ("map", "uav/base_link")
     assert [tf["translation"][k] for k in "xyz"] == pytest.approx([1.0, 2.0, 1.25])
     q = tf["rotation"]  # yaw 30 deg about +z
@@ -160,6 +171,11 @@ def test_mcap_rejects_bad_samples():
         mcap_bytes([("map", 1.0)])
 
 
+def message_is_foxglove(proto, schema_name: str) -> bool:
+    """The decoded message is the foxglove schema's own protobuf type."""
+    return proto.DESCRIPTOR.full_name == schema_name
+
+
 def test_recorder_limits_rates_and_skips_unchanged_versions():
     grid, data = _grid()
     rec = Recorder(pose_hz=10.0, cloud_hz=1.0, grid_hz=0.5)
@@ -184,9 +200,13 @@ def test_recorder_limits_rates_and_skips_unchanged_versions():
     assert reader.get_summary().statistics.message_count == len(samples)
 
 
-def test_snapshot_recorder_records_frames_clouds_maps_and_new_events_once():
+def _estimate(x: float, y: float, yaw: float, readings: int = 1) -> UgvPoseEstimate:
+    return UgvPoseEstimate(1, x, y, yaw, np.diag([0.01, 0.01, 0.02]), readings, 0, 0.0, 1.0, "mean", (x, y, 0.0))
+
+
+def test_the_sampler_records_frames_clouds_maps_and_new_events_once():
     grid, data = _grid()
-    rec = SnapshotRecorder()
+    rec = Sampler()
     events = [MissionEvent(0, 0.0, "info", "mission", "survey launched")]
     cloud = np.array([[1.5, 2.0, 0.04], [0.7, 0.4, -0.05]])
     for k in range(30):  # 3 s of snapshots at 10 Hz
@@ -194,16 +214,17 @@ def test_snapshot_recorder_records_frames_clouds_maps_and_new_events_once():
         if k == 12:
             events.append(MissionEvent(1, 1.2, "info", "localization", "robot_1 localized"))
         snap = {"T_map_uav": pose2d(t, 1.0, 0.0, z=1.25), "ugv_truth": {"robot_1": (0.6, 0.5, 1.0)},
-                "ugv_estimate": {"robot_1": (0.61, 0.5, 1.01)} if k >= 12 else {},
                 "ugv_pose_estimate_live": {}, "obstacle_cloud": cloud, "obstacle_version": k // 10,
                 "merged_map": (grid, data) if k >= 20 else None, "map_version": 1}
-        rec.add(t, snap, events[rec.next_event:])
+        estimates = {"robot_1": _estimate(0.61, 0.5, 1.01)} if k >= 12 else {}
+        rec.add(Reading(t, snap, events[rec.next_event:], estimates=estimates))
     samples = rec.samples()
     children = {s.child for s in samples if isinstance(s, TransformSample)}
     assert children == {"uav/base_link", "robot_1/ground_truth"}
     assert [s.message for s in samples if isinstance(s, LogSample)] == ["survey launched", "robot_1 localized"]
-    assert {s.topic for s in samples if isinstance(s, PoseSample)} == {"/robot_1/initial_pose"}
-    assert len([s for s in samples if isinstance(s, CloudSample)]) == 3  # versions 0, 1, 2
+    (pose,) = [s for s in samples if isinstance(s, PoseSample)]  # the estimate, once: it did not change
+    assert pose.topic == "/robot_1/initial_pose" and pose.covariance[5, 5] == pytest.approx(0.02)
+    assert len([s for s in samples if isinstance(s, CloudSample) and s.topic == "/obstacles"]) == 3  # versions 0, 1, 2
     grids = [s for s in samples if isinstance(s, GridSample)]
     assert len(grids) == 1 and np.array_equal(grids[0].data, data)
     reader = make_reader(io.BytesIO(mcap_bytes(samples)))
@@ -228,23 +249,25 @@ def _sensor_samples():
 
 
 def test_new_samples_are_valid_foxglove_messages_on_the_wall_clock():
-    jsonschema = pytest.importorskip("jsonschema")
     samples, bgr = _sensor_samples()
-    reader = make_reader(io.BytesIO(mcap_bytes(samples, epoch_ns=EPOCH_NS)))
+    blob = mcap_bytes(samples, epoch_ns=EPOCH_NS)
+    reader = make_reader(io.BytesIO(blob))
     assert dict(next(m for m in reader.iter_metadata() if m.name == "time_base").metadata)["epoch_ns"] == str(EPOCH_NS)
     got = {}
-    for schema, channel, message in reader.iter_messages():
-        msg = json.loads(message.data)
-        jsonschema.validate(msg, json.loads(schema.data))
-        got[channel.topic] = (schema.name, message.log_time, msg)
+    protos = {}
+    for name, topic, log_time, proto, msg in _decoded(blob):
+        assert message_is_foxglove(proto, name)
+        got[topic], protos[topic] = (name, log_time, msg), proto
     assert {k: v[0] for k, v in got.items()} == {
         "/cam": "foxglove.CompressedImage", "/cam_png": "foxglove.CompressedImage", "/robot_1/scan": "foxglove.LaserScan",
         "/uav/path": "foxglove.PosesInFrame", "/robot_1/plan": "foxglove.PosesInFrame", "/arena": "foxglove.SceneUpdate"}
     # log time and stamp: epoch + mission time, integer exact
     _, t_ns, scan = got["/robot_1/scan"]
     assert t_ns == EPOCH_NS + 2_000_000_000
-    assert scan["timestamp"] == {"sec": t_ns // 10**9, "nsec": t_ns % 10**9}
-    assert scan["ranges"] == [1.0, 0.0, 0.5, 0.0]  # no return: 0, JSON has no infinity
+    stamp = protos["/robot_1/scan"].timestamp
+    assert (stamp.seconds, stamp.nanos) == (t_ns // 10**9, t_ns % 10**9)
+    ranges = list(protos["/robot_1/scan"].ranges)  # no return: inf or nan, as REP-117 (protobuf has them)
+    assert ranges[0] == 1.0 and ranges[2] == 0.5 and math.isinf(ranges[1]) and math.isnan(ranges[3])
     assert scan["end_angle"] == pytest.approx(-math.pi / 2 + 3 * math.pi / 3)
     jpeg = cv2.imdecode(np.frombuffer(base64.b64decode(got["/cam"][2]["data"]), np.uint8), cv2.IMREAD_COLOR)
     assert got["/cam"][2]["format"] == "jpeg" and jpeg.shape == bgr.shape
@@ -275,10 +298,10 @@ def _frames(seq: int, t: float):
     return Sensors(color, depth, {"robot_1": scan})
 
 
-def test_snapshot_recorder_sends_constants_on_change_and_sensors_at_their_rates():
+def test_the_sampler_sends_constants_on_change_and_sensors_at_their_rates():
     grid, data = _grid()
     made = []
-    rec = SnapshotRecorder(area=(3.0, 2.0), image_hz=0.5, scan_hz=1.0, path_hz=0.5)
+    rec = Sampler(image_hz=0.5, scan_hz=1.0, path_hz=0.5)
     original = rec.recorder.image
 
     def counting_image(*args, **kwargs):  # count the images actually made (compressed later, once each)
@@ -288,12 +311,12 @@ def test_snapshot_recorder_sends_constants_on_change_and_sensors_at_their_rates(
     for k in range(200):  # 20 s of snapshots at 10 Hz, frames at 30 Hz
         t = 0.1 * k
         snap = {"T_map_uav": pose2d(t, 1.0, 0.0, z=1.25), "ugv_truth": {},
-                "ugv_estimate": {"robot_1": (0.61, 0.5, 1.01) if k < 100 else (0.62, 0.5, 1.0)},
                 "ugv_pose_estimate_live": {"robot_1": (0.6, 0.5, 1.0)}, "obstacle_cloud": np.zeros((0, 3)),
                 "obstacle_version": 0, "merged_map": (grid, data), "map_version": 1,
                 "uav_path": np.array([[0.1 * j, 0.2, 1.25] for j in range(k // 5 + 1)]),
                 "paths": {"robot_1": np.array([[1.0, 1.0], [2.0, 1.0]])}}
-        rec.add(t, snap, [], _frames(3 * k, t))
+        estimate = _estimate(0.61, 0.5, 1.01) if k < 100 else _estimate(0.62, 0.5, 1.0, readings=2)
+        rec.add(Reading(t, snap, [], _frames(3 * k, t), estimates={"robot_1": estimate}, area=(3.0, 2.0)))
     samples = rec.samples()
     topics = {}
     for s in samples:
@@ -307,7 +330,7 @@ def test_snapshot_recorder_sends_constants_on_change_and_sensors_at_their_rates(
     assert len(topics["/robot_1/scan"]) == 20
     mounts = [s.child for s in topics["/tf"] if s.parent in ("uav/base_link", "robot_1/base_link")]
     assert sorted(mounts) == ["robot_1/base_scan", "uav/camera_color_optical", "uav/camera_depth_optical"]  # once each
-    assert set(topics) <= set(SnapshotRecorder.topics(["robot_1"]))
+    assert set(topics) <= set(Sampler.topics(["robot_1"]))
 
 
 def test_a_capped_stream_with_images_stays_under_its_cap_and_reads_back(tmp_path):
@@ -345,13 +368,13 @@ def test_the_recorded_uav_path_stays_bounded_and_ends_at_the_vehicle():
     """The whole path went into every /uav/path message: a 100 x 100 m survey's 9000 positions
     made the recording grow with the square of mission time. Now each message holds at most about
     `path_max_points`, the first and the newest position always, the same ones while the path grows."""
-    rec = SnapshotRecorder(path_max_points=100, path_hz=0.5)
+    rec = Sampler(path_max_points=100, path_hz=0.5)
     flown = np.array([[0.01 * j, 0.5 * (j // 400), 2.0] for j in range(4000)])  # 2000 s at 2 positions/s
     for k in range(4000):  # one snapshot per new position (0.5 s), as the console's 10 Hz would see it
         t = 0.5 * k
-        snap = {"T_map_uav": pose2d(*flown[k, :2], 0.0, z=2.0), "ugv_truth": {}, "ugv_estimate": {},
+        snap = {"T_map_uav": pose2d(*flown[k, :2], 0.0, z=2.0), "ugv_truth": {},
                 "obstacle_cloud": np.zeros((0, 3)), "obstacle_version": 0, "uav_path": flown[:k + 1]}
-        rec.add(t, snap, [])
+        rec.add(Reading(t, snap))
     paths = [s for s in rec.samples() if isinstance(s, PathSample)]
     assert len(paths) == 1000  # every 2 s
     assert max(len(p.points) for p in paths) <= 101

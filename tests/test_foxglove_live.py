@@ -20,12 +20,14 @@ import cv2
 import numpy as np
 import pytest
 from mcap.reader import make_reader
+from mcap.records import Schema
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 from websockets.sync.client import connect
 
 from app.sim.scenario import load_scenario
 from tests.console_server import FAST, ConsoleServer, free_port, wait_for
+from tests.foxglove_decode import decode
 from tests.map_server import map_server_load
 
 # foxglove-sdk 0.30 speaks the v1 protocol under the subprotocol name "foxglove.sdk.v1" (and refuses the
@@ -35,7 +37,8 @@ MESSAGE_DATA = 0x01  # binary opcode: uint32 subscription id, uint64 log time [n
 
 
 class FoxgloveClient:
-    """Subscribes to every advertised channel and keeps each topic's messages (JSON decoded)."""
+    """Subscribes to every advertised channel and keeps each topic's messages (decoded with the
+    channel's schema, as Foxglove does: protobuf for the foxglove messages)."""
 
     def __init__(self, port: int):
         self.ws = connect(f"ws://127.0.0.1:{port}", subprotocols=SUBPROTOCOLS, open_timeout=30)
@@ -43,7 +46,7 @@ class FoxgloveClient:
         self.channels: dict[int, dict] = {}
         self.messages: dict[str, list[tuple[int, dict]]] = defaultdict(list)
         self.replies: list[dict] = []
-        self._subs: dict[int, str] = {}
+        self._channel_of: dict[int, int] = {}  # subscription id -> channel id
         self._lock = threading.Lock()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
@@ -55,7 +58,10 @@ class FoxgloveClient:
                     if frame[0] == MESSAGE_DATA:
                         sub, log_time = struct.unpack_from("<IQ", frame, 1)
                         with self._lock:
-                            self.messages[self._subs[sub]].append((log_time, json.loads(frame[13:])))
+                            ch = self.channels[self._channel_of[sub]]
+                            schema = Schema(id=ch["id"], name=ch["schemaName"], encoding=ch["schemaEncoding"],
+                                            data=base64.b64decode(ch["schema"]))  # the protocol sends it so
+                            self.messages[ch["topic"]].append((log_time, decode(ch["encoding"], schema, frame[13:])))
                     continue
                 msg = json.loads(frame)
                 if msg["op"] == "serverInfo":
@@ -65,8 +71,8 @@ class FoxgloveClient:
                     with self._lock:
                         for ch in msg["channels"]:
                             self.channels[ch["id"]] = ch
-                            sub_id = len(self._subs) + 1
-                            self._subs[sub_id] = ch["topic"]
+                            sub_id = len(self._channel_of) + 1
+                            self._channel_of[sub_id] = ch["id"]
                             subs.append({"id": sub_id, "channelId": ch["id"]})
                     self.ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
                 else:
@@ -126,7 +132,7 @@ def test_a_foxglove_client_receives_the_recordings_topics_live(explored):
     by_topic = {ch["topic"]: ch for ch in fox.channels.values()}
     assert by_topic["/obstacles"]["schemaName"] == "foxglove.PointCloud"
     assert by_topic["/map"]["schemaName"] == "foxglove.Grid"
-    assert all(ch["encoding"] == "json" and ch["schemaEncoding"] == "jsonschema" for ch in by_topic.values())
+    assert all(ch["encoding"] == "protobuf" and ch["schemaEncoding"] == "protobuf" for ch in by_topic.values())
 
     clouds = fox.topic("/obstacles")
     assert clouds, "no obstacle cloud arrived"
@@ -201,7 +207,8 @@ def test_the_recording_has_wall_clock_time_arena_images_scans_and_plans(explored
     epoch_ns = int(meta["time_base"]["epoch_ns"])
     topics: dict[str, list] = defaultdict(list)
     for schema, channel, message in reader.iter_messages():
-        topics[channel.topic].append((schema.name, message.log_time, json.loads(message.data)))
+        topics[channel.topic].append((schema.name, message.log_time, decode(channel.message_encoding, schema,
+                                                                            message.data)))
     first = min(t for msgs in topics.values() for _, t, _ in msgs)
     assert datetime.fromtimestamp(first / 1e9, timezone.utc).year >= 2026
     assert abs(first / 1e9 - time.time()) < 3600  # flown within the hour, not in 1970
@@ -227,7 +234,8 @@ def test_the_recording_has_wall_clock_time_arena_images_scans_and_plans(explored
 
     scans = topics["/robot_1/scan"]
     assert scans and scans[0][0] == "foxglove.LaserScan" and len(scans[-1][2]["ranges"]) > 100
-    assert any(r > 0 for r in scans[-1][2]["ranges"])
+    ranges = np.asarray(scans[-1][2]["ranges"], float)  # no return: inf ("Infinity" as a dict)
+    assert (np.isfinite(ranges) & (ranges > 0)).any()
     assert topics["/uav/path"] and len(topics["/uav/path"][-1][2]["poses"]) > 10
     assert topics["/robot_1/plan"], "no plan recorded"
     poses = topics["/robot_1/initial_pose"]

@@ -18,6 +18,7 @@ from app.backends.sim import SimProvider
 from app.config import load_config
 from app.export.rosbag import RosbagRecorder
 from app.mission.runner import safe_step
+from app.samples import OBSTACLES_TOPIC, CloudSample
 from app.session import open_session
 from app.sim.scenario import load_scenario
 
@@ -58,50 +59,25 @@ def test_the_rosbag_records_nothing_idle_nor_after_the_end(tmp_path):
         session.close()
 
 
-class _Surveying:
-    """What RosbagRecorder.observe reads of a mission, in a survey whose obstacle cloud changes at
-    every step (as a big arena's does): no fleet, no events."""
-
-    fleet = None
-
-    def __init__(self, points: int):
-        self.t, self.obstacle_version, self._cloud = 0.0, 0, np.zeros((points, 3), np.float32)
-
-    def merged_map(self):
-        return None
-
-    def obstacle_cloud(self):
-        return self._cloud
-
-    def ugv_estimate_details(self):
-        return {}
-
-    def T_map_uav(self):
-        return np.eye(4)
-
-    def events(self, since: int = 0):
-        return []
-
-
-def _record(bag: RosbagRecorder, mission: _Surveying, steps: int) -> None:
-    for _ in range(steps):  # 1 s per step: every cloud is due
-        mission.t += 1.0
-        mission.obstacle_version += 1
-        bag.observe(mission)
+def _record(bag: RosbagRecorder, points: int, steps: int) -> None:
+    """`steps` obstacle clouds of `points` points, one a second, as the sampler hands a survey's
+    changing cloud (a big arena's changes at every step) to the rosbag2."""
+    cloud = np.zeros((points, 3), np.float32)
+    for _ in range(steps):
+        bag.add(CloudSample(bag.messages + 1.0, OBSTACLES_TOPIC, "map", cloud))
 
 
 def test_the_rosbag_spools_to_disk_and_keeps_nothing_in_memory(tmp_path):
     """Held in memory, the rosbag2 grew a survey of the 100 x 100 m arena by about 10 MB per mission
     minute (its obstacle cloud, whole at each change): 100 clouds of 120 kB now leave the process's
     Python memory where it was, and the bag has them all."""
-    mission = _Surveying(10_000)
-    bag = RosbagRecorder(cloud_hz=1.0)
+    bag = RosbagRecorder.from_config(load_config(None, []).recording)
     try:
-        _record(bag, mission, 2)  # the typestore's and the spool's first allocations
+        _record(bag, 10_000, 2)  # the typestore's and the spool's first allocations
         gc.collect()
         tracemalloc.start()
         before = tracemalloc.get_traced_memory()[0]
-        _record(bag, mission, 100)
+        _record(bag, 10_000, 100)
         gc.collect()
         grown = tracemalloc.get_traced_memory()[0] - before
         tracemalloc.stop()
@@ -122,16 +98,16 @@ def test_the_rosbag_spools_to_disk_and_keeps_nothing_in_memory(tmp_path):
 
 def test_the_rosbag_stops_at_the_recording_caps():
     """The [recording] caps hold for the rosbag2 as for the MCAP recording: size and duration."""
-    config = load_config(None, ["recording.max_mb=1.0", "recording.cloud_hz=1.0"])
+    config = load_config(None, ["recording.max_mb=1.0"])
     bag = RosbagRecorder.from_config(config.recording)
     try:
-        _record(bag, _Surveying(10_000), 20)  # 120 kB a cloud: the cap after 8
+        _record(bag, 10_000, 20)  # 120 kB a cloud: the cap after 8
         assert bag.full and bag.spooled_bytes <= 1_000_000 and bag.messages < 20
     finally:
         bag.close()
     bag = RosbagRecorder.from_config(load_config(None, ["recording.max_duration_s=10.0"]).recording)
     try:
-        _record(bag, _Surveying(10), 20)
+        _record(bag, 10, 20)
         assert bag.full and bag.messages < 20
     finally:
         bag.close()

@@ -17,7 +17,8 @@ from mcap.reader import make_reader
 
 import app.export.records as records
 from app.config import RecordingConfig, load_config
-from app.export.recording import LogSample, McapStream
+from app.export.mcap_sink import McapStream
+from app.samples import LogSample
 from pipeline.params import ParamError
 from tests.console_server import FAST, ConsoleServer, wait_for
 

@@ -4,9 +4,9 @@ in real Chromium moving the tables, the plot and the 3D view."""
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
+import time
 from pathlib import Path
 
 import cv2
@@ -23,9 +23,13 @@ from app.session import open_session, run_headless
 from app.sim.scenario import load_scenario
 from app.export.records import MissionRecords
 from tests.console_server import FAST, ConsoleServer, open_console_page, wait_for
+from tests.foxglove_decode import decode
 from tests.test_browser import CHROMIUM, CHROMIUM_ARGS
 
 SCENARIO = "holes"  # three obstacles found during the survey, then a short exploration: ~15 s headless
+# written by the console before its recordings were foxglove-sdk protobuf (JSON messages, JSON schemas):
+# operators have such files on disk, and the replay still reads them
+OLD_JSON_RECORDING = Path(__file__).parent / "data" / "recording-json-v1.mcap"
 HEADLESS = tuple(o for o in FAST if not o.startswith("sim.speed"))
 # UAVEXP_REPLAY_SCREENSHOT=docs/replay.png keeps the browser test's screenshot for the README
 SCREENSHOT_COPY = os.environ.get("UAVEXP_REPLAY_SCREENSHOT")
@@ -60,19 +64,22 @@ def recorded(tmp_path_factory):
         r.observe(session.mission, snapshot)
     idle_calls = calls["status"]
     session.outputs = lambda m: [r.observe(m, snapshot) for r in records.values()]
-    report = run_headless(session, max_sim_s=600)
+    launched_wall_s = time.time()
+    report = run_headless(session, max_sim_s=600)  # as fast as the machine goes: many times real time
     streams = {k: r.current(session.mission) for k, r in records.items()}
     yield {"path": streams["full"].path, "capped": streams["capped"].path, "report": report,
-           "idle_calls": idle_calls, "finished": all(s.finished for s in streams.values())}
+           "idle_calls": idle_calls, "finished": all(s.finished for s in streams.values()),
+           "launched_wall_s": launched_wall_s}
     session.close()
 
 
 def _by_key(path: Path) -> dict[str, list[tuple[int, dict]]]:
-    """Every message of the file read by the mcap library, per topic (and per child frame on /tf)."""
+    """Every message of the file read by the mcap library (protobuf ones decoded by
+    mcap-protobuf-support, JSON ones parsed), per topic (and per child frame on /tf)."""
     out: dict[str, list[tuple[int, dict]]] = {}
     with open(path, "rb") as f:
-        for _, channel, m in make_reader(f).iter_messages(log_time_order=False):
-            msg = json.loads(m.data)
+        for schema, channel, m in make_reader(f).iter_messages(log_time_order=False):
+            msg = decode(channel.message_encoding, schema, m.data)
             key = channel.topic + (":" + msg["child_frame_id"] if channel.topic == "/tf" else "")
             out.setdefault(key, []).append((m.log_time, msg))
     return out
@@ -99,10 +106,35 @@ def test_the_recording_gains_the_console_status_and_report_at_their_rates_only_o
 
 
 @pytest.mark.slow
+def test_the_log_times_are_the_wall_clock_from_the_launch_and_mission_time_is_kept(recorded):
+    """Issue 22 point 8: Foxglove shows the date the mission flew; a mission run many times faster
+    than real time still has monotone log times, and mission time = log time - the recorded epoch."""
+    with open(recorded["path"], "rb") as f:
+        reader = make_reader(f)
+        time_base = {m.name: dict(m.metadata) for m in reader.iter_metadata()}["time_base"]
+        rows = [(channel.topic, m.log_time) for _, channel, m in reader.iter_messages(log_time_order=False)]
+    assert time_base["clock"] == "wall" and time_base["format"] == "foxglove-protobuf"
+    epoch = int(time_base["epoch_ns"])
+    first = min(t for _, t in rows)
+    assert abs(first * 1e-9 - recorded["launched_wall_s"]) < 60.0  # UTC, not seconds since 1970
+    per_topic: dict[str, list[int]] = {}
+    for topic, t in rows:
+        per_topic.setdefault(topic, []).append(t)
+    for topic, times in per_topic.items():  # in the order written
+        assert times == sorted(times), topic
+    msgs = _by_key(recorded["path"])
+    for t_ns, status in msgs[STATUS_TOPIC]:  # the console's status carries mission time itself
+        assert (t_ns - epoch) * 1e-9 == pytest.approx(status["sim_time_s"], abs=0.06)
+
+
+@pytest.mark.slow
 def test_the_console_topics_go_through_the_recording_caps(recorded):
     capped = _by_key(recorded["capped"])
-    times = [t for rows in capped.values() for t, _ in rows]
+    # the cap counts from the first sample; the events before it (logged while idle, or between the
+    # launch and that sample) are recorded at their own times
+    times = [t for key, rows in capped.items() if key != "/events" for t, _ in rows]
     assert (max(times) - min(times)) * 1e-9 <= 10.0
+    assert max(t for t, _ in capped["/events"]) <= max(times)
     assert 5 <= len(capped[STATUS_TOPIC]) <= 11
     assert len(capped[STATUS_TOPIC]) < len(_by_key(recorded["path"])[STATUS_TOPIC])
 
@@ -179,6 +211,22 @@ def test_the_index_is_bounded_and_reads_a_file_still_being_written(recorded, tmp
         idx.close()
     with pytest.raises(RecordingError, match="closed"):  # a state asked for after a close says so
         full.state(1.0)
+
+
+def test_a_recording_of_the_json_format_still_replays():
+    index = RecordingIndex(OLD_JSON_RECORDING)
+    assert index.metadata["scenario"] == "holes" and index.duration_s == pytest.approx(4.0)
+    assert index.topics["/tf:uav/base_link"] == 5 and index.arena is not None
+    early, late = index.state(1.0), index.state(4.0)
+    assert early.status["phase"] == "survey" and late.status["phase"] == "explore"
+    np.testing.assert_allclose(late.transforms["uav/base_link"][:3, 3], [2.0, 1.0, 1.2])
+    assert set(late.transforms) == {"uav/base_link", "robot_1/ground_truth", "robot_1/base_link"}
+    np.testing.assert_allclose(late.obstacles, [[1, 1, 0.1], [1.1, 1, 0.2], [2, 2, 0.3]], atol=1e-6)
+    assert early.grid is None and late.grid[1].shape == (6, 8) and late.grid[0].resolution == 0.5
+    assert [(e["level"], e["message"]) for e in late.events] == [("info", "survey launched"),
+                                                                  ("warning", "robot_1 replans")]
+    assert "/robot_1/initial_pose" in late.poses and index.series[-1]["coverage"] == 0.5
+    index.close()
 
 
 def test_a_file_that_is_no_recording_is_refused(tmp_path):
@@ -374,4 +422,20 @@ def test_after_a_reset_the_previous_mission_and_files_by_name_replay(finished):
         assert info["name"] == name and info["phases"][-1][1] == "done"
         state = http.get("/api/replay/state", params={"t": info["duration_s"]}).json()
         assert state["status"]["phase"] == "done" and state["report"]["obstacles"]["detected_count"] == 3
+    assert http.post("/api/replay/close", json={}).json() == {"detail": "replay closed"}
+
+
+@pytest.mark.slow
+def test_a_recording_of_the_json_format_replays_on_the_console(finished):
+    c, http = finished, finished.http
+    name = "2025-12-24T000000Z_holes_01d1.mcap"  # named as the console names its files
+    shutil.copyfile(OLD_JSON_RECORDING, c.rec_dir / name)
+    assert name in [r["name"] for r in http.get("/api/replay/recordings").json()["recordings"]]
+    info = http.post("/api/replay/open", json={"name": name}).json()
+    assert info["name"] == name and info["scenario"] == "holes" and info["duration_s"] == pytest.approx(4.0)
+    state = http.get("/api/replay/state", params={"t": 4.0}).json()
+    assert state["status"]["phase"] == "explore" and state["event_count"] == 2
+    view = wait_for(lambda: (v := http.get("/api/replay/state", params={"t": 4.0}).json()["view"]) and
+                    v["t"] == 4.0 and v, timeout_s=30, what="the 3D view of the old recording")
+    assert view["obstacle_points"] == 3 and view["map"]["cells"] == 48 and view["arena"]["recorded"]
     assert http.post("/api/replay/close", json={}).json() == {"detail": "replay closed"}

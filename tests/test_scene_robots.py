@@ -11,7 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.export.recording import Recorder, write_mcap
+from app.export.mcap_sink import write_mcap
+from app.export.sampler import Recorder
 from app.viz.scene import STATE_ESTIMATE, STATE_LOCATED
 from tests.console_server import FAST, ConsoleServer, wait_for
 
