@@ -31,6 +31,7 @@ from nav_msgs.msg import OccupancyGrid, Odometry as OdometryMsg  # noqa: E402
 from rosgraph_msgs.msg import Clock as ClockMsg  # noqa: E402
 from sensor_msgs.msg import CameraInfo, Image, LaserScan as LaserScanMsg, PointCloud2  # noqa: E402
 from std_msgs.msg import String  # noqa: E402
+from visualization_msgs.msg import MarkerArray  # noqa: E402
 
 from app.interfaces import LaserScan, Odometry  # noqa: E402
 from app.config import load_config  # noqa: E402
@@ -219,7 +220,8 @@ def test_a_plain_rclpy_ugv_is_localized_and_driven_and_the_outputs_reach_ros_too
     u = s.ugvs[0]
     ugv = PlainUgv(u.name, (u.pose[0], u.pose[1], math.radians(u.pose[2])), s.arena.size)
     listener = Listener({"/map": (OccupancyGrid, LATCHED_QOS), "/uav/obstacles": (PointCloud2, LATCHED_QOS),
-                         f"/{u.name}/initialpose": (PoseWithCovarianceStamped, LATCHED_QOS)})
+                         f"/{u.name}/initialpose": (PoseWithCovarianceStamped, LATCHED_QOS),
+                         "/uav/markers": (MarkerArray, LATCHED_QOS)})
     try:
         with robots("localization_single", port, extra=("--external-ugv", u.name)):
             s, session = _session("localization_single", port)
@@ -236,8 +238,10 @@ def test_a_plain_rclpy_ugv_is_localized_and_driven_and_the_outputs_reach_ros_too
                 _step_until(m, lambda: ugv.moved() > 0.2, timeout_s=120, what="the rclpy UGV to drive")
                 assert any(abs(v) > 0.01 for v, _ in ugv.commands)
                 session.observe(m)
-                wait_for(lambda: {"/map", "/uav/obstacles", f"/{u.name}/initialpose"} <= set(listener.last),
-                         timeout_s=30, what="the console's outputs")
+                wait_for(lambda: {"/map", "/uav/obstacles", f"/{u.name}/initialpose", "/uav/markers"}
+                         <= set(listener.last), timeout_s=30, what="the console's outputs")
+                arrows = [mk for mk in listener.last["/uav/markers"].markers if mk.ns == "ugv_estimates"]
+                assert [mk.text for mk in arrows] == [u.name]
                 grid = listener.last["/map"]
                 assert grid.header.frame_id == "map" and set(np.unique(grid.data)) <= {-1, 0, 100}
                 assert grid.info.width * grid.info.height == len(grid.data)
