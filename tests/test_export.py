@@ -16,8 +16,9 @@ from app.interfaces import ColorImage, DepthImage, LaserScan
 from app.export.maps import cloud_ply, combined_map, costmap_occupancy, map_pgm, map_yaml
 from app.export.mcap_sink import McapStream, encode, mcap_bytes
 from app.export.sampler import Reading, Recorder, Sampler, Sensors
-from app.samples import (ArenaSample, CloudSample, GridSample, ImageSample, LogSample, PathSample, PoseSample,
-                         ScanSample, TransformSample, topic_of)
+from app.ros2.cdr import TYPESTORE, ros_message
+from app.samples import (ArenaSample, CloudSample, GridSample, ImageSample, LogSample, OdometrySample, PathSample,
+                         PoseSample, ScanSample, TransformSample, topic_of)
 from app.mission.events import MissionEvent
 from pipeline.costmap import INSCRIBED_INFLATED_OBSTACLE, LETHAL_OBSTACLE, NO_INFORMATION
 from pipeline.frames import GridMap, pose2d
@@ -385,3 +386,41 @@ def test_the_recorded_uav_path_stays_bounded_and_ends_at_the_vehicle():
     # while the path has not doubled, the positions kept are the same ones (the drawn path does not flicker)
     a, b = paths[-2].points[:-1], paths[-1].points[:-1]
     assert np.array_equal(a, b[:len(a)])
+
+
+# --- the ROS 2 form (rosbag2 and the live outputs) ------------------------------------------------
+
+def test_each_sample_has_one_ros_message_that_rosbags_reads_back():
+    grid, data = _grid()
+    cov = np.zeros((6, 6))
+    cov[0, 0], cov[5, 5] = 0.01, 0.03
+    samples = [
+        PoseSample(1.0, "/robot_1/initial_pose", "map", pose2d(0.6, 0.5, 1.0), covariance=cov, stamp=0.8),
+        OdometrySample(1.0, "/robot_1/odom", "robot_1/odom", "robot_1/base_link", pose2d(0.1, 0.0, 0.2), 0.15, -0.3, 0.95),
+        CloudSample(2.0, "/obstacles", "map", np.array([[1.0, 2.0, 0.1]]), rgba=(30, 200, 60, 255), stamp=1.5),
+        GridSample(2.0, "/map", "map", grid, data),
+        TransformSample(2.0, "map", "uav/base_link", pose2d(1.0, 2.0, 0.5, z=1.25)),
+        LogSample(2.5, "warning", "exploration", "robot_2 has no frontier"),
+    ]
+    got = {}
+    for s in samples:
+        m = ros_message(s)
+        got[m.topic] = (m.msgtype, TYPESTORE.deserialize_cdr(m.cdr, m.msgtype))
+    assert {k: v[0] for k, v in got.items()} == {
+        "/robot_1/initialpose": "geometry_msgs/msg/PoseWithCovarianceStamped", "/robot_1/odom": "nav_msgs/msg/Odometry",
+        "/uav/obstacles": "sensor_msgs/msg/PointCloud2", "/map": "nav_msgs/msg/OccupancyGrid",
+        "/tf": "tf2_msgs/msg/TFMessage", "/rosout": "rcl_interfaces/msg/Log"}
+    pose = got["/robot_1/initialpose"][1]
+    assert pose.header.stamp.nanosec == 800_000_000 and pose.pose.covariance[35] == 0.03  # the estimate's capture
+    assert pose.pose.pose.position.x == pytest.approx(0.6)
+    odom = got["/robot_1/odom"][1]
+    assert (odom.header.frame_id, odom.child_frame_id) == ("robot_1/odom", "robot_1/base_link")
+    assert (odom.twist.twist.linear.x, odom.twist.twist.angular.z) == pytest.approx((0.15, -0.3))
+    cloud = got["/uav/obstacles"][1]
+    assert [f.name for f in cloud.fields] == ["x", "y", "z"] and cloud.point_step == 12 and cloud.width == 1
+    assert cloud.header.stamp.sec == 1 and cloud.header.stamp.nanosec == 500_000_000
+    occupancy = got["/map"][1]
+    assert set(np.unique(occupancy.data)) <= {-1, 0, 100} and occupancy.info.width == grid.width
+    assert got["/tf"][1].transforms[0].child_frame_id == "uav/base_link"
+    assert got["/rosout"][1].level == 30 and got["/rosout"][1].msg == "robot_2 has no frontier"
+    assert ros_message(ArenaSample(0.0, "/arena", "map", (3.0, 2.0))) is None  # no ROS form
