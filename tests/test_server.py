@@ -23,6 +23,7 @@ from rosbags.typesys import Stores, get_typestore
 from websockets.sync.client import connect
 
 from tests.console_server import FAST, RUNNING, ConsoleServer, wait_for
+from tests.foxglove_decode import decode
 
 
 @pytest.fixture(scope="module")
@@ -217,8 +218,8 @@ def _check_partial_exports(console, tmp_path) -> None:
     assert rec.status_code == 200
     reader = make_reader(io.BytesIO(rec.content))
     assert "foxglove.Log" in {s.name for s in reader.get_summary().schemas.values()}
-    uav = [m.log_time * 1e-9 for _, _, m in reader.iter_messages(topics=["/tf"])
-           if json.loads(m.data)["child_frame_id"] == "uav/base_link"]
+    uav = [m.log_time * 1e-9 for schema, channel, m in reader.iter_messages(topics=["/tf"])
+           if decode(channel.message_encoding, schema, m.data)["child_frame_id"] == "uav/base_link"]
     # sampled on simulated time: at 20x the UAV pose is still there every 0.1 s of the flight
     assert len(uav) > 50 and np.median(np.diff(uav)) == pytest.approx(0.1, abs=0.011)
     bag = console.http.get("/api/record.bag.zip")  # the same mission as a rosbag2, read by rosbags
