@@ -215,10 +215,10 @@ class RecordingIndex:
             return True  # a message before its channel: not a file this writer makes; skipped
         topic = key = channel.topic
         if topic == "/tf":
-            msg = self._decode(m)
-            key = "/tf:" + msg["child_frame_id"]
-            if msg["child_frame_id"] == "uav/base_link":
-                self._path(m.log_time, msg["translation"])
+            child, xyz = self._transform_head(m)
+            key = "/tf:" + child
+            if child == "uav/base_link":
+                self._path(m.log_time, xyz)
         elif topic == "/events" and len(self._events) < MAX_EVENTS:
             msg = self._decode(m)
             self._events.append((m.log_time, {"level": LEVEL_NAME.get(msg.get("level"), "info"), "source": msg.get("name", ""),
@@ -236,13 +236,13 @@ class RecordingIndex:
         self.messages += 1
         return True
 
-    def _path(self, t_ns: int, tr: dict) -> None:
+    def _path(self, t_ns: int, xyz: tuple[float, float, float]) -> None:
         """Keep every `_path_every`-th UAV position; halve the kept ones when there are too many."""
         self._path_seen += 1
         if (self._path_seen - 1) % self._path_every:
             return
         self._path_t.append(t_ns)
-        self._path_xyz.append((tr["x"], tr["y"], tr["z"]))
+        self._path_xyz.append(xyz)
         if len(self._path_t) > MAX_PATH_POINTS:
             self._path_t, self._path_xyz = self._path_t[::2], self._path_xyz[::2]
             self._path_every *= 2
@@ -297,8 +297,8 @@ class RecordingIndex:
             m = self._chunk_records(chunk)[place]
         return self._decode(m)
 
-    def _decode(self, m: Message) -> dict:
-        """A message as a dict, whichever encoding its channel has (see the module's docstring)."""
+    def _parsed(self, m: Message):
+        """A message as its channel encodes it: a dict (JSON) or a protobuf message."""
         channel = self._channels[m.channel_id]
         if channel.message_encoding == "json":
             return json.loads(m.data)
@@ -306,8 +306,25 @@ class RecordingIndex:
         if decode is None:
             raise RecordingError(f"{self.path.name}: {channel.topic} is {channel.message_encoding!r} "
                                  "without a schema this console reads (json, or protobuf with its descriptors)")
-        return MessageToDict(decode(m.data), preserving_proto_field_name=True, use_integers_for_enums=True,
+        return decode(m.data)
+
+    def _decode(self, m: Message) -> dict:
+        """A message as a dict, whichever encoding its channel has (see the module's docstring)."""
+        msg = self._parsed(m)
+        if isinstance(msg, dict):
+            return msg
+        return MessageToDict(msg, preserving_proto_field_name=True, use_integers_for_enums=True,
                              always_print_fields_with_no_presence=True)
+
+    def _transform_head(self, m: Message) -> tuple[str, tuple[float, float, float]]:
+        """A FrameTransform's child frame and translation, read without the dict: the index reads
+        every /tf message of the file."""
+        msg = self._parsed(m)
+        if isinstance(msg, dict):
+            tr = msg["translation"]
+            return msg["child_frame_id"], (tr["x"], tr["y"], tr["z"])
+        tr = msg.translation
+        return msg.child_frame_id, (tr.x, tr.y, tr.z)
 
     def _latest(self, key: str, t_ns: int) -> int:
         """Index of the last message of `key` at or before t_ns (-1: none yet)."""
