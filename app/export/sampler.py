@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from app.config import RecordingConfig
+from app.interfaces import ColorImage, DepthImage, LaserScan
 from app.mission.mission import Mission
 from app.samples import (FRONTIERS_TOPIC, MAP_TOPIC, OBSTACLES_TOPIC, ArenaSample, CloudSample, GridSample,
                          ImageSample, LogSample, OdometrySample, PathSample, PoseSample, Sample, ScanSample,
@@ -41,10 +42,10 @@ ARENA_TOPIC = "/arena"
 @dataclass(frozen=True)
 class Sensors:
     """The newest raw readings the mission took in: its latest processed colour and depth frames
-    (app/interfaces.py ColorImage / DepthImage, or None) and each UGV's latest LaserScan."""
-    color: object = None
-    depth: object = None
-    scans: dict = field(default_factory=dict)
+    and each UGV's latest LaserScan (None: none yet)."""
+    color: ColorImage | None = None
+    depth: DepthImage | None = None
+    scans: dict[str, LaserScan | None] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -157,8 +158,7 @@ class Recorder:
         if self._due("image", topic, t, version):
             self._sink(ImageSample(t, topic, frame_id, make(), format, quality))
 
-    def scan(self, t: float, topic: str, frame_id: str, scan, *, version: object) -> None:
-        """`scan`: an app/interfaces.py LaserScan."""
+    def scan(self, t: float, topic: str, frame_id: str, scan: LaserScan, *, version: object) -> None:
         if self._due("scan", topic, t, version):
             self._sink(ScanSample(t, topic, frame_id, np.array(scan.ranges, dtype=np.float32), float(scan.angle_min),
                                   float(scan.angle_increment), float(scan.range_min), float(scan.range_max),
@@ -256,23 +256,29 @@ class Sampler:
 
     def _sensors(self, t: float, sensors: Sensors) -> None:
         rec, opt = self.recorder, self.images
-        for frame, topic, depth in ((sensors.color, COLOR_TOPIC, False), (sensors.depth, DEPTH_TOPIC, True)):
-            if frame is None or opt is None:
-                continue
-            rec.transform(t, "uav/base_link", frame.frame_id, frame.T_uav_camera,
-                          version=np.asarray(frame.T_uav_camera, float).tobytes())
-            if depth:
-                make = lambda f=frame: colorize_depth(f.depth, min_m=0.0, max_m=opt.depth_range_m, width_px=opt.width)
-            else:
-                make = lambda f=frame: fit_width(f.image, opt.width)[0]
-            rec.image(t, topic, frame.frame_id, make, version=(frame.stamp_s, frame.seq), quality=opt.quality)
+        if opt is not None:
+            if sensors.color is not None:
+                color = sensors.color
+                self._camera(t, COLOR_TOPIC, color, lambda: fit_width(color.image, opt.width)[0], opt.quality)
+            if sensors.depth is not None:
+                depth = sensors.depth
+                self._camera(t, DEPTH_TOPIC, depth, lambda: colorize_depth(depth.depth, min_m=0.0,
+                                                                           max_m=opt.depth_range_m, width_px=opt.width),
+                             opt.quality)
         for name, scan in (sensors.scans or {}).items():
             if scan is None:
                 continue
             frame = f"{name}/base_scan"
             rec.transform(t, f"{name}/base_link", frame, scan.T_base_scan,
-                          version=np.asarray(scan.T_base_scan, float).tobytes())
+                          version=np.asarray(scan.T_base_scan, np.float64).tobytes())
             rec.scan(t, f"/{name}/scan", frame, scan, version=scan.stamp_s)
+
+    def _camera(self, t: float, topic: str, frame: ColorImage | DepthImage, make: Callable[[], np.ndarray],
+                quality: int) -> None:
+        """A camera's mount (when it changes) and its image (`make()`, only when one is due)."""
+        self.recorder.transform(t, "uav/base_link", frame.frame_id, frame.T_uav_camera,
+                                version=np.asarray(frame.T_uav_camera, np.float64).tobytes())
+        self.recorder.image(t, topic, frame.frame_id, make, version=(frame.stamp_s, frame.seq), quality=quality)
 
     @staticmethod
     def topics(ugvs: Iterable[str]) -> dict[str, str]:

@@ -46,7 +46,7 @@ from scipy.spatial.transform import Rotation
 from app.export.mcap_sink import LOG_LEVEL
 from pipeline.frames import GridMap
 
-LEVEL_NAME = {int(v): k for k, v in LOG_LEVEL.items()}  # foxglove.LogLevel's numbers, in both encodings
+LEVEL_NAME = {v.value: k for k, v in LOG_LEVEL.items()}  # foxglove.LogLevel's numbers, in both encodings
 MAGIC = b"\x89MCAP0\r\n"
 MAX_MESSAGES = 2_000_000  # ~40 MB of index at most
 MAX_EVENTS = 5000
