@@ -13,8 +13,9 @@ from typing import Any
 
 from app.interfaces import BackendProvider
 from app.config import Config
-from app.export import recording as export
+from app.export.mcap_sink import McapStream
 from app.export.console_topics import ConsoleTopics
+from app.mission.health import Advisories
 from app.mission.mission import Mission, refuse_while_stopped
 from app.mission.runner import MissionRunner
 from app.session import open_ros_estop, open_session
@@ -39,13 +40,16 @@ class Console:
                  status_hz: float = 20.0):
         self._status_lock = threading.Lock()
         self.provider = provider
-        self.runner = MissionRunner(functools.partial(open_session, provider, record=True), config, name, seed=seed)
+        # alarms the recordings raise on every mission of this console (app/export/records.py)
+        self.advisories = Advisories()
+        self.runner = MissionRunner(functools.partial(open_session, provider, record=True, advisories=self.advisories),
+                                    config, name, seed=seed)
         self._status_period_s = 1.0 / status_hz
         self._tickets = itertools.count()
         self._sample: tuple[int, dict] | None = None
         self._stop = threading.Event()
         self._poller = threading.Thread(target=self._poll_status, name="status-poller", daemon=True)
-        self.records = MissionRecords(config.recording)
+        self.records = MissionRecords(config.recording, self.advisories)
         self.records.extra.append(ConsoleTopics(self.refresh_status, self.report))  # /console/status and /console/report
         self.runner.observers.append(self._on_step)
         # refresh_status reads it: a true that comes while RosEstop is being built finds None here, and
@@ -104,7 +108,7 @@ class Console:
         except Exception:  # a failed sample must not end the recording, nor the mission
             log.exception("recording sample failed")
 
-    def recording(self) -> export.McapStream | None:
+    def recording(self) -> McapStream | None:
         """The current mission's recording (None before its survey)."""
         return self.records.current(self.mission)
 

@@ -17,7 +17,9 @@ from app.interfaces import Backend, BackendProvider, TruthDisplay
 from app.config import Config
 from app.evaluation.report import Evaluator
 from app.export.rosbag import RosbagRecorder
+from app.export.sampler import Sampler
 from app.mission.events import RECORDED, Phase
+from app.mission.health import Advisories
 from app.mission.mission import Mission, MissionConflict
 from app.mission.runner import run_to_end
 
@@ -54,7 +56,7 @@ class Session:
             return
         running = phase in RECORDED
         if running or not self._rosbag_ended:
-            self.rosbag.observe(mission)
+            self.rosbag.observe(mission, final=not running)
         self._rosbag_ended = not running
 
     def report(self) -> dict:
@@ -69,14 +71,14 @@ class Session:
 
 
 def open_session(provider: BackendProvider, config: Config, name: str | None = None, *, seed: int | None = None,
-                 adopt_site: bool = False, record: bool = False) -> Session:
+                 adopt_site: bool = False, record: bool = False, advisories: Advisories | None = None) -> Session:
     """A new session on `provider`'s `name`. adopt_site: take the site's survey height and speed
     into the config (a scenario loaded from the console); record: keep a rosbag2 of it."""
     backend = provider.open(name, config, seed=seed)
     if adopt_site:
         site = backend.site
         config = config.with_changes({"uav": {"height_m": site.survey_height_m, "speed_mps": site.survey_speed_mps}})
-    session = Session(name, backend, Mission(config, backend), Evaluator(provider.truth(backend)),
+    session = Session(name, backend, Mission(config, backend, advisories=advisories), Evaluator(provider.truth(backend)),
                       display=provider.display(backend), rosbag=RosbagRecorder.from_config(config.recording) if record else None)
     if _speaks_ros2(config):
         _publish_outputs(session, config)
@@ -107,7 +109,8 @@ def _publish_outputs(session: Session, config: Config) -> None:
     if ros is None:
         ros = RosNode("uav_console", domain=config.ros2.domain_id)
         session._owned.append(ros)
-    session.outputs = RosOutputs(ros, [u.name for u in session.backend.site.ugvs]).observe
+    outputs = RosOutputs(ros, [u.name for u in session.backend.site.ugvs])
+    session.outputs = Sampler.from_config(config.recording, outputs.add, images=False).observe
 
 
 def run_headless(session: Session, *, max_sim_s: float = 3600.0) -> dict:

@@ -20,6 +20,7 @@ LAYERS = (
     ("app.config",),
     ("app.site",),
     ("app.interfaces",),  # the boundary: message dataclasses and the device interfaces
+    ("app.samples",),  # the mission as typed samples: what every recording sink (ROS 2 ones too) takes
     ("app.mavlink",),
     ("app.ros2",),  # the only package that touches rclpy
     ("app.sim",),
@@ -165,13 +166,6 @@ MISSION_API = {"step", "crash", "launch_survey", "resume_survey", "start_explora
                "emergency_stop", "release_stop", "guided", "set_params",  # commands
                "status", "snapshot", "findings", "events"}  # views
 MISSION_SETUP = {"config", "site", "seed"}  # its given setup: the only public attributes
-# Read by modules another session owns until the lead re-points them at snapshot() (issue 26
-# follow-up): each of these files may read these names, no other file may
-TRANSITIONAL = {"t", "phase", "plan", "fleet", "latest_color", "latest_depth_image", "last_segmentation",
-                "obstacle_version", "recording_warning", "T_map_uav", "merged_map", "obstacle_cloud",
-                "ugv_estimate_details"}
-TRANSITIONAL_FILES = {"app/export/records.py", "app/export/rosbag.py", "app/export/console_topics.py",
-                      "app/ros2/outputs.py", "app/web/foxglove_live.py", "app/web/guided.py"}
 WHITE_BOX = {"bench/console_idle_trace.py": {"_uav"}}  # a leak trace measures the ground link's own buffers
 HOLDERS = {"console", "session", "runner", "_console", "_session", "_runner"}  # what holds `.mission`
 
@@ -229,8 +223,6 @@ def mission_reads(source: str) -> list[tuple[int, str]]:
 
 def _outside_reads(rel: str, source: str) -> list[str]:
     allowed = MISSION_API | MISSION_SETUP | WHITE_BOX.get(rel, set())
-    if rel in TRANSITIONAL_FILES:
-        allowed |= TRANSITIONAL
     return [f"{rel}:{line} reads mission.{attr}" for line, attr in mission_reads(source) if attr not in allowed]
 
 
@@ -253,7 +245,6 @@ def test_the_read_check_finds_an_inside_read():
               "    return m.fleet, console.mission._uav, config.mission.explore\n")
     assert _outside_reads("app/web/new.py", source) == ["app/web/new.py:4 reads mission._uav",
                                                         "app/web/new.py:4 reads mission.fleet"]
-    assert _outside_reads("app/export/records.py", source) == ["app/export/records.py:4 reads mission._uav"]
 
 
 def _mission_class() -> ast.ClassDef:
@@ -264,8 +255,7 @@ def _mission_class() -> ast.ClassDef:
 def test_mission_has_at_most_15_public_methods_and_no_public_state():
     cls = _mission_class()
     methods = {n.name for n in cls.body if isinstance(n, ast.FunctionDef) and not n.name.startswith("_")}
-    assert methods - TRANSITIONAL == MISSION_API and len(MISSION_API) <= 15
-    assert methods & TRANSITIONAL == TRANSITIONAL  # none left behind once its readers moved: drop it here too
+    assert methods == MISSION_API and len(MISSION_API) <= 15
     init = next(n for n in cls.body if isinstance(n, ast.FunctionDef) and n.name == "__init__")
     attributes = {t.attr for n in ast.walk(init) if isinstance(n, ast.Assign) for t in n.targets
                   if isinstance(t, ast.Attribute) and isinstance(t.value, ast.Name) and t.value.id == "self"}

@@ -175,7 +175,7 @@ def test_a_guided_command_returns_its_ticket_and_the_vehicles_answer(client, fak
     assert said in r.text
     if code == 200:
         assert r.json()["ticket"] == 7 and r.json()["answer"] == answer  # the page waits on ticket 7's event
-    assert [name for name, _ in fake.calls] == ["guided land"]
+    assert [name for name, _ in fake.calls] == ["guided land", "status"][:1 + (code == 200)]
 
 
 def test_the_estop_route_calls_emergency_stop_on_the_stop_path(client, fake):

@@ -21,7 +21,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from app.export.recording import JsonSample
+from app.samples import JsonSample
 
 STATUS_TOPIC = "/console/status"
 REPORT_TOPIC = "/console/report"
@@ -57,7 +57,7 @@ def json_text(obj) -> str:
 
 class ConsoleTopics:
     """`status()` and `report()` give the console's JSON dicts; each call `(mission, final)` returns
-    the samples due at `mission.t`. A new mission starts the rate limits and the change check anew."""
+    the samples due at mission time `t`. A new mission starts the rate limits and the change check anew."""
 
     def __init__(self, status: Callable[[], dict], report: Callable[[], dict], *,
                  status_period_s: float = 1.0, report_period_s: float = 5.0):
@@ -68,10 +68,10 @@ class ConsoleTopics:
         self._mission = None
         self._last: dict[str, tuple[float, str]] = {}  # topic -> (mission time, JSON text) last written
 
-    def __call__(self, mission, final: bool = False) -> list[JsonSample]:
+    def __call__(self, mission, t: float, final: bool = False) -> list[JsonSample]:
         if mission is not self._mission:
             self._mission, self._last = mission, {}
-        t = float(mission.t)
+        t = float(t)
         out = []
         for topic, (source, schema, period) in self._sources.items():
             last = self._last.get(topic)

@@ -4,9 +4,10 @@ scenario change until the next mission ends.
 
 An idle mission, or one that ended, records nothing: a console left alone does not grow. The
 recording is sampled on mission time (a 20x mission is recorded as densely as a 1x one) at the
-`[recording]` rates, and capped in size and duration (app/export/recording.py McapStream). Its
-time base is the wall clock: mission time 0 is put at the wall-clock time of the launch minus the
-mission time then (McapStream's `time_base` metadata keeps the offset).
+`[recording]` rates by the one sampler (app/export/sampler.py), and capped in size and duration
+(app/export/mcap_sink.py McapStream). Its time base is the wall clock: mission time 0 is put at
+the wall-clock time of the launch minus the mission time then (McapStream's `time_base` metadata
+keeps the offset).
 
 Recordings are the operator's (issue 22): each mission's file has a name of its own (UTC time of
 its start, scenario, a short random id: `2026-12-24T013512Z_full_two_ugvs_3f9a.mcap`), is created
@@ -34,8 +35,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from app.config import RecordingConfig, user_data_dir
-from app.export.recording import ImageOptions, McapStream, Sensors, SnapshotRecorder
+from app.export.mcap_sink import McapStream
+from app.export.sampler import Sampler
 from app.mission.events import RECORDED
+from app.mission.health import Advisories
 from app.mission.mission import Mission
 
 log = logging.getLogger(__name__)
@@ -133,25 +136,9 @@ class DiskBudget:
 ADVICE = "nothing was deleted: move or remove recordings there, or raise the limit"
 
 
-def sensors_of(mission: Mission) -> Sensors:
-    """The mission's newest camera frames and each UGV's newest scan (called from its stepping thread)."""
-    fleet = mission.fleet
-    scans = {} if fleet is None else {name: a.scan for name, a in fleet.agents.items()}
-    color = None if mission.latest_color is None else mission.latest_color[0]
-    return Sensors(color, mission.latest_depth_image, scans)
-
-
-def snapshot_recorder(config: RecordingConfig, mission: Mission, sink: Callable) -> SnapshotRecorder:
-    """The recording's sampler for `mission`, at the `[recording]` rates (the live Foxglove server uses it too)."""
-    c = config
-    return SnapshotRecorder(sink=sink, area=mission.site.area,
-                            images=ImageOptions(c.image_width, c.jpeg_quality, c.depth_range_m),
-                            path_max_points=c.path_max_points, image_hz=c.image_hz, **c.rates())
-
-
-def wall_epoch_ns(mission: Mission) -> int:
-    """The time base that puts mission time `mission.t` at the wall clock now [ns since the Unix epoch]."""
-    return time.time_ns() - int(round(mission.t * 1e9))
+def wall_epoch_ns(t: float) -> int:
+    """The time base that puts mission time `t` [s] at the wall clock now [ns since the Unix epoch]."""
+    return time.time_ns() - int(round(t * 1e9))
 
 
 @dataclass(frozen=True)
@@ -166,8 +153,11 @@ class Kept:
 class MissionRecords:
     """Thread-safe: the mission thread observes, web threads download and replace."""
 
-    def __init__(self, config: RecordingConfig):
+    def __init__(self, config: RecordingConfig, advisories: Advisories | None = None):
+        """`advisories`: where a recording that stopped, or will not start, is said (the console's
+        missions raise it as the warning alarm recording_stopped)."""
         self.config = config
+        self._advisories = advisories or Advisories()
         self.dir = Path(config.dir) if config.dir else user_data_dir() / "recordings"
         self.dir.mkdir(parents=True, exist_ok=True)
         log.info("recordings go to %s (recording.dir), and stay there", self.dir)
@@ -176,42 +166,41 @@ class MissionRecords:
         self._idle: weakref.ref | None = None  # the idle mission last observed
         self._lock = threading.RLock()
         self._mission: Mission | None = None
-        self._recorder: SnapshotRecorder | None = None
+        self._recorder: Sampler | None = None
         self._stream: McapStream | None = None
         self._writing = False  # the current mission's recording takes samples
         self._stopped = ""  # why the current mission's recording was stopped early (or never started)
-        self._next_t = -math.inf
         self._told_full = False  # the cap warning was given for the current recording
         self._retired: weakref.WeakSet[Mission] = weakref.WeakSet()
         self.previous: Kept | None = None
         # more sources of samples, called at each recorded step with (mission, final), e.g. the
         # console's status and report (app/export/console_topics.py)
-        self.extra: list[Callable[[Mission, bool], list]] = []
+        self.extra: list[Callable[[Mission, float, bool], list]] = []
 
     def observe(self, mission: Mission, snapshot: Callable[[], dict]) -> None:
         """After a step of the console's mission: record it while it runs, close its recording when it ends."""
         with self._lock:
             if mission in self._retired:
                 return
-            if mission.phase in RECORDED:
+            view = mission.snapshot()
+            if view.phase in RECORDED:
                 if self._mission is not mission:
-                    self._start(mission)
-                if self._writing and mission.t >= self._next_t:
-                    self._record(mission, snapshot, final=False)
-            elif mission.phase != "idle":  # it ended
-                if self._mission is not mission and mission.plan is not None:
-                    self._start(mission)  # launched and ended between two steps: its record all the same
+                    self._start(mission, view.t)
+                if self._writing and self._recorder.due(view.t):
+                    self._record(mission, view.t, snapshot, final=False)
+            elif view.phase != "idle":  # it ended
+                if self._mission is not mission and view.plan is not None:
+                    self._start(mission, view.t)  # launched and ended between two steps: its record all the same
                 if self._mission is mission and self._writing:
-                    self._record(mission, snapshot, final=True)  # the final state and the last events
-                    self._finish(mission)
+                    self._record(mission, view.t, snapshot, final=True)  # the final state and the last events
+                    self._finish(mission, view.phase)
                 self.previous = None  # this mission ended: the one before it is let go (its file stays)
             else:  # idle: say before a launch that it would not be recorded (and clear it once it would)
                 first = self._idle is None or self._idle() is not mission
                 if first:
                     self._idle = weakref.ref(mission)
                 reason = self._idle_budget.refusal(fresh=first)
-                mission.recording_warning = f"the next mission will not be recorded: {reason}; {ADVICE}" \
-                    if reason else ""
+                self._say(f"the next mission will not be recorded: {reason}; {ADVICE}" if reason else "")
 
     def current(self, mission: Mission) -> McapStream | None:
         """The recording of `mission` (None before its survey, or when the disk budget refused it)."""
@@ -224,10 +213,11 @@ class MissionRecords:
         with self._lock:
             self._retired.add(mission)
             recording = self._stream if self._mission is mission else None
-            if recording is None and mission.phase == "idle":
+            phase = mission.snapshot().phase
+            if recording is None and phase == "idle":
                 return
             if self._mission is mission:
-                self._finish(mission)
+                self._finish(mission, phase)
             self.previous = Kept(mission.site.name, report, recording)
             self._mission = self._recorder = self._stream = None
             self._writing, self._stopped = False, ""
@@ -236,66 +226,74 @@ class MissionRecords:
         """The console stops: the recording in progress is closed (a valid MCAP file, kept)."""
         with self._lock:
             if self._mission is not None:
-                self._finish(self._mission)
+                self._finish(self._mission, self._mission.snapshot().phase)
 
-    def _start(self, mission: Mission) -> None:
+    def _say(self, text: str) -> None:
+        """Raise (or with "" clear) the warning alarm recording_stopped on the console's missions."""
+        if text:
+            self._advisories.raise_("recording_stopped", "warning", text)
+        else:
+            self._advisories.clear("recording_stopped")
+
+    def _start(self, mission: Mission, t: float) -> None:
         c = self.config
         if self._mission is not None and self._mission not in self._retired:
-            self._finish(self._mission)  # a mission replaced without retire (not through the console): kept
+            # a mission replaced without retire (not through the console): kept
+            self._finish(self._mission, self._mission.snapshot().phase)
         self._mission, self._stream, self._recorder = mission, None, None
-        self._next_t, self._told_full, self._writing, self._stopped = -math.inf, False, False, ""
-        mission.recording_warning = ""  # what the idle mission said is checked again now
+        self._told_full, self._writing, self._stopped = False, False, ""
+        self._say("")  # what the idle mission said is checked again now
         reason = self.budget.refusal(fresh=True)
         if reason:
-            self._stop(mission, f"not recording this mission: {reason}")
+            self._stop(mission, t, f"not recording this mission: {reason}")
             return
         for _ in range(NAME_TRIES):
             path = self.dir / recording_name(mission.site.name)
             try:
                 self._stream = McapStream(path, max_bytes=int(c.max_mb * 1e6), max_duration_s=c.max_duration_s,
-                                          epoch_ns=wall_epoch_ns(mission))
+                                          epoch_ns=wall_epoch_ns(t))
                 break
             except FileExistsError:  # the same second, scenario and id: draw another id
                 continue
             except OSError as exc:
-                self._stop(mission, f"not recording this mission: cannot write in {self.dir}: {exc.strerror or exc}")
+                self._stop(mission, t, f"not recording this mission: cannot write in {self.dir}: {exc.strerror or exc}")
                 return
         else:
-            self._stop(mission, f"not recording this mission: no free name in {self.dir}")
+            self._stop(mission, t, f"not recording this mission: no free name in {self.dir}")
             return
-        self._recorder = snapshot_recorder(c, mission, self._sink)
+        self._recorder = Sampler.from_config(c, self._sink)
         self._writing = True
         log.info("recording mission on %s to %s", mission.site.name, self._stream.path)
 
-    def _record(self, mission: Mission, snapshot: Callable[[], dict], *, final: bool) -> None:
-        """One recorded step, then the disk budget with what it added."""
+    def _record(self, mission: Mission, t: float, snapshot: Callable[[], dict], *, final: bool) -> None:
+        """One recorded step at mission time `t`, then the disk budget with what it added."""
         try:
-            self._add(mission, snapshot())
-            self._add_extra(mission, final=final)
+            self._recorder.observe(mission, snapshot, final=final)
+            self._add_extra(mission, t, final=final)
         except OSError as exc:  # the disk is full, the directory went away
-            self._stop(mission, f"writing {self._stream.path} failed: {exc.strerror or exc}")
+            self._stop(mission, t, f"writing {self._stream.path} failed: {exc.strerror or exc}")
             return
         if self._writing:
             reason = self.budget.refusal(self._stream.path, self._stream.size())
             if reason:
-                self._stop(mission, reason)
+                self._stop(mission, t, reason)
 
-    def _stop(self, mission: Mission, reason: str) -> None:
+    def _stop(self, mission: Mission, t: float, reason: str) -> None:
         """Stop recording `mission`, closing its file, and say so (the alarm recording_stopped)."""
         self._stopped = reason
         if self._stream is not None:
-            text = f"recording {self._stream.path.name} stopped at mission t = {mission.t:.1f} s: {reason}; {ADVICE}"
+            text = f"recording {self._stream.path.name} stopped at mission t = {t:.1f} s: {reason}; {ADVICE}"
         else:
             text = f"{reason}; {ADVICE}"
-        mission.recording_warning = text
+        self._say(text)
         log.warning("%s", text)
-        self._finish(mission)
+        self._finish(mission, mission.snapshot().phase)
 
-    def _finish(self, mission: Mission) -> None:
+    def _finish(self, mission: Mission, phase: str) -> None:
         self._writing = False
         if self._stream is not None and not self._stream.finished:
             try:
-                self._stream.finish(self._metadata(mission))
+                self._stream.finish(self._metadata(mission, phase))
             except OSError as exc:  # no room for the summary: the file stays, readable up to its last chunk
                 log.warning("recording %s could not be closed: %s", self._stream.path, exc)
 
@@ -307,21 +305,16 @@ class MissionRecords:
             text = (f"recording {stream.path.name} reached its cap (recording.max_mb = {c.max_mb:g} MB or "
                     f"recording.max_duration_s = {c.max_duration_s:g} s): nothing more is recorded")
             self._stopped = text
-            if self._mission is not None:
-                self._mission.recording_warning = text
+            self._say(text)
             log.warning("%s", text)
 
-    def _add(self, mission: Mission, snapshot: dict) -> None:
-        self._recorder.add(mission.t, snapshot, mission.events(self._recorder.next_event), sensors_of(mission))
-        self._next_t = mission.t + 1.0 / self.config.pose_hz
-
-    def _add_extra(self, mission: Mission, *, final: bool) -> None:
+    def _add_extra(self, mission: Mission, t: float, *, final: bool) -> None:
         for source in self.extra:
-            for sample in source(mission, final):
+            for sample in source(mission, t, final):
                 self._sink(sample)
 
-    def _metadata(self, mission: Mission) -> dict[str, str]:
-        meta = {"scenario": mission.site.name, "seed": str(mission.seed), "phase": mission.phase}
+    def _metadata(self, mission: Mission, phase: str) -> dict[str, str]:
+        meta = {"scenario": mission.site.name, "seed": str(mission.seed), "phase": phase}
         if self._stopped:
             meta["stopped"] = self._stopped
         return meta

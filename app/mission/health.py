@@ -9,6 +9,7 @@ thing the mission knows about them: the surveyed area's boundary (app/site.py).
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Callable
 
 import numpy as np
@@ -76,6 +77,29 @@ def wanted_alarms(tel, *, now_s: float, estopped: bool, fleet) -> dict[str, tupl
             if a.contact_s is not None and now_s - a.contact_s <= CONTACT_HOLD_S:
                 out[f"contact:{a.name}"] = ("critical", f"{a.name} bumper pressed at t={a.contact_s:.1f} s")
     return out
+
+
+class Advisories:
+    """Alarms raised from outside the mission, by what runs beside it (the console's recordings
+    and their disk budget, app/export/records.py): the mission shows them among its own, with
+    their events in its log. Shared by the console's missions, so a warning about the next
+    mission stands on the new one. Thread-safe."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._wanted: dict[str, tuple[Severity, str]] = {}
+
+    def raise_(self, aid: str, severity: Severity, text: str) -> None:
+        with self._lock:
+            self._wanted[aid] = (severity, text)
+
+    def clear(self, aid: str) -> None:
+        with self._lock:
+            self._wanted.pop(aid, None)
+
+    def wanted(self) -> dict[str, tuple[Severity, str]]:
+        with self._lock:
+            return dict(self._wanted)
 
 
 class Alarms:

@@ -41,7 +41,6 @@ from pipeline.obstacle_map import ObstacleMapper, TallStructures
 from pipeline.obstacles import ObstacleCluster, ObstacleResult
 from pipeline.params import ParamError
 from pipeline.segmentation import LatestDepth
-from pipeline.survey import SurveyPlan
 
 log = logging.getLogger(__name__)
 
@@ -71,7 +70,8 @@ class Mission:
     reads of it (app/mission/events.py, app/mission/views.py). `config` (the parameters in force,
     replaced by `set_params`), `site` and `seed` are its given setup."""
 
-    def __init__(self, config: Config, backend: Backend):
+    def __init__(self, config: Config, backend: Backend, *, advisories: health.Advisories | None = None):
+        """`advisories`: alarms that what runs beside the mission raises (the console's recordings)."""
         self._lock = threading.RLock()
         self.config = config
         self.site = backend.site
@@ -105,9 +105,7 @@ class Mission:
         self._obstacle_version = 0
         self._timers = PhaseTimers()
         self._alarms = health.Alarms(self._event)
-        # why the console does not record this mission (app/export/records.py: its disk budget), or "":
-        # raised as the warning alarm recording_stopped
-        self._recording_warning = ""
+        self._advisories = advisories or health.Advisories()
         # the obstacle store's cloud and its split into obstacles and walls, for one obstacle version
         self._cloud_cache: tuple[int, np.ndarray, np.ndarray] | None = None  # (version, cloud, without walls)
         self._walls_cache: tuple[int, Clusters, Clusters, Clusters] | None = None  # (version, all, obstacles, walls)
@@ -458,8 +456,7 @@ class Mission:
         want = health.wanted_alarms(self._link.telemetry, now_s=now, estopped=self._estopped, fleet=self._fleet)
         if self._link.trust_warning:
             want["link_untrusted"] = ("warning", self._link.trust_warning)
-        if self._recording_warning:
-            want["recording_stopped"] = ("warning", self._recording_warning)
+        want.update(self._advisories.wanted())
         self._alarms.update(want, now)
 
     def _event(self, level: Level, source: str, message: str) -> None:
@@ -611,6 +608,7 @@ class Mission:
                 obstacle_version=self._obstacle_version,
                 obstacle_params=self._obstacles.params,
                 raw_cloud=None if self._last_segmentation is None else self._last_segmentation.points,
+                raw_cloud_stamp=None if self._last_segmentation is None else self._last_segmentation.stamp_s,
                 latest_color=self._latest_color, latest_depth=self._latest_depth,
                 latest_depth_image=self._latest_depth_image,
                 merged_map=self._merged_map(),
@@ -619,9 +617,9 @@ class Mission:
                 paths={n: a.nav.path_xy for n, a in agents.items()},
                 ugv_pose_estimate_live={n: a.pose() for n, a in agents.items()},
                 scans={n: a.scan for n, a in agents.items()},
+                odometry={n: a.odom for n, a in agents.items()},
                 uav_layer=None if fleet is None else fleet.uav_layer(),
-                exploration_span=self._timers.span("exploration"),
-                recording_warning=self._recording_warning)
+                exploration_span=self._timers.span("exploration"))
 
     def findings(self) -> MissionFindings:
         """What the mission found, as the report scores it (computed when asked: the clusters,
@@ -641,65 +639,6 @@ class Mission:
                 exploration_end_t=self._timers.span("exploration")[1], timing=self._timing(),
                 timers=self._timers.timers(now), mission_time_s=self._timers.mission_time_s(now),
                 survey=None if survey is None else {**survey, "frames_unplaced": self._frames_unplaced})
-
-    # --- transitional ---------------------------------------------------------------------------
-    # Read by app/export/records.py, app/export/rosbag.py, app/export/console_topics.py,
-    # app/ros2/outputs.py, app/web/foxglove_live.py and app/web/guided.py, which another session
-    # owns: they go once the lead re-points those readers at snapshot() (issue 26 follow-up).
-    # tests/test_architecture.py lets no other module read them.
-
-    @property
-    def t(self) -> float:
-        return self._t
-
-    @property
-    def phase(self) -> Phase:
-        return self._phase
-
-    @property
-    def plan(self) -> SurveyPlan | None:
-        return self._uav.plan
-
-    @property
-    def fleet(self) -> Fleet | None:
-        return self._fleet
-
-    @property
-    def latest_color(self) -> tuple[ColorImage, FrameDetections] | None:
-        return self._latest_color
-
-    @property
-    def latest_depth_image(self) -> DepthImage | None:
-        return self._latest_depth_image
-
-    @property
-    def last_segmentation(self) -> ObstacleResult | None:
-        return self._last_segmentation
-
-    @property
-    def obstacle_version(self) -> int:
-        return self._obstacle_version
-
-    @property
-    def recording_warning(self) -> str:
-        return self._recording_warning
-
-    @recording_warning.setter
-    def recording_warning(self, text: str) -> None:
-        self._recording_warning = text
-
-    def T_map_uav(self) -> np.ndarray:
-        return self._T_map_uav()
-
-    def merged_map(self) -> MapImage | None:
-        return self._merged_map()
-
-    def obstacle_cloud(self) -> np.ndarray:
-        with self._lock:
-            return self._cloud()[0]
-
-    def ugv_estimate_details(self) -> dict[str, UgvPoseEstimate]:
-        return self._estimate_details()
 
 
 def _frame_seed(seed: int, k: int) -> int:

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from app.interfaces import ColorImage, DepthImage, LaserScan
+from app.interfaces import ColorImage, DepthImage, LaserScan, Odometry
 from app.mission.events import Phase
 from pipeline.frames import GridMap
 from pipeline.localization import UgvPoseEstimate
@@ -51,6 +51,7 @@ class MissionSnapshot:
     obstacle_version: int  # counts the depth frames fused so far (the cloud changes with it)
     obstacle_params: ObstacleParams  # the segmentation parameters in force
     raw_cloud: np.ndarray | None  # the newest depth frame's obstacle points (None before one)
+    raw_cloud_stamp: float | None  # that depth frame's capture time [s]
     latest_color: tuple[ColorImage, FrameDetections] | None  # the newest processed colour frame
     latest_depth: LatestDepth | None  # the newest depth frame placed in the map, segmented
     latest_depth_image: DepthImage | None  # the newest depth frame taken in, placed or not
@@ -60,18 +61,14 @@ class MissionSnapshot:
     paths: dict[str, np.ndarray]  # each UGV's planned path (M, 2) [m]
     ugv_pose_estimate_live: dict[str, Pose2D]  # each UGV's pose now (initial estimate + scan matching)
     scans: dict[str, LaserScan | None]  # each UGV's newest scan
+    odometry: dict[str, Odometry | None]  # each UGV's newest wheel odometry
     uav_layer: MapImage | None  # the UAV obstacle layer of the UGVs' costmaps (uint8 costs)
     exploration_span: tuple[float | None, float | None]  # when the exploration began and ended [s]
-    recording_warning: str  # why this mission is not recorded, or ""
 
     def as_dict(self) -> dict[str, Any]:
         """The fields by name, values shared (not copied): the recorders' sample."""
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
-    def __getitem__(self, key: str) -> Any:
-        # app/ros2/outputs.py reads the snapshot as the dict it was; it goes once the lead re-points
-        # it at the fields (issue 26 follow-up)
-        return getattr(self, key)
 
 
 @dataclass(frozen=True)

@@ -46,7 +46,7 @@ def router(*, console_dep: Any, accepted: type, responses: dict) -> APIRouter:
                 message = f"UAV {action} accepted by the vehicle"
             else:
                 raise MissionConflict(f"the vehicle refused {action}: {answer}")
-            return answered(phase=console.mission.phase, message=message, ticket=ticket, answer=answer)
+            return answered(phase=console.status()["phase"], message=message, ticket=ticket, answer=answer)
 
         post.__annotations__ = {"console": console_dep}  # the dependency, as an object (not a string)
         post.__name__ = f"post_uav_{action}"
