@@ -139,7 +139,7 @@ class HeldUgv(Ugv):
         self._hold = hold
         self.name = ugv.name
 
-    def __getattr__(self, name: str):  # the backend's own calls (SimUgv.arrive, RosUgv.watch)
+    def __getattr__(self, name: str):  # what the Ugv interface does not name (a backend part's own attributes)
         if name.startswith("__") or name in ("_ugv", "_hold"):  # copy/pickle probe a bare instance
             raise AttributeError(name)
         return getattr(self._ugv, name)

@@ -141,8 +141,8 @@ class GuiPanel:
         yaw = [u["yaw_error_deg"] for u in rows]
         err = (report.get("obstacles") or {}).get("mean_center_error_m")
         obstacle = math.nan if err is None else float(err)
-        t = float(status.get("sim_time_s") or 0.0)
-        if (not pos and math.isnan(obstacle)) or (self._plot_t and t <= self._plot_t[-1]):
+        t = status.get("mission_time_s")  # the page's one time base: from the launch
+        if t is None or (not pos and math.isnan(obstacle)) or (self._plot_t and t <= self._plot_t[-1]):
             return
         self._plot_t.append(t)
         self._plot_rows.append((100 * float(np.mean(pos)) if pos else math.nan,
@@ -171,7 +171,7 @@ class GuiPanel:
             return
         if self.plot is not None:
             self.plot.remove()
-        series = [viser.uplot.Series(label="sim time [s]")]
+        series = [viser.uplot.Series(label="mission time T+ [s]")]
         series += [viser.uplot.Series(label=label, stroke=color, width=2) for label, color in
                    (PLOT_SERIES[i] for i in cols)]
         with self.errors_folder:
