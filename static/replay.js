@@ -161,7 +161,10 @@
     draw("renderExploration", r.exploration || null, r.success || null);
     events.innerHTML = "";
     for (const e of s.events.slice(-30)) {
-      events.append(el("li", { className: e.level, textContent: `${num(e.t, 1)}s ${e.source}: ${e.message}` }));
+      // the seek bar starts at the launch (app/replay/reader.py): its time is mission time, T+ as on
+      // the live page, and what was logged before the launch is T−
+      const at = `T${e.t < 0 ? "−" : "+"}${num(Math.abs(e.t), 1)} s`;
+      events.append(el("li", { className: e.level, textContent: `${at} ${e.source}: ${e.message}` }));
     }
     events.scrollTop = events.scrollHeight;
     plot(s.t);

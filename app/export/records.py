@@ -245,7 +245,7 @@ class MissionRecords:
         self._say("")  # what the idle mission said is checked again now
         reason = self.budget.refusal(fresh=True)
         if reason:
-            self._stop(mission, t, f"not recording this mission: {reason}")
+            self._stop(mission, f"not recording this mission: {reason}")
             return
         for _ in range(NAME_TRIES):
             path = self.dir / recording_name(mission.site.name)
@@ -256,10 +256,10 @@ class MissionRecords:
             except FileExistsError:  # the same second, scenario and id: draw another id
                 continue
             except OSError as exc:
-                self._stop(mission, t, f"not recording this mission: cannot write in {self.dir}: {exc.strerror or exc}")
+                self._stop(mission, f"not recording this mission: cannot write in {self.dir}: {exc.strerror or exc}")
                 return
         else:
-            self._stop(mission, t, f"not recording this mission: no free name in {self.dir}")
+            self._stop(mission, f"not recording this mission: no free name in {self.dir}")
             return
         self._recorder = Sampler.from_config(c, self._sink)
         self._writing = True
@@ -271,18 +271,18 @@ class MissionRecords:
             self._recorder.observe(mission, snapshot, final=final)
             self._add_extra(mission, t, final=final)
         except OSError as exc:  # the disk is full, the directory went away
-            self._stop(mission, t, f"writing {self._stream.path} failed: {exc.strerror or exc}")
+            self._stop(mission, f"writing {self._stream.path} failed: {exc.strerror or exc}")
             return
         if self._writing:
             reason = self.budget.refusal(self._stream.path, self._stream.size())
             if reason:
-                self._stop(mission, t, reason)
+                self._stop(mission, reason)
 
-    def _stop(self, mission: Mission, t: float, reason: str) -> None:
+    def _stop(self, mission: Mission, reason: str) -> None:
         """Stop recording `mission`, closing its file, and say so (the alarm recording_stopped)."""
         self._stopped = reason
         if self._stream is not None:
-            text = f"recording {self._stream.path.name} stopped at mission t = {t:.1f} s: {reason}; {ADVICE}"
+            text = f"recording {self._stream.path.name} stopped: {reason}; {ADVICE}"
         else:
             text = f"{reason}; {ADVICE}"
         self._say(text)

@@ -184,8 +184,7 @@ class Fleet:
                     self.contacts.append((name, e.kind, e.stamp_s))
                 elif e.kind == "lost":
                     a.lost = True
-                self.events.append(("warning", f"{name}: {e.kind}" + (f" ({e.detail})" if e.detail else "")
-                                    + f" at t={e.stamp_s:.2f} s"))
+                self.events.append(("warning", f"{name}: {e.kind}" + (f" ({e.detail})" if e.detail else "")))
 
     def _on_scan(self, a: Agent, scan: LaserScan, odom: Odometry) -> None:
         match = a.matcher.correct(scan.ranges, scan.angles, odom.T_odom_base, a.grid, T_base_laser=scan.T_base_scan)
@@ -284,7 +283,7 @@ class Fleet:
         self.done = True
         for a in self.agents.values():
             a.nav.cancel("exploration done")
-        self.events.append(("info", f"exploration done: {why} at t={t:.1f} s"))
+        self.events.append(("info", f"exploration done: {why}"))
 
     def _frontier_map(self, merged: OccupancyGrid) -> OccupancyGrid:
         data = merged.data.copy()

@@ -59,7 +59,7 @@ def wanted_alarms(tel, *, now_s: float, estopped: bool, fleet) -> dict[str, tupl
     if estopped:
         out["estop"] = ("critical", "emergency stop engaged: every vehicle held at rest")
     if tel.connected and not tel.link_up:
-        out["link_lost"] = ("critical", f"UAV link lost: nothing heard since t={tel.last_heard_s:.1f} s")
+        out["link_lost"] = ("critical", f"UAV link lost: nothing heard for {now_s - tel.last_heard_s:.0f} s")
     if tel.failsafe:
         out["px4_failsafe"] = ("critical", f"PX4 failsafe ({tel.mode})" + (f": {tel.failsafe_text}"
                                                                          if tel.failsafe_text else ""))
@@ -75,7 +75,7 @@ def wanted_alarms(tel, *, now_s: float, estopped: bool, fleet) -> dict[str, tupl
             elif not a.active:
                 out[f"ugv_retired:{a.name}"] = ("warning", f"{a.name} out of the exploration: {a.out_reason}")
             if a.contact_s is not None and now_s - a.contact_s <= CONTACT_HOLD_S:
-                out[f"contact:{a.name}"] = ("critical", f"{a.name} bumper pressed at t={a.contact_s:.1f} s")
+                out[f"contact:{a.name}"] = ("critical", f"{a.name} bumper pressed")
     return out
 
 

@@ -154,7 +154,7 @@ class Mission:
         The backend and the ground link keep running (heartbeats, the landing); Reset starts anew."""
         with self._lock:
             self._crashed = True
-            message = f"internal error in phase {self._phase} at t={self._t:.2f} s: {type(exc).__name__}: {exc}"
+            message = f"internal error in phase {self._phase}: {type(exc).__name__}: {exc}"
             log.error("mission step failed", exc_info=exc)
             self._stop_vehicles()
             self._set_phase("failed")
