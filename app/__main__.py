@@ -1,10 +1,10 @@
-"""Command line: `python -m app {serve,mission,vehicle,robots,config,cert}` (DESIGN section 6).
+"""Command line: `python -m app {serve,mission,sweep,vehicle,robots,config,cert}` (DESIGN section 6).
 
 The wiring: the console and the headless mission run on the backend parts `[backend]` names
 (app/backends/compose.py; `mission.backend` is the shorthand: "sim", the embedded simulator on a
 scenario, or "ros2", robots and cameras on ROS 2 and the UAV on `mavlink.connection`, on the
 scenario's site or `ros2.site`); `python -m app robots` is the simulated robot side for real
-parts, in its own process.
+parts, in its own process; `python -m app sweep` runs many headless missions (app/sweep/).
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import json
 import logging
 import sys
 
-from app.backends.compose import SimProvider, provider, uses_ros
+from app.backends.compose import provider, uses_ros
 from app.config import Config, load_config, render_toml, warn_command_line_secrets
 from app.mavlink.transport import TransportError
 from app.session import open_session, run_headless
@@ -43,6 +43,8 @@ def main(argv: list[str] | None = None) -> int:
     _common(mission)
     mission.add_argument("--seed", type=int, default=None, help="random seed (default: the scenario's)")
     mission.add_argument("--report", default=None, help="write the JSON report here")
+    sub.add_parser("sweep", help="many headless missions over scenarios, seeds and settings, on all cores or Ray",
+                   add_help=False)
     sub.add_parser("vehicle", help="the simulated PX4 and its world alone, over UDP", add_help=False)
     sub.add_parser("robots", help="the simulated robot side in its own process (MAVLink UDP, ROS 2)", add_help=False)
     sub.add_parser("cert", help="a self-signed TLS certificate and key for an exposed console", add_help=False)
@@ -54,6 +56,9 @@ def main(argv: list[str] | None = None) -> int:
     if argv[:1] == ["cert"]:
         from app.web.tls import main as cert_main
         return cert_main(argv[1:])
+    if argv[:1] == ["sweep"]:
+        from app.sweep.cli import main as sweep_main  # matplotlib and the engines only for a sweep
+        return sweep_main(argv[1:])
     if argv[:1] == ["robots"]:
         from app.sim.robots import main as robots_main  # rclpy only for the commands that speak ROS 2
         return robots_main(argv[1:])
@@ -92,11 +97,6 @@ def main(argv: list[str] | None = None) -> int:
     else:
         print(text)
     return 0
-
-
-def run_scenario(config: Config, scenario: Scenario, *, seed: int | None = None, max_sim_s: float = 3600.0) -> dict:
-    """A whole headless mission on the embedded simulator's `scenario` (tests, benchmarks): the report."""
-    return run_headless(open_session(SimProvider(scenario), config, seed=seed), max_sim_s=max_sim_s)
 
 
 def _provider(config: Config, scenario: Scenario):

@@ -21,7 +21,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from app.__main__ import run_scenario  # noqa: E402
+from app.sweep.task import run_scenario  # noqa: E402
 from app.config import load_config  # noqa: E402
 from app.sim.scenario import load_scenario  # noqa: E402
 

@@ -36,7 +36,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from app.config import Config, load_config  # noqa: E402
-from app.__main__ import run_scenario  # noqa: E402
+from app.sweep.task import run_scenario  # noqa: E402
 from app.evaluation.exploration import explore_from_truth  # noqa: E402
 from app.sim.arenas import random_arena, truth_obstacle_cloud  # noqa: E402
 from app.sim.scenario import load_scenario  # noqa: E402

@@ -20,7 +20,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from app.config import load_config  # noqa: E402
-from app.__main__ import run_scenario  # noqa: E402
+from app.sweep.task import run_scenario  # noqa: E402
 from app.sim.px4 import SimulatedPx4  # noqa: E402
 from app.sim.scenario import builtin_scenarios, load_scenario  # noqa: E402
 from app.mavlink.transport import memory_pipe  # noqa: E402

@@ -38,7 +38,7 @@ from nav_msgs.msg import Odometry  # noqa: E402
 from rosgraph_msgs.msg import Clock  # noqa: E402
 from sensor_msgs.msg import CameraInfo, Image, LaserScan, PointCloud2  # noqa: E402
 
-from app.__main__ import run_scenario  # noqa: E402
+from app.sweep.task import run_scenario  # noqa: E402
 from app.config import load_config  # noqa: E402
 from app.ros2 import convert  # noqa: E402
 from app.backends.compose import Ros2Provider  # noqa: E402

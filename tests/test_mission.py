@@ -10,7 +10,7 @@ import pytest
 
 from app.config import load_config
 from app.backends.sim import SimBackend
-from app.__main__ import run_scenario
+from app.sweep.task import run_scenario
 from app.mission.mission import Mission, MissionConflict
 from app.mission.runner import run_to_end
 from app.sim.scenario import load_scenario

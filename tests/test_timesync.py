@@ -53,7 +53,7 @@ def test_a_forged_timesync_answer_is_refused():
 def test_camera_clock_offset_is_undone_by_timesync_in_a_whole_survey(timesync):
     """Issue 13: 0.3 s offset, 20 ppm drift, 5 ms jitter; the default estimator within 1.5 cm with
     TIMESYNC, and visibly worse when the stamps are taken as vehicle time."""
-    from app.__main__ import run_scenario
+    from app.sweep.task import run_scenario
     cfg = load_config("/dev/null", overrides=[
         "mission.explore=false", f"mission.timesync={str(timesync).lower()}", "sim.camera.clock_offset_s=0.3",
         "sim.camera.clock_drift_ppm=20", "sim.camera.clock_jitter_ms=5"])
