@@ -18,6 +18,7 @@ import multiprocessing
 import sys
 import time
 from collections.abc import Callable, Iterator
+from contextlib import closing
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
@@ -90,7 +91,9 @@ class PoolEngine:
         except Exception as exc:  # e.g. the task could not be sent to the worker
             return {"status": "error", "error": f"{type(exc).__name__}: {exc}", "wall_s": round(elapsed_s, 2)}
 
-    def close(self) -> None:
+    def close(self, running: list) -> None:
+        """The pools of the runs still going (after Ctrl-C or an error): no new run starts; a worker
+        already running ends with its run (a terminal's Ctrl-C reaches it too and ends it at once)."""
         for pool in self._pools.values():
             pool.shutdown(wait=False, cancel_futures=True)
         self._pools.clear()
@@ -132,7 +135,9 @@ class RayEngine:
         except exc_types.RayError as exc:
             return {"status": "error", "error": f"{type(exc).__name__}: {exc}", "wall_s": round(elapsed_s, 2)}
 
-    def close(self) -> None:
+    def close(self, running: list) -> None:
+        for handle in running:  # a cluster's workers go on to the next job, not this sweep's leftovers
+            self._ray.cancel(handle, force=True)
         if self._started:
             self._ray.shutdown()
 
@@ -150,7 +155,7 @@ def results(engine, tasks: list[Task]) -> Iterator[tuple[Task, dict]]:
                 task, t0 = running.pop(handle)
                 yield task, engine.outcome(handle, time.monotonic() - t0)
     finally:
-        engine.close()
+        engine.close(list(running))
 
 
 @dataclass
@@ -185,17 +190,18 @@ def run_sweep(runs: list[Run], out: Path, engine, *, max_sim_s: float, timeout_s
     ran: list[str] = []
     bar = tqdm(total=len(runs), initial=len(runs) - len(todo), unit="run", disable=not progress, smoothing=0.1)
     try:
-        for task, outcome in results(engine, tasks):
-            rec = record_of(by_id[task["id"]], task, outcome)
-            write_atomic(out / "runs" / f"{rec['id']}.json", json.dumps(rec, indent=1) + "\n")
-            records[rec["id"]] = rec
-            ran.append(rec["id"])
-            write_table(out, records)
-            done = [r for r in records.values() if r["id"] in by_id]
-            ok = sum(r["status"] == "ok" for r in done)
-            success = sum(bool(((r.get("report") or {}).get("success") or {}).get("all")) for r in done)
-            bar.set_postfix_str(f"success {success}/{len(done)}, not ok {len(done) - ok}", refresh=False)
-            bar.update()
+        with closing(results(engine, tasks)) as stream:  # closed (the engine too) on Ctrl-C in this loop
+            for task, outcome in stream:
+                rec = record_of(by_id[task["id"]], task, outcome)
+                write_atomic(out / "runs" / f"{rec['id']}.json", json.dumps(rec, indent=1) + "\n")
+                records[rec["id"]] = rec
+                ran.append(rec["id"])
+                write_table(out, records)
+                done = [r for r in records.values() if r["id"] in by_id]
+                ok = sum(r["status"] == "ok" for r in done)
+                success = sum(bool(((r.get("report") or {}).get("success") or {}).get("all")) for r in done)
+                bar.set_postfix_str(f"success {success}/{len(done)}, not ok {len(done) - ok}", refresh=False)
+                bar.update()
     finally:
         bar.close()
     return SweepResult(records, ran, len(runs) - len(todo))

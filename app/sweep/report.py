@@ -33,6 +33,11 @@ def _point(row: dict, grid_keys: list[str]) -> str:
     return ", ".join(f"{k}={row[k]}" for k in grid_keys) or "(no grid)"
 
 
+def _label(point: str, arm: str) -> str:
+    """A plot's tick: the grid values by their key's last name (one per line), then the arm."""
+    return "\n".join([*(kv.rpartition(".")[2] for kv in point.split(", ")), arm])
+
+
 def _values(rows: list[dict], key: str) -> list[float]:
     return [float(r[key]) for r in rows if r.get(key) is not None]
 
@@ -90,11 +95,11 @@ def paired(rows: list[dict], grid_keys: list[str]) -> list[dict]:
 
 def _plot_success(table: list[dict], path: Path) -> None:
     fig, ax = plt.subplots(figsize=(max(4.0, 1.2 * len(table) + 2), 3.5))
-    labels = [f"{t['point']}\n{t['arm']}" for t in table]
+    labels = [_label(t["point"], t["arm"]) for t in table]
     rates = [t["rate"] for t in table]
     err = [[t["rate"] - t["low"] for t in table], [t["high"] - t["rate"] for t in table]]
     ax.bar(range(len(table)), rates, yerr=err, capsize=4, color=["C0" if t["arm"] == "treatment" else "C1" for t in table])
-    ax.set_xticks(range(len(table)), labels, fontsize=7)
+    ax.set_xticks(range(len(table)), labels, fontsize=7, rotation=30, ha="right")
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("success rate (Wilson 95 %)")
     fig.tight_layout()
@@ -105,11 +110,11 @@ def _plot_success(table: list[dict], path: Path) -> None:
 def _plot_boxes(grouped: dict, keys: list[tuple[str, str, float]], path: Path) -> None:
     """One box plot per (column, label, scale) across the groups."""
     fig, axes = plt.subplots(1, len(keys), figsize=(4.2 * len(keys), 3.5), squeeze=False)
-    names = [f"{p}\n{a}" for p, a in grouped]
+    names = [_label(p, a) for p, a in grouped]
     for ax, (key, label, scale) in zip(axes[0], keys):
         data = [[v * scale for v in _values([r for r in rows if r["status"] == "ok"], key)] for rows in grouped.values()]
         ax.boxplot([d if d else [math.nan] for d in data])
-        ax.set_xticks(range(1, len(names) + 1), names, fontsize=7)
+        ax.set_xticks(range(1, len(names) + 1), names, fontsize=7, rotation=30, ha="right")
         ax.set_ylabel(label)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
