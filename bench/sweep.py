@@ -68,7 +68,7 @@ def main() -> None:
     ap.add_argument("--big-speed", type=float, default=0.3,
                     help="survey speed of the 10-UGV mission [m/s] (default 0.3 over its 386 m of lanes: "
                          "at 1.0 a marker gets 3 of the 10 readings localization needs)")
-    ap.add_argument("--big-max-sim-s", type=float, default=2000.0, help="its simulated time limit [s]")
+    ap.add_argument("--big-max-sim-s", type=float, default=3600.0, help="its simulated time limit [s]")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
     n = args.missions if args.missions is not None else (4 if args.quick else 20)

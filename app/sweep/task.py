@@ -39,9 +39,9 @@ def run_task(task: dict) -> dict:
     logging.basicConfig(level=logging.WARNING, format="%(name)s %(levelname)s: %(message)s")
     t0 = time.perf_counter()
     try:
-        config = load_config(task["config_path"], [])
-        scenario = scenario_of(task, config)
-        # the scenario's flight height and speed, then the sweep's overrides on top (as `app mission`)
+        # as `app mission`: the scenario within the limits of the config as given; then its flight
+        # height and speed, the sweep's overrides on top
+        scenario = scenario_of(task, load_config(task["config_path"], task["overrides"]))
         config = load_config(task["config_path"], scenario.site().config_overrides() + task["overrides"])
         report = run_scenario(config, scenario, seed=task["seed"], max_sim_s=task["max_sim_s"])
         return {"status": "ok", "config_hash": config_hash(config), "report": report,
