@@ -83,13 +83,14 @@ def main() -> None:
     loads["after_steps"] = os.getloadavg()[0]
 
     with tempfile.TemporaryDirectory(prefix="bench-sweep-") as tmp:
-        wall_big, rows = sweep(["--scenarios", BIG, "--seeds", "0", "--workers", "1", "--set",
-                                f"uav.speed_mps={args.big_speed}", "--max-sim-s", str(args.big_max_sim_s)],
-                               Path(tmp) / "big")
+        # the 1290 s survey at 0.3 m/s outlasts the simulated 3000 mAh battery (it returns at lane 12)
+        wall_big, rows = sweep(["--scenarios", BIG, "--seeds", "0", "--workers", "1",
+                                "--set", f"uav.speed_mps={args.big_speed}", "--set", "sim.px4.bat_capacity_mah=6000",
+                                "--max-sim-s", str(args.big_max_sim_s)], Path(tmp) / "big")
         big = rows[0]
         # the largest process waited for so far: the big mission's worker (its sweep parent is far smaller)
         peak_rss_mb = round(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024, 1)
-        print(f"10 UGVs, 20 x 20 m ({BIG}, seed 0, survey at {args.big_speed} m/s): status {big['status']}, "
+        print(f"10 UGVs, 20 x 20 m ({BIG}, seed 0, survey at {args.big_speed} m/s, 6000 mAh): status {big['status']}, "
               f"phase {big['phase']}, success {big['success']}, {big['sim_time_s']} s simulated in "
               f"{big['mission_wall_s']} s (RTF {big['real_time_factor']}), coverage {big['coverage']}, "
               f"collisions {big['collisions']}, hole falls {big['hole_falls']}; peak RSS {peak_rss_mb} MB")
@@ -109,7 +110,8 @@ def main() -> None:
     print(json.dumps({"step_cost": costs, "per_ugv_cost_10_vs_1": per_ugv_growth,
                       "big": {k: big[k] for k in ("status", "phase", "success", "sim_time_s", "mission_wall_s",
                                                   "real_time_factor", "coverage", "collisions", "hole_falls")},
-                      "big_peak_rss_mb": peak_rss_mb, "big_survey_speed_mps": args.big_speed, "missions": n,
+                      "big_peak_rss_mb": peak_rss_mb, "big_sweep_wall_s": round(wall_big, 1),
+                      "big_survey_speed_mps": args.big_speed, "missions": n,
                       "scenario": args.scenario, "wall_1_worker_s": round(wall_1, 1), "wall_2_workers_s": round(wall_2, 1),
                       "ratio_2_to_1": ratio, "same_results": same, "load": loads}))
 

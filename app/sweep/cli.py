@@ -77,7 +77,14 @@ def main(argv: list[str], *, task_fn: TaskFn = run_task, progress: bool = True) 
     if args.ray is None:
         engine: PoolEngine | RayEngine = PoolEngine(workers or os.cpu_count() or 1, task_fn, timeout)
     else:
-        engine = RayEngine(args.ray, workers, task_fn, timeout)
+        try:
+            engine = RayEngine(args.ray, workers, task_fn, timeout)
+        except ImportError:
+            print("error: --ray: ray is not installed (pip install .[cluster])", file=sys.stderr)
+            return 2
+        except (ConnectionError, ValueError, RuntimeError) as exc:  # no cluster there, a bad address
+            print(f"error: --ray {args.ray!r}: {exc}", file=sys.stderr)
+            return 2
     try:
         result = run_sweep(runs, out, engine, max_sim_s=max_sim_s, timeout_s=timeout, config_path=args.config,
                            progress=progress)
