@@ -65,9 +65,9 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="4 missions per worker count, 10 s of stepping")
     ap.add_argument("--missions", type=int, default=None, help="missions per worker count (default 20, quick 4)")
     ap.add_argument("--scenario", default="full_two_ugvs", help="the scenario of part 3 (default full_two_ugvs)")
-    ap.add_argument("--big-speed", type=float, default=0.3,
-                    help="survey speed of the 10-UGV mission [m/s] (default 0.3 over its 386 m of lanes: "
-                         "at 1.0 a marker gets 3 of the 10 readings localization needs)")
+    ap.add_argument("--big-speed", type=float, default=0.25,
+                    help="survey speed of the 10-UGV mission [m/s] (default 0.25 over its 386 m of lanes: "
+                         "at 1.0 a marker gets 3 of the 10 readings localization needs, at 0.3 9)")
     ap.add_argument("--big-max-sim-s", type=float, default=3600.0, help="its simulated time limit [s]")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
@@ -83,14 +83,14 @@ def main() -> None:
     loads["after_steps"] = os.getloadavg()[0]
 
     with tempfile.TemporaryDirectory(prefix="bench-sweep-") as tmp:
-        # the 1290 s survey at 0.3 m/s outlasts the simulated 3000 mAh battery (it returns at lane 12)
+        # the 1540 s survey at 0.25 m/s outlasts the simulated 3000 mAh battery (at 0.3 it returned at lane 12)
         wall_big, rows = sweep(["--scenarios", BIG, "--seeds", "0", "--workers", "1",
-                                "--set", f"uav.speed_mps={args.big_speed}", "--set", "sim.px4.bat_capacity_mah=6000",
+                                "--set", f"uav.speed_mps={args.big_speed}", "--set", "sim.px4.bat_capacity_mah=8000",
                                 "--max-sim-s", str(args.big_max_sim_s)], Path(tmp) / "big")
         big = rows[0]
         # the largest process waited for so far: the big mission's worker (its sweep parent is far smaller)
         peak_rss_mb = round(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024, 1)
-        print(f"10 UGVs, 20 x 20 m ({BIG}, seed 0, survey at {args.big_speed} m/s, 6000 mAh): status {big['status']}, "
+        print(f"10 UGVs, 20 x 20 m ({BIG}, seed 0, survey at {args.big_speed} m/s, 8000 mAh): status {big['status']}, "
               f"phase {big['phase']}, success {big['success']}, {big['sim_time_s']} s simulated in "
               f"{big['mission_wall_s']} s (RTF {big['real_time_factor']}), coverage {big['coverage']}, "
               f"collisions {big['collisions']}, hole falls {big['hole_falls']}; peak RSS {peak_rss_mb} MB")

@@ -123,11 +123,12 @@ def _plot_boxes(grouped: dict, keys: list[tuple[str, str, float]], path: Path) -
 
 def _plot_paired(pairs: list[dict], path: Path) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(8.4, 3.8))
+    contacts = lambda r: None if r["collisions"] is None else r["collisions"] + (r["hole_falls"] or 0)
     for p in pairs:
-        t = [(r["coverage"] or 0.0, (r["collisions"] or 0) + (r["hole_falls"] or 0)) for r, _ in p["pairs"]]
-        c = [(r["coverage"] or 0.0, (r["collisions"] or 0) + (r["hole_falls"] or 0)) for _, r in p["pairs"]]
-        for ax, i in zip(axes, (0, 1)):
-            ax.scatter([x[i] for x in c], [x[i] for x in t], s=14, label=p["point"])
+        for ax, value in zip(axes, (lambda r: r["coverage"], contacts)):
+            # a pair where either arm has no figure (no exploration) is no point
+            xy = [(value(c), value(t)) for t, c in p["pairs"] if value(c) is not None and value(t) is not None]
+            ax.scatter([x for x, _ in xy], [y for _, y in xy], s=14, label=p["point"])
     for ax, what in zip(axes, ("coverage at end", "collisions + hole falls")):
         lim = max(1.0, *(ax.get_xlim()[1], ax.get_ylim()[1]))
         ax.plot([0, lim], [0, lim], "k:", lw=0.8)
