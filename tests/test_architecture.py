@@ -12,7 +12,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("app", "pipeline")
-WIRING = {"app/__main__.py"}  # the CLI chooses the backend provider (and runs scenarios headless)
+WIRING = {"app/__main__.py"}  # the CLI chooses the backend provider
 # every package (pipeline/, each app/ package, each app/*.py module) in its layer, lowest first: a
 # module imports only from its own package or from a lower layer
 LAYERS = (
