@@ -13,6 +13,7 @@ from pathlib import Path
 
 CRASH_SEED = 13  # the worker dies (os._exit) on this seed
 HANG_SEED = 21  # the run never ends (a timeout must end it)
+RAISE_SEED = 34  # the task raises (as run_task reports a mission's exception: status error)
 INTERRUPT_SEED = 50  # the first time: Ctrl-C to the sweep (SIGINT to the parent), as a user would
 
 
@@ -29,6 +30,8 @@ def fake_mission(task: dict) -> dict:
         os._exit(3)
     if seed == HANG_SEED:
         time.sleep(600)
+    if seed == RAISE_SEED:
+        raise ValueError("a stand-in failure")
     marker = Path(os.environ["SWEEP_TEST_DIR"]) / "interrupted"
     if seed == INTERRUPT_SEED and not marker.exists():
         marker.touch()

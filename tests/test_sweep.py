@@ -14,7 +14,7 @@ import pytest
 
 from app.__main__ import main as app_main
 from app.sweep.cli import main as sweep_main
-from app.sweep.plan import parse_grid, parse_scenarios, parse_seeds, plan_runs
+from app.sweep.plan import SweepError, parse_grid, parse_scenarios, parse_seeds, plan_runs
 from app.sweep.report import wilson
 from tests import sweep_tasks
 
@@ -80,6 +80,22 @@ def test_a_run_id_is_what_decided_the_run():
     assert control and all(r.overrides[-1] == "mission.uav_obstacles=false" for r in control)
 
 
+def test_a_scenario_spec_is_a_name_a_file_a_folder_or_the_random_generator(tmp_path):
+    from app.sim.scenario import SCENARIO_DIR
+
+    for name in ("holes", "localization_single"):
+        (tmp_path / f"{name}.toml").write_text((SCENARIO_DIR / f"{name}.toml").read_text())
+    rnd = "random:size=10x8,n_ugvs=4,n_obstacles=3,holes=false"
+    specs = parse_scenarios(["holes", str(tmp_path), rnd])
+    assert [s.label for s in specs] == ["holes", str(tmp_path / "holes.toml"), str(tmp_path / "localization_single.toml"),
+                                        rnd]
+    assert specs[0].digest == specs[1].digest != specs[2].digest  # the same text, another file
+    assert specs[-1].is_random and specs[-1].random == (("size", (10.0, 8.0)), ("n_ugvs", 4), ("n_obstacles", 3),
+                                                        ("holes", False))
+    with pytest.raises(SweepError, match="named twice"):
+        parse_scenarios([str(tmp_path / "holes.toml"), str(tmp_path)])
+
+
 def test_the_wilson_interval():
     assert wilson(0, 10) == pytest.approx((0.0, 0.2775), abs=1e-4)
     assert wilson(5, 10) == pytest.approx((0.2366, 0.7634), abs=1e-4)
@@ -106,11 +122,14 @@ def test_a_rerun_skips_finished_runs_and_does_only_a_deleted_one(tmp_path, fake)
 @pytest.mark.slow
 def test_a_dead_and_a_hung_worker_are_recorded_and_the_sweep_finishes(tmp_path, fake):
     out = tmp_path / "out"
-    seeds = f"{sweep_tasks.CRASH_SEED},{sweep_tasks.HANG_SEED},1,2"
+    seeds = f"{sweep_tasks.CRASH_SEED},{sweep_tasks.HANG_SEED},{sweep_tasks.RAISE_SEED},1,2"
     assert fake(["--scenarios", "localization_single", "--seeds", seeds, "--workers", "2", "--timeout", "3",
                  "--out", str(out)]) == 0
-    status = {int(r["seed"]): r["status"] for r in _rows(out)}
-    assert status == {sweep_tasks.CRASH_SEED: "crashed", sweep_tasks.HANG_SEED: "timeout", 1: "ok", 2: "ok"}
+    rows = {int(r["seed"]): r for r in _rows(out)}
+    assert {s: r["status"] for s, r in rows.items()} == {
+        sweep_tasks.CRASH_SEED: "crashed", sweep_tasks.HANG_SEED: "timeout", sweep_tasks.RAISE_SEED: "error",
+        1: "ok", 2: "ok"}
+    assert "ValueError: a stand-in failure" in rows[sweep_tasks.RAISE_SEED]["error"]
     report = (out / "report.md").read_text()
     assert "## Runs without a report" in report and "no result within --timeout 3 s" in report
 
@@ -134,6 +153,7 @@ def test_100_runs_survive_a_dead_worker_a_timeout_and_ctrl_c_and_a_rerun_loses_a
     assert len(rows) == 100 and len({r["run_id"] for r in rows}) == 100
     status = {int(r["seed"]): r["status"] for r in rows}
     assert status.pop(sweep_tasks.CRASH_SEED) == "crashed" and status.pop(sweep_tasks.HANG_SEED) == "timeout"
+    assert status.pop(sweep_tasks.RAISE_SEED) == "error"
     assert set(status.values()) == {"ok"}
 
 
