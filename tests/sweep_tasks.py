@@ -44,4 +44,5 @@ def fake_mission(task: dict) -> dict:
               "exploration": {"coverage": 0.9 + 0.001 * (seed % 10), "map_iou": 0.95, "t90_s": 30.0, "time_s": 40.0,
                               "collisions": 2 if off else 0, "hole_falls": 0},
               "sim_time_s": 60.0, "real_time_factor": 10.0, "wall_time_s": 6.0}
-    return {"status": "ok", "config_hash": "fake", "report": report, "wall_s": 0.01}
+    return {"status": "ok", "config_hash": "fake", "report": report, "wall_s": 0.01,
+            "coverage_log": [[0.0, 0.1], [10.0 + seed % 5, 0.6], [30.0, 0.9 + 0.001 * (seed % 10)]]}

@@ -117,6 +117,7 @@ def test_a_rerun_skips_finished_runs_and_does_only_a_deleted_one(tmp_path, fake)
     rows = _rows(out)
     assert sorted(r["seed"] for r in rows) == ["0", "1", "2", "3"] and {r["status"] for r in rows} == {"ok"}
     assert (out / "report.md").is_file() and (out / "success.png").is_file()
+    assert (out / "coverage_over_time.png").stat().st_size > 1000
 
 
 @pytest.mark.slow

@@ -16,6 +16,7 @@ import matplotlib
 
 matplotlib.use("Agg")  # files only: no display on a cluster node or in CI
 import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
 from scipy.stats import binomtest  # noqa: E402
 
 from app.sweep.table import rows_of  # noqa: E402
@@ -121,6 +122,29 @@ def _plot_boxes(grouped: dict, keys: list[tuple[str, str, float]], path: Path) -
     plt.close(fig)
 
 
+def _plot_coverage_over_time(grouped: dict, records: dict[str, dict], path: Path) -> None:
+    """Per group, the median and the 10 to 90 % band of the runs' coverage against exploration time
+    (each run held at its last value after it ended)."""
+    fig, ax = plt.subplots(figsize=(6.4, 3.8))
+    for (point, arm), rows in grouped.items():
+        logs = [np.array(records[r["run_id"]]["coverage_log"]) for r in rows
+                if r["status"] == "ok" and records[r["run_id"]].get("coverage_log")]
+        if not logs:
+            continue
+        t = np.linspace(0.0, max(float(log[-1, 0]) for log in logs), 200)
+        curves = np.array([np.interp(t, log[:, 0], log[:, 1]) for log in logs])
+        line, = ax.plot(t, np.median(curves, axis=0), label=_label(point, arm).replace("\n", ", "))
+        ax.fill_between(t, *np.percentile(curves, [10, 90], axis=0), color=line.get_color(), alpha=0.2)
+    ax.set_xlabel("time since the exploration started [s]")
+    ax.set_ylabel("coverage (median, 10 to 90 %)")
+    ax.set_ylim(0, 1.02)
+    if ax.lines:
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def _plot_paired(pairs: list[dict], path: Path) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(8.4, 3.8))
     contacts = lambda r: None if r["collisions"] is None else r["collisions"] + (r["hole_falls"] or 0)
@@ -164,13 +188,15 @@ def write_report(out: Path, records: dict[str, dict]) -> Path:
                      f"{t['contacts']} | {loc_mean} / {100 * t['loc_max']:.2f} | {t['coverage']} | {t['iou']} | "
                      f"{t['t90']} | {t['rtf']} |")
     lines += ["", "![success rate](success.png)", "", "## Distributions", "",
-              "![localization and obstacle centre errors](errors.png)", "", "![coverage and IoU at end](coverage.png)", ""]
+              "![localization and obstacle centre errors](errors.png)", "", "![coverage and IoU at end](coverage.png)", "",
+              "![coverage over the exploration's time](coverage_over_time.png)", ""]
     _plot_success(table, out / "success.png")
     _plot_boxes(grouped, [("localization_mean_m", "localization mean error [cm]", 100.0),
                           ("localization_max_m", "localization max error [cm]", 100.0),
                           ("obstacles_center_error_m", "obstacle centre error [cm]", 100.0)], out / "errors.png")
     _plot_boxes(grouped, [("coverage", "coverage at end", 1.0), ("map_iou", "map IoU at end", 1.0)],
                 out / "coverage.png")
+    _plot_coverage_over_time(grouped, records, out / "coverage_over_time.png")
     if pairs:
         lines += ["## The UAV obstacle layer against the control (same scenario and seed)", "",
                   "Discordant pairs: one arm succeeded, the other did not; p is the exact McNemar test's.", "",

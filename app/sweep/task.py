@@ -17,8 +17,19 @@ from app.sim.scenario import Scenario, load_scenario
 
 
 def run_scenario(config: Config, scenario: Scenario, *, seed: int | None = None, max_sim_s: float = 3600.0) -> dict:
-    """A whole headless mission on the embedded simulator's `scenario` (sweeps, tests, benchmarks): the report."""
-    return run_headless(open_session(SimProvider(scenario), config, seed=seed), max_sim_s=max_sim_s)
+    """A whole headless mission on the embedded simulator's `scenario` (tests, benchmarks): the report."""
+    return run_mission(config, scenario, seed=seed, max_sim_s=max_sim_s)[0]
+
+
+def run_mission(config: Config, scenario: Scenario, *, seed: int | None, max_sim_s: float) -> tuple[dict, list]:
+    """The report and the coverage over time, [(s since the exploration started, coverage)], which
+    the report leaves out (the console's report is asked for every second)."""
+    session = open_session(SimProvider(scenario), config, seed=seed)
+    try:
+        report = run_headless(session, max_sim_s=max_sim_s)
+        return report, [[round(t, 2), round(c, 4)] for t, c in session.evaluator.coverage_log]
+    finally:
+        session.close()
 
 
 def config_hash(config: Config) -> str:
@@ -43,8 +54,8 @@ def run_task(task: dict) -> dict:
         # height and speed, the sweep's overrides on top
         scenario = scenario_of(task, load_config(task["config_path"], task["overrides"]))
         config = load_config(task["config_path"], scenario.site().config_overrides() + task["overrides"])
-        report = run_scenario(config, scenario, seed=task["seed"], max_sim_s=task["max_sim_s"])
-        return {"status": "ok", "config_hash": config_hash(config), "report": report,
+        report, coverage_log = run_mission(config, scenario, seed=task["seed"], max_sim_s=task["max_sim_s"])
+        return {"status": "ok", "config_hash": config_hash(config), "report": report, "coverage_log": coverage_log,
                 "wall_s": round(time.perf_counter() - t0, 2)}
     except Exception as exc:  # the run's failure is a row of the table, not the sweep's end
         return {"status": "error", "error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc(),
