@@ -12,7 +12,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("app", "pipeline")
-WIRING = {"app/__main__.py"}  # the CLI chooses the backend provider (and runs scenarios headless)
+WIRING = {"app/__main__.py"}  # the CLI chooses the backend provider
 # every package (pipeline/, each app/ package, each app/*.py module) in its layer, lowest first: a
 # module imports only from its own package or from a lower layer
 LAYERS = (
@@ -32,9 +32,10 @@ LAYERS = (
     ("app.console",),  # the console service: the mission runner and the actions of the page and the 3D view
     ("app.viz",),
     ("app.web",),
+    ("app.sweep",),  # wiring too: many headless missions on the simulator, in worker processes
     ("app.__main__", "app"),
 )
-SIMULATOR_USERS = ("app.sim", "app.backends.sim", "app.evaluation")  # and WIRING
+SIMULATOR_USERS = ("app.sim", "app.backends.sim", "app.evaluation", "app.sweep")  # and WIRING
 PURE_FORBIDDEN = {"time", "threading", "socket", "asyncio", "multiprocessing", "app", "fastapi", "viser", "pymavlink",
                   "uvicorn", "rclpy"}
 
