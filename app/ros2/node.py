@@ -4,6 +4,10 @@ Sensor topics are best effort (as the TurtleBot3 and realsense-ros drivers publi
 initial poses reliable and transient local (a late subscriber such as RViz or a nav2 costmap still
 gets the last one). Each `RosNode` has its own context on `ROS_DOMAIN_ID` (config `ros2.domain_id`,
 else the environment's), so a test can run several on separate domains.
+
+Fast DDS is given the project's profile (app/ros2/fastdds.xml: a shared-memory segment that holds
+full-size camera frames) before the first participant is created, unless the environment names a
+profile file of its own (FASTDDS_DEFAULT_PROFILES_FILE, or the deprecated FASTRTPS_ one).
 """
 
 from __future__ import annotations
@@ -11,6 +15,7 @@ from __future__ import annotations
 import logging
 import os
 import threading
+from pathlib import Path
 
 import rclpy
 from rclpy.context import Context
@@ -31,6 +36,18 @@ LATCHED_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=History
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
+FASTDDS_PROFILE = Path(__file__).with_name("fastdds.xml")
+PROFILE_VARIABLES = ("FASTDDS_DEFAULT_PROFILES_FILE", "FASTRTPS_DEFAULT_PROFILES_FILE")
+
+
+def use_project_dds_profile() -> None:
+    """Point Fast DDS at FASTDDS_PROFILE unless the user chose a profile file.
+    Fast DDS reads the variable once per process, when its first participant is created: this runs
+    before every `rclpy.init` here, and a child process inherits the variable."""
+    if not any(v in os.environ for v in PROFILE_VARIABLES):
+        os.environ["FASTDDS_DEFAULT_PROFILES_FILE"] = str(FASTDDS_PROFILE)
+
+
 def domain_id(configured: int) -> int:
     """`ros2.domain_id`, or the environment's ROS_DOMAIN_ID when it is -1 (ROS's default 0 without one)."""
     if configured >= 0:
@@ -42,6 +59,7 @@ class RosNode:
     """A node on its own context, spun by a daemon thread until `close()`."""
 
     def __init__(self, name: str, *, domain: int = -1):
+        use_project_dds_profile()
         self.context = Context()
         rclpy.init(context=self.context, domain_id=domain_id(domain))
         self.node = Node(name, context=self.context)
