@@ -2,7 +2,9 @@
 the UGVs and cameras on ROS 2, /clock) against the console's mission, a plain rclpy UGV node
 written here, the console's ROS outputs, and the faults the backend must report.
 
-Every test runs on its own random ROS_DOMAIN_ID with discovery kept on this machine.
+Every test runs on its own random ROS_DOMAIN_ID with discovery kept on this machine, and with the
+cameras' full-size frames (1280x720 colour, 848x480 depth), which the project's Fast DDS profile
+(app/ros2/fastdds.xml, loaded by app/ros2/node.py) carries between the processes.
 """
 
 from __future__ import annotations
@@ -62,21 +64,11 @@ def free_udp_port() -> int:
         return s.getsockname()[1]
 
 
-# Both sides of a cross-process test use VGA colour frames (307 kB): Fast DDS's default shared-memory
-# segment (~0.5 MB) is smaller than a 1280x720 frame (0.9 MB), and at 5x real time such frames were
-# dropped until a survey had 5 to 8 of its 10 marker readings (issue 28 is the product's fix)
-SMALL_FRAMES = ("camera.color_width=640", "camera.color_height=480")
-
-
-def _sets(values) -> list[str]:
-    return [a for v in values for a in ("--set", v)]
-
-
 @contextmanager
 def robots(scenario: str, port: int, *, speed: float = 5.0, extra: tuple[str, ...] = ()):
     """`python -m app robots` in its own process; SIGTERM at the end (or when the test kills it)."""
     cmd = [sys.executable, "-m", "app", "robots", "--scenario", scenario, "--speed", str(speed),
-           "--set", f"sim.px4.connection=udpout:127.0.0.1:{port}", *_sets(SMALL_FRAMES), *extra]
+           "--set", f"sim.px4.connection=udpout:127.0.0.1:{port}", *extra]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=os.environ.copy(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True)
     try:
@@ -93,7 +85,7 @@ def robots(scenario: str, port: int, *, speed: float = 5.0, extra: tuple[str, ..
 
 def _ros_config(scenario, port: int, *extra: str):
     return load_config(None, scenario.site().config_overrides()
-                       + ["mission.backend=ros2", f"mavlink.connection=udpin:127.0.0.1:{port}", *SMALL_FRAMES, *extra])
+                       + ["mission.backend=ros2", f"mavlink.connection=udpin:127.0.0.1:{port}", *extra])
 
 
 def _session(name: str, port: int, *extra: str):
@@ -135,7 +127,7 @@ def test_a_signed_mission_across_processes_localizes_is_scored_and_shows_no_secr
     with robots("localization_single", port, extra=("--set", signed)):
         done = subprocess.run([sys.executable, "-m", "app", "mission", "--scenario", "localization_single",
                                "--set", "mission.backend=ros2", "--set", f"mavlink.connection=udpin:127.0.0.1:{port}",
-                               "--set", "mission.explore=false", "--set", signed, *_sets(SMALL_FRAMES),
+                               "--set", "mission.explore=false", "--set", signed,
                                "--report", str(out)],
                               cwd=ROOT, env=os.environ.copy(), capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
@@ -319,3 +311,35 @@ def test_a_robot_side_killed_mid_exploration_leaves_the_ugv_lost_and_stopped(dom
             _step_until(m, lambda: not m._uav.link.telemetry.link_up, timeout_s=60, what="the MAVLink link to drop")
         finally:
             session.close()
+
+
+def test_frames_lost_on_the_way_are_counted_per_image_topic_from_their_camera_infos(domain):
+    s, session = _session("localization_single", free_udp_port(), "ros2.use_sim_time=false")
+    m = session.mission
+    cameras = m._backend.cameras
+    fake = RosNode("test_lost_frames")
+    try:
+        image = fake.node.create_publisher(Image, "/camera/camera/color/image_raw", COMMAND_QOS)
+        info = fake.node.create_publisher(CameraInfo, "/camera/camera/color/camera_info", COMMAND_QOS)
+        wait_for(lambda: image.get_subscription_count() and info.get_subscription_count(), timeout_s=30,
+                 what="the console to subscribe to the camera")
+        K = np.array([[900.0, 0, 640], [0, 900.0, 360], [0, 0, 1]])
+        for t in (1.0, 2.0, 3.0, 4.0, 5.0, 6.0):  # a camera_info per frame, as the driver publishes
+            info.publish(convert.camera_info_msg(K, 1280, 720, t, "uav/camera_color_optical"))
+            if t in (1.0, 4.0):  # the images of 2, 3, 5 and 6 never come: 2 and 3 are seen lost at 4
+                image.publish(convert.image_msg(np.zeros((720, 1280), np.uint8), t, "uav/camera_color_optical"))
+            time.sleep(0.1)
+        wait_for(lambda: cameras.lost["/camera/camera/color/image_raw"] == 2, timeout_s=30,
+                 what=f"2 colour frames counted lost (counted {cameras.lost})")
+        image.publish(convert.image_msg(np.zeros((720, 1280), np.uint8), 7.0, "uav/camera_color_optical"))
+        wait_for(lambda: cameras.lost["/camera/camera/color/image_raw"] == 4, timeout_s=30,
+                 what=f"4 colour frames counted lost (counted {cameras.lost})")
+        assert cameras.lost["/camera/camera/depth/image_rect_raw"] == 0
+        deadline = time.monotonic() + 30
+        while not any("frames lost on the way" in e.message for e in m.events()):
+            assert safe_step(m) and time.monotonic() < deadline, [e.message for e in m.events()]
+        said = [e.message for e in m.events() if "frames lost" in e.message]
+        assert said[0].startswith("2 color frames lost") and len(said) == 1  # said at 1 (with the count) only
+    finally:
+        fake.close()
+        session.close()

@@ -15,7 +15,9 @@ only acts on a fresh command, is sent again; the next motion command ends the re
 
 What can go wrong is reported as BackendEvents, each once: a topic that never appears (with its
 expected type), a topic of another type, a camera_info that disagrees with config, frames out of
-order or twice (dropped), a UGV whose odometry stops (a `lost` RobotEvent: the fleet stops it and
+order or twice (dropped), frames lost on the way (a camera_info whose image never came: the driver
+publishes one per frame, so `RosCameras.lost` counts per image topic what the transport dropped,
+said at LOST_SAID frames), a UGV whose odometry stops (a `lost` RobotEvent: the fleet stops it and
 no longer commands it).
 """
 
@@ -48,6 +50,7 @@ MAX_QUEUED = 64  # messages kept per topic between two polls (a slow mission dro
 WATCH_PERIOD_S = 1.0  # [s of wall time] how often silent topics and lost robots are looked for
 INFO_TOLERANCE = 0.01  # relative: a camera_info focal length this far from config is reported
 NO_INFO_FRAMES = 10  # frames dropped for want of a camera_info before it is reported
+LOST_SAID = (1, 10, 100, 1000, 10000)  # frames lost on an image topic: said as the count reaches each
 STOP_REPEAT_S = 0.1  # [s of wall time] a stop not yet seen in the odometry is published again this often
 REST_MPS, REST_RAD_S = 0.005, 0.01  # odometry twist at or below both: the robot is at rest
 REST_READINGS = 3  # consecutive at-rest odometry readings after a stop acknowledge it (not one stale message)
@@ -141,24 +144,52 @@ class RosCameras(CameraSource):
         self._last: dict[str, float] = {}
         self._seq = {"color": 0, "depth": 0}
         self.dropped = {"order": 0, "no_info": 0, "unreadable": 0}
+        # stamps of camera_infos whose image has not come yet, per kind; an older one than the newest
+        # image's is a frame lost (counted per image topic)
+        self._awaited: dict[str, deque[float]] = {"color": deque(maxlen=MAX_QUEUED), "depth": deque(maxlen=MAX_QUEUED)}
+        self._newest_image = {"color": -np.inf, "depth": -np.inf}
+        self.lost: dict[str, int] = {}
         T_color, T_depth = camera_mounts(cam)
         self._kinds = {r.color_topic: ("color", r.color_info_topic, T_color, cam.color_width, cam.color_height,
                                         cam.color_hfov_deg),
                        r.depth_topic: ("depth", r.depth_info_topic, T_depth, cam.depth_width, cam.depth_height,
                                        cam.depth_hfov_deg)}
         for topic, (kind, info_topic, *_rest) in self._kinds.items():
+            self.lost[topic] = 0
             ros.node.create_subscription(Image, watched.expect(topic, Image),
                                          lambda m, t=topic: self._on_image(t, m), SENSOR_QOS)
             ros.node.create_subscription(CameraInfo, watched.expect(info_topic, CameraInfo),
-                                         lambda m, t=info_topic: self._on_info(t, m), SENSOR_QOS)
+                                         lambda m, t=info_topic, k=kind: self._on_info(t, k, m), SENSOR_QOS)
 
-    def _on_info(self, topic: str, msg: CameraInfo) -> None:
+    def _on_info(self, topic: str, kind: str, msg: CameraInfo) -> None:
         self._watched.hear(topic)
         self._info[topic] = msg
+        t, awaited = convert.stamp_s(msg.header.stamp), self._awaited[kind]
+        if t > self._newest_image[kind] and (not awaited or t > awaited[-1]):  # not an image's that came first
+            awaited.append(t)
+
+    def _count_lost(self, topic: str, kind: str, t: float) -> None:
+        """The frames whose camera_info came, stamped before this image, and whose image did not."""
+        awaited, lost = self._awaited[kind], 0
+        while awaited and awaited[0] < t:
+            awaited.popleft()
+            lost += 1
+        if awaited and awaited[0] == t:
+            awaited.popleft()
+        self._newest_image[kind] = max(self._newest_image[kind], t)
+        if lost:
+            before, self.lost[topic] = self.lost[topic], self.lost[topic] + lost
+            said = [n for n in LOST_SAID if before < n <= self.lost[topic]]
+            if said:
+                self._events.say("warning", topic, f"{self.lost[topic]} {kind} frames lost on the way (their "
+                                                   "camera_info came, the image did not): a DDS transport that "
+                                                   "cannot carry a frame? (app/ros2/fastdds.xml, README)",
+                                 key=f"lost/{kind}/{said[-1]}")
 
     def _on_image(self, topic: str, msg: Image) -> None:
         self._watched.hear(topic)
         kind, info_topic, T_uav_camera, width, height, hfov = self._kinds[topic]
+        self._count_lost(topic, kind, convert.stamp_s(msg.header.stamp))
         if not self._streaming:
             return
         info = self._info.get(info_topic)
