@@ -161,8 +161,10 @@ class Ros2Config:
     site: str = param("", doc="site file (TOML: survey area, UGV names and marker ids) for real robots; empty: the scenario's")
     scan_topic: str = param("scan", doc="per UGV, under its namespace: sensor_msgs/LaserScan")
     odom_topic: str = param("odom", doc="per UGV, under its namespace: nav_msgs/Odometry")
-    cmd_vel_topic: str = param("cmd_vel", doc="per UGV, under its namespace: geometry_msgs/Twist")
-    cmd_vel_stamped: bool = param(False, doc="send geometry_msgs/TwistStamped on cmd_vel (nav2 Jazzy and later)")
+    cmd_vel_topic: str = param("cmd_vel", doc="per UGV, under its namespace: geometry_msgs/Twist or TwistStamped, "
+                                               "the type the robot subscribes with")
+    cmd_vel_stamped: bool = param(False, doc="the simulated robots (`app robots`) take geometry_msgs/TwistStamped "
+                                             "(nav2 Jazzy and later); the console reads each robot's type")
     base_scan_xyz_m: tuple[float, float, float] = param((-0.02, 0.0, 0.17), unit="m", lo=-2.0, hi=2.0,
                                                         doc="the LiDAR in base_link (TurtleBot3 base_scan)")
     color_topic: str = param("/camera/camera/color/image_raw", doc="sensor_msgs/Image, mono8, bgr8 or rgb8")

@@ -209,6 +209,11 @@ class CameraSource(ABC):
         return None
 
 
+class UgvRefused(RuntimeError):
+    """A robot that cannot be commanded (`Ugv.start` raises it, saying which robot and why): the
+    exploration does not start."""
+
+
 class Ugv(ABC):
     """One ground robot."""
 
@@ -216,7 +221,8 @@ class Ugv(ABC):
 
     @abstractmethod
     def start(self) -> None:
-        """Subscribe to its scan and odometry (delivered from now on)."""
+        """Subscribe to its scan and odometry (delivered from now on); raises UgvRefused when the
+        robot cannot be commanded."""
 
     @abstractmethod
     def poll(self) -> UgvReadings:

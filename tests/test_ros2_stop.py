@@ -13,6 +13,7 @@ import os
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 
 import pytest
@@ -79,7 +80,8 @@ def test_stop_repeats_zero_velocity_until_the_odometry_shows_the_robot_at_rest()
     ros = RosNode("test_console")
     state: dict = {}
     ros.node.create_subscription(String, "/test/robot_state", lambda m: state.update(json.loads(m.data)), LATCHED_QOS)
-    ugv = RosUgv(ros, "robot_1", load_config(None, []), _Watched())
+    # the robot process may take a while to start on a loaded machine: its subscription is waited for
+    ugv = RosUgv(ros, "robot_1", load_config(None, ["ros2.topic_timeout_s=120"]), _Watched(), time.monotonic)
     ugv.start()
     try:
         def driving() -> bool:

@@ -19,7 +19,7 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Protocol
 
-from app.interfaces import Backend, Ugv, UgvReadings
+from app.interfaces import Backend, Ugv, UgvReadings, UgvRefused
 from app.mission.events import RUNNING, Phase
 from app.mission.mission import Mission, MissionConflict, refuse_while_stopped
 from pipeline.params import ParamError
@@ -76,7 +76,7 @@ def run_to_end(mission: Mission, *, max_sim_s: float = 3600.0, observers: Sequen
     if phase == "map_initialised" and mission.config.mission.explore:
         try:
             mission.start_exploration()
-        except MissionConflict as exc:
+        except (MissionConflict, UgvRefused) as exc:  # headless, a refusal ends the mission failed, with why
             mission.crash(exc)
         phase = run("exploration")
     if phase in RUNNING:

@@ -2,7 +2,11 @@
 cameras and the clock on ROS 2, all on one node (`RosGraph`).
 
 - each UGV (namespace = its name): `/<name>/scan` (sensor_msgs/LaserScan), `/<name>/odom`
-  (nav_msgs/Odometry), commands on `/<name>/cmd_vel` (geometry_msgs/Twist, or TwistStamped);
+  (nav_msgs/Odometry), commands on `/<name>/cmd_vel` in the type the robot subscribes with, read
+  from the graph when the UGV starts (geometry_msgs/Twist, or TwistStamped stamped with the
+  mission clock, as nav2 Jazzy and its TurtleBot3 use): a robot that nothing of it subscribes to
+  its cmd_vel within `ros2.topic_timeout_s`, or with another type, is refused (CommandTopicError)
+  rather than sent commands it would never understand;
 - the cameras (realsense-ros names): colour Image + CameraInfo, depth Image (16UC1 mm) + CameraInfo;
 - the clock: `/clock` (rosgraph_msgs/Clock) with `ros2.use_sim_time` (without it, ROS time is the
   system time: the composer takes the wall clock).
@@ -30,6 +34,7 @@ from collections import deque
 
 import numpy as np
 from geometry_msgs.msg import Twist, TwistStamped
+from rclpy.publisher import Publisher
 from nav_msgs.msg import Odometry as OdometryMsg
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import CameraInfo, Image, LaserScan as LaserScanMsg
@@ -37,7 +42,7 @@ from sensor_msgs.msg import CameraInfo, Image, LaserScan as LaserScanMsg
 from collections.abc import Callable
 
 from app.interfaces import (BackendEvent, CameraSource, ColorImage, DepthImage, RealtimeClock, RobotEvent, Ugv,
-                            UgvReadings)
+                            UgvReadings, UgvRefused)
 from app.config import Config
 from app.ros2 import convert
 from app.ros2.node import CLOCK_QOS, COMMAND_QOS, SENSOR_QOS, RCLError, RosNode
@@ -247,12 +252,21 @@ class RosCameras(CameraSource):
         return color, depth
 
 
+COMMAND_TYPES = {"geometry_msgs/msg/Twist": Twist, "geometry_msgs/msg/TwistStamped": TwistStamped}
+GRAPH_POLL_S = 0.05  # [s of wall time] how often the graph is read while waiting for a robot's subscription
+
+
+class CommandTopicError(UgvRefused):
+    """A robot whose cmd_vel has no subscriber, or one of a type this console cannot send."""
+
+
 class RosUgv(Ugv):
-    def __init__(self, ros: RosNode, name: str, config: Config, watched: _Watched):
+    def __init__(self, ros: RosNode, name: str, config: Config, watched: _Watched, now: Callable[[], float]):
         r = config.ros2
         self.name = name
         self._ros = ros
-        self._stamped = r.cmd_vel_stamped
+        self._now = now
+        self._subscriber_wait_s = r.topic_timeout_s
         self._T_base_scan = transform(np.eye(3), r.base_scan_xyz_m)
         self._odom_timeout_s = r.odom_timeout_s
         self._watched = watched
@@ -263,7 +277,8 @@ class RosUgv(Ugv):
         self._odom_topic = watched.expect(f"/{name}/{r.odom_topic}", OdometryMsg)
         self._cmd_topic = f"/{name}/{r.cmd_vel_topic}"
         self._lost = False
-        self._cmd = ros.node.create_publisher(TwistStamped if self._stamped else Twist, self._cmd_topic, COMMAND_QOS)
+        self._cmd: Publisher | None = None  # of the robot's own type, from start()
+        self._stamped = False
         # the mission's thread, the stop path (any thread) and the repeat timer (the node's executor)
         # all publish: one lock orders them, so a repeated zero never lands after a newer motion command
         self._cmd_lock = threading.Lock()
@@ -273,12 +288,34 @@ class RosUgv(Ugv):
         ros.node.create_timer(STOP_REPEAT_S, self._repeat_stop)
 
     def start(self) -> None:
+        """Read the type the robot's cmd_vel is subscribed with and publish that (raises
+        CommandTopicError when nothing subscribes within `ros2.topic_timeout_s` of wall time, or
+        the type is neither Twist nor TwistStamped); then the scan and odometry are subscribed to."""
         if self.started:
             return
-        self.started = True
+        msg_type = self._command_type()
+        self._stamped = msg_type is TwistStamped
         node = self._ros.node
+        with self._cmd_lock:
+            self._cmd = node.create_publisher(msg_type, self._cmd_topic, COMMAND_QOS)
+        self.started = True
         node.create_subscription(LaserScanMsg, self._scan_topic, self._on_scan, SENSOR_QOS)
         node.create_subscription(OdometryMsg, self._odom_topic, self._on_odom, SENSOR_QOS)
+
+    def _command_type(self) -> type:
+        deadline = time.monotonic() + self._subscriber_wait_s
+        while not (found := self._ros.node.get_subscriptions_info_by_topic(self._cmd_topic)):
+            if time.monotonic() >= deadline:
+                raise CommandTopicError(f"{self.name}: nothing subscribes to {self._cmd_topic} after "
+                                        f"{self._subscriber_wait_s:g} s (ros2.topic_timeout_s): is the robot's "
+                                        f"driver running, on this ROS_DOMAIN_ID?")
+            time.sleep(GRAPH_POLL_S)
+        types = sorted({info.topic_type for info in found})
+        if len(types) != 1 or types[0] not in COMMAND_TYPES:
+            raise CommandTopicError(f"{self.name}: {self._cmd_topic} is subscribed to as {', '.join(types)}; "
+                                    f"this console sends one of {', '.join(COMMAND_TYPES)} to each robot")
+        log.info("%s: %s subscribed to as %s", self.name, self._cmd_topic, types[0])
+        return COMMAND_TYPES[types[0]]
 
     def _on_scan(self, msg: LaserScanMsg) -> None:
         self._watched.hear(self._scan_topic)
@@ -321,6 +358,8 @@ class RosUgv(Ugv):
         return r
 
     def cmd_vel(self, v: float, w: float) -> None:
+        if not self.started:
+            raise CommandTopicError(f"{self.name}: commanded before start(), which reads its {self._cmd_topic} type")
         with self._cmd_lock:
             if v != 0.0 or w != 0.0:  # a motion command ends a stop; a zero one keeps repeating it
                 self._stopping = False
@@ -341,8 +380,12 @@ class RosUgv(Ugv):
                 self._publish(0.0, 0.0)
 
     def _publish(self, v: float, w: float) -> None:
+        if self._cmd is None:  # not started: this console has commanded nothing, a stop has nothing to end
+            return
         try:
-            self._cmd.publish(convert.twist(v, w, stamped=self._stamped, frame_id=f"{self.name}/base_link"))
+            # the robot's own base_link, namespaced as its odometry's child frame is (REP-105)
+            self._cmd.publish(convert.twist(v, w, stamped=self._stamped, t_s=self._now(),
+                                            frame_id=f"{self.name}/base_link"))
         except RCLError as exc:  # DDS refused the write (a reliable backlog): the next command is sent anew
             log.warning("%s: %s not sent: %s", self.name, self._cmd_topic, exc)
 
@@ -370,7 +413,7 @@ class RosGraph:
         return RosCameras(self.ros, self._config, self.events, self.watched)
 
     def ugv(self, name: str) -> RosUgv:
-        self.ugvs[name] = RosUgv(self.ros, name, self._config, self.watched)
+        self.ugvs[name] = RosUgv(self.ros, name, self._config, self.watched, self._now)
         return self.ugvs[name]
 
     def step(self) -> None:

@@ -37,7 +37,7 @@ from fastapi.staticfiles import StaticFiles
 from fastapi_offline import FastAPIOffline
 from pydantic import BaseModel, ConfigDict, Field
 
-from app.interfaces import BackendProvider
+from app.interfaces import BackendProvider, UgvRefused
 from app.config import SECTIONS, Config
 from app.export import maps as export
 from app.export.mcap_sink import McapStream
@@ -657,7 +657,8 @@ def create_app(config: Config, provider: BackendProvider, *, view: bool = True, 
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
 
     @app.exception_handler(MissionConflict)
-    async def _conflict(request: Request, exc: MissionConflict) -> JSONResponse:
+    @app.exception_handler(UgvRefused)  # a robot that cannot be commanded: the operator is told which and why
+    async def _conflict(request: Request, exc: MissionConflict | UgvRefused) -> JSONResponse:
         return JSONResponse({"detail": str(exc)}, status_code=409)
 
     @app.exception_handler(ParamError)
