@@ -248,6 +248,53 @@ def test_long_link_cut_after_failsafe_landing_begins_resumes_the_lane():
     assert len(resumed) == 1 and resumed[0]["lane"] == 1
 
 
+def test_a_survey_begun_before_the_clock_started_waits_for_the_vehicle_from_the_clocks_start():
+    rig = Rig(*FAST)
+    for _ in range(3):
+        rig.link.update(0.0)  # a clock still at 0: ROS time before the first /clock
+    rig.link.fly_survey(rig.plan)
+    # the robot side's /clock already past the connect time-out when it is first heard
+    t0 = rig.cfg.mavlink.connect_timeout_s + 5.0
+    run_lockstep(rig.veh.step, rig.link.update, rig.record, stop=lambda: rig.link.done, t0_s=t0, max_s=400.0)
+    assert not rig.events("survey_failed"), rig.events("survey_failed")
+    rig.assert_complete()
+
+
+def test_a_survey_begun_before_the_clock_started_still_fails_when_no_vehicle_answers():
+    rig = Rig(*FAST)
+    rig.link.update(0.0)
+    rig.link.fly_survey(rig.plan)
+    t0 = rig.cfg.mavlink.connect_timeout_s + 5.0
+    t = run_lockstep(rig.link.update, stop=lambda: rig.link.done, t0_s=t0, max_s=rig.cfg.mavlink.connect_timeout_s + 5.0)
+    (failed,) = rig.events("survey_failed")
+    assert failed["reason"] == "no heartbeat and position from the vehicle"
+    assert t - t0 >= rig.cfg.mavlink.connect_timeout_s  # the whole wait, counted from the clock's start
+
+
+def test_px4_leaving_offboard_for_a_stall_of_our_own_setpoints_is_taken_back():
+    rig = Rig(*FAST)
+    state: dict = {}
+    update = rig.link.update
+
+    def stalling_update(now: float) -> None:  # the ground process stalls 2.5 s on lane 1: no setpoint goes out
+        p = rig.link.progress
+        if "at" not in state and p.phase == "survey" and p.lane == 1:
+            state["at"] = now
+        if "at" in state and now < state["at"] + 2.5:
+            return
+        update(now)
+
+    rig.link.fly_survey(rig.plan)
+    run_lockstep(rig.veh.step, stalling_update, rig.record, stop=lambda: rig.link.done, max_s=400.0)
+    rig.assert_complete()
+    modes = [m for t, m in rig.modes if t > state["at"]]
+    assert modes[:2] == ["AUTO.LOITER", "OFFBOARD"]  # PX4's offboard-loss hold, then ours again
+    (stalled,) = rig.events("setpoints_stalled")
+    assert stalled["gap_s"] >= 2.5 and stalled["lane"] == 1
+    assert not rig.events("survey_interrupted") and not rig.events("link_lost")
+    assert [e["lane"] for e in rig.events("offboard_lost")] == [1]
+
+
 def test_low_battery_interrupts_and_lands():
     rig = Rig(*FAST, "sim.px4.bat_initial_pct=17.0", "sim.px4.bat_hover_current_a=20.0", "sim.px4.com_fail_act_t_s=1.0")
     rig.fly()

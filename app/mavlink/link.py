@@ -15,7 +15,9 @@ TEMPORARILY_REJECTED; every rejection is an event. When the link drops (nothing 
 `heartbeat_timeout_s`) the survey freezes; when it returns and the vehicle has left OFFBOARD
 because of it (PX4's offboard-loss hold or land), the link streams again, asks for OFFBOARD and
 resumes the same waypoint of the same lane; if PX4's failsafe landing is already over, it takes
-off again where the vehicle landed and carries on from that waypoint. A mode change we did not cause (the operator, a
+off again where the vehicle landed and carries on from that waypoint. A gap in our own setpoint
+stream (this process or its clock stalled, `SETPOINT_GAP_S`) counts as such a loss: PX4 leaving
+OFFBOARD for it is taken back the same way. A mode change we did not cause (the operator, a
 battery failsafe, a return) interrupts the survey: the link reports it and does not fight it;
 `continue_survey()` flies it on from the same waypoint when the operator says so.
 
@@ -71,6 +73,9 @@ _TYPE_MASK_POS_VEL_YAW = 64 | 128 | 256 | 512 | 2048  # ignore acceleration, for
 # Off the straight path: recover / recover_wait (taking OFFBOARD back after a link loss),
 # interrupted_wait (someone else flies; we wait for the landing). Final phases:
 FINAL_PHASES = ("done", "aborted", "interrupted", "failed")
+# [s of link time] a gap this long between two of our setpoints may have tripped PX4's offboard loss
+# (COM_OF_LOSS_T, 1 s by default): half of PX4's default, so that a gap that trips it is always seen
+SETPOINT_GAP_S = 0.5
 # uav.survey_mode = "mission": connect -> upload (the plan as a PX4 mission) -> arming -> survey
 # (PX4 flies it in AUTO.MISSION; MISSION_ITEM_REACHED moves us along) -> landing (its NAV_LAND).
 _MISSION_PHASES = ("connect", "upload", "arming", "survey")
@@ -383,7 +388,7 @@ class UavLink:
         """Poll bytes, track telemetry, advance the survey, send what is due. Never blocks."""
         with self.lock:
             now_s = float(now_s)
-            if self._t0 is None:
+            if self._t0 is None and now_s > 0.0:  # a clock still at 0 has not started (ROS time before /clock)
                 self._t0 = now_s
             dt = max(0.0, now_s - self.now_s) if self.now_s else 0.0
             self.now_s = now_s
@@ -400,11 +405,13 @@ class UavLink:
                 self._next_hb = now_s + 1.0 / self.cfg.gcs_heartbeat_hz
                 self.end.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE)
             self._tick_commands()
+            self._check_stream_gap()  # before the flight: a mode change this update reports may be its doing
             self._tick_flight(dt)
             if self._streaming and now_s >= self._next_sp:
                 period = 1.0 / self.cfg.setpoint_rate_hz
                 self._next_sp = max(self._next_sp + period, now_s - period) if self._next_sp else now_s + period
                 self._send_setpoint()
+                self._last_sp_sent = now_s
 
     def close(self) -> None:
         self.end.close()
@@ -651,7 +658,8 @@ class UavLink:
         self._restored_at = 0.0
         self._aborted = False
         self._on_path = False  # set once the first take-off is over: `lane` then means something
-        self._connect_started = 0.0
+        self._connect_started: float | None = None  # None: the survey began before the clock started
+        self._last_sp_sent: float | None = None
         self._cmd_queue = []
         self._cmd = None
         self._mission_mode = self.survey_params.survey_mode == "mission"
@@ -672,7 +680,29 @@ class UavLink:
             self._event("phase", phase=phase, previous=self.phase)
             self.phase = phase
             if phase == "connect":
-                self._connect_started = self.now_s
+                self._connect_started = self.now_s if self._t0 is not None else None
+
+    def _connect_timed_out(self) -> bool:
+        """The wait for the vehicle, measured from the link's first update on a running clock: a
+        survey begun while the clock was still at 0 (ROS time before the first /clock, which may
+        then be far past `connect_timeout_s`) waits from the first update after it started."""
+        if self._t0 is None:
+            return False
+        if self._connect_started is None:
+            self._connect_started = self.now_s
+        return self.now_s - self._connect_started > self.cfg.connect_timeout_s
+
+    def _check_stream_gap(self) -> None:
+        """Our setpoints stopped for SETPOINT_GAP_S (this process or its clock stalled, the link
+        itself up): PX4 may have left OFFBOARD for it, as after a link loss, and then it is ours to take back."""
+        last = self._last_sp_sent
+        if not self._streaming or last is None or self.now_s - last <= SETPOINT_GAP_S:
+            return
+        self._event("setpoints_stalled", gap_s=round(self.now_s - last, 3), phase=self.phase, lane=self.lane,
+                    waypoint=self.wp)
+        self._had_loss = True
+        self._restored_at = self.now_s
+        self._last_sp_sent = None  # said once per gap
 
     def _fail(self, reason: str) -> None:
         self._streaming = False
@@ -689,6 +719,7 @@ class UavLink:
             self._streaming = True
             self._stream_since = self.now_s
             self._next_sp = 0.0
+            self._last_sp_sent = None
 
     def _request_offboard(self, then: Callable[[], None]) -> None:
         main, sub = px4_custom_mode("OFFBOARD")
@@ -727,7 +758,7 @@ class UavLink:
                 self._sp_yaw = tel.yaw_rad
                 self._start_stream(self._pos())
                 self._set_phase("warmup")
-            elif self.now_s - self._connect_started > self.cfg.connect_timeout_s:
+            elif self._connect_timed_out():
                 self._fail("no heartbeat and position from the vehicle")
             return
         if not tel.link_up:
@@ -796,7 +827,7 @@ class UavLink:
                 self._command("origin", mav.MAV_CMD_REQUEST_MESSAGE, (mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, 0, 0, 0,
                                                                      0, 0, 0), lambda: None)
                 self._set_phase("upload")
-            elif self.now_s - self._connect_started > self.cfg.connect_timeout_s:
+            elif self._connect_timed_out():
                 self._fail("no heartbeat and position from the vehicle")
             return
         if ph == "upload":
