@@ -46,7 +46,7 @@ class LaserScan:
     """One scan, like sensor_msgs/LaserScan."""
 
     stamp_s: float  # capture time [s]
-    ranges: np.ndarray  # (beams,) float32 [m]; +inf: no return
+    ranges: np.ndarray  # (beams,) float32 [m]; REP-117: +inf nothing within range, NaN no measurement
     angle_min: float  # [rad] of ranges[0] in base_scan
     angle_increment: float  # [rad]
     range_min: float  # [m]

@@ -137,7 +137,7 @@ class Costmap:
     def update_scan(self, ranges: np.ndarray, angles: np.ndarray, T_map_laser: np.ndarray) -> None:
         """LiDAR obstacle layer: clear along the beams, then mark the returns.
 
-        ranges, angles: (N,) [m], [rad] in the laser frame (inf or 0 for no return).
+        ranges, angles: (N,) [m], [rad] in the laser frame (REP-117, as `scan_points` reads them).
         T_map_laser: 4x4 pose of the laser in `map`.
         """
         p = self.params

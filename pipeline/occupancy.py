@@ -93,17 +93,20 @@ def scan_points(ranges: np.ndarray, angles: np.ndarray, *, range_min: float, ran
                 ) -> tuple[np.ndarray, np.ndarray]:
     """Beam endpoints in the laser frame.
 
-    ranges, angles: (N,) [m], [rad]; inf, NaN, 0 or out-of-range values mean no return.
-    Returns (hits (H, 2) [m] of valid returns, misses (M, 2) [m] at `range_max` along beams with
-    no return).
+    ranges, angles: (N,) [m], [rad]. REP-117: +inf is no object within range (as is a finite
+    range past `range_max`): a miss, which may clear; 0.0 (the LDS-01's no return), NaN, -inf and
+    returns closer than `range_min` are no measurement at all: they neither mark nor clear.
+    Returns (hits (H, 2) [m] of valid returns, misses (M, 2) [m] at `range_max` along beams that
+    saw nothing within range).
     """
     ranges = np.asarray(ranges, dtype=float).ravel()
     angles = np.asarray(angles, dtype=float).ravel()
     if ranges.shape != angles.shape:
         raise ValueError(f"ranges {ranges.shape} and angles {angles.shape} must have the same shape")
-    valid = np.isfinite(ranges) & (ranges >= range_min) & (ranges <= range_max)
-    # Returns closer than range_min are unreliable, not empty space: they neither mark nor clear.
-    miss = ~valid & ~(np.isfinite(ranges) & (ranges > 0) & (ranges < range_min))
+    finite = np.isfinite(ranges)
+    valid = finite & (ranges >= range_min) & (ranges <= range_max)
+    # only a beam that says "nothing within range" is empty space; a beam that says nothing is not
+    miss = np.isposinf(ranges) | (finite & (ranges > range_max))
     dirs = np.stack([np.cos(angles), np.sin(angles)], axis=1)
     return dirs[valid] * ranges[valid, None], dirs[miss] * range_max
 
@@ -168,7 +171,7 @@ class LogOddsGrid:
                T_base_laser: np.ndarray | None = None) -> None:
         """Integrate one scan.
 
-        ranges, angles: (N,) [m], [rad] in the laser frame (inf or 0 for no return).
+        ranges, angles: (N,) [m], [rad] in the laser frame (REP-117, as `scan_points` reads them).
         T_odom_base: 4x4 pose of base_link in the grid's odom frame (corrected by the matcher).
         T_base_laser: 4x4 laser mount (identity by default; only its planar part is used).
         """

@@ -18,11 +18,23 @@ def scan(x, y, yaw, rng=None):
     return ugv_synth.lidar(WORLD, x, y, yaw, noise_m=0.01 if rng is not None else 0.0, rng=rng)
 
 
-def test_scan_points_drop_short_and_clear_along_missing_returns():
-    ranges = np.array([1.0, np.inf, 0.0, 0.05, 9.0, np.nan])
-    hits, misses = scan_points(ranges, np.zeros(6), range_min=0.12, range_max=3.5)
-    assert hits.tolist() == [[1.0, 0.0]]
-    assert len(misses) == 4 and np.allclose(misses[:, 0], 3.5)  # inf, 0, beyond range, NaN
+def test_scan_points_clear_only_where_nothing_was_within_range_rep_117():
+    ranges = np.array([1.0, np.inf, 0.0, 0.05, 9.0, np.nan, -np.inf])
+    angles = np.arange(7.0) * 0.1
+    hits, misses = scan_points(ranges, angles, range_min=0.12, range_max=3.5)
+    assert np.allclose(hits, [[np.cos(0.0), np.sin(0.0)]])
+    # +inf and a return past range_max saw nothing within range: misses at range_max, which clear
+    assert np.allclose(misses, 3.5 * np.array([[np.cos(0.1), np.sin(0.1)], [np.cos(0.4), np.sin(0.4)]]))
+    # 0.0 (the LDS-01's no return), too short, NaN and -inf measured nothing: neither hit nor miss
+
+
+def test_a_scan_of_zeros_and_nans_clears_nothing():
+    grid = LogOddsGrid(GridMap((-5.0, -5.0), 0.05, 200, 200), grow=False)
+    before = grid.log_odds.copy()
+    grid.update(np.array([0.0, np.nan, 0.0, np.nan]), np.linspace(0, 1, 4), np.eye(4))
+    assert np.array_equal(grid.log_odds, before) and not grid.observed.any()
+    grid.update(np.array([np.inf] * 4), np.linspace(0, 1, 4), np.eye(4))
+    assert grid.observed.any() and (grid.log_odds < before.max()).any()  # +inf: free up to range_max
     with pytest.raises(ValueError, match="same shape"):
         scan_points(np.ones(3), np.zeros(4), range_min=0.1, range_max=3.5)
 

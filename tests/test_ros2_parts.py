@@ -51,3 +51,16 @@ def test_the_ros2_preset_is_on_clock_and_without_sim_time_on_the_system_time():
         assert isinstance(backend.clock, WallClock)
     finally:
         backend.close()
+
+
+def test_a_scan_reads_as_rep_117_says_zero_and_nan_measured_nothing_inf_saw_nothing_within_range():
+    import numpy as np
+    from sensor_msgs.msg import LaserScan as LaserScanMsg
+
+    from app.ros2 import convert
+
+    msg = LaserScanMsg(range_min=0.12, range_max=3.5, angle_increment=0.1,
+                       ranges=[1.0, 0.0, float("nan"), float("inf"), 9.0, 0.05, float("-inf")])
+    r = convert.scan_from_msg(msg, np.eye(4)).ranges
+    assert r[0] == np.float32(1.0) and np.isposinf(r[3]) and np.isposinf(r[4])  # past range_max: nothing within it
+    assert np.isnan(r[[1, 2, 5, 6]]).all()  # the LDS-01's 0.0, NaN, too short, -inf: no measurement, never free space

@@ -1,8 +1,8 @@
 """Between ROS 2 messages and the project's types (REP-103/105 frames, SI units).
 
 Images follow sensor_msgs/Image's encodings (mono8, bgr8, rgb8; 16UC1 depth in millimetres and
-32FC1 in metres, as realsense-ros publishes them); laser returns outside [range_min, range_max]
-are no return (+inf, REP-117); poses are quaternions scalar-last as geometry_msgs has them.
+32FC1 in metres, as realsense-ros publishes them); laser ranges follow REP-117: +inf (or past
+range_max) is nothing within range, 0.0, NaN, -inf or short of range_min no measurement (NaN); poses are quaternions scalar-last as geometry_msgs has them.
 """
 
 from __future__ import annotations
@@ -56,7 +56,11 @@ def pose_msg(T: np.ndarray) -> Pose:
 
 def scan_from_msg(msg: LaserScanMsg, T_base_scan: np.ndarray) -> LaserScan:
     r = np.asarray(msg.ranges, np.float32).copy()
-    r[~np.isfinite(r) | (r < msg.range_min) | (r > msg.range_max)] = np.inf
+    # REP-117: past range_max is nothing within range (+inf); 0.0 (the LDS-01's no return), NaN,
+    # -inf and returns closer than range_min measured nothing (NaN): they must not clear free space
+    measured = np.isfinite(r) & (r >= msg.range_min)
+    r[measured & (r > msg.range_max)] = np.inf
+    r[~measured & ~np.isposinf(r)] = np.nan
     return LaserScan(stamp_s(msg.header.stamp), r, float(msg.angle_min), float(msg.angle_increment),
                      float(msg.range_min), float(msg.range_max), T_base_scan, msg.header.frame_id)
 
