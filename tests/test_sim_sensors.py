@@ -175,9 +175,29 @@ def _ugv_world(obstacles=()) -> World:
 
 
 def _drive(ugv: Ugv, seconds: float, dt: float = 0.005, t0: float = 0.0) -> float:
+    """Step for `seconds`, its command sent again at 10 Hz as a controller does (the robot drops
+    a command older than `ugv_cmd_timeout_s`)."""
     for k in range(round(seconds / dt)):
+        if k % round(0.1 / dt) == 0:
+            v, w, braking = ugv.command
+            if not braking:
+                ugv.cmd_vel(v, w)
         ugv.step(t0 + (k + 1) * dt, dt)
     return t0 + seconds
+
+
+def test_a_ugv_whose_commands_stop_comes_to_rest_after_the_command_timeout():
+    cfg = SimUgvConfig()
+    ugv = Ugv(_ugv_world(), "robot_1", cfg, np.random.default_rng(0))
+    ugv.cmd_vel(0.2, 0.0)
+    t = 0.0
+    for k in range(round((cfg.ugv_cmd_timeout_s - 0.05) / 0.005)):  # the command is still fresh
+        t = (k + 1) * 0.005
+        ugv.step(t, 0.005)
+    assert ugv.v == pytest.approx(0.2) and ugv.command[:2] == (0.2, 0.0)
+    for k in range(round(1.0 / 0.005)):  # nothing more heard: dropped, the robot ramps to rest
+        ugv.step(t + (k + 1) * 0.005, 0.005)
+    assert ugv.v == 0.0 and ugv.command[:2] == (0.0, 0.0)
 
 
 def test_ugv_respects_speed_and_acceleration_limits():

@@ -2,7 +2,9 @@
 
 `cmd_vel(v, w)` sets the commanded twist (like geometry_msgs/Twist on cmd_vel); each `step(dt)`
 ramps the actual twist toward it within the acceleration limits, moves the true pose in the World
-and integrates the wheel odometry. The odometry has a per-robot wheel-radius (distance) and
+and integrates the wheel odometry. A command older than `ugv_cmd_timeout_s` is dropped (the robot
+ramps to rest, as the TurtleBot3 firmware does 0.5 s after its last cmd_vel): a console that stops
+talking does not leave it driving. The odometry has a per-robot wheel-radius (distance) and
 wheel-base (turn) scale error, a heading bias while moving and a random walk growing with the
 square root of the distance and angle travelled, all drawn from the robot's own seeded stream.
 It is published as T_odom_base with `robot_k/odom` = the robot's start pose (REP-105).
@@ -62,6 +64,7 @@ class Ugv:
         self._pose = self.start  # ours: the World skips moves under 1e-6
         self.v = self.w = 0.0  # actual twist
         self._cmd = (0.0, 0.0)
+        self._cmd_age_s = 0.0  # since the last cmd_vel
         self._braking = False  # stop(): decelerating at the brake limit until the next motion command
         self._odom = (0.0, 0.0, 0.0)  # (x, y, yaw) in odom
         self._odom_twist = (0.0, 0.0)
@@ -92,6 +95,7 @@ class Ugv:
             raise ValueError(f"cmd_vel({v!r}, {w!r}): speeds must be finite numbers")
         self._cmd = (float(np.clip(v, -cfg.ugv_max_v_mps, cfg.ugv_max_v_mps)),
                      float(np.clip(w, -cfg.ugv_max_w_rad_s, cfg.ugv_max_w_rad_s)))
+        self._cmd_age_s = 0.0
         if self._cmd != (0.0, 0.0):
             self._braking = False
 
@@ -108,6 +112,9 @@ class Ugv:
             self._odom_twist = (0.0, 0.0)
             return []
         cfg = self.config
+        self._cmd_age_s += dt
+        if self._cmd_age_s > cfg.ugv_cmd_timeout_s:
+            self._cmd = (0.0, 0.0)
         a, alpha = (cfg.ugv_brake_mps2, cfg.ugv_brake_rad_s2) if self._braking else \
             (cfg.ugv_accel_mps2, cfg.ugv_ang_accel_rad_s2)
         self.v += float(np.clip(self._cmd[0] - self.v, -a * dt, a * dt))
