@@ -176,7 +176,7 @@ def _ugv_world(obstacles=()) -> World:
 
 def _drive(ugv: Ugv, seconds: float, dt: float = 0.005, t0: float = 0.0) -> float:
     """Step for `seconds`, its command sent again at 10 Hz as a controller does (the robot drops
-    a command older than `ugv_cmd_timeout_s`)."""
+    a command older than `cmd_timeout_s`)."""
     for k in range(round(seconds / dt)):
         if k % round(0.1 / dt) == 0:
             v, w, braking = ugv.command
@@ -191,7 +191,7 @@ def test_a_ugv_whose_commands_stop_comes_to_rest_after_the_command_timeout():
     ugv = Ugv(_ugv_world(), "robot_1", cfg, np.random.default_rng(0))
     ugv.cmd_vel(0.2, 0.0)
     t = 0.0
-    for k in range(round((cfg.ugv_cmd_timeout_s - 0.05) / 0.005)):  # the command is still fresh
+    for k in range(round((cfg.cmd_timeout_s - 0.05) / 0.005)):  # the command is still fresh
         t = (k + 1) * 0.005
         ugv.step(t, 0.005)
     assert ugv.v == pytest.approx(0.2) and ugv.command[:2] == (0.2, 0.0)

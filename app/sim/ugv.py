@@ -2,7 +2,7 @@
 
 `cmd_vel(v, w)` sets the commanded twist (like geometry_msgs/Twist on cmd_vel); each `step(dt)`
 ramps the actual twist toward it within the acceleration limits, moves the true pose in the World
-and integrates the wheel odometry. A command older than `ugv_cmd_timeout_s` is dropped (the robot
+and integrates the wheel odometry. A command older than `cmd_timeout_s` is dropped (the robot
 ramps to rest, as the TurtleBot3 firmware does 0.5 s after its last cmd_vel): a console that stops
 talking does not leave it driving. The odometry has a per-robot wheel-radius (distance) and
 wheel-base (turn) scale error, a heading bias while moving and a random walk growing with the
@@ -113,7 +113,7 @@ class Ugv:
             return []
         cfg = self.config
         self._cmd_age_s += dt
-        if self._cmd_age_s > cfg.ugv_cmd_timeout_s:
+        if self._cmd_age_s > cfg.cmd_timeout_s:
             self._cmd = (0.0, 0.0)
         a, alpha = (cfg.ugv_brake_mps2, cfg.ugv_brake_rad_s2) if self._braking else \
             (cfg.ugv_accel_mps2, cfg.ugv_ang_accel_rad_s2)
