@@ -395,7 +395,7 @@ class SimUgvConfig:
                                   doc="deceleration on a stop (abort, emergency stop): 0.22 m/s to rest in 8 mm")
     ugv_brake_rad_s2: float = param(12.0, unit="rad/s^2", lo=0.1, hi=100.0, doc="angular deceleration on a stop")
     cmd_timeout_s: float = param(0.5, unit="s", lo=0.05, hi=60.0,
-                                     doc="no cmd_vel for this long: the robot stops (TurtleBot3 firmware, 0.5 s)")
+                                 doc="no cmd_vel for this long: the robot stops (TurtleBot3 firmware, 0.5 s)")
 
 
 @dataclass(frozen=True)
