@@ -242,6 +242,17 @@ def test_a_plain_rclpy_ugv_is_localized_and_driven_and_the_outputs_reach_ros_too
                 assert pose.covariance[0] > 0 and pose.covariance[35] > 0
                 cloud = listener.last["/uav/obstacles"]
                 assert [f.name for f in cloud.fields] == ["x", "y", "z"] and cloud.point_step == 12
+                # a volatile subscriber that joins now, as nav2's obstacle layer subscribes, still gets the cloud
+                late = Listener({"/uav/obstacles": (PointCloud2, SENSOR_QOS)})
+                try:
+                    def late_heard() -> bool:
+                        session.observe(m)
+                        return "/uav/obstacles" in late.last
+
+                    _step_until(m, late_heard, timeout_s=120, what="the obstacle cloud at a late volatile subscriber")
+                    assert late.last["/uav/obstacles"].data == cloud.data
+                finally:
+                    late.close()
                 m.abort()
                 _step_until(m, lambda: ugv.cmd == (0.0, 0.0), timeout_s=30, what="the stop")
             finally:

@@ -11,7 +11,12 @@ published in its one ROS 2 form (app/ros2/cdr.py, serialized: rclpy publishes it
 - `/uav/markers` (visualization_msgs/MarkerArray: UGV estimates, frontiers, planned paths), when
   one of them changed, at most every MARKERS_PERIOD_S.
 
-Maps and poses are reliable and transient local (a late RViz or costmap gets the last one).
+Maps and poses are reliable and transient local (a late RViz or costmap gets the last one). The
+obstacle cloud is also published again every REPUBLISH_PERIOD_S while nothing new comes (unchanged,
+stamp and all): nav2's obstacle layer subscribes volatile, and a volatile subscriber that joins
+after the survey gets no history. The initial poses are not: AMCL takes every message on
+initialpose as a reset of its filter, and one published again while the robot drives would throw
+its localization back to the start.
 """
 
 from __future__ import annotations
@@ -30,6 +35,8 @@ from app.samples import (FRONTIERS_TOPIC, INITIAL_POSE, MAP_TOPIC, OBSTACLES_TOP
 from pipeline.frames import yaw_of
 
 MARKERS_PERIOD_S = 1.0  # [s of mission time]
+REPUBLISH_PERIOD_S = 2.0  # [s of mission time] the last obstacle cloud again, for volatile late subscribers
+REPUBLISHED = (ros_topic(OBSTACLES_TOPIC),)
 
 
 class RosOutputs:
@@ -49,14 +56,24 @@ class RosOutputs:
         self._frontiers = np.zeros((0, 2))
         self._markers_changed = False
         self._next_markers = -np.inf
+        self._last: dict[str, bytes] = {}  # topic in REPUBLISHED -> its last message, serialized
+        self._next_republish = -np.inf
 
     def add(self, s: Sample) -> None:
         self._markers_from(s)
-        publisher = self._publishers.get(ros_topic(getattr(s, "topic", "")))
+        topic = ros_topic(getattr(s, "topic", ""))
+        publisher = self._publishers.get(topic)
         if publisher is not None:
             m = ros_message(s)
             if m is not None:
                 publisher.publish(m.cdr)
+                if topic in REPUBLISHED:
+                    self._last[topic] = m.cdr
+                    self._next_republish = s.t + REPUBLISH_PERIOD_S
+        if s.t >= self._next_republish:
+            self._next_republish = s.t + REPUBLISH_PERIOD_S
+            for topic, cdr in self._last.items():
+                self._publishers[topic].publish(cdr)
         if self._markers_changed and s.t >= self._next_markers:
             self._next_markers, self._markers_changed = s.t + MARKERS_PERIOD_S, False
             self._markers.publish(convert.markers_msg(s.t, ugvs=self._ugvs, frontiers=self._frontiers, paths=self._plans))
