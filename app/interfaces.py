@@ -46,7 +46,7 @@ class LaserScan:
     """One scan, like sensor_msgs/LaserScan."""
 
     stamp_s: float  # capture time [s]
-    ranges: np.ndarray  # (beams,) float32 [m]; +inf: no return
+    ranges: np.ndarray  # (beams,) float32 [m]; REP-117: +inf nothing within range, NaN no measurement
     angle_min: float  # [rad] of ranges[0] in base_scan
     angle_increment: float  # [rad]
     range_min: float  # [m]
@@ -209,6 +209,11 @@ class CameraSource(ABC):
         return None
 
 
+class UgvRefused(RuntimeError):
+    """A robot that cannot be commanded (`Ugv.start` raises it, saying which robot and why): the
+    exploration does not start."""
+
+
 class Ugv(ABC):
     """One ground robot."""
 
@@ -216,7 +221,8 @@ class Ugv(ABC):
 
     @abstractmethod
     def start(self) -> None:
-        """Subscribe to its scan and odometry (delivered from now on)."""
+        """Subscribe to its scan and odometry (delivered from now on); raises UgvRefused when the
+        robot cannot be commanded."""
 
     @abstractmethod
     def poll(self) -> UgvReadings:

@@ -2,7 +2,11 @@
 cameras and the clock on ROS 2, all on one node (`RosGraph`).
 
 - each UGV (namespace = its name): `/<name>/scan` (sensor_msgs/LaserScan), `/<name>/odom`
-  (nav_msgs/Odometry), commands on `/<name>/cmd_vel` (geometry_msgs/Twist, or TwistStamped);
+  (nav_msgs/Odometry), commands on `/<name>/cmd_vel` in the type the robot subscribes with, read
+  from the graph when the UGV starts (geometry_msgs/Twist, or TwistStamped stamped with the
+  mission clock, as nav2 Jazzy and its TurtleBot3 use): a robot that nothing of it subscribes to
+  its cmd_vel within `ros2.topic_timeout_s`, or with another type, is refused (CommandTopicError)
+  rather than sent commands it would never understand;
 - the cameras (realsense-ros names): colour Image + CameraInfo, depth Image (16UC1 mm) + CameraInfo;
 - the clock: `/clock` (rosgraph_msgs/Clock) with `ros2.use_sim_time` (without it, ROS time is the
   system time: the composer takes the wall clock).
@@ -15,7 +19,9 @@ only acts on a fresh command, is sent again; the next motion command ends the re
 
 What can go wrong is reported as BackendEvents, each once: a topic that never appears (with its
 expected type), a topic of another type, a camera_info that disagrees with config, frames out of
-order or twice (dropped), a UGV whose odometry stops (a `lost` RobotEvent: the fleet stops it and
+order or twice (dropped), frames lost on the way (a camera_info whose image never came: the driver
+publishes one per frame, so `RosCameras.lost` counts per image topic what the transport dropped,
+said at LOST_SAID frames), a UGV whose odometry stops (a `lost` RobotEvent: the fleet stops it and
 no longer commands it).
 """
 
@@ -28,6 +34,7 @@ from collections import deque
 
 import numpy as np
 from geometry_msgs.msg import Twist, TwistStamped
+from rclpy.publisher import Publisher
 from nav_msgs.msg import Odometry as OdometryMsg
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import CameraInfo, Image, LaserScan as LaserScanMsg
@@ -35,7 +42,7 @@ from sensor_msgs.msg import CameraInfo, Image, LaserScan as LaserScanMsg
 from collections.abc import Callable
 
 from app.interfaces import (BackendEvent, CameraSource, ColorImage, DepthImage, RealtimeClock, RobotEvent, Ugv,
-                            UgvReadings)
+                            UgvReadings, UgvRefused)
 from app.config import Config
 from app.ros2 import convert
 from app.ros2.node import CLOCK_QOS, COMMAND_QOS, SENSOR_QOS, RCLError, RosNode
@@ -48,6 +55,7 @@ MAX_QUEUED = 64  # messages kept per topic between two polls (a slow mission dro
 WATCH_PERIOD_S = 1.0  # [s of wall time] how often silent topics and lost robots are looked for
 INFO_TOLERANCE = 0.01  # relative: a camera_info focal length this far from config is reported
 NO_INFO_FRAMES = 10  # frames dropped for want of a camera_info before it is reported
+LOST_SAID = (1, 10, 100, 1000, 10000)  # frames lost on an image topic: said as the count reaches each
 STOP_REPEAT_S = 0.1  # [s of wall time] a stop not yet seen in the odometry is published again this often
 REST_MPS, REST_RAD_S = 0.005, 0.01  # odometry twist at or below both: the robot is at rest
 REST_READINGS = 3  # consecutive at-rest odometry readings after a stop acknowledge it (not one stale message)
@@ -141,24 +149,52 @@ class RosCameras(CameraSource):
         self._last: dict[str, float] = {}
         self._seq = {"color": 0, "depth": 0}
         self.dropped = {"order": 0, "no_info": 0, "unreadable": 0}
+        # stamps of camera_infos whose image has not come yet, per kind; an older one than the newest
+        # image's is a frame lost (counted per image topic)
+        self._awaited: dict[str, deque[float]] = {"color": deque(maxlen=MAX_QUEUED), "depth": deque(maxlen=MAX_QUEUED)}
+        self._newest_image = {"color": -np.inf, "depth": -np.inf}
+        self.lost: dict[str, int] = {}
         T_color, T_depth = camera_mounts(cam)
         self._kinds = {r.color_topic: ("color", r.color_info_topic, T_color, cam.color_width, cam.color_height,
                                         cam.color_hfov_deg),
                        r.depth_topic: ("depth", r.depth_info_topic, T_depth, cam.depth_width, cam.depth_height,
                                        cam.depth_hfov_deg)}
         for topic, (kind, info_topic, *_rest) in self._kinds.items():
+            self.lost[topic] = 0
             ros.node.create_subscription(Image, watched.expect(topic, Image),
                                          lambda m, t=topic: self._on_image(t, m), SENSOR_QOS)
             ros.node.create_subscription(CameraInfo, watched.expect(info_topic, CameraInfo),
-                                         lambda m, t=info_topic: self._on_info(t, m), SENSOR_QOS)
+                                         lambda m, t=info_topic, k=kind: self._on_info(t, k, m), SENSOR_QOS)
 
-    def _on_info(self, topic: str, msg: CameraInfo) -> None:
+    def _on_info(self, topic: str, kind: str, msg: CameraInfo) -> None:
         self._watched.hear(topic)
         self._info[topic] = msg
+        t, awaited = convert.stamp_s(msg.header.stamp), self._awaited[kind]
+        if t > self._newest_image[kind] and (not awaited or t > awaited[-1]):  # not an image's that came first
+            awaited.append(t)
+
+    def _count_lost(self, topic: str, kind: str, t: float) -> None:
+        """The frames whose camera_info came, stamped before this image, and whose image did not."""
+        awaited, lost = self._awaited[kind], 0
+        while awaited and awaited[0] < t:
+            awaited.popleft()
+            lost += 1
+        if awaited and awaited[0] == t:
+            awaited.popleft()
+        self._newest_image[kind] = max(self._newest_image[kind], t)
+        if lost:
+            before, self.lost[topic] = self.lost[topic], self.lost[topic] + lost
+            said = [n for n in LOST_SAID if before < n <= self.lost[topic]]
+            if said:
+                self._events.say("warning", topic, f"{self.lost[topic]} {kind} frames lost on the way (their "
+                                                   "camera_info came, the image did not): a DDS transport that "
+                                                   "cannot carry a frame? (app/ros2/fastdds.xml, README)",
+                                 key=f"lost/{kind}/{said[-1]}")
 
     def _on_image(self, topic: str, msg: Image) -> None:
         self._watched.hear(topic)
         kind, info_topic, T_uav_camera, width, height, hfov = self._kinds[topic]
+        self._count_lost(topic, kind, convert.stamp_s(msg.header.stamp))
         if not self._streaming:
             return
         info = self._info.get(info_topic)
@@ -216,12 +252,21 @@ class RosCameras(CameraSource):
         return color, depth
 
 
+COMMAND_TYPES = {"geometry_msgs/msg/Twist": Twist, "geometry_msgs/msg/TwistStamped": TwistStamped}
+GRAPH_POLL_S = 0.05  # [s of wall time] how often the graph is read while waiting for a robot's subscription
+
+
+class CommandTopicError(UgvRefused):
+    """A robot whose cmd_vel has no subscriber, or one of a type this console cannot send."""
+
+
 class RosUgv(Ugv):
-    def __init__(self, ros: RosNode, name: str, config: Config, watched: _Watched):
+    def __init__(self, ros: RosNode, name: str, config: Config, watched: _Watched, now: Callable[[], float]):
         r = config.ros2
         self.name = name
         self._ros = ros
-        self._stamped = r.cmd_vel_stamped
+        self._now = now
+        self._subscriber_wait_s = r.topic_timeout_s
         self._T_base_scan = transform(np.eye(3), r.base_scan_xyz_m)
         self._odom_timeout_s = r.odom_timeout_s
         self._watched = watched
@@ -232,7 +277,8 @@ class RosUgv(Ugv):
         self._odom_topic = watched.expect(f"/{name}/{r.odom_topic}", OdometryMsg)
         self._cmd_topic = f"/{name}/{r.cmd_vel_topic}"
         self._lost = False
-        self._cmd = ros.node.create_publisher(TwistStamped if self._stamped else Twist, self._cmd_topic, COMMAND_QOS)
+        self._cmd: Publisher | None = None  # of the robot's own type, from start()
+        self._stamped = False
         # the mission's thread, the stop path (any thread) and the repeat timer (the node's executor)
         # all publish: one lock orders them, so a repeated zero never lands after a newer motion command
         self._cmd_lock = threading.Lock()
@@ -242,12 +288,34 @@ class RosUgv(Ugv):
         ros.node.create_timer(STOP_REPEAT_S, self._repeat_stop)
 
     def start(self) -> None:
+        """Read the type the robot's cmd_vel is subscribed with and publish that (raises
+        CommandTopicError when nothing subscribes within `ros2.topic_timeout_s` of wall time, or
+        the type is neither Twist nor TwistStamped); then the scan and odometry are subscribed to."""
         if self.started:
             return
-        self.started = True
+        msg_type = self._command_type()
+        self._stamped = msg_type is TwistStamped
         node = self._ros.node
+        with self._cmd_lock:
+            self._cmd = node.create_publisher(msg_type, self._cmd_topic, COMMAND_QOS)
+        self.started = True
         node.create_subscription(LaserScanMsg, self._scan_topic, self._on_scan, SENSOR_QOS)
         node.create_subscription(OdometryMsg, self._odom_topic, self._on_odom, SENSOR_QOS)
+
+    def _command_type(self) -> type:
+        deadline = time.monotonic() + self._subscriber_wait_s
+        while not (found := self._ros.node.get_subscriptions_info_by_topic(self._cmd_topic)):
+            if time.monotonic() >= deadline:
+                raise CommandTopicError(f"{self.name}: nothing subscribes to {self._cmd_topic} after "
+                                        f"{self._subscriber_wait_s:g} s (ros2.topic_timeout_s): is the robot's "
+                                        f"driver running, on this ROS_DOMAIN_ID?")
+            time.sleep(GRAPH_POLL_S)
+        types = sorted({info.topic_type for info in found})
+        if len(types) != 1 or types[0] not in COMMAND_TYPES:
+            raise CommandTopicError(f"{self.name}: {self._cmd_topic} is subscribed to as {', '.join(types)}; "
+                                    f"this console sends one of {', '.join(COMMAND_TYPES)} to each robot")
+        log.info("%s: %s subscribed to as %s", self.name, self._cmd_topic, types[0])
+        return COMMAND_TYPES[types[0]]
 
     def _on_scan(self, msg: LaserScanMsg) -> None:
         self._watched.hear(self._scan_topic)
@@ -290,6 +358,8 @@ class RosUgv(Ugv):
         return r
 
     def cmd_vel(self, v: float, w: float) -> None:
+        if not self.started:
+            raise CommandTopicError(f"{self.name}: commanded before start(), which reads its {self._cmd_topic} type")
         with self._cmd_lock:
             if v != 0.0 or w != 0.0:  # a motion command ends a stop; a zero one keeps repeating it
                 self._stopping = False
@@ -310,8 +380,12 @@ class RosUgv(Ugv):
                 self._publish(0.0, 0.0)
 
     def _publish(self, v: float, w: float) -> None:
+        if self._cmd is None:  # not started: this console has commanded nothing, a stop has nothing to end
+            return
         try:
-            self._cmd.publish(convert.twist(v, w, stamped=self._stamped, frame_id=f"{self.name}/base_link"))
+            # the robot's own base_link, namespaced as its odometry's child frame is (REP-105)
+            self._cmd.publish(convert.twist(v, w, stamped=self._stamped, t_s=self._now(),
+                                            frame_id=f"{self.name}/base_link"))
         except RCLError as exc:  # DDS refused the write (a reliable backlog): the next command is sent anew
             log.warning("%s: %s not sent: %s", self.name, self._cmd_topic, exc)
 
@@ -339,7 +413,7 @@ class RosGraph:
         return RosCameras(self.ros, self._config, self.events, self.watched)
 
     def ugv(self, name: str) -> RosUgv:
-        self.ugvs[name] = RosUgv(self.ros, name, self._config, self.watched)
+        self.ugvs[name] = RosUgv(self.ros, name, self._config, self.watched, self._now)
         return self.ugvs[name]
 
     def step(self) -> None:
