@@ -21,7 +21,7 @@ from pipeline.localization import LocalizationParams
 from pipeline.occupancy import MappingParams
 from pipeline.planning import PlanningParams
 from pipeline.obstacles import ObstacleParams
-from pipeline.params import MASK, ParamError, from_mapping, param, updated
+from pipeline.params import MASK, ParamError, check_value, from_mapping, param, updated
 from pipeline.survey import SurveyParams
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -293,6 +293,13 @@ class Px4Config:
                                doc="preflight checks (sensor warm-up) fail until this after boot: arming is rejected")
     est_pos_noise_m: float = param(0.002, unit="m", lo=0.0, hi=0.5, doc="position estimate noise (1 sigma)")
     est_att_noise_deg: float = param(0.2, unit="deg", lo=0.0, hi=10.0, doc="attitude estimate noise (1 sigma)")
+    # the estimate's constant errors, drawn once per run from its seed (app/sim/px4.py): a mocap
+    # rigid body defined a little off the body axes, a VIO's gravity and origin alignment
+    est_att_bias_sigma_deg: tuple[float, float, float] = param(
+        (0.0, 0.0, 0.0), unit="deg", lo=0.0, hi=10.0,
+        doc="attitude estimate bias, 1 sigma per axis (roll, pitch, yaw), drawn once per run from its seed")
+    est_pos_bias_sigma_m: float = param(0.0, unit="m", lo=0.0, hi=1.0,
+                                        doc="position estimate bias, 1 sigma per axis, drawn once per run from its seed")
     est_lag_s: float = param(0.02, unit="s", lo=0.0, hi=1.0, doc="EKF output lag behind the true state")
     telemetry_rate_hz: float = param(50.0, unit="Hz", lo=30.0, hi=250.0,
                                      doc="LOCAL_POSITION_NED and ATTITUDE rate")
@@ -355,6 +362,18 @@ class SimCameraConfig:
                                         doc="slow log-normal wander of that delay (sigma; periods 20-120 s)")
     mount_error_deg: tuple[float, float, float] = param((0.0, 0.0, 0.0), unit="deg", lo=-10.0, hi=10.0,
                                                         doc="true mount minus nominal: roll, pitch, yaw [body x y z]")
+    # drawn per run (app/sim/realism.py), added to the fixed error above: a bracket's tolerance is
+    # known only as a spread, and benches over seeds should sample it
+    mount_error_sigma_deg: float = param(0.0, unit="deg", lo=0.0, hi=10.0,
+                                         doc="mount error drawn per run from its seed: 1 sigma per axis, on top of mount_error_deg")
+    focal_error_pct: float = param(0.0, unit="%", lo=0.0, hi=10.0,
+                                   doc="true focal length minus the camera_info's, 1 sigma, drawn per run and camera")
+    principal_point_error_px: float = param(0.0, unit="px", lo=0.0, hi=50.0,
+                                            doc="true principal point minus the camera_info's, 1 sigma per axis, "
+                                                "drawn per run and camera")
+    marker_size_error_pct: float = param(0.0, unit="%", lo=0.0, hi=20.0,
+                                         doc="printed marker side minus localization.marker_size_m, 1 sigma, "
+                                             "drawn per run and marker")
     render_tile_px: int = param(4, unit="px", lo=1, hi=32,
                                 doc="ray-cast tile: corners cast, planar tiles filled exactly (1: every pixel)")
     color_process_hz: float = param(5.0, unit="Hz", lo=0.5, hi=120.0,
@@ -385,6 +404,11 @@ class SimUgvConfig:
                                         doc="per-robot gyro-like heading bias while moving (sigma)")
     odom_noise: float = param(0.01, lo=0.0, hi=0.5,
                               doc="random-walk noise: relative sigma per metre / radian travelled")
+    odom_slip_sd: float = param(0.0, lo=0.0, hi=0.5,
+                                doc="wheel slip: the share of wheel travel lost, |N(0, this)| drawn anew every "
+                                    "odom_slip_length_m driven (odometry over-reports distance)")
+    odom_slip_length_m: float = param(0.5, unit="m", lo=0.01, hi=100.0,
+                                      doc="distance over which one wheel-slip draw holds (a patch of floor)")
     ugv_max_v_mps: float = param(0.22, unit="m/s", lo=0.01, hi=2.0, doc="TurtleBot3 Burger top speed")
     ugv_max_w_rad_s: float = param(2.84, unit="rad/s", lo=0.1, hi=10.0, doc="top turn rate")
     ugv_accel_mps2: float = param(1.0, unit="m/s^2", lo=0.05, hi=10.0, doc="linear acceleration limit")
@@ -397,6 +421,10 @@ class SimUgvConfig:
 @dataclass(frozen=True)
 class SimWorldConfig:
     """The embedded simulator's world: its pace on the console and the bounds of a scenario file (app/sim/scenario.py)."""
+    realism: str = param("ideal", choices=("ideal", "lab", "field"),
+                         doc="preset of the simulated errors (REALISM in app/config.py; keys set beside it win): "
+                             "ideal = the thesis-calibrated sensors, mount and estimates exact; lab = a "
+                             "motion-capture lab; field = VIO outdoors-like, heavier UGV drift")
     speed: float = param(1.0, lo=0.1, hi=100.0, doc="console real-time factor (1x, 5x, 20x)")
     scenario_max_bytes: int = param(1_000_000, unit="B", lo=1000, hi=100_000_000,
                                     doc="largest scenario file (a page of text; 1 MB is thousands of objects)")
@@ -415,6 +443,59 @@ class SimConfig:
     camera: SimCameraConfig = SimCameraConfig()
     px4: Px4Config = Px4Config()
     ugv: SimUgvConfig = SimUgvConfig()
+
+
+# `sim.world.realism`: a consistent set of the simulated errors. Each value is an order of
+# magnitude an operator meets, not a measurement of one device:
+# - camera mount: a printed or machined bracket on a multicopter frame is off by tenths of a
+#   degree to a degree per axis (issue 24; 0.5 deg at 1.25 m moves a sighting 1.1 cm);
+# - intrinsics: a D435i's factory calibration, or an OpenCV checkerboard calibration, leaves the
+#   focal length within about half a percent and the principal point within a few pixels;
+# - marker: a printer's "fit to page" or a laser printer's scaling moves a 10 cm side by 0.5 to 2 mm;
+# - UAV estimate: motion capture (the thesis's lab) defines the rigid body to a few tenths of a
+#   degree and a few millimetres; a VIO's gravity alignment is off by about a degree and its
+#   origin drifts by centimetres over a flight;
+# - UGV odometry: the lab floor is the default (a TurtleBot3 on linoleum); the field's carpet, dust
+#   and ramps triple the wheel errors, add slip and a gyro bias of half a degree per second.
+# "ideal" is every key at its default (today's simulator, calibrated to the thesis's figures).
+_REALISM_SET: dict[str, dict[str, dict[str, Any]]] = {
+    "lab": {"sim.camera": {"mount_error_sigma_deg": 0.5, "focal_error_pct": 0.5, "principal_point_error_px": 2.0,
+                           "marker_size_error_pct": 0.5},
+            "sim.px4": {"est_att_bias_sigma_deg": (0.3, 0.3, 0.3), "est_pos_bias_sigma_m": 0.003}},
+    "field": {"sim.camera": {"mount_error_sigma_deg": 1.0, "focal_error_pct": 1.0, "principal_point_error_px": 5.0,
+                             "marker_size_error_pct": 2.0},
+              "sim.px4": {"est_att_bias_sigma_deg": (1.0, 1.0, 2.0), "est_pos_bias_sigma_m": 0.03,
+                          "est_pos_noise_m": 0.01, "est_att_noise_deg": 0.5},
+              "sim.ugv": {"odom_scale_sd": 0.03, "odom_yaw_scale_sd": 0.05, "odom_yaw_drift_deg_s": 0.5,
+                          "odom_noise": 0.03, "odom_slip_sd": 0.05}},
+}
+_SIM_SECTIONS = {"sim.camera": SimCameraConfig, "sim.px4": Px4Config, "sim.ugv": SimUgvConfig}
+
+
+def _ideal() -> dict[str, dict[str, Any]]:
+    """Every key a preset sets, at its default: choosing "ideal" undoes "lab" or "field"."""
+    out: dict[str, dict[str, Any]] = {}
+    for preset in _REALISM_SET.values():
+        for section, values in preset.items():
+            fields = {f.name: f.default for f in dataclasses.fields(_SIM_SECTIONS[section])}
+            out.setdefault(section, {}).update({k: fields[k] for k in values})
+    return out
+
+
+REALISM: dict[str, dict[str, dict[str, Any]]] = {"ideal": _ideal(), **_REALISM_SET}
+
+
+def _with_realism(changes: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """`changes` over the preset they name in sim.world.realism, if any: a key set explicitly wins."""
+    world = changes.get("sim.world", {})
+    if "realism" not in world:
+        return changes
+    field = next(f for f in dataclasses.fields(SimWorldConfig) if f.name == "realism")
+    name = check_value("sim.world.realism", world["realism"], field, SimWorldConfig)
+    out = {section: dict(values) for section, values in changes.items()}
+    for section, values in REALISM[name].items():
+        out[section] = {**values, **out.get(section, {})}
+    return out
 
 
 SECTIONS: dict[str, type] = {  # in the order config.toml lists them; a dotted name is a table in a table
@@ -456,7 +537,8 @@ RENAMED: dict[str, str] = {
     "mission.transport": "sim.px4.transport",
     "mavlink.vehicle_connection": "sim.px4.connection",
     **_moved("sim", "sim.ugv", SimUgvConfig),
-    **_moved("sim", "sim.world", SimWorldConfig),
+    **_moved("sim", "sim.world", SimWorldConfig, tuple(f.name for f in dataclasses.fields(SimWorldConfig)
+                                                       if f.name != "realism")),  # new, never under [sim]
     "sim.tick_s": "backend.tick_s",
 }
 
@@ -548,6 +630,7 @@ class Config:
         """A new checked Config with `{section: {key: value}}` applied (old names too); raises ParamError."""
         changes = _renamed(changes)
         _checked_names(changes)
+        changes = _with_realism(changes)
         new = self
         for section, values in changes.items():
             new = _replaced(new, section, updated(self.section(section), values, prefix=f"{section}."))
@@ -617,6 +700,7 @@ def load_config(path: str | Path | None = None, overrides: list[str] = ()) -> Co
         for new_section, values in _renamed({section: {key: value}}).items():
             changes.setdefault(new_section, {}).update(values)
     _checked_names(changes)
+    changes = _with_realism(changes)
     config = Config()
     for name, values in changes.items():
         config = _replaced(config, name, from_mapping(SECTIONS[name], values, prefix=f"{name}."))

@@ -40,6 +40,7 @@ from scipy.spatial.transform import Rotation
 
 from app.config import CameraConfig, SimCameraConfig
 from app.site import camera_mounts
+from app.sim.realism import CameraErrors
 from app.sim.world import BOARD_SIZE_M, FLOOR, MARKER, MARKER_SIZE_M, OBSTACLE, PIT, UGV, WALL, World
 from pipeline.frames import invert, transform
 
@@ -299,16 +300,21 @@ class _NoiseBank:
 
 
 class _Camera:
+    """`errors`: the run's mount and intrinsics errors (app/sim/realism.py); None: the fixed
+    `model.mount_error_deg` alone."""
+
     def __init__(self, world: World, config: CameraConfig, model: SimCameraConfig, width: int, height: int,
-                 hfov_deg: float, mount_index: int, noise_seed: int, latency: Latency):
+                 hfov_deg: float, mount_index: int, noise_seed: int, latency: Latency, errors: CameraErrors | None):
         self.world = world
         self.model = model  # the sensor's imperfections; `config` only places and sizes it
-        self.K = intrinsics(width, height, hfov_deg)
+        errors = errors or CameraErrors(mount_deg=model.mount_error_deg)
+        self.K = intrinsics(width, height, hfov_deg)  # nominal: the camera_info frames report
+        self.K_true = (errors.color if mount_index == 0 else errors.depth).applied(self.K)  # what renders
         self.width, self.height = width, height
         # mount_index: 0 colour, 1 depth (see mount_transforms)
         self.T_uav_camera = mount_transforms(config)[mount_index]  # nominal: what frames report
-        self.T_uav_camera_true = mount_transforms(config, model.mount_error_deg)[mount_index]  # what renders
-        self.rays = PinholeRays(self.K, width, height, tile=model.render_tile_px)
+        self.T_uav_camera_true = mount_transforms(config, errors.mount_deg)[mount_index]  # what renders
+        self.rays = PinholeRays(self.K_true, width, height, tile=model.render_tile_px)
         self._noise = _NoiseBank(width * height, noise_seed)
         self.latency = latency
 
@@ -321,15 +327,16 @@ class ColorCamera(_Camera):
     """D435i RGB: renders what the world looks like, markers textured on, with sensor effects."""
 
     def __init__(self, world: World, config: CameraConfig, model: SimCameraConfig = SimCameraConfig(), *,
-                 dictionary: str = "DICT_5X5_1000", noise_seed: int = 0):
+                 dictionary: str = "DICT_5X5_1000", noise_seed: int = 0, errors: CameraErrors | None = None):
         super().__init__(world, config, model, config.color_width, config.color_height, config.color_hfov_deg,
                          0, noise_seed, Latency(model.color_latency_s, model.color_latency_jitter_s,
-                                                model.color_latency_wander, (noise_seed, 1)))
+                                                model.color_latency_wander, (noise_seed, 1)), errors)
         k = model.color_shading_scale
         wl, hl = -(-self.width // k), -(-self.height // k)
-        Kl = self.K.copy()  # same rays, fewer of them: cv2.resize's pixel-centre convention
-        Kl[0, 0], Kl[1, 1] = self.K[0, 0] * wl / self.width, self.K[1, 1] * hl / self.height
-        Kl[0, 2], Kl[1, 2] = (self.K[0, 2] + 0.5) * wl / self.width - 0.5, (self.K[1, 2] + 0.5) * hl / self.height - 0.5
+        K = self.K_true
+        Kl = K.copy()  # same rays, fewer of them: cv2.resize's pixel-centre convention
+        Kl[0, 0], Kl[1, 1] = K[0, 0] * wl / self.width, K[1, 1] * hl / self.height
+        Kl[0, 2], Kl[1, 2] = (K[0, 2] + 0.5) * wl / self.width - 0.5, (K[1, 2] + 0.5) * hl / self.height - 0.5
         self._shading_rays = self.rays if k == 1 else PinholeRays(Kl, wl, hl, tile=model.render_tile_px)
         d = aruco_dictionary(dictionary)
         bits = d.markerSize + 2
@@ -413,7 +420,8 @@ class ColorCamera(_Camera):
         m = tex.shape[0]
         # texel centres at (i + 0.5) / m of the marker side; up on the printed image is +y;
         # outside the marker the border value 1.0 is the white board
-        paper = _sample(tex, (lx / MARKER_SIZE_M + 0.5) * m - 0.5, (0.5 - ly / MARKER_SIZE_M) * m - 0.5, outside=1.0)
+        side = self.world.marker_size_m[name]  # as printed, not as the mission assumes
+        paper = _sample(tex, (lx / side + 0.5) * m - 0.5, (0.5 - ly / side) * m - 0.5, outside=1.0)
         paper *= AMBIENT + (1 - AMBIENT) * lam[k]
         val[k] = paper[:, None] if val.ndim == 2 else paper
         img[r0:r1, c0:c1] = val.reshape((r1 - r0, c1 - c0) + img.shape[2:])
@@ -449,14 +457,15 @@ class DepthCamera(_Camera):
     """D435i depth: Z image with the stereo noise model and invalid pixels."""
 
     def __init__(self, world: World, config: CameraConfig, model: SimCameraConfig = SimCameraConfig(), *,
-                 noise_seed: int = 1):
+                 noise_seed: int = 1, errors: CameraErrors | None = None):
         super().__init__(world, config, model, config.depth_width, config.depth_height, config.depth_hfov_deg,
                          1, noise_seed, Latency(model.depth_latency_s, model.depth_latency_jitter_s,
-                                                model.depth_latency_wander, (noise_seed, 1)))
+                                                model.depth_latency_wander, (noise_seed, 1)), errors)
 
     @property
     def f_px(self) -> float:
-        return float(self.K[0, 0])
+        """The true focal length [px]: the stereo noise is the sensor's, whatever camera_info says."""
+        return float(self.K_true[0, 0])
 
     def noise_rms(self, z: np.ndarray | float) -> np.ndarray | float:
         """Depth RMS error [m] at depth z [m]: Z^2 s / (f_px B)."""

@@ -4,7 +4,7 @@ Time advances in fixed ticks (`backend.tick_s`); t = tick * tick_s, never accumu
 fires at its own rate: frame n of a sensor at rate f is due at the first tick at or after n / f.
 
 Randomness: one `np.random.SeedSequence(seed)` and, under it, a stream per sensor keyed by the
-sensor's name (CRC-32), so adding a sensor or a UGV changes no other stream; camera frames and
+sensor's name (CRC-32, app/sim/realism.py), so adding a sensor or a UGV changes no other stream; camera frames and
 scans draw from a generator keyed by (sensor, frame index), so skipping frames (cameras off,
 frames not rendered because the consumer is busy) changes nothing in the others. Same scenario,
 same seed, same calls => the same data, bit for bit.
@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import logging
 import math
-import zlib
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -27,6 +26,7 @@ from app.config import Config
 from app.sim.camera import ColorCamera, ColorFrame, DepthCamera, DepthFrame
 from app.interfaces import LaserScan, Odometry
 from app.sim.lidar import Lidar
+from app.sim.realism import CameraErrors, sequence
 from app.sim.scenario import Scenario
 from app.sim.ugv import ContactEvent, Ugv
 from app.sim.world import World
@@ -90,10 +90,6 @@ class FrameThrottle:
         return out[0], out[1]
 
 
-def _key(name: str) -> int:
-    return zlib.crc32(name.encode())
-
-
 class Simulation:
     """The simulated world and every sensor on one clock.
 
@@ -105,13 +101,16 @@ class Simulation:
         self.config = config
         self.scenario = scenario
         self.seed = scenario.seed if seed is None else int(seed)
-        self.world = World(scenario)
+        cam, ugv = config.sim.camera, config.sim.ugv
+        # the run's calibration errors (sim.world.realism): the world's truth, never handed out
+        self.errors = CameraErrors.drawn(cam, self.seed, [u.name for u in scenario.ugvs])
+        self.world = World(scenario, marker_size_m=self.errors.marker_size_m)
         self.tick_s = config.backend.tick_s
         self.tick = 0
-        cam, ugv = config.sim.camera, config.sim.ugv
         self.color_camera = ColorCamera(self.world, config.camera, cam, dictionary=config.localization.dictionary,
-                                        noise_seed=self._seed_int("color/noise"))
-        self.depth_camera = DepthCamera(self.world, config.camera, cam, noise_seed=self._seed_int("depth/noise"))
+                                        noise_seed=self._seed_int("color/noise"), errors=self.errors)
+        self.depth_camera = DepthCamera(self.world, config.camera, cam, noise_seed=self._seed_int("depth/noise"),
+                                        errors=self.errors)
         self.ugvs = {u.name: Ugv(self.world, u.name, ugv, self._stream(f"ugv/{u.name}"))
                      for u in scenario.ugvs}
         self.lidars = {name: Lidar(self.world, ugv, frame_id=f"{name}/base_scan") for name in self.ugvs}
@@ -128,7 +127,7 @@ class Simulation:
     # --- randomness -----------------------------------------------------------------------
 
     def _sequence(self, name: str, *index: int) -> np.random.SeedSequence:
-        return np.random.SeedSequence(self.seed, spawn_key=(_key(name), *index))
+        return sequence(self.seed, name, *index)
 
     def _stream(self, name: str, *index: int) -> np.random.Generator:
         return np.random.default_rng(self._sequence(name, *index))

@@ -37,7 +37,8 @@ while armed. No wall clock inside: `step(now_s)` with an injected clock does eve
 Frames: the simulated world is ENU in `map` (x right along the arena, z up, body FLU).
 LOCAL_POSITION_NED's origin is the map origin (the arena's lower-left corner): NED x = ENU y,
 NED y = ENU x, NED z = -ENU z; conversions are app.mavlink.link's. The pose sent is the EKF
-*estimate*: the truth `est_lag_s` ago plus white noise, stamped with the current time.
+*estimate*: the truth `est_lag_s` ago plus white noise and a constant bias drawn per run
+(`est_pos_bias_sigma_m`, `est_att_bias_sigma_deg`; app/sim/realism.py), stamped with the current time.
 """
 
 from __future__ import annotations
@@ -55,6 +56,7 @@ from app.mavlink.transport import Endpoint, mavlink2 as mav, signing_key
 from app.mavlink.px4 import (PX4_MAIN, PX4_SUB_AUTO, LocalProjection, attitude_enu_to_ned, command_int, enu_to_ned,
                              ned_to_enu, px4_custom_mode, yaw_ned_to_enu)
 from app.sim.px4_mission import SKIPPED_COMMANDS, MissionServer, item_target
+from app.sim.realism import EstimateBias
 from pipeline.frames import PoseBuffer, transform
 from pipeline.params import ParamError, updated
 
@@ -171,6 +173,7 @@ class SimulatedPx4:
         if key is not None:  # PX4 keeps its key from SETUP_SIGNING; ours shares the console's config
             self.end.enable_signing(key)
         self.rng = np.random.default_rng(seed)
+        self.bias = EstimateBias.drawn(self.cfg, seed)  # the estimate's constant error (sim.world.realism)
         sx, sy = scenario.uav.start
         self.p = np.array([float(sx), float(sy), 0.0])  # ENU [m]
         self.v = np.zeros(3)
@@ -864,7 +867,7 @@ class SimulatedPx4:
         self.end.mav.statustext_send(severity, text[:50].encode())
 
     def _estimate(self) -> tuple[np.ndarray, np.ndarray]:
-        """Delayed, noisy pose: the truth `est_lag_s` ago (nearest sample) plus white noise."""
+        """Delayed, noisy pose: the truth `est_lag_s` ago (nearest sample) plus white noise and the run's bias."""
         t_want = self.time_boot_s - self.cfg.est_lag_s
         sample = self._truth[-1]
         for s in reversed(self._truth):
@@ -878,7 +881,7 @@ class SimulatedPx4:
             rot = Rotation.from_rotvec(self.rng.normal(0.0, math.radians(self.cfg.est_att_noise_deg), (n, 3)))
             self._noise = list(zip(pos, rot.as_matrix()))[::-1]
         dp, dR = self._noise.pop()
-        return sample[1] + dp, sample[2] @ dR
+        return sample[1] + dp + self.bias.position_m, sample[2] @ self.bias.R_body @ dR
 
     def _base_mode(self) -> int:
         flags = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED

@@ -3,8 +3,9 @@
 `cmd_vel(v, w)` sets the commanded twist (like geometry_msgs/Twist on cmd_vel); each `step(dt)`
 ramps the actual twist toward it within the acceleration limits, moves the true pose in the World
 and integrates the wheel odometry. The odometry has a per-robot wheel-radius (distance) and
-wheel-base (turn) scale error, a heading bias while moving and a random walk growing with the
-square root of the distance and angle travelled, all drawn from the robot's own seeded stream.
+wheel-base (turn) scale error, a heading bias while moving (a gyro's), a random walk growing with
+the square root of the distance and angle travelled and, with `odom_slip_sd`, wheel slip (a share
+of the wheel travel lost, drawn anew per patch of floor), all drawn from the robot's own seeded stream.
 It is published as T_odom_base with `robot_k/odom` = the robot's start pose (REP-105).
 
 Contacts (ground truth, never seen by the robot): a step that would put the footprint into a
@@ -74,6 +75,7 @@ class Ugv:
         self.stuck = False
         self.events: list[ContactEvent] = []
         self._free_m = math.inf  # distance driven since the last refused step
+        self._slip, self._slip_left_m = 0.0, 0.0  # the current patch's slip and the distance left on it
 
     @property
     def pose(self) -> tuple[float, float, float]:
@@ -151,6 +153,12 @@ class Ugv:
         cfg = self.config
         n = self._rng.standard_normal(2)
         ds_m = ds * self.odom_scale + cfg.odom_noise * math.sqrt(abs(ds)) * float(n[0])
+        if cfg.odom_slip_sd > 0:  # drawn only when on: without slip the stream is as it always was
+            if self._slip_left_m <= 0:
+                self._slip = min(abs(cfg.odom_slip_sd * float(self._rng.standard_normal())), 0.9)
+                self._slip_left_m = cfg.odom_slip_length_m
+            self._slip_left_m -= abs(ds)
+            ds_m /= 1.0 - self._slip  # the wheels turned for distance the robot did not make
         dyaw_m = (dyaw * self.odom_yaw_scale + self.odom_yaw_bias * dt
                   + cfg.odom_noise * math.sqrt(abs(dyaw)) * float(n[1]))
         self._odom = _integrate(*self._odom, ds_m, dyaw_m)

@@ -104,7 +104,8 @@ def ugv_mesh() -> o3d.geometry.TriangleMesh:
 class World:
     """Geometry of one scenario, the UGVs' true poses, and ground-truth queries."""
 
-    def __init__(self, scenario: Scenario):
+    def __init__(self, scenario: Scenario, *, marker_size_m: dict[str, float] | None = None):
+        """`marker_size_m`: each UGV's printed marker side (app/sim/realism.py); absent: MARKER_SIZE_M."""
         self.scenario = scenario
         self.arena = scenario.arena
         self.surfaces: list[Surface] = []
@@ -116,6 +117,7 @@ class World:
         self.ugv_poses: dict[str, tuple[float, float, float]] = {
             u.name: (u.pose[0], u.pose[1], math.radians(u.pose[2])) for u in scenario.ugvs}
         self.marker_ids = {u.name: u.marker_id for u in scenario.ugvs}
+        self.marker_size_m = {u.name: (marker_size_m or {}).get(u.name, MARKER_SIZE_M) for u in scenario.ugvs}
         self._ugv_surface = {}
         for u in scenario.ugvs:
             self._ugv_surface[u.name] = self._add_surface(Surface(UGV, u.name))
@@ -287,7 +289,7 @@ class World:
                 T = self.T_map_base(name)
                 body = self._ugv_body.clone().transform(o3d.core.Tensor(T))
                 self._dynamic_ids[scene.add_triangles(body)] = self._ugv_surface[name]
-                s = MARKER_SIZE_M / 2
+                s = self.marker_size_m[name] / 2
                 corners = np.array([[-s, -s, 0, 1], [s, -s, 0, 1], [s, s, 0, 1], [-s, s, 0, 1]]) @ self.T_map_marker(name).T
                 quad = _tmesh_from_arrays(corners[:, :3], np.array([[0, 1, 2], [0, 2, 3]]))
                 self._dynamic_ids[scene.add_triangles(quad)] = self._marker_surface[name]
