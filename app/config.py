@@ -422,7 +422,8 @@ class SimUgvConfig:
 class SimWorldConfig:
     """The embedded simulator's world: its pace on the console and the bounds of a scenario file (app/sim/scenario.py)."""
     realism: str = param("ideal", choices=("ideal", "lab", "field"),
-                         doc="preset of the simulated errors (REALISM in app/config.py; keys set beside it win): "
+                         doc="preset of the simulated errors (REALISM in app/config.py); keys set beside it win (in a "
+                             "file, a value other than its default; on --set, any): "
                              "ideal = the thesis-calibrated sensors, mount and estimates exact; lab = a "
                              "motion-capture lab; field = VIO outdoors-like, heavier UGV drift")
     speed: float = param(1.0, lo=0.1, hi=100.0, doc="console real-time factor (1x, 5x, 20x)")
@@ -483,6 +484,19 @@ def _ideal() -> dict[str, dict[str, Any]]:
 
 
 REALISM: dict[str, dict[str, dict[str, Any]]] = {"ideal": _ideal(), **_REALISM_SET}
+
+
+def _without_preset_defaults(changes: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """A file's keys minus those a preset sets that hold their default: config.toml lists every key
+    at its default, and those lines must not outvote the file's own `realism`."""
+    out = {section: dict(values) for section, values in changes.items()}
+    for section, values in REALISM["ideal"].items():
+        given = out.get(section, {})
+        for key, default in values.items():
+            value = given.get(key)
+            if value == default or (isinstance(value, list) and tuple(value) == default):
+                del given[key]
+    return out
 
 
 def _with_realism(changes: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
@@ -694,7 +708,7 @@ def load_config(path: str | Path | None = None, overrides: list[str] = ()) -> Co
         raise ParamError(str(path), "", f"is not valid TOML: {exc}") from None
     if not isinstance(data, dict):
         raise ParamError(str(path), "", "must hold tables of key = value")
-    changes = _renamed(_flattened(data))
+    changes = _without_preset_defaults(_renamed(_flattened(data)))
     for text in overrides:  # after the file's: the command line wins over the file, old names or new
         section, key, value = parse_override(text)
         for new_section, values in _renamed({section: {key: value}}).items():
