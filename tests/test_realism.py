@@ -5,6 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from app.__main__ import run_scenario
 from app.config import REALISM, Config, load_config, render_toml
 from app.sim.engine import Simulation
 from app.sim.realism import CameraErrors, EstimateBias
@@ -142,3 +143,17 @@ def test_wheel_slip_makes_odometry_over_report_distance():
     true1, odom1 = travelled[0.2]
     assert odom0 == pytest.approx(true0, rel=1e-9)
     assert odom1 > true1 * 1.01  # the slipping wheels report more than the robot made
+
+
+@pytest.mark.slow
+def test_a_lab_survey_still_localizes_within_the_budget():
+    """A whole survey under "lab": the mission, told only the nominal calibration, still localizes,
+    and its error is the lab world's, not the ideal one's (bench/error_budget.py has the table)."""
+    ideal = Config().with_changes({"mission": {"explore": False}})
+    lab = ideal.with_changes({"sim.world": {"realism": "lab"}})
+    scenario = load_scenario("localization_single")
+    a = run_scenario(ideal, scenario, seed=2, max_sim_s=600)["localization"]
+    b = run_scenario(lab, scenario, seed=2, max_sim_s=600)["localization"]
+    assert a["max_position_error_m"] is not None and b["max_position_error_m"] is not None
+    assert b["max_position_error_m"] < 0.03  # a few sigma of the lab sources together
+    assert b["ugvs"][0]["estimated_pose"] != a["ugvs"][0]["estimated_pose"]
