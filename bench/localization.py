@@ -1,6 +1,6 @@
 """UGV localization benchmark: thesis Table 4.1, Fig. 4.4 and the per-frame rate.
 
-    .venv/bin/python bench/localization.py [--quick] [--camera sim|interim] [--latency S]
+    .venv/bin/python bench/localization.py [--quick] [--camera sim|interim] [--latency S] [--realism ideal|lab|field]
 
 A UAV flies a straight lane along +y over one UGV at constant speed (thesis Fig. 4.1) with a
 small attitude wobble. Every colour frame is stamped at capture and reaches the estimators after
@@ -35,7 +35,8 @@ from scipy.spatial.transform import Rotation
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from app.config import CameraConfig, Px4Config, SimCameraConfig  # noqa: E402
+from app.config import CameraConfig, Config, Px4Config, SimCameraConfig  # noqa: E402
+from app.sim.realism import EstimateBias  # noqa: E402
 
 from pipeline.frames import R_BODY_DOWNCAM, PoseBuffer, invert, pose2d, transform, wrap_angle  # noqa: E402
 from pipeline.localization import LocalizationParams, NotLocalized, make_estimator  # noqa: E402
@@ -71,6 +72,7 @@ class Flight:
     read_noise: float = CAMERA.color_read_noise
     lateral_m: float = 0.15  # lane offset from the UGV, drawn in [-lateral, lateral]
     rate_hz: float = RATE_HZ  # colour frames
+    realism: str = "ideal"  # sim.world.realism: the estimate's drawn bias, and with --camera sim the camera's errors
 
 
 class InterimCamera:
@@ -113,6 +115,7 @@ class SimCamera:
 
     def __init__(self, flight: Flight, params: LocalizationParams, ugv: np.ndarray, rng: np.random.Generator):
         from app.sim.camera import ColorCamera
+        from app.sim.realism import CameraErrors
         from app.sim.scenario import parse_scenario
         from app.sim.world import World
 
@@ -122,10 +125,13 @@ class SimCamera:
             "ugv": [{"name": "robot_1", "marker_id": MARKER_ID,
                      "pose": [float(ugv[0]), float(ugv[1]), float(np.degrees(ugv[2]))]}],
         })
-        self.world = World(scenario)
-        camera = replace(CAMERA, color_latency_s=flight.latency_s, color_latency_jitter_s=flight.latency_jitter_s)
+        sim = realism(flight.realism)
+        noise_seed = int(rng.integers(1 << 30))
+        errors = CameraErrors.drawn(sim.camera, noise_seed, ["robot_1"])  # its own streams of that seed
+        self.world = World(scenario, marker_size_m=errors.marker_size_m)
+        camera = replace(sim.camera, color_latency_s=flight.latency_s, color_latency_jitter_s=flight.latency_jitter_s)
         self.cam = ColorCamera(self.world, CameraConfig(), camera, dictionary=params.dictionary,
-                               noise_seed=int(rng.integers(1 << 30)))
+                               noise_seed=noise_seed, errors=errors)
         self.K, self.T_uav_camera, self.rng = self.cam.K, self.cam.T_uav_camera, rng
         self.T_map_base = self.world.T_map_base("robot_1")
         self.T_map_marker = self.world.T_map_marker("robot_1")
@@ -138,6 +144,11 @@ class SimCamera:
             # but none of its board is (reported to the lead): count it as a frame without it.
             return None, stamp_s + self.cam.config.color_latency_s
         return f.image, f.delivered_s
+
+
+def realism(name: str):
+    """The [sim.*] sections of preset `name` (sim.world.realism)."""
+    return Config().with_changes({"sim.world": {"realism": name}}).sim
 
 
 def mount_offset(cam) -> float:
@@ -187,12 +198,14 @@ def run_pass(seed: int, flight: Flight, params: LocalizationParams, *, ugv_yaw_d
     frames.sort(key=lambda f: f[0])  # handled in arrival order
     # The UAV pose estimate at 50 Hz: the truth `pose_lag_s` ago plus noise, stamped now.
     poses = PoseBuffer(max_age_s=1e9)
+    # the estimate's constant bias of the preset, as app/sim/px4.py adds it (zero under "ideal")
+    bias = EstimateBias.drawn(realism(flight.realism).px4, seed)
     for k in range(int((frames[-1][0] + 0.1) * 50) + 1):
         t = k * 0.02
         T = true_uav(t - flight.pose_lag_s)
         dR = Rotation.from_rotvec(rng.normal(0, np.radians(flight.pose_noise_deg), 3))
-        poses.insert(t, transform(Rotation.from_matrix(T[:3, :3]) * dR,
-                                  T[:3, 3] + rng.normal(0, flight.pose_noise_m, 3)))
+        poses.insert(t, transform(Rotation.from_matrix(T[:3, :3] @ bias.R_body) * dR,
+                                  T[:3, 3] + bias.position_m + rng.normal(0, flight.pose_noise_m, 3)))
     for delivered, stamp, img in frames:
         t0 = time.perf_counter()
         dets = detector.detect(img) if img is not None else FrameDetections()
@@ -289,10 +302,12 @@ def main() -> None:
                     help="sim: app/sim/camera.py (default); interim: pipeline.markers.render_markers")
     ap.add_argument("--latency", type=float, default=None,
                     help=f"colour frame delivery latency [s] (default: sim.camera.color_latency_s, {CAMERA.color_latency_s})")
+    ap.add_argument("--realism", choices=("ideal", "lab", "field"), default="ideal",
+                    help="sim.world.realism of the simulated camera and UAV estimate (--camera sim; default ideal)")
     args = ap.parse_args()
     cv2.setNumThreads(1)  # "on one core"
     params = LocalizationParams()
-    base = Flight() if args.latency is None else Flight(latency_s=args.latency)
+    base = replace(Flight() if args.latency is None else Flight(latency_s=args.latency), realism=args.realism)
     quick = args.quick
     n_runs = 2 if quick else 10
     table_flight = replace(base, rate_hz=10.0) if quick else base
@@ -376,7 +391,7 @@ def main() -> None:
         "corner_px": {m: v["corner_px"] for m, v in refine.items()},
         "rate_hz": speed["one_marker_hz"], "rate_no_marker_hz": speed["no_marker_hz"],
         "rate_wall_hz": speed["one_marker_wall_hz"],
-        "camera": args.camera, "latency_s": base.latency_s, "runs": n_runs, "quick": quick,
+        "camera": args.camera, "realism": args.realism, "latency_s": base.latency_s, "runs": n_runs, "quick": quick,
     }
     print(json.dumps(figures))
 
