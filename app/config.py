@@ -313,7 +313,7 @@ class Px4Config:
 
 @dataclass(frozen=True)
 class SimCameraConfig:
-    """The simulated D435i (app/sim/camera.py): rates, noise, latency, the host clock, the mount's true error."""
+    """The simulated D435i (app/sim/camera.py): rates, noise, latency, the host clock, the true mount, intrinsics and marker errors."""
     color_rate_hz: float = param(30.0, unit="Hz", lo=0.1, hi=120.0, doc="colour frame rate")
     color_bgr: bool = param(False, doc="colour frames as BGR (H, W, 3) instead of grayscale (H, W)")
     color_shading_scale: int = param(3, lo=1, hi=8,
