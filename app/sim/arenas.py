@@ -3,8 +3,8 @@
 `random_arena(seed)` lays a grid of rooms over the arena (room boundaries jittered), joins the
 rooms by doorways along a random spanning tree (so every room is reachable) plus a few extra
 doorways (loops), and closes the other room boundaries with walls. Short obstacles (boxes and
-cylinders 3 to 15 cm tall, holes) go where the robots will drive: in doorways, beside a free
-passage, and on the straight lines between a room's doorways and its centre. Each one is kept
+cylinders 3 to 15 cm tall, holes, by default) go where the robots will drive: in doorways, beside
+a free passage, and on the straight lines between a room's doorways and its centre. Each one is kept
 only if the free space stays connected for the robot's footprint (config space at 5 cm), so no
 obstacle ever cuts a room off. UGVs get distinct random marker ids and random yaws, one of them
 near +-180 deg. The result goes through `parse_scenario`, so it is checked like a file.
@@ -28,45 +28,106 @@ from app.site import UGV_RADIUS_M
 from pipeline.frames import GridMap
 
 ROOM_M = 3.0  # nominal room side [m]
+ROOM_RANGE_M = (1.5, 100.0)  # room_m: an obstacle 0.40 m from both walls and a robot-wide gap fit in 1.5 m
 DOOR_M = (0.9, 1.2)  # doorway width range [m]
+DOOR_MIN_M = 0.6  # the robot (0.42 m across) passes with 9 cm each side
+JAMB_M = 0.35  # a doorway keeps this much wall on each side of it
+LOOP_DOOR_P = 0.35  # extra_doors=None: each room boundary off the spanning tree gets a doorway this often
+OBSTACLE_SIZE_M = {"box": (0.05, 0.35), "cylinder": (0.06, 0.30), "hole": (0.15, 0.40)}  # sides / diameter [m]
+ROOM_EXTENT_M = 0.35  # obstacles placed in rooms (not doorways) are at most this wide by default
 PASSAGE_M = 0.40  # a free gap beside an obstacle is at least this wide (robot 0.21 m + margin)
 WALL_CLEARANCE_M = 0.40  # obstacles inside rooms keep this far from walls
 START_CLEARANCE_M = 0.45  # UGV starts keep this far from walls and obstacles
 HEIGHT_M = (0.03, 0.15)  # short obstacles: under the LiDAR plane (~0.17 m)
 HOLE_DEPTH_M = (0.05, 0.20)
+OBSTACLE_RANGE_M = (0.005, 5.0)  # heights and depths: what a scenario file allows
+TERRAIN_AMPLITUDE_M = (0.01, 0.03)  # terrain="uneven": bumps of +-1 to 3 cm (uneven_floor has 2 cm)
+TERRAIN_WAVELENGTH_M = (0.8, 2.0)  # and 0.8 to 2 m apart (uneven_floor: 1.2 m)
 CHECK_RES_M = 0.05  # config-space connectivity check resolution
 
 
 def random_arena(seed: int, *, size: tuple[float, float] = (8.0, 6.0), n_ugvs: int | None = None,
                  n_obstacles: int | None = None, holes: bool = True, doorway_obstacles: bool = True,
-                 name: str | None = None) -> Scenario:
+                 room_m: float = ROOM_M, door_m: tuple[float, float] = DOOR_M, extra_doors: int | None = None,
+                 obstacle_size_m: tuple[float, float] | None = None,
+                 obstacle_height_m: tuple[float, float] = HEIGHT_M, hole_depth_m: tuple[float, float] = HOLE_DEPTH_M,
+                 terrain: str = "flat", terrain_amplitude_m: tuple[float, float] | None = None,
+                 terrain_wavelength_m: tuple[float, float] | None = None, name: str | None = None) -> Scenario:
     """A random arena (see the module docstring), the same for the same arguments.
 
     size: (x, y) [m]; n_ugvs: 1.. (default 2 or 3 at random); n_obstacles: short obstacles and
     holes wanted (default about 1.5 per room; fewer when no safe place is found);
     holes: allow holes among them; doorway_obstacles: put one in every tree doorway first (a
     robot must drive past it, beside it, to reach the next room).
+    room_m: nominal room side [m] (each side of the arena is cut into round(side / room_m) rooms);
+    door_m: (min, max) doorway width [m]; extra_doors: doorways beyond the spanning tree's (loops),
+    default: each other room boundary with probability LOOP_DOOR_P; obstacle_size_m: (min, max)
+    footprint side or diameter [m] of every kind (default: per kind, OBSTACLE_SIZE_M);
+    obstacle_height_m, hole_depth_m: (min, max) [m]; terrain: "flat" or "uneven" (the scenario
+    format's sine floor, its phase drawn from the seed by the world), with terrain_amplitude_m
+    and terrain_wavelength_m (min, max) [m] ranges its amplitude and wavelength are drawn from.
+    A bad value raises ValueError naming the argument, the value and what is allowed.
     """
     if not (size[0] >= 2.0 and size[1] >= 2.0):
         raise ValueError(f"size = {list(size)}: both sides must be at least 2.0 m")
+    if not ROOM_RANGE_M[0] <= room_m <= ROOM_RANGE_M[1]:
+        raise ValueError(f"room_m = {room_m!r}: must be in [{ROOM_RANGE_M[0]:g}, {ROOM_RANGE_M[1]:g}] m")
+    door_m = _range("door_m", door_m, DOOR_MIN_M, room_m - 2 * JAMB_M, f" (room_m - 2 x {JAMB_M:g} m jambs)")
+    sizes, room_extent = dict(OBSTACLE_SIZE_M), ROOM_EXTENT_M
+    if obstacle_size_m is not None:
+        side = _range("obstacle_size_m", obstacle_size_m, OBSTACLE_RANGE_M[0], room_m - 2 * WALL_CLEARANCE_M,
+                      f" (room_m - 2 x {WALL_CLEARANCE_M:g} m wall clearance)")
+        sizes = dict.fromkeys(sizes, side)
+        room_extent = max(ROOM_EXTENT_M, side[1])  # the whole range can be drawn in a room
+    obstacle_height_m = _range("obstacle_height_m", obstacle_height_m, *OBSTACLE_RANGE_M)
+    hole_depth_m = _range("hole_depth_m", hole_depth_m, *OBSTACLE_RANGE_M)
+    if terrain not in ("flat", "uneven"):
+        raise ValueError(f"terrain = {terrain!r}: must be 'flat' or 'uneven'")
+    if terrain == "flat" and (terrain_amplitude_m is not None or terrain_wavelength_m is not None):
+        raise ValueError("terrain_amplitude_m, terrain_wavelength_m: only with terrain = 'uneven'")
+    # The scenario format's own limits (arena.amplitude_m > 0 up to 0.2, arena.wavelength_m 0.1 to 50).
+    amplitude = _range("terrain_amplitude_m", TERRAIN_AMPLITUDE_M if terrain_amplitude_m is None
+                       else terrain_amplitude_m, 0.001, 0.2)
+    wavelength = _range("terrain_wavelength_m", TERRAIN_WAVELENGTH_M if terrain_wavelength_m is None
+                        else terrain_wavelength_m, 0.1, 50.0)
     rng = np.random.default_rng(seed)
     n_ugvs = int(rng.integers(2, 4)) if n_ugvs is None else int(n_ugvs)
     if n_ugvs < 1:
         raise ValueError(f"n_ugvs = {n_ugvs}: must be at least 1")
-    xs = _cuts(size[0], rng)
-    ys = _cuts(size[1], rng)
-    walls, doors = _rooms(xs, ys, rng)
-    n_rooms = (len(xs) - 1) * (len(ys) - 1)
-    n_obstacles = int(round(1.5 * n_rooms)) if n_obstacles is None else int(n_obstacles)
+    xs = _cuts(size[0], room_m, rng)
+    ys = _cuts(size[1], room_m, rng)
+    nx, ny = len(xs) - 1, len(ys) - 1
+    n_loops = (nx - 1) * ny + nx * (ny - 1) - (nx * ny - 1)  # room boundaries off a spanning tree
+    if extra_doors is not None and not 0 <= extra_doors <= n_loops:
+        raise ValueError(f"extra_doors = {extra_doors!r}: must be an integer in [0, {n_loops}] "
+                         f"(the {nx} x {ny} rooms' boundaries off the spanning tree)")
+    walls, doors = _rooms(xs, ys, door_m, extra_doors, rng)
+    n_obstacles = int(round(1.5 * nx * ny)) if n_obstacles is None else int(n_obstacles)
     obstacles = _place_obstacles(size, xs, ys, walls, doors, n_obstacles, holes=holes,
-                                 in_doorways=doorway_obstacles, rng=rng)
+                                 in_doorways=doorway_obstacles, sizes=sizes,
+                                 room_extent=room_extent,
+                                 heights=obstacle_height_m, depths=hole_depth_m, rng=rng)
     ugvs = _place_ugvs(size, xs, ys, walls, obstacles, n_ugvs, rng)
+    arena: dict = {"size": [float(size[0]), float(size[1])], "wall_height": 0.30,
+                   "walls": [[list(p), list(q)] for p, q in walls]}
+    if terrain == "uneven":  # drawn last: the same seed's rooms, obstacles and starts as on the flat floor
+        arena.update(terrain="uneven", amplitude_m=round(float(rng.uniform(*amplitude)), 4),
+                     wavelength_m=round(float(rng.uniform(*wavelength)), 3))
     data = {"scenario": {"name": name or f"random_{seed}", "seed": int(seed)},
-            "arena": {"size": [float(size[0]), float(size[1])], "wall_height": 0.30,
-                      "walls": [[list(p), list(q)] for p, q in walls]},
-            "ugv": ugvs, "obstacle": obstacles,
+            "arena": arena, "ugv": ugvs, "obstacle": obstacles,
             "uav": {"start": [0.2, 0.2], "height": 1.25, "speed": 0.10}}
     return parse_scenario(data)
+
+
+def _range(name: str, value: tuple[float, float], lo: float, hi: float, why: str = "") -> tuple[float, float]:
+    """A (min, max) argument checked to lie within [lo, hi]."""
+    try:
+        a, b = (float(v) for v in value)
+    except (TypeError, ValueError):  # not two numbers
+        a = b = math.nan
+    if not lo <= a <= b <= hi:  # also refuses NaN
+        raise ValueError(f"{name} = {value!r}: must be (min, max) with {lo:g} <= min <= max <= {hi:g} m{why}")
+    return a, b
 
 
 def truth_obstacle_cloud(scenario: Scenario, *, spacing_m: float = 0.02) -> np.ndarray:
@@ -91,17 +152,19 @@ def truth_obstacle_cloud(scenario: Scenario, *, spacing_m: float = 0.02) -> np.n
 # --- layout ---------------------------------------------------------------------------------------
 
 
-def _cuts(length: float, rng: np.random.Generator) -> np.ndarray:
+def _cuts(length: float, room_m: float, rng: np.random.Generator) -> np.ndarray:
     """Room boundaries along one side: 0, jittered interior cuts, length."""
-    n = max(1, int(round(length / ROOM_M)))
+    n = max(1, int(round(length / room_m)))
     cuts = np.linspace(0.0, length, n + 1)
     step = length / n
     cuts[1:-1] += rng.uniform(-0.15, 0.15, n - 1) * step
     return np.round(cuts, 3)
 
 
-def _rooms(xs: np.ndarray, ys: np.ndarray, rng: np.random.Generator):
-    """Walls between rooms and their doorways. Returns (walls [((x, y), (x, y))], doors
+def _rooms(xs: np.ndarray, ys: np.ndarray, door_m: tuple[float, float], extra_doors: int | None,
+           rng: np.random.Generator):
+    """Walls between rooms and their doorways: every spanning-tree boundary and `extra_doors`
+    others (None: each with probability LOOP_DOOR_P). Returns (walls [((x, y), (x, y))], doors
     [(centre (2,), unit along the wall (2,), width, in_tree)])."""
     nx, ny = len(xs) - 1, len(ys) - 1
     edges = []  # (room a, room b, fixed coordinate, span lo, span hi, vertical wall?)
@@ -119,20 +182,27 @@ def _rooms(xs: np.ndarray, ys: np.ndarray, rng: np.random.Generator):
             a = parent[a]
         return a
 
-    walls, doors = [], []
-    for k in rng.permutation(len(edges)):
-        a, b, fixed, lo, hi, vertical = edges[k]
-        in_tree = root(a) != root(b)
-        if in_tree:
+    order = rng.permutation(len(edges))
+    in_tree = {}
+    for k in order:
+        a, b = edges[k][:2]
+        in_tree[k] = root(a) != root(b)
+        if in_tree[k]:
             parent[root(a)] = root(b)
-        door = in_tree or rng.random() < 0.35
+    loops = set() if extra_doors is None else \
+        set(rng.choice([k for k in order if not in_tree[k]], size=extra_doors, replace=False).tolist())
+    walls, doors = [], []
+    for k in order:
+        a, b, fixed, lo, hi, vertical = edges[k]
+        # None: today's draw, one per boundary off the tree, in the same order (the same arenas)
+        door = in_tree[k] or (rng.random() < LOOP_DOOR_P if extra_doors is None else k in loops)
         pieces = [(lo, hi)]
         if door:
-            w = float(rng.uniform(*DOOR_M))
-            c = float(rng.uniform(lo + 0.35 + w / 2, hi - 0.35 - w / 2))
+            w = float(rng.uniform(*door_m))
+            c = float(rng.uniform(lo + JAMB_M + w / 2, hi - JAMB_M - w / 2))
             pieces = [(lo, c - w / 2), (c + w / 2, hi)]
             centre = np.array([fixed, c]) if vertical else np.array([c, fixed])
-            doors.append((centre, np.array([0.0, 1.0]) if vertical else np.array([1.0, 0.0]), w, in_tree))
+            doors.append((centre, np.array([0.0, 1.0]) if vertical else np.array([1.0, 0.0]), w, in_tree[k]))
         for s0, s1 in pieces:
             if s1 - s0 >= 0.05:
                 p, q = ((fixed, s0), (fixed, s1)) if vertical else ((s0, fixed), (s1, fixed))
@@ -140,20 +210,27 @@ def _rooms(xs: np.ndarray, ys: np.ndarray, rng: np.random.Generator):
     return walls, doors
 
 
-def _obstacle(kind: str, centre, rng: np.random.Generator, *, max_extent: float) -> dict:
-    """A random box, cylinder or hole of at most `max_extent` [m] across."""
-    max_extent = max(max_extent, 0.06)
+def _obstacle(kind: str, centre, rng: np.random.Generator, *, max_extent: float,
+              sizes: dict[str, tuple[float, float]], heights: tuple[float, float],
+              depths: tuple[float, float]) -> dict:
+    """A random box, cylinder or hole, its sides drawn from `sizes[kind]` up to at most
+    `max_extent` [m] (that cap never under the range's min + 1 cm, so a doorway's narrow slot
+    still leaves a range to draw from)."""
+    lo, hi = sizes[kind]
+    top = min(hi, max(round(lo + 0.01, 6), max_extent))  # round: 0.05 + 0.01 is 0.06 exactly, as it was written
+
+    def side() -> float:
+        return float(rng.uniform(lo, top))
+
     if kind == "hole":
-        a = float(rng.uniform(0.15, max(0.16, min(0.40, max_extent))))
-        b = float(rng.uniform(0.15, max(0.16, min(0.40, max_extent))))
-        return {"kind": "hole", "center": list(map(float, centre)), "size": [a, b, float(rng.uniform(*HOLE_DEPTH_M))],
+        a, b = side(), side()
+        return {"kind": "hole", "center": list(map(float, centre)), "size": [a, b, float(rng.uniform(*depths))],
                 "yaw_deg": float(rng.uniform(-90, 90))}
-    h = float(rng.uniform(*HEIGHT_M))
+    h = float(rng.uniform(*heights))
     if kind == "cylinder":
-        d = float(rng.uniform(0.06, max(0.07, min(0.30, max_extent))))
+        d = side()
         return {"kind": "cylinder", "center": list(map(float, centre)), "size": [d, d, h]}
-    a = float(rng.uniform(0.05, max(0.06, min(0.35, max_extent))))
-    b = float(rng.uniform(0.05, max(0.06, min(0.35, max_extent))))
+    a, b = side(), side()
     return {"kind": "box", "center": list(map(float, centre)), "size": [a, b, h], "yaw_deg": float(rng.uniform(-90, 90))}
 
 
@@ -162,7 +239,8 @@ def _spec(d: dict) -> ObstacleSpec:
 
 
 def _place_obstacles(size, xs, ys, walls, doors, n: int, *, holes: bool, in_doorways: bool,
-                     rng: np.random.Generator) -> list[dict]:
+                     sizes: dict[str, tuple[float, float]], room_extent: float, heights: tuple[float, float],
+                     depths: tuple[float, float], rng: np.random.Generator) -> list[dict]:
     kinds = ["box", "box", "cylinder"] + (["hole"] if holes else [])
     candidates = []  # (centre, max extent across the passage)
     if in_doorways:
@@ -183,18 +261,19 @@ def _place_obstacles(size, xs, ys, walls, doors, n: int, *, holes: bool, in_door
     for _ in range(20 * max(n, 1)):
         pts = waypoints[rooms[int(rng.integers(len(rooms)))]]
         a, b = pts[int(rng.integers(len(pts)))], pts[0]
-        candidates.append((a + float(rng.uniform(0.25, 0.9)) * (b - a), 0.35))
+        candidates.append((a + float(rng.uniform(0.25, 0.9)) * (b - a), room_extent))
     placed: list[dict] = []
     space = _ConfigSpace(size, walls, xs, ys)
     for centre, extent in candidates:
         if len(placed) >= n:
             break
-        d = _obstacle(kinds[int(rng.integers(len(kinds)))], centre, rng, max_extent=extent)
+        d = _obstacle(kinds[int(rng.integers(len(kinds)))], centre, rng, max_extent=extent, sizes=sizes,
+                      heights=heights, depths=depths)
         o = _spec(d)
         corners = np.array(o.footprint())
         if (corners.min(axis=0) < 0.3).any() or (corners[:, 0] > size[0] - 0.3).any() or (corners[:, 1] > size[1] - 0.3).any():
             continue
-        clearance = PASSAGE_M if extent < 0.35 else WALL_CLEARANCE_M
+        clearance = PASSAGE_M if extent < ROOM_EXTENT_M else WALL_CLEARANCE_M
         if _min_wall_dist(o, walls, within=clearance) < clearance:
             continue
         if any(math.dist(o.center, p["center"]) < 0.5 * (math.hypot(*o.size[:2]) + math.hypot(*p["size"][:2])) + PASSAGE_M
