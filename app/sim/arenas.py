@@ -31,7 +31,8 @@ ROOM_M = 3.0  # nominal room side [m]
 ROOM_RANGE_M = (1.5, 100.0)  # room_m: an obstacle 0.40 m from both walls and a robot-wide gap fit in 1.5 m
 DOOR_M = (0.9, 1.2)  # doorway width range [m]
 DOOR_MIN_M = 0.6  # the robot (0.42 m across) passes with 9 cm each side
-JAMB_M = 0.35  # a doorway keeps this much wall on each side of it
+JAMB_M = 0.35  # a doorway keeps this much wall on each side of it (less in a room side too short for it)
+JITTER = 0.15  # interior room boundaries move up to this fraction of a room side
 LOOP_DOOR_P = 0.35  # extra_doors=None: each room boundary off the spanning tree gets a doorway this often
 OBSTACLE_SIZE_M = {"box": (0.05, 0.35), "cylinder": (0.06, 0.30), "hole": (0.15, 0.40)}  # sides / diameter [m]
 ROOM_EXTENT_M = 0.35  # obstacles placed in rooms (not doorways) are at most this wide by default
@@ -72,7 +73,12 @@ def random_arena(seed: int, *, size: tuple[float, float] = (8.0, 6.0), n_ugvs: i
         raise ValueError(f"size = {list(size)}: both sides must be at least 2.0 m")
     if not ROOM_RANGE_M[0] <= room_m <= ROOM_RANGE_M[1]:
         raise ValueError(f"room_m = {room_m!r}: must be in [{ROOM_RANGE_M[0]:g}, {ROOM_RANGE_M[1]:g}] m")
-    door_m = _range("door_m", door_m, DOOR_MIN_M, room_m - 2 * JAMB_M, f" (room_m - 2 x {JAMB_M:g} m jambs)")
+    # The jitter can make a room side this short (less 2 mm: the cuts are rounded to mm); a doorway
+    # must fit in it.
+    shortest = min(length / n * (1 - 2 * JITTER) if n > 1 else length
+                   for length, n in ((size[0], _n_rooms(size[0], room_m)), (size[1], _n_rooms(size[1], room_m))))
+    door_m = _range("door_m", door_m, DOOR_MIN_M, math.floor(1000 * shortest - 2) / 1000,
+                    f" (the shortest room side {list(size)} m cut into rooms of room_m = {room_m:g} m can have)")
     sizes, room_extent = dict(OBSTACLE_SIZE_M), ROOM_EXTENT_M
     if obstacle_size_m is not None:
         side = _range("obstacle_size_m", obstacle_size_m, OBSTACLE_RANGE_M[0], room_m - 2 * WALL_CLEARANCE_M,
@@ -84,7 +90,9 @@ def random_arena(seed: int, *, size: tuple[float, float] = (8.0, 6.0), n_ugvs: i
     if terrain not in ("flat", "uneven"):
         raise ValueError(f"terrain = {terrain!r}: must be 'flat' or 'uneven'")
     if terrain == "flat" and (terrain_amplitude_m is not None or terrain_wavelength_m is not None):
-        raise ValueError("terrain_amplitude_m, terrain_wavelength_m: only with terrain = 'uneven'")
+        given = terrain_amplitude_m if terrain_amplitude_m is not None else terrain_wavelength_m
+        which = "terrain_amplitude_m" if terrain_amplitude_m is not None else "terrain_wavelength_m"
+        raise ValueError(f"{which} = {given!r}: must be left out unless terrain = 'uneven'")
     # The scenario format's own limits (arena.amplitude_m > 0 up to 0.2, arena.wavelength_m 0.1 to 50).
     amplitude = _range("terrain_amplitude_m", TERRAIN_AMPLITUDE_M if terrain_amplitude_m is None
                        else terrain_amplitude_m, 0.001, 0.2)
@@ -98,7 +106,8 @@ def random_arena(seed: int, *, size: tuple[float, float] = (8.0, 6.0), n_ugvs: i
     ys = _cuts(size[1], room_m, rng)
     nx, ny = len(xs) - 1, len(ys) - 1
     n_loops = (nx - 1) * ny + nx * (ny - 1) - (nx * ny - 1)  # room boundaries off a spanning tree
-    if extra_doors is not None and not 0 <= extra_doors <= n_loops:
+    if extra_doors is not None and (isinstance(extra_doors, bool) or not isinstance(extra_doors, int)
+                                    or not 0 <= extra_doors <= n_loops):
         raise ValueError(f"extra_doors = {extra_doors!r}: must be an integer in [0, {n_loops}] "
                          f"(the {nx} x {ny} rooms' boundaries off the spanning tree)")
     walls, doors = _rooms(xs, ys, door_m, extra_doors, rng)
@@ -152,12 +161,16 @@ def truth_obstacle_cloud(scenario: Scenario, *, spacing_m: float = 0.02) -> np.n
 # --- layout ---------------------------------------------------------------------------------------
 
 
+def _n_rooms(length: float, room_m: float) -> int:
+    return max(1, int(round(length / room_m)))
+
+
 def _cuts(length: float, room_m: float, rng: np.random.Generator) -> np.ndarray:
     """Room boundaries along one side: 0, jittered interior cuts, length."""
-    n = max(1, int(round(length / room_m)))
+    n = _n_rooms(length, room_m)
     cuts = np.linspace(0.0, length, n + 1)
     step = length / n
-    cuts[1:-1] += rng.uniform(-0.15, 0.15, n - 1) * step
+    cuts[1:-1] += rng.uniform(-JITTER, JITTER, n - 1) * step
     return np.round(cuts, 3)
 
 
@@ -199,7 +212,8 @@ def _rooms(xs: np.ndarray, ys: np.ndarray, door_m: tuple[float, float], extra_do
         pieces = [(lo, hi)]
         if door:
             w = float(rng.uniform(*door_m))
-            c = float(rng.uniform(lo + JAMB_M + w / 2, hi - JAMB_M - w / 2))
+            jamb = min(JAMB_M, (hi - lo - w) / 3)  # a short side: shorter jambs, the doorway's place still drawn
+            c = float(rng.uniform(lo + jamb + w / 2, hi - jamb - w / 2))
             pieces = [(lo, c - w / 2), (c + w / 2, hi)]
             centre = np.array([fixed, c]) if vertical else np.array([c, fixed])
             doors.append((centre, np.array([0.0, 1.0]) if vertical else np.array([1.0, 0.0]), w, in_tree[k]))

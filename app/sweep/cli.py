@@ -27,7 +27,10 @@ def parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scenarios", action="append", required=True, metavar="SPEC",
                    help="a built-in scenario, a TOML file, a folder of TOML files, or random[:key=value,...] "
-                        "(size=WxH, n_ugvs, n_obstacles, holes, doorway_obstacles); repeatable")
+                        "(size=WxH, n_ugvs, n_obstacles, holes, doorway_obstacles, room_m, door_m=MIN-MAX, "
+                        "extra_doors, obstacle_size_m=MIN-MAX, obstacle_height_m=MIN-MAX, hole_depth_m=MIN-MAX, "
+                        "terrain=flat|uneven, terrain_amplitude_m=MIN-MAX, terrain_wavelength_m=MIN-MAX; "
+                        "metres, a range may be one number); repeatable")
     p.add_argument("--seeds", required=True, help="seeds: 0-99, 3, 0,5,7-9 (a random arena is made from its seed)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="a config override for every run (repeatable)")

@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import itertools
 import json
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,9 +20,45 @@ from pipeline.params import ParamError
 
 CONTROL_KEY = "mission.uav_obstacles"  # the control arm: the same seeds without the UAV obstacle layer
 RANDOM = "random"
-# random_arena's keyword arguments as `random:key=value,...` gives them (text -> value)
-RANDOM_PARAMS = {"size": "WxH in metres, e.g. 20x20", "n_ugvs": "an integer >= 1",
-                 "n_obstacles": "an integer >= 0", "holes": "true or false", "doorway_obstacles": "true or false"}
+
+
+def _pair(sep: str) -> Callable[[str], tuple[float, float]]:
+    """`A<sep>B` as two numbers; a range (sep "-") may be one number, min = max."""
+    def parse(raw: str) -> tuple[float, float]:
+        parts = [float(v) for v in raw.lower().split(sep)]
+        if len(parts) == 1 and sep == "-":
+            parts *= 2
+        if len(parts) != 2:
+            raise ValueError(raw)
+        return parts[0], parts[1]
+    return parse
+
+
+def _bool(raw: str) -> bool:
+    if raw.lower() not in ("true", "false"):
+        raise ValueError(raw)
+    return raw.lower() == "true"
+
+
+def _terrain(raw: str) -> str:
+    if raw.lower() not in ("flat", "uneven"):
+        raise ValueError(raw)
+    return raw.lower()
+
+
+_RANGE = "MIN-MAX in metres, or one number"
+# random_arena's keyword arguments as `random:key=value,...` gives them: what the text must be, its parser
+# (the generator checks the values themselves: sizes, counts, ranges)
+RANDOM_PARAMS = {"size": ("WxH in metres, e.g. 20x20", _pair("x")), "n_ugvs": ("an integer >= 1", int),
+                 "n_obstacles": ("an integer >= 0", int), "holes": ("true or false", _bool),
+                 "doorway_obstacles": ("true or false", _bool), "room_m": ("a number of metres, e.g. 4", float),
+                 "door_m": (f"{_RANGE}, e.g. 0.9-1.2", _pair("-")), "extra_doors": ("an integer >= 0", int),
+                 "obstacle_size_m": (f"{_RANGE}, e.g. 0.1-0.3", _pair("-")),
+                 "obstacle_height_m": (f"{_RANGE}, e.g. 0.03-0.10", _pair("-")),
+                 "hole_depth_m": (f"{_RANGE}, e.g. 0.05-0.20", _pair("-")),
+                 "terrain": ("flat or uneven", _terrain),
+                 "terrain_amplitude_m": (f"{_RANGE}, e.g. 0.01-0.03", _pair("-")),
+                 "terrain_wavelength_m": (f"{_RANGE}, e.g. 0.8-2", _pair("-"))}
 
 
 class SweepError(ValueError):
@@ -106,18 +143,11 @@ def _random_spec(text: str) -> ScenarioSpec:
         if not eq or key not in RANDOM_PARAMS:
             raise SweepError("--scenarios", text, f"random parameters are key=value with key one of "
                              f"{', '.join(RANDOM_PARAMS)}")
+        what, parse = RANDOM_PARAMS[key]
         try:
-            if key == "size":
-                w, h = (float(v) for v in raw.lower().split("x"))
-                values[key] = (w, h)
-            elif key in ("holes", "doorway_obstacles"):
-                if raw.lower() not in ("true", "false"):
-                    raise ValueError
-                values[key] = raw.lower() == "true"
-            else:
-                values[key] = int(raw)
+            values[key] = parse(raw)
         except ValueError:
-            raise SweepError("--scenarios", text, f"{key} must be {RANDOM_PARAMS[key]}") from None
+            raise SweepError("--scenarios", text, f"{key} must be {what}") from None
     try:  # the generator's own checks (sizes, counts), once, before any run
         random_arena(0, **values)  # type: ignore[arg-type]
     except (ValueError, ScenarioError) as exc:
