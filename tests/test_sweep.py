@@ -45,6 +45,12 @@ def fake(tmp_path, monkeypatch):
     (["--scenarios", "no_such_scenario"], "--scenarios 'no_such_scenario'"),
     (["--scenarios", "random:size=1x1"], "--scenarios 'random:size=1x1'"),
     (["--scenarios", "random:rooms=3"], "--scenarios 'random:rooms=3'"),
+    (["--scenarios", "random:door_m=0.9-5"], "--scenarios 'random:door_m=0.9-5': door_m = (0.9, 5.0)"),
+    (["--scenarios", "random:door_m=wide"], "--scenarios 'random:door_m=wide': door_m must be MIN-MAX"),
+    (["--scenarios", "random:obstacle_height_m=0.1-0.2-0.3"], "obstacle_height_m must be MIN-MAX"),
+    (["--scenarios", "random:extra_doors=1.5"], "extra_doors must be an integer"),
+    (["--scenarios", "random:terrain=hilly"], "terrain must be flat or uneven"),
+    (["--scenarios", "random:terrain_amplitude_m=0.02"], "terrain_amplitude_m = (0.02, 0.02)"),
     (["--scenarios", "missing.toml"], "--scenarios 'missing.toml'"),
     (["--set", "obstacles.mode=bogus"], "--set 'obstacles.mode=bogus'"),
     (["--set", "nosuch.key=1"], "--set"),
@@ -94,6 +100,18 @@ def test_a_scenario_spec_is_a_name_a_file_a_folder_or_the_random_generator(tmp_p
                                                         ("holes", False))
     with pytest.raises(SweepError, match="named twice"):
         parse_scenarios([str(tmp_path / "holes.toml"), str(tmp_path)])
+
+
+def test_the_random_generator_takes_its_own_parameters_ranges_as_min_max():
+    rnd = ("random:room_m=4,door_m=0.8-1.0,extra_doors=1,obstacle_size_m=0.1-0.2,obstacle_height_m=0.05,"
+           "hole_depth_m=0.1-0.15,terrain=Uneven,terrain_amplitude_m=0.01-0.02,terrain_wavelength_m=1-1.5")
+    [spec] = parse_scenarios([rnd])
+    assert dict(spec.random) == {"room_m": 4.0, "door_m": (0.8, 1.0), "extra_doors": 1, "obstacle_size_m": (0.1, 0.2),
+                                 "obstacle_height_m": (0.05, 0.05), "hole_depth_m": (0.1, 0.15), "terrain": "uneven",
+                                 "terrain_amplitude_m": (0.01, 0.02), "terrain_wavelength_m": (1.0, 1.5)}
+    # a sweep folder made before these parameters resumes: its runs keep their ids
+    [old] = parse_scenarios(["random:size=6x5,n_ugvs=1"])
+    assert plan_runs([old], [0], [], [], control=False, config_path=None)[0].id == "00826ab105e6d985"
 
 
 def test_the_wilson_interval():

@@ -113,15 +113,14 @@ def random_arena(seed: int, *, size: tuple[float, float] = (8.0, 6.0), n_ugvs: i
     walls, doors = _rooms(xs, ys, door_m, extra_doors, rng)
     n_obstacles = int(round(1.5 * nx * ny)) if n_obstacles is None else int(n_obstacles)
     obstacles = _place_obstacles(size, xs, ys, walls, doors, n_obstacles, holes=holes,
-                                 in_doorways=doorway_obstacles, sizes=sizes,
-                                 room_extent=room_extent,
+                                 in_doorways=doorway_obstacles, sizes=sizes, room_extent=room_extent,
                                  heights=obstacle_height_m, depths=hole_depth_m, rng=rng)
     ugvs = _place_ugvs(size, xs, ys, walls, obstacles, n_ugvs, rng)
     arena: dict = {"size": [float(size[0]), float(size[1])], "wall_height": 0.30,
                    "walls": [[list(p), list(q)] for p, q in walls]}
     if terrain == "uneven":  # drawn last: the same seed's rooms, obstacles and starts as on the flat floor
-        arena.update(terrain="uneven", amplitude_m=round(float(rng.uniform(*amplitude)), 4),
-                     wavelength_m=round(float(rng.uniform(*wavelength)), 3))
+        arena.update(terrain="uneven", amplitude_m=float(rng.uniform(*amplitude)),
+                     wavelength_m=float(rng.uniform(*wavelength)))
     data = {"scenario": {"name": name or f"random_{seed}", "seed": int(seed)},
             "arena": arena, "ugv": ugvs, "obstacle": obstacles,
             "uav": {"start": [0.2, 0.2], "height": 1.25, "speed": 0.10}}
