@@ -8,6 +8,7 @@ import logging
 import math
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from typing import Any
 
@@ -24,6 +25,7 @@ from pipeline.params import ParamError, updated
 
 log = logging.getLogger(__name__)
 
+PRESSES_KEPT = 256  # stop presses remembered, each page's newest (bounded: nothing grows)
 GUIDED_POLL_S = 0.02  # how often a guided command's caller looks for the vehicle's answer [s]
 
 
@@ -46,6 +48,7 @@ class Console:
                                     config, name, seed=seed)
         self._status_period_s = 1.0 / status_hz
         self._tickets = itertools.count()
+        self._presses: deque[str] = deque(maxlen=PRESSES_KEPT)  # the page's stop presses applied
         self._sample: tuple[int, dict] | None = None
         self._stop = threading.Event()
         self._poller = threading.Thread(target=self._poll_status, name="status-poller", daemon=True)
@@ -178,8 +181,21 @@ class Console:
     def abort(self) -> None:
         self._command(lambda: self.runner.stop_now("abort"))
 
-    def emergency_stop(self) -> None:
-        self._command(lambda: self.runner.stop_now("estop"))
+    def emergency_stop(self, press: str | None = None) -> bool:
+        """Engage the emergency stop. `press` names one press of the page's stop, which every
+        try of it carries: a try that arrives after that press was applied (its first answer
+        was late, the operator has released since) engages nothing again. True when applied."""
+        if press is not None:
+            if press in self._presses:
+                return False
+            self._presses.append(press)  # before the stop: a concurrent try of it is one already
+        try:
+            self._command(lambda: self.runner.stop_now("estop"))
+        except BaseException:
+            if press is not None:
+                self._presses.remove(press)  # not applied: its next try must apply it
+            raise
+        return True
 
     def release_stop(self) -> None:
         self._command(self.runner.release_stop)

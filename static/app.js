@@ -205,7 +205,10 @@ function confirmThen(button, text, run, opts) {
 
 // --- the emergency stop: sent at once, retried while it is not answered, said loudly if not sent ---
 
-const estop = { running: false, tries: 0, shownTimer: null };
+// `press`: the press being sent (null: none). Each try of it carries its id, so a try the console
+// answers after the press was applied engages nothing again; a release ends its tries, so a
+// press after the release is always sent anew.
+const estop = { press: null, tries: 0, shownTimer: null };
 
 function estopState(text, kind) {
   const el = $("#estop-state");
@@ -224,21 +227,25 @@ function whyUnsent(e) {
 }
 
 async function engageEstop(how) {
-  if (estop.running) return;  // it is being sent, and retried: another press adds nothing
-  estop.running = true;
+  if (estop.press) return;  // it is being sent, and retried: another press adds nothing
+  const press = `${Date.now().toString(36)}-${Math.random().toString(36).slice(2, 10)}`;
+  estop.press = press;
   estop.tries = 0;
   const t0 = Date.now();
   try {
     for (;;) {
+      if (estop.press !== press) return null;  // released meanwhile: this press is over
       estop.tries += 1;
       try {
-        const r = await api("POST", "/api/estop", {}, { timeoutMs: ESTOP_TRY_MS, loginOnExpiry: false });
+        const r = await api("POST", "/api/estop", { press }, { timeoutMs: ESTOP_TRY_MS, loginOnExpiry: false });
         sessionStorage.removeItem("uavexp-estop-unsent");
+        if (estop.press !== press) return r;  // released meanwhile: nothing to say of a press that is over
         if (estop.tries > 1) estopState(`EMERGENCY STOP ENGAGED (sent on try ${estop.tries})`, "sent");
         else estopState("", "");
         say(`EMERGENCY STOP engaged${how ? ` (${how})` : ""}`);
         return r;
       } catch (e) {
+        if (estop.press !== press) return null;
         sessionStorage.setItem("uavexp-estop-unsent", String(t0));  // the login page says so too
         if (e.status === 401) {
           estopState("E-STOP NOT SENT: this browser's session ended (the console restarted?). Log in again and stop.", "unsent");
@@ -260,7 +267,7 @@ async function engageEstop(how) {
       }
     }
   } finally {
-    estop.running = false;
+    if (estop.press === press) estop.press = null;
   }
 }
 
@@ -1226,7 +1233,10 @@ async function init() {
   button("#btn-abort", null, () => act("POST", "/api/abort", {}));
   $("#btn-estop").addEventListener("click", () => engageEstop(""));
   button("#btn-release", "Release the emergency stop? The vehicles stay at rest until you start anew.",
-    () => act("POST", "/api/estop/release", {}), { yes: "Release", tone: "warn" });
+    () => act("POST", "/api/estop/release", {}).then((r) => {
+      if (r) { estop.press = null; estopState("", ""); }  // released: the press's late tries are over
+      return r;
+    }), { yes: "Release", tone: "warn" });
   button("#btn-reset", "Reset? The mission ends and a new one starts; its report and recording stay downloadable "
     + "under \"previous mission\".", () => act("POST", "/api/reset", {}), { yes: "Reset", tone: "stop" });
   button("#btn-hold", null, () => guided("hold"));
@@ -1253,7 +1263,7 @@ async function init() {
   // a focused button is clicked by Space on keyup: that key is the stop's alone
   document.addEventListener("keyup", (ev) => { if (ev.code === "Space" && !typing(ev.target, " ")) ev.preventDefault(); });
   window.addEventListener("message", fromView);  // the keys pressed in the 3D view, and its link
-  $("#estop-state").addEventListener("click", () => { if (!estop.running) estopState("", ""); });  // read: dismissed
+  $("#estop-state").addEventListener("click", () => { if (!estop.press) estopState("", ""); });  // read: dismissed
   const unsent = Number(sessionStorage.getItem("uavexp-estop-unsent"));
   if (unsent) {  // pressed before this page loaded (the session ended meanwhile), and never sent
     sessionStorage.removeItem("uavexp-estop-unsent");

@@ -63,8 +63,9 @@ class FakeConsole:
             raise MissionConflict(self.conflict)
         self.mission.phase = "survey"
 
-    def emergency_stop(self) -> None:
+    def emergency_stop(self, press: str | None = None) -> bool:
         self._call("emergency_stop")
+        return True
 
     def guided(self, action: str, *, answer_s: float, wall_s: float) -> tuple[int, str | None]:
         self._call(f"guided {action}")

@@ -554,6 +554,22 @@ def test_the_emergency_stop_route_holds_until_released(idle):
     assert http.post("/api/reset", json={}).status_code == 200
 
 
+def test_a_late_try_of_a_stop_press_engages_nothing_after_the_release(idle):
+    """The page sends every try of one press with its id: a try the console answers after the
+    operator has released (its first answer was late) must not engage the stop again."""
+    http = idle.http
+    assert http.post("/api/estop", json={"press": "p1"}).json()["message"] == "emergency stop engaged"
+    assert http.post("/api/estop/release", json={}).status_code == 200
+    r = http.post("/api/estop", json={"press": "p1"})  # the late try
+    assert r.status_code == 200 and r.json()["message"] == "emergency stop: this press was applied already"
+    assert not idle.status()["estop"]
+    assert http.post("/api/estop", json={"press": "p2"}).json()["message"] == "emergency stop engaged"  # a new press
+    assert idle.status()["estop"]
+    assert http.post("/api/estop", json={}).status_code == 200  # scripts send no press: always applied
+    assert http.post("/api/estop", json={"press": "x" * 65}).status_code == 422  # bounded
+    assert http.post("/api/estop/release", json={}).status_code == 200
+
+
 def test_serve_prints_the_login_url_and_logs_no_secret(monkeypatch, tmp_path, caplog, capsys):
     import uvicorn
 

@@ -26,7 +26,7 @@ from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, TypeVar
 
 import numpy as np
 from fastapi import APIRouter, Body, Depends, FastAPI, HTTPException, Query, Request, WebSocket, WebSocketDisconnect
@@ -139,6 +139,11 @@ class Accepted(BaseModel):
     message: str
 
 
+class EstopPress(BaseModel):
+    press: str | None = Field(None, max_length=64, description="one press of a page's stop, the same on each "
+                              "of its tries: a try after that press was applied engages nothing again")
+
+
 class ParamProblem(BaseModel):
     key: str
     value: Any = None
@@ -240,9 +245,12 @@ async def slow_read(request: Request):
 Slow = [Depends(slow_read)]
 
 
-async def on_stop_path(request: Request, action: Callable[[], None]) -> None:
+T = TypeVar("T")
+
+
+async def on_stop_path(request: Request, action: Callable[[], T]) -> T:
     """Run a stop-path action on the stop path's own threads, never in the shared worker pool."""
-    await asyncio.get_running_loop().run_in_executor(request.app.state.stop_pool, action)
+    return await asyncio.get_running_loop().run_in_executor(request.app.state.stop_pool, action)
 
 
 # --- routes --------------------------------------------------------------------------------
@@ -362,8 +370,10 @@ async def post_abort(request: Request, console: ConsoleDep) -> Accepted:
 
 @mission_routes.post("/estop", response_model=Accepted, responses=UNAUTHORIZED,
                      summary="Emergency stop: every vehicle stopped now and held until released")
-async def post_estop(request: Request, console: ConsoleDep) -> Accepted:
-    await on_stop_path(request, console.emergency_stop)
+async def post_estop(request: Request, console: ConsoleDep, body: EstopPress | None = None) -> Accepted:
+    press = None if body is None else body.press
+    if not await on_stop_path(request, lambda: console.emergency_stop(press)):
+        return Accepted(phase=_phase(console), message="emergency stop: this press was applied already")
     return Accepted(phase=_phase(console), message="emergency stop engaged")
 
 
