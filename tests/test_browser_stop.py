@@ -127,10 +127,13 @@ def test_space_after_a_click_in_the_3d_view_or_a_scenario_choice_engages_the_est
         page.mouse.click(frame["x"] + frame["width"] * 0.4, frame["y"] + frame["height"] * 0.6)
         wait_for(lambda: page.evaluate("document.activeElement.tagName") == "IFRAME", timeout_s=60,
                  what="the focus in the 3D view")
-        sent = len(estops)
         page.keyboard.press("Space")
         wait_for(lambda: c.status()["estop"], timeout_s=60, what="the emergency stop (Space in the 3D view)")
-        wait_for(lambda: len(estops) > sent, timeout_s=30, what="the second stop's request seen by the browser")
+        # the page's own word that this press was sent and answered (a late try of the first press
+        # engages nothing after the release: the console applies a press once); the key reaches the
+        # page through the view's forwarding or, with the frame's focus, the page's own handler
+        expect(page.locator("#message")).to_contain_text(re.compile(r"EMERGENCY STOP engaged \(Space"),
+                                                         timeout=30_000)
         expect(page.locator("body")).to_have_class(re.compile("estopped"), timeout=30_000)
         # and the other shortcuts: a tab, the side panel
         page.keyboard.press("3")
