@@ -101,7 +101,9 @@ def test_a_button_node_engages_the_estop_past_a_stuck_step_and_its_false_release
     monkeypatch.setattr(fleet_module, "merge_maps", slow)  # the fleet's map merge, every 1 s of mission time
     port = free_udp_port()
     s = load_scenario(SCENARIO)
-    with robots(SCENARIO, port):
+    # the robot side at 2.5x, not 5x: a wall hiccup of the loaded CI machine is then half the simulated
+    # offboard-loss time PX4 sees (at 5x a 0.2 s stall was 1 s, COM_OF_LOSS_T, and failed the survey once)
+    with robots(SCENARIO, port, speed=2.5):
         console = Console(_ros_config(s, port, f'recording.dir="{tmp_path}"'), Ros2Provider(s.site(), truth=RemoteTruth(s)))
         states, odom = StateListener("test_estop_state"), Listener({f"/{UGV}/odom": (OdometryMsg, SENSOR_QOS)})
         button = None
