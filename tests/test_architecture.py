@@ -32,10 +32,10 @@ LAYERS = (
     ("app.console",),  # the console service: the mission runner and the actions of the page and the 3D view
     ("app.viz",),
     ("app.web",),
-    ("app.sweep",),  # wiring too: many headless missions on the simulator, in worker processes
+    ("app.sweep",),  # many headless missions in worker processes, on the simulator's scenarios through app.backends.sim
     ("app.__main__", "app"),
 )
-SIMULATOR_USERS = ("app.sim", "app.backends.sim", "app.evaluation", "app.sweep")  # and WIRING
+SIMULATOR_USERS = ("app.sim", "app.backends.sim", "app.evaluation")  # and WIRING
 PURE_FORBIDDEN = {"time", "threading", "socket", "asyncio", "multiprocessing", "app", "fastapi", "viser", "pymavlink",
                   "uvicorn", "rclpy"}
 

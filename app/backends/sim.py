@@ -11,7 +11,9 @@ rendered depends on the clock alone, never on what they show. It is a whole Back
 (tests, the evaluation's exploration runs).
 
 Its truth leaves only through `sim_truth` (the evaluation) and `SimDisplay` (the console's
-display), which the provider hands out beside the backend the mission holds.
+display), which the provider hands out beside the backend the mission holds. The scenario catalogue
+(files, built-ins, the random arena generator) is reached through here too, so that the wiring
+above (app/sweep) opens scenarios without importing the simulator's insides.
 """
 
 from __future__ import annotations
@@ -28,11 +30,13 @@ from app.sim.truth import SimTruth
 from app.mavlink.transport import Endpoint, memory_pipe, udp_pair
 from app.sim.engine import FrameThrottle, Simulation, StepOutput
 from app.sim.px4 import SimulatedPx4
+# the scenario catalogue is re-exported (`x as x`) for the wiring that opens scenarios (app/sweep)
+from app.sim.arenas import random_arena as random_arena
+from app.sim.scenario import SCENARIO_DIR as SCENARIO_DIR, check_seed as check_seed
 from app.sim.scenario import Scenario, ScenarioError, builtin_scenarios, load_scenario
 from app.sim.world import WALL_THICKNESS_M, ugv_mesh
 from pipeline.frames import PoseBuffer
 from pipeline.params import ParamError
-
 log = logging.getLogger(__name__)
 
 CONTACT_EVENT = {"collision": "bumper", "hole_fall": "cliff"}  # what the robot's own sensors report

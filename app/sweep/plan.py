@@ -14,8 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from app.config import load_config
-from app.sim.arenas import random_arena
-from app.sim.scenario import SCENARIO_DIR, ScenarioError, builtin_scenarios, check_seed, load_scenario
+from app.backends.sim import SCENARIO_DIR, ScenarioError, builtin_scenarios, check_seed, load_scenario, random_arena
 from pipeline.params import ParamError
 
 CONTROL_KEY = "mission.uav_obstacles"  # the control arm: the same seeds without the UAV obstacle layer

@@ -12,8 +12,7 @@ import traceback
 from app.backends.compose import SimProvider
 from app.config import Config, load_config
 from app.session import open_session, run_headless
-from app.sim.arenas import random_arena
-from app.sim.scenario import Scenario, load_scenario
+from app.backends.sim import Scenario, load_scenario, random_arena
 
 
 def run_scenario(config: Config, scenario: Scenario, *, seed: int | None = None, max_sim_s: float = 3600.0) -> dict:
