@@ -40,6 +40,7 @@ from app.export.sampler import Sampler
 from app.mission.events import RECORDED
 from app.mission.health import Advisories
 from app.mission.mission import Mission
+from app.mission.views import MissionSnapshot
 
 log = logging.getLogger(__name__)
 
@@ -187,12 +188,12 @@ class MissionRecords:
                 if self._mission is not mission:
                     self._start(mission, view.t)
                 if self._writing and self._recorder.due(view.t):
-                    self._record(mission, view.t, snapshot, final=False)
+                    self._record(mission, view, snapshot, final=False)
             elif view.phase != "idle":  # it ended
                 if self._mission is not mission and view.plan is not None:
                     self._start(mission, view.t)  # launched and ended between two steps: its record all the same
                 if self._mission is mission and self._writing:
-                    self._record(mission, view.t, snapshot, final=True)  # the final state and the last events
+                    self._record(mission, view, snapshot, final=True)  # the final state and the last events
                     self._finish(mission, view.phase)
                 self.previous = None  # this mission ended: the one before it is let go (its file stays)
             else:  # idle: say before a launch that it would not be recorded (and clear it once it would)
@@ -265,11 +266,11 @@ class MissionRecords:
         self._writing = True
         log.info("recording mission on %s to %s", mission.site.name, self._stream.path)
 
-    def _record(self, mission: Mission, t: float, snapshot: Callable[[], dict], *, final: bool) -> None:
-        """One recorded step at mission time `t`, then the disk budget with what it added."""
+    def _record(self, mission: Mission, view: MissionSnapshot, snapshot: Callable[[], dict], *, final: bool) -> None:
+        """One recorded step (the mission's `view` of it), then the disk budget with what it added."""
         try:
-            self._recorder.observe(mission, snapshot, final=final)
-            self._add_extra(mission, t, final=final)
+            self._recorder.observe(mission, snapshot, final=final, view=view)
+            self._add_extra(mission, view.t, final=final)
         except OSError as exc:  # the disk is full, the directory went away
             self._stop(mission, f"writing {self._stream.path} failed: {exc.strerror or exc}")
             return

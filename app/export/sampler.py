@@ -203,10 +203,11 @@ class Sampler:
         """Something may be due at mission time `t` [s]: the mission is worth reading."""
         return t >= self._next_t - 1e-9  # the Recorder's slack: steps that add up to the period
 
-    def observe(self, mission: Mission, snapshot: Callable[[], dict] | None = None, *, final: bool = False) -> bool:
+    def observe(self, mission: Mission, snapshot: Callable[[], dict] | None = None, *, final: bool = False,
+                view: MissionSnapshot | None = None) -> bool:
         """Sample `mission` when it is due (always when `final`: its last state); `snapshot()` is the
         console's snapshot (read_mission). True when it was read."""
-        view = mission.snapshot()
+        view = mission.snapshot() if view is None else view  # a caller's view of this step: not taken twice
         if not (final or self.due(view.t)):
             return False
         self._next_t = view.t + self._period
