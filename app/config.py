@@ -144,6 +144,10 @@ class MissionConfig:
                                      "them as vehicle time)")
     exploration_timeout_s: float = param(900.0, unit="s", lo=10.0, hi=36000.0,
                                          doc="simulated time after which exploration stops with frontiers left")
+    headless_wait_s: float = param(180.0, unit="s", lo=5.0, hi=3600.0,
+                                   doc="headless (no operator to end it): a mission whose UAV link waits this "
+                                       "long of mission time in one phase (landing, someone else flying, "
+                                       "taking OFFBOARD back, a command's answer) fails with why and lands")
     min_launch_battery_pct: float = param(30.0, unit="%", lo=0.0, hi=100.0,
                                           doc="preflight: the console launches a survey only with at least this charge")
     preflight_camera_s: float = param(2.0, unit="s", lo=0.2, hi=60.0,

@@ -172,3 +172,19 @@ def test_a_step_that_raises_ends_the_mission_failed_with_the_error_and_the_vehic
     for _ in range(200):  # a crashed mission still steps its world and link (heartbeats, the landing)
         m.step()
     assert m.snapshot().phase == "failed"
+
+
+def test_a_headless_wait_nobody_ends_fails_the_mission_with_why_and_lands_the_uav():
+    # the operator's Hold leaves the survey interrupted_wait: with an operator it waits for them;
+    # headless nobody lands the hovering UAV, so the bound ends it (issue 28: it waited 813 s)
+    m = _mission(load_scenario("localization_single"), "mission.explore=false", "mission.headless_wait_s=5")
+    m.launch_survey()
+    while m.snapshot().link_phase != "survey":
+        m.step()
+    m.guided("hold")
+    run_to_end(m, max_sim_s=600)
+    snap = m.snapshot()
+    assert snap.phase == "failed" and "internal error" not in snap.last_error
+    assert "phase interrupted_wait" in snap.last_error and "mission.headless_wait_s = 5" in snap.last_error
+    assert snap.t < 300  # the bound, not max_sim_s, ended it
+    assert m._uav.link.phase in ("landing", "aborted")  # told to land

@@ -57,6 +57,11 @@ class MissionConflict(Exception):
     """A command that the current phase does not allow (the API answers 409)."""
 
 
+class GaveUp(Exception):
+    """Not a fault: a headless mission ends here for the reason given (a wait nobody will end, a
+    refusal); `Mission.crash` shows it as it is, not as an internal error."""
+
+
 def refuse_while_stopped(estopped: bool, what: str) -> None:
     """MissionConflict while the emergency stop is engaged (`what` is the refused action)."""
     if estopped:
@@ -154,8 +159,12 @@ class Mission:
         The backend and the ground link keep running (heartbeats, the landing); Reset starts anew."""
         with self._lock:
             self._crashed = True
-            message = f"internal error in phase {self._phase}: {type(exc).__name__}: {exc}"
-            log.error("mission step failed", exc_info=exc)
+            if isinstance(exc, GaveUp):
+                message = f"{exc} (in phase {self._phase})"
+                log.error("mission failed: %s", message)
+            else:
+                message = f"internal error in phase {self._phase}: {type(exc).__name__}: {exc}"
+                log.error("mission step failed", exc_info=exc)
             self._stop_vehicles()
             self._set_phase("failed")
             self._error(message)
@@ -602,6 +611,7 @@ class Mission:
                 t=self._t, phase=self._phase, estop=self._estopped, crashed=self._crashed,
                 last_error=self._last_error,
                 T_map_uav=self._T_map_uav(), uav_path=self._uav.path(), plan=self._uav.plan,
+                link_phase=self._link.phase,
                 ugv_estimate={self._ids[m]: (e.x, e.y, e.yaw) for m, e in est.items()},
                 ugv_estimate_details=self._estimate_details(),
                 obstacle_cloud=cloud, obstacle_cloud_without_walls=without_walls,

@@ -21,7 +21,7 @@ from typing import Protocol
 
 from app.interfaces import Backend, Ugv, UgvReadings, UgvRefused
 from app.mission.events import RUNNING, Phase
-from app.mission.mission import Mission, MissionConflict, refuse_while_stopped
+from app.mission.mission import GaveUp, Mission, MissionConflict, refuse_while_stopped
 from pipeline.params import ParamError
 
 log = logging.getLogger(__name__)
@@ -63,13 +63,39 @@ def safe_step(mission: Mission) -> bool:
         return True
 
 
+# The UAV link's phases in which it waits for the vehicle or for someone else (app/mavlink/link.py):
+# with an operator, the operator ends such a wait; headless, nobody will.
+LINK_WAITS = ("warmup", "offboard", "arming", "upload", "recover", "recover_wait", "interrupted_wait", "landing")
+
+
+class WaitBound:
+    """Headless, each of the link's waits is bounded: `why` says what has waited too long."""
+
+    def __init__(self, limit_s: float):
+        self.limit_s = limit_s
+        self._phase, self._since = "", 0.0
+
+    def why(self, link_phase: str, t: float) -> str | None:
+        if link_phase != self._phase:
+            self._phase, self._since = link_phase, t
+        if link_phase in LINK_WAITS and t - self._since >= self.limit_s:
+            return (f"the UAV link waited {t - self._since:.0f} s in phase {link_phase} and nobody is there to end "
+                    f"it (mission.headless_wait_s = {self.limit_s:g})")
+        return None
+
+
 def run_to_end(mission: Mission, *, max_sim_s: float = 3600.0, observers: Sequence[Observer] = ()) -> None:
-    """The launched survey, then (with `mission.explore`) the exploration, to the end."""
+    """The launched survey, then (with `mission.explore`) the exploration, to the end. A wait of the
+    UAV link longer than `mission.headless_wait_s` ends the mission failed, saying which (the crash
+    lands the UAV)."""
+    bound = WaitBound(mission.config.mission.headless_wait_s)
 
     def run(phase: Phase) -> Phase:
         while (now := mission.snapshot()).phase == phase and now.t < max_sim_s and safe_step(mission):
             for observe in observers:
                 observe(mission)
+            if (why := bound.why(now.link_phase, now.t)) is not None and not now.crashed:
+                mission.crash(GaveUp(why))
         return now.phase
 
     phase = run("survey")

@@ -44,6 +44,7 @@ class MissionSnapshot:
     T_map_uav: np.ndarray  # (4, 4) the UAV's pose as the vehicle estimates it
     uav_path: np.ndarray  # (N, 3) [m] the flown path in map
     plan: SurveyPlan | None  # the survey being flown (None before the launch)
+    link_phase: str  # the UAV link's survey phase (app/mavlink/link.py: connect ... landing, done)
     ugv_estimate: dict[str, Pose2D]  # each localized UGV's initial pose, from the UAV
     ugv_estimate_details: dict[str, UgvPoseEstimate]  # the same with covariance and readings
     obstacle_cloud: np.ndarray  # (N, 3) [m] the obstacle store's cloud, wall bases included
