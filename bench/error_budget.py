@@ -7,7 +7,9 @@ scenarios and seeds: `localization_single` and a small random arena per seed (5 
 `random_arena(seed)`), the mission seeded with the same seed. "ideal" is the simulator as
 calibrated to the thesis (every error key at its default); each source row turns on that one
 source's keys at their `sim.world.realism = "lab"` values (REALISM in app/config.py); "lab" turns
-them all on. Every source is drawn from its own stream of the seed (app/sim/realism.py), so a
+them all on; "lab + self-calibration" is "lab" with `localization.self_calibrate` (the camera's
+tilt taken from the survey's floor, pipeline/mount_calibration.py), and "ideal + self-calibration"
+shows what it costs with nothing to calibrate. Every source is drawn from its own stream of the seed (app/sim/realism.py), so a
 source's draw is the same alone and in "lab".
 
 Figures: UGV localization error at the end of the survey (mean and max over every UGV of every
@@ -63,6 +65,11 @@ def rows_config(base: Config) -> dict[str, Config]:
     out = {"ideal": ideal}
     out.update({name: ideal.with_changes(source_changes(keys)) for name, keys in SOURCES.items()})
     out["lab (all)"] = ideal.with_changes({"sim.world": {"realism": "lab"}})
+    # what the survey's own floor calibrates away (pipeline/mount_calibration.py), and that it costs
+    # nothing where there is nothing to calibrate
+    selfcal = {"localization": {"self_calibrate": True}}
+    out["lab + self-calibration"] = out["lab (all)"].with_changes(selfcal)
+    out["ideal + self-calibration"] = ideal.with_changes(selfcal)
     return out
 
 

@@ -97,6 +97,7 @@ class _Track:
     stamps: list = field(default_factory=list)  # capture stamps [s]
     clock: list = field(default_factory=list)  # the gate's clock at each reading [s]
     T_map_marker: list = field(default_factory=list)  # (4, 4) each
+    T_map_camera: list = field(default_factory=list)  # (4, 4) the camera's pose each reading was taken through
     weights: list = field(default_factory=list)
     seen: set = field(default_factory=set)  # capture stamps taken
     first_clock: float = float("inf")  # oldest gate clock of a reading
@@ -104,12 +105,14 @@ class _Track:
     published: UgvPoseEstimate | None = None
     cache: tuple[int, UgvPoseEstimate | None] = (-1, None)
 
-    def append(self, stamp_s: float, clock: float, T_map_marker: np.ndarray, weight: float) -> None:
+    def append(self, stamp_s: float, clock: float, T_map_marker: np.ndarray, T_map_camera: np.ndarray,
+               weight: float) -> None:
         self.seen.add(stamp_s)
         self.stamps.append(stamp_s)
         self.clock.append(clock)
         self.first_clock = min(self.first_clock, clock)
         self.T_map_marker.append(T_map_marker)
+        self.T_map_camera.append(T_map_camera)
         self.weights.append(weight)
 
     @property
@@ -178,6 +181,23 @@ class _Estimator:
                              mid, self.name, track.published.x, track.published.y,
                              np.degrees(track.published.yaw), track.published.readings)
         return opened
+
+    def remount(self, T_uav_camera: np.ndarray) -> None:
+        """The camera's mount as calibrated (pipeline/mount_calibration.py): every reading taken
+        so far is placed again through it, and the published estimates are made anew from them
+        (readings and gate unchanged: a calibration refines a pose, it does not localize)."""
+        new = np.asarray(T_uav_camera, dtype=float)
+        Q = np.linalg.inv(self.T_uav_camera) @ new  # old camera -> new camera, in the camera frame
+        self.T_uav_camera = new
+        for mid, t in self._tracks.items():
+            placed = [(Tc @ Q, Tc @ Q @ np.linalg.inv(Tc) @ T) for Tc, T in zip(t.T_map_camera, t.T_map_marker)]
+            t.T_map_camera = [c for c, _ in placed]
+            t.T_map_marker = [m for _, m in placed]
+            t.cache = (-1, None)
+            if t.published is not None:  # from the readings it was published from (the thesis's stays frozen)
+                n = t.published.readings + t.published.outliers
+                t.published = self._estimate(mid, _Track(t.stamps[:n], t.clock[:n], t.T_map_marker[:n],
+                                                         t.T_map_camera[:n], t.weights[:n])) or t.published
 
     # -- asking --------------------------------------------------------------------------------
     def ready(self, marker_id: int) -> bool:
@@ -274,7 +294,7 @@ class ThesisEstimator(_Estimator):
         T = T_map_camera @ d.T_camera_marker
         if track.T_map_marker and np.array_equal(T, track.T_map_marker[-1]):
             return  # "if currentArucoReading != prevArucoReading"
-        track.append(stamp_s, clock, T, 1.0)
+        track.append(stamp_s, clock, T, T_map_camera, 1.0)
 
     def _estimate(self, marker_id, track):
         T = np.stack(track.T_map_marker)
@@ -327,7 +347,7 @@ class DefaultEstimator(_Estimator):
         w_err = 1.0 / (1.0 + (err / p.weight_reprojection_px) ** 2)
         w_view = np.cos(d.view_angle_rad) ** 2
         w_dist = 1.0 / max(d.distance_m, 0.05) ** 2
-        track.append(stamp_s, clock, T, float(w_centre * w_err * w_view * w_dist))
+        track.append(stamp_s, clock, T, T_map_camera, float(w_centre * w_err * w_view * w_dist))
 
     def _current(self, marker_id):
         track = self._track(marker_id)

@@ -228,6 +228,7 @@ class ObstacleResult:
     floor: FloorObservation | None
     timings: dict[str, float]
     layers: SegmentationLayers = NO_LAYERS
+    ground_plane: tuple[float, float, float] | None = None  # the frame's floor z = a x + b y + c in map (default mode)
 
 
 class NoPose(LookupError):
@@ -454,15 +455,16 @@ def _block_mean(depth: np.ndarray, stride: int, edge_std_m: float) -> tuple[np.n
 
 
 def _fit_ground_plane(cx: np.ndarray, cy: np.ndarray, cz: np.ndarray, params: ObstacleParams
-                      ) -> np.ndarray:
-    """Ground z = a x + b y + c from cells near z = 0: Open3D RANSAC, then least squares on inliers.
+                      ) -> np.ndarray | None:
+    """Ground z = a x + b y + c from cells near z = 0: Open3D RANSAC, then least squares on inliers;
+    None where no plane fits (too few cells, or too tilted: the caller takes z = 0).
 
     cx, cy, cz: the cells' centres and heights [m], in arrays of one shape (broadcast views
     welcome: only the sample is read); a NaN height is no data."""
     near = np.flatnonzero(np.abs(cz) < params.ground_prior_m)
     if len(near) < max(params.ransac_n, 10):
         log.debug("too few cells near z = 0 (%d): ground taken as z = 0", len(near))
-        return np.zeros(3)
+        return None
     near = near[::max(1, len(near) // 1500)]  # RANSAC needs a sample, not the whole frame
     P = np.stack([np.take(cx, near), np.take(cy, near), np.take(cz, near)], axis=1)
     _, inl = _cloud(P).segment_plane(distance_threshold=params.plane_threshold_m / 2,
@@ -470,14 +472,14 @@ def _fit_ground_plane(cx: np.ndarray, cy: np.ndarray, cz: np.ndarray, params: Ob
                                      probability=1.0)
     A = P[np.asarray(inl)]
     if len(A) < 10:
-        return np.zeros(3)
+        return None
     z = A[:, 2].copy()
     A[:, 2] = 1.0  # rows (x, y, 1)
     abc = np.linalg.lstsq(A, z, rcond=None)[0]
     if math.atan(math.hypot(abc[0], abc[1])) > GROUND_MAX_TILT_RAD:
         log.debug("fitted ground tilted %.1f deg: ground taken as z = 0",
                   math.degrees(math.atan(math.hypot(abc[0], abc[1]))))
-        return np.zeros(3)
+        return None
     return abc
 
 
@@ -614,7 +616,8 @@ def segment_default(frame: DepthFrame, poses: PoseBuffer, *, ugvs: tuple[UgvFoot
     timings["grid"] = clock() - t
 
     t = clock()
-    a, b, c = _fit_ground_plane(np.broadcast_to(cx, (gh, gw)), np.broadcast_to(cy[:, None], (gh, gw)), cz, params)
+    plane = _fit_ground_plane(np.broadcast_to(cx, (gh, gw)), np.broadcast_to(cy[:, None], (gh, gw)), cz, params)
+    a, b, c = np.zeros(3) if plane is None else plane
     r = np.add.outer(b * cy, a * cx)  # r = cz - (a x + b y + c), in that order
     r += c
     np.subtract(cz, r, out=r)
@@ -666,7 +669,8 @@ def segment_default(frame: DepthFrame, poses: PoseBuffer, *, ugvs: tuple[UgvFoot
     timings["total"] = clock() - t0
     return ObstacleResult(mode="default", stamp_s=frame.stamp_s, T_map_camera=T, points=pts,
                           labels=labels.astype(np.int64), heights=r, weights=weight, clusters=clusters,
-                          floor=floor, timings=timings, layers=layers)
+                          floor=floor, timings=timings, layers=layers,
+                          ground_plane=None if plane is None else (float(a), float(b), float(c)))
 
 
 def _cells(mask: np.ndarray, cx: np.ndarray, cy: np.ndarray, cz: np.ndarray) -> np.ndarray:

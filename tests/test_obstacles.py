@@ -107,9 +107,12 @@ def test_ground_prior_fits_tilted_floor_despite_obstacles():
 
 
 def test_ground_too_steep_or_missing_falls_back_to_z0():
+    # no plane (the segmentation then takes z = 0, and the mount's self-calibration skips the frame)
     x, y = np.meshgrid(np.linspace(0, 1, 50), np.linspace(0, 1, 50))
-    np.testing.assert_allclose(_fit_ground_plane(x.ravel(), y.ravel(), 0.5 * x.ravel() - 0.02, DEFAULT), 0)
-    np.testing.assert_allclose(_fit_ground_plane(x.ravel(), y.ravel(), np.full(x.size, 0.5), DEFAULT), 0)
+    assert _fit_ground_plane(x.ravel(), y.ravel(), 0.5 * x.ravel() - 0.02, DEFAULT) is None
+    assert _fit_ground_plane(x.ravel(), y.ravel(), np.full(x.size, 0.5), DEFAULT) is None
+    tilted = _fit_ground_plane(x.ravel(), y.ravel(), 0.01 * x.ravel() - 0.005, DEFAULT)
+    np.testing.assert_allclose(tilted, (0.01, 0.0, -0.005), atol=1e-6)
 
 
 # --- whole pipelines -------------------------------------------------------------------------

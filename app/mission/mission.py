@@ -34,6 +34,7 @@ from app.mission.timers import PhaseTimers
 from app.mission.views import GuidedHandle, MapImage, MissionFindings, MissionSnapshot, UgvLocalization
 from app.site import UGV_TOP_RADIUS_M
 from pipeline import obstacles as obst
+from pipeline.mount_calibration import FloorTilts, MountTilt, calibrated_mount
 from pipeline.localization import NotLocalized, UgvPoseEstimate, make_estimator
 from pipeline.localization import _Estimator as UgvPoseEstimator  # make_estimator's return type
 from pipeline.markers import FrameDetections, MarkerDetector
@@ -108,6 +109,8 @@ class Mission:
         self._segmented_points = 0  # obstacle points over every processed depth frame
         self._wall: dict[str, list[float]] = {"aruco": [0, 0.0], "pointcloud": [0, 0.0]}
         self._obstacle_version = 0
+        self._floor = FloorTilts()  # the depth frames' floor, for the mount's self-calibration
+        self._mount_tilt: MountTilt | None = None  # the tilt taken out at the survey's end
         self._timers = PhaseTimers()
         self._alarms = health.Alarms(self._event)
         self._advisories = advisories or health.Advisories()
@@ -253,6 +256,8 @@ class Mission:
             log.debug("depth frame at %.2f s not placed: %s", stamp, exc)
             return
         self._tall.add(result.layers.above_cap, self._obstacles.params.max_height_m)
+        if result.ground_plane is not None:
+            self._floor.add(result.T_map_camera @ np.linalg.inv(f.T_uav_camera), result.ground_plane)
         self._last_segmentation = result  # the current frame's obstacle points (the console's raw cloud)
         self._segmented_points += len(result.points)
         self._obstacle_version += 1
@@ -326,6 +331,7 @@ class Mission:
             self._set_phase("aborted" if link.phase == "aborted" else "failed")
             self._error(f"survey ended in phase {link.phase}")
             return
+        self._self_calibrate()
         missing = []
         for mid, name in self._ids.items():
             try:
@@ -338,6 +344,24 @@ class Mission:
             return
         self._set_phase("map_initialised")
         self._event("info", "mission", "every UGV localized: merged map initialised")
+
+    def _self_calibrate(self) -> None:
+        """With `localization.self_calibrate`, the camera's tilt from the survey's floor taken out of
+        every marker reading (pipeline/mount_calibration.py)."""
+        p = self.config.localization
+        if not p.self_calibrate or self._localizer is None:
+            return
+        if len(self._floor) < p.self_calibration_min_frames:
+            self._event("warning", "localization", f"mount not self-calibrated: {len(self._floor)} depth frames "
+                                                   f"with a floor, needs {p.self_calibration_min_frames}")
+            return
+        tilt = self._floor.tilt()
+        self._localizer.remount(calibrated_mount(self._localizer.T_uav_camera, tilt))
+        self._mount_tilt = tilt
+        self._event("info", "localization",
+                    f"camera tilt self-calibrated from {tilt.frames} depth frames: roll {tilt.roll_deg:.2f} "
+                    f"± {tilt.roll_sigma_deg:.2f} deg, pitch {tilt.pitch_deg:.2f} ± {tilt.pitch_sigma_deg:.2f} deg "
+                    f"(yaw is not observable from the floor); every marker reading placed again")
 
     def _result(self, marker_id: int) -> UgvPoseEstimate:
         if self._localizer is None:
@@ -639,6 +663,8 @@ class Mission:
             cloud, without_walls = self._cloud()
             now = self._t
             survey = self._uav.survey_summary()
+            if survey is not None and self._mount_tilt is not None:
+                survey = {**survey, "mount_calibration": self._mount_tilt.as_dict()}
             return MissionFindings(
                 t=now, phase=self._phase, resume_available=self._why_not_resume() is None,
                 estimator=self.config.localization.estimator, obstacle_mode=self.config.obstacles.mode,
