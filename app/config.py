@@ -165,8 +165,8 @@ class Ros2Config:
                                                "the type the robot subscribes with")
     cmd_vel_stamped: bool = param(False, doc="the simulated robots (`app robots`) take geometry_msgs/TwistStamped "
                                              "(nav2 Jazzy and later); the console reads each robot's type")
-    base_scan_xyz_m: tuple[float, float, float] = param((-0.02, 0.0, 0.17), unit="m", lo=-2.0, hi=2.0,
-                                                        doc="the LiDAR in base_link (TurtleBot3 base_scan)")
+    base_scan_xyz_m: tuple[float, float, float] = param((-0.032, 0.0, 0.172), unit="m", lo=-2.0, hi=2.0,
+                                                        doc="the LiDAR in base_link (turtlebot3_burger.urdf's scan_joint)")
     color_topic: str = param("/camera/camera/color/image_raw", doc="sensor_msgs/Image, mono8, bgr8 or rgb8")
     color_info_topic: str = param("/camera/camera/color/camera_info", doc="sensor_msgs/CameraInfo")
     depth_topic: str = param("/camera/camera/depth/image_rect_raw", doc="sensor_msgs/Image, 16UC1 [mm]")
@@ -394,9 +394,11 @@ class SimUgvConfig:
     lidar_range_min_m: float = param(0.12, unit="m", lo=0.0, hi=1.0, doc="closest return")
     lidar_range_max_m: float = param(3.5, unit="m", lo=0.5, hi=100.0, doc="farthest return")
     lidar_noise_m: float = param(0.01, unit="m", lo=0.0, hi=0.2, doc="range noise (sigma)")
-    lidar_dropout: float = param(0.005, lo=0.0, hi=0.9, doc="fraction of beams with no return")
+    lidar_dropout: float = param(0.005, lo=0.0, hi=0.9, doc="fraction of beams with no return (NaN: REP-117's "
+                                                            "no measurement)")
     lidar_height_m: float = param(0.17, unit="m", lo=0.02, hi=1.0, doc="scan plane above the floor")
-    lidar_x_m: float = param(-0.02, unit="m", lo=-0.5, hi=0.5, doc="scanner centre along base_link x")
+    lidar_x_m: float = param(-0.032, unit="m", lo=-0.5, hi=0.5,
+                             doc="scanner centre along base_link x (turtlebot3_burger.urdf's scan_joint)")
     odom_rate_hz: float = param(30.0, unit="Hz", lo=1.0, hi=200.0, doc="wheel odometry rate")
     odom_scale_sd: float = param(0.01, lo=0.0, hi=0.2,
                                  doc="per-robot wheel-radius error (sigma, relative) scaling distance")

@@ -172,3 +172,28 @@ def test_a_step_that_raises_ends_the_mission_failed_with_the_error_and_the_vehic
     for _ in range(200):  # a crashed mission still steps its world and link (heartbeats, the landing)
         m.step()
     assert m.snapshot().phase == "failed"
+
+
+def test_a_refused_exploration_and_a_time_limit_end_the_headless_mission_failed_with_why_and_no_traceback(caplog):
+    from app.interfaces import UgvRefused
+    from tests.console_server import FAST
+
+    s = load_scenario("localization_single")
+    quick = [o for o in FAST if not o.startswith("sim.world.speed")]
+    m = _mission(s, *quick)
+
+    def refused():
+        raise UgvRefused("robot_1: nothing subscribes to /robot_1/cmd_vel after 10 s")
+
+    m._backend.ugvs["robot_1"].start = refused
+    m.launch_survey()
+    run_to_end(m, max_sim_s=600)
+    snap = m.snapshot()
+    assert snap.phase == "failed" and not snap.crashed  # a cause the mission knows, not a broken mission
+    assert snap.last_error == "the exploration was refused: robot_1: nothing subscribes to /robot_1/cmd_vel after 10 s"
+    late = _mission(s, *quick)
+    late.launch_survey()
+    run_to_end(late, max_sim_s=5.0)
+    assert late.snapshot().phase == "failed" and not late.snapshot().crashed
+    assert late.snapshot().last_error == "the survey did not finish within 5 s of mission time"
+    assert not [r for r in caplog.records if r.exc_info]  # said in one line each, no traceback

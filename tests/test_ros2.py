@@ -232,8 +232,8 @@ def test_a_plain_rclpy_ugv_is_localized_and_driven_and_the_outputs_reach_ros_too
                 session.observe(m)
                 wait_for(lambda: {"/map", "/uav/obstacles", f"/{u.name}/initialpose", "/uav/markers"}
                          <= set(listener.last), timeout_s=30, what="the console's outputs")
-                arrows = [mk for mk in listener.last["/uav/markers"].markers if mk.ns == "ugv_estimates"]
-                assert [mk.text for mk in arrows] == [u.name]
+                names = [mk for mk in listener.last["/uav/markers"].markers if mk.ns == "ugv_names"]
+                assert [mk.text for mk in names] == [u.name]  # TEXT_VIEW_FACING: RViz shows it
                 grid = listener.last["/map"]
                 assert grid.header.frame_id == "map" and set(np.unique(grid.data)) <= {-1, 0, 100}
                 assert grid.info.width * grid.info.height == len(grid.data)

@@ -116,4 +116,4 @@ def test_lidar_blind_to_a_short_box_and_a_hole(thing):
     a = Lidar(base, QUIET).scan(0.0, base.T_map_base("robot_1"), rng)
     b = Lidar(with_thing, QUIET).scan(0.0, with_thing.T_map_base("robot_1"), rng)
     np.testing.assert_allclose(a.ranges, b.ranges, atol=1e-5)
-    assert b.ranges[0] == pytest.approx(3.99 - 0.98, abs=1e-3)  # straight over it to the far wall
+    assert b.ranges[0] == pytest.approx(3.99 - (1.0 + QUIET.lidar_x_m), abs=1e-3)  # straight over it to the far wall

@@ -160,6 +160,15 @@ class Mission:
             self._set_phase("failed")
             self._error(message)
 
+    def fail(self, reason: str) -> None:
+        """The mission ends failed for `reason`, a cause it knows (an exploration refused, a time
+        limit), said as an error with no traceback: nothing raised unexpectedly. The UGVs stop, the
+        UAV lands; unlike a crash, the mission is not broken (Reset starts anew)."""
+        with self._lock:
+            self._stop_vehicles()
+            self._set_phase("failed")
+            self._error(reason)
+
     def _stop_vehicles(self) -> None:
         """Every UGV braked with its goal cancelled (the fleet's and the backend's own stop, each
         robot on its own so that one failure leaves none moving), and the UAV landed."""

@@ -77,10 +77,10 @@ def run_to_end(mission: Mission, *, max_sim_s: float = 3600.0, observers: Sequen
         try:
             mission.start_exploration()
         except (MissionConflict, UgvRefused) as exc:  # headless, a refusal ends the mission failed, with why
-            mission.crash(exc)
+            mission.fail(f"the exploration was refused: {exc}")
         phase = run("exploration")
     if phase in RUNNING:
-        mission.crash(TimeoutError(f"the {phase} did not finish within {max_sim_s:.0f} s of mission time"))
+        mission.fail(f"the {phase} did not finish within {max_sim_s:.0f} s of mission time")
 
 
 class StopHold:

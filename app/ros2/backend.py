@@ -84,15 +84,19 @@ class _Events:
 
 
 class _Watched:
-    """Topics subscribed to, and when each was last heard (wall time)."""
+    """Topics subscribed to, with when each was subscribed to, its first publisher discovered and
+    it was last heard (wall time)."""
 
     def __init__(self):
-        self.t0 = time.monotonic()
         self.types: dict[str, str] = {}
+        self.since: dict[str, float] = {}
+        self.discovered: dict[str, float] = {}
         self.heard: dict[str, float] = {}
 
     def expect(self, topic: str, msg_type: type) -> str:
+        """`topic` is subscribed to now: its silence counts from now (or from its first publisher)."""
         self.types[topic] = f"{msg_type.__module__.split('.')[0]}/msg/{msg_type.__name__}"
+        self.since[topic] = time.monotonic()
         return topic
 
     def hear(self, topic: str) -> None:
@@ -273,8 +277,8 @@ class RosUgv(Ugv):
         self._lock = threading.Lock()
         self._readings = UgvReadings()
         self.started = False
-        self._scan_topic = watched.expect(f"/{name}/{r.scan_topic}", LaserScanMsg)
-        self._odom_topic = watched.expect(f"/{name}/{r.odom_topic}", OdometryMsg)
+        self._scan_topic = f"/{name}/{r.scan_topic}"
+        self._odom_topic = f"/{name}/{r.odom_topic}"
         self._cmd_topic = f"/{name}/{r.cmd_vel_topic}"
         self._lost = False
         self._cmd: Publisher | None = None  # of the robot's own type, from start()
@@ -299,8 +303,11 @@ class RosUgv(Ugv):
         with self._cmd_lock:
             self._cmd = node.create_publisher(msg_type, self._cmd_topic, COMMAND_QOS)
         self.started = True
-        node.create_subscription(LaserScanMsg, self._scan_topic, self._on_scan, SENSOR_QOS)
-        node.create_subscription(OdometryMsg, self._odom_topic, self._on_odom, SENSOR_QOS)
+        # watched from their subscription on, not from the console's start (the survey's length before)
+        node.create_subscription(LaserScanMsg, self._watched.expect(self._scan_topic, LaserScanMsg), self._on_scan,
+                                 SENSOR_QOS)
+        node.create_subscription(OdometryMsg, self._watched.expect(self._odom_topic, OdometryMsg), self._on_odom,
+                                 SENSOR_QOS)
 
     def _command_type(self) -> type:
         deadline = time.monotonic() + self._subscriber_wait_s
@@ -422,18 +429,21 @@ class RosGraph:
             self._watch()
 
     def _watch(self) -> None:
-        silent_for = time.monotonic() - self.watched.t0
+        """A topic not heard within `ros2.topic_timeout_s` of its subscription, or of its first
+        publisher's discovery when that came later (a robot side started after the console), is said."""
+        now, w = time.monotonic(), self.watched
         graph = self.ros.topic_types()
-        for topic, expected in self.watched.types.items():
-            if topic.endswith(("/scan", "/odom")) and not any(u.started for u in self.ugvs.values()):
-                continue  # the UGVs are subscribed to once the exploration starts
+        for topic, expected in list(w.types.items()):
             found = graph.get(topic, [])
             others = [t for t in found if t != expected]  # our own subscription lists the expected type
+            published = self.ros.node.count_publishers(topic) > 0
+            if published:
+                w.discovered.setdefault(topic, now)
             if others:
                 self.events.say("error", topic, f"{topic} has type {', '.join(others)}; expected {expected}")
-            elif topic not in self.watched.heard and silent_for > self._topic_timeout_s:
+            elif topic not in w.heard and now - max(w.since[topic], w.discovered.get(topic, 0.0)) > self._topic_timeout_s:
                 self.events.say("warning", topic, f"no message on {topic} ({expected}) for "
-                                                  f"{self._topic_timeout_s:g} s" + ("" if found else ": no publisher"))
+                                                  f"{self._topic_timeout_s:g} s" + ("" if published else ": no publisher"))
         for ugv in self.ugvs.values():
             ugv.watch(self._now())
 

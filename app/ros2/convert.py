@@ -155,15 +155,29 @@ def camera_info_K(msg: CameraInfo) -> tuple[np.ndarray, np.ndarray]:
 
 # --- what the console publishes (its maps, cloud and poses: app/ros2/cdr.py) -----------------------
 
-def markers_msg(t_s: float, *, ugvs: dict[str, tuple[float, float, float]], frontiers: np.ndarray,
-                paths: dict[str, np.ndarray]) -> MarkerArray:
-    """UGV estimates (arrows), frontier cells (points) and planned paths (line strips) in `map`."""
+NAME_HEIGHT_M = 0.08  # [m] the UGV names' text height in RViz
+NAME_Z_M = 0.35  # [m] the names float above the robots (0.192 m tall) and their arrows
+
+
+def markers_msg(t_s: float, *, ids: dict[str, int], ugvs: dict[str, tuple[float, float, float]],
+                frontiers: np.ndarray, paths: dict[str, np.ndarray]) -> MarkerArray:
+    """UGV estimates (arrows, ns `ugv_estimates`) with their names (TEXT_VIEW_FACING, `ugv_names`),
+    frontier cells (points, `frontiers`) and planned paths (line strips, `plans`) in `map`.
+
+    Each UGV's markers have its id from `ids` (name -> id) in every message, so that RViz replaces
+    them; the message starts with a DELETEALL, so that what is no longer drawn (a plan done, the
+    frontiers gone) vanishes rather than stays at its last place."""
     out = MarkerArray(markers=[Marker(action=Marker.DELETEALL)])
-    for i, (name, (x, y, yaw)) in enumerate(sorted(ugvs.items())):
-        out.markers.append(Marker(header=header(t_s, "map"), ns="ugv_estimates", id=i, type=Marker.ARROW,
-                                  action=Marker.ADD, pose=pose_msg(pose2d(x, y, yaw, z=0.2)),
-                                  color=ColorRGBA(r=0.1, g=0.4, b=0.9, a=1.0), text=name))
-        out.markers[-1].scale.x, out.markers[-1].scale.y, out.markers[-1].scale.z = 0.25, 0.04, 0.04
+    white = ColorRGBA(r=1.0, g=1.0, b=1.0, a=1.0)
+    for name, (x, y, yaw) in sorted(ugvs.items()):
+        arrow = Marker(header=header(t_s, "map"), ns="ugv_estimates", id=ids[name], type=Marker.ARROW,
+                       action=Marker.ADD, pose=pose_msg(pose2d(x, y, yaw, z=0.2)),
+                       color=ColorRGBA(r=0.1, g=0.4, b=0.9, a=1.0))
+        arrow.scale.x, arrow.scale.y, arrow.scale.z = 0.25, 0.04, 0.04
+        label = Marker(header=header(t_s, "map"), ns="ugv_names", id=ids[name], type=Marker.TEXT_VIEW_FACING,
+                       action=Marker.ADD, pose=pose_msg(pose2d(x, y, 0.0, z=NAME_Z_M)), color=white, text=name)
+        label.scale.z = NAME_HEIGHT_M  # a text marker's only scale: the height of a capital letter
+        out.markers += [arrow, label]
     if len(frontiers):
         m = Marker(header=header(t_s, "map"), ns="frontiers", id=0, type=Marker.POINTS, action=Marker.ADD,
                    color=ColorRGBA(r=0.15, g=0.45, b=0.9, a=1.0))
@@ -171,10 +185,10 @@ def markers_msg(t_s: float, *, ugvs: dict[str, tuple[float, float, float]], fron
         m.scale.x = m.scale.y = 0.04
         m.points = [Point(x=float(px), y=float(py), z=0.01) for px, py in np.asarray(frontiers).reshape(-1, 2)]
         out.markers.append(m)
-    for i, (name, xy) in enumerate(sorted(paths.items())):
+    for name, xy in sorted(paths.items()):
         if len(xy) < 2:
             continue
-        m = Marker(header=header(t_s, "map"), ns=f"plan/{name}", id=i, type=Marker.LINE_STRIP, action=Marker.ADD,
+        m = Marker(header=header(t_s, "map"), ns="plans", id=ids[name], type=Marker.LINE_STRIP, action=Marker.ADD,
                    color=ColorRGBA(r=0.8, g=0.15, b=0.6, a=1.0))
         m.pose.orientation.w = 1.0
         m.scale.x = 0.02

@@ -4,22 +4,31 @@ published in its one ROS 2 form (app/ros2/cdr.py, serialized: rclpy publishes it
 
 - `/map` (nav_msgs/OccupancyGrid, frame `map`, -1/0/100), when the merged map changed;
 - `/uav/obstacles` (sensor_msgs/PointCloud2, float32 x y z, frame `map`), when the fused cloud
-  changes, stamped with the capture time of the newest depth frame in it: a nav2 costmap takes it
-  as an observation source (`data_type: PointCloud2, marking: true, clearing: false`);
+  changes, stamped with the capture time of the newest depth frame in it: the obstacles in 3D as
+  the UAV saw them, holes below z = 0 (RViz, recordings);
+- `/uav/obstacles/marking` (the same cloud, every point at z = MARKING_Z_M), for a nav2 obstacle
+  layer (README, "nav2"): the layer marks only points between its min_obstacle_height (0.0 by
+  default) and max_obstacle_height, so the holes' points below 0, and the tops of short obstacles
+  on a floor that dips below 0, would never mark;
 - `/<name>/initialpose` (geometry_msgs/PoseWithCovarianceStamped, frame `map`, the estimator's
   covariance over x, y, yaw), when the estimate changes;
-- `/uav/markers` (visualization_msgs/MarkerArray: UGV estimates, frontiers, planned paths), when
-  one of them changed, at most every MARKERS_PERIOD_S.
+- `/uav/markers` (visualization_msgs/MarkerArray: UGV estimates and their names, frontiers,
+  planned paths), when one of them changed, at most every MARKERS_PERIOD_S.
 
 Maps and poses are reliable and transient local (a late RViz or costmap gets the last one). The
-obstacle cloud is also published again every REPUBLISH_PERIOD_S while nothing new comes (unchanged,
-stamp and all): nav2's obstacle layer subscribes volatile, and a volatile subscriber that joins
-after the survey gets no history. The initial poses are not: AMCL takes every message on
+obstacle clouds are also published again every REPUBLISH_PERIOD_S while nothing new comes, stamped
+with the time of that publication: nav2's obstacle layer subscribes volatile, and a volatile
+subscriber that joins after the survey gets no history; and it looks up TF at the cloud's stamp
+(the cloud into its global frame, its `sensor_frame` for the range origin), which TF keeps for
+about 10 s only. The points are in `map`, a fixed frame: the stamp says when they hold, and they
+still do. The initial poses are not: AMCL takes every message on
 initialpose as a reset of its filter, and one published again while the robot drives would throw
 its localization back to the start.
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 from geometry_msgs.msg import PoseWithCovarianceStamped
@@ -35,8 +44,21 @@ from app.samples import (FRONTIERS_TOPIC, INITIAL_POSE, MAP_TOPIC, OBSTACLES_TOP
 from pipeline.frames import yaw_of
 
 MARKERS_PERIOD_S = 1.0  # [s of mission time]
-REPUBLISH_PERIOD_S = 2.0  # [s of mission time] the last obstacle cloud again, for volatile late subscribers
-REPUBLISHED = (ros_topic(OBSTACLES_TOPIC),)
+REPUBLISH_PERIOD_S = 2.0  # [s of mission time] the last obstacle clouds again, for volatile late subscribers
+MARKING_TOPIC = "/uav/obstacles/marking"
+# [m] the height every marking point is published at: inside nav2's marking band with the defaults
+# (min_obstacle_height 0.0, max_obstacle_height 2.0 as nav2_params.yaml has it), 2.5 cm clear of
+# its 0.0 floor so that a map -> odom transform's rounding cannot push a point under it, and the
+# middle of the default voxel layer's lowest voxel (origin_z 0.0, z_resolution 0.05): one column
+# marked per obstacle cell, whatever the obstacle's height or depth
+MARKING_Z_M = 0.025
+
+
+def marking_sample(s: CloudSample) -> CloudSample:
+    """The obstacle cloud `s` as a nav2 obstacle layer marks it: the same points, each at MARKING_Z_M."""
+    points = np.array(s.points, np.float32).reshape(-1, 3)
+    points[:, 2] = MARKING_Z_M
+    return dataclasses.replace(s, topic=MARKING_TOPIC, points=points)
 
 
 class RosOutputs:
@@ -44,39 +66,49 @@ class RosOutputs:
 
     def __init__(self, ros: RosNode, ugv_names: list[str]):
         node = ros.node
-        self._publishers = {ros_topic(MAP_TOPIC): node.create_publisher(OccupancyGrid, ros_topic(MAP_TOPIC), LATCHED_QOS),
-                            ros_topic(OBSTACLES_TOPIC): node.create_publisher(PointCloud2, ros_topic(OBSTACLES_TOPIC),
-                                                                              LATCHED_QOS)}
+        self._publishers = {topic: node.create_publisher(msg_type, topic, LATCHED_QOS)
+                            for topic, msg_type in ((ros_topic(MAP_TOPIC), OccupancyGrid),
+                                                    (ros_topic(OBSTACLES_TOPIC), PointCloud2),
+                                                    (MARKING_TOPIC, PointCloud2))}
         for n in ugv_names:
             topic = ros_topic(f"/{n}{INITIAL_POSE}")
             self._publishers[topic] = node.create_publisher(PoseWithCovarianceStamped, topic, LATCHED_QOS)
         self._markers = node.create_publisher(MarkerArray, "/uav/markers", LATCHED_QOS)
+        self._marker_ids = {n: i for i, n in enumerate(ugv_names)}  # one id per UGV: RViz replaces its markers
         self._ugvs: dict[str, tuple[float, float, float]] = {}
         self._plans: dict[str, np.ndarray] = {}
         self._frontiers = np.zeros((0, 2))
         self._markers_changed = False
         self._next_markers = -np.inf
-        self._last: dict[str, bytes] = {}  # topic in REPUBLISHED -> its last message, serialized
+        self._clouds: list[CloudSample] = []  # the last obstacle cloud in each form, published again
         self._next_republish = -np.inf
 
     def add(self, s: Sample) -> None:
         self._markers_from(s)
-        topic = ros_topic(getattr(s, "topic", ""))
-        publisher = self._publishers.get(topic)
-        if publisher is not None:
-            m = ros_message(s)
-            if m is not None:
-                publisher.publish(m.cdr)
-                if topic in REPUBLISHED:
-                    self._last[topic] = m.cdr
-                    self._next_republish = s.t + REPUBLISH_PERIOD_S
+        if isinstance(s, CloudSample) and s.topic == OBSTACLES_TOPIC:
+            self._clouds = [s, marking_sample(s)]
+            for cloud in self._clouds:
+                self._publish(cloud)
+            self._next_republish = s.t + REPUBLISH_PERIOD_S
+        else:
+            self._publish(s)
         if s.t >= self._next_republish:
             self._next_republish = s.t + REPUBLISH_PERIOD_S
-            for topic, cdr in self._last.items():
-                self._publishers[topic].publish(cdr)
+            for cloud in self._clouds:
+                self._publish(dataclasses.replace(cloud, t=s.t, stamp=s.t))
         if self._markers_changed and s.t >= self._next_markers:
             self._next_markers, self._markers_changed = s.t + MARKERS_PERIOD_S, False
-            self._markers.publish(convert.markers_msg(s.t, ugvs=self._ugvs, frontiers=self._frontiers, paths=self._plans))
+            self._markers.publish(convert.markers_msg(s.t, ids=self._marker_ids, ugvs=self._ugvs,
+                                                      frontiers=self._frontiers, paths=self._plans))
+
+    def _publish(self, s: Sample) -> None:
+        """`s` on its ROS topic, if it is one this publishes."""
+        publisher = self._publishers.get(ros_topic(getattr(s, "topic", "")))
+        if publisher is None:
+            return
+        m = ros_message(s)
+        if m is not None:
+            publisher.publish(m.cdr)
 
     def _markers_from(self, s: Sample) -> None:
         """Keep what the markers draw: the estimates, the frontiers and the plans."""

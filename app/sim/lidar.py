@@ -7,8 +7,10 @@ and the holes the UAV must find are invisible to it (the point of the thesis). B
 
 Output follows sensor_msgs/LaserScan in the frame `robot_k/base_scan` (base_link's axes, at the
 scanner): `angle_min = 0`, counter-clockwise, `ranges[i]` at `i * angle_increment`, float32 metres,
-`+inf` for no return (nothing within range_max, or a dropped beam: REP-117). The scan is taken at
-one instant (the LDS-01's 0.2 s sweep is not modelled).
+as REP-117 has them: `+inf` where nothing is within range_max (a miss, which may clear free space
+along the beam), NaN for a dropped beam (no measurement at all: it says nothing of what is along
+it, and a consumer must not clear with it). The scan is taken at one instant (the LDS-01's 0.2 s
+sweep is not modelled).
 """
 
 from __future__ import annotations
@@ -45,7 +47,7 @@ class Lidar:
         r = hits.t_hit.astype(np.float64) + cfg.lidar_range_min_m
         r += cfg.lidar_noise_m * rng.standard_normal(len(r))
         r[(r > cfg.lidar_range_max_m) | ~np.isfinite(hits.t_hit)] = np.inf
-        r[rng.random(len(r)) < cfg.lidar_dropout] = np.inf
         r = np.maximum(r, cfg.lidar_range_min_m)
+        r[rng.random(len(r)) < cfg.lidar_dropout] = np.nan
         return LaserScan(stamp_s, r.astype(np.float32), 0.0, self.angle_increment, cfg.lidar_range_min_m,
                          cfg.lidar_range_max_m, self.T_base_scan.copy(), self.frame_id)

@@ -93,7 +93,7 @@ def ugv_mesh() -> o3d.geometry.TriangleMesh:
         w = o3d.geometry.TriangleMesh.create_cylinder(radius=0.033, height=0.018, resolution=24)
         w.rotate(o3d.geometry.get_rotation_matrix_from_xyz((math.pi / 2, 0, 0)), center=(0, 0, 0))
         body += w.translate((0.0, side * WHEEL_Y_M, 0.033))
-    body += _cylinder(0.035, 0.03, pose2d(-0.02, 0.0, 0.0, z=UGV_HEIGHT_M - 0.03))  # LDS-01 (lidar plane ~0.17)
+    body += _cylinder(0.035, 0.03, pose2d(-0.032, 0.0, 0.0, z=UGV_HEIGHT_M - 0.03))  # LDS-01, over base_scan
     # The marker sits on a thin board on top, its centre MARKER_OFFSET_M behind base_link, so that
     # the thesis's eq. 3.2 (centre = marker + offset along the marker's x) holds.
     body += _box(BOARD_SIZE_M, BOARD_SIZE_M, 0.003,
