@@ -178,7 +178,8 @@ class Ros2Config:
                                   doc="a UGV whose odometry stops this long (wall time) is lost: stopped, no longer commanded")
     clock_timeout_s: float = param(5.0, unit="s", lo=0.5, hi=60.0,
                                    doc="a /clock silent this long (wall time) is continued on the wall clock, and reported")
-    publish: bool = param(False, doc="publish /map, /uav/obstacles, /NAME/initialpose and /uav/markers (always with the ros2 backend)")
+    publish: bool = param(False, doc="publish /map, /uav/obstacles (and /marking), /NAME/initialpose and "
+                                     "/uav/markers (always with the ros2 backend)")
 
 
 @dataclass(frozen=True)

@@ -62,6 +62,7 @@ class Wire:
         self.bytes: dict[str, int] = defaultdict(int)
         self.latency: list[float] = []
         self.clock = 0.0
+        self._last_cloud = b""
         n = self.ros.node
         topics = {"/camera/camera/color/image_raw": Image, "/camera/camera/color/camera_info": CameraInfo,
                   "/camera/camera/depth/image_rect_raw": Image, "/camera/camera/depth/camera_info": CameraInfo}
@@ -76,7 +77,9 @@ class Wire:
         self.bytes[topic] += len(raw)
 
     def _cloud(self, msg: PointCloud2) -> None:
-        if msg.width:
+        # a new cloud only: the same one published again is stamped at its republication
+        if msg.width and bytes(msg.data) != self._last_cloud:
+            self._last_cloud = bytes(msg.data)
             self.latency.append(self.clock - convert.stamp_s(msg.header.stamp))
 
 
