@@ -120,8 +120,8 @@ def run_headless(session: Session, *, max_sim_s: float = 3600.0) -> dict:
     t0 = time.perf_counter()
     try:
         mission.launch_survey()
-    except MissionConflict as exc:
-        mission.crash(exc)
+    except MissionConflict as exc:  # e.g. a preflight check failed: the mission ends failed, with why
+        mission.fail(f"the survey was refused: {exc}")
     run_to_end(mission, max_sim_s=max_sim_s, observers=[session.observe])
     wall = time.perf_counter() - t0
     report = session.report()

@@ -174,7 +174,7 @@ def test_a_step_that_raises_ends_the_mission_failed_with_the_error_and_the_vehic
     assert m.snapshot().phase == "failed"
 
 
-def test_a_refused_exploration_and_a_time_limit_end_the_headless_mission_failed_with_why_and_no_traceback(caplog):
+def test_refusals_and_a_time_limit_end_the_headless_mission_failed_with_why_and_no_traceback(caplog):
     from app.interfaces import UgvRefused
     from tests.console_server import FAST
 
@@ -196,4 +196,15 @@ def test_a_refused_exploration_and_a_time_limit_end_the_headless_mission_failed_
     run_to_end(late, max_sim_s=5.0)
     assert late.snapshot().phase == "failed" and not late.snapshot().crashed
     assert late.snapshot().last_error == "the survey did not finish within 5 s of mission time"
+    from app.backends.compose import SimProvider
+    from app.session import open_session, run_headless
+
+    session = open_session(SimProvider(s), _config(s, *quick))
+    try:
+        session.mission.launch_survey()  # launched already: the headless launch is refused
+        report = run_headless(session, max_sim_s=60)
+    finally:
+        session.close()
+    assert report["phase"] == "failed" and not session.mission.snapshot().crashed
+    assert session.mission.snapshot().last_error == "the survey was refused: cannot launch a survey in phase 'survey'"
     assert not [r for r in caplog.records if r.exc_info]  # said in one line each, no traceback
