@@ -25,13 +25,17 @@ for the first cloud it gets and exits.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
+import re
 import sys
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+from pathlib import Path
 
 import numpy as np
+import yaml  # a dependency of ros-rclpy, which every user of this module has
 
 RELEASES = ("kilted", "jazzy")  # jazzy's rules are main's
 
@@ -43,6 +47,20 @@ class Source:
     max_obstacle_height: float = 0.0
     obstacle_max_range: float = 2.5
     obstacle_min_range: float = 0.0
+
+
+def readme_source() -> dict:
+    """The nav2 observation source of the README (section "nav2"), as its YAML snippet has it."""
+    text = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+    snippet = re.search(r"```yaml\n(global_costmap:.*?)```", text, re.S)
+    assert snippet is not None, "the README's nav2 snippet"
+    layer = yaml.safe_load(snippet.group(1))["global_costmap"]["global_costmap"]["ros__parameters"]["uav_obstacle_layer"]
+    return layer[layer["observation_sources"]]
+
+
+# the README's source in the global costmap; in a local costmap its range at the default (2.5 m)
+GLOBAL_SOURCE = Source(**{f.name: readme_source()[f.name] for f in fields(Source) if f.name in readme_source()})
+LOCAL_SOURCE = dataclasses.replace(GLOBAL_SOURCE, obstacle_max_range=Source().obstacle_max_range)
 
 
 @dataclass(frozen=True)

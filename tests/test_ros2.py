@@ -44,7 +44,10 @@ from app.session import open_session  # noqa: E402
 from app.sim.robots import RemoteTruth  # noqa: E402
 from app.sim.scenario import load_scenario  # noqa: E402
 from app.mission.runner import safe_step  # noqa: E402
+from app.ros2.outputs import MARKING_TOPIC  # noqa: E402
+from pipeline.frames import pose2d  # noqa: E402
 from tests.console_server import wait_for  # noqa: E402
+from tests.nav2_costmap import GLOBAL_SOURCE, Costmap, cloud_points, lethal  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 pytestmark = pytest.mark.slow
@@ -242,15 +245,26 @@ def test_a_plain_rclpy_ugv_is_localized_and_driven_and_the_outputs_reach_ros_too
                 assert pose.covariance[0] > 0 and pose.covariance[35] > 0
                 cloud = listener.last["/uav/obstacles"]
                 assert [f.name for f in cloud.fields] == ["x", "y", "z"] and cloud.point_step == 12
-                # a volatile subscriber that joins now, as nav2's obstacle layer subscribes, still gets the cloud
-                late = Listener({"/uav/obstacles": (PointCloud2, SENSOR_QOS)})
+                # a volatile subscriber that joins now, as nav2's obstacle layer subscribes, still gets the
+                # clouds, stamped when published again, and marks every point with the README's source
+                joined = m.snapshot().t
+                late = Listener({"/uav/obstacles": (PointCloud2, SENSOR_QOS), MARKING_TOPIC: (PointCloud2, SENSOR_QOS)})
                 try:
                     def late_heard() -> bool:
                         session.observe(m)
-                        return "/uav/obstacles" in late.last
+                        return {"/uav/obstacles", MARKING_TOPIC} <= set(late.last)
 
-                    _step_until(m, late_heard, timeout_s=120, what="the obstacle cloud at a late volatile subscriber")
+                    _step_until(m, late_heard, timeout_s=120, what="the obstacle clouds at a late volatile subscriber")
                     assert late.last["/uav/obstacles"].data == cloud.data
+                    marking = late.last[MARKING_TOPIC]
+                    assert marking.header.frame_id == "map" and convert.stamp_s(marking.header.stamp) >= joined
+                    pts = cloud_points(marking.fields, marking.data, marking.point_step, marking.width, marking.height,
+                                       marking.is_bigendian)
+                    site = Costmap((-0.5, -0.5), (round((s.arena.size[0] + 1) / 0.05), round((s.arena.size[1] + 1) / 0.05)))
+                    robot = pose2d(*m.snapshot().ugv_pose_estimate_live[u.name])  # TF's map -> the robot, as nav2 has it
+                    mask = lethal(pts, np.eye(4), robot, GLOBAL_SOURCE, site)
+                    cells, inside = site.cells(pts[:, :2])
+                    assert len(pts) == cloud.width and inside.all() and mask[cells[:, 1], cells[:, 0]].all()
                 finally:
                     late.close()
                 m.abort()

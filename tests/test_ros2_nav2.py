@@ -46,14 +46,11 @@ from app.sim.scenario import load_scenario  # noqa: E402
 from pipeline.frames import invert, pose2d  # noqa: E402
 from pipeline.occupancy import LogOddsGrid, scan_points  # noqa: E402
 from tests.console_server import FAST, wait_for  # noqa: E402
-from tests.nav2_costmap import Costmap, Source, cloud_points, lethal  # noqa: E402
+from tests.nav2_costmap import (GLOBAL_SOURCE, LOCAL_SOURCE, Costmap, cloud_points, lethal,  # noqa: E402
+                                readme_source)
 from tests.test_sim_geometry import world_with  # noqa: E402  (the closed 4 x 3 m arena of the geometry tests)
 
 ROOT = Path(__file__).resolve().parent.parent
-# the README's nav2 observation source (section "nav2"): nav2_params.yaml's max_obstacle_height, the
-# robot's base frame as sensor_frame, and in the global costmap a range over the whole site
-GLOBAL_SOURCE = Source(max_obstacle_height=2.0, obstacle_max_range=10.0)
-LOCAL_SOURCE = Source(max_obstacle_height=2.0)  # the range left at its default, 2.5 m
 
 
 @pytest.fixture()
@@ -105,6 +102,10 @@ def test_every_obstacle_and_hole_the_survey_found_is_marked_by_nav2s_obstacle_la
     assert len(truth_holes) == 3 and all(_in_hole(found, h).sum() >= 10 for h in truth_holes)  # the survey found them
     assert (found[:, 2] < 0).sum() > 100  # the holes' points lie below the floor in the 3D cloud
 
+    readme = readme_source()
+    assert (readme["topic"], readme["data_type"], readme["marking"], readme["clearing"]) == \
+        (MARKING_TOPIC, "PointCloud2", True, False)
+    assert GLOBAL_SOURCE.max_obstacle_height == 2.0 and GLOBAL_SOURCE.min_obstacle_height == 0.0  # the default
     topic, msg, pts = _decoded(marking_sample(cloud))
     assert topic == MARKING_TOPIC and msg.header.frame_id == "map" and len(pts) == len(found)
     assert np.allclose(pts[:, :2], found[:, :2], atol=1e-6) and np.all(pts[:, 2] == np.float32(MARKING_Z_M))
