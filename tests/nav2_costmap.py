@@ -2,7 +2,7 @@
 check that what the console publishes for nav2 is marked with the README's settings.
 
 The rules, from ros-navigation/navigation2 (nav2_costmap_2d/src/observation_buffer.cpp and
-plugins/obstacle_layer.cpp, branches kilted, jazzy and main):
+plugins/obstacle_layer.cpp, branches kilted, jazzy, lyrical and main):
 
 - ObservationBuffer::bufferCloud: the sensor origin is the origin of `sensor_frame` (the cloud's
   frame_id when empty) in the costmap's global frame; the cloud goes into the global frame and
@@ -12,7 +12,7 @@ plugins/obstacle_layer.cpp, branches kilted, jazzy and main):
   its max_obstacle_height (2.0), then, by release:
   * kilted: the 3D squared distance from the origin must be < obstacle_max_range^2 (2.5 m) and
     >= obstacle_min_range^2 (0.0), and the point inside the costmap;
-  * jazzy and main: the origin itself must be inside the costmap (else the whole observation is
+  * jazzy, lyrical and main: the origin itself must be inside the costmap (else the whole observation is
     skipped), the point inside it, its planar world distance <= obstacle_max_range, and its
     distance in cells, int(hypot(dx, dy)), <= cellDistance(obstacle_max_range) = ceil(r / res).
   A point that passes marks its cell LETHAL. `lethal` applies the rules of both: a point marks only
@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 import yaml  # a dependency of ros-rclpy, which every user of this module has
 
-RELEASES = ("kilted", "jazzy")  # jazzy's rules are main's
+RELEASES = ("kilted", "jazzy")  # jazzy's rules are lyrical's and main's
 
 
 @dataclass(frozen=True)
