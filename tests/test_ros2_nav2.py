@@ -231,6 +231,10 @@ def test_a_topic_is_said_silent_counted_from_its_subscription_or_its_publisher_n
         def warned() -> set[str]:
             return {e.source for e in graph.events.take() if e.message.startswith("no message on")}
 
+        # start() waits for the robot's cmd_vel subscription until a deadline on the frozen clock: seen first
+        for name in ("robot_1", "robot_2"):
+            wait_for(lambda n=name: graph.ros.node.get_subscriptions_info_by_topic(f"/{n}/cmd_vel"), timeout_s=60,
+                     what=f"{name}'s cmd_vel subscription")
         clock.now = 1100.0  # the survey flew: the UGVs are subscribed to only now
         ugv.start()
 
