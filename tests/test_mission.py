@@ -188,3 +188,39 @@ def test_a_headless_wait_nobody_ends_fails_the_mission_with_why_and_lands_the_ua
     assert "phase interrupted_wait" in snap.last_error and "mission.headless_wait_s = 5" in snap.last_error
     assert snap.t < 300  # the bound, not max_sim_s, ended it
     assert m._uav.link.phase in ("landing", "aborted")  # told to land
+
+
+def test_refusals_and_a_time_limit_end_the_headless_mission_failed_with_why_and_no_traceback(caplog):
+    from app.interfaces import UgvRefused
+    from tests.console_server import FAST
+
+    s = load_scenario("localization_single")
+    quick = [o for o in FAST if not o.startswith("sim.world.speed")]
+    m = _mission(s, *quick)
+
+    def refused():
+        raise UgvRefused("robot_1: nothing subscribes to /robot_1/cmd_vel after 10 s")
+
+    m._backend.ugvs["robot_1"].start = refused
+    m.launch_survey()
+    run_to_end(m, max_sim_s=600)
+    snap = m.snapshot()
+    assert snap.phase == "failed" and not snap.crashed  # a cause the mission knows, not a broken mission
+    assert snap.last_error == "the exploration was refused: robot_1: nothing subscribes to /robot_1/cmd_vel after 10 s"
+    late = _mission(s, *quick)
+    late.launch_survey()
+    run_to_end(late, max_sim_s=5.0)
+    assert late.snapshot().phase == "failed" and not late.snapshot().crashed
+    assert late.snapshot().last_error == "the survey did not finish within 5 s of mission time"
+    from app.backends.compose import SimProvider
+    from app.session import open_session, run_headless
+
+    session = open_session(SimProvider(s), _config(s, *quick))
+    try:
+        session.mission.launch_survey()  # launched already: the headless launch is refused
+        report = run_headless(session, max_sim_s=60)
+    finally:
+        session.close()
+    assert report["phase"] == "failed" and not session.mission.snapshot().crashed
+    assert session.mission.snapshot().last_error == "the survey was refused: cannot launch a survey in phase 'survey'"
+    assert not [r for r in caplog.records if r.exc_info]  # said in one line each, no traceback

@@ -158,14 +158,15 @@ class Mission:
             self._uav.record_path(now)
 
     def crash(self, exc: BaseException) -> None:
-        """A step raised: the mission fails with the error shown, the UGVs stop, the UAV lands.
+        """A step raised, or (`GaveUp`) a cause the mission knows ended it (a refusal, a time limit,
+        a wait nobody ends): the mission fails with the error shown, the UGVs stop, the UAV lands.
         The backend and the ground link keep running (heartbeats, the landing); Reset starts anew."""
         with self._lock:
-            self._crashed = True
-            if isinstance(exc, GaveUp):
-                message = f"{exc} (in phase {self._phase})"
+            if isinstance(exc, GaveUp):  # a cause the mission knows: said in one line, the mission not broken
+                message = str(exc)
                 log.error("mission failed: %s", message)
             else:
+                self._crashed = True
                 message = f"internal error in phase {self._phase}: {type(exc).__name__}: {exc}"
                 log.error("mission step failed", exc_info=exc)
             self._stop_vehicles()
