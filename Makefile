@@ -37,16 +37,25 @@ $(VENV)/bin/python:
 	@command -v $(PY) >/dev/null 2>&1 || { echo "Python 3.11 ($(PY)) is required"; exit 1; }
 	$(PY) -m venv $(VENV)
 
-# Open3D dlopens libusb-1.0 at import: without it every import of open3d fails.
+# Open3D dlopens libusb-1.0 at import: without it every import of open3d fails. g++ compiles tf2_msgs.
 $(SYSSTAMP): | $(VENV)/bin/python
 	@if ! ldconfig -p | grep -q 'libusb-1.0.so.0'; then \
 	  if [ "$$(id -u)" = 0 ]; then apt-get update -qq && apt-get install -y -qq libusb-1.0-0; \
 	  else echo "Missing system library: install the Debian package libusb-1.0-0 (sudo apt-get install libusb-1.0-0)"; exit 1; fi; \
 	fi
+	@if ! command -v g++ >/dev/null 2>&1; then \
+	  if [ "$$(id -u)" = 0 ]; then apt-get update -qq && apt-get install -y -qq g++; \
+	  else echo "Missing compiler: install the Debian package g++ (sudo apt-get install g++)"; exit 1; fi; \
+	fi
 	touch $@
 
-$(STAMP): pyproject.toml $(SYSSTAMP) | $(VENV)/bin/python
+# tf2_msgs has no wheel: ros_msgs/tf2_msgs builds one from the rosidl generators the ROS 2 wheels installed
+# (a few seconds of gcc), without build isolation since it needs them, with a setuptools that builds wheels itself.
+TF2_MSGS := ros_msgs/tf2_msgs
+$(STAMP): pyproject.toml $(TF2_MSGS)/setup.py $(TF2_MSGS)/pyproject.toml $(TF2_MSGS)/msg/TFMessage.msg $(SYSSTAMP) | $(VENV)/bin/python
 	$(VPY) -m pip install -q -e '.[test]'
+	$(VPY) -m pip install -q 'setuptools==80.9.0'
+	$(VPY) -m pip install -q --no-build-isolation ./$(TF2_MSGS)
 	touch $@
 
 # The browser tests drive Debian's Chromium through Playwright (no browser download).
