@@ -68,14 +68,15 @@ class LaserScan:
 
 @dataclass
 class Odometry:
-    """Wheel odometry, like nav_msgs/Odometry: pose of base_link in odom, and the measured twist."""
+    """Wheel odometry, like nav_msgs/Odometry: pose of base_footprint (TurtleBot3's odometry frame: the
+    robot's centre on the floor, where this project's base_link also is) in odom, and the measured twist."""
 
     stamp_s: float
     T_odom_base: np.ndarray  # (4, 4)
     v: float  # [m/s] measured forward speed
     w: float  # [rad/s] measured turn rate
     frame_id: str = "odom"
-    child_frame_id: str = "base_link"
+    child_frame_id: str = "base_footprint"
 
     @property
     def pose(self) -> tuple[float, float, float]:

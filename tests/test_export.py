@@ -12,7 +12,7 @@ import pytest
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from app.interfaces import ColorImage, DepthImage, LaserScan
+from app.interfaces import ColorImage, DepthImage, LaserScan, Odometry
 from app.export.maps import cloud_ply, combined_map, costmap_occupancy, map_pgm, map_yaml
 from app.export.mcap_sink import McapStream, encode, mcap_bytes
 from app.export.sampler import Reading, Recorder, Sampler, Sensors
@@ -205,6 +205,25 @@ def _estimate(x: float, y: float, yaw: float, readings: int = 1) -> UgvPoseEstim
     return UgvPoseEstimate(1, x, y, yaw, np.diag([0.01, 0.01, 0.02]), readings, 0, 0.0, 1.0, "mean", (x, y, 0.0))
 
 
+def test_the_sampler_places_each_ugv_odom_frame_in_map_as_a_localization_does():
+    """map -> NAME/odom (REP-105, what the live /tf carries): the initial estimate before the exploration
+    (where the odometry started), then the live estimate composed with the inverse of the wheel odometry
+    it corrects, so that map -> odom -> base_footprint is the mission's estimate."""
+    rec = Sampler()
+    snap = {"T_map_uav": np.eye(4), "obstacle_cloud": np.zeros((0, 3)), "obstacle_version": 0}
+    estimates = {"robot_1": _estimate(0.6, 0.5, 1.0)}
+    rec.add(Reading(0.0, snap, estimates=estimates))
+    odom = Odometry(1.0, pose2d(0.3, 0.1, 0.2), 0.0, 0.0, "robot_1/odom", "robot_1/base_footprint")
+    rec.add(Reading(1.0, {**snap, "ugv_pose_estimate_live": {"robot_1": (0.9, 0.8, 1.3)}}, estimates=estimates,
+                    odometry={"robot_1": odom}))
+    tf = [s for s in rec.samples() if isinstance(s, TransformSample) and s.child == "robot_1/odom"]
+    assert [(s.t, s.parent) for s in tf] == [(0.0, "map"), (1.0, "map")]
+    np.testing.assert_allclose(tf[0].T, pose2d(0.6, 0.5, 1.0))
+    np.testing.assert_allclose(tf[1].T @ odom.T_odom_base, pose2d(0.9, 0.8, 1.3), atol=1e-12)
+    (recorded,) = [s for s in rec.samples() if isinstance(s, OdometrySample)]
+    assert (recorded.frame_id, recorded.child_frame_id) == ("robot_1/odom", "robot_1/base_footprint")
+
+
 def test_the_sampler_records_frames_clouds_maps_and_new_events_once():
     grid, data = _grid()
     rec = Sampler()
@@ -221,7 +240,7 @@ def test_the_sampler_records_frames_clouds_maps_and_new_events_once():
         rec.add(Reading(t, snap, events[rec.next_event:], estimates=estimates))
     samples = rec.samples()
     children = {s.child for s in samples if isinstance(s, TransformSample)}
-    assert children == {"uav/base_link", "robot_1/ground_truth"}
+    assert children == {"uav/base_link", "robot_1/ground_truth", "robot_1/odom"}  # odom: once it is localized
     assert [s.message for s in samples if isinstance(s, LogSample)] == ["survey launched", "robot_1 localized"]
     (pose,) = [s for s in samples if isinstance(s, PoseSample)]  # the estimate, once: it did not change
     assert pose.topic == "/robot_1/initial_pose" and pose.covariance[5, 5] == pytest.approx(0.02)

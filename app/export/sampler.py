@@ -7,8 +7,9 @@ rosbag2 (app/export/rosbag.py) and the live ROS 2 topics (app/ros2/outputs.py).
 sampled step, as a typed :class:`Reading`. :class:`Sampler` turns readings into samples through one
 rate limiter (:class:`Recorder`) and hands them to its sink.
 
-Topics: /tf with map -> uav/base_link, map -> NAME/base_link (each UGV's own localization during
-exploration), map -> NAME/ground_truth (the simulator's truth, when the console's display gives
+Topics: /tf with map -> uav/base_link, map -> NAME/odom (each UGV's odometry frame as its
+localization places it, REP-105: what the live ROS outputs publish), map -> NAME/base_link (each UGV's
+own localization during exploration, which the replay draws), map -> NAME/ground_truth (the simulator's truth, when the console's display gives
 it) and, when they change, the sensor mounts uav/base_link -> the camera frames and
 NAME/base_link -> NAME/base_scan; /arena (the site's survey area, once); /NAME/initial_pose (the
 UAV's estimate with its covariance, when it changes); /NAME/odom (wheel odometry); /obstacles;
@@ -224,14 +225,16 @@ class Sampler:
             rec.transform(t, "map", f"{name}/ground_truth", pose2d(x, y, yaw))
         for name, (x, y, yaw) in (snapshot.get("ugv_pose_estimate_live") or {}).items():
             rec.transform(t, "map", f"{name}/base_link", pose2d(x, y, yaw))
+        for name, T in self._map_odom(r).items():
+            rec.transform(t, "map", f"{name}/odom", T)
         for name, est in r.estimates.items():
             rec.pose(t, f"/{name}/initial_pose", "map", pose2d(est.x, est.y, est.yaw),
                      version=(est.x, est.y, est.yaw, est.readings), covariance=planar_covariance_6x6(est.covariance),
                      stamp=est.last_stamp_s)
         for name, odom in r.odometry.items():
             if odom is not None:
-                rec.odometry(t, f"/{name}/odom", f"{name}/odom", f"{name}/base_link", odom.T_odom_base, odom.v, odom.w,
-                             stamp=odom.stamp_s)
+                rec.odometry(t, f"/{name}/odom", f"{name}/odom", f"{name}/base_footprint", odom.T_odom_base, odom.v,
+                             odom.w, stamp=odom.stamp_s)
         rec.cloud(t, OBSTACLES_TOPIC, "map", snapshot["obstacle_cloud"], version=snapshot["obstacle_version"],
                   rgba=OBSTACLE_RGBA, stamp=r.cloud_stamp)
         frontiers = np.asarray(snapshot.get("frontiers", np.zeros((0, 2))), float).reshape(-1, 2)
@@ -253,6 +256,19 @@ class Sampler:
             if e.seq > self._last_seq:
                 rec.log(e.t, e.level, e.source, e.message)
                 self._last_seq = e.seq
+
+    @staticmethod
+    def _map_odom(r: Reading) -> dict[str, np.ndarray]:
+        """Each UGV's odometry frame in map, as a localization publishes map -> odom (REP-105): its
+        estimated pose now composed with the inverse of the wheel odometry that pose corrects; before
+        the exploration (no odometry in the mission yet) its estimated initial pose, where its
+        odometry started (the mission's own T_map_odom)."""
+        out = {name: pose2d(e.x, e.y, e.yaw) for name, e in r.estimates.items()}
+        for name, (x, y, yaw) in (r.snapshot.get("ugv_pose_estimate_live") or {}).items():
+            odom = r.odometry.get(name)
+            if odom is not None:
+                out[name] = pose2d(x, y, yaw) @ np.linalg.inv(odom.T_odom_base)
+        return out
 
     def _sensors(self, t: float, sensors: Sensors) -> None:
         rec, opt = self.recorder, self.images

@@ -12,6 +12,7 @@ map_server loads the PGM export), sensor_msgs/LaserScan, nav_msgs/Path, rcl_inte
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -25,6 +26,7 @@ from pipeline.occupancy import trinary
 
 TYPESTORE = get_typestore(Stores.ROS2_KILTED)
 T = TYPESTORE.types
+TF_TYPE = "tf2_msgs/msg/TFMessage"
 LOG_LEVEL = {"debug": 10, "info": 20, "warning": 30, "error": 40}  # rcl_interfaces/Log levels
 
 
@@ -58,15 +60,23 @@ def _vector(x: float = 0.0, y: float = 0.0, z: float = 0.0):
     return T["geometry_msgs/msg/Vector3"](x=float(x), y=float(y), z=float(z))
 
 
+def _transform_stamped(s: TransformSample):
+    p = _pose(s.T)
+    tf = T["geometry_msgs/msg/Transform"](translation=_vector(p.position.x, p.position.y, p.position.z),
+                                          rotation=p.orientation)
+    return T["geometry_msgs/msg/TransformStamped"](header=_header(s.t, s.parent), child_frame_id=s.child, transform=tf)
+
+
+def tf_message(transforms: Iterable[TransformSample]) -> bytes:
+    """Transforms as one serialized tf2_msgs/TFMessage: /tf_static must hold every static transform in
+    its one latched message, as tf2's StaticTransformBroadcaster sends them."""
+    return bytes(TYPESTORE.serialize_cdr(T[TF_TYPE](transforms=[_transform_stamped(s) for s in transforms]), TF_TYPE))
+
+
 def _message(s: Sample):
     """(message type, message) of a sample, or None for one with no ROS form."""
     if isinstance(s, TransformSample):
-        p = _pose(s.T)
-        tf = T["geometry_msgs/msg/Transform"](translation=_vector(p.position.x, p.position.y, p.position.z),
-                                              rotation=p.orientation)
-        stamped = T["geometry_msgs/msg/TransformStamped"](header=_header(s.t, s.parent), child_frame_id=s.child,
-                                                          transform=tf)
-        return "tf2_msgs/msg/TFMessage", T["tf2_msgs/msg/TFMessage"](transforms=[stamped])
+        return TF_TYPE, T[TF_TYPE](transforms=[_transform_stamped(s)])
     if isinstance(s, PoseSample):
         header = _header(s.t if s.stamp is None else s.stamp, s.frame_id)
         if s.covariance is None:

@@ -34,6 +34,9 @@ COMMAND_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=History
 CLOCK_QOS = QoSProfile(reliability=ReliabilityPolicy.BEST_EFFORT, history=HistoryPolicy.KEEP_LAST, depth=1)
 LATCHED_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=1,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# tf2's own: DynamicBroadcasterQoS on /tf, StaticBroadcasterQoS on /tf_static (a late listener gets the mounts)
+TF_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=100)
+TF_STATIC_QOS = LATCHED_QOS
 
 
 FASTDDS_PROFILE = Path(__file__).with_name("fastdds.xml")

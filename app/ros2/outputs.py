@@ -10,6 +10,11 @@ published in its one ROS 2 form (app/ros2/cdr.py, serialized: rclpy publishes it
   covariance over x, y, yaw), when the estimate changes;
 - `/uav/markers` (visualization_msgs/MarkerArray: UGV estimates, frontiers, planned paths), when
   one of them changed, at most every MARKERS_PERIOD_S.
+- `/tf` (tf2_msgs/TFMessage, tf2's QoS) with the transforms the console's localization owns (REP-105):
+  `map -> <name>/odom` for each UGV (its estimated pose composed with the inverse of the wheel
+  odometry it corrects, as AMCL publishes it) and `map -> uav/base_link` (the vehicle's estimate), at
+  the pose rate; the robots publish the rest of the tree (`<name>/odom -> <name>/base_footprint` and
+  the mounts on /tf_static, app/sim/robots.py for the simulated ones, their drivers on real robots).
 
 Maps and poses are reliable and transient local (a late RViz or costmap gets the last one). The
 obstacle cloud is also published again every REPUBLISH_PERIOD_S while nothing new comes (unchanged,
@@ -25,13 +30,14 @@ import numpy as np
 from geometry_msgs.msg import PoseWithCovarianceStamped
 from nav_msgs.msg import OccupancyGrid
 from sensor_msgs.msg import PointCloud2
+from tf2_msgs.msg import TFMessage  # built at install from the rosidl generators (ros_msgs/tf2_msgs)
 from visualization_msgs.msg import MarkerArray
 
 from app.ros2 import convert
 from app.ros2.cdr import ros_message
-from app.ros2.node import LATCHED_QOS, RosNode
-from app.samples import (FRONTIERS_TOPIC, INITIAL_POSE, MAP_TOPIC, OBSTACLES_TOPIC, CloudSample, PathSample,
-                         PoseSample, Sample, ros_topic)
+from app.ros2.node import LATCHED_QOS, TF_QOS, RosNode
+from app.samples import (FRONTIERS_TOPIC, INITIAL_POSE, MAP_TOPIC, OBSTACLES_TOPIC, TF_TOPIC, CloudSample, PathSample,
+                         PoseSample, Sample, TransformSample, ros_topic)
 from pipeline.frames import yaw_of
 
 MARKERS_PERIOD_S = 1.0  # [s of mission time]
@@ -51,6 +57,7 @@ class RosOutputs:
             topic = ros_topic(f"/{n}{INITIAL_POSE}")
             self._publishers[topic] = node.create_publisher(PoseWithCovarianceStamped, topic, LATCHED_QOS)
         self._markers = node.create_publisher(MarkerArray, "/uav/markers", LATCHED_QOS)
+        self._tf = node.create_publisher(TFMessage, TF_TOPIC, TF_QOS)
         self._ugvs: dict[str, tuple[float, float, float]] = {}
         self._plans: dict[str, np.ndarray] = {}
         self._frontiers = np.zeros((0, 2))
@@ -61,6 +68,9 @@ class RosOutputs:
 
     def add(self, s: Sample) -> None:
         self._markers_from(s)
+        if isinstance(s, TransformSample) and s.parent == "map" and (s.child.endswith("/odom")
+                                                                      or s.child == "uav/base_link"):
+            self._tf.publish(ros_message(s).cdr)
         topic = ros_topic(getattr(s, "topic", ""))
         publisher = self._publishers.get(topic)
         if publisher is not None:

@@ -6,6 +6,12 @@ hardware speaks.
 - the simulated PX4 over MAVLink UDP, sending where PX4 SITL sends (`sim.px4.connection`,
   udpout:127.0.0.1:14540);
 - every UGV as a TurtleBot3 on ROS 2: `/<name>/scan`, `/<name>/odom`, obeying `/<name>/cmd_vel`;
+- its TF as the TurtleBot3's driver and robot_state_publisher give it: `<name>/odom ->
+  <name>/base_footprint` on /tf with each odometry message, and on /tf_static (transient local) the
+  simulator's configured mounts: `<name>/base_footprint -> <name>/base_link` (the same point: this
+  project's base_link is on the floor), `<name>/base_link -> <name>/base_scan` (the LiDAR) and
+  `uav/base_link -> uav/camera_color_optical`, `uav/camera_depth_optical` (the nominal camera mounts,
+  what the frames report, not the simulated mounting error);
 - the UAV's cameras as realsense-ros: colour and depth Image + CameraInfo at the processing rates
   (`sim.camera.color_process_hz`, `sim.camera.depth_process_hz`), stamped at capture and published when
   their latency has passed, rendered only while someone subscribes;
@@ -28,16 +34,20 @@ import sys
 import threading
 import time
 
+import numpy as np
 from geometry_msgs.msg import Twist, TwistStamped
 from nav_msgs.msg import Odometry as OdometryMsg
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import CameraInfo, Image, LaserScan as LaserScanMsg
 from std_msgs.msg import String
+from tf2_msgs.msg import TFMessage  # built at install from the rosidl generators (ros_msgs/tf2_msgs)
 
 from app.config import Config, load_config, warn_command_line_secrets
 from app.mavlink.transport import udp_endpoint
 from app.ros2 import convert
-from app.ros2.node import CLOCK_QOS, COMMAND_QOS, LATCHED_QOS, SENSOR_QOS, RCLError, RosNode
+from app.ros2.cdr import tf_message
+from app.ros2.node import CLOCK_QOS, COMMAND_QOS, LATCHED_QOS, SENSOR_QOS, TF_QOS, TF_STATIC_QOS, RCLError, RosNode
+from app.samples import TransformSample
 from app.sim.engine import FrameThrottle, Simulation, StepOutput
 from app.sim.px4 import SimulatedPx4
 from app.sim.scenario import Scenario, ScenarioError, load_scenario
@@ -48,6 +58,7 @@ from pipeline.params import ParamError
 log = logging.getLogger(__name__)
 
 TRUTH_PERIOD_S = 1.0  # [s of simulated time] /sim/truth
+CAMERA_FRAME = "uav/camera_{}_optical"  # realsense-ros's optical frames, in the UAV's namespace
 MAX_LAG_S = 1.0  # [s] a robot side this far behind its speed lets the clock slip (and says so)
 
 
@@ -85,6 +96,18 @@ class RobotSide:
             self._odom[name] = node.create_publisher(OdometryMsg, f"/{name}/{r.odom_topic}", SENSOR_QOS)
             node.create_subscription(twist_type, f"/{name}/{r.cmd_vel_topic}",
                                      lambda m, n=name: self._commands.put((n, *convert.twist_values(m))), COMMAND_QOS)
+        self._tf = node.create_publisher(TFMessage, "/tf", TF_QOS)
+        node.create_publisher(TFMessage, "/tf_static", TF_STATIC_QOS).publish(tf_message(self._mounts()))
+
+    def _mounts(self) -> list[TransformSample]:
+        """The static transforms (the module's docstring), stamped at the start."""
+        t = self.sim.t_s
+        mounts = [TransformSample(t, "uav/base_link", CAMERA_FRAME.format(kind), c.T_uav_camera)
+                  for kind, c in (("color", self.sim.color_camera), ("depth", self.sim.depth_camera))]
+        for name in self.ugvs:
+            mounts += [TransformSample(t, f"{name}/base_footprint", f"{name}/base_link", np.eye(4)),
+                       TransformSample(t, f"{name}/base_link", f"{name}/base_scan", self.sim.lidars[name].T_base_scan)]
+        return mounts
 
     def step(self) -> None:
         while not self._commands.empty():
@@ -108,7 +131,7 @@ class RobotSide:
     def _publish(self, out: StepOutput) -> None:
         cam = self.sim.color_camera, self.sim.depth_camera
         for kind, frames, camera in (("color", out.color, cam[0]), ("depth", out.depth, cam[1])):
-            frame_id = f"uav/camera_{kind}_optical"
+            frame_id = CAMERA_FRAME.format(kind)
             for f in frames:
                 a = f.image if kind == "color" else f.depth
                 self._infos[kind].publish(convert.camera_info_msg(f.K, camera.width, camera.height, f.stamp_s, frame_id))
@@ -116,9 +139,12 @@ class RobotSide:
         for name, scan in out.scans.items():
             if name in self._scans:
                 self._scans[name].publish(convert.scan_msg(scan, f"{name}/base_scan"))
-        for name, odom in out.odometry.items():
-            if name in self._odom:
-                self._odom[name].publish(convert.odom_msg(odom))
+        odometry = {name: odom for name, odom in out.odometry.items() if name in self._odom}
+        for name, odom in odometry.items():
+            self._odom[name].publish(convert.odom_msg(odom))
+        if odometry:
+            self._tf.publish(tf_message(TransformSample(o.stamp_s, o.frame_id, o.child_frame_id, o.T_odom_base)
+                                        for o in odometry.values()))
         self._clock.publish(ClockMsg(clock=convert.ros_time(out.t_s)))
         if out.t_s >= self._next_truth:
             self._next_truth = out.t_s + TRUTH_PERIOD_S

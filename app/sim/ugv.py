@@ -174,7 +174,7 @@ class Ugv:
     def odometry(self, stamp_s: float) -> Odometry:
         """The odometry message now."""
         return Odometry(stamp_s, pose2d(*self._odom), *self._odom_twist,
-                        frame_id=f"{self.name}/odom", child_frame_id=f"{self.name}/base_link")
+                        frame_id=f"{self.name}/odom", child_frame_id=f"{self.name}/base_footprint")
 
     def T_map_odom(self) -> np.ndarray:
         """Ground truth: the odom frame (the start pose) in map."""
