@@ -5,8 +5,8 @@ a sink of the one sampler (app/export/sampler.py), each sample in its one ROS 2 
 Topics, standard types, all in `map` unless said: /map (nav_msgs/OccupancyGrid), /uav/obstacles
 and /frontiers (sensor_msgs/PointCloud2), /NAME/initialpose (geometry_msgs/PoseWithCovarianceStamped),
 /NAME/odom (nav_msgs/Odometry, NAME/odom -> NAME/base_footprint), /tf (tf2_msgs/TFMessage: map ->
-uav/base_link, map -> NAME/odom, map -> NAME/base_link, NAME/base_link -> NAME/base_scan), /rosout (rcl_interfaces/Log),
-/NAME/scan (sensor_msgs/LaserScan in NAME/base_scan) and /NAME/plan and /uav/path (nav_msgs/Path),
+uav/base_link, map -> NAME/odom, map -> NAME/base_link, NAME/base_link -> NAME/base_scan), /rosout
+(rcl_interfaces/Log), /NAME/scan (sensor_msgs/LaserScan in NAME/base_scan) and /NAME/plan and /uav/path (nav_msgs/Path),
 at the `[recording]` rates of the MCAP recording; no camera images.
 
 Messages are serialized when they are recorded and appended to a spool file on disk, so memory

@@ -8,10 +8,10 @@ sampled step, as a typed :class:`Reading`. :class:`Sampler` turns readings into 
 rate limiter (:class:`Recorder`) and hands them to its sink.
 
 Topics: /tf with map -> uav/base_link, map -> NAME/odom (each UGV's odometry frame as its
-localization places it, REP-105: what the live ROS outputs publish), map -> NAME/base_link (each UGV's
-own localization during exploration, which the replay draws), map -> NAME/ground_truth (the simulator's truth, when the console's display gives
-it) and, when they change, the sensor mounts uav/base_link -> the camera frames and
-NAME/base_link -> NAME/base_scan; /arena (the site's survey area, once); /NAME/initial_pose (the
+localization places it, REP-105: what the live ROS outputs publish), map -> NAME/base_link (each
+UGV's own localization during exploration, which the replay draws), map -> NAME/ground_truth (the
+simulator's truth, when the console's display gives it) and, when they change, the sensor mounts
+uav/base_link -> the camera frames and NAME/base_link -> NAME/base_scan; /arena (the site's survey area, once); /NAME/initial_pose (the
 UAV's estimate with its covariance, when it changes); /NAME/odom (wheel odometry); /obstacles;
 /frontiers; /map (the merged grid); /uav/path and /NAME/plan (when they change); the camera
 images and /NAME/scan at their rates; /events.

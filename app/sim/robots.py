@@ -97,7 +97,8 @@ class RobotSide:
             node.create_subscription(twist_type, f"/{name}/{r.cmd_vel_topic}",
                                      lambda m, n=name: self._commands.put((n, *convert.twist_values(m))), COMMAND_QOS)
         self._tf = node.create_publisher(TFMessage, "/tf", TF_QOS)
-        node.create_publisher(TFMessage, "/tf_static", TF_STATIC_QOS).publish(tf_message(self._mounts()))
+        self._tf_static = node.create_publisher(TFMessage, "/tf_static", TF_STATIC_QOS)
+        self._tf_static.publish(tf_message(self._mounts()))  # once: latched for every later listener
 
     def _mounts(self) -> list[TransformSample]:
         """The static transforms (the module's docstring), stamped at the start."""
