@@ -106,10 +106,11 @@ def _publish_outputs(session: Session, config: Config) -> None:
     from app.ros2.outputs import RosOutputs
 
     ros = getattr(session.backend, "ros", None)  # a ROS 2 backend's node serves the outputs too
+    robots_tf = ros is None  # robots that are not on ROS (the embedded simulator's): their TF is the outputs'
     if ros is None:
         ros = RosNode("uav_console", domain=config.ros2.domain_id)
         session._owned.append(ros)
-    outputs = RosOutputs(ros, [u.name for u in session.backend.site.ugvs])
+    outputs = RosOutputs(ros, [u.name for u in session.backend.site.ugvs], robots_tf=robots_tf)
     session.outputs = Sampler.from_config(config.recording, outputs.add, images=False).observe
 
 

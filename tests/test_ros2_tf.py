@@ -7,6 +7,7 @@ The chain map -> robot_1/odom (the console, from the mission's estimate) -> robo
 robot's odometry) -> robot_1/base_link -> robot_1/base_scan (its mounts) is complete, each frame with one
 parent, the mounts are the simulator's, and the composed map -> base_footprint is the mission's estimate
 (the robot side's odometry without drift: a robot at rest then reads exactly its start).
+With the simulator in the console's process the console publishes that robot tree itself.
 Random ROS_DOMAIN_ID, discovery on this machine only.
 """
 
@@ -25,7 +26,10 @@ from scipy.spatial.transform import Rotation
 rclpy = pytest.importorskip("rclpy")
 
 from app.ros2.cdr import TF_TYPE, TYPESTORE  # noqa: E402
+from app.backends.compose import SimProvider  # noqa: E402
+from app.session import open_session  # noqa: E402
 from app.sim.camera import mount_transforms  # noqa: E402
+from app.sim.scenario import load_scenario  # noqa: E402
 from app.config import load_config  # noqa: E402
 from pipeline.frames import pose2d  # noqa: E402
 from tests.test_ros2 import ROOT, _session, _step_until, domain, free_udp_port, robots  # noqa: E402,F401
@@ -101,6 +105,36 @@ def _matrix(tf: dict) -> np.ndarray:
     return T
 
 
+def _wait_for_chain(session, m, listener: TfListener) -> dict:
+    """Step the mission (its ROS outputs after each step, as the runner feeds them) until the listener
+    has map -> ... -> base_scan and every mount; what it heard then."""
+    def chain_heard() -> bool:
+        session.observe(m)
+        heard = listener.heard()
+        return all(parent in heard.get(child, {}) for parent, child in CHAIN) and STATIC <= set(heard)
+
+    _step_until(m, chain_heard, timeout_s=120, what="map -> ... -> base_scan at the late listener")
+    return listener.heard()
+
+
+def _check_tree(heard: dict, config) -> dict[str, np.ndarray]:
+    """One parent per frame, the mounts static and the simulator's, map -> uav/base_link the console's;
+    the chain's transforms by child frame."""
+    parents = {child: set(p) for child, p in heard.items()}
+    assert all(len(p) == 1 for p in parents.values()), parents  # a tree: one parent per frame
+    assert {c for c, p in heard.items() for tf in p.values() if tf["static"]} == STATIC
+    assert set(heard["uav/base_link"]) == {"map"}  # the console's, from the vehicle's estimate
+    T = {child: _matrix(heard[child][parent]) for parent, child in CHAIN}
+    lidar = config.sim.ugv
+    np.testing.assert_allclose(T[f"{UGV}/base_scan"], pose2d(lidar.lidar_x_m, 0.0, 0.0, z=lidar.lidar_height_m),
+                               atol=1e-9)
+    np.testing.assert_allclose(T[f"{UGV}/base_link"], np.eye(4), atol=1e-12)
+    colour, depth = mount_transforms(config.camera)
+    np.testing.assert_allclose(_matrix(heard["uav/camera_color_optical"]["uav/base_link"]), colour, atol=1e-9)
+    np.testing.assert_allclose(_matrix(heard["uav/camera_depth_optical"]["uav/base_link"]), depth, atol=1e-9)
+    return T
+
+
 @pytest.mark.usefixtures("domain")
 def test_a_late_tf_listener_gets_the_whole_chain_from_map_to_the_lidar_and_it_is_the_missions_estimate():
     port = free_udp_port()
@@ -113,14 +147,7 @@ def test_a_late_tf_listener_gets_the_whole_chain_from_map_to_the_lidar_and_it_is
             _step_until(m, lambda: m.snapshot().phase != "survey", timeout_s=300, what="the survey")
             assert m.snapshot().phase == "map_initialised", m.snapshot().last_error
             listener = TfListener()  # joins now: the mounts reach it by transient local
-
-            def chain_heard() -> bool:
-                session.observe(m)  # the console's outputs, as the runner feeds them after each step
-                heard = listener.heard()
-                return all(parent in heard.get(child, {}) for parent, child in CHAIN) and STATIC <= set(heard)
-
-            _step_until(m, chain_heard, timeout_s=120, what="map -> ... -> base_scan at the late listener")
-            heard = listener.heard()
+            heard = _wait_for_chain(session, m, listener)
             # both publishers (the console's, the robot side's) with upstream Kilted's TFMessage type hash:
             # what a tf2 listener built from the real tf2_msgs matches
             tf_publishers = session.backend.ros.node.get_publishers_info_by_topic("/tf")
@@ -131,21 +158,29 @@ def test_a_late_tf_listener_gets_the_whole_chain_from_map_to_the_lidar_and_it_is
     assert len(tf_publishers) == 2
     assert {(i.topic_type, str(i.topic_type_hash)) for i in tf_publishers} == {
         (TF_TYPE, TYPESTORE.hash_rihs01(TF_TYPE))}
-    parents = {child: set(p) for child, p in heard.items()}
-    assert all(len(p) == 1 for p in parents.values()), parents  # a tree: one parent per frame
-    assert {c for c, p in heard.items() for tf in p.values() if tf["static"]} == STATIC
-    assert set(heard["uav/base_link"]) == {"map"}  # the console's, from the vehicle's estimate
-    T = {child: _matrix(heard[child][parent]) for parent, child in CHAIN}
-    config = load_config(None, s.site().config_overrides())
-    lidar = config.sim.ugv
-    np.testing.assert_allclose(T[f"{UGV}/base_scan"], pose2d(lidar.lidar_x_m, 0.0, 0.0, z=lidar.lidar_height_m),
-                               atol=1e-9)
-    np.testing.assert_allclose(T[f"{UGV}/base_link"], np.eye(4), atol=1e-12)
-    colour, depth = mount_transforms(config.camera)[:2]
-    np.testing.assert_allclose(_matrix(heard["uav/camera_color_optical"]["uav/base_link"]), colour, atol=1e-9)
-    np.testing.assert_allclose(_matrix(heard["uav/camera_depth_optical"]["uav/base_link"]), depth, atol=1e-9)
+    T = _check_tree(heard, load_config(None, s.site().config_overrides()))
     x, y, yaw = m.snapshot().ugv_estimate[UGV]
     T_map_base = T[f"{UGV}/odom"] @ T[f"{UGV}/base_footprint"]
     np.testing.assert_allclose(T_map_base, pose2d(x, y, yaw), atol=1e-6)
     truth = s.ugvs[0].pose
     assert np.hypot(x - truth[0], y - truth[1]) < 0.05  # and that estimate is where the robot is
+
+
+@pytest.mark.usefixtures("domain")
+def test_with_the_simulator_in_process_the_console_publishes_the_robots_tree_too():
+    """No robot side speaks for the embedded simulator's robots (`ros2.publish`): the console publishes
+    their odometry's transform (from the exploration on, when the mission reads it) and their mounts."""
+    scenario = load_scenario(SCENARIO)
+    config = load_config(None, scenario.site().config_overrides() + ["ros2.publish=true"])
+    session = open_session(SimProvider(scenario), config)
+    m = session.mission
+    listener = TfListener()
+    try:
+        m.launch_survey()
+        _step_until(m, lambda: m.snapshot().phase != "survey", timeout_s=300, what="the survey")
+        assert m.snapshot().phase == "map_initialised", m.snapshot().last_error
+        m.start_exploration()
+        _check_tree(_wait_for_chain(session, m, listener), config)
+    finally:
+        session.close()
+        listener.close()

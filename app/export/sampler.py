@@ -272,6 +272,10 @@ class Sampler:
 
     def _sensors(self, t: float, sensors: Sensors) -> None:
         rec, opt = self.recorder, self.images
+        for camera in (sensors.color, sensors.depth):  # the mounts also for the sinks without images (ROS's TF)
+            if camera is not None:
+                rec.transform(t, "uav/base_link", camera.frame_id, camera.T_uav_camera,
+                              version=np.asarray(camera.T_uav_camera, np.float64).tobytes())
         if opt is not None:
             if sensors.color is not None:
                 color = sensors.color
@@ -291,9 +295,7 @@ class Sampler:
 
     def _camera(self, t: float, topic: str, frame: ColorImage | DepthImage, make: Callable[[], np.ndarray],
                 quality: int) -> None:
-        """A camera's mount (when it changes) and its image (`make()`, only when one is due)."""
-        self.recorder.transform(t, "uav/base_link", frame.frame_id, frame.T_uav_camera,
-                                version=np.asarray(frame.T_uav_camera, np.float64).tobytes())
+        """A camera's image (`make()`, only when one is due)."""
         self.recorder.image(t, topic, frame.frame_id, make, version=(frame.stamp_s, frame.seq), quality=quality)
 
     @staticmethod

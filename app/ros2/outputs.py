@@ -15,6 +15,11 @@ published in its one ROS 2 form (app/ros2/cdr.py, serialized: rclpy publishes it
   odometry it corrects, as AMCL publishes it) and `map -> uav/base_link` (the vehicle's estimate), at
   the pose rate; the robots publish the rest of the tree (`<name>/odom -> <name>/base_footprint` and
   the mounts on /tf_static, app/sim/robots.py for the simulated ones, their drivers on real robots).
+  With the simulator in this process (`robots_tf`) nobody else speaks for its robots: the console then
+  also publishes their tree as app/sim/robots.py does, `<name>/odom -> <name>/base_footprint` from the
+  wheel odometry the mission reads (from the exploration on: before it the mission reads none), and
+  the mounts on `/tf_static` (transient local, every mount in its one message, as tf2's static
+  broadcaster sends them).
 
 Maps and poses are reliable and transient local (a late RViz or costmap gets the last one). The
 obstacle cloud is also published again every REPUBLISH_PERIOD_S while nothing new comes (unchanged,
@@ -34,10 +39,10 @@ from tf2_msgs.msg import TFMessage  # built at install from the rosidl generator
 from visualization_msgs.msg import MarkerArray
 
 from app.ros2 import convert
-from app.ros2.cdr import ros_message
-from app.ros2.node import LATCHED_QOS, TF_QOS, RosNode
-from app.samples import (FRONTIERS_TOPIC, INITIAL_POSE, MAP_TOPIC, OBSTACLES_TOPIC, TF_TOPIC, CloudSample, PathSample,
-                         PoseSample, Sample, TransformSample, ros_topic)
+from app.ros2.cdr import ros_message, tf_message
+from app.ros2.node import LATCHED_QOS, TF_QOS, TF_STATIC_QOS, RosNode
+from app.samples import (FRONTIERS_TOPIC, INITIAL_POSE, MAP_TOPIC, OBSTACLES_TOPIC, TF_TOPIC, CloudSample,
+                         OdometrySample, PathSample, PoseSample, Sample, TransformSample, ros_topic)
 from pipeline.frames import yaw_of
 
 MARKERS_PERIOD_S = 1.0  # [s of mission time]
@@ -46,9 +51,10 @@ REPUBLISHED = (ros_topic(OBSTACLES_TOPIC),)
 
 
 class RosOutputs:
-    """`add` is the sampler's sink (called from the mission's stepping thread)."""
+    """`add` is the sampler's sink (called from the mission's stepping thread). `robots_tf`: the robots
+    are simulated in this process, and their own TF is published here too (the module's docstring)."""
 
-    def __init__(self, ros: RosNode, ugv_names: list[str]):
+    def __init__(self, ros: RosNode, ugv_names: list[str], *, robots_tf: bool = False):
         node = ros.node
         self._publishers = {ros_topic(MAP_TOPIC): node.create_publisher(OccupancyGrid, ros_topic(MAP_TOPIC), LATCHED_QOS),
                             ros_topic(OBSTACLES_TOPIC): node.create_publisher(PointCloud2, ros_topic(OBSTACLES_TOPIC),
@@ -58,6 +64,10 @@ class RosOutputs:
             self._publishers[topic] = node.create_publisher(PoseWithCovarianceStamped, topic, LATCHED_QOS)
         self._markers = node.create_publisher(MarkerArray, "/uav/markers", LATCHED_QOS)
         self._tf = node.create_publisher(TFMessage, TF_TOPIC, TF_QOS)
+        self._tf_static = node.create_publisher(TFMessage, "/tf_static", TF_STATIC_QOS) if robots_tf else None
+        # child frame -> its mount; base_footprint -> base_link: the same point (base_link is on the floor)
+        self._mounts = {f"{n}/base_link": TransformSample(0.0, f"{n}/base_footprint", f"{n}/base_link", np.eye(4))
+                        for n in ugv_names}
         self._ugvs: dict[str, tuple[float, float, float]] = {}
         self._plans: dict[str, np.ndarray] = {}
         self._frontiers = np.zeros((0, 2))
@@ -68,9 +78,7 @@ class RosOutputs:
 
     def add(self, s: Sample) -> None:
         self._markers_from(s)
-        if isinstance(s, TransformSample) and s.parent == "map" and (s.child.endswith("/odom")
-                                                                      or s.child == "uav/base_link"):
-            self._tf.publish(ros_message(s).cdr)
+        self._tf_from(s)
         topic = ros_topic(getattr(s, "topic", ""))
         publisher = self._publishers.get(topic)
         if publisher is not None:
@@ -87,6 +95,18 @@ class RosOutputs:
         if self._markers_changed and s.t >= self._next_markers:
             self._next_markers, self._markers_changed = s.t + MARKERS_PERIOD_S, False
             self._markers.publish(convert.markers_msg(s.t, ugvs=self._ugvs, frontiers=self._frontiers, paths=self._plans))
+
+    def _tf_from(self, s: Sample) -> None:
+        if isinstance(s, TransformSample) and s.parent == "map":
+            if s.child.endswith("/odom") or s.child == "uav/base_link":  # the localization's, not the replay's
+                self._tf.publish(ros_message(s).cdr)
+        elif self._tf_static is None:
+            return
+        elif isinstance(s, TransformSample):  # a mount, sampled when it changes
+            self._mounts[s.child] = s
+            self._tf_static.publish(tf_message(self._mounts.values()))
+        elif isinstance(s, OdometrySample):
+            self._tf.publish(tf_message([TransformSample(s.stamp, s.frame_id, s.child_frame_id, s.T)]))
 
     def _markers_from(self, s: Sample) -> None:
         """Keep what the markers draw: the estimates, the frontiers and the plans."""
