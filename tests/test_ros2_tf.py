@@ -7,7 +7,8 @@ The chain map -> robot_1/odom (the console, from the mission's estimate) -> robo
 robot's odometry) -> robot_1/base_link -> robot_1/base_scan (its mounts) is complete, each frame with one
 parent, the mounts are the simulator's, and the composed map -> base_footprint is the mission's estimate
 (the robot side's odometry without drift: a robot at rest then reads exactly its start).
-With the simulator in the console's process the console publishes that robot tree itself.
+With the simulator in the console's process the console publishes that robot tree itself. And the
+tf2_msgs built at install reads the TFMessage CDR the project builds with rosbags.
 Random ROS_DOMAIN_ID, discovery on this machine only.
 """
 
@@ -25,7 +26,8 @@ from scipy.spatial.transform import Rotation
 
 rclpy = pytest.importorskip("rclpy")
 
-from app.ros2.cdr import TF_TYPE, TYPESTORE  # noqa: E402
+from app.ros2.cdr import TF_TYPE, TYPESTORE, tf_message  # noqa: E402
+from app.samples import TransformSample  # noqa: E402
 from app.backends.compose import SimProvider  # noqa: E402
 from app.session import open_session  # noqa: E402
 from app.sim.camera import mount_transforms  # noqa: E402
@@ -184,3 +186,19 @@ def test_with_the_simulator_in_process_the_console_publishes_the_robots_tree_too
     finally:
         session.close()
         listener.close()
+
+
+def test_the_built_tf2_msgs_reads_the_tf_messages_the_recordings_and_outputs_build():
+    """rosbags' tf2_msgs/TFMessage CDR (app/ros2/cdr.py, what /tf and /tf_static carry) read by the
+    type support built at install, field by field."""
+    from rclpy.serialization import deserialize_message
+    from tf2_msgs.msg import TFMessage
+
+    samples = [TransformSample(1.5, "map", f"{UGV}/odom", pose2d(0.5, 0.25, 0.3)),
+               TransformSample(0.0, f"{UGV}/base_link", f"{UGV}/base_scan", pose2d(-0.02, 0.0, 0.0, z=0.17))]
+    msg = deserialize_message(tf_message(samples), TFMessage)
+    assert [(tf.header.frame_id, tf.child_frame_id) for tf in msg.transforms] == [(s.parent, s.child) for s in samples]
+    assert (msg.transforms[0].header.stamp.sec, msg.transforms[0].header.stamp.nanosec) == (1, 500_000_000)
+    for tf, s in zip(msg.transforms, samples):
+        t, q = tf.transform.translation, tf.transform.rotation
+        np.testing.assert_allclose(_matrix({"xyz": [t.x, t.y, t.z], "xyzw": [q.x, q.y, q.z, q.w]}), s.T, atol=1e-12)

@@ -117,8 +117,9 @@ class BuildRosidl(build_ext):
         (package / "__init__.py").touch()
 
     def compiler_setup(self) -> None:
-        from setuptools._distutils.ccompiler import new_compiler
-        from setuptools._distutils.sysconfig import customize_compiler
+        """A compiler of its own for the plain shared libraries (build_ext makes its own only in run())."""
+        from distutils.ccompiler import new_compiler  # setuptools' distutils
+        from distutils.sysconfig import customize_compiler
 
         self.shared = new_compiler()
         customize_compiler(self.shared)
