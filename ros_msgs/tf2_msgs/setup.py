@@ -131,7 +131,7 @@ class BuildRosidl(build_ext):
         objects = self.shared.compile(
             srcs, output_dir=str(OUT / "obj" / generator), include_dirs=self.include_dirs,
             macros=[(f"{export}_{PKG}", None)] if export else [],
-            extra_preargs=["-std=c++17" if is_cpp else "-std=c11", "-fPIC", "-O2"])
+            extra_preargs=["-std=c++17" if is_cpp else "-std=c11"])  # the rest: Python's flags (-fPIC, -O3)
         self.shared.link_shared_object(
             objects, str(OUT / "lib" / f"lib{PKG}__{generator}.so"), libraries=libraries,
             library_dirs=self.library_dirs, target_lang="c++" if is_cpp else "c")
