@@ -14,6 +14,16 @@ published in its one ROS 2 form (app/ros2/cdr.py, serialized: rclpy publishes it
   covariance over x, y, yaw), when the estimate changes;
 - `/uav/markers` (visualization_msgs/MarkerArray: UGV estimates and their names, frontiers,
   planned paths), when one of them changed, at most every MARKERS_PERIOD_S.
+- `/tf` (tf2_msgs/TFMessage, tf2's QoS) with the transforms the console's localization owns (REP-105):
+  `map -> <name>/odom` for each UGV (its estimated pose composed with the inverse of the wheel
+  odometry it corrects, as AMCL publishes it) and `map -> uav/base_link` (the vehicle's estimate), at
+  the pose rate; the robots publish the rest of the tree (`<name>/odom -> <name>/base_footprint` and
+  the mounts on /tf_static, app/sim/robots.py for the simulated ones, their drivers on real robots).
+  With the simulator in this process (`robots_tf`) nobody else speaks for its robots: the console then
+  also publishes their tree as app/sim/robots.py does, `<name>/odom -> <name>/base_footprint` from the
+  wheel odometry the mission reads (from the exploration on: before it the mission reads none), and
+  the mounts on `/tf_static` (transient local, every mount in its one message, as tf2's static
+  broadcaster sends them).
 
 Maps and poses are reliable and transient local (a late RViz or costmap gets the last one). The
 obstacle clouds are also published again every REPUBLISH_PERIOD_S while nothing new comes, stamped
@@ -34,13 +44,14 @@ import numpy as np
 from geometry_msgs.msg import PoseWithCovarianceStamped
 from nav_msgs.msg import OccupancyGrid
 from sensor_msgs.msg import PointCloud2
+from tf2_msgs.msg import TFMessage  # built at install from the rosidl generators (ros_msgs/tf2_msgs)
 from visualization_msgs.msg import MarkerArray
 
 from app.ros2 import convert
-from app.ros2.cdr import ros_message
-from app.ros2.node import LATCHED_QOS, RosNode
-from app.samples import (FRONTIERS_TOPIC, INITIAL_POSE, MAP_TOPIC, OBSTACLES_TOPIC, CloudSample, PathSample,
-                         PoseSample, Sample, ros_topic)
+from app.ros2.cdr import ros_message, tf_message
+from app.ros2.node import LATCHED_QOS, TF_QOS, TF_STATIC_QOS, RosNode
+from app.samples import (FRONTIERS_TOPIC, INITIAL_POSE, MAP_TOPIC, OBSTACLES_TOPIC, TF_TOPIC, CloudSample,
+                         OdometrySample, PathSample, PoseSample, Sample, TransformSample, ros_topic)
 from pipeline.frames import yaw_of
 
 MARKERS_PERIOD_S = 1.0  # [s of mission time]
@@ -62,9 +73,10 @@ def marking_sample(s: CloudSample) -> CloudSample:
 
 
 class RosOutputs:
-    """`add` is the sampler's sink (called from the mission's stepping thread)."""
+    """`add` is the sampler's sink (called from the mission's stepping thread). `robots_tf`: the robots
+    are simulated in this process, and their own TF is published here too (the module's docstring)."""
 
-    def __init__(self, ros: RosNode, ugv_names: list[str]):
+    def __init__(self, ros: RosNode, ugv_names: list[str], *, robots_tf: bool = False):
         node = ros.node
         self._publishers = {topic: node.create_publisher(msg_type, topic, LATCHED_QOS)
                             for topic, msg_type in ((ros_topic(MAP_TOPIC), OccupancyGrid),
@@ -75,6 +87,11 @@ class RosOutputs:
             self._publishers[topic] = node.create_publisher(PoseWithCovarianceStamped, topic, LATCHED_QOS)
         self._markers = node.create_publisher(MarkerArray, "/uav/markers", LATCHED_QOS)
         self._marker_ids = {n: i for i, n in enumerate(ugv_names)}  # one id per UGV: RViz replaces its markers
+        self._tf = node.create_publisher(TFMessage, TF_TOPIC, TF_QOS)
+        self._tf_static = node.create_publisher(TFMessage, "/tf_static", TF_STATIC_QOS) if robots_tf else None
+        # child frame -> its mount; base_footprint -> base_link: the same point (base_link is on the floor)
+        self._mounts = {f"{n}/base_link": TransformSample(0.0, f"{n}/base_footprint", f"{n}/base_link", np.eye(4))
+                        for n in ugv_names}
         self._ugvs: dict[str, tuple[float, float, float]] = {}
         self._plans: dict[str, np.ndarray] = {}
         self._frontiers = np.zeros((0, 2))
@@ -85,6 +102,7 @@ class RosOutputs:
 
     def add(self, s: Sample) -> None:
         self._markers_from(s)
+        self._tf_from(s)
         if isinstance(s, CloudSample) and s.topic == OBSTACLES_TOPIC:
             self._clouds = [s, marking_sample(s)]
             for cloud in self._clouds:
@@ -109,6 +127,18 @@ class RosOutputs:
         m = ros_message(s)
         if m is not None:
             publisher.publish(m.cdr)
+
+    def _tf_from(self, s: Sample) -> None:
+        if isinstance(s, TransformSample) and s.parent == "map":
+            if s.child.endswith("/odom") or s.child == "uav/base_link":  # the localization's, not the replay's
+                self._tf.publish(ros_message(s).cdr)
+        elif self._tf_static is None:
+            return
+        elif isinstance(s, TransformSample):  # a mount, sampled when it changes
+            self._mounts[s.child] = s
+            self._tf_static.publish(tf_message(self._mounts.values()))
+        elif isinstance(s, OdometrySample):
+            self._tf.publish(tf_message([TransformSample(s.stamp, s.frame_id, s.child_frame_id, s.T)]))
 
     def _markers_from(self, s: Sample) -> None:
         """Keep what the markers draw: the estimates, the frontiers and the plans."""
