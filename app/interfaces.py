@@ -225,6 +225,12 @@ class Ugv(ABC):
         """Subscribe to its scan and odometry (delivered from now on); raises UgvRefused when the
         robot cannot be commanded."""
 
+    def check_commands(self, *, wait: bool = False) -> None:
+        """Raise UgvRefused when the robot could not be commanded now (`wait`: first give it the
+        backend's own time-out to become commandable, a driver still starting): asked before
+        take-off, so that a robot nobody could drive refuses the launch, not the exploration.
+        A robot of the process itself is always commandable."""
+
     @abstractmethod
     def poll(self) -> UgvReadings:
         """Scans, odometry and sensor events since the last poll."""

@@ -13,7 +13,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from app.backends.compose import uses_ros
-from app.interfaces import Backend, BackendProvider, TruthDisplay
+from app.interfaces import Backend, BackendProvider, TruthDisplay, UgvRefused
 from app.config import Config
 from app.evaluation.report import Evaluator
 from app.export.rosbag import RosbagRecorder
@@ -121,7 +121,7 @@ def run_headless(session: Session, *, max_sim_s: float = 3600.0) -> dict:
     t0 = time.perf_counter()
     try:
         mission.launch_survey()
-    except MissionConflict as exc:  # e.g. a preflight check failed: the mission ends failed, with why
+    except (MissionConflict, UgvRefused) as exc:  # a preflight check failed, a UGV nobody could command
         mission.crash(GaveUp(f"the survey was refused: {exc}"))
     run_to_end(mission, max_sim_s=max_sim_s, observers=[session.observe])
     wall = time.perf_counter() - t0

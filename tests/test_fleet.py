@@ -161,17 +161,33 @@ def test_robots_that_cannot_take_part_leave_the_assignment_and_exploration_ends(
     assert fleet.done and "no robot left" in fleet.events[-1][1]
 
 
-def test_a_robot_whose_wheels_do_not_follow_its_commands_is_found_stalled_and_stopped():
+@pytest.mark.parametrize("followed_first", [True, False])
+def test_commands_the_odometry_does_not_follow_are_stalled_wheels_after_motion_and_not_following_before(
+        followed_first):
     s, backend, fleet = _trapped_fleet(uav=True)
     _run(backend, fleet, 0.5)
-    backend.sim.ugvs["robot_1"].stuck = True  # wheels blocked: commands move nothing, odometry stands still
     a = fleet.agents["robot_1"]
+
+    def commanded(until) -> None:
+        t = backend.clock.now()
+        while a.active and not until() and backend.clock.now() < t + 15.0:
+            a.nav._send(0.1, 0.0)  # what its controller keeps asking for
+            backend.step()
+            fleet.on_readings()
+            fleet._check_health(backend.clock.now())
+
+    if followed_first:
+        commanded(lambda: a.followed)  # it drove: its odometry moved under the commands
+        assert a.active and a.followed
+    backend.sim.ugvs["robot_1"].stuck = True  # wheels blocked: commands move nothing, odometry stands still
     t = backend.clock.now()
-    while a.active and backend.clock.now() < t + 15.0:
-        a.nav._send(0.1, 0.0)  # what its controller keeps asking for
-        backend.step()
-        fleet.on_readings()
-        fleet._check_health(backend.clock.now())
+    commanded(lambda: False)
     assert not a.active and backend.clock.now() - t >= 10.0
-    assert any("robot_1: out of the exploration: wheels stalled" in m for _, m in fleet.events)
+    said = next(m for _, m in fleet.events if m.startswith("robot_1: out of the exploration"))
     assert backend.sim.ugvs["robot_1"]._cmd == (0.0, 0.0)
+    assert "sent up to 0.10 m/s, 0.00 rad/s for 10 s; odometry moved 0.000 m, 0.0 deg, twist 0.00 m/s" in said
+    if followed_first:
+        assert "wheels stalled" in said and fleet.summary()["not_following_commands"] == []
+    else:
+        assert "not following commands: its odometry never moved" in said
+        assert fleet.summary()["not_following_commands"] == ["robot_1"]

@@ -122,8 +122,10 @@ class Evaluator:
             state["poses_support_merging"] = state["obstacles_detected"] = "fail" if over else "pending"
         started = found.fleet is not None
         state["obstacles_in_costmaps"] = decide(self._obstacles_in_costmaps(found), started)
-        # contacts as the robots' own bumpers and cliff sensors said, and as the truth counted them
-        touched = found.fleet is not None and bool(found.fleet.contacts)
+        # contacts as the robots' own bumpers and cliff sensors said, and as the truth counted them;
+        # a robot not following commands (app/mission/fleet.py) did not traverse under control
+        touched = found.fleet is not None and (bool(found.fleet.contacts)
+                                               or bool(found.fleet.summary["not_following_commands"]))
         if expl is not None and known and ((expl["collisions"] or 0) > 0 or (expl["hole_falls"] or 0) > 0):
             touched = True
         if touched:
@@ -181,7 +183,7 @@ class Evaluator:
         out = {"time_s": round(t - fleet.t0, 2), **fleet.summary}
         if self.truth is None or fleet.merged is None:
             return {"coverage": None, "map_iou": None, "t90_s": None, "path_length_m": None, "overlap": None,
-                    "collisions": None, "hole_falls": None, "map_wall_error_m": None, **out}
+                    "collisions": None, "hole_falls": None, "map_wall_error_m": None, "scored_from": None, **out}
         self.observe_map(t, t0=fleet.t0, map_grid=fleet.map_grid, merged=fleet.merged, version=fleet.map_version)
         grid, occ, free = self.truth.free_space(fleet.map_grid.resolution)
         s = score_map(grid, occ, free, fleet.map_grid, fleet.merged)
@@ -201,6 +203,8 @@ class Evaluator:
                 "path_length_m": None if not record else round(total("path_length_m"), 3),
                 "overlap": round(per_robot - 1.0, 4) if len(fleet.robots) > 1 else 0.0,
                 "collisions": total("collisions"), "hole_falls": total("hole_falls"),
+                # per UGV: its simulated motion, or an external robot's reported odometry (app/sim/ugv.py ReportedUgv)
+                "scored_from": {name: v["scored_from"] for name, v in record.items()} or None,
                 "map_wall_error_m": None if math.isnan(s.map_wall_error_m) else round(s.map_wall_error_m, 4),
                 **out}
 

@@ -16,7 +16,7 @@ from pydantic import Field
 Level = Literal["debug", "info", "warning", "error"]
 Phase = Literal["idle", "survey", "map_initialised", "exploration", "done", "aborted", "failed"]
 Severity = Literal["warning", "critical"]
-CheckName = Literal["battery", "link", "estimate", "camera"]
+CheckName = Literal["battery", "link", "estimate", "camera", "commands"]
 RECORDED = ("survey", "map_initialised", "exploration")  # the phases in which anything moves (and is recorded)
 PHASES: tuple[str, ...] = ("idle", "survey", "map_initialised", "exploration", "done", "aborted", "failed")
 RUNNING: tuple[str, ...] = ("survey", "exploration")
@@ -54,7 +54,7 @@ class Alarm:
     """One active alarm (app/mission/health.py `Alarms`)."""
 
     id: Annotated[str, Field(description="battery_low, px4_failsafe, link_lost, link_untrusted, recording_stopped, "
-                                         "ugv_lost:NAME, ugv_retired:NAME, contact:NAME, estop")]
+                                         "ugv_lost:NAME, ugv_not_following:NAME, ugv_retired:NAME, contact:NAME, estop")]
     severity: Severity
     text: str
     since_s: Annotated[float, Field(description="mission time [s] it was raised")]

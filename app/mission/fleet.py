@@ -13,6 +13,13 @@ executive shares the robots' poses so that they keep clear of each other (a robo
 ones before it in the fleet's order); robots whose cliff sensor fired, whose wheels stall
 (commands not followed by odometry), that gave up goal after goal or cannot plan at all leave the
 assignment (`Agent.active`) and are stopped.
+
+Commands not followed by the odometry for STALL_S mean one of two things, told apart by what the
+robot did before: one whose odometry has moved since the exploration began followed commands and
+now cannot (its wheels stall: a wall, an obstacle its LiDAR misses); one whose odometry never
+moved under them is not following commands at all (its driver takes them and does nothing, or
+another node owns its wheels), a robot that will not stop either: a critical alarm, and the
+report's safe traversal fails. Both from the commands sent and the odometry heard, no truth.
 """
 
 from __future__ import annotations
@@ -70,6 +77,10 @@ class Agent:
     odom: Odometry | None = None  # the newest wheel odometry
     stall_since: float | None = None  # commanded to move since then without the odometry moving [s]
     stall_pose: tuple[float, float, float] | None = None  # odometry pose when that began
+    stall_sent: tuple[float, float] = (0.0, 0.0)  # the largest |v| [m/s], |w| [rad/s] commanded since then
+    odom_first: tuple[float, float, float] | None = None  # its first odometry pose of the exploration
+    followed: bool = False  # its odometry has moved since then: it has followed commands
+    not_following: bool = False  # out of the exploration for commands its odometry never followed
     cliff: bool = False  # its cliff sensor fired (wheels over a drop)
     lost: bool = False  # the backend hears nothing from it any more
     out_reason: str = ""  # why it left the assignment
@@ -82,6 +93,12 @@ class Agent:
     def pose(self) -> tuple[float, float, float]:
         T = self.T_map_base
         return float(T[0, 3]), float(T[1, 3]), yaw_of(T)
+
+
+def _moved(a: tuple[float, float, float], b: tuple[float, float, float]) -> bool:
+    """Odometry poses (x, y, yaw) at least STALL_MOVED_M or STALL_MOVED_RAD apart."""
+    return math.hypot(b[0] - a[0], b[1] - a[1]) >= STALL_MOVED_M \
+        or abs(math.remainder(b[2] - a[2], math.tau)) >= STALL_MOVED_RAD
 
 
 class Fleet:
@@ -244,7 +261,17 @@ class Fleet:
                 self._retire(a, "lost: nothing heard from it (no odometry)")
                 continue
             if self._stalled(a, t):
-                self._retire(a, f"wheels stalled: commands not followed by odometry for {STALL_S:.0f} s")
+                assert a.odom is not None and a.stall_pose is not None  # a stall is judged on the odometry
+                (x, y, yaw), (x0, y0, yaw0) = a.odom.pose, a.stall_pose
+                seen = (f"sent up to {a.stall_sent[0]:.2f} m/s, {a.stall_sent[1]:.2f} rad/s for {STALL_S:.0f} s; "
+                        f"odometry moved {math.hypot(x - x0, y - y0):.3f} m, "
+                        f"{math.degrees(abs(math.remainder(yaw - yaw0, math.tau))):.1f} deg, "
+                        f"twist {a.odom.v:.2f} m/s, {a.odom.w:.2f} rad/s")
+                if a.followed:
+                    self._retire(a, f"wheels stalled: commands not followed by odometry ({seen})")
+                else:
+                    a.not_following = True
+                    self._retire(a, f"not following commands: its odometry never moved under them ({seen})")
                 continue
             xy = a.T_map_base[:2, 3]
             if a.progress_xy is None or np.hypot(*(xy - a.progress_xy)) >= PROGRESS_M:
@@ -261,16 +288,16 @@ class Fleet:
         cmd = a.nav.cmd
         moving = abs(cmd[0]) >= STALL_CMD_V or abs(cmd[1]) >= STALL_CMD_W
         x, y, yaw = a.odom.pose
+        if a.odom_first is None:
+            a.odom_first = (x, y, yaw)
+        elif not a.followed:
+            a.followed = _moved(a.odom_first, (x, y, yaw))
         if not moving:
             a.stall_since = None
             return False
-        if a.stall_since is None or a.stall_pose is None:
-            a.stall_since, a.stall_pose = t, (x, y, yaw)
-            return False
-        x0, y0, yaw0 = a.stall_pose
-        if math.hypot(x - x0, y - y0) >= STALL_MOVED_M or abs(math.remainder(yaw - yaw0, math.tau)) >= STALL_MOVED_RAD:
-            a.stall_since, a.stall_pose = t, (x, y, yaw)
-            return False
+        if a.stall_since is None or a.stall_pose is None or _moved(a.stall_pose, (x, y, yaw)):
+            a.stall_since, a.stall_pose, a.stall_sent = t, (x, y, yaw), (0.0, 0.0)
+        a.stall_sent = (max(a.stall_sent[0], abs(cmd[0])), max(a.stall_sent[1], abs(cmd[1])))
         return t - a.stall_since >= STALL_S
 
     def _retire(self, a: Agent, why: str) -> None:
@@ -356,6 +383,7 @@ class Fleet:
         """The fleet's own part of the report's `exploration` (no ground truth)."""
         return {"uav_obstacle_cells": self.uav_cells, "done": self.done,
                 "out_of_service": [a.name for a in self.agents.values() if not a.active],
+                "not_following_commands": [a.name for a in self.agents.values() if a.not_following],
                 "blacklisted_goals": len(self.blacklist)}
 
     def merged_with_origin(self) -> tuple[GridMap, np.ndarray] | None:

@@ -22,9 +22,11 @@ CONTACT_HOLD_S = 5.0  # a bumper reports presses, not releases: its alarm holds 
 
 
 def preflight(tel, *, now_s: float, min_battery_pct: float, link_timeout_s: float,
-              frames_seen_s: dict[str, float], camera_timeout_s: float) -> list[Check]:
+              frames_seen_s: dict[str, float], camera_timeout_s: float,
+              commands: dict[str, str | None]) -> list[Check]:
     """The checks before a launch, from the link's telemetry `tel` (app/mavlink/link.Telemetry,
-    its times on our clock) and when colour and depth frames last arrived (`frames_seen_s`)."""
+    its times on our clock), when colour and depth frames last arrived (`frames_seen_s`) and, per
+    UGV, why it could not be commanded (`commands`, None: it can; Ugv.check_commands)."""
     pct = tel.battery_pct
     if not math.isfinite(pct):
         battery = Check("battery", False, "no battery report from the vehicle")
@@ -45,7 +47,10 @@ def preflight(tel, *, now_s: float, min_battery_pct: float, link_timeout_s: floa
     camera = Check("camera", not stale,
                    "; ".join(f"{k} {'last frame %.1f s ago' % a if math.isfinite(a) else 'no frame yet'}"
                              for k, a in ages.items()))
-    return [battery, link, estimate, camera]
+    refused = [why for why in commands.values() if why is not None]
+    drivable = Check("commands", not refused, "; ".join(refused) if refused else
+                     f"{', '.join(commands) or 'no UGV'}: commands would be heard")
+    return [battery, link, estimate, camera, drivable]
 
 
 def failed_checks(checks: list[Check]) -> str:
@@ -72,6 +77,8 @@ def wanted_alarms(tel, *, now_s: float, estopped: bool, fleet) -> dict[str, tupl
         for a in fleet.agents.values():
             if a.lost:
                 out[f"ugv_lost:{a.name}"] = ("critical", f"{a.name} lost: nothing heard from it")
+            elif a.not_following:  # nothing it is told moves it, a stop included
+                out[f"ugv_not_following:{a.name}"] = ("critical", f"{a.name} {a.out_reason}")
             elif not a.active:
                 out[f"ugv_retired:{a.name}"] = ("warning", f"{a.name} out of the exploration: {a.out_reason}")
             if a.contact_s is not None and now_s - a.contact_s <= CONTACT_HOLD_S:

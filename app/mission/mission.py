@@ -23,7 +23,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from app.interfaces import Backend, ColorImage, DepthImage
+from app.interfaces import Backend, ColorImage, DepthImage, UgvRefused
 from app.config import Config
 from app.mavlink.link import Refused, UavLink
 from app.mission.uav import UavAgent
@@ -267,16 +267,30 @@ class Mission:
     # --- commands -----------------------------------------------------------------------------
 
     def _preflight(self) -> list[Check]:
-        """The checks a launch needs (battery, link, estimate, camera), from what the backends report."""
+        """The checks a launch needs (battery, link, estimate, camera, commands), from what the backends report."""
         mcfg = self.config.mission
         return health.preflight(self._link.telemetry, now_s=self._t, min_battery_pct=mcfg.min_launch_battery_pct,
                                 link_timeout_s=self.config.mavlink.heartbeat_timeout_s,
-                                frames_seen_s=self._uav.frames_seen(), camera_timeout_s=mcfg.preflight_camera_s)
+                                frames_seen_s=self._uav.frames_seen(), camera_timeout_s=mcfg.preflight_camera_s,
+                                commands=self._commands(wait=False))
+
+    def _commands(self, *, wait: bool) -> dict[str, str | None]:
+        """Per UGV, why it could not be commanded (None: it can), from its backend (Ugv.check_commands)."""
+        out: dict[str, str | None] = {}
+        for name, ugv in self._backend.ugvs.items():
+            try:
+                ugv.check_commands(wait=wait)
+                out[name] = None
+            except UgvRefused as exc:
+                out[name] = str(exc)
+        return out
 
     def launch_survey(self, *, preflight: bool = False) -> None:
         """Plan and fly the survey. With `preflight` (the console) a failed preflight check refuses
         the launch (MissionConflict naming every failed check); headless runs launch at t=0, before
-        the vehicle is heard, and the link waits for it."""
+        the vehicle is heard, and the link waits for it, but a UGV that could not be commanded
+        refuses the launch (UgvRefused) once its backend's time-out to be heard has passed: the
+        exploration would refuse it after the whole survey."""
         with self._lock:
             refuse_while_stopped(self._estopped, "launch a survey")
             if self._phase not in ("idle",):
@@ -286,6 +300,10 @@ class Mission:
                 if failed:
                     self._event("warning", "mission", f"launch refused by the preflight checks: {failed}")
                     raise MissionConflict(f"preflight failed: {failed}")
+            else:
+                refused = [why for why in self._commands(wait=True).values() if why is not None]
+                if refused:
+                    raise UgvRefused("; ".join(refused))
             plan = self._uav.fly_survey(self.site.area, self.site.uav_start)
             self._timers.began("survey", self._t)
             self._set_phase("survey")

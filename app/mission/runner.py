@@ -173,6 +173,9 @@ class HeldUgv(Ugv):
     def start(self) -> None:
         self._ugv.start()
 
+    def check_commands(self, *, wait: bool = False) -> None:
+        self._ugv.check_commands(wait=wait)
+
     def poll(self) -> UgvReadings:
         return self._ugv.poll()
 

@@ -6,7 +6,8 @@ cameras and the clock on ROS 2, all on one node (`RosGraph`).
   from the graph when the UGV starts (geometry_msgs/Twist, or TwistStamped stamped with the
   mission clock, as nav2 Jazzy and its TurtleBot3 use): a robot that nothing of it subscribes to
   its cmd_vel within `ros2.topic_timeout_s`, or with another type, is refused (CommandTopicError)
-  rather than sent commands it would never understand;
+  rather than sent commands it would never understand, at the launch already (`check_commands`:
+  the preflight's `commands` check, a headless launch);
 - the cameras (realsense-ros names): colour Image + CameraInfo, depth Image (16UC1 mm) + CameraInfo;
 - the clock: `/clock` (rosgraph_msgs/Clock) with `ros2.use_sim_time` (without it, ROS time is the
   system time: the composer takes the wall clock).
@@ -297,7 +298,7 @@ class RosUgv(Ugv):
         the type is neither Twist nor TwistStamped); then the scan and odometry are subscribed to."""
         if self.started:
             return
-        msg_type = self._command_type()
+        msg_type = self._command_type(wait=True)
         self._stamped = msg_type is TwistStamped
         node = self._ros.node
         with self._cmd_lock:
@@ -309,13 +310,18 @@ class RosUgv(Ugv):
         node.create_subscription(OdometryMsg, self._watched.expect(self._odom_topic, OdometryMsg), self._on_odom,
                                  SENSOR_QOS)
 
-    def _command_type(self) -> type:
-        deadline = time.monotonic() + self._subscriber_wait_s
+    def check_commands(self, *, wait: bool = False) -> None:
+        """CommandTopicError unless the robot's cmd_vel is subscribed to, in one type this console
+        sends (`wait`: up to `ros2.topic_timeout_s` of wall time for the subscription to appear)."""
+        self._command_type(wait=wait)
+
+    def _command_type(self, *, wait: bool) -> type:
+        deadline = time.monotonic() + (self._subscriber_wait_s if wait else 0.0)
         while not (found := self._ros.node.get_subscriptions_info_by_topic(self._cmd_topic)):
             if time.monotonic() >= deadline:
-                raise CommandTopicError(f"{self.name}: nothing subscribes to {self._cmd_topic} after "
-                                        f"{self._subscriber_wait_s:g} s (ros2.topic_timeout_s): is the robot's "
-                                        f"driver running, on this ROS_DOMAIN_ID?")
+                waited = f" after {self._subscriber_wait_s:g} s (ros2.topic_timeout_s)" if wait else ""
+                raise CommandTopicError(f"{self.name}: nothing subscribes to {self._cmd_topic}{waited}: is the "
+                                        f"robot's driver running, on this ROS_DOMAIN_ID?")
             time.sleep(GRAPH_POLL_S)
         types = sorted({info.topic_type for info in found})
         if len(types) != 1 or types[0] not in COMMAND_TYPES:

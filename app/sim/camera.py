@@ -357,7 +357,7 @@ class ColorCamera(_Camera):
         s = MARKER_SIZE_M / 2
         quad = np.array([[-s, s, 0], [s, s, 0], [s, -s, 0], [-s, -s, 0]])
         out = []
-        for name in self.world.marker_ids:
+        for name in self.world.ugv_poses:  # the robots in the World now
             uv, z = self.rays.project(T_cam_map @ self.world.T_map_marker(name), quad)
             if (z > 0).all() and (uv >= -margin_px).all() and (uv[:, 0] <= self.width - 1 + margin_px).all() \
                     and (uv[:, 1] <= self.height - 1 + margin_px).all():
@@ -372,7 +372,7 @@ class ColorCamera(_Camera):
         if img.shape[:2] != (self.height, self.width):
             img = cv2.resize(img, (self.width, self.height), interpolation=cv2.INTER_LINEAR)
         T_cam_map = invert(T_map_camera)
-        for name in self._textures:
+        for name in [n for n in self._textures if n in self.world.ugv_poses]:  # one out of the World shows nothing
             self._paint_marker(img, name, T_map_camera, T_cam_map, albedo)
         return self._sensor(img, rng)
 

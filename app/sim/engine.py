@@ -28,7 +28,7 @@ from app.interfaces import LaserScan, Odometry
 from app.sim.lidar import Lidar
 from app.sim.realism import CameraErrors, sequence
 from app.sim.scenario import Scenario
-from app.sim.ugv import ContactEvent, Ugv
+from app.sim.ugv import ContactEvent, ReportedUgv, Ugv
 from app.sim.world import World
 
 log = logging.getLogger(__name__)
@@ -97,7 +97,9 @@ class Simulation:
     PX4) and returns the sensor outputs of that tick.
     """
 
-    def __init__(self, config: Config, scenario: Scenario, *, seed: int | None = None):
+    def __init__(self, config: Config, scenario: Scenario, *, seed: int | None = None, external: tuple[str, ...] = ()):
+        """`external`: the scenario's UGVs another node drives (ReportedUgv: placed where their own
+        odometry says, `report_odometry`); the simulation steps and senses only the others."""
         self.config = config
         self.scenario = scenario
         self.seed = scenario.seed if seed is None else int(seed)
@@ -112,7 +114,8 @@ class Simulation:
         self.depth_camera = DepthCamera(self.world, config.camera, cam, noise_seed=self._seed_int("depth/noise"),
                                         errors=self.errors)
         self.ugvs = {u.name: Ugv(self.world, u.name, ugv, self._stream(f"ugv/{u.name}"))
-                     for u in scenario.ugvs}
+                     for u in scenario.ugvs if u.name not in external}
+        self.reported = {name: ReportedUgv(self.world, name) for name in external}
         self.lidars = {name: Lidar(self.world, ugv, frame_id=f"{name}/base_scan") for name in self.ugvs}
         self.enabled = dict.fromkeys(SENSORS, True)
         self._schedules = {"color": _Schedule(cam.color_rate_hz, self.tick_s),
@@ -161,6 +164,10 @@ class Simulation:
     def cmd_vel(self, name: str, v: float, w: float) -> None:
         """Command UGV `name` (see Ugv.cmd_vel)."""
         self.ugvs[name].cmd_vel(v, w)
+
+    def report_odometry(self, name: str, pose: tuple[float, float, float]) -> None:
+        """External UGV `name`'s odometry pose (x [m], y [m], yaw [rad] in its odom frame), heard now."""
+        self.events += self.reported[name].report(self.t_s, *pose)
 
     def stop_ugv(self, name: str) -> None:
         """Brake UGV `name` to rest (see SimUgv.stop)."""
@@ -211,7 +218,14 @@ class Simulation:
         return self.depth_camera.frame(self.t_s, T_map_uav, self._stream("depth/on_demand", self._on_demand))
 
     def truth(self) -> dict:
-        """Ground truth for the report: per UGV path length, collisions, hole falls, true pose."""
-        return {name: {"pose": ugv.pose, "path_length_m": ugv.path_length_m, "collisions": ugv.collisions,
-                       "hole_falls": sum(e.kind == "hole_fall" for e in ugv.events), "stuck": ugv.stuck}
-                for name, ugv in self.ugvs.items()}
+        """Ground truth for the report: per UGV path length, collisions, hole falls, true pose, and
+        what they are scored from ("simulated", or an external UGV's "reported odometry")."""
+        out = {name: {"pose": ugv.pose, "path_length_m": ugv.path_length_m, "collisions": ugv.collisions,
+                      "hole_falls": sum(e.kind == "hole_fall" for e in ugv.events), "stuck": ugv.stuck,
+                      "scored_from": "simulated"}
+               for name, ugv in self.ugvs.items()}
+        for name, r in self.reported.items():
+            out[name] = {"pose": r.pose, "path_length_m": r.path_length_m, "collisions": r.collisions,
+                         "hole_falls": sum(e.kind == "hole_fall" for e in r.events),
+                         "scored_from": "reported odometry" if r.heard else "not heard"}
+        return out

@@ -16,11 +16,16 @@ hardware speaks.
   (`sim.camera.color_process_hz`, `sim.camera.depth_process_hz`), stamped at capture and published when
   their latency has passed, rendered only while someone subscribes;
 - `/clock` at `--speed` times real time (the console runs on it with `ros2.use_sim_time`);
-- `/sim/truth` (std_msgs/String, JSON: each UGV's path length, collisions, hole falls) for the
-  evaluation of a cross-process mission; the mission never subscribes to it.
+- `/sim/truth` (std_msgs/String, JSON: each UGV's path length, collisions, hole falls, pose and
+  what they are scored from) for the evaluation of a cross-process mission; the mission never
+  subscribes to it.
 
 `--external-ugv NAME` leaves a UGV's topics to another node (a real robot, a test's node): the
-simulator still draws it, where the scenario puts it, for the UAV's cameras.
+simulator does not simulate it; it listens to its `/<name>/odom` and puts it in the world where
+that odometry says (its odom frame being its scenario start pose), once heard, so that the UAV's
+cameras see its marker, the other robots' LiDARs see it and their contacts meet it there. Its
+truth on /sim/truth is its reported motion (app/sim/ugv.py ReportedUgv): path length from its
+odometry, contacts from its reported pose against the world, `scored_from` "reported odometry".
 """
 
 from __future__ import annotations
@@ -72,7 +77,7 @@ class RobotSide:
             raise ParamError("--external-ugv", unknown, "names of the scenario's UGVs: "
                                                         + ", ".join(u.name for u in scenario.ugvs))
         self.config = config
-        self.sim = Simulation(config, scenario, seed=seed)
+        self.sim = Simulation(config, scenario, seed=seed, external=external)
         self.end = udp_endpoint(config.sim.px4.connection)
         self.vehicle = SimulatedPx4(config, scenario, self.end, seed=self.sim.seed)
         self.ros = ros
@@ -88,7 +93,8 @@ class RobotSide:
         self._infos = {"color": node.create_publisher(CameraInfo, r.color_info_topic, SENSOR_QOS),
                        "depth": node.create_publisher(CameraInfo, r.depth_info_topic, SENSOR_QOS)}
         self._commands: queue.SimpleQueue = queue.SimpleQueue()  # (name, v, w) from the executor thread
-        self.ugvs = [u.name for u in scenario.ugvs if u.name not in external]
+        self._reported: queue.SimpleQueue = queue.SimpleQueue()  # (name, (x, y, yaw)): external UGVs' odometry
+        self.ugvs = list(self.sim.ugvs)  # the simulated ones
         self._scans, self._odom = {}, {}
         twist_type = TwistStamped if r.cmd_vel_stamped else Twist
         for name in self.ugvs:
@@ -96,6 +102,10 @@ class RobotSide:
             self._odom[name] = node.create_publisher(OdometryMsg, f"/{name}/{r.odom_topic}", SENSOR_QOS)
             node.create_subscription(twist_type, f"/{name}/{r.cmd_vel_topic}",
                                      lambda m, n=name: self._commands.put((n, *convert.twist_values(m))), COMMAND_QOS)
+        for name in external:  # best effort takes a reliable publisher's odometry too
+            node.create_subscription(OdometryMsg, f"/{name}/{r.odom_topic}",
+                                     lambda m, n=name: self._reported.put((n, convert.odom_from_msg(m).pose)),
+                                     SENSOR_QOS)
         self._tf = node.create_publisher(TFMessage, "/tf", TF_QOS)
         self._tf_static = node.create_publisher(TFMessage, "/tf_static", TF_STATIC_QOS)
         self._tf_static.publish(tf_message(self._mounts()))  # once: latched for every later listener
@@ -111,6 +121,8 @@ class RobotSide:
         return mounts
 
     def step(self) -> None:
+        while not self._reported.empty():
+            self.sim.report_odometry(*self._reported.get())
         while not self._commands.empty():
             name, v, w = self._commands.get()
             try:
@@ -138,14 +150,12 @@ class RobotSide:
                 self._infos[kind].publish(convert.camera_info_msg(f.K, camera.width, camera.height, f.stamp_s, frame_id))
                 self._images[kind].publish(convert.image_msg(a, f.stamp_s, frame_id))
         for name, scan in out.scans.items():
-            if name in self._scans:
-                self._scans[name].publish(convert.scan_msg(scan, f"{name}/base_scan"))
-        odometry = {name: odom for name, odom in out.odometry.items() if name in self._odom}
-        for name, odom in odometry.items():
+            self._scans[name].publish(convert.scan_msg(scan, f"{name}/base_scan"))
+        for name, odom in out.odometry.items():
             self._odom[name].publish(convert.odom_msg(odom))
-        if odometry:
+        if out.odometry:
             self._tf.publish(tf_message(TransformSample(o.stamp_s, o.frame_id, o.child_frame_id, o.T_odom_base)
-                                        for o in odometry.values()))
+                                        for o in out.odometry.values()))
         self._clock.publish(ClockMsg(clock=convert.ros_time(out.t_s)))
         if out.t_s >= self._next_truth:
             self._next_truth = out.t_s + TRUTH_PERIOD_S

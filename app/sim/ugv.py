@@ -179,3 +179,69 @@ class Ugv:
     def T_map_odom(self) -> np.ndarray:
         """Ground truth: the odom frame (the start pose) in map."""
         return pose2d(*self.start)
+
+
+class ReportedUgv:
+    """A UGV of the scenario that the simulator does not drive (`app robots --external-ugv`: a real
+    robot, another node): it is in the World only where its own odometry puts it (its odom frame
+    is its scenario start pose, REP-105), and only once it has reported, so that the UAV's cameras,
+    the other robots' LiDARs and their contacts meet it there and nowhere else.
+
+    What the evaluation learns of it is judged from that reported pose: the path length is the
+    distance its odometry moved, a collision is its footprint overlapping a wall, an obstacle
+    taller than the wheel clearance or another UGV (once per contact episode, as Ugv counts them),
+    a hole fall a wheel over a hole (once per entry). Odometry drifts, and a real robot stops at a
+    wall its odometry may place it inside: these contacts say where its own pose went, not what
+    it touched."""
+
+    def __init__(self, world: World, name: str):
+        self.world = world
+        self.name = name
+        u = world.scenario.ugv(name)
+        self.start = (float(u.pose[0]), float(u.pose[1]), math.radians(u.pose[2]))
+        self._pose: tuple[float, float, float] | None = None  # None: not heard yet, not in the World
+        self.path_length_m = 0.0
+        self.collisions = 0
+        self.events: list[ContactEvent] = []
+        self._free_m = math.inf  # distance moved since the last contact
+        self._over_hole = False
+        world.remove_ugv(name)
+
+    @property
+    def heard(self) -> bool:
+        return self._pose is not None
+
+    @property
+    def pose(self) -> tuple[float, float, float]:
+        """Where its odometry puts it (x [m], y [m], yaw [rad]) in map; its start until heard."""
+        return self.start if self._pose is None else self._pose
+
+    def report(self, t_s: float, x: float, y: float, yaw: float) -> list[ContactEvent]:
+        """Its odometry's pose (x [m], y [m], yaw [rad] in its odom frame) heard at `t_s`; returns
+        the contacts this pose begins."""
+        sx, sy, syaw = self.start
+        c, s = math.cos(syaw), math.sin(syaw)
+        new = (sx + c * x - s * y, sy + s * x + c * y, float(wrap_angle(syaw + yaw)))
+        if self._pose is not None:
+            ds = math.hypot(new[0] - self._pose[0], new[1] - self._pose[1])
+            self.path_length_m += ds
+            self._free_m += ds
+        self._pose = new
+        self.world.set_ugv_pose(self.name, *new)
+        obstacles, holes, wall = self.world.ugv_contacts(self.name)
+        others = [n for n, p in self.world.ugv_poses.items()
+                  if n != self.name and math.hypot(p[0] - new[0], p[1] - new[1]) < 2 * UGV_RADIUS_M]
+        events = []
+        if obstacles or wall or others:
+            if self._free_m > CONTACT_RESET_M:
+                what = "wall" if wall else f"obstacle {obstacles[0]}" if obstacles else f"ugv {others[0]}"
+                events.append(ContactEvent(t_s, self.name, "collision", what, new))
+                self.collisions += 1
+                log.info("%s (its reported pose) overlaps %s at t=%.2f s", self.name, what, t_s)
+            self._free_m = 0.0
+        if holes and not self._over_hole:
+            events.append(ContactEvent(t_s, self.name, "hole_fall", f"hole {holes[0]}", new))
+            log.info("%s (its reported pose) over hole %d at t=%.2f s", self.name, holes[0], t_s)
+        self._over_hole = bool(holes)
+        self.events += events
+        return events

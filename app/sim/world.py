@@ -114,6 +114,7 @@ class World:
         self._phase = np.random.default_rng(scenario.seed).uniform(0, 2 * np.pi, size=2)
         self._build_static()
         self._ugv_body = _tmesh(ugv_mesh())
+        # the UGVs in the World now (all of the scenario's, unless one was taken out: remove_ugv)
         self.ugv_poses: dict[str, tuple[float, float, float]] = {
             u.name: (u.pose[0], u.pose[1], math.radians(u.pose[2])) for u in scenario.ugvs}
         self.marker_ids = {u.name: u.marker_id for u in scenario.ugvs}
@@ -265,10 +266,15 @@ class World:
     # --- UGVs ---------------------------------------------------------------------------------
 
     def set_ugv_pose(self, name: str, x: float, y: float, yaw: float) -> None:
-        """Move a UGV (true pose in map: [m], [m], [rad])."""
-        old = self.ugv_poses[name]
-        if abs(old[0] - x) + abs(old[1] - y) + abs(old[2] - yaw) > 1e-6:
+        """Move a UGV (true pose in map: [m], [m], [rad]); one taken out (remove_ugv) is back."""
+        old = self.ugv_poses.get(name)
+        if old is None or abs(old[0] - x) + abs(old[1] - y) + abs(old[2] - yaw) > 1e-6:
             self.ugv_poses[name] = (x, y, yaw)
+            self._dynamic = None
+
+    def remove_ugv(self, name: str) -> None:
+        """Take a UGV out of the World (nothing sees or touches it) until set_ugv_pose places it."""
+        if self.ugv_poses.pop(name, None) is not None:
             self._dynamic = None
 
     def T_map_base(self, name: str) -> np.ndarray:
