@@ -92,3 +92,38 @@ def test_uneven_terrain_is_bounded_and_obstacles_sit_on_it():
     top = 1.25 - w.cast(_down_rays([o.center])).t_hit[0]
     assert top - w.terrain_height(np.array([o.center]))[0] == pytest.approx(o.size[2], abs=1e-3)
     assert math.isfinite(top)
+
+
+def test_an_external_ugv_is_in_the_world_only_where_its_reported_odometry_puts_it():
+    from app.config import Config
+    from app.sim.engine import Simulation
+    from pipeline.frames import pose2d
+
+    s = load_scenario("full_two_ugvs")
+    sim = Simulation(Config(), s, external=("robot_2",))  # robot_2 starts at (3.5, 2.5), yaw -135 deg
+    start = s.ugv("robot_2").pose
+    T_uav = pose2d(3.5, 2.5, 0.0, z=1.25)
+    w = sim.world
+    assert set(sim.ugvs) == {"robot_1"} and set(w.ugv_poses) == {"robot_1"}
+    assert w.cast(_down_rays([start[:2]])).kinds(w)[0] == FLOOR  # not heard: nothing stands at its start
+    assert sim.render_color(T_uav).image.any() and sim.markers_in_view(T_uav) == []  # a world without it
+    out = sim.step(T_uav)
+    assert "robot_2" not in out.scans | out.odometry
+    assert sim.truth()["robot_2"] == {"pose": (3.5, 2.5, math.radians(-135.0)), "path_length_m": 0.0,
+                                      "collisions": 0, "hole_falls": 0, "scored_from": "not heard"}
+    sim.report_odometry("robot_2", (0.0, 0.0, 0.0))
+    assert w.cast(_down_rays([start[:2]])).kinds(w)[0] in (UGV, MARKER)
+    sim.report_odometry("robot_2", (0.3, 0.0, 0.0))  # 0.3 m ahead, towards the lower left
+    x, y, yaw = w.ugv_poses["robot_2"]
+    assert (x, y) == pytest.approx((3.5 - 0.3 / math.sqrt(2), 2.5 - 0.3 / math.sqrt(2))) \
+        and yaw == pytest.approx(math.radians(-135.0))
+    truth = sim.truth()["robot_2"]
+    assert truth["path_length_m"] == pytest.approx(0.3) and truth["scored_from"] == "reported odometry"
+    assert truth["collisions"] == 0
+    for x_odom in (-0.6, -0.61):  # backwards into the corner: one contact episode
+        sim.report_odometry("robot_2", (x_odom, 0.0, 0.0))
+    truth = sim.truth()["robot_2"]
+    assert truth["collisions"] == 1 and truth["path_length_m"] == pytest.approx(0.3 + 0.9 + 0.01)
+    assert [e.what for e in sim.events] == ["wall"]
+    sim.report_odometry("robot_2", (0.0, 0.0, 0.0))  # back at its start, under the UAV
+    assert sim.markers_in_view(T_uav) == ["robot_2"] and sim.render_color(T_uav).image.any()
