@@ -9,6 +9,7 @@ Random ROS_DOMAIN_ID, discovery on this machine only (tests/test_ros2.py's fixtu
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -41,11 +42,15 @@ def robot_node(*flags: str):
     listener = Listener({"/test/robot_state": (String, LATCHED_QOS)})
     try:
         yield lambda: json.loads(listener.last["/test/robot_state"].data) if listener.last else {}
-    finally:
+    finally:  # never hiding the test's own failure behind a slow exit
         listener.close()
         proc.terminate()
-        out, _ = proc.communicate(timeout=20)
-        assert proc.returncode in (0, -15, 1), out[-2000:]
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        out, _ = proc.communicate(timeout=10)
+        assert proc.returncode in (0, -15, -9, 1), out[-2000:]
 
 
 def _explore(port: int):
@@ -59,11 +64,14 @@ def _explore(port: int):
     return session, m
 
 
+@pytest.mark.parametrize("truth_topic", [False, True], ids=["odometry", "truth_topic"])
 @pytest.mark.usefixtures("domain")
-def test_an_external_robot_that_drives_is_scored_from_its_reported_motion_not_a_ghost():
+def test_an_external_robot_that_drives_is_scored_from_its_reported_motion_not_a_ghost(truth_topic):
     port = free_udp_port()
     u = load_scenario(SCENARIO).ugvs[0]
-    with robot_node() as robot, robots(SCENARIO, port, extra=("--external-ugv", u.name)):
+    # its wheels measure 10 % more than it drives: the score follows whichever pose it reports
+    extra = ("--external-ugv", u.name) + (("--external-truth", f"{u.name}=/{u.name}/ground_truth") if truth_topic else ())
+    with robot_node("--odom-scale", "1.1") as robot, robots(SCENARIO, port, extra=extra):
         session, m = _explore(port)
         try:
             truth = session.evaluator.truth
@@ -72,17 +80,21 @@ def test_an_external_robot_that_drives_is_scored_from_its_reported_motion_not_a_
             _step_until(m, lambda: robot().get("path_m", 0) > 0.3, timeout_s=120, what="the robot to drive")
             m.abort()
             _step_until(m, lambda: robot()["v"] == 0.0, timeout_s=30, what="the robot to stop")
-            driven = robot()["path_m"]
+            key, source = ("", f"truth topic /{u.name}/ground_truth") if truth_topic else ("odom_", "reported odometry")
+            driven, ox, oy = (robot()[key + k] for k in ("path_m", "x", "y"))
 
             def scored() -> bool:  # /sim/truth comes once a second of the robot side's clock
                 return abs(truth.ugv_record().get(u.name, {}).get("path_length_m", 0.0) - driven) < 0.02
 
             _step_until(m, scored, timeout_s=60, what=f"/sim/truth to report the {driven:.2f} m driven")
             expl = session.report()["exploration"]
-            assert abs(expl["path_length_m"] - driven) < 0.02 and expl["scored_from"] == {u.name: "reported odometry"}
+            assert abs(expl["path_length_m"] - driven) < 0.02 and expl["scored_from"] == {u.name: source}
             assert expl["collisions"] == 0 and expl["hole_falls"] == 0
-            x, y, _ = truth.ugv_record()[u.name]["pose"]  # where its odometry put it, not its start
-            assert abs(((x - u.pose[0]) ** 2 + (y - u.pose[1]) ** 2) ** 0.5 - driven) < 0.1
+            # the robot side placed it where that pose says (odom = its start pose), not at its start
+            x, y, _ = truth.ugv_record()[u.name]["pose"]
+            c, s = math.cos(math.radians(u.pose[2])), math.sin(math.radians(u.pose[2]))
+            assert math.hypot(x - (u.pose[0] + c * ox - s * oy), y - (u.pose[1] + s * ox + c * oy)) < 0.01
+            assert math.hypot(x - u.pose[0], y - u.pose[1]) > 0.2
         finally:
             session.close()
 

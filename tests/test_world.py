@@ -111,9 +111,9 @@ def test_an_external_ugv_is_in_the_world_only_where_its_reported_odometry_puts_i
     assert "robot_2" not in out.scans | out.odometry
     assert sim.truth()["robot_2"] == {"pose": (3.5, 2.5, math.radians(-135.0)), "path_length_m": 0.0,
                                       "collisions": 0, "hole_falls": 0, "scored_from": "not heard"}
-    sim.report_odometry("robot_2", (0.0, 0.0, 0.0))
+    sim.report_pose("robot_2", (0.0, 0.0, 0.0))
     assert w.cast(_down_rays([start[:2]])).kinds(w)[0] in (UGV, MARKER)
-    sim.report_odometry("robot_2", (0.3, 0.0, 0.0))  # 0.3 m ahead, towards the lower left
+    sim.report_pose("robot_2", (0.3, 0.0, 0.0))  # 0.3 m ahead, towards the lower left
     x, y, yaw = w.ugv_poses["robot_2"]
     assert (x, y) == pytest.approx((3.5 - 0.3 / math.sqrt(2), 2.5 - 0.3 / math.sqrt(2))) \
         and yaw == pytest.approx(math.radians(-135.0))
@@ -121,9 +121,11 @@ def test_an_external_ugv_is_in_the_world_only_where_its_reported_odometry_puts_i
     assert truth["path_length_m"] == pytest.approx(0.3) and truth["scored_from"] == "reported odometry"
     assert truth["collisions"] == 0
     for x_odom in (-0.6, -0.61):  # backwards into the corner: one contact episode
-        sim.report_odometry("robot_2", (x_odom, 0.0, 0.0))
+        sim.report_pose("robot_2", (x_odom, 0.0, 0.0))
     truth = sim.truth()["robot_2"]
     assert truth["collisions"] == 1 and truth["path_length_m"] == pytest.approx(0.3 + 0.9 + 0.01)
     assert [e.what for e in sim.events] == ["wall"]
-    sim.report_odometry("robot_2", (0.0, 0.0, 0.0))  # back at its start, under the UAV
+    sim.report_pose("robot_2", (3.5, 2.5, 0.5), source="truth topic /robot_2/ground_truth", in_map=True)
+    assert w.ugv_poses["robot_2"] == (3.5, 2.5, 0.5) and sim.truth()["robot_2"]["scored_from"] == \
+        "truth topic /robot_2/ground_truth"  # a truth topic's pose is in map: back at its start, under the UAV
     assert sim.markers_in_view(T_uav) == ["robot_2"] and sim.render_color(T_uav).image.any()

@@ -99,7 +99,7 @@ class Simulation:
 
     def __init__(self, config: Config, scenario: Scenario, *, seed: int | None = None, external: tuple[str, ...] = ()):
         """`external`: the scenario's UGVs another node drives (ReportedUgv: placed where their own
-        odometry says, `report_odometry`); the simulation steps and senses only the others."""
+        odometry or truth topic says, `report_pose`); the simulation steps and senses only the others."""
         self.config = config
         self.scenario = scenario
         self.seed = scenario.seed if seed is None else int(seed)
@@ -165,9 +165,11 @@ class Simulation:
         """Command UGV `name` (see Ugv.cmd_vel)."""
         self.ugvs[name].cmd_vel(v, w)
 
-    def report_odometry(self, name: str, pose: tuple[float, float, float]) -> None:
-        """External UGV `name`'s odometry pose (x [m], y [m], yaw [rad] in its odom frame), heard now."""
-        self.events += self.reported[name].report(self.t_s, *pose)
+    def report_pose(self, name: str, pose: tuple[float, float, float], *, source: str = "reported odometry",
+                    in_map: bool = False) -> None:
+        """External UGV `name`'s pose (x [m], y [m], yaw [rad]) heard now: its odometry's (in its odom
+        frame), or with `in_map` a truth topic's (see ReportedUgv.report)."""
+        self.events += self.reported[name].report(self.t_s, pose, source=source, in_map=in_map)
 
     def stop_ugv(self, name: str) -> None:
         """Brake UGV `name` to rest (see SimUgv.stop)."""
@@ -227,5 +229,5 @@ class Simulation:
         for name, r in self.reported.items():
             out[name] = {"pose": r.pose, "path_length_m": r.path_length_m, "collisions": r.collisions,
                          "hole_falls": sum(e.kind == "hole_fall" for e in r.events),
-                         "scored_from": "reported odometry" if r.heard else "not heard"}
+                         "scored_from": r.source}
         return out

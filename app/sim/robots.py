@@ -2,6 +2,7 @@
 hardware speaks.
 
     python -m app robots --scenario NAME [--speed X] [--seed N] [--set key=value ...] [--external-ugv NAME ...]
+                         [--external-truth NAME=TOPIC ...]
 
 - the simulated PX4 over MAVLink UDP, sending where PX4 SITL sends (`sim.px4.connection`,
   udpout:127.0.0.1:14540);
@@ -26,6 +27,9 @@ that odometry says (its odom frame being its scenario start pose), once heard, s
 cameras see its marker, the other robots' LiDARs see it and their contacts meet it there. Its
 truth on /sim/truth is its reported motion (app/sim/ugv.py ReportedUgv): path length from its
 odometry, contacts from its reported pose against the world, `scored_from` "reported odometry".
+`--external-truth NAME=TOPIC` takes that pose from TOPIC instead (nav_msgs/Odometry whose pose is the
+robot's true pose in `map`: a Gazebo ground-truth plugin, a motion-capture bridge), `scored_from`
+"truth topic TOPIC".
 """
 
 from __future__ import annotations
@@ -71,11 +75,16 @@ class RobotSide:
     """The simulation stepped on its clock, its robots and cameras published on ROS 2."""
 
     def __init__(self, config: Config, scenario: Scenario, ros: RosNode, *, seed: int | None = None,
-                 external: tuple[str, ...] = ()):
+                 external: tuple[str, ...] = (), truth_topics: dict[str, str] | None = None):
+        """`truth_topics`: per external UGV, a topic of its true pose in map (else its odometry is read)."""
+        truth_topics = truth_topics or {}
         unknown = sorted(set(external) - {u.name for u in scenario.ugvs})
         if unknown:
             raise ParamError("--external-ugv", unknown, "names of the scenario's UGVs: "
                                                         + ", ".join(u.name for u in scenario.ugvs))
+        if set(truth_topics) - set(external):
+            raise ParamError("--external-truth", sorted(set(truth_topics) - set(external)),
+                             "names also given to --external-ugv: " + (", ".join(external) or "none"))
         self.config = config
         self.sim = Simulation(config, scenario, seed=seed, external=external)
         self.end = udp_endpoint(config.sim.px4.connection)
@@ -93,7 +102,7 @@ class RobotSide:
         self._infos = {"color": node.create_publisher(CameraInfo, r.color_info_topic, SENSOR_QOS),
                        "depth": node.create_publisher(CameraInfo, r.depth_info_topic, SENSOR_QOS)}
         self._commands: queue.SimpleQueue = queue.SimpleQueue()  # (name, v, w) from the executor thread
-        self._reported: queue.SimpleQueue = queue.SimpleQueue()  # (name, (x, y, yaw)): external UGVs' odometry
+        self._reported: queue.SimpleQueue = queue.SimpleQueue()  # (name, (x, y, yaw), source, in map): external UGVs'
         self.ugvs = list(self.sim.ugvs)  # the simulated ones
         self._scans, self._odom = {}, {}
         twist_type = TwistStamped if r.cmd_vel_stamped else Twist
@@ -102,10 +111,11 @@ class RobotSide:
             self._odom[name] = node.create_publisher(OdometryMsg, f"/{name}/{r.odom_topic}", SENSOR_QOS)
             node.create_subscription(twist_type, f"/{name}/{r.cmd_vel_topic}",
                                      lambda m, n=name: self._commands.put((n, *convert.twist_values(m))), COMMAND_QOS)
-        for name in external:  # best effort takes a reliable publisher's odometry too
-            node.create_subscription(OdometryMsg, f"/{name}/{r.odom_topic}",
-                                     lambda m, n=name: self._reported.put((n, convert.odom_from_msg(m).pose)),
-                                     SENSOR_QOS)
+        for name in external:  # best effort takes a reliable publisher's too
+            topic = truth_topics.get(name, f"/{name}/{r.odom_topic}")
+            source = f"truth topic {topic}" if name in truth_topics else "reported odometry"
+            node.create_subscription(OdometryMsg, topic, lambda m, n=name, src=source, in_map=name in truth_topics:
+                                     self._reported.put((n, convert.odom_from_msg(m).pose, src, in_map)), SENSOR_QOS)
         self._tf = node.create_publisher(TFMessage, "/tf", TF_QOS)
         self._tf_static = node.create_publisher(TFMessage, "/tf_static", TF_STATIC_QOS)
         self._tf_static.publish(tf_message(self._mounts()))  # once: latched for every later listener
@@ -122,7 +132,8 @@ class RobotSide:
 
     def step(self) -> None:
         while not self._reported.empty():
-            self.sim.report_odometry(*self._reported.get())
+            name, pose, source, in_map = self._reported.get()
+            self.sim.report_pose(name, pose, source=source, in_map=in_map)
         while not self._commands.empty():
             name, v, w = self._commands.get()
             try:
@@ -212,12 +223,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--external-ugv", action="append", default=[], metavar="NAME",
                     help="leave this UGV's topics to another node (repeatable)")
+    ap.add_argument("--external-truth", action="append", default=[], metavar="NAME=TOPIC",
+                    help="an external UGV's true pose in map (nav_msgs/Odometry), instead of its odometry")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
     warn_command_line_secrets(args.overrides)
     try:
         if not 0.1 <= args.speed <= 50.0:
             raise ParamError("--speed", args.speed, "in [0.1 .. 50]")
+        if any("=" not in t for t in args.external_truth):
+            raise ParamError("--external-truth", args.external_truth, "NAME=TOPIC")
+        truth_topics = dict(t.split("=", 1) for t in args.external_truth)
         scenario = load_scenario(args.scenario)
         config = load_config(args.config, scenario.site().config_overrides() + args.overrides)
     except (ParamError, ScenarioError) as exc:
@@ -225,7 +241,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     ros = RosNode("sim_robots", domain=config.ros2.domain_id)
     try:
-        side = RobotSide(config, scenario, ros, seed=args.seed, external=tuple(args.external_ugv))
+        side = RobotSide(config, scenario, ros, seed=args.seed, external=tuple(args.external_ugv),
+                         truth_topics=truth_topics)
     except (ParamError, ValueError) as exc:
         ros.close()
         print(f"error: {exc}", file=sys.stderr)

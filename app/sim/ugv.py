@@ -187,6 +187,9 @@ class ReportedUgv:
     is its scenario start pose, REP-105), and only once it has reported, so that the UAV's cameras,
     the other robots' LiDARs and their contacts meet it there and nowhere else.
 
+    Or, where it offers one, from a truth topic (a Gazebo ground-truth plugin, a motion-capture
+    bridge): its pose in `map`, which does not drift as odometry does.
+
     What the evaluation learns of it is judged from that reported pose: the path length is the
     distance its odometry moved, a collision is its footprint overlapping a wall, an obstacle
     taller than the wheel clearance or another UGV (once per contact episode, as Ugv counts them),
@@ -200,6 +203,7 @@ class ReportedUgv:
         u = world.scenario.ugv(name)
         self.start = (float(u.pose[0]), float(u.pose[1]), math.radians(u.pose[2]))
         self._pose: tuple[float, float, float] | None = None  # None: not heard yet, not in the World
+        self.source = "not heard"  # what its pose was last reported by (the report's `scored_from`)
         self.path_length_m = 0.0
         self.collisions = 0
         self.events: list[ContactEvent] = []
@@ -216,12 +220,15 @@ class ReportedUgv:
         """Where its odometry puts it (x [m], y [m], yaw [rad]) in map; its start until heard."""
         return self.start if self._pose is None else self._pose
 
-    def report(self, t_s: float, x: float, y: float, yaw: float) -> list[ContactEvent]:
-        """Its odometry's pose (x [m], y [m], yaw [rad] in its odom frame) heard at `t_s`; returns
-        the contacts this pose begins."""
-        sx, sy, syaw = self.start
+    def report(self, t_s: float, pose: tuple[float, float, float], *, source: str = "reported odometry",
+               in_map: bool = False) -> list[ContactEvent]:
+        """Its pose (x [m], y [m], yaw [rad]) heard at `t_s`: its odometry's, in its odom frame, or
+        with `in_map` a truth topic's, said by `source`; returns the contacts this pose begins."""
+        x, y, yaw = pose
+        sx, sy, syaw = (0.0, 0.0, 0.0) if in_map else self.start
         c, s = math.cos(syaw), math.sin(syaw)
         new = (sx + c * x - s * y, sy + s * x + c * y, float(wrap_angle(syaw + yaw)))
+        self.source = source
         if self._pose is not None:
             ds = math.hypot(new[0] - self._pose[0], new[1] - self._pose[1])
             self.path_length_m += ds
