@@ -20,6 +20,7 @@ from pipeline.exploration import ExplorationParams
 from pipeline.localization import LocalizationParams
 from pipeline.occupancy import MappingParams
 from pipeline.planning import PlanningParams
+from pipeline.relook import RelookParams
 from pipeline.obstacles import ObstacleParams
 from pipeline.params import MASK, ParamError, check_value, from_mapping, param, updated
 from pipeline.survey import SurveyParams
@@ -384,6 +385,13 @@ class SimCameraConfig:
     depth_process_hz: float = param(1.0, unit="Hz", lo=0.2, hi=120.0,
                                     doc="depth frames the mission processes per simulated second (the camera "
                                         "runs at depth_rate_hz and renders only these)")
+    # a test knob: colour frames lost on the way (a loaded machine, DDS best effort), so that a survey
+    # ends short of marker readings; the mission only sees fewer frames
+    drop_color_frames: float = param(0.0, lo=0.0, hi=1.0,
+                                     doc="share of colour frames lost before they reach the mission (seeded per "
+                                         "frame; 0: none)")
+    drop_color_until_s: float = param(0.0, unit="s", lo=0.0, hi=1e6,
+                                      doc="colour frames are lost only before this simulated time (0: all run long)")
 
 
 @dataclass(frozen=True)
@@ -520,6 +528,7 @@ SECTIONS: dict[str, type] = {  # in the order config.toml lists them; a dotted n
     "server": ServerConfig,
     "mavlink": MavlinkConfig,
     "uav": SurveyParams,
+    "relook": RelookParams,
     "camera": CameraConfig,
     "localization": LocalizationParams,
     "obstacles": ObstacleParams,
@@ -626,6 +635,7 @@ class Config:
     server: ServerConfig = ServerConfig()
     mavlink: MavlinkConfig = MavlinkConfig()
     uav: SurveyParams = SurveyParams()
+    relook: RelookParams = RelookParams()
     camera: CameraConfig = CameraConfig()
     localization: LocalizationParams = LocalizationParams()
     obstacles: ObstacleParams = ObstacleParams()

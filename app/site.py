@@ -35,6 +35,9 @@ UGV_TOP_RADIUS_M = max(UGV_RADIUS_M, math.hypot(MARKER_OFFSET_M + BOARD_SIZE_M /
 class SiteUgv:
     name: str  # also its ROS namespace and frame prefix (NAME/odom, NAME/base_link)
     marker_id: int
+    # [m] x0, y0, x1, y1 in map: where the operator expects it to stand (a hint, not a pose): a
+    # re-look for a marker the survey never saw flies over it (app/mission/relook.py)
+    expected_area: tuple[float, float, float, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -69,7 +72,8 @@ def camera_mounts(camera: CameraConfig) -> tuple[np.ndarray, np.ndarray]:
 
 def load_site(path: str | Path) -> Site:
     """A site file for real robots: `[site] name, area = [x, y], uav_start = [x, y], survey_height_m,
-    survey_speed_mps` and `[[ugv]] name, marker_id`. ParamError names what is wrong."""
+    survey_speed_mps` and `[[ugv]] name, marker_id`, optionally `expected_area = [x0, y0, x1, y1]`
+    (where it should stand, inside the area). ParamError names what is wrong."""
     p = Path(path)
     try:
         data = tomllib.loads(p.read_text())
@@ -82,10 +86,12 @@ def load_site(path: str | Path) -> Site:
         area = tuple(float(v) for v in site["area"])
         names = [str(u["name"]) for u in ugvs]
         out = Site(str(site.get("name", p.stem)), (area[0], area[1]),
-                   tuple(SiteUgv(n, int(u["marker_id"])) for n, u in zip(names, ugvs)),
+                   tuple(SiteUgv(n, int(u["marker_id"]), _expected_area(u, area)) for n, u in zip(names, ugvs)),
                    uav_start=tuple(float(v) for v in site.get("uav_start", (0.2, 0.2)))[:2],
                    survey_height_m=float(site.get("survey_height_m", 1.25)),
                    survey_speed_mps=float(site.get("survey_speed_mps", 0.10)))
+    except ParamError:
+        raise  # already names its key (an expected_area)
     except (KeyError, TypeError, ValueError, IndexError) as exc:
         raise ParamError("ros2.site", str(path), f"[site] area = [x, y] and [[ugv]] name, marker_id ({exc!r})") from None
     if not (len(area) == 2 and all(0.5 <= a <= 500.0 for a in area)):
@@ -93,3 +99,18 @@ def load_site(path: str | Path) -> Site:
     if not out.ugvs or len(set(names)) != len(names) or len({u.marker_id for u in out.ugvs}) != len(names):
         raise ParamError("ugv", names, "one or more UGVs with distinct names and marker ids")
     return out
+
+
+def _expected_area(ugv: dict, area: tuple[float, ...]) -> tuple[float, float, float, float] | None:
+    """A `[[ugv]]`'s `expected_area = [x0, y0, x1, y1]`, checked against the site's area."""
+    box = ugv.get("expected_area")
+    if box is None:
+        return None
+    key = f"ugv.{ugv.get('name', '?')}.expected_area"
+    try:
+        x0, y0, x1, y1 = (float(v) for v in box)
+    except (TypeError, ValueError):
+        raise ParamError(key, box, "[x0, y0, x1, y1] in metres") from None
+    if not (0.0 <= x0 < x1 <= area[0] and 0.0 <= y0 < y1 <= area[1]):
+        raise ParamError(key, box, f"x0 < x1 and y0 < y1 inside the area [0 .. {area[0]}] x [0 .. {area[1]}] m")
+    return (x0, y0, x1, y1)

@@ -216,6 +216,15 @@ class _Estimator:
         reason = "; ".join(parts) or "all readings rejected as outliers"
         return LocalizationStatus(marker_id, "collecting", n, secs, f"marker {marker_id}: {reason}")
 
+    def last_seen(self, marker_id: int) -> tuple[float, float] | None:
+        """Where the newest reading put the marker [m] in map (None: never read): where to look
+        again for a UGV short of readings."""
+        t = self._track(marker_id)
+        if not t.T_map_marker:
+            return None
+        T = t.T_map_marker[-1]
+        return float(T[0, 3]), float(T[1, 3])
+
     def _gate(self, n: int, secs: float) -> tuple[bool, bool]:
         """(enough readings, long enough) for `n` readings over `secs` seconds of the gate's clock."""
         p = self.params

@@ -106,6 +106,25 @@ class UgvStatus:
 
 
 @dataclass(frozen=True)
+class RelookStatus:
+    """The survey's re-looks (app/mission/relook.py): flights over where a UGV short of readings should be."""
+
+    flights: Annotated[int, Field(description="re-look flights decided so far (the one under way included)")]
+    max_flights: Annotated[int, Field(description="relook.max_flights: how many the mission may fly")]
+    active: Annotated[bool, Field(description="a re-look is being flown now")]
+    ugvs: Annotated[tuple[str, ...], Field(description="the UGVs the newest re-look is for")]
+    why: Annotated[str, Field(description="the newest re-look: for whom, over what, and what it gave once over")]
+    progress: Annotated[float | None, Field(description="0..1 of the re-look's path flown (null when none flies)")]
+    lane: Annotated[int | None, Field(description="its lane being flown, from 1 (null on the climb and the way "
+                                                  "back)")] = None
+    lanes: Annotated[int | None, Field(description="lanes in the newest re-look")] = None
+    refused: Annotated[str, Field(description="why a re-look wanted was not flown (\"\" when none was refused)")] = ""
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
 class MissionStatus:
     phase: Phase
     progress: Annotated[float, Field(description="0..1 of the current phase: survey_progress in the survey, "
@@ -142,6 +161,8 @@ class MissionStatus:
     survey_lanes: Annotated[int | None, Field(description="lanes in the survey plan (null before a launch)")] = None
     launch_t_s: Annotated[float | None, Field(description="the clock's time [s] (as sim_time_s) at the launch, from "
                                                           "which mission time (T+) counts (null before a launch)")] = None
+    relook: Annotated[RelookStatus | None, Field(description="the survey's re-looks (null until one was "
+                                                             "wanted)")] = None
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -27,8 +27,9 @@ from app.interfaces import Backend, ColorImage, DepthImage
 from app.config import Config
 from app.mavlink.link import Refused, UavLink
 from app.mission.uav import UavAgent
-from app.mission.events import Check, Level, MissionEvent, MissionStatus, Phase, Timers, UavStatus, UgvStatus
+from app.mission.events import Check, Level, MissionEvent, MissionStatus, Phase, RelookStatus, Timers, UavStatus, UgvStatus
 from app.mission.fleet import Fleet
+from app.mission.relook import Relooks, ShortUgv
 from app.mission import health
 from app.mission.timers import PhaseTimers
 from app.mission.views import GuidedHandle, MapImage, MissionFindings, MissionSnapshot, UgvLocalization
@@ -78,6 +79,7 @@ class Mission:
         self.seed = backend.seed
         self._backend = backend
         self._uav = UavAgent(config, backend.mavlink(), backend.cameras, on_event=self._link_event)
+        self._relooks = Relooks(config.relook, self.site, config.uav, self._uav.camera_fovs())
         self._ids = self.site.marker_ids
         # the colour camera's calibration comes with its frames (camera_info): built on the first
         self._detector: MarkerDetector | None = None
@@ -143,8 +145,10 @@ class Mission:
                 self._timed("aruco", self._process_color, frame, now)
             for image in depth:
                 self._timed("pointcloud", self._process_depth, image, now)
-            if self._phase == "survey" and self._link.done:
-                self._end_survey()
+            if self._phase == "survey":
+                self._relooks.battery(now, self._link.telemetry.battery_pct)
+                if self._link.done:
+                    self._end_survey()
             elif self._phase == "exploration":
                 self._explore(now)
             self._uav.record_path(now)
@@ -205,7 +209,12 @@ class Mission:
             self._event("warning", "localization", f"marker id {mid} seen more than once in one frame: not used")
         stamp = self._uav.vehicle_time(frame.stamp_s)
         self._latest_color = (frame, dets)
-        opened = localizer.add(dets, stamp_s=stamp, now_s=now, poses=self._uav.poses_for(stamp))
+        poses = self._uav.poses_for(stamp)
+        opened = localizer.add(dets, stamp_s=stamp, now_s=now, poses=poses)
+        try:  # where this frame looked: a marker never seen is looked for where no frame did
+            self._relooks.saw(poses.at(stamp) @ frame.T_uav_camera, frame.K, frame.image.shape[1], frame.image.shape[0])
+        except LookupError:
+            pass  # no pose for it: the localizer counted it too
         for mid in opened:
             est = localizer.result(mid)
             self._event("info", "localization",
@@ -323,12 +332,42 @@ class Mission:
                 self._result(mid)
             except NotLocalized as exc:
                 missing.append(f"{name} (marker {mid}): {exc.reason}")
+        if self._relooks.active is not None:
+            self._relook_ended()
         if missing:
+            if self._look_again():
+                return
             self._set_phase("failed")
-            self._error("survey done but not every UGV was localized: " + "; ".join(missing))
+            self._error("survey done but not every UGV was localized: " + "; ".join(missing)
+                        + "; " + self._relooks.said())
             return
         self._set_phase("map_initialised")
         self._event("info", "mission", "every UGV localized: merged map initialised")
+
+    def _look_again(self) -> bool:
+        """Fly a re-look for the UGVs short of readings if one is allowed (app/mission/relook.py); False when not."""
+        short = [ShortUgv(u.name, u.marker_id, u.readings, u.reason,
+                          None if self._localizer is None else self._localizer.last_seen(u.marker_id))
+                 for u in self._localization() if u.state != "localized"]
+        tel = self._link.telemetry
+        flight = self._relooks.next_flight(short, now_s=self._t, battery_pct=tel.battery_pct,
+                                           here_xy=tel.position_enu[:2])
+        if flight is None:
+            return False
+        self._uav.fly_relook(flight.plan)
+        self._event("warning", "mission", f"{flight.summary()}: {'; '.join(flight.why.values())}; "
+                                          f"{flight.plan.n_lanes} lanes, about {flight.plan.duration_s:.0f} s, "
+                                          f"battery {tel.battery_pct:.0f} % (about {flight.battery_needed_pct:.0f} % "
+                                          f"needed) [{len(self._relooks.flights)} of {self.config.relook.max_flights}]")
+        return True
+
+    def _relook_ended(self) -> None:
+        loc = self._localization()
+        flight = self._relooks.ended(self._t, self._link.telemetry.battery_pct, {u.name: u.readings for u in loc},
+                                     {u.name for u in loc if u.state == "localized"})
+        done = len(flight.localized) == len(flight.ugvs)
+        self._event("info" if done else "warning", "mission",
+                    flight.summary() + (": localized" if done else ": still short"))
 
     def _result(self, marker_id: int) -> UgvPoseEstimate:
         if self._localizer is None:
@@ -579,6 +618,9 @@ class Mission:
             lanes = None if plan is None else plan.n_lanes
             lane: int | None = self._link.progress.lane
             lane = None if lanes is None or lane is None or lane < 0 else lane + 1  # 1-based, None on the climb and the way home
+            relook = self._relook_status(lane)
+            if relook is not None and relook.active:
+                lane = None  # the link flies the re-look's lanes now, not the survey's
             survey, exploration = self._survey_progress(), self._exploration_progress()
             now = self._t
             return MissionStatus(self._phase, self._progress(survey, exploration), round(now, 3), uav, ugvs,
@@ -588,7 +630,20 @@ class Mission:
                                  alarms=tuple(self._alarms.active()), preflight=tuple(self._preflight()),
                                  resume_available=self._why_not_resume() is None,
                                  survey_progress=survey, exploration_progress=exploration,
-                                 survey_lane=lane, survey_lanes=lanes, launch_t_s=self._timers.launch_t)
+                                 survey_lane=lane, survey_lanes=lanes, launch_t_s=self._timers.launch_t,
+                                 relook=relook)
+
+    def _relook_status(self, lane: int | None) -> RelookStatus | None:
+        """The re-looks for the status (None until one was wanted); `lane`: the link's, from 1."""
+        r = self._relooks
+        if not r.flights and not r.refused:
+            return None
+        last = r.flights[-1] if r.flights else None
+        active = r.active is not None and self._phase == "survey"
+        return RelookStatus(len(r.flights), self.config.relook.max_flights, active,
+                            () if last is None else last.ugvs, "" if last is None else last.summary(),
+                            self._link.progress.fraction if active else None, lane if active else None,
+                            None if last is None else last.plan.n_lanes, r.refused)
 
     def snapshot(self) -> MissionSnapshot:
         """One instant of what the mission knows (the 3D view, the recordings, the camera panel);
@@ -638,7 +693,8 @@ class Mission:
                 fleet=None if self._fleet is None else self._fleet.figures([c.xy for c in obstacles]),
                 exploration_end_t=self._timers.span("exploration")[1], timing=self._timing(),
                 timers=self._timers.timers(now), mission_time_s=self._timers.mission_time_s(now),
-                survey=None if survey is None else {**survey, "frames_unplaced": self._frames_unplaced})
+                survey=None if survey is None else {**survey, "frames_unplaced": self._frames_unplaced,
+                                                    **self._relooks.report()})
 
 
 def _frame_seed(seed: int, k: int) -> int:

@@ -36,6 +36,7 @@ class UavAgent:
         self.cameras = cameras
         self.link = UavLink(config, mavlink, on_event=on_event, host_clock=cameras.host_clock)
         self.plan: SurveyPlan | None = None
+        self.relook_plan: SurveyPlan | None = None  # the re-look flying or flown last
         self.frames_placed_onboard = 0  # frames captured during a link loss (see poses_for)
         self._frames_seen = {"color": math.nan, "depth": math.nan}  # arrival [s] of the newest frame
         self._path = np.empty((64, 3))  # rows [:_path_n] hold the flown path; grown by doubling
@@ -108,15 +109,26 @@ class UavAgent:
 
     # --- the survey -----------------------------------------------------------------------------
 
+    def camera_fovs(self) -> list[CameraFov]:
+        """Both cameras' footprints, which the survey's lanes (and a re-look's) must tile."""
+        cam = self.config.camera
+        return [CameraFov(cam.color_hfov_deg, cam.color_width, cam.color_height),
+                CameraFov(cam.depth_hfov_deg, cam.depth_width, cam.depth_height)]
+
     def fly_survey(self, area: tuple[float, float], start_xy: tuple[float, float]) -> SurveyPlan:
         """Plan the lawnmower survey of `area` for both cameras' footprints and fly it."""
-        cam = self.config.camera
-        cameras = [CameraFov(cam.color_hfov_deg, cam.color_width, cam.color_height),
-                   CameraFov(cam.depth_hfov_deg, cam.depth_width, cam.depth_height)]
-        self.plan = plan_survey(area, self.config.uav, cameras=cameras, start_xy=start_xy)
+        self.plan = plan_survey(area, self.config.uav, cameras=self.camera_fovs(), start_xy=start_xy)
+        self.relook_plan = None
         self.link.fly_survey(self.plan)
         self.cameras.start()
         return self.plan
+
+    def fly_relook(self, plan: SurveyPlan) -> None:
+        """Fly a re-look (app/mission/relook.py) as a flight of its own through the survey's link:
+        take-off, offboard setpoints (or a PX4 mission), landing. `plan` stays the survey's."""
+        self.relook_plan = plan
+        self.link.fly_survey(plan)
+        self.cameras.start()
 
     def pose(self, home_xy: tuple[float, float]) -> np.ndarray:
         """The UAV's pose as the vehicle estimates it (at `home_xy` before it is heard)."""

@@ -122,6 +122,7 @@ class Simulation:
         self._in_flight: dict[str, list] = {"color": [], "depth": []}
         self._last_delivery = {"color": -math.inf, "depth": -math.inf}
         self._on_demand = 0
+        self.color_frames_lost = 0  # sim.camera.drop_color_frames at work
         self.events: list[ContactEvent] = []
 
     # --- randomness -----------------------------------------------------------------------
@@ -190,6 +191,9 @@ class Simulation:
             if not want:
                 out.skipped.append(kind)
                 continue
+            if kind == "color" and self._lost(t, n):
+                self.color_frames_lost += 1
+                continue
             frame = camera.frame(t, T_map_uav_true, self._stream(kind, n), index=n)
             frame.delivered_s = max(frame.delivered_s, self._last_delivery[kind])  # in capture order
             self._last_delivery[kind] = frame.delivered_s
@@ -199,6 +203,14 @@ class Simulation:
             while queue and queue[0].delivered_s <= t + 1e-9:
                 getattr(out, kind).append(queue.pop(0))
         return out
+
+    def _lost(self, t_s: float, n: int) -> bool:
+        """Colour frame `n` is lost on its way (`sim.camera.drop_color_frames`), drawn from its own
+        stream so that a run repeats and the other sensors' draws do not move."""
+        cam = self.config.sim.camera
+        if cam.drop_color_frames <= 0.0 or (0.0 < cam.drop_color_until_s <= t_s):
+            return False
+        return bool(self._stream("color/lost", n).random() < cam.drop_color_frames)
 
     def render_color(self, T_map_uav: np.ndarray) -> ColorFrame:
         """A colour frame now, outside the schedule (e.g. for the console); its own random stream."""
