@@ -87,7 +87,7 @@ class Mission:
         self._obstacles = ObstacleMapper(config.obstacles)
         self._tall = TallStructures()  # where the UAV saw walls: their bases are not obstacles
         self._fleet: Fleet | None = None
-        self._progress_max = {"survey": 0.0, "exploration": 0.0}  # each bar only ever grows (issue 22, 9)
+        self._progress_max = {"survey": 0.0, "exploration": 0.0, "relook": 0.0}  # each bar only ever grows (issue 22, 9)
         self._phase: Phase = "idle"
         self._last_error = ""
         self._crashed = False  # a step raised: only the world and the link move on (see crash)
@@ -355,6 +355,7 @@ class Mission:
         if flight is None:
             return False
         self._uav.fly_relook(flight.plan)
+        self._progress_max["relook"] = 0.0  # each re-look's bar its own
         self._event("warning", "mission", f"{flight.summary()}: {'; '.join(flight.why.values())}; "
                                           f"{flight.plan.n_lanes} lanes, about {flight.plan.duration_s:.0f} s, "
                                           f"battery {tel.battery_pct:.0f} % (about {flight.battery_needed_pct:.0f} % "
@@ -642,7 +643,8 @@ class Mission:
         active = r.active is not None and self._phase == "survey"
         return RelookStatus(len(r.flights), self.config.relook.max_flights, active,
                             () if last is None else last.ugvs, "" if last is None else last.summary(),
-                            self._link.progress.fraction if active else None, lane if active else None,
+                            self._grown("relook", self._link.progress.fraction) if active else None,
+                            lane if active else None,
                             None if last is None else last.plan.n_lanes, r.refused)
 
     def snapshot(self) -> MissionSnapshot:

@@ -63,7 +63,7 @@ class RelookFlight:
             return text
         counts = ", ".join(f"{n} {self.readings_before[n]} -> {self.readings_after.get(n, 0)} readings"
                            for n in self.ugvs)
-        return f"{text}: {counts} in {self.ended_s - self.started_s:.0f} s"
+        return f"{text} in {self.ended_s - self.started_s:.0f} s: {counts}"
 
     def as_dict(self) -> dict:
         """The report's `survey.relooks[]` row (lengths in m, times in s)."""
