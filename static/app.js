@@ -839,6 +839,26 @@ function renderProgress(s) {
     : (!missing(s.survey_lanes) ? ` · ${s.survey_lanes} lanes` : "");
   bar("survey", sv, (v) => `survey ${(100 * v).toFixed(0)} % of the path flown${v < 1 ? lane : ""}`);
   bar("exploration", ex, (v) => `exploration: ${(100 * v).toFixed(0)} % of the area known`);
+  renderRelook(s.relook);
+}
+
+// a re-look: its own bar while it flies (never running back, as the console sends it), then what it gave
+function renderRelook(r) {
+  const box = $("#relook-progress");
+  box.hidden = !r;
+  if (!r) return;
+  const of = `${r.flights} of ${r.max_flights}`;
+  let text;
+  if (r.active) {
+    const lane = !missing(r.lane) && r.lanes ? ` · lane ${r.lane} of ${r.lanes}` : "";
+    text = `re-look ${of} for ${r.ugvs.join(", ")}: ${(100 * (r.progress || 0)).toFixed(0)} %${lane}`;
+  } else {
+    text = r.refused ? `re-looks ${of}: ${r.refused}` : `re-look ${of} done (${r.ugvs.join(", ")})`;
+  }
+  $("#relook-bar").style.width = `${(100 * (r.active ? (r.progress || 0) : (r.refused ? 0 : 1))).toFixed(1)}%`;
+  $("#relook-text").textContent = text;
+  box.title = [r.why, r.refused].filter(Boolean).join("\n") || "re-look";
+  box.classList.toggle("idle", !r.active);
 }
 
 // --- parameters: typed values stay until Apply or Cancel ----------------------------------------
