@@ -136,6 +136,8 @@ def test_no_relook_beyond_the_battery_or_the_maximum():
     assert "relook.min_battery_pct = 40 %" in r.refused and "battery 42 %" in r.refused
     assert r.next_flight(short, now_s=100.0, battery_pct=float("nan"), here_xy=(0.2, 0.2)) is None
     assert "no battery charge" in r.refused
+    assert r.next_flight(short, now_s=100.0, battery_pct=80.0, here_xy=(0.2, 0.2), battery_low=True) is None
+    assert "reports its battery low (80 %)" in r.refused
     r = _relooks(max_flights=1)
     assert r.next_flight(short, now_s=10.0, battery_pct=90.0, here_xy=(0.2, 0.2)) is not None
     r.ended(40.0, 88.0, {"robot_1": 8}, set())
@@ -243,3 +245,15 @@ def test_a_survey_still_short_after_the_last_relook_fails_saying_so():
     assert "no re-look left (relook.max_flights = 1)" in st.last_error
     assert report["survey"]["relooks"][0]["localized"] == [] and not report["success"]["ugvs_localized"]
     assert report["survey"]["relook_refused"] == "no re-look left (relook.max_flights = 1)"
+
+
+@pytest.mark.slow
+def test_a_marker_never_seen_is_looked_for_where_no_frame_looked():
+    # every colour frame of the survey lost (it ends at 52 s): the re-look covers the whole area again
+    mission, report, _ = _survey("sim.camera.drop_color_frames=1.0", "sim.camera.drop_color_until_s=52")
+    assert mission.status().phase == "map_initialised"
+    (flight,) = report["survey"]["relooks"]
+    assert flight["readings_before"] == {"robot_1": 0} and flight["localized"] == ["robot_1"]
+    assert "cells no processed colour frame covered" in flight["targets"][0]["why"]
+    x0, y0, x1, y1 = flight["targets"][0]["box_m"]
+    assert (x1 - x0) * (y1 - y0) > 0.8 * 1.6 * 3.0  # nearly the whole 1.6 x 3.0 m area, inside its margin

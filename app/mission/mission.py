@@ -26,6 +26,7 @@ import numpy as np
 from app.interfaces import Backend, ColorImage, DepthImage
 from app.config import Config
 from app.mavlink.link import Refused, UavLink
+from app.mavlink.transport import mavlink2 as mav
 from app.mission.uav import UavAgent
 from app.mission.events import Check, Level, MissionEvent, MissionStatus, Phase, RelookStatus, Timers, UavStatus, UgvStatus
 from app.mission.fleet import Fleet
@@ -351,7 +352,8 @@ class Mission:
                  for u in self._localization() if u.state != "localized"]
         tel = self._link.telemetry
         flight = self._relooks.next_flight(short, now_s=self._t, battery_pct=tel.battery_pct,
-                                           here_xy=tel.position_enu[:2])
+                                           here_xy=tel.position_enu[:2],
+                                           battery_low=tel.battery_charge_state >= mav.MAV_BATTERY_CHARGE_STATE_LOW)
         if flight is None:
             return False
         self._uav.fly_relook(flight.plan)

@@ -119,8 +119,10 @@ class Relooks:
         flight.localized = tuple(n for n in flight.ugvs if n in localized)
         return flight
 
-    def next_flight(self, short: list[ShortUgv], *, now_s: float, battery_pct: float, here_xy) -> RelookFlight | None:
-        """The re-look to fly now for the UGVs in `short`, or None with `refused` saying why not."""
+    def next_flight(self, short: list[ShortUgv], *, now_s: float, battery_pct: float, here_xy,
+                    battery_low: bool = False) -> RelookFlight | None:
+        """The re-look to fly now for the UGVs in `short`, or None with `refused` saying why not.
+        `battery_low`: the vehicle itself reports its charge low (BATTERY_STATUS charge_state)."""
         p = self.params
         self.refused = ""
         if len(self.flights) >= p.max_flights:
@@ -133,6 +135,9 @@ class Relooks:
             return None
         if not math.isfinite(battery_pct):
             self.refused = "re-look not flown: the vehicle reports no battery charge"
+            return None
+        if battery_low:  # PX4's own threshold: its failsafe would cut the flight short
+            self.refused = f"re-look not flown: the vehicle reports its battery low ({battery_pct:.0f} %)"
             return None
         here = np.asarray(here_xy, float)[:2]
         if not np.isfinite(here).all():
