@@ -72,8 +72,9 @@ def clipped(box: Box, area: tuple[float, float], margin_m: float) -> Box | None:
 def plan_relook(targets: list[RelookTarget], params: SurveyParams, *, lanes: int, cameras: list[CameraFov],
                 start_xy, home_xy, accel_mps2: float = 2.0, climb_speed_mps: float = 1.0,
                 descent_speed_mps: float = 0.5) -> SurveyPlan:
-    """One flight over every target in turn at the survey height and speeds, from `start_xy`
-    (where the UAV takes off) and back above `home_xy`. Lane numbers run on across targets."""
+    """One flight over every target at the survey height and speeds, from `start_xy` (where the
+    UAV takes off) and back above `home_xy`, each next target the nearest to where the last one
+    ended (the transits cost more than the squares). Lane numbers run on across targets."""
     if not targets:
         raise ValueError("targets: at least one rectangle to look at")
     # lanes out to the rectangle's edge: it is not a wall, and its edge is already inside the area's margin
@@ -83,7 +84,10 @@ def plan_relook(targets: list[RelookTarget], params: SurveyParams, *, lanes: int
     lane: list[np.ndarray] = []
     speed: list[np.ndarray] = []
     yaw = None
-    for t in targets:
+    left = list(targets)
+    while left:
+        t = min(left, key=lambda b: math.hypot((b.box[0] + b.box[2]) / 2 - here[0], (b.box[1] + b.box[3]) / 2 - here[1]))
+        left.remove(t)
         x0, y0, x1, y1 = t.box
         p = plan_survey([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], sub, cameras=cameras, start_xy=here)
         yaw = p.yaw_rad if yaw is None else yaw

@@ -62,6 +62,17 @@ def test_a_relook_square_flies_its_lanes_over_the_marker_and_returns_home():
     assert 10.0 < plan.duration_s < 60.0 and plan.length_m > 2 * params.height_m
 
 
+def test_several_squares_are_flown_nearest_first_in_one_flight():
+    params = SurveyParams()
+    far, near = (RelookTarget("robot_2", square_at(xy, 1.2, (4.0, 3.0), 0.1), "last seen")
+                 for xy in ((3.4, 2.4), (1.0, 1.0)))
+    plan = plan_relook([far, near], params, lanes=2, cameras=CAMERAS, start_xy=(0.2, 0.2), home_xy=(0.2, 0.2))
+    assert plan.n_lanes == 4 and list(plan.lane) == [0, 0, 1, 1, 2, 2, 3, 3, -1]
+    first = plan.waypoints[plan.lane == 0, :2]
+    assert (first <= np.array(near.box[2:]) + 1e-9).all()  # the near square first
+    assert (plan.waypoints[plan.lane == 3, :2] >= np.array(far.box[:2]) - 1e-9).all()
+
+
 def test_a_square_near_the_wall_is_moved_inside_the_area_not_shrunk():
     x0, y0, x1, y1 = square_at((0.1, 2.95), 1.2, (4.0, 3.0), 0.1)
     assert math.isclose(x1 - x0, 1.2) and math.isclose(y1 - y0, 1.2)
