@@ -851,7 +851,8 @@ function renderRelook(r) {
   let text;
   if (r.active) {
     const lane = !missing(r.lane) && r.lanes ? ` · lane ${r.lane} of ${r.lanes}` : "";
-    text = `re-look ${of} for ${r.ugvs.join(", ")}: ${(100 * (r.progress || 0)).toFixed(0)} %${lane}`;
+    const who = r.ugvs.map((n, i) => (r.markers && r.markers[i] !== undefined ? `${n} (marker ${r.markers[i]})` : n));
+    text = `re-look ${of} for ${who.join(", ")}: ${(100 * (r.progress || 0)).toFixed(0)} %${lane}`;
   } else {
     text = r.refused ? `re-looks ${of}: ${r.refused}` : `re-look ${of} done (${r.ugvs.join(", ")})`;
   }

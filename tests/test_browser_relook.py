@@ -41,7 +41,7 @@ def test_the_mission_tab_shows_a_relook_like_the_survey(browser, console):
                  what="a re-look to fly")
     assert s["relook"]["ugvs"] == ["robot_1"] and "last seen at" in s["relook"]["why"]
     expect(page.locator("#relook-progress")).to_be_visible()
-    expect(page.locator("#relook-text")).to_contain_text(re.compile(r"re-look 1 of 2 for robot_1: \d+ %"))
+    expect(page.locator("#relook-text")).to_contain_text(re.compile(r"re-look 1 of 2 for robot_1 \(marker 3\): \d+ %"))
     s = wait_for(lambda: (st := c.status())["phase"] != "survey" and st, timeout_s=300, what="the survey's end")
     assert s["phase"] == "map_initialised" and s["ugvs"][0]["localization"] == "localized"
     expect(page.locator("#relook-text")).to_contain_text(re.compile(r"re-look \d of 2 done \(robot_1\)"))

@@ -113,7 +113,7 @@ def test_where_to_look_last_sighting_expected_area_or_the_cells_no_frame_covered
     by_ugv = {t.ugv: t for t in flight.targets}
     assert by_ugv["robot_1"].box == pytest.approx((0.4, 0.6, 1.6, 1.8)) and "last seen at (1.00, 1.20)" in by_ugv["robot_1"].why
     assert by_ugv["robot_2"].box == (2.5, 1.5, 3.5, 2.5) and "expected area" in by_ugv["robot_2"].why
-    assert flight.readings_before == {"robot_1": 6, "robot_2": 0} and r.active is flight
+    assert flight.readings_before == {"robot_1": 6, "robot_2": 0} and flight.markers == (3, 7) and r.active is flight
     r.ended(140.0, 75.0, {"robot_1": 14, "robot_2": 0}, {"robot_1"})
     assert r.active is None and flight.localized == ("robot_1",)
     assert flight.summary().endswith("in 40 s: robot_1 6 -> 14 readings, robot_2 0 -> 0 readings")
@@ -240,7 +240,8 @@ def test_a_survey_short_of_readings_relooks_and_localizes_every_ugv():
     assert report["success"]["ugvs_localized"] and report["localization"]["ugvs"][0]["position_error_m"] < 0.02
     assert any(e["message"].startswith("re-look 1 for robot_1") for e in report["events"])
     # while it flew, the status said so, with its own progress rising and the survey's bar full
-    assert flying and flying[0].relook.ugvs == ("robot_1",) and flying[0].survey_lane is None
+    assert flying and flying[0].relook.ugvs == ("robot_1",) and flying[0].relook.markers == (3,)
+    assert flying[0].survey_lane is None
     progress = [f.relook.progress for f in flying]
     assert progress == sorted(progress) and progress[-1] > 0.9 and flying[-1].survey_progress == 1.0
     assert st.relook is not None and not st.relook.active and st.relook.flights == 1

@@ -113,6 +113,7 @@ class RelookStatus:
     max_flights: Annotated[int, Field(description="relook.max_flights: how many the mission may fly")]
     active: Annotated[bool, Field(description="a re-look is being flown now")]
     ugvs: Annotated[tuple[str, ...], Field(description="the UGVs the newest re-look is for")]
+    markers: Annotated[tuple[int, ...], Field(description="their marker ids, in the same order")]
     why: Annotated[str, Field(description="the newest re-look: for whom, over what, and what it gave once over")]
     progress: Annotated[float | None, Field(description="0..1 of the re-look's path flown (null when none flies)")]
     lane: Annotated[int | None, Field(description="its lane being flown, from 1 (null on the climb and the way "

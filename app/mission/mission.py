@@ -644,7 +644,8 @@ class Mission:
         last = r.flights[-1] if r.flights else None
         active = r.active is not None and self._phase == "survey"
         return RelookStatus(len(r.flights), self.config.relook.max_flights, active,
-                            () if last is None else last.ugvs, "" if last is None else last.summary(),
+                            () if last is None else last.ugvs, () if last is None else last.markers,
+                            "" if last is None else last.summary(),
                             self._grown("relook", self._link.progress.fraction) if active else None,
                             lane if active else None,
                             None if last is None else last.plan.n_lanes, r.refused)

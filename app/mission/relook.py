@@ -44,6 +44,7 @@ class RelookFlight:
 
     number: int  # 1, 2, ...
     ugvs: tuple[str, ...]
+    markers: tuple[int, ...]  # their marker ids, in the same order
     why: dict[str, str]  # UGV -> why it was short when the flight was decided
     targets: tuple[RelookTarget, ...]
     plan: SurveyPlan
@@ -67,7 +68,7 @@ class RelookFlight:
 
     def as_dict(self) -> dict:
         """The report's `survey.relooks[]` row (lengths in m, times in s)."""
-        return {"number": self.number, "ugvs": list(self.ugvs), "why": dict(self.why),
+        return {"number": self.number, "ugvs": list(self.ugvs), "markers": list(self.markers), "why": dict(self.why),
                 "targets": [{"ugv": t.ugv, "box_m": [round(v, 3) for v in t.box], "why": t.why} for t in self.targets],
                 "lanes": self.plan.n_lanes, "planned_length_m": round(self.plan.length_m, 3),
                 "planned_duration_s": round(self.plan.duration_s, 2), "started_s": round(self.started_s, 3),
@@ -150,7 +151,8 @@ class Relooks:
                             f"{battery_pct - needed:.0f} % after its {plan.duration_s:.0f} s, under "
                             f"relook.min_battery_pct = {p.min_battery_pct:g} %")
             return None
-        flight = RelookFlight(len(self.flights) + 1, tuple(names), {u.name: u.reason for u in short if u.name in names},
+        ids = {u.name: u.marker_id for u in short}
+        flight = RelookFlight(len(self.flights) + 1, tuple(names), tuple(ids[n] for n in names), {u.name: u.reason for u in short if u.name in names},
                               tuple(targets), plan, now_s, battery_pct, needed,
                               {u.name: u.readings for u in short if u.name in names})
         self.flights.append(flight)
