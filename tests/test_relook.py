@@ -147,6 +147,11 @@ def test_no_relook_beyond_the_battery_or_the_maximum():
     assert "relook.min_battery_pct = 40 %" in r.refused and "battery 42 %" in r.refused
     assert r.next_flight(short, now_s=100.0, battery_pct=float("nan"), here_xy=(0.2, 0.2)) is None
     assert "no battery charge" in r.refused
+    r.battery(100.0, 42.0)
+    r.battery(101.0, 100.0)  # a fresh battery: the drain counts from here
+    r.battery(150.0, 60.0)  # 40 % in 49 s: a re-look of ~38 s would end under 40 % (from the old anchor: 50 %)
+    assert r.next_flight(short, now_s=150.0, battery_pct=60.0, here_xy=(0.2, 0.2)) is None
+    assert "battery 60 % would end at about" in r.refused
     assert r.next_flight(short, now_s=100.0, battery_pct=80.0, here_xy=(0.2, 0.2), battery_low=True) is None
     assert "reports its battery low (80 %)" in r.refused
     r = _relooks(max_flights=1)

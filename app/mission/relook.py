@@ -27,6 +27,9 @@ from pipeline.relook import Coverage, RelookParams, RelookTarget, clipped, groun
 from pipeline.survey import CameraFov, SurveyParams, SurveyPlan
 
 
+SWAPPED_PCT = 5.0  # [%] a charge this much above the last one is a fresh battery (a swap), not a reading's jitter
+
+
 @dataclass(frozen=True)
 class ShortUgv:
     """A UGV the survey left without a pose, as the localization reports it."""
@@ -93,11 +96,16 @@ class Relooks:
         self.flights: list[RelookFlight] = []
         self.refused = ""  # why the last re-look wanted was not flown ("" when none was refused)
         self._battery0: tuple[float, float] | None = None  # (t [s], %): the first charge reported in flight
+        self._battery_last = math.nan  # [%] the newest charge reported
 
     def battery(self, now_s: float, pct: float) -> None:
-        """The charge telemetry reports during the survey (the first one anchors the drain)."""
-        if self._battery0 is None and math.isfinite(pct):
+        """The charge telemetry reports during the survey: the first one anchors the drain, and so
+        does one that rose (a battery swapped between flights: the old anchor would hide the drain)."""
+        if not math.isfinite(pct):
+            return
+        if self._battery0 is None or pct > self._battery_last + SWAPPED_PCT:
             self._battery0 = (now_s, pct)
+        self._battery_last = pct
 
     @property
     def active(self) -> RelookFlight | None:
