@@ -36,7 +36,9 @@ def test_the_mission_tab_shows_a_relook_like_the_survey(browser, console):
     page.set_default_timeout(240_000)
     page.evaluate(WATCH_RELOOK)
     assert page.locator("#relook-progress").is_hidden()  # nothing to show before a re-look is wanted
-    assert c.http.post("/api/survey", json={}).status_code == 200
+    # the camera loses frames in idle too: the preflight's 2 s camera check may refuse a launch now
+    # and then, as it would on a lossy link; launched once a try passes it
+    wait_for(lambda: c.http.post("/api/survey", json={}).status_code == 200, timeout_s=120, what="a launch the preflight passes")
     s = wait_for(lambda: (st := c.status())["relook"] and st["relook"]["active"] and st, timeout_s=300,
                  what="a re-look to fly")
     assert s["relook"]["ugvs"] == ["robot_1"] and "last seen at" in s["relook"]["why"]
