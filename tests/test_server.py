@@ -236,7 +236,8 @@ def _check_partial_exports(console, tmp_path) -> None:
         assert any("abort" in m.lower() for m in logs)
         tf = [reader.deserialize(raw, c.msgtype) for c, _, raw in
               reader.messages(connections=[c for c in reader.connections if c.topic == "/tf"])]
-        assert len(tf) > 50 and tf[-1].transforms[0].child_frame_id == "uav/base_link"
+        uav = [m for m in tf if m.transforms[0].child_frame_id == "uav/base_link"]
+        assert len(uav) > 50 and all(m.transforms[0].header.frame_id == "map" for m in uav)
 
 
 def _ws_client(url: str, token: str, out: list, stop: threading.Event, errors: list) -> None:
