@@ -148,6 +148,13 @@ class MissionConfig:
                                           doc="preflight: the console launches a survey only with at least this charge")
     preflight_camera_s: float = param(2.0, unit="s", lo=0.2, hi=60.0,
                                       doc="preflight: colour and depth frames must have arrived within this")
+    battery_reserve_pct: float = param(25.0, unit="%", lo=0.0, hi=90.0,
+                                       doc="charge a survey sortie keeps at its landing (the way home, the landing, "
+                                           "the estimate's error); never under PX4's BAT_LOW_THR + 5 %")
+    hover_current_a: float = param(10.0, unit="A", lo=0.1, hi=200.0,
+                                   doc="the airframe's current in the air: the nominal drain on PX4's BAT1_CAPACITY "
+                                       "until a flight has measured it (10 A: a 1.2 kg 4S quadcopter hovering, "
+                                       "as sim.px4.bat_hover_current_a; take yours from a flight log)")
     wall_margin_m: float = param(0.08, unit="m", lo=0.0, hi=1.0,
                                  doc="obstacle clusters mostly this close to the surveyed area's boundary (or "
                                      "beyond it), or to a structure seen taller than obstacles.max_height_m "
@@ -265,6 +272,9 @@ class Px4Config:
     bat_hover_current_a: float = param(10.0, unit="A", lo=0.0, hi=200.0,
                                        doc="current drawn while armed (hover); sets the drain")
     bat_initial_pct: float = param(100.0, unit="%", lo=1.0, hi=100.0, doc="charge at boot")
+    battery_swap_s: float = param(60.0, unit="s", lo=0.0, hi=3600.0,
+                                  doc="a battery swap: once the vehicle has flown and stood disarmed on the ground "
+                                      "this long, its pack is full again (100 %); 0: never")
     mpc_xy_vel_max: float = param(2.0, unit="m/s", lo=0.1, hi=20.0, doc="MPC_XY_VEL_MAX")
     mpc_acc_hor: float = param(2.0, unit="m/s^2", lo=0.1, hi=15.0, doc="MPC_ACC_HOR")
     mpc_xy_p: float = param(0.95, unit="1/s", lo=0.1, hi=5.0, doc="MPC_XY_P: position gain")

@@ -17,6 +17,7 @@ from app.config import Config
 from app.export.mcap_sink import McapStream
 from app.export.console_topics import ConsoleTopics
 from app.mission.health import Advisories
+from app.mission.sorties import DrainLog
 from app.mission.mission import Mission, refuse_while_stopped
 from app.mission.runner import MissionRunner
 from app.session import open_ros_estop, open_session
@@ -44,8 +45,10 @@ class Console:
         self.provider = provider
         # alarms the recordings raise on every mission of this console (app/export/records.py)
         self.advisories = Advisories()
-        self.runner = MissionRunner(functools.partial(open_session, provider, record=True, advisories=self.advisories),
-                                    config, name, seed=seed)
+        # the battery drain its flights measured: the next mission's preflight and sorties use it
+        self.drain = DrainLog()
+        self.runner = MissionRunner(functools.partial(open_session, provider, record=True, advisories=self.advisories,
+                                                      drain=self.drain), config, name, seed=seed)
         self._status_period_s = 1.0 / status_hz
         self._tickets = itertools.count()
         self._presses: deque[str] = deque(maxlen=PRESSES_KEPT)  # the page's stop presses applied
@@ -172,6 +175,9 @@ class Console:
 
     def resume_survey(self) -> None:
         self._command(lambda: self.mission.resume_survey())
+
+    def confirm_swap(self) -> None:
+        self._command(lambda: self.mission.confirm_swap())
 
     def start_exploration(self) -> None:
         self._command(lambda: self.mission.start_exploration())

@@ -20,6 +20,7 @@ from app.export.rosbag import RosbagRecorder
 from app.export.sampler import Sampler
 from app.mission.events import RECORDED, Phase
 from app.mission.health import Advisories
+from app.mission.sorties import DrainLog
 from app.mission.mission import Mission, MissionConflict
 from app.mission.runner import run_to_end
 
@@ -71,14 +72,16 @@ class Session:
 
 
 def open_session(provider: BackendProvider, config: Config, name: str | None = None, *, seed: int | None = None,
-                 adopt_site: bool = False, record: bool = False, advisories: Advisories | None = None) -> Session:
+                 adopt_site: bool = False, record: bool = False, advisories: Advisories | None = None,
+                 drain: DrainLog | None = None) -> Session:
     """A new session on `provider`'s `name`. adopt_site: take the site's survey height and speed
-    into the config (a scenario loaded from the console); record: keep a rosbag2 of it."""
+    into the config (a scenario loaded from the console); record: keep a rosbag2 of it; drain: the
+    battery drain measured in the console's earlier flights."""
     backend = provider.open(name, config, seed=seed)
     if adopt_site:
         site = backend.site
         config = config.with_changes({"uav": {"height_m": site.survey_height_m, "speed_mps": site.survey_speed_mps}})
-    session = Session(name, backend, Mission(config, backend, advisories=advisories), Evaluator(provider.truth(backend)),
+    session = Session(name, backend, Mission(config, backend, advisories=advisories, drain=drain), Evaluator(provider.truth(backend)),
                       display=provider.display(backend), rosbag=RosbagRecorder.from_config(config.recording) if record else None)
     if _speaks_ros2(config):
         _publish_outputs(session, config)

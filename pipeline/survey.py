@@ -8,13 +8,18 @@ images' wide axis spans across the lanes. Lane ends are inset by half the along-
 so the footprint's leading edge just reaches the boundary. The path starts and ends above the
 take-off point; the duration assumes a stop at every waypoint with the acceleration limit.
 
+A plan longer than one battery is split into sorties (`split_sorties`): consecutive lanes, each
+sortie a whole flight from the take-off point (climb, transit, its lanes, the way home, landing)
+whose estimated time fits the battery's endurance (`endurance_s`). `fit_hints` says what would
+make the whole survey fit one battery (a higher flight, a faster one, a smaller area).
+
 Frames: `map` ENU, metres; waypoints are (x, y, z) with z the height above the floor.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import cast
 
 import numpy as np
@@ -61,6 +66,16 @@ class CameraFov:
 
 
 @dataclass(frozen=True)
+class FlightLimits:
+    """The vehicle's limits the duration estimate uses (PX4's MPC_ACC_HOR, MPC_Z_VEL_MAX_UP,
+    MPC_LAND_SPEED)."""
+
+    accel_mps2: float = 2.0
+    climb_speed_mps: float = 1.0
+    descent_speed_mps: float = 0.5
+
+
+@dataclass(frozen=True)
 class SurveyPlan:
     """A planned survey.
 
@@ -79,6 +94,7 @@ class SurveyPlan:
     footprint_m: tuple[float, float]  # narrowest footprint (across, along) [m]
     length_m: float  # climb + horizontal path + descent
     duration_s: float  # estimate, including climb and descent
+    limits: FlightLimits = FlightLimits()  # what duration_s was estimated with
 
     @property
     def height_m(self) -> float:
@@ -139,6 +155,16 @@ def _leg_time(d: float, v: float, a: float) -> float:
     if d >= v * v / a:
         return d / v + v / a
     return 2 * math.sqrt(d / a)
+
+
+def _flight_time(start: np.ndarray, xy: np.ndarray, speeds, height_m: float,
+                 limits: FlightLimits) -> tuple[float, float]:
+    """(horizontal length [m], duration [s]) of a flight: climb at `start`, rest-to-rest legs
+    through `xy` at `speeds`, descent where the last leg ends."""
+    dists = np.linalg.norm(np.diff(np.vstack([start, xy]), axis=0), axis=1)
+    t = sum(_leg_time(float(d), float(v), limits.accel_mps2) for d, v in zip(dists, speeds))
+    t += _leg_time(height_m, limits.climb_speed_mps, limits.accel_mps2) + height_m / limits.descent_speed_mps
+    return float(dists.sum()), float(t)
 
 
 def plan_survey(area, params: SurveyParams, *, cameras: list[CameraFov], start_xy=(0.0, 0.0),
@@ -214,14 +240,145 @@ def plan_survey(area, params: SurveyParams, *, cameras: list[CameraFov], start_x
         speeds.append(params.transit_speed_mps)
     waypoints = np.column_stack([xy, np.full(len(xy), h)])
 
-    legs = np.diff(np.vstack([start, xy]), axis=0)
-    dists = np.linalg.norm(legs, axis=1)
-    horizontal = float(dists.sum())
-    t = sum(_leg_time(float(d), float(v), accel_mps2) for d, v in zip(dists, speeds))
-    t += _leg_time(h, climb_speed_mps, accel_mps2) + h / descent_speed_mps
+    limits = FlightLimits(accel_mps2, climb_speed_mps, descent_speed_mps)
+    horizontal, t = _flight_time(start, xy, speeds, h, limits)
     return SurveyPlan(waypoints=waypoints, lane=np.asarray(lane_ids, dtype=int),
                       speed=np.asarray(speeds, dtype=float),
                       start=np.array([start[0], start[1], 0.0]), yaw_rad=float(axis),
                       n_lanes=len(lanes), spacing_m=spacing, footprint_m=(across, along),
-                      length_m=horizontal + 2 * h,
-                      duration_s=float(t))
+                      length_m=horizontal + 2 * h, duration_s=t, limits=limits)
+
+
+# --- the battery: sorties and what would make a survey fit one ------------------------------------
+
+THESIS_MAX_HEIGHT_M = 2.5  # the thesis measured localization up to 2.5 m (under 10 cm there, Fig. 4.4)
+
+
+@dataclass(frozen=True)
+class Sortie:
+    """One flight of a survey split by the battery: from the take-off point over `lanes` (the
+    whole plan's lane indices, from 0) and home again; `plan` is that flight (its `lane` keeps
+    the whole plan's indices)."""
+
+    number: int  # from 1
+    lanes: tuple[int, ...]
+    plan: SurveyPlan
+
+
+class SortieError(ValueError):
+    """No split into sorties exists: a lane alone needs more than a battery gives."""
+
+
+def endurance_s(charge_pct: float, drain_pct_s: float, reserve_pct: float) -> float:
+    """Flight time [s] from `charge_pct` down to `reserve_pct` at `drain_pct_s` [%/s] (0 when the
+    charge is at or under the reserve)."""
+    if not drain_pct_s > 0:
+        raise ValueError(f"drain_pct_s = {drain_pct_s}: must be > 0")
+    return max(0.0, (charge_pct - reserve_pct) / drain_pct_s)
+
+
+def _lane_order(plan: SurveyPlan) -> list[int]:
+    """The plan's lane indices in the order they are flown."""
+    seen: list[int] = []
+    for k in plan.lane.tolist():
+        if k >= 0 and (not seen or seen[-1] != k):
+            seen.append(int(k))
+    return seen
+
+
+def sortie_plan(plan: SurveyPlan, lanes: list[int]) -> SurveyPlan:
+    """The flight from the take-off point over `lanes` of `plan` (consecutive, in flight order)
+    and back above the take-off point, with its own length and duration estimate."""
+    keep = np.isin(plan.lane, lanes)
+    if not keep.any():
+        raise ValueError(f"lanes {lanes}: none is in the plan (lanes 0..{plan.n_lanes - 1})")
+    transit = float(plan.speed[0])  # every lane is reached at the transit speed
+    start = plan.start[:2]
+    xy = np.vstack([plan.waypoints[keep, :2], start])
+    speeds = np.append(plan.speed[keep], transit)
+    h = plan.height_m
+    horizontal, t = _flight_time(start, xy, speeds, h, plan.limits)
+    return SurveyPlan(waypoints=np.column_stack([xy, np.full(len(xy), h)]),
+                      lane=np.append(plan.lane[keep], -1), speed=speeds, start=plan.start.copy(),
+                      yaw_rad=plan.yaw_rad, n_lanes=len(lanes), spacing_m=plan.spacing_m,
+                      footprint_m=plan.footprint_m, length_m=horizontal + 2 * h, duration_s=t,
+                      limits=plan.limits)
+
+
+def split_sorties(plan: SurveyPlan, first_s: float, full_s: float) -> list[Sortie]:
+    """The plan as sorties of consecutive lanes, each estimated to fit its battery: `first_s`
+    [s] of flight for the first (the pack in the vehicle now), `full_s` for each after a swap
+    (a full pack). The whole plan unchanged as one sortie when it fits `first_s`. Greedy: each
+    sortie takes as many lanes as fit, which for lanes flown in order gives the fewest sorties.
+    SortieError naming the lane and the times when a lane alone does not fit."""
+    order = _lane_order(plan)
+    if plan.duration_s <= first_s:
+        return [Sortie(1, tuple(order), plan)]
+    out: list[Sortie] = []
+    i, budget = 0, first_s
+    while i < len(order):
+        alone = sortie_plan(plan, order[i:i + 1])
+        if alone.duration_s > budget:
+            which = "the battery in the vehicle" if not out else "a full battery"
+            raise SortieError(f"lane {order[i] + 1} alone needs {alone.duration_s:.0f} s of flight, "
+                              f"{which} gives {budget:.0f} s")
+        j, best = i + 1, alone
+        while j < len(order):
+            longer = sortie_plan(plan, order[i:j + 1])
+            if longer.duration_s > budget:
+                break
+            j, best = j + 1, longer
+        out.append(Sortie(len(out) + 1, tuple(order[i:j]), best))
+        i, budget = j, full_s
+    return out
+
+
+@dataclass(frozen=True)
+class FitHint:
+    """One change that would make the survey fit one battery."""
+
+    kind: str  # height | speed | area
+    value: float  # the height [m], the lane speed [m/s] or the share of the area (0..1)
+    text: str
+
+
+def fit_hints(area, params: SurveyParams, *, cameras: list[CameraFov], start_xy, budget_s: float,
+              min_readings: int, min_seconds: float, limits: FlightLimits = FlightLimits()) -> list[FitHint]:
+    """What would make the survey of `area` fit `budget_s` [s] of flight, each change alone: the
+    lowest flight height up to THESIS_MAX_HEIGHT_M that fits (fewer, wider lanes; the pose error
+    grows with height), the slowest lane speed that fits while a marker still stays `min_seconds`
+    in the colour camera's view (with the colour rate that gives it `min_readings` readings), and
+    the share of the area one battery covers. `cameras[0]` is the colour camera."""
+    def duration(p: SurveyParams) -> float:
+        return plan_survey(area, p, cameras=cameras, start_xy=start_xy, accel_mps2=limits.accel_mps2,
+                           climb_speed_mps=limits.climb_speed_mps,
+                           descent_speed_mps=limits.descent_speed_mps).duration_s
+
+    hints: list[FitHint] = []
+    for h in np.arange(params.height_m + 0.05, THESIS_MAX_HEIGHT_M + 1e-9, 0.05):
+        if duration(replace(params, height_m=float(h))) <= budget_s:
+            hints.append(FitHint("height", round(float(h), 2),
+                                 f"fly at {h:.2f} m (the pose error grows with the height)"))
+            break
+    along = cameras[0].footprint(params.height_m)[1]
+    v_max = along / min_seconds  # faster and a marker leaves the view before the gate's time
+    for v in np.arange(params.speed_mps + 0.01, v_max + 1e-9, 0.01):
+        if duration(replace(params, speed_mps=float(v))) <= budget_s:
+            rate = min_readings * v / along
+            hints.append(FitHint("speed", round(float(v), 2),
+                                 f"fly the lanes at {v:.2f} m/s (a marker stays {along / v:.1f} s in view: the "
+                                 f"colour frames must be processed at {rate:.1f} Hz or more for {min_readings} "
+                                 "readings)"))
+            break
+    plan = plan_survey(area, params, cameras=cameras, start_xy=start_xy, accel_mps2=limits.accel_mps2,
+                       climb_speed_mps=limits.climb_speed_mps, descent_speed_mps=limits.descent_speed_mps)
+    try:
+        first = split_sorties(plan, budget_s, budget_s)[0]
+    except SortieError:
+        return hints
+    if len(first.lanes) < plan.n_lanes:
+        share = len(first.lanes) / plan.n_lanes
+        hints.append(FitHint("area", round(share, 3),
+                             f"survey {share:.0%} of the area: one battery flies {len(first.lanes)} of "
+                             f"{plan.n_lanes} lanes"))
+    return hints

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import logging
 import math
+import struct
 import threading
 import time
 from collections import OrderedDict, deque
@@ -87,6 +88,9 @@ GUIDED = {"hold": (mav.MAV_CMD_DO_SET_MODE, _LOITER),
           "return": (mav.MAV_CMD_NAV_RETURN_TO_LAUNCH, (0, 0, 0, 0, 0, 0, 0)),
           "land": (mav.MAV_CMD_NAV_LAND, (0, 0, 0, *_NAN4))}
 GUIDED_ANSWERS_KEPT = 32  # the answers to the newest guided commands (one ground station's worth)
+# PX4 parameters the survey's battery planning reads (PARAM_REQUEST_READ, as QGroundControl does):
+# the failsafe thresholds (fractions of a full charge) and the pack's capacity [mAh] (-1: not set)
+BATTERY_PARAMS = ("BAT_LOW_THR", "BAT_CRIT_THR", "BAT1_CAPACITY")
 
 
 @dataclass
@@ -210,6 +214,9 @@ class UavLink:
         # the vehicle's answers to the operator's guided commands, by ticket (None: not yet)
         self._guided_answers: OrderedDict[int, str | None] = OrderedDict()
         self._guided_tickets = 0
+        # the vehicle's parameters as it answered (PARAM_VALUE); asked for once the link is up
+        self.params: dict[str, float] = {}
+        self._param_asks: dict[str, list[float]] = {n: [0, 0.0] for n in BATTERY_PARAMS}  # [asks, next ask]
         self._reset_flight()
 
     @classmethod
@@ -401,6 +408,7 @@ class UavLink:
             self._check_link()
             if self.telemetry.link_up:
                 self.timesync.tick(now_s)
+                self._ask_params()
             if now_s >= self._next_hb:
                 self._next_hb = now_s + 1.0 / self.cfg.gcs_heartbeat_hz
                 self.end.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE)
@@ -506,6 +514,8 @@ class UavLink:
             self._event("statustext", severity=int(msg.severity), text=tel.statustext)
         elif kind == "COMMAND_ACK":
             self._on_ack(msg)
+        elif kind == "PARAM_VALUE":
+            self._on_param(msg)
         elif kind == "TIMESYNC":
             if msg.tc1 == 0:  # the vehicle syncing with us: our clock in tc1, its ts1 back
                 self.end.mav.timesync_send(int(round(self.timesync.host_clock(self.now_s) * 1e9)), msg.ts1)
@@ -576,6 +586,42 @@ class UavLink:
             self._had_loss = True
             self._event("link_lost", phase=self.phase, lane=self.lane, waypoint=self.wp,
                         silent_s=self.now_s - tel.last_heard_s)
+
+    # --- parameters ---------------------------------------------------------------------
+
+    def _ask_params(self) -> None:
+        """PARAM_REQUEST_READ for each parameter not yet answered, again after the command
+        timeout, at most `command_retries` + 1 times (a vehicle without it never answers)."""
+        for name, ask in self._param_asks.items():
+            if name in self.params or ask[0] < 0 or self.now_s < ask[1]:
+                continue
+            if ask[0] > self.cfg.command_retries:
+                self._event("param_unanswered", name=name, asks=int(ask[0]))
+                ask[0] = -1  # given up: said once
+                continue
+            ask[0] += 1
+            ask[1] = self.now_s + self.cfg.command_timeout_s
+            self.end.mav.param_request_read_send(self.cfg.target_system, self.cfg.target_component,
+                                                 name.encode(), -1)
+
+    def params_settled(self) -> bool:
+        """Every parameter asked for answered, or given up on (the vehicle has none of that name)."""
+        return all(name in self.params or ask[0] < 0 for name, ask in self._param_asks.items())
+
+    def _on_param(self, msg) -> None:
+        raw = msg.param_id
+        name = (raw if isinstance(raw, str) else raw.decode(errors="replace")).rstrip("\x00")
+        if name not in self._param_asks:
+            return
+        value = float(msg.param_value)
+        if msg.param_type in (mav.MAV_PARAM_TYPE_INT32, mav.MAV_PARAM_TYPE_UINT32):  # byte-wise, as PX4 sends them
+            value = float(struct.unpack("<i", struct.pack("<f", msg.param_value))[0])
+        if not math.isfinite(value):
+            self.trust.reject("not_finite")
+            return
+        if self.params.get(name) != value:
+            self.params[name] = value
+            self._event("param", name=name, value=value)
 
     # --- commands -----------------------------------------------------------------------
 

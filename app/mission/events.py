@@ -16,7 +16,7 @@ from pydantic import Field
 Level = Literal["debug", "info", "warning", "error"]
 Phase = Literal["idle", "survey", "map_initialised", "exploration", "done", "aborted", "failed"]
 Severity = Literal["warning", "critical"]
-CheckName = Literal["battery", "link", "estimate", "camera"]
+CheckName = Literal["battery", "endurance", "link", "estimate", "camera"]
 RECORDED = ("survey", "map_initialised", "exploration")  # the phases in which anything moves (and is recorded)
 PHASES: tuple[str, ...] = ("idle", "survey", "map_initialised", "exploration", "done", "aborted", "failed")
 RUNNING: tuple[str, ...] = ("survey", "exploration")
@@ -69,6 +69,47 @@ class Timers:
                                                         "(null before a launch)")] = None
     exploration_s: Annotated[float | None, Field(description="simulated seconds of the exploration, frozen when "
                                                              "it ended (null before it started)")] = None
+
+
+@dataclass(frozen=True)
+class SortieInfo:
+    """One flight of the survey (app/mission/sorties.py), planned or flown."""
+
+    number: Annotated[int, Field(description="1, 2, ... in flight order")]
+    lanes: Annotated[tuple[int, ...], Field(description="the survey lanes it flies, from 1")]
+    planned_s: Annotated[float, Field(description="estimated flight time [s]: climb, transits, lanes, the way "
+                                                  "home, landing")]
+    flown_s: Annotated[float | None, Field(description="armed time measured [s] (null until it landed)")] = None
+    started_s: Annotated[float | None, Field(description="the clock's time [s] at arming (null: not yet)")] = None
+    ended_s: Annotated[float | None, Field(description="the clock's time [s] at disarming (null: not yet)")] = None
+    battery_start_pct: Annotated[float | None, Field(description="charge reported at arming [%]")] = None
+    battery_end_pct: Annotated[float | None, Field(description="charge reported at disarming [%]")] = None
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class BatteryPlan:
+    """The survey's flight time against the battery, and its sorties (app/mission/sorties.py)."""
+
+    survey_s: Annotated[float, Field(description="the whole survey's estimated flight time [s]")]
+    endurance_s: Annotated[float | None, Field(description="flight time the pack in the vehicle gives down to the "
+                                                           "reserve [s] (null: drain unknown)")]
+    full_endurance_s: Annotated[float | None, Field(description="the same for a full pack [s]")]
+    reserve_pct: Annotated[float | None, Field(description="charge kept at each landing [%]")]
+    drain_pct_s: Annotated[float | None, Field(description="battery drain in the air [%/s]")]
+    drain_source: Annotated[str, Field(description="where the drain comes from (measured or nominal)")]
+    sorties: Annotated[tuple[SortieInfo, ...], Field(description="the flights, flown then planned")]
+    hints: Annotated[tuple[str, ...], Field(description="what would make the survey fit one battery")]
+    sortie: Annotated[int | None, Field(description="the sortie flying or last flown, from 1 (null before a "
+                                                    "launch)")] = None
+    waiting_swap: Annotated[bool, Field(description="landed between sorties: POST /api/survey/swap after the "
+                                                    "battery swap takes off again")] = False
+    swap_needed_pct: Annotated[float | None, Field(description="charge the next sortie needs [%]")] = None
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
 
 
 Optional3 = tuple[float | None, float | None, float | None]
@@ -142,6 +183,9 @@ class MissionStatus:
     survey_lanes: Annotated[int | None, Field(description="lanes in the survey plan (null before a launch)")] = None
     launch_t_s: Annotated[float | None, Field(description="the clock's time [s] (as sim_time_s) at the launch, from "
                                                           "which mission time (T+) counts (null before a launch)")] = None
+    battery_plan: Annotated[BatteryPlan | None, Field(description="the survey against the battery: its time, the "
+                                                                  "endurance, the sorties (null before the vehicle "
+                                                                  "is heard)")] = None
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)

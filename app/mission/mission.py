@@ -27,9 +27,9 @@ from app.interfaces import Backend, ColorImage, DepthImage
 from app.config import Config
 from app.mavlink.link import Refused, UavLink
 from app.mission.uav import UavAgent
-from app.mission.events import Check, Level, MissionEvent, MissionStatus, Phase, Timers, UavStatus, UgvStatus
+from app.mission.events import BatteryPlan, Check, Level, MissionEvent, MissionStatus, Phase, Timers, UavStatus, UgvStatus
 from app.mission.fleet import Fleet
-from app.mission import health
+from app.mission import health, sorties
 from app.mission.timers import PhaseTimers
 from app.mission.views import GuidedHandle, MapImage, MissionFindings, MissionSnapshot, UgvLocalization
 from app.site import UGV_TOP_RADIUS_M
@@ -70,14 +70,20 @@ class Mission:
     reads of it (app/mission/events.py, app/mission/views.py). `config` (the parameters in force,
     replaced by `set_params`), `site` and `seed` are its given setup."""
 
-    def __init__(self, config: Config, backend: Backend, *, advisories: health.Advisories | None = None):
-        """`advisories`: alarms that what runs beside the mission raises (the console's recordings)."""
+    def __init__(self, config: Config, backend: Backend, *, advisories: health.Advisories | None = None,
+                 drain: sorties.DrainLog | None = None):
+        """`advisories`: alarms that what runs beside the mission raises (the console's recordings);
+        `drain`: the battery drain measured in earlier flights of this vehicle (the console's)."""
         self._lock = threading.RLock()
         self.config = config
         self.site = backend.site
         self.seed = backend.seed
         self._backend = backend
         self._uav = UavAgent(config, backend.mavlink(), backend.cameras, on_event=self._link_event)
+        self._sorties = sorties.Sorties(config, self._uav.link, drain or sorties.DrainLog(), fly=self._uav.fly,
+                                        event=lambda level, message: self._event(level, "mission", message))
+        self._site_plan = self._uav.plan_survey(self.site.area, self.site.uav_start)  # what a launch flies
+        self._hints: tuple[tuple[float, float], tuple[str, ...]] | None = None  # (key, hints) of the last status
         self._ids = self.site.marker_ids
         # the colour camera's calibration comes with its frames (camera_info): built on the first
         self._detector: MarkerDetector | None = None
@@ -143,8 +149,10 @@ class Mission:
                 self._timed("aruco", self._process_color, frame, now)
             for image in depth:
                 self._timed("pointcloud", self._process_depth, image, now)
-            if self._phase == "survey" and self._link.done:
-                self._end_survey()
+            if self._phase == "survey":
+                self._sorties.update(now)
+                if self._link.done:
+                    self._end_survey()
             elif self._phase == "exploration":
                 self._explore(now)
             self._uav.record_path(now)
@@ -254,9 +262,25 @@ class Mission:
     def _preflight(self) -> list[Check]:
         """The checks a launch needs (battery, link, estimate, camera), from what the backends report."""
         mcfg = self.config.mission
-        return health.preflight(self._link.telemetry, now_s=self._t, min_battery_pct=mcfg.min_launch_battery_pct,
-                                link_timeout_s=self.config.mavlink.heartbeat_timeout_s,
-                                frames_seen_s=self._uav.frames_seen(), camera_timeout_s=mcfg.preflight_camera_s)
+        checks = health.preflight(self._link.telemetry, now_s=self._t, min_battery_pct=mcfg.min_launch_battery_pct,
+                                  link_timeout_s=self.config.mavlink.heartbeat_timeout_s,
+                                  frames_seen_s=self._uav.frames_seen(), camera_timeout_s=mcfg.preflight_camera_s)
+        endurance = sorties.preflight_check(self._site_plan, self._endurance())
+        return checks[:1] + [endurance] + checks[1:]
+
+    def _endurance(self) -> sorties.Endurance | None:
+        return sorties.endurance(self._link, self.config, self._sorties.log)
+
+    def _battery_plan(self) -> BatteryPlan | None:
+        """The status's battery plan, with the hints that would make the survey fit one battery
+        (re-planned only when the plan or the full pack's endurance changes)."""
+        plan = self._uav.plan or self._site_plan
+        e = self._endurance()
+        key = (plan.duration_s, -1.0 if e is None or e.full_s is None else round(e.full_s))
+        if self._hints is None or self._hints[0] != key:
+            self._hints = (key, sorties.hints(self.config, self.site.area, self.site.uav_start,
+                                              self._uav.cameras_fov(), plan, e))
+        return self._sorties.status(survey_plan=plan, hints=self._hints[1])
 
     def launch_survey(self, *, preflight: bool = False) -> None:
         """Plan and fly the survey. With `preflight` (the console) a failed preflight check refuses
@@ -271,7 +295,10 @@ class Mission:
                 if failed:
                     self._event("warning", "mission", f"launch refused by the preflight checks: {failed}")
                     raise MissionConflict(f"preflight failed: {failed}")
-            plan = self._uav.fly_survey(self.site.area, self.site.uav_start)
+            plan = self._site_plan
+            self._uav.fly_survey(plan)
+            self._sorties.attended = preflight  # an operator at the console confirms each battery swap
+            self._sorties.launch(plan, self._t)
             self._timers.began("survey", self._t)
             self._set_phase("survey")
             self._event("info", "mission", f"survey launched: {plan.n_lanes} lanes, "
@@ -304,7 +331,19 @@ class Mission:
             self._last_error = ""
             self._event("info", "mission", f"survey resumed by the operator at lane {self._link.lane}")
 
+    def confirm_swap(self) -> None:
+        """The operator swapped the battery between two sorties: the next one takes off.
+        MissionConflict naming why when no swap is awaited or the charge is short."""
+        with self._lock:
+            refuse_while_stopped(self._estopped, "fly the next sortie")
+            why = self._sorties.confirm_swap() if self._phase == "survey" else f"no survey flies (phase {self._phase!r})"
+            if why is not None:
+                raise MissionConflict(f"cannot fly the next sortie: {why}")
+            self._event("info", "mission", "operator: battery swapped")
+
     def _end_survey(self) -> None:
+        if self._sorties.between(self._t):
+            return  # a sortie landed: a battery swap, then the next one
         self._backend.cameras.stop()
         link = self._link
         if link.phase == "interrupted":
@@ -531,7 +570,7 @@ class Mission:
         if self._uav.plan is None:
             return None
         p = self._link.progress
-        return self._grown("survey", 1.0 if p.phase == "done" else p.fraction)
+        return self._grown("survey", self._sorties.fraction(1.0 if p.phase == "done" else p.fraction))
 
     def _exploration_progress(self) -> float | None:
         """0..1 of the surveyed area the merged map knows (free or occupied), None before the
@@ -588,7 +627,8 @@ class Mission:
                                  alarms=tuple(self._alarms.active()), preflight=tuple(self._preflight()),
                                  resume_available=self._why_not_resume() is None,
                                  survey_progress=survey, exploration_progress=exploration,
-                                 survey_lane=lane, survey_lanes=lanes, launch_t_s=self._timers.launch_t)
+                                 survey_lane=lane, survey_lanes=lanes, launch_t_s=self._timers.launch_t,
+                                 battery_plan=self._battery_plan())
 
     def snapshot(self) -> MissionSnapshot:
         """One instant of what the mission knows (the 3D view, the recordings, the camera panel);
@@ -638,7 +678,8 @@ class Mission:
                 fleet=None if self._fleet is None else self._fleet.figures([c.xy for c in obstacles]),
                 exploration_end_t=self._timers.span("exploration")[1], timing=self._timing(),
                 timers=self._timers.timers(now), mission_time_s=self._timers.mission_time_s(now),
-                survey=None if survey is None else {**survey, "frames_unplaced": self._frames_unplaced})
+                survey=None if survey is None else {**survey, "frames_unplaced": self._frames_unplaced,
+                                                    **self._sorties.summary()})
 
 
 def _frame_seed(seed: int, k: int) -> int:

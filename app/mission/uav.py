@@ -108,15 +108,25 @@ class UavAgent:
 
     # --- the survey -----------------------------------------------------------------------------
 
-    def fly_survey(self, area: tuple[float, float], start_xy: tuple[float, float]) -> SurveyPlan:
-        """Plan the lawnmower survey of `area` for both cameras' footprints and fly it."""
+    def cameras_fov(self) -> list[CameraFov]:
+        """The colour camera's footprint, then the depth camera's (both must tile the floor)."""
         cam = self.config.camera
-        cameras = [CameraFov(cam.color_hfov_deg, cam.color_width, cam.color_height),
-                   CameraFov(cam.depth_hfov_deg, cam.depth_width, cam.depth_height)]
-        self.plan = plan_survey(area, self.config.uav, cameras=cameras, start_xy=start_xy)
-        self.link.fly_survey(self.plan)
+        return [CameraFov(cam.color_hfov_deg, cam.color_width, cam.color_height),
+                CameraFov(cam.depth_hfov_deg, cam.depth_width, cam.depth_height)]
+
+    def plan_survey(self, area: tuple[float, float], start_xy: tuple[float, float]) -> SurveyPlan:
+        """The lawnmower survey of `area` for both cameras' footprints (not flown)."""
+        return plan_survey(area, self.config.uav, cameras=self.cameras_fov(), start_xy=start_xy)
+
+    def fly_survey(self, plan: SurveyPlan) -> None:
+        """`plan` becomes the survey (what the 3D view draws and the report sums up); its flights
+        are handed to the link one by one (`fly`)."""
+        self.plan = plan
+
+    def fly(self, flight: SurveyPlan) -> None:
+        """One flight of the survey (the whole plan, or one sortie of it) to the link."""
+        self.link.fly_survey(flight)
         self.cameras.start()
-        return self.plan
 
     def pose(self, home_xy: tuple[float, float]) -> np.ndarray:
         """The UAV's pose as the vehicle estimates it (at `home_xy` before it is heard)."""

@@ -202,7 +202,10 @@ class SimulatedPx4:
         self._mis_done = False
         self._intervals: dict[int, float | None] = {}  # SET_MESSAGE_INTERVAL: msg id -> period [s] or None (off)
         self.battery_frac = self.cfg.bat_initial_pct / 100.0
+        self._pack_frac = self.battery_frac  # the pack's charge when it went in (BATTERY_STATUS current_consumed)
         self._bat_warned = set()
+        self._flew = False  # the pack has flown since it went in (a swap follows a flight)
+        self._swap_idle_s = 0.0  # disarmed since the flight [s]
         # offboard signal
         self._sp_last: float | None = None
         self._sp_pos = np.full(3, np.nan)
@@ -841,6 +844,16 @@ class SimulatedPx4:
         if self.armed:
             self.battery_frac = max(0.0, self.battery_frac - self.cfg.bat_hover_current_a * dt / 3600.0
                                     / (self.cfg.bat_capacity_mah / 1000.0))
+            self._flew = self._flew or not self.on_ground
+            self._swap_idle_s = 0.0
+        elif self._flew and self.cfg.battery_swap_s > 0:
+            # someone swaps the pack while the vehicle stands disarmed after a flight (hot swap, no reboot)
+            self._swap_idle_s += dt
+            if self._swap_idle_s >= self.cfg.battery_swap_s:
+                log.info("px4: battery swapped at %.0f %% for a full pack", self.battery_pct)
+                self.battery_frac = self._pack_frac = 1.0
+                self._flew = False
+                self._bat_warned.clear()  # the new pack's failsafes are armed again
 
     # --- outgoing ------------------------------------------------------------------------
 
@@ -1005,7 +1018,7 @@ class SimulatedPx4:
         volts, current = self._volts_amps()
         cells = [int(volts / self.cfg.bat_n_cells * 1000)] * self.cfg.bat_n_cells
         cells += [65535] * (10 - len(cells))
-        used = (self.cfg.bat_initial_pct / 100.0 - self.battery_frac) * self.cfg.bat_capacity_mah
+        used = (self._pack_frac - self.battery_frac) * self.cfg.bat_capacity_mah
         self.end.mav.battery_status_send(0, mav.MAV_BATTERY_FUNCTION_ALL, mav.MAV_BATTERY_TYPE_LIPO, 2500, cells,
                                          int(current * 100), int(used), -1, int(round(self.battery_pct)), 0,
                                          self._charge_state())

@@ -355,6 +355,15 @@ def post_survey_resume(console: ConsoleDep) -> Accepted:
     return Accepted(phase=_phase(console), message="survey resumed")
 
 
+@mission_routes.post("/survey/swap", response_model=Accepted,
+                     responses={**CONFLICT, **UNAUTHORIZED},
+                     summary="The battery was swapped between two sorties: fly the next one (409 when no swap is "
+                             "awaited or the vehicle reports too little charge)")
+def post_survey_swap(console: ConsoleDep) -> Accepted:
+    console.confirm_swap()
+    return Accepted(phase=_phase(console), message="battery swap confirmed: the next sortie takes off")
+
+
 @mission_routes.post("/explore", response_model=Accepted,
                      responses={**CONFLICT, **UNAUTHORIZED}, summary="Start the UGV exploration (map initialised)")
 def post_explore(console: ConsoleDep) -> Accepted:
