@@ -323,6 +323,10 @@ function renderStatus(s) {
   const resumable = s.resume_available ?? u.survey_interrupted;
   $("#btn-resume").hidden = !resumable;
   enable($("#btn-resume"), !!resumable);
+  const swap = !!(s.battery_plan && s.battery_plan.waiting_swap);
+  $("#btn-swap").hidden = !swap;
+  enable($("#btn-swap"), swap && !held);
+  renderBatteryPlan(s.battery_plan);
   enable($("#btn-explore"), phase === "map_initialised" && !held);
   enable($("#btn-abort"), running);
   enable($("#btn-reset"), !held);
@@ -350,6 +354,35 @@ function renderStatus(s) {
     loadRecordings();
   }
   if (!state.estimates) renderUgvRows(s.ugvs || [], null);
+}
+
+function renderBatteryPlan(b) {
+  // the sorties the survey takes (each flown one with its measured time) and what would make it fit
+  $("#battery-plan").hidden = !b || (b.sorties || []).length < 2 && !(b.hints || []).length;
+  if (!b) return;
+  const need = missing(b.swap_needed_pct) ? "" : `: swap the battery (the next sortie needs ${fmt(b.swap_needed_pct, 0)} %)`;
+  $("#battery-plan-head").textContent = (b.waiting_swap ? `landed after sortie ${b.sortie}${need}` : "")
+    || (missing(b.drain_pct_s) ? "" : `drain ${fmt(b.drain_pct_s, 3)} %/s, ${b.drain_source}`);
+  const ol = $("#sorties");
+  ol.innerHTML = "";
+  for (const x of b.sorties || []) {
+    const li = document.createElement("li");
+    const lanes = x.lanes.length === 1 ? `lane ${x.lanes[0]}` : `lanes ${x.lanes[0]}–${x.lanes[x.lanes.length - 1]}`;
+    li.textContent = `${x.number}: ${lanes}, ${seconds(x.planned_s)} planned`
+      + (missing(x.flown_s) ? (missing(x.started_s) ? "" : " (flying)") : `, ${seconds(x.flown_s)} flown`)
+      + (missing(x.battery_end_pct) ? "" : `, landed at ${fmt(x.battery_end_pct, 0)} %`);
+    if (b.sortie === x.number) li.className = "current";
+    ol.appendChild(li);
+  }
+  const hints = b.hints || [];
+  $("#fit-hints-head").hidden = !hints.length;
+  const ul = $("#fit-hints");
+  ul.innerHTML = "";
+  for (const h of hints) {
+    const li = document.createElement("li");
+    li.textContent = h;
+    ul.appendChild(li);
+  }
 }
 
 function renderPreflight(checks, due) {
@@ -1228,6 +1261,8 @@ async function init() {
   }, { yes: "Launch" });
   button("#btn-resume", "Resume the survey? The UAV flies on from where it stopped.",
     () => act("POST", "/api/survey/resume", {}), { yes: "Resume" });
+  button("#btn-swap", "Is the battery swapped? The UAV takes off for the next sortie.",
+    () => act("POST", "/api/survey/swap", {}), { yes: "Take off" });
   button("#btn-explore", "Start the exploration? Every UGV starts driving.", () => act("POST", "/api/explore", {}),
     { yes: "Start", tone: "blue" });
   button("#btn-abort", null, () => act("POST", "/api/abort", {}));

@@ -50,7 +50,7 @@ def _ids(m: Mission) -> set[str]:
 def test_preflight_names_each_check_from_what_the_vehicle_and_camera_report():
     m, _ = _mission("localization_single", "sim.px4.bat_initial_pct=18")
     checks = {c.name: c for c in m.status().preflight}
-    assert set(checks) == {"battery", "link", "estimate", "camera"} and not any(c.ok for c in checks.values())
+    assert set(checks) == {"battery", "endurance", "link", "estimate", "camera"} and not any(c.ok for c in checks.values())
     with pytest.raises(MissionConflict, match="preflight failed: battery: no battery report") as err:
         m.launch_survey(preflight=True)
     assert all(name in str(err.value) for name in ("link:", "estimate:", "camera:"))
