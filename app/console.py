@@ -177,7 +177,7 @@ class Console:
         self._command(lambda: self.mission.resume_survey())
 
     def confirm_swap(self) -> None:
-        self._command(lambda: self.mission.confirm_swap())
+        self._command(lambda: self.mission.resume_survey(battery_swapped=True))
 
     def start_exploration(self) -> None:
         self._command(lambda: self.mission.start_exploration())

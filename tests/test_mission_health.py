@@ -54,9 +54,11 @@ def test_preflight_names_each_check_from_what_the_vehicle_and_camera_report():
     with pytest.raises(MissionConflict, match="preflight failed: battery: no battery report") as err:
         m.launch_survey(preflight=True)
     assert all(name in str(err.value) for name in ("link:", "estimate:", "camera:"))
-    _step_until(m, lambda: all(c.ok for c in m.status().preflight if c.name != "battery"), max_s=10, what="checks pass")
+    _step_until(m, lambda: all(c.ok for c in m.status().preflight if c.name not in ("battery", "endurance")),
+                max_s=10, what="checks pass")
     checks = {c.name: c for c in m.status().preflight}
     assert not checks["battery"].ok and "18 %" in checks["battery"].detail
+    assert not checks["endurance"].ok and "the battery reads 18 %" in checks["endurance"].detail
     with pytest.raises(MissionConflict) as err:
         m.launch_survey(preflight=True)
     assert "battery: 18 %" in str(err.value) and "camera:" not in str(err.value) and m.snapshot().phase == "idle"

@@ -89,7 +89,7 @@ def test_every_route_in_every_phase(console):
     assert {ch["name"] for ch in s["preflight"]} == {"battery", "link", "estimate", "camera"}
     codes = _sweep(c, "idle")
     assert codes["/api/map.pgm"] == 404 and codes["/api/status"] == 200
-    _refused(c, "idle", "/api/explore", "/api/survey/resume", *UAV)
+    _refused(c, "idle", "/api/explore", "/api/survey/resume", "/api/survey/swap", *UAV)
     assert all(v == "pending" for v in c.http.get("/api/report").json()["success_state"].values())
 
     # --- survey, in the air
@@ -99,7 +99,7 @@ def test_every_route_in_every_phase(console):
     assert s["mission_time_s"] is not None and s["timers"]["survey_s"] is not None
     assert s["uav"]["heading_deg"] is not None and s["uav"]["ground_speed_mps"] is not None
     _sweep(c, "survey")
-    _refused(c, "survey", "/api/survey", "/api/explore", "/api/survey/resume")
+    _refused(c, "survey", "/api/survey", "/api/explore", "/api/survey/resume", "/api/survey/swap")
     assert c.http.post("/api/scenario", json={"name": SCENARIO}).status_code == 409
 
     # --- survey held by the operator: interrupted in the air, resumable; the answer is PX4's
@@ -128,7 +128,7 @@ def test_every_route_in_every_phase(console):
     wait_for(lambda: c.status()["phase"] != "survey", timeout_s=300, what="the survey to end")
     assert c.status()["phase"] == "map_initialised", c.status()["last_error"]
     _sweep(c, "surveyed")
-    _refused(c, "surveyed", "/api/survey", "/api/survey/resume", *UAV)
+    _refused(c, "surveyed", "/api/survey", "/api/survey/resume", "/api/survey/swap", *UAV)
     state = c.http.get("/api/report").json()["success_state"]
     assert state["ugvs_localized"] == "pass" and state["safe_traversal"] == "pending"
 
@@ -138,7 +138,7 @@ def test_every_route_in_every_phase(console):
         r = c.http.get("/api/report")
         assert r.status_code == 200, r.text[:400]
     _sweep(c, "exploration")
-    _refused(c, "exploration", "/api/survey", "/api/explore", "/api/survey/resume", *UAV)
+    _refused(c, "exploration", "/api/survey", "/api/explore", "/api/survey/resume", "/api/survey/swap", *UAV)
     assert c.http.post("/api/scenario", json={"name": SCENARIO}).status_code == 409
 
     # --- done (the exploration's time-out): its timer stops there
@@ -151,7 +151,7 @@ def test_every_route_in_every_phase(console):
     assert c.status()["timers"]["exploration_s"] == t_expl
     assert c.http.get("/api/report").json()["exploration"]["time_s"] == t_report
     assert t_expl is not None and abs(t_expl - t_report) < 0.5
-    _refused(c, "done", "/api/survey", "/api/explore", "/api/survey/resume", *UAV)
+    _refused(c, "done", "/api/survey", "/api/explore", "/api/survey/resume", "/api/survey/swap", *UAV)
 
     # --- aborted in the survey: every pending criterion fails at once
     _fresh(c)
@@ -163,7 +163,7 @@ def test_every_route_in_every_phase(console):
     assert report["success_state"]["all"] == "fail" and report["success"]["all"] is False
     assert report["success_state"]["safe_traversal"] == "fail"
     _sweep(c, "aborted")
-    _refused(c, "aborted", "/api/survey", "/api/explore", "/api/survey/resume")
+    _refused(c, "aborted", "/api/survey", "/api/explore", "/api/survey/resume", "/api/survey/swap")
 
     # --- the emergency stop: an alarm, and nothing that moves a vehicle is accepted
     _post(c, "/api/estop")

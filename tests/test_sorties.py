@@ -160,7 +160,7 @@ class _Console:
         self.mission = mission
 
     def confirm_swap(self) -> None:
-        self.mission.confirm_swap()
+        self.mission.resume_survey(battery_swapped=True)
 
     def status(self) -> dict:  # the phase the route's answer names
         return {"phase": self.mission.snapshot().phase}

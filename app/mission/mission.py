@@ -313,10 +313,15 @@ class Mission:
             return f"no interrupted survey to resume (mission {self._phase!r}, link {self._link.phase!r})"
         return self._link.why_not_continue()
 
-    def resume_survey(self) -> None:
+    def resume_survey(self, *, battery_swapped: bool = False) -> None:
         """Fly an interrupted survey on (PX4 returned the UAV, the operator held it, or a pilot took
-        it): its readings and obstacle map are kept. MissionConflict naming why when it cannot."""
+        it): its readings and obstacle map are kept. With `battery_swapped`, the operator says the
+        battery was swapped between two sorties: the next one takes off. MissionConflict naming why
+        when it cannot."""
         with self._lock:
+            if battery_swapped:
+                self._confirm_swap()
+                return
             refuse_while_stopped(self._estopped, "resume the survey")
             why = self._why_not_resume()
             if why is not None:
@@ -331,15 +336,14 @@ class Mission:
             self._last_error = ""
             self._event("info", "mission", f"survey resumed by the operator at lane {self._link.lane}")
 
-    def confirm_swap(self) -> None:
-        """The operator swapped the battery between two sorties: the next one takes off.
-        MissionConflict naming why when no swap is awaited or the charge is short."""
-        with self._lock:
-            refuse_while_stopped(self._estopped, "fly the next sortie")
-            why = self._sorties.confirm_swap() if self._phase == "survey" else f"no survey flies (phase {self._phase!r})"
-            if why is not None:
-                raise MissionConflict(f"cannot fly the next sortie: {why}")
-            self._event("info", "mission", "operator: battery swapped")
+    def _confirm_swap(self) -> None:
+        """The next sortie after the operator's battery swap; MissionConflict naming why when no
+        swap is awaited or the charge the vehicle reports is short."""
+        refuse_while_stopped(self._estopped, "fly the next sortie")
+        why = self._sorties.confirm_swap() if self._phase == "survey" else f"no survey flies (phase {self._phase!r})"
+        if why is not None:
+            raise MissionConflict(f"cannot fly the next sortie: {why}")
+        self._event("info", "mission", "operator: battery swapped")
 
     def _end_survey(self) -> None:
         if self._sorties.between(self._t):
