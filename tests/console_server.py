@@ -103,9 +103,9 @@ class ConsoleServer:
     def wait_preflight(self, *, timeout_s: float = 60.0) -> None:
         """Until the idle mission's preflight checks that time settles pass (the vehicle heard, its
         estimate, camera frames: about a simulated second after a start or reset), so that a launch
-        is not refused; the battery check is left as the config makes it."""
+        is not refused; the battery's checks (its charge, its endurance) are left as the config makes them."""
         def settled() -> bool:
-            return all(c["ok"] for c in self.status()["preflight"] if c["name"] != "battery")
+            return all(c["ok"] for c in self.status()["preflight"] if c["name"] not in ("battery", "endurance"))
         wait_for(settled, timeout_s=timeout_s, what="the preflight checks (link, estimate, camera) to pass")
 
     def __enter__(self) -> "ConsoleServer":
