@@ -265,7 +265,7 @@ class Mission:
         checks = health.preflight(self._link.telemetry, now_s=self._t, min_battery_pct=mcfg.min_launch_battery_pct,
                                   link_timeout_s=self.config.mavlink.heartbeat_timeout_s,
                                   frames_seen_s=self._uav.frames_seen(), camera_timeout_s=mcfg.preflight_camera_s)
-        endurance = sorties.preflight_check(self._site_plan, self._endurance())
+        endurance = sorties.preflight_check(self._site_plan, self._endurance(), self._sorties.split_cached)
         return checks[:1] + [endurance] + checks[1:]
 
     def _endurance(self) -> sorties.Endurance | None:

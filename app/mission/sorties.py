@@ -151,6 +151,21 @@ class Sorties:
     _launched_s: float = 0.0
     _step: tuple[float, float] | None = None  # (time, charge) of the newest step of the charge in the air
     _armed: bool = False
+    _memo: tuple | None = None  # (key, sorties and warning, or the SortieError's text) of the last split_cached
+
+    def split_cached(self, plan: SurveyPlan, e: Endurance | None) -> tuple[list[Sortie], str | None]:
+        """`split` remembered for the plan and the endurance to the second: the status (20 Hz on the
+        console) asks for it on every sample, and a 50-lane plan takes tens of ms to split."""
+        key = (id(plan), plan.duration_s, None if e is None else
+               (None if e.first_s is None else round(e.first_s), None if e.full_s is None else round(e.full_s)))
+        if self._memo is None or self._memo[0] != key:
+            try:
+                self._memo = (key, split(plan, e), None)
+            except SortieError as exc:
+                self._memo = (key, None, str(exc))
+        if self._memo[2] is not None:
+            raise SortieError(self._memo[2])
+        return self._memo[1]
 
     # --- commands -------------------------------------------------------------------------------
 
@@ -234,7 +249,7 @@ class Sorties:
                 _Flown(s).info() for s in self.sorties[len(self.flown):])
         else:
             try:
-                infos = tuple(_Flown(s).info() for s in split(plan, e)[0])
+                infos = tuple(_Flown(s).info() for s in self.split_cached(plan, e)[0])
             except SortieError:
                 infos = ()
         return BatteryPlan(round(plan.duration_s, 1), None if e is None or e.first_s is None else round(e.first_s, 1),
@@ -342,17 +357,19 @@ def describe(e: Endurance | None) -> str:
             f"drain {e.drain_pct_s:.3f} %/s, {e.source})")
 
 
-def preflight_check(plan: SurveyPlan, e: Endurance | None) -> Check:
+def preflight_check(plan: SurveyPlan, e: Endurance | None,
+                    splitter: Callable[[SurveyPlan, Endurance | None], tuple[list[Sortie], str | None]] = split) -> Check:
     """The `endurance` preflight check: the survey's time against the battery's, the sorties it
     takes. Fails when the pack in the vehicle cannot fly the first sortie or a lane alone needs more
-    than a full pack; an unknown drain passes (one flight, PX4's failsafes guard it)."""
+    than a full pack; an unknown drain passes (one flight, PX4's failsafes guard it). `splitter`:
+    `split`, or one that remembers (Sorties.split_cached)."""
     head = f"survey {_minutes(plan.duration_s)}; battery "
     if e is None:
         return Check("endurance", False, head + "not reported yet")
     if e.first_s is None:
         return Check("endurance", True, head + f"endurance {e.source}: one flight, PX4's battery failsafe guards it")
     try:
-        sorties, warning = split(plan, e)
+        sorties, warning = splitter(plan, e)
     except SortieError as exc:
         return Check("endurance", False, head + f"{_minutes(e.first_s)} with {e.reserve_pct:.0f} % reserve: {exc}")
     text = head + f"{_minutes(e.first_s)} with {e.reserve_pct:.0f} % reserve"
