@@ -346,7 +346,7 @@ class Mission:
         self._event("info", "mission", "operator: battery swapped")
 
     def _end_survey(self) -> None:
-        if self._sorties.between(self._t):
+        if self._sorties.between():
             return  # a sortie landed: a battery swap, then the next one
         self._backend.cameras.stop()
         link = self._link

@@ -191,15 +191,15 @@ class Sorties:
     def update(self, now: float) -> None:
         self._measure(now)
         if self.state == "pending" and self._battery_known(now):
-            self._split(now)
+            self._split()
         elif self.state == "swap":
             need = self.needed_pct()
             charge = self.link.telemetry.battery_pct
             ready = self.swap_confirmed if self.attended else (need is None or charge >= need)
             if ready and self.link.telemetry.link_up and not self.link.telemetry.armed:
-                self._fly_next(now)
+                self._fly_next()
 
-    def between(self, now: float) -> bool:
+    def between(self) -> bool:
         """The link's flight is over: True when another sortie follows (the survey goes on)."""
         if self.state == "flying" and self.link.phase == "done" and len(self.flown) == len(self.sorties):
             self.state = "done"
@@ -279,7 +279,7 @@ class Sorties:
         tel = self.link.telemetry
         return math.isfinite(tel.battery_pct) and self.link.params_settled()
 
-    def _split(self, now: float) -> None:
+    def _split(self) -> None:
         assert self.plan is not None
         e = endurance(self.link, self.config, self.log)
         try:
@@ -292,7 +292,7 @@ class Sorties:
             self.event("info", f"survey in {len(self.sorties)} sorties (" + ", ".join(
                 f"{s.number}: {_lanes(s.lanes)}, {s.plan.duration_s:.0f} s" for s in self.sorties)
                 + f"); battery {describe(e)}")
-        self._fly_next(now)
+        self._fly_next()
 
     def _resplit(self) -> None:
         """The lanes left, split again for full packs at the drain known now (a flight has just
@@ -312,7 +312,7 @@ class Sorties:
                                + ", ".join(f"{s.number}: {_lanes(s.lanes)}" for s in renumbered))
         self.sorties = self.sorties[:n] + renumbered
 
-    def _fly_next(self, now: float) -> None:
+    def _fly_next(self) -> None:
         sortie = self.sorties[len(self.flown)]
         self.flown.append(_Flown(sortie))
         self.state = "flying"
