@@ -86,7 +86,7 @@ def test_every_route_in_every_phase(console):
     s = c.status()
     assert s["phase"] == "idle" and s["mission_time_s"] is None
     assert s["timers"] == {"survey_s": None, "exploration_s": None} and s["resume_available"] is False
-    assert {ch["name"] for ch in s["preflight"]} == {"battery", "link", "estimate", "camera"}
+    assert {ch["name"] for ch in s["preflight"]} == {"battery", "endurance", "link", "estimate", "camera"}
     codes = _sweep(c, "idle")
     assert codes["/api/map.pgm"] == 404 and codes["/api/status"] == 200
     _refused(c, "idle", "/api/explore", "/api/survey/resume", "/api/survey/swap", *UAV)
