@@ -28,10 +28,11 @@ from app.config import Config
 from app.mavlink.link import Refused, UavLink
 from app.mavlink.transport import mavlink2 as mav
 from app.mission.uav import UavAgent
-from app.mission.events import Check, Level, MissionEvent, MissionStatus, Phase, RelookStatus, Timers, UavStatus, UgvStatus
+from app.mission.events import (BatteryPlan, Check, Level, MissionEvent, MissionStatus, Phase, RelookStatus, Timers,
+                                UavStatus, UgvStatus)
 from app.mission.fleet import Fleet
 from app.mission.relook import Relooks, ShortUgv
-from app.mission import health
+from app.mission import health, sorties
 from app.mission.timers import PhaseTimers
 from app.mission.views import GuidedHandle, MapImage, MissionFindings, MissionSnapshot, UgvLocalization
 from app.site import UGV_TOP_RADIUS_M
@@ -78,8 +79,10 @@ class Mission:
     reads of it (app/mission/events.py, app/mission/views.py). `config` (the parameters in force,
     replaced by `set_params`), `site` and `seed` are its given setup."""
 
-    def __init__(self, config: Config, backend: Backend, *, advisories: health.Advisories | None = None):
-        """`advisories`: alarms that what runs beside the mission raises (the console's recordings)."""
+    def __init__(self, config: Config, backend: Backend, *, advisories: health.Advisories | None = None,
+                 drain: sorties.DrainLog | None = None):
+        """`advisories`: alarms that what runs beside the mission raises (the console's recordings);
+        `drain`: the battery drain measured in earlier flights of this vehicle (the console's)."""
         self._lock = threading.RLock()
         self.config = config
         self.site = backend.site
@@ -87,6 +90,10 @@ class Mission:
         self._backend = backend
         self._uav = UavAgent(config, backend.mavlink(), backend.cameras, on_event=self._link_event)
         self._relooks = Relooks(config.relook, self.site, config.uav, self._uav.camera_fovs())
+        self._sorties = sorties.Sorties(config, self._uav.link, drain or sorties.DrainLog(), fly=self._uav.fly,
+                                        event=lambda level, message: self._event(level, "mission", message))
+        self._site_plan = self._uav.plan_survey(self.site.area, self.site.uav_start)  # what a launch flies
+        self._hints: tuple[tuple[float, float], tuple[str, ...]] | None = None  # (key, hints) of the last status
         self._ids = self.site.marker_ids
         # the colour camera's calibration comes with its frames (camera_info): built on the first
         self._detector: MarkerDetector | None = None
@@ -156,6 +163,7 @@ class Mission:
                 self._timed("pointcloud", self._process_depth, image, now)
             if self._phase == "survey":
                 self._relooks.battery(now, self._link.telemetry.battery_pct)
+                self._sorties.update(now)
                 if self._link.done:
                     self._end_survey()
             elif self._phase == "exploration":
@@ -279,10 +287,12 @@ class Mission:
     def _preflight(self) -> list[Check]:
         """The checks a launch needs (battery, link, estimate, camera, commands), from what the backends report."""
         mcfg = self.config.mission
-        return health.preflight(self._link.telemetry, now_s=self._t, min_battery_pct=mcfg.min_launch_battery_pct,
-                                link_timeout_s=self.config.mavlink.heartbeat_timeout_s,
-                                frames_seen_s=self._uav.frames_seen(), camera_timeout_s=mcfg.preflight_camera_s,
-                                commands=self._commands(wait=False))
+        checks = health.preflight(self._link.telemetry, now_s=self._t, min_battery_pct=mcfg.min_launch_battery_pct,
+                                  link_timeout_s=self.config.mavlink.heartbeat_timeout_s,
+                                  frames_seen_s=self._uav.frames_seen(), camera_timeout_s=mcfg.preflight_camera_s,
+                                  commands=self._commands(wait=False))
+        endurance = sorties.preflight_check(self._site_plan, self._endurance(), self._sorties.split_cached)
+        return checks[:1] + [endurance] + checks[1:]
 
     def _commands(self, *, wait: bool) -> dict[str, str | None]:
         """Per UGV, why it could not be commanded (None: it can), from its backend (Ugv.check_commands)."""
@@ -294,6 +304,20 @@ class Mission:
             except UgvRefused as exc:
                 out[name] = str(exc)
         return out
+
+    def _endurance(self) -> sorties.Endurance | None:
+        return sorties.endurance(self._link, self.config, self._sorties.log)
+
+    def _battery_plan(self) -> BatteryPlan | None:
+        """The status's battery plan, with the hints that would make the survey fit one battery
+        (re-planned only when the plan or the full pack's endurance changes)."""
+        plan = self._uav.plan or self._site_plan
+        e = self._endurance()
+        key = (plan.duration_s, -1.0 if e is None or e.full_s is None else round(e.full_s))
+        if self._hints is None or self._hints[0] != key:
+            self._hints = (key, sorties.hints(self.config, self.site.area, self.site.uav_start,
+                                              self._uav.camera_fovs(), plan, e))
+        return self._sorties.status(survey_plan=plan, hints=self._hints[1])
 
     def launch_survey(self, *, preflight: bool = False) -> None:
         """Plan and fly the survey. With `preflight` (the console) a failed preflight check refuses
@@ -314,7 +338,10 @@ class Mission:
                 refused = [why for why in self._commands(wait=True).values() if why is not None]
                 if refused:
                     raise UgvRefused("; ".join(refused))
-            plan = self._uav.fly_survey(self.site.area, self.site.uav_start)
+            plan = self._site_plan
+            self._uav.fly_survey(plan)
+            self._sorties.attended = preflight  # an operator at the console confirms each battery swap
+            self._sorties.launch(plan, self._t)
             self._timers.began("survey", self._t)
             self._set_phase("survey")
             self._event("info", "mission", f"survey launched: {plan.n_lanes} lanes, "
@@ -329,10 +356,15 @@ class Mission:
             return f"no interrupted survey to resume (mission {self._phase!r}, link {self._link.phase!r})"
         return self._link.why_not_continue()
 
-    def resume_survey(self) -> None:
+    def resume_survey(self, *, battery_swapped: bool = False) -> None:
         """Fly an interrupted survey on (PX4 returned the UAV, the operator held it, or a pilot took
-        it): its readings and obstacle map are kept. MissionConflict naming why when it cannot."""
+        it): its readings and obstacle map are kept. With `battery_swapped`, the operator says the
+        battery was swapped between two sorties: the next one takes off. MissionConflict naming why
+        when it cannot."""
         with self._lock:
+            if battery_swapped:
+                self._confirm_swap()
+                return
             refuse_while_stopped(self._estopped, "resume the survey")
             why = self._why_not_resume()
             if why is not None:
@@ -347,7 +379,18 @@ class Mission:
             self._last_error = ""
             self._event("info", "mission", f"survey resumed by the operator at lane {self._link.lane}")
 
+    def _confirm_swap(self) -> None:
+        """The next sortie after the operator's battery swap; MissionConflict naming why when no
+        swap is awaited or the charge the vehicle reports is short."""
+        refuse_while_stopped(self._estopped, "fly the next sortie")
+        why = self._sorties.confirm_swap() if self._phase == "survey" else f"no survey flies (phase {self._phase!r})"
+        if why is not None:
+            raise MissionConflict(f"cannot fly the next sortie: {why}")
+        self._event("info", "mission", "operator: battery swapped")
+
     def _end_survey(self) -> None:
+        if self._sorties.between():
+            return  # a sortie landed: a battery swap, then the next one
         self._backend.cameras.stop()
         link = self._link
         if link.phase == "interrupted":
@@ -625,7 +668,7 @@ class Mission:
         if self._uav.plan is None:
             return None
         p = self._link.progress
-        return self._grown("survey", 1.0 if p.phase == "done" else p.fraction)
+        return self._grown("survey", self._sorties.fraction(1.0 if p.phase == "done" else p.fraction))
 
     def _exploration_progress(self) -> float | None:
         """0..1 of the surveyed area the merged map knows (free or occupied), None before the
@@ -686,7 +729,7 @@ class Mission:
                                  resume_available=self._why_not_resume() is None,
                                  survey_progress=survey, exploration_progress=exploration,
                                  survey_lane=lane, survey_lanes=lanes, launch_t_s=self._timers.launch_t,
-                                 relook=relook)
+                                 relook=relook, battery_plan=self._battery_plan())
 
     def _relook_status(self, lane: int | None) -> RelookStatus | None:
         """The re-looks for the status (None until one was wanted); `lane`: the link's, from 1."""
@@ -754,7 +797,7 @@ class Mission:
                 exploration_end_t=self._timers.span("exploration")[1], timing=self._timing(),
                 timers=self._timers.timers(now), mission_time_s=self._timers.mission_time_s(now),
                 survey=None if survey is None else {**survey, "frames_unplaced": self._frames_unplaced,
-                                                    **self._relooks.report()})
+                                                    **self._relooks.report(), **self._sorties.summary()})
 
 
 def _frame_seed(seed: int, k: int) -> int:

@@ -115,13 +115,20 @@ class UavAgent:
         return [CameraFov(cam.color_hfov_deg, cam.color_width, cam.color_height),
                 CameraFov(cam.depth_hfov_deg, cam.depth_width, cam.depth_height)]
 
-    def fly_survey(self, area: tuple[float, float], start_xy: tuple[float, float]) -> SurveyPlan:
-        """Plan the lawnmower survey of `area` for both cameras' footprints and fly it."""
-        self.plan = plan_survey(area, self.config.uav, cameras=self.camera_fovs(), start_xy=start_xy)
+    def plan_survey(self, area: tuple[float, float], start_xy: tuple[float, float]) -> SurveyPlan:
+        """The lawnmower survey of `area` for both cameras' footprints (not flown)."""
+        return plan_survey(area, self.config.uav, cameras=self.camera_fovs(), start_xy=start_xy)
+
+    def fly_survey(self, plan: SurveyPlan) -> None:
+        """`plan` becomes the survey (what the 3D view draws and the report sums up); its flights
+        are handed to the link one by one (`fly`)."""
+        self.plan = plan
         self.relook_plan = None
-        self.link.fly_survey(self.plan)
+
+    def fly(self, flight: SurveyPlan) -> None:
+        """One flight of the survey (the whole plan, or one sortie of it) to the link."""
+        self.link.fly_survey(flight)
         self.cameras.start()
-        return self.plan
 
     def fly_relook(self, plan: SurveyPlan) -> None:
         """Fly a re-look (app/mission/relook.py) as a flight of its own through the survey's link:
