@@ -10,6 +10,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 from app.interfaces import BackendProvider
@@ -19,6 +20,7 @@ from app.export.console_topics import ConsoleTopics
 from app.mission.health import Advisories
 from app.mission.mission import Mission, refuse_while_stopped
 from app.mission.runner import MissionRunner
+from app.mission.views import MissionSnapshot
 from app.session import open_ros_estop, open_session
 from app.export.records import MissionRecords
 from pipeline.params import ParamError, updated
@@ -29,13 +31,25 @@ PRESSES_KEPT = 256  # stop presses remembered, each page's newest (bounded: noth
 GUIDED_POLL_S = 0.02  # how often a guided command's caller looks for the vehicle's answer [s]
 
 
+@dataclass(frozen=True)
+class _Published:
+    """What the readers get of one mission: its status and snapshot, taken together."""
+
+    ticket: int  # the newer publication wins
+    mission: Mission
+    status: dict
+    view: MissionSnapshot
+
+
 class Console:
     """One operator console: the mission runner and the actions shared by the REST API and the viser GUI.
 
     Thread-safe: the web server's threads and viser's callback thread call it concurrently.
-    The status is sampled by a poller thread at `status_hz` and again right after every command:
-    a reader gets the newest sample at once instead of waiting for the mission's lock, which its
-    stepping thread holds while it processes a camera frame (tens to hundreds of milliseconds).
+    The status and the snapshot (app/mission/views.py) are published: by the stepping thread
+    between two steps, at most `status_hz` (of wall time), and right after every command. A
+    reader (a GET route, the 3D view, the WebSocket) gets the newest one at once instead of
+    waiting for the mission's lock, which its stepping thread holds while it processes a camera
+    frame or plans (tens of milliseconds to seconds); the emergency stop shows at once.
     """
 
     def __init__(self, config: Config, provider: BackendProvider, name: str | None = None, *, seed: int | None = None,
@@ -49,16 +63,15 @@ class Console:
         self._status_period_s = 1.0 / status_hz
         self._tickets = itertools.count()
         self._presses: deque[str] = deque(maxlen=PRESSES_KEPT)  # the page's stop presses applied
-        self._sample: tuple[int, dict] | None = None
-        self._stop = threading.Event()
-        self._poller = threading.Thread(target=self._poll_status, name="status-poller", daemon=True)
+        self._sample: _Published | None = None
+        self._next_publish = 0.0  # [s, time.monotonic] the stepping thread publishes again then
         self.records = MissionRecords(config.recording, self.advisories)
         self.records.extra.append(ConsoleTopics(self.refresh_status, self.report))  # /console/status and /console/report
         self.runner.observers.append(self._on_step)
         # refresh_status reads it: a true that comes while RosEstop is being built finds None here, and
         # its state goes out with the first poll
         self._ros_estop = None
-        self._ros_estop = open_ros_estop(config, self.emergency_stop, lambda: bool(self.status()["estop"]))
+        self._ros_estop = open_ros_estop(config, self.emergency_stop, lambda: self.mission.estopped)
 
     @property
     def mission(self) -> Mission:
@@ -67,10 +80,13 @@ class Console:
     # --- status --------------------------------------------------------------------------------
 
     def refresh_status(self) -> dict:
-        """Sample the mission's status now (with the runner's speed) and keep it unless a newer one won."""
+        """Take the mission's status and snapshot now (with the runner's speed) and publish them
+        unless a newer pair won; the newest status. It waits for a step in progress."""
         ticket = next(self._tickets)
         session = self.runner.session
-        status = session.mission.status().as_dict()
+        mission = session.mission
+        view = mission.snapshot()
+        status = mission.status().as_dict()
         ghosts = None if session.display is None else session.display.ghosts()  # beside the estimates
         if ghosts is not None:
             for u in status["ugvs"]:
@@ -81,46 +97,63 @@ class Console:
                       achieved_speed=round(self.runner.achieved_speed, 2),
                       previous_mission=None if previous is None else previous.scenario)
         with self._status_lock:
-            if self._sample is None or ticket > self._sample[0]:
-                self._sample = (ticket, status)
-            newest = self._sample[1]
-        if self._ros_estop is not None:  # every command and every poll samples here: the E-stop's state too
+            if self._sample is None or ticket > self._sample.ticket:
+                self._sample = _Published(ticket, mission, status, view)
+            newest = self._sample.status
+        if self._ros_estop is not None:  # every command and every publication samples here: the E-stop's state too
             self._ros_estop.sync()
         return newest
 
-    def status(self) -> dict:
-        """The newest status sample (at most about one poll period old)."""
+    def _published(self) -> "_Published":
         sample = self._sample
-        return sample[1] if sample is not None else self.refresh_status()
+        if sample is None or sample.mission is not self.mission:  # none yet, or the mission was replaced
+            self.refresh_status()
+            sample = self._sample
+            assert sample is not None
+        return sample
 
-    def _poll_status(self) -> None:
-        while not self._stop.wait(self._status_period_s):
-            try:
-                self.refresh_status()
-            except Exception:  # a failing sample must not stop the poller
-                log.exception("status sample failed")
+    def status(self) -> dict:
+        """The newest published status (at most about one publication period old), the emergency
+        stop as it is now: it is engaged before the mission's step in progress ends."""
+        status = self._published().status
+        if self.mission.estopped and not status["estop"]:
+            return {**status, "estop": True}
+        return status
+
+    def view(self) -> MissionSnapshot:
+        """The current mission's newest published snapshot (app/mission/views.py)."""
+        return self._published().view
 
     # --- recording ----------------------------------------------------------------------------
 
     def _on_step(self, mission: Mission) -> None:
-        """After each mission step (the runner's thread): the recording (app/export/records.py)."""
+        """After each mission step (the runner's thread): the recording (app/export/records.py),
+        and the status and snapshot published when due."""
         if mission is not self.mission:
             return
         try:
             self.records.observe(mission, lambda: self.snapshot(mission))
         except Exception:  # a failed sample must not end the recording, nor the mission
             log.exception("recording sample failed")
+        now = time.monotonic()
+        if now >= self._next_publish:
+            # as often in mission time at rest as at 1x: a world at rest, on a slower clock, changes slower
+            self._next_publish = now + self._status_period_s / min(1.0, self.runner.pace())
+            try:
+                self.refresh_status()
+            except Exception:  # a failed publication must not stop the mission; the next one is due soon
+                log.exception("status sample failed")
 
     def recording(self) -> McapStream | None:
         """The current mission's recording (None before its survey)."""
         return self.records.current(self.mission)
 
-    def snapshot(self, mission: Mission | None = None) -> dict:
-        """The mission's snapshot (app/mission/views.py MissionSnapshot, by field name), with the
-        simulator's ghosts (true poses) where there are any."""
+    def snapshot(self, mission: Mission | None = None, view: MissionSnapshot | None = None) -> dict:
+        """The mission's snapshot (app/mission/views.py MissionSnapshot, by field name; `view`: one
+        taken of it already), with the simulator's ghosts (true poses) where there are any."""
         session = self.runner.session
         mission = mission or session.mission
-        snap = mission.snapshot().as_dict()
+        snap = (view or mission.snapshot()).as_dict()
         ghosts = session.display.ghosts() if mission is session.mission and session.display is not None else None
         snap["ugv_truth"] = {} if ghosts is None else dict(ghosts.ugv_poses)
         snap["T_map_uav_true"] = None if ghosts is None else ghosts.T_map_uav
@@ -136,10 +169,8 @@ class Console:
 
     def start(self) -> None:
         self.runner.start()
-        self._poller.start()
 
     def stop(self) -> None:
-        self._stop.set()
         if self._ros_estop is not None:  # before the session closes: no stop is then sent to a closed backend
             self._ros_estop.close()
         self.runner.stop()
@@ -182,19 +213,24 @@ class Console:
         self._command(lambda: self.runner.stop_now("abort"))
 
     def emergency_stop(self, press: str | None = None) -> bool:
-        """Engage the emergency stop. `press` names one press of the page's stop, which every
-        try of it carries: a try that arrives after that press was applied (its first answer
-        was late, the operator has released since) engages nothing again. True when applied."""
+        """Engage the emergency stop; it returns without waiting for the mission's step in
+        progress (nor its lock): `status()` shows it engaged at once, the published status the
+        mission's bookkeeping once the stepping thread applied it. `press` names one press of the
+        page's stop, which every try of it carries: a try that arrives after that press was
+        applied (its first answer was late, the operator has released since) engages nothing
+        again. True when applied."""
         if press is not None:
             if press in self._presses:
                 return False
             self._presses.append(press)  # before the stop: a concurrent try of it is one already
         try:
-            self._command(lambda: self.runner.stop_now("estop"))
+            self.runner.stop_now("estop")
         except BaseException:
             if press is not None:
                 self._presses.remove(press)  # not applied: its next try must apply it
             raise
+        if self._ros_estop is not None:
+            self._ros_estop.sync()
         return True
 
     def release_stop(self) -> None:
@@ -217,7 +253,7 @@ class Console:
     def _replace(self, replace: Callable[[], Mission], what: str, *, abort: bool = False) -> Mission:
         """Replace the mission, keeping the old one's report and recording (app/export/records.py);
         `abort` first, so that the report kept says how the mission ended."""
-        refuse_while_stopped(self.mission.snapshot().estop, what)
+        refuse_while_stopped(self.mission.estopped, what)
         if abort:
             self.mission.abort()
         session = self.runner.session

@@ -194,6 +194,14 @@ class CameraSource(ABC):
         """Stop streaming; frames still in flight are dropped."""
 
     @abstractmethod
+    def idle(self, every_s: float | None) -> None:
+        """While nothing processes the frames (no survey): deliver at most one colour and one depth
+        frame every `every_s` [s] of the mission's clock, what the preflight needs to see the camera
+        alive, so that an idle console renders (a simulator) or converts (a driver's stream) almost
+        nothing; None: every frame at the configured rate again. Whatever falls between is dropped
+        before any work is spent on it."""
+
+    @abstractmethod
     def poll(self) -> tuple[list[ColorImage], list[DepthImage]]:
         """The frames that arrived since the last poll."""
 

@@ -1,8 +1,13 @@
 """The console under load: /api/status latency with 50 WebSocket clients and 100 requests/s during a
 survey of `rooms_three_ugvs` at 5x and at 20x (where the mission cannot keep up and steps flat
-out), and the speed the mission achieves, on loopback.
+out), and the speed the mission achieves, on loopback; first, the idle console's CPU.
 
-    nice -n 10 .venv/bin/python bench/console_load.py [--quick] [--switch-interval S] [--asyncio-log FILE]
+    nice -n 10 .venv/bin/python bench/console_load.py [--quick] [--idle-s S] [--idle-only]
+        [--switch-interval S] [--asyncio-log FILE]
+
+Idle CPU: the console's process CPU time (user + system, /proc/PID/stat, every thread) over
+`--idle-s` of wall time once its preflight passes, no client but the bench's one status read a
+second (as an operator's open page polls), in % of one core. `--idle-only` stops there.
 
 Starts `python -m app serve` in its own process (the console as an operator runs it: the mission
 thread, the status poller, viser and uvicorn's event loop in one interpreter), launches the survey,
@@ -69,6 +74,24 @@ def stop_console(proc: subprocess.Popen) -> None:
         proc.wait(timeout=20)
     except subprocess.TimeoutExpired:
         proc.kill()
+
+
+def _cpu_s(pid: int) -> float:
+    """CPU time [s] the process used so far, every thread, user + system."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+async def idle_cpu(http: httpx.AsyncClient, pid: int, seconds: float) -> dict:
+    """% of one core the idle console uses over `seconds`, and whether its preflight still passes."""
+    await asyncio.sleep(5.0)  # past the start's own work (imports done, the first scene sent)
+    c0, w0 = _cpu_s(pid), time.monotonic()
+    passed = True
+    while time.monotonic() - w0 < seconds:
+        await asyncio.sleep(1.0)
+        passed &= ready((await http.get("/api/status")).json())
+    return {"idle_cpu_pct": 100 * (_cpu_s(pid) - c0) / (time.monotonic() - w0), "idle_s": seconds,
+            "idle_preflight_passed": passed}
 
 
 def ready(status: dict) -> bool:
@@ -191,7 +214,11 @@ async def _run(args) -> dict:
     try:
         async with httpx.AsyncClient(base_url=base, timeout=30.0, headers=AUTH) as http:
             await _wait_up(http, proc)
+            idle = await idle_cpu(http, proc.pid, args.idle_s)
             rss_idle = _rss_mb(proc.pid)
+            if args.idle_only:
+                return idle | {"rss_idle_mb": rss_idle, "load_avg_1min_start": load_start,
+                               "load_avg_1min": os.getloadavg()[0]}
             (await http.post("/api/survey", json={})).raise_for_status()
             await asyncio.sleep(3.0)
             quiet_5x, _ = await _speed(http, 3.0 if args.quick else 10.0)
@@ -202,7 +229,7 @@ async def _run(args) -> dict:
         async with httpx.AsyncClient(base_url=base, timeout=30.0, headers=AUTH) as http:
             await http.post("/api/abort", json={})
         out = {f"{k}_5x": v for k, v in at5.items()} | {f"{k}_20x": v for k, v in at20.items()}
-        out.update(achieved_5x_no_load=quiet_5x, rss_idle_mb=rss_idle, rss_end_mb=_rss_mb(proc.pid),
+        out.update(idle, achieved_5x_no_load=quiet_5x, rss_idle_mb=rss_idle, rss_end_mb=_rss_mb(proc.pid),
                    load_avg_1min_start=load_start, load_avg_1min=os.getloadavg()[0], seconds=args.seconds,
                    switch_interval_s=args.switch_interval or sys.getswitchinterval())
         return out
@@ -220,10 +247,21 @@ def main() -> int:
                    help="sys.setswitchinterval in the console [s] (default: Python's 0.005)")
     p.add_argument("--asyncio-log", default=None,
                    help="run the console with PYTHONASYNCIODEBUG=1 and its stderr to this file (slow callbacks)")
+    p.add_argument("--idle-s", type=float, default=None, help="idle CPU window [s] (default 60, quick 10)")
+    p.add_argument("--idle-only", action="store_true", help="measure the idle console's CPU alone")
     args = p.parse_args()
     args.seconds = args.seconds or (12.0 if args.quick else 60.0)
+    args.idle_s = args.idle_s or (10.0 if args.quick else 60.0)
     r = asyncio.run(_run(args))
-    rows = [("achieved at 5x, no load", f"{r['achieved_5x_no_load']:.2f}x")]
+    rows = [("idle console CPU", f"{r['idle_cpu_pct']:.1f} % of one core over {r['idle_s']:.0f} s "
+                                 f"(preflight {'passed' if r['idle_preflight_passed'] else 'FAILED'} throughout)")]
+    if args.idle_only:
+        rows += [("load average (1 min) start / end", f"{r['load_avg_1min_start']:.2f} / {r['load_avg_1min']:.2f}")]
+        for k, v in rows:
+            print(f"{k}  {v}")
+        print(json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in r.items()}))
+        return 0
+    rows += [("achieved at 5x, no load", f"{r['achieved_5x_no_load']:.2f}x")]
     for x in ("5x", "20x"):
         rows += [(f"{x}: /api/status requests", f"{r['requests_' + x]} ({r['errors_' + x]} errors) at {RATE_HZ:.0f}/s"),
                  (f"{x}: WebSocket clients", f"{WS_CLIENTS}, {r['ws_messages_per_client_' + x]:.0f} messages each"),

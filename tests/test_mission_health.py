@@ -70,6 +70,43 @@ def test_preflight_names_each_check_from_what_the_vehicle_and_camera_report():
     assert any(lv == "error" and "link lost" in msg for lv, msg in msgs) and any("cleared" in msg for _, msg in msgs)
 
 
+def test_an_idle_camera_delivers_what_the_preflight_needs_only_and_one_that_dies_fails_it():
+    m, _ = _mission("localization_single")
+    backend = m._backend
+    delivered = {"color": 0, "depth": 0}
+    poll = backend.cameras.poll
+
+    def counted():
+        color, depth = poll()
+        delivered["color"] += len(color)
+        delivered["depth"] += len(depth)
+        return color, depth
+
+    backend.cameras.poll = counted
+    window_s = m.config.mission.preflight_camera_s
+    camera_ok = lambda: {c.name: c.ok for c in m.status().preflight}["camera"]  # noqa: E731
+    _step_until(m, camera_ok, max_s=window_s, what="the idle camera's first frames")
+    t0 = m.snapshot().t
+    while m.snapshot().t < t0 + 10 * window_s:
+        m.step()
+        assert camera_ok(), f"the camera check failed while idle at t = {m.snapshot().t:.2f} s"
+    # one of each kind per half window (20 in 10 windows), not the processing rates (5 and 1 Hz: 300 and 60)
+    assert all(18 <= n <= 22 for n in delivered.values()), delivered
+    backend.sim.enable("color", False)  # the colour camera dies while idle
+    t_dead = m.snapshot().t
+    _step_until(m, lambda: not camera_ok(), max_s=window_s + 1.0, what="the camera check to fail")
+    assert m.snapshot().t - t_dead <= window_s + 0.1
+    with pytest.raises(MissionConflict, match="camera:"):
+        m.launch_survey(preflight=True)
+    backend.sim.enable("color", True)
+    _step_until(m, camera_ok, max_s=window_s, what="the camera check to pass again")
+    m.launch_survey(preflight=True)  # a survey takes every frame at the processing rates again
+    delivered.update(color=0, depth=0)
+    t0 = m.snapshot().t
+    _step_until(m, lambda: m.snapshot().t >= t0 + 10.0, max_s=11.0, what="10 s of survey")
+    assert delivered["color"] >= 45 and delivered["depth"] >= 9, delivered
+
+
 def test_low_battery_failsafe_is_an_alarm_and_blocks_the_resume_it_would_undo():
     # 15.4 % at boot: PX4's low-battery failsafe (BAT_LOW_THR 15 %, COM_LOW_BAT_ACT return) in the survey
     m, _ = _mission("localization_single", "sim.px4.bat_initial_pct=15.4", "mission.explore=false")

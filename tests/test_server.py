@@ -544,8 +544,8 @@ def test_the_emergency_stop_route_holds_until_released(idle):
     http = idle.http
     assert http.post("/api/survey", json={}).status_code == 200
     assert http.post("/api/estop", json={}).status_code == 200
-    s = idle.status()
-    assert s["estop"] and s["phase"] == "aborted"
+    assert idle.status()["estop"]  # at once; the mission's bookkeeping follows between two steps
+    wait_for(lambda: idle.status()["phase"] == "aborted", timeout_s=30, what="the survey aborted by the stop")
     for path, body in (("/api/survey", {}), ("/api/reset", {}), ("/api/scenario", {"name": "holes"})):
         r = http.post(path, json=body)
         assert r.status_code == 409 and "emergency stop" in r.json()["detail"], path

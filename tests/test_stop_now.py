@@ -136,3 +136,41 @@ def test_the_emergency_stop_reaches_the_uav_and_the_ugvs_while_a_marker_detectio
         assert all(u.command[:2] == (0.0, 0.0) for u in backend.sim.ugvs.values())
         assert c.http.post("/api/estop/release", json={}).status_code == 200
         assert not c.status()["estop"]
+
+
+def test_the_emergency_stop_is_answered_and_reaches_every_vehicle_while_a_step_holds_the_mission_lock():
+    """The E-stop route's answer waits for no step: the stepping thread is stuck inside the
+    backend's step (the mission's lock held) while the stop is answered, shown in the status and
+    sent to the UAV and every UGV; the mission's bookkeeping follows the step, and a release
+    after it is applied after it."""
+    with ConsoleServer(overrides=FAST) as c:
+        assert c.http.post("/api/survey", json={}).status_code == 200
+        wait_for(lambda: (c.status()["uav"]["altitude_m"] or 0.0) > 0.5, timeout_s=300, what="the UAV in the air")
+        held = c.console.runner.session.backend
+        backend = c.provider.world(held)
+        mission = c.console.mission
+        slow = SlowCall(held.step)
+        held.step = slow  # the mission's step calls its backend's step under the mission's lock
+        slow.arm()
+        wait_for(slow.entered.is_set, timeout_s=60, what="the stepping thread to enter the slow step")
+        try:
+            assert not mission._lock.acquire(blocking=False), "the slow step holds the mission's lock"
+            post, answer = _post_in_thread(c, "/api/estop")
+            wait_for(lambda: "response" in answer, timeout_s=60, what="the E-stop's answer")
+            assert answer["response"].status_code == 200 and not slow.returned.is_set()
+            assert all(u.command == (0.0, 0.0, True) for u in backend.sim.ugvs.values())
+            assert _land_commands(backend) >= 1
+            s = c.status()  # a GET answered from the published status, the stop shown at once
+            assert s["estop"] and not slow.returned.is_set()
+            released, release_answer = _post_in_thread(c, "/api/estop/release")  # waits for the stop's bookkeeping
+        finally:
+            slow.release.set()
+        post.join(60.0)
+        released.join(120.0)
+        assert release_answer["response"].status_code == 200
+        # applied in order: the stop's bookkeeping (survey aborted), then the release
+        assert mission.snapshot().phase == "aborted" and not mission.snapshot().estop
+        messages = [e.message for e in mission.events()]
+        engaged = next(i for i, m in enumerate(messages) if m.startswith("EMERGENCY STOP engaged"))
+        assert any(m.startswith("emergency stop released") for m in messages[engaged:])
+        wait_for(lambda: not c.status()["estop"], timeout_s=30, what="the published status to show the release")

@@ -63,7 +63,27 @@ class SimCameras(CameraSource):
         self._offset_s, self._drift, self._jitter_s = cam.clock_offset_s, cam.clock_drift_ppm * 1e-6, \
             cam.clock_jitter_ms * 1e-3
         self._stamp_rng = np.random.default_rng((backend.seed, 13))
+        self._idle_every_s: float | None = None
+        self._idle_next = {"color": 0.0, "depth": 0.0}  # [s] the next idle frame of each kind falls due then
         self.stop()
+
+    def idle(self, every_s: float | None) -> None:
+        self._idle_every_s = every_s
+        self._idle_next = {"color": 0.0, "depth": 0.0}  # the first frame due after the change comes at once
+
+    def wanted(self) -> tuple[bool, bool]:
+        """(colour, depth) to render in the tick about to run: the throttle's, and while idle one of
+        each kind per `idle` period. A frame not rendered costs nothing; its index is used up, so
+        the frames rendered later are the same whatever was skipped (app/sim/engine.py)."""
+        wanted = dict(zip(("color", "depth"), self.throttle.wanted()))
+        if self._idle_every_s is not None:
+            t_next = self._sim.t_s + self._sim.tick_s
+            for kind, due in wanted.items():
+                if due and t_next + 1e-9 >= self._idle_next[kind]:
+                    self._idle_next[kind] = t_next + self._idle_every_s
+                else:
+                    wanted[kind] = False
+        return wanted["color"], wanted["depth"]
 
     def start(self) -> None:
         for kind in ("color", "depth"):
@@ -155,7 +175,7 @@ class SimBackend(Backend):
         return self._ground_end
 
     def step(self) -> None:
-        color, depth = self.cameras.throttle.wanted()
+        color, depth = self.cameras.wanted()
         out = self.sim.step(self.vehicle.true_pose(), color=color, depth=depth)
         self.vehicle.step(out.t_s)
         self.cameras.arrive(out)

@@ -27,7 +27,8 @@ from app.interfaces import Backend, ColorImage, DepthImage
 from app.config import Config
 from app.mavlink.link import Refused, UavLink
 from app.mission.uav import UavAgent
-from app.mission.events import Check, Level, MissionEvent, MissionStatus, Phase, Timers, UavStatus, UgvStatus
+from app.mission.events import (RUNNING, Check, Level, MissionEvent, MissionStatus, Phase, Timers, UavStatus,
+                                UgvStatus)
 from app.mission.fleet import Fleet
 from app.mission import health
 from app.mission.timers import PhaseTimers
@@ -89,7 +90,10 @@ class Mission:
         self._phase: Phase = "idle"
         self._last_error = ""
         self._crashed = False  # a step raised: only the world and the link move on (see crash)
-        self._estopped = False  # the emergency stop is engaged: every UGV is stopped on every step
+        # the emergency stop is engaged: every UGV is stopped on every step and no command moves
+        # anything; set at once from any thread (estop_now), cleared under the lock (release_stop)
+        self._estopped = False
+        self._estop_said = False  # "EMERGENCY STOP engaged" logged for this engagement
         self._events: list[MissionEvent] = []
         self._frames_unplaced = 0  # depth frames no pose history could place
         self._frames_low = 0  # frames captured below half the survey height (take-off, landing)
@@ -111,8 +115,16 @@ class Mission:
         self._walls_cache: tuple[int, Clusters, Clusters, Clusters] | None = None  # (version, all, obstacles, walls)
         # The camera streams from the start, as a powered camera does, so that the preflight sees
         # its frames arrive; they are processed during the survey only.
-        self._backend.cameras.start()
+        self._stream_cameras(survey=False)
         self._event("info", "mission", f"site {self.site.name} loaded (seed {self.seed})")
+
+    def _stream_cameras(self, *, survey: bool) -> None:
+        """Start the cameras: at their configured rate for a survey; otherwise (idle, nothing
+        processes them) one frame of each kind per half `mission.preflight_camera_s`, all the
+        preflight's camera check needs, so that a camera that dies still fails it in time."""
+        cameras = self._backend.cameras
+        cameras.idle(None if survey else self.config.mission.preflight_camera_s / 2)
+        cameras.start()
 
     @property
     def _link(self) -> UavLink:
@@ -271,6 +283,7 @@ class Mission:
                 if failed:
                     self._event("warning", "mission", f"launch refused by the preflight checks: {failed}")
                     raise MissionConflict(f"preflight failed: {failed}")
+            self._stream_cameras(survey=True)
             plan = self._uav.fly_survey(self.site.area, self.site.uav_start)
             self._timers.began("survey", self._t)
             self._set_phase("survey")
@@ -298,7 +311,7 @@ class Mission:
                 self._link.continue_survey()
             except Refused as exc:
                 raise MissionConflict(f"cannot resume the survey: {exc}") from None
-            self._backend.cameras.start()
+            self._stream_cameras(survey=True)
             self._timers.resumed("survey")
             self._set_phase("survey")
             self._last_error = ""
@@ -384,30 +397,54 @@ class Mission:
         (app/mission/runner.py's stop path; the abort or emergency stop follows)."""
         self._link.land_now()
 
+    @property
+    def phase(self) -> Phase:
+        """The phase now (read without the lock: the runner's pacing asks it every loop, and a
+        snapshot for it cost an idle console most of its CPU)."""
+        return self._phase
+
+    def at_rest(self) -> bool:
+        """Nothing moves nor is about to: no survey or exploration runs, and the UAV is on the
+        ground, disarmed, by its own telemetry (read without the lock, for the runner's pacing)."""
+        tel = self._link.telemetry
+        return self._phase not in RUNNING and tel.landed_state == "ON_GROUND" and not tel.armed
+
+    @property
+    def estopped(self) -> bool:
+        """The emergency stop is engaged (read without the lock: the stop path waits for no step)."""
+        return self._estopped
+
+    def estop_now(self) -> None:
+        """Engage the emergency stop's hold at once, from any thread, without waiting for a step in
+        progress (app/mission/runner.py's stop path): every command that would move a vehicle is
+        refused from here on, and the next step stops every UGV; `emergency_stop` follows with the
+        rest. One store of a bool: atomic, it needs no lock."""
+        self._estopped = True
+
     def emergency_stop(self) -> None:
         """Stop everything now and hold it: every UGV braked and its goal cancelled, the UAV
         landed, a running mission aborted; from then on every step stops every UGV again, and
         no command moves anything until `release_stop`."""
+        self.estop_now()
         with self._lock:
-            first = not self._estopped
-            self._estopped = True
             self._stop_vehicles()
             self._backend.cameras.stop()
             if self._phase in ("survey", "map_initialised", "exploration"):
                 self._set_phase("aborted")
             self._update_alarms(self._t)
-            if first:
+            if not self._estop_said:
+                self._estop_said = True
                 self._event("error", "mission", "EMERGENCY STOP engaged: every vehicle stopped and held")
 
     def release_stop(self) -> None:
         """Release the emergency stop; the vehicles stay at rest until the operator starts anew."""
         with self._lock:
             if self._estopped:
-                self._estopped = False
+                self._estopped = self._estop_said = False
                 self._event("warning", "mission", "emergency stop released: vehicles at rest; reset to start anew")
                 self._update_alarms(self._t)
                 if self._phase == "idle":
-                    self._backend.cameras.start()  # the stop switched it off; the preflight needs it again
+                    self._stream_cameras(survey=False)  # the stop switched it off; the preflight needs it again
 
     def guided(self, action: str) -> GuidedHandle:
         """The operator's Hold, Return or Land for the flying UAV (app/mavlink/link.py `guided`).

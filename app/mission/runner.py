@@ -7,7 +7,10 @@ camera frame or plans (up to seconds on a loaded machine), so Abort and the emer
 around it: `MissionRunner.stop_now` zeroes every UGV at once through the session's `StopHold`
 (which also turns every motion command the running step still sends into a stop) and sends the
 UAV its NAV_LAND from the caller's thread; the stepping thread then applies the mission's own
-abort (phase, events, the link's landing) before its next step.
+abort (phase, events, the link's landing) before its next step. The emergency stop does not even
+wait for that: it also marks the mission stopped (`Mission.estop_now`, no lock), so that no
+command moves anything from then on, and returns; its bookkeeping, and a release after it, are
+applied in the order they were asked.
 """
 
 from __future__ import annotations
@@ -47,6 +50,11 @@ ACHIEVED_WINDOW_S = 2.0  # [s] of wall time the achieved speed is measured over
 # in one piece long enough for the loop to answer what waits.
 YIELD_EVERY_S = 0.015
 YIELD_S = 0.003
+# A simulated world at rest (nothing launched, or everything landed and stopped) runs its clock
+# at this speed: nothing in it moves, its clock need only keep the link's heartbeats and the
+# preflight's camera frames coming, and stepping it at 1x cost an idle console most of its CPU.
+AT_REST_SPEED = 0.25
+MAX_WAIT_S = 0.05  # [s] the longest the stepping thread waits for its next tick (the clock re-read)
 
 
 def safe_step(mission: Mission) -> bool:
@@ -197,12 +205,16 @@ class MissionRunner:
     def __init__(self, opener: Callable[..., Session], config, name: str | None = None, *, seed: int | None = None,
                  speed: float | None = None):
         self._lock = threading.RLock()
+        # the requests' own: the stop path queues behind nothing slow (`load` holds `_lock` while it
+        # opens a backend)
+        self._requests_lock = threading.Lock()
         self._opener = opener
         self.session = opener(config, name, seed=seed)
         self.hold = hold_session(self.session)
         self._requests: list[_Request] = []  # applied by the stepping thread before its next step
         self.speed = float(speed if speed is not None else config.sim.world.speed)
         self._stop = threading.Event()
+        self._wake = threading.Event()  # ends the stepping thread's wait for its next tick: a request came
         self._thread: threading.Thread | None = None
         self.behind_s = 0.0  # how far the mission lags the requested speed
         self.achieved_speed = 0.0  # simulated seconds per wall second over the last ACHIEVED_WINDOW_S
@@ -224,6 +236,7 @@ class MissionRunner:
 
     def stop(self, timeout: float = 5.0) -> None:
         self._stop.set()
+        self._wake.set()
         if self._thread is not None:
             self._thread.join(timeout)
             self._thread = None
@@ -234,15 +247,24 @@ class MissionRunner:
             raise ParamError("speed", speed, "must be a number in [0.1, 100.0]")
         with self._lock:
             self.speed = float(speed)
+        self._wake.set()
 
     def busy(self) -> bool:
-        return self.mission.snapshot().phase in RUNNING
+        return self.mission.phase in RUNNING
+
+    def pace(self) -> float:
+        """The speed the stepping thread keeps: the one asked for while a survey or exploration
+        runs; otherwise real time, or AT_REST_SPEED while nothing moves (a world on its own
+        clock, real robots, is followed whatever this says)."""
+        if self.busy():
+            return self.speed
+        return AT_REST_SPEED if self.mission.at_rest() else 1.0
 
     def load(self, name: str, *, seed: int | None = None) -> Mission:
         """A new session on another scenario or site (MissionConflict while a mission runs)."""
         with self._lock:
             # a new mission would not hold the stop: it is released on the mission that engaged it
-            refuse_while_stopped(self.mission.snapshot().estop, "load another scenario")
+            refuse_while_stopped(self.mission.estopped, "load another scenario")
             if self.busy():
                 raise MissionConflict(f"a mission is running (phase {self.mission.snapshot().phase!r}): abort it first")
             self._replace(self._opener(self.mission.config, name, seed=seed, adopt_site=True))
@@ -251,7 +273,7 @@ class MissionRunner:
     def reset(self) -> Mission:
         """A fresh mission on the same scenario, with the current parameters."""
         with self._lock:
-            refuse_while_stopped(self.mission.snapshot().estop, "reset")
+            refuse_while_stopped(self.mission.estopped, "reset")
             m = self.mission
             if self.busy():
                 m.abort()
@@ -269,14 +291,20 @@ class MissionRunner:
         """Abort (`kind` "abort") or engage the emergency stop ("estop") without waiting for the
         step in progress: every UGV is told zero velocity and the UAV NAV_LAND before this
         returns (and before that step does); the mission's own abort or emergency stop follows
-        between two steps, and this returns once it did (or after `timeout_s`, applying it here)."""
+        between two steps. An abort returns once it did (or after `timeout_s`, applying it here);
+        the emergency stop at once, the mission held stopped already (`Mission.estop_now`)."""
         session, hold = self.session, self.hold
         mission = session.mission
         hold.engage(kind)
+        if kind == "estop":
+            mission.estop_now()
         try:
             mission.land_now()
         except Exception:  # the UGVs are stopped whatever the link does
             log.exception("sending NAV_LAND failed")
+        if kind == "estop":
+            self._queue(_Request(mission.emergency_stop))
+            return
         phase: list[Phase] = []  # the phase it left the mission in (read where it ran: no wait for a step)
 
         def stop() -> None:
@@ -289,25 +317,44 @@ class MissionRunner:
         if kind == "abort" and phase[-1] != "aborted":
             hold.release("abort")
 
-    def release_stop(self) -> None:
-        """Release the emergency stop (the vehicles stay at rest)."""
-        self.mission.release_stop()
-        self.hold.release("estop")
+    def release_stop(self, *, timeout_s: float = 30.0) -> None:
+        """Release the emergency stop (the vehicles stay at rest): after the mission applied the
+        stop it releases (queued by `stop_now`), never before it."""
+        mission, hold = self.mission, self.hold
+
+        def release() -> None:
+            mission.release_stop()
+            hold.release("estop")
+
+        self._apply(release, timeout_s=timeout_s)
+
+    def _stepping(self) -> bool:
+        """A stepping thread other than the caller's runs: it applies what is queued."""
+        thread = self._thread
+        return thread is not None and thread.is_alive() and thread is not threading.current_thread()
+
+    def _queue(self, request: _Request) -> None:
+        """For the stepping thread, before its next step; applied here when nobody steps."""
+        if self._stepping():
+            with self._requests_lock:
+                self._requests.append(request)
+            self._wake.set()
+        else:
+            self._take_requests()  # what is queued first comes first
+            request.run()
 
     def _apply(self, action: Callable[[], None], *, timeout_s: float) -> None:
         request = _Request(action)
-        thread = self._thread
-        if thread is not None and thread.is_alive() and thread is not threading.current_thread():
-            with self._lock:
-                self._requests.append(request)
-            request.done.wait(timeout_s)
-        request.run()  # nobody stepping, or the stepping thread did not come to it in time
+        self._queue(request)
+        if not request.done.wait(timeout_s):
+            self._take_requests()  # the stepping thread did not come to it in time: here, in order
+            request.run()
         request.done.wait()
         if request.error is not None:
             raise request.error
 
     def _take_requests(self) -> None:
-        with self._lock:
+        with self._requests_lock:
             requests, self._requests = self._requests, []
         for request in requests:
             request.run()
@@ -327,8 +374,7 @@ class MissionRunner:
                     mission, clock = session.mission, session.backend.clock
                     wall0, sim0 = time.perf_counter(), clock.now()
                     mark = (wall0, sim0)
-                # outside a survey or exploration nothing needs more than real time
-                speed = self.speed if self.busy() else 1.0
+                speed = self.pace()
                 halted = self.halted
             now = time.perf_counter()
             if now - mark[0] >= ACHIEVED_WINDOW_S:
@@ -354,8 +400,9 @@ class MissionRunner:
                 self.behind_s = 0.0 if session.backend.realtime else max(0.0, target - clock.now())
                 if self.behind_s > MAX_BEHIND_S:  # cannot keep up: let the clock slip instead of spiralling
                     wall0, sim0 = time.perf_counter(), clock.now()
-            else:
-                time.sleep(min(0.005, (clock.now() - target) / speed))
+            else:  # until the next tick is due: one wake-up per tick, not a poll; a request ends it
+                self._wake.wait(min(MAX_WAIT_S, (clock.now() - target) / speed))
+                self._wake.clear()
                 busy_since = time.perf_counter()
-            if speed != (self.speed if self.busy() else 1.0):
+            if speed != self.pace():
                 wall0, sim0 = time.perf_counter(), clock.now()

@@ -115,7 +115,6 @@ class UavAgent:
                    CameraFov(cam.depth_hfov_deg, cam.depth_width, cam.depth_height)]
         self.plan = plan_survey(area, self.config.uav, cameras=cameras, start_xy=start_xy)
         self.link.fly_survey(self.plan)
-        self.cameras.start()
         return self.plan
 
     def pose(self, home_xy: tuple[float, float]) -> np.ndarray:

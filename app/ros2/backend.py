@@ -147,6 +147,7 @@ class RosCameras(CameraSource):
         self._depth: deque[DepthImage] = deque(maxlen=MAX_QUEUED)
         self._info: dict[str, CameraInfo] = {}
         self._last: dict[str, float] = {}
+        self._idle_every_s: float | None = None
         self._seq = {"color": 0, "depth": 0}
         self.dropped = {"order": 0, "no_info": 0, "unreadable": 0}
         # stamps of camera_infos whose image has not come yet, per kind; an older one than the newest
@@ -211,6 +212,9 @@ class RosCameras(CameraSource):
                                                f"{self._last[kind]:.3f} s (out of order or twice): dropped, "
                                                "and so will be any such frame", key=f"order/{kind}")
             return
+        every_s = self._idle_every_s
+        if every_s is not None and t < self._last.get(kind, -np.inf) + every_s:
+            return  # idle: the preflight needs one now and then, not the driver's rate (not converted)
         try:
             a = convert.image_array(msg)
         except convert.ImageError as exc:
@@ -237,6 +241,9 @@ class RosCameras(CameraSource):
 
     def start(self) -> None:
         self._streaming = True
+
+    def idle(self, every_s: float | None) -> None:
+        self._idle_every_s = every_s
 
     def stop(self) -> None:
         self._streaming = False

@@ -21,6 +21,7 @@ import numpy as np
 import viser
 
 from app.mission.mission import OPEN3D_RANDOM, Mission
+from app.mission.views import MissionSnapshot
 from pipeline.obstacles import LAYERS, ObstacleParams, SegmentationLayers
 from pipeline.segmentation import SEGMENTATION_KEYS, LatestDepth, preview
 
@@ -106,14 +107,13 @@ _previews: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 _previews_lock = threading.Lock()
 
 
-def segmentation_of(mission: Mission) -> PreviewFrame | None:
-    """The segmentation to show for `mission` (its snapshot's `latest_depth` and the obstacle
+def segmentation_of(mission: Mission, snapshot: MissionSnapshot) -> PreviewFrame | None:
+    """The segmentation to show for `mission` (its `snapshot`'s `latest_depth` and the obstacle
     parameters in force); one SegmentationPreview per mission, dropped with it."""
     with _previews_lock:
         p = _previews.get(mission)
         if p is None:
             p = _previews[mission] = SegmentationPreview()
-    snapshot = mission.snapshot()
     return p.current(snapshot.latest_depth, snapshot.obstacle_params)
 
 

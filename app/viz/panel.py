@@ -272,6 +272,7 @@ class LiveView:
         self.panel = GuiPanel(self.server, console, fit_view=self.fit_cameras)
         self._mission = None
         self.scene: SceneView | None = None
+        self._drawn: tuple[object, object] = (None, None)  # the scene and the published snapshot drawn last
         self._area: tuple[float, float] | None = None  # what the scene covers (a replay's arena, or the site's)
         # a recording open for replay (app/replay/view.py ReplayView): drawn instead of the mission
         self.replay = None
@@ -414,8 +415,15 @@ class LiveView:
             self._replay.draw(self.scene)
             self.panel.refresh(self.console.status())
             return
-        snap = self.console.snapshot(mission)
+        view = self.console.view()  # the published one: the 3D view never waits for a step
+        if self.console.mission is not mission:
+            return  # replaced since the scene was built: the next update draws the new one
         scene = self.scene
+        if self._drawn[0] is scene and self._drawn[1] is view:  # drawn already: nothing was published since
+            self.panel.refresh(self.console.status())
+            return
+        self._drawn = (scene, view)
+        snap = self.console.snapshot(mission, view)
         scene.update_uav(np.asarray(snap["T_map_uav"]))
         scene.update_uav_path(np.asarray(snap["uav_path"]).reshape(-1, 3))
         for name, (x, y, yaw) in snap["ugv_truth"].items():
@@ -428,7 +436,7 @@ class LiveView:
         for name, (x, y, yaw) in live.items():
             scene.update_ugv_live(name, x, y, yaw, STATE_ESTIMATE)
         scene.update_obstacle_cloud(np.asarray(snap["obstacle_cloud"]).reshape(-1, 3), snap["obstacle_version"])
-        scene.update_segmentation(segmentation_of(mission))
+        scene.update_segmentation(segmentation_of(mission, view))
         if snap.get("merged_map") is not None:
             grid, data = snap["merged_map"]
             scene.update_map(grid, data, snap["map_version"])

@@ -24,7 +24,7 @@ import contextlib
 import logging
 import threading
 import time
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import cv2
 import numpy as np
@@ -32,7 +32,9 @@ from fastapi import APIRouter, HTTPException, Request, Response, WebSocket, WebS
 
 from app.config import CameraConfig
 from app.interfaces import ColorImage
-from app.mission.mission import Mission
+
+if TYPE_CHECKING:  # the console's type alone: the routes reach it through app.state
+    from app.console import Console
 from pipeline.images import colorize_depth, fit_width
 from pipeline.markers import FrameDetections
 from pipeline.segmentation import LatestDepth
@@ -57,10 +59,11 @@ class CameraPreview:
         self._cache: dict[str, tuple[object, int, bytes]] = {}  # kind -> (source, seq, jpeg)
 
     @staticmethod
-    def source(mission: Mission, kind: Kind) -> Frame | None:
-        """The mission's latest frame of `kind` (an object whose identity changes per frame), or None.
-        It waits for the mission's step in progress: call it off the event loop."""
-        snapshot = mission.snapshot()
+    def source(console: Console, kind: Kind) -> Frame | None:
+        """The mission's latest frame of `kind` (an object whose identity changes per frame), or
+        None, from its published snapshot. Right after a new mission it waits for a step in
+        progress: call it off the event loop."""
+        snapshot = console.view()
         return snapshot.latest_color if kind == "color" else snapshot.latest_depth
 
     def jpeg(self, src: Frame, kind: Kind, cam: CameraConfig) -> tuple[int, bytes]:
@@ -106,9 +109,10 @@ def _preview(app) -> CameraPreview:
 
 
 def _jpeg_response(request: Request, kind: Kind) -> Response:
-    mission = request.app.state.console.mission
+    console = request.app.state.console
+    mission = console.mission
     preview = _preview(request.app)
-    src = preview.source(mission, kind)
+    src = preview.source(console, kind)
     if src is None:
         raise HTTPException(404, f"no {kind} frame yet: frames are processed from half the survey height up")
     seq, jpeg = preview.jpeg(src, kind, mission.config.camera)
@@ -127,9 +131,9 @@ def _meta(src, kind: Kind) -> dict:
 
 @router.get("", summary="The latest camera frames the mission processed: sequence numbers, stamps, marker ids")
 def camera_info(request: Request) -> dict:
-    mission = request.app.state.console.mission
-    cam = mission.config.camera
-    snapshot = mission.snapshot()
+    console = request.app.state.console
+    cam = console.mission.config.camera
+    snapshot = console.view()
     color, depth = snapshot.latest_color, snapshot.latest_depth
     return {"preview_hz": cam.preview_hz, "preview_width_px": cam.preview_width_px,
             "depth_range_m": [cam.preview_depth_min_m, cam.preview_depth_max_m],
@@ -165,12 +169,13 @@ async def _stream(ws: WebSocket, kind: Kind) -> None:
         while True:
             await ws.receive_text()  # the client has shown the previous image: backpressure
             while True:
-                mission = ws.app.state.console.mission
+                console = ws.app.state.console
+                mission = console.mission
                 period = 1.0 / mission.config.camera.preview_hz
                 wait = sent_at + period - time.monotonic()
                 if wait > 0:
                     await _wait_or_close(ws, wait)
-                src = await asyncio.to_thread(preview.source, mission, kind)
+                src = await asyncio.to_thread(preview.source, console, kind)
                 if src is not None and src is not sent_src:
                     _, jpeg = await asyncio.to_thread(preview.jpeg, src, kind, mission.config.camera)
                     await ws.send_json(_meta(src, kind))  # what the image that follows shows

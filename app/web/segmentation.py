@@ -25,7 +25,8 @@ def _view_version(app) -> int | None:
 @router.get("/segmentation", summary="Latest depth frame's segmentation layers: point counts, version, parameters, "
                                      "and the version the 3D view was sent")
 def get_segmentation(request: Request) -> dict:
-    frame = segmentation_of(request.app.state.console.mission)
+    console = request.app.state.console
+    frame = segmentation_of(console.mission, console.view())
     if frame is None:
         raise HTTPException(404, "no depth frame segmented yet: frames are processed from half the survey height up")
     return {**frame.as_dict(), "view_version": _view_version(request.app)}

@@ -430,7 +430,7 @@ def _attachment(content: bytes, media_type: str, filename: str) -> Response:
 
 
 def _merged_map(console: Console) -> MapImage:
-    merged = console.mission.snapshot().merged_map
+    merged = console.view().merged_map
     if merged is None:
         raise HTTPException(404, "no merged map yet: it exists once the UGV poses initialise it")
     return merged
@@ -453,7 +453,7 @@ def get_map_yaml(console: ConsoleDep) -> Response:
 @results.get("/obstacles.ply", response_class=Response, responses={200: {"content": {"application/octet-stream": {}}}},
              summary="Obstacle cloud (map frame) as binary PLY, the arena's wall bases left out unless walls=true")
 def get_obstacles_ply(console: ConsoleDep, walls: bool = False) -> Response:
-    snapshot = console.mission.snapshot()
+    snapshot = console.view()
     cloud = snapshot.obstacle_cloud if walls else snapshot.obstacle_cloud_without_walls
     return _attachment(export.cloud_ply(cloud), "application/octet-stream", "obstacles.ply")
 

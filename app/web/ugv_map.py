@@ -34,7 +34,7 @@ def _file(content: bytes, media_type: str, filename: str) -> Response:
 
 def uav_layer(request: Request) -> tuple[GridMap, np.ndarray]:
     """(GridMap, (H, W) uint8 costs) of the UAV obstacle layer the UGVs' costmaps hold."""
-    return _uav_layer(request.app.state.console.mission.snapshot())
+    return _uav_layer(request.app.state.console.view())
 
 
 def _uav_layer(snapshot: MissionSnapshot) -> tuple[GridMap, np.ndarray]:
@@ -45,7 +45,7 @@ def _uav_layer(snapshot: MissionSnapshot) -> tuple[GridMap, np.ndarray]:
 
 
 def _combined(request: Request) -> tuple[GridMap, np.ndarray]:
-    snapshot = request.app.state.console.mission.snapshot()
+    snapshot = request.app.state.console.view()
     grid, layer = _uav_layer(snapshot)
     merged = snapshot.merged_map
     if merged is None:
