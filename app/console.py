@@ -105,8 +105,11 @@ class Console:
         return newest
 
     def _published(self) -> "_Published":
+        """The newest publication; taken now only before the first one. A command that replaces
+        the mission publishes the new one before it returns, so a reader sees the old mission's
+        only while the replacement is under way."""
         sample = self._sample
-        if sample is None or sample.mission is not self.mission:  # none yet, or the mission was replaced
+        if sample is None:
             self.refresh_status()
             sample = self._sample
             assert sample is not None
@@ -121,7 +124,7 @@ class Console:
         return status
 
     def view(self) -> MissionSnapshot:
-        """The current mission's newest published snapshot (app/mission/views.py)."""
+        """The newest published snapshot (app/mission/views.py) of the current mission."""
         return self._published().view
 
     # --- recording ----------------------------------------------------------------------------

@@ -7,8 +7,9 @@
   emergency stop, published once at start and on every change (a late joiner gets the last).
 
 The node is the E-stop's alone, with its own executor thread: a `true` is acted on while the
-backend's executor is busy with camera frames, and the stop it runs (which waits for the mission
-to apply it) blocks no sensor callback nor the UGVs' repeated zero commands.
+backend's executor is busy with camera frames, and the stop it runs (which reaches every vehicle
+without waiting for the mission's step) blocks no sensor callback nor the UGVs' repeated zero
+commands.
 """
 
 from __future__ import annotations

@@ -61,8 +61,7 @@ class CameraPreview:
     @staticmethod
     def source(console: Console, kind: Kind) -> Frame | None:
         """The mission's latest frame of `kind` (an object whose identity changes per frame), or
-        None, from its published snapshot. Right after a new mission it waits for a step in
-        progress: call it off the event loop."""
+        None, from its published snapshot (it waits for nothing)."""
         snapshot = console.view()
         return snapshot.latest_color if kind == "color" else snapshot.latest_depth
 
@@ -175,7 +174,7 @@ async def _stream(ws: WebSocket, kind: Kind) -> None:
                 wait = sent_at + period - time.monotonic()
                 if wait > 0:
                     await _wait_or_close(ws, wait)
-                src = await asyncio.to_thread(preview.source, console, kind)
+                src = preview.source(console, kind)  # the published one: no wait
                 if src is not None and src is not sent_src:
                     _, jpeg = await asyncio.to_thread(preview.jpeg, src, kind, mission.config.camera)
                     await ws.send_json(_meta(src, kind))  # what the image that follows shows
