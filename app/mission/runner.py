@@ -303,7 +303,14 @@ class MissionRunner:
         except Exception:  # the UGVs are stopped whatever the link does
             log.exception("sending NAV_LAND failed")
         if kind == "estop":
-            self._queue(_Request(mission.emergency_stop))
+            def bookkeeping() -> None:
+                try:
+                    mission.emergency_stop()
+                except Exception:  # nobody waits for it: said here (every vehicle was told to stop above)
+                    log.exception("the emergency stop's bookkeeping failed")
+                    raise
+
+            self._queue(_Request(bookkeeping))
             return
         phase: list[Phase] = []  # the phase it left the mission in (read where it ran: no wait for a step)
 
