@@ -3,8 +3,9 @@ loop on the slow reads (/api/record.bag.zip, /api/events, /api/report), during a
 
     nice -n 10 .venv/bin/python bench/estop_flood.py [--quick]
 
-Starts `python -m app serve` in its own process, launches the survey of `rooms_three_ugvs` (so the
-recordings and the report have something in them), then times `--stops` E-stop + release pairs
+Starts `python -m app serve` in its own process, launches the survey of `rooms_three_ugvs` at 20x (so
+the recordings and the report have something in them), times the first E-stop, which finds the
+mission stepping flat out (each step holding the mission's lock), then `--stops` E-stop + release pairs
 with nothing else running, then the same pairs while the 60 clients loop (closed loop, each as
 fast as the console answers them). The operator's E-stop carries the token; the flood does not
 (issue 21: it delayed the E-stop to 7 to 11 s when every route shared one worker pool). A second
@@ -105,11 +106,13 @@ async def _run(args) -> dict:
         async with httpx.AsyncClient(base_url=base, timeout=120.0, headers=AUTH) as http:
             await _wait_up(http, proc)
             (await http.post("/api/survey", json={})).raise_for_status()
+            (await http.put("/api/speed", json={"speed": 20.0})).raise_for_status()  # stepping flat out
             await asyncio.sleep(5.0)  # something recorded, then the stops (the first one aborts the survey)
+            running = await _stops(http, 1)  # while the mission steps behind its speed, holding its lock per step
             quiet = await _stops(http, args.stops)
             strangers, strangers_counts = await _flooded(base, http, args.stops, {})
             operator, operator_counts = await _flooded(base, http, args.stops, AUTH)
-        return {"quiet": _summary(quiet), "strangers": _summary(strangers), "operator": _summary(operator),
+        return {"running_ms": running[0], "quiet": _summary(quiet), "strangers": _summary(strangers), "operator": _summary(operator),
                 "strangers_answers": {str(k): v for k, v in strangers_counts.items()},
                 "operator_answers": {str(k): v for k, v in operator_counts.items()},
                 "stops": args.stops, "load_avg_1min_start": load_start, "load_avg_1min": os.getloadavg()[0]}
@@ -124,7 +127,7 @@ def main() -> int:
     args = p.parse_args()
     args.stops = args.stops or (20 if args.quick else 100)
     r = asyncio.run(_run(args))
-    rows = []
+    rows = [("E-stop during the survey at 20x (the first)", f"{r['running_ms']:.1f} ms")]
     for name, label in (("quiet", "quiet"), ("strangers", f"{FLOOD_CLIENTS} clients without the token"),
                         ("operator", f"{FLOOD_CLIENTS} clients with the token")):
         s = r[name]
@@ -138,7 +141,7 @@ def main() -> int:
     for k, v in rows:
         print(f"{k:<{width}}  {v}")
     flat = {f"{n}_{k}": round(v, 2) for n in ("quiet", "strangers", "operator") for k, v in r[n].items()}
-    flat.update(strangers_ratio_p99=round(r["strangers"]["p99_ms"] / r["quiet"]["p99_ms"], 2),
+    flat.update(running_ms=round(r["running_ms"], 1), strangers_ratio_p99=round(r["strangers"]["p99_ms"] / r["quiet"]["p99_ms"], 2),
                 operator_ratio_p99=round(r["operator"]["p99_ms"] / r["quiet"]["p99_ms"], 2),
                 stops=r["stops"], load_avg_1min=round(r["load_avg_1min"], 2))
     print(json.dumps(flat))

@@ -420,7 +420,6 @@ class LiveView:
             return  # replaced since the scene was built: the next update draws the new one
         scene = self.scene
         if self._drawn[0] is scene and self._drawn[1] is view:  # drawn already: nothing was published since
-            self.panel.refresh(self.console.status())
             return
         self._drawn = (scene, view)
         snap = self.console.snapshot(mission, view)
