@@ -127,8 +127,8 @@ def test_the_emergency_stop_reaches_the_uav_and_the_ugvs_while_a_marker_detectio
             slow.release.set()
         post.join(120.0)
         assert answer["response"].status_code == 200
-        s = c.status()
-        assert s["estop"] and s["phase"] == "aborted"
+        assert c.status()["estop"]  # at once; the mission's bookkeeping follows the stuck step
+        wait_for(lambda: c.status()["phase"] == "aborted", timeout_s=60, what="the survey aborted by the stop")
         wait_for(lambda: c.status()["uav"]["landed_state"] == "ON_GROUND", timeout_s=300, what="the UAV landed")
         # held until released, whatever commands a robot meanwhile (a stale controller)
         for ugv in held.ugvs.values():
