@@ -138,7 +138,8 @@ def test_a_button_node_engages_the_estop_past_a_stuck_step_and_its_false_release
             finally:
                 slow.release.set()
             wait_for(lambda: console.status()["estop"], timeout_s=120, what="the console's status to show the E-stop")
-            assert console.status()["phase"] == "aborted"
+            # the stop is shown at once; the mission's bookkeeping follows the stuck step
+            wait_for(lambda: console.status()["phase"] == "aborted", timeout_s=120, what="the exploration aborted")
             wait_for(lambda: states.states == [False, True], timeout_s=30, what="/console/estop_state true")
             late = StateListener("test_estop_late")
             try:
