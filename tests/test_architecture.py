@@ -163,9 +163,9 @@ def test_the_mission_asks_the_backend_for_no_ground_truth():
 
 # --- the mission behind its views --------------------------------------------------------------
 
-MISSION_API = {"step", "crash", "launch_survey", "resume_survey", "start_exploration", "abort", "land_now",
+MISSION_API = {"step", "crash", "launch_survey", "resume_survey", "start_exploration", "abort",
                "emergency_stop", "release_stop", "guided", "set_params",  # commands
-               "status", "snapshot", "findings", "events"}  # views
+               "status", "snapshot", "findings", "events", "glance"}  # views
 MISSION_SETUP = {"config", "site", "seed"}  # its given setup: the only public attributes
 WHITE_BOX = {"bench/console_idle_trace.py": {"_uav"}}  # a leak trace measures the ground link's own buffers
 HOLDERS = {"console", "session", "runner", "_console", "_session", "_runner"}  # what holds `.mission`

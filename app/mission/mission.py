@@ -28,13 +28,13 @@ from app.config import Config
 from app.mavlink.link import Refused, UavLink
 from app.mavlink.transport import mavlink2 as mav
 from app.mission.uav import UavAgent
-from app.mission.events import (BatteryPlan, Check, Level, MissionEvent, MissionStatus, Phase, RelookStatus, Timers,
-                                UavStatus, UgvStatus)
+from app.mission.events import (RUNNING, BatteryPlan, Check, Level, MissionEvent, MissionStatus, Phase, RelookStatus,
+                                Timers, UavStatus, UgvStatus)
 from app.mission.fleet import Fleet
 from app.mission.relook import Relooks, ShortUgv
 from app.mission import health, sorties
 from app.mission.timers import PhaseTimers
-from app.mission.views import GuidedHandle, MapImage, MissionFindings, MissionSnapshot, UgvLocalization
+from app.mission.views import GuidedHandle, MapImage, MissionFindings, MissionGlance, MissionSnapshot, UgvLocalization
 from app.site import UGV_TOP_RADIUS_M
 from pipeline import obstacles as obst
 from pipeline.mount_calibration import FloorTilts, MountTilt, calibrated_mount
@@ -105,7 +105,10 @@ class Mission:
         self._phase: Phase = "idle"
         self._last_error = ""
         self._crashed = False  # a step raised: only the world and the link move on (see crash)
-        self._estopped = False  # the emergency stop is engaged: every UGV is stopped on every step
+        # the emergency stop is engaged: every UGV is stopped on every step and no command moves
+        # anything; set at once from any thread (emergency_stop(now=True)), cleared under the lock (release_stop)
+        self._estopped = False
+        self._estop_said = False  # "EMERGENCY STOP engaged" logged for this engagement
         self._events: list[MissionEvent] = []
         self._frames_unplaced = 0  # depth frames no pose history could place
         self._frames_low = 0  # frames captured below half the survey height (take-off, landing)
@@ -129,8 +132,16 @@ class Mission:
         self._walls_cache: tuple[int, Clusters, Clusters, Clusters] | None = None  # (version, all, obstacles, walls)
         # The camera streams from the start, as a powered camera does, so that the preflight sees
         # its frames arrive; they are processed during the survey only.
-        self._backend.cameras.start()
+        self._stream_cameras(survey=False)
         self._event("info", "mission", f"site {self.site.name} loaded (seed {self.seed})")
+
+    def _stream_cameras(self, *, survey: bool) -> None:
+        """Start the cameras: at their configured rate for a survey; otherwise (idle, nothing
+        processes them) one frame of each kind per half `mission.preflight_camera_s`, all the
+        preflight's camera check needs, so that a camera that dies still fails it in time."""
+        cameras = self._backend.cameras
+        cameras.idle(None if survey else self.config.mission.preflight_camera_s / 2)
+        cameras.start()
 
     @property
     def _link(self) -> UavLink:
@@ -338,6 +349,7 @@ class Mission:
                 refused = [why for why in self._commands(wait=True).values() if why is not None]
                 if refused:
                     raise UgvRefused("; ".join(refused))
+            self._stream_cameras(survey=True)
             plan = self._site_plan
             self._uav.fly_survey(plan)
             self._sorties.attended = preflight  # an operator at the console confirms each battery swap
@@ -373,7 +385,7 @@ class Mission:
                 self._link.continue_survey()
             except Refused as exc:
                 raise MissionConflict(f"cannot resume the survey: {exc}") from None
-            self._backend.cameras.start()
+            self._stream_cameras(survey=True)
             self._timers.resumed("survey")
             self._set_phase("survey")
             self._last_error = ""
@@ -506,8 +518,13 @@ class Mission:
             self._set_phase("done")
             self._event("warning", "mission", f"exploration stopped after {timeout_s:.0f} s with frontiers left")
 
-    def abort(self) -> None:
-        """Stop every vehicle: the UAV lands where it is, every UGV stops."""
+    def abort(self, *, now: bool = False) -> None:
+        """Stop every vehicle: the UAV lands where it is, every UGV stops. `now`: only NAV_LAND to
+        the UAV, at once, from any thread, without waiting for a step in progress (the runner's stop
+        path, app/mission/runner.py; the abort itself follows between two steps)."""
+        if now:
+            self._link.land_now()
+            return
         with self._lock:
             if self._phase in ("done", "aborted", "failed", "idle"):
                 return
@@ -516,35 +533,45 @@ class Mission:
             self._set_phase("aborted")
             self._event("warning", "mission", "aborted by the operator")
 
-    def land_now(self) -> None:
-        """NAV_LAND to the UAV at once, from any thread, without waiting for a step in progress
-        (app/mission/runner.py's stop path; the abort or emergency stop follows)."""
-        self._link.land_now()
+    def glance(self) -> MissionGlance:
+        """The phase, the stop and whether anything moves, read without the lock (the runner's
+        pacing asks every loop, the stop path waits for no step; a snapshot for it cost an idle
+        console most of its CPU). Each field is one read of one value: none is torn."""
+        tel = self._link.telemetry
+        phase = self._phase
+        return MissionGlance(phase, self._estopped,
+                             phase not in RUNNING and tel.landed_state == "ON_GROUND" and not tel.armed)
 
-    def emergency_stop(self) -> None:
+    def emergency_stop(self, *, now: bool = False) -> None:
         """Stop everything now and hold it: every UGV braked and its goal cancelled, the UAV
         landed, a running mission aborted; from then on every step stops every UGV again, and
-        no command moves anything until `release_stop`."""
+        no command moves anything until `release_stop`. `now`: from any thread, without the lock
+        or a step in progress (the runner's stop path): the hold engaged (one store of a bool,
+        atomic: every command that would move a vehicle is refused from here on and the next step
+        stops every UGV) and NAV_LAND sent; the rest follows with a call without `now`."""
+        self._estopped = True
+        if now:
+            self._link.land_now()
+            return
         with self._lock:
-            first = not self._estopped
-            self._estopped = True
             self._stop_vehicles()
             self._backend.cameras.stop()
             if self._phase in ("survey", "map_initialised", "exploration"):
                 self._set_phase("aborted")
             self._update_alarms(self._t)
-            if first:
+            if not self._estop_said:
+                self._estop_said = True
                 self._event("error", "mission", "EMERGENCY STOP engaged: every vehicle stopped and held")
 
     def release_stop(self) -> None:
         """Release the emergency stop; the vehicles stay at rest until the operator starts anew."""
         with self._lock:
             if self._estopped:
-                self._estopped = False
+                self._estopped = self._estop_said = False
                 self._event("warning", "mission", "emergency stop released: vehicles at rest; reset to start anew")
                 self._update_alarms(self._t)
                 if self._phase == "idle":
-                    self._backend.cameras.start()  # the stop switched it off; the preflight needs it again
+                    self._stream_cameras(survey=False)  # the stop switched it off; the preflight needs it again
 
     def guided(self, action: str) -> GuidedHandle:
         """The operator's Hold, Return or Land for the flying UAV (app/mavlink/link.py `guided`).

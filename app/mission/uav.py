@@ -128,6 +128,7 @@ class UavAgent:
     def fly(self, flight: SurveyPlan) -> None:
         """One flight of the survey (the whole plan, or one sortie of it) to the link."""
         self.link.fly_survey(flight)
+        self.cameras.idle(None)  # every frame while it flies (outside a flight the mission streams at the idle rate)
         self.cameras.start()
 
     def fly_relook(self, plan: SurveyPlan) -> None:
@@ -135,6 +136,7 @@ class UavAgent:
         take-off, offboard setpoints (or a PX4 mission), landing. `plan` stays the survey's."""
         self.relook_plan = plan
         self.link.fly_survey(plan)
+        self.cameras.idle(None)
         self.cameras.start()
 
     def pose(self, home_xy: tuple[float, float]) -> np.ndarray:

@@ -32,6 +32,15 @@ MapImage = tuple[GridMap, np.ndarray]  # a grid's geometry and its (H, W) cells
 
 
 @dataclass(frozen=True)
+class MissionGlance:
+    """What the runner's pacing and the stop path read without the mission's lock (Mission.glance)."""
+
+    phase: Phase
+    estopped: bool  # the emergency stop is engaged
+    at_rest: bool  # no survey or exploration runs and the UAV is on the ground, disarmed (its telemetry)
+
+
+@dataclass(frozen=True)
 class MissionSnapshot:
     """One instant of the mission as the 3D view, the camera panel, the recordings and the
     evaluation's per-step bookkeeping read it: the mission's own estimates only, never truth."""
