@@ -384,6 +384,11 @@ class SimCameraConfig:
     depth_process_hz: float = param(1.0, unit="Hz", lo=0.2, hi=120.0,
                                     doc="depth frames the mission processes per simulated second (the camera "
                                         "runs at depth_rate_hz and renders only these)")
+    # a frame renders at capture and is needed only at delivery (its latency later), so worker
+    # processes render it while the simulation steps on: the same bits, on another core
+    render_workers: int = param(1, lo=0, hi=4,
+                                doc="processes that render the camera frames beside the simulation, each frame between "
+                                    "its capture and its delivery (0: in process; frames identical either way)")
 
 
 @dataclass(frozen=True)

@@ -167,6 +167,7 @@ class SimBackend(Backend):
     def close(self) -> None:
         for end in (self._ground_end, self._vehicle_end):
             end.close()
+        self.sim.close()
 
 
 class SimDisplay(TruthDisplay):

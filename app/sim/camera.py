@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import logging
 import math
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
 import cv2
@@ -299,7 +300,7 @@ class _NoiseBank:
         return self._bank[start:start + self._n].reshape(shape), sign
 
 
-class _Camera:
+class _Camera(ABC):
     """`errors`: the run's mount and intrinsics errors (app/sim/realism.py); None: the fixed
     `model.mount_error_deg` alone."""
 
@@ -321,6 +322,18 @@ class _Camera:
     def T_map_camera(self, T_map_uav: np.ndarray) -> np.ndarray:
         """True optical frame pose in map for a UAV pose (with the mount misalignment)."""
         return T_map_uav @ self.T_uav_camera_true
+
+    def frame(self, stamp_s: float, T_map_uav: np.ndarray, rng: np.random.Generator, *,
+              index: int = 0) -> "ColorFrame | DepthFrame":
+        """Render at the true UAV pose `T_map_uav` captured at `stamp_s`, with its delivery time."""
+        return self.expose(stamp_s, T_map_uav, rng, index=index, delivered_s=stamp_s + self.latency(stamp_s, rng))
+
+    @abstractmethod
+    def expose(self, stamp_s: float, T_map_uav: np.ndarray, rng: np.random.Generator, *, index: int,
+               delivered_s: float) -> "ColorFrame | DepthFrame":
+        """The frame captured at `stamp_s` from the true UAV pose, its delivery time already drawn:
+        `rng` is the frame's stream after that draw (`frame` draws it first), so the simulator can
+        schedule the delivery at capture and render later, elsewhere (app/sim/render.py)."""
 
 
 class ColorCamera(_Camera):
@@ -445,11 +458,10 @@ class ColorCamera(_Camera):
         out = cv2.scaleAdd(img, gain, noise)
         return cv2.convertScaleAbs(cv2.max(out, 0.0))
 
-    def frame(self, stamp_s: float, T_map_uav: np.ndarray, rng: np.random.Generator, *, index: int = 0) -> ColorFrame:
-        """Render at the true UAV pose `T_map_uav` captured at `stamp_s`, with its delivery time."""
-        delay = self.latency(stamp_s, rng)
+    def expose(self, stamp_s: float, T_map_uav: np.ndarray, rng: np.random.Generator, *, index: int,
+               delivered_s: float) -> ColorFrame:
         image = self.render(self.T_map_camera(T_map_uav), rng)
-        return ColorFrame(stamp_s, image, self.K.copy(), self.T_uav_camera.copy(), stamp_s + delay, index,
+        return ColorFrame(stamp_s, image, self.K.copy(), self.T_uav_camera.copy(), delivered_s, index,
                           np.array(T_map_uav, float))
 
 
@@ -514,10 +526,10 @@ class DepthCamera(_Camera):
             flat[edge[rng.random(len(edge)) < cfg.depth_edge_dropout]] = 0.0
         return out
 
-    def frame(self, stamp_s: float, T_map_uav: np.ndarray, rng: np.random.Generator, *, index: int = 0) -> DepthFrame:
-        delay = self.latency(stamp_s, rng)
+    def expose(self, stamp_s: float, T_map_uav: np.ndarray, rng: np.random.Generator, *, index: int,
+               delivered_s: float) -> DepthFrame:
         depth = self.render(self.T_map_camera(T_map_uav), rng)
-        return DepthFrame(stamp_s, depth, self.K.copy(), self.T_uav_camera.copy(), stamp_s + delay, index,
+        return DepthFrame(stamp_s, depth, self.K.copy(), self.T_uav_camera.copy(), delivered_s, index,
                           np.array(T_map_uav, float))
 
 

@@ -9,8 +9,10 @@ scans draw from a generator keyed by (sensor, frame index), so skipping frames (
 frames not rendered because the consumer is busy) changes nothing in the others. Same scenario,
 same seed, same calls => the same data, bit for bit.
 
-Camera frames are rendered at capture with the true UAV pose and handed out when they reach
-the ground station (`delivered_s`, the latency model of app/sim/camera.py), in capture order.
+Camera frames are rendered from their capture (the true UAV and UGV poses then) and handed out
+when they reach the ground station (`delivered_s`, the latency model of app/sim/camera.py), in
+capture order; in between they render in process or in worker processes (app/sim/render.py,
+`sim.camera.render_workers`), with the same result.
 Scans and odometry are handed out at capture (they live on the UGVs with their consumers).
 """
 
@@ -23,10 +25,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from app.config import Config
-from app.sim.camera import ColorCamera, ColorFrame, DepthCamera, DepthFrame
+from app.sim.camera import ColorFrame, DepthFrame
 from app.interfaces import LaserScan, Odometry
 from app.sim.lidar import Lidar
-from app.sim.realism import CameraErrors, sequence
+from app.sim.realism import sequence
+from app.sim.render import CameraRig, FramePipeline, Pending, RenderJob
 from app.sim.scenario import Scenario
 from app.sim.ugv import ContactEvent, Ugv
 from app.sim.world import World
@@ -102,15 +105,13 @@ class Simulation:
         self.scenario = scenario
         self.seed = scenario.seed if seed is None else int(seed)
         cam, ugv = config.sim.camera, config.sim.ugv
-        # the run's calibration errors (sim.world.realism): the world's truth, never handed out
-        self.errors = CameraErrors.drawn(cam, self.seed, [u.name for u in scenario.ugvs])
-        self.world = World(scenario, marker_size_m=self.errors.marker_size_m)
+        rig = CameraRig.build(config, scenario, self.seed)
+        self.errors = rig.errors
+        self.world: World = rig.world
         self.tick_s = config.backend.tick_s
         self.tick = 0
-        self.color_camera = ColorCamera(self.world, config.camera, cam, dictionary=config.localization.dictionary,
-                                        noise_seed=self._seed_int("color/noise"), errors=self.errors)
-        self.depth_camera = DepthCamera(self.world, config.camera, cam, noise_seed=self._seed_int("depth/noise"),
-                                        errors=self.errors)
+        self.color_camera, self.depth_camera = rig.color, rig.depth
+        self.frames = FramePipeline(config, scenario, self.seed, rig, workers=cam.render_workers)
         self.ugvs = {u.name: Ugv(self.world, u.name, ugv, self._stream(f"ugv/{u.name}"))
                      for u in scenario.ugvs}
         self.lidars = {name: Lidar(self.world, ugv, frame_id=f"{name}/base_scan") for name in self.ugvs}
@@ -119,7 +120,7 @@ class Simulation:
                            "depth": _Schedule(cam.depth_rate_hz, self.tick_s),
                            "lidar": _Schedule(ugv.lidar_rate_hz, self.tick_s),
                            "odom": _Schedule(ugv.odom_rate_hz, self.tick_s)}
-        self._in_flight: dict[str, list] = {"color": [], "depth": []}
+        self._in_flight: dict[str, list[Pending]] = {"color": [], "depth": []}
         self._last_delivery = {"color": -math.inf, "depth": -math.inf}
         self._on_demand = 0
         self.events: list[ContactEvent] = []
@@ -132,9 +133,6 @@ class Simulation:
     def _stream(self, name: str, *index: int) -> np.random.Generator:
         return np.random.default_rng(self._sequence(name, *index))
 
-    def _seed_int(self, name: str) -> int:
-        return int(self._sequence(name).generate_state(1)[0])
-
     # --- the clock ------------------------------------------------------------------------
 
     @property
@@ -146,7 +144,10 @@ class Simulation:
         """Turn a sensor ("color", "depth", "lidar", "odom") on or off (e.g. cameras after landing)."""
         if sensor not in SENSORS:
             raise ValueError(f"unknown sensor {sensor!r}; known: {', '.join(SENSORS)}")
+        was = self.enabled["color"] or self.enabled["depth"]
         self.enabled[sensor] = bool(on)
+        if was and not (self.enabled["color"] or self.enabled["depth"]):
+            self.frames.idle()  # no camera streams: its render workers end (they start at the next frame)
 
     def next_due_s(self, sensor: str) -> float:
         """Capture time [s] of the sensor's next frame."""
@@ -190,15 +191,21 @@ class Simulation:
             if not want:
                 out.skipped.append(kind)
                 continue
-            frame = camera.frame(t, T_map_uav_true, self._stream(kind, n), index=n)
-            frame.delivered_s = max(frame.delivered_s, self._last_delivery[kind])  # in capture order
-            self._last_delivery[kind] = frame.delivered_s
-            self._in_flight[kind].append(frame)
+            rng = self._stream(kind, n)
+            # the delivery is drawn now, the render may finish later: see app/sim/render.py
+            delivered = max(t + camera.latency(t, rng), self._last_delivery[kind])  # in capture order
+            self._last_delivery[kind] = delivered
+            job = RenderJob(kind, n, t, np.array(T_map_uav_true, float), dict(self.world.ugv_poses), rng, delivered)
+            self._in_flight[kind].append(self.frames.submit(job))
         for kind in ("color", "depth"):
             queue = self._in_flight[kind]
             while queue and queue[0].delivered_s <= t + 1e-9:
-                getattr(out, kind).append(queue.pop(0))
+                getattr(out, kind).append(self.frames.take(queue.pop(0)))
         return out
+
+    def close(self) -> None:
+        """End the render workers, if any (frames still in flight are dropped)."""
+        self.frames.close()
 
     def render_color(self, T_map_uav: np.ndarray) -> ColorFrame:
         """A colour frame now, outside the schedule (e.g. for the console); its own random stream."""

@@ -127,6 +127,7 @@ class RobotSide:
 
     def close(self) -> None:
         self.end.close()
+        self.sim.close()
 
 
 class RemoteTruth:

@@ -1,0 +1,328 @@
+"""Camera frames rendered in worker processes, between their capture and their delivery.
+
+A frame is rendered from what holds at its capture (the true UAV pose, the UGVs' poses, the
+frame's own random stream once its latency is drawn) and reaches the ground station only at
+`delivered_s`, its latency later on the simulation clock (0.25 to 0.4 s: 25 to 40 ticks). So the
+simulation schedules the delivery at capture, hands the render to a worker process and steps on
+(the simulated PX4, the UGVs, the mission processing earlier frames); at the delivery tick it takes
+the pixels out of shared memory. That is the whole pipeline: nothing about a frame depends on
+when or where it renders (the world is static but for the UGV poses the job carries, the noise
+banks are seeded), so a frame from a worker is bit for bit the frame rendered in process, and the
+lockstep order of simulated time is today's. Only the hand-over waits, on wall time, when a
+worker is behind.
+
+Measured (bench/mission.py, issue 23): the cameras were about half of a headless mission's wall
+time; Open3D's own multithreaded `cast_rays` helps little there, as the tiled casts of
+app/sim/camera.py leave ray casting a small share of a frame (most is numpy and cv2 on one
+thread), so the frames go to other processes instead.
+
+Workers start at the first frame after a camera is enabled and end when every camera is off
+(an idle console renders nothing), when their owner closes or is collected, or with their owner's
+process: a worker reads its jobs from a pipe and exits when that pipe closes. Until a worker
+reports ready (its imports and its copy of the world take about a second), frames render in
+process. Shared memory holds a fixed number of image slots per camera; a frame whose slot is
+needed again before its delivery is copied out to the owner's memory first, so nothing grows
+with the frame rate.
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import subprocess
+import sys
+import traceback
+import weakref
+from dataclasses import dataclass
+from multiprocessing import resource_tracker
+from multiprocessing.connection import Connection
+from multiprocessing.shared_memory import SharedMemory
+from pathlib import Path
+
+import numpy as np
+
+from app.config import Config
+from app.sim.camera import ColorCamera, ColorFrame, DepthCamera, DepthFrame
+from app.sim.realism import CameraErrors, sequence
+from app.sim.scenario import Scenario
+from app.sim.world import World
+
+log = logging.getLogger(__name__)
+
+KINDS = ("color", "depth")
+PIXELS = {"color": "image", "depth": "depth"}  # the frame field holding the image
+SLOTS = 6  # image slots per camera in shared memory: frames in flight at 5 Hz with 0.4 s latency, and margin
+JOIN_S = 2.0  # a closing worker's time to exit before it is terminated
+# A worker is a fresh interpreter that imports this module alone: multiprocessing's spawn would
+# import the owner's __main__ again (the whole console for `python -m app`, or a script without
+# a main guard); `fork` would copy the owner's threads' locks (Open3D's pool, the console's).
+_BOOT = "import sys; sys.path.insert(0, sys.argv[1]); from app.sim.render import serve; serve(int(sys.argv[2]))"
+_ROOT = str(Path(__file__).resolve().parents[2])  # where `app` is imported from
+_NO_PIXELS = np.zeros(0, np.uint8)  # what a frame carries through the pipe instead of its pixels
+
+
+@dataclass
+class CameraRig:
+    """The world and the two cameras as one seed builds them: in the simulation and, identical,
+    in every render worker."""
+
+    errors: CameraErrors
+    world: World
+    color: ColorCamera
+    depth: DepthCamera
+
+    @classmethod
+    def build(cls, config: Config, scenario: Scenario, seed: int) -> "CameraRig":
+        cam = config.sim.camera
+        # the run's calibration errors (sim.world.realism): the world's truth, never handed out
+        errors = CameraErrors.drawn(cam, seed, [u.name for u in scenario.ugvs])
+        world = World(scenario, marker_size_m=errors.marker_size_m)
+        color = ColorCamera(world, config.camera, cam, dictionary=config.localization.dictionary,
+                            noise_seed=seed_int(seed, "color/noise"), errors=errors)
+        depth = DepthCamera(world, config.camera, cam, noise_seed=seed_int(seed, "depth/noise"), errors=errors)
+        return cls(errors, world, color, depth)
+
+    def camera(self, kind: str) -> ColorCamera | DepthCamera:
+        return self.color if kind == "color" else self.depth
+
+    def expose(self, job: "RenderJob") -> ColorFrame | DepthFrame:
+        """Render `job` in this rig's world, its UGVs placed where they were at the capture."""
+        for name, pose in job.ugv_poses.items():
+            self.world.set_ugv_pose(name, *pose)
+        return self.camera(job.kind).expose(job.stamp_s, job.T_map_uav, job.rng, index=job.index,
+                                            delivered_s=job.delivered_s)
+
+
+def seed_int(seed: int, name: str) -> int:
+    """One integer seed of the named stream under the run's seed."""
+    return int(sequence(seed, name).generate_state(1)[0])
+
+
+@dataclass
+class RenderJob:
+    """Everything a frame depends on, fixed at its capture."""
+
+    kind: str  # "color" | "depth"
+    index: int  # the camera's frame counter
+    stamp_s: float  # capture time [s]
+    T_map_uav: np.ndarray  # (4, 4) true UAV pose at capture
+    ugv_poses: dict[str, tuple[float, float, float]]  # true UGV poses at capture (x, y, yaw)
+    rng: np.random.Generator  # the frame's stream after its latency draw
+    delivered_s: float  # when it reaches the ground station [s]
+
+
+class Pending:
+    """A frame on its way to the ground station: rendered (`frame`), or in a worker."""
+
+    def __init__(self, job: RenderJob, frame: ColorFrame | DepthFrame | None = None):
+        self.job = job
+        self.delivered_s = job.delivered_s
+        self.frame = frame
+        self.worker = -1
+        self.slot = -1
+
+
+class FramePipeline:
+    """Renders the frames the simulation captures: in process (`workers = 0`) or in worker
+    processes (`sim.camera.render_workers`); `submit` at capture, `take` at delivery."""
+
+    def __init__(self, config: Config, scenario: Scenario, seed: int, rig: CameraRig, *, workers: int):
+        self._args = (config, scenario, seed)
+        self._rig = rig  # the simulation's own: renders in process, and while workers start
+        self._n_workers = workers
+        cam = config.camera
+        color_shape = (cam.color_height, cam.color_width) + ((3,) if config.sim.camera.color_bgr else ())
+        self._shapes = {"color": (color_shape, np.dtype(np.uint8)),
+                        "depth": ((cam.depth_height, cam.depth_width), np.dtype(np.float32))}
+        self._pool: _Pool | None = None
+        self._end_pool: weakref.finalize | None = None
+        self.rendered = {"in_process": 0, "in_workers": 0}  # frames, for benches and tests
+
+    def submit(self, job: RenderJob) -> Pending:
+        """Start rendering a frame captured now; `take` it at its delivery."""
+        pool = self._started()
+        if pool is not None and (pending := pool.submit(job)) is not None:
+            self.rendered["in_workers"] += 1
+            return pending
+        self.rendered["in_process"] += 1
+        return Pending(job, self._rig.expose(job))
+
+    def ready(self) -> bool:
+        """Whether a worker takes the next frame (starts the workers if none runs)."""
+        pool = self._started()
+        return pool is not None and pool.ready()
+
+    def _started(self) -> "_Pool | None":
+        if self._n_workers and self._pool is None:
+            self._pool = _Pool(self._n_workers, self._args, self._shapes)
+            # the workers end with this object even if it is never closed (a test, an error)
+            self._end_pool = weakref.finalize(self, self._pool.close)
+        return self._pool
+
+    def take(self, pending: Pending) -> ColorFrame | DepthFrame:
+        """The finished frame (waits for its worker if it is not done yet)."""
+        if pending.frame is None:
+            assert self._pool is not None
+            self._pool.settle(pending)
+        assert pending.frame is not None
+        return pending.frame
+
+    def idle(self) -> None:
+        """No camera streams: end the workers; the frames in flight are copied out first, to be
+        delivered on time all the same."""
+        if self._pool is not None:
+            self._pool.settle_all()
+            self.close()
+
+    def close(self) -> None:
+        """End the workers (frames in flight are dropped)."""
+        if self._end_pool is not None:
+            self._end_pool()  # closes the pool and lets go of it
+            self._pool = self._end_pool = None
+
+
+class _Pool:
+    """Worker processes, their pipes and the shared image slots."""
+
+    def __init__(self, n: int, args: tuple[Config, Scenario, int], shapes: dict[str, tuple[tuple[int, ...], np.dtype]]):
+        self._shm: dict[str, list[SharedMemory]] = {}
+        self._views: dict[str, list[np.ndarray]] = {}
+        for kind, (shape, dtype) in shapes.items():
+            size = int(np.prod(shape)) * dtype.itemsize
+            self._shm[kind] = [SharedMemory(create=True, size=size) for _ in range(SLOTS)]
+            self._views[kind] = [np.ndarray(shape, dtype, buffer=s.buf) for s in self._shm[kind]]
+        self._free = {kind: list(range(SLOTS)) for kind in KINDS}
+        self._in_worker: dict[str, list[Pending]] = {kind: [] for kind in KINDS}  # in submit order
+        self._conns: list[Connection] = []
+        self._procs: list[subprocess.Popen] = []
+        self._ready = [False] * n
+        self._jobs: list[list[Pending]] = [[] for _ in range(n)]  # per worker, in the order it renders them
+        slots = {kind: [s.name for s in self._shm[kind]] for kind in KINDS}
+        self._closed = False
+        try:
+            for _ in range(n):
+                ours, theirs = socket.socketpair()
+                # a session of its own: Ctrl-C is the owner's to handle, and the owner's going ends it
+                p = subprocess.Popen([sys.executable, "-c", _BOOT, _ROOT, str(theirs.fileno())],
+                                     pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, start_new_session=True)
+                theirs.close()  # only the worker holds its end: the socket closes when either side goes
+                self._procs.append(p)
+                self._conns.append(Connection(ours.detach()))
+                self._conns[-1].send((*args, slots, shapes))
+        except BaseException:
+            self.close()
+            raise
+
+    def ready(self) -> bool:
+        """Take in what the workers sent (their ready word, finished frames); any worker ready?"""
+        for w in range(len(self._conns)):
+            while self._conns[w].poll():
+                self._receive(w)
+        return any(self._ready)
+
+    def submit(self, job: RenderJob) -> Pending | None:
+        """Hand `job` to the least busy ready worker; None: no worker is ready yet."""
+        if not self.ready():
+            return None
+        ready = [w for w in range(len(self._conns)) if self._ready[w]]
+        w = min(ready, key=lambda i: len(self._jobs[i]))
+        if not self._free[job.kind]:  # every slot holds a frame not yet delivered: move the oldest out
+            self.settle(self._in_worker[job.kind][0])
+        pending = Pending(job)
+        pending.worker, pending.slot = w, self._free[job.kind].pop()
+        self._conns[w].send((pending.slot, job))
+        self._jobs[w].append(pending)
+        self._in_worker[job.kind].append(pending)
+        return pending
+
+    def settle(self, pending: Pending) -> None:
+        """Wait for `pending`'s worker to finish it (and the jobs before it) and copy it out."""
+        while pending.frame is None:
+            self._receive(pending.worker)
+
+    def _receive(self, w: int) -> None:
+        try:
+            msg = self._conns[w].recv()
+        except (EOFError, OSError):
+            raise RuntimeError(f"render worker {w} (pid {self._procs[w].pid}) died, exit code "
+                               f"{self._procs[w].poll()}") from None
+        if msg == "ready":
+            self._ready[w] = True
+            return
+        pending = self._jobs[w].pop(0)
+        if isinstance(msg, str):
+            raise RuntimeError(f"render worker {w} failed on {pending.job.kind} frame {pending.job.index}:\n{msg}")
+        kind = pending.job.kind
+        # copied out: the slot is reused, the frame may be kept (recordings, the camera panel)
+        setattr(msg, PIXELS[kind], self._views[kind][pending.slot].copy())
+        pending.frame = msg
+        self._free[kind].append(pending.slot)
+        self._in_worker[kind].remove(pending)
+
+    def settle_all(self) -> None:
+        for kind in KINDS:
+            for pending in list(self._in_worker[kind]):
+                self.settle(pending)
+
+    def close(self) -> None:
+        """End the workers, free the shared memory."""
+        if self._closed:
+            return
+        self._closed = True
+        for conn in self._conns:
+            try:
+                conn.send(None)
+            except OSError:
+                pass  # already gone
+            conn.close()
+        for p in self._procs:
+            try:
+                p.wait(JOIN_S)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        self._views.clear()  # the arrays hold the buffers: released before the blocks close
+        for blocks in self._shm.values():
+            for s in blocks:
+                s.close()
+                s.unlink()
+
+
+def serve(fd: int) -> None:
+    """A render worker on the socket `fd`: builds its own rig, then renders jobs into their slots
+    until told to stop or its owner's end of the socket closes."""
+    conn = Connection(fd)
+    try:
+        config, scenario, seed, slots, shapes = conn.recv()
+    except (EOFError, OSError):
+        return  # the owner is gone before it said anything
+    rig = CameraRig.build(config, scenario, seed)
+    shm = {kind: [SharedMemory(name=n) for n in names] for kind, names in slots.items()}
+    for blocks in shm.values():
+        for s in blocks:
+            # attaching registers the block with a tracker of this process's own (Python < 3.13),
+            # which would unlink it when this worker ends: the owner created it and unlinks it
+            resource_tracker.unregister(s._name, "shared_memory")  # type: ignore[attr-defined]
+    views = {kind: [np.ndarray(shapes[kind][0], shapes[kind][1], buffer=s.buf) for s in blocks]
+             for kind, blocks in shm.items()}
+    try:
+        conn.send("ready")
+        while True:
+            msg = conn.recv()
+            if msg is None:
+                break
+            slot, job = msg
+            try:
+                frame = rig.expose(job)
+                views[job.kind][slot][...] = getattr(frame, PIXELS[job.kind])
+                setattr(frame, PIXELS[job.kind], _NO_PIXELS)
+                conn.send(frame)
+            except Exception:
+                conn.send(traceback.format_exc())
+    except (EOFError, OSError):
+        pass  # the owner is gone
+    finally:
+        views.clear()
+        for blocks in shm.values():
+            for s in blocks:
+                s.close()
