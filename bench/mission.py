@@ -1,10 +1,15 @@
 """Whole headless missions on the built-in scenarios: survey length and duration, wall time,
 real-time factor, and the mission's own figures (localization, obstacles, exploration).
 
-    python bench/mission.py [--quick] [--scenario NAME ...] [--set key=value ...]
+    python bench/mission.py [--quick] [--scenario NAME ...] [--workers N ...] [--set key=value ...]
 
-Also the survey alone (simulated PX4 + ground link over the in-memory MAVLink pipe, no cameras),
-to show what the flight itself costs. Last line: one JSON object.
+Each scenario runs once per `sim.camera.render_workers` setting (`--workers`, default 0 and 1:
+the cameras rendered in process, before issue 23, and in one worker process, after), back to back
+so that both see the same load; the table gives the RTF of each, their ratio, and whether the
+reports are equal (all but the wall-time figures and the setting itself). Also the survey alone
+(simulated PX4 + ground link over the in-memory MAVLink pipe, no cameras), to show what the
+flight itself costs. The load average is printed with the figures: on a shared machine they are
+only comparable within one run. Last line: one JSON object.
 """
 
 from __future__ import annotations
@@ -12,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import statistics
 import sys
 import time
@@ -46,16 +52,30 @@ def survey_only(config, scenario) -> dict:
             "wall_s": round(wall, 2), "rtf": round(t / wall, 1), "phase": link.phase}
 
 
+# what differs between two runs of one mission by wall time alone, or by the setting compared
+WALL_KEYS = ("timing", "wall_time_s", "real_time_factor", "config")
+
+
+def comparable(report: dict) -> str:
+    return json.dumps({k: v for k, v in report.items() if k not in WALL_KEYS}, sort_keys=True, default=str)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="two scenarios, survey only (under a minute)")
     ap.add_argument("--scenario", action="append", default=None)
+    ap.add_argument("--workers", type=int, nargs="+", default=[0, 1],
+                    help="sim.camera.render_workers settings to compare; the first is the baseline")
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
     names = args.scenario or (["localization_single", "full_two_ugvs"] if args.quick else builtin_scenarios())
+    load_before = os.getloadavg()
+    print(f"load average {load_before[0]:.2f} {load_before[1]:.2f} {load_before[2]:.2f} on {os.cpu_count()} cores; "
+          f"render_workers {' vs '.join(map(str, args.workers))}")
     rows = []
-    print(f"{'scenario':26s} {'lanes':>5s} {'path m':>7s} {'sim s':>7s} {'wall s':>7s} {'RTF':>6s} "
+    print(f"{'scenario':26s} {'lanes':>5s} {'path m':>7s} {'sim s':>7s} {'wall s':>7s} "
+          + " ".join(f"{f'RTF w={w}':>8s}" for w in args.workers) + f" {'ratio':>6s} {'same':>4s} "
           f"{'survey RTF':>10s} {'loc cm':>7s} {'obst':>6s} {'false':>5s} {'cover':>6s} {'IoU':>5s} {'coll':>4s} {'ok':>3s}")
     for name in names:
         scenario = load_scenario(name)
@@ -64,28 +84,46 @@ def main() -> int:
             overrides.append("mission.explore=false")
         config = load_config(None, overrides)
         flight = survey_only(config, scenario)
-        r = run_scenario(config, scenario)
+        runs = {w: run_scenario(load_config(None, overrides + [f"sim.camera.render_workers={w}"]), scenario)
+                for w in args.workers}
+        r = runs[args.workers[-1]]
+        rtf = {w: runs[w]["real_time_factor"] for w in args.workers}
         loc = r["localization"]["mean_position_error_m"]
         obs = r["obstacles"]
         ex = r["exploration"] or {}
         row = {"scenario": name, "lanes": flight["lanes"], "survey_length_m": flight["length_m"],
                "survey_sim_s": flight["sim_s"], "survey_only_rtf": flight["rtf"],
                "mission_sim_s": r["sim_time_s"], "mission_wall_s": r["wall_time_s"],
-               "mission_rtf": r["real_time_factor"], "loc_mean_cm": None if loc is None else round(100 * loc, 2),
+               "mission_rtf": r["real_time_factor"], "rtf_by_workers": rtf,
+               "ratio": round(rtf[args.workers[-1]] / rtf[args.workers[0]], 2),
+               "reports_equal": len({comparable(x) for x in runs.values()}) == 1,
+               "loc_mean_cm": None if loc is None else round(100 * loc, 2),
                "obstacles_detected": f"{obs['detected_count']}/{len(obs['truth'])}",
                "false_detections": obs["false_detections"], "coverage": ex.get("coverage"),
                "map_iou": ex.get("map_iou"), "collisions": ex.get("collisions"),
                "success": r["success"]["all"], "phase": r["phase"]}
         rows.append(row)
         print(f"{name:26s} {row['lanes']:5d} {row['survey_length_m']:7.2f} {row['mission_sim_s']:7.1f} "
-              f"{row['mission_wall_s']:7.2f} {row['mission_rtf']:6.1f} {row['survey_only_rtf']:10.1f} "
+              f"{row['mission_wall_s']:7.2f} " + " ".join(f"{rtf[w]:8.1f}" for w in args.workers)
+              + f" {row['ratio']:6.2f} {'yes' if row['reports_equal'] else 'NO':>4s} {row['survey_only_rtf']:10.1f} "
               f"{row['loc_mean_cm'] if row['loc_mean_cm'] is not None else float('nan'):7.2f} "
               f"{row['obstacles_detected']:>6s} {row['false_detections']:5d} "
               f"{row['coverage'] if row['coverage'] is not None else float('nan'):6.3f} "
               f"{row['map_iou'] if row['map_iou'] is not None else float('nan'):5.3f} "
               f"{row['collisions'] if row['collisions'] is not None else -1:4d} {'yes' if row['success'] else 'no':>3s}",
               flush=True)
-    summary = {"median_mission_rtf": statistics.median(r["mission_rtf"] for r in rows),
+    load_after = os.getloadavg()
+    print(f"median ratio {statistics.median(r['ratio'] for r in rows):.2f} (render_workers {args.workers[-1]} over "
+          f"{args.workers[0]}); reports equal: {all(r['reports_equal'] for r in rows)}; "
+          f"load average now {load_after[0]:.2f} {load_after[1]:.2f} {load_after[2]:.2f}")
+    summary = {"workers": args.workers,
+               "median_rtf_by_workers": {w: statistics.median(r["rtf_by_workers"][w] for r in rows)
+                                         for w in args.workers},
+               "median_ratio": statistics.median(r["ratio"] for r in rows),
+               "reports_equal": all(r["reports_equal"] for r in rows),
+               "load_average_before": [round(x, 2) for x in load_before],
+               "load_average_after": [round(x, 2) for x in load_after], "cpu_count": os.cpu_count(),
+               "median_mission_rtf": statistics.median(r["mission_rtf"] for r in rows),
                "min_mission_rtf": min(r["mission_rtf"] for r in rows),
                "median_survey_only_rtf": statistics.median(r["survey_only_rtf"] for r in rows),
                "all_success": all(r["success"] for r in rows), "quick": args.quick, "runs": rows}

@@ -39,6 +39,7 @@ from multiprocessing.connection import Connection
 from multiprocessing.shared_memory import SharedMemory
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from app.config import Config
@@ -296,7 +297,10 @@ def serve(fd: int) -> None:
         config, scenario, seed, slots, shapes = conn.recv()
     except (EOFError, OSError):
         return  # the owner is gone before it said anything
+    # one thread: the owner's process has the other core (and more workers one each)
+    cv2.setNumThreads(1)
     rig = CameraRig.build(config, scenario, seed)
+    rig.world.cast_threads = 1
     shm = {kind: [SharedMemory(name=n) for n in names] for kind, names in slots.items()}
     for blocks in shm.values():
         for s in blocks:

@@ -127,6 +127,7 @@ class World:
         self._dynamic: o3d.t.geometry.RaycastingScene | None = None
         self._dynamic_ids: dict[int, int] = {}
         self._contacts: dict | None = None  # ugv_contacts' geometry arrays, built on first use
+        self.cast_threads = 0  # Open3D's threads per cast (0: its choice, every core); a render worker takes 1
 
     # --- building -----------------------------------------------------------------------------
 
@@ -301,8 +302,8 @@ class World:
     def cast(self, rays: np.ndarray) -> RayHits:
         """Cast (N, 6) float32 rays [ox, oy, oz, dx, dy, dz] in map (unit directions)."""
         rays_t = o3d.core.Tensor(np.ascontiguousarray(rays, dtype=np.float32))
-        a = self._static.cast_rays(rays_t)
-        b = self._dynamic_scene().cast_rays(rays_t)
+        a = self._static.cast_rays(rays_t, nthreads=self.cast_threads)
+        b = self._dynamic_scene().cast_rays(rays_t, nthreads=self.cast_threads)
         ta, tb = a["t_hit"].numpy(), b["t_hit"].numpy()
         ga, gb = a["geometry_ids"].numpy(), b["geometry_ids"].numpy()
         use_b = tb < ta
