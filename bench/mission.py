@@ -5,7 +5,8 @@ real-time factor, and the mission's own figures (localization, obstacles, explor
 
 Each scenario runs once per `sim.camera.render_workers` setting (`--workers`, default 0 and 1:
 the cameras rendered in process, before issue 23, and in one worker process, after), back to back
-so that both see the same load; the table gives the RTF of each, their ratio, and whether the
+so that both see the same load; the table gives the RTF of each, each one's ratio to the first
+(`x w=N`), and whether the
 reports are equal (all but the wall-time figures and the setting itself). Also the survey alone
 (simulated PX4 + ground link over the in-memory MAVLink pipe, no cameras), to show what the
 flight itself costs. The load average is printed with the figures: on a shared machine they are
@@ -75,8 +76,10 @@ def main() -> int:
           f"render_workers {' vs '.join(map(str, args.workers))}")
     rows = []
     print(f"{'scenario':26s} {'lanes':>5s} {'path m':>7s} {'sim s':>7s} {'wall s':>7s} "
-          + " ".join(f"{f'RTF w={w}':>8s}" for w in args.workers) + f" {'ratio':>6s} {'same':>4s} "
-          f"{'survey RTF':>10s} {'loc cm':>7s} {'obst':>6s} {'false':>5s} {'cover':>6s} {'IoU':>5s} {'coll':>4s} {'ok':>3s}")
+          + " ".join(f"{f'RTF w={w}':>8s}" for w in args.workers) + " "
+          + " ".join(f"{f'x w={w}':>6s}" for w in args.workers[1:]) + f" {'same':>4s} "
+          f"{'survey RTF':>10s} {'loc cm':>7s} {'obst':>6s} {'false':>5s} {'cover':>6s} {'IoU':>5s} {'coll':>4s} {'ok':>3s} "
+          f"{'load':>5s}")
     for name in names:
         scenario = load_scenario(name)
         overrides = scenario.site().config_overrides() + args.overrides
@@ -95,31 +98,35 @@ def main() -> int:
                "survey_sim_s": flight["sim_s"], "survey_only_rtf": flight["rtf"],
                "mission_sim_s": r["sim_time_s"], "mission_wall_s": r["wall_time_s"],
                "mission_rtf": r["real_time_factor"], "rtf_by_workers": rtf,
-               "ratio": round(rtf[args.workers[-1]] / rtf[args.workers[0]], 2),
+               "ratio_by_workers": {w: round(rtf[w] / rtf[args.workers[0]], 2) for w in args.workers[1:]},
                "reports_equal": len({comparable(x) for x in runs.values()}) == 1,
                "loc_mean_cm": None if loc is None else round(100 * loc, 2),
                "obstacles_detected": f"{obs['detected_count']}/{len(obs['truth'])}",
                "false_detections": obs["false_detections"], "coverage": ex.get("coverage"),
                "map_iou": ex.get("map_iou"), "collisions": ex.get("collisions"),
-               "success": r["success"]["all"], "phase": r["phase"]}
+               "success": r["success"]["all"], "phase": r["phase"], "load_average_1min": round(os.getloadavg()[0], 2)}
         rows.append(row)
         print(f"{name:26s} {row['lanes']:5d} {row['survey_length_m']:7.2f} {row['mission_sim_s']:7.1f} "
               f"{row['mission_wall_s']:7.2f} " + " ".join(f"{rtf[w]:8.1f}" for w in args.workers)
-              + f" {row['ratio']:6.2f} {'yes' if row['reports_equal'] else 'NO':>4s} {row['survey_only_rtf']:10.1f} "
+              + " " + " ".join(f"{row['ratio_by_workers'][w]:6.2f}" for w in args.workers[1:])
+              + f" {'yes' if row['reports_equal'] else 'NO':>4s} {row['survey_only_rtf']:10.1f} "
               f"{row['loc_mean_cm'] if row['loc_mean_cm'] is not None else float('nan'):7.2f} "
               f"{row['obstacles_detected']:>6s} {row['false_detections']:5d} "
               f"{row['coverage'] if row['coverage'] is not None else float('nan'):6.3f} "
               f"{row['map_iou'] if row['map_iou'] is not None else float('nan'):5.3f} "
-              f"{row['collisions'] if row['collisions'] is not None else -1:4d} {'yes' if row['success'] else 'no':>3s}",
+              f"{row['collisions'] if row['collisions'] is not None else -1:4d} {'yes' if row['success'] else 'no':>3s} "
+              f"{row['load_average_1min']:5.1f}",
               flush=True)
     load_after = os.getloadavg()
-    print(f"median ratio {statistics.median(r['ratio'] for r in rows):.2f} (render_workers {args.workers[-1]} over "
-          f"{args.workers[0]}); reports equal: {all(r['reports_equal'] for r in rows)}; "
+    ratios = {w: statistics.median(r["ratio_by_workers"][w] for r in rows) for w in args.workers[1:]}
+    print("median ratio over render_workers " + f"{args.workers[0]}: "
+          + ", ".join(f"{ratios[w]:.2f} with {w}" for w in args.workers[1:])
+          + f"; reports equal: {all(r['reports_equal'] for r in rows)}; "
           f"load average now {load_after[0]:.2f} {load_after[1]:.2f} {load_after[2]:.2f}")
     summary = {"workers": args.workers,
                "median_rtf_by_workers": {w: statistics.median(r["rtf_by_workers"][w] for r in rows)
                                          for w in args.workers},
-               "median_ratio": statistics.median(r["ratio"] for r in rows),
+               "median_ratio_by_workers": ratios,
                "reports_equal": all(r["reports_equal"] for r in rows),
                "load_average_before": [round(x, 2) for x in load_before],
                "load_average_after": [round(x, 2) for x in load_after], "cpu_count": os.cpu_count(),

@@ -11,14 +11,16 @@ banks are seeded), so a frame from a worker is bit for bit the frame rendered in
 lockstep order of simulated time is today's. Only the hand-over waits, on wall time, when a
 worker is behind.
 
-Measured (bench/mission.py, issue 23): the cameras were about half of a headless mission's wall
-time; Open3D's own multithreaded `cast_rays` helps little there, as the tiled casts of
-app/sim/camera.py leave ray casting a small share of a frame (most is numpy and cv2 on one
-thread), so the frames go to other processes instead.
+Measured (issue 23): the cameras were about half of a headless mission's wall time (cProfile of
+full_two_ugvs: 7.0 s of Mission.step's 13.5 s). Open3D's own multithreaded `cast_rays` helps
+little there: on 2 cores it casts a whole 848x480 image 1.9x faster than on one thread, but the
+tiled casts of app/sim/camera.py leave ray casting a small share of a frame (most is numpy and
+cv2), so a frame renders only about 10 % faster (bench/sim.py, `*_1thread_hz`); the frames go to
+other processes instead, each rendering on one thread.
 
 Workers start at the first frame after a camera is enabled and end when every camera is off
 (an idle console renders nothing), when their owner closes or is collected, or with their owner's
-process: a worker reads its jobs from a pipe and exits when that pipe closes. Until a worker
+process: a worker reads its jobs from a socket and exits when that socket closes. Until a worker
 reports ready (its imports and its copy of the world take about a second), frames render in
 process. Shared memory holds a fixed number of image slots per camera; a frame whose slot is
 needed again before its delivery is copied out to the owner's memory first, so nothing grows
@@ -27,7 +29,6 @@ with the frame rate.
 
 from __future__ import annotations
 
-import logging
 import socket
 import subprocess
 import sys
@@ -47,8 +48,6 @@ from app.sim.camera import ColorCamera, ColorFrame, DepthCamera, DepthFrame
 from app.sim.realism import CameraErrors, sequence
 from app.sim.scenario import Scenario
 from app.sim.world import World
-
-log = logging.getLogger(__name__)
 
 KINDS = ("color", "depth")
 PIXELS = {"color": "image", "depth": "depth"}  # the frame field holding the image
