@@ -168,14 +168,18 @@ class FramePipeline:
         return pending.frame
 
     def idle(self) -> None:
-        """No camera streams: end the workers; the frames in flight are copied out first, to be
-        delivered on time all the same."""
+        """No camera streams: end the workers until the next frame; the frames in flight are
+        copied out first, to be delivered on time all the same."""
         if self._pool is not None:
             self._pool.settle_all()
-            self.close()
+        self._end()
 
     def close(self) -> None:
-        """End the workers (frames in flight are dropped)."""
+        """End the workers for good (frames in flight are dropped; later ones render in process)."""
+        self._n_workers = 0
+        self._end()
+
+    def _end(self) -> None:
         if self._end_pool is not None:
             self._end_pool()  # closes the pool and lets go of it
             self._pool = self._end_pool = None
