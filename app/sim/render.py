@@ -21,8 +21,8 @@ other processes instead, each rendering on one thread.
 Workers start at the first frame after a camera is enabled and end when every camera is off
 (an idle console renders nothing), when their owner closes or is collected, or with their owner's
 process: a worker reads its jobs from a socket and exits when that socket closes. Until a worker
-reports ready (its imports and its copy of the world take about a second), frames render in
-process. Shared memory holds a fixed number of image slots per camera; a frame whose slot is
+reports ready (its imports and its copy of the world take about a second), and whenever every
+worker is busy, frames render in process. Shared memory holds a fixed number of image slots per camera; a frame whose slot is
 needed again before its delivery is copied out to the owner's memory first, so nothing grows
 with the frame rate.
 """
@@ -53,6 +53,11 @@ KINDS = ("color", "depth")
 PIXELS = {"color": "image", "depth": "depth"}  # the frame field holding the image
 SLOTS = 6  # image slots per camera in shared memory: frames in flight at 5 Hz with 0.4 s latency, and margin
 JOIN_S = 2.0  # a closing worker's time to exit before it is terminated
+# Jobs a worker holds before the owner renders the next frame itself. The frames are most of the
+# work but not all (a full_two_ugvs mission: 15 CPU s in process; with one worker 6 s stay with
+# the owner and 9 to 13 s go to the worker), so one worker taking every frame would be the
+# bottleneck on 2 cores: the owner takes a frame whenever every worker is busy (greedy sharing).
+QUEUE = 1
 # A worker is a fresh interpreter that imports this module alone: multiprocessing's spawn would
 # import the owner's __main__ again (the whole console for `python -m app`, or a script without
 # a main guard); `fork` would copy the owner's threads' locks (Open3D's pool, the console's).
@@ -225,11 +230,13 @@ class _Pool:
         return any(self._ready)
 
     def submit(self, job: RenderJob) -> Pending | None:
-        """Hand `job` to the least busy ready worker; None: no worker is ready yet."""
+        """Hand `job` to the least busy ready worker; None: none is ready yet, or all are busy."""
         if not self.ready():
             return None
         ready = [w for w in range(len(self._conns)) if self._ready[w]]
         w = min(ready, key=lambda i: len(self._jobs[i]))
+        if len(self._jobs[w]) >= QUEUE:
+            return None
         if not self._free[job.kind]:  # every slot holds a frame not yet delivered: move the oldest out
             self.settle(self._in_worker[job.kind][0])
         pending = Pending(job)
