@@ -29,6 +29,7 @@ with the frame rate.
 
 from __future__ import annotations
 
+import os
 import socket
 import subprocess
 import sys
@@ -63,6 +64,9 @@ QUEUE = 1
 # a main guard); `fork` would copy the owner's threads' locks (Open3D's pool, the console's).
 _BOOT = "import sys; sys.path.insert(0, sys.argv[1]); from app.sim.render import serve; serve(int(sys.argv[2]))"
 _ROOT = str(Path(__file__).resolve().parents[2])  # where `app` is imported from
+# one thread per worker, set before numpy loads: OpenBLAS's and OpenMP's idle threads spin and
+# would take the core the owner steps on
+_WORKER_THREADS = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
 _NO_PIXELS = np.zeros(0, np.uint8)  # what a frame carries through the pipe instead of its pixels
 
 
@@ -212,7 +216,7 @@ class _Pool:
             for _ in range(n):
                 ours, theirs = socket.socketpair()
                 # a session of its own: Ctrl-C is the owner's to handle, and the owner's going ends it
-                p = subprocess.Popen([sys.executable, "-c", _BOOT, _ROOT, str(theirs.fileno())],
+                p = subprocess.Popen([sys.executable, "-c", _BOOT, _ROOT, str(theirs.fileno())], env={**os.environ, **_WORKER_THREADS},
                                      pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, start_new_session=True)
                 theirs.close()  # only the worker holds its end: the socket closes when either side goes
                 self._procs.append(p)
