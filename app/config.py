@@ -385,8 +385,10 @@ class SimCameraConfig:
                                     doc="depth frames the mission processes per simulated second (the camera "
                                         "runs at depth_rate_hz and renders only these)")
     # a frame renders at capture and is needed only at delivery (its latency later), so worker
-    # processes render it while the simulation steps on: the same bits, on another core
-    render_workers: int = param(1, lo=0, hi=4,
+    # processes render it while the simulation steps on: the same bits, on another core. Off by
+    # default: on 2 cores it gains 1.1 to 1.2x at load 2 and loses up to 0.76x on some scenarios
+    # (README, Benchmarks)
+    render_workers: int = param(0, lo=0, hi=4,
                                 doc="processes that render the camera frames beside the simulation, each frame between "
                                     "its capture and its delivery (0: in process; frames identical either way)")
 
