@@ -11,7 +11,7 @@ import bisect
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
+from scipy.spatial.transform import Rotation
 
 # Optical frames: z forward, x right, y down. A camera looking straight down from a body whose x
 # points forward has optical x = body -y, optical y = body -x, optical z = body -z.
@@ -155,11 +155,25 @@ class PoseBuffer:
         t0, t1 = self._t[i - 1], self._t[i]
         if t1 - t0 > max_gap_s:
             raise LookupError(f"pose history has a {t1 - t0:.2f} s gap at t={stamp:.3f} s")
-        a = (stamp - t0) / (t1 - t0)
-        T0, T1 = self._T[i - 1], self._T[i]
-        rots = Rotation.from_matrix(np.stack([T0[:3, :3], T1[:3, :3]]))
-        R = Slerp([0.0, 1.0], rots)(a)
-        return transform(R, (1 - a) * T0[:3, 3] + a * T1[:3, 3])
+        return interpolate_pose(t0, self._T[i - 1], t1, self._T[i], stamp)
+
+
+def interpolate_pose(t0: float, T0: np.ndarray, t1: float, T1: np.ndarray, t: float) -> np.ndarray:
+    """The pose at `t` between `T0` stamped `t0` and `T1` stamped `t1` (4x4 transforms), as tf2
+    looks a transform up between two stamps: translation linear, rotation by slerp. `t` outside
+    [t0, t1] is extrapolated at the same rates (the caller bounds how far); t0 == t1 gives T1."""
+    if t1 == t0:
+        return np.asarray(T1, dtype=float)
+    a = (t - t0) / (t1 - t0)
+    T0, T1 = np.asarray(T0, dtype=float), np.asarray(T1, dtype=float)
+    if a == 0.0:
+        return T0
+    if a == 1.0:
+        return T1
+    # slerp's own extrapolation: the relative rotation scaled by a
+    R0 = Rotation.from_matrix(T0[:3, :3])
+    R = R0 * Rotation.from_rotvec(a * (R0.inv() * Rotation.from_matrix(T1[:3, :3])).as_rotvec())
+    return transform(R, (1 - a) * T0[:3, 3] + a * T1[:3, 3])
 
 
 def planar_covariance_6x6(cov_xy_yaw: np.ndarray) -> np.ndarray:

@@ -14,7 +14,7 @@ from app.mission.fleet import Fleet
 from app.sim.arenas import random_arena, truth_obstacle_cloud
 from app.sim.scenario import load_scenario, parse_scenario
 from app.site import UGV_RADIUS_M
-from pipeline.frames import pose2d
+from pipeline.frames import pose2d, yaw_of
 from pipeline.planning import NoPath
 
 CONFIG = Config()
@@ -175,3 +175,49 @@ def test_a_robot_whose_wheels_do_not_follow_its_commands_is_found_stalled_and_st
     assert not a.active and backend.clock.now() - t >= 10.0
     assert any("robot_1: out of the exploration: wheels stalled" in m for _, m in fleet.events)
     assert backend.sim.ugvs["robot_1"]._cmd == (0.0, 0.0)
+
+
+def test_a_scan_is_placed_on_the_odometry_of_its_own_stamp_held_until_the_reading_after_it_comes():
+    from app.interfaces import LaserScan, Odometry, Ugv, UgvReadings
+    from app.mission import fleet as fleet_module
+
+    class Scripted(Ugv):
+        name = "robot_1"
+
+        def __init__(self):
+            self.next: list[UgvReadings] = []
+
+        def start(self):
+            pass
+
+        def poll(self):
+            return self.next.pop(0) if self.next else UgvReadings()
+
+        def cmd_vel(self, v, w):
+            pass
+
+    def odom(t, x, yaw):
+        return Odometry(t, pose2d(x, 0.0, yaw), 0.0, 0.0)
+
+    def scan(t):
+        return LaserScan(t, np.full(360, np.inf, np.float32), 0.0, 2 * math.pi / 360, 0.12, 3.5, np.eye(4))
+
+    ugv = Scripted()
+    fleet = Fleet(CONFIG, {"robot_1": ugv}, {"robot_1": np.eye(4)}, uav_obstacles=None, area=(3.0, 3.0), t0=0.0)
+    placed = []
+    fleet._on_scan = lambda a, s, T: placed.append((s.stamp_s, T[0, 3], yaw_of(T)))
+    ugv.next = [UgvReadings(scans=[scan(0.05)], odometry=[odom(0.0, 0.0, 0.0)]),  # the reading after: not yet
+                UgvReadings(scans=[scan(0.10)], odometry=[odom(0.10, 0.10, 0.2)]),
+                UgvReadings(scans=[scan(0.20)]),  # no odometry after it yet ...
+                UgvReadings(scans=[scan(0.20 + fleet_module.SCAN_HOLD_S)])]  # ... and none comes
+    fleet.on_readings()
+    assert placed == []  # held, not placed on the reading before it
+    fleet.on_readings()
+    assert [p[0] for p in placed] == [0.05, 0.10]
+    assert placed[0][1:] == pytest.approx((0.05, 0.1))  # halfway, as its stamp is
+    assert placed[1][1:] == pytest.approx((0.10, 0.2))  # a reading of its own instant
+    fleet.on_readings()
+    assert len(placed) == 2
+    fleet.on_readings()  # a scan SCAN_HOLD_S newer came: the held one is placed on the newest reading
+    assert placed[2] == pytest.approx((0.20, 0.10, 0.2))
+    assert fleet.agents["robot_1"].odom.stamp_s == 0.10

@@ -172,3 +172,33 @@ def test_a_step_that_raises_ends_the_mission_failed_with_the_error_and_the_vehic
     for _ in range(200):  # a crashed mission still steps its world and link (heartbeats, the landing)
         m.step()
     assert m.snapshot().phase == "failed"
+
+
+def test_a_survey_whose_vehicle_never_answers_ends_failed_with_the_links_reason_in_the_report():
+    import socket
+
+    from app.evaluation.report import Evaluator
+    from app.mavlink.transport import mavlink_endpoint
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:  # a port nobody sends to
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+
+    class NoVehicle(SimBackend):  # the simulated world, but the ground link hears no PX4
+        def mavlink(self):
+            if not hasattr(self, "_silent"):
+                self._silent = mavlink_endpoint(f"udpin:127.0.0.1:{port}")
+            return self._silent
+
+    s = load_scenario("localization_single")
+    config = _config(s, "mission.explore=false", "mavlink.connect_timeout_s=2")
+    m = Mission(config, NoVehicle(config, s))
+    try:
+        m.launch_survey()
+        run_to_end(m, max_sim_s=60)
+        report = Evaluator(None).report(m)
+    finally:
+        m._uav.link.close()
+    assert report["phase"] == "failed"
+    assert "no heartbeat and position from the vehicle" in report["last_error"], report["last_error"]
+    assert any("survey_failed" in e["message"] for e in report["events"])  # the link's own word, not only info

@@ -86,6 +86,7 @@ class Evaluator:
         expl = None if fleet is None else self.exploration(fleet, found.t if t_end is None else t_end)
         state = self.success_state(found, loc, obs, expl)
         return {"scenario": mission.site.name, "seed": mission.seed, "phase": found.phase,
+                "last_error": found.last_error,
                 "config": mission.config.shown(), "localization": loc, "obstacles": obs,
                 "exploration": expl, "timing": {**found.timing, **found.timers,
                                                 "mission_time_s": found.mission_time_s},

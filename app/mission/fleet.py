@@ -31,7 +31,7 @@ from app.mission.views import FleetFigures, RobotMap
 from app.mission.navigation import CostmapNavigator, NavigationHandle, Neighbour, UgvNavigator
 from pipeline.costmap import LETHAL_OBSTACLE, Costmap
 from pipeline.exploration import assign_frontiers
-from pipeline.frames import GridMap, yaw_of
+from pipeline.frames import GridMap, interpolate_pose, yaw_of
 from pipeline.merge import merge_maps
 from pipeline.occupancy import LogOddsGrid, OccupancyGrid, ScanMatcher
 from pipeline.planning import GlobalPlanner, Path, PlanningError
@@ -51,6 +51,9 @@ STALL_CMD_V = 0.02  # [m/s] commands at least this fast (or STALL_CMD_W) count f
 STALL_CMD_W = 0.2  # [rad/s]
 STALL_MOVED_M = 0.01  # odometry moving this far (or STALL_MOVED_RAD) ends a stall
 STALL_MOVED_RAD = 0.05
+STAMP_EPS_S = 1e-9  # [s] an odometry reading this close to a scan's stamp is of its instant
+SCAN_HOLD_S = 0.5  # [s] of scan stamps a scan waits at most for the odometry after it
+ODOM_KEPT = 64  # odometry readings kept for placing scans (2 s at TurtleBot3's 30 Hz)
 
 
 @dataclass
@@ -68,6 +71,8 @@ class Agent:
     failed_goals: int = 0  # goals given up in a row since the last progress
     progress_xy: np.ndarray | None = None  # where the failed-goal count was last reset
     odom: Odometry | None = None  # the newest wheel odometry
+    odom_history: list[Odometry] = field(default_factory=list)  # the readings scans are placed between
+    held_scans: list[LaserScan] = field(default_factory=list)  # scans waiting for the odometry after them
     stall_since: float | None = None  # commanded to move since then without the odometry moving [s]
     stall_pose: tuple[float, float, float] | None = None  # odometry pose when that began
     cliff: bool = False  # its cliff sensor fired (wheels over a drop)
@@ -166,15 +171,11 @@ class Fleet:
         for name, ugv in self.ugvs.items():
             a = self.agents[name]
             r = ugv.poll()
-            odom = list(r.odometry)
-            for scan in r.scans:
-                # the odometry of the scan's instant: the newest not after it
-                while odom and odom[0].stamp_s <= scan.stamp_s + 1e-9:
-                    a.odom = odom.pop(0)
-                if a.odom is not None:
-                    self._on_scan(a, scan, a.odom)
-            if odom:
-                a.odom = odom[-1]
+            a.odom_history += r.odometry
+            a.held_scans += r.scans
+            if r.odometry:
+                a.odom = r.odometry[-1]
+            self._place_scans(a)
             for e in r.events:
                 if e.kind == "cliff":
                     a.cliff = True
@@ -186,8 +187,37 @@ class Fleet:
                     a.lost = True
                 self.events.append(("warning", f"{name}: {e.kind}" + (f" ({e.detail})" if e.detail else "")))
 
-    def _on_scan(self, a: Agent, scan: LaserScan, odom: Odometry) -> None:
-        match = a.matcher.correct(scan.ranges, scan.angles, odom.T_odom_base, a.grid, T_base_laser=scan.T_base_scan)
+    def _place_scans(self, a: Agent) -> None:
+        """Each scan at its own stamp, as tf2's time travel places it: on the odometry interpolated
+        between the readings either side of the stamp. A scan newer than every odometry reading is
+        held until the next one comes (odometry runs late across processes), or, once a scan
+        SCAN_HOLD_S newer than it arrived, placed on the newest reading before it; a scan older than
+        every reading kept has none to place it on and is dropped."""
+        history = a.odom_history
+        while a.held_scans:
+            scan = a.held_scans[0]
+            t = scan.stamp_s
+            i = next((k for k, o in enumerate(history) if o.stamp_s > t + STAMP_EPS_S), len(history))
+            if i == 0:
+                a.held_scans.pop(0)
+                continue
+            before = history[i - 1]
+            if abs(before.stamp_s - t) <= STAMP_EPS_S:
+                T = before.T_odom_base
+            elif i < len(history):
+                after = history[i]
+                T = interpolate_pose(before.stamp_s, before.T_odom_base, after.stamp_s, after.T_odom_base, t)
+            elif a.held_scans[-1].stamp_s - t >= SCAN_HOLD_S - STAMP_EPS_S:
+                T = before.T_odom_base
+            else:
+                break  # the reading after it is still on its way
+            a.held_scans.pop(0)
+            del history[:i - 1]  # the reading before this scan stays: the next one may fall in its gap
+            self._on_scan(a, scan, T)
+        del history[:-ODOM_KEPT]
+
+    def _on_scan(self, a: Agent, scan: LaserScan, T_odom_base: np.ndarray) -> None:
+        match = a.matcher.correct(scan.ranges, scan.angles, T_odom_base, a.grid, T_base_laser=scan.T_base_scan)
         a.T_odom_base = match.T_odom_base
         a.grid.update(scan.ranges, scan.angles, a.T_odom_base, T_base_laser=scan.T_base_scan)
         a.scan = scan

@@ -315,7 +315,10 @@ class Mission:
             return
         if link.phase != "done":
             self._set_phase("aborted" if link.phase == "aborted" else "failed")
-            self._error(f"survey ended in phase {link.phase}")
+            # the link's own reason (no heartbeat, an upload refused...), else its phase alone
+            ev = next((e for e in reversed(link.events) if e["type"] == "survey_failed"), {})
+            why = f": {ev['reason']} (lane {ev.get('lane', '?')}, waypoint {ev.get('waypoint', '?')})" if ev else ""
+            self._error(f"survey ended in phase {link.phase}{why}")
             return
         missing = []
         for mid, name in self._ids.items():
@@ -471,7 +474,7 @@ class Mission:
 
     def _link_event(self, ev: dict[str, Any]) -> None:
         kind = ev.get("event", ev.get("type", "link"))
-        level: Level = "warning" if any(w in str(kind) for w in ("lost", "reject", "failsafe", "abort")) else "info"
+        level: Level = "warning" if any(w in str(kind) for w in ("lost", "reject", "fail", "abort")) else "info"
         detail = ", ".join(f"{k}={v}" for k, v in ev.items() if k not in ("event", "type", "t"))
         self._event(level, "uav_link", f"{kind}" + (f" ({detail})" if detail else ""))
 
@@ -630,7 +633,7 @@ class Mission:
             now = self._t
             survey = self._uav.survey_summary()
             return MissionFindings(
-                t=now, phase=self._phase, resume_available=self._why_not_resume() is None,
+                t=now, phase=self._phase, last_error=self._last_error, resume_available=self._why_not_resume() is None,
                 estimator=self.config.localization.estimator, obstacle_mode=self.config.obstacles.mode,
                 uav_obstacles=self.config.mission.uav_obstacles, localization=self._localization(),
                 clusters=clusters, obstacles=obstacles, walls=walls, cloud_points=len(cloud),

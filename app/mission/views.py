@@ -114,6 +114,7 @@ class MissionFindings:
 
     t: float
     phase: Phase
+    last_error: str  # why the mission failed, or ""
     resume_available: bool  # an interrupted survey can still fly on
     estimator: str  # the localization estimator in force
     obstacle_mode: str  # the obstacle store in force
