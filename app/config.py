@@ -169,6 +169,12 @@ class Ros2Config:
                                                         doc="the LiDAR in base_link (TurtleBot3 base_scan)")
     color_topic: str = param("/camera/camera/color/image_raw", doc="sensor_msgs/Image, mono8, bgr8 or rgb8")
     color_info_topic: str = param("/camera/camera/color/camera_info", doc="sensor_msgs/CameraInfo")
+    color_transport: str = param("auto", choices=("auto", "raw", "compressed"),
+                                 doc="colour frames as sensor_msgs/Image on color_topic (raw) or CompressedImage on "
+                                     "color_topic/compressed (realsense-ros's image_transport; JPEG, decoded here); "
+                                     "auto: compressed once the graph has a publisher of it, else raw")
+    jpeg_quality: int = param(95, lo=50, hi=100, doc="JPEG quality of the simulated robot side's (`app robots`) "
+                                                     "compressed colour topic (image_transport's default 95)")
     depth_topic: str = param("/camera/camera/depth/image_rect_raw", doc="sensor_msgs/Image, 16UC1 [mm]")
     depth_info_topic: str = param("/camera/camera/depth/camera_info", doc="sensor_msgs/CameraInfo")
     use_sim_time: bool = param(True, doc="the mission clock is /clock (rosgraph_msgs/Clock), else the wall clock")

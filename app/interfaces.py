@@ -22,9 +22,10 @@ from __future__ import annotations
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Literal, Protocol
+from typing import Annotated, Literal, Protocol
 
 import numpy as np
+from pydantic import Field
 
 from app.site import Site
 from pipeline.frames import PoseBuffer
@@ -132,6 +133,20 @@ class DepthImage:
 
 
 @dataclass(frozen=True)
+class FrameCounts:
+    """How one image stream fared on its way to the console (the status's and the report's `frames`).
+    The Field descriptions document GET /api/status (app/mission/events.py uses this dataclass)."""
+
+    kind: Annotated[Literal["color", "depth"], Field(description="the camera")]
+    topic: Annotated[str, Field(description="where the frames come from: the ROS topic, or sim:color / sim:depth "
+                                            "for the simulator in process")]
+    received: Annotated[int, Field(description="frames that arrived")]
+    lost: Annotated[int, Field(description="frames the driver sent that never arrived (their camera_info came, the "
+                                           "image did not); 0 in process, where nothing is on the way")]
+    late: Annotated[int, Field(description="frames that arrived after a newer one (out of order or twice): dropped")]
+
+
+@dataclass(frozen=True)
 class BackendEvent:
     """Something about the connection to the world the operator must see: a topic that never
     appears, a wrong message type, a camera_info that disagrees with config, frames out of order."""
@@ -196,6 +211,10 @@ class CameraSource(ABC):
     @abstractmethod
     def poll(self) -> tuple[list[ColorImage], list[DepthImage]]:
         """The frames that arrived since the last poll."""
+
+    @abstractmethod
+    def frame_counts(self) -> tuple[FrameCounts, ...]:
+        """Per image stream, the frames received, lost on the way and late, since the source was made."""
 
     def host_clock(self, now_s: float) -> float:
         """The clock frame stamps are on (the camera host's), read at our time `now_s` [s]; the

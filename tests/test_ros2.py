@@ -327,30 +327,38 @@ def test_a_robot_side_killed_mid_exploration_leaves_the_ugv_lost_and_stopped(dom
 def test_frames_lost_on_the_way_are_counted_per_image_topic_from_their_camera_infos(domain):
     s, session = _session("localization_single", free_udp_port(), "ros2.use_sim_time=false")
     m = session.mission
-    cameras = m._backend.cameras
     fake = RosNode("test_lost_frames")
+    color, depth = "/camera/camera/color/image_raw", "/camera/camera/depth/image_rect_raw"
+
+    def counts(topic: str) -> tuple[int, int, int]:  # (received, lost, late) as the status shows them
+        (c,) = [c for c in m.status().frames if c.topic == topic]
+        return c.received, c.lost, c.late
+
     try:
-        image = fake.node.create_publisher(Image, "/camera/camera/color/image_raw", COMMAND_QOS)
+        image = fake.node.create_publisher(Image, color, COMMAND_QOS)
         info = fake.node.create_publisher(CameraInfo, "/camera/camera/color/camera_info", COMMAND_QOS)
         wait_for(lambda: image.get_subscription_count() and info.get_subscription_count(), timeout_s=30,
                  what="the console to subscribe to the camera")
         K = np.array([[900.0, 0, 640], [0, 900.0, 360], [0, 0, 1]])
+        frame = np.zeros((720, 1280), np.uint8)
         for t in (1.0, 2.0, 3.0, 4.0, 5.0, 6.0):  # a camera_info per frame, as the driver publishes
             info.publish(convert.camera_info_msg(K, 1280, 720, t, "uav/camera_color_optical"))
             if t in (1.0, 4.0):  # the images of 2, 3, 5 and 6 never come: 2 and 3 are seen lost at 4
-                image.publish(convert.image_msg(np.zeros((720, 1280), np.uint8), t, "uav/camera_color_optical"))
+                image.publish(convert.image_msg(frame, t, "uav/camera_color_optical"))
             time.sleep(0.1)
-        wait_for(lambda: cameras.lost["/camera/camera/color/image_raw"] == 2, timeout_s=30,
-                 what=f"2 colour frames counted lost (counted {cameras.lost})")
-        image.publish(convert.image_msg(np.zeros((720, 1280), np.uint8), 7.0, "uav/camera_color_optical"))
-        wait_for(lambda: cameras.lost["/camera/camera/color/image_raw"] == 4, timeout_s=30,
-                 what=f"4 colour frames counted lost (counted {cameras.lost})")
-        assert cameras.lost["/camera/camera/depth/image_rect_raw"] == 0
+        wait_for(lambda: counts(color) == (2, 2, 0), timeout_s=30, what=f"2 colour frames counted lost ({counts(color)})")
+        image.publish(convert.image_msg(frame, 7.0, "uav/camera_color_optical"))
+        wait_for(lambda: counts(color) == (3, 4, 0), timeout_s=30, what=f"4 colour frames counted lost ({counts(color)})")
+        image.publish(convert.image_msg(frame, 6.5, "uav/camera_color_optical"))  # after a newer one: late
+        wait_for(lambda: counts(color) == (4, 4, 1), timeout_s=30, what=f"a late colour frame ({counts(color)})")
+        assert counts(depth) == (0, 0, 0)
         deadline = time.monotonic() + 30
         while not any("frames lost on the way" in e.message for e in m.events()):
             assert safe_step(m) and time.monotonic() < deadline, [e.message for e in m.events()]
         said = [e.message for e in m.events() if "frames lost" in e.message]
         assert said[0].startswith("2 color frames lost") and len(said) == 1  # said at 1 (with the count) only
+        report = session.report()
+        assert {"kind": "color", "topic": color, "received": 4, "lost": 4, "late": 1} in report["frames"]
     finally:
         fake.close()
         session.close()

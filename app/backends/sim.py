@@ -23,8 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from app.interfaces import (Backend, CameraSource, Clock, ColorImage, DepthImage, Ghosts, GhostScene, RobotEvent,
-                            TruthDisplay, Ugv, UgvReadings)
+from app.interfaces import (Backend, CameraSource, Clock, ColorImage, DepthImage, FrameCounts, Ghosts, GhostScene,
+                            RobotEvent, TruthDisplay, Ugv, UgvReadings)
 from app.config import Config
 from app.sim.truth import SimTruth
 from app.mavlink.transport import Endpoint, memory_pipe, udp_pair
@@ -63,6 +63,7 @@ class SimCameras(CameraSource):
         self._offset_s, self._drift, self._jitter_s = cam.clock_offset_s, cam.clock_drift_ppm * 1e-6, \
             cam.clock_jitter_ms * 1e-3
         self._stamp_rng = np.random.default_rng((backend.seed, 13))
+        self._received = {"color": 0, "depth": 0}
         self.stop()
 
     def start(self) -> None:
@@ -83,7 +84,13 @@ class SimCameras(CameraSource):
         jitter = self._stamp_rng.normal(0.0, self._jitter_s) if self._jitter_s > 0 else 0.0
         return self.host_clock(capture_s) + jitter
 
+    def frame_counts(self) -> tuple[FrameCounts, ...]:
+        # in process nothing is on the way: every frame rendered arrives, in order
+        return tuple(FrameCounts(kind, f"sim:{kind}", n, 0, 0) for kind, n in self._received.items())
+
     def arrive(self, out: StepOutput) -> None:
+        self._received["color"] += len(out.color)
+        self._received["depth"] += len(out.depth)
         for f in out.color:
             self._color.append(ColorImage(self._stamp(f.stamp_s), f.image, f.K, f.dist_coeffs, f.T_uav_camera,
                                           f.index))

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import threading
+from dataclasses import asdict
 from typing import Any
 
 import numpy as np
@@ -91,6 +92,7 @@ class Evaluator:
                 "exploration": expl, "timing": {**found.timing, **found.timers,
                                                 "mission_time_s": found.mission_time_s},
                 "survey": found.survey,
+                "frames": [asdict(f) for f in found.frames],
                 "success": {k: v == "pass" for k, v in state.items()}, "success_state": state,
                 "ground_truth": self.truth is not None,
                 "events": [e.as_dict() for e in mission.events() if e.level != "info"]}

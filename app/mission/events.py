@@ -13,6 +13,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import Field
 
+from app.interfaces import FrameCounts
+
 Level = Literal["debug", "info", "warning", "error"]
 Phase = Literal["idle", "survey", "map_initialised", "exploration", "done", "aborted", "failed"]
 Severity = Literal["warning", "critical"]
@@ -142,6 +144,9 @@ class MissionStatus:
     survey_lanes: Annotated[int | None, Field(description="lanes in the survey plan (null before a launch)")] = None
     launch_t_s: Annotated[float | None, Field(description="the clock's time [s] (as sim_time_s) at the launch, from "
                                                           "which mission time (T+) counts (null before a launch)")] = None
+    frames: Annotated[tuple[FrameCounts, ...], Field(description="per camera stream (a ROS image topic, or the "
+                                                                 "simulator's in process): frames received, lost on "
+                                                                 "the way and late, since the backend opened")] = ()
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)

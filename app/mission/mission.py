@@ -591,7 +591,8 @@ class Mission:
                                  alarms=tuple(self._alarms.active()), preflight=tuple(self._preflight()),
                                  resume_available=self._why_not_resume() is None,
                                  survey_progress=survey, exploration_progress=exploration,
-                                 survey_lane=lane, survey_lanes=lanes, launch_t_s=self._timers.launch_t)
+                                 survey_lane=lane, survey_lanes=lanes, launch_t_s=self._timers.launch_t,
+                                 frames=self._backend.cameras.frame_counts())
 
     def snapshot(self) -> MissionSnapshot:
         """One instant of what the mission knows (the 3D view, the recordings, the camera panel);
@@ -641,6 +642,7 @@ class Mission:
                 fleet=None if self._fleet is None else self._fleet.figures([c.xy for c in obstacles]),
                 exploration_end_t=self._timers.span("exploration")[1], timing=self._timing(),
                 timers=self._timers.timers(now), mission_time_s=self._timers.mission_time_s(now),
+                frames=self._backend.cameras.frame_counts(),
                 survey=None if survey is None else {**survey, "frames_unplaced": self._frames_unplaced})
 
 

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from app.interfaces import ColorImage, DepthImage, LaserScan, Odometry
+from app.interfaces import ColorImage, DepthImage, FrameCounts, LaserScan, Odometry
 from app.mission.events import Phase
 from pipeline.frames import GridMap
 from pipeline.localization import UgvPoseEstimate
@@ -130,6 +130,7 @@ class MissionFindings:
     timing: dict[str, float | None]  # processing rates [frames/s of wall time]
     timers: dict[str, float | None]  # survey_s, exploration_s (simulated, frozen when each ended)
     mission_time_s: float | None
+    frames: tuple[FrameCounts, ...]  # per camera stream: received, lost on the way, late
     survey: dict[str, Any] | None  # the flown survey, None before a launch
 
 

@@ -31,18 +31,19 @@ import logging
 import threading
 import time
 from collections import deque
+from typing import Any
 
 import numpy as np
 from geometry_msgs.msg import Twist, TwistStamped
 from rclpy.publisher import Publisher
 from nav_msgs.msg import Odometry as OdometryMsg
 from rosgraph_msgs.msg import Clock as ClockMsg
-from sensor_msgs.msg import CameraInfo, Image, LaserScan as LaserScanMsg
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, LaserScan as LaserScanMsg
 
 from collections.abc import Callable
 
-from app.interfaces import (BackendEvent, CameraSource, ColorImage, DepthImage, RealtimeClock, RobotEvent, Ugv,
-                            UgvReadings, UgvRefused)
+from app.interfaces import (BackendEvent, CameraSource, ColorImage, DepthImage, FrameCounts, RealtimeClock, RobotEvent,
+                            Ugv, UgvReadings, UgvRefused)
 from app.config import Config
 from app.ros2 import convert
 from app.ros2.node import CLOCK_QOS, COMMAND_QOS, SENSOR_QOS, RCLError, RosNode
@@ -59,6 +60,9 @@ LOST_SAID = (1, 10, 100, 1000, 10000)  # frames lost on an image topic: said as 
 STOP_REPEAT_S = 0.1  # [s of wall time] a stop not yet seen in the odometry is published again this often
 REST_MPS, REST_RAD_S = 0.005, 0.01  # odometry twist at or below both: the robot is at rest
 REST_READINGS = 3  # consecutive at-rest odometry readings after a stop acknowledge it (not one stale message)
+PACE_TOPIC = "/console/clock"  # rosgraph_msgs/Clock: the mission time the console has come to
+PACE_PERIOD_S = 0.05  # [s of mission time] how often it is published
+LAG_SAID = (1.0, 2.0, 5.0, 10.0, 30.0)  # [s of mission time] a console this far behind /clock says so, once each
 
 
 class _Events:
@@ -137,8 +141,16 @@ class RosClock(RealtimeClock):
 
 
 class RosCameras(CameraSource):
+    """realsense-ros's topics. The colour frames come as sensor_msgs/Image on `ros2.color_topic`, or
+    as sensor_msgs/CompressedImage (JPEG) on `<color_topic>/compressed` as image_transport offers them:
+    `ros2.color_transport` chooses, and with `auto` the first watch that finds a publisher of the
+    compressed topic in the graph moves the subscription there, for good (a raw 1280x720 frame is
+    2.7 MB in bgr8, its JPEG about a tenth). Per image topic, the frames received, lost on the way
+    and late are counted (`frame_counts`)."""
+
     def __init__(self, ros: RosNode, config: Config, events: _Events, watched: _Watched):
         r, cam = config.ros2, config.camera
+        self._ros = ros
         self._events = events
         self._watched = watched
         self._lock = threading.Lock()
@@ -153,18 +165,49 @@ class RosCameras(CameraSource):
         # image's is a frame lost (counted per image topic)
         self._awaited: dict[str, deque[float]] = {"color": deque(maxlen=MAX_QUEUED), "depth": deque(maxlen=MAX_QUEUED)}
         self._newest_image = {"color": -np.inf, "depth": -np.inf}
-        self.lost: dict[str, int] = {}
+        self._counts: dict[str, dict[str, int]] = {}  # per image topic subscribed to: received, lost, late
         T_color, T_depth = camera_mounts(cam)
-        self._kinds = {r.color_topic: ("color", r.color_info_topic, T_color, cam.color_width, cam.color_height,
-                                        cam.color_hfov_deg),
+        color = ("color", r.color_info_topic, T_color, cam.color_width, cam.color_height, cam.color_hfov_deg)
+        self._compressed_topic = f"{r.color_topic}/compressed"
+        self._kinds = {r.color_topic: color, self._compressed_topic: color,
                        r.depth_topic: ("depth", r.depth_info_topic, T_depth, cam.depth_width, cam.depth_height,
                                        cam.depth_hfov_deg)}
-        for topic, (kind, info_topic, *_rest) in self._kinds.items():
-            self.lost[topic] = 0
-            ros.node.create_subscription(Image, watched.expect(topic, Image),
-                                         lambda m, t=topic: self._on_image(t, m), SENSOR_QOS)
+        self._raw_color_topic = r.color_topic
+        self._transport = r.color_transport
+        self._raw_color: Any = None  # the raw colour subscription while it is the one
+        for topic in (r.depth_topic, r.color_topic if r.color_transport != "compressed" else self._compressed_topic):
+            self._subscribe(topic)
+        for kind, info_topic in (("color", r.color_info_topic), ("depth", r.depth_info_topic)):
             ros.node.create_subscription(CameraInfo, watched.expect(info_topic, CameraInfo),
                                          lambda m, t=info_topic, k=kind: self._on_info(t, k, m), SENSOR_QOS)
+
+    def _subscribe(self, topic: str) -> None:
+        msg_type = CompressedImage if topic == self._compressed_topic else Image
+        self._counts[topic] = {"received": 0, "lost": 0, "late": 0}
+        sub = self._ros.node.create_subscription(msg_type, self._watched.expect(topic, msg_type),
+                                                 lambda m, t=topic: self._on_image(t, m), SENSOR_QOS)
+        if topic == self._raw_color_topic:
+            self._raw_color = sub
+
+    def choose_transport(self) -> None:
+        """`auto`: once the graph has a publisher of the compressed colour topic, take the frames
+        there (the raw subscription ends, so that the driver need not send both)."""
+        if self._transport != "auto" or self._raw_color is None:
+            return
+        found = self._ros.node.get_publishers_info_by_topic(self._compressed_topic)
+        if not any(p.topic_type == "sensor_msgs/msg/CompressedImage" for p in found):
+            return
+        self._ros.node.destroy_subscription(self._raw_color)
+        self._raw_color = None
+        self._watched.types.pop(self._raw_color_topic, None)
+        self._subscribe(self._compressed_topic)
+        self._events.say("info", self._compressed_topic, f"colour frames taken compressed from "
+                                                         f"{self._compressed_topic} (ros2.color_transport = auto)")
+
+    def frame_counts(self) -> tuple[FrameCounts, ...]:
+        with self._lock:
+            return tuple(FrameCounts(self._kinds[t][0], t, c["received"], c["lost"], c["late"])
+                         for t, c in self._counts.items())
 
     def _on_info(self, topic: str, kind: str, msg: CameraInfo) -> None:
         self._watched.hear(topic)
@@ -183,18 +226,24 @@ class RosCameras(CameraSource):
             awaited.popleft()
         self._newest_image[kind] = max(self._newest_image[kind], t)
         if lost:
-            before, self.lost[topic] = self.lost[topic], self.lost[topic] + lost
-            said = [n for n in LOST_SAID if before < n <= self.lost[topic]]
+            counts = self._counts[topic]
+            with self._lock:
+                before = counts["lost"]
+                counts["lost"] += lost
+            said = [n for n in LOST_SAID if before < n <= counts["lost"]]
             if said:
-                self._events.say("warning", topic, f"{self.lost[topic]} {kind} frames lost on the way (their "
+                self._events.say("warning", topic, f"{counts['lost']} {kind} frames lost on the way (their "
                                                    "camera_info came, the image did not): a DDS transport that "
                                                    "cannot carry a frame? (app/ros2/fastdds.xml, README)",
                                  key=f"lost/{kind}/{said[-1]}")
 
-    def _on_image(self, topic: str, msg: Image) -> None:
+    def _on_image(self, topic: str, msg: Image | CompressedImage) -> None:
         self._watched.hear(topic)
         kind, info_topic, T_uav_camera, width, height, hfov = self._kinds[topic]
-        self._count_lost(topic, kind, convert.stamp_s(msg.header.stamp))
+        t = convert.stamp_s(msg.header.stamp)
+        with self._lock:
+            self._counts[topic]["received"] += 1
+        self._count_lost(topic, kind, t)
         if not self._streaming:
             return
         info = self._info.get(info_topic)
@@ -204,15 +253,16 @@ class RosCameras(CameraSource):
                 self._events.say("warning", info_topic, f"{kind} frames dropped: no {info_topic} "
                                                         "(sensor_msgs/msg/CameraInfo) yet", key=f"no_info/{kind}")
             return
-        t = convert.stamp_s(msg.header.stamp)
         if t <= self._last.get(kind, -np.inf):
             self.dropped["order"] += 1
+            with self._lock:
+                self._counts[topic]["late"] += 1
             self._events.say("warning", topic, f"{kind} frame stamped {t:.3f} s arrived after one stamped "
                                                f"{self._last[kind]:.3f} s (out of order or twice): dropped, "
                                                "and so will be any such frame", key=f"order/{kind}")
             return
         try:
-            a = convert.image_array(msg)
+            a = convert.compressed_image_array(msg) if isinstance(msg, CompressedImage) else convert.image_array(msg)
         except convert.ImageError as exc:
             self.dropped["unreadable"] += 1
             self._events.say("error", topic, f"{kind} frame unreadable: {exc}")
@@ -404,24 +454,58 @@ class RosGraph:
         self.events = _Events()
         self.watched = _Watched()
         self.ugvs: dict[str, RosUgv] = {}
+        self._cameras: RosCameras | None = None
         self._next_watch = 0.0
+        self._tick_s = config.backend.tick_s
+        self._pace: Publisher | None = None  # /console/clock, once the mission runs on /clock
+        self._paced_t = -np.inf  # the mission time last published on it
+        self._step_t: float | None = None  # the mission clock at the previous step
+        self._lag_said = 0  # how many of LAG_SAID were said
 
     def clock(self) -> RosClock:
+        self._pace = self.ros.node.create_publisher(ClockMsg, PACE_TOPIC, CLOCK_QOS)
         return RosClock(self.ros, self.watched, self.events, stall_s=self._config.ros2.clock_timeout_s)
 
     def cameras(self) -> RosCameras:
-        return RosCameras(self.ros, self._config, self.events, self.watched)
+        self._cameras = RosCameras(self.ros, self._config, self.events, self.watched)
+        return self._cameras
 
     def ugv(self, name: str) -> RosUgv:
         self.ugvs[name] = RosUgv(self.ros, name, self._config, self.watched, self._now)
         return self.ugvs[name]
 
     def step(self) -> None:
+        self._keep_pace()
         if time.monotonic() >= self._next_watch:
             self._next_watch = time.monotonic() + WATCH_PERIOD_S
             self._watch()
 
+    def _keep_pace(self) -> None:
+        """Each step comes a tick of the robots' /clock after the previous one unless the console is
+        slower than the robots: then what arrived waited (and the robots ran on without fresh
+        commands) for the difference, said at LAG_SAID. The mission time the console has come to is
+        published on PACE_TOPIC, which `app robots --pace` keeps its clock within reach of."""
+        if self._pace is None:
+            return
+        now = self._now()
+        if self._step_t is not None:
+            lag = now - self._step_t - self._tick_s
+            crossed = [n for n in LAG_SAID[self._lag_said:] if lag >= n]
+            if crossed:  # once, however many levels this step passed
+                self._lag_said += len(crossed)
+                self.events.say("warning", "/clock", f"the console lags the robot side's /clock by {lag:.1f} s of "
+                                                     "mission time (a step took that long; the robots ran on): "
+                                                     "slow the robot side (`app robots --pace` follows the "
+                                                     f"console's {PACE_TOPIC}, or a lower --speed)",
+                                key=f"lag/{crossed[-1]}")
+        self._step_t = now
+        if now - self._paced_t >= PACE_PERIOD_S:
+            self._paced_t = now
+            self._pace.publish(ClockMsg(clock=convert.ros_time(now)))
+
     def _watch(self) -> None:
+        if self._cameras is not None:
+            self._cameras.choose_transport()
         silent_for = time.monotonic() - self.watched.t0
         graph = self.ros.topic_types()
         for topic, expected in self.watched.types.items():

@@ -7,12 +7,13 @@ range_max) is nothing within range, 0.0, NaN, -inf or short of range_min no meas
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import Point, Pose, Quaternion, Twist, TwistStamped
 from nav_msgs.msg import Odometry as OdometryMsg
 from scipy.spatial.transform import Rotation
-from sensor_msgs.msg import CameraInfo, Image, LaserScan as LaserScanMsg
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, LaserScan as LaserScanMsg
 from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
 
@@ -124,6 +125,30 @@ def image_array(msg: Image) -> np.ndarray:
         out[~np.isfinite(out)] = 0.0
         return out
     return a
+
+
+def compressed_image_array(msg: CompressedImage) -> np.ndarray:
+    """(H, W) uint8 grey or (H, W, 3) uint8 BGR from image_transport's compressed format
+    ("bgr8; jpeg compressed bgr8", "mono8; jpeg compressed mono8", "rgb8; jpeg compressed bgr8": the
+    original encoding, then the codec's; the codec's colour order is BGR, which is ours)."""
+    original = msg.format.split(";")[0].strip()
+    if original not in ("mono8", "bgr8", "rgb8"):
+        raise ImageError(f"compressed format {msg.format!r}: expected a mono8, bgr8 or rgb8 image "
+                         "(compressedDepth is not a colour frame)")
+    a = cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8),
+                     cv2.IMREAD_GRAYSCALE if original == "mono8" else cv2.IMREAD_COLOR)
+    if a is None:
+        raise ImageError(f"compressed frame ({msg.format!r}, {len(msg.data)} bytes) does not decode")
+    return a
+
+
+def compressed_image_msg(a: np.ndarray, t_s: float, frame_id: str, *, quality: int) -> CompressedImage:
+    """A uint8 grey or BGR frame as image_transport's compressed plugin publishes it (JPEG)."""
+    enc = "bgr8" if a.ndim == 3 else "mono8"
+    ok, data = cv2.imencode(".jpg", np.ascontiguousarray(a), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise ImageError(f"a {a.shape} frame does not encode as JPEG")
+    return CompressedImage(header=header(t_s, frame_id), format=f"{enc}; jpeg compressed {enc}", data=data.tobytes())
 
 
 def image_msg(a: np.ndarray, t_s: float, frame_id: str) -> Image:

@@ -31,12 +31,13 @@ import time
 from geometry_msgs.msg import Twist, TwistStamped
 from nav_msgs.msg import Odometry as OdometryMsg
 from rosgraph_msgs.msg import Clock as ClockMsg
-from sensor_msgs.msg import CameraInfo, Image, LaserScan as LaserScanMsg
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, LaserScan as LaserScanMsg
 from std_msgs.msg import String
 
 from app.config import Config, load_config, warn_command_line_secrets
 from app.mavlink.transport import udp_endpoint
 from app.ros2 import convert
+from app.ros2.backend import PACE_TOPIC
 from app.ros2.node import CLOCK_QOS, COMMAND_QOS, LATCHED_QOS, SENSOR_QOS, RCLError, RosNode
 from app.sim.engine import FrameThrottle, Simulation, StepOutput
 from app.sim.px4 import SimulatedPx4
@@ -49,6 +50,9 @@ log = logging.getLogger(__name__)
 
 TRUTH_PERIOD_S = 1.0  # [s of simulated time] /sim/truth
 MAX_LAG_S = 1.0  # [s] a robot side this far behind its speed lets the clock slip (and says so)
+PACE_LEAD_S = 0.5  # [s of simulated time] how far a paced robot side runs ahead of the console
+PACE_TIMEOUT_S = 10.0  # [s of wall time] a console silent this long no longer paces the robot side
+PACE_POLL_S = 0.002  # [s of wall time] a held robot side looks at the console's time this often
 
 
 class RobotSide:
@@ -74,6 +78,10 @@ class RobotSide:
         self._next_truth = 0.0
         self._images = {"color": node.create_publisher(Image, r.color_topic, SENSOR_QOS),
                         "depth": node.create_publisher(Image, r.depth_topic, SENSOR_QOS)}
+        # the colour camera also as image_transport's compressed topic (realsense-ros offers it), JPEG
+        self._compressed = node.create_publisher(CompressedImage, f"{r.color_topic}/compressed", SENSOR_QOS)
+        self._jpeg_quality = r.jpeg_quality
+        self._wanted = {"color": False, "depth": False, "compressed": False}  # who subscribes, read each step
         self._infos = {"color": node.create_publisher(CameraInfo, r.color_info_topic, SENSOR_QOS),
                        "depth": node.create_publisher(CameraInfo, r.depth_info_topic, SENSOR_QOS)}
         self._commands: queue.SimpleQueue = queue.SimpleQueue()  # (name, v, w) from the executor thread
@@ -93,8 +101,12 @@ class RobotSide:
                 self.sim.cmd_vel(name, v, w)
             except ValueError as exc:  # a NaN from the wire: refused, as the robot's driver would
                 log.warning("%s: cmd_vel refused: %s", name, exc)
-        for kind in ("color", "depth"):  # a driver streams while it has subscribers
-            self.sim.enable(kind, self._images[kind].get_subscription_count() > 0)
+        self._wanted = {"color": self._images["color"].get_subscription_count() > 0,
+                        "depth": self._images["depth"].get_subscription_count() > 0,
+                        "compressed": self._compressed.get_subscription_count() > 0}
+        # a driver streams while it has subscribers, and encodes only what someone takes
+        self.sim.enable("color", self._wanted["color"] or self._wanted["compressed"])
+        self.sim.enable("depth", self._wanted["depth"])
         color, depth = self.throttle.wanted()
         out = self.sim.step(self.vehicle.true_pose(), color=color, depth=depth)
         self.vehicle.step(out.t_s)
@@ -112,7 +124,11 @@ class RobotSide:
             for f in frames:
                 a = f.image if kind == "color" else f.depth
                 self._infos[kind].publish(convert.camera_info_msg(f.K, camera.width, camera.height, f.stamp_s, frame_id))
-                self._images[kind].publish(convert.image_msg(a, f.stamp_s, frame_id))
+                if self._wanted[kind]:
+                    self._images[kind].publish(convert.image_msg(a, f.stamp_s, frame_id))
+                if kind == "color" and self._wanted["compressed"]:
+                    self._compressed.publish(convert.compressed_image_msg(a, f.stamp_s, frame_id,
+                                                                          quality=self._jpeg_quality))
         for name, scan in out.scans.items():
             if name in self._scans:
                 self._scans[name].publish(convert.scan_msg(scan, f"{name}/base_scan"))
@@ -147,12 +163,41 @@ class RemoteTruth:
         return SimTruth(self.scenario, World(self.scenario), lambda: dict(latest))
 
 
-def run(side: RobotSide, speed: float, stop: threading.Event) -> None:
-    """Step at `speed` times real time until `stop`."""
+class Pace:
+    """`--pace`: the robot side's clock kept within PACE_LEAD_S of the mission time the console has
+    come to, which the console publishes on PACE_TOPIC (app/ros2/backend.py), so that a console
+    slower than `--speed` (a loaded machine) is waited for instead of left behind. Until a console
+    is heard, and after it has been silent for PACE_TIMEOUT_S of wall time (it exited), the clock
+    runs at `--speed` alone."""
+
+    def __init__(self, ros: RosNode):
+        self._t: float | None = None
+        self._heard = 0.0
+        ros.node.create_subscription(ClockMsg, PACE_TOPIC, self._on_console, CLOCK_QOS)
+
+    def _on_console(self, msg: ClockMsg) -> None:
+        self._t, self._heard = convert.stamp_s(msg.clock), time.monotonic()
+
+    def limit(self) -> float | None:
+        """The simulated time [s] the robot side may run to now (None: no console to follow)."""
+        if self._t is None or time.monotonic() - self._heard > PACE_TIMEOUT_S:
+            return None
+        return self._t + PACE_LEAD_S
+
+
+def run(side: RobotSide, speed: float, stop: threading.Event, pace: Pace | None = None) -> None:
+    """Step at `speed` times real time until `stop`; with `pace`, never further ahead of the console."""
     wall0, sim0 = time.monotonic(), side.sim.t_s
     slips, next_say = 0, 0.0
     while not stop.is_set():
         target = sim0 + (time.monotonic() - wall0) * speed
+        if pace is not None and (limit := pace.limit()) is not None and target > limit:
+            # held for the console: real time counts on from here, so no burst follows the release
+            wall0, sim0 = time.monotonic(), max(limit, side.sim.t_s)
+            if side.sim.t_s >= limit:
+                stop.wait(PACE_POLL_S)
+                continue
+            target = limit
         if side.sim.t_s < target:
             side.step()
             if target - side.sim.t_s > MAX_LAG_S:
@@ -170,6 +215,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m app robots", description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", default="full_two_ugvs", help="built-in scenario name or TOML file")
     ap.add_argument("--speed", type=float, default=1.0, help="times real time (the /clock rate)")
+    ap.add_argument("--pace", action="store_true",
+                    help=f"never run more than {PACE_LEAD_S:g} s of simulated time ahead of the console's "
+                         f"{PACE_TOPIC} (a console slower than --speed is waited for)")
     ap.add_argument("--seed", type=int, default=None, help="random seed (default: the scenario's)")
     ap.add_argument("--config", default=None, help="config.toml to read")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
@@ -195,10 +243,11 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    log.info("robots of %s: %s on ROS 2, the simulated PX4 on %s, /clock at %gx", scenario.name,
-             ", ".join(side.ugvs) or "none", config.sim.px4.connection, args.speed)
+    log.info("robots of %s: %s on ROS 2, the simulated PX4 on %s, /clock at %gx%s", scenario.name,
+             ", ".join(side.ugvs) or "none", config.sim.px4.connection, args.speed,
+             f", paced by the console's {PACE_TOPIC}" if args.pace else "")
     try:
-        run(side, args.speed, stop)
+        run(side, args.speed, stop, Pace(ros) if args.pace else None)
     except KeyboardInterrupt:
         pass
     finally:
