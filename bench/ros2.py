@@ -36,7 +36,7 @@ os.environ["ROS_DOMAIN_ID"] = str(random.randint(1, 200))
 
 from nav_msgs.msg import Odometry  # noqa: E402
 from rosgraph_msgs.msg import Clock  # noqa: E402
-from sensor_msgs.msg import CameraInfo, Image, LaserScan, PointCloud2  # noqa: E402
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, LaserScan, PointCloud2  # noqa: E402
 
 from app.sweep.task import run_scenario  # noqa: E402
 from app.config import load_config  # noqa: E402
@@ -63,7 +63,10 @@ class Wire:
         self.latency: list[float] = []
         self.clock = 0.0
         n = self.ros.node
-        topics = {"/camera/camera/color/image_raw": Image, "/camera/camera/color/camera_info": CameraInfo,
+        # the colour topic the console takes (ros2.color_transport auto: the robot side's compressed one);
+        # a subscriber of the raw one here would have the robot side send both
+        topics = {"/camera/camera/color/image_raw/compressed": CompressedImage,
+                  "/camera/camera/color/camera_info": CameraInfo,
                   "/camera/camera/depth/image_rect_raw": Image, "/camera/camera/depth/camera_info": CameraInfo}
         for u in ugvs:
             topics[f"/{u}/scan"], topics[f"/{u}/odom"] = LaserScan, Odometry
@@ -80,7 +83,8 @@ class Wire:
             self.latency.append(self.clock - convert.stamp_s(msg.header.stamp))
 
 
-def across(name: str, speed: float, explore: bool) -> dict:
+def across(name: str, speed: float, explore: bool, *, robot_args: tuple[str, ...] = ()) -> dict:
+    """One mission across processes; `robot_args`: more for `app robots` (e.g. --pace)."""
     s = load_scenario(name)
     port = _port()
     overrides = s.site().config_overrides() + ["mission.backend=ros2", f"mavlink.connection=udpin:127.0.0.1:{port}",
@@ -88,7 +92,7 @@ def across(name: str, speed: float, explore: bool) -> dict:
     log_path = Path(tempfile.gettempdir()) / f"bench_robots_{name}_{speed:g}.log"
     with open(log_path, "w") as log_file:
         proc = subprocess.Popen([sys.executable, "-m", "app", "robots", "--scenario", name, "--speed", str(speed),
-                                 "--set", f"sim.px4.connection=udpout:127.0.0.1:{port}"], cwd=ROOT,
+                                 "--set", f"sim.px4.connection=udpout:127.0.0.1:{port}", *robot_args], cwd=ROOT,
                                 stdout=log_file, stderr=subprocess.STDOUT)
     wire = Wire([u.name for u in s.ugvs])
     session = open_session(Ros2Provider(s.site(), truth=RemoteTruth(s)), load_config(None, overrides))
@@ -126,7 +130,11 @@ def _row(r: dict) -> dict:
     return {"success": r["success"]["all"] if r["exploration"] else r["success"]["ugvs_localized"],
             "phase": r["phase"], "loc_cm": None if loc is None else round(100 * loc, 2),
             "obstacles": r["obstacles"]["detected_count"], "collisions": ex.get("collisions"),
-            "coverage": ex.get("coverage"), "wall_s": r["wall_time_s"], "rtf": r["real_time_factor"]}
+            "coverage": ex.get("coverage"), "iou": ex.get("map_iou"), "wall_s": r["wall_time_s"],
+            "rtf": r["real_time_factor"], "last_error": r["last_error"],
+            "readings": {u["name"]: u["readings"] for u in r["localization"]["ugvs"]},
+            "frames_received": sum(f["received"] for f in r["frames"]),
+            "frames_dropped": sum(f["lost"] + f["late"] for f in r["frames"])}
 
 
 def main() -> int:

@@ -7,9 +7,11 @@ cameras and the clock on ROS 2, all on one node (`RosGraph`).
   mission clock, as nav2 Jazzy and its TurtleBot3 use): a robot that nothing of it subscribes to
   its cmd_vel within `ros2.topic_timeout_s`, or with another type, is refused (CommandTopicError)
   rather than sent commands it would never understand;
-- the cameras (realsense-ros names): colour Image + CameraInfo, depth Image (16UC1 mm) + CameraInfo;
+- the cameras (realsense-ros names): colour Image (or its image_transport CompressedImage,
+  `ros2.color_transport`) + CameraInfo, depth Image (16UC1 mm) + CameraInfo;
 - the clock: `/clock` (rosgraph_msgs/Clock) with `ros2.use_sim_time` (without it, ROS time is the
-  system time: the composer takes the wall clock).
+  system time: the composer takes the wall clock); on it the console publishes the mission time it
+  has come to on PACE_TOPIC, which `app robots --pace` follows, and says when it lags the robots.
 
 A UGV is driven by cmd_vel alone: the mission plans and follows its own paths, and sends no nav2
 action (NavigateToPose), so no goal runs on the robot that a stop would have to cancel. A stop
@@ -20,8 +22,8 @@ only acts on a fresh command, is sent again; the next motion command ends the re
 What can go wrong is reported as BackendEvents, each once: a topic that never appears (with its
 expected type), a topic of another type, a camera_info that disagrees with config, frames out of
 order or twice (dropped), frames lost on the way (a camera_info whose image never came: the driver
-publishes one per frame, so `RosCameras.lost` counts per image topic what the transport dropped,
-said at LOST_SAID frames), a UGV whose odometry stops (a `lost` RobotEvent: the fleet stops it and
+publishes one per frame, so `RosCameras` counts per image topic what the transport dropped,
+said at LOST_SAID frames; `frame_counts` has them with the frames received and late), a UGV whose odometry stops (a `lost` RobotEvent: the fleet stops it and
 no longer commands it).
 """
 
@@ -133,6 +135,11 @@ class RosClock(RealtimeClock):
         self._events.say("error", "/clock", f"/clock silent for {self._stall_s:g} s: the robot side stopped? "
                                             "The mission clock runs on with the wall clock", key="clock_stall")
         return self._t + (silent - self._stall_s)
+
+    @property
+    def heard(self) -> bool:
+        """A /clock came: the time is the robots', not the 0 before it."""
+        return self._heard_wall is not None
 
     def wait_past(self, t_s: float, timeout_s: float) -> None:
         """Until the clock passes `t_s`, or `timeout_s` of wall time (a stopped clock stops nobody)."""
@@ -458,13 +465,15 @@ class RosGraph:
         self._next_watch = 0.0
         self._tick_s = config.backend.tick_s
         self._pace: Publisher | None = None  # /console/clock, once the mission runs on /clock
+        self._clock: RosClock | None = None
         self._paced_t = -np.inf  # the mission time last published on it
         self._step_t: float | None = None  # the mission clock at the previous step
         self._lag_said = 0  # how many of LAG_SAID were said
 
     def clock(self) -> RosClock:
         self._pace = self.ros.node.create_publisher(ClockMsg, PACE_TOPIC, CLOCK_QOS)
-        return RosClock(self.ros, self.watched, self.events, stall_s=self._config.ros2.clock_timeout_s)
+        self._clock = RosClock(self.ros, self.watched, self.events, stall_s=self._config.ros2.clock_timeout_s)
+        return self._clock
 
     def cameras(self) -> RosCameras:
         self._cameras = RosCameras(self.ros, self._config, self.events, self.watched)
@@ -485,8 +494,8 @@ class RosGraph:
         slower than the robots: then what arrived waited (and the robots ran on without fresh
         commands) for the difference, said at LAG_SAID. The mission time the console has come to is
         published on PACE_TOPIC, which `app robots --pace` keeps its clock within reach of."""
-        if self._pace is None:
-            return
+        if self._pace is None or self._clock is None or not self._clock.heard:
+            return  # before the first /clock there is no pace to keep
         now = self._now()
         if self._step_t is not None:
             lag = now - self._step_t - self._tick_s

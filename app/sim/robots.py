@@ -53,6 +53,7 @@ MAX_LAG_S = 1.0  # [s] a robot side this far behind its speed lets the clock sli
 PACE_LEAD_S = 0.5  # [s of simulated time] how far a paced robot side runs ahead of the console
 PACE_TIMEOUT_S = 10.0  # [s of wall time] a console silent this long no longer paces the robot side
 PACE_POLL_S = 0.002  # [s of wall time] a held robot side looks at the console's time this often
+PACE_ALIVE_S = 0.2  # [s of wall time] and publishes its unchanged /clock this often
 
 
 class RobotSide:
@@ -135,11 +136,14 @@ class RobotSide:
         for name, odom in out.odometry.items():
             if name in self._odom:
                 self._odom[name].publish(convert.odom_msg(odom))
-        self._clock.publish(ClockMsg(clock=convert.ros_time(out.t_s)))
+        self.publish_clock()
         if out.t_s >= self._next_truth:
             self._next_truth = out.t_s + TRUTH_PERIOD_S
             record = {n: {k: v for k, v in rec.items() if k != "stuck"} for n, rec in self.sim.truth().items()}
             self._truth.publish(String(data=json.dumps({"t": out.t_s, "ugvs": record})))
+
+    def publish_clock(self) -> None:
+        self._clock.publish(ClockMsg(clock=convert.ros_time(self.sim.t_s)))
 
     def close(self) -> None:
         self.end.close()
@@ -188,13 +192,16 @@ class Pace:
 def run(side: RobotSide, speed: float, stop: threading.Event, pace: Pace | None = None) -> None:
     """Step at `speed` times real time until `stop`; with `pace`, never further ahead of the console."""
     wall0, sim0 = time.monotonic(), side.sim.t_s
-    slips, next_say = 0, 0.0
+    slips, next_say, next_alive = 0, 0.0, 0.0
     while not stop.is_set():
         target = sim0 + (time.monotonic() - wall0) * speed
         if pace is not None and (limit := pace.limit()) is not None and target > limit:
             # held for the console: real time counts on from here, so no burst follows the release
             wall0, sim0 = time.monotonic(), max(limit, side.sim.t_s)
             if side.sim.t_s >= limit:
+                if time.monotonic() >= next_alive:  # the same time again: held, not dead (RosClock's
+                    next_alive = time.monotonic() + PACE_ALIVE_S  # stall fallback is for a robot side that died)
+                    side.publish_clock()
                 stop.wait(PACE_POLL_S)
                 continue
             target = limit
