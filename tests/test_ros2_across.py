@@ -111,6 +111,8 @@ def test_a_paced_robot_side_waits_for_a_stalled_console_and_its_compressed_colou
             # paced, the console is never left behind (before the robot side heard it, it may have been)
             assert not [e.message for e in m.events()[said_before:] if "lags the robot side" in e.message
                         or "/clock silent" in e.message]
+            # its silence counts from its own subscription, not from the console's start
+            assert not [e.message for e in m.events() if f"no message on {COLOR}/compressed" in e.message]
             counts = {c.topic: c for c in m.status().frames}
             compressed = counts[f"{COLOR}/compressed"]
             assert compressed.received >= 20 and compressed.late == 0

@@ -93,13 +93,17 @@ class _Watched:
     """Topics subscribed to, and when each was last heard (wall time)."""
 
     def __init__(self):
-        self.t0 = time.monotonic()
         self.types: dict[str, str] = {}
         self.heard: dict[str, float] = {}
+        self.since: dict[str, float] = {}  # when each was subscribed to: its silence counts from there
 
     def expect(self, topic: str, msg_type: type) -> str:
         self.types[topic] = f"{msg_type.__module__.split('.')[0]}/msg/{msg_type.__name__}"
+        self.subscribed(topic)
         return topic
+
+    def subscribed(self, topic: str) -> None:
+        self.since[topic] = time.monotonic()
 
     def hear(self, topic: str) -> None:
         self.heard[topic] = time.monotonic()
@@ -358,6 +362,8 @@ class RosUgv(Ugv):
         self.started = True
         node.create_subscription(LaserScanMsg, self._scan_topic, self._on_scan, SENSOR_QOS)
         node.create_subscription(OdometryMsg, self._odom_topic, self._on_odom, SENSOR_QOS)
+        for topic in (self._scan_topic, self._odom_topic):
+            self._watched.subscribed(topic)
 
     def _command_type(self) -> type:
         deadline = time.monotonic() + self._subscriber_wait_s
@@ -515,9 +521,9 @@ class RosGraph:
     def _watch(self) -> None:
         if self._cameras is not None:
             self._cameras.choose_transport()
-        silent_for = time.monotonic() - self.watched.t0
         graph = self.ros.topic_types()
         for topic, expected in self.watched.types.items():
+            silent_for = time.monotonic() - self.watched.since[topic]
             if topic.endswith(("/scan", "/odom")) and not any(u.started for u in self.ugvs.values()):
                 continue  # the UGVs are subscribed to once the exploration starts
             found = graph.get(topic, [])
