@@ -202,3 +202,7 @@ def test_a_survey_whose_vehicle_never_answers_ends_failed_with_the_links_reason_
     assert report["phase"] == "failed"
     assert "no heartbeat and position from the vehicle" in report["last_error"], report["last_error"]
     assert any("survey_failed" in e["message"] for e in report["events"])  # the link's own word, not only info
+    # in process the simulator's camera streams are counted too, with nothing on the way to lose
+    assert sorted(f["topic"] for f in report["frames"]) == ["sim:color", "sim:depth"]
+    assert all(f["received"] > 0 and f["lost"] == f["late"] == 0 for f in report["frames"]), report["frames"]
+    assert m.status().frames == tuple(m.findings().frames)
