@@ -1,15 +1,18 @@
 """`python -m app robots`: the simulated robot side as its own process, speaking only what real
 hardware speaks.
 
-    python -m app robots --scenario NAME [--speed X] [--seed N] [--set key=value ...] [--external-ugv NAME ...]
+    python -m app robots --scenario NAME [--speed X] [--pace] [--seed N] [--set key=value ...] [--external-ugv NAME ...]
 
 - the simulated PX4 over MAVLink UDP, sending where PX4 SITL sends (`sim.px4.connection`,
   udpout:127.0.0.1:14540);
 - every UGV as a TurtleBot3 on ROS 2: `/<name>/scan`, `/<name>/odom`, obeying `/<name>/cmd_vel`;
 - the UAV's cameras as realsense-ros: colour and depth Image + CameraInfo at the processing rates
   (`sim.camera.color_process_hz`, `sim.camera.depth_process_hz`), stamped at capture and published when
-  their latency has passed, rendered only while someone subscribes;
-- `/clock` at `--speed` times real time (the console runs on it with `ros2.use_sim_time`);
+  their latency has passed, rendered only while someone subscribes; the colour also as image_transport's
+  `<color_topic>/compressed` (sensor_msgs/CompressedImage, JPEG at `ros2.jpeg_quality`), encoded only
+  while someone subscribes to it;
+- `/clock` at `--speed` times real time (the console runs on it with `ros2.use_sim_time`); with
+  `--pace`, never more than PACE_LEAD_S ahead of the mission time the console publishes (`Pace`);
 - `/sim/truth` (std_msgs/String, JSON: each UGV's path length, collisions, hole falls) for the
   evaluation of a cross-process mission; the mission never subscribes to it.
 
