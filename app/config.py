@@ -144,6 +144,10 @@ class MissionConfig:
                                      "them as vehicle time)")
     exploration_timeout_s: float = param(900.0, unit="s", lo=10.0, hi=36000.0,
                                          doc="simulated time after which exploration stops with frontiers left")
+    headless_wait_s: float = param(180.0, unit="s", lo=5.0, hi=3600.0,
+                                   doc="headless (no operator to end it): a mission whose UAV link waits this "
+                                       "long of mission time in one phase (landing, someone else flying, "
+                                       "taking OFFBOARD back, a command's answer) fails with why and lands")
     min_launch_battery_pct: float = param(30.0, unit="%", lo=0.0, hi=100.0,
                                           doc="preflight: the console launches a survey only with at least this charge")
     preflight_camera_s: float = param(2.0, unit="s", lo=0.2, hi=60.0,
@@ -165,8 +169,8 @@ class Ros2Config:
                                                "the type the robot subscribes with")
     cmd_vel_stamped: bool = param(False, doc="the simulated robots (`app robots`) take geometry_msgs/TwistStamped "
                                              "(nav2 Jazzy and later); the console reads each robot's type")
-    base_scan_xyz_m: tuple[float, float, float] = param((-0.02, 0.0, 0.17), unit="m", lo=-2.0, hi=2.0,
-                                                        doc="the LiDAR in base_link (TurtleBot3 base_scan)")
+    base_scan_xyz_m: tuple[float, float, float] = param((-0.032, 0.0, 0.172), unit="m", lo=-2.0, hi=2.0,
+                                                        doc="the LiDAR in base_link (turtlebot3_burger.urdf's scan_joint)")
     color_topic: str = param("/camera/camera/color/image_raw", doc="sensor_msgs/Image, mono8, bgr8 or rgb8")
     color_info_topic: str = param("/camera/camera/color/camera_info", doc="sensor_msgs/CameraInfo")
     color_transport: str = param("auto", choices=("auto", "raw", "compressed"),
@@ -184,7 +188,8 @@ class Ros2Config:
                                   doc="a UGV whose odometry stops this long (wall time) is lost: stopped, no longer commanded")
     clock_timeout_s: float = param(5.0, unit="s", lo=0.5, hi=60.0,
                                    doc="a /clock silent this long (wall time) is continued on the wall clock, and reported")
-    publish: bool = param(False, doc="publish /map, /uav/obstacles, /NAME/initialpose and /uav/markers (always with the ros2 backend)")
+    publish: bool = param(False, doc="publish /map, /uav/obstacles (and /marking), /NAME/initialpose and "
+                                     "/uav/markers (always with the ros2 backend)")
 
 
 @dataclass(frozen=True)
@@ -400,9 +405,11 @@ class SimUgvConfig:
     lidar_range_min_m: float = param(0.12, unit="m", lo=0.0, hi=1.0, doc="closest return")
     lidar_range_max_m: float = param(3.5, unit="m", lo=0.5, hi=100.0, doc="farthest return")
     lidar_noise_m: float = param(0.01, unit="m", lo=0.0, hi=0.2, doc="range noise (sigma)")
-    lidar_dropout: float = param(0.005, lo=0.0, hi=0.9, doc="fraction of beams with no return")
+    lidar_dropout: float = param(0.005, lo=0.0, hi=0.9, doc="fraction of beams with no return (NaN: REP-117's "
+                                                            "no measurement)")
     lidar_height_m: float = param(0.17, unit="m", lo=0.02, hi=1.0, doc="scan plane above the floor")
-    lidar_x_m: float = param(-0.02, unit="m", lo=-0.5, hi=0.5, doc="scanner centre along base_link x")
+    lidar_x_m: float = param(-0.032, unit="m", lo=-0.5, hi=0.5,
+                             doc="scanner centre along base_link x (turtlebot3_burger.urdf's scan_joint)")
     odom_rate_hz: float = param(30.0, unit="Hz", lo=1.0, hi=200.0, doc="wheel odometry rate")
     odom_scale_sd: float = param(0.01, lo=0.0, hi=0.2,
                                  doc="per-robot wheel-radius error (sigma, relative) scaling distance")

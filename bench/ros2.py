@@ -62,6 +62,7 @@ class Wire:
         self.bytes: dict[str, int] = defaultdict(int)
         self.latency: list[float] = []
         self.clock = 0.0
+        self._last_cloud = b""
         n = self.ros.node
         # the colour topic the console takes (ros2.color_transport auto: the robot side's compressed one);
         # a subscriber of the raw one here would have the robot side send both
@@ -79,7 +80,9 @@ class Wire:
         self.bytes[topic] += len(raw)
 
     def _cloud(self, msg: PointCloud2) -> None:
-        if msg.width:
+        # a new cloud only: the same one published again is stamped at its republication
+        if msg.width and bytes(msg.data) != self._last_cloud:
+            self._last_cloud = bytes(msg.data)
             self.latency.append(self.clock - convert.stamp_s(msg.header.stamp))
 
 

@@ -206,3 +206,55 @@ def test_a_survey_whose_vehicle_never_answers_ends_failed_with_the_links_reason_
     assert sorted(f["topic"] for f in report["frames"]) == ["sim:color", "sim:depth"]
     assert all(f["received"] > 0 and f["lost"] == f["late"] == 0 for f in report["frames"]), report["frames"]
     assert m.status().frames == tuple(m.findings().frames)
+
+
+def test_a_headless_wait_nobody_ends_fails_the_mission_with_why_and_lands_the_uav():
+    # the operator's Hold leaves the survey interrupted_wait: with an operator it waits for them;
+    # headless nobody lands the hovering UAV, so the bound ends it (issue 28: it waited 813 s)
+    m = _mission(load_scenario("localization_single"), "mission.explore=false", "mission.headless_wait_s=5")
+    m.launch_survey()
+    while m.snapshot().link_phase != "survey":
+        m.step()
+    m.guided("hold")
+    run_to_end(m, max_sim_s=600)
+    snap = m.snapshot()
+    assert snap.phase == "failed" and "internal error" not in snap.last_error
+    assert "phase interrupted_wait" in snap.last_error and "mission.headless_wait_s = 5" in snap.last_error
+    assert snap.t < 300  # the bound, not max_sim_s, ended it
+    assert m._uav.link.phase in ("landing", "aborted")  # told to land
+
+
+def test_refusals_and_a_time_limit_end_the_headless_mission_failed_with_why_and_no_traceback(caplog):
+    from app.interfaces import UgvRefused
+    from tests.console_server import FAST
+
+    s = load_scenario("localization_single")
+    quick = [o for o in FAST if not o.startswith("sim.world.speed")]
+    m = _mission(s, *quick)
+
+    def refused():
+        raise UgvRefused("robot_1: nothing subscribes to /robot_1/cmd_vel after 10 s")
+
+    m._backend.ugvs["robot_1"].start = refused
+    m.launch_survey()
+    run_to_end(m, max_sim_s=600)
+    snap = m.snapshot()
+    assert snap.phase == "failed" and not snap.crashed  # a cause the mission knows, not a broken mission
+    assert snap.last_error == "the exploration was refused: robot_1: nothing subscribes to /robot_1/cmd_vel after 10 s"
+    late = _mission(s, *quick)
+    late.launch_survey()
+    run_to_end(late, max_sim_s=5.0)
+    assert late.snapshot().phase == "failed" and not late.snapshot().crashed
+    assert late.snapshot().last_error == "the survey did not finish within 5 s of mission time"
+    from app.backends.compose import SimProvider
+    from app.session import open_session, run_headless
+
+    session = open_session(SimProvider(s), _config(s, *quick))
+    try:
+        session.mission.launch_survey()  # launched already: the headless launch is refused
+        report = run_headless(session, max_sim_s=60)
+    finally:
+        session.close()
+    assert report["phase"] == "failed" and not session.mission.snapshot().crashed
+    assert session.mission.snapshot().last_error == "the survey was refused: cannot launch a survey in phase 'survey'"
+    assert not [r for r in caplog.records if r.exc_info]  # said in one line each, no traceback
