@@ -155,8 +155,8 @@ class RosCameras(CameraSource):
     """realsense-ros's topics. The colour frames come as sensor_msgs/Image on `ros2.color_topic`, or
     as sensor_msgs/CompressedImage (JPEG) on `<color_topic>/compressed` as image_transport offers them:
     `ros2.color_transport` chooses, and with `auto` the first watch that finds a publisher of the
-    compressed topic in the graph moves the subscription there, for good (a raw 1280x720 frame is
-    2.7 MB in bgr8, its JPEG about a tenth). Per image topic, the frames received, lost on the way
+    compressed topic in the graph moves the subscription there, for good (a raw 1280x720 mono8
+    frame is 0.92 MB, the simulated camera's as JPEG 95 0.26 MB). Per image topic, the frames received, lost on the way
     and late are counted (`frame_counts`)."""
 
     def __init__(self, ros: RosNode, config: Config, events: _Events, watched: _Watched):
