@@ -2,7 +2,7 @@
 simulator) and across processes (`app robots --pace` + the console's mission on the ros2 backend),
 on a quiet machine and beside a CPU load (two busy processes of this benchmark's own).
 
-    python bench/across.py [--quick] [--scenario NAME ...] [--speed 4] [--no-load]
+    python bench/across.py [--quick] [--scenario NAME ...] [--speed 4] [--loads quiet,loaded]
 
 Per run: success (the whole mission's criteria), mean localization error, map IoU, contacts
 (collisions, hole falls), frames received and dropped (lost on the way or late, from the report's
@@ -62,7 +62,7 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="two scenarios: " + ", ".join(QUICK))
     ap.add_argument("--scenario", action="append", default=None)
     ap.add_argument("--speed", type=float, default=4.0, help="the robot side's --speed")
-    ap.add_argument("--no-load", action="store_true", help="the quiet machine only")
+    ap.add_argument("--loads", default="quiet,loaded", help="comma-separated: quiet, loaded (two busy processes)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
     names = args.scenario or list(QUICK if args.quick else SCENARIOS)
@@ -70,7 +70,9 @@ def main() -> int:
     rows = []
     print(f"{'scenario':24s} {'load':>6s} {'where':>8s} {'ok':>3s} {'loc cm':>6s} {'IoU':>6s} {'cont':>4s} "
           f"{'frames':>7s} {'dropped':>7s} {'wall s':>7s}  readings / last error")
-    for load in (("quiet",) if args.no_load else ("quiet", "loaded")):
+    for load in args.loads.split(","):
+        if load not in ("quiet", "loaded"):
+            ap.error(f"--loads: {load!r} is neither quiet nor loaded")
         with CpuLoad(2 if load == "loaded" else 0):
             for name in names:
                 for where in ("in-proc", "across"):
