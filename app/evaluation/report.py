@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import threading
+from dataclasses import asdict
 from typing import Any
 
 import numpy as np
@@ -86,10 +87,12 @@ class Evaluator:
         expl = None if fleet is None else self.exploration(fleet, found.t if t_end is None else t_end)
         state = self.success_state(found, loc, obs, expl)
         return {"scenario": mission.site.name, "seed": mission.seed, "phase": found.phase,
+                "last_error": found.last_error,
                 "config": mission.config.shown(), "localization": loc, "obstacles": obs,
                 "exploration": expl, "timing": {**found.timing, **found.timers,
                                                 "mission_time_s": found.mission_time_s},
                 "survey": found.survey,
+                "frames": [asdict(f) for f in found.frames],
                 "success": {k: v == "pass" for k, v in state.items()}, "success_state": state,
                 "ground_truth": self.truth is not None,
                 "events": [e.as_dict() for e in mission.events() if e.level != "info"]}

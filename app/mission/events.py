@@ -13,6 +13,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import Field
 
+from app.interfaces import FrameCounts
+
 Level = Literal["debug", "info", "warning", "error"]
 Phase = Literal["idle", "survey", "map_initialised", "exploration", "done", "aborted", "failed"]
 Severity = Literal["warning", "critical"]
@@ -208,6 +210,9 @@ class MissionStatus:
     battery_plan: Annotated[BatteryPlan | None, Field(description="the survey against the battery: its time, the "
                                                                   "endurance, the sorties (null before the vehicle "
                                                                   "is heard)")] = None
+    frames: Annotated[tuple[FrameCounts, ...], Field(description="per camera stream (a ROS image topic, or the "
+                                                                 "simulator's in process): frames received, lost on "
+                                                                 "the way and late, since the backend opened")] = ()
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)

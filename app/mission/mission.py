@@ -413,7 +413,10 @@ class Mission:
             return
         if link.phase != "done":
             self._set_phase("aborted" if link.phase == "aborted" else "failed")
-            self._error(f"survey ended in phase {link.phase}")
+            # the link's own reason (no heartbeat, an upload refused...), else its phase alone
+            ev = next((e for e in reversed(link.events) if e["type"] == "survey_failed"), {})
+            why = f": {ev['reason']} (lane {ev.get('lane', '?')}, waypoint {ev.get('waypoint', '?')})" if ev else ""
+            self._error(f"survey ended in phase {link.phase}{why}")
             return
         self._self_calibrate()
         missing = []
@@ -635,7 +638,7 @@ class Mission:
 
     def _link_event(self, ev: dict[str, Any]) -> None:
         kind = ev.get("event", ev.get("type", "link"))
-        level: Level = "warning" if any(w in str(kind) for w in ("lost", "reject", "failsafe", "abort")) else "info"
+        level: Level = "warning" if any(w in str(kind) for w in ("lost", "reject", "fail", "abort")) else "info"
         detail = ", ".join(f"{k}={v}" for k, v in ev.items() if k not in ("event", "type", "t"))
         self._event(level, "uav_link", f"{kind}" + (f" ({detail})" if detail else ""))
 
@@ -756,7 +759,8 @@ class Mission:
                                  resume_available=self._why_not_resume() is None,
                                  survey_progress=survey, exploration_progress=exploration,
                                  survey_lane=lane, survey_lanes=lanes, launch_t_s=self._timers.launch_t,
-                                 relook=relook, battery_plan=self._battery_plan())
+                                 relook=relook, battery_plan=self._battery_plan(),
+                                 frames=self._backend.cameras.frame_counts())
 
     def _relook_status(self, lane: int | None) -> RelookStatus | None:
         """The re-looks for the status (None until one was wanted); `lane`: the link's, from 1."""
@@ -815,7 +819,7 @@ class Mission:
             if survey is not None and self._mount_tilt is not None:
                 survey = {**survey, "mount_calibration": self._mount_tilt.as_dict()}
             return MissionFindings(
-                t=now, phase=self._phase, resume_available=self._why_not_resume() is None,
+                t=now, phase=self._phase, last_error=self._last_error, resume_available=self._why_not_resume() is None,
                 estimator=self.config.localization.estimator, obstacle_mode=self.config.obstacles.mode,
                 uav_obstacles=self.config.mission.uav_obstacles, localization=self._localization(),
                 clusters=clusters, obstacles=obstacles, walls=walls, cloud_points=len(cloud),
@@ -823,6 +827,7 @@ class Mission:
                 fleet=None if self._fleet is None else self._fleet.figures([c.xy for c in obstacles]),
                 exploration_end_t=self._timers.span("exploration")[1], timing=self._timing(),
                 timers=self._timers.timers(now), mission_time_s=self._timers.mission_time_s(now),
+                frames=self._backend.cameras.frame_counts(),
                 survey=None if survey is None else {**survey, "frames_unplaced": self._frames_unplaced,
                                                     **self._relooks.report(), **self._sorties.summary()})
 

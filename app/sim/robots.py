@@ -1,7 +1,7 @@
 """`python -m app robots`: the simulated robot side as its own process, speaking only what real
 hardware speaks.
 
-    python -m app robots --scenario NAME [--speed X] [--seed N] [--set key=value ...] [--external-ugv NAME ...]
+    python -m app robots --scenario NAME [--speed X] [--pace] [--seed N] [--set key=value ...] [--external-ugv NAME ...]
                          [--external-truth NAME=TOPIC ...]
 
 - the simulated PX4 over MAVLink UDP, sending where PX4 SITL sends (`sim.px4.connection`,
@@ -15,8 +15,11 @@ hardware speaks.
   what the frames report, not the simulated mounting error);
 - the UAV's cameras as realsense-ros: colour and depth Image + CameraInfo at the processing rates
   (`sim.camera.color_process_hz`, `sim.camera.depth_process_hz`), stamped at capture and published when
-  their latency has passed, rendered only while someone subscribes;
-- `/clock` at `--speed` times real time (the console runs on it with `ros2.use_sim_time`);
+  their latency has passed, rendered only while someone subscribes; the colour also as image_transport's
+  `<color_topic>/compressed` (sensor_msgs/CompressedImage, JPEG at `ros2.jpeg_quality`), encoded only
+  while someone subscribes to it;
+- `/clock` at `--speed` times real time (the console runs on it with `ros2.use_sim_time`); with
+  `--pace`, never more than PACE_LEAD_S ahead of the mission time the console publishes (`Pace`);
 - `/sim/truth` (std_msgs/String, JSON: each UGV's path length, collisions, hole falls, pose and
   what they are scored from) for the evaluation of a cross-process mission; the mission never
   subscribes to it.
@@ -47,13 +50,14 @@ import numpy as np
 from geometry_msgs.msg import Twist, TwistStamped
 from nav_msgs.msg import Odometry as OdometryMsg
 from rosgraph_msgs.msg import Clock as ClockMsg
-from sensor_msgs.msg import CameraInfo, Image, LaserScan as LaserScanMsg
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, LaserScan as LaserScanMsg
 from std_msgs.msg import String
 from tf2_msgs.msg import TFMessage  # built at install from the rosidl generators (ros_msgs/tf2_msgs)
 
 from app.config import Config, load_config, warn_command_line_secrets
 from app.mavlink.transport import udp_endpoint
 from app.ros2 import convert
+from app.ros2.backend import PACE_TOPIC
 from app.ros2.cdr import tf_message
 from app.ros2.node import CLOCK_QOS, COMMAND_QOS, LATCHED_QOS, SENSOR_QOS, TF_QOS, TF_STATIC_QOS, RCLError, RosNode
 from app.samples import TransformSample
@@ -69,6 +73,10 @@ log = logging.getLogger(__name__)
 TRUTH_PERIOD_S = 1.0  # [s of simulated time] /sim/truth
 CAMERA_FRAME = "uav/camera_{}_optical"  # realsense-ros's optical frames, in the UAV's namespace
 MAX_LAG_S = 1.0  # [s] a robot side this far behind its speed lets the clock slip (and says so)
+PACE_LEAD_S = 0.5  # [s of simulated time] how far a paced robot side runs ahead of the console
+PACE_TIMEOUT_S = 10.0  # [s of wall time] a console silent this long no longer paces the robot side
+PACE_POLL_S = 0.002  # [s of wall time] a held robot side looks at the console's time this often
+PACE_ALIVE_S = 0.2  # [s of wall time] and publishes its unchanged /clock this often
 
 
 class RobotSide:
@@ -99,6 +107,10 @@ class RobotSide:
         self._next_truth = 0.0
         self._images = {"color": node.create_publisher(Image, r.color_topic, SENSOR_QOS),
                         "depth": node.create_publisher(Image, r.depth_topic, SENSOR_QOS)}
+        # the colour camera also as image_transport's compressed topic (realsense-ros offers it), JPEG
+        self._compressed = node.create_publisher(CompressedImage, f"{r.color_topic}/compressed", SENSOR_QOS)
+        self._jpeg_quality = r.jpeg_quality
+        self._wanted = {"color": False, "depth": False, "compressed": False}  # who subscribes, read each step
         self._infos = {"color": node.create_publisher(CameraInfo, r.color_info_topic, SENSOR_QOS),
                        "depth": node.create_publisher(CameraInfo, r.depth_info_topic, SENSOR_QOS)}
         self._commands: queue.SimpleQueue = queue.SimpleQueue()  # (name, v, w) from the executor thread
@@ -140,8 +152,12 @@ class RobotSide:
                 self.sim.cmd_vel(name, v, w)
             except ValueError as exc:  # a NaN from the wire: refused, as the robot's driver would
                 log.warning("%s: cmd_vel refused: %s", name, exc)
-        for kind in ("color", "depth"):  # a driver streams while it has subscribers
-            self.sim.enable(kind, self._images[kind].get_subscription_count() > 0)
+        self._wanted = {"color": self._images["color"].get_subscription_count() > 0,
+                        "depth": self._images["depth"].get_subscription_count() > 0,
+                        "compressed": self._compressed.get_subscription_count() > 0}
+        # a driver streams while it has subscribers, and encodes only what someone takes
+        self.sim.enable("color", self._wanted["color"] or self._wanted["compressed"])
+        self.sim.enable("depth", self._wanted["depth"])
         color, depth = self.throttle.wanted()
         out = self.sim.step(self.vehicle.true_pose(), color=color, depth=depth)
         self.vehicle.step(out.t_s)
@@ -159,7 +175,11 @@ class RobotSide:
             for f in frames:
                 a = f.image if kind == "color" else f.depth
                 self._infos[kind].publish(convert.camera_info_msg(f.K, camera.width, camera.height, f.stamp_s, frame_id))
-                self._images[kind].publish(convert.image_msg(a, f.stamp_s, frame_id))
+                if self._wanted[kind]:
+                    self._images[kind].publish(convert.image_msg(a, f.stamp_s, frame_id))
+                if kind == "color" and self._wanted["compressed"]:
+                    self._compressed.publish(convert.compressed_image_msg(a, f.stamp_s, frame_id,
+                                                                          quality=self._jpeg_quality))
         for name, scan in out.scans.items():
             self._scans[name].publish(convert.scan_msg(scan, f"{name}/base_scan"))
         for name, odom in out.odometry.items():
@@ -167,11 +187,14 @@ class RobotSide:
         if out.odometry:
             self._tf.publish(tf_message(TransformSample(o.stamp_s, o.frame_id, o.child_frame_id, o.T_odom_base)
                                         for o in out.odometry.values()))
-        self._clock.publish(ClockMsg(clock=convert.ros_time(out.t_s)))
+        self.publish_clock()
         if out.t_s >= self._next_truth:
             self._next_truth = out.t_s + TRUTH_PERIOD_S
             record = {n: {k: v for k, v in rec.items() if k != "stuck"} for n, rec in self.sim.truth().items()}
             self._truth.publish(String(data=json.dumps({"t": out.t_s, "ugvs": record})))
+
+    def publish_clock(self) -> None:
+        self._clock.publish(ClockMsg(clock=convert.ros_time(self.sim.t_s)))
 
     def close(self) -> None:
         self.end.close()
@@ -196,12 +219,44 @@ class RemoteTruth:
         return SimTruth(self.scenario, World(self.scenario), lambda: dict(latest))
 
 
-def run(side: RobotSide, speed: float, stop: threading.Event) -> None:
-    """Step at `speed` times real time until `stop`."""
+class Pace:
+    """`--pace`: the robot side's clock kept within PACE_LEAD_S of the mission time the console has
+    come to, which the console publishes on PACE_TOPIC (app/ros2/backend.py), so that a console
+    slower than `--speed` (a loaded machine) is waited for instead of left behind. Until a console
+    is heard, and after it has been silent for PACE_TIMEOUT_S of wall time (it exited), the clock
+    runs at `--speed` alone."""
+
+    def __init__(self, ros: RosNode):
+        self._t: float | None = None
+        self._heard = 0.0
+        ros.node.create_subscription(ClockMsg, PACE_TOPIC, self._on_console, CLOCK_QOS)
+
+    def _on_console(self, msg: ClockMsg) -> None:
+        self._t, self._heard = convert.stamp_s(msg.clock), time.monotonic()
+
+    def limit(self) -> float | None:
+        """The simulated time [s] the robot side may run to now (None: no console to follow)."""
+        if self._t is None or time.monotonic() - self._heard > PACE_TIMEOUT_S:
+            return None
+        return self._t + PACE_LEAD_S
+
+
+def run(side: RobotSide, speed: float, stop: threading.Event, pace: Pace | None = None) -> None:
+    """Step at `speed` times real time until `stop`; with `pace`, never further ahead of the console."""
     wall0, sim0 = time.monotonic(), side.sim.t_s
-    slips, next_say = 0, 0.0
+    slips, next_say, next_alive = 0, 0.0, 0.0
     while not stop.is_set():
         target = sim0 + (time.monotonic() - wall0) * speed
+        if pace is not None and (limit := pace.limit()) is not None and target > limit:
+            # held for the console: real time counts on from here, so no burst follows the release
+            wall0, sim0 = time.monotonic(), max(limit, side.sim.t_s)
+            if side.sim.t_s >= limit:
+                if time.monotonic() >= next_alive:  # the same time again: held, not dead (RosClock's
+                    next_alive = time.monotonic() + PACE_ALIVE_S  # stall fallback is for a robot side that died)
+                    side.publish_clock()
+                stop.wait(PACE_POLL_S)
+                continue
+            target = limit
         if side.sim.t_s < target:
             side.step()
             if target - side.sim.t_s > MAX_LAG_S:
@@ -219,6 +274,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m app robots", description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", default="full_two_ugvs", help="built-in scenario name or TOML file")
     ap.add_argument("--speed", type=float, default=1.0, help="times real time (the /clock rate)")
+    ap.add_argument("--pace", action="store_true",
+                    help=f"never run more than {PACE_LEAD_S:g} s of simulated time ahead of the console's "
+                         f"{PACE_TOPIC} (a console slower than --speed is waited for)")
     ap.add_argument("--seed", type=int, default=None, help="random seed (default: the scenario's)")
     ap.add_argument("--config", default=None, help="config.toml to read")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
@@ -250,10 +308,11 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    log.info("robots of %s: %s on ROS 2, the simulated PX4 on %s, /clock at %gx", scenario.name,
-             ", ".join(side.ugvs) or "none", config.sim.px4.connection, args.speed)
+    log.info("robots of %s: %s on ROS 2, the simulated PX4 on %s, /clock at %gx%s", scenario.name,
+             ", ".join(side.ugvs) or "none", config.sim.px4.connection, args.speed,
+             f", paced by the console's {PACE_TOPIC}" if args.pace else "")
     try:
-        run(side, args.speed, stop)
+        run(side, args.speed, stop, Pace(ros) if args.pace else None)
     except KeyboardInterrupt:
         pass
     finally:
