@@ -83,17 +83,20 @@ def test_an_external_robot_that_drives_is_scored_from_its_reported_motion_not_a_
             key, source = ("", f"truth topic /{u.name}/ground_truth") if truth_topic else ("odom_", "reported odometry")
             driven, ox, oy = (robot()[key + k] for k in ("path_m", "x", "y"))
 
-            def scored() -> bool:  # /sim/truth comes once a second of the robot side's clock
-                return abs(truth.ugv_record().get(u.name, {}).get("path_length_m", 0.0) - driven) < 0.02
+            # the robot side places it where that pose says (odom = its start pose), not at its start
+            c, s = math.cos(math.radians(u.pose[2])), math.sin(math.radians(u.pose[2]))
+            placed = (u.pose[0] + c * ox - s * oy, u.pose[1] + s * ox + c * oy)
 
-            _step_until(m, scored, timeout_s=60, what=f"/sim/truth to report the {driven:.2f} m driven")
+            def scored() -> bool:  # /sim/truth comes once a second of the robot side's clock, the last odometry after it
+                rec = truth.ugv_record().get(u.name, {})
+                return abs(rec.get("path_length_m", 0.0) - driven) < 0.02 and \
+                    math.dist(rec.get("pose", (math.inf, math.inf))[:2], placed) < 0.01
+
+            _step_until(m, scored, timeout_s=60, what=f"/sim/truth to report the {driven:.2f} m driven, placed at {placed}")
             expl = session.report()["exploration"]
             assert abs(expl["path_length_m"] - driven) < 0.02 and expl["scored_from"] == {u.name: source}
             assert expl["collisions"] == 0 and expl["hole_falls"] == 0
-            # the robot side placed it where that pose says (odom = its start pose), not at its start
             x, y, _ = truth.ugv_record()[u.name]["pose"]
-            c, s = math.cos(math.radians(u.pose[2])), math.sin(math.radians(u.pose[2]))
-            assert math.hypot(x - (u.pose[0] + c * ox - s * oy), y - (u.pose[1] + s * ox + c * oy)) < 0.01
             assert math.hypot(x - u.pose[0], y - u.pose[1]) > 0.2
         finally:
             session.close()

@@ -26,7 +26,7 @@ import pytest
 
 pytest.importorskip("rclpy")
 
-from geometry_msgs.msg import Twist  # noqa: E402
+from geometry_msgs.msg import PoseWithCovarianceStamped, Twist  # noqa: E402
 from nav_msgs.msg import Odometry as OdometryMsg  # noqa: E402
 from sensor_msgs.msg import LaserScan as LaserScanMsg  # noqa: E402
 from visualization_msgs.msg import Marker  # noqa: E402
@@ -39,7 +39,7 @@ from app.ros2 import backend as ros_backend, convert  # noqa: E402
 from app.ros2.cdr import TYPESTORE, ros_message  # noqa: E402
 from app.ros2.node import RosNode  # noqa: E402
 from app.ros2.outputs import MARKING_TOPIC, MARKING_Z_M, RosOutputs, marking_sample  # noqa: E402
-from app.samples import OBSTACLES_TOPIC, CloudSample, LogSample  # noqa: E402
+from app.samples import OBSTACLES_TOPIC, CloudSample, LogSample, OdometrySample, PoseSample  # noqa: E402
 from app.session import open_session, run_headless  # noqa: E402
 from app.sim.lidar import Lidar  # noqa: E402
 from app.sim.scenario import load_scenario  # noqa: E402
@@ -174,6 +174,37 @@ def test_a_late_volatile_subscriber_in_another_process_marks_the_republished_clo
         if proc is not None:
             proc.kill()
             proc.communicate(timeout=30)
+        ros.close()
+
+
+def test_a_late_volatile_amcl_gets_the_initial_pose_again_until_the_robot_drives(domain):
+    ros, amcl = RosNode("test_outputs"), RosNode("test_amcl")
+    outputs = RosOutputs(ros, ["robot_1"])
+    got: list = []
+    try:
+        t = 100.0
+        outputs.add(PoseSample(t, "/robot_1/initial_pose", "map", pose2d(1.0, 2.0, 0.5), np.eye(6) * 1e-4, t - 1.0))
+        # AMCL's initialpose subscription is volatile: it joins after that publication
+        amcl.node.create_subscription(PoseWithCovarianceStamped, "/robot_1/initialpose", got.append, 10)
+        deadline = time.monotonic() + 120
+        while not got:  # mission time goes on; the pose is published again every 2 s of it
+            assert time.monotonic() < deadline, "the initial pose never reached the late subscriber"
+            t += 0.5
+            outputs.add(LogSample(t, "info", "test", "tick"))
+            time.sleep(0.05)
+        msg = got[-1]
+        assert msg.header.frame_id == "map" and (msg.pose.pose.position.x, msg.pose.pose.position.y) == (1.0, 2.0)
+        assert 100.0 < msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9 <= t  # stamped when published again
+        # the exploration drives the robot (the mission reads its odometry): never again, or AMCL would reset
+        driven = t
+        outputs.add(OdometrySample(t, "/robot_1/odom", "robot_1/odom", "robot_1/base_footprint", np.eye(4), 0.1, 0.0, t))
+        for _ in range(20):
+            t += 0.5
+            outputs.add(LogSample(t, "info", "test", "tick"))
+        time.sleep(1.0)  # room for a wrong one to arrive (one late from before carries its older stamp)
+        assert all(m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 <= driven for m in got)
+    finally:
+        amcl.close()
         ros.close()
 
 

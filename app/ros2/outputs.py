@@ -31,9 +31,10 @@ with the time of that publication: nav2's obstacle layer subscribes volatile, an
 subscriber that joins after the survey gets no history; and it looks up TF at the cloud's stamp
 (the cloud into its global frame, its `sensor_frame` for the range origin), which TF keeps for
 about 10 s only. The points are in `map`, a fixed frame: the stamp says when they hold, and they
-still do. The initial poses are not: AMCL takes every message on
-initialpose as a reset of its filter, and one published again while the robot drives would throw
-its localization back to the start.
+still do. The initial poses are published again too, restamped the same way, but only until the
+exploration drives their robot (its first odometry sample): AMCL takes every message on
+initialpose as a reset of its filter, harmless while the robot stands where the pose says, and
+one published again while it drives would throw its localization back to the start.
 """
 
 from __future__ import annotations
@@ -98,11 +99,16 @@ class RosOutputs:
         self._markers_changed = False
         self._next_markers = -np.inf
         self._clouds: list[CloudSample] = []  # the last obstacle cloud in each form, published again
+        self._initial: dict[str, PoseSample] = {}  # UGV -> its last initial pose, published again until it drives
         self._next_republish = -np.inf
 
     def add(self, s: Sample) -> None:
         self._markers_from(s)
         self._tf_from(s)
+        if isinstance(s, PoseSample) and s.topic.endswith(INITIAL_POSE):
+            self._initial[s.topic.strip("/").split("/")[0]] = s
+        elif isinstance(s, OdometrySample):  # the mission reads a UGV's odometry once it drives it
+            self._initial.pop(s.topic.strip("/").split("/")[0], None)
         if isinstance(s, CloudSample) and s.topic == OBSTACLES_TOPIC:
             self._clouds = [s, marking_sample(s)]
             for cloud in self._clouds:
@@ -112,8 +118,8 @@ class RosOutputs:
             self._publish(s)
         if s.t >= self._next_republish:
             self._next_republish = s.t + REPUBLISH_PERIOD_S
-            for cloud in self._clouds:
-                self._publish(dataclasses.replace(cloud, t=s.t, stamp=s.t))
+            for again in (*self._clouds, *self._initial.values()):
+                self._publish(dataclasses.replace(again, t=s.t, stamp=s.t))
         if self._markers_changed and s.t >= self._next_markers:
             self._next_markers, self._markers_changed = s.t + MARKERS_PERIOD_S, False
             self._markers.publish(convert.markers_msg(s.t, ids=self._marker_ids, ugvs=self._ugvs,
