@@ -191,8 +191,9 @@ def test_the_disk_budget_stops_the_recording_with_a_warning_and_deletes_nothing(
         # Reset: the new, idle mission says before a launch that it would not be recorded ...
         assert c.http.post("/api/abort", json={}).status_code in (200, 409)
         _reset(c)
-        alarm = wait_for(lambda: _alarm(c), timeout_s=60, what="the idle mission's recording warning")
-        assert "next mission will not be recorded" in alarm["text"]
+        # (the status is published by the stepping thread: the old mission's alarm may be read first)
+        wait_for(lambda: "next mission will not be recorded" in (_alarm(c) or {}).get("text", ""), timeout_s=60,
+                 what="the idle mission's recording warning")
         c.wait_preflight()
         assert c.http.post("/api/survey", json={}).status_code == 200  # the mission is not refused, ...
         wait_for(lambda: "not recording this mission" in (_alarm(c) or {}).get("text", ""), timeout_s=60,
@@ -205,5 +206,5 @@ def test_the_disk_budget_stops_the_recording_with_a_warning_and_deletes_nothing(
         _reset(c)  # a new mission looks at the directory at its first step
         t0 = c.console.mission.snapshot().t
         wait_for(lambda: c.console.mission.snapshot().t > t0 + 1.0, timeout_s=60, what="the new mission's first steps")
-        assert _alarm(c) is None
+        wait_for(lambda: _alarm(c) is None, timeout_s=60, what="the warning to clear")
     assert _files(rec_dir).keys() == {stream.path.name} and stream.path.stat().st_size == size
