@@ -14,7 +14,6 @@ import json
 import math
 import os
 import queue
-import random
 import subprocess
 import sys
 import threading
@@ -48,17 +47,10 @@ from pipeline.occupancy import LogOddsGrid, scan_points  # noqa: E402
 from tests.console_server import FAST, wait_for  # noqa: E402
 from tests.nav2_costmap import (GLOBAL_SOURCE, LOCAL_SOURCE, Costmap, cloud_points, lethal,  # noqa: E402
                                 readme_source)
+from tests.test_ros2 import domain  # noqa: E402,F401  (each test its own ROS_DOMAIN_ID)
 from tests.test_sim_geometry import world_with  # noqa: E402  (the closed 4 x 3 m arena of the geometry tests)
 
 ROOT = Path(__file__).resolve().parent.parent
-
-
-@pytest.fixture()
-def domain(monkeypatch) -> int:
-    d = random.randint(1, 200)
-    monkeypatch.setenv("ROS_DOMAIN_ID", str(d))
-    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    return d
 
 
 @pytest.fixture(scope="module")
@@ -142,7 +134,8 @@ def test_every_obstacle_and_hole_the_survey_found_is_marked_by_nav2s_obstacle_la
     assert checked >= len(found)  # every point was in some window
 
 
-def test_a_late_volatile_subscriber_in_another_process_marks_the_republished_cloud(domain, holes):
+@pytest.mark.usefixtures("domain")
+def test_a_late_volatile_subscriber_in_another_process_marks_the_republished_cloud(holes):
     cloud, (x, y, yaw), scenario = holes
     area = scenario.site().area
     ros = RosNode("test_outputs")
@@ -177,7 +170,8 @@ def test_a_late_volatile_subscriber_in_another_process_marks_the_republished_clo
         ros.close()
 
 
-def test_a_late_volatile_amcl_gets_the_initial_pose_again_until_the_robot_drives(domain):
+@pytest.mark.usefixtures("domain")
+def test_a_late_volatile_amcl_gets_the_initial_pose_again_until_the_robot_drives():
     ros, amcl = RosNode("test_outputs"), RosNode("test_amcl")
     outputs = RosOutputs(ros, ["robot_1"])
     got: list = []
@@ -245,8 +239,8 @@ class _WallClock:
     sleep = staticmethod(time.sleep)
 
 
-def test_a_topic_is_said_silent_counted_from_its_subscription_or_its_publisher_not_the_console_start(domain,
-                                                                                                      monkeypatch):
+@pytest.mark.usefixtures("domain")
+def test_a_topic_is_said_silent_counted_from_its_subscription_or_its_publisher_not_the_console_start(monkeypatch):
     clock = _WallClock()
     monkeypatch.setattr(ros_backend, "time", clock)
     graph = ros_backend.RosGraph(load_config(None, ["ros2.topic_timeout_s=5.0"]), lambda: 0.0)

@@ -53,6 +53,17 @@ def _integrate(x: float, y: float, yaw: float, ds: float, dyaw: float) -> tuple[
     return x + ds * math.cos(mid), y + ds * math.sin(mid), float(wrap_angle(yaw + dyaw))
 
 
+def placed_at(world: World, name: str, pose: tuple[float, float, float]) -> tuple[str | None, list]:
+    """UGV `name` put at `pose` in `world`: what its footprint overlaps there (a wall, an obstacle,
+    another UGV; None: nothing) and the holes under it (a simulated robot's step and a reported one's pose)."""
+    world.set_ugv_pose(name, *pose)
+    obstacles, holes, wall = world.ugv_contacts(name)
+    others = [n for n, p in world.ugv_poses.items()
+              if n != name and math.hypot(p[0] - pose[0], p[1] - pose[1]) < 2 * UGV_RADIUS_M]
+    what = "wall" if wall else f"obstacle {obstacles[0]}" if obstacles else f"ugv {others[0]}" if others else None
+    return what, holes
+
+
 class Ugv:
     """One simulated UGV in a World; `rng` is its own stream (odometry errors and noise)."""
 
@@ -127,17 +138,13 @@ class Ugv:
             return []
         old = self.pose
         new = _integrate(*old, ds, dyaw)
-        self.world.set_ugv_pose(self.name, *new)
-        obstacles, holes, wall = self.world.ugv_contacts(self.name)
-        others = [n for n, p in self.world.ugv_poses.items()
-                  if n != self.name and math.hypot(p[0] - new[0], p[1] - new[1]) < 2 * UGV_RADIUS_M]
+        what, holes = placed_at(self.world, self.name, new)
         events = []
-        if obstacles or wall or others:
+        if what is not None:
             self.world.set_ugv_pose(self.name, *old)
             self.v = self.w = 0.0
             self._odom_twist = (0.0, 0.0)
             if self._free_m > CONTACT_RESET_M:
-                what = "wall" if wall else f"obstacle {obstacles[0]}" if obstacles else f"ugv {others[0]}"
                 events.append(ContactEvent(t_s, self.name, "collision", what, old))
                 self.collisions += 1
                 log.info("%s collided with %s at t=%.2f s", self.name, what, t_s)
@@ -234,14 +241,10 @@ class ReportedUgv:
             self.path_length_m += ds
             self._free_m += ds
         self._pose = new
-        self.world.set_ugv_pose(self.name, *new)
-        obstacles, holes, wall = self.world.ugv_contacts(self.name)
-        others = [n for n, p in self.world.ugv_poses.items()
-                  if n != self.name and math.hypot(p[0] - new[0], p[1] - new[1]) < 2 * UGV_RADIUS_M]
+        what, holes = placed_at(self.world, self.name, new)
         events = []
-        if obstacles or wall or others:
+        if what is not None:
             if self._free_m > CONTACT_RESET_M:
-                what = "wall" if wall else f"obstacle {obstacles[0]}" if obstacles else f"ugv {others[0]}"
                 events.append(ContactEvent(t_s, self.name, "collision", what, new))
                 self.collisions += 1
                 log.info("%s (its reported pose) overlaps %s at t=%.2f s", self.name, what, t_s)
