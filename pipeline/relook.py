@@ -22,7 +22,7 @@ import numpy as np
 
 from pipeline.params import param
 from pipeline.survey import CameraFov, SurveyParams, SurveyPlan, plan_survey
-from pipeline.survey import _leg_time as leg_time  # the survey's own rest-to-rest leg model
+from pipeline.survey import leg_time  # the survey's own rest-to-rest leg model
 
 Box = tuple[float, float, float, float]  # x0, y0, x1, y1 [m] in map
 

@@ -148,7 +148,7 @@ def _chord(poly_uv: np.ndarray, v: float) -> tuple[float, float] | None:
     return (min(us), max(us)) if us else None
 
 
-def _leg_time(d: float, v: float, a: float) -> float:
+def leg_time(d: float, v: float, a: float) -> float:
     """Rest-to-rest time [s] over `d` [m] with speed limit `v` and acceleration `a` (trapezoid)."""
     if d <= 0:
         return 0.0
@@ -162,8 +162,8 @@ def _flight_time(start: np.ndarray, xy: np.ndarray, speeds, height_m: float,
     """(horizontal length [m], duration [s]) of a flight: climb at `start`, rest-to-rest legs
     through `xy` at `speeds`, descent where the last leg ends."""
     dists = np.linalg.norm(np.diff(np.vstack([start, xy]), axis=0), axis=1)
-    t = sum(_leg_time(float(d), float(v), limits.accel_mps2) for d, v in zip(dists, speeds))
-    t += _leg_time(height_m, limits.climb_speed_mps, limits.accel_mps2) + height_m / limits.descent_speed_mps
+    t = sum(leg_time(float(d), float(v), limits.accel_mps2) for d, v in zip(dists, speeds))
+    t += leg_time(height_m, limits.climb_speed_mps, limits.accel_mps2) + height_m / limits.descent_speed_mps
     return float(dists.sum()), float(t)
 
 

@@ -108,7 +108,7 @@ def test_where_to_look_last_sighting_expected_area_or_the_cells_no_frame_covered
     r = _relooks()
     short = [ShortUgv("robot_1", 3, 6, "marker 3: 6 readings, needs at least 10", (1.0, 1.2)),
              ShortUgv("robot_2", 7, 0, "marker 7 never seen", None)]
-    flight = r.next_flight(short, now_s=100.0, battery_pct=80.0, here_xy=(0.2, 0.2))
+    flight = r.next_flight(short, now_s=100.0, battery_pct=80.0, drain_pct_s=None, here_xy=(0.2, 0.2))
     assert flight is not None and flight.number == 1 and flight.ugvs == ("robot_1", "robot_2")
     by_ugv = {t.ugv: t for t in flight.targets}
     assert by_ugv["robot_1"].box == pytest.approx((0.4, 0.6, 1.6, 1.8)) and "last seen at (1.00, 1.20)" in by_ugv["robot_1"].why
@@ -127,7 +127,7 @@ def test_where_to_look_last_sighting_expected_area_or_the_cells_no_frame_covered
     for x in (0.5, 1.5, 2.5):
         for y in (0.5, 1.5, 2.5):
             r.saw(_looking_down(x, y), _K(color), color.width_px, color.height_px)
-    flight = r.next_flight(short[1:], now_s=100.0, battery_pct=80.0, here_xy=(0.2, 0.2))
+    flight = r.next_flight(short[1:], now_s=100.0, battery_pct=80.0, drain_pct_s=None, here_xy=(0.2, 0.2))
     assert flight is not None and "cells no processed colour frame covered" in flight.targets[0].why
     x0, _, x1, _ = flight.targets[0].box
     assert x0 >= 3.0 and x1 <= 3.9 + 1e-9  # the strip at x > 3.3 m that no frame saw, inside the margin
@@ -135,33 +135,33 @@ def test_where_to_look_last_sighting_expected_area_or_the_cells_no_frame_covered
     r.flights.clear()
     for y in (0.5, 2.5):
         r.saw(_looking_down(3.5, y), _K(color), color.width_px, color.height_px)
-    assert r.next_flight(short[1:], now_s=100.0, battery_pct=80.0, here_xy=(0.2, 0.2)) is None
+    assert r.next_flight(short[1:], now_s=100.0, battery_pct=80.0, drain_pct_s=None, here_xy=(0.2, 0.2)) is None
     assert "nothing to look at again" in r.refused and "robot_2 (marker 7) never seen" in r.refused
 
 
 def test_no_relook_beyond_the_battery_or_the_maximum():
     short = [ShortUgv("robot_1", 3, 6, "marker 3: 6 readings, needs at least 10", (1.0, 1.2))]
     r = _relooks(min_battery_pct=40.0)
-    r.battery(0.0, 100.0)  # 58 % used in 100 s of flight: a re-look of ~35 s needs ~20 %
-    assert r.next_flight(short, now_s=100.0, battery_pct=42.0, here_xy=(0.2, 0.2)) is None
+    # 0.58 %/s (58 % in 100 s of flight): a re-look of ~35 s needs ~20 %
+    assert r.next_flight(short, now_s=100.0, battery_pct=42.0, drain_pct_s=0.58, here_xy=(0.2, 0.2)) is None
     assert "relook.min_battery_pct = 40 %" in r.refused and "battery 42 %" in r.refused
-    assert r.next_flight(short, now_s=100.0, battery_pct=float("nan"), here_xy=(0.2, 0.2)) is None
+    assert r.next_flight(short, now_s=100.0, battery_pct=75.0, drain_pct_s=0.58, here_xy=(0.2, 0.2)) is not None
+    r.flights.clear()
+    assert r.next_flight(short, now_s=100.0, battery_pct=float("nan"), drain_pct_s=0.58, here_xy=(0.2, 0.2)) is None
     assert "no battery charge" in r.refused
-    r.battery(100.0, 42.0)
-    r.battery(101.0, 100.0)  # a fresh battery: the drain counts from here
-    r.battery(150.0, 60.0)  # 40 % in 49 s: a re-look of ~38 s would end under 40 % (from the old anchor: 50 %)
-    assert r.next_flight(short, now_s=150.0, battery_pct=60.0, here_xy=(0.2, 0.2)) is None
+    assert r.next_flight(short, now_s=150.0, battery_pct=60.0, drain_pct_s=0.82, here_xy=(0.2, 0.2)) is None
     assert "battery 60 % would end at about" in r.refused
-    assert r.next_flight(short, now_s=100.0, battery_pct=80.0, here_xy=(0.2, 0.2), battery_low=True) is None
+    assert r.next_flight(short, now_s=100.0, battery_pct=80.0, drain_pct_s=None, here_xy=(0.2, 0.2),
+                         battery_low=True) is None
     assert "reports its battery low (80 %)" in r.refused
     r = _relooks(max_flights=1)
-    assert r.next_flight(short, now_s=10.0, battery_pct=90.0, here_xy=(0.2, 0.2)) is not None
+    assert r.next_flight(short, now_s=10.0, battery_pct=90.0, drain_pct_s=None, here_xy=(0.2, 0.2)) is not None
     r.ended(40.0, 88.0, {"robot_1": 8}, set())
-    assert r.next_flight(short, now_s=40.0, battery_pct=88.0, here_xy=(0.2, 0.2)) is None
+    assert r.next_flight(short, now_s=40.0, battery_pct=88.0, drain_pct_s=None, here_xy=(0.2, 0.2)) is None
     assert r.refused == "no re-look left (relook.max_flights = 1)"
     assert r.said().startswith("after 1 re-look: re-look 1 for robot_1")
     r = _relooks(max_flights=0)
-    assert r.next_flight(short, now_s=10.0, battery_pct=90.0, here_xy=(0.2, 0.2)) is None
+    assert r.next_flight(short, now_s=10.0, battery_pct=90.0, drain_pct_s=None, here_xy=(0.2, 0.2)) is None
     assert "re-looks are off" in r.refused
 
 

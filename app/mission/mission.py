@@ -173,7 +173,6 @@ class Mission:
             for image in depth:
                 self._timed("pointcloud", self._process_depth, image, now)
             if self._phase == "survey":
-                self._relooks.battery(now, self._link.telemetry.battery_pct)
                 self._sorties.update(now)
                 if self._link.done:
                     self._end_survey()
@@ -461,7 +460,9 @@ class Mission:
                           None if self._localizer is None else self._localizer.last_seen(u.marker_id))
                  for u in self._localization() if u.state != "localized"]
         tel = self._link.telemetry
+        e = self._endurance()
         flight = self._relooks.next_flight(short, now_s=self._t, battery_pct=tel.battery_pct,
+                                           drain_pct_s=None if e is None else e.drain_pct_s,
                                            here_xy=tel.position_enu[:2],
                                            battery_low=tel.battery_charge_state >= mav.MAV_BATTERY_CHARGE_STATE_LOW)
         if flight is None:

@@ -10,8 +10,8 @@ Where to look, per UGV short of readings, from what the mission itself knows:
 A re-look is one flight of the survey's own kind (app/mission/uav.py, app/mavlink/link.py: take-off,
 offboard setpoints or a PX4 mission, landing at home) at the survey height and speeds, flown only
 while `relook.max_flights` allows and the battery is predicted to keep `relook.min_battery_pct`
-at its end: the charge now less the drain measured since the launch (telemetry's battery %) times
-the planned duration. Each flight is kept with why it was flown and the readings before and after,
+at its end: the charge now less the planned duration times the one drain the sorties know
+(app/mission/sorties.py: measured in this console's flights across swaps, else nominal). Each flight is kept with why it was flown and the readings before and after,
 for the status, the events and the report.
 """
 
@@ -26,8 +26,6 @@ from app.site import BOARD_SIZE_M, Site
 from pipeline.relook import Coverage, RelookParams, RelookTarget, clipped, ground_footprint, plan_relook, square_at
 from pipeline.survey import CameraFov, SurveyParams, SurveyPlan
 
-
-SWAPPED_PCT = 5.0  # [%] a charge this much above the last one is a fresh battery (a swap), not a reading's jitter
 
 
 @dataclass(frozen=True)
@@ -95,17 +93,6 @@ class Relooks:
         self.coverage = Coverage(site.area, params.cell_m, inset_m=BOARD_SIZE_M / 2)
         self.flights: list[RelookFlight] = []
         self.refused = ""  # why the last re-look wanted was not flown ("" when none was refused)
-        self._battery0: tuple[float, float] | None = None  # (t [s], %): the first charge reported in flight
-        self._battery_last = math.nan  # [%] the newest charge reported
-
-    def battery(self, now_s: float, pct: float) -> None:
-        """The charge telemetry reports during the survey: the first one anchors the drain, and so
-        does one that rose (a battery swapped between flights: the old anchor would hide the drain)."""
-        if not math.isfinite(pct):
-            return
-        if self._battery0 is None or pct > self._battery_last + SWAPPED_PCT:
-            self._battery0 = (now_s, pct)
-        self._battery_last = pct
 
     @property
     def active(self) -> RelookFlight | None:
@@ -128,9 +115,11 @@ class Relooks:
         flight.localized = tuple(n for n in flight.ugvs if n in localized)
         return flight
 
-    def next_flight(self, short: list[ShortUgv], *, now_s: float, battery_pct: float, here_xy,
-                    battery_low: bool = False) -> RelookFlight | None:
+    def next_flight(self, short: list[ShortUgv], *, now_s: float, battery_pct: float, drain_pct_s: float | None,
+                    here_xy, battery_low: bool = False) -> RelookFlight | None:
         """The re-look to fly now for the UGVs in `short`, or None with `refused` saying why not.
+        `drain_pct_s`: the battery's drain [%/s] the sorties measured or took as nominal
+        (app/mission/sorties.py endurance; None: not known, the flight is not refused for it);
         `battery_low`: the vehicle itself reports its charge low (BATTERY_STATUS charge_state)."""
         p = self.params
         self.refused = ""
@@ -153,7 +142,7 @@ class Relooks:
             here = np.asarray(self.site.uav_start, float)
         plan = plan_relook(list(targets), self.survey, lanes=p.lanes, cameras=self.cameras, start_xy=here,
                            home_xy=self.site.uav_start)
-        needed = self._drain_pct_per_s(now_s, battery_pct) * plan.duration_s
+        needed = (drain_pct_s or 0.0) * plan.duration_s
         if battery_pct - needed < p.min_battery_pct:
             self.refused = (f"re-look not flown: battery {battery_pct:.0f} % would end at about "
                             f"{battery_pct - needed:.0f} % after its {plan.duration_s:.0f} s, under "
@@ -199,13 +188,6 @@ class Relooks:
         parts = [f.summary() for f in self.flights] + ([self.refused] if self.refused else [])
         n = len(self.flights)
         return f"after {n} re-look{'s' if n != 1 else ''}: " + "; ".join(parts)
-
-    def _drain_pct_per_s(self, now_s: float, pct: float) -> float:
-        """Charge used per second since the first charge reported in flight [%/s] (0 before a drain shows)."""
-        if self._battery0 is None or now_s <= self._battery0[0]:
-            return 0.0
-        t0, pct0 = self._battery0
-        return max(pct0 - pct, 0.0) / (now_s - t0)
 
 
 def _pct(v: float | None) -> float | None:
