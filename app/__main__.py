@@ -42,7 +42,8 @@ def main(argv: list[str] | None = None) -> int:
     mission = sub.add_parser("mission", help="a whole mission headless, as fast as the machine allows")
     _common(mission)
     mission.add_argument("--seed", type=int, default=None, help="random seed (default: the scenario's)")
-    mission.add_argument("--report", default=None, help="write the JSON report here")
+    mission.add_argument("--report", default=None,
+                         help="write the JSON report here (exit status 1 when the mission failed or was aborted)")
     sub.add_parser("sweep", help="many headless missions over scenarios, seeds and settings, on all cores or Ray",
                    add_help=False)
     sub.add_parser("vehicle", help="the simulated PX4 and its world alone, over UDP", add_help=False)
@@ -96,7 +97,8 @@ def main(argv: list[str] | None = None) -> int:
             f.write(text + "\n")
     else:
         print(text)
-    return 0
+    # a script or CI step sees a failed or aborted mission in the exit status, not only in the report
+    return 0 if report["phase"] in ("done", "map_initialised") else 1
 
 
 def _provider(config: Config, scenario: Scenario):

@@ -69,9 +69,14 @@ def test_survey_only_thesis_against_default_on_the_same_flight():
 
 
 @pytest.mark.slow
-def test_a_ugv_that_cannot_be_localized_is_named_with_the_reason():
-    s = load_scenario("localization_single")
-    r = run_scenario(_config(s, "mission.explore=false", "localization.min_readings=5000"), s)
+def test_a_ugv_that_cannot_be_localized_is_named_with_the_reason_and_the_command_exits_1(tmp_path):
+    out = tmp_path / "report.json"
+    done = subprocess.run([sys.executable, "-m", "app", "mission", "--scenario", "localization_single",
+                           "--set", "mission.explore=false", "--set", "localization.min_readings=5000",
+                           "--set", "relook.max_flights=0", "--report", str(out)],
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 1, done.stderr[-3000:]  # a script sees the failure, not only the report
+    r = json.loads(out.read_text())
     assert r["phase"] == "failed" and not r["success"]["ugvs_localized"]
     row = r["localization"]["ugvs"][0]
     assert row["estimated_pose"] is None and "5000" in row["reason"]
