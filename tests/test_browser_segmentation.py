@@ -109,6 +109,8 @@ def test_threshold_change_visibly_changes_the_segmentation_layer_and_the_camera_
             assert _png(cam_shot).std() > 10  # an image, not a blank box
             assert int(page.locator("#camera-color").get_attribute("data-frames")) >= 2  # a stream, not one image
             page.locator("#camera-color").click()  # resume
+            # the rest of the survey only has to end: at 20x, as the operator's speed button would
+            assert http.put("/api/speed", json={"speed": 20}).status_code == 200
 
             wait_for(lambda: c.status()["phase"] in ("map_initialised", "failed", "aborted"), timeout_s=300,
                      what="the survey's end")

@@ -95,4 +95,7 @@ def test_a_guided_answer_that_comes_later_is_said_when_it_comes(browser, console
     page.click("#btn-hold")
     expect(page.locator("#message")).to_have_text(re.compile(r"^UAV hold accepted by the vehicle \(T\+"))
     assert not page.errors, page.errors
+    # a handler still running when the page closes (the page's own retry, late on a loaded machine)
+    # finds its response disposed: that is the teardown's, not the page's, error
+    page.unroute_all(behavior="ignoreErrors")
     page.close()

@@ -298,6 +298,9 @@ def test_obstacles_in_costmaps_needs_every_found_obstacle_in_every_ugv_costmap()
     assert ev.report(m)["success_state"]["obstacles_in_costmaps"] == "fail"
 
 
+SURVEY_PART_S = 40.0
+
+
 def _surveyed_cloud(*, previews: bool) -> tuple[np.ndarray, int]:
     """The holes survey's obstacle cloud (thesis mode: its RANSAC over the whole cloud depends on
     the draws), with or without the live preview (app/viz/layers.py)
@@ -311,12 +314,13 @@ def _surveyed_cloud(*, previews: bool) -> tuple[np.ndarray, int]:
     m.launch_survey()
     view, drawn, seen = SegmentationPreview(), 0, None
     trial = dataclasses.replace(m._obstacles.params, plane_threshold_m=0.012)
-    while m.snapshot().phase == "survey" and m.snapshot().t < 600:
+    # the first SURVEY_PART_S of the flight: its RANSAC draws are as many as a whole survey's, per frame
+    while m.snapshot().phase == "survey" and m.snapshot().t < SURVEY_PART_S:
         m.step()
         if previews and m.snapshot().latest_depth is not None and m.snapshot().latest_depth is not seen:
             seen = m.snapshot().latest_depth
             drawn += view.current(seen, trial).preview
-    assert m.snapshot().phase == "map_initialised", m.snapshot().last_error
+    assert m.snapshot().phase == "survey", m.snapshot().last_error
     return m.snapshot().obstacle_cloud, drawn
 
 

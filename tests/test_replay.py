@@ -378,8 +378,9 @@ def test_the_seek_bar_moves_the_tables_the_plot_and_the_3d_view(finished, tmp_pa
 
             notice = page.frame_locator("#viser").locator(".mantine-Notification-closeButton")
             if notice.count():  # headless Chromium's software WebGL notice, closed for the picture
-                notice.first.click()
-                expect(notice).to_have_count(0, timeout=10_000)
+                # dispatched, not clicked: its slide-in animation can keep a click waiting for it to be stable
+                notice.first.dispatch_event("click")
+                expect(notice).to_have_count(0, timeout=30_000)
             shot = tmp_path / "replay.png"
             page.screenshot(path=str(shot))
             if SCREENSHOT_COPY:
