@@ -19,6 +19,7 @@ from pipeline.costmap import CostmapParams
 from pipeline.exploration import ExplorationParams
 from pipeline.localization import LocalizationParams
 from pipeline.occupancy import MappingParams
+from pipeline.pose_fusion import FusionParams
 from pipeline.planning import PlanningParams
 from pipeline.relook import RelookParams
 from pipeline.obstacles import ObstacleParams
@@ -567,6 +568,7 @@ SECTIONS: dict[str, type] = {  # in the order config.toml lists them; a dotted n
     "recording": RecordingConfig,
     "foxglove": FoxgloveConfig,
     "mapping": MappingParams,
+    "fusion": FusionParams,
     "costmap": CostmapParams,
     "planning": PlanningParams,
     "exploration": ExplorationParams,
@@ -674,6 +676,7 @@ class Config:
     recording: RecordingConfig = RecordingConfig()
     foxglove: FoxgloveConfig = FoxgloveConfig()
     mapping: MappingParams = MappingParams()
+    fusion: FusionParams = FusionParams()
     costmap: CostmapParams = CostmapParams()
     planning: PlanningParams = PlanningParams()
     exploration: ExplorationParams = ExplorationParams()

@@ -24,6 +24,7 @@ from pipeline.localization import UgvPoseEstimate
 from pipeline.markers import FrameDetections
 from pipeline.obstacles import ObstacleCluster, ObstacleParams
 from pipeline.occupancy import OccupancyGrid
+from pipeline.pose_fusion import PoseBelief
 from pipeline.segmentation import LatestDepth
 from pipeline.survey import SurveyPlan
 
@@ -100,6 +101,7 @@ class RobotMap:
     name: str
     grid: OccupancyGrid
     T_map_odom: np.ndarray
+    belief: PoseBelief  # its fused pose now and its covariance (an ellipse on the page)
 
 
 @dataclass(frozen=True)
