@@ -16,6 +16,7 @@ from app.sim.scenario import load_scenario, parse_scenario
 from app.site import UGV_RADIUS_M
 from pipeline.frames import pose2d, yaw_of
 from pipeline.planning import NoPath
+from pipeline.pose_fusion import PoseFix
 
 CONFIG = Config()
 
@@ -237,3 +238,74 @@ def test_a_scan_is_placed_on_the_odometry_of_its_own_stamp_held_until_the_readin
     fleet.on_readings()  # a scan SCAN_HOLD_S newer came: the held one is placed on the newest reading
     assert placed[2] == pytest.approx((0.20, 0.10, 0.2))
     assert fleet.agents["robot_1"].odom.stamp_s == 0.10
+
+
+class Watch:
+    """on_step hook, the UAV's part played from the simulator's truth: every `period_s` a sighting
+    of each UGV captured `latency_s` ago (the image took that long to reach the fleet), with a
+    sighting's noise and covariance (1 cm, 0.5 deg); the true pose error of every robot's pose
+    after every tick, and the beliefs before the first fix."""
+
+    SIGMA = np.array([0.01, 0.01, math.radians(0.5)])
+
+    def __init__(self, period_s: float | None, latency_s: float = 0.4):
+        self.period_s, self.latency_s = period_s, latency_s
+        self.rng = np.random.default_rng(7)
+        self.seen: list[tuple[float, dict]] = []  # (t, truth) of the last ticks, the captures' instants
+        self.next_s = period_s
+        self.errors: list[float] = []
+        self.outcomes = []
+        self.unfused_gap = 0.0  # largest |belief - pose| before any fix [m]
+        self.traces: list[float] = []  # robot_1's position variance before any fix
+
+    def __call__(self, backend, fleet):
+        t = backend.clock.now()
+        truth = {n: v["pose"] for n, v in backend.sim.truth().items()}
+        self.seen = [(s, p) for s, p in self.seen if s >= t - 2 * self.latency_s] + [(t, truth)]
+        self.errors.append(max(math.hypot(a.pose()[0] - truth[n][0], a.pose()[1] - truth[n][1])
+                               for n, a in fleet.agents.items()))
+        if not self.outcomes:
+            for name, b in fleet.beliefs().items():
+                x, y, yaw = fleet.agents[name].pose()
+                self.unfused_gap = max(self.unfused_gap, math.hypot(b.x - x, b.y - y), abs(b.yaw - yaw))
+            self.traces.append(float(np.trace(fleet.beliefs()["robot_1"].covariance[:2, :2])))
+        if self.period_s is None or t - fleet.t0 < self.next_s:
+            return
+        self.next_s += self.period_s
+        stamp, captured = next((s, p) for s, p in self.seen if s >= t - self.latency_s)
+        for name in fleet.agents:
+            x, y, yaw = np.array(captured[name]) + self.rng.normal(size=3) * self.SIGMA
+            self.outcomes.append(fleet.on_sighting(name, PoseFix(stamp, x, y, yaw, np.diag(self.SIGMA ** 2))))
+
+
+def test_the_uav_s_sightings_hold_a_drifting_ugv_s_pose_and_re_anchor_its_map_without_harm():
+    # heavy drift: the field's wheels and a gyro bias, with scan matching off (a corridor where it
+    # degenerates): odometry alone
+    config = CONFIG.with_changes({"sim.world": {"realism": "field"}, "mapping": {"scan_matching": False}})
+    s = random_arena(3, size=(5.0, 4.0), n_ugvs=1)
+    blind, watched = Watch(None), Watch(3.0)
+    off, _ = explore_from_truth(config, s, uav_obstacles=truth_obstacle_cloud(s), max_time_s=40, on_step=blind)
+    on, fleet = explore_from_truth(config, s, uav_obstacles=truth_obstacle_cloud(s), max_time_s=40, on_step=watched)
+    # without a fix the EKF only runs beside the pose, its uncertainty growing with the motion
+    assert blind.unfused_gap < 1e-9 and watched.unfused_gap < 1e-9
+    assert blind.traces[-1] > 4 * blind.traces[0]
+    assert off["fixes"] == {"robot_1": {"accepted": 0, "rejected": 0, "reanchors": 0}}
+    assert max(blind.errors) > 0.2  # the drift the fixes are there for
+    counts = on["fixes"]["robot_1"]
+    assert counts["accepted"] == len(watched.outcomes) >= 4 and counts["rejected"] == 0
+    assert counts["reanchors"] == sum(o.reanchored for o in watched.outcomes) >= 1
+    assert max(watched.errors) < 0.5 * max(blind.errors) and np.mean(watched.errors) < 0.5 * np.mean(blind.errors)
+    assert watched.errors[-1] < 0.1
+    # the re-anchored map is no worse than the drifted one
+    assert on["map_iou"] >= off["map_iou"] - 0.01 and on["map_wall_error_m"] <= off["map_wall_error_m"] + 0.005
+    assert on["collisions"] == 0
+    b = fleet.beliefs()["robot_1"]
+    assert b.fixes == counts["accepted"] and np.trace(b.covariance[:2, :2]) < 0.05 ** 2
+    # a sighting of the wrong robot (a metre off) is refused, said why and counted, the pose kept
+    pose = fleet.agents["robot_1"].pose()
+    t = fleet.agents["robot_1"].scan.stamp_s
+    out = fleet.on_sighting("robot_1", PoseFix(t, pose[0] + 1.0, pose[1], pose[2], np.diag(Watch.SIGMA ** 2)))
+    assert not out.accepted and out.reason.startswith("outlier") and not out.reanchored
+    assert fleet.agents["robot_1"].pose() == pose and fleet.summary()["fixes"]["robot_1"]["rejected"] == 1
+    with pytest.raises(KeyError):
+        fleet.on_sighting("robot_9", PoseFix(t, 0.0, 0.0, 0.0, np.eye(3)))
