@@ -22,7 +22,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import least_squares
-from scipy.sparse import lil_matrix
 
 from pipeline.params import param
 
@@ -58,6 +57,9 @@ class FusionParams:
     keyframes_max: int = param(600, lo=4, hi=100000,
                                doc="keyframes kept per robot; past it those before the anchor are thinned "
                                    "(every other one dropped)")
+    graph_nodes_max: int = param(100, lo=3, hi=10000,
+                                 doc="keyframes a pose graph solves for at most; the ones between are bent with "
+                                     "their neighbours, in proportion to the distance driven")
     reanchor_m: float = param(0.05, unit="m", lo=0.0, hi=100.0,
                               doc="an accepted fix moving the pose this far (or reanchor_deg) re-anchors the map")
     reanchor_deg: float = param(2.0, unit="deg", lo=0.0, hi=180.0, doc="or turning it this far")
@@ -262,7 +264,9 @@ def correct_trajectory(poses: np.ndarray, fix_index: int, fix: PoseFix, *,
     Node 0 is the previous anchor, held fixed; each consecutive pair is tied by its odometry
     increment with the motion noise of `params`; the fix is a prior on its node with its own
     covariance. Returns the corrected (N, 3) poses (node 0 unchanged). Nodes after the fix follow
-    it by their odometry.
+    it by their odometry. Past `params.graph_nodes_max` nodes the graph holds that many, spread
+    along the path (the anchor, the fix and the last among them), and the others take the
+    correction of their neighbours interpolated by the distance driven.
     """
     poses = np.asarray(poses, float)
     n = len(poses)
@@ -270,32 +274,95 @@ def correct_trajectory(poses: np.ndarray, fix_index: int, fix: PoseFix, *,
         raise ValueError(f"poses must be (N >= 2, 3) (x, y, yaw), got {poses.shape}")
     if not 0 < fix_index < n:
         raise ValueError(f"fix_index {fix_index} must name a node after the anchor, in [1, {n - 1}]")
-    deltas = [between(poses[i], poses[i + 1]) for i in range(n - 1)]
-    # whitening: residual r scaled by L^T with L L^T = information, so |r|^2 is the Mahalanobis distance
+    if n <= params.graph_nodes_max:
+        return _solve_graph(poses, fix_index, fix, [_chain_covariance(poses[i:i + 2], params) for i in range(n - 1)])
+    keep = np.unique(np.concatenate([np.rint(np.linspace(0, n - 1, params.graph_nodes_max - 1)).astype(int),
+                                     [fix_index]]))
+    covs = [_chain_covariance(poses[i0:i1 + 1], params) for i0, i1 in zip(keep[:-1], keep[1:])]
+    solved = _solve_graph(poses[keep], int(np.searchsorted(keep, fix_index)), fix, covs)
+    # a node between two kept ones follows each by its odometry; the two guesses are blended by
+    # the share of the distance driven between them
+    path = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(poses[:, :2], axis=0).T))])
+    out = poses.copy()
+    for j in range(len(keep) - 1):
+        i0, i1 = keep[j], keep[j + 1]
+        span = max(path[i1] - path[i0], 1e-12)
+        for i in range(i0 + 1, i1):
+            w = (path[i] - path[i0]) / span if path[i1] > path[i0] else (i - i0) / (i1 - i0)
+            g0 = compose(solved[j], between(poses[i0], poses[i]))
+            g1 = compose(solved[j + 1], between(poses[i1], poses[i]))
+            out[i] = [(1 - w) * g0[0] + w * g1[0], (1 - w) * g0[1] + w * g1[1], wrap(g0[2] + w * wrap(g1[2] - g0[2]))]
+    out[keep] = solved
+    return out
+
+
+def _chain_covariance(poses: np.ndarray, params: FusionParams) -> np.ndarray:
+    """(3, 3) covariance of the increment from the first of `poses` (M, 3) to the last, compounded
+    over the steps between (the EKF's propagation in the first pose's frame)."""
+    rel, cov = np.zeros(3), np.zeros((3, 3))
+    for a, b in zip(poses[:-1], poses[1:]):
+        d = between(a, b)
+        c, s = math.cos(rel[2]), math.sin(rel[2])
+        F = np.array([[1.0, 0.0, -s * d[0] - c * d[1]], [0.0, 1.0, c * d[0] - s * d[1]], [0.0, 0.0, 1.0]])
+        G = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        cov = F @ cov @ F.T + G @ motion_covariance(d, params) @ G.T
+        rel = compose(rel, d)
+    return cov
+
+
+def _solve_graph(poses: np.ndarray, fix_index: int, fix: PoseFix, edge_covs: list[np.ndarray]) -> np.ndarray:
+    n = len(poses)
+    z = np.array([between(poses[i], poses[i + 1]) for i in range(n - 1)])
+    # whitening: residual e scaled by W with W^T W = information, so |W e|^2 is the Mahalanobis distance
     floor = np.diag([1e-8, 1e-8, 1e-10])  # a standing robot's increment still has a finite information
-    edge_w = [np.linalg.cholesky(np.linalg.inv(motion_covariance(d, params) + floor)).T for d in deltas]
-    fix_w = np.linalg.cholesky(np.linalg.inv(fix.covariance)).T
+    W = np.array([np.linalg.cholesky(np.linalg.inv(c + floor)).T for c in edge_covs])
+    Wf = np.linalg.cholesky(np.linalg.inv(fix.covariance)).T
     anchor = poses[0]
+    # the Jacobian's entries: edge i's three rows touch nodes i and i + 1, the prior's its node
+    # (node j's variables at columns 3 (j - 1); the anchor has none)
+    e_rows = np.repeat(np.arange(3 * (n - 1)).reshape(-1, 3, 1), 3, axis=2)  # (n-1, 3, 3)
+    node_cols = 3 * np.arange(-1, n - 1)[:, None, None] + np.arange(3)[None, None, :]  # node j -> cols, (n, 1, 3)
+    rows = np.concatenate([e_rows[1:].ravel(), e_rows.ravel(),
+                           3 * (n - 1) + np.repeat(np.arange(3), 3)])
+    cols = np.concatenate([np.broadcast_to(node_cols[1:-1], (n - 2, 3, 3)).ravel(),
+                           np.broadcast_to(node_cols[1:], (n - 1, 3, 3)).ravel(),
+                           np.tile(node_cols[fix_index, 0], 3)])
+    shape = (3 * n, 3 * (n - 1))
+
+    def nodes(v: np.ndarray) -> np.ndarray:
+        return np.vstack([anchor, v.reshape(-1, 3)])
 
     def residuals(v: np.ndarray) -> np.ndarray:
-        p = np.vstack([anchor, v.reshape(-1, 3)])
-        out = np.empty(3 * n)
-        for i in range(n - 1):
-            e = between(p[i], p[i + 1]) - deltas[i]
-            e[2] = wrap(e[2])
-            out[3 * i:3 * i + 3] = edge_w[i] @ e
-        e = p[fix_index] - fix.xyt
-        e[2] = wrap(e[2])
-        out[3 * (n - 1):] = fix_w @ e
-        return out
+        p = nodes(v)
+        a, b = p[:-1], p[1:]
+        c, s = np.cos(a[:, 2]), np.sin(a[:, 2])
+        dx, dy = b[:, 0] - a[:, 0], b[:, 1] - a[:, 1]
+        e = np.column_stack([c * dx + s * dy, -s * dx + c * dy, b[:, 2] - a[:, 2]]) - z
+        e[:, 2] = (e[:, 2] + np.pi) % (2 * np.pi) - np.pi
+        f = p[fix_index] - fix.xyt
+        f[2] = wrap(f[2])
+        return np.concatenate([np.einsum("nij,nj->ni", W, e).ravel(), Wf @ f])
 
-    sparsity = lil_matrix((3 * n, 3 * (n - 1)), dtype=int)
-    for i in range(n - 1):  # edge i ties nodes i and i + 1 (variables of node j at 3 (j - 1))
-        for j in (i, i + 1):
-            if j > 0:
-                sparsity[3 * i:3 * i + 3, 3 * (j - 1):3 * j] = 1
-    sparsity[3 * (n - 1):, 3 * (fix_index - 1):3 * fix_index] = 1
-    sol = least_squares(residuals, poses[1:].ravel(), jac_sparsity=sparsity, method="trf", x_scale="jac")
+    def jacobian(v: np.ndarray) -> np.ndarray:
+        p = nodes(v)
+        a, b = p[:-1], p[1:]
+        c, s = np.cos(a[:, 2]), np.sin(a[:, 2])
+        dx, dy = b[:, 0] - a[:, 0], b[:, 1] - a[:, 1]
+        zero, one = np.zeros(n - 1), np.ones(n - 1)
+        Ja = np.stack([np.column_stack([-c, -s, -s * dx + c * dy]),
+                       np.column_stack([s, -c, -c * dx - s * dy]),
+                       np.column_stack([zero, zero, -one])], axis=1)
+        Jb = np.stack([np.column_stack([c, s, zero]), np.column_stack([-s, c, zero]),
+                       np.column_stack([zero, zero, one])], axis=1)
+        Ja, Jb = W @ Ja, W @ Jb
+        J = np.zeros(shape)
+        J[rows, cols] = np.concatenate([Ja[1:].ravel(), Jb.ravel(), Wf.ravel()])
+        return J
+
+    # Levenberg-Marquardt on the dense Jacobian (graph_nodes_max bounds it): a chain is badly
+    # conditioned for the iterative trust-region solvers, which crawl (hundreds of evaluations)
+    sol = least_squares(residuals, poses[1:].ravel(), jac=jacobian, method="lm", x_scale="jac")
+
     out = np.vstack([anchor, sol.x.reshape(-1, 3)])
     out[:, 2] = (out[:, 2] + np.pi) % (2 * np.pi) - np.pi
     return out

@@ -107,3 +107,16 @@ def test_the_pose_graph_bends_a_drifting_trajectory_onto_the_fix_in_proportion()
     # keyframes after the fix follow it by their odometry
     tail = correct_trajectory(odom, k // 2, _fix(0.0, *truth[k // 2]), params=P)
     assert np.allclose(between(tail[k // 2], tail[k]), between(odom[k // 2], odom[k]), atol=1e-3)
+
+
+def test_a_long_trajectory_is_solved_on_a_bounded_graph_and_the_rest_bent_with_it():
+    n, step, drift = 61, 0.3, math.radians(0.3)
+    odom = [np.zeros(3)]
+    for i in range(n - 1):
+        odom.append(compose(odom[-1], (step, 0.0, drift)))
+    odom = np.array(odom)
+    fix = _fix(0.0, step * (n - 1), 0.0, 0.0)
+    full = correct_trajectory(odom, n - 1, fix, params=P)
+    capped = correct_trajectory(odom, n - 1, fix, params=FusionParams(graph_nodes_max=8))
+    assert np.abs(capped[:, :2] - full[:, :2]).max() < 0.02 and np.abs(capped[:, 2] - full[:, 2]).max() < 0.01
+    assert np.abs(capped[-1] - fix.xyt).max() < 0.01
