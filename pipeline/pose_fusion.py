@@ -174,9 +174,22 @@ class PoseEKF:
         self.fixes = 0
 
     def reset(self, stamp_s: float, pose: np.ndarray, cov: np.ndarray) -> None:
-        """Start over from `pose` with `cov` (a re-anchored trajectory): the history goes."""
+        """Start over from `pose` with `cov`: the history goes."""
         self._history.clear()
         self._history.append(_State(stamp_s, np.zeros(3), np.asarray(pose, float).copy(), np.array(cov, float)))
+
+    def rebase(self, stamp_s: float, pose: np.ndarray) -> None:
+        """The state at `stamp_s` moved to `pose` (a pose graph's corrected one), its covariance
+        kept, the increments after it re-applied; the states before it go (the trajectory before a
+        re-anchor is settled)."""
+        h = self._history
+        k = max((i for i, s in enumerate(h) if s.stamp_s <= stamp_s + STAMP_EPS_S), default=0)
+        kept = list(h)[k:]
+        kept[0] = _State(kept[0].stamp_s, kept[0].delta, np.asarray(pose, float).copy(), kept[0].cov)
+        h.clear()
+        h.append(kept[0])
+        for s in kept[1:]:
+            h.append(self._propagate(h[-1], s.stamp_s, s.delta))
 
     def set_params(self, params: FusionParams) -> None:
         self.params = params

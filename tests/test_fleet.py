@@ -257,6 +257,7 @@ class Watch:
         self.outcomes = []
         self.unfused_gap = 0.0  # largest |belief - pose| before any fix [m]
         self.traces: list[float] = []  # robot_1's position variance before any fix
+        self.reanchored_gap = 0.0  # largest |belief - pose| right after a re-anchor [m]
 
     def __call__(self, backend, fleet):
         t = backend.clock.now()
@@ -275,7 +276,11 @@ class Watch:
         stamp, captured = next((s, p) for s, p in self.seen if s >= t - self.latency_s)
         for name in fleet.agents:
             x, y, yaw = np.array(captured[name]) + self.rng.normal(size=3) * self.SIGMA
-            self.outcomes.append(fleet.on_sighting(name, PoseFix(stamp, x, y, yaw, np.diag(self.SIGMA ** 2))))
+            out = fleet.on_sighting(name, PoseFix(stamp, x, y, yaw, np.diag(self.SIGMA ** 2)))
+            self.outcomes.append(out)
+            if out.reanchored:  # the fused pose is the corrected trajectory's: the robot continues from it
+                b, (px, py, _) = fleet.beliefs()[name], fleet.agents[name].pose()
+                self.reanchored_gap = max(self.reanchored_gap, math.hypot(b.x - px, b.y - py))
 
 
 def test_the_uav_s_sightings_hold_a_drifting_ugv_s_pose_and_re_anchor_its_map_without_harm():
@@ -294,6 +299,7 @@ def test_the_uav_s_sightings_hold_a_drifting_ugv_s_pose_and_re_anchor_its_map_wi
     counts = on["fixes"]["robot_1"]
     assert counts["accepted"] == len(watched.outcomes) >= 4 and counts["rejected"] == 0
     assert counts["reanchors"] == sum(o.reanchored for o in watched.outcomes) >= 1
+    assert watched.reanchored_gap < 1e-6
     assert max(watched.errors) < 0.5 * max(blind.errors) and np.mean(watched.errors) < 0.5 * np.mean(blind.errors)
     assert watched.errors[-1] < 0.1
     # the re-anchored map is no worse than the drifted one

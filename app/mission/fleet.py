@@ -398,7 +398,7 @@ class Fleet:
         graph = [nodes[s] for s in sorted(nodes)]
         poses = np.array([_xyt(a.T_map_odom @ k.T_odom_base) for k in graph])
         fix_i = graph.index(fix_kf)
-        if fix_i == 0 or len(graph) < 2:
+        if fix_i == 0:
             # the fix is of the anchor's own instant (the first scan): nothing before it to hold,
             # the trajectory moves rigidly with it
             moved = [compose(fix.xyt, between(poses[fix_i], q)) for q in poses]
@@ -414,12 +414,16 @@ class Fleet:
         for k in loc.keyframes:
             grid.update(k.scan.ranges, k.scan.angles, k.T_odom_base, T_base_laser=k.scan.T_base_scan)
         a.grid = grid
-        T_now = bent[now_kf.stamp_s].T_odom_base
+        # the scans since the fix follow it by their odometry: the fix node's correction moves them
+        # rigidly, and a later fix of an instant among them still finds its state
+        T_bend = bent[fix_kf.stamp_s].T_odom_base @ invert(fix_kf.T_odom_base)
+        loc.recent = deque([Keyframe(k.stamp_s, k.scan, T_bend @ k.T_odom_base) for k in loc.recent
+                            if k.stamp_s >= fix_kf.stamp_s], maxlen=loc.recent.maxlen)
+        T_now = loc.recent[-1].T_odom_base
         a.T_odom_base = T_now
         a.matcher.T_fix = T_now @ invert(loc.T_raw_last)
         loc.T_odom_last = T_now
-        loc.ekf.reset(now_kf.stamp_s, _xyt(a.T_map_odom @ T_now), loc.ekf.covariance)
-        loc.recent = deque([bent[now_kf.stamp_s]], maxlen=loc.recent.maxlen)
+        loc.ekf.rebase(fix_kf.stamp_s, _xyt(a.T_map_odom @ bent[fix_kf.stamp_s].T_odom_base))
         loc.reanchors += 1
 
     def beliefs(self) -> dict[str, PoseBelief]:
