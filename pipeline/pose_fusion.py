@@ -153,6 +153,16 @@ def motion_covariance(d: np.ndarray, p: FusionParams) -> np.ndarray:
     return np.diag([var_xy, var_xy, p.alpha1 * turn + p.alpha2 * dist])
 
 
+def moved(pose: np.ndarray, cov: np.ndarray, d: np.ndarray, p: FusionParams) -> tuple[np.ndarray, np.ndarray]:
+    """`pose` with covariance `cov` moved by the increment `d`: the EKF's prediction (first-order
+    propagation of both, the motion noise of `d` added)."""
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    F = np.array([[1.0, 0.0, -s * d[0] - c * d[1]], [0.0, 1.0, c * d[0] - s * d[1]], [0.0, 0.0, 1.0]])
+    G = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    out = F @ cov @ F.T + G @ motion_covariance(d, p) @ G.T
+    return compose(pose, d), 0.5 * (out + out.T)
+
+
 @dataclass
 class _State:
     stamp_s: float
@@ -213,14 +223,8 @@ class PoseEKF:
                           self.last_fix_s, self.fixes)
 
     def _propagate(self, s: _State, stamp_s: float, delta: np.ndarray) -> _State:
-        th = s.mean[2]
-        c, si = math.cos(th), math.sin(th)
-        F = np.array([[1.0, 0.0, -si * delta[0] - c * delta[1]],
-                      [0.0, 1.0, c * delta[0] - si * delta[1]],
-                      [0.0, 0.0, 1.0]])
-        G = np.array([[c, -si, 0.0], [si, c, 0.0], [0.0, 0.0, 1.0]])
-        cov = F @ s.cov @ F.T + G @ motion_covariance(delta, self.params) @ G.T
-        return _State(stamp_s, delta, compose(s.mean, delta), 0.5 * (cov + cov.T))
+        mean, cov = moved(s.mean, s.cov, delta, self.params)
+        return _State(stamp_s, delta, mean, cov)
 
     def predict(self, stamp_s: float, delta) -> None:
         """The robot moved by body-frame `delta` (dx, dy [m], dyaw [rad]) up to `stamp_s` [s]."""
@@ -314,12 +318,7 @@ def _chain_covariance(poses: np.ndarray, params: FusionParams) -> np.ndarray:
     over the steps between (the EKF's propagation in the first pose's frame)."""
     rel, cov = np.zeros(3), np.zeros((3, 3))
     for a, b in zip(poses[:-1], poses[1:]):
-        d = between(a, b)
-        c, s = math.cos(rel[2]), math.sin(rel[2])
-        F = np.array([[1.0, 0.0, -s * d[0] - c * d[1]], [0.0, 1.0, c * d[0] - s * d[1]], [0.0, 0.0, 1.0]])
-        G = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-        cov = F @ cov @ F.T + G @ motion_covariance(d, params) @ G.T
-        rel = compose(rel, d)
+        rel, cov = moved(rel, cov, between(a, b), params)
     return cov
 
 
