@@ -20,6 +20,13 @@ now cannot (its wheels stall: a wall, an obstacle its LiDAR misses); one whose o
 moved under them is not following commands at all (its driver takes them and does nothing, or
 another node owns its wheels), a robot that will not stop either: a critical alarm, and the
 report's safe traversal fails. Both from the commands sent and the odometry heard, no truth.
+
+Beside each robot's scan-matched pose runs an EKF (pipeline/pose_fusion.py, robot_localization's
+fusion of an absolute pose): predicted by the scan-matched increments, it changes nothing until an
+absolute fix (a UAV sighting, `on_sighting`) comes. A fix that corrects the pose significantly
+re-anchors the robot: its trajectory since the last anchor is bent onto the fix by a keyframe pose
+graph and its map rebuilt from its keyframes at their corrected poses (the map is not shifted as a
+whole: only the part since the last anchor bends), and its scan matcher continues from there.
 """
 
 from __future__ import annotations
@@ -304,7 +311,8 @@ class Fleet:
     def _thin(loc: Localization) -> None:
         """Every other keyframe before the anchor dropped (those keep their poses for good; the
         ones since the anchor are the next pose graph's), or, with none before it, the oldest."""
-        before = [k for k in loc.keyframes if k.stamp_s < (loc.anchor_s or -math.inf)]
+        anchor_s = -math.inf if loc.anchor_s is None else loc.anchor_s
+        before = [k for k in loc.keyframes if k.stamp_s < anchor_s]
         if len(before) >= 2:
             drop = {id(k) for k in before[1::2]}
             loc.keyframes = [k for k in loc.keyframes if id(k) not in drop]
