@@ -313,5 +313,22 @@ def test_the_uav_s_sightings_hold_a_drifting_ugv_s_pose_and_re_anchor_its_map_wi
     out = fleet.on_sighting("robot_1", PoseFix(t, pose[0] + 1.0, pose[1], pose[2], np.diag(Watch.SIGMA ** 2)))
     assert not out.accepted and out.reason.startswith("outlier") and not out.reanchored
     assert fleet.agents["robot_1"].pose() == pose and fleet.summary()["fixes"]["robot_1"]["rejected"] == 1
+    out = fleet.on_sighting("robot_1", PoseFix(fleet.t0, pose[0], pose[1], pose[2], np.diag(Watch.SIGMA ** 2)))
+    assert not out.accepted and "before the oldest scan kept" in out.reason
     with pytest.raises(KeyError):
         fleet.on_sighting("robot_9", PoseFix(t, 0.0, 0.0, 0.0, np.eye(3)))
+
+
+def test_keyframes_stay_bounded_the_anchor_among_them():
+    config = CONFIG.with_changes({"fusion": {"keyframes_max": 6, "keyframe_distance_m": 0.05, "history_length": 8}})
+    s = doorway_arena()
+    backend = SimBackend(config, s)
+    T = {u.name: pose2d(u.pose[0], u.pose[1], math.radians(u.pose[2])) for u in s.ugvs}
+    fleet = Fleet(config, backend.ugvs, T, uav_obstacles=None, area=s.arena.size, t0=0.0)
+    sizes = []
+    _run(backend, fleet, 20.0, lambda b, f: sizes.append(len(f.agents["robot_1"].fusion.keyframes)))
+    loc = fleet.agents["robot_1"].fusion
+    assert max(sizes) == 6 and len(loc.recent) == 8
+    assert loc.anchor_s in [k.stamp_s for k in loc.keyframes]
+    stamps = [k.stamp_s for k in loc.keyframes]
+    assert stamps == sorted(stamps)
