@@ -333,7 +333,10 @@ class Fleet:
         reanchor_deg, and reanchor_chi2 beyond the fix's own noise) re-anchors: the keyframes since
         the last anchor are bent onto the fix by a pose graph, the robot's map is rebuilt from its
         keyframes at their corrected poses and its scan matcher continues from the corrected pose.
-        A smaller one only updates the EKF. Raises KeyError for an unknown robot."""
+        A smaller one only updates the EKF. `fix.stamp_s` is the capture time on the backend's
+        clock (the scans' stamps); one older than the scans kept (fusion.history_length, or the
+        fix that last re-anchored this robot) is refused. Called from the thread that steps the
+        fleet, like every Fleet method. Raises KeyError for an unknown robot."""
         a = self.agents[name]
         loc = self._fused(a)
         p = loc.ekf.params
