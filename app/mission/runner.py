@@ -47,7 +47,8 @@ ACHIEVED_WINDOW_S = 2.0  # [s] of wall time the achieved speed is measured over
 # A mission behind its speed steps flat out, holding the GIL for all but the instants it hands it
 # over; the web server's event loop in the same process then answers at a crawl. So the stepping
 # thread sleeps YIELD_S after every YIELD_EVERY_S of stepping: at most 1/6 of its time, always
-# in one piece long enough for the loop to answer what waits.
+# in one piece long enough for the loop to answer what waits; only while something does
+# (`MissionRunner.contended`): with nothing to answer, the sleeps only slowed the mission down.
 YIELD_EVERY_S = 0.015
 YIELD_S = 0.003
 # A simulated world at rest (nothing launched, or everything landed and stopped) runs its clock
@@ -251,6 +252,9 @@ class MissionRunner:
         # called in the stepping thread after every step, after the session's evaluator (the
         # console's recording: sampled on mission time, so a 20x mission is recorded as densely as a 1x one)
         self.observers: list[Observer] = []
+        # whether another thread of this process waits for work the GIL keeps from it (the web
+        # server sets it: requests in flight); the stepping thread yields only then
+        self.contended: Callable[[], bool] = lambda: True
 
     @property
     def mission(self) -> Mission:
@@ -418,7 +422,8 @@ class MissionRunner:
                 self._stop.wait(0.05)
                 continue
             if now - busy_since >= YIELD_EVERY_S:
-                time.sleep(YIELD_S)
+                if self.contended():
+                    time.sleep(YIELD_S)
                 busy_since = time.perf_counter()
             # a world on its own clock (real robots, another process) is followed, not paced
             target = math.inf if session.backend.realtime else sim0 + (time.perf_counter() - wall0) * speed

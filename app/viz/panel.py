@@ -382,6 +382,11 @@ class LiveView:
 
     def _run(self) -> None:
         while not self._stop.wait(self.period_s):
+            if not self.server.get_clients():
+                # nobody looks: nothing drawn (its updates take CPU and the GIL from the stepping
+                # thread); viser hands a client that connects the scene as it was, and the next
+                # update after that brings it up to date
+                continue
             try:
                 self.step()
             except Exception:  # the view must outlive a bad frame

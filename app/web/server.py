@@ -35,7 +35,7 @@ from fastapi.responses import FileResponse, JSONResponse, RedirectResponse, Resp
 from fastapi.security import HTTPBearer
 from fastapi.staticfiles import StaticFiles
 from fastapi_offline import FastAPIOffline
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
 
 from app.interfaces import BackendProvider, UgvRefused
 from app.config import SECTIONS, Config
@@ -321,10 +321,28 @@ async def post_logout(request: Request) -> JSONResponse:
     return reply
 
 
+class StatusBody:
+    """GET /api/status's JSON, encoded once per published status (app/console.py) however many
+    clients ask for it: at 100 requests/s, validating and encoding each answer anew cost the event
+    loop, and the GIL it takes from the stepping thread, more than anything else it did."""
+
+    _schema = TypeAdapter(ConsoleStatus)
+
+    def __init__(self):
+        self._last: tuple[dict | None, bytes] = (None, b"")  # (the status encoded, its body): swapped whole
+
+    def __call__(self, status: dict) -> bytes:
+        encoded, body = self._last
+        if encoded is not status:
+            body = self._schema.dump_json(self._schema.validate_python(plain(status)))
+            self._last = (status, body)
+        return body
+
+
 @health.get("/status", response_model=ConsoleStatus, summary="Mission phase, UAV telemetry, UGV poses, obstacles")
-async def get_status(console: ConsoleDep) -> dict:
-    # a cached sample: answered on the event loop, no worker thread, never waits for the mission
-    return plain(console.status())
+async def get_status(request: Request, console: ConsoleDep) -> Response:
+    # a published sample: answered on the event loop, no worker thread, never waits for the mission
+    return Response(request.app.state.status_body(console.status()), media_type="application/json")
 
 
 @scenarios.get("/scenarios", response_model=ScenarioList)
@@ -596,6 +614,12 @@ class Broadcaster:
 
     async def run(self) -> None:
         while True:
+            if not self._queues:
+                # nobody listens: no poll; a client's hello brings it up to date, and no reset
+                # of a mission replaced meanwhile follows it (the page skips events it has by seq)
+                self._mission = None
+                await asyncio.sleep(self.period_s)
+                continue
             try:
                 for msg in await asyncio.to_thread(self._poll):
                     self._publish(msg)
@@ -605,6 +629,27 @@ class Broadcaster:
 
 
 # --- the app -------------------------------------------------------------------------------
+
+class InFlight:
+    """The HTTP requests being answered (a pure ASGI middleware, counted on the event loop):
+    while there are none, the stepping thread does not hand the GIL over for nothing
+    (app/mission/runner.py `MissionRunner.contended`). WebSockets are not counted: one is open
+    for as long as its page is, and its messages are few and small."""
+
+    def __init__(self, app, *, count: list[int]):
+        self.app = app
+        self._count = count  # one cell, shared with `busy`: the event loop writes it, the stepping thread reads it
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        self._count[0] += 1
+        try:
+            await self.app(scope, receive, send)
+        finally:
+            self._count[0] -= 1
+
 
 def safety_warnings(server) -> list[str]:
     """What an operator must hear about this console's exposure (log and page)."""
@@ -632,6 +677,7 @@ def create_app(config: Config, provider: BackendProvider, *, view: bool = True, 
             # (app/web/view_proxy.py), which the guard puts behind the token
             app.state.live = LiveView(console, host="127.0.0.1", port=config.server.viser_port,
                                       refusal=app.state.policy.refusal, proxy_secret=app.state.view_secret)
+        console.runner.contended = lambda: app.state.in_flight[0] > 0
         console.start()
         app.state.broadcaster = Broadcaster(console, instance_id=app.state.instance_id)
         task = asyncio.create_task(app.state.broadcaster.run())
@@ -660,11 +706,14 @@ def create_app(config: Config, provider: BackendProvider, *, view: bool = True, 
     app.state.server = config.server
     app.state.warnings = safety_warnings(config.server)
     app.state.slow_reads = SlowReads()
+    app.state.status_body = StatusBody()
     # the stop path's own threads: an E-stop never queues behind the worker pool's slow reads
     app.state.stop_pool = ThreadPoolExecutor(STOP_THREADS, thread_name_prefix="stop-path")
     app.state.policy = OriginPolicy.from_config(config.server)
     app.state.live = None
     app.add_middleware(GuardMiddleware, policy=app.state.policy, sessions=app.state.sessions)
+    app.state.in_flight = [0]
+    app.add_middleware(InFlight, count=app.state.in_flight)  # outermost: a request counts before the guard reads it
     for router in (pages, health, scenarios, mission_routes, params, results, events, view_proxy.router, view_proxy.api,
                    foxglove_live.router, ugv_map.router,
                    guided.router(console_dep=ConsoleDep, accepted=Accepted, responses={**CONFLICT, **UNAUTHORIZED})):
