@@ -29,6 +29,7 @@ from pipeline.params import ParamError, updated
 log = logging.getLogger(__name__)
 
 PRESSES_KEPT = 256  # stop presses remembered, each page's newest (bounded: nothing grows)
+AT_REST_STATUS_HZ = 2.0  # [Hz of wall time] publications while the world rests (app/mission/runner.py AT_REST_SPEED)
 GUIDED_POLL_S = 0.02  # how often a guided command's caller looks for the vehicle's answer [s]
 
 
@@ -47,8 +48,8 @@ class Console:
 
     Thread-safe: the web server's threads and viser's callback thread call it concurrently.
     The status and the snapshot (app/mission/views.py) are published: by the stepping thread
-    between two steps, at most `status_hz` (of wall time), and right after every command. A
-    reader (a GET route, the 3D view, the WebSocket) gets the newest one at once instead of
+    between two steps, at most `status_hz` (of wall time; AT_REST_STATUS_HZ while the world rests),
+    and right after every command. A reader (a GET route, the 3D view, the WebSocket) gets the newest one at once instead of
     waiting for the mission's lock, which its stepping thread holds while it processes a camera
     frame or plans (tens of milliseconds to seconds); the emergency stop shows at once.
     """
@@ -143,8 +144,10 @@ class Console:
             log.exception("recording sample failed")
         now = time.monotonic()
         if now >= self._next_publish:
-            # as often in mission time at rest as at 1x: a world at rest, on a slower clock, changes slower
-            self._next_publish = now + self._status_period_s / min(1.0, self.runner.pace())
+            # a world at rest (its clock slower than real time) changes slower: published at
+            # AT_REST_STATUS_HZ, what the time and the preflight shown need (a command publishes at once)
+            resting = not self.runner.busy() and mission.glance().at_rest
+            self._next_publish = now + (1.0 / AT_REST_STATUS_HZ if resting else self._status_period_s)
             try:
                 self.refresh_status()
             except Exception:  # a failed publication must not stop the mission; the next one is due soon

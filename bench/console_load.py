@@ -3,7 +3,7 @@ survey of `rooms_three_ugvs` at 5x and at 20x (where the mission cannot keep up 
 out), and the speed the mission achieves, on loopback; first, the idle console's CPU.
 
     nice -n 10 .venv/bin/python bench/console_load.py [--quick] [--idle-s S] [--idle-only]
-        [--switch-interval S] [--asyncio-log FILE]
+        [--switch-interval S] [--asyncio-log FILE] [--root CHECKOUT] [--headless]
 
 Idle CPU: the console's process CPU time (user + system, /proc/PID/stat, every thread) over
 `--idle-s` of wall time once its preflight passes, no client but the bench's one status read a
@@ -16,7 +16,10 @@ fixed 100 requests/s (open loop: a slow answer does not slow the sender down, so
 in the latency); then the same at 20x. The achieved speed is simulated seconds per wall second in
 each window while the mission flies or explores (the 20x window starts the exploration as soon as
 the survey ends, as the operator would). Bounded: loopback only, a fixed count of clients and
-requests. Last line: JSON.
+requests. Between the two windows, the 20x speed with no client but the bench's two reads.
+`--headless` then runs bench/mission.py on the same scenario and gives the 20x figures' ratio to
+its RTF; `--root` runs another checkout's console (the A/B: the same bench, before and after).
+Last line: JSON.
 """
 
 from __future__ import annotations
@@ -209,7 +212,9 @@ async def _run(args) -> dict:
         env["PYTHONASYNCIODEBUG"] = "1"
         log_file = open(args.asyncio_log, "w")
     load_start = os.getloadavg()[0]
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=log_file or subprocess.DEVNULL)
+    root = Path(args.root).resolve() if args.root else ROOT
+    env["PYTHONPATH"] = str(root)  # that checkout's app/, whatever the venv's editable install points at
+    proc = subprocess.Popen(cmd, cwd=root, env=env, stdout=subprocess.DEVNULL, stderr=log_file or subprocess.DEVNULL)
     base = f"http://127.0.0.1:{port}"
     try:
         async with httpx.AsyncClient(base_url=base, timeout=30.0, headers=AUTH) as http:
@@ -225,11 +230,14 @@ async def _run(args) -> dict:
         at5 = await _load(base, args.seconds)
         async with httpx.AsyncClient(base_url=base, timeout=30.0, headers=AUTH) as http:
             (await http.put("/api/speed", json={"speed": 20.0})).raise_for_status()
+            await asyncio.sleep(2.0)  # past the speed change's own window
+            quiet_20x, quiet_20x_phase = await _speed(http, 5.0 if args.quick else 10.0)
         at20 = await _load(base, args.seconds, explore=True)  # the mission behind its speed: stepping flat out
         async with httpx.AsyncClient(base_url=base, timeout=30.0, headers=AUTH) as http:
             await http.post("/api/abort", json={})
         out = {f"{k}_5x": v for k, v in at5.items()} | {f"{k}_20x": v for k, v in at20.items()}
-        out.update(idle, achieved_5x_no_load=quiet_5x, rss_idle_mb=rss_idle, rss_end_mb=_rss_mb(proc.pid),
+        out.update(idle, achieved_5x_no_load=quiet_5x, achieved_20x_no_load=quiet_20x,
+                   achieved_20x_no_load_phase=quiet_20x_phase, rss_idle_mb=rss_idle, rss_end_mb=_rss_mb(proc.pid),
                    load_avg_1min_start=load_start, load_avg_1min=os.getloadavg()[0], seconds=args.seconds,
                    switch_interval_s=args.switch_interval or sys.getswitchinterval())
         return out
@@ -237,6 +245,14 @@ async def _run(args) -> dict:
         stop_console(proc)
         if log_file is not None:
             log_file.close()
+
+
+def headless_rtf(root: Path) -> float:
+    """bench/mission.py's real-time factor of SCENARIO, a whole headless mission (cameras in process)."""
+    out = subprocess.run([sys.executable, str(ROOT / "bench" / "mission.py"), "--scenario", SCENARIO, "--workers", "0"],
+                         cwd=root, env={**console_env(), "PYTHONPATH": str(root)}, capture_output=True, text=True,
+                         check=True).stdout
+    return float(json.loads(out.strip().splitlines()[-1])["median_mission_rtf"])
 
 
 def main() -> int:
@@ -249,6 +265,10 @@ def main() -> int:
                    help="run the console with PYTHONASYNCIODEBUG=1 and its stderr to this file (slow callbacks)")
     p.add_argument("--idle-s", type=float, default=None, help="idle CPU window [s] (default 60, quick 10)")
     p.add_argument("--idle-only", action="store_true", help="measure the idle console's CPU alone")
+    p.add_argument("--root", default=None, help="the checkout whose console runs (default: this bench's; "
+                                                "another one's for an A/B in one run)")
+    p.add_argument("--headless", action="store_true",
+                   help="then the headless RTF of the same scenario (bench/mission.py), and the 20x ratios to it")
     args = p.parse_args()
     args.seconds = args.seconds or (12.0 if args.quick else 60.0)
     args.idle_s = args.idle_s or (10.0 if args.quick else 60.0)
@@ -261,7 +281,16 @@ def main() -> int:
             print(f"{k}  {v}")
         print(json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in r.items()}))
         return 0
-    rows += [("achieved at 5x, no load", f"{r['achieved_5x_no_load']:.2f}x")]
+    if args.headless:
+        r["headless_rtf"] = headless_rtf(Path(args.root).resolve() if args.root else ROOT)
+        r["ratio_20x_no_load"] = r["achieved_20x_no_load"] / r["headless_rtf"]
+        r["ratio_20x_load"] = r["achieved_20x"] / r["headless_rtf"]
+        r["load_avg_1min_headless"] = os.getloadavg()[0]
+    rows += [("achieved at 5x, no load", f"{r['achieved_5x_no_load']:.2f}x"),
+             ("achieved at 20x, no load", f"{r['achieved_20x_no_load']:.2f}x (phase {r['achieved_20x_no_load_phase']})")]
+    if args.headless:
+        rows += [("headless RTF, same scenario", f"{r['headless_rtf']:.2f}x (load {r['load_avg_1min_headless']:.2f} after)"),
+                 ("20x / headless", f"{100 * r['ratio_20x_no_load']:.0f} % no load, {100 * r['ratio_20x_load']:.0f} % under load")]
     for x in ("5x", "20x"):
         rows += [(f"{x}: /api/status requests", f"{r['requests_' + x]} ({r['errors_' + x]} errors) at {RATE_HZ:.0f}/s"),
                  (f"{x}: WebSocket clients", f"{WS_CLIENTS}, {r['ws_messages_per_client_' + x]:.0f} messages each"),

@@ -112,6 +112,7 @@ class PinholeRays:
         self.tile_of_row = np.arange(height) // t
         self.tile_of_col = np.arange(width) // t
         self.norm = np.sqrt(self.xn[None, :] ** 2 + self.yn[:, None] ** 2 + 1.0).astype(np.float32)
+        self._last: tuple[tuple, World, ImageHits] | None = None  # cast_image's last (key, world, hits)
 
     def _expand(self, a: np.ndarray) -> np.ndarray:
         """Per-tile (ntr, ntc) values to per-pixel (H, W)."""
@@ -145,8 +146,21 @@ class PinholeRays:
         """Ray cast every pixel from the camera pose `T_map_camera` (optical frame, in map).
 
         `depth=False` leaves Z, Lambert and incidence of plane-filled pixels uncomputed (see
-        ImageHits): colour shades whole tiles at once.
+        ImageHits): colour shades whole tiles at once. The same pose in the same World as the
+        last cast (a landed UAV, whose frames keep the preflight's camera check alive while the
+        console idles) gets that cast again, read-only: the same hits, none of the work.
         """
+        key = (np.asarray(T_map_camera, float).tobytes(), depth, world.revision)
+        if self._last is not None and self._last[0] == key and self._last[1] is world:
+            return self._last[2]
+        hits = self._cast_image(world, T_map_camera, depth=depth)
+        for a in (hits.z, hits.surface, hits.cos_incidence, hits.lambert, hits.tile_surface, hits.tile_lambert):
+            if a is not None:
+                a.flags.writeable = False
+        self._last = (key, world, hits)
+        return hits
+
+    def _cast_image(self, world: World, T_map_camera: np.ndarray, *, depth: bool) -> ImageHits:
         H, W = self.height, self.width
         light = LIGHT_MAP.astype(np.float32)
         if self.tile == 1:

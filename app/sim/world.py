@@ -126,6 +126,7 @@ class World:
         for u in scenario.ugvs:
             self._marker_surface[u.name] = self._add_surface(Surface(MARKER, u.name, u.marker_id))
         self._dynamic: o3d.t.geometry.RaycastingScene | None = None
+        self.revision = 0  # counts the changes of what a ray can hit (a UGV moved, taken out or back)
         self._dynamic_ids: dict[int, int] = {}
         self._contacts: dict | None = None  # ugv_contacts' geometry arrays, built on first use
         self.cast_threads = 0  # Open3D's threads per cast (0: its choice, every core); a render worker takes 1
@@ -272,11 +273,13 @@ class World:
         if old is None or abs(old[0] - x) + abs(old[1] - y) + abs(old[2] - yaw) > 1e-6:
             self.ugv_poses[name] = (x, y, yaw)
             self._dynamic = None
+            self.revision += 1
 
     def remove_ugv(self, name: str) -> None:
         """Take a UGV out of the World (nothing sees or touches it) until set_ugv_pose places it."""
         if self.ugv_poses.pop(name, None) is not None:
             self._dynamic = None
+            self.revision += 1
 
     def T_map_base(self, name: str) -> np.ndarray:
         x, y, yaw = self.ugv_poses[name]
