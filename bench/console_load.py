@@ -28,6 +28,7 @@ import argparse
 import asyncio
 import json
 import os
+import resource
 import secrets
 import socket
 import subprocess
@@ -128,12 +129,14 @@ async def _ws_client(url: str, stop: asyncio.Event, counts: list[int], i: int) -
                 pass
 
 
-async def _speed(http: httpx.AsyncClient, seconds: float) -> tuple[float, str]:
-    """Simulated seconds per wall second over `seconds`, and the phase at the end."""
-    s0, w0 = (await http.get("/api/status")).json()["sim_time_s"], time.monotonic()
+async def _speed(http: httpx.AsyncClient, seconds: float, pid: int) -> tuple[float, str, float]:
+    """Simulated seconds per wall second over `seconds`, the phase at the end, and the console's
+    CPU seconds per simulated second (what a loaded machine changes least)."""
+    s0, w0, c0 = (await http.get("/api/status")).json()["sim_time_s"], time.monotonic(), _cpu_s(pid)
     await asyncio.sleep(seconds)
     s = (await http.get("/api/status")).json()
-    return (s["sim_time_s"] - s0) / (time.monotonic() - w0), s["phase"]
+    sim = s["sim_time_s"] - s0
+    return sim / (time.monotonic() - w0), s["phase"], (_cpu_s(pid) - c0) / sim if sim > 0 else float("nan")
 
 
 async def _load(base: str, seconds: float, *, explore: bool = False) -> dict:
@@ -226,18 +229,18 @@ async def _run(args) -> dict:
                                "load_avg_1min": os.getloadavg()[0]}
             (await http.post("/api/survey", json={})).raise_for_status()
             await asyncio.sleep(3.0)
-            quiet_5x, _ = await _speed(http, 3.0 if args.quick else 10.0)
+            quiet_5x, _, _ = await _speed(http, 3.0 if args.quick else 10.0, proc.pid)
         at5 = await _load(base, args.seconds)
         async with httpx.AsyncClient(base_url=base, timeout=30.0, headers=AUTH) as http:
             (await http.put("/api/speed", json={"speed": 20.0})).raise_for_status()
             await asyncio.sleep(2.0)  # past the speed change's own window
-            quiet_20x, quiet_20x_phase = await _speed(http, 5.0 if args.quick else 10.0)
+            quiet_20x, quiet_20x_phase, cpu_20x = await _speed(http, 5.0 if args.quick else 10.0, proc.pid)
         at20 = await _load(base, args.seconds, explore=True)  # the mission behind its speed: stepping flat out
         async with httpx.AsyncClient(base_url=base, timeout=30.0, headers=AUTH) as http:
             await http.post("/api/abort", json={})
         out = {f"{k}_5x": v for k, v in at5.items()} | {f"{k}_20x": v for k, v in at20.items()}
         out.update(idle, achieved_5x_no_load=quiet_5x, achieved_20x_no_load=quiet_20x,
-                   achieved_20x_no_load_phase=quiet_20x_phase, rss_idle_mb=rss_idle, rss_end_mb=_rss_mb(proc.pid),
+                   achieved_20x_no_load_phase=quiet_20x_phase, cpu_per_sim_s_20x_no_load=cpu_20x, rss_idle_mb=rss_idle, rss_end_mb=_rss_mb(proc.pid),
                    load_avg_1min_start=load_start, load_avg_1min=os.getloadavg()[0], seconds=args.seconds,
                    switch_interval_s=args.switch_interval or sys.getswitchinterval())
         return out
@@ -247,12 +250,18 @@ async def _run(args) -> dict:
             log_file.close()
 
 
-def headless_rtf(root: Path) -> float:
-    """bench/mission.py's real-time factor of SCENARIO, a whole headless mission (cameras in process)."""
+def headless_rtf(root: Path) -> tuple[float, float]:
+    """bench/mission.py's real-time factor of SCENARIO, a whole headless mission (cameras in
+    process), and its CPU seconds per simulated second (the process's CPU over its whole run,
+    the survey-only flight and the imports too, scaled by the mission's share of its wall time)."""
+    c0, w0 = resource.getrusage(resource.RUSAGE_CHILDREN), time.monotonic()
     out = subprocess.run([sys.executable, str(ROOT / "bench" / "mission.py"), "--scenario", SCENARIO, "--workers", "0"],
                          cwd=root, env={**console_env(), "PYTHONPATH": str(root)}, capture_output=True, text=True,
                          check=True).stdout
-    return float(json.loads(out.strip().splitlines()[-1])["median_mission_rtf"])
+    c1, wall = resource.getrusage(resource.RUSAGE_CHILDREN), time.monotonic() - w0
+    run = json.loads(out.strip().splitlines()[-1])["runs"][0]
+    cpu = (c1.ru_utime - c0.ru_utime + c1.ru_stime - c0.ru_stime) * run["mission_wall_s"] / wall
+    return float(run["mission_rtf"]), cpu / run["mission_sim_s"]
 
 
 def main() -> int:
@@ -282,15 +291,19 @@ def main() -> int:
         print(json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in r.items()}))
         return 0
     if args.headless:
-        r["headless_rtf"] = headless_rtf(Path(args.root).resolve() if args.root else ROOT)
+        r["headless_rtf"], r["headless_cpu_per_sim_s"] = headless_rtf(Path(args.root).resolve() if args.root else ROOT)
         r["ratio_20x_no_load"] = r["achieved_20x_no_load"] / r["headless_rtf"]
         r["ratio_20x_load"] = r["achieved_20x"] / r["headless_rtf"]
         r["load_avg_1min_headless"] = os.getloadavg()[0]
+        r["cpu_ratio_20x"] = r["headless_cpu_per_sim_s"] / r["cpu_per_sim_s_20x_no_load"]
     rows += [("achieved at 5x, no load", f"{r['achieved_5x_no_load']:.2f}x"),
-             ("achieved at 20x, no load", f"{r['achieved_20x_no_load']:.2f}x (phase {r['achieved_20x_no_load_phase']})")]
+             ("achieved at 20x, no load", f"{r['achieved_20x_no_load']:.2f}x (phase {r['achieved_20x_no_load_phase']}, "
+                                          f"{r['cpu_per_sim_s_20x_no_load']:.3f} CPU s per simulated s)")]
     if args.headless:
-        rows += [("headless RTF, same scenario", f"{r['headless_rtf']:.2f}x (load {r['load_avg_1min_headless']:.2f} after)"),
-                 ("20x / headless", f"{100 * r['ratio_20x_no_load']:.0f} % no load, {100 * r['ratio_20x_load']:.0f} % under load")]
+        rows += [("headless RTF, same scenario", f"{r['headless_rtf']:.2f}x ({r['headless_cpu_per_sim_s']:.3f} CPU s per "
+                                                 f"simulated s; load {r['load_avg_1min_headless']:.2f} after)"),
+                 ("20x / headless", f"{100 * r['ratio_20x_no_load']:.0f} % no load, {100 * r['ratio_20x_load']:.0f} % under load; "
+                                    f"CPU per simulated s: headless = {100 * r['cpu_ratio_20x']:.0f} % of the console's")]
     for x in ("5x", "20x"):
         rows += [(f"{x}: /api/status requests", f"{r['requests_' + x]} ({r['errors_' + x]} errors) at {RATE_HZ:.0f}/s"),
                  (f"{x}: WebSocket clients", f"{WS_CLIENTS}, {r['ws_messages_per_client_' + x]:.0f} messages each"),
