@@ -1,13 +1,16 @@
 """Whole headless missions on the built-in scenarios: survey length and duration, wall time,
 real-time factor, and the mission's own figures (localization, obstacles, exploration).
 
-    python bench/mission.py [--quick] [--scenario NAME ...] [--workers N ...] [--set key=value ...]
+    python bench/mission.py [--quick] [--scenario NAME ...] [--workers N ...] [--before DIR] [--set key=value ...]
 
 Each scenario runs once per `sim.camera.render_workers` setting (`--workers`, default 0 and 1:
 the cameras rendered in process, before issue 23, and in one worker process, after), back to back
 so that both see the same load; the table gives the RTF of each, each one's ratio to the first
 (`x w=N`), and whether the
-reports are equal (all but the wall-time figures and the setting itself). Also the survey alone
+reports are equal (all but the wall-time figures and the setting itself). `--before DIR` runs
+each mission first with the code of another checkout (e.g. the main branch's, before a change: in a
+process of its own, with the first `--workers` setting), and adds its RTF, each setting's ratio to it
+(`/bef`) and its report to the equality check. Also the survey alone
 (simulated PX4 + ground link over the in-memory MAVLink pipe, no cameras), to show what the
 flight itself costs. The load average is printed with the figures: on a shared machine they are
 only comparable within one run. Last line: one JSON object.
@@ -20,6 +23,7 @@ import json
 import logging
 import os
 import statistics
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -57,6 +61,25 @@ def survey_only(config, scenario) -> dict:
 WALL_KEYS = ("timing", "wall_time_s", "real_time_factor", "config")
 
 
+# the mission of another checkout's code (`--before`): its report as the last line
+BEFORE = """
+import json, logging, sys
+sys.path.insert(0, sys.argv[1])
+logging.basicConfig(level=logging.WARNING)
+from app.config import load_config
+from app.sim.scenario import load_scenario
+from app.sweep.task import run_scenario
+print(json.dumps(run_scenario(load_config(None, json.loads(sys.argv[3])), load_scenario(sys.argv[2])), default=str))
+"""
+
+
+def run_before(root: str, name: str, overrides: list[str]) -> dict:
+    """The report of scenario `name` run by the code in `root` (a checkout of this repository)."""
+    out = subprocess.run([sys.executable, "-c", BEFORE, root, name, json.dumps(overrides)], cwd=root,
+                         env={**os.environ, "PYTHONPATH": root}, capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
 def comparable(report: dict) -> str:
     return json.dumps({k: v for k, v in report.items() if k not in WALL_KEYS}, sort_keys=True, default=str)
 
@@ -67,6 +90,8 @@ def main() -> int:
     ap.add_argument("--scenario", action="append", default=None)
     ap.add_argument("--workers", type=int, nargs="+", default=[0, 1],
                     help="sim.camera.render_workers settings to compare; the first is the baseline")
+    ap.add_argument("--before", metavar="DIR", default=None,
+                    help="a checkout whose code runs each mission first (with the first --workers setting)")
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
@@ -77,7 +102,9 @@ def main() -> int:
     rows = []
     print(f"{'scenario':26s} {'lanes':>5s} {'path m':>7s} {'sim s':>7s} {'wall s':>7s} "
           + " ".join(f"{f'RTF w={w}':>8s}" for w in args.workers) + " "
-          + " ".join(f"{f'x w={w}':>6s}" for w in args.workers[1:]) + f" {'same':>4s} "
+          + " ".join(f"{f'x w={w}':>6s}" for w in args.workers[1:])
+          + ("" if args.before is None else f" {'RTF bef':>8s} " + " ".join(f"{f'/bef w={w}':>9s}" for w in args.workers))
+          + f" {'same':>4s} "
           f"{'survey RTF':>10s} {'loc cm':>7s} {'obst':>6s} {'false':>5s} {'cover':>6s} {'IoU':>5s} {'coll':>4s} {'ok':>3s} "
           f"{'load':>5s}")
     for name in names:
@@ -87,6 +114,8 @@ def main() -> int:
             overrides.append("mission.explore=false")
         config = load_config(None, overrides)
         flight = survey_only(config, scenario)
+        first = [f"sim.camera.render_workers={args.workers[0]}"]
+        before = None if args.before is None else run_before(args.before, name, overrides + first)
         runs = {w: run_scenario(load_config(None, overrides + [f"sim.camera.render_workers={w}"]), scenario)
                 for w in args.workers}
         r = runs[args.workers[-1]]
@@ -99,16 +128,21 @@ def main() -> int:
                "mission_sim_s": r["sim_time_s"], "mission_wall_s": r["wall_time_s"],
                "mission_rtf": r["real_time_factor"], "rtf_by_workers": rtf,
                "ratio_by_workers": {w: round(rtf[w] / rtf[args.workers[0]], 2) for w in args.workers[1:]},
-               "reports_equal": len({comparable(x) for x in runs.values()}) == 1,
+               "reports_equal": len({comparable(x) for x in [*runs.values(), *([before] if before else [])]}) == 1,
                "loc_mean_cm": None if loc is None else round(100 * loc, 2),
                "obstacles_detected": f"{obs['detected_count']}/{len(obs['truth'])}",
                "false_detections": obs["false_detections"], "coverage": ex.get("coverage"),
                "map_iou": ex.get("map_iou"), "collisions": ex.get("collisions"),
                "success": r["success"]["all"], "phase": r["phase"], "load_average_1min": round(os.getloadavg()[0], 2)}
+        if before is not None:
+            row["rtf_before"] = before["real_time_factor"]
+            row["ratio_to_before"] = {w: round(rtf[w] / before["real_time_factor"], 2) for w in args.workers}
         rows.append(row)
         print(f"{name:26s} {row['lanes']:5d} {row['survey_length_m']:7.2f} {row['mission_sim_s']:7.1f} "
               f"{row['mission_wall_s']:7.2f} " + " ".join(f"{rtf[w]:8.1f}" for w in args.workers)
               + " " + " ".join(f"{row['ratio_by_workers'][w]:6.2f}" for w in args.workers[1:])
+              + ("" if before is None else f" {row['rtf_before']:8.1f} "
+                 + " ".join(f"{row['ratio_to_before'][w]:9.2f}" for w in args.workers))
               + f" {'yes' if row['reports_equal'] else 'NO':>4s} {row['survey_only_rtf']:10.1f} "
               f"{row['loc_mean_cm'] if row['loc_mean_cm'] is not None else float('nan'):7.2f} "
               f"{row['obstacles_detected']:>6s} {row['false_detections']:5d} "
@@ -121,12 +155,16 @@ def main() -> int:
     ratios = {w: statistics.median(r["ratio_by_workers"][w] for r in rows) for w in args.workers[1:]}
     print("median ratio over render_workers " + f"{args.workers[0]}: "
           + ", ".join(f"{ratios[w]:.2f} with {w}" for w in args.workers[1:])
+          + ("" if args.before is None else "; median ratio to before: " + ", ".join(
+              f"{statistics.median(r['ratio_to_before'][w] for r in rows):.2f} with {w}" for w in args.workers))
           + f"; reports equal: {all(r['reports_equal'] for r in rows)}; "
           f"load average now {load_after[0]:.2f} {load_after[1]:.2f} {load_after[2]:.2f}")
     summary = {"workers": args.workers,
                "median_rtf_by_workers": {w: statistics.median(r["rtf_by_workers"][w] for r in rows)
                                          for w in args.workers},
                "median_ratio_by_workers": ratios,
+               "median_ratio_to_before": None if args.before is None else {
+                   w: statistics.median(r["ratio_to_before"][w] for r in rows) for w in args.workers},
                "reports_equal": all(r["reports_equal"] for r in rows),
                "load_average_before": [round(x, 2) for x in load_before],
                "load_average_after": [round(x, 2) for x in load_after], "cpu_count": os.cpu_count(),

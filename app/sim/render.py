@@ -29,6 +29,8 @@ with the frame rate.
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import os
 import socket
 import subprocess
@@ -54,11 +56,15 @@ KINDS = ("color", "depth")
 PIXELS = {"color": "image", "depth": "depth"}  # the frame field holding the image
 SLOTS = 6  # image slots per camera in shared memory: frames in flight at 5 Hz with 0.4 s latency, and margin
 JOIN_S = 2.0  # a closing worker's time to exit before it is terminated
-# Jobs a worker holds before the owner renders the next frame itself. The frames are most of the
-# work but not all (a full_two_ugvs mission: 15 CPU s in process; with one worker 6 s stay with
-# the owner and 9 to 13 s go to the worker), so one worker taking every frame would be the
-# bottleneck on 2 cores: the owner takes a frame whenever every worker is busy (greedy sharing).
-QUEUE = 1
+# Jobs a worker holds before the owner renders the next frame itself. A frame is due 25 to 40
+# ticks after its capture, so a worker can hold several and still deliver on time; with one job
+# (as first built) the owner rendered every frame that fell due while its worker was busy, which
+# is most of them when colour and depth fall due together: a twenty_boxes mission rendered 283
+# of its 905 frames in process and kept 18 CPU s of 26 (13.7 with 3 jobs, 65 frames in process,
+# the ones before the worker is up). The frames are most of the work but not all (the mission,
+# the simulated PX4 and the link stay with the owner: about 12 of twenty_boxes' 21 CPU s), so
+# the owner still takes a frame when every worker is this far behind.
+QUEUE = 3
 # A worker is a fresh interpreter that imports this module alone: multiprocessing's spawn would
 # import the owner's __main__ again (the whole console for `python -m app`, or a script without
 # a main guard); `fork` would copy the owner's threads' locks (Open3D's pool, the console's).
@@ -68,6 +74,32 @@ _ROOT = str(Path(__file__).resolve().parents[2])  # where `app` is imported from
 # would take the core the owner steps on
 _WORKER_THREADS = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
 _NO_PIXELS = np.zeros(0, np.uint8)  # what a frame carries through the pipe instead of its pixels
+# glibc's mallopt parameters, and what they are set to for rendering (`keep_image_memory`)
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+_MMAP_THRESHOLD_B = 32 << 20  # glibc's largest: every image and noise bank from the heap
+_TRIM_THRESHOLD_B = 256 << 20  # free memory the heap keeps rather than hand back
+
+
+def keep_image_memory() -> bool:
+    """Let the process reuse the memory of freed images instead of faulting fresh pages in.
+
+    A frame allocates dozens of image-sized temporaries (numpy and cv2, 0.4 to 15 MB each).
+    glibc maps each one fresh from the kernel and unmaps it when freed, so every frame pays
+    page faults for its temporaries again: measured (issue 23), 12.8 of a colour frame's 15 ms
+    went to cv2 calls writing into fresh pages (2.4 ms with the pages reused), a depth frame
+    27.8 -> 17.6 ms, and a whole twenty_boxes mission spent 5 to 6 s of its 25 s CPU in the
+    kernel (1.1 s after). With the thresholds raised, freed blocks stay in the heap and the
+    next frame's temporaries reuse them; the heap keeps what a frame needs (tens of MB), no more.
+    The arithmetic is the same, so are the frames. Process-wide; a no-op but on glibc.
+    """
+    name = ctypes.util.find_library("c")
+    if name is None:
+        return False
+    try:
+        mallopt = ctypes.CDLL(name).mallopt
+    except (OSError, AttributeError):  # not glibc (musl, macOS)
+        return False
+    return bool(mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD_B)) and bool(mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD_B))
 
 
 @dataclass
@@ -136,6 +168,7 @@ class FramePipeline:
     processes (`sim.camera.render_workers`); `submit` at capture, `take` at delivery."""
 
     def __init__(self, config: Config, scenario: Scenario, seed: int, rig: CameraRig, *, workers: int):
+        keep_image_memory()
         self._args = (config, scenario, seed)
         self._rig = rig  # the simulation's own: renders in process, and while workers start
         self._n_workers = workers
@@ -215,9 +248,12 @@ class _Pool:
         try:
             for _ in range(n):
                 ours, theirs = socket.socketpair()
-                # a session of its own: Ctrl-C is the owner's to handle, and the owner's going ends it
+                # a process group of its own: Ctrl-C is the owner's to handle, and the owner's going
+                # ends it. The owner's session all the same: the kernel shares the CPU between
+                # sessions (autogroups) first, and a worker is part of its owner's job, not another
+                # job beside it that takes a share of its own of a loaded machine
                 p = subprocess.Popen([sys.executable, "-c", _BOOT, _ROOT, str(theirs.fileno())], env={**os.environ, **_WORKER_THREADS},
-                                     pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, start_new_session=True)
+                                     pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, process_group=0)
                 theirs.close()  # only the worker holds its end: the socket closes when either side goes
                 self._procs.append(p)
                 self._conns.append(Connection(ours.detach()))
@@ -313,6 +349,7 @@ def serve(fd: int) -> None:
         return  # the owner is gone before it said anything
     # one thread: the owner's process has the other core (and more workers one each)
     cv2.setNumThreads(1)
+    keep_image_memory()
     rig = CameraRig.build(config, scenario, seed)
     rig.world.cast_threads = 1
     shm = {kind: [SharedMemory(name=n) for n in names] for kind, names in slots.items()}
