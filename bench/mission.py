@@ -13,7 +13,9 @@ process of its own, with the first `--workers` setting), and adds its RTF, each 
 (`/bef`) and its report to the equality check. Also the survey alone
 (simulated PX4 + ground link over the in-memory MAVLink pipe, no cameras), to show what the
 flight itself costs. The load average is printed with the figures: on a shared machine they are
-only comparable within one run. Last line: one JSON object.
+only comparable within one run, and the JSON has each run's CPU seconds (`cpu_s_*`: this process's
+and its children's, the render workers and `--before`), which the load does not change much. Last
+line: one JSON object.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import argparse
 import json
 import logging
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -80,6 +83,21 @@ def run_before(root: str, name: str, overrides: list[str]) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def cpu_s() -> tuple[float, float]:
+    """CPU seconds so far of this process and of its ended children (render workers, `--before`)."""
+    own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime, kids.ru_utime + kids.ru_stime
+
+
+def with_cpu(run) -> tuple[dict, dict]:
+    """`run()`'s report and the CPU seconds it took here (`own`) and in child processes (`children`):
+    on a loaded machine the wall time says little, the CPU time what the work costs."""
+    (o0, c0) = cpu_s()
+    report = run()
+    (o1, c1) = cpu_s()
+    return report, {"own": round(o1 - o0, 2), "children": round(c1 - c0, 2)}
+
+
 def comparable(report: dict) -> str:
     return json.dumps({k: v for k, v in report.items() if k not in WALL_KEYS}, sort_keys=True, default=str)
 
@@ -115,9 +133,12 @@ def main() -> int:
         config = load_config(None, overrides)
         flight = survey_only(config, scenario)
         first = [f"sim.camera.render_workers={args.workers[0]}"]
-        before = None if args.before is None else run_before(args.before, name, overrides + first)
-        runs = {w: run_scenario(load_config(None, overrides + [f"sim.camera.render_workers={w}"]), scenario)
-                for w in args.workers}
+        before, before_cpu = (None, None) if args.before is None else \
+            with_cpu(lambda: run_before(args.before, name, overrides + first))
+        runs, cpu = {}, {}
+        for w in args.workers:
+            config_w = load_config(None, overrides + [f"sim.camera.render_workers={w}"])
+            runs[w], cpu[w] = with_cpu(lambda: run_scenario(config_w, scenario))
         r = runs[args.workers[-1]]
         rtf = {w: runs[w]["real_time_factor"] for w in args.workers}
         loc = r["localization"]["mean_position_error_m"]
@@ -126,7 +147,7 @@ def main() -> int:
         row = {"scenario": name, "lanes": flight["lanes"], "survey_length_m": flight["length_m"],
                "survey_sim_s": flight["sim_s"], "survey_only_rtf": flight["rtf"],
                "mission_sim_s": r["sim_time_s"], "mission_wall_s": r["wall_time_s"],
-               "mission_rtf": r["real_time_factor"], "rtf_by_workers": rtf,
+               "mission_rtf": r["real_time_factor"], "rtf_by_workers": rtf, "cpu_s_by_workers": cpu,
                "ratio_by_workers": {w: round(rtf[w] / rtf[args.workers[0]], 2) for w in args.workers[1:]},
                "reports_equal": len({comparable(x) for x in [*runs.values(), *([before] if before else [])]}) == 1,
                "loc_mean_cm": None if loc is None else round(100 * loc, 2),
@@ -136,6 +157,7 @@ def main() -> int:
                "success": r["success"]["all"], "phase": r["phase"], "load_average_1min": round(os.getloadavg()[0], 2)}
         if before is not None:
             row["rtf_before"] = before["real_time_factor"]
+            row["cpu_s_before"] = before_cpu
             row["ratio_to_before"] = {w: round(rtf[w] / before["real_time_factor"], 2) for w in args.workers}
         rows.append(row)
         print(f"{name:26s} {row['lanes']:5d} {row['survey_length_m']:7.2f} {row['mission_sim_s']:7.1f} "
