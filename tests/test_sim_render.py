@@ -148,3 +148,38 @@ def test_a_mission_reports_the_same_with_and_without_workers():
             r.pop(key)
         reports.append(json.dumps(r, sort_keys=True, default=str))
     assert reports[0] == reports[1]
+
+
+FRAME_DIGESTS = textwrap.dedent("""
+    import hashlib, sys
+    import app.sim.render as render
+    if sys.argv[1] == "untuned":
+        render.keep_image_memory = lambda: False  # glibc maps and unmaps every image, as before issue 23
+    from app.config import Config
+    from app.sim.engine import Simulation
+    from app.sim.scenario import load_scenario
+    from pipeline.frames import pose2d
+    sim = Simulation(Config(), load_scenario("map_init_three"), seed=5)
+    sim.cmd_vel("robot_1", 0.15, 0.3)
+    digest, n = hashlib.sha256(), 0
+    for k in range(120):
+        out = sim.step(pose2d(0.6 + 0.01 * k, 0.6 + 0.005 * k, 0.1 + 0.01 * k, z=1.25))
+        for f in out.color:
+            digest.update(f.image.tobytes())
+        for f in out.depth:
+            digest.update(f.depth.tobytes())
+        n += len(out.color) + len(out.depth)
+    print(n, digest.hexdigest())
+""")
+
+
+def test_frames_do_not_depend_on_how_memory_is_reused():
+    """keep_image_memory hands a frame's temporaries memory that earlier frames wrote (fresh pages
+    are zeros): a render reading memory it did not write would differ, and the reports with it."""
+    digests = {}
+    for mode in ("tuned", "untuned"):
+        out = subprocess.run([sys.executable, "-c", FRAME_DIGESTS, mode], cwd=ROOT, capture_output=True, text=True,
+                             env={**os.environ, "PYTHONPATH": str(ROOT)}, check=True)
+        n, digests[mode] = out.stdout.split()[-2:]
+        assert int(n) >= 20, out.stdout
+    assert digests["tuned"] == digests["untuned"]

@@ -18,6 +18,11 @@ tiled casts of app/sim/camera.py leave ray casting a small share of a frame (mos
 cv2), so a frame renders only about 10 % faster (bench/sim.py, `*_1thread_hz`); the frames go to
 other processes instead, each rendering on one thread.
 
+Measured again (issue 23, helper s32-perf): the in-process baseline is one busy thread (the
+mission's other threads, OpenBLAS's, cv2's, Open3D's, took under 1.5 of a twenty_boxes mission's
+22 CPU s: nothing spins), and most of a frame's cost was the kernel faulting in fresh pages for
+its temporaries, which `keep_image_memory` removes in the owner and in every worker alike.
+
 Workers start at the first frame after a camera is enabled and end when every camera is off
 (an idle console renders nothing), when their owner closes or is collected, or with their owner's
 process: a worker reads its jobs from a socket and exits when that socket closes. Until a worker
