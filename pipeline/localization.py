@@ -326,6 +326,30 @@ class ThesisEstimator(_Estimator):
                                track.stamps[0], track.stamps[-1], self.name, tuple(map(float, mean_xyz)))
 
 
+def marker_in_map(d: MarkerDetection, T_map_camera: np.ndarray,
+                  p: LocalizationParams) -> tuple[np.ndarray, float] | None:
+    """One reading's marker pose in map and its reprojection error [px], or None when the marker
+    looks tilted past `max_tilt_deg`. The marker lies flat: of the two IPPE solutions take the one
+    nearer map +z, unless it fits much worse than the best (then the view, not the ambiguity, decides)."""
+    up = []
+    for Tc, err in ((d.T_camera_marker, d.reprojection_error_px),
+                    (d.T_camera_marker_alt, d.alt_reprojection_error_px)):
+        T = T_map_camera @ Tc
+        up.append((T[2, 2], err, T))
+    cos_tilt, err, T = max((u for u in up if u[1] <= p.max_reprojection_error_px), key=lambda u: u[0], default=up[0])
+    if cos_tilt < np.cos(np.radians(p.max_tilt_deg)):
+        return None
+    return T, float(err)
+
+
+def ugv_from_marker(T_map_marker: np.ndarray, p: LocalizationParams) -> tuple[float, float, float]:
+    """The UGV's (x [m], y [m], yaw [rad]) in map from its marker's pose (`marker_offset_m` ahead of the marker)."""
+    yaw = _marker_yaw(T_map_marker)
+    off = p.marker_offset_m
+    return (float(T_map_marker[0, 3] + off * np.cos(yaw)), float(T_map_marker[1, 3] + off * np.sin(yaw)),
+            float(wrap_angle(yaw)))
+
+
 class DefaultEstimator(_Estimator):
     """Stamp-synchronised, weighted, robust estimator (see the module docstring)."""
 
@@ -341,17 +365,10 @@ class DefaultEstimator(_Estimator):
         if stamp_s in track.seen:
             return  # the same frame again (frames may arrive out of order: any other is new)
         p = self.params
-        up = []
-        for Tc, err in ((d.T_camera_marker, d.reprojection_error_px),
-                        (d.T_camera_marker_alt, d.alt_reprojection_error_px)):
-            T = T_map_camera @ Tc
-            up.append((T[2, 2], err, T))
-        # The marker lies flat: of the two IPPE solutions take the one nearer map +z, unless
-        # it fits much worse than the best (then the view, not the ambiguity, decides).
-        best = max((u for u in up if u[1] <= p.max_reprojection_error_px), key=lambda u: u[0], default=up[0])
-        cos_tilt, err, T = best
-        if cos_tilt < np.cos(np.radians(p.max_tilt_deg)):
+        taken = marker_in_map(d, T_map_camera, p)
+        if taken is None:
             return
+        T, err = taken
         w_centre = np.exp(-(d.image_radius / p.weight_centre_sigma) ** 2)
         w_err = 1.0 / (1.0 + (err / p.weight_reprojection_px) ** 2)
         w_view = np.cos(d.view_angle_rad) ** 2

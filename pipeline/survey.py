@@ -25,7 +25,7 @@ from typing import cast
 import numpy as np
 from scipy.spatial import ConvexHull
 
-from pipeline.params import param
+from pipeline.params import ParamError, param
 
 
 @dataclass(frozen=True)
@@ -44,6 +44,35 @@ class SurveyParams:
     survey_mode: str = param("offboard", choices=("offboard", "mission"),
                              doc="offboard: the ground link streams setpoints; mission: it uploads the "
                                  "lanes as a PX4 mission and PX4 flies them (survives a lossy radio)")
+    # the watch (issue 24): after the survey the UAV flies over the UGVs whose pose is least certain
+    # during the exploration (pipeline/watch.py plans each look, app/mission/watch.py flies it)
+    watch: bool = param(False, doc="keep watch during the exploration: take off again after the survey, hover "
+                                   "over the least certain UGV, re-sight its marker and fuse the fix")
+    watch_height_m: float = param(1.25, unit="m", lo=0.3, hi=10.0,
+                                  doc="lowest look height; higher only as far as the 2-sigma ellipse needs to fit the "
+                                      "colour camera's footprint")
+    watch_max_height_m: float = param(2.5, unit="m", lo=0.3, hi=10.0,
+                                      doc="highest look height (the marker's pixels shrink with it)")
+    watch_hover_s: float = param(3.0, unit="s", lo=0.5, hi=120.0, doc="hover over a UGV per look, for its readings")
+    watch_reserve_pct: float = param(30.0, unit="%", lo=5.0, hi=95.0,
+                                     doc="battery kept for the way home: no look whose flight and return would cross "
+                                         "it; the UAV lands at home instead (PX4's BAT_LOW_THR failsafe still acts)")
+    watch_min_sigma_m: float = param(0.03, unit="m", lo=0.0, hi=5.0,
+                                     doc="a UGV is worth a look only when its position's 1-sigma (major axis) reaches this")
+    watch_fix_period_s: float = param(0.5, unit="s", lo=0.0, hi=60.0,
+                                      doc="least time between two fixes of one UGV: successive frames share the "
+                                          "attitude error, fusing each would be overconfident")
+    watch_fix_sigma_m: float = param(0.02, unit="m", lo=0.001, hi=1.0,
+                                     doc="floor of a fix's position 1-sigma (the survey's spread hides the biases)")
+    watch_fix_sigma_deg: float = param(2.0, unit="deg", lo=0.01, hi=45.0, doc="floor of a fix's yaw 1-sigma")
+
+    def __post_init__(self):
+        if self.watch and self.survey_mode == "mission":
+            raise ParamError("uav.watch", self.watch, "needs uav.survey_mode = 'offboard' (a PX4 mission ends "
+                                                      "in its landing: no hover to take the next look from)")
+        if self.watch_max_height_m < self.watch_height_m:
+            raise ParamError("uav.watch_max_height_m", self.watch_max_height_m,
+                             f"must be at least uav.watch_height_m = {self.watch_height_m}")
 
 
 @dataclass(frozen=True)

@@ -229,13 +229,27 @@ class UavLink:
 
     # --- public API ----------------------------------------------------------------------
 
-    def fly_survey(self, plan: SurveyPlan) -> None:
-        """Start flying `plan` (take-off where the vehicle is, every waypoint, landing)."""
+    def fly_survey(self, plan: SurveyPlan, *, hover: bool = False) -> None:
+        """Start flying `plan` (take-off where the vehicle is, every waypoint, landing). With
+        `hover` the flight ends in phase `hover` above its last waypoint instead of landing (the
+        watch's looks, offboard only); from `hover`, the next plan is flown on from where the
+        vehicle is, with no take-off."""
         with self.lock:
+            if hover and self._mission_mode:
+                raise Refused("a flight that ends in a hover is for offboard flights: PX4 lands a mission")
+            if self.phase == "hover":
+                self.plan, self.wp, self._hover_end = plan, 0, hover
+                self._leg_time = np.linalg.norm(np.diff(np.vstack([self._pos(), plan.waypoints]), axis=0),
+                                                axis=1) / plan.speed
+                self._set_phase("survey")
+                self._start_leg()
+                self._event("leg_started", n_waypoints=len(plan.waypoints), hover=hover)
+                return
             if self.phase not in ("idle",) + FINAL_PHASES:
                 raise Refused(f"a survey is already running (phase {self.phase})")
             self._reset_flight()
             self.plan = plan
+            self._hover_end = hover
             start = np.append(plan.start[:2], plan.height_m)
             leg = np.diff(np.vstack([start, plan.waypoints]), axis=0)
             self._leg_time = np.linalg.norm(leg, axis=1) / plan.speed  # progress is measured in time
@@ -360,7 +374,7 @@ class UavLink:
             self._event("survey_aborted", lane=self.lane, waypoint=self.wp)
             self._cmd_queue.clear()
             self._cmd = None
-            if self.telemetry.airborne or self.phase in ("takeoff", "survey", "recover"):
+            if self.telemetry.airborne or self.phase in ("takeoff", "survey", "hover", "recover"):
                 self._begin_landing()
             else:
                 self._streaming = False
@@ -713,6 +727,7 @@ class UavLink:
         self._upload: MissionUpload | None = None
         self._wp_seq: list[int] = []  # mission seq of each plan waypoint
         self.guided_action: str | None = None  # the operator's last hold / return / land in this flight
+        self._hover_end = False  # the plan ends in phase `hover` above its last waypoint, not in a landing
 
     def _event(self, kind: str, **data) -> None:
         ev = {"t": self.now_s, "type": kind, **data}
@@ -863,6 +878,7 @@ class UavLink:
             return
         if ph == "survey":
             self._fly_leg(dt)
+        # phase hover: the setpoint stays above the last waypoint until the next plan or a landing
 
     # --- survey as a PX4 mission (uav.survey_mode = "mission") ------------------------------
 
@@ -990,7 +1006,10 @@ class UavLink:
             self._mark_reached()
             if self.wp >= len(plan.waypoints):
                 self._sp, self._sp_vel = target.copy(), np.zeros(3)
-                self._begin_landing()
+                if self._hover_end:
+                    self._set_phase("hover")
+                else:
+                    self._begin_landing()
                 return
             self._start_leg()
             target = plan.waypoints[self.wp]

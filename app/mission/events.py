@@ -146,6 +146,11 @@ class UgvStatus:
     true_pose: Annotated[tuple[float, float, float] | None,
                          Field(description="[x m, y m, yaw deg] in map: the simulator's truth, added by the "
                                            "console for display (null on real robots)")] = None
+    belief: Annotated[tuple[float, float, float] | None,
+                      Field(description="[x m, y m, yaw deg] in map: the fleet's fused pose during the "
+                                        "exploration (odometry, scan matching and the UAV's fixes; null before)")] = None
+    belief_covariance: Annotated[tuple[tuple[float, float, float], ...] | None,
+                                 Field(description="its 3x3 covariance over x [m], y [m], yaw [rad] (null before)")] = None
 
 
 @dataclass(frozen=True)
@@ -163,6 +168,24 @@ class RelookStatus:
                                                   "back)")] = None
     lanes: Annotated[int | None, Field(description="lanes in the newest re-look")] = None
     refused: Annotated[str, Field(description="why a re-look wanted was not flown (\"\" when none was refused)")] = ""
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class WatchStatus:
+    """The UAV's watch during the exploration (uav.watch, app/mission/watch.py)."""
+
+    phase: Annotated[str, Field(description="off | takeoff | flying | looking | waiting | home | landed")]
+    target: Annotated[str | None, Field(description="the UGV the UAV flies to or hovers over (null: none)")]
+    why: Annotated[str, Field(description="the last decision: why this look, why none, why it landed")]
+    legs: Annotated[int, Field(description="looks flown so far (the one under way included)")]
+    fixes_accepted: Annotated[int, Field(description="sightings the fleet fused")]
+    fixes_rejected: Annotated[int, Field(description="sightings the fleet's gate refused")]
+    reanchors: Annotated[int, Field(description="fixes that re-anchored a UGV's part of the merged map")]
+    last_fix: Annotated[dict[str, Any] | None, Field(description="the newest fix: ugv, stamp_s, accepted, reason, "
+                                                                 "correction_m, correction_deg, reanchored")] = None
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -213,6 +236,8 @@ class MissionStatus:
     frames: Annotated[tuple[FrameCounts, ...], Field(description="per camera stream (a ROS image topic, or the "
                                                                  "simulator's in process): frames received, lost on "
                                                                  "the way and late, since the backend opened")] = ()
+    watch: Annotated[WatchStatus | None, Field(description="the UAV's watch during the exploration (null with "
+                                                           "uav.watch off)")] = None
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -14,6 +14,7 @@ is what separates the thesis's "latest pose" lookups from our time-synchronised 
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import threading
@@ -29,21 +30,24 @@ from app.mavlink.link import Refused, UavLink
 from app.mavlink.transport import mavlink2 as mav
 from app.mission.uav import UavAgent
 from app.mission.events import (RUNNING, BatteryPlan, Check, Level, MissionEvent, MissionStatus, Phase, RelookStatus,
-                                Timers, UavStatus, UgvStatus)
+                                Timers, UavStatus, UgvStatus, WatchStatus)
 from app.mission.fleet import Fleet
 from app.mission.relook import Relooks, ShortUgv
+from app.mission.watch import Watch
 from app.mission import health, sorties
 from app.mission.timers import PhaseTimers
-from app.mission.views import GuidedHandle, MapImage, MissionFindings, MissionGlance, MissionSnapshot, UgvLocalization
+from app.mission.views import FleetFigures, GuidedHandle, MapImage, MissionFindings, MissionGlance, MissionSnapshot, UgvLocalization
 from app.site import UGV_TOP_RADIUS_M
 from pipeline import obstacles as obst
 from pipeline.mount_calibration import FloorTilts, MountTilt, calibrated_mount
-from pipeline.localization import NotLocalized, UgvPoseEstimate, make_estimator
+from pipeline.localization import NotLocalized, UgvPoseEstimate, make_estimator, marker_in_map, ugv_from_marker
 from pipeline.localization import _Estimator as UgvPoseEstimator  # make_estimator's return type
 from pipeline.markers import FrameDetections, MarkerDetector
 from pipeline.obstacle_map import ObstacleMapper, TallStructures
 from pipeline.obstacles import ObstacleCluster, ObstacleResult
 from pipeline.params import ParamError
+from pipeline.pose_fusion import PoseFix
+from pipeline.watch import fix_covariance
 from pipeline.segmentation import LatestDepth
 
 log = logging.getLogger(__name__)
@@ -93,6 +97,10 @@ class Mission:
         self._sorties = sorties.Sorties(config, self._uav.link, drain or sorties.DrainLog(), fly=self._uav.fly,
                                         event=lambda level, message: self._event(level, "mission", message))
         self._site_plan = self._uav.plan_survey(self.site.area, self.site.uav_start)  # what a launch flies
+        # the watch during the exploration (uav.watch, app/mission/watch.py): None when off
+        self._watch = Watch(config.uav, self._uav.camera_fovs()[0], self.site.area, self.site.uav_start,
+                            self._site_plan.yaw_rad, self._uav.fly_watch) if config.uav.watch else None
+        self._watch_looking = False  # the cameras stream at full rate for the look under way
         self._hints: tuple[tuple[float, float], tuple[str, ...]] | None = None  # (key, hints) of the last status
         self._ids = self.site.marker_ids
         # the colour camera's calibration comes with its frames (camera_info): built on the first
@@ -101,6 +109,7 @@ class Mission:
         self._obstacles = ObstacleMapper(config.obstacles)
         self._tall = TallStructures()  # where the UAV saw walls: their bases are not obstacles
         self._fleet: Fleet | None = None
+        self._ending: tuple[Level, str] | None = None  # the exploration's end, said once the watching UAV landed
         self._progress_max = {"survey": 0.0, "exploration": 0.0, "relook": 0.0}  # each bar only ever grows (issue 22, 9)
         self._phase: Phase = "idle"
         self._last_error = ""
@@ -179,6 +188,8 @@ class Mission:
                     self._end_survey()
             elif self._phase == "exploration":
                 self._explore(now)
+            elif self._watch is not None and self._watch.flying and self._fleet is not None:
+                self._keep_watch(now, self._fleet)  # stopped (abort, emergency stop): its landing, for the report
             self._uav.record_path(now)
 
     def crash(self, exc: BaseException) -> None:
@@ -217,8 +228,10 @@ class Mission:
                 log.exception("stopping %s failed", ugv.name)
 
     def _timed(self, kind: str, process: Callable[[Frame, float], None], frame: Frame, now: float) -> None:
-        if self._phase != "survey":
-            return  # the camera streams in every phase; the survey's frames are the ones used
+        if self._phase == "exploration" and kind == "aruco" and self._watch is not None and self._watch.looking:
+            process = self._process_sighting  # type: ignore[assignment]  # a look's colour frames: fixes
+        elif self._phase != "survey":
+            return  # the camera streams in every phase; the survey's frames (and the watch's looks) are the ones used
         if not self._uav.high_enough():
             self._frames_low += 1
             return
@@ -253,6 +266,38 @@ class Mission:
             self._event("info", "localization",
                         f"{self._ids[mid]} localized: x={est.x:.3f} m, y={est.y:.3f} m, "
                         f"yaw={math.degrees(est.yaw):.1f} deg from {est.readings} readings")
+
+    def _process_sighting(self, frame: ColorImage, now: float) -> None:
+        """A colour frame of a watch look: each UGV marker in it is a single-frame pose of that UGV
+        at the frame's capture, placed through the UAV's pose then (the survey's pose history and
+        the localizer's mount, self-calibrated or not), fused by the fleet."""
+        detector, localizer = self._localization_for(frame)
+        dets = detector.detect(frame.image)
+        self._latest_color = (frame, dets)
+        stamp = self._uav.vehicle_time(frame.stamp_s)
+        try:
+            T_map_camera = self._uav.poses_for(stamp).at(stamp) @ localizer.T_uav_camera
+        except LookupError:
+            self._frames_unplaced += 1
+            return
+        watch, fleet = self._watch, self._fleet
+        assert watch is not None and fleet is not None  # a look flies only in the exploration
+        estimates = self._estimates()
+        for d in dets.detections:
+            name = self._ids.get(d.marker_id)
+            if name is None or d.marker_id in dets.duplicate_ids or name not in fleet.agents \
+                    or d.marker_id not in estimates:
+                continue
+            taken = marker_in_map(d, T_map_camera, self.config.localization)
+            if taken is None or not watch.due(name, frame.stamp_s):
+                continue
+            x, y, yaw = ugv_from_marker(taken[0], self.config.localization)
+            est = estimates[d.marker_id]
+            # the fleet's clock is the UGVs' (the camera host's in every backend): the capture stamp as taken
+            fix = PoseFix(frame.stamp_s, x, y, yaw, fix_covariance(est.covariance, est.readings, self.config.uav))
+            outcome = fleet.on_sighting(name, fix)
+            message = watch.fixed(name, frame.stamp_s, outcome)
+            self._event("info" if outcome.accepted else "warning", "watch", message)
 
     def _estimates(self) -> dict[int, UgvPoseEstimate]:
         return {} if self._localizer is None else self._localizer.results()
@@ -502,24 +547,75 @@ class Mission:
             n = 0 if cloud is None else len(cloud)
             self._event("info", "mission", f"exploration started with {len(estimates)} UGVs; "
                                            f"{n} UAV obstacle points in every costmap")
+            if self._watch is not None:
+                tel = self._link.telemetry
+                self._event("info", "watch", self._watch.begin(self._t, here_xyz=self._here(),
+                                                               beliefs=self._fleet.beliefs(),
+                                                               battery_pct=tel.battery_pct, drain_pct_s=self._drain()))
+
+    def _here(self) -> np.ndarray:
+        """The UAV's estimated position (home on the floor before it is heard)."""
+        p = np.asarray(self._link.telemetry.position_enu, float)
+        return p if np.isfinite(p).all() else np.array([*self.site.uav_start, 0.0])
+
+    def _drain(self) -> float:
+        """The battery's drain in flight [%/s]: measured, else the nominal one (0 when neither is known)."""
+        e = self._endurance()
+        return 0.0 if e is None or e.drain_pct_s is None else e.drain_pct_s
+
+    def _keep_watch(self, now: float, fleet: Fleet) -> None:
+        """The watch's turn (app/mission/watch.py), and the cameras at full rate only for a look."""
+        watch = self._watch
+        if watch is None:
+            return
+        tel = self._link.telemetry
+        message = watch.update(now, link_phase=self._link.phase, here_xyz=self._here(), beliefs=fleet.beliefs(),
+                               battery_pct=tel.battery_pct, drain_pct_s=self._drain(),
+                               battery_low=tel.battery_charge_state >= mav.MAV_BATTERY_CHARGE_STATE_LOW)
+        if message:
+            self._event("info", "watch", message)
+        if watch.looking != self._watch_looking:
+            self._watch_looking = watch.looking
+            if watch.looking:
+                self._backend.cameras.idle(None)
+                self._backend.cameras.start()
+            else:
+                self._backend.cameras.stop()
 
     def _explore(self, now: float) -> None:
         fleet = self._fleet
         assert fleet is not None  # the exploration phase begins with its fleet
+        if self._ending is not None:  # the UGVs are done: the exploration ends once the UAV has landed
+            self._keep_watch(now, fleet)
+            if self._watch is None or not self._watch.flying:
+                level, message = self._ending
+                self._set_phase("done")
+                self._event(level, "mission", message)
+            return
         fleet.on_readings()
         fleet.step(now)
         for level, message in fleet.events:
             self._event(level, "exploration", message)
         fleet.events.clear()
+        self._keep_watch(now, fleet)
         start, _ = self._timers.span("exploration")
         timeout_s = self.config.mission.exploration_timeout_s
         if fleet.done:
-            self._set_phase("done")
-            self._event("info", "mission", "mission complete")
+            self._end_exploration(now, "info", "mission complete")
         elif start is not None and now - start > timeout_s:
             fleet.halt()
-            self._set_phase("done")
-            self._event("warning", "mission", f"exploration stopped after {timeout_s:.0f} s with frontiers left")
+            self._end_exploration(now, "warning", f"exploration stopped after {timeout_s:.0f} s with frontiers left")
+
+    def _end_exploration(self, now: float, level: Level, message: str) -> None:
+        """The UGVs are done; a watching UAV first flies home and lands."""
+        self._ending = (level, message)
+        if self._watch is not None and self._watch.flying:
+            said = self._watch.go_home(now, "the exploration ended")
+            if said:
+                self._event("info", "watch", said)
+            return
+        self._set_phase("done")
+        self._event(level, "mission", message)
 
     def abort(self, *, now: bool = False) -> None:
         """Stop every vehicle: the UAV lands where it is, every UGV stops. `now`: only NAV_LAND to
@@ -731,10 +827,16 @@ class Mission:
         """The status bar's view (GET /api/status, the WebSocket's updates)."""
         with self._lock:
             tel = self._link.telemetry
+            beliefs = {} if self._fleet is None else self._fleet.beliefs()
             ugvs = tuple(UgvStatus(u.name, u.marker_id,
                                    None if u.estimate is None else (u.estimate[0], u.estimate[1],
                                                                     math.degrees(u.estimate[2])),
-                                   u.readings, u.state) for u in self._localization())
+                                   u.readings, u.state,
+                                   belief=None if (b := beliefs.get(u.name)) is None else
+                                   (round(b.x, 4), round(b.y, 4), round(math.degrees(b.yaw), 2)),
+                                   belief_covariance=None if b is None else
+                                   tuple(tuple(float(v) for v in row) for row in np.asarray(b.covariance)))
+                         for u in self._localization())
             uav = UavStatus(tel.mode, tel.armed, tel.landed_state, _finite(tel.battery_pct), _finite(tel.altitude_m),
                             (_finite(tel.position_enu[0]), _finite(tel.position_enu[1]), _finite(tel.position_enu[2])),
                             tel.link_up, self._link.phase in ("interrupted_wait", "interrupted"),
@@ -760,7 +862,22 @@ class Mission:
                                  survey_progress=survey, exploration_progress=exploration,
                                  survey_lane=lane, survey_lanes=lanes, launch_t_s=self._timers.launch_t,
                                  relook=relook, battery_plan=self._battery_plan(),
-                                 frames=self._backend.cameras.frame_counts())
+                                 frames=self._backend.cameras.frame_counts(), watch=self._watch_status())
+
+    def _fleet_figures(self, obstacles: list) -> FleetFigures:
+        """The fleet's figures, with the watch's part of the report's `exploration` (`watch`)."""
+        assert self._fleet is not None
+        figures = self._fleet.figures(obstacles)
+        if self._watch is None:
+            return figures
+        return dataclasses.replace(figures, summary={**figures.summary, "watch": self._watch.report()})
+
+    def _watch_status(self) -> WatchStatus | None:
+        w = self._watch
+        if w is None:
+            return None
+        return WatchStatus(w.phase, w.target, w.why, len(w.legs), w.accepted, w.rejected, w.reanchors,
+                           w.last_fixes[-1] if w.last_fixes else None)
 
     def _relook_status(self, lane: int | None) -> RelookStatus | None:
         """The re-looks for the status (None until one was wanted); `lane`: the link's, from 1."""
@@ -824,7 +941,7 @@ class Mission:
                 uav_obstacles=self.config.mission.uav_obstacles, localization=self._localization(),
                 clusters=clusters, obstacles=obstacles, walls=walls, cloud_points=len(cloud),
                 cloud_without_walls=without_walls,
-                fleet=None if self._fleet is None else self._fleet.figures([c.xy for c in obstacles]),
+                fleet=None if self._fleet is None else self._fleet_figures([c.xy for c in obstacles]),
                 exploration_end_t=self._timers.span("exploration")[1], timing=self._timing(),
                 timers=self._timers.timers(now), mission_time_s=self._timers.mission_time_s(now),
                 frames=self._backend.cameras.frame_counts(),

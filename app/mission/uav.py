@@ -139,6 +139,11 @@ class UavAgent:
         self.cameras.idle(None)
         self.cameras.start()
 
+    def fly_watch(self, plan: SurveyPlan, hover: bool) -> None:
+        """One leg of the watch (app/mission/watch.py) through the survey's link: from the ground a
+        take-off first; from a hover on from there. With `hover` it ends above its waypoint."""
+        self.link.fly_survey(plan, hover=hover)
+
     def pose(self, home_xy: tuple[float, float]) -> np.ndarray:
         """The UAV's pose as the vehicle estimates it (at `home_xy` before it is heard)."""
         try:
