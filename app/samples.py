@@ -154,6 +154,7 @@ OBSTACLES_TOPIC, MAP_TOPIC, FRONTIERS_TOPIC = "/obstacles", "/map", "/frontiers"
 # the console has always published its cloud as /uav/obstacles
 ROS_NAMES = {OBSTACLES_TOPIC: "/uav/obstacles", EVENTS_TOPIC: "/rosout"}
 INITIAL_POSE = "/initial_pose"
+UAV_POSE = "/uav_pose"  # a watch fix of a UGV (geometry_msgs/PoseWithCovarianceStamped), for its own localization
 
 
 def topic_of(s: Sample) -> str:

@@ -9,6 +9,11 @@ from dataclasses import dataclass, replace
 import numpy as np
 import pytest
 
+from app.backends.compose import SimProvider
+from app.config import load_config
+from app.mavlink.link import run_lockstep
+from app.session import open_session, run_headless
+from app.sim.scenario import load_scenario
 from pipeline.params import ParamError, from_mapping
 from pipeline.survey import CameraFov, SurveyParams
 from pipeline.watch import choose_look, ellipse, fix_covariance, look_height, sigma_major
@@ -112,3 +117,89 @@ def test_watch_config_is_checked():
         replace(PARAMS, watch_height_m=2.0, watch_max_height_m=1.0)
     with pytest.raises(ParamError, match="watch_reserve_pct"):
         from_mapping(SurveyParams, {"watch_reserve_pct": 1.0})
+
+
+# --- the link: a flight that ends in a hover, the next leg from there, the landing at home ----------
+
+@pytest.mark.slow
+def test_a_flight_can_end_in_a_hover_and_the_next_leg_flies_on_from_there():
+    from tests.test_uav_link import Rig
+
+    rig = Rig("uav.height_m=0.6", "uav.speed_mps=0.5", "uav.transit_speed_mps=0.5")
+    link = rig.link
+    first = _leg(rig.plan, (1.5, 1.0, 0.8), start=(0.2, 0.2, 0.0))
+    link.fly_survey(first, hover=True)
+    run_lockstep(rig.veh.step, link.update, rig.record, stop=lambda: link.phase == "hover", max_s=120)
+    assert np.linalg.norm(rig.veh.p - np.array([1.5, 1.0, 0.8])) < 0.1
+    takeoffs = len(rig.events("takeoff_complete"))
+    link.fly_survey(_leg(rig.plan, (0.5, 1.2, 0.8), start=(1.5, 1.0, 0.8)), hover=True)
+    run_lockstep(rig.veh.step, link.update, rig.record, stop=lambda: link.phase == "hover", max_s=120)
+    assert np.linalg.norm(rig.veh.p - np.array([0.5, 1.2, 0.8])) < 0.1
+    assert len(rig.events("takeoff_complete")) == takeoffs and rig.veh.armed  # no landing, no second take-off
+    link.fly_survey(_leg(rig.plan, (0.2, 0.2, 0.8), start=(0.5, 1.2, 0.8)))
+    run_lockstep(rig.veh.step, link.update, rig.record, stop=lambda: link.done, max_s=120)
+    assert link.phase == "done" and not rig.veh.armed
+    assert np.hypot(*(rig.veh.p[:2] - np.array([0.2, 0.2]))) < 0.1
+
+
+@pytest.mark.slow
+def test_a_hovering_flight_lands_on_abort():
+    from tests.test_uav_link import Rig
+
+    rig = Rig("uav.height_m=0.6", "uav.speed_mps=0.5", "uav.transit_speed_mps=0.5")
+    rig.link.fly_survey(_leg(rig.plan, (1.0, 1.0, 0.8), start=(0.2, 0.2, 0.0)), hover=True)
+    run_lockstep(rig.veh.step, rig.link.update, rig.record, stop=lambda: rig.link.phase == "hover", max_s=120)
+    assert rig.link.land_now()  # the stop path's NAV_LAND reaches a hovering vehicle
+    rig.link.abort()
+    run_lockstep(rig.veh.step, rig.link.update, rig.record, stop=lambda: rig.link.done, max_s=120)
+    assert rig.link.phase == "aborted" and not rig.veh.armed
+
+
+def _leg(survey_plan, to, *, start):
+    to, start = np.array(to, float), np.array(start, float)
+    return replace(survey_plan, waypoints=to.reshape(1, 3), lane=np.array([-1]), speed=np.array([0.5]),
+                   start=np.array([start[0], start[1], 0.0]), n_lanes=0)
+
+
+# --- a whole headless mission with the watch ------------------------------------------------------
+
+WATCH = ("sim.world.realism=field", "uav.watch=true", "uav.watch_min_sigma_m=0.0", "uav.watch_hover_s=2",
+         "mission.exploration_timeout_s=40")
+
+
+def _watched(*extra: str):
+    s = load_scenario("localization_single")
+    config = load_config(None, s.site().config_overrides() + list(WATCH) + list(extra))
+    session = open_session(SimProvider(s), config, seed=2)
+    try:
+        report = run_headless(session, max_sim_s=900)
+        return report, session.mission, s
+    finally:
+        session.close()
+
+
+@pytest.mark.slow
+def test_a_watched_exploration_flies_looks_fuses_fixes_and_lands_at_home():
+    r, m, s = _watched()
+    w = r["exploration"]["watch"]
+    assert r["phase"] == "done", r.get("last_error")
+    assert w["legs_flown"] >= 1 and w["fixes_accepted"] >= 1, w
+    assert w["battery_at_landing_pct"] is not None and w["phase"] == "landed"
+    assert "exploration ended" in w["why"] or "watch_reserve_pct" in w["why"], w["why"]
+    assert r["exploration"]["collisions"] == 0
+    tel = m._uav.link.telemetry
+    assert not tel.armed and np.hypot(*(tel.position_enu[:2] - np.array(s.uav.start))) < 0.15
+    assert any(e["source"] == "watch" and "accepted" in e["message"] for e in r["events"])
+    status = m.status()
+    assert status.watch is not None and status.watch.fixes_accepted == w["fixes_accepted"]
+    assert all(u.belief_covariance is not None for u in status.ugvs)
+
+
+@pytest.mark.slow
+def test_the_watch_lands_at_its_battery_reserve():
+    # the survey leaves about 90 %: a reserve of 85 % ends the watch long before the exploration
+    r, m, _ = _watched("uav.watch_reserve_pct=85", "mission.exploration_timeout_s=200")
+    w = r["exploration"]["watch"]
+    assert "watch_reserve_pct" in w["why"] or w["legs_flown"] == 0, w
+    assert w["battery_at_landing_pct"] is not None and w["battery_at_landing_pct"] >= 80.0
+    assert r["exploration"]["collisions"] == 0 and not m._uav.link.telemetry.armed

@@ -31,7 +31,7 @@ from app.mission.mission import Mission
 from app.mission.views import MissionSnapshot
 from app.samples import (FRONTIERS_TOPIC, MAP_TOPIC, OBSTACLES_TOPIC, ArenaSample, CloudSample, GridSample,
                          ImageSample, LogSample, OdometrySample, PathSample, PoseSample, Sample, ScanSample,
-                         TransformSample)
+                         TransformSample, UAV_POSE)
 from pipeline.frames import GridMap, planar_covariance_6x6, pose2d
 from pipeline.images import colorize_depth, fit_width
 
@@ -231,6 +231,9 @@ class Sampler:
             rec.pose(t, f"/{name}/initial_pose", "map", pose2d(est.x, est.y, est.yaw),
                      version=(est.x, est.y, est.yaw, est.readings), covariance=planar_covariance_6x6(est.covariance),
                      stamp=est.last_stamp_s)
+        for name, (version, fix) in (snapshot.get("uav_fixes") or {}).items():  # the watch's accepted fixes
+            rec.pose(t, f"/{name}{UAV_POSE}", "map", pose2d(fix.x, fix.y, fix.yaw), version=version,
+                     covariance=planar_covariance_6x6(fix.covariance), stamp=fix.stamp_s)
         for name, odom in r.odometry.items():
             if odom is not None:
                 rec.odometry(t, f"/{name}/odom", f"{name}/odom", f"{name}/base_footprint", odom.T_odom_base, odom.v,

@@ -294,9 +294,9 @@ class Mission:
             x, y, yaw = ugv_from_marker(taken[0], self.config.localization)
             est = estimates[d.marker_id]
             # the fleet's clock is the UGVs' (the camera host's in every backend): the capture stamp as taken
-            fix = PoseFix(frame.stamp_s, x, y, yaw, fix_covariance(est.covariance, est.readings, self.config.uav))
+            fix = PoseFix(float(frame.stamp_s), x, y, yaw, fix_covariance(est.covariance, est.readings, self.config.uav))
             outcome = fleet.on_sighting(name, fix)
-            message = watch.fixed(name, frame.stamp_s, outcome)
+            message = watch.fixed(name, fix, outcome)
             self._event("info" if outcome.accepted else "warning", "watch", message)
 
     def _estimates(self) -> dict[int, UgvPoseEstimate]:
@@ -923,7 +923,11 @@ class Mission:
                 scans={n: a.scan for n, a in agents.items()},
                 odometry={n: a.odom for n, a in agents.items()},
                 uav_layer=None if fleet is None else fleet.uav_layer(),
-                exploration_span=self._timers.span("exploration"))
+                exploration_span=self._timers.span("exploration"),
+                watch_target=None if self._watch is None else self._watch.target,
+                uav_fixes={} if self._watch is None else dict(self._watch.newest_fix),
+                beliefs={} if fleet is None else {n: (b.x, b.y, b.yaw, np.asarray(b.covariance))
+                                                  for n, b in fleet.beliefs().items()})
 
     def findings(self) -> MissionFindings:
         """What the mission found, as the report scores it (computed when asked: the clusters,

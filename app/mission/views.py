@@ -12,7 +12,7 @@ Status and events, the console's JSON, are in app/mission/events.py.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -24,6 +24,7 @@ from pipeline.localization import UgvPoseEstimate
 from pipeline.markers import FrameDetections
 from pipeline.obstacles import ObstacleCluster, ObstacleParams
 from pipeline.occupancy import OccupancyGrid
+from pipeline.pose_fusion import PoseFix
 from pipeline.segmentation import LatestDepth
 from pipeline.survey import SurveyPlan
 
@@ -74,6 +75,11 @@ class MissionSnapshot:
     odometry: dict[str, Odometry | None]  # each UGV's newest wheel odometry
     uav_layer: MapImage | None  # the UAV obstacle layer of the UGVs' costmaps (uint8 costs)
     exploration_span: tuple[float | None, float | None]  # when the exploration began and ended [s]
+    watch_target: str | None = None  # the UGV the watching UAV flies to or hovers over (None: none)
+    # each UGV's fused pose during the exploration: (x [m], y [m], yaw [rad], (3, 3) covariance)
+    beliefs: dict[str, tuple[float, float, float, np.ndarray]] = field(default_factory=dict)
+    # each UGV's newest accepted watch fix and how many were accepted by then (its version): /NAME/uav_pose
+    uav_fixes: dict[str, tuple[int, PoseFix]] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
         """The fields by name, values shared (not copied): the recorders' sample."""

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from app.site import BOARD_SIZE_M
+from pipeline.pose_fusion import FixOutcome, PoseFix
 from pipeline.survey import CameraFov, FlightLimits, SurveyParams, SurveyPlan
 from pipeline.watch import Belief, Choice, Look, choose_look, flight_s, home_needed_pct
 
@@ -70,6 +71,7 @@ class Watch:
     last_fixes: list[dict] = field(default_factory=list)
     battery_landed_pct: float | None = None
     ended_s: float | None = None
+    newest_fix: dict[str, tuple[int, PoseFix]] = field(default_factory=dict)  # UGV -> (its count, its newest accepted fix)
     _last_fix_s: dict[str, float] = field(default_factory=dict)
 
     @property
@@ -145,14 +147,16 @@ class Watch:
         self.fly(self._plan(np.array([self.home_xy[0], self.home_xy[1], here[2]]), np.asarray(here, float)), False)
         return f"watch ends, the UAV flies home and lands: {why}"
 
-    def fixed(self, name: str, stamp_s: float, outcome) -> str:
+    def fixed(self, name: str, fix: PoseFix, outcome: FixOutcome) -> str:
         """A sighting of `name` went to the fleet: `outcome` is its FixOutcome."""
+        stamp_s = fix.stamp_s
         leg = self.legs[-1] if self.legs else None
         if leg is not None and leg.look.ugv == name:
             leg.fixes += 1
             leg.accepted += int(outcome.accepted)
         if outcome.accepted:
             self.accepted += 1
+            self.newest_fix[name] = (self.accepted, fix)
             self.reanchors += int(bool(outcome.reanchored))
         else:
             self.rejected += 1

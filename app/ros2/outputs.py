@@ -12,6 +12,9 @@ published in its one ROS 2 form (app/ros2/cdr.py, serialized: rclpy publishes it
   on a floor that dips below 0, would never mark;
 - `/<name>/initialpose` (geometry_msgs/PoseWithCovarianceStamped, frame `map`, the estimator's
   covariance over x, y, yaw), when the estimate changes;
+- `/<name>/uav_pose` (the same type, frame `map`, stamped at the frame's capture) with `uav.watch`:
+  each fix of the UGV the fleet accepted from the watching UAV, with its covariance, for a robot's
+  own robot_localization or AMCL (once, not published again: a late fix would pull it back);
 - `/uav/markers` (visualization_msgs/MarkerArray: UGV estimates and their names, frontiers,
   planned paths), when one of them changed, at most every MARKERS_PERIOD_S.
 - `/tf` (tf2_msgs/TFMessage, tf2's QoS) with the transforms the console's localization owns (REP-105):
@@ -52,7 +55,7 @@ from app.ros2 import convert
 from app.ros2.cdr import ros_message, tf_message
 from app.ros2.node import LATCHED_QOS, TF_QOS, TF_STATIC_QOS, RosNode
 from app.samples import (FRONTIERS_TOPIC, INITIAL_POSE, MAP_TOPIC, OBSTACLES_TOPIC, TF_TOPIC, CloudSample,
-                         OdometrySample, PathSample, PoseSample, Sample, TransformSample, ros_topic)
+                         OdometrySample, PathSample, PoseSample, Sample, TransformSample, UAV_POSE, ros_topic)
 from pipeline.frames import yaw_of
 
 MARKERS_PERIOD_S = 1.0  # [s of mission time]
@@ -84,8 +87,9 @@ class RosOutputs:
                                                     (ros_topic(OBSTACLES_TOPIC), PointCloud2),
                                                     (MARKING_TOPIC, PointCloud2))}
         for n in ugv_names:
-            topic = ros_topic(f"/{n}{INITIAL_POSE}")
-            self._publishers[topic] = node.create_publisher(PoseWithCovarianceStamped, topic, LATCHED_QOS)
+            for pose in (INITIAL_POSE, UAV_POSE):
+                topic = ros_topic(f"/{n}{pose}")
+                self._publishers[topic] = node.create_publisher(PoseWithCovarianceStamped, topic, LATCHED_QOS)
         self._markers = node.create_publisher(MarkerArray, "/uav/markers", LATCHED_QOS)
         self._marker_ids = {n: i for i, n in enumerate(ugv_names)}  # one id per UGV: RViz replaces its markers
         self._tf = node.create_publisher(TFMessage, TF_TOPIC, TF_QOS)

@@ -434,6 +434,7 @@ class LiveView:
                 scene.update_ugv_live(name, x, y, yaw, STATE_LOCATED)
         for name, (x, y, yaw) in live.items():
             scene.update_ugv_live(name, x, y, yaw, STATE_ESTIMATE)
+        scene.update_watch(snap.get("beliefs") or {}, snap.get("watch_target"))
         scene.update_obstacle_cloud(np.asarray(snap["obstacle_cloud"]).reshape(-1, 3), snap["obstacle_version"])
         scene.update_segmentation(segmentation_of(mission, view))
         if snap.get("merged_map") is not None:

@@ -26,6 +26,7 @@ from app.replay.reader import arena_bounds
 from app.site import MARKER_OFFSET_M, MARKER_SIZE_M, UGV_HEIGHT_M, Site
 from app.viz.layers import DEFAULT_VISIBLE, LAYER_STYLE, PreviewFrame, ground_colors
 from pipeline.frames import GridMap
+from pipeline.watch import ellipse
 
 log = logging.getLogger(__name__)
 
@@ -39,6 +40,9 @@ UAV_RGB = (220, 120, 30)
 PATH_CHUNK = 256  # segments per node of the drawn UAV path
 FRONTIER_RGB = (40, 110, 230)
 PLAN_RGB = (200, 40, 160)
+UNCERTAINTY_RGB = (90, 90, 220)  # a UGV's 2-sigma position ellipse
+WATCH_RGB = (220, 120, 30)  # the watch's target: its ellipse and the line from the UAV, in the UAV's colour
+ELLIPSE_POINTS = 48
 MAX_LAYER_POINTS = 40000  # per segmentation layer drawn (every k-th beyond): a frame has ~30k floor cells at 1 cm
 LAYER_PERIOD_S = 0.2  # live layers resent at most at 5 Hz (each resend is ~5 clouds of up to MAX_LAYER_POINTS)
 LAYER_LIFT_M = 0.004  # segmentation points drawn this much higher, so the floor box does not hide the ground layer
@@ -107,6 +111,8 @@ class SceneView:
         self._live = {}
         self._plans = []
         self._plans_key = None
+        self._watch_nodes: list = []  # the uncertainty ellipses and the watch's line to its target
+        self._watch_key: tuple | None = None
         self._path_chunks: list[tuple[np.ndarray, viser.LineSegmentsHandle]] = []  # (points drawn, node)
         self._seg: dict[str, viser.PointCloudHandle] = {}
         self._seg_version = -1
@@ -375,6 +381,36 @@ class SceneView:
             self._live_labels[name][1] = state
         h.position = (x, y, LIVE_Z_M)
         h.wxyz = _wxyz_yaw(yaw)
+
+    def update_watch(self, beliefs: dict, target: str | None) -> None:
+        """Each UGV's 2-sigma position ellipse (its fused belief) on the floor, and a line from the
+        UAV down to the UGV the watch looks at; redrawn only when they moved by a millimetre."""
+        key = (tuple((n, *np.round(ellipse(c), 3), round(x, 3), round(y, 3)) for n, (x, y, _, c) in sorted(beliefs.items())),
+               target, tuple(np.round(self._uav.position, 2)) if target else None)
+        if key == self._watch_key:
+            return
+        self._watch_key = key
+        for h in self._watch_nodes:
+            h.remove()
+        self._watch_nodes = []
+        scene = self.server.scene
+        k = np.linspace(0.0, 2 * math.pi, ELLIPSE_POINTS + 1)
+        for name, (x, y, _, c) in beliefs.items():
+            a, b, ang = ellipse(c)
+            if not (math.isfinite(a) and a > 0):
+                continue
+            ca, sa = math.cos(ang), math.sin(ang)
+            u, v = a * np.cos(k), b * np.sin(k)
+            ring = np.column_stack([x + ca * u - sa * v, y + sa * u + ca * v, np.full(len(k), START_Z_M)])
+            ring = ring.astype(np.float32)
+            self._watch_nodes.append(scene.add_line_segments(
+                f"/uncertainty/{name}", np.stack([ring[:-1], ring[1:]], axis=1),
+                colors=WATCH_RGB if name == target else UNCERTAINTY_RGB, thickness=2.0, thickness_units="screen"))
+        if target is not None and target in beliefs:
+            x, y = beliefs[target][:2]
+            seg = np.array([[self._uav.position, (x, y, START_Z_M)]], dtype=np.float32)
+            self._watch_nodes.append(scene.add_line_segments("/watch_target", seg, colors=WATCH_RGB, thickness=2.0,
+                                                             thickness_units="screen"))
 
     def live_label(self, name: str) -> str | None:
         """The text of a UGV's current-pose label, None before it is drawn."""
