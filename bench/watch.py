@@ -1,0 +1,126 @@
+"""The UAV's watch (issue 24): does keeping watch during the exploration hold the UGVs' poses?
+
+    nice -n 19 python bench/watch.py [--arenas N] [--size WxH] [--timeout S] [--set key=value ...]
+
+Over N random arenas (`random_arena(seed, size=--size)`, seeds 0..N-1) under `sim.world.realism =
+"field"` (the heavy UGV drift: wheel slip, gyro bias), each arena is run twice in this one run with
+the same seed: `uav.watch = false` and `uav.watch = true`. Per run, sampled every SAMPLE_S of the
+exploration against the simulator's truth: each UGV's pose error (the mission's own pose of it: the
+fleet's fused belief when there is one, else its live estimate): mean over the exploration and
+final; from the report: the merged map's IoU and wall error, collisions. Printed per arena and as
+medians with the watch-on / watch-off ratio of each. Last line: one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from app.backends.compose import SimProvider  # noqa: E402
+from app.config import load_config  # noqa: E402
+from app.mission.mission import Mission, MissionConflict  # noqa: E402
+from app.mission.runner import run_to_end  # noqa: E402
+from app.session import open_session  # noqa: E402
+from app.sim.arenas import random_arena  # noqa: E402
+
+SAMPLE_S = 1.0  # [s of mission time] between two pose-error samples
+# a quicker survey than the thesis's 0.10 m/s, the same for both runs of an arena
+QUICK = ("uav.speed_mps=0.3", "uav.transit_speed_mps=0.4")
+
+
+def run(seed: int, size: tuple[float, float], watch: bool, timeout_s: float, extra: list[str]) -> dict:
+    scenario = random_arena(seed, size=size)
+    config = load_config(None, scenario.site().config_overrides() + list(QUICK) + [
+        "sim.world.realism=field", f"uav.watch={'true' if watch else 'false'}",
+        f"mission.exploration_timeout_s={timeout_s}"] + extra)
+    session = open_session(SimProvider(scenario), config, seed=seed)
+    errors: list[float] = []  # every UGV's position error at each sample
+    finals: dict[str, float] = {}
+    yaw_finals: dict[str, float] = {}
+    due = [0.0]
+
+    def observe(m: Mission) -> None:
+        session.observe(m)
+        snap = m.snapshot()
+        if snap.phase != "exploration" or snap.t < due[0] or session.display is None:
+            return
+        due[0] = snap.t + SAMPLE_S
+        truth = session.display.ghosts().ugv_poses
+        poses = {n: b[:3] for n, b in snap.beliefs.items()} or snap.ugv_pose_estimate_live
+        for name, (x, y, yaw) in poses.items():
+            if name in truth:
+                tx, ty, tyaw = truth[name]
+                finals[name] = math.hypot(x - tx, y - ty)
+                yaw_finals[name] = abs(math.degrees(math.remainder(yaw - tyaw, math.tau)))
+                errors.append(finals[name])
+
+    t0 = time.perf_counter()
+    try:
+        mission = session.mission
+        mission.launch_survey()
+        run_to_end(mission, max_sim_s=3600.0, observers=[observe])
+        if mission.snapshot().phase == "map_initialised":  # run_to_end starts it; a refusal leaves it here
+            raise MissionConflict(mission.snapshot().last_error)
+        report = session.report()
+    finally:
+        session.close()
+    expl = report.get("exploration") or {}
+    w = expl.get("watch") or {}
+    return {"seed": seed, "watch": watch, "phase": report.get("phase"), "wall_s": round(time.perf_counter() - t0, 1),
+            "mean_error_m": statistics.fmean(errors) if errors else None,
+            "final_error_m": statistics.fmean(finals.values()) if finals else None,
+            "final_yaw_error_deg": statistics.fmean(yaw_finals.values()) if yaw_finals else None,
+            "map_iou": expl.get("map_iou"), "map_wall_error_m": expl.get("map_wall_error_m"),
+            "collisions": expl.get("collisions"), "legs": w.get("legs_flown"), "fixes": w.get("fixes_accepted"),
+            "rejected": w.get("fixes_rejected"), "reanchors": w.get("reanchors"),
+            "battery_landed_pct": w.get("battery_at_landing_pct")}
+
+
+def median(rows: list[dict], key: str) -> float | None:
+    vals = [r[key] for r in rows if r.get(key) is not None]
+    return statistics.median(vals) if vals else None
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--arenas", type=int, default=20)
+    ap.add_argument("--size", default="3x3", help="arena size WxH [m]")
+    ap.add_argument("--timeout", type=float, default=90.0, help="mission.exploration_timeout_s")
+    ap.add_argument("--set", action="append", default=[], help="key=value for both runs")
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.ERROR)
+    w, h = (float(v) for v in args.size.split("x"))
+    rows: dict[bool, list[dict]] = {False: [], True: []}
+    for seed in range(args.arenas):
+        for watch in (False, True):
+            try:
+                r = run(seed, (w, h), watch, args.timeout, args.set)
+            except Exception as exc:  # noqa: BLE001 - one arena's failure is a row, not the end of the bench
+                r = {"seed": seed, "watch": watch, "error": f"{type(exc).__name__}: {exc}"}
+            rows[watch].append(r)
+            print(json.dumps(r), flush=True)
+    keys = ("mean_error_m", "final_error_m", "final_yaw_error_deg", "map_iou", "map_wall_error_m", "collisions")
+    summary: dict = {"arenas": args.arenas, "size_m": [w, h], "exploration_timeout_s": args.timeout,
+                     "realism": "field"}
+    for key in keys:
+        off, on = median(rows[False], key), median(rows[True], key)
+        summary[key] = {"off": off, "on": on,
+                        "ratio_on_off": None if off in (None, 0) or on is None else round(on / off, 3)}
+        print(f"{key:22s} median off {off!s:>22s}  on {on!s:>22s}  ratio {summary[key]['ratio_on_off']}")
+    summary["collisions_total"] = {k: sum(r.get("collisions") or 0 for r in rows[b]) for k, b in (("off", False), ("on", True))}
+    summary["fixes_median"] = median(rows[True], "fixes")
+    summary["legs_median"] = median(rows[True], "legs")
+    summary["errors"] = [r for b in (False, True) for r in rows[b] if "error" in r]
+    print(json.dumps(summary))
+
+
+if __name__ == "__main__":
+    main()
