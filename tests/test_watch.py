@@ -163,12 +163,14 @@ def _leg(survey_plan, to, *, start):
 
 # --- a whole headless mission with the watch ------------------------------------------------------
 
+# two UGVs in 4 x 3 m, a quick survey, UGVs slowed to a third so that the exploration outlasts a few looks
 WATCH = ("sim.world.realism=field", "uav.watch=true", "uav.watch_min_sigma_m=0.0", "uav.watch_hover_s=2",
-         "mission.exploration_timeout_s=40")
+         "uav.speed_mps=0.3", "uav.transit_speed_mps=0.4", "planning.max_linear_mps=0.08",
+         "mission.exploration_timeout_s=60")
 
 
 def _watched(*extra: str):
-    s = load_scenario("localization_single")
+    s = load_scenario("full_two_ugvs")
     config = load_config(None, s.site().config_overrides() + list(WATCH) + list(extra))
     session = open_session(SimProvider(s), config, seed=2)
     try:
@@ -189,7 +191,7 @@ def test_a_watched_exploration_flies_looks_fuses_fixes_and_lands_at_home():
     assert r["exploration"]["collisions"] == 0
     tel = m._uav.link.telemetry
     assert not tel.armed and np.hypot(*(tel.position_enu[:2] - np.array(s.uav.start))) < 0.15
-    assert any(e["source"] == "watch" and "accepted" in e["message"] for e in r["events"])
+    assert any(e.source == "watch" and "accepted" in e.message for e in m.events())
     status = m.status()
     assert status.watch is not None and status.watch.fixes_accepted == w["fixes_accepted"]
     assert all(u.belief_covariance is not None for u in status.ugvs)
@@ -197,9 +199,13 @@ def test_a_watched_exploration_flies_looks_fuses_fixes_and_lands_at_home():
 
 @pytest.mark.slow
 def test_the_watch_lands_at_its_battery_reserve():
-    # the survey leaves about 90 %: a reserve of 85 % ends the watch long before the exploration
-    r, m, _ = _watched("uav.watch_reserve_pct=85", "mission.exploration_timeout_s=200")
+    # three times the nominal drain: the survey leaves about 83 %, a reserve of 76 % ends the watch
+    # after a few looks, before the exploration
+    r, m, s = _watched("sim.px4.bat_hover_current_a=30", "uav.watch_reserve_pct=76", "mission.exploration_timeout_s=120")
     w = r["exploration"]["watch"]
-    assert "watch_reserve_pct" in w["why"] or w["legs_flown"] == 0, w
-    assert w["battery_at_landing_pct"] is not None and w["battery_at_landing_pct"] >= 80.0
-    assert r["exploration"]["collisions"] == 0 and not m._uav.link.telemetry.armed
+    assert r["phase"] == "done", r.get("last_error")
+    assert "watch_reserve_pct" in w["why"] and w["legs_flown"] >= 1, w
+    assert 70.0 <= w["battery_at_landing_pct"] <= 77.0
+    tel = m._uav.link.telemetry
+    assert not tel.armed and np.hypot(*(tel.position_enu[:2] - np.array(s.uav.start))) < 0.15
+    assert r["exploration"]["collisions"] == 0

@@ -232,17 +232,23 @@ class UavLink:
     def fly_survey(self, plan: SurveyPlan, *, hover: bool = False) -> None:
         """Start flying `plan` (take-off where the vehicle is, every waypoint, landing). With
         `hover` the flight ends in phase `hover` above its last waypoint instead of landing (the
-        watch's looks, offboard only); from `hover`, the next plan is flown on from where the
-        vehicle is, with no take-off."""
+        watch's looks, offboard only); during such a flight the next plan is flown on from where
+        the vehicle is (from its hover or mid-leg, with no take-off; still taking off, after the climb)."""
         with self.lock:
             if hover and self._mission_mode:
                 raise Refused("a flight that ends in a hover is for offboard flights: PX4 lands a mission")
-            if self.phase == "hover":
+            if self._hover_end and self.phase in ("hover", "survey"):  # on from where it is, no take-off
                 self.plan, self.wp, self._hover_end = plan, 0, hover
                 self._leg_time = np.linalg.norm(np.diff(np.vstack([self._pos(), plan.waypoints]), axis=0),
                                                 axis=1) / plan.speed
                 self._set_phase("survey")
                 self._start_leg()
+                self._event("leg_started", n_waypoints=len(plan.waypoints), hover=hover)
+                return
+            if self._hover_end and self.phase in ("connect", "warmup", "offboard", "arming", "takeoff"):
+                self.plan, self._hover_end = plan, hover  # still taking off: the new plan after the climb
+                self._leg_time = np.linalg.norm(np.diff(np.vstack([np.append(plan.start[:2], plan.height_m),
+                                                                   plan.waypoints]), axis=0), axis=1) / plan.speed
                 self._event("leg_started", n_waypoints=len(plan.waypoints), hover=hover)
                 return
             if self.phase not in ("idle",) + FINAL_PHASES:

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -29,6 +29,9 @@ from pipeline.watch import Belief, Choice, Look, choose_look, flight_s, home_nee
 
 FLIGHT_PHASES = ("takeoff", "flying", "looking", "waiting", "home")
 LAST_FIXES = 20  # the newest fixes kept for the status
+# the hover point follows its UGV once the UGV's belief is this share of the colour footprint's
+# narrower side away from it: the marker then still lies well inside the frame
+FOLLOW_SHARE = 0.25
 
 
 @dataclass
@@ -43,13 +46,15 @@ class Leg:
     ended_s: float | None = None
     fixes: int = 0
     accepted: int = 0
+    follows: int = 0  # times the hover point moved on after the driving UGV
 
     def as_dict(self) -> dict:
         lk = self.look
         return {"number": self.number, "ugv": lk.ugv, "hover_xyz_m": [round(v, 3) for v in lk.hover_xyz],
                 "sigma_m": round(lk.sigma_m, 4), "planned_flight_s": round(lk.flight_s, 2),
                 "started_s": round(self.started_s, 3), "ended_s": None if self.ended_s is None else round(self.ended_s, 3),
-                "battery_start_pct": _pct(self.battery_start_pct), "fixes": self.fixes, "accepted": self.accepted}
+                "battery_start_pct": _pct(self.battery_start_pct), "fixes": self.fixes, "accepted": self.accepted,
+                "follows": self.follows}
 
 
 @dataclass
@@ -104,9 +109,11 @@ class Watch:
                 here, self.home_xy, drain_pct_s=drain_pct_s, params=self.params) < self.params.watch_reserve_pct:
             return self.go_home(now, f"battery {battery_pct:.0f} % at uav.watch_reserve_pct = "
                                      f"{self.params.watch_reserve_pct:g} % with the way home")
+        leg = self.legs[-1] if self.legs else None
+        if leg is not None and leg.look.ugv and self.phase in ("flying", "looking") and link_phase in ("hover", "survey"):
+            self._follow(leg, beliefs)
         if link_phase != "hover":
             return None
-        leg = self.legs[-1] if self.legs else None
         if self.phase in ("takeoff", "flying") and leg is not None:
             leg.hover_from_s = now
             self.phase = "looking"
@@ -185,6 +192,21 @@ class Watch:
                 "battery_at_landing_pct": _pct(self.battery_landed_pct), "phase": self.phase, "why": self.why,
                 "ended_s": None if self.ended_s is None else round(self.ended_s, 3),
                 "legs": [leg.as_dict() for leg in self.legs if leg.look.ugv]}
+
+    def _follow(self, leg: Leg, beliefs: Mapping[str, Belief]) -> None:
+        """The target drives on: once its belief is FOLLOW_SHARE of the footprint's narrower side
+        away from the hover point, the leg is flown on to where it is now (the same look)."""
+        b = beliefs.get(leg.look.ugv)
+        if b is None:
+            return
+        x, y, h = leg.look.hover_xyz
+        m = self.params.margin_m
+        to = (min(max(b.x, m), self.area[0] - m), min(max(b.y, m), self.area[1] - m))
+        if math.hypot(to[0] - x, to[1] - y) < FOLLOW_SHARE * min(self.camera.footprint(h)):
+            return
+        leg.look = replace(leg.look, hover_xyz=(float(to[0]), float(to[1]), h))
+        leg.follows += 1
+        self.fly(self._plan(np.array([to[0], to[1], h]), np.array([x, y, h])), True)
 
     def _choose(self, here: np.ndarray, beliefs: Mapping[str, Belief], battery_pct: float, drain: float) -> Choice:
         return choose_look(beliefs, here_xyz=here, home_xy=self.home_xy, area=self.area, battery_pct=battery_pct,
