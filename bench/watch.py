@@ -78,7 +78,7 @@ def run(seed: int, size: tuple[float, float], watch: bool, timeout_s: float, ext
             "mean_error_m": statistics.fmean(errors) if errors else None,
             "final_error_m": statistics.fmean(finals.values()) if finals else None,
             "final_yaw_error_deg": statistics.fmean(yaw_finals.values()) if yaw_finals else None,
-            "map_iou": expl.get("map_iou"), "map_wall_error_m": expl.get("map_wall_error_m"),
+            "exploration_s": expl.get("time_s"), "map_iou": expl.get("map_iou"), "map_wall_error_m": expl.get("map_wall_error_m"),
             "collisions": expl.get("collisions"), "legs": w.get("legs_flown"), "fixes": w.get("fixes_accepted"),
             "rejected": w.get("fixes_rejected"), "reanchors": w.get("reanchors"),
             "battery_landed_pct": w.get("battery_at_landing_pct")}

@@ -51,8 +51,10 @@ class SurveyParams:
     watch_height_m: float = param(1.25, unit="m", lo=0.3, hi=10.0,
                                   doc="lowest look height; higher only as far as the 2-sigma ellipse needs to fit the "
                                       "colour camera's footprint")
-    watch_max_height_m: float = param(2.5, unit="m", lo=0.3, hi=10.0,
-                                      doc="highest look height (the marker's pixels shrink with it)")
+    # a look high above the survey height sees its marker through a larger angular error (mount,
+    # attitude bias): at 2.5 m the fixes of "field" realism were 8-9 cm off, at 1.25 m about 6
+    watch_max_height_m: float = param(1.5, unit="m", lo=0.3, hi=10.0,
+                                      doc="highest look height (the angular errors and the marker's pixels grow with it)")
     watch_hover_s: float = param(3.0, unit="s", lo=0.5, hi=120.0, doc="hover over a UGV per look, for its readings")
     watch_reserve_pct: float = param(30.0, unit="%", lo=5.0, hi=95.0,
                                      doc="battery kept for the way home: no look whose flight and return would cross "

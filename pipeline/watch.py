@@ -27,9 +27,14 @@ from pipeline.survey import CameraFov, FlightLimits, SurveyParams
 class Belief(Protocol):
     """What the planner reads of a UGV's fused pose (pipeline/pose_fusion.py's PoseBelief)."""
 
-    x: float
-    y: float
-    covariance: np.ndarray  # (3, 3) over x [m], y [m], yaw [rad]
+    @property
+    def x(self) -> float: ...
+
+    @property
+    def y(self) -> float: ...
+
+    @property
+    def covariance(self) -> np.ndarray: ...  # (3, 3) over x [m], y [m], yaw [rad]
 
 
 @dataclass(frozen=True)

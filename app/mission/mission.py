@@ -835,7 +835,7 @@ class Mission:
                                    belief=None if (b := beliefs.get(u.name)) is None else
                                    (round(b.x, 4), round(b.y, 4), round(math.degrees(b.yaw), 2)),
                                    belief_covariance=None if b is None else
-                                   tuple(tuple(float(v) for v in row) for row in np.asarray(b.covariance)))
+                                   tuple((float(r[0]), float(r[1]), float(r[2])) for r in np.asarray(b.covariance)))
                          for u in self._localization())
             uav = UavStatus(tel.mode, tel.armed, tel.landed_state, _finite(tel.battery_pct), _finite(tel.altitude_m),
                             (_finite(tel.position_enu[0]), _finite(tel.position_enu[1]), _finite(tel.position_enu[2])),

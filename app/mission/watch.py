@@ -90,7 +90,7 @@ class Watch:
 
     @property
     def target(self) -> str | None:
-        return self.legs[-1].look.ugv if self.legs and self.phase in ("takeoff", "flying", "looking") else None
+        return (self.legs[-1].look.ugv or None) if self.legs and self.phase in ("takeoff", "flying", "looking") else None
 
     def update(self, now: float, *, link_phase: str, here_xyz, beliefs: Mapping[str, Belief], battery_pct: float,
                drain_pct_s: float, battery_low: bool) -> str | None:
