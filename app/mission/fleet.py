@@ -20,6 +20,13 @@ now cannot (its wheels stall: a wall, an obstacle its LiDAR misses); one whose o
 moved under them is not following commands at all (its driver takes them and does nothing, or
 another node owns its wheels), a robot that will not stop either: a critical alarm, and the
 report's safe traversal fails. Both from the commands sent and the odometry heard, no truth.
+
+Beside each robot's scan-matched pose runs an EKF (pipeline/pose_fusion.py, robot_localization's
+fusion of an absolute pose): predicted by the scan-matched increments, it changes nothing until an
+absolute fix (a UAV sighting, `on_sighting`) comes. A fix that corrects the pose significantly
+re-anchors the robot: its trajectory since the last anchor is bent onto the fix by a keyframe pose
+graph and its map rebuilt from its keyframes at their corrected poses (the map is not shifted as a
+whole: only the part since the last anchor bends), and its scan matcher continues from there.
 """
 
 from __future__ import annotations
@@ -304,7 +311,8 @@ class Fleet:
     def _thin(loc: Localization) -> None:
         """Every other keyframe before the anchor dropped (those keep their poses for good; the
         ones since the anchor are the next pose graph's), or, with none before it, the oldest."""
-        before = [k for k in loc.keyframes if k.stamp_s < (loc.anchor_s or -math.inf)]
+        anchor_s = -math.inf if loc.anchor_s is None else loc.anchor_s
+        before = [k for k in loc.keyframes if k.stamp_s < anchor_s]
         if len(before) >= 2:
             drop = {id(k) for k in before[1::2]}
             loc.keyframes = [k for k in loc.keyframes if id(k) not in drop]
@@ -325,7 +333,10 @@ class Fleet:
         reanchor_deg, and reanchor_chi2 beyond the fix's own noise) re-anchors: the keyframes since
         the last anchor are bent onto the fix by a pose graph, the robot's map is rebuilt from its
         keyframes at their corrected poses and its scan matcher continues from the corrected pose.
-        A smaller one only updates the EKF. Raises KeyError for an unknown robot."""
+        A smaller one only updates the EKF. `fix.stamp_s` is the capture time on the backend's
+        clock (the scans' stamps); one older than the scans kept (fusion.history_length, or the
+        fix that last re-anchored this robot) is refused. Called from the thread that steps the
+        fleet, like every Fleet method. Raises KeyError for an unknown robot."""
         a = self.agents[name]
         loc = self._fused(a)
         p = loc.ekf.params
@@ -398,7 +409,7 @@ class Fleet:
         graph = [nodes[s] for s in sorted(nodes)]
         poses = np.array([_xyt(a.T_map_odom @ k.T_odom_base) for k in graph])
         fix_i = graph.index(fix_kf)
-        if fix_i == 0 or len(graph) < 2:
+        if fix_i == 0:
             # the fix is of the anchor's own instant (the first scan): nothing before it to hold,
             # the trajectory moves rigidly with it
             moved = [compose(fix.xyt, between(poses[fix_i], q)) for q in poses]
@@ -414,12 +425,16 @@ class Fleet:
         for k in loc.keyframes:
             grid.update(k.scan.ranges, k.scan.angles, k.T_odom_base, T_base_laser=k.scan.T_base_scan)
         a.grid = grid
-        T_now = bent[now_kf.stamp_s].T_odom_base
+        # the scans since the fix follow it by their odometry: the fix node's correction moves them
+        # rigidly, and a later fix of an instant among them still finds its state
+        T_bend = bent[fix_kf.stamp_s].T_odom_base @ invert(fix_kf.T_odom_base)
+        loc.recent = deque([Keyframe(k.stamp_s, k.scan, T_bend @ k.T_odom_base) for k in loc.recent
+                            if k.stamp_s >= fix_kf.stamp_s], maxlen=loc.recent.maxlen)
+        T_now = loc.recent[-1].T_odom_base
         a.T_odom_base = T_now
         a.matcher.T_fix = T_now @ invert(loc.T_raw_last)
         loc.T_odom_last = T_now
-        loc.ekf.reset(now_kf.stamp_s, _xyt(a.T_map_odom @ T_now), loc.ekf.covariance)
-        loc.recent = deque([bent[now_kf.stamp_s]], maxlen=loc.recent.maxlen)
+        loc.ekf.rebase(fix_kf.stamp_s, _xyt(a.T_map_odom @ bent[fix_kf.stamp_s].T_odom_base))
         loc.reanchors += 1
 
     def beliefs(self) -> dict[str, PoseBelief]:
