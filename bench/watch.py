@@ -1,6 +1,6 @@
 """The UAV's watch (issue 24): does keeping watch during the exploration hold the UGVs' poses?
 
-    nice -n 19 python bench/watch.py [--arenas N] [--size WxH] [--timeout S] [--set key=value ...]
+    nice -n 19 python bench/watch.py [--arenas N] [--size WxH] [--timeout S] [--set key=value ...] [--max-wall-s S]
 
 Over N random arenas (`random_arena(seed, size=--size)`, seeds 0..N-1) under `sim.world.realism =
 "field"` (the heavy UGV drift: wheel slip, gyro bias), each arena is run twice in this one run with
@@ -92,14 +92,21 @@ def median(rows: list[dict], key: str) -> float | None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--arenas", type=int, default=20)
-    ap.add_argument("--size", default="3x3", help="arena size WxH [m]")
+    ap.add_argument("--size", default="5x4", help="arena size WxH [m]")
     ap.add_argument("--timeout", type=float, default=90.0, help="mission.exploration_timeout_s")
     ap.add_argument("--set", action="append", default=[], help="key=value for both runs")
+    ap.add_argument("--max-wall-s", type=float, default=math.inf,
+                    help="start no further arena after this much wall time (the arenas done are summed up)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.ERROR)
     w, h = (float(v) for v in args.size.split("x"))
     rows: dict[bool, list[dict]] = {False: [], True: []}
+    t0 = time.perf_counter()
+    done = 0
     for seed in range(args.arenas):
+        if time.perf_counter() - t0 > args.max_wall_s:
+            break
+        done += 1
         for watch in (False, True):
             try:
                 r = run(seed, (w, h), watch, args.timeout, args.set)
@@ -108,7 +115,7 @@ def main() -> None:
             rows[watch].append(r)
             print(json.dumps(r), flush=True)
     keys = ("mean_error_m", "final_error_m", "final_yaw_error_deg", "map_iou", "map_wall_error_m", "collisions")
-    summary: dict = {"arenas": args.arenas, "size_m": [w, h], "exploration_timeout_s": args.timeout,
+    summary: dict = {"arenas": done, "size_m": [w, h], "exploration_timeout_s": args.timeout,
                      "realism": "field"}
     for key in keys:
         off, on = median(rows[False], key), median(rows[True], key)
