@@ -10,8 +10,10 @@ import numpy as np
 import pytest
 
 from app.backends.compose import SimProvider
+from app.backends.sim import SimBackend
 from app.config import load_config
 from app.mavlink.link import run_lockstep
+from app.mission.mission import Mission
 from app.session import open_session, run_headless
 from app.sim.scenario import load_scenario
 from pipeline.params import ParamError, from_mapping
@@ -209,3 +211,26 @@ def test_the_watch_lands_at_its_battery_reserve():
     tel = m._uav.link.telemetry
     assert not tel.armed and np.hypot(*(tel.position_enu[:2] - np.array(s.uav.start))) < 0.15
     assert r["exploration"]["collisions"] == 0
+
+
+@pytest.mark.slow
+def test_the_emergency_stop_lands_a_watching_uav_and_stops_every_ugv():
+    s = load_scenario("full_two_ugvs")
+    config = load_config(None, s.site().config_overrides() + list(WATCH))
+    backend = SimBackend(config, s, seed=2)
+    m = Mission(config, backend)
+    m.launch_survey()
+    while m.snapshot().phase == "survey":
+        m.step()
+    m.start_exploration()
+    while m.status().watch.phase != "looking":
+        assert m.snapshot().phase == "exploration" and m.snapshot().t < 600, m.status().watch
+        m.step()
+    m.emergency_stop(now=True)  # the stop path: no lock, NAV_LAND to the hovering vehicle
+    m.emergency_stop()
+    t_end = m.snapshot().t + 120
+    while m._uav.link.telemetry.armed or m.status().watch.phase != "landed":
+        assert m.snapshot().t < t_end, (m._uav.link.phase, m.status().watch)
+        m.step()
+    assert m.snapshot().phase == "aborted" and m._uav.link.phase == "aborted"
+    assert all(u.v == 0.0 and u.w == 0.0 for u in backend.sim.ugvs.values())  # the simulator's truth
