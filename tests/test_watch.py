@@ -1,0 +1,236 @@
+"""The UAV's watch during the exploration (issue 24): the planner (pipeline/watch.py), the link's
+flight that ends in a hover, and a whole headless mission with `uav.watch` on."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+import pytest
+
+from app.backends.compose import SimProvider
+from app.backends.sim import SimBackend
+from app.config import load_config
+from app.mavlink.link import run_lockstep
+from app.mission.mission import Mission
+from app.session import open_session, run_headless
+from app.sim.scenario import load_scenario
+from pipeline.params import ParamError, from_mapping
+from pipeline.survey import CameraFov, SurveyParams
+from pipeline.watch import choose_look, ellipse, fix_covariance, look_height, sigma_major
+
+CAMERA = CameraFov(69.0, 640, 480)
+BOARD = 0.2
+PARAMS = SurveyParams(watch=True)
+
+
+@dataclass
+class B:
+    x: float
+    y: float
+    covariance: np.ndarray
+
+
+def cov(sx, sy=None, syaw_deg=1.0):
+    sy = sx if sy is None else sy
+    return np.diag([sx ** 2, sy ** 2, math.radians(syaw_deg) ** 2])
+
+
+def choose(beliefs, *, here=(1.0, 1.0, 1.25), battery=90.0, drain=0.05, params=PARAMS):
+    return choose_look(beliefs, here_xyz=here, home_xy=(0.2, 0.2), area=(4.0, 4.0), battery_pct=battery,
+                       drain_pct_s=drain, params=params, camera=CAMERA, board_m=BOARD)
+
+
+def test_the_most_uncertain_ugv_is_looked_at_first():
+    c = choose({"a": B(1.0, 1.0, cov(0.05)), "b": B(3.0, 3.0, cov(0.20))})
+    assert c.look is not None and c.look.ugv == "b"
+    assert c.look.hover_xyz[:2] == (3.0, 3.0)
+    assert c.look.sigma_m == pytest.approx(0.20)
+
+
+def test_flight_time_weighs_against_a_far_ugv():
+    # equal uncertainty: the nearer one gives more per second
+    c = choose({"far": B(3.8, 3.8, cov(0.1)), "near": B(1.1, 1.0, cov(0.1))})
+    assert c.look is not None and c.look.ugv == "near"
+
+
+def test_no_look_below_the_minimum_uncertainty():
+    c = choose({"a": B(1.0, 1.0, cov(0.01))})
+    assert c.look is None and "watch_min_sigma_m" in c.why
+
+
+def test_no_look_when_the_reserve_would_be_crossed():
+    c = choose({"a": B(3.0, 3.0, cov(0.2))}, battery=31.0, drain=0.5)
+    assert c.look is None and "watch_reserve_pct" in c.why and c.why.startswith("battery")
+    assert choose({"a": B(3.0, 3.0, cov(0.2))}, battery=31.0, drain=0.0).look is not None
+
+
+def test_a_look_the_battery_refuses_gives_way_to_one_it_allows():
+    # the best look is far; a near one still fits above the reserve
+    c = choose({"far": B(3.8, 3.8, cov(0.3)), "near": B(1.0, 1.0, cov(0.1))}, battery=40.0, drain=0.3,
+               here=(1.0, 1.0, 1.25))
+    assert c.look is not None and c.look.ugv == "near"
+    assert 40.0 - c.look.needed_pct >= PARAMS.watch_reserve_pct
+
+
+def test_height_makes_the_ellipse_fit_the_colour_footprint():
+    low = look_height(0.01, CAMERA, PARAMS, BOARD)
+    assert low == PARAMS.watch_height_m
+    h = look_height(0.3, CAMERA, PARAMS, BOARD)
+    assert PARAMS.watch_height_m < h <= PARAMS.watch_max_height_m
+    across, along = CAMERA.footprint(h)
+    if h < PARAMS.watch_max_height_m:
+        assert min(across, along) / 2 == pytest.approx(2 * 0.3 + BOARD / 2)
+    assert look_height(5.0, CAMERA, PARAMS, BOARD) == PARAMS.watch_max_height_m
+
+
+def test_hover_point_stays_inside_the_area():
+    c = choose({"a": B(-0.5, 4.5, cov(0.2))})
+    assert c.look is not None
+    x, y, _ = c.look.hover_xyz
+    assert x == PARAMS.margin_m and y == 4.0 - PARAMS.margin_m
+
+
+def test_ellipse_and_sigma():
+    c = np.array([[0.04, 0, 0], [0, 0.01, 0], [0, 0, 0.001]])
+    a, b, ang = ellipse(c)
+    assert (a, b) == (pytest.approx(0.4), pytest.approx(0.2))
+    assert abs(math.sin(ang)) == pytest.approx(0.0, abs=1e-9)
+    assert sigma_major(c) == pytest.approx(0.2)
+
+
+def test_fix_covariance_is_the_per_reading_spread_with_floors():
+    est = np.diag([1e-6, 4e-6, 1e-6])
+    out = fix_covariance(est, 100, PARAMS)
+    # 100 readings: per-reading variance 1e-4 (1 cm) -> floored to 2 cm; 4e-4 (2 cm) stays at the floor
+    assert out[0, 0] == pytest.approx(PARAMS.watch_fix_sigma_m ** 2)
+    assert out[1, 1] == pytest.approx(max(4e-4, PARAMS.watch_fix_sigma_m ** 2))
+    assert out[2, 2] == pytest.approx(max(1e-4, math.radians(PARAMS.watch_fix_sigma_deg) ** 2))
+    big = fix_covariance(np.diag([1e-4, 1e-4, 1e-4]), 100, PARAMS)
+    assert big[0, 0] == pytest.approx(1e-2)
+    assert np.allclose(big, big.T)
+
+
+def test_watch_config_is_checked():
+    with pytest.raises(ParamError, match="uav.watch"):
+        from_mapping(SurveyParams, {"watch": True, "survey_mode": "mission"})
+    with pytest.raises(ParamError, match="watch_max_height_m"):
+        replace(PARAMS, watch_height_m=2.0, watch_max_height_m=1.0)
+    with pytest.raises(ParamError, match="watch_reserve_pct"):
+        from_mapping(SurveyParams, {"watch_reserve_pct": 1.0})
+
+
+# --- the link: a flight that ends in a hover, the next leg from there, the landing at home ----------
+
+@pytest.mark.slow
+def test_a_flight_can_end_in_a_hover_and_the_next_leg_flies_on_from_there():
+    from tests.test_uav_link import Rig
+
+    rig = Rig("uav.height_m=0.6", "uav.speed_mps=0.5", "uav.transit_speed_mps=0.5")
+    link = rig.link
+    first = _leg(rig.plan, (1.5, 1.0, 0.8), start=(0.2, 0.2, 0.0))
+    link.fly_survey(first, hover=True)
+    run_lockstep(rig.veh.step, link.update, rig.record, stop=lambda: link.phase == "hover", max_s=120)
+    assert np.linalg.norm(rig.veh.p - np.array([1.5, 1.0, 0.8])) < 0.1
+    takeoffs = len(rig.events("takeoff_complete"))
+    link.fly_survey(_leg(rig.plan, (0.5, 1.2, 0.8), start=(1.5, 1.0, 0.8)), hover=True)
+    run_lockstep(rig.veh.step, link.update, rig.record, stop=lambda: link.phase == "hover", max_s=120)
+    assert np.linalg.norm(rig.veh.p - np.array([0.5, 1.2, 0.8])) < 0.1
+    assert len(rig.events("takeoff_complete")) == takeoffs and rig.veh.armed  # no landing, no second take-off
+    link.fly_survey(_leg(rig.plan, (0.2, 0.2, 0.8), start=(0.5, 1.2, 0.8)))
+    run_lockstep(rig.veh.step, link.update, rig.record, stop=lambda: link.done, max_s=120)
+    assert link.phase == "done" and not rig.veh.armed
+    assert np.hypot(*(rig.veh.p[:2] - np.array([0.2, 0.2]))) < 0.1
+
+
+@pytest.mark.slow
+def test_a_hovering_flight_lands_on_abort():
+    from tests.test_uav_link import Rig
+
+    rig = Rig("uav.height_m=0.6", "uav.speed_mps=0.5", "uav.transit_speed_mps=0.5")
+    rig.link.fly_survey(_leg(rig.plan, (1.0, 1.0, 0.8), start=(0.2, 0.2, 0.0)), hover=True)
+    run_lockstep(rig.veh.step, rig.link.update, rig.record, stop=lambda: rig.link.phase == "hover", max_s=120)
+    assert rig.link.land_now()  # the stop path's NAV_LAND reaches a hovering vehicle
+    rig.link.abort()
+    run_lockstep(rig.veh.step, rig.link.update, rig.record, stop=lambda: rig.link.done, max_s=120)
+    assert rig.link.phase == "aborted" and not rig.veh.armed
+
+
+def _leg(survey_plan, to, *, start):
+    to, start = np.array(to, float), np.array(start, float)
+    return replace(survey_plan, waypoints=to.reshape(1, 3), lane=np.array([-1]), speed=np.array([0.5]),
+                   start=np.array([start[0], start[1], 0.0]), n_lanes=0)
+
+
+# --- a whole headless mission with the watch ------------------------------------------------------
+
+# two UGVs in 4 x 3 m, a quick survey, UGVs slowed to a third so that the exploration outlasts a few looks
+WATCH = ("sim.world.realism=field", "uav.watch=true", "uav.watch_min_sigma_m=0.0", "uav.watch_hover_s=2",
+         "uav.speed_mps=0.3", "uav.transit_speed_mps=0.4", "planning.max_linear_mps=0.08",
+         "mission.exploration_timeout_s=60")
+
+
+def _watched(*extra: str):
+    s = load_scenario("full_two_ugvs")
+    config = load_config(None, s.site().config_overrides() + list(WATCH) + list(extra))
+    session = open_session(SimProvider(s), config, seed=2)
+    try:
+        report = run_headless(session, max_sim_s=900)
+        return report, session.mission, s
+    finally:
+        session.close()
+
+
+@pytest.mark.slow
+def test_a_watched_exploration_flies_looks_fuses_fixes_and_lands_at_home():
+    r, m, s = _watched()
+    w = r["exploration"]["watch"]
+    assert r["phase"] == "done", r.get("last_error")
+    assert w["legs_flown"] >= 1 and w["fixes_accepted"] >= 1, w
+    assert w["battery_at_landing_pct"] is not None and w["phase"] == "landed"
+    assert "exploration ended" in w["why"] or "watch_reserve_pct" in w["why"], w["why"]
+    assert r["exploration"]["collisions"] == 0
+    tel = m._uav.link.telemetry
+    assert not tel.armed and np.hypot(*(tel.position_enu[:2] - np.array(s.uav.start))) < 0.15
+    assert any(e.source == "watch" and "accepted" in e.message for e in m.events())
+    status = m.status()
+    assert status.watch is not None and status.watch.fixes_accepted == w["fixes_accepted"]
+    assert all(u.belief_covariance is not None for u in status.ugvs)
+
+
+@pytest.mark.slow
+def test_the_watch_lands_at_its_battery_reserve():
+    # three times the nominal drain: the survey leaves about 83 %, a reserve of 76 % ends the watch
+    # after a few looks, before the exploration
+    r, m, s = _watched("sim.px4.bat_hover_current_a=30", "uav.watch_reserve_pct=76", "mission.exploration_timeout_s=120")
+    w = r["exploration"]["watch"]
+    assert r["phase"] == "done", r.get("last_error")
+    assert "watch_reserve_pct" in w["why"] and w["legs_flown"] >= 1, w
+    assert 70.0 <= w["battery_at_landing_pct"] <= 77.0
+    tel = m._uav.link.telemetry
+    assert not tel.armed and np.hypot(*(tel.position_enu[:2] - np.array(s.uav.start))) < 0.15
+    assert r["exploration"]["collisions"] == 0
+
+
+@pytest.mark.slow
+def test_the_emergency_stop_lands_a_watching_uav_and_stops_every_ugv():
+    s = load_scenario("full_two_ugvs")
+    config = load_config(None, s.site().config_overrides() + list(WATCH))
+    backend = SimBackend(config, s, seed=2)
+    m = Mission(config, backend)
+    m.launch_survey()
+    while m.snapshot().phase == "survey":
+        m.step()
+    m.start_exploration()
+    while m.status().watch.phase != "looking":
+        assert m.snapshot().phase == "exploration" and m.snapshot().t < 600, m.status().watch
+        m.step()
+    m.emergency_stop(now=True)  # the stop path: no lock, NAV_LAND to the hovering vehicle
+    m.emergency_stop()
+    t_end = m.snapshot().t + 120
+    while m._uav.link.telemetry.armed or m.status().watch.phase != "landed":
+        assert m.snapshot().t < t_end, (m._uav.link.phase, m.status().watch)
+        m.step()
+    assert m.snapshot().phase == "aborted" and m._uav.link.phase == "aborted"
+    assert all(u.v == 0.0 and u.w == 0.0 for u in backend.sim.ugvs.values())  # the simulator's truth
