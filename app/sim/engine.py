@@ -144,6 +144,11 @@ class Simulation:
         """Simulation time [s]."""
         return self.tick * self.tick_s
 
+    @property
+    def next_t_s(self) -> float:
+        """The time [s] the next `step` ends at: where the UAV must be for that tick's frames."""
+        return (self.tick + 1) * self.tick_s
+
     def enable(self, sensor: str, on: bool = True) -> None:
         """Turn a sensor ("color", "depth", "lidar", "odom") on or off (e.g. cameras after landing)."""
         if sensor not in SENSORS:
