@@ -163,16 +163,53 @@ def test_a_lab_survey_still_localizes_within_the_budget():
 def test_the_survey_calibrates_a_tilted_mount_from_its_floor_and_localizes_better():
     """A camera mount 0.8 deg off in roll and 0.6 in pitch, the mission told the nominal one:
     `localization.self_calibrate` finds the tilt from the depth frames' floor (the opposite
-    rotation, within the floor fit's own bias of about 0.15 deg) and the UGV lands nearer."""
+    rotation) and the UGV lands nearer."""
     tilted = Config().with_changes({"mission": {"explore": False}, "sim.camera": {"mount_error_deg": (0.8, -0.6, 0.0)}})
     scenario = load_scenario("localization_single")
     plain = run_scenario(tilted, scenario, seed=3, max_sim_s=600)
     calibrated = run_scenario(tilted.with_changes({"localization": {"self_calibrate": True}}), scenario, seed=3,
                               max_sim_s=600)
     cal = calibrated["survey"]["mount_calibration"]
-    assert cal["roll_deg"] == pytest.approx(-0.8, abs=0.25) and cal["pitch_deg"] == pytest.approx(0.6, abs=0.25)
+    assert cal["roll_deg"] == pytest.approx(-0.8, abs=0.1) and cal["pitch_deg"] == pytest.approx(0.6, abs=0.1)
     assert cal["frames"] >= 30 and 0 < cal["roll_sigma_deg"] < 0.1
     assert "mount_calibration" not in plain["survey"]
     e_plain = plain["localization"]["max_position_error_m"]
     e_cal = calibrated["localization"]["max_position_error_m"]
     assert e_cal < 0.5 * e_plain and e_plain > 0.01
+
+
+class _Vehicle:
+    """A UAV that moves along x at 1 m/s and says when it was stepped."""
+
+    def __init__(self):
+        self.now_s = 0.0
+
+    def step(self, now_s: float) -> None:
+        self.now_s = now_s
+
+    def true_pose(self) -> np.ndarray:
+        return pose2d(0.5 + self.now_s, 1.5, 0.0, z=1.25)
+
+
+def test_a_flown_tick_renders_its_frames_with_the_uav_where_it_is_at_their_stamp():
+    sim = Simulation(Config().with_changes(SMALL), load_scenario("localization_single"), seed=1)
+    vehicle, jobs = _Vehicle(), []
+    submit = sim.frames.submit
+    sim.frames.submit = lambda job: (jobs.append(job), submit(job))[1]
+    for _ in range(20):
+        out = sim.step_flown(vehicle)
+        assert vehicle.now_s == out.t_s
+    assert jobs
+    for job in jobs:
+        np.testing.assert_allclose(job.T_map_uav[0, 3], 0.5 + job.stamp_s, atol=1e-12)
+
+
+@pytest.mark.slow
+def test_with_an_exact_estimate_the_surveys_floor_shows_no_tilt():
+    """The floor fit's tilt on an ideal world with the UAV's estimate exact (no noise, no lag) is
+    the fit's own error alone: a frame rendered a tick away from its stamp showed 0.14 deg of pitch."""
+    exact = Config().with_changes({"mission": {"explore": False}, "localization": {"self_calibrate": True},
+                                   "sim.px4": {"est_att_noise_deg": 0.0, "est_lag_s": 0.0}})
+    cal = run_scenario(exact, load_scenario("localization_single"), seed=1, max_sim_s=600)["survey"]["mount_calibration"]
+    assert cal["frames"] >= 30
+    assert abs(cal["roll_deg"]) < 0.02 and abs(cal["pitch_deg"]) < 0.02

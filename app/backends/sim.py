@@ -183,11 +183,7 @@ class SimBackend(Backend):
 
     def step(self) -> None:
         color, depth = self.cameras.wanted()
-        # the vehicle first, to the tick's end: the tick's frames are stamped then and must see
-        # the UAV there (one tick stale, a 20 Hz setpoint ripple in the attitude showed as a
-        # constant 0.15 deg tilt of every frame, the camera's capture being in step with it)
-        self.vehicle.step(self.sim.next_t_s)
-        out = self.sim.step(self.vehicle.true_pose(), color=color, depth=depth)
+        out = self.sim.step_flown(self.vehicle, color=color, depth=depth)
         self.cameras.arrive(out)
         for ugv in self.ugvs.values():
             ugv.arrive(out)

@@ -21,6 +21,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
@@ -35,6 +36,14 @@ from app.sim.ugv import ContactEvent, ReportedUgv, Ugv
 from app.sim.world import World
 
 log = logging.getLogger(__name__)
+
+
+class Flown(Protocol):
+    """What flies the UAV (app/sim/px4.py SimulatedPx4): advanced to a time, then asked its true pose."""
+
+    def step(self, now_s: float) -> None: ...
+
+    def true_pose(self) -> np.ndarray: ...
 
 SENSORS = ("color", "depth", "lidar", "odom")
 
@@ -144,11 +153,6 @@ class Simulation:
         """Simulation time [s]."""
         return self.tick * self.tick_s
 
-    @property
-    def next_t_s(self) -> float:
-        """The time [s] the next `step` ends at: where the UAV must be for that tick's frames."""
-        return (self.tick + 1) * self.tick_s
-
     def enable(self, sensor: str, on: bool = True) -> None:
         """Turn a sensor ("color", "depth", "lidar", "odom") on or off (e.g. cameras after landing)."""
         if sensor not in SENSORS:
@@ -220,6 +224,15 @@ class Simulation:
             while queue and queue[0].delivered_s <= t + 1e-9:
                 getattr(out, kind).append(self.frames.take(queue.pop(0)))
         return out
+
+    def step_flown(self, vehicle: "Flown", *, color: bool = True, depth: bool = True) -> StepOutput:
+        """`step` with the UAV flown by the simulated PX4 `vehicle`: the vehicle goes first, to the
+        tick's end, where that tick's frames are stamped. Rendered at its pose of the tick before,
+        every frame was 10 ms stale, and the attitude's ripple under the 20 Hz setpoint stream,
+        sampled by the camera always at the same phase of it, tilted every frame alike (0.13 to
+        0.15 deg of pitch, which the floor fit of pipeline/mount_calibration.py saw)."""
+        vehicle.step((self.tick + 1) * self.tick_s)
+        return self.step(vehicle.true_pose(), color=color, depth=depth)
 
     def close(self) -> None:
         """End the render workers, if any (frames still in flight are dropped)."""

@@ -159,11 +159,7 @@ class RobotSide:
         self.sim.enable("color", self._wanted["color"] or self._wanted["compressed"])
         self.sim.enable("depth", self._wanted["depth"])
         color, depth = self.throttle.wanted()
-        # the vehicle first, to the tick's end: the tick's frames are stamped then and must see
-        # the UAV there (one tick stale, a 20 Hz setpoint ripple in the attitude showed as a
-        # constant 0.15 deg tilt of every frame, the camera's capture being in step with it)
-        self.vehicle.step(self.sim.next_t_s)
-        out = self.sim.step(self.vehicle.true_pose(), color=color, depth=depth)
+        out = self.sim.step_flown(self.vehicle, color=color, depth=depth)
         try:
             self._publish(out)
         except RCLError as exc:  # a subscriber that cannot keep up must not stop the robots
