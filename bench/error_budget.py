@@ -7,9 +7,10 @@ scenarios and seeds: `localization_single` and a small random arena per seed (5 
 `random_arena(seed)`), the mission seeded with the same seed. "ideal" is the simulator as
 calibrated to the thesis (every error key at its default); each source row turns on that one
 source's keys at their `sim.world.realism = "lab"` values (REALISM in app/config.py); "lab" turns
-them all on; "lab + self-calibration" is "lab" with `localization.self_calibrate` (the camera's
-tilt taken from the survey's floor, pipeline/mount_calibration.py), and "ideal + self-calibration"
-shows what it costs with nothing to calibrate. Every source is drawn from its own stream of the seed (app/sim/realism.py), so a
+them all on, every one of them with `localization.self_calibrate` off (what each source costs
+uncalibrated); "lab + self-calibration" is "lab" as the mission runs it by default (the camera's
+tilt taken from the survey's floor, pipeline/mount_calibration.py, marker readings and obstacles
+placed again), and "ideal + self-calibration" shows what it costs with nothing to calibrate. Every source is drawn from its own stream of the seed (app/sim/realism.py), so a
 source's draw is the same alone and in "lab".
 
 Figures: UGV localization error at the end of the survey (mean and max over every UGV of every
@@ -57,8 +58,10 @@ def source_changes(keys: tuple[str, ...]) -> dict[str, dict]:
 
 
 def rows_config(base: Config) -> dict[str, Config]:
-    """The configurations measured, by row name: ideal, each source alone, lab."""
-    ideal = base.with_changes({"sim.world": {"realism": "ideal"}, "mission": {"explore": False}})
+    """The configurations measured, by row name: ideal, each source alone, lab (each as it costs
+    uncalibrated), then lab and ideal with the self-calibration."""
+    ideal = base.with_changes({"sim.world": {"realism": "ideal"}, "mission": {"explore": False},
+                               "localization": {"self_calibrate": False}})
     missing = {f"{s}.{k}" for s, v in REALISM["lab"].items() for k in v} - {k for ks in SOURCES.values() for k in ks}
     if missing:  # a "lab" key nobody measures would make the budget's rows not add up to its "lab" row
         raise SystemExit(f"error_budget: lab keys without a row: {sorted(missing)}")

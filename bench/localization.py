@@ -1,6 +1,6 @@
 """UGV localization benchmark: thesis Table 4.1, Fig. 4.4 and the per-frame rate.
 
-    .venv/bin/python bench/localization.py [--quick] [--camera sim|interim] [--latency S] [--realism ideal|lab|field]
+    .venv/bin/python bench/localization.py [--quick] [--camera sim|interim] [--latency S] [--realism lab|ideal|field]
 
 A UAV flies a straight lane along +y over one UGV at constant speed (thesis Fig. 4.1) with a
 small attitude wobble. Every colour frame is stamped at capture and reaches the estimators after
@@ -72,7 +72,7 @@ class Flight:
     read_noise: float = CAMERA.color_read_noise
     lateral_m: float = 0.15  # lane offset from the UGV, drawn in [-lateral, lateral]
     rate_hz: float = RATE_HZ  # colour frames
-    realism: str = "ideal"  # sim.world.realism: the estimate's drawn bias, and with --camera sim the camera's errors
+    realism: str = "lab"  # sim.world.realism: the estimate's drawn bias, and with --camera sim the camera's errors
 
 
 class InterimCamera:
@@ -302,8 +302,9 @@ def main() -> None:
                     help="sim: app/sim/camera.py (default); interim: pipeline.markers.render_markers")
     ap.add_argument("--latency", type=float, default=None,
                     help=f"colour frame delivery latency [s] (default: sim.camera.color_latency_s, {CAMERA.color_latency_s})")
-    ap.add_argument("--realism", choices=("ideal", "lab", "field"), default="ideal",
-                    help="sim.world.realism of the simulated camera and UAV estimate (--camera sim; default ideal)")
+    ap.add_argument("--realism", choices=("ideal", "lab", "field"), default="lab",
+                    help="sim.world.realism of the simulated camera and UAV estimate (--camera sim; default lab, "
+                         "ideal for the thesis-calibrated world)")
     args = ap.parse_args()
     cv2.setNumThreads(1)  # "on one core"
     params = LocalizationParams()

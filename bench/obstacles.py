@@ -1,6 +1,6 @@
 """Obstacle detection benchmark: thesis Fig. 6.2, Table 6.1, the plane-threshold sweep, Table 6.2.
 
-    .venv/bin/python bench/obstacles.py [--quick]
+    .venv/bin/python bench/obstacles.py [--quick] [--realism lab|ideal|field]
 
 The simulator's depth camera (app/sim/camera.py) renders each frame once from the true UAV pose;
 every pipeline under test gets the very same frame, in the same run. Frames are stamped at
@@ -20,6 +20,11 @@ at delivery ("latest"), `default` at the capture stamp. UGV estimates are the tr
   any yaw) under one pass of 10 frames; centre error of the store's cluster.
 - Holes and uneven floor: scenarios `holes` and `uneven_floor` (default with floor = uneven too).
 - Table 6.2: segmentation + fusion time per 848x480 frame on one core (threads pinned to 1).
+
+The world's calibration errors are those of `sim.world.realism` (default "lab", as every bench;
+"ideal" for the thesis-calibrated world): the camera's mount and intrinsics errors and the
+estimate's bias, drawn from each flight's seed (app/sim/realism.py). Nothing here calibrates them
+away (the mission's self-calibration needs a survey: bench/error_budget.py).
 
 Frames are offered at 10 Hz (4 Hz with --quick; half that for holes and uneven floor) rather than
 the camera's 30 Hz to keep the run short; that is conservative for `default`, whose store needs
@@ -49,8 +54,9 @@ from scipy.spatial.transform import Rotation  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from app.config import CameraConfig, Px4Config  # noqa: E402
+from app.config import CameraConfig, Config, Px4Config, SimConfig  # noqa: E402
 from app.sim.camera import DepthCamera  # noqa: E402
+from app.sim.realism import CameraErrors, EstimateBias  # noqa: E402
 from app.sim.scenario import Scenario, load_scenario, parse_scenario  # noqa: E402
 from app.sim.world import World  # noqa: E402
 from pipeline.frames import PoseBuffer, invert, transform  # noqa: E402
@@ -85,14 +91,25 @@ class Lane:
         return transform(Rotation.from_euler("ZYX", (yaw, pitch, roll)), (x, y, HEIGHT_M))
 
 
-def pose_estimates(lane: Lane, rng: np.random.Generator, cfg: Px4Config = Px4Config()) -> PoseBuffer:
-    """The PX4 estimate stream the ground station records: truth `est_lag_s` late plus noise."""
+def pose_estimates(lane: Lane, rng: np.random.Generator, cfg: Px4Config = Px4Config(),
+                   bias: EstimateBias | None = None) -> PoseBuffer:
+    """The PX4 estimate stream the ground station records: truth `est_lag_s` late plus noise and
+    the run's `bias` (app/sim/px4.py's model)."""
     buf = PoseBuffer(max_age_s=1e9)
+    dp, dR = (np.zeros(3), np.eye(3)) if bias is None else (bias.position_m, bias.R_body)
     for t in np.arange(0.0, lane.duration_s + 1.0, 1.0 / cfg.telemetry_rate_hz):
         T = lane.truth(t - cfg.est_lag_s)
         noise = Rotation.from_rotvec(rng.normal(0.0, math.radians(cfg.est_att_noise_deg), 3)).as_matrix()
-        buf.insert(float(t), transform(T[:3, :3] @ noise, T[:3, 3] + rng.normal(0.0, cfg.est_pos_noise_m, 3)))
+        buf.insert(float(t), transform(T[:3, :3] @ dR @ noise, T[:3, 3] + dp + rng.normal(0.0, cfg.est_pos_noise_m, 3)))
     return buf
+
+
+def world_errors(name: str) -> SimConfig:
+    """The [sim.*] sections of `sim.world.realism = name`."""
+    return Config().with_changes({"sim.world": {"realism": name}}).sim
+
+
+SIM = world_errors("lab")  # the flights' world (main's --realism)
 
 
 def truth_of(scenario: Scenario) -> list[TruthObstacle]:
@@ -133,7 +150,8 @@ def fly(scenario: Scenario, lanes: list[Lane], mappers: dict[str, ObstacleMapper
     6.1's protocol averages those)."""
     rng = np.random.default_rng(seed)
     world = World(scenario)
-    cam = DepthCamera(world, CameraConfig(), noise_seed=seed)
+    cam = DepthCamera(world, CameraConfig(), SIM.camera, noise_seed=seed, errors=CameraErrors.drawn(SIM.camera, seed, []))
+    bias = EstimateBias.drawn(SIM.px4, seed)
     truth = truth_of(scenario)
     walls = arena_walls(scenario.arena.size, scenario.arena.walls)
     ugv_true = [u.pose[:2] for u in scenario.ugvs]
@@ -151,7 +169,7 @@ def fly(scenario: Scenario, lanes: list[Lane], mappers: dict[str, ObstacleMapper
     centres: dict[str, list[list]] = {name: [[] for _ in truth] for name in mappers}
     frames = 0
     for lane in lanes:
-        poses = pose_estimates(lane, rng)
+        poses = pose_estimates(lane, rng, SIM.px4, bias)
         for t in np.arange(0.5, lane.duration_s, 1.0 / rate_hz):
             T_true = lane.truth(t)
             f = cam.frame(float(t), T_true, rng)
@@ -326,7 +344,11 @@ def stats_cm(v: list[float]) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer frames and trials (under a minute)")
+    ap.add_argument("--realism", choices=("ideal", "lab", "field"), default="lab",
+                    help="sim.world.realism of the camera and the UAV estimate (default lab)")
     args = ap.parse_args()
+    global SIM
+    SIM = world_errors(args.realism)
     cv2.setNumThreads(1)
     o3d.utility.random.seed(1)
     if hasattr(os, "sched_setaffinity"):
@@ -407,6 +429,7 @@ def main() -> None:
             key = f"{scen}_{name.split('@')[0].replace('/', '_')}"
             out[f"{key}_found"], out[f"{key}_false"] = ev.detected_count, ev.false_detections
             out[f"{key}_spurious_m2"] = round(rr.spurious_m2[name], 4)
+    out["realism"] = args.realism
     print(json.dumps(out))
 
 

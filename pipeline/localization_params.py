@@ -49,8 +49,8 @@ class LocalizationParams:
     outlier_floor_deg: float = param(1.0, unit="deg", lo=0.0, hi=90.0,
                                      doc="default: robust yaw sigma never below this")
     # Self-calibration (pipeline/mount_calibration.py)
-    self_calibrate: bool = param(False, doc="at the survey's end, take the camera's tilt (mount error times the "
-                                            "attitude estimate's bias) from the depth frames' floor and place "
-                                            "every marker reading again through the calibrated mount")
+    self_calibrate: bool = param(True, doc="at the survey's end, take the camera's tilt (mount error times the "
+                                           "attitude estimate's bias) from the depth frames' floor and place "
+                                           "every marker reading and obstacle again through the calibrated mount")
     self_calibration_min_frames: int = param(30, lo=3, hi=100000,
                                              doc="self-calibration: depth frames with a fitted floor it needs")

@@ -13,6 +13,12 @@ attitude noise and an uneven floor out (a soft-L1 loss keeps the odd bad fit fro
 Only roll and pitch are observable: a rotation about the vertical leaves a level floor level.
 The calibrated mount is C^T applied to the nominal mount's rotation (about the camera's optical
 centre: the lever arm's share of the pivot is below a millimetre).
+
+The obstacles fused from the same frames moved with the tilt too: a point seen from the camera at
+c through the estimated attitude R lands at c + R C (p - c) (in R's body frame), off by
+(R theta) x (p - c) to first order. `FloorTilts.replaced` takes that out of the fused cloud as if
+each point were seen from straight above, at the frames' mean camera height and mean attitude
+(their offsets to the side average out over the views of a lane).
 """
 
 from __future__ import annotations
@@ -98,13 +104,30 @@ class FloorTilts:
 
     def __init__(self) -> None:
         self._obs: list[np.ndarray] = []
+        self._R_sum = np.zeros((3, 3))  # of the attitudes kept, and of the camera heights
+        self._z_sum = 0.0
 
     def __len__(self) -> int:
         return len(self._obs)
 
-    def add(self, T_map_uav: np.ndarray, plane: tuple[float, float, float]) -> None:
+    def add(self, T_map_uav: np.ndarray, plane: tuple[float, float, float], *, camera_z_m: float | None = None) -> None:
+        """One frame's floor; `camera_z_m`: its optical centre's height in map (default the UAV's)."""
         if len(self._obs) < self.MAX:
-            self._obs.append(floor_observation(T_map_uav, plane))
+            T = np.asarray(T_map_uav, float)
+            self._obs.append(floor_observation(T, plane))
+            self._R_sum += T[:3, :3]
+            self._z_sum += float(T[2, 3]) if camera_z_m is None else float(camera_z_m)
 
     def tilt(self) -> MountTilt:
         return estimate_tilt(np.asarray(self._obs))
+
+    def replaced(self, points: np.ndarray, tilt: MountTilt) -> np.ndarray:
+        """(N, 3) map points fused from these frames, placed again through the mount `tilt`
+        calibrates (module docstring: to first order, each seen from straight above)."""
+        P = np.array(points, float).reshape(-1, 3)
+        if not self._obs or not len(P):
+            return P
+        theta = (self._R_sum / len(self._obs)) @ tilt.rotation.as_rotvec()  # the tilt in map, mean attitude
+        below = np.zeros_like(P)
+        below[:, 2] = P[:, 2] - self._z_sum / len(self._obs)  # p - c, the camera above the point
+        return P - np.cross(theta, below)

@@ -18,7 +18,7 @@ parameters. Its clusters are scored against ground truth by pipeline/evaluation.
 from __future__ import annotations
 
 import logging
-from typing import Protocol, Sequence
+from typing import Callable, Protocol, Sequence
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -39,6 +39,7 @@ class ObstacleStore(Protocol):
     def clusters(self, params: ObstacleParams) -> tuple[ObstacleCluster, ...]: ...
     def clear(self) -> None: ...
     def seed(self, points: np.ndarray, heights: np.ndarray, params: ObstacleParams) -> None: ...
+    def moved(self, move: Callable[[np.ndarray], np.ndarray]) -> None: ...
     def __len__(self) -> int: ...
 
 
@@ -57,6 +58,9 @@ class PointAccumulator:
     def seed(self, points: np.ndarray, heights: np.ndarray, params: ObstacleParams) -> None:
         """Start from obstacle points (N, 3) [m] in map that another store fused (heights unused)."""
         self._points = np.array(points, dtype=float).reshape(-1, 3)
+
+    def moved(self, move: Callable[[np.ndarray], np.ndarray]) -> None:
+        self._points = np.asarray(move(self._points), dtype=float).reshape(-1, 3)
 
     def integrate(self, result: ObstacleResult, ugvs: Sequence[UgvFootprint], params: ObstacleParams) -> None:
         pts = np.concatenate([self._points, result.points]) if len(result.points) else self._points
@@ -123,7 +127,20 @@ class EvidenceGrid:
         """A live change of voxel_m: re-bin the stored columns (strongest evidence wins)."""
         xy = self._centres(self._keys)
         self.resolution_m = resolution_m
-        keys = self._key(xy)
+        self._rebin(self._key(xy))
+
+    def moved(self, move: Callable[[np.ndarray], np.ndarray]) -> None:
+        """Each column moved with `move` of its centre at its mean z, and re-binned as in `_rekey`."""
+        if not len(self._keys):
+            return
+        z = np.divide(self._zw, self._w, out=np.zeros(len(self._w)), where=self._w > 0)  # misses only: no z
+        P = np.concatenate([self._centres(self._keys), z[:, None]], axis=1)
+        Q = np.asarray(move(P), dtype=float)
+        self._zw = self._zw + (Q[:, 2] - P[:, 2]) * self._w
+        self._rebin(self._key(Q[:, :2]))
+
+    def _rebin(self, keys: np.ndarray) -> None:
+        """The columns under new `keys` (one per column), merged where they meet."""
         uk, inv = np.unique(keys, return_inverse=True)
         lo = np.full(len(uk), -np.inf)
         np.maximum.at(lo, inv, self._lo)
@@ -363,6 +380,12 @@ class ObstacleMapper:
         if self._clusters is None:
             self._clusters = self.store.clusters(self._params)
         return self._clusters
+
+    def moved(self, move: Callable[[np.ndarray], np.ndarray]) -> None:
+        """The fused obstacles placed again (e.g. through a calibrated camera mount): `move` maps
+        (N, 3) map points to where they belong; the evidence moves with them."""
+        self.store.moved(move)
+        self._clusters = None
 
     def reset(self) -> None:
         self.store.clear()

@@ -6,6 +6,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from pipeline.frames import R_BODY_DOWNCAM, pose2d, transform
+from pipeline.obstacle_map import ObstacleMapper
+from pipeline.obstacles import ObstacleParams
 from pipeline.mount_calibration import FloorTilts, MountTilt, calibrated_mount, estimate_tilt, floor_observation
 from tests.test_localization import T_UAV_CAMERA, errors, estimator, fly
 
@@ -79,3 +81,37 @@ def test_remount_places_every_reading_again_as_the_true_mount_would_have(name):
 def test_mount_tilt_reports_itself_rounded():
     d = MountTilt(0.123456, -0.2, 0.01, 0.02, 40, 0.25).as_dict()
     assert d["roll_deg"] == 0.1235 and d["frames"] == 40
+
+
+def test_obstacle_points_are_placed_again_as_the_true_mount_would_have():
+    # a box top 0.2 m up seen straight down from 1.19 m through a mount turned by E, the UAV on a
+    # lane at heading 90 deg: placed through the nominal mount it is ~2 cm off; replaced, within 1 mm
+    E = Rotation.from_rotvec(np.radians([0.8, -0.6, 0.0]))
+    tilts = FloorTilts()
+    R = Rotation.from_euler("z", 90, degrees=True)
+    for y in np.linspace(0.5, 2.5, 40):
+        up_cam = (R * E).inv().apply([0, 0, 1])
+        n_used = R.apply(up_cam)
+        tilts.add(transform(R.as_matrix(), (0.8, y, 1.25)), (-n_used[0] / n_used[2], -n_used[1] / n_used[2], 0.0),
+                  camera_z_m=1.19)
+    tilt = tilts.tilt()
+    c, p_true = np.array([0.8, 1.5, 1.19]), np.array([0.8, 1.5, 0.2])
+    # the ray to the true point, taken through the nominal mount
+    v = (R * E).as_matrix().T @ (p_true - c)
+    seen = c + R.as_matrix() @ v
+    assert np.linalg.norm(seen - p_true) > 0.015
+    back = tilts.replaced(seen[None], tilt)[0]
+    assert np.linalg.norm(back[:2] - p_true[:2]) < 0.001
+
+
+@pytest.mark.parametrize("mode", ["default", "thesis"])
+def test_the_fused_obstacles_move_with_their_evidence(mode):
+    params = ObstacleParams(mode=mode)
+    mapper = ObstacleMapper(params)
+    pts = np.array([[1.0 + 0.01 * i, 2.0 + 0.01 * j, 0.1] for i in range(10) for j in range(10)])
+    mapper.store.seed(pts, np.full(len(pts), 0.1), params)
+    before = mapper.clusters()
+    mapper.moved(lambda p: p + np.array([0.03, -0.02, 0.0]))
+    after = mapper.clusters()
+    assert len(before) == len(after) == 1
+    assert after[0].center == pytest.approx(np.asarray(before[0].center) + [0.03, -0.02], abs=1e-6)

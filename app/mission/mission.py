@@ -275,7 +275,8 @@ class Mission:
         self._latest_depth_image = frame
         self._depth_frames += 1
         stamp = self._uav.vehicle_time(frame.stamp_s)
-        f = obst.DepthFrame(frame.depth, frame.K, frame.T_uav_camera, stamp)
+        mount = frame.T_uav_camera if self._mount_tilt is None else calibrated_mount(frame.T_uav_camera, self._mount_tilt)
+        f = obst.DepthFrame(frame.depth, frame.K, mount, stamp)
         try:
             ugvs = tuple(self._ugv_footprints())
             with OPEN3D_RANDOM:
@@ -287,7 +288,8 @@ class Mission:
             return
         self._tall.add(result.layers.above_cap, self._obstacles.params.max_height_m)
         if result.ground_plane is not None:
-            self._floor.add(result.T_map_camera @ np.linalg.inv(f.T_uav_camera), result.ground_plane)
+            self._floor.add(result.T_map_camera @ np.linalg.inv(f.T_uav_camera), result.ground_plane,
+                            camera_z_m=float(result.T_map_camera[2, 3]))
         self._last_segmentation = result  # the current frame's obstacle points (the console's raw cloud)
         self._segmented_points += len(result.points)
         self._obstacle_version += 1
@@ -449,11 +451,13 @@ class Mission:
             return
         tilt = self._floor.tilt()
         self._localizer.remount(calibrated_mount(self._localizer.T_uav_camera, tilt))
+        self._obstacles.moved(lambda points: self._floor.replaced(points, tilt))  # and later frames through it
+        self._obstacle_version += 1
         self._mount_tilt = tilt
         self._event("info", "localization",
                     f"camera tilt self-calibrated from {tilt.frames} depth frames: roll {tilt.roll_deg:.2f} "
                     f"± {tilt.roll_sigma_deg:.2f} deg, pitch {tilt.pitch_deg:.2f} ± {tilt.pitch_sigma_deg:.2f} deg "
-                    f"(yaw is not observable from the floor); every marker reading placed again")
+                    f"(yaw is not observable from the floor); every marker reading and obstacle placed again")
 
     def _look_again(self) -> bool:
         """Fly a re-look for the UGVs short of readings if one is allowed (app/mission/relook.py); False when not."""
