@@ -162,13 +162,13 @@ def test_a_lab_survey_still_localizes_within_the_budget():
 @pytest.mark.slow
 def test_the_survey_calibrates_a_tilted_mount_from_its_floor_and_localizes_better():
     """A camera mount 0.8 deg off in roll and 0.6 in pitch, the mission told the nominal one:
-    `localization.self_calibrate` finds the tilt from the depth frames' floor (the opposite
-    rotation) and the UGV lands nearer."""
+    `localization.self_calibrate` (on by default) finds the tilt from the depth frames' floor
+    (the opposite rotation) and the UGV lands nearer."""
     tilted = Config().with_changes({"mission": {"explore": False}, "sim.camera": {"mount_error_deg": (0.8, -0.6, 0.0)}})
     scenario = load_scenario("localization_single")
-    plain = run_scenario(tilted, scenario, seed=3, max_sim_s=600)
-    calibrated = run_scenario(tilted.with_changes({"localization": {"self_calibrate": True}}), scenario, seed=3,
-                              max_sim_s=600)
+    plain = run_scenario(tilted.with_changes({"localization": {"self_calibrate": False}}), scenario, seed=3,
+                         max_sim_s=600)
+    calibrated = run_scenario(tilted, scenario, seed=3, max_sim_s=600)  # self-calibrated by default
     cal = calibrated["survey"]["mount_calibration"]
     assert cal["roll_deg"] == pytest.approx(-0.8, abs=0.1) and cal["pitch_deg"] == pytest.approx(0.6, abs=0.1)
     assert cal["frames"] >= 30 and 0 < cal["roll_sigma_deg"] < 0.1
