@@ -183,8 +183,7 @@ class SimBackend(Backend):
 
     def step(self) -> None:
         color, depth = self.cameras.wanted()
-        out = self.sim.step(self.vehicle.true_pose(), color=color, depth=depth)
-        self.vehicle.step(out.t_s)
+        out = self.sim.step_flown(self.vehicle, color=color, depth=depth)
         self.cameras.arrive(out)
         for ugv in self.ugvs.values():
             ugv.arrive(out)

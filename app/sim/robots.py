@@ -159,8 +159,7 @@ class RobotSide:
         self.sim.enable("color", self._wanted["color"] or self._wanted["compressed"])
         self.sim.enable("depth", self._wanted["depth"])
         color, depth = self.throttle.wanted()
-        out = self.sim.step(self.vehicle.true_pose(), color=color, depth=depth)
-        self.vehicle.step(out.t_s)
+        out = self.sim.step_flown(self.vehicle, color=color, depth=depth)
         try:
             self._publish(out)
         except RCLError as exc:  # a subscriber that cannot keep up must not stop the robots
