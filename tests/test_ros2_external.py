@@ -133,7 +133,7 @@ def test_a_robot_nothing_subscribes_for_refuses_the_launch_headless_and_at_the_c
                            "--set", "mission.backend=ros2", "--set", f"mavlink.connection=udpin:127.0.0.1:{free_udp_port()}",
                            "--set", "ros2.topic_timeout_s=1", "--report", str(out)],
                           cwd=ROOT, env=os.environ.copy(), capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr[-3000:]
+    assert done.returncode == 1, done.stderr[-3000:]  # a failed mission: the exit status says it too
     r = json.loads(out.read_text())
     errors = [e["message"] for e in r["events"] if e["level"] == "error"]
     assert r["phase"] == "failed" and errors == [
