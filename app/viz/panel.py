@@ -44,6 +44,7 @@ ASSUMED_ASPECT = 1.3  # a client's canvas before it reports its own (then it is 
 POSE_ATOL_M = 1e-3  # a reported camera pose within this of one the server set is that one
 ASPECT_RTOL = 0.01  # a view whose width/height changed by more than this has changed shape
 PUT_KEPT = 8  # poses remembered per client that a late report from it may still show
+UNSEEN_PERIOD_S = 1.0  # [s of wall time] between updates of a view nobody is connected to
 
 
 def marker_textures(site, dictionary: str) -> dict[int, np.ndarray]:
@@ -381,12 +382,17 @@ class LiveView:
         self.server.stop()
 
     def _run(self) -> None:
+        unseen_next = 0.0
         while not self._stop.wait(self.period_s):
             if not self.server.get_clients():
-                # nobody looks: nothing drawn (its updates take CPU and the GIL from the stepping
-                # thread); viser hands a client that connects the scene as it was, and the next
-                # update after that brings it up to date
-                continue
+                # nobody looks: drawn at UNSEEN_PERIOD_S only (its updates take CPU and the GIL from
+                # the stepping thread), so the scene stays built and near current (the replay's
+                # /api/replay/state reads it) for a client that connects; the next update brings
+                # that client up to date
+                now = time.monotonic()
+                if now < unseen_next:
+                    continue
+                unseen_next = now + UNSEEN_PERIOD_S
             try:
                 self.step()
             except Exception:  # the view must outlive a bad frame
