@@ -16,11 +16,12 @@ run: $(STAMP)
 # ROS 2 discovery stays on this machine in tests and benchmarks (each ROS test picks its own domain).
 # The ROS 2 tests (marker ros, tests/conftest.py) run first, in a pytest process of their own: they fly the simulated
 # PX4 in real time, so nothing the other tests leave behind may starve them (late in a whole-suite
-# run, leaked test consoles starved their offboard stream into PX4's offboard-loss hold). The
-# others run on both cores (pytest-xdist), a module per worker so that a module's console is started once.
+# run, leaked test consoles starved their offboard stream into PX4's offboard-loss hold), and so do
+# the `realtime` ones (MAVSDK flying the vehicle process: beside another worker its hold drifted 12 cm).
+# The others run on both cores (pytest-xdist), a module per worker so that a module's console starts once.
 test: lint $(CHROMIUM)
-	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST $(VPY) -m pytest -m ros
-	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST $(VPY) -m pytest -m "not ros" -n 2 --dist loadfile
+	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST $(VPY) -m pytest -m "ros or realtime"
+	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST $(VPY) -m pytest -m "not ros and not realtime" -n 2 --dist loadfile
 
 # the markers are applied in tests/conftest.py and registered in pyproject.toml
 test-fast: lint

@@ -26,7 +26,8 @@ from mavsdk.plugins.offboard.offboard import Offboard, PositionNedYaw  # noqa: E
 from mavsdk.plugins.param.param import Param  # noqa: E402
 from mavsdk.plugins.telemetry.telemetry import FlightMode, LandedState, Telemetry  # noqa: E402
 
-pytestmark = pytest.mark.slow  # every test flies the simulated PX4 (one vehicle, in real time x SPEED)
+# every test flies the simulated PX4 (one vehicle, in real time x SPEED): in the serial lane (Makefile)
+pytestmark = [pytest.mark.slow, pytest.mark.realtime]
 
 ROOT = Path(__file__).resolve().parent.parent
 SPEED = 3.0  # vehicle time runs this many times faster than the wall clock

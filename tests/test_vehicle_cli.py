@@ -71,6 +71,7 @@ class Script:
 
 
 @pytest.mark.slow
+@pytest.mark.realtime  # the vehicle process in real time against a plain pymavlink script: the serial lane
 def test_plain_pymavlink_script_flies_the_vehicle():
     ground = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=255, source_component=190,
                                         dialect="common")
