@@ -6,6 +6,8 @@
   not marked is a collection error, so none slips into the fast lane.
 - `ros`: starts rclpy processes or nodes: every tests/test_ros2*.py and every module that imports
   rclpy or app.ros2 (at its top or inside a test; found in its syntax tree, not its text).
+- `realtime`: flies the vehicle process in real time against an independent client (MAVSDK, a
+  pymavlink script), marked where it is written; `make test` runs it with `ros`, alone.
 - `slow`: a whole simulated flight or mission, or a wait of many seconds, marked on the test (or
   the module's `pytestmark`) where it is written.
 
