@@ -69,7 +69,11 @@ class SimCameras(CameraSource):
         self.stop()
 
     def idle(self, every_s: float | None) -> None:
+        """Idle, a frame of an unchanged scene is its predecessor again, not rendered
+        (app/sim/render.py FramePipeline.reuse_unchanged): the preflight sees the camera alive,
+        an idle console at rest renders nothing. Streaming, every frame is rendered."""
         self._idle_every_s = every_s
+        self._sim.frames.reuse_unchanged(every_s is not None)
         self._idle_next = {"color": 0.0, "depth": 0.0}  # the first frame due after the change comes at once
 
     def wanted(self) -> tuple[bool, bool]:

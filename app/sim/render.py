@@ -42,7 +42,7 @@ import subprocess
 import sys
 import traceback
 import weakref
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from multiprocessing import resource_tracker
 from multiprocessing.connection import Connection
 from multiprocessing.shared_memory import SharedMemory
@@ -166,6 +166,7 @@ class Pending:
         self.frame = frame
         self.worker = -1
         self.slot = -1
+        self.scene: tuple | None = None  # what it shows, when it may be delivered again (FramePipeline.reuse_unchanged)
 
 
 class FramePipeline:
@@ -183,16 +184,41 @@ class FramePipeline:
                         "depth": ((cam.depth_height, cam.depth_width), np.dtype(np.float32))}
         self._pool: _Pool | None = None
         self._end_pool: weakref.finalize | None = None
-        self.rendered = {"in_process": 0, "in_workers": 0}  # frames, for benches and tests
+        self.rendered = {"in_process": 0, "in_workers": 0, "reused": 0}  # frames, for benches and tests
+        self._reuse = False
+        self._last: dict[str, tuple[tuple, ColorFrame | DepthFrame]] = {}  # kind -> (scene, private copy)
+
+    def reuse_unchanged(self, on: bool) -> None:
+        """While on (the cameras idle: nothing processes their frames, the preflight only sees
+        them arrive), a frame whose scene (the UAV's pose, the UGVs' poses) is that of the last
+        one of its kind rendered while on is not rendered: that frame is delivered again, its
+        pixels and noise as they were, under the new capture's stamp, index and delivery. An
+        idle console at rest then renders nothing; a robot or the UAV that moves is rendered
+        anew. Off (a survey, a watch's look): every frame is rendered, as before."""
+        self._reuse = bool(on)
+        if not on:
+            self._last.clear()
 
     def submit(self, job: RenderJob) -> Pending:
         """Start rendering a frame captured now; `take` it at its delivery."""
+        scene = None
+        if self._reuse:
+            # everything the pixels depend on but the frame's noise (RenderJob: the world is
+            # static but for the UGVs, the noise banks are seeded); by value: a landed UAV's pose
+            # has its zeros signed as the attitude settles
+            scene = (tuple(job.T_map_uav.ravel().tolist()), tuple(sorted(job.ugv_poses.items())))
+            last = self._last.get(job.kind)
+            if last is not None and last[0] == scene:
+                self.rendered["reused"] += 1
+                return Pending(job, _again(last[1], job))
         pool = self._started()
         if pool is not None and (pending := pool.submit(job)) is not None:
             self.rendered["in_workers"] += 1
-            return pending
-        self.rendered["in_process"] += 1
-        return Pending(job, self._rig.expose(job))
+        else:
+            self.rendered["in_process"] += 1
+            pending = Pending(job, self._rig.expose(job))
+        pending.scene = scene
+        return pending
 
     def ready(self) -> bool:
         """Whether a worker takes the next frame (starts the workers if none runs)."""
@@ -212,6 +238,9 @@ class FramePipeline:
             assert self._pool is not None
             self._pool.settle(pending)
         assert pending.frame is not None
+        if pending.scene is not None and self._reuse:
+            # a copy of its own: the frame handed out may be kept or written to by its consumer
+            self._last[pending.job.kind] = (pending.scene, _again(pending.frame, pending.job))
         return pending.frame
 
     def idle(self) -> None:
@@ -230,6 +259,14 @@ class FramePipeline:
         if self._end_pool is not None:
             self._end_pool()  # closes the pool and lets go of it
             self._pool = self._end_pool = None
+
+
+def _again(frame: ColorFrame | DepthFrame, job: RenderJob) -> ColorFrame | DepthFrame:
+    """`frame`'s pixels, copied, as the frame `job` captures (its stamp, index and delivery)."""
+    pixels = PIXELS[job.kind]
+    return replace(frame, stamp_s=job.stamp_s, index=job.index, delivered_s=job.delivered_s, K=frame.K.copy(),
+                   T_uav_camera=frame.T_uav_camera.copy(), truth_T_map_uav=np.array(job.T_map_uav, float),
+                   **{pixels: getattr(frame, pixels).copy()})
 
 
 class _Pool:
