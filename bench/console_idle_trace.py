@@ -9,7 +9,8 @@ view fed every 100 ms of mission time, as their threads do in wall time when `py
 sits idle. tracemalloc starts after `--untraced-s` (at full speed: past the 600 s pose histories,
 so every ring buffer is full); after `--warm-s` more a tracemalloc snapshot; after `--idle-s` more
 another; the top allocation sites by traceback that grew between them are printed, with the lengths
-of the console's own buffers. A full ring buffer replaces untraced entries with traced ones, so its
+of the console's own buffers and the camera frames rendered and delivered again in the window (at
+rest, none rendered: app/sim/render.py FramePipeline.reuse_unchanged). A full ring buffer replaces untraced entries with traced ones, so its
 site shows a "growth" that is none: its length stays the same (printed); a leak's does not.
 Long traced windows (`--warm-s` past 600 s) hide the ring buffers but cost hours on a loaded machine.
 `--survey`: the same over the survey of the largest arena (bench/console_memory.py's 100 x 100 m
@@ -79,7 +80,8 @@ class SteppedConsole:
     def __init__(self, scenario: str, *sets: str, view: bool = True):
         self.tmp = tempfile.TemporaryDirectory(prefix="uavexp-trace-")
         config = load_config(None, [f"server.viser_port={_free_port()}", f'recording.dir="{self.tmp.name}"', *sets])
-        self.console = Console(config, SimProvider(load_scenario(scenario)))
+        self.provider = SimProvider(load_scenario(scenario))
+        self.console = Console(config, self.provider)
         self.live = None
         if view:
             self.live = LiveView(self.console, host="127.0.0.1", port=config.server.viser_port,
@@ -89,6 +91,12 @@ class SteppedConsole:
             self.live._thread.join()
         self.broadcaster = Broadcaster(self.console)
         self._next = {"status": 0.0, "view": 0.0, "broadcast": 0.0}
+
+    def frames(self) -> dict[str, int]:
+        """The simulator's camera frames so far: rendered (in process, in workers) and delivered again."""
+        world = self.provider.world(self.console.runner.session.backend)
+        assert world is not None  # the bench's console is on the simulator
+        return dict(world.sim.frames.rendered)
 
     def shorten_histories(self, max_age_s: float) -> None:
         """The ground link's and the simulated PX4's 600 s pose histories cut to `max_age_s`, so
@@ -163,20 +171,27 @@ def rss_only(args) -> int:
         stepped.run(args.untraced_s)
         gc.collect()
         rss0, buf0, t0, sim0 = _rss_mb(os.getpid()), buffers(stepped.console), time.perf_counter(), stepped.console.mission.snapshot().t
+        frames0 = stepped.frames()
         stepped.run(args.idle_s)
         gc.collect()
         rss1, buf1, t1 = _rss_mb(os.getpid()), buffers(stepped.console), time.perf_counter()
+        frames = _frames_since(frames0, stepped.frames())
         sim_s, phase = stepped.console.mission.snapshot().t - sim0, stepped.console.mission.snapshot().phase
     finally:
         stepped.close()
     per_min = (rss1 - rss0) / (sim_s / 60)
     print(f"RSS {rss0:.1f} -> {rss1:.1f} MB over {sim_s:.0f} s of {_window(args)} mission time ({per_min:+.3f} MB/min), "
-          f"wall {t1 - t0:.0f} s, phase {phase}; buffers {buf0} -> {buf1}")
+          f"wall {t1 - t0:.0f} s, phase {phase}; buffers {buf0} -> {buf1}; camera frames {frames}")
     print(json.dumps({"scenario": "arena_100m" if args.survey else args.scenario, "window": _window(args),
                       "sim_s": round(sim_s, 1), "phase_after": phase, "rss_before_mb": round(rss0, 1),
                       "rss_after_mb": round(rss1, 1), "rss_mb_per_sim_min": round(per_min, 4),
-                      "buffers_before": buf0, "buffers_after": buf1, "load_avg_1min": round(os.getloadavg()[0], 2)}))
+                      "buffers_before": buf0, "buffers_after": buf1, "frames": frames,
+                      "load_avg_1min": round(os.getloadavg()[0], 2)}))
     return 0
+
+
+def _frames_since(before: dict[str, int], after: dict[str, int]) -> dict[str, int]:
+    return {k: after[k] - before[k] for k in after}
 
 
 def main() -> int:
@@ -205,10 +220,11 @@ def main() -> int:
         stepped.run(args.warm_s)
         gc.collect()
         before, rss0, buf0 = tracemalloc.take_snapshot(), _rss_mb(os.getpid()), buffers(stepped.console)
-        t1, sim0 = time.perf_counter(), stepped.console.mission.snapshot().t
+        t1, sim0, frames0 = time.perf_counter(), stepped.console.mission.snapshot().t, stepped.frames()
         stepped.run(args.idle_s)
         gc.collect()
         after, rss1, buf1 = tracemalloc.take_snapshot(), _rss_mb(os.getpid()), buffers(stepped.console)
+        frames = _frames_since(frames0, stepped.frames())
         t2, sim_s, phase = time.perf_counter(), stepped.console.mission.snapshot().t - sim0, stepped.console.mission.snapshot().phase
     finally:
         stepped.close()
@@ -217,7 +233,7 @@ def main() -> int:
     grown = [s for s in stats if s.size_diff > 0]
     print(f"mission time {args.warm_s:.0f} s -> +{sim_s:.0f} s {_window(args)} (phase {phase} after), "
           f"wall {t1 - t0:.0f} s + {t2 - t1:.0f} s")
-    print(f"RSS {rss0:.1f} -> {rss1:.1f} MB; buffers {buf0} -> {buf1}")
+    print(f"RSS {rss0:.1f} -> {rss1:.1f} MB; buffers {buf0} -> {buf1}; camera frames {frames}")
     total = sum(s.size_diff for s in stats)
     print(f"traced memory change {total / 1e6:+.3f} MB ({total / 1e3 / (sim_s / 60):+.1f} kB per mission minute)")
     for s in grown[:args.top]:
@@ -230,7 +246,7 @@ def main() -> int:
                       "sim_s": round(sim_s, 1), "phase_after": phase, "rss_before_mb": round(rss0, 1),
                       "rss_after_mb": round(rss1, 1), "traced_change_mb": round(total / 1e6, 3),
                       "traced_kb_per_sim_min": round(total / 1e3 / (sim_s / 60), 1),
-                      "buffers_before": buf0, "buffers_after": buf1, "top": top,
+                      "buffers_before": buf0, "buffers_after": buf1, "frames": frames, "top": top,
                       "load_avg_1min": round(os.getloadavg()[0], 2)}))
     return 0
 

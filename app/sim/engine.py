@@ -12,7 +12,8 @@ same seed, same calls => the same data, bit for bit.
 Camera frames are rendered from their capture (the true UAV and UGV poses then) and handed out
 when they reach the ground station (`delivered_s`, the latency model of app/sim/camera.py), in
 capture order; in between they render in process or in worker processes (app/sim/render.py,
-`sim.camera.render_workers`), with the same result.
+`sim.camera.render_workers`), with the same result. While the cameras idle, a frame whose scene
+is unchanged is the one before it again, under its own stamp and index (app/sim/render.py).
 Scans and odometry are handed out at capture (they live on the UGVs with their consumers).
 """
 

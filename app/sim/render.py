@@ -23,6 +23,12 @@ mission's other threads, OpenBLAS's, cv2's, Open3D's, took under 1.5 of a twenty
 22 CPU s: nothing spins), and most of a frame's cost was the kernel faulting in fresh pages for
 its temporaries, which `keep_image_memory` removes in the owner and in every worker alike.
 
+While the cameras idle (no survey: nothing processes their frames, the preflight sees them
+arrive), a frame of an unchanged scene is not rendered: the last one of its kind is delivered again
+(`FramePipeline.reuse_unchanged`). Measured (issue 23): the idle frames were about 30 % of an idle
+console's Python time, the noise model of each frame (the ray cast was already kept per pose and
+world revision, app/sim/camera.py); at rest now none renders.
+
 Workers start at the first frame after a camera is enabled and end when every camera is off
 (an idle console renders nothing), when their owner closes or is collected, or with their owner's
 process: a worker reads its jobs from a socket and exits when that socket closes. Until a worker
