@@ -55,6 +55,10 @@ YIELD_S = 0.003
 # at this speed: nothing in it moves, its clock need only keep the link's heartbeats and the
 # preflight's camera frames coming, and stepping it at 1x cost an idle console most of its CPU.
 AT_REST_SPEED = 0.25
+# ... and in batches this far apart [s of wall time]: a wake-up that runs one 10 ms tick costs
+# twice what the tick does back to back (0.67 against 0.36 ms CPU: the caches gone cold), and
+# nothing at rest needs its ticks spread (a request still wakes the thread at once)
+AT_REST_BATCH_S = 0.2
 MAX_WAIT_S = 0.05  # [s] the longest the stepping thread waits for its next tick (the clock re-read)
 
 
@@ -404,6 +408,7 @@ class MissionRunner:
         sim0 = clock.now()
         mark = (wall0, sim0)  # start of the achieved-speed window (wall [s], mission [s])
         busy_since = time.perf_counter()
+        batching = False  # stepping a batch of a world at rest
         while not self._stop.is_set():
             self._take_requests()
             with self._lock:
@@ -427,7 +432,12 @@ class MissionRunner:
                 busy_since = time.perf_counter()
             # a world on its own clock (real robots, another process) is followed, not paced
             target = math.inf if session.backend.realtime else sim0 + (time.perf_counter() - wall0) * speed
-            if clock.now() < target:
+            # a world at rest is stepped in batches: its steps once due run back to back
+            resting = speed == AT_REST_SPEED and not session.backend.realtime
+            lead = AT_REST_BATCH_S * speed if resting and not batching else 0.0
+            due = clock.now() + lead < target
+            batching = resting and due
+            if due:
                 if not safe_step(mission):
                     self.halted = True
                     continue
@@ -439,8 +449,8 @@ class MissionRunner:
                 self.behind_s = 0.0 if session.backend.realtime else max(0.0, target - clock.now())
                 if self.behind_s > MAX_BEHIND_S:  # cannot keep up: let the clock slip instead of spiralling
                     wall0, sim0 = time.perf_counter(), clock.now()
-            else:  # until the next tick is due: one wake-up per tick, not a poll; a request ends it
-                self._wake.wait(min(MAX_WAIT_S, (clock.now() - target) / speed))
+            else:  # until the next tick (batch) is due: one wake-up per tick, not a poll; a request ends it
+                self._wake.wait(min(AT_REST_BATCH_S if resting else MAX_WAIT_S, (clock.now() + lead - target) / speed))
                 self._wake.clear()
                 busy_since = time.perf_counter()
             if speed != self.pace():
