@@ -234,3 +234,90 @@ def test_the_emergency_stop_lands_a_watching_uav_and_stops_every_ugv():
         m.step()
     assert m.snapshot().phase == "aborted" and m._uav.link.phase == "aborted"
     assert all(u.v == 0.0 and u.w == 0.0 for u in backend.sim.ugvs.values())  # the simulator's truth
+
+
+# --- the survey's last flight ends in a hover that the watch takes on --------------------------------
+
+def _stepped(*extra: str):
+    s = load_scenario("full_two_ugvs")
+    config = load_config(None, s.site().config_overrides() + list(WATCH) + list(extra))
+    backend = SimBackend(config, s, seed=2)
+    m = Mission(config, backend)
+    m.launch_survey()
+    return m, backend, s
+
+
+def _step_while(m: Mission, keep_on, *, within_s: float = 900.0, watch_link=None) -> None:
+    """Step `m` while `keep_on()` holds (bounded in mission time); `watch_link(m)` after every step."""
+    t_end = m.snapshot().t + within_s
+    while keep_on():
+        assert m.snapshot().t < t_end, (m.snapshot().phase, m._uav.link.phase, m.status().watch)
+        m.step()
+        if watch_link is not None:
+            watch_link(m)
+
+
+@pytest.mark.slow
+def test_the_uav_does_not_land_between_the_survey_and_the_first_look():
+    m, _, s = _stepped()
+    link = m._uav.link
+    _step_while(m, lambda: m.snapshot().phase == "survey")
+    assert m.snapshot().phase == "map_initialised", m.snapshot().last_error
+    assert link.phase == "hover" and link.telemetry.armed and link.telemetry.landed_state == "IN_AIR"
+    assert m.status().watch.phase == "waiting"
+    takeoffs = sum(1 for e in link.events if e["type"] == "takeoff_complete")
+    seen: list[tuple[str, str]] = []
+
+    def record(mm: Mission) -> None:
+        seen.append((mm._uav.link.phase, mm._uav.link.telemetry.landed_state))
+
+    # the operator's console takes a while to press Start: the UAV hovers meanwhile
+    t_press = m.snapshot().t + 5.0
+    _step_while(m, lambda: m.snapshot().t < t_press, watch_link=record)
+    assert m.snapshot().phase == "map_initialised" and link.phase == "hover"
+    m.start_exploration()
+    _step_while(m, lambda: m.status().watch.phase != "looking", watch_link=record)
+    assert {p for p, _ in seen} <= {"hover", "survey"}, set(seen)
+    assert {ls for _, ls in seen} == {"IN_AIR"}, set(seen)
+    assert sum(1 for e in link.events if e["type"] == "takeoff_complete") == takeoffs  # no second take-off
+    _step_while(m, lambda: m.snapshot().phase == "exploration")
+    assert m.snapshot().phase == "done", m.snapshot().last_error
+    assert link.phase == "done" and not link.telemetry.armed
+    assert np.hypot(*(link.telemetry.position_enu[:2] - np.array(s.uav.start))) < 0.15
+
+
+@pytest.mark.slow
+def test_without_the_exploration_the_watched_survey_lands_as_before():
+    m, _, _ = _stepped("mission.explore=false")
+    _step_while(m, lambda: m.snapshot().phase == "survey")
+    link = m._uav.link
+    assert m.snapshot().phase == "map_initialised" and link.phase == "done" and not link.telemetry.armed
+    assert m.status().watch.phase == "off"
+
+
+@pytest.mark.slow
+def test_a_survey_that_fails_at_its_end_lands_the_hovering_uav_at_home():
+    m, _, s = _stepped("localization.min_readings=5000", "relook.max_flights=0")
+    _step_while(m, lambda: m.snapshot().phase == "survey")
+    assert m.snapshot().phase == "failed" and "not every UGV was localized" in m.snapshot().last_error
+    link = m._uav.link
+    _step_while(m, lambda: link.telemetry.armed or not link.done, within_s=120)
+    assert link.phase == "done" and m.status().watch.phase == "landed"
+    assert np.hypot(*(link.telemetry.position_enu[:2] - np.array(s.uav.start))) < 0.15
+
+
+@pytest.mark.slow
+def test_the_hover_before_the_exploration_ends_at_the_battery_reserve():
+    # three times the nominal drain (the survey leaves about 83 %) and a reserve of 80 %: the UAV
+    # hovers after the survey until the charge with the way home reaches it, then lands at home
+    m, _, s = _stepped("sim.px4.bat_hover_current_a=30", "uav.watch_reserve_pct=80")
+    link = m._uav.link
+    _step_while(m, lambda: m.snapshot().phase == "survey")
+    assert m.snapshot().phase == "map_initialised" and link.phase == "hover"
+    _step_while(m, lambda: link.telemetry.armed or not link.done, within_s=300)
+    w = m.status().watch
+    assert w.phase == "landed" and "watch_reserve_pct" in w.why, w
+    assert np.hypot(*(link.telemetry.position_enu[:2] - np.array(s.uav.start))) < 0.15
+    m.start_exploration()  # the exploration goes on without the UAV: it does not take off again
+    assert m.status().watch.phase == "landed" and link.phase == "done"
+    assert any("watch not flown" in e.message for e in m.events())

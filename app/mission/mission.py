@@ -47,6 +47,7 @@ from pipeline.obstacle_map import ObstacleMapper, TallStructures
 from pipeline.obstacles import ObstacleCluster, ObstacleResult
 from pipeline.params import ParamError
 from pipeline.pose_fusion import PoseFix
+from pipeline.survey import SurveyPlan
 from pipeline.watch import fix_covariance
 from pipeline.segmentation import LatestDepth
 
@@ -94,12 +95,14 @@ class Mission:
         self._backend = backend
         self._uav = UavAgent(config, backend.mavlink(), backend.cameras, on_event=self._link_event)
         self._relooks = Relooks(config.relook, self.site, config.uav, self._uav.camera_fovs())
-        self._sorties = sorties.Sorties(config, self._uav.link, drain or sorties.DrainLog(), fly=self._uav.fly,
+        self._sorties = sorties.Sorties(config, self._uav.link, drain or sorties.DrainLog(), fly=self._fly_survey,
                                         event=lambda level, message: self._event(level, "mission", message))
         self._site_plan = self._uav.plan_survey(self.site.area, self.site.uav_start)  # what a launch flies
         # the watch during the exploration (uav.watch, app/mission/watch.py): None when off
         self._watch = Watch(config.uav, self._uav.camera_fovs()[0], self.site.area, self.site.uav_start,
                             self._site_plan.yaw_rad, self._uav.fly_watch) if config.uav.watch else None
+        # the survey's last flight ends in a hover when the watch takes it on into the exploration
+        self._survey_hovers = self._watch is not None and config.mission.explore
         self._watch_looking = False  # the cameras stream at full rate for the look under way
         self._hints: tuple[tuple[float, float], tuple[str, ...]] | None = None  # (key, hints) of the last status
         self._ids = self.site.marker_ids
@@ -183,12 +186,14 @@ class Mission:
                 self._timed("pointcloud", self._process_depth, image, now)
             if self._phase == "survey":
                 self._sorties.update(now)
-                if self._link.done:
+                if self._link.done or self._link.phase == "hover":  # a hover only ends a flight that asked for it
                     self._end_survey()
             elif self._phase == "exploration":
                 self._explore(now)
-            elif self._watch is not None and self._watch.flying and self._fleet is not None:
-                self._keep_watch(now, self._fleet)  # stopped (abort, emergency stop): its landing, for the report
+            elif self._watch is not None and self._watch.flying:
+                # before the exploration: the survey's hover, battery permitting; stopped (abort,
+                # emergency stop, a failed survey): its landing, for the report
+                self._keep_watch(now)
             self._uav.record_path(now)
 
     def crash(self, exc: BaseException) -> None:
@@ -446,6 +451,11 @@ class Mission:
             raise MissionConflict(f"cannot fly the next sortie: {why}")
         self._event("info", "mission", "operator: battery swapped")
 
+    def _fly_survey(self, flight: SurveyPlan, last: bool) -> None:
+        """One flight of the survey to the link (Sorties.fly): the last one ends in a hover when
+        the watch takes it on (`_survey_hovers`); the others land, for a battery swap."""
+        self._uav.fly(flight, hover=last and self._survey_hovers)
+
     def _end_survey(self) -> None:
         if self._sorties.between():
             return  # a sortie landed: a battery swap, then the next one
@@ -457,7 +467,7 @@ class Mission:
             self._error(f"survey interrupted ({ev.get('reason', 'unknown')}, {ev.get('mode', '?')}) at lane "
                         f"{ev.get('lane', '?')}: resume it (readings kept) or reset")
             return
-        if link.phase != "done":
+        if link.phase not in ("done", "hover"):
             self._set_phase("aborted" if link.phase == "aborted" else "failed")
             # the link's own reason (no heartbeat, an upload refused...), else its phase alone
             ev = next((e for e in reversed(link.events) if e["type"] == "survey_failed"), {})
@@ -479,9 +489,14 @@ class Mission:
             self._set_phase("failed")
             self._error("survey done but not every UGV was localized: " + "; ".join(missing)
                         + "; " + self._relooks.said())
+            if self._watch is not None and link.phase == "hover":
+                self._watch.hovering(self._here())
+                self._event("info", "watch", self._watch.go_home(self._t, "the survey failed") or "")
             return
         self._set_phase("map_initialised")
         self._event("info", "mission", "every UGV localized: merged map initialised")
+        if self._watch is not None and link.phase == "hover":
+            self._event("info", "watch", self._watch.hovering(self._here()))
 
     def _self_calibrate(self) -> None:
         """With `localization.self_calibrate`, the camera's tilt from the survey's floor taken out of
@@ -516,7 +531,7 @@ class Mission:
                                            battery_low=tel.battery_charge_state >= mav.MAV_BATTERY_CHARGE_STATE_LOW)
         if flight is None:
             return False
-        self._uav.fly_relook(flight.plan)
+        self._uav.fly_relook(flight.plan, hover=self._survey_hovers)
         self._progress_max["relook"] = 0.0  # each re-look's bar its own
         self._event("warning", "mission", f"{flight.summary()}: {'; '.join(flight.why.values())}; "
                                           f"{flight.plan.n_lanes} lanes, about {flight.plan.duration_s:.0f} s, "
@@ -554,9 +569,10 @@ class Mission:
                                            f"{n} UAV obstacle points in every costmap")
             if self._watch is not None:
                 tel = self._link.telemetry
-                self._event("info", "watch", self._watch.begin(self._t, here_xyz=self._here(),
-                                                               beliefs=self._fleet.beliefs(),
-                                                               battery_pct=tel.battery_pct, drain_pct_s=self._drain()))
+                said = self._watch.begin(self._t, here_xyz=self._here(), beliefs=self._fleet.beliefs(),
+                                         battery_pct=tel.battery_pct, drain_pct_s=self._drain())
+                if said:
+                    self._event("info", "watch", said)
 
     def _here(self) -> np.ndarray:
         """The UAV's estimated position (home on the floor before it is heard)."""
@@ -568,13 +584,16 @@ class Mission:
         e = self._endurance()
         return 0.0 if e is None or e.drain_pct_s is None else e.drain_pct_s
 
-    def _keep_watch(self, now: float, fleet: Fleet) -> None:
-        """The watch's turn (app/mission/watch.py), and the cameras at full rate only for a look."""
+    def _keep_watch(self, now: float) -> None:
+        """The watch's turn (app/mission/watch.py), and the cameras at full rate only for a look;
+        no beliefs outside the exploration (the survey's hover, a stop: only the battery and the
+        landing are watched)."""
         watch = self._watch
         if watch is None:
             return
         tel = self._link.telemetry
-        message = watch.update(now, link_phase=self._link.phase, here_xyz=self._here(), beliefs=fleet.beliefs(),
+        beliefs = None if self._fleet is None or self._phase != "exploration" else self._fleet.beliefs()
+        message = watch.update(now, link_phase=self._link.phase, here_xyz=self._here(), beliefs=beliefs,
                                battery_pct=tel.battery_pct, drain_pct_s=self._drain(),
                                battery_low=tel.battery_charge_state >= mav.MAV_BATTERY_CHARGE_STATE_LOW)
         if message:
@@ -591,7 +610,7 @@ class Mission:
         fleet = self._fleet
         assert fleet is not None  # the exploration phase begins with its fleet
         if self._ending is not None:  # the UGVs are done: the exploration ends once the UAV has landed
-            self._keep_watch(now, fleet)
+            self._keep_watch(now)
             if self._watch is None or not self._watch.flying:
                 level, message = self._ending
                 self._set_phase("done")
@@ -602,7 +621,7 @@ class Mission:
         for level, message in fleet.events:
             self._event(level, "exploration", message)
         fleet.events.clear()
-        self._keep_watch(now, fleet)
+        self._keep_watch(now)
         start, _ = self._timers.span("exploration")
         timeout_s = self.config.mission.exploration_timeout_s
         if fleet.done:

@@ -140,7 +140,7 @@ class Sorties:
     config: Config
     link: UavLink
     log: DrainLog
-    fly: Callable[[SurveyPlan], None]  # hands a flight to the link and starts the cameras
+    fly: Callable[[SurveyPlan, bool], None]  # (a flight, it is the survey's last) to the link; starts the cameras
     event: Callable[[Level, str], None]  # (level, message) to the mission's log
     attended: bool = False  # an operator confirms each swap (the console); else the charge alone decides
     plan: SurveyPlan | None = None
@@ -201,7 +201,8 @@ class Sorties:
 
     def between(self) -> bool:
         """The link's flight is over: True when another sortie follows (the survey goes on)."""
-        if self.state == "flying" and self.link.phase == "done" and len(self.flown) == len(self.sorties):
+        # the last flight may end in a hover (the watch takes it on): the others land for their swap
+        if self.state == "flying" and self.link.phase in ("done", "hover") and len(self.flown) == len(self.sorties):
             self.state = "done"
         elif self.state == "flying" and self.link.phase == "done":
             self.state = "swap"
@@ -316,7 +317,7 @@ class Sorties:
         sortie = self.sorties[len(self.flown)]
         self.flown.append(_Flown(sortie))
         self.state = "flying"
-        self.fly(sortie.plan)
+        self.fly(sortie.plan, len(self.flown) == len(self.sorties))
         if len(self.sorties) > 1:
             self.event("info", f"sortie {sortie.number} of {len(self.sorties)} taking off ({_lanes(sortie.lanes)})")
 

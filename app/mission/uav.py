@@ -125,17 +125,19 @@ class UavAgent:
         self.plan = plan
         self.relook_plan = None
 
-    def fly(self, flight: SurveyPlan) -> None:
-        """One flight of the survey (the whole plan, or one sortie of it) to the link."""
-        self.link.fly_survey(flight)
+    def fly(self, flight: SurveyPlan, *, hover: bool = False) -> None:
+        """One flight of the survey (the whole plan, or one sortie of it) to the link; with `hover`
+        it ends above its last waypoint (the watch flies on from there) instead of landing."""
+        self.link.fly_survey(flight, hover=hover)
         self.cameras.idle(None)  # every frame while it flies (outside a flight the mission streams at the idle rate)
         self.cameras.start()
 
-    def fly_relook(self, plan: SurveyPlan) -> None:
+    def fly_relook(self, plan: SurveyPlan, *, hover: bool = False) -> None:
         """Fly a re-look (app/mission/relook.py) as a flight of its own through the survey's link:
-        take-off, offboard setpoints (or a PX4 mission), landing. `plan` stays the survey's."""
+        take-off, offboard setpoints (or a PX4 mission), landing; from the survey's hover it is
+        flown on from there, and with `hover` it ends in one too. `plan` stays the survey's."""
         self.relook_plan = plan
-        self.link.fly_survey(plan)
+        self.link.fly_survey(plan, hover=hover)
         self.cameras.idle(None)
         self.cameras.start()
 

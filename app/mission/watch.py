@@ -2,13 +2,15 @@
 is least certain, hovers while its colour frames re-sight the marker, and each sighting is fused
 into that UGV's belief by the fleet (Fleet.on_sighting).
 
-The survey lands as before (its sorties, re-looks and battery bookkeeping unchanged); once the
-exploration starts the UAV takes off again for its first look, and from then on stays up: each
-look is a flight that ends in the link's `hover` (app/mavlink/link.py `fly_survey(hover=True)`),
-the next one is flown on from there. It flies home and lands when no look fits the battery above
-`uav.watch_reserve_pct`, when the exploration ends, or never again once the link's flight ended
-otherwise: an abort or the emergency stop (the mission's stop paths land it where it is), or PX4
-taking the vehicle (a battery failsafe, the operator): the watch never fights it.
+With the exploration to follow (`mission.explore`) the survey's last flight ends in the link's
+`hover` instead of a landing (sorties before it still land, for their battery swaps): the UAV
+waits there (`hovering`) until the exploration starts, and its first look is flown on from there.
+Each look is a flight that ends in a hover (app/mavlink/link.py `fly_survey(hover=True)`), the
+next one is flown on from there. It flies home and lands when no look fits the battery above
+`uav.watch_reserve_pct` (before the exploration too), when the exploration ends, or never again
+once the link's flight ended otherwise: an abort or the emergency stop (the mission's stop paths
+land it where it is), or PX4 taking the vehicle (a battery failsafe, the operator): the watch
+never fights it. A survey that landed (PX4 or the operator took it) has the first look take off.
 
 Legs, fixes accepted and rejected, re-anchors and the charge at the landing are kept for the
 status and the report's `exploration.watch`.
@@ -78,6 +80,10 @@ class Watch:
     ended_s: float | None = None
     newest_fix: dict[str, tuple[int, PoseFix]] = field(default_factory=dict)  # UGV -> (its count, its newest accepted fix)
     _last_fix_s: dict[str, float] = field(default_factory=dict)
+    _hover_xyz: tuple[float, ...] = ()  # where the survey's hover was (the way home before any look)
+
+    def __post_init__(self) -> None:
+        self._hover_xyz = (*self.home_xy, self.params.watch_height_m)
 
     @property
     def flying(self) -> bool:
@@ -92,9 +98,10 @@ class Watch:
     def target(self) -> str | None:
         return (self.legs[-1].look.ugv or None) if self.legs and self.phase in ("takeoff", "flying", "looking") else None
 
-    def update(self, now: float, *, link_phase: str, here_xyz, beliefs: Mapping[str, Belief], battery_pct: float,
-               drain_pct_s: float, battery_low: bool) -> str | None:
-        """One tick: what the link did, and the next look when one is due. Returns a message for
+    def update(self, now: float, *, link_phase: str, here_xyz, beliefs: Mapping[str, Belief] | None,
+               battery_pct: float, drain_pct_s: float, battery_low: bool) -> str | None:
+        """One tick: what the link did, and the next look when one is due (`beliefs` None: the
+        exploration has not started, the UAV hovers where the survey ended). Returns a message for
         the mission's log when something changed."""
         if self.phase in ("off", "landed"):
             return None
@@ -109,6 +116,8 @@ class Watch:
                 here, self.home_xy, drain_pct_s=drain_pct_s, params=self.params) < self.params.watch_reserve_pct:
             return self.go_home(now, f"battery {battery_pct:.0f} % at uav.watch_reserve_pct = "
                                      f"{self.params.watch_reserve_pct:g} % with the way home")
+        if beliefs is None:
+            return None
         leg = self.legs[-1] if self.legs else None
         if leg is not None and leg.look.ugv and self.phase in ("flying", "looking") and link_phase in ("hover", "survey"):
             self._follow(leg, beliefs)
@@ -128,12 +137,30 @@ class Watch:
                 return self.go_home(now, choice.why)
             was, self.phase, self.why = self.phase, "waiting", choice.why
             return None if was == "waiting" else f"watch waits in the air: {choice.why}"
-        return self._fly_look(now, choice, battery_pct, airborne=True)
+        return self._fly_look(now, choice, battery_pct, start=here)
+
+    def hovering(self, here_xyz) -> str:
+        """The survey's last flight ended in a hover at `here_xyz`: the UAV waits there for the
+        exploration (`update` with no beliefs keeps the battery's watch meanwhile)."""
+        self.phase, self.why = "waiting", "the survey ended in a hover: waiting for the exploration"
+        self._hover_xyz = tuple(float(v) for v in here_xyz)
+        return f"the UAV hovers where the survey ended, {self._hover_xyz[2]:.2f} m up: waiting for the exploration"
 
     def begin(self, now: float, *, here_xyz, beliefs: Mapping[str, Belief], battery_pct: float,
-              drain_pct_s: float) -> str:
-        """The exploration started: take off for the first look (or say why none)."""
-        choice = self._choose(np.asarray(here_xyz, float), beliefs, battery_pct, drain_pct_s)
+              drain_pct_s: float) -> str | None:
+        """The exploration started: the first look, flown on from the survey's hover or with a
+        take-off (or say why none)."""
+        here = np.asarray(here_xyz, float)
+        if self.phase == "landed":  # the survey's hover ended before the exploration: not taken up again
+            return f"watch not flown: {self.why}"
+        choice = self._choose(here, beliefs, battery_pct, drain_pct_s)
+        if self.phase == "waiting":  # in the air since the survey
+            if choice.look is not None:
+                return self._fly_look(now, choice, battery_pct, start=here)
+            if choice.why.startswith("battery"):
+                return self.go_home(now, choice.why)
+            self.why = choice.why
+            return f"watch waits in the air: {choice.why}"
         if choice.look is None and choice.why.startswith("battery"):
             self.phase, self.why = "landed", choice.why
             return f"watch not flown: {choice.why}"
@@ -141,7 +168,7 @@ class Watch:
             look = Look("", (self.home_xy[0], self.home_xy[1], self.params.watch_height_m), 0.0, 0.0, 0.0, 0.0,
                         0.0, 0.0)
             choice = Choice(look, choice.why)
-        return self._fly_look(now, choice, battery_pct, airborne=False)
+        return self._fly_look(now, choice, battery_pct, start=None)
 
     def go_home(self, now: float, why: str) -> str | None:
         """Fly home and land (the exploration ended, the battery reached the reserve)."""
@@ -150,7 +177,7 @@ class Watch:
         if self.legs and self.legs[-1].ended_s is None:
             self.legs[-1].ended_s = now
         self.phase, self.why = "home", why
-        here = self.legs[-1].look.hover_xyz if self.legs else (*self.home_xy, self.params.watch_height_m)
+        here = self.legs[-1].look.hover_xyz if self.legs else self._hover_xyz
         self.fly(self._plan(np.array([self.home_xy[0], self.home_xy[1], here[2]]), np.asarray(here, float)), False)
         return f"watch ends, the UAV flies home and lands: {why}"
 
@@ -212,14 +239,14 @@ class Watch:
         return choose_look(beliefs, here_xyz=here, home_xy=self.home_xy, area=self.area, battery_pct=battery_pct,
                            drain_pct_s=drain, params=self.params, camera=self.camera, board_m=BOARD_SIZE_M)
 
-    def _fly_look(self, now: float, choice: Choice, battery_pct: float, *, airborne: bool) -> str:
+    def _fly_look(self, now: float, choice: Choice, battery_pct: float, *, start: np.ndarray | None) -> str:
+        """Fly `choice`'s look on from `start` in the air, or (None) with a take-off at home."""
         look = choice.look
         assert look is not None
         self.legs.append(Leg(len(self.legs) + 1, look, now, battery_pct))
-        self.phase, self.why = ("flying" if airborne else "takeoff"), choice.why
-        start = np.array(self.legs[-2].look.hover_xyz) if airborne and len(self.legs) > 1 else \
-            np.array([self.home_xy[0], self.home_xy[1], 0.0])
-        self.fly(self._plan(np.asarray(look.hover_xyz, float), start), True)
+        self.phase, self.why = ("flying" if start is not None else "takeoff"), choice.why
+        self.fly(self._plan(np.asarray(look.hover_xyz, float),
+                            np.array([self.home_xy[0], self.home_xy[1], 0.0]) if start is None else start), True)
         if not look.ugv:
             return f"watch takes off above home: {choice.why}"
         return (f"watch look {len(self.legs)} at {look.ugv}: 1-sigma {100 * look.sigma_m:.1f} cm, hover at "
