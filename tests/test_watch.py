@@ -321,3 +321,37 @@ def test_the_hover_before_the_exploration_ends_at_the_battery_reserve():
     m.start_exploration()  # the exploration goes on without the UAV: it does not take off again
     assert m.status().watch.phase == "landed" and link.phase == "done"
     assert any("watch not flown" in e.message for e in m.events())
+
+
+@pytest.mark.slow
+def test_a_relook_is_flown_on_from_the_surveys_hover_and_ends_in_one():
+    # 0.7 of the colour frames lost: the survey is short of readings and a re-look flies
+    m, _, _ = _stepped("sim.camera.drop_color_frames=0.7")
+    link = m._uav.link
+    seen: list[str] = []
+    _step_while(m, lambda: m.snapshot().phase == "survey",
+                watch_link=lambda mm: seen.append(mm._uav.link.phase) if "hover" in seen or
+                mm._uav.link.phase == "hover" else None)
+    assert m.snapshot().phase == "map_initialised", m.snapshot().last_error
+    assert m.status().relook is not None and m.status().relook.flights >= 1
+    assert seen and set(seen) <= {"hover", "survey"}, set(seen)  # from the first hover on, no landing
+    assert link.phase == "hover" and sum(1 for e in link.events if e["type"] == "takeoff_complete") == 1
+
+
+@pytest.mark.slow
+def test_sorties_land_for_their_swap_and_only_the_last_ends_in_a_hover():
+    from tests.test_sorties import TINY
+
+    s = load_scenario("full_two_ugvs")
+    config = load_config(None, s.site().config_overrides() + list(TINY) + ["uav.watch=true"])
+    m = Mission(config, SimBackend(config, s, seed=1))
+    m.launch_survey()
+    _step_while(m, lambda: m.snapshot().phase == "survey")
+    link = m._uav.link
+    assert m.snapshot().phase == "map_initialised", m.snapshot().last_error
+    flown = m.findings().survey["sorties"]
+    assert len(flown) == 2 and flown[0]["ended_s"] is not None and flown[0]["battery_end_pct"] is not None
+    assert flown[1]["ended_s"] is None and link.phase == "hover"  # the last one still up
+    # the tiny pack is near its reserve: the watch takes it home and lands it before any exploration
+    _step_while(m, lambda: link.telemetry.armed or not link.done, within_s=120)
+    assert link.phase == "done" and "watch_reserve_pct" in m.status().watch.why
