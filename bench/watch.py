@@ -7,7 +7,8 @@ Over N random arenas (`random_arena(seed, size=--size)`, seeds 0..N-1) under `si
 the same seed: `uav.watch = false` and `uav.watch = true`. Per run, sampled every SAMPLE_S of the
 exploration against the simulator's truth: each UGV's pose error (the mission's own pose of it: the
 fleet's fused belief when there is one, else its live estimate): mean over the exploration and
-final; from the report: the merged map's IoU and wall error, collisions. Printed per arena and as
+final; with the watch, the mission time from the exploration's start to the first fix accepted
+(`first_fix_s`); from the report: the merged map's IoU and wall error, collisions. Printed per arena and as
 medians with the watch-on / watch-off ratio of each. Last line: one JSON object.
 """
 
@@ -46,10 +47,13 @@ def run(seed: int, size: tuple[float, float], watch: bool, timeout_s: float, ext
     finals: dict[str, float] = {}
     yaw_finals: dict[str, float] = {}
     due = [0.0]
+    first_fix: list[float] = []
 
     def observe(m: Mission) -> None:
         session.observe(m)
         snap = m.snapshot()
+        if snap.phase == "exploration" and snap.uav_fixes and not first_fix and snap.exploration_span[0] is not None:
+            first_fix.append(snap.t - snap.exploration_span[0])
         if snap.phase != "exploration" or snap.t < due[0] or session.display is None:
             return
         due[0] = snap.t + SAMPLE_S
@@ -78,6 +82,7 @@ def run(seed: int, size: tuple[float, float], watch: bool, timeout_s: float, ext
             "mean_error_m": statistics.fmean(errors) if errors else None,
             "final_error_m": statistics.fmean(finals.values()) if finals else None,
             "final_yaw_error_deg": statistics.fmean(yaw_finals.values()) if yaw_finals else None,
+            "first_fix_s": round(first_fix[0], 2) if first_fix else None,
             "exploration_s": expl.get("time_s"), "map_iou": expl.get("map_iou"), "map_wall_error_m": expl.get("map_wall_error_m"),
             "collisions": expl.get("collisions"), "legs": w.get("legs_flown"), "fixes": w.get("fixes_accepted"),
             "rejected": w.get("fixes_rejected"), "reanchors": w.get("reanchors"),
@@ -125,6 +130,7 @@ def main() -> None:
     summary["collisions_total"] = {k: sum(r.get("collisions") or 0 for r in rows[b]) for k, b in (("off", False), ("on", True))}
     summary["fixes_median"] = median(rows[True], "fixes")
     summary["legs_median"] = median(rows[True], "legs")
+    summary["first_fix_s_median"] = median(rows[True], "first_fix_s")
     summary["errors"] = [r for b in (False, True) for r in rows[b] if "error" in r]
     print(json.dumps(summary))
 

@@ -16,6 +16,7 @@ from app.mavlink.link import run_lockstep
 from app.mission.mission import Mission
 from app.session import open_session, run_headless
 from app.sim.scenario import load_scenario
+from pipeline.mount_calibration import calibrated_mount
 from pipeline.params import ParamError, from_mapping
 from pipeline.survey import CameraFov, SurveyParams
 from pipeline.watch import choose_look, ellipse, fix_covariance, look_height, sigma_major
@@ -280,6 +281,9 @@ def test_the_uav_does_not_land_between_the_survey_and_the_first_look():
     assert {p for p, _ in seen} <= {"hover", "survey"}, set(seen)
     assert {ls for _, ls in seen} == {"IN_AIR"}, set(seen)
     assert sum(1 for e in link.events if e["type"] == "takeoff_complete") == takeoffs  # no second take-off
+    # the looks' sightings are placed through the localizer's mount: the self-calibrated one
+    assert m._mount_tilt is not None and m._localizer is not None and m._latest_color is not None
+    assert np.allclose(m._localizer.T_uav_camera, calibrated_mount(m._latest_color[0].T_uav_camera, m._mount_tilt))
     _step_while(m, lambda: m.snapshot().phase == "exploration")
     assert m.snapshot().phase == "done", m.snapshot().last_error
     assert link.phase == "done" and not link.telemetry.armed
