@@ -359,3 +359,17 @@ def test_sorties_land_for_their_swap_and_only_the_last_ends_in_a_hover():
     # the tiny pack is near its reserve: the watch takes it home and lands it before any exploration
     _step_while(m, lambda: link.telemetry.armed or not link.done, within_s=120)
     assert link.phase == "done" and "watch_reserve_pct" in m.status().watch.why
+
+
+@pytest.mark.slow
+def test_an_abort_while_the_uav_hovers_for_the_exploration_lands_it_where_it_is():
+    m, _, _ = _stepped()
+    link = m._uav.link
+    _step_while(m, lambda: m.snapshot().phase == "survey")
+    assert m.snapshot().phase == "map_initialised" and link.phase == "hover"
+    here = link.telemetry.position_enu[:2].copy()
+    m.abort(now=True)  # the stop path: NAV_LAND at once, no lock
+    m.abort()
+    _step_while(m, lambda: link.telemetry.armed or not link.done, within_s=120)
+    assert m.snapshot().phase == "aborted" and link.phase == "aborted" and m.status().watch.phase == "landed"
+    assert np.hypot(*(link.telemetry.position_enu[:2] - here)) < 0.15
