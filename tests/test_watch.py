@@ -318,13 +318,13 @@ def test_the_hover_before_the_exploration_ends_at_the_battery_reserve():
     link = m._uav.link
     _step_while(m, lambda: m.snapshot().phase == "survey")
     assert m.snapshot().phase == "map_initialised" and link.phase == "hover"
-    _step_while(m, lambda: link.telemetry.armed or not link.done, within_s=300)
+    _step_while(m, lambda: m.status().watch.phase == "waiting", within_s=300)
+    m.start_exploration()  # pressed on the way home: the exploration goes on without the UAV, it still lands
+    _step_while(m, lambda: link.telemetry.armed or not link.done, within_s=120)
     w = m.status().watch
     assert w.phase == "landed" and "watch_reserve_pct" in w.why, w
     assert np.hypot(*(link.telemetry.position_enu[:2] - np.array(s.uav.start))) < 0.15
-    m.start_exploration()  # the exploration goes on without the UAV: it does not take off again
-    assert m.status().watch.phase == "landed" and link.phase == "done"
-    assert any("watch not flown" in e.message for e in m.events())
+    assert any("watch not flown" in e.message for e in m.events()) and w.legs == 0
 
 
 @pytest.mark.slow

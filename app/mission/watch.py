@@ -151,7 +151,7 @@ class Watch:
         """The exploration started: the first look, flown on from the survey's hover or with a
         take-off (or say why none)."""
         here = np.asarray(here_xyz, float)
-        if self.phase == "landed":  # the survey's hover ended before the exploration: not taken up again
+        if self.phase in ("home", "landed"):  # the survey's hover ended before the exploration: not taken up again
             return f"watch not flown: {self.why}"
         choice = self._choose(here, beliefs, battery_pct, drain_pct_s)
         if self.phase == "waiting":  # in the air since the survey
