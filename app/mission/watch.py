@@ -10,7 +10,9 @@ next one is flown on from there. It flies home and lands when no look fits the b
 `uav.watch_reserve_pct` (before the exploration too), when the exploration ends, or never again
 once the link's flight ended otherwise: an abort or the emergency stop (the mission's stop paths
 land it where it is), or PX4 taking the vehicle (a battery failsafe, the operator): the watch
-never fights it. A survey that landed (PX4 or the operator took it) has the first look take off.
+never fights it: a hover that ended before the exploration (the reserve, PX4, the operator) is
+not flown again. A survey that landed (`mission.explore = false`, the exploration then started by
+hand) has the first look take off.
 
 Legs, fixes accepted and rejected, re-anchors and the charge at the landing are kept for the
 status and the report's `exploration.watch`.
