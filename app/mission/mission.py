@@ -524,9 +524,7 @@ class Mission:
                           None if self._localizer is None else self._localizer.last_seen(u.marker_id))
                  for u in self._localization() if u.state != "localized"]
         tel = self._link.telemetry
-        e = self._endurance()
-        flight = self._relooks.next_flight(short, now_s=self._t, battery_pct=tel.battery_pct,
-                                           drain_pct_s=None if e is None else e.drain_pct_s,
+        flight = self._relooks.next_flight(short, now_s=self._t, battery_pct=tel.battery_pct, drain_pct_s=self._drain(),
                                            here_xy=tel.position_enu[:2],
                                            battery_low=tel.battery_charge_state >= mav.MAV_BATTERY_CHARGE_STATE_LOW)
         if flight is None:
