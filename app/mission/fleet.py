@@ -21,19 +21,14 @@ moved under them is not following commands at all (its driver takes them and doe
 another node owns its wheels), a robot that will not stop either: a critical alarm, and the
 report's safe traversal fails. Both from the commands sent and the odometry heard, no truth.
 
-Beside each robot's scan-matched pose runs an EKF (pipeline/pose_fusion.py, robot_localization's
-fusion of an absolute pose): predicted by the scan-matched increments, it changes nothing until an
-absolute fix (a UAV sighting, `on_sighting`) comes. A fix that corrects the pose significantly
-re-anchors the robot: its trajectory since the last anchor is bent onto the fix by a keyframe pose
-graph and its map rebuilt from its keyframes at their corrected poses (the map is not shifted as a
-whole: only the part since the last anchor bends), and its scan matcher continues from there.
+Beside each robot's scan-matched pose runs its fused pose (app/mission/fused_pose.py: an EKF, its
+keyframes, re-anchoring on the UAV's sightings).
 """
 
 from __future__ import annotations
 
 import logging
 import math
-from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -42,15 +37,16 @@ import numpy as np
 from app.interfaces import LaserScan, Odometry, Ugv
 from app.config import Config
 from app.mission.events import Level
+from app.mission.fused_pose import STAMP_EPS_S, Localization
 from app.mission.views import FleetFigures, RobotMap
 from app.mission.navigation import CostmapNavigator, NavigationHandle, Neighbour, UgvNavigator
 from pipeline.costmap import LETHAL_OBSTACLE, Costmap
 from pipeline.exploration import assign_frontiers
-from pipeline.frames import GridMap, interpolate_pose, invert, pose2d, yaw_of
+from pipeline.frames import GridMap, interpolate_pose, yaw_of
 from pipeline.merge import merge_maps
 from pipeline.occupancy import LogOddsGrid, OccupancyGrid, ScanMatcher
 from pipeline.planning import GlobalPlanner, Path, PlanningError
-from pipeline.pose_fusion import FixOutcome, FusionParams, PoseBelief, PoseEKF, PoseFix, between, compose, correct_trajectory
+from pipeline.pose_fusion import FixOutcome, PoseBelief, PoseFix
 
 log = logging.getLogger(__name__)
 
@@ -67,39 +63,8 @@ STALL_CMD_V = 0.02  # [m/s] commands at least this fast (or STALL_CMD_W) count f
 STALL_CMD_W = 0.2  # [rad/s]
 STALL_MOVED_M = 0.01  # odometry moving this far (or STALL_MOVED_RAD) ends a stall
 STALL_MOVED_RAD = 0.05
-STAMP_EPS_S = 1e-9  # [s] an odometry reading this close to a scan's stamp is of its instant
 SCAN_HOLD_S = 0.5  # [s] of scan stamps a scan waits at most for the odometry after it
 ODOM_KEPT = 64  # odometry readings kept for placing scans (2 s at TurtleBot3's 30 Hz)
-
-
-def _xyt(T: np.ndarray) -> np.ndarray:
-    return np.array([T[0, 3], T[1, 3], yaw_of(T)])
-
-
-@dataclass(frozen=True)
-class Keyframe:
-    """A scan kept to rebuild the robot's map from a corrected trajectory: its stamp [s], the
-    scan itself (ranges, angles, T_base_scan) and its scan-matched pose in the robot's odom frame."""
-
-    stamp_s: float
-    scan: LaserScan
-    T_odom_base: np.ndarray
-
-
-@dataclass
-class Localization:
-    """One robot's fused pose beside its scan-matched one: the EKF, the keyframes since its start
-    (the last re-anchor's among them), the recent scans a fix in the past goes back to, and counts."""
-
-    ekf: PoseEKF
-    keyframes: list[Keyframe] = field(default_factory=list)
-    anchor_s: float | None = None  # stamp of the keyframe the next pose graph holds fixed
-    recent: deque[Keyframe] = field(default_factory=deque)  # every scan of the EKF's history
-    T_odom_last: np.ndarray = field(default_factory=lambda: np.eye(4))  # scan-matched pose of the last increment
-    T_raw_last: np.ndarray = field(default_factory=lambda: np.eye(4))  # raw odometry of the last scan
-    accepted: int = 0
-    rejected: int = 0
-    reanchors: int = 0
 
 
 @dataclass
@@ -111,6 +76,7 @@ class Agent:
     grid: LogOddsGrid
     matcher: ScanMatcher
     nav: UgvNavigator
+    fusion: Localization  # its fused pose beside the scan-matched one
     T_odom_base: np.ndarray = field(default_factory=lambda: np.eye(4))  # scan-matched
     scan: LaserScan | None = None
     active: bool = True  # False once out of the assignment (fell in a hole, stuck for good)
@@ -129,7 +95,6 @@ class Agent:
     lost: bool = False  # the backend hears nothing from it any more
     out_reason: str = ""  # why it left the assignment
     contact_s: float | None = None  # its bumper's last press [s]
-    fusion: Localization | None = None  # its fused pose (None only until the Fleet sets it up)
 
     @property
     def T_map_base(self) -> np.ndarray:
@@ -144,6 +109,22 @@ def _moved(a: tuple[float, float, float], b: tuple[float, float, float]) -> bool
     """Odometry poses (x, y, yaw) at least STALL_MOVED_M or STALL_MOVED_RAD apart."""
     return math.hypot(b[0] - a[0], b[1] - a[1]) >= STALL_MOVED_M \
         or abs(math.remainder(b[2] - a[2], math.tau)) >= STALL_MOVED_RAD
+
+
+def _odom_at(history: list[Odometry], t: float) -> tuple[int, np.ndarray | None]:
+    """The odometry at `t` as tf2 looks it up: (i, T) with i the index of the first reading after
+    `t` and T the pose of the reading at `t` or interpolated between the readings either side;
+    T is None before the first reading (i = 0) and after the last (i = len(history))."""
+    i = next((k for k, o in enumerate(history) if o.stamp_s > t + STAMP_EPS_S), len(history))
+    if i == 0:
+        return 0, None
+    before = history[i - 1]
+    if abs(before.stamp_s - t) <= STAMP_EPS_S:
+        return i, before.T_odom_base
+    if i == len(history):
+        return i, None
+    after = history[i]
+    return i, interpolate_pose(before.stamp_s, before.T_odom_base, after.stamp_s, after.T_odom_base, t)
 
 
 class Fleet:
@@ -179,7 +160,7 @@ class Fleet:
                 self.uav_cells = int((cm.uav == LETHAL_OBSTACLE).sum())
             nav = CostmapNavigator(self.ugvs[name], cm, self.planner, config, event=self._robot_event(name))
             self.agents[name] = Agent(name, T, LogOddsGrid(params=config.mapping), ScanMatcher(params=config.mapping),
-                                      nav, fusion=self._localization(T, t0, config.fusion))
+                                      nav, Localization.starting(T, t0, config.fusion))
         self.merged: OccupancyGrid | None = None
         self.map_version = 0
         self.blacklist: list[np.ndarray] = []
@@ -196,10 +177,6 @@ class Fleet:
         for ugv in self.ugvs.values():
             ugv.start()
 
-    @staticmethod
-    def _localization(T_map_odom: np.ndarray, t0: float, params: FusionParams) -> Localization:
-        return Localization(PoseEKF(t0, _xyt(T_map_odom), params=params), recent=deque(maxlen=params.history_length))
-
     def _robot_event(self, name: str) -> Callable[[Level, str], None]:
         return lambda level, text: self.events.append((level, f"{name}: {text}"))
 
@@ -209,10 +186,7 @@ class Fleet:
         self.planner.params = config.planning
         for a in self.agents.values():
             a.nav.set_config(config)
-            loc = self._fused(a)
-            if loc.ekf.params != config.fusion:
-                loc.ekf.set_params(config.fusion)
-                loc.recent = deque(loc.recent, maxlen=config.fusion.history_length)
+            a.fusion.set_params(config.fusion)
 
     def send(self, name: str, goal_xy) -> Path:
         """An operator goal: robot `name` plans to `goal_xy` (2,) [m in `map`] on its costmap and
@@ -262,20 +236,14 @@ class Fleet:
         while a.held_scans:
             scan = a.held_scans[0]
             t = scan.stamp_s
-            i = next((k for k, o in enumerate(history) if o.stamp_s > t + STAMP_EPS_S), len(history))
+            i, T = _odom_at(history, t)
             if i == 0:
                 a.held_scans.pop(0)
                 continue
-            before = history[i - 1]
-            if abs(before.stamp_s - t) <= STAMP_EPS_S:
-                T = before.T_odom_base
-            elif i < len(history):
-                after = history[i]
-                T = interpolate_pose(before.stamp_s, before.T_odom_base, after.stamp_s, after.T_odom_base, t)
-            elif a.held_scans[-1].stamp_s - t >= SCAN_HOLD_S - STAMP_EPS_S:
-                T = before.T_odom_base
-            else:
-                break  # the reading after it is still on its way
+            if T is None:
+                if a.held_scans[-1].stamp_s - t < SCAN_HOLD_S - STAMP_EPS_S:
+                    break  # the reading after it is still on its way
+                T = history[i - 1].T_odom_base
             a.held_scans.pop(0)
             del history[:i - 1]  # the reading before this scan stays: the next one may fall in its gap
             self._on_scan(a, scan, T)
@@ -286,101 +254,24 @@ class Fleet:
         a.T_odom_base = match.T_odom_base
         a.grid.update(scan.ranges, scan.angles, a.T_odom_base, T_base_laser=scan.T_base_scan)
         a.scan = scan
-        self._track(a, scan, T_odom_base)
-
-    def _track(self, a: Agent, scan: LaserScan, T_raw: np.ndarray) -> None:
-        """The EKF beside the scan-matched pose: predicted by its increment since the last scan;
-        the scan kept as a keyframe after keyframe_distance_m or keyframe_angle_deg."""
-        loc = self._fused(a)
-        p = loc.ekf.params
-        loc.ekf.predict(scan.stamp_s, between(_xyt(loc.T_odom_last), _xyt(a.T_odom_base)))
-        loc.T_odom_last, loc.T_raw_last = a.T_odom_base, T_raw
-        kf = Keyframe(scan.stamp_s, scan, a.T_odom_base)
-        loc.recent.append(kf)
-        if loc.keyframes:
-            d = between(_xyt(loc.keyframes[-1].T_odom_base), _xyt(a.T_odom_base))
-            if math.hypot(d[0], d[1]) < p.keyframe_distance_m and abs(math.degrees(d[2])) < p.keyframe_angle_deg:
-                return
-        loc.keyframes.append(kf)
-        if loc.anchor_s is None:
-            loc.anchor_s = kf.stamp_s
-        if len(loc.keyframes) > p.keyframes_max:
-            self._thin(loc)
-
-    @staticmethod
-    def _thin(loc: Localization) -> None:
-        """Every other keyframe before the anchor dropped (those keep their poses for good; the
-        ones since the anchor are the next pose graph's), or, with none before it, the oldest."""
-        anchor_s = -math.inf if loc.anchor_s is None else loc.anchor_s
-        before = [k for k in loc.keyframes if k.stamp_s < anchor_s]
-        if len(before) >= 2:
-            drop = {id(k) for k in before[1::2]}
-            loc.keyframes = [k for k in loc.keyframes if id(k) not in drop]
-        else:
-            loc.keyframes.pop(0)
-            loc.anchor_s = loc.keyframes[0].stamp_s
-
-    @staticmethod
-    def _fused(a: Agent) -> Localization:
-        assert a.fusion is not None  # every Agent of a Fleet has one
-        return a.fusion
+        a.fusion.track(scan, a.T_odom_base, T_odom_base)
 
     # --- absolute fixes (the UAV's sightings) ---------------------------------------------------
 
     def on_sighting(self, name: str, fix: PoseFix) -> FixOutcome:
-        """Fuse an absolute pose of robot `name` (a UAV sighting, stamped at capture) into its
-        EKF. An accepted fix whose correction of the pose now is significant (fusion.reanchor_m or
-        reanchor_deg, and reanchor_chi2 beyond the fix's own noise) re-anchors: the keyframes since
-        the last anchor are bent onto the fix by a pose graph, the robot's map is rebuilt from its
-        keyframes at their corrected poses and its scan matcher continues from the corrected pose.
-        A smaller one only updates the EKF. `fix.stamp_s` is the capture time on the backend's
-        clock (the scans' stamps); one older than the scans kept (fusion.history_length, or the
-        fix that last re-anchored this robot) is refused. Called from the thread that steps the
+        """Fuse an absolute pose of robot `name` (a UAV sighting, stamped at capture on the
+        backend's clock, the scans' stamps) into its fused pose (`Localization.fuse`); a
+        significant correction re-anchors the robot: its map rebuilt from its bent keyframes, its
+        scan matcher continuing from the corrected pose. Called from the thread that steps the
         fleet, like every Fleet method. Raises KeyError for an unknown robot."""
         a = self.agents[name]
-        loc = self._fused(a)
-        p = loc.ekf.params
-        if loc.recent and fix.stamp_s < loc.recent[0].stamp_s - STAMP_EPS_S:
-            loc.rejected += 1
-            return FixOutcome(False, f"stamped {loc.recent[0].stamp_s - fix.stamp_s:.2f} s before the oldest scan "
-                                     f"kept (history_length {p.history_length}, or the last re-anchor)", 0.0, 0.0, False)
-        fix = self._at_scan(a, loc, fix)
-        reason = loc.ekf.update(fix)
-        if reason:
-            loc.rejected += 1
-            return FixOutcome(False, reason, 0.0, 0.0, False)
-        loc.accepted += 1
-        now = _xyt(a.T_map_base)
-        fused = loc.ekf.mean
-        corr = between(now, fused)
-        corr_m, corr_deg = math.hypot(corr[0], corr[1]), math.degrees(abs(corr[2]))
-        e = fused - now
-        e[2] = math.remainder(e[2], math.tau)
-        d2 = float(e @ np.linalg.solve(fix.covariance, e))
-        if (corr_m < p.reanchor_m and corr_deg < p.reanchor_deg) or d2 < p.reanchor_chi2 or not loc.recent:
-            return FixOutcome(True, f"correction {corr_m:.3f} m, {corr_deg:.1f} deg (Mahalanobis^2 {d2:.1f}): "
-                                    "not significant, EKF only", corr_m, corr_deg, False)
-        self._reanchor(a, loc, fix)
-        self.events.append(("info", f"{name}: re-anchored on a fix stamped {fix.stamp_s:.2f} s: "
-                                    f"{corr_m:.3f} m, {corr_deg:.1f} deg"))
-        return FixOutcome(True, "", corr_m, corr_deg, True)
-
-    def _at_scan(self, a: Agent, loc: Localization, fix: PoseFix) -> PoseFix:
-        """`fix` carried back by the robot's own motion to the scan at or before its stamp, where the
-        EKF and the keyframes have states: the motion between the scans either side of the stamp,
-        interpolated, or, past the newest scan, the wheel odometry's since it."""
-        before = [k for k in loc.recent if k.stamp_s <= fix.stamp_s + STAMP_EPS_S]
-        if not before:
-            return fix
-        k = before[-1]
-        after = [q for q in loc.recent if q.stamp_s > fix.stamp_s + STAMP_EPS_S]
-        if after:
-            T_at = interpolate_pose(k.stamp_s, k.T_odom_base, after[0].stamp_s, after[0].T_odom_base, fix.stamp_s)
-        else:
-            T_at = loc.T_odom_last @ invert(loc.T_raw_last) @ self._raw_at(a, fix.stamp_s, loc.T_raw_last)
-        back = between(_xyt(T_at), _xyt(k.T_odom_base))
-        x, y, yaw = compose(fix.xyt, back)
-        return PoseFix(k.stamp_s, float(x), float(y), float(yaw), fix.covariance)
+        outcome, moved = a.fusion.fuse(fix, a.T_map_odom, a.T_odom_base, lambda t, default: self._raw_at(a, t, default),
+                                       self.config.mapping)
+        if moved is not None:
+            a.grid, a.T_odom_base, a.matcher.T_fix = moved.grid, moved.T_odom_base, moved.T_fix
+            self.events.append(("info", f"{name}: re-anchored on a fix stamped {fix.stamp_s:.2f} s: "
+                                        f"{outcome.correction_m:.3f} m, {outcome.correction_deg:.1f} deg"))
+        return outcome
 
     @staticmethod
     def _raw_at(a: Agent, t: float, default: np.ndarray) -> np.ndarray:
@@ -389,57 +280,12 @@ class Fleet:
         h = a.odom_history
         if not h:
             return default
-        i = next((j for j, o in enumerate(h) if o.stamp_s > t), len(h))
-        if i == 0:
-            return h[0].T_odom_base
-        if i == len(h):
-            return h[-1].T_odom_base
-        return interpolate_pose(h[i - 1].stamp_s, h[i - 1].T_odom_base, h[i].stamp_s, h[i].T_odom_base, t)
-
-    def _reanchor(self, a: Agent, loc: Localization, fix: PoseFix) -> None:
-        """The trajectory since the anchor bent onto `fix`; the map rebuilt from the keyframes."""
-        at_fix = [k for k in loc.recent if k.stamp_s <= fix.stamp_s + STAMP_EPS_S]
-        fix_kf = at_fix[-1] if at_fix else loc.recent[0]
-        now_kf = loc.recent[-1]
-        anchor_s = -math.inf if loc.anchor_s is None else loc.anchor_s
-        kept = [k for k in loc.keyframes if k.stamp_s < anchor_s]
-        nodes = {k.stamp_s: k for k in loc.keyframes if k.stamp_s >= anchor_s}
-        nodes.setdefault(fix_kf.stamp_s, fix_kf)
-        nodes.setdefault(now_kf.stamp_s, now_kf)
-        graph = [nodes[s] for s in sorted(nodes)]
-        poses = np.array([_xyt(a.T_map_odom @ k.T_odom_base) for k in graph])
-        fix_i = graph.index(fix_kf)
-        if fix_i == 0:
-            # the fix is of the anchor's own instant (the first scan): nothing before it to hold,
-            # the trajectory moves rigidly with it
-            moved = [compose(fix.xyt, between(poses[fix_i], q)) for q in poses]
-            corrected = np.array(moved)
-        else:
-            corrected = correct_trajectory(poses, fix_i, fix, params=loc.ekf.params)
-        T_odom_map = invert(a.T_map_odom)
-        bent = {k.stamp_s: Keyframe(k.stamp_s, k.scan, T_odom_map @ pose2d(*c)) for k, c in zip(graph, corrected)}
-        was_keyframe = {k.stamp_s for k in loc.keyframes} | {fix_kf.stamp_s}
-        loc.keyframes = kept + [bent[s] for s in sorted(bent) if s in was_keyframe]
-        loc.anchor_s = fix_kf.stamp_s
-        grid = LogOddsGrid(params=self.config.mapping)
-        for k in loc.keyframes:
-            grid.update(k.scan.ranges, k.scan.angles, k.T_odom_base, T_base_laser=k.scan.T_base_scan)
-        a.grid = grid
-        # the scans since the fix follow it by their odometry: the fix node's correction moves them
-        # rigidly, and a later fix of an instant among them still finds its state
-        T_bend = bent[fix_kf.stamp_s].T_odom_base @ invert(fix_kf.T_odom_base)
-        loc.recent = deque([Keyframe(k.stamp_s, k.scan, T_bend @ k.T_odom_base) for k in loc.recent
-                            if k.stamp_s >= fix_kf.stamp_s], maxlen=loc.recent.maxlen)
-        T_now = loc.recent[-1].T_odom_base
-        a.T_odom_base = T_now
-        a.matcher.T_fix = T_now @ invert(loc.T_raw_last)
-        loc.T_odom_last = T_now
-        loc.ekf.rebase(fix_kf.stamp_s, _xyt(a.T_map_odom @ bent[fix_kf.stamp_s].T_odom_base))
-        loc.reanchors += 1
+        i, T = _odom_at(h, t)
+        return T if T is not None else h[0 if i == 0 else -1].T_odom_base
 
     def beliefs(self) -> dict[str, PoseBelief]:
         """Every robot's fused pose in `map` and its covariance now."""
-        return {name: self._fused(a).ekf.belief() for name, a in self.agents.items()}
+        return {name: a.fusion.ekf.belief() for name, a in self.agents.items()}
 
     def halt(self) -> None:
         """Stop every robot and end the exploration (abort, time-out, failure)."""
@@ -617,8 +463,7 @@ class Fleet:
                 "out_of_service": [a.name for a in self.agents.values() if not a.active],
                 "not_following_commands": [a.name for a in self.agents.values() if a.not_following],
                 "blacklisted_goals": len(self.blacklist),
-                "fixes": {a.name: {"accepted": self._fused(a).accepted, "rejected": self._fused(a).rejected,
-                                   "reanchors": self._fused(a).reanchors} for a in self.agents.values()}}
+                "fixes": {a.name: a.fusion.counts() for a in self.agents.values()}}
 
     def merged_with_origin(self) -> tuple[GridMap, np.ndarray] | None:
         return None if self.merged is None else (self.map_grid, self.merged.data)
@@ -637,7 +482,7 @@ class Fleet:
         return FleetFigures(
             t0=self.t0, map_grid=self.map_grid, merged=None if self.merged is None else self.merged.data,
             map_version=self.map_version,
-            robots=tuple(RobotMap(a.name, a.grid.to_msg(), a.T_map_odom, self._fused(a).ekf.belief())
+            robots=tuple(RobotMap(a.name, a.grid.to_msg(), a.T_map_odom, a.fusion.ekf.belief())
                          for a in self.agents.values()),
             contacts=tuple(self.contacts), summary=self.summary(),
             uav_shares={a.name: tuple(a.nav.costmap.uav_share(xy) for xy in obstacles_xy)
