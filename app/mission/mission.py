@@ -40,15 +40,13 @@ from app.mission.views import FleetFigures, GuidedHandle, MapImage, MissionFindi
 from app.site import UGV_TOP_RADIUS_M
 from pipeline import obstacles as obst
 from pipeline.mount_calibration import FloorTilts, MountTilt, calibrated_mount
-from pipeline.localization import NotLocalized, UgvPoseEstimate, make_estimator, marker_in_map, ugv_from_marker
+from pipeline.localization import NotLocalized, UgvPoseEstimate, make_estimator
 from pipeline.localization import _Estimator as UgvPoseEstimator  # make_estimator's return type
 from pipeline.markers import FrameDetections, MarkerDetector
 from pipeline.obstacle_map import ObstacleMapper, TallStructures
 from pipeline.obstacles import ObstacleCluster, ObstacleResult
 from pipeline.params import ParamError
-from pipeline.pose_fusion import PoseFix
 from pipeline.survey import SurveyPlan
-from pipeline.watch import fix_covariance
 from pipeline.segmentation import LatestDepth
 
 log = logging.getLogger(__name__)
@@ -286,22 +284,12 @@ class Mission:
             return
         watch, fleet = self._watch, self._fleet
         assert watch is not None and fleet is not None  # a look flies only in the exploration
-        estimates = self._estimates()
-        for d in dets.detections:
-            name = self._ids.get(d.marker_id)
-            if name is None or d.marker_id in dets.duplicate_ids or name not in fleet.agents \
-                    or d.marker_id not in estimates:
-                continue
-            taken = marker_in_map(d, T_map_camera, self.config.localization)
-            if taken is None or not watch.due(name, frame.stamp_s):
-                continue
-            x, y, yaw = ugv_from_marker(taken[0], self.config.localization)
-            est = estimates[d.marker_id]
-            # the fleet's clock is the UGVs' (the camera host's in every backend): the capture stamp as taken
-            fix = PoseFix(float(frame.stamp_s), x, y, yaw, fix_covariance(est.covariance, est.readings, self.config.uav))
+        names = {mid: name for mid, name in self._ids.items() if name in fleet.agents}
+        # the fleet's clock is the UGVs' (the camera host's in every backend): the capture stamp as taken
+        for name, fix in watch.sightings(dets, T_map_camera, float(frame.stamp_s), names=names,
+                                         estimates=self._estimates(), localization=self.config.localization):
             outcome = fleet.on_sighting(name, fix)
-            message = watch.fixed(name, fix, outcome)
-            self._event("info" if outcome.accepted else "warning", "watch", message)
+            self._event("info" if outcome.accepted else "warning", "watch", watch.fixed(name, fix, outcome))
 
     def _estimates(self) -> dict[int, UgvPoseEstimate]:
         return {} if self._localizer is None else self._localizer.results()

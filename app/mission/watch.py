@@ -29,7 +29,9 @@ import numpy as np
 from app.site import BOARD_SIZE_M
 from pipeline.pose_fusion import FixOutcome, PoseFix
 from pipeline.survey import CameraFov, FlightLimits, SurveyParams, SurveyPlan
-from pipeline.watch import Belief, Choice, Look, choose_look, flight_s, home_needed_pct
+from pipeline.localization import LocalizationParams, UgvPoseEstimate, marker_in_map, ugv_from_marker
+from pipeline.markers import FrameDetections
+from pipeline.watch import Belief, Choice, Look, choose_look, fix_covariance, flight_s, home_needed_pct
 
 FLIGHT_PHASES = ("takeoff", "flying", "looking", "waiting", "home")
 LAST_FIXES = 20  # the newest fixes kept for the status
@@ -205,6 +207,24 @@ class Watch:
         text = (f"UAV fix of {name} {verdict} ({outcome.reason}): correction {100 * outcome.correction_m:.1f} cm, "
                 f"{outcome.correction_deg:.1f} deg")
         return text + ("; merged map re-anchored" if outcome.reanchored else "")
+
+    def sightings(self, dets: FrameDetections, T_map_camera: np.ndarray, stamp_s: float, *, names: Mapping[int, str],
+                  estimates: Mapping[int, UgvPoseEstimate], localization: LocalizationParams) -> list[tuple[str, PoseFix]]:
+        """The fixes a colour frame of a look makes, each due (`due`): every marker of a UGV in
+        `names` (marker id -> UGV) seen once in it and localized in the survey (`estimates`) is a
+        single-frame pose of that UGV at the capture `stamp_s`, placed through `T_map_camera`,
+        its covariance from the survey's estimate (pipeline/watch.py `fix_covariance`)."""
+        out = []
+        for d in dets.detections:
+            name, est = names.get(d.marker_id), estimates.get(d.marker_id)
+            if name is None or est is None or d.marker_id in dets.duplicate_ids:
+                continue
+            taken = marker_in_map(d, T_map_camera, localization)
+            if taken is None or not self.due(name, stamp_s):
+                continue
+            x, y, yaw = ugv_from_marker(taken[0], localization)
+            out.append((name, PoseFix(stamp_s, x, y, yaw, fix_covariance(est.covariance, est.readings, self.params))))
+        return out
 
     def due(self, name: str, stamp_s: float) -> bool:
         """A sighting of `name` captured at `stamp_s` is to be fused (`watch_fix_period_s` since its last)."""
