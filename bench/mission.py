@@ -1,10 +1,12 @@
 """Whole headless missions on the built-in scenarios: survey length and duration, wall time,
 real-time factor, and the mission's own figures (localization, obstacles, exploration).
 
-    python bench/mission.py [--quick] [--scenario NAME ...] [--workers N ...] [--before DIR] [--set key=value ...]
+    python bench/mission.py [--quick] [--scenario NAME ...] [--workers N ...] [--before DIR] [--realism R] [--set key=value ...]
 
 Each scenario runs once per `sim.camera.render_workers` setting (`--workers`, default 0 and 1:
-the cameras rendered in process, before issue 23, and in one worker process, after), back to back
+the cameras rendered in process, before issue 23, and in one worker process, after), under
+`sim.world.realism` `--realism` (default "lab": the calibration errors of a motion-capture lab,
+issue 24; "ideal" for the thesis-calibrated world of the figures before it), back to back
 so that both see the same load; the table gives the RTF of each, each one's ratio to the first
 (`x w=N`), and whether the
 reports are equal (all but the wall-time figures and the setting itself). `--before DIR` runs
@@ -110,13 +112,15 @@ def main() -> int:
                     help="sim.camera.render_workers settings to compare; the first is the baseline")
     ap.add_argument("--before", metavar="DIR", default=None,
                     help="a checkout whose code runs each mission first (with the first --workers setting)")
+    ap.add_argument("--realism", choices=("ideal", "lab", "field"), default="lab",
+                    help="sim.world.realism of every run (default lab)")
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
     names = args.scenario or (["localization_single", "full_two_ugvs"] if args.quick else builtin_scenarios())
     load_before = os.getloadavg()
     print(f"load average {load_before[0]:.2f} {load_before[1]:.2f} {load_before[2]:.2f} on {os.cpu_count()} cores; "
-          f"render_workers {' vs '.join(map(str, args.workers))}")
+          f"render_workers {' vs '.join(map(str, args.workers))}; realism {args.realism}")
     rows = []
     print(f"{'scenario':26s} {'lanes':>5s} {'path m':>7s} {'sim s':>7s} {'wall s':>7s} "
           + " ".join(f"{f'RTF w={w}':>8s}" for w in args.workers) + " "
@@ -127,7 +131,7 @@ def main() -> int:
           f"{'load':>5s}")
     for name in names:
         scenario = load_scenario(name)
-        overrides = scenario.site().config_overrides() + args.overrides
+        overrides = scenario.site().config_overrides() + [f"sim.world.realism={args.realism}"] + args.overrides
         if args.quick:
             overrides.append("mission.explore=false")
         config = load_config(None, overrides)
@@ -181,7 +185,7 @@ def main() -> int:
               f"{statistics.median(r['ratio_to_before'][w] for r in rows):.2f} with {w}" for w in args.workers))
           + f"; reports equal: {all(r['reports_equal'] for r in rows)}; "
           f"load average now {load_after[0]:.2f} {load_after[1]:.2f} {load_after[2]:.2f}")
-    summary = {"workers": args.workers,
+    summary = {"workers": args.workers, "realism": args.realism,
                "median_rtf_by_workers": {w: statistics.median(r["rtf_by_workers"][w] for r in rows)
                                          for w in args.workers},
                "median_ratio_by_workers": ratios,

@@ -289,13 +289,13 @@ class MissionRunner:
     def busy(self) -> bool:
         return self.mission.glance().phase in RUNNING
 
-    def pace(self) -> float:
-        """The speed the stepping thread keeps: the one asked for while a survey or exploration
-        runs; otherwise real time, or AT_REST_SPEED while nothing moves (a world on its own
-        clock, real robots, is followed whatever this says)."""
+    def pace(self) -> tuple[float, bool]:
+        """(speed, at rest): the speed the stepping thread keeps: the one asked for while a survey
+        or exploration runs; otherwise real time, or AT_REST_SPEED while nothing moves (a world on
+        its own clock, real robots, is followed whatever this says)."""
         if self.busy():
-            return self.speed
-        return AT_REST_SPEED if self.mission.glance().at_rest else 1.0
+            return self.speed, False
+        return (AT_REST_SPEED, True) if self.mission.glance().at_rest else (1.0, False)
 
     def load(self, name: str, *, seed: int | None = None) -> Mission:
         """A new session on another scenario or site (MissionConflict while a mission runs)."""
@@ -417,7 +417,7 @@ class MissionRunner:
                     mission, clock = session.mission, session.backend.clock
                     wall0, sim0 = time.perf_counter(), clock.now()
                     mark = (wall0, sim0)
-                speed = self.pace()
+                speed, at_rest = self.pace()
                 halted = self.halted
             now = time.perf_counter()
             if now - mark[0] >= ACHIEVED_WINDOW_S:
@@ -433,7 +433,7 @@ class MissionRunner:
             # a world on its own clock (real robots, another process) is followed, not paced
             target = math.inf if session.backend.realtime else sim0 + (time.perf_counter() - wall0) * speed
             # a world at rest is stepped in batches: its steps once due run back to back
-            resting = speed == AT_REST_SPEED and not session.backend.realtime
+            resting = at_rest and not session.backend.realtime
             lead = AT_REST_BATCH_S * speed if resting and not batching else 0.0
             due = clock.now() + lead < target
             batching = resting and due
@@ -453,5 +453,5 @@ class MissionRunner:
                 self._wake.wait(min(AT_REST_BATCH_S if resting else MAX_WAIT_S, (clock.now() + lead - target) / speed))
                 self._wake.clear()
                 busy_since = time.perf_counter()
-            if speed != self.pace():
+            if (speed, at_rest) != self.pace():
                 wall0, sim0 = time.perf_counter(), clock.now()
