@@ -195,6 +195,12 @@ def test_a_watched_exploration_flies_looks_fuses_fixes_and_lands_at_home():
     tel = m._uav.link.telemetry
     assert not tel.armed and np.hypot(*(tel.position_enu[:2] - np.array(s.uav.start))) < 0.15
     assert any(e.source == "watch" and "accepted" in e.message for e in m.events())
+    # the exploration's time ends when the UGVs are done, not when the UAV has flown home after them
+    start, end = m.snapshot().exploration_span
+    done = next(e for e in m.events() if e.source == "mission"
+                and (e.message == "mission complete" or e.message.startswith("exploration stopped")))
+    assert start is not None and end is not None and end < done.t - 1.0
+    assert r["timing"]["exploration_s"] == pytest.approx(end - start, abs=1e-3)
     status = m.status()
     assert status.watch is not None and status.watch.fixes_accepted == w["fixes_accepted"]
     assert all(u.belief_covariance is not None for u in status.ugvs)

@@ -617,8 +617,10 @@ class Mission:
             self._end_exploration(now, "warning", f"exploration stopped after {timeout_s:.0f} s with frontiers left")
 
     def _end_exploration(self, now: float, level: Level, message: str) -> None:
-        """The UGVs are done; a watching UAV first flies home and lands."""
+        """The UGVs are done (the exploration's time ends here); a watching UAV first flies home
+        and lands."""
         self._ending = (level, message)
+        self._timers.ended("exploration", now)
         if self._watch is not None and self._watch.flying:
             said = self._watch.go_home(now, "the exploration ended")
             if said:

@@ -28,9 +28,14 @@ class PhaseTimers:
         """`phase` runs on after an interruption: its timer with it."""
         self._spans[phase][1] = None
 
+    def ended(self, phase: Phase, t: float) -> None:
+        """`phase`'s work ended at `t` before the phase itself does (the UGVs are done while a
+        watching UAV still flies home): its timer stops there."""
+        self._spans[phase][1] = t
+
     def changed(self, old: Phase, new: Phase, t: float) -> None:
-        """The phase changed at `t`: the timer of the one left stops."""
-        if old in self._spans:
+        """The phase changed at `t`: the timer of the one left stops (unless it had ended)."""
+        if old in self._spans and self._spans[old][1] is None:
             self._spans[old][1] = t
         self._ended_t = t if new in ENDED else None  # a resume runs on
 
