@@ -873,6 +873,21 @@ function renderProgress(s) {
   bar("survey", sv, (v) => `survey ${(100 * v).toFixed(0)} % of the path flown${v < 1 ? lane : ""}`);
   bar("exploration", ex, (v) => `exploration: ${(100 * v).toFixed(0)} % of the area known`);
   renderRelook(s.relook);
+  renderWatch(s.watch);
+}
+
+// the watch (uav.watch): its phase and target as the operator reads them, its last reason in the tooltip
+const WATCH_PHASE = { off: ["off"], takeoff: ["taking off", "for"], flying: ["flying", "to"], looking: ["looking", "at"],
+  waiting: ["waiting in the air"], home: ["flying home"], landed: ["landed"] };
+function renderWatch(w) {
+  const box = $("#watch");
+  box.hidden = !w;
+  if (!w) return;
+  const [verb, to] = WATCH_PHASE[w.phase] || [w.phase];
+  const what = w.target ? `${verb} ${to || "·"} ${w.target}` : verb;
+  const anchors = w.reanchors ? ` · ${w.reanchors} re-anchored` : "";
+  box.textContent = `watch: ${what} · leg ${w.legs} · fixes ${w.fixes_accepted} accepted, ${w.fixes_rejected} rejected${anchors}`;
+  box.title = w.why || "the UAV's watch";
 }
 
 // a re-look: its own bar while it flies (never running back, as the console sends it), then what it gave
