@@ -111,8 +111,9 @@ class SceneView:
         self._live = {}
         self._plans = []
         self._plans_key = None
-        self._watch_nodes: list = []  # the uncertainty ellipses and the watch's line to its target
-        self._watch_key: tuple | None = None
+        self._ellipses: dict[str, tuple] = {}  # UGV -> (its uncertainty ellipse's node, segments drawn, colour)
+        self._watch_line: tuple | None = None  # (the line from the UAV to the watch's target, its segment drawn)
+        self._T_map_uav = np.eye(4)
         self._path_chunks: list[tuple[np.ndarray, viser.LineSegmentsHandle]] = []  # (points drawn, node)
         self._seg: dict[str, viser.PointCloudHandle] = {}
         self._seg_version = -1
@@ -233,6 +234,7 @@ class SceneView:
     # --- live updates --------------------------------------------------------------------------
 
     def update_uav(self, T_map_uav: np.ndarray) -> None:
+        self._T_map_uav = np.asarray(T_map_uav, float)
         self._uav.position = T_map_uav[:3, 3]
         self._uav.wxyz = _wxyz_from_matrix(T_map_uav[:3, :3])
 
@@ -383,34 +385,57 @@ class SceneView:
         h.wxyz = _wxyz_yaw(yaw)
 
     def update_watch(self, beliefs: dict, target: str | None) -> None:
-        """Each UGV's 2-sigma position ellipse (its fused belief) on the floor, and a line from the
-        UAV down to the UGV the watch looks at; redrawn only when they moved by a millimetre."""
-        key = (tuple((n, *np.round(ellipse(c), 3), round(x, 3), round(y, 3)) for n, (x, y, _, c) in sorted(beliefs.items())),
-               target, tuple(np.round(self._uav.position, 2)) if target else None)
-        if key == self._watch_key:
-            return
-        self._watch_key = key
-        for h in self._watch_nodes:
-            h.remove()
-        self._watch_nodes = []
+        """Each UGV's 2-sigma position ellipse (its fused belief) at the robot's top, where its
+        current estimate is drawn (on the floor the robot's body hid it: a localized UGV's ellipse
+        is smaller than the robot), and a line from the UAV down to the UGV the watch looks at.
+        The nodes are updated in place, each once it moved by a millimetre (a node removed and added
+        again is missing from the client between the two messages); the line is the UAV's child, so that its top stays on the
+        UAV as the client draws it (a line in `map` lagged the moving UAV in a slow client)."""
         scene = self.server.scene
         k = np.linspace(0.0, 2 * math.pi, ELLIPSE_POINTS + 1)
+        drawable = {}
         for name, (x, y, _, c) in beliefs.items():
             a, b, ang = ellipse(c)
-            if not (math.isfinite(a) and a > 0):
+            if math.isfinite(a) and a > 0:
+                ca, sa = math.cos(ang), math.sin(ang)
+                u, v = a * np.cos(k), b * np.sin(k)
+                ring = np.column_stack([x + ca * u - sa * v, y + sa * u + ca * v, np.full(len(k), LIVE_Z_M)])
+                drawable[name] = np.stack([ring[:-1], ring[1:]], axis=1).astype(np.float32)
+        for name in [n for n in self._ellipses if n not in drawable]:
+            self._ellipses.pop(name)[0].remove()
+        for name, segments in drawable.items():
+            rgb = WATCH_RGB if name == target else UNCERTAINTY_RGB
+            if name not in self._ellipses:
+                h = scene.add_line_segments(f"/uncertainty/{name}", segments, colors=rgb, thickness=3.0,
+                                            thickness_units="screen")
+                self._ellipses[name] = (h, segments, rgb)
                 continue
-            ca, sa = math.cos(ang), math.sin(ang)
-            u, v = a * np.cos(k), b * np.sin(k)
-            ring = np.column_stack([x + ca * u - sa * v, y + sa * u + ca * v, np.full(len(k), START_Z_M)])
-            ring = ring.astype(np.float32)
-            self._watch_nodes.append(scene.add_line_segments(
-                f"/uncertainty/{name}", np.stack([ring[:-1], ring[1:]], axis=1),
-                colors=WATCH_RGB if name == target else UNCERTAINTY_RGB, thickness=2.0, thickness_units="screen"))
-        if target is not None and target in beliefs:
-            x, y = beliefs[target][:2]
-            seg = np.array([[self._uav.position, (x, y, START_Z_M)]], dtype=np.float32)
-            self._watch_nodes.append(scene.add_line_segments("/watch_target", seg, colors=WATCH_RGB, thickness=2.0,
-                                                             thickness_units="screen"))
+            h, was, was_rgb = self._ellipses[name]
+            moved = np.abs(segments - was).max() >= 1e-3
+            if moved:
+                h.points = segments
+            if rgb != was_rgb:
+                h.colors = np.asarray(rgb, np.uint8)  # one colour: per-vertex ones were drawn white
+            self._ellipses[name] = (h, segments if moved else was, rgb)
+        self._update_watch_line(beliefs.get(target) if target is not None else None)
+
+    def _update_watch_line(self, belief) -> None:
+        """The line from the UAV to its target's belief (None: no target), in the UAV's frame."""
+        if belief is None:
+            if self._watch_line is not None:
+                self._watch_line[0].remove()
+                self._watch_line = None
+            return
+        R, t = self._T_map_uav[:3, :3], self._T_map_uav[:3, 3]
+        end = R.T @ (np.array([belief[0], belief[1], LIVE_Z_M]) - t)
+        segment = np.array([[(0.0, 0.0, 0.0), end]], dtype=np.float32)
+        if self._watch_line is None:
+            h = self.server.scene.add_line_segments("/uav/watch_target", segment, colors=WATCH_RGB, thickness=3.0,
+                                                    thickness_units="screen")
+            self._watch_line = (h, segment)
+        elif np.abs(segment - self._watch_line[1]).max() >= 1e-3:
+            self._watch_line[0].points = segment
+            self._watch_line = (self._watch_line[0], segment)
 
     def live_label(self, name: str) -> str | None:
         """The text of a UGV's current-pose label, None before it is drawn."""
