@@ -125,13 +125,17 @@ class ConsoleServer:
 
 
 
-def open_console_page(browser, url: str, *, width: int = 1600, height: int = 950, init_script: str | None = None):
+def open_console_page(browser, url: str, *, width: int = 1600, height: int = 950, init_script: str | None = None,
+                      on_websocket=None):
     """A Playwright page on the console, logged in through `url` (a ConsoleServer's login_url) and
     loaded (body[data-ready]); the page's JavaScript errors collect in `page.errors`. `init_script`
-    runs first in every frame (the 3D view's too)."""
+    runs first in every frame (the 3D view's too); `on_websocket(ws)` hears every WebSocket the
+    page (or its frames) opens, from the first."""
     page = browser.new_page(viewport={"width": width, "height": height})
     if init_script:
         page.add_init_script(init_script)
+    if on_websocket is not None:
+        page.on("websocket", on_websocket)
     page.errors = []
     page.on("pageerror", lambda exc: page.errors.append(str(exc)))
     page.goto(url)
