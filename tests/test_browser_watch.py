@@ -48,11 +48,13 @@ def _ellipse_of(status: dict, name: str) -> tuple[float, float, float, float]:
     return u["belief"][0], u["belief"][1], 2 * math.sqrt(max(w[1], 0.0)), 2 * math.sqrt(max(w[0], 0.0))
 
 
-def _drawn_ellipse(segments: np.ndarray) -> tuple[float, float, float, float]:
-    """(x, y, semi-major, semi-minor) of a closed ring of segments at the robots' top."""
-    ring = segments[:, 0, :2].astype(float)
-    assert np.allclose(segments[:, :, 2], LIVE_Z_M) and np.allclose(segments[1:, 0], segments[:-1, 1])
-    assert np.allclose(segments[0, 0], segments[-1, 1], atol=1e-6)  # closed
+def _drawn_ellipse(scene: SceneState, name: str) -> tuple[float, float, float, float]:
+    """(x, y, semi-major, semi-minor) of a UGV's ring of segments, closed, at the robots' top."""
+    node = f"/uncertainty/{name}"
+    segments = scene.in_map(node, scene.segments(node).reshape(-1, 3)).reshape(-1, 2, 3)
+    assert np.allclose(segments[:, :, 2], LIVE_Z_M, atol=1e-6), segments[:, :, 2]
+    assert np.allclose(segments[1:, 0], segments[:-1, 1]) and np.allclose(segments[0, 0], segments[-1, 1], atol=1e-6)
+    ring = segments[:, 0, :2]
     centre = ring.mean(axis=0)
     r = np.linalg.norm(ring - centre, axis=1)
     return centre[0], centre[1], r.max(), r.min()
@@ -134,9 +136,8 @@ def test_the_watch_shows_its_target_and_each_ugvs_ellipse_as_the_belief_says(bro
     def sized(n: str):
         page.evaluate("0")  # the frames that arrived meanwhile are in the scene state
         before = _ellipse_of(c.status(), n)
-        seg = scene.segments(f"/uncertainty/{n}")
+        drawn = _drawn_ellipse(scene, n)
         after = _ellipse_of(c.status(), n)
-        drawn = _drawn_ellipse(seg)
         lo, hi = np.minimum(before, after) - 2 * MM, np.maximum(before, after) + 2 * MM
         return bool(((lo <= drawn) & (drawn <= hi)).all()) and (drawn, before, after)
 

@@ -39,15 +39,16 @@ def test_each_ellipse_is_two_sigma_at_the_robots_top_and_updated_in_place(scene)
     view.update_watch({"robot_1": _belief(1.0, 0.5, 0.04, 0.02), "robot_2": _belief(3.0, 2.0, 0.03, 0.03)}, None)
     assert sorted(added) == ["/uncertainty/robot_1", "/uncertainty/robot_2"]
     h = view._ellipses["robot_1"][0]
-    ring = h.points[:, 0].astype(float)
-    assert np.allclose(h.points[:, :, 2], LIVE_Z_M)
+    ring = h.points[:, 0].astype(float) + h.position  # a ring about its node, placed at the belief
+    assert np.allclose(h.points[:, :, 2], 0.0) and h.position == pytest.approx((1.0, 0.5, LIVE_Z_M))
     r = np.linalg.norm(ring[:, :2] - (1.0, 0.5), axis=1)
     assert (r.max(), r.min()) == (pytest.approx(0.08, abs=1e-4), pytest.approx(0.04, abs=1e-3))
     assert tuple(h.colors.reshape(-1)) == UNCERTAINTY_RGB
     # the belief grows and the watch takes robot_1 as its target: the same nodes, moved and recoloured
     view.update_watch({"robot_1": _belief(1.1, 0.5, 0.06, 0.02), "robot_2": _belief(3.0, 2.0, 0.03, 0.03)}, "robot_1")
     assert added.count("/uncertainty/robot_1") == 1 and view._ellipses["robot_1"][0] is h
-    assert np.abs(h.points[:, 0, :2].astype(float) - (1.1, 0.5)).max() == pytest.approx(0.12, abs=1e-4)
+    assert h.position == pytest.approx((1.1, 0.5, LIVE_Z_M))
+    assert np.abs(h.points[:, 0, :2].astype(float)).max() == pytest.approx(0.12, abs=1e-4)
     assert tuple(h.colors.reshape(-1)) == WATCH_RGB
     # a UGV gone from the beliefs (another mission) loses its ellipse
     view.update_watch({"robot_2": _belief(3.0, 2.0, 0.03, 0.03)}, None)

@@ -388,9 +388,12 @@ class SceneView:
         """Each UGV's 2-sigma position ellipse (its fused belief) at the robot's top, where its
         current estimate is drawn (on the floor the robot's body hid it: a localized UGV's ellipse
         is smaller than the robot), and a line from the UAV down to the UGV the watch looks at.
-        The nodes are updated in place, each once it moved by a millimetre (a node removed and added
-        again is missing from the client between the two messages); the line is the UAV's child, so that its top stays on the
-        UAV as the client draws it (a line in `map` lagged the moving UAV in a slow client)."""
+        Poses carry what moves: an ellipse is a ring about its node, placed at the belief, and the
+        line is the UAV's child. viser's client applies a pose at its next frame but a node's new
+        points through React, which a slow client (software WebGL) ran seconds behind: a line in
+        `map` was left hanging where the UAV had been. Points are resent in place (a node removed
+        and added again is missing from the client between the two messages), only once an
+        ellipse's shape changed by a millimetre or the line by a centimetre."""
         scene = self.server.scene
         k = np.linspace(0.0, 2 * math.pi, ELLIPSE_POINTS + 1)
         drawable = {}
@@ -399,24 +402,25 @@ class SceneView:
             if math.isfinite(a) and a > 0:
                 ca, sa = math.cos(ang), math.sin(ang)
                 u, v = a * np.cos(k), b * np.sin(k)
-                ring = np.column_stack([x + ca * u - sa * v, y + sa * u + ca * v, np.full(len(k), LIVE_Z_M)])
-                drawable[name] = np.stack([ring[:-1], ring[1:]], axis=1).astype(np.float32)
+                ring = np.column_stack([ca * u - sa * v, sa * u + ca * v, np.zeros(len(k))])
+                drawable[name] = ((x, y, LIVE_Z_M), np.stack([ring[:-1], ring[1:]], axis=1).astype(np.float32))
         for name in [n for n in self._ellipses if n not in drawable]:
             self._ellipses.pop(name)[0].remove()
-        for name, segments in drawable.items():
+        for name, (at, segments) in drawable.items():
             rgb = WATCH_RGB if name == target else UNCERTAINTY_RGB
             if name not in self._ellipses:
                 h = scene.add_line_segments(f"/uncertainty/{name}", segments, colors=rgb, thickness=3.0,
-                                            thickness_units="screen")
+                                            thickness_units="screen", position=at)
                 self._ellipses[name] = (h, segments, rgb)
                 continue
             h, was, was_rgb = self._ellipses[name]
-            moved = np.abs(segments - was).max() >= 1e-3
-            if moved:
+            h.position = at
+            reshaped = np.abs(segments - was).max() >= 1e-3
+            if reshaped:
                 h.points = segments
             if rgb != was_rgb:
                 h.colors = np.asarray(rgb, np.uint8)  # one colour: per-vertex ones were drawn white
-            self._ellipses[name] = (h, segments if moved else was, rgb)
+            self._ellipses[name] = (h, segments if reshaped else was, rgb)
         self._update_watch_line(beliefs.get(target) if target is not None else None)
 
     def _update_watch_line(self, belief) -> None:
@@ -433,7 +437,7 @@ class SceneView:
             h = self.server.scene.add_line_segments("/uav/watch_target", segment, colors=WATCH_RGB, thickness=3.0,
                                                     thickness_units="screen")
             self._watch_line = (h, segment)
-        elif np.abs(segment - self._watch_line[1]).max() >= 1e-3:
+        elif np.abs(segment - self._watch_line[1]).max() >= 1e-2:  # a centimetre: not the hover's jitter
             self._watch_line[0].points = segment
             self._watch_line = (self._watch_line[0], segment)
 
