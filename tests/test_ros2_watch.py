@@ -5,6 +5,7 @@ robot_localization or AMCL takes it; heard by a plain rclpy subscriber in anothe
 from __future__ import annotations
 
 import json
+import math
 import os
 import queue
 import subprocess
@@ -23,7 +24,8 @@ from app.export.sampler import Reading, Sampler  # noqa: E402
 from app.ros2.node import RosNode  # noqa: E402
 from app.ros2.outputs import RosOutputs  # noqa: E402
 from pipeline.pose_fusion import PoseFix  # noqa: E402
-from tests.test_ros2 import domain  # noqa: E402,F401  (each test its own ROS_DOMAIN_ID)
+from app.mission.runner import safe_step  # noqa: E402
+from tests.test_ros2 import _session, domain, free_udp_port, robots  # noqa: E402,F401  (domain: each test its own ROS_DOMAIN_ID)
 
 ROOT = Path(__file__).resolve().parent.parent
 pytestmark = pytest.mark.slow
@@ -82,3 +84,83 @@ def test_each_accepted_fix_reaches_a_subscriber_in_another_process_stamped_at_ca
         proc.kill()
         proc.communicate(timeout=30)
         ros.close()
+
+
+
+# a quick survey and transit, the watch at once, the UGV at a third of its speed so that the
+# exploration outlasts a few looks
+WATCH = ("uav.watch=true", "uav.watch_min_sigma_m=0.0", "uav.watch_hover_s=2", "uav.speed_mps=0.3",
+         "uav.transit_speed_mps=0.4", "planning.max_linear_mps=0.08", "mission.exploration_timeout_s=60")
+
+
+def _position_variance(m) -> float:
+    (u,) = m.status().ugvs
+    return float(np.trace(np.asarray(u.belief_covariance)[:2, :2])) if u.belief_covariance is not None else math.nan
+
+
+def _until(step, done, *, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not done():
+        step()
+        assert time.monotonic() < deadline, f"timed out after {timeout_s:.0f} s waiting for {what}"
+
+
+@pytest.mark.usefixtures("domain")
+def test_a_watched_mission_on_the_ros2_backend_fuses_its_fixes_and_publishes_each_on_uav_pose():
+    """The robot side (`app robots`, its own process) and the console's mission on ROS 2: the watch
+    flies on from the survey's hover, its fixes are fused into the UGV's belief, and each accepted
+    one reaches a plain rclpy subscriber in a third process, stamped at its capture, with its
+    covariance."""
+    port = free_udp_port()
+    proc = subprocess.Popen([sys.executable, "-c", SUBSCRIBER], cwd=ROOT, env=os.environ.copy(),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    lines: queue.Queue[str] = queue.Queue()
+    threading.Thread(target=lambda: [lines.put(line) for line in proc.stdout], daemon=True).start()
+    try:
+        assert json.loads(lines.get(timeout=120)) == {"subscribed": True}
+        with robots("localization_single", port, extra=("--pace",)):
+            _, session = _session("localization_single", port, *WATCH)
+            m = session.mission
+            fixes: dict[int, PoseFix] = {}  # robot_1's accepted fixes by their count, as the mission has them
+            fused: list[tuple[float, float]] = []  # the belief's position variance just before and after each fix
+
+            def step() -> None:
+                before, var = m.status().watch.fixes_accepted, _position_variance(m)
+                assert safe_step(m), m.snapshot().last_error
+                session.observe(m)
+                if m.status().watch.fixes_accepted > before:
+                    fused.append((var, _position_variance(m)))
+                fixes.update(dict(m.snapshot().uav_fixes.values()))
+
+            try:
+                m.launch_survey()
+                _until(step, lambda: m.snapshot().phase != "survey", timeout_s=400, what="the survey")
+                assert m.snapshot().phase == "map_initialised", m.snapshot().last_error
+                assert m._uav.link.phase == "hover" and m.status().watch.phase == "waiting"  # no landing
+                m.start_exploration()
+                _until(step, lambda: m.snapshot().phase != "exploration", timeout_s=400, what="the exploration's end")
+                assert m.snapshot().phase == "done", m.snapshot().last_error
+                w = session.report()["exploration"]["watch"]
+                last = m.status().watch.last_fix
+                assert not [e.message for e in m.events() if e.level == "error"]
+            finally:
+                session.close()
+        assert w["legs_flown"] >= 1 and w["fixes_accepted"] >= 1 and w["fixes_rejected"] == 0, w
+        assert w["phase"] == "landed" and "exploration ended" in w["why"], w
+        assert sum(leg["accepted"] for leg in w["legs"]) == w["fixes_accepted"] == len(fixes) == len(fused)
+        assert all(after < before for before, after in fused), fused  # each fix tightened the belief
+        heard = [json.loads(lines.get(timeout=60)) for _ in fixes]
+    finally:
+        proc.kill()
+        proc.communicate(timeout=30)
+    # each accepted fix once, in order, as the mission fused it: stamped at its capture (the status's
+    # newest fix the last), its pose, and its covariance over x, y, yaw in ROS's 6x6 (x y z roll pitch yaw)
+    assert [h["stamp"] for h in heard] == pytest.approx([f.stamp_s for _, f in sorted(fixes.items())], abs=1e-6)
+    assert heard[-1]["stamp"] == pytest.approx(last["stamp_s"], abs=1e-3) and last["accepted"]
+    for h, (_, f) in zip(heard, sorted(fixes.items())):
+        assert h["frame_id"] == "map" and (h["x"], h["y"]) == (pytest.approx(f.x), pytest.approx(f.y))
+        assert math.remainder(h["yaw"] - f.yaw, 2 * math.pi) == pytest.approx(0.0, abs=1e-6)
+        c, fc = np.array(h["covariance"]).reshape(6, 6), np.asarray(f.covariance)
+        ix = [0, 1, 5]
+        assert np.allclose(c[np.ix_(ix, ix)], fc, rtol=0, atol=1e-12), (c, fc)
+        assert np.allclose(np.delete(np.delete(c, ix, 0), ix, 1), 0.0) and fc[0, 0] > 0
