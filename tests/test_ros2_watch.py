@@ -132,7 +132,11 @@ def test_a_watched_mission_on_the_ros2_backend_fuses_its_fixes_and_publishes_eac
                     fused.append((var, _position_variance(m)))
                 fixes.update(dict(m.snapshot().uav_fixes.values()))
 
+            def robot_side_up() -> bool:  # its process starts slowly on a loaded machine: launched once heard
+                return all(c.ok for c in m.status().preflight if c.name not in ("battery", "endurance"))
+
             try:
+                _until(step, robot_side_up, timeout_s=120, what="the preflight checks (link, estimate, camera, commands)")
                 m.launch_survey()
                 _until(step, lambda: m.snapshot().phase != "survey", timeout_s=400, what="the survey")
                 assert m.snapshot().phase == "map_initialised", m.snapshot().last_error
