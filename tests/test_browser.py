@@ -72,6 +72,15 @@ def drop_webgl_notice(page) -> None:
         frame.evaluate("document.querySelectorAll('.mantine-Notification-root').forEach((e) => e.remove())")
 
 
+def keep_screenshot(page, shot: Path, copy_to: str | None) -> None:
+    """The page as a PNG at `shot` (a picture, not a blank page: over 50 kB), copied to `copy_to` when given."""
+    page.screenshot(path=str(shot))
+    assert shot.stat().st_size > 50_000
+    if copy_to:
+        Path(copy_to).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(shot, copy_to)
+
+
 def confirm_on_page(page, containing: str) -> None:
     """The operator confirms the page's own question (static/app.js ask: in the page, not window.confirm)."""
     from playwright.sync_api import expect  # imported once the test found Playwright
@@ -163,12 +172,7 @@ def test_operator_page_flies_the_survey_and_builds_the_map(tmp_path):
 
             drop_webgl_notice(page)
             page.wait_for_timeout(2500)  # let the 3D view draw the final map
-            shot = tmp_path / "console.png"
-            page.screenshot(path=str(shot))
-            assert shot.stat().st_size > 50_000
-            if SCREENSHOT_COPY:
-                Path(SCREENSHOT_COPY).parent.mkdir(parents=True, exist_ok=True)
-                shutil.copyfile(shot, SCREENSHOT_COPY)
+            keep_screenshot(page, tmp_path / "console.png", SCREENSHOT_COPY)
             assert not errors and not dialogs, (errors, dialogs)
         finally:
             browser.close()

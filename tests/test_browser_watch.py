@@ -11,8 +11,6 @@ from __future__ import annotations
 import math
 import os
 import re
-import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,7 +18,7 @@ import pytest
 from app.viz.scene import LIVE_Z_M, UNCERTAINTY_RGB, WATCH_RGB
 from tests import test_browser_stop
 from tests.console_server import FAST, ConsoleServer, open_console_page, wait_for
-from tests.test_browser import drop_webgl_notice
+from tests.test_browser import drop_webgl_notice, keep_screenshot
 from tests.test_browser_stop import expect
 from tests.viser_frames import SceneState
 
@@ -123,12 +121,7 @@ def test_the_watch_shows_its_target_and_each_ugvs_ellipse_as_the_belief_says(bro
     expect(page.locator(".view[data-link=open]")).to_be_attached()  # the 3D view is live, not an old picture
 
     drop_webgl_notice(page)
-    shot = tmp_path / "watch.png"
-    page.screenshot(path=str(shot))
-    assert shot.stat().st_size > 50_000
-    if SCREENSHOT_COPY:
-        Path(SCREENSHOT_COPY).parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(shot, SCREENSHOT_COPY)
+    keep_screenshot(page, tmp_path / "watch.png", SCREENSHOT_COPY)
 
     # each ellipse's size and centre follow the belief: the drawn one lies between the status read
     # just before and just after it (the belief moves while the UGVs drive and fixes land), within

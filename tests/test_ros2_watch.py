@@ -13,6 +13,7 @@ import sys
 import textwrap
 import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -58,32 +59,41 @@ def test_each_accepted_fix_reaches_a_subscriber_in_another_process_stamped_at_ca
     ros = RosNode("test_watch_outputs")
     outputs = RosOutputs(ros, ["robot_1"])
     sampler = Sampler(sink=outputs.add, images=None)
+    try:
+        with _subscriber() as lines:
+            cov = np.diag([4e-4, 9e-4, 1e-3])
+            first = PoseFix(41.25, 1.5, 0.75, 0.4, cov)
+            sampler.add(_reading(42.0, {"robot_1": (1, first)}))
+            got = json.loads(lines.get(timeout=120))
+            assert got["frame_id"] == "map" and got["stamp"] == pytest.approx(41.25, abs=1e-6)
+            assert (got["x"], got["y"]) == (pytest.approx(1.5), pytest.approx(0.75))
+            assert got["yaw"] == pytest.approx(0.4, abs=1e-6)
+            c = np.array(got["covariance"]).reshape(6, 6)
+            assert (c[0, 0], c[1, 1], c[5, 5]) == (pytest.approx(4e-4), pytest.approx(9e-4), pytest.approx(1e-3))
+            # the same fix sampled again is not published again; the next accepted one is
+            sampler.add(_reading(43.0, {"robot_1": (1, first)}))
+            sampler.add(_reading(44.0, {"robot_1": (2, PoseFix(43.5, 1.6, 0.8, 0.5, cov))}))
+            again = json.loads(lines.get(timeout=120))
+            assert again["stamp"] == pytest.approx(43.5, abs=1e-6) and again["x"] == pytest.approx(1.6)
+            time.sleep(1.0)  # room for a wrong republication to arrive
+            assert lines.empty()
+    finally:
+        ros.close()
+
+
+@contextmanager
+def _subscriber():
+    """SUBSCRIBER in its own process, once subscribed: the queue of the lines it prints."""
     proc = subprocess.Popen([sys.executable, "-c", SUBSCRIBER], cwd=ROOT, env=os.environ.copy(),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     lines: queue.Queue[str] = queue.Queue()
     threading.Thread(target=lambda: [lines.put(line) for line in proc.stdout], daemon=True).start()
     try:
         assert json.loads(lines.get(timeout=120)) == {"subscribed": True}
-        cov = np.diag([4e-4, 9e-4, 1e-3])
-        first = PoseFix(41.25, 1.5, 0.75, 0.4, cov)
-        sampler.add(_reading(42.0, {"robot_1": (1, first)}))
-        got = json.loads(lines.get(timeout=120))
-        assert got["frame_id"] == "map" and got["stamp"] == pytest.approx(41.25, abs=1e-6)
-        assert (got["x"], got["y"]) == (pytest.approx(1.5), pytest.approx(0.75))
-        assert got["yaw"] == pytest.approx(0.4, abs=1e-6)
-        c = np.array(got["covariance"]).reshape(6, 6)
-        assert (c[0, 0], c[1, 1], c[5, 5]) == (pytest.approx(4e-4), pytest.approx(9e-4), pytest.approx(1e-3))
-        # the same fix sampled again is not published again; the next accepted one is
-        sampler.add(_reading(43.0, {"robot_1": (1, first)}))
-        sampler.add(_reading(44.0, {"robot_1": (2, PoseFix(43.5, 1.6, 0.8, 0.5, cov))}))
-        again = json.loads(lines.get(timeout=120))
-        assert again["stamp"] == pytest.approx(43.5, abs=1e-6) and again["x"] == pytest.approx(1.6)
-        time.sleep(1.0)  # room for a wrong republication to arrive
-        assert lines.empty()
+        yield lines
     finally:
         proc.kill()
         proc.communicate(timeout=30)
-        ros.close()
 
 
 
@@ -112,12 +122,7 @@ def test_a_watched_mission_on_the_ros2_backend_fuses_its_fixes_and_publishes_eac
     one reaches a plain rclpy subscriber in a third process, stamped at its capture, with its
     covariance."""
     port = free_udp_port()
-    proc = subprocess.Popen([sys.executable, "-c", SUBSCRIBER], cwd=ROOT, env=os.environ.copy(),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    lines: queue.Queue[str] = queue.Queue()
-    threading.Thread(target=lambda: [lines.put(line) for line in proc.stdout], daemon=True).start()
-    try:
-        assert json.loads(lines.get(timeout=120)) == {"subscribed": True}
+    with _subscriber() as lines:
         with robots("localization_single", port, extra=("--pace",)):
             _, session = _session("localization_single", port, *WATCH)
             m = session.mission
@@ -154,9 +159,6 @@ def test_a_watched_mission_on_the_ros2_backend_fuses_its_fixes_and_publishes_eac
         assert sum(leg["accepted"] for leg in w["legs"]) == w["fixes_accepted"] == len(fixes) == len(fused)
         assert all(after < before for before, after in fused), fused  # each fix tightened the belief
         heard = [json.loads(lines.get(timeout=60)) for _ in fixes]
-    finally:
-        proc.kill()
-        proc.communicate(timeout=30)
     # each accepted fix once, in order, as the mission fused it: stamped at its capture (the status's
     # newest fix the last), its pose, and its covariance over x, y, yaw in ROS's 6x6 (x y z roll pitch yaw)
     assert [h["stamp"] for h in heard] == pytest.approx([f.stamp_s for _, f in sorted(fixes.items())], abs=1e-6)
