@@ -63,6 +63,18 @@ class MappingParams:
     icp_max_correction_deg: float = param(8.0, unit="deg", lo=0.0, hi=180.0,
                                           doc="a match turning the odometry pose more is rejected")
     icp_min_points: int = param(40, lo=3, hi=100000, doc="fewer scan or map points: odometry only")
+    icp_degeneracy_ratio: float = param(
+        0.04, lo=0.0, hi=0.5,
+        doc="a match whose weakest position direction holds less than this share of the inliers' "
+            "point-to-plane information (0.5 all round, 0 between two parallel walls) is degenerate "
+            "there and keeps the odometry along it (Zhang & Singh's solution remapping; 0: never)")
+    icp_degenerate_sigma_m: float = param(1.0, unit="m", lo=0.01, hi=100.0,
+                                          doc="the match's position sigma along a degenerate direction "
+                                              "(the scan says nothing there)")
+    icp_degenerate_var_per_m: float = param(
+        0.01, unit="m^2/m", lo=0.0, hi=10.0,
+        doc="position variance a robot's belief gains along a degenerate direction per metre driven "
+            "along it (its odometry's alone there: the field's wheel slip is about 0.01)")
 
 
 @dataclass(frozen=True)
@@ -258,6 +270,12 @@ class MatchResult:
     fitness: float  # share of scan points with a map point within the gate
     rmse_m: float  # of the inliers
     reason: str  # why it was rejected ("" when accepted)
+    # (3, 3) of (x [m], y [m], yaw [rad]) in the odom frame, position about the robot: the inliers'
+    # point-to-plane information scaled by their RMSE, icp_degenerate_sigma_m along a degenerate
+    # direction; None when there was no match to judge
+    covariance: np.ndarray | None = None
+    degenerate_axis: np.ndarray | None = None  # (2,) unit, odom frame: the direction the scan did not fix
+    degeneracy: float = 0.5  # the weakest direction's share of the position information (0.5 all round)
 
 
 class ScanMatcher:
@@ -267,6 +285,13 @@ class ScanMatcher:
     `T_fix @ T_odom_base(odometry)`, refined by Open3D ICP (point-to-plane by default) of the
     scan, lifted to 3D, against the grid's occupied cells near the robot (their mean hit points). A match with poor fitness, a large
     RMSE or an implausibly large correction is rejected and the prediction is used as is.
+
+    Degeneracy (a featureless corridor: two parallel walls fix the robot across them and its
+    heading, not along them): the matched scan's point-to-plane information over (x, y, yaw) is
+    Zhang & Singh's degeneracy test. Where the weakest position direction holds less than
+    `icp_degeneracy_ratio` of it, ICP's correction along that direction is dropped (their solution
+    remapping): the odometry is kept there, as ICP would otherwise slide the pose back onto the map
+    it already holds, scan after scan. The match's covariance says so (`icp_degenerate_sigma_m`).
     """
 
     def __init__(self, *, params: MappingParams = MappingParams()):
@@ -286,12 +311,16 @@ class ScanMatcher:
         dst = grid.occupied_points(near_xy=predicted[:2, 3], radius=p.range_max_m + 0.5)
         if len(src) < p.icp_min_points or len(dst) < p.icp_min_points:
             return MatchResult(predicted, False, 0.0, 0.0, "too few points")
-        reg = _icp(src, dst, p)
+        normals = _normals(dst)
+        reg = _icp(src, dst, normals, p)
         # ICP solves in 3D; keep its planar part (the scan and the map lie in a plane).
         T = reg.transformation
         dT = pose2d(T[0, 3], T[1, 3], yaw_of(T))
-        shift = float(np.hypot(dT[0, 3], dT[1, 3]))
-        turn = float(np.degrees(abs(wrap_angle(yaw_of(dT)))))
+        info = _information(_to_plane(dT, src), dst, normals, (dT @ predicted)[:2, 3], p.icp_max_distance_m)
+        corrected, axis, ratio = _remapped(predicted, dT @ predicted, info, p.icp_degeneracy_ratio)
+        d = invert(predicted) @ corrected
+        shift = float(np.hypot(d[0, 3], d[1, 3]))
+        turn = float(np.degrees(abs(wrap_angle(yaw_of(d)))))
         reason = ""
         if reg.fitness < p.icp_min_fitness:
             reason = f"fitness {reg.fitness:.2f} < {p.icp_min_fitness}"
@@ -299,12 +328,68 @@ class ScanMatcher:
             reason = f"rmse {reg.inlier_rmse:.3f} m > {p.icp_max_rmse_m}"
         elif shift > p.icp_max_correction_m or turn > p.icp_max_correction_deg:
             reason = f"correction {shift:.3f} m / {turn:.1f} deg too large"
+        cov = _covariance(info, float(reg.inlier_rmse), axis, p.icp_degenerate_sigma_m)
         if reason:
             log.debug("scan match rejected: %s", reason)
-            return MatchResult(predicted, False, float(reg.fitness), float(reg.inlier_rmse), reason)
-        corrected = dT @ predicted
+            return MatchResult(predicted, False, float(reg.fitness), float(reg.inlier_rmse), reason, cov, axis, ratio)
         self.T_fix = corrected @ invert(T_odom_base)
-        return MatchResult(corrected, True, float(reg.fitness), float(reg.inlier_rmse), "")
+        return MatchResult(corrected, True, float(reg.fitness), float(reg.inlier_rmse), "", cov, axis, ratio)
+
+
+def _information(scan_xy: np.ndarray, map_xy: np.ndarray, normals: np.ndarray, centre: np.ndarray,
+                 gate_m: float) -> np.ndarray:
+    """(3, 3) point-to-plane information (J^T J) of the scan points `scan_xy` (N, 2), as matched,
+    over the correction (x, y, yaw about `centre`): each inlier's residual is its offset along the
+    nearest map point's normal, so it constrains the pose along that normal only (two parallel
+    walls leave the direction along them without any)."""
+    dist, idx = cKDTree(map_xy).query(scan_xy, distance_upper_bound=gate_m)
+    inlier = np.isfinite(dist)
+    n = normals[idx[inlier]]
+    r = scan_xy[inlier] - centre
+    J = np.column_stack([n, n[:, 1] * r[:, 0] - n[:, 0] * r[:, 1]])
+    return J.T @ J
+
+
+def _position_information(info: np.ndarray) -> np.ndarray:
+    """(2, 2) information on the position with the heading solved for too (the Schur complement)."""
+    if info[2, 2] <= 0.0:
+        return info[:2, :2]
+    return info[:2, :2] - np.outer(info[:2, 2], info[:2, 2]) / info[2, 2]
+
+
+def _remapped(predicted: np.ndarray, matched: np.ndarray, info: np.ndarray, min_ratio: float
+              ) -> tuple[np.ndarray, np.ndarray | None, float]:
+    """The matched pose with its position correction along a degenerate direction taken out
+    (Zhang & Singh's solution remapping: the odometry's prediction stands there), that direction
+    (None when there is none) and the weakest direction's share of the position information."""
+    lam, vec = np.linalg.eigh(_position_information(info))
+    total = float(np.trace(info[:2, :2]))  # the inliers' count: their normals are unit
+    ratio = float(lam[0] / total) if total > 0 else 0.0
+    if ratio >= min_ratio:
+        return matched, None, ratio
+    axis = vec[:, 0]
+    step = matched[:2, 3] - predicted[:2, 3]
+    step = step - (step @ axis) * axis
+    x, y = predicted[:2, 3] + step
+    return pose2d(float(x), float(y), yaw_of(matched)), axis, ratio
+
+
+def _covariance(info: np.ndarray, rmse_m: float, axis: np.ndarray | None, degenerate_sigma_m: float
+                ) -> np.ndarray | None:
+    """(3, 3) covariance of the match: its RMSE squared over the information; along a degenerate
+    `axis` the little information there is (the walls' noisy normals, not geometry) is replaced by
+    a prior of `degenerate_sigma_m`. None when the information is singular all the same (too few
+    inliers)."""
+    sigma2 = max(rmse_m, 1e-3) ** 2
+    held = info
+    if axis is not None:
+        a = np.array([axis[0], axis[1], 0.0])
+        out = np.eye(3) - np.outer(a, a)
+        held = out @ info @ out + sigma2 / degenerate_sigma_m ** 2 * np.outer(a, a)
+    if np.linalg.cond(held) > 1e12:
+        return None
+    cov = sigma2 * np.linalg.inv(held)
+    return 0.5 * (cov + cov.T)
 
 
 def _to_plane(T: np.ndarray, xy: np.ndarray) -> np.ndarray:
@@ -324,10 +409,17 @@ def _cloud(xy: np.ndarray, z=(0.0,), normals_xy: np.ndarray | None = None) -> o3
     return cloud
 
 
-def _icp(src: np.ndarray, dst: np.ndarray, p: MappingParams):
+def _normals(xy: np.ndarray) -> np.ndarray:
+    """(N, 2) unit normals of the walls through map points `xy` (N, 2): PCA of 7 neighbours."""
+    _, idx = cKDTree(xy).query(xy, k=min(7, len(xy)))
+    nb = xy[idx] - xy[idx].mean(axis=1, keepdims=True)
+    return np.linalg.eigh(np.einsum("nki,nkj->nij", nb, nb))[1][:, :, 0]
+
+
+def _icp(src: np.ndarray, dst: np.ndarray, normals: np.ndarray, p: MappingParams):
     """Open3D ICP of planar scan points `src` (N, 2) onto map points `dst` (M, 2).
 
-    Point-to-plane uses the walls' 2D normals (PCA of 7 neighbours); both clouds are extruded
+    Point-to-plane uses the walls' 2D `normals` (M, 2) of `dst`; both clouds are extruded
     to two heights so that roll and pitch stay observable (the normals being horizontal, the
     solution keeps z, roll and pitch at 0 and only its planar part is used).
     """
@@ -336,9 +428,6 @@ def _icp(src: np.ndarray, dst: np.ndarray, p: MappingParams):
     if p.icp_method == "point_to_point":
         return reg.registration_icp(_cloud(src), _cloud(dst), p.icp_max_distance_m, np.eye(4),
                                     reg.TransformationEstimationPointToPoint(), criteria)
-    _, idx = cKDTree(dst).query(dst, k=min(7, len(dst)))
-    nb = dst[idx] - dst[idx].mean(axis=1, keepdims=True)
-    normals = np.linalg.eigh(np.einsum("nki,nkj->nij", nb, nb))[1][:, :, 0]
     z = (-0.1, 0.1)
     return reg.registration_icp(_cloud(src, z), _cloud(dst, z, normals), p.icp_max_distance_m, np.eye(4),
                                 reg.TransformationEstimationPointToPlane(), criteria)

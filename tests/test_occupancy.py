@@ -146,3 +146,65 @@ def test_bad_match_is_rejected_and_odometry_kept():
     res = matcher.correct(scan(0.7, 0.6, 0.0), ugv_synth.ANGLES, pose2d(0.05, -0.03, 0.03), grid)
     assert res.accepted and res.fitness > 0.9
     assert np.hypot(*res.T_odom_base[:2, 3]) < 0.02 and abs(yaw_of(res.T_odom_base)) < np.radians(1)
+
+
+# A 3 x 3 m room and, off it, a featureless corridor 1 m wide and 14 m long, closed at x = 14:
+# between x = 0.5 and 10.5 m the LDS-01 (3.5 m) sees only its two parallel walls.
+CORRIDOR = np.array([((-3, -1), (0, -1)), ((-3, 2), (0, 2)), ((-3, -1), (-3, 2)), ((0, -1), (0, 0)),
+                     ((0, 1), (0, 2)), ((0, 0), (14, 0)), ((0, 1), (14, 1)), ((14, 0), (14, 1))], dtype=float)
+
+
+def corridor_scan(x, y, yaw, rng=None):
+    return ugv_synth.lidar(CORRIDOR, x, y, yaw, noise_m=0.01 if rng is not None else 0.0, rng=rng)
+
+
+def test_a_corridor_match_is_degenerate_along_it_and_keeps_the_odometry_there():
+    rng = np.random.default_rng(5)
+    grid = LogOddsGrid()
+    for x in np.arange(4.0, 6.01, 0.1):  # the map of the corridor's middle from the true poses
+        grid.update(corridor_scan(x, 0.5, 0.0, rng), ugv_synth.ANGLES, pose2d(x, 0.5, 0.0))
+    matcher = ScanMatcher()
+    # the odometry claims 0.12 m too far along, 4 cm across and 2 deg off
+    res = matcher.correct(corridor_scan(5.0, 0.5, 0.0, rng), ugv_synth.ANGLES, pose2d(5.12, 0.54, np.radians(2)), grid)
+    assert res.accepted and res.degeneracy < MappingParams().icp_degeneracy_ratio
+    assert abs(abs(res.degenerate_axis[0]) - 1) < 1e-3  # the direction along the corridor
+    x, y, yaw = res.T_odom_base[0, 3], res.T_odom_base[1, 3], yaw_of(res.T_odom_base)
+    assert abs(x - 5.12) < 1e-3  # along it the odometry stands
+    assert abs(y - 0.5) < 0.01 and abs(yaw) < np.radians(0.5)  # across it and in heading the scan corrects
+    sigma = np.sqrt(np.diag(res.covariance))
+    assert abs(sigma[0] - MappingParams().icp_degenerate_sigma_m) < 0.01 and sigma[1] < 0.01 and sigma[2] < 0.01
+    # in the room every direction is held: no degenerate axis, a small covariance all round
+    room = LogOddsGrid()
+    room.update(scan(0.7, 0.6, 0.0), ugv_synth.ANGLES, np.eye(4))
+    res = ScanMatcher().correct(scan(0.7, 0.6, 0.0), ugv_synth.ANGLES, pose2d(0.05, -0.03, 0.03), room)
+    assert res.accepted and res.degenerate_axis is None and res.degeneracy > 0.1
+    assert np.hypot(*res.T_odom_base[:2, 3]) < 0.02 and np.sqrt(np.diag(res.covariance)).max() < 0.01
+
+
+def drive_corridor(ratio: float) -> tuple[float, float, float]:
+    """Drive from the room to x = 12 with odometry over-reporting the distance by 5 %; return
+    (the worst along-corridor error of the matched pose, of the odometry alone, the worst
+    across-corridor error of the matched pose) [m]."""
+    params = updated(MappingParams(), {"icp_degeneracy_ratio": ratio})
+    grid, matcher = LogOddsGrid(params=params), ScanMatcher(params=params)
+    rng = np.random.default_rng(2)
+    T0 = pose2d(-2.0, 0.5, 0.0)
+    odom, along, raw, across = np.eye(4), [], [], []
+    for k in range(1, 351):
+        x = -2.0 + 0.04 * k
+        odom = odom @ pose2d(0.04 * 1.05, 0.0, rng.normal(0, 0.002))
+        res = matcher.correct(corridor_scan(x, 0.5, 0.0, rng), ugv_synth.ANGLES, odom, grid)
+        grid.update(corridor_scan(x, 0.5, 0.0, rng), ugv_synth.ANGLES, res.T_odom_base)
+        est = T0 @ res.T_odom_base
+        along.append(abs(est[0, 3] - x))
+        raw.append(abs((T0 @ odom)[0, 3] - x))
+        across.append(abs(est[1, 3] - 0.5))
+    return max(along), max(raw), max(across)
+
+
+def test_in_a_featureless_corridor_icp_slides_back_onto_its_map_unless_degeneracy_keeps_the_odometry():
+    slid, raw, _ = drive_corridor(0.0)
+    held, raw_on, across = drive_corridor(MappingParams().icp_degeneracy_ratio)
+    assert raw == raw_on and 0.5 < raw < 0.8  # 5 % of 14 m
+    assert slid > 2.0  # plain ICP drags the pose back, scan after scan: worse than no matching
+    assert held <= raw + 0.02 and across < 0.03  # along it no worse than the odometry, across it held

@@ -35,7 +35,7 @@ import logging
 import math
 from collections import deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -100,6 +100,9 @@ class Localization:
     accepted: int = 0
     rejected: int = 0
     reanchors: int = 0
+    # (2, 2) [m^2] in `map`: position variance gained along degenerate scan-match directions since
+    # the last accepted fix, which the EKF's motion noise (the same in every direction) does not hold
+    blind: np.ndarray = field(default_factory=lambda: np.zeros((2, 2)))
 
 
 @dataclass
@@ -286,13 +289,19 @@ class Fleet:
         a.T_odom_base = match.T_odom_base
         a.grid.update(scan.ranges, scan.angles, a.T_odom_base, T_base_laser=scan.T_base_scan)
         a.scan = scan
-        self._track(a, scan, T_odom_base)
+        self._track(a, scan, T_odom_base, match.degenerate_axis)
 
-    def _track(self, a: Agent, scan: LaserScan, T_raw: np.ndarray) -> None:
+    def _track(self, a: Agent, scan: LaserScan, T_raw: np.ndarray, blind_axis: np.ndarray | None) -> None:
         """The EKF beside the scan-matched pose: predicted by its increment since the last scan;
-        the scan kept as a keyframe after keyframe_distance_m or keyframe_angle_deg."""
+        the scan kept as a keyframe after keyframe_distance_m or keyframe_angle_deg. Along a
+        `blind_axis` (odom frame) the scan match kept the odometry: the increment along it adds
+        mapping.icp_degenerate_var_per_m to the robot's blind variance."""
         loc = self._fused(a)
         p = loc.ekf.params
+        if blind_axis is not None:
+            along = abs(float((a.T_odom_base[:2, 3] - loc.T_odom_last[:2, 3]) @ blind_axis))
+            u = a.T_map_odom[:2, :2] @ blind_axis
+            loc.blind = loc.blind + self.config.mapping.icp_degenerate_var_per_m * along * np.outer(u, u)
         loc.ekf.predict(scan.stamp_s, between(_xyt(loc.T_odom_last), _xyt(a.T_odom_base)))
         loc.T_odom_last, loc.T_raw_last = a.T_odom_base, T_raw
         kf = Keyframe(scan.stamp_s, scan, a.T_odom_base)
@@ -350,6 +359,7 @@ class Fleet:
             loc.rejected += 1
             return FixOutcome(False, reason, 0.0, 0.0, False)
         loc.accepted += 1
+        loc.blind = np.zeros((2, 2))  # the fix measured the position in every direction
         now = _xyt(a.T_map_base)
         fused = loc.ekf.mean
         corr = between(now, fused)
@@ -438,8 +448,18 @@ class Fleet:
         loc.reanchors += 1
 
     def beliefs(self) -> dict[str, PoseBelief]:
-        """Every robot's fused pose in `map` and its covariance now."""
-        return {name: self._fused(a).ekf.belief() for name, a in self.agents.items()}
+        """Every robot's fused pose in `map` and its covariance now, the variance its scan matching
+        could not hold down along a featureless corridor included."""
+        return {name: self._belief(a) for name, a in self.agents.items()}
+
+    def _belief(self, a: Agent) -> PoseBelief:
+        loc = self._fused(a)
+        b = loc.ekf.belief()
+        if not loc.blind.any():
+            return b
+        cov = b.covariance.copy()
+        cov[:2, :2] += loc.blind
+        return replace(b, covariance=cov)
 
     def halt(self) -> None:
         """Stop every robot and end the exploration (abort, time-out, failure)."""
@@ -637,7 +657,7 @@ class Fleet:
         return FleetFigures(
             t0=self.t0, map_grid=self.map_grid, merged=None if self.merged is None else self.merged.data,
             map_version=self.map_version,
-            robots=tuple(RobotMap(a.name, a.grid.to_msg(), a.T_map_odom, self._fused(a).ekf.belief())
+            robots=tuple(RobotMap(a.name, a.grid.to_msg(), a.T_map_odom, self._belief(a))
                          for a in self.agents.values()),
             contacts=tuple(self.contacts), summary=self.summary(),
             uav_shares={a.name: tuple(a.nav.costmap.uav_share(xy) for xy in obstacles_xy)
