@@ -1,15 +1,18 @@
 """The UAV's watch (issue 24): does keeping watch during the exploration hold the UGVs' poses?
 
-    nice -n 19 python bench/watch.py [--arenas N] [--size WxH] [--timeout S] [--set key=value ...] [--max-wall-s S]
+    nice -n 19 python bench/watch.py [--arenas N] [--size WxH | --scenario NAME] [--timeout S] [--set key=value ...]
+                                     [--max-wall-s S]
 
-Over N random arenas (`random_arena(seed, size=--size)`, seeds 0..N-1) under `sim.world.realism =
-"field"` (the heavy UGV drift: wheel slip, gyro bias), each arena is run twice in this one run with
-the same seed: `uav.watch = false` and `uav.watch = true`. Per run, sampled every SAMPLE_S of the
+Over N random arenas (`random_arena(seed, size=--size)`, seeds 0..N-1), or with `--scenario NAME`
+one scenario (a built-in such as corridor_featureless, or a file) under the simulator's seeds
+0..N-1, under `sim.world.realism = "field"` (the heavy UGV drift: wheel slip, gyro bias), each arena
+is run twice in this one run with the same seed: `uav.watch = false` and `uav.watch = true`. Per run, sampled every SAMPLE_S of the
 exploration against the simulator's truth: each UGV's pose error (the mission's own pose of it: the
 fleet's fused belief when there is one, else its live estimate): mean over the exploration and
 final; with the watch, the mission time from the exploration's start to the first fix accepted
 (`first_fix_s`); from the report: the merged map's IoU and wall error, collisions. Printed per arena and as
-medians with the watch-on / watch-off ratio of each. Last line: one JSON object.
+medians with the watch-on / watch-off ratio of each, and the pose error over time (the UGVs' mean
+at each sample, the median over the arenas per TRACE_BIN_S of exploration). Last line: one JSON object.
 """
 
 from __future__ import annotations
@@ -31,19 +34,21 @@ from app.mission.mission import Mission, MissionConflict  # noqa: E402
 from app.mission.runner import run_to_end  # noqa: E402
 from app.session import open_session  # noqa: E402
 from app.sim.arenas import random_arena  # noqa: E402
+from app.sim.scenario import Scenario, load_scenario  # noqa: E402
 
 SAMPLE_S = 1.0  # [s of mission time] between two pose-error samples
+TRACE_BIN_S = 10.0  # [s of exploration] the error-over-time table's step
 # a quicker survey than the thesis's 0.10 m/s, the same for both runs of an arena
 QUICK = ("uav.speed_mps=0.3", "uav.transit_speed_mps=0.4")
 
 
-def run(seed: int, size: tuple[float, float], watch: bool, timeout_s: float, extra: list[str]) -> dict:
-    scenario = random_arena(seed, size=size)
+def run(seed: int, scenario: Scenario, watch: bool, timeout_s: float, extra: list[str]) -> dict:
     config = load_config(None, scenario.site().config_overrides() + list(QUICK) + [
         "sim.world.realism=field", f"uav.watch={'true' if watch else 'false'}",
         f"mission.exploration_timeout_s={timeout_s}"] + extra)
     session = open_session(SimProvider(scenario), config, seed=seed)
     errors: list[float] = []  # every UGV's position error at each sample
+    trace: list[list[float]] = []  # [s since the exploration began, the UGVs' mean position error] per sample
     finals: dict[str, float] = {}
     yaw_finals: dict[str, float] = {}
     due = [0.0]
@@ -59,12 +64,16 @@ def run(seed: int, size: tuple[float, float], watch: bool, timeout_s: float, ext
         due[0] = snap.t + SAMPLE_S
         truth = session.display.ghosts().ugv_poses
         poses = {n: b[:3] for n, b in snap.beliefs.items()} or snap.ugv_pose_estimate_live
+        now = []
         for name, (x, y, yaw) in poses.items():
             if name in truth:
                 tx, ty, tyaw = truth[name]
                 finals[name] = math.hypot(x - tx, y - ty)
                 yaw_finals[name] = abs(math.degrees(math.remainder(yaw - tyaw, math.tau)))
                 errors.append(finals[name])
+                now.append(finals[name])
+        if now and snap.exploration_span[0] is not None:
+            trace.append([round(snap.t - snap.exploration_span[0], 2), round(statistics.fmean(now), 4)])
 
     t0 = time.perf_counter()
     try:
@@ -86,7 +95,7 @@ def run(seed: int, size: tuple[float, float], watch: bool, timeout_s: float, ext
             "exploration_s": expl.get("time_s"), "map_iou": expl.get("map_iou"), "map_wall_error_m": expl.get("map_wall_error_m"),
             "collisions": expl.get("collisions"), "legs": w.get("legs_flown"), "fixes": w.get("fixes_accepted"),
             "rejected": w.get("fixes_rejected"), "reanchors": w.get("reanchors"),
-            "battery_landed_pct": w.get("battery_at_landing_pct")}
+            "battery_landed_pct": w.get("battery_at_landing_pct"), "trace": trace}
 
 
 def median(rows: list[dict], key: str) -> float | None:
@@ -94,10 +103,30 @@ def median(rows: list[dict], key: str) -> float | None:
     return statistics.median(vals) if vals else None
 
 
+def error_over_time(rows: dict[bool, list[dict]]) -> list[list]:
+    """[bin start [s], median error watch off, on [m]] per TRACE_BIN_S: each run's mean error in the
+    bin, the median over the runs that reached it."""
+    def binned(trace: list[list[float]]) -> dict[int, float]:
+        by: dict[int, list[float]] = {}
+        for t, e in trace:
+            by.setdefault(int(t // TRACE_BIN_S), []).append(e)
+        return {k: statistics.fmean(v) for k, v in by.items()}
+
+    per = {b: [binned(r.get("trace") or []) for r in rows[b]] for b in (False, True)}
+    last = max((k for b in per for d in per[b] for k in d), default=-1)
+    out = []
+    for k in range(last + 1):
+        med = [statistics.median(v) if (v := [d[k] for d in per[b] if k in d]) else None for b in (False, True)]
+        out.append([k * TRACE_BIN_S, *med])
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--arenas", type=int, default=20)
-    ap.add_argument("--size", default="5x4", help="arena size WxH [m]")
+    ap.add_argument("--size", default="5x4", help="random arena size WxH [m]")
+    ap.add_argument("--scenario", default=None,
+                    help="one scenario (built-in name or file) under seeds 0..N-1 instead of random arenas")
     ap.add_argument("--timeout", type=float, default=90.0, help="mission.exploration_timeout_s")
     ap.add_argument("--set", action="append", default=[], help="key=value for both runs")
     ap.add_argument("--max-wall-s", type=float, default=math.inf,
@@ -114,14 +143,15 @@ def main() -> None:
         done += 1
         for watch in (False, True):
             try:
-                r = run(seed, (w, h), watch, args.timeout, args.set)
+                scenario = load_scenario(args.scenario) if args.scenario else random_arena(seed, size=(w, h))
+                r = run(seed, scenario, watch, args.timeout, args.set)
             except Exception as exc:  # noqa: BLE001 - one arena's failure is a row, not the end of the bench
                 r = {"seed": seed, "watch": watch, "error": f"{type(exc).__name__}: {exc}"}
             rows[watch].append(r)
-            print(json.dumps(r), flush=True)
+            print(json.dumps({k: v for k, v in r.items() if k != "trace"}), flush=True)
     keys = ("mean_error_m", "final_error_m", "final_yaw_error_deg", "map_iou", "map_wall_error_m", "collisions")
-    summary: dict = {"arenas": done, "size_m": [w, h], "exploration_timeout_s": args.timeout,
-                     "realism": "field"}
+    summary: dict = {"arenas": done, "scenario": args.scenario, "size_m": None if args.scenario else [w, h],
+                     "exploration_timeout_s": args.timeout, "realism": "field"}
     for key in keys:
         off, on = median(rows[False], key), median(rows[True], key)
         summary[key] = {"off": off, "on": on,
@@ -132,6 +162,10 @@ def main() -> None:
     summary["legs_median"] = median(rows[True], "legs")
     summary["first_fix_s_median"] = median(rows[True], "first_fix_s")
     summary["errors"] = [r for b in (False, True) for r in rows[b] if "error" in r]
+    summary["error_over_time"] = error_over_time(rows)
+    print(f"{'exploration s':>14s}{'error off m':>13s}{'error on m':>12s}")
+    for t, off, on in summary["error_over_time"]:
+        print(f"{t:>14.0f}{off if off is None else round(off, 3)!s:>13s}{on if on is None else round(on, 3)!s:>12s}")
     print(json.dumps(summary))
 
 

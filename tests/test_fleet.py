@@ -332,3 +332,33 @@ def test_keyframes_stay_bounded_the_anchor_among_them():
     assert loc.anchor_s in [k.stamp_s for k in loc.keyframes]
     stamps = [k.stamp_s for k in loc.keyframes]
     assert stamps == sorted(stamps)
+
+
+def test_a_ugv_explores_the_featureless_corridor_its_scan_matching_holding_it_across_and_its_belief_widening_along():
+    # the field's drift; the corridor (x 3 to 14 m, y 1 to 2 m) is the room's only frontier
+    config = CONFIG.with_changes({"sim.world": {"realism": "field"}})
+    s = load_scenario("corridor_featureless")
+    deepest: dict[str, float] = {}
+    along: list[float] = []  # position error along the corridor, across it, in its blind stretch
+    across: list[float] = []
+
+    def on_step(backend, fleet):
+        for name, v in backend.sim.truth().items():
+            tx, ty = v["pose"][:2]
+            deepest[name] = max(deepest.get(name, 0.0), tx)
+            if 6.5 < tx < 10.5:  # neither the room nor the end wall within the LiDAR's 3.5 m
+                x, y, _ = fleet.agents[name].pose()
+                along.append(abs(x - tx))
+                across.append(abs(y - ty))
+
+    report, fleet = explore_from_truth(config, s, uav_obstacles=truth_obstacle_cloud(s), max_time_s=90, on_step=on_step)
+    assert max(deepest.values()) > 12.0  # a UGV drove to the corridor's end
+    assert along and max(across) < 0.08  # the walls hold it across the corridor
+    assert max(along) < 0.6  # along it the odometry's drift, not ICP sliding back onto its map (metres)
+    deep = max(deepest, key=deepest.get)
+    b = fleet.beliefs()[deep]
+    blind = fleet.agents[deep].fusion.blind
+    # the matcher's degenerate direction reached the belief: along the corridor (map x), not across
+    assert blind[0, 0] > 0.02 and blind[1, 1] < 1e-3 * blind[0, 0]
+    assert b.covariance[0, 0] >= fleet.agents[deep].fusion.ekf.covariance[0, 0] + blind[0, 0] - 1e-12
+    assert report["map_iou"] > 0.9 and report["collisions"] == 0

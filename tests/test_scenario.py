@@ -8,7 +8,7 @@ import pytest
 from app.sim.scenario import SCENARIO_DIR, ScenarioError, builtin_scenarios, load_scenario, parse_scenario
 
 BUILTINS = {"localization_single", "map_init_three", "twenty_boxes", "holes", "full_two_ugvs",
-            "full_three_ugvs_trapped", "uneven_floor"}
+            "full_three_ugvs_trapped", "uneven_floor", "corridor_featureless"}
 
 
 def test_builtins_load():
