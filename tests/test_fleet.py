@@ -357,7 +357,7 @@ def test_a_ugv_explores_the_featureless_corridor_its_scan_matching_holding_it_ac
     assert max(along) < 0.6  # along it the odometry's drift, not ICP sliding back onto its map (metres)
     deep = max(deepest, key=deepest.get)
     b = fleet.beliefs()[deep]
-    blind = fleet.agents[deep].fusion.blind
+    blind = fleet.agents[deep].blind
     # the matcher's degenerate direction reached the belief: along the corridor (map x), not across
     assert blind[0, 0] > 0.02 and blind[1, 1] < 1e-3 * blind[0, 0]
     assert b.covariance[0, 0] >= fleet.agents[deep].fusion.ekf.covariance[0, 0] + blind[0, 0] - 1e-12

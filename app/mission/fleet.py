@@ -100,9 +100,6 @@ class Localization:
     accepted: int = 0
     rejected: int = 0
     reanchors: int = 0
-    # (2, 2) [m^2] in `map`: position variance gained along degenerate scan-match directions since
-    # the last accepted fix, which the EKF's motion noise (the same in every direction) does not hold
-    blind: np.ndarray = field(default_factory=lambda: np.zeros((2, 2)))
 
 
 @dataclass
@@ -133,6 +130,9 @@ class Agent:
     out_reason: str = ""  # why it left the assignment
     contact_s: float | None = None  # its bumper's last press [s]
     fusion: Localization | None = None  # its fused pose (None only until the Fleet sets it up)
+    # (2, 2) [m^2] in `map`: position variance gained along degenerate scan-match directions since
+    # the last accepted fix, which the EKF's motion noise (the same in every direction) does not hold
+    blind: np.ndarray = field(default_factory=lambda: np.zeros((2, 2)))
 
     @property
     def T_map_base(self) -> np.ndarray:
@@ -286,22 +286,23 @@ class Fleet:
 
     def _on_scan(self, a: Agent, scan: LaserScan, T_odom_base: np.ndarray) -> None:
         match = a.matcher.correct(scan.ranges, scan.angles, T_odom_base, a.grid, T_base_laser=scan.T_base_scan)
+        axis = match.degenerate_axis
+        if axis is not None:
+            # the scan match kept the odometry along `axis` (odom frame): what the robot drove along
+            # it since the last scan adds icp_degenerate_var_per_m per metre to its blind variance
+            along = abs(float((match.T_odom_base[:2, 3] - a.T_odom_base[:2, 3]) @ axis))
+            u = a.T_map_odom[:2, :2] @ axis
+            a.blind = a.blind + self.config.mapping.icp_degenerate_var_per_m * along * np.outer(u, u)
         a.T_odom_base = match.T_odom_base
         a.grid.update(scan.ranges, scan.angles, a.T_odom_base, T_base_laser=scan.T_base_scan)
         a.scan = scan
-        self._track(a, scan, T_odom_base, match.degenerate_axis)
+        self._track(a, scan, T_odom_base)
 
-    def _track(self, a: Agent, scan: LaserScan, T_raw: np.ndarray, blind_axis: np.ndarray | None) -> None:
+    def _track(self, a: Agent, scan: LaserScan, T_raw: np.ndarray) -> None:
         """The EKF beside the scan-matched pose: predicted by its increment since the last scan;
-        the scan kept as a keyframe after keyframe_distance_m or keyframe_angle_deg. Along a
-        `blind_axis` (odom frame) the scan match kept the odometry: the increment along it adds
-        mapping.icp_degenerate_var_per_m to the robot's blind variance."""
+        the scan kept as a keyframe after keyframe_distance_m or keyframe_angle_deg."""
         loc = self._fused(a)
         p = loc.ekf.params
-        if blind_axis is not None:
-            along = abs(float((a.T_odom_base[:2, 3] - loc.T_odom_last[:2, 3]) @ blind_axis))
-            u = a.T_map_odom[:2, :2] @ blind_axis
-            loc.blind = loc.blind + self.config.mapping.icp_degenerate_var_per_m * along * np.outer(u, u)
         loc.ekf.predict(scan.stamp_s, between(_xyt(loc.T_odom_last), _xyt(a.T_odom_base)))
         loc.T_odom_last, loc.T_raw_last = a.T_odom_base, T_raw
         kf = Keyframe(scan.stamp_s, scan, a.T_odom_base)
@@ -359,7 +360,7 @@ class Fleet:
             loc.rejected += 1
             return FixOutcome(False, reason, 0.0, 0.0, False)
         loc.accepted += 1
-        loc.blind = np.zeros((2, 2))  # the fix measured the position in every direction
+        a.blind = np.zeros((2, 2))  # the fix measured the position in every direction
         now = _xyt(a.T_map_base)
         fused = loc.ekf.mean
         corr = between(now, fused)
@@ -453,12 +454,11 @@ class Fleet:
         return {name: self._belief(a) for name, a in self.agents.items()}
 
     def _belief(self, a: Agent) -> PoseBelief:
-        loc = self._fused(a)
-        b = loc.ekf.belief()
-        if not loc.blind.any():
+        b = self._fused(a).ekf.belief()
+        if not a.blind.any():
             return b
         cov = b.covariance.copy()
-        cov[:2, :2] += loc.blind
+        cov[:2, :2] += a.blind
         return replace(b, covariance=cov)
 
     def halt(self) -> None:
