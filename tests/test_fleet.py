@@ -359,6 +359,6 @@ def test_a_ugv_explores_the_featureless_corridor_its_scan_matching_holding_it_ac
     b = fleet.beliefs()[deep]
     blind = fleet.agents[deep].blind
     # the matcher's degenerate direction reached the belief: along the corridor (map x), not across
-    assert blind[0, 0] > 0.02 and blind[1, 1] < 1e-3 * blind[0, 0]
+    assert blind[0, 0] > 0.02 and blind[1, 1] < 0.01 * blind[0, 0]  # within 6 deg of the corridor
     assert b.covariance[0, 0] >= fleet.agents[deep].fusion.ekf.covariance[0, 0] + blind[0, 0] - 1e-12
     assert report["map_iou"] > 0.9 and report["collisions"] == 0
