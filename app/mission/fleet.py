@@ -254,7 +254,8 @@ class Fleet:
         a.T_odom_base = match.T_odom_base
         a.grid.update(scan.ranges, scan.angles, a.T_odom_base, T_base_laser=scan.T_base_scan)
         a.scan = scan
-        a.fusion.track(scan, a.T_odom_base, T_odom_base)
+        a.fusion.track(scan, a.T_odom_base, T_odom_base, degenerate_axis=match.degenerate_axis,
+                       degenerate_var_per_m=self.config.mapping.icp_degenerate_var_per_m)
 
     # --- absolute fixes (the UAV's sightings) ---------------------------------------------------
 
@@ -284,8 +285,9 @@ class Fleet:
         return T if T is not None else h[0 if i == 0 else -1].T_odom_base
 
     def beliefs(self) -> dict[str, PoseBelief]:
-        """Every robot's fused pose in `map` and its covariance now."""
-        return {name: a.fusion.ekf.belief() for name, a in self.agents.items()}
+        """Every robot's fused pose in `map` and its covariance now, the variance its scan matching
+        could not hold down along a featureless corridor included."""
+        return {name: a.fusion.belief() for name, a in self.agents.items()}
 
     def halt(self) -> None:
         """Stop every robot and end the exploration (abort, time-out, failure)."""
@@ -482,7 +484,7 @@ class Fleet:
         return FleetFigures(
             t0=self.t0, map_grid=self.map_grid, merged=None if self.merged is None else self.merged.data,
             map_version=self.map_version,
-            robots=tuple(RobotMap(a.name, a.grid.to_msg(), a.T_map_odom, a.fusion.ekf.belief())
+            robots=tuple(RobotMap(a.name, a.grid.to_msg(), a.T_map_odom, a.fusion.belief())
                          for a in self.agents.values()),
             contacts=tuple(self.contacts), summary=self.summary(),
             uav_shares={a.name: tuple(a.nav.costmap.uav_share(xy) for xy in obstacles_xy)

@@ -16,14 +16,14 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from app.interfaces import LaserScan
 from pipeline.frames import interpolate_pose, invert, pose2d, yaw_of
 from pipeline.occupancy import LogOddsGrid, MappingParams
-from pipeline.pose_fusion import FixOutcome, FusionParams, PoseEKF, PoseFix, between, compose, correct_trajectory
+from pipeline.pose_fusion import FixOutcome, FusionParams, PoseBelief, PoseEKF, PoseFix, between, compose, correct_trajectory
 
 STAMP_EPS_S = 1e-9  # [s] two stamps this close are of one instant
 
@@ -59,11 +59,15 @@ class Localization:
     them), the recent scans a fix in the past goes back to, and counts."""
 
     ekf: PoseEKF
+    R_map_odom: np.ndarray = field(default_factory=lambda: np.eye(2))  # the robot's odom frame in `map`
     keyframes: list[Keyframe] = field(default_factory=list)
     anchor_s: float | None = None  # stamp of the keyframe the next pose graph holds fixed
     recent: deque[Keyframe] = field(default_factory=deque)  # every scan of the EKF's history
     T_odom_last: np.ndarray = field(default_factory=lambda: np.eye(4))  # scan-matched pose of the last increment
     T_raw_last: np.ndarray = field(default_factory=lambda: np.eye(4))  # raw odometry of the last scan
+    # (2, 2) [m^2] in `map`: position variance gained along degenerate scan-match directions since
+    # the last accepted fix, which the EKF's motion noise (the same in every direction) does not hold
+    blind: np.ndarray = field(default_factory=lambda: np.zeros((2, 2)))
     accepted: int = 0
     rejected: int = 0
     reanchors: int = 0
@@ -71,21 +75,38 @@ class Localization:
     @classmethod
     def starting(cls, T_map_odom: np.ndarray, t0: float, params: FusionParams) -> "Localization":
         """At the robot's initial pose `T_map_odom` (the UAV's estimate) at `t0`."""
-        return cls(PoseEKF(t0, xyt(T_map_odom), params=params), recent=deque(maxlen=params.history_length))
+        return cls(PoseEKF(t0, xyt(T_map_odom), params=params), np.array(T_map_odom[:2, :2], float),
+                   recent=deque(maxlen=params.history_length))
 
     def set_params(self, params: FusionParams) -> None:
         if self.ekf.params != params:
             self.ekf.set_params(params)
             self.recent = deque(self.recent, maxlen=params.history_length)
 
+    def belief(self) -> PoseBelief:
+        """The fused pose in `map` and its covariance, the blind variance included."""
+        b = self.ekf.belief()
+        if not self.blind.any():
+            return b
+        cov = b.covariance.copy()
+        cov[:2, :2] += self.blind
+        return replace(b, covariance=cov)
+
     def counts(self) -> dict[str, int]:
         return {"accepted": self.accepted, "rejected": self.rejected, "reanchors": self.reanchors}
 
-    def track(self, scan: LaserScan, T_odom_base: np.ndarray, T_raw: np.ndarray) -> None:
+    def track(self, scan: LaserScan, T_odom_base: np.ndarray, T_raw: np.ndarray, *,
+              degenerate_axis: np.ndarray | None = None, degenerate_var_per_m: float = 0.0) -> None:
         """The EKF predicted by the increment of the scan-matched pose `T_odom_base` since the last
         scan (`T_raw`: the raw odometry it was placed on); the scan kept as a keyframe after
-        keyframe_distance_m or keyframe_angle_deg."""
+        keyframe_distance_m or keyframe_angle_deg. A match that kept the odometry along
+        `degenerate_axis` (odom frame, a featureless corridor's) adds `degenerate_var_per_m` per
+        metre driven along it to the blind variance."""
         p = self.ekf.params
+        if degenerate_axis is not None:
+            along = abs(float((T_odom_base[:2, 3] - self.T_odom_last[:2, 3]) @ degenerate_axis))
+            u = self.R_map_odom @ degenerate_axis
+            self.blind = self.blind + degenerate_var_per_m * along * np.outer(u, u)
         self.ekf.predict(scan.stamp_s, between(xyt(self.T_odom_last), xyt(T_odom_base)))
         self.T_odom_last, self.T_raw_last = T_odom_base, T_raw
         kf = Keyframe(scan.stamp_s, scan, T_odom_base)
@@ -132,6 +153,7 @@ class Localization:
             self.rejected += 1
             return FixOutcome(False, reason, 0.0, 0.0, False), None
         self.accepted += 1
+        self.blind = np.zeros((2, 2))  # the fix measured the position in every direction
         now = xyt(T_map_odom @ T_odom_base)
         fused = self.ekf.mean
         corr = between(now, fused)
