@@ -9,7 +9,8 @@ exploration against the simulator's truth: each UGV's pose error (the mission's 
 fleet's fused belief when there is one, else its live estimate): mean over the exploration and
 final; with the watch, the mission time from the exploration's start to the first fix accepted
 (`first_fix_s`); from the report: the merged map's IoU and wall error, collisions. Printed per arena and as
-medians with the watch-on / watch-off ratio of each. Last line: one JSON object.
+medians with the watch-on / watch-off ratio of each, and the final error's per-arena on / off
+ratio (median, arenas better, arenas halved; arenas where both runs ended `done`). Last line: one JSON object.
 """
 
 from __future__ import annotations
@@ -127,6 +128,16 @@ def main() -> None:
         summary[key] = {"off": off, "on": on,
                         "ratio_on_off": None if off in (None, 0) or on is None else round(on / off, 3)}
         print(f"{key:22s} median off {off!s:>22s}  on {on!s:>22s}  ratio {summary[key]['ratio_on_off']}")
+    # the ratio of medians hides the arenas: each arena's own on / off ratio of the final error too
+    pairs = [(a["final_error_m"], b["final_error_m"]) for a, b in zip(rows[False], rows[True])
+             if a.get("phase") == b.get("phase") == "done" and a.get("final_error_m") and b.get("final_error_m") is not None]
+    ratios = [on / off for off, on in pairs]
+    summary["final_error_per_arena"] = {
+        "arenas": len(ratios), "median_ratio_on_off": round(statistics.median(ratios), 3) if ratios else None,
+        "better": sum(r < 1.0 for r in ratios), "halved": sum(r <= 0.5 for r in ratios)}
+    print(f"final_error per arena  median ratio {summary['final_error_per_arena']['median_ratio_on_off']}, "
+          f"better in {summary['final_error_per_arena']['better']} of {len(ratios)}, "
+          f"halved in {summary['final_error_per_arena']['halved']}")
     summary["collisions_total"] = {k: sum(r.get("collisions") or 0 for r in rows[b]) for k, b in (("off", False), ("on", True))}
     summary["fixes_median"] = median(rows[True], "fixes")
     summary["legs_median"] = median(rows[True], "legs")
