@@ -14,6 +14,7 @@ from app.backends.sim import SimBackend
 from app.config import load_config
 from app.mavlink.link import run_lockstep
 from app.mission.mission import Mission
+from app.mission.watch import Watch
 from app.session import open_session, run_headless
 from app.sim.scenario import load_scenario
 from pipeline.mount_calibration import calibrated_mount
@@ -111,6 +112,50 @@ def test_fix_covariance_is_the_per_reading_spread_with_floors():
     big = fix_covariance(np.diag([1e-4, 1e-4, 1e-4]), 100, PARAMS)
     assert big[0, 0] == pytest.approx(1e-2)
     assert np.allclose(big, big.T)
+
+
+def test_the_closing_round_finishes_the_look_then_looks_once_at_each_ugv_still_uncertain_and_flies_home():
+    flights = []
+    w = Watch(PARAMS, CAMERA, (4.0, 3.0), (0.2, 0.2), 0.0, lambda plan, hover: flights.append((plan, hover)))
+    w.hovering((0.2, 0.2, 1.25))
+    beliefs = {"a": B(1.0, 1.0, cov(0.2)), "b": B(3.0, 2.0, cov(0.1)), "c": B(2.0, 1.0, cov(0.01))}
+    battery = {"battery_pct": 90.0, "drain_pct_s": 0.05}
+    here = (0.2, 0.2, 1.25)
+    w.begin(0.0, here_xyz=here, beliefs=beliefs, **battery)
+    assert w.target == "a" and flights[-1][1]
+
+    def hover_out(t0: float) -> float:  # the link reaches the hover, then the look's hover passes
+        hover_at = w.legs[-1].look.hover_xyz
+        w.update(t0, link_phase="hover", here_xyz=hover_at, beliefs=beliefs, battery_low=False, **battery)
+        assert w.looking
+        t1 = t0 + PARAMS.watch_hover_s + 0.1
+        w.update(t1, link_phase="hover", here_xyz=hover_at, beliefs=beliefs, battery_low=False, **battery)
+        return t1
+
+    assert "finishes its look at a" in (w.end(5.0, here_xyz=(0.6, 0.6, 1.25), beliefs=beliefs, **battery) or "")
+    t = hover_out(6.0)
+    assert w.target == "b" and len(w.legs) == 2  # a is not looked at twice; c is certain enough
+    beliefs["a"] = B(1.0, 1.0, cov(0.2))  # however uncertain it stays, the round looks at each UGV once
+    hover_out(t + 10.0)
+    assert w.phase == "home" and "the exploration ended" in w.why and len(w.legs) == 2
+    assert flights[-1][1] is False  # the way home ends in a landing
+
+
+def test_a_watch_waiting_when_the_exploration_ends_looks_at_the_uncertain_ugv_first():
+    flights = []
+    w = Watch(PARAMS, CAMERA, (4.0, 3.0), (0.2, 0.2), 0.0, lambda plan, hover: flights.append((plan, hover)))
+    w.hovering((0.2, 0.2, 1.25))
+    w.begin(0.0, here_xyz=(0.2, 0.2, 1.25), beliefs={"a": B(1.0, 1.0, cov(0.01))}, battery_pct=90.0, drain_pct_s=0.05)
+    assert w.phase == "waiting"
+    w.end(9.0, here_xyz=(0.2, 0.2, 1.25), beliefs={"a": B(1.0, 1.0, cov(0.2))}, battery_pct=90.0, drain_pct_s=0.05)
+    assert w.target == "a" and w.phase == "flying"
+    w.end(9.0, here_xyz=(0.2, 0.2, 1.25), beliefs={"a": B(1.0, 1.0, cov(0.01))}, battery_pct=90.0, drain_pct_s=0.05)
+    assert w.target == "a"  # said twice, still the one round
+    nothing = Watch(PARAMS, CAMERA, (4.0, 3.0), (0.2, 0.2), 0.0, lambda plan, hover: flights.append((plan, hover)))
+    nothing.hovering((0.2, 0.2, 1.25))
+    nothing.end(9.0, here_xyz=(0.2, 0.2, 1.25), beliefs={"a": B(1.0, 1.0, cov(0.01))}, battery_pct=90.0,
+                drain_pct_s=0.05)
+    assert nothing.phase == "home" and "watch_min_sigma_m" in nothing.why and flights[-1][1] is False
 
 
 def test_watch_config_is_checked():

@@ -629,10 +629,12 @@ class Mission:
             self._end_exploration(now, "warning", f"exploration stopped after {timeout_s:.0f} s with frontiers left")
 
     def _end_exploration(self, now: float, level: Level, message: str) -> None:
-        """The UGVs are done; a watching UAV first flies home and lands."""
+        """The UGVs are done; a watching UAV first flies its closing round, home, and lands."""
         self._ending = (level, message)
-        if self._watch is not None and self._watch.flying:
-            said = self._watch.go_home(now, "the exploration ended")
+        if self._watch is not None and self._watch.flying and self._fleet is not None:
+            tel = self._link.telemetry
+            said = self._watch.end(now, here_xyz=self._here(), beliefs=self._fleet.beliefs(),
+                                   battery_pct=tel.battery_pct, drain_pct_s=self._drain())
             if said:
                 self._event("info", "watch", said)
             return

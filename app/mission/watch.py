@@ -14,6 +14,11 @@ never fights it: a hover that ended before the exploration (the reserve, PX4, th
 not flown again. A survey that landed (`mission.explore = false`, the exploration then started by
 hand) has the first look take off.
 
+When the exploration ends the UGVs stand: before flying home the watch closes with a round of
+looks (`end`), the look under way finished and then each UGV still worth a look (the planner's
+choice, battery permitting) looked at once more, at most once each: the UGVs the exploration's
+looks did not reach are the ones whose final poses are off most (bench/fusion_fit.py).
+
 Legs, fixes accepted and rejected, re-anchors and the charge at the landing are kept for the
 status and the report's `exploration.watch`.
 """
@@ -83,6 +88,7 @@ class Watch:
     newest_fix: dict[str, tuple[int, PoseFix]] = field(default_factory=dict)  # UGV -> (its count, its newest accepted fix)
     _last_fix_s: dict[str, float] = field(default_factory=dict)
     _hover_xyz: tuple[float, ...] = ()  # where the survey's hover was (the way home before any look)
+    closing: set[str] | None = None  # after the exploration: the UGVs its closing round looked at (None before)
 
     def __post_init__(self) -> None:
         self._hover_xyz = (*self.home_xy, self.params.watch_height_m)
@@ -137,6 +143,8 @@ class Watch:
         if choice.look is None:
             if choice.why.startswith("battery"):
                 return self.go_home(now, choice.why)
+            if self.closing is not None:
+                return self.go_home(now, f"the exploration ended ({choice.why})")
             was, self.phase, self.why = self.phase, "waiting", choice.why
             return None if was == "waiting" else f"watch waits in the air: {choice.why}"
         return self._fly_look(now, choice, battery_pct, start=here)
@@ -171,6 +179,21 @@ class Watch:
                         0.0, 0.0)
             choice = Choice(look, choice.why)
         return self._fly_look(now, choice, battery_pct, start=None)
+
+    def end(self, now: float, *, here_xyz, beliefs: Mapping[str, Belief], battery_pct: float,
+            drain_pct_s: float) -> str | None:
+        """The exploration ended, the UGVs stand: the closing round (the module docstring), then home."""
+        if not self.flying or self.phase == "home":
+            return None
+        self.closing = set()
+        if self.phase in ("takeoff", "flying", "looking") and self.target is not None:
+            self.closing.add(self.target)
+            self.why = f"the exploration ended: the look at {self.target} first"
+            return f"the exploration ended: the watch finishes its look at {self.target} before the closing round"
+        choice = self._choose(np.asarray(here_xyz, float), beliefs, battery_pct, drain_pct_s)
+        if choice.look is None:
+            return self.go_home(now, f"the exploration ended ({choice.why})")
+        return self._fly_look(now, choice, battery_pct, start=np.asarray(here_xyz, float))
 
     def go_home(self, now: float, why: str) -> str | None:
         """Fly home and land (the exploration ended, the battery reached the reserve)."""
@@ -238,6 +261,8 @@ class Watch:
         self.fly(self._plan(np.array([to[0], to[1], h]), np.array([x, y, h])), True)
 
     def _choose(self, here: np.ndarray, beliefs: Mapping[str, Belief], battery_pct: float, drain: float) -> Choice:
+        if self.closing is not None:  # the closing round looks at each UGV once
+            beliefs = {n: b for n, b in beliefs.items() if n not in self.closing}
         return choose_look(beliefs, here_xyz=here, home_xy=self.home_xy, area=self.area, battery_pct=battery_pct,
                            drain_pct_s=drain, params=self.params, camera=self.camera, board_m=BOARD_SIZE_M)
 
@@ -245,6 +270,8 @@ class Watch:
         """Fly `choice`'s look on from `start` in the air, or (None) with a take-off at home."""
         look = choice.look
         assert look is not None
+        if self.closing is not None:
+            self.closing.add(look.ugv)
         self.legs.append(Leg(len(self.legs) + 1, look, now, battery_pct))
         self.phase, self.why = ("flying" if start is not None else "takeoff"), choice.why
         self.fly(self._plan(np.asarray(look.hover_xyz, float),
