@@ -35,6 +35,7 @@ import logging
 import math
 import statistics
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -49,7 +50,8 @@ from app.mission.runner import run_to_end  # noqa: E402
 from app.session import open_session  # noqa: E402
 from app.sim.arenas import random_arena  # noqa: E402
 from bench.watch import QUICK  # noqa: E402
-from pipeline.pose_fusion import between, wrap  # noqa: E402
+from pipeline.pose_fusion import FusionParams, between, moved, wrap  # noqa: E402
+from pipeline.watch import fix_covariance  # noqa: E402
 
 SAMPLE_S = 0.2  # [s of mission time] between two samples
 
@@ -148,6 +150,26 @@ def nees(runs: list[dict]) -> dict:
     return {"mean": statistics.fmean(vals), "median": statistics.median(vals), "samples": len(vals)} if vals else {}
 
 
+def replayed_nees(runs: list[dict], params: FusionParams, fix_cov: np.ndarray) -> dict:
+    """The NEES the belief would have had under `params` (watch off: the mean is the scan-matched
+    pose whatever the alphas, the covariance is theirs: replayed from the first sample's along the
+    increments), and the share of samples where a fix of the truth itself with covariance `fix_cov`
+    would fail the gate (the tail the model does not hold)."""
+    vals, gated = [], 0
+    for r in runs:
+        for track in tracks(r).values():
+            cov = track[0][5]
+            for k, s in enumerate(track):
+                if k:
+                    _, cov = moved(track[k - 1][3], cov, between(track[k - 1][3], s[3]), params)
+                e = s[4] - s[2]
+                e[2] = wrap(e[2])
+                vals.append(float(e @ np.linalg.solve(cov, e)))
+                gated += float(e @ np.linalg.solve(cov + fix_cov, e)) > params.gate_chi2
+    return {"mean": round(statistics.fmean(vals), 3), "median": round(statistics.median(vals), 3),
+            "true_fix_gated_share": round(gated / len(vals), 4)} if vals else {}
+
+
 def at(track: list[tuple], t: float, what: int) -> np.ndarray | None:
     """Column `what` of the sample nearest `t` in `track`."""
     if not track:
@@ -240,6 +262,12 @@ def main() -> None:
         if runs[False]:
             out["fit"] = {f"{w:g}s": fit(increments(runs[False], w)) for w in windows}
             out["nees_off"] = nees(runs[False])
+            base = load_config(None, list(args.set))
+            fix_cov = fix_covariance(np.diag([1e-8, 1e-8, 1e-8]), 1, base.uav)  # the floors: the least a fix claims
+            candidates = {"in force": base.fusion} | {
+                f"fit {k}": replace(base.fusion, **{a: max(v[a], 1e-7) for a in ("alpha1", "alpha2", "alpha3", "alpha4")})
+                for k, v in out["fit"].items()}
+            out["nees_replayed"] = {k: replayed_nees(runs[False], p, fix_cov) for k, p in candidates.items()}
         if runs[True]:
             out["nees_on"] = nees(runs[True])
             d = decompose(runs[True])

@@ -31,14 +31,19 @@ STAMP_EPS_S = 1e-9  # [s] a fix this close to a state's stamp is of its instant
 @dataclass(frozen=True)
 class FusionParams:
     # AMCL's odom_alpha1..4 (nav2 amcl, diff-drive model), here as variance rates so that the
-    # noise of a path does not depend on how finely the scans cut it
-    alpha1: float = param(0.01, unit="rad^2/rad", lo=0.0, hi=10.0,
+    # noise of a path does not depend on how finely the scans cut it. Fitted to the scan-matched
+    # increments against the simulator's truth under "field" realism (bench/fusion_fit.py, 4 arenas,
+    # 2 s windows: the belief's NEES over the exploration then averages 3.1 over x, y, yaw; the
+    # former guesses gave 0.6). Over longer windows the rates fall (10 s: alpha3 6e-5, 30 s: 2e-5):
+    # scan matching against the robot's own map keeps its error bounded, it does not random-walk,
+    # so rates fitted to a short window overstate a long drive's variance, the safe side for the gate
+    alpha1: float = param(1.6e-4, unit="rad^2/rad", lo=0.0, hi=10.0,
                           doc="heading variance per radian turned (AMCL odom_alpha1)")
-    alpha2: float = param(0.002, unit="rad^2/m", lo=0.0, hi=10.0,
+    alpha2: float = param(1.2e-3, unit="rad^2/m", lo=0.0, hi=10.0,
                           doc="heading variance per metre driven (AMCL odom_alpha2)")
-    alpha3: float = param(0.0025, unit="m^2/m", lo=0.0, hi=10.0,
+    alpha3: float = param(1.0e-4, unit="m^2/m", lo=0.0, hi=10.0,
                           doc="position variance per metre driven (AMCL odom_alpha3)")
-    alpha4: float = param(0.0005, unit="m^2/rad", lo=0.0, hi=10.0,
+    alpha4: float = param(1.5e-5, unit="m^2/rad", lo=0.0, hi=10.0,
                           doc="position variance per radian turned (AMCL odom_alpha4)")
     initial_sigma_m: float = param(0.02, unit="m", lo=1e-4, hi=10.0,
                                    doc="position uncertainty of the UAV's initial pose (1 sigma)")
