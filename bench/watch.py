@@ -101,25 +101,35 @@ def main() -> None:
     ap.add_argument("--size", default="5x4", help="arena size WxH [m]")
     ap.add_argument("--timeout", type=float, default=90.0, help="mission.exploration_timeout_s")
     ap.add_argument("--set", action="append", default=[], help="key=value for both runs")
+    ap.add_argument("--watch", default="off,on", help="the runs per arena: off,on (both), off, on, or none")
+    ap.add_argument("--rows", type=Path, action="append", default=[],
+                    help="a previous run's output (repeatable): its rows stand in for a setting not run here, read "
+                         "at the end (a lockstep run's rows do not depend on the load, and a change to the watch "
+                         "alone leaves the off rows as they were)")
     ap.add_argument("--max-wall-s", type=float, default=math.inf,
                     help="start no further arena after this much wall time (the arenas done are summed up)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.ERROR)
     w, h = (float(v) for v in args.size.split("x"))
     rows: dict[bool, list[dict]] = {False: [], True: []}
+    settings = {setting == "on" for setting in args.watch.split(",") if setting != "none"}
     t0 = time.perf_counter()
     done = 0
     for seed in range(args.arenas):
         if time.perf_counter() - t0 > args.max_wall_s:
             break
         done += 1
-        for watch in (False, True):
+        for watch in sorted(settings):
             try:
                 r = run(seed, (w, h), watch, args.timeout, args.set)
             except Exception as exc:  # noqa: BLE001 - one arena's failure is a row, not the end of the bench
                 r = {"seed": seed, "watch": watch, "error": f"{type(exc).__name__}: {exc}"}
             rows[watch].append(r)
             print(json.dumps(r), flush=True)
+    earlier = [json.loads(line) for f in args.rows for line in f.read_text().splitlines() if line.startswith('{"seed"')]
+    for watch in {False, True} - settings:
+        rows[watch] = [next(r for r in earlier if r["seed"] == seed and r["watch"] == watch)
+                       for seed in range(done) if any(r["seed"] == seed and r["watch"] == watch for r in earlier)]
     keys = ("mean_error_m", "final_error_m", "final_yaw_error_deg", "map_iou", "map_wall_error_m", "collisions")
     summary: dict = {"arenas": done, "size_m": [w, h], "exploration_timeout_s": args.timeout,
                      "realism": "field"}
@@ -129,8 +139,9 @@ def main() -> None:
                         "ratio_on_off": None if off in (None, 0) or on is None else round(on / off, 3)}
         print(f"{key:22s} median off {off!s:>22s}  on {on!s:>22s}  ratio {summary[key]['ratio_on_off']}")
     # the ratio of medians hides the arenas: each arena's own on / off ratio of the final error too
-    pairs = [(a["final_error_m"], b["final_error_m"]) for a, b in zip(rows[False], rows[True])
-             if a.get("phase") == b.get("phase") == "done" and a.get("final_error_m") and b.get("final_error_m") is not None]
+    on_by_seed = {r["seed"]: r for r in rows[True]}
+    pairs = [(a["final_error_m"], b["final_error_m"]) for a in rows[False] if (b := on_by_seed.get(a["seed"]))
+             and a.get("phase") == b.get("phase") == "done" and a.get("final_error_m") and b.get("final_error_m") is not None]
     ratios = [on / off for off, on in pairs]
     summary["final_error_per_arena"] = {
         "arenas": len(ratios), "median_ratio_on_off": round(statistics.median(ratios), 3) if ratios else None,
