@@ -17,8 +17,13 @@ watch fix as it is accepted.
   window matters where the error is a bias (a gyro's): its variance then grows faster than the
   path, and a longer window fits larger rates; a window near the time between two fixes is what
   the EKF must hold.
+  A window's position error also holds what its heading error swung (the EKF's own lever), so
+  alpha3 comes out on the large side.
 - **Consistency**: the NEES of the belief (error^T P^-1 error over x, y, yaw) per sample, mean
-  and median, watch off and on: about 3 when P is right, larger when it is too small.
+  and median, watch off and on: about 3 when P is right, larger when it is too small. With the
+  watch off the belief's mean is the scan-matched pose whatever the alphas, so the NEES of the
+  alphas in force and of each window's fit are also replayed on the same runs (`nees_replayed`),
+  with the share of samples where a fix of the truth itself, at the fix floors, would fail the gate.
 - **Decomposition** (watch on): per fix its error against the truth at capture (the sighting's
   bias), the belief's error just before and just after it (the EKF's weighting); per UGV at the
   exploration's end its final error, the time since its last fix, its fixes, and whether the
