@@ -332,3 +332,22 @@ def test_keyframes_stay_bounded_the_anchor_among_them():
     assert loc.anchor_s in [k.stamp_s for k in loc.keyframes]
     stamps = [k.stamp_s for k in loc.keyframes]
     assert stamps == sorted(stamps)
+
+
+def test_a_second_re_anchor_on_the_scan_of_the_first_bends_from_there():
+    # the watch's closing round sights standing robots: two re-anchoring fixes may fall on one scan,
+    # the second's keyframe then a copy of the anchor the first left
+    config = CONFIG.with_changes({"fusion": {"reanchor_m": 0.005, "reanchor_chi2": 0.0}})
+    s = doorway_arena()
+    backend = SimBackend(config, s)
+    T = {u.name: pose2d(u.pose[0], u.pose[1], math.radians(u.pose[2])) for u in s.ugvs}
+    fleet = Fleet(config, backend.ugvs, T, uav_obstacles=None, area=s.arena.size, t0=0.0)
+    _run(backend, fleet, 6.0)
+    a = fleet.agents["robot_1"]
+    t = a.scan.stamp_s
+    for _ in range(2):
+        b = fleet.beliefs()["robot_1"]
+        out = fleet.on_sighting("robot_1", PoseFix(t, b.x + 0.02, b.y, b.yaw, np.diag([1e-4, 1e-4, 1e-4])))
+        assert out.accepted and out.reanchored, out
+        assert a.pose()[0] == pytest.approx(fleet.beliefs()["robot_1"].x, abs=1e-6) and a.pose()[0] > b.x + 0.005
+    assert fleet.summary()["fixes"]["robot_1"]["reanchors"] == 2

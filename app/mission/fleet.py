@@ -408,7 +408,9 @@ class Fleet:
         nodes.setdefault(now_kf.stamp_s, now_kf)
         graph = [nodes[s] for s in sorted(nodes)]
         poses = np.array([_xyt(a.T_map_odom @ k.T_odom_base) for k in graph])
-        fix_i = graph.index(fix_kf)
+        # by stamp: after a re-anchor the anchor's keyframe and its scan in `recent` are two copies
+        # (a Keyframe's == compares arrays)
+        fix_i = [k.stamp_s for k in graph].index(fix_kf.stamp_s)
         if fix_i == 0:
             # the fix is of the anchor's own instant (the first scan): nothing before it to hold,
             # the trajectory moves rigidly with it
