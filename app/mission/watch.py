@@ -7,7 +7,7 @@ With the exploration to follow (`mission.explore`) the survey's last flight ends
 waits there (`hovering`) until the exploration starts, and its first look is flown on from there.
 Each look is a flight that ends in a hover (app/mavlink/link.py `fly_survey(hover=True)`), the
 next one is flown on from there. It flies home and lands when no look fits the battery above
-`uav.watch_reserve_pct` (before the exploration too), when the exploration ends, or never again
+`uav.watch_reserve_pct` (before the exploration too), after the exploration's closing round (below), or never again
 once the link's flight ended otherwise: an abort or the emergency stop (the mission's stop paths
 land it where it is), or PX4 taking the vehicle (a battery failsafe, the operator): the watch
 never fights it: a hover that ended before the exploration (the reserve, PX4, the operator) is
