@@ -59,7 +59,11 @@ class SurveyParams:
     watch_reserve_pct: float = param(30.0, unit="%", lo=5.0, hi=95.0,
                                      doc="battery kept for the way home: no look whose flight and return would cross "
                                          "it; the UAV lands at home instead (PX4's BAT_LOW_THR failsafe still acts)")
-    watch_min_sigma_m: float = param(0.03, unit="m", lo=0.0, hi=5.0,
+    # the survey's own 1-sigma (fusion.initial_sigma_m): a UGV is worth a look once its belief is any
+    # less certain than the survey left it. At 3 cm, with the fitted fusion alphas, the first fix came
+    # 5.5 s later and the mean error over the exploration was 0.90x the unwatched one, not 0.84x
+    # (bench/watch.py, 20 arenas)
+    watch_min_sigma_m: float = param(0.02, unit="m", lo=0.0, hi=5.0,
                                      doc="a UGV is worth a look only when its position's 1-sigma (major axis) reaches this")
     watch_fix_period_s: float = param(0.5, unit="s", lo=0.0, hi=60.0,
                                       doc="least time between two fixes of one UGV: successive frames share the "
