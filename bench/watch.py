@@ -11,8 +11,10 @@ exploration against the simulator's truth: each UGV's pose error (the mission's 
 fleet's fused belief when there is one, else its live estimate): mean over the exploration and
 final; with the watch, the mission time from the exploration's start to the first fix accepted
 (`first_fix_s`); from the report: the merged map's IoU and wall error, collisions. Printed per arena and as
-medians with the watch-on / watch-off ratio of each, and the pose error over time (the UGVs' mean
-at each sample, the median over the arenas per TRACE_BIN_S of exploration). Last line: one JSON object.
+medians with the watch-on / watch-off ratio of each, the final error's per-arena on / off ratio
+(median, arenas better, arenas halved; arenas where both runs ended `done`), and the pose error over
+time (the UGVs' mean at each sample, the median over the arenas per TRACE_BIN_S of exploration).
+Last line: one JSON object.
 """
 
 from __future__ import annotations
@@ -129,19 +131,25 @@ def main() -> None:
                     help="one scenario (built-in name or file) under seeds 0..N-1 instead of random arenas")
     ap.add_argument("--timeout", type=float, default=90.0, help="mission.exploration_timeout_s")
     ap.add_argument("--set", action="append", default=[], help="key=value for both runs")
+    ap.add_argument("--watch", default="off,on", help="the runs per arena: off,on (both), off, on, or none")
+    ap.add_argument("--rows", type=Path, action="append", default=[],
+                    help="a previous run's output (repeatable): its rows stand in for a setting not run here, read "
+                         "at the end (a lockstep run's rows do not depend on the load, and a change to the watch "
+                         "alone leaves the off rows as they were)")
     ap.add_argument("--max-wall-s", type=float, default=math.inf,
                     help="start no further arena after this much wall time (the arenas done are summed up)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.ERROR)
     w, h = (float(v) for v in args.size.split("x"))
     rows: dict[bool, list[dict]] = {False: [], True: []}
+    settings = {setting == "on" for setting in args.watch.split(",") if setting != "none"}
     t0 = time.perf_counter()
     done = 0
     for seed in range(args.arenas):
         if time.perf_counter() - t0 > args.max_wall_s:
             break
         done += 1
-        for watch in (False, True):
+        for watch in sorted(settings):
             try:
                 scenario = load_scenario(args.scenario) if args.scenario else random_arena(seed, size=(w, h))
                 r = run(seed, scenario, watch, args.timeout, args.set)
@@ -149,6 +157,10 @@ def main() -> None:
                 r = {"seed": seed, "watch": watch, "error": f"{type(exc).__name__}: {exc}"}
             rows[watch].append(r)
             print(json.dumps({k: v for k, v in r.items() if k != "trace"}), flush=True)
+    earlier = [json.loads(line) for f in args.rows for line in f.read_text().splitlines() if line.startswith('{"seed"')]
+    for watch in {False, True} - settings:
+        rows[watch] = [next(r for r in earlier if r["seed"] == seed and r["watch"] == watch)
+                       for seed in range(done) if any(r["seed"] == seed and r["watch"] == watch for r in earlier)]
     keys = ("mean_error_m", "final_error_m", "final_yaw_error_deg", "map_iou", "map_wall_error_m", "collisions")
     summary: dict = {"arenas": done, "scenario": args.scenario, "size_m": None if args.scenario else [w, h],
                      "exploration_timeout_s": args.timeout, "realism": "field"}
@@ -157,6 +169,17 @@ def main() -> None:
         summary[key] = {"off": off, "on": on,
                         "ratio_on_off": None if off in (None, 0) or on is None else round(on / off, 3)}
         print(f"{key:22s} median off {off!s:>22s}  on {on!s:>22s}  ratio {summary[key]['ratio_on_off']}")
+    # the ratio of medians hides the arenas: each arena's own on / off ratio of the final error too
+    on_by_seed = {r["seed"]: r for r in rows[True]}
+    pairs = [(a["final_error_m"], b["final_error_m"]) for a in rows[False] if (b := on_by_seed.get(a["seed"]))
+             and a.get("phase") == b.get("phase") == "done" and a.get("final_error_m") and b.get("final_error_m") is not None]
+    ratios = [on / off for off, on in pairs]
+    summary["final_error_per_arena"] = {
+        "arenas": len(ratios), "median_ratio_on_off": round(statistics.median(ratios), 3) if ratios else None,
+        "better": sum(r < 1.0 for r in ratios), "halved": sum(r <= 0.5 for r in ratios)}
+    print(f"final_error per arena  median ratio {summary['final_error_per_arena']['median_ratio_on_off']}, "
+          f"better in {summary['final_error_per_arena']['better']} of {len(ratios)}, "
+          f"halved in {summary['final_error_per_arena']['halved']}")
     summary["collisions_total"] = {k: sum(r.get("collisions") or 0 for r in rows[b]) for k, b in (("off", False), ("on", True))}
     summary["fixes_median"] = median(rows[True], "fixes")
     summary["legs_median"] = median(rows[True], "legs")
