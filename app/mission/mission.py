@@ -656,12 +656,14 @@ class Mission:
 
     def glance(self) -> MissionGlance:
         """The phase, the stop and whether anything moves, read without the lock (the runner's
-        pacing asks every loop, the stop path waits for no step; a snapshot for it cost an idle
-        console most of its CPU). Each field is one read of one value: none is torn."""
+        pacing and its headless loop ask every step, the stop path waits for no step; a snapshot
+        for it cost an idle console most of its CPU, a headless mission about 4 % of its samples). Each
+        field is one read of one value: none is torn."""
         tel = self._link.telemetry
         phase = self._phase
         return MissionGlance(phase, self._estopped,
-                             phase not in RUNNING and tel.landed_state == "ON_GROUND" and not tel.armed)
+                             phase not in RUNNING and tel.landed_state == "ON_GROUND" and not tel.armed,
+                             self._t, self._link.phase, self._crashed)
 
     def emergency_stop(self, *, now: bool = False) -> None:
         """Stop everything now and hold it: every UGV braked and its goal cancelled, the UAV

@@ -69,7 +69,7 @@ def safe_step(mission: Mission) -> bool:
         mission.step()
         return True
     except Exception as exc:  # noqa: BLE001 - any failure must reach the operator, not kill the runner
-        if mission.snapshot().crashed:
+        if mission.glance().crashed:
             log.exception("a crashed mission failed to step again: it stops here")
             return False
         mission.crash(exc)
@@ -104,7 +104,7 @@ def run_to_end(mission: Mission, *, max_sim_s: float = 3600.0, observers: Sequen
     bound = WaitBound(mission.config.mission.headless_wait_s)
 
     def run(phase: Phase) -> Phase:
-        while (now := mission.snapshot()).phase == phase and now.t < max_sim_s and safe_step(mission):
+        while (now := mission.glance()).phase == phase and now.t < max_sim_s and safe_step(mission):
             for observe in observers:
                 observe(mission)
             if (why := bound.why(now.link_phase, now.t)) is not None and not now.crashed:

@@ -34,11 +34,15 @@ MapImage = tuple[GridMap, np.ndarray]  # a grid's geometry and its (H, W) cells
 
 @dataclass(frozen=True)
 class MissionGlance:
-    """What the runner's pacing and the stop path read without the mission's lock (Mission.glance)."""
+    """What the runner's pacing, its headless loop and the stop path read without the mission's
+    lock (Mission.glance)."""
 
     phase: Phase
     estopped: bool  # the emergency stop is engaged
     at_rest: bool  # no survey or exploration runs and the UAV is on the ground, disarmed (its telemetry)
+    t: float  # mission time [s]
+    link_phase: str  # the UAV link's survey phase (as MissionSnapshot.link_phase)
+    crashed: bool  # a step raised (as MissionSnapshot.crashed)
 
 
 @dataclass(frozen=True)
