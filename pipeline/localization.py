@@ -211,8 +211,9 @@ class _Estimator:
         return self._current(marker_id)
 
     def results(self) -> dict[int, UgvPoseEstimate]:
-        """Every localized marker id -> its estimate."""
-        return {m: self.result(m) for m in self.expected_ids if self.ready(m)}
+        """Every localized marker id -> its estimate (asked twice a step: without result()'s
+        status, whose reason is only wanted when there is no estimate)."""
+        return {m: self._current(m) for m in self.expected_ids if self.ready(m)}
 
     def status(self, marker_id: int) -> LocalizationStatus:
         t = self._track(marker_id)

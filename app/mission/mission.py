@@ -306,9 +306,6 @@ class Mission:
     def _estimates(self) -> dict[int, UgvPoseEstimate]:
         return {} if self._localizer is None else self._localizer.results()
 
-    def _estimate_details(self) -> dict[str, UgvPoseEstimate]:
-        return {self._ids[m]: e for m, e in self._estimates().items()}
-
     def _T_map_uav(self) -> np.ndarray:
         """The UAV's pose as the vehicle estimates it (the take-off point before it is heard)."""
         return self._uav.pose(self.site.uav_start)
@@ -931,7 +928,7 @@ class Mission:
                 T_map_uav=self._T_map_uav(), uav_path=self._uav.path(), plan=self._uav.plan,
                 link_phase=self._link.phase,
                 ugv_estimate={self._ids[m]: (e.x, e.y, e.yaw) for m, e in est.items()},
-                ugv_estimate_details=self._estimate_details(),
+                ugv_estimate_details={self._ids[m]: e for m, e in est.items()},
                 obstacle_cloud=cloud, obstacle_cloud_without_walls=without_walls,
                 obstacle_version=self._obstacle_version,
                 obstacle_params=self._obstacles.params,
