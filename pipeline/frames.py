@@ -118,6 +118,10 @@ class PoseBuffer:
         self.max_age_s = max_age_s
         self._t: list[float] = []
         self._T: list[np.ndarray] = []
+        # the last pose interpolated, (stamp, pose): a colour frame asks for its stamp's pose
+        # three times (the pose history's check, the localizer, the re-look's coverage) and
+        # scipy's slerp took 1.3 ms of each (3 % of a headless mission); forgotten at each insert
+        self._last: tuple[float, np.ndarray] | None = None
 
     def __len__(self) -> int:
         return len(self._t)
@@ -128,6 +132,7 @@ class PoseBuffer:
             return
         self._t.append(float(stamp))
         self._T.append(np.asarray(T, dtype=float))
+        self._last = None
         cut = 0
         while cut < len(self._t) and self._t[cut] < stamp - self.max_age_s:
             cut += 1
@@ -155,7 +160,9 @@ class PoseBuffer:
         t0, t1 = self._t[i - 1], self._t[i]
         if t1 - t0 > max_gap_s:
             raise LookupError(f"pose history has a {t1 - t0:.2f} s gap at t={stamp:.3f} s")
-        return interpolate_pose(t0, self._T[i - 1], t1, self._T[i], stamp)
+        if self._last is None or self._last[0] != stamp:
+            self._last = (stamp, interpolate_pose(t0, self._T[i - 1], t1, self._T[i], stamp))
+        return self._last[1]
 
 
 def interpolate_pose(t0: float, T0: np.ndarray, t1: float, T1: np.ndarray, t: float) -> np.ndarray:
