@@ -130,8 +130,9 @@ class Ugv:
             self._cmd = (0.0, 0.0)
         a, alpha = (cfg.ugv_brake_mps2, cfg.ugv_brake_rad_s2) if self._braking else \
             (cfg.ugv_accel_mps2, cfg.ugv_ang_accel_rad_s2)
-        self.v += float(np.clip(self._cmd[0] - self.v, -a * dt, a * dt))
-        self.w += float(np.clip(self._cmd[1] - self.w, -alpha * dt, alpha * dt))
+        # min/max, not np.clip: on two floats every tick of every UGV it was 2 % of a headless mission
+        self.v += min(max(self._cmd[0] - self.v, -a * dt), a * dt)
+        self.w += min(max(self._cmd[1] - self.w, -alpha * dt), alpha * dt)
         ds, dyaw = self.v * dt, self.w * dt
         if ds == 0.0 and dyaw == 0.0:
             self._odom_twist = (0.0, 0.0)
