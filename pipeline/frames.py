@@ -20,9 +20,14 @@ R_BODY_DOWNCAM = np.array([[0.0, -1.0, 0.0],
                            [0.0, 0.0, -1.0]])
 
 
+# copied, not np.eye(4) built anew: a transform is made several times a tick (the simulated
+# PX4's estimate, the link's poses, the true pose) and np.eye took 1 % of a headless mission
+_IDENTITY = np.eye(4)
+
+
 def transform(rotation: Rotation | np.ndarray, translation) -> np.ndarray:
     """4x4 transform from a scipy Rotation (or 3x3 matrix) and a translation [m]."""
-    T = np.eye(4)
+    T = _IDENTITY.copy()
     T[:3, :3] = rotation.as_matrix() if isinstance(rotation, Rotation) else np.asarray(rotation)
     T[:3, 3] = np.asarray(translation, dtype=float)
     return T
@@ -31,7 +36,7 @@ def transform(rotation: Rotation | np.ndarray, translation) -> np.ndarray:
 def invert(T: np.ndarray) -> np.ndarray:
     """Inverse of a rigid 4x4 transform."""
     R, t = T[:3, :3], T[:3, 3]
-    out = np.eye(4)
+    out = _IDENTITY.copy()
     out[:3, :3] = R.T
     out[:3, 3] = -R.T @ t
     return out
