@@ -550,8 +550,12 @@ class UavLink:
 
     def _on_position(self, msg) -> None:
         t = msg.time_boot_ms / 1000.0
-        with np.errstate(invalid="ignore"):  # inf/NaN from a bad packet: the trust check refuses it
-            p, v = ned_to_enu([msg.x, msg.y, msg.z]), ned_to_enu([msg.vx, msg.vy, msg.vz])
+        xyz, vxyz = [msg.x, msg.y, msg.z], [msg.vx, msg.vy, msg.vz]
+        if all(map(math.isfinite, xyz + vxyz)):  # np.errstate on every message was 1 % of a headless mission
+            p, v = ned_to_enu(xyz), ned_to_enu(vxyz)
+        else:
+            with np.errstate(invalid="ignore"):  # inf/NaN from a bad packet: the trust check refuses it
+                p, v = ned_to_enu(xyz), ned_to_enu(vxyz)
         verdict = self.trust.pose(t, p, v, self.now_s)
         if verdict is None:
             return
