@@ -146,12 +146,25 @@ class Coverage:
         """Mark the cells a frame's floor footprint (4, 2), convex, covered."""
         c = footprint.mean(axis=0)
         quad = c + (footprint - c) * _shrink(footprint, self.inset_m)
-        inside = np.ones(len(self._centres), bool)
+        r0, r1, c0, c1 = 0, self.shape[0], 0, self.shape[1]
+        if _strictly_convex(quad):
+            # then the cells inside are in its bounding box: only those (and one more each way)
+            # are tested, not every cell of the area per frame (1.5 % of a headless mission);
+            # each tested cell's arithmetic is as before. A degenerate quad (a footprint shrunk
+            # to a point) is tested against every cell, as it always was
+            cm = self.cell_m
+            (x0, y0), (x1, y1) = quad.min(axis=0), quad.max(axis=0)
+            c0, c1 = max(0, math.floor(x0 / cm - 0.5)), min(self.shape[1], math.ceil(x1 / cm - 0.5) + 1)
+            r0, r1 = max(0, math.floor(y0 / cm - 0.5)), min(self.shape[0], math.ceil(y1 / cm - 0.5) + 1)
+            if c0 >= c1 or r0 >= r1:
+                return
+        centres = self._centres.reshape(self.shape + (2,))[r0:r1, c0:c1]
+        inside = np.ones(centres.shape[:2], bool)
         for a, b in zip(quad, np.roll(quad, -1, axis=0)):
             e = b - a
-            cross = e[0] * (self._centres[:, 1] - a[1]) - e[1] * (self._centres[:, 0] - a[0])
+            cross = e[0] * (centres[..., 1] - a[1]) - e[1] * (centres[..., 0] - a[0])
             inside &= cross * _orientation(quad) >= 0
-        self.seen.ravel()[inside] = True
+        self.seen[r0:r1, c0:c1] |= inside
 
     def unseen_box(self) -> Box | None:
         """The rectangle around every cell no frame covered (None: every cell was covered)."""
@@ -161,6 +174,15 @@ class Coverage:
         cm = self.cell_m
         return (float(cols.min() * cm), float(rows.min() * cm), float(min((cols.max() + 1) * cm, self.area[0])),
                 float(min((rows.max() + 1) * cm, self.area[1])))
+
+
+def _strictly_convex(quad: np.ndarray) -> bool:
+    """Every corner of the finite polygon turns the same way, none straight on or back."""
+    if not np.all(np.isfinite(quad)):
+        return False
+    e = np.roll(quad, -1, axis=0) - quad
+    turns = e[:, 0] * np.roll(e[:, 1], -1) - e[:, 1] * np.roll(e[:, 0], -1)
+    return bool(np.all(turns > 0) or np.all(turns < 0))
 
 
 def _orientation(quad: np.ndarray) -> float:

@@ -21,6 +21,7 @@ from app.sim.scenario import load_scenario
 from app.site import Site, SiteUgv, load_site
 from pipeline.frames import R_BODY_DOWNCAM, transform
 from pipeline.params import ParamError
+from pipeline import relook as relook_mod
 from pipeline.relook import Coverage, RelookParams, RelookTarget, ground_footprint, plan_relook, square_at
 from pipeline.survey import CameraFov, SurveyParams
 
@@ -274,3 +275,25 @@ def test_a_marker_never_seen_is_looked_for_where_no_frame_looked():
     assert "cells no processed colour frame covered" in flight["targets"][0]["why"]
     x0, y0, x1, y1 = flight["targets"][0]["box_m"]
     assert (x1 - x0) * (y1 - y0) > 0.8 * 1.6 * 3.0  # nearly the whole 1.6 x 3.0 m area, inside its margin
+
+
+def test_the_coverage_tests_only_the_cells_near_a_footprint_and_marks_what_every_cell_test_marks():
+    """Coverage.add tests the cells in the footprint's bounding box only: the same cells as the
+    test of every cell of the area, for footprints anywhere, of either orientation, partly outside,
+    or shrunk by the inset to a point (which every cell passes)."""
+    rng = np.random.default_rng(3)
+    for k in range(200):
+        cov = Coverage((5.0, 3.5), 0.25, inset_m=0.07)
+        c = rng.uniform(-1.0, 6.0, 2)
+        angles = np.sort(rng.uniform(0, 2 * np.pi, 4))[:: 1 if k % 2 else -1]
+        fp = c + rng.uniform(0.3, 2.0) * np.column_stack([np.cos(angles), np.sin(angles)])
+        cov.add(fp)
+        # every cell against the shrunk quad, as add() tested before
+        mid = fp.mean(axis=0)
+        quad = mid + (fp - mid) * relook_mod._shrink(fp, 0.07)
+        inside = np.ones(len(cov._centres), bool)
+        for a, b in zip(quad, np.roll(quad, -1, axis=0)):
+            e = b - a
+            inside &= (e[0] * (cov._centres[:, 1] - a[1]) - e[1] * (cov._centres[:, 0] - a[0])) \
+                * relook_mod._orientation(quad) >= 0
+        assert np.array_equal(cov.seen.ravel(), inside), k
