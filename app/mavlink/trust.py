@@ -56,10 +56,12 @@ class Plausibility:
         """LOCAL_POSITION_NED at vehicle time `t` [s]: position `p`, velocity `v` (ENU) [m, m/s].
         None when rejected; "ok"; or "rebased" when it starts a new time base (the caller then
         drops what it keeps on the old one)."""
-        if not (math.isfinite(t) and np.all(np.isfinite(p)) and np.all(np.isfinite(v))):
+        # the arrays' own all() and max(): numpy's function wrappers around them cost more than
+        # the checks on 3-vectors, at 50 Hz
+        if not (math.isfinite(t) and np.isfinite(p).all() and np.isfinite(v).all()):
             self.reject("not_finite")
             return None
-        if np.max(np.abs(p)) > _MAX_ABS_M or np.linalg.norm(v) > self.max_speed:
+        if np.abs(p).max() > _MAX_ABS_M or np.linalg.norm(v) > self.max_speed:
             self.reject("out_of_limits")
             return None
         result = "ok"
