@@ -383,9 +383,11 @@ class SimulatedPx4:
         for i, bit in enumerate((8, 16, 32)):
             if mask & bit:
                 vel[i] = np.nan
-        if np.all(np.isnan(pos)) and np.all(np.isnan(vel)):
+        if np.isnan(pos).all() and np.isnan(vel).all():
             return
-        if np.any(np.abs(np.nan_to_num(np.concatenate([pos, vel]))) > _MAX_SETPOINT_M):
+        # NaN compares false ("unset"), inf true: what np.nan_to_num first did, at a fraction of
+        # its cost (per setpoint, at 50 Hz)
+        if (np.abs(pos) > _MAX_SETPOINT_M).any() or (np.abs(vel) > _MAX_SETPOINT_M).any():
             return  # inf or absurd: PX4's position controller would reject it (NaN means "unset")
         self._sp_last = self.now_s
         self._sp_pos = ned_to_enu(pos)
