@@ -47,7 +47,7 @@ from typing import Callable
 
 import numpy as np
 
-from app.mavlink.px4 import attitude_ned_to_enu, enu_to_ned, ned_to_enu, px4_custom_mode, px4_mode_name, yaw_enu_to_ned
+from app.mavlink.px4 import attitude_ned_to_enu, enu_to_ned, length, ned_to_enu, px4_custom_mode, px4_mode_name, yaw_enu_to_ned
 from app.mavlink.mission_client import MissionUpload, origin_from, survey_items
 from app.mavlink.transport import Endpoint, UdpEndpoint, mavlink2 as mav, mavlink_endpoint, signing_key
 from app.mavlink.timesync import TimeSync
@@ -1012,7 +1012,7 @@ class UavLink:
             self._sp, self._sp_vel = self._hold_at, np.zeros(3)
             return
         pos = self._pos()
-        if np.linalg.norm(pos - target) < self.survey_params.waypoint_tolerance_m:
+        if length(pos - target) < self.survey_params.waypoint_tolerance_m:
             self._mark_reached()
             if self.wp >= len(plan.waypoints):
                 self._sp, self._sp_vel = target.copy(), np.zeros(3)
@@ -1024,7 +1024,7 @@ class UavLink:
             self._start_leg()
             target = plan.waypoints[self.wp]
         d = target - self._leg_start
-        L = float(np.linalg.norm(d))
+        L = length(d)
         u = d / L if L > 1e-9 else np.zeros(3)
         speed = float(plan.speed[self.wp])
         # the setpoint moves at the leg speed but never runs far ahead of the vehicle

@@ -54,6 +54,13 @@ def ned_to_enu(v) -> np.ndarray:
     return np.asarray(v, dtype=float) @ _R_NED_ENU  # _R_NED_ENU is symmetric and orthogonal
 
 
+def length(v: np.ndarray) -> float:
+    """Euclidean length of a 1-D float array: np.linalg.norm's own arithmetic (sqrt of v.dot(v)),
+    bit for bit, without its argument handling, which cost more than the sum on 3-vectors
+    checked every tick (the link's waypoint and plausibility checks)."""
+    return math.sqrt(v.dot(v))
+
+
 def yaw_enu_to_ned(yaw: float) -> float:
     """Heading [rad]: ENU (from +x/east, counter-clockwise) to NED (from north, clockwise)."""
     return float((math.pi / 2 - yaw + math.pi) % (2 * math.pi) - math.pi)

@@ -18,6 +18,8 @@ from __future__ import annotations
 import math
 import numpy as np
 
+from app.mavlink.px4 import length
+
 REANCHOR_AFTER = 25  # consecutive, self-consistent out-of-base poses (0.5 s at 50 Hz)
 _NOISE_M = 0.2  # jump allowed on top of max speed x time (estimate noise, EKF resets)
 _MAX_ABS_M = 1e5  # no local position is this far from the origin
@@ -48,7 +50,7 @@ class Plausibility:
             return "time_not_monotone"
         if t - t0 > (now - now0) + self.max_jump:
             return "time_jump"
-        if np.linalg.norm(p - p0) > self.max_speed * (t - t0) + _NOISE_M:
+        if length(p - p0) > self.max_speed * (t - t0) + _NOISE_M:
             return "position_jump"
         return None
 
@@ -61,7 +63,7 @@ class Plausibility:
         if not (math.isfinite(t) and np.isfinite(p).all() and np.isfinite(v).all()):
             self.reject("not_finite")
             return None
-        if np.abs(p).max() > _MAX_ABS_M or np.linalg.norm(v) > self.max_speed:
+        if np.abs(p).max() > _MAX_ABS_M or length(v) > self.max_speed:
             self.reject("out_of_limits")
             return None
         result = "ok"
