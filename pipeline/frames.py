@@ -20,9 +20,14 @@ R_BODY_DOWNCAM = np.array([[0.0, -1.0, 0.0],
                            [0.0, 0.0, -1.0]])
 
 
+# copied, not np.eye(4) built anew: a transform is made several times a tick (the simulated
+# PX4's estimate, the link's poses, the true pose) and np.eye took 1 % of a headless mission
+_IDENTITY = np.eye(4)
+
+
 def transform(rotation: Rotation | np.ndarray, translation) -> np.ndarray:
     """4x4 transform from a scipy Rotation (or 3x3 matrix) and a translation [m]."""
-    T = np.eye(4)
+    T = _IDENTITY.copy()
     T[:3, :3] = rotation.as_matrix() if isinstance(rotation, Rotation) else np.asarray(rotation)
     T[:3, 3] = np.asarray(translation, dtype=float)
     return T
@@ -31,7 +36,7 @@ def transform(rotation: Rotation | np.ndarray, translation) -> np.ndarray:
 def invert(T: np.ndarray) -> np.ndarray:
     """Inverse of a rigid 4x4 transform."""
     R, t = T[:3, :3], T[:3, 3]
-    out = np.eye(4)
+    out = _IDENTITY.copy()
     out[:3, :3] = R.T
     out[:3, 3] = -R.T @ t
     return out
@@ -118,6 +123,10 @@ class PoseBuffer:
         self.max_age_s = max_age_s
         self._t: list[float] = []
         self._T: list[np.ndarray] = []
+        # the last pose interpolated, (stamp, pose): a colour frame asks for its stamp's pose
+        # three times (the pose history's check, the localizer, the re-look's coverage) and
+        # scipy's slerp took 1.3 ms of each (3 % of a headless mission); forgotten at each insert
+        self._last: tuple[float, np.ndarray] | None = None
 
     def __len__(self) -> int:
         return len(self._t)
@@ -128,6 +137,7 @@ class PoseBuffer:
             return
         self._t.append(float(stamp))
         self._T.append(np.asarray(T, dtype=float))
+        self._last = None
         cut = 0
         while cut < len(self._t) and self._t[cut] < stamp - self.max_age_s:
             cut += 1
@@ -155,7 +165,9 @@ class PoseBuffer:
         t0, t1 = self._t[i - 1], self._t[i]
         if t1 - t0 > max_gap_s:
             raise LookupError(f"pose history has a {t1 - t0:.2f} s gap at t={stamp:.3f} s")
-        return interpolate_pose(t0, self._T[i - 1], t1, self._T[i], stamp)
+        if self._last is None or self._last[0] != stamp:
+            self._last = (stamp, interpolate_pose(t0, self._T[i - 1], t1, self._T[i], stamp))
+        return self._last[1]
 
 
 def interpolate_pose(t0: float, T0: np.ndarray, t1: float, T1: np.ndarray, t: float) -> np.ndarray:

@@ -294,9 +294,6 @@ class Mission:
     def _estimates(self) -> dict[int, UgvPoseEstimate]:
         return {} if self._localizer is None else self._localizer.results()
 
-    def _estimate_details(self) -> dict[str, UgvPoseEstimate]:
-        return {self._ids[m]: e for m, e in self._estimates().items()}
-
     def _T_map_uav(self) -> np.ndarray:
         """The UAV's pose as the vehicle estimates it (the take-off point before it is heard)."""
         return self._uav.pose(self.site.uav_start)
@@ -648,12 +645,14 @@ class Mission:
 
     def glance(self) -> MissionGlance:
         """The phase, the stop and whether anything moves, read without the lock (the runner's
-        pacing asks every loop, the stop path waits for no step; a snapshot for it cost an idle
-        console most of its CPU). Each field is one read of one value: none is torn."""
+        pacing and its headless loop ask every step, the stop path waits for no step; a snapshot
+        for it cost an idle console most of its CPU, a headless mission about 4 % of its samples). Each
+        field is one read of one value: none is torn."""
         tel = self._link.telemetry
         phase = self._phase
         return MissionGlance(phase, self._estopped,
-                             phase not in RUNNING and tel.landed_state == "ON_GROUND" and not tel.armed)
+                             phase not in RUNNING and tel.landed_state == "ON_GROUND" and not tel.armed,
+                             self._t, self._link.phase, self._crashed)
 
     def emergency_stop(self, *, now: bool = False) -> None:
         """Stop everything now and hold it: every UGV braked and its goal cancelled, the UAV
@@ -921,7 +920,7 @@ class Mission:
                 T_map_uav=self._T_map_uav(), uav_path=self._uav.path(), plan=self._uav.plan,
                 link_phase=self._link.phase,
                 ugv_estimate={self._ids[m]: (e.x, e.y, e.yaw) for m, e in est.items()},
-                ugv_estimate_details=self._estimate_details(),
+                ugv_estimate_details={self._ids[m]: e for m, e in est.items()},
                 obstacle_cloud=cloud, obstacle_cloud_without_walls=without_walls,
                 obstacle_version=self._obstacle_version,
                 obstacle_params=self._obstacles.params,
