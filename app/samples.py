@@ -14,9 +14,11 @@ side can take samples without importing the exporters.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Union
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from pipeline.frames import GridMap
 
@@ -155,6 +157,24 @@ OBSTACLES_TOPIC, MAP_TOPIC, FRONTIERS_TOPIC = "/obstacles", "/map", "/frontiers"
 ROS_NAMES = {OBSTACLES_TOPIC: "/uav/obstacles", EVENTS_TOPIC: "/rosout"}
 INITIAL_POSE = "/initial_pose"
 UAV_POSE = "/uav_pose"  # a watch fix of a UGV (geometry_msgs/PoseWithCovarianceStamped), for its own localization
+
+
+ROTATIONS_KEPT = 256  # quaternions remembered: the /tf frames and poses of a few steps, every sink's
+
+
+@lru_cache(maxsize=ROTATIONS_KEPT)
+def _quaternion(rotation: bytes) -> tuple[float, float, float, float]:
+    x, y, z, w = Rotation.from_matrix(np.frombuffer(rotation, dtype=float).reshape(3, 3)).as_quat()
+    return float(x), float(y), float(z), float(w)
+
+
+def quaternion(T: np.ndarray) -> tuple[float, float, float, float]:
+    """The rotation of a 4x4 transform as a unit quaternion (x, y, z, w), scalar last as Foxglove and
+    ROS have it. Every sink converts the same transforms of a step (the MCAP recording, the rosbag2,
+    the live outputs: one sample each) and most frames keep their attitude from one step to the
+    next, so a conversion is remembered by the rotation's bytes: scipy's costs tens of microseconds a
+    matrix (its checks), which the console's recordings paid hundreds of times per simulated second."""
+    return _quaternion(np.ascontiguousarray(np.asarray(T, dtype=float)[:3, :3]).tobytes())
 
 
 def topic_of(s: Sample) -> str:

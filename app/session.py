@@ -18,11 +18,12 @@ from app.config import Config
 from app.evaluation.report import Evaluator
 from app.export.rosbag import RosbagRecorder
 from app.export.sampler import Sampler
-from app.mission.events import RECORDED, Phase
+from app.mission.events import RECORDED
 from app.mission.health import Advisories
 from app.mission.sorties import DrainLog
 from app.mission.mission import GaveUp, Mission, MissionConflict
 from app.mission.runner import run_to_end
+from app.mission.views import MissionSnapshot
 
 Observer = Callable[[Mission], None]
 
@@ -44,20 +45,20 @@ class Session:
         snapshot = mission.snapshot()
         self.evaluator.observe(snapshot)
         if self.rosbag is not None:
-            self._record(mission, snapshot.phase)
+            self._record(mission, snapshot)
         if self.outputs is not None:
             self.outputs(mission)
 
-    def _record(self, mission: Mission, phase: Phase) -> None:
+    def _record(self, mission: Mission, view: MissionSnapshot) -> None:
         """The rosbag2 keeps what the MCAP recording keeps (app/export/records.py): the phases in which
         anything moves, then the final state once. Idle, or after the end, nothing: its /tf at 10 Hz
         grew an idle console by 0.15 MB a minute without end when the rosbag2 was held in memory,
-        and would grow its spool on disk now."""
-        if phase == "idle":
+        and would grow its spool on disk now. `view`: the step's snapshot, read once for all."""
+        if view.phase == "idle":
             return
-        running = phase in RECORDED
+        running = view.phase in RECORDED
         if running or not self._rosbag_ended:
-            self.rosbag.observe(mission, final=not running)
+            self.rosbag.observe(mission, final=not running, view=view)
         self._rosbag_ended = not running
 
     def report(self) -> dict:

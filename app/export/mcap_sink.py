@@ -37,10 +37,10 @@ import foxglove.messages as fm
 import numpy as np
 from mcap.data_stream import RecordBuilder
 from mcap.records import DataEnd, Footer
-from scipy.spatial.transform import Rotation
 
 from app.samples import (SAMPLE_TYPES, ArenaSample, CloudSample, GridSample, ImageSample, JsonSample, LogSample,
-                         OdometrySample, PathSample, PoseSample, Sample, ScanSample, TransformSample, topic_of)
+                         OdometrySample, PathSample, PoseSample, Sample, ScanSample, TransformSample, quaternion,
+                         topic_of)
 
 LOG_LEVEL = {"debug": fm.LogLevel.Debug, "info": fm.LogLevel.Info, "warning": fm.LogLevel.Warning,
              "error": fm.LogLevel.Error, "fatal": fm.LogLevel.Fatal}
@@ -65,7 +65,7 @@ def _translation_rotation(T: np.ndarray) -> tuple[fm.Vector3, fm.Quaternion]:
     T = np.asarray(T, dtype=float)
     if T.shape != (4, 4):
         raise ValueError(f"a transform must be 4x4, got shape {T.shape}")
-    x, y, z, w = Rotation.from_matrix(T[:3, :3]).as_quat()  # scipy: scalar-last, as Foxglove
+    x, y, z, w = quaternion(T)
     return (fm.Vector3(x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
             fm.Quaternion(x=float(x), y=float(y), z=float(z), w=float(w)))
 

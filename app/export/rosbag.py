@@ -32,6 +32,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from app.config import RecordingConfig
 from app.export.sampler import Sampler
 from app.mission.mission import Mission
+from app.mission.views import MissionSnapshot
 from app.ros2.cdr import TYPESTORE, ros_message
 from app.samples import Sample
 
@@ -65,9 +66,10 @@ class RosbagRecorder:
         with self._lock:
             return self._spool.tell()
 
-    def observe(self, mission: Mission, *, final: bool = False) -> None:
-        """After a step of `mission`: what the sampler finds due (`final`: its last state, at once)."""
-        self.sampler.observe(mission, final=final)
+    def observe(self, mission: Mission, *, final: bool = False, view: MissionSnapshot | None = None) -> None:
+        """After a step of `mission`: what the sampler finds due (`final`: its last state, at once;
+        `view`: the step's snapshot, when the caller took it)."""
+        self.sampler.observe(mission, final=final, view=view)
 
     def add(self, sample: Sample) -> None:
         """The sampler's sink: one sample spooled in its ROS form (none for images and the arena)."""

@@ -17,10 +17,9 @@ from dataclasses import dataclass
 
 import numpy as np
 from rosbags.typesys import Stores, get_typestore
-from scipy.spatial.transform import Rotation
 
 from app.samples import (CloudSample, GridSample, LogSample, OdometrySample, PathSample, PoseSample, Sample,
-                         ScanSample, TransformSample, ros_topic, topic_of)
+                         ScanSample, TransformSample, quaternion, ros_topic, topic_of)
 from pipeline.frames import pose2d
 from pipeline.occupancy import trinary
 
@@ -48,12 +47,17 @@ def _header(t_s: float, frame_id: str):
     return T["std_msgs/msg/Header"](stamp=_time(t_s), frame_id=frame_id)
 
 
+def _orientation(M: np.ndarray):
+    x, y, z, w = quaternion(M)
+    return T["geometry_msgs/msg/Quaternion"](x=x, y=y, z=z, w=w)
+
+
+def _point(x: float, y: float, z: float):
+    return T["geometry_msgs/msg/Point"](x=float(x), y=float(y), z=float(z))
+
+
 def _pose(M: np.ndarray):
-    x, y, z, w = Rotation.from_matrix(np.asarray(M)[:3, :3]).as_quat()
-    return T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=float(M[0, 3]), y=float(M[1, 3]),
-                                                                           z=float(M[2, 3])),
-                                       orientation=T["geometry_msgs/msg/Quaternion"](x=float(x), y=float(y),
-                                                                                     z=float(z), w=float(w)))
+    return T["geometry_msgs/msg/Pose"](position=_point(M[0, 3], M[1, 3], M[2, 3]), orientation=_orientation(M))
 
 
 def _vector(x: float = 0.0, y: float = 0.0, z: float = 0.0):
@@ -117,7 +121,9 @@ def _message(s: Sample):
         header = _header(s.t, s.frame_id)
         pts = np.asarray(s.points, float)
         z = pts[:, 2] if pts.ndim == 2 and pts.shape[1] == 3 else np.zeros(len(pts))
-        poses = [T["geometry_msgs/msg/PoseStamped"](header=header, pose=_pose(pose2d(float(x), float(y), 0.0, z=float(zz))))
+        level = _orientation(np.eye(4))  # a path's poses have no heading: one orientation for them all
+        pose, stamped = T["geometry_msgs/msg/Pose"], T["geometry_msgs/msg/PoseStamped"]
+        poses = [stamped(header=header, pose=pose(position=_point(x, y, zz), orientation=level))
                  for (x, y), zz in zip(pts[:, :2], z)]
         return "nav_msgs/msg/Path", T["nav_msgs/msg/Path"](header=header, poses=poses)
     if isinstance(s, LogSample):
