@@ -3,7 +3,7 @@ survey of `rooms_three_ugvs` at 5x and at 20x (where the mission cannot keep up 
 out), and the speed the mission achieves, on loopback; first, the idle console's CPU.
 
     nice -n 10 .venv/bin/python bench/console_load.py [--quick] [--idle-s S] [--idle-only]
-        [--switch-interval S] [--asyncio-log FILE] [--root CHECKOUT] [--headless]
+        [--switch-interval S] [--asyncio-log FILE] [--root CHECKOUT] [--headless] [--set KEY=VALUE ...]
 
 Idle CPU: the console's process CPU time (user + system, /proc/PID/stat, every thread) over
 `--idle-s` of wall time once its preflight passes, no client but the bench's one status read a
@@ -18,7 +18,9 @@ each window while the mission flies or explores (the 20x window starts the explo
 the survey ends, as the operator would). Bounded: loopback only, a fixed count of clients and
 requests. Between the two windows, the 20x speed with no client but the bench's two reads.
 `--headless` then runs bench/mission.py on the same scenario and gives the 20x figures' ratio to
-its RTF; `--root` runs another checkout's console (the A/B: the same bench, before and after).
+its RTF; `--root` runs another checkout's console (the A/B: the same bench, before and after);
+`--set` configures the console further (e.g. `sim.camera.render_workers=1`; the headless run keeps
+its defaults).
 Last line: JSON.
 """
 
@@ -209,7 +211,7 @@ async def _run(args) -> dict:
                       "sys.exit(main(sys.argv[1:]))"] if args.switch_interval else ["-m", "app"]
     cmd = [sys.executable, *launcher, "serve", "--scenario", SCENARIO, "--set", f"server.port={port}",
            "--set", f"server.viser_port={viser_port}", "--set", "sim.world.speed=5.0",
-           "--set", f'recording.dir="{RECORDINGS.name}"']
+           "--set", f'recording.dir="{RECORDINGS.name}"', *(a for kv in args.overrides for a in ("--set", kv))]
     log_file = None
     if args.asyncio_log:  # asyncio's debug mode logs every event-loop callback slower than 100 ms
         env["PYTHONASYNCIODEBUG"] = "1"
@@ -242,7 +244,7 @@ async def _run(args) -> dict:
         out.update(idle, achieved_5x_no_load=quiet_5x, achieved_20x_no_load=quiet_20x,
                    achieved_20x_no_load_phase=quiet_20x_phase, cpu_per_sim_s_20x_no_load=cpu_20x, rss_idle_mb=rss_idle, rss_end_mb=_rss_mb(proc.pid),
                    load_avg_1min_start=load_start, load_avg_1min=os.getloadavg()[0], seconds=args.seconds,
-                   switch_interval_s=args.switch_interval or sys.getswitchinterval())
+                   switch_interval_s=args.switch_interval or sys.getswitchinterval(), overrides=args.overrides)
         return out
     finally:
         stop_console(proc)
@@ -278,6 +280,8 @@ def main() -> int:
                                                 "another one's for an A/B in one run)")
     p.add_argument("--headless", action="store_true",
                    help="then the headless RTF of the same scenario (bench/mission.py), and the 20x ratios to it")
+    p.add_argument("--set", action="append", default=[], dest="overrides", metavar="KEY=VALUE",
+                   help="a config override for the console (as `app serve --set`), repeatable")
     args = p.parse_args()
     args.seconds = args.seconds or (12.0 if args.quick else 60.0)
     args.idle_s = args.idle_s or (10.0 if args.quick else 60.0)
