@@ -139,7 +139,7 @@ class Console:
         if mission is not self.mission:
             return
         try:
-            self.records.observe(mission, lambda: self.snapshot(mission))
+            self.records.observe(mission, lambda view: self.snapshot(mission, view))
         except Exception:  # a failed sample must not end the recording, nor the mission
             log.exception("recording sample failed")
         now = time.monotonic()

@@ -51,8 +51,8 @@ def recorded(tmp_path_factory):
         calls["status"] += 1
         return session.mission.status().as_dict()
 
-    def snapshot() -> dict:  # what Console.snapshot adds: the simulator's true poses, for display
-        snap = session.mission.snapshot().as_dict()
+    def snapshot(view) -> dict:  # what Console.snapshot adds to the step's view: the simulator's true poses
+        snap = view.as_dict()
         snap["ugv_truth"] = dict(session.display.ghosts().ugv_poses)
         return snap
 

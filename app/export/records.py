@@ -178,8 +178,9 @@ class MissionRecords:
         # console's status and report (app/export/console_topics.py)
         self.extra: list[Callable[[Mission, float, bool], list]] = []
 
-    def observe(self, mission: Mission, snapshot: Callable[[], dict]) -> None:
-        """After a step of the console's mission: record it while it runs, close its recording when it ends."""
+    def observe(self, mission: Mission, snapshot: Callable[[MissionSnapshot], dict]) -> None:
+        """After a step of the console's mission: record it while it runs, close its recording when it
+        ends. `snapshot(view)`: the console's snapshot of the step's `view` (taken once, here)."""
         with self._lock:
             if mission in self._retired:
                 return
@@ -266,10 +267,11 @@ class MissionRecords:
         self._writing = True
         log.info("recording mission on %s to %s", mission.site.name, self._stream.path)
 
-    def _record(self, mission: Mission, view: MissionSnapshot, snapshot: Callable[[], dict], *, final: bool) -> None:
+    def _record(self, mission: Mission, view: MissionSnapshot, snapshot: Callable[[MissionSnapshot], dict], *,
+                final: bool) -> None:
         """One recorded step (the mission's `view` of it), then the disk budget with what it added."""
         try:
-            self._recorder.observe(mission, snapshot, final=final, view=view)
+            self._recorder.observe(mission, lambda: snapshot(view), final=final, view=view)
             self._add_extra(mission, view.t, final=final)
         except OSError as exc:  # the disk is full, the directory went away
             self._stop(mission, f"writing {self._stream.path} failed: {exc.strerror or exc}")
