@@ -138,20 +138,28 @@ class Console:
         and the status and snapshot published when due."""
         if mission is not self.mission:
             return
+        published = self._sample
         try:
             self.records.observe(mission, lambda view: self.snapshot(mission, view))
         except Exception:  # a failed sample must not end the recording, nor the mission
             log.exception("recording sample failed")
         now = time.monotonic()
-        if now >= self._next_publish:
-            # a world at rest (its clock slower than real time) changes slower: published at
-            # AT_REST_STATUS_HZ, what the time and the preflight shown need (a command publishes at once)
-            resting = not self.runner.busy() and mission.glance().at_rest
-            self._next_publish = now + (1.0 / AT_REST_STATUS_HZ if resting else self._status_period_s)
+        if self._sample is not published:
+            # the recording's /console/status took (and published) this step's status: not taken twice
+            # (at 20x, once a simulated second is 20 a wall second, the publication's own rate)
+            self._next_publish = now + self._publish_period(mission)
+        elif now >= self._next_publish:
+            self._next_publish = now + self._publish_period(mission)
             try:
                 self.refresh_status()
             except Exception:  # a failed publication must not stop the mission; the next one is due soon
                 log.exception("status sample failed")
+
+    def _publish_period(self, mission: Mission) -> float:
+        """A world at rest (its clock slower than real time) changes slower: published at
+        AT_REST_STATUS_HZ, what the time and the preflight shown need (a command publishes at once)."""
+        resting = not self.runner.busy() and mission.glance().at_rest
+        return 1.0 / AT_REST_STATUS_HZ if resting else self._status_period_s
 
     def recording(self) -> McapStream | None:
         """The current mission's recording (None before its survey)."""
