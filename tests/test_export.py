@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 import open3d as o3d
 import pytest
+from scipy.spatial.transform import Rotation
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
@@ -18,7 +19,7 @@ from app.export.mcap_sink import McapStream, encode, mcap_bytes
 from app.export.sampler import Reading, Recorder, Sampler, Sensors
 from app.ros2.cdr import TYPESTORE, ros_message
 from app.samples import (ArenaSample, CloudSample, GridSample, ImageSample, LogSample, OdometrySample, PathSample,
-                         PoseSample, ScanSample, TransformSample, topic_of)
+                         PoseSample, ScanSample, TransformSample, quaternion, topic_of)
 from app.mission.events import MissionEvent
 from pipeline.costmap import INSCRIBED_INFLATED_OBSTACLE, LETHAL_OBSTACLE, NO_INFORMATION
 from pipeline.frames import GridMap, pose2d
@@ -443,3 +444,25 @@ def test_each_sample_has_one_ros_message_that_rosbags_reads_back():
     assert got["/tf"][1].transforms[0].child_frame_id == "uav/base_link"
     assert got["/rosout"][1].level == 30 and got["/rosout"][1].msg == "robot_2 has no frontier"
     assert ros_message(ArenaSample(0.0, "/arena", "map", (3.0, 2.0))) is None  # no ROS form
+
+
+def test_every_sink_gives_scipy_s_quaternion_of_each_rotation_remembered_or_not():
+    rng = np.random.default_rng(7)
+    mats = [pose2d(0.0, 0.0, yaw) for yaw in (0.0, 0.5, -2.0)] + [np.eye(4) for _ in range(3)]
+    for M, R in zip(mats[3:], Rotation.random(3, random_state=rng).as_matrix()):
+        M[:3, :3] = R + rng.normal(0.0, 1e-3, (3, 3))  # not orthonormal: scipy projects it first
+    for _ in range(2):  # the second round comes from memory
+        for M in mats:
+            want = Rotation.from_matrix(M[:3, :3]).as_quat()
+            assert quaternion(M) == tuple(want)
+            tf = TYPESTORE.deserialize_cdr(ros_message(TransformSample(1.0, "map", "x", M)).cdr, "tf2_msgs/msg/TFMessage")
+            q = tf.transforms[0].transform.rotation
+            assert (q.x, q.y, q.z, q.w) == tuple(want)
+            q = _decoded(mcap_bytes([TransformSample(1.0, "map", "x", M)]))[0][3].rotation
+            assert (q.x, q.y, q.z, q.w) == tuple(want)
+    path = TYPESTORE.deserialize_cdr(ros_message(PathSample(1.0, "/uav/path", "map", np.array([[1.0, 2.0, 1.5],
+                                                                                               [3.0, 4.0, 1.5]]))).cdr,
+                                     "nav_msgs/msg/Path")
+    assert [(p.pose.position.x, p.pose.position.y, p.pose.position.z) for p in path.poses] == [(1, 2, 1.5), (3, 4, 1.5)]
+    assert {(p.pose.orientation.x, p.pose.orientation.y, p.pose.orientation.z, p.pose.orientation.w)
+            for p in path.poses} == {(0.0, 0.0, 0.0, 1.0)}
