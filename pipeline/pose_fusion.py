@@ -174,6 +174,7 @@ class _State:
     delta: np.ndarray  # the increment that led here from the state before
     mean: np.ndarray
     cov: np.ndarray
+    extra: np.ndarray | None = None  # (3, 3) noise in `map` the increment added beyond the alphas'
 
 
 class PoseEKF:
@@ -200,11 +201,11 @@ class PoseEKF:
         h = self._history
         k = max((i for i, s in enumerate(h) if s.stamp_s <= stamp_s + STAMP_EPS_S), default=0)
         kept = list(h)[k:]
-        kept[0] = _State(kept[0].stamp_s, kept[0].delta, np.asarray(pose, float).copy(), kept[0].cov)
+        kept[0] = _State(kept[0].stamp_s, kept[0].delta, np.asarray(pose, float).copy(), kept[0].cov, kept[0].extra)
         h.clear()
         h.append(kept[0])
         for s in kept[1:]:
-            h.append(self._propagate(h[-1], s.stamp_s, s.delta))
+            h.append(self._propagate(h[-1], s.stamp_s, s.delta, s.extra))
 
     def set_params(self, params: FusionParams) -> None:
         self.params = params
@@ -227,14 +228,17 @@ class PoseEKF:
         return PoseBelief(float(m[0]), float(m[1]), float(m[2]), self.covariance, self.driven_since_fix_m,
                           self.last_fix_s, self.fixes)
 
-    def _propagate(self, s: _State, stamp_s: float, delta: np.ndarray) -> _State:
+    def _propagate(self, s: _State, stamp_s: float, delta: np.ndarray, extra: np.ndarray | None = None) -> _State:
         mean, cov = moved(s.mean, s.cov, delta, self.params)
-        return _State(stamp_s, delta, mean, cov)
+        return _State(stamp_s, delta, mean, cov if extra is None else cov + extra, extra)
 
-    def predict(self, stamp_s: float, delta) -> None:
-        """The robot moved by body-frame `delta` (dx, dy [m], dyaw [rad]) up to `stamp_s` [s]."""
+    def predict(self, stamp_s: float, delta, extra_cov: np.ndarray | None = None) -> None:
+        """The robot moved by body-frame `delta` (dx, dy [m], dyaw [rad]) up to `stamp_s` [s];
+        `extra_cov` (3, 3) in `map`: noise the increment carries beyond the alphas' (a scan match
+        that kept the odometry along a featureless corridor)."""
         d = np.asarray(delta, float)
-        self._history.append(self._propagate(self._history[-1], stamp_s, d))
+        self._history.append(self._propagate(self._history[-1], stamp_s, d,
+                                             None if extra_cov is None else np.asarray(extra_cov, float)))
         self.driven_since_fix_m += math.hypot(d[0], d[1])
 
     def gate(self, fix: PoseFix) -> tuple[int, float, str]:
@@ -270,9 +274,9 @@ class PoseEKF:
         mean = s.mean + K @ y
         mean[2] = wrap(mean[2])
         cov = I_K @ s.cov @ I_K.T + K @ R @ K.T  # Joseph form: stays symmetric positive definite
-        h[k] = _State(s.stamp_s, s.delta, mean, 0.5 * (cov + cov.T))
+        h[k] = _State(s.stamp_s, s.delta, mean, 0.5 * (cov + cov.T), s.extra)
         for i in range(k + 1, len(h)):
-            h[i] = self._propagate(h[i - 1], h[i].stamp_s, h[i].delta)
+            h[i] = self._propagate(h[i - 1], h[i].stamp_s, h[i].delta, h[i].extra)
         self.driven_since_fix_m = sum(math.hypot(h[i].delta[0], h[i].delta[1]) for i in range(k + 1, len(h)))
         self.last_fix_s = fix.stamp_s
         self.fixes += 1

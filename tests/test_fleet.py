@@ -357,10 +357,12 @@ def test_a_ugv_explores_the_featureless_corridor_its_scan_matching_holding_it_ac
     assert max(along) < 0.6  # along it the odometry's drift, not ICP sliding back onto its map (metres)
     deep = max(deepest, key=deepest.get)
     b = fleet.beliefs()[deep]
-    blind = fleet.agents[deep].fusion.blind
-    # the matcher's degenerate direction reached the belief: along the corridor (map x), not across
-    assert blind[0, 0] > 0.02 and blind[1, 1] < 0.01 * blind[0, 0]  # within 6 deg of the corridor
-    assert b.covariance[0, 0] >= fleet.agents[deep].fusion.ekf.covariance[0, 0] + blind[0, 0] - 1e-12
+    # the matcher's degenerate direction reached the EKF: along the corridor (map x) its belief
+    # widens beyond what the alphas alone give
+    assert b.covariance[0, 0] > 0.02
+    same = CONFIG.with_changes({"sim.world": {"realism": "field"}, "mapping": {"icp_degenerate_var_per_m": 0.0}})
+    _, plain = explore_from_truth(same, s, uav_obstacles=truth_obstacle_cloud(s), max_time_s=90)
+    assert plain.beliefs()[deep].covariance[0, 0] < 0.5 * b.covariance[0, 0]  # the alphas alone: narrower
     assert report["map_iou"] > 0.9 and report["collisions"] == 0
 
 

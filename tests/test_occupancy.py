@@ -1,6 +1,7 @@
 """Log-odds occupancy mapping against a ground-truth world, and scan matching against drift."""
 
 import numpy as np
+import open3d as o3d
 import pytest
 
 from pipeline.frames import GridMap, invert, pose2d, wrap_angle, yaw_of
@@ -179,6 +180,24 @@ def test_a_corridor_match_is_degenerate_along_it_and_keeps_the_odometry_there():
     res = ScanMatcher().correct(scan(0.7, 0.6, 0.0), ugv_synth.ANGLES, pose2d(0.05, -0.03, 0.03), room)
     assert res.accepted and res.degenerate_axis is None and res.degeneracy > 0.1
     assert np.hypot(*res.T_odom_base[:2, 3]) < 0.02 and np.sqrt(np.diag(res.covariance)).max() < 0.01
+
+
+def test_on_one_open3d_thread_a_degenerate_match_repeats_bit_for_bit():
+    # Open3D's TBB reductions differ with the threads' interleaving and the corridor's
+    # ill-conditioned match amplifies that: the mission's process runs Open3D on one thread
+    # (Mission.__init__), where the same inputs give the same pose, bit for bit
+    rng = np.random.default_rng(5)
+    grid = LogOddsGrid()
+    for x in np.arange(4.0, 6.01, 0.1):
+        grid.update(corridor_scan(x, 0.5, 0.0, rng), ugv_synth.ANGLES, pose2d(x, 0.5, 0.0))
+    ranges, odom = corridor_scan(5.0, 0.5, 0.0, rng), pose2d(5.12, 0.54, np.radians(2))
+    before = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(1)
+    try:
+        poses = {ScanMatcher().correct(ranges, ugv_synth.ANGLES, odom, grid).T_odom_base.tobytes() for _ in range(30)}
+    finally:
+        o3d.utility.set_max_threads(before)
+    assert len(poses) == 1
 
 
 def drive_corridor(ratio: float) -> tuple[float, float, float]:

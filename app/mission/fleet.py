@@ -287,7 +287,7 @@ class Fleet:
     def beliefs(self) -> dict[str, PoseBelief]:
         """Every robot's fused pose in `map` and its covariance now, the variance its scan matching
         could not hold down along a featureless corridor included."""
-        return {name: a.fusion.belief() for name, a in self.agents.items()}
+        return {name: a.fusion.ekf.belief() for name, a in self.agents.items()}
 
     def halt(self) -> None:
         """Stop every robot and end the exploration (abort, time-out, failure)."""
@@ -484,7 +484,7 @@ class Fleet:
         return FleetFigures(
             t0=self.t0, map_grid=self.map_grid, merged=None if self.merged is None else self.merged.data,
             map_version=self.map_version,
-            robots=tuple(RobotMap(a.name, a.grid.to_msg(), a.T_map_odom, a.fusion.belief())
+            robots=tuple(RobotMap(a.name, a.grid.to_msg(), a.T_map_odom, a.fusion.ekf.belief())
                          for a in self.agents.values()),
             contacts=tuple(self.contacts), summary=self.summary(),
             uav_shares={a.name: tuple(a.nav.costmap.uav_share(xy) for xy in obstacles_xy)

@@ -16,14 +16,14 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from app.interfaces import LaserScan
 from pipeline.frames import interpolate_pose, invert, pose2d, yaw_of
 from pipeline.occupancy import LogOddsGrid, MappingParams
-from pipeline.pose_fusion import FixOutcome, FusionParams, PoseBelief, PoseEKF, PoseFix, between, compose, correct_trajectory
+from pipeline.pose_fusion import FixOutcome, FusionParams, PoseEKF, PoseFix, between, compose, correct_trajectory
 
 STAMP_EPS_S = 1e-9  # [s] two stamps this close are of one instant
 
@@ -65,9 +65,6 @@ class Localization:
     recent: deque[Keyframe] = field(default_factory=deque)  # every scan of the EKF's history
     T_odom_last: np.ndarray = field(default_factory=lambda: np.eye(4))  # scan-matched pose of the last increment
     T_raw_last: np.ndarray = field(default_factory=lambda: np.eye(4))  # raw odometry of the last scan
-    # (2, 2) [m^2] in `map`: position variance gained along degenerate scan-match directions since
-    # the last accepted fix, which the EKF's motion noise (the same in every direction) does not hold
-    blind: np.ndarray = field(default_factory=lambda: np.zeros((2, 2)))
     accepted: int = 0
     rejected: int = 0
     reanchors: int = 0
@@ -83,15 +80,6 @@ class Localization:
             self.ekf.set_params(params)
             self.recent = deque(self.recent, maxlen=params.history_length)
 
-    def belief(self) -> PoseBelief:
-        """The fused pose in `map` and its covariance, the blind variance included."""
-        b = self.ekf.belief()
-        if not self.blind.any():
-            return b
-        cov = b.covariance.copy()
-        cov[:2, :2] += self.blind
-        return replace(b, covariance=cov)
-
     def counts(self) -> dict[str, int]:
         return {"accepted": self.accepted, "rejected": self.rejected, "reanchors": self.reanchors}
 
@@ -101,13 +89,16 @@ class Localization:
         scan (`T_raw`: the raw odometry it was placed on); the scan kept as a keyframe after
         keyframe_distance_m or keyframe_angle_deg. A match that kept the odometry along
         `degenerate_axis` (odom frame, a featureless corridor's) adds `degenerate_var_per_m` per
-        metre driven along it to the blind variance."""
+        metre driven along it to the EKF's prediction there (its alphas' noise is the same in every
+        direction, where the scan held the others down)."""
         p = self.ekf.params
+        extra = None
         if degenerate_axis is not None:
             along = abs(float((T_odom_base[:2, 3] - self.T_odom_last[:2, 3]) @ degenerate_axis))
             u = self.R_map_odom @ degenerate_axis
-            self.blind = self.blind + degenerate_var_per_m * along * np.outer(u, u)
-        self.ekf.predict(scan.stamp_s, between(xyt(self.T_odom_last), xyt(T_odom_base)))
+            extra = np.zeros((3, 3))
+            extra[:2, :2] = degenerate_var_per_m * along * np.outer(u, u)
+        self.ekf.predict(scan.stamp_s, between(xyt(self.T_odom_last), xyt(T_odom_base)), extra)
         self.T_odom_last, self.T_raw_last = T_odom_base, T_raw
         kf = Keyframe(scan.stamp_s, scan, T_odom_base)
         self.recent.append(kf)
@@ -153,7 +144,6 @@ class Localization:
             self.rejected += 1
             return FixOutcome(False, reason, 0.0, 0.0, False), None
         self.accepted += 1
-        self.blind = np.zeros((2, 2))  # the fix measured the position in every direction
         now = xyt(T_map_odom @ T_odom_base)
         fused = self.ekf.mean
         corr = between(now, fused)
