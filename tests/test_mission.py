@@ -6,7 +6,6 @@ import math
 import subprocess
 import sys
 
-import open3d as o3d
 import pytest
 
 from app.config import load_config
@@ -87,7 +86,6 @@ def test_a_ugv_that_cannot_be_localized_is_named_with_the_reason_and_the_command
 def test_commands_respect_the_phase():
     s = load_scenario("localization_single")
     m = _mission(s)
-    assert o3d.utility.get_max_threads() == 1  # the mission's process: Open3D repeats bit for bit there
     with pytest.raises(MissionConflict):
         m.start_exploration()
     m.launch_survey()

@@ -4,6 +4,7 @@ import numpy as np
 import open3d as o3d
 import pytest
 
+from app.mission.fleet import one_open3d_thread
 from pipeline.frames import GridMap, invert, pose2d, wrap_angle, yaw_of
 from pipeline.occupancy import LogOddsGrid, MappingParams, ScanMatcher, scan_points
 from pipeline.params import updated
@@ -184,20 +185,17 @@ def test_a_corridor_match_is_degenerate_along_it_and_keeps_the_odometry_there():
 
 def test_on_one_open3d_thread_a_degenerate_match_repeats_bit_for_bit():
     # Open3D's TBB reductions differ with the threads' interleaving and the corridor's
-    # ill-conditioned match amplifies that: the mission's process runs Open3D on one thread
-    # (Mission.__init__), where the same inputs give the same pose, bit for bit
+    # ill-conditioned match amplifies that: the fleet matches on one Open3D thread
+    # (app/mission/fleet.py one_open3d_thread), where the same inputs give the same pose, bit for bit
     rng = np.random.default_rng(5)
     grid = LogOddsGrid()
     for x in np.arange(4.0, 6.01, 0.1):
         grid.update(corridor_scan(x, 0.5, 0.0, rng), ugv_synth.ANGLES, pose2d(x, 0.5, 0.0))
     ranges, odom = corridor_scan(5.0, 0.5, 0.0, rng), pose2d(5.12, 0.54, np.radians(2))
     before = o3d.utility.get_max_threads()
-    o3d.utility.set_max_threads(1)
-    try:
+    with one_open3d_thread():
         poses = {ScanMatcher().correct(ranges, ugv_synth.ANGLES, odom, grid).T_odom_base.tobytes() for _ in range(30)}
-    finally:
-        o3d.utility.set_max_threads(before)
-    assert len(poses) == 1
+    assert len(poses) == 1 and o3d.utility.get_max_threads() == before  # the limit ends with the block
 
 
 def drive_corridor(ratio: float) -> tuple[float, float, float]:

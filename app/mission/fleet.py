@@ -29,10 +29,12 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
+import open3d as o3d
 
 from app.interfaces import LaserScan, Odometry, Ugv
 from app.config import Config
@@ -109,6 +111,20 @@ def _moved(a: tuple[float, float, float], b: tuple[float, float, float]) -> bool
     """Odometry poses (x, y, yaw) at least STALL_MOVED_M or STALL_MOVED_RAD apart."""
     return math.hypot(b[0] - a[0], b[1] - a[1]) >= STALL_MOVED_M \
         or abs(math.remainder(b[2] - a[2], math.tau)) >= STALL_MOVED_RAD
+
+
+@contextmanager
+def one_open3d_thread() -> Iterator[None]:
+    """Open3D limited to one thread for the block: its TBB reductions (ICP's sums) differ with how
+    the threads interleave, which a featureless corridor's ill-conditioned match amplified into
+    another mission run to run; on one thread a match repeats bit for bit, and a scan's ICP also
+    costs less CPU there (2.1 against 3.3 ms on 2 cores, for 2.1 against 1.7 ms wall)."""
+    before = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(1)
+    try:
+        yield
+    finally:
+        o3d.utility.set_max_threads(before)
 
 
 def _odom_at(history: list[Odometry], t: float) -> tuple[int, np.ndarray | None]:
@@ -250,7 +266,8 @@ class Fleet:
         del history[:-ODOM_KEPT]
 
     def _on_scan(self, a: Agent, scan: LaserScan, T_odom_base: np.ndarray) -> None:
-        match = a.matcher.correct(scan.ranges, scan.angles, T_odom_base, a.grid, T_base_laser=scan.T_base_scan)
+        with one_open3d_thread():
+            match = a.matcher.correct(scan.ranges, scan.angles, T_odom_base, a.grid, T_base_laser=scan.T_base_scan)
         a.T_odom_base = match.T_odom_base
         a.grid.update(scan.ranges, scan.angles, a.T_odom_base, T_base_laser=scan.T_base_scan)
         a.scan = scan

@@ -23,7 +23,6 @@ from collections.abc import Callable
 from typing import Any, TypeVar
 
 import numpy as np
-import open3d as o3d
 
 from app.interfaces import Backend, ColorImage, DepthImage, UgvRefused
 from app.config import Config
@@ -87,12 +86,6 @@ class Mission:
                  drain: sorties.DrainLog | None = None):
         """`advisories`: alarms that what runs beside the mission raises (the console's recordings);
         `drain`: the battery drain measured in earlier flights of this vehicle (the console's)."""
-        # Open3D's TBB reductions (ICP's sums) differ with how the threads interleave, which a
-        # featureless corridor's ill-conditioned match amplifies into another mission: on one
-        # thread a run repeats bit for bit, and these small calls also cost less CPU there (an ICP
-        # of a scan 2.1 against 3.3 ms on 2 cores). Process-wide: the mission's process is the
-        # one that runs them.
-        o3d.utility.set_max_threads(1)
         self._lock = threading.RLock()
         self.config = config
         self.site = backend.site
