@@ -311,13 +311,15 @@ class ScanMatcher:
         dst = grid.occupied_points(near_xy=predicted[:2, 3], radius=p.range_max_m + 0.5)
         if len(src) < p.icp_min_points or len(dst) < p.icp_min_points:
             return MatchResult(predicted, False, 0.0, 0.0, "too few points")
-        normals = _normals(dst)
+        tree = cKDTree(dst)  # the map points' neighbours: their normals, then the match's correspondences
+        normals = _normals(dst, tree)
         reg = _icp(src, dst, normals, p)
         # ICP solves in 3D; keep its planar part (the scan and the map lie in a plane).
         T = reg.transformation
         dT = pose2d(T[0, 3], T[1, 3], yaw_of(T))
-        info = _information(_to_plane(dT, src), dst, normals, (dT @ predicted)[:2, 3], p.icp_max_distance_m)
-        corrected, axis, ratio = _remapped(predicted, dT @ predicted, info, p.icp_degeneracy_ratio)
+        matched = dT @ predicted
+        info = _information(_to_plane(dT, src), tree, normals, matched[:2, 3], p.icp_max_distance_m)
+        corrected, axis, ratio = _remapped(predicted, matched, info, p.icp_degeneracy_ratio)
         d = invert(predicted) @ corrected
         shift = float(np.hypot(d[0, 3], d[1, 3]))
         turn = float(np.degrees(abs(wrap_angle(yaw_of(d)))))
@@ -336,13 +338,13 @@ class ScanMatcher:
         return MatchResult(corrected, True, float(reg.fitness), float(reg.inlier_rmse), "", cov, axis, ratio)
 
 
-def _information(scan_xy: np.ndarray, map_xy: np.ndarray, normals: np.ndarray, centre: np.ndarray,
+def _information(scan_xy: np.ndarray, map_tree: cKDTree, normals: np.ndarray, centre: np.ndarray,
                  gate_m: float) -> np.ndarray:
     """(3, 3) point-to-plane information (J^T J) of the scan points `scan_xy` (N, 2), as matched,
     over the correction (x, y, yaw about `centre`): each inlier's residual is its offset along the
-    nearest map point's normal, so it constrains the pose along that normal only (two parallel
-    walls leave the direction along them without any)."""
-    dist, idx = cKDTree(map_xy).query(scan_xy, distance_upper_bound=gate_m)
+    nearest map point's normal (`map_tree` of the map points, `normals` theirs), so it constrains
+    the pose along that normal only (two parallel walls leave the direction along them without any)."""
+    dist, idx = map_tree.query(scan_xy, distance_upper_bound=gate_m)
     inlier = np.isfinite(dist)
     n = normals[idx[inlier]]
     r = scan_xy[inlier] - centre
@@ -409,9 +411,9 @@ def _cloud(xy: np.ndarray, z=(0.0,), normals_xy: np.ndarray | None = None) -> o3
     return cloud
 
 
-def _normals(xy: np.ndarray) -> np.ndarray:
-    """(N, 2) unit normals of the walls through map points `xy` (N, 2): PCA of 7 neighbours."""
-    _, idx = cKDTree(xy).query(xy, k=min(7, len(xy)))
+def _normals(xy: np.ndarray, tree: cKDTree) -> np.ndarray:
+    """(N, 2) unit normals of the walls through map points `xy` (N, 2) (`tree`: theirs): PCA of 7 neighbours."""
+    _, idx = tree.query(xy, k=min(7, len(xy)))
     nb = xy[idx] - xy[idx].mean(axis=1, keepdims=True)
     return np.linalg.eigh(np.einsum("nki,nkj->nij", nb, nb))[1][:, :, 0]
 

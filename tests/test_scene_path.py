@@ -4,25 +4,16 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import viser
 
-from app.sim.scenario import load_scenario
 from app.viz.scene import PATH_CHUNK, SceneView
+from tests.scene_server import recording_lines
 
 
 @pytest.fixture
 def scene():
-    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     sent = []  # the segments of every line node sent
-    add = server.scene.add_line_segments
-
-    def spy(name, points, **kw):
-        sent.append((name, np.asarray(points)))
-        return add(name, points, **kw)
-
-    server.scene.add_line_segments = spy
-    yield SceneView(server, load_scenario("full_two_ugvs").site()), sent
-    server.stop()
+    with recording_lines(lambda name, points: sent.append((name, np.asarray(points)))) as view:
+        yield view, sent
 
 
 def _drawn(view: SceneView) -> np.ndarray:

@@ -7,26 +7,17 @@ import math
 
 import numpy as np
 import pytest
-import viser
 
-from app.sim.scenario import load_scenario
-from app.viz.scene import LIVE_Z_M, UNCERTAINTY_RGB, WATCH_RGB, SceneView
+from app.viz.scene import LIVE_Z_M, UNCERTAINTY_RGB, WATCH_RGB
 from pipeline.frames import pose2d
+from tests.scene_server import recording_lines
 
 
 @pytest.fixture
 def scene():
-    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     added = []  # the names of every line node added
-    add = server.scene.add_line_segments
-
-    def spy(name, points, **kw):
-        added.append(name)
-        return add(name, points, **kw)
-
-    server.scene.add_line_segments = spy
-    yield SceneView(server, load_scenario("full_two_ugvs").site()), added
-    server.stop()
+    with recording_lines(lambda name, points: added.append(name)) as view:
+        yield view, added
 
 
 def _belief(x, y, sx, sy):

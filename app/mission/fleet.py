@@ -39,7 +39,7 @@ import open3d as o3d
 from app.interfaces import LaserScan, Odometry, Ugv
 from app.config import Config
 from app.mission.events import Level
-from app.mission.fused_pose import STAMP_EPS_S, Localization
+from app.mission.fused_pose import Localization
 from app.mission.views import FleetFigures, RobotMap
 from app.mission.navigation import CostmapNavigator, NavigationHandle, Neighbour, UgvNavigator
 from pipeline.costmap import LETHAL_OBSTACLE, Costmap
@@ -48,7 +48,7 @@ from pipeline.frames import GridMap, interpolate_pose, yaw_of
 from pipeline.merge import merge_maps
 from pipeline.occupancy import LogOddsGrid, OccupancyGrid, ScanMatcher
 from pipeline.planning import GlobalPlanner, Path, PlanningError
-from pipeline.pose_fusion import FixOutcome, PoseBelief, PoseFix
+from pipeline.pose_fusion import STAMP_EPS_S, FixOutcome, PoseBelief, PoseFix
 
 log = logging.getLogger(__name__)
 

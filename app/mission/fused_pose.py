@@ -23,9 +23,8 @@ import numpy as np
 from app.interfaces import LaserScan
 from pipeline.frames import interpolate_pose, invert, pose2d, yaw_of
 from pipeline.occupancy import LogOddsGrid, MappingParams
-from pipeline.pose_fusion import FixOutcome, FusionParams, PoseEKF, PoseFix, between, compose, correct_trajectory
-
-STAMP_EPS_S = 1e-9  # [s] two stamps this close are of one instant
+from pipeline.pose_fusion import (STAMP_EPS_S, FixOutcome, FusionParams, PoseEKF, PoseFix, between, compose,
+                                  correct_trajectory)
 
 
 def xyt(T: np.ndarray) -> np.ndarray:

@@ -137,9 +137,7 @@ class UavAgent:
         take-off, offboard setpoints (or a PX4 mission), landing; from the survey's hover it is
         flown on from there, and with `hover` it ends in one too. `plan` stays the survey's."""
         self.relook_plan = plan
-        self.link.fly_survey(plan, hover=hover)
-        self.cameras.idle(None)
-        self.cameras.start()
+        self.fly(plan, hover=hover)
 
     def fly_watch(self, plan: SurveyPlan, hover: bool) -> None:
         """One leg of the watch (app/mission/watch.py) through the survey's link: from the ground a

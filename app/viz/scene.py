@@ -25,7 +25,7 @@ from app.interfaces import GhostScene
 from app.replay.reader import arena_bounds
 from app.site import MARKER_OFFSET_M, MARKER_SIZE_M, UGV_HEIGHT_M, Site
 from app.viz.layers import DEFAULT_VISIBLE, LAYER_STYLE, PreviewFrame, ground_colors
-from pipeline.frames import GridMap
+from pipeline.frames import GridMap, apply, invert
 from pipeline.watch import ellipse
 
 log = logging.getLogger(__name__)
@@ -430,8 +430,7 @@ class SceneView:
                 self._watch_line[0].remove()
                 self._watch_line = None
             return
-        R, t = self._T_map_uav[:3, :3], self._T_map_uav[:3, 3]
-        end = R.T @ (np.array([belief[0], belief[1], LIVE_Z_M]) - t)
+        end = apply(invert(self._T_map_uav), np.array([[belief[0], belief[1], LIVE_Z_M]]))[0]
         segment = np.array([[(0.0, 0.0, 0.0), end]], dtype=np.float32)
         if self._watch_line is None:
             h = self.server.scene.add_line_segments("/uav/watch_target", segment, colors=WATCH_RGB, thickness=3.0,
